@@ -1,0 +1,5 @@
+import sys
+
+from logosp.cli import main
+
+sys.exit(main())

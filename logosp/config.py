@@ -1,0 +1,391 @@
+"""Typed configuration with named presets: the paper's values and the authors' code's.
+
+A configuration is a frozen tree of dataclasses. Presets are named ``<dataset>-<variant>``
+(``scannet-paper``, ``scannet-authors_code``, ``s3dis-paper``, ..., ``demo-paper``); values
+come from DESIGN.md §2 (the paper's text and the published scripts, where they differ).
+Configs serialise to and from YAML/JSON, and dotted overrides such as
+``grouper.gamma=1.0`` or ``segment.epochs=50`` replace single fields.
+
+Examples
+--------
+>>> cfg = get_preset("scannet-paper")
+>>> cfg.grouper.gamma, get_preset("scannet-authors_code").grouper.gamma == 1 / 384
+(1.0, True)
+>>> apply_overrides(cfg, ["grouper.n_groups=30"]).grouper.n_groups
+30
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional, Tuple
+
+import yaml
+
+from logosp.data.classes import class_names
+from logosp.exceptions import ConfigError
+
+__all__ = [
+    "ProjectionConfig",
+    "SuperpointConfig",
+    "GrowingConfig",
+    "GrouperConfig",
+    "DistillConfig",
+    "SegmentConfig",
+    "Config",
+    "PRESETS",
+    "get_preset",
+    "apply_overrides",
+    "load_config",
+    "save_config",
+    "config_to_dict",
+    "config_from_dict",
+]
+
+
+@dataclass(frozen=True)
+class ProjectionConfig:
+    """2D -> 3D feature projection (method step 1)."""
+
+    #: Encoder input size (H, W), multiples of 14 for DINOv2.
+    input_size: Tuple[int, int] = (952, 1274)
+    #: Pixels discarded at the image border.
+    border: int = 10
+    #: Depth test |d(pixel) - z| <= ratio * d(pixel); None disables it (nuScenes).
+    depth_ratio: Optional[float] = 0.25
+    #: Use every n-th frame of a sequence (authors: 20 on ScanNet).
+    frame_stride: int = 20
+    #: Feature lookup: "bicubic" upsampling as the authors, or direct "bilinear"/"nearest".
+    mode: str = "bilinear"
+
+
+@dataclass(frozen=True)
+class SuperpointConfig:
+    """Initial superpoints (method step 3); distances in voxel units at ``voxel_size``."""
+
+    method: str = "vccs_region_growing"
+    voxel_size: float = 0.05
+    voxel_resolution: float = 1.0
+    seed_resolution: float = 10.0
+    spatial_importance: float = 0.4
+    normal_importance: float = 1.0
+    color_importance: float = 0.2
+    normal_radius: float = 3.0
+    rg_neighbors: int = 15
+    smoothness_deg: float = 5.0
+    curvature: float = 1.0
+    ransac_distance: float = 0.2
+    euclidean_radius: float = 0.2
+    min_size: int = 10
+
+
+@dataclass(frozen=True)
+class GrowingConfig:
+    """Bottom-up growing and the round schedule (method step 4)."""
+
+    #: Superpoints per scene in the first round (M^1).
+    m_first: int = 80
+    #: Superpoints per scene in the last round (M^T).
+    m_last: int = 40
+    #: Number of rounds T.
+    rounds: int = 5
+    #: Epochs between pseudo-label refreshes.
+    epochs_per_round: int = 10
+    #: False: cluster once before training at ``m_last`` (the authors' ScanNet/nuScenes scripts).
+    regrow: bool = True
+
+    def schedule(self) -> list:
+        """Superpoints per scene in each round: linear from ``m_first`` to ``m_last``."""
+        if not self.regrow or self.rounds <= 1:
+            return [self.m_last] * max(self.rounds, 1) if self.regrow else [self.m_last]
+        step = (self.m_first - self.m_last) / (self.rounds - 1)
+        return [int(round(self.m_first - i * step)) for i in range(self.rounds)]
+
+
+@dataclass(frozen=True)
+class GrouperConfig:
+    """Top-down grouping in the graph-frequency domain (method step 5)."""
+
+    n_classes: int = 20
+    n_groups: int = 50
+    affinity: str = "dense"
+    solver: str = "eigh"
+    gamma: float = 1.0
+    n_neighbors: int = 10
+    energy: float = 0.99
+    n_patterns: Optional[int] = None
+    dtype: str = "float64"
+    #: Random subsample of graph nodes when there are more (authors: 30,000); None = all.
+    max_nodes: Optional[int] = None
+    kmeans_n_init: int = 10
+    random_state: int = 0
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    """Distillation of 2D features into the 3D network (method step 2)."""
+
+    voxel_size: float = 0.05
+    epochs: int = 200
+    batch_size: int = 8
+    lr: float = 1e-3
+    poly_power: float = 0.9
+    #: Network input: "rgb" (rgb/255 - 0.5, indoor) or "xyz" (nuScenes).
+    input: str = "rgb"
+
+
+@dataclass(frozen=True)
+class SegmentConfig:
+    """Segmentation training on pseudo-labels (method step 6)."""
+
+    epochs: int = 200
+    batch_size: int = 8
+    lr: float = 1e-4
+    #: Scale of the cosine logits (5 ScanNet, 3 S3DIS and nuScenes).
+    logit_scale: float = 5.0
+    #: Points beyond this range are ignored (nuScenes: 50 m); None = no limit.
+    max_range: Optional[float] = None
+
+
+@dataclass(frozen=True)
+class Config:
+    """A whole run: dataset, stage settings and the seed."""
+
+    dataset: str = "scannet"
+    preset: str = "scannet-paper"
+    seed: int = 0
+    projection: ProjectionConfig = field(default_factory=ProjectionConfig)
+    superpoints: SuperpointConfig = field(default_factory=SuperpointConfig)
+    growing: GrowingConfig = field(default_factory=GrowingConfig)
+    grouper: GrouperConfig = field(default_factory=GrouperConfig)
+    distill: DistillConfig = field(default_factory=DistillConfig)
+    segment: SegmentConfig = field(default_factory=SegmentConfig)
+
+    @property
+    def num_classes(self) -> int:
+        return self.grouper.n_classes
+
+    def validate(self) -> "Config":
+        """Cross-field checks; raises :class:`ConfigError` naming preset and field."""
+        n = len(class_names(self.dataset))
+        if self.grouper.n_classes != n:
+            raise ConfigError(f"{self.preset}: grouper.n_classes={self.grouper.n_classes} but "
+                              f"dataset {self.dataset!r} has {n} evaluated classes")
+        if self.grouper.n_groups < 1:
+            raise ConfigError(f"{self.preset}: grouper.n_groups must be >= 1, got "
+                              f"{self.grouper.n_groups}")
+        if self.growing.m_last > self.growing.m_first:
+            raise ConfigError(f"{self.preset}: growing.m_last={self.growing.m_last} must be <= "
+                              f"growing.m_first={self.growing.m_first}")
+        for name, value in (("grouper.gamma", self.grouper.gamma), ("distill.lr", self.distill.lr),
+                            ("segment.lr", self.segment.lr),
+                            ("superpoints.voxel_size", self.superpoints.voxel_size)):
+            if not value > 0:
+                raise ConfigError(f"{self.preset}: {name} must be > 0, got {value}")
+        if self.grouper.affinity not in ("dense", "knn"):
+            raise ConfigError(f"{self.preset}: grouper.affinity must be 'dense' or 'knn', "
+                              f"got {self.grouper.affinity!r}")
+        if self.grouper.solver not in ("eigh", "arpack", "lobpcg", "auto"):
+            raise ConfigError(f"{self.preset}: grouper.solver must be one of eigh, arpack, "
+                              f"lobpcg, auto; got {self.grouper.solver!r}")
+        return self
+
+
+R = dataclasses.replace
+
+_SCANNET = Config(
+    dataset="scannet", preset="scannet-paper",
+    projection=ProjectionConfig(input_size=(952, 1274), border=10, depth_ratio=0.25,
+                                frame_stride=20),
+    superpoints=SuperpointConfig(seed_resolution=10.0, smoothness_deg=5.0),
+    growing=GrowingConfig(m_first=80, m_last=40, rounds=5, epochs_per_round=10, regrow=True),
+    grouper=GrouperConfig(n_classes=20, n_groups=50, gamma=1.0),
+    distill=DistillConfig(voxel_size=0.05, epochs=200, batch_size=8, lr=1e-3),
+    segment=SegmentConfig(epochs=200, batch_size=8, lr=1e-4, logit_scale=5.0),
+)
+_S3DIS = Config(
+    dataset="s3dis", preset="s3dis-paper",
+    projection=ProjectionConfig(input_size=(1078, 1078), border=10, depth_ratio=0.25,
+                                frame_stride=1),
+    superpoints=SuperpointConfig(seed_resolution=5.0, smoothness_deg=3.0),
+    growing=GrowingConfig(m_first=80, m_last=40, rounds=5, epochs_per_round=10, regrow=True),
+    grouper=GrouperConfig(n_classes=12, n_groups=10, gamma=1.0),
+    distill=DistillConfig(voxel_size=0.05),
+    segment=SegmentConfig(logit_scale=3.0),
+)
+_NUSCENES = Config(
+    dataset="nuscenes", preset="nuscenes-paper",
+    projection=ProjectionConfig(input_size=(448, 798), border=5, depth_ratio=None,
+                                frame_stride=1),
+    superpoints=SuperpointConfig(method="ransac_euclidean", voxel_size=0.15,
+                                 ransac_distance=0.2, euclidean_radius=0.2),
+    growing=GrowingConfig(m_first=80, m_last=40, rounds=5, epochs_per_round=10, regrow=True),
+    grouper=GrouperConfig(n_classes=16, n_groups=50, gamma=1.0),
+    distill=DistillConfig(voxel_size=0.15, input="xyz"),
+    segment=SegmentConfig(logit_scale=3.0, max_range=50.0),
+)
+# The embedded demo: small rooms, few epochs, the same method.
+_DEMO = Config(
+    dataset="demo", preset="demo-paper",
+    projection=ProjectionConfig(input_size=(180, 240), border=4, depth_ratio=0.25,
+                                frame_stride=1),
+    superpoints=SuperpointConfig(seed_resolution=6.0, smoothness_deg=5.0),
+    growing=GrowingConfig(m_first=40, m_last=20, rounds=3, epochs_per_round=4, regrow=True),
+    grouper=GrouperConfig(n_classes=12, n_groups=30, gamma=1.0),
+    distill=DistillConfig(voxel_size=0.05, epochs=20, batch_size=4, lr=1e-3),
+    segment=SegmentConfig(epochs=12, batch_size=4, lr=1e-3, logit_scale=5.0),
+)
+
+
+def _authors(cfg: Config, **growing) -> Config:
+    """The published scripts' deviations from the paper (DESIGN.md §2)."""
+    return R(cfg, preset=cfg.preset.replace("-paper", "-authors_code"),
+             grouper=R(cfg.grouper, gamma=1 / 384, dtype="float32", max_nodes=30000,
+                       kmeans_n_init=10),
+             growing=R(cfg.growing, **growing))
+
+
+PRESETS = {
+    "scannet-paper": _SCANNET,
+    # ScanNet script: cluster once at 40 superpoints; segmentation batch 10, seed 2022.
+    "scannet-authors_code": R(_authors(_SCANNET, regrow=False, m_first=40, m_last=40),
+                              seed=2022, segment=R(_SCANNET.segment, batch_size=10)),
+    "s3dis-paper": _S3DIS,
+    # S3DIS script re-clusters every 10 epochs: 80 -> 70 -> ... -> 40.
+    "s3dis-authors_code": _authors(_S3DIS, regrow=True, m_first=80, m_last=40, rounds=5),
+    "nuscenes-paper": _NUSCENES,
+    # nuScenes script: cluster once at 20 superpoints per scan.
+    "nuscenes-authors_code": _authors(_NUSCENES, regrow=False, m_first=20, m_last=20),
+    "demo-paper": _DEMO,
+    "demo-authors_code": _authors(_DEMO, regrow=False, m_first=20, m_last=20),
+}
+
+
+def get_preset(name: str) -> Config:
+    """The preset ``name`` (``<dataset>-paper`` or ``<dataset>-authors_code``; a bare dataset
+    name means its ``-paper`` preset)."""
+    key = name if "-" in name else f"{name}-paper"
+    try:
+        return PRESETS[key]
+    except KeyError:
+        raise ConfigError(f"preset: unknown preset {name!r}; known: {', '.join(sorted(PRESETS))}"
+                          ) from None
+
+
+def config_to_dict(cfg) -> dict:
+    """Plain nested dict (tuples become lists) for YAML/JSON."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def _coerce(tp, value, where: str):
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin is typing.Union:  # Optional[X]
+        if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
+            return None
+        tp = next(a for a in args if a is not type(None))
+        return _coerce(tp, value, where)
+    if origin in (tuple, Tuple):
+        if isinstance(value, str):
+            value = [v for v in value.replace("x", ",").split(",") if v]
+        return tuple(_coerce(args[0], v, where) for v in value)
+    try:
+        if tp is bool:
+            if isinstance(value, str):
+                if value.lower() in ("1", "true", "yes", "on"):
+                    return True
+                if value.lower() in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError(value)
+            return bool(value)
+        if tp is float and isinstance(value, str) and "/" in value:
+            num, den = value.split("/")
+            return float(num) / float(den)
+        return tp(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{where}: cannot read {value!r} as {getattr(tp, '__name__', tp)}"
+                          ) from None
+
+
+def _from_dict(cls, data: dict, where: str):
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ConfigError(f"{where}: unknown field(s) {sorted(unknown)}; known: {sorted(names)}")
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            kwargs[f.name] = _from_dict(tp, data[f.name], f"{where}.{f.name}")
+        else:
+            kwargs[f.name] = _coerce(tp, data[f.name], f"{where}.{f.name}")
+    return cls(**kwargs)
+
+
+def config_from_dict(data: dict) -> Config:
+    """Build a :class:`Config` from a dict. When ``preset`` is given, the dict's fields
+    override that preset; unknown fields raise :class:`ConfigError`."""
+    data = dict(data)
+    base = get_preset(data["preset"]) if "preset" in data else Config()
+    merged = config_to_dict(base)
+    for key, value in data.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key].update(value)
+        else:
+            merged[key] = value
+    return _from_dict(Config, merged, "config").validate()
+
+
+def apply_overrides(cfg: Config, overrides) -> Config:
+    """Apply ``["section.field=value", ...]`` overrides, e.g. ``grouper.gamma=1/384``."""
+    data = config_to_dict(cfg)
+    for item in overrides or ():
+        if "=" not in item:
+            raise ConfigError(f"override {item!r}: expected KEY=VALUE, e.g. grouper.gamma=1.0")
+        key, value = item.split("=", 1)
+        node = data
+        parts = key.strip().split(".")
+        for p in parts[:-1]:
+            if not isinstance(node.get(p), dict):
+                raise ConfigError(f"override {item!r}: no section {p!r}")
+            node = node[p]
+        if parts[-1] not in node:
+            raise ConfigError(f"override {item!r}: unknown field {key!r}")
+        node[parts[-1]] = yaml.safe_load(value) if value.strip() and "/" not in value else value
+    return _from_dict(Config, data, f"config ({cfg.preset})").validate()
+
+
+def load_config(path) -> Config:
+    """Read a YAML or JSON config file (fields override its ``preset``, if any)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    text = path.read_text()
+    try:
+        data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+    except (json.JSONDecodeError, yaml.YAMLError) as exc:
+        raise ConfigError(f"{path}: cannot parse config ({exc})") from None
+    try:
+        return config_from_dict(data or {})
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+
+
+def save_config(cfg: Config, path) -> None:
+    """Write ``cfg`` as YAML (or JSON for a ``.json`` path) atomically."""
+    from logosp.utils.atomic import atomic_write_text
+
+    data = config_to_dict(cfg)
+    path = Path(path)
+    text = (json.dumps(data, indent=2) if path.suffix == ".json"
+            else yaml.safe_dump(data, sort_keys=False))
+    atomic_write_text(path, text)

@@ -1,0 +1,434 @@
+"""A scene store on disk: one folder of Parquet shards per scene, written atomically.
+
+Layout::
+
+    STORE/
+      store.json                 # format version and dataset attributes (class names, ...)
+      manifest.json              # summary of finished scenes, refreshed by write_manifest()
+      scenes/<name>/points.parquet   # x y z r g b [label] [nx ny nz]
+      scenes/<name>/frames.parquet   # one row per posed frame (image, depth, intrinsics, pose)
+      scenes/<name>/<key>.parquet    # per-scene arrays: features, superpoints, ...
+      scenes/<name>/scene.json       # completion marker, written last (sizes, checksums)
+
+Every file is written to a temporary sibling and renamed, and ``scene.json`` is written
+after the shards it describes, so a killed writer leaves either a finished scene or one
+that :meth:`SceneStore.has` reports as missing; a rerun rewrites it. Reading checks each
+shard against the marker and raises :class:`~logosp.exceptions.CorruptFileError` naming
+the file when it is truncated or unreadable.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+from typing import Iterable, Optional
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from logosp.data.scene import Frame, Scene
+from logosp.exceptions import CorruptFileError, InputError
+from logosp.utils.atomic import atomic_path, atomic_write_text
+
+__all__ = ["SceneStore", "STORE_FORMAT_VERSION"]
+
+STORE_FORMAT_VERSION = 1
+_MARKER = "scene.json"
+_RESERVED = {"points", "frames", "scene"}
+_COMPRESSION = "zstd"
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _canonical(meta) -> str:
+    """JSON text of ``meta`` with sorted keys: equal dicts compare equal as strings."""
+    return json.dumps(meta, sort_keys=True, default=_json_default)
+
+
+def _json_default(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def _write_table(path: Path, table: pa.Table) -> None:
+    with atomic_path(path) as tmp:
+        # Fixed writer options and no wall-clock metadata keep shards byte-identical
+        # for identical input, whichever worker wrote them.
+        pq.write_table(table, tmp, compression=_COMPRESSION, use_dictionary=False,
+                       write_statistics=False, store_schema=True)
+
+
+def _read_table(path: Path, expected_size: Optional[int] = None) -> pa.Table:
+    if not path.is_file():
+        raise CorruptFileError(f"{path}: missing shard (the scene is incomplete; rewrite it)")
+    if expected_size is not None and path.stat().st_size != expected_size:
+        raise CorruptFileError(f"{path}: size {path.stat().st_size} bytes, expected "
+                               f"{expected_size} (truncated or modified shard)")
+    try:
+        return pq.read_table(path)
+    except (pa.ArrowException, OSError, ValueError) as exc:
+        raise CorruptFileError(f"{path}: cannot read Parquet shard ({exc})") from None
+
+
+def _array_to_table(array: np.ndarray, meta: dict) -> pa.Table:
+    flat = np.ascontiguousarray(array).reshape(array.shape[0], -1) if array.ndim > 1 else array
+    if array.ndim == 1:
+        col = pa.array(flat)
+    else:
+        values = pa.array(flat.reshape(-1))
+        col = pa.FixedSizeListArray.from_arrays(values, flat.shape[1])
+    info = {"dtype": array.dtype.str, "shape": list(array.shape), "meta": json.loads(_canonical(meta))}
+    schema = pa.schema([pa.field("value", col.type)], metadata={"logosp": _canonical(info)})
+    return pa.Table.from_arrays([col], schema=schema)
+
+
+class SceneStore:
+    """Per-scene Parquet shards with atomic writes, corruption checks and resume.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        Root folder; created (with ``store.json``) when it does not exist and ``create``
+        is true.
+    create : bool, default=True
+        When false, a missing store raises ``FileNotFoundError``-like
+        :class:`~logosp.exceptions.CorruptFileError`.
+    verify : {"size", "sha256", "none"}, default="size"
+        How shards are checked against the marker when read: file size (cheap, catches
+        truncation), full checksum, or not at all.
+
+    Examples
+    --------
+    >>> import numpy as np, tempfile
+    >>> from logosp.data import Scene
+    >>> store = SceneStore(tempfile.mkdtemp())
+    >>> store.write(Scene("s0", np.zeros((4, 3)), np.zeros((4, 3), np.uint8)))
+    >>> store.names(), store.load("s0").n_points
+    (['s0'], 4)
+    """
+
+    def __init__(self, path, *, create: bool = True, verify: str = "size"):
+        self.path = Path(path)
+        if verify not in ("size", "sha256", "none"):
+            raise InputError(f"verify: expected 'size', 'sha256' or 'none', got {verify!r}")
+        self.verify = verify
+        info = self.path / "store.json"
+        if info.is_file():
+            try:
+                meta = json.loads(info.read_text())
+            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+                raise CorruptFileError(f"{info}: not valid JSON ({exc})") from None
+            if meta.get("format") != "logosp-store":
+                raise CorruptFileError(f"{info}: not a logosp scene store")
+            if meta.get("version", 0) > STORE_FORMAT_VERSION:
+                raise CorruptFileError(f"{info}: store format version {meta.get('version')} is "
+                                       f"newer than this logosp ({STORE_FORMAT_VERSION})")
+        elif create:
+            if self.path.exists() and not self.path.is_dir():
+                raise InputError(f"{self.path}: exists and is not a directory")
+            self.path.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(info, _canonical({"format": "logosp-store",
+                                                "version": STORE_FORMAT_VERSION, "attrs": {}}))
+        else:
+            raise CorruptFileError(f"{self.path}: no scene store here (missing store.json); "
+                                   "create one with `logosp prepare` or SceneStore(path)")
+
+    # ------------------------------------------------------------------ store attributes
+    @property
+    def attrs(self) -> dict:
+        """Dataset-level attributes (e.g. ``dataset``, ``class_names``) from ``store.json``."""
+        return dict(json.loads((self.path / "store.json").read_text()).get("attrs", {}))
+
+    def set_attrs(self, **attrs) -> None:
+        """Merge ``attrs`` (JSON-serialisable) into ``store.json`` atomically."""
+        merged = self.attrs
+        merged.update(attrs)
+        atomic_write_text(self.path / "store.json", _canonical(
+            {"format": "logosp-store", "version": STORE_FORMAT_VERSION, "attrs": merged}))
+
+    # ------------------------------------------------------------------------- scenes
+    def _dir(self, name: str) -> Path:
+        if not isinstance(name, str) or not name or "/" in name or "\\" in name or name.startswith("."):
+            raise InputError(f"scene name: invalid store key {name!r}")
+        return self.path / "scenes" / name
+
+    def _marker(self, name: str) -> Optional[dict]:
+        path = self._dir(name) / _MARKER
+        if not path.is_file():
+            return None
+        try:
+            return json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise CorruptFileError(f"{path}: corrupt scene marker ({exc}); delete the scene "
+                                   "folder and rewrite it") from None
+
+    def has(self, name: str) -> bool:
+        """Whether scene ``name`` was written completely."""
+        return (self._dir(name) / _MARKER).is_file()
+
+    def names(self) -> list:
+        """Sorted names of the finished scenes."""
+        root = self.path / "scenes"
+        if not root.is_dir():
+            return []
+        return sorted(p.parent.name for p in root.glob(f"*/{_MARKER}"))
+
+    def __len__(self) -> int:
+        return len(self.names())
+
+    def __contains__(self, name: str) -> bool:
+        return self.has(name)
+
+    def write(self, scene: Scene) -> None:
+        """Write ``scene`` (points, labels, normals, frames) atomically, replacing any
+        previous version. Per-scene arrays of a replaced scene are removed, since they
+        described the old points."""
+        if not isinstance(scene, Scene):
+            raise InputError(f"scene: expected a logosp.data.Scene, got {type(scene).__name__}")
+        d = self._dir(scene.name)
+        if d.exists():
+            # Remove the marker first: a crash from here on leaves an incomplete scene,
+            # which has() reports as missing, never a mix of old and new shards.
+            (d / _MARKER).unlink(missing_ok=True)
+            shutil.rmtree(d)
+        d.mkdir(parents=True, exist_ok=True)
+
+        cols = {"x": scene.xyz[:, 0], "y": scene.xyz[:, 1], "z": scene.xyz[:, 2],
+                "r": scene.rgb[:, 0], "g": scene.rgb[:, 1], "b": scene.rgb[:, 2]}
+        if scene.labels is not None:
+            cols["label"] = scene.labels
+        if scene.normals is not None:
+            cols.update(nx=scene.normals[:, 0], ny=scene.normals[:, 1], nz=scene.normals[:, 2])
+        info = {"name": scene.name, "num_classes": scene.num_classes,
+                "class_names": list(scene.class_names) if scene.class_names else None}
+        table = pa.table({k: pa.array(np.ascontiguousarray(v)) for k, v in cols.items()})
+        table = table.replace_schema_metadata({"logosp": _canonical(info)})
+        _write_table(d / "points.parquet", table)
+
+        frames = scene.frames
+        ftable = pa.table({
+            "name": pa.array([f.name for f in frames], pa.string()),
+            "height": pa.array([f.height for f in frames], pa.int32()),
+            "width": pa.array([f.width for f in frames], pa.int32()),
+            "image": pa.array([f.image.tobytes() for f in frames], pa.binary()),
+            "depth_height": pa.array([f.depth.shape[0] if f.depth is not None else None
+                                      for f in frames], pa.int32()),
+            "depth_width": pa.array([f.depth.shape[1] if f.depth is not None else None
+                                     for f in frames], pa.int32()),
+            "depth": pa.array([f.depth.tobytes() if f.depth is not None else None
+                               for f in frames], pa.binary()),
+            "intrinsics": pa.array([f.intrinsics.reshape(-1).tolist() for f in frames],
+                                   pa.list_(pa.float64(), 9)),
+            "cam_to_world": pa.array([f.cam_to_world.reshape(-1).tolist() for f in frames],
+                                     pa.list_(pa.float64(), 16)),
+        })
+        _write_table(d / "frames.parquet", ftable)
+        self._write_marker(scene.name, n_points=scene.n_points, n_frames=len(frames))
+
+    def _write_marker(self, name: str, **fields) -> None:
+        d = self._dir(name)
+        old = self._marker(name) or {}
+        files = {}
+        for shard in ("points.parquet", "frames.parquet"):
+            p = d / shard
+            files[shard] = {"size": p.stat().st_size, "sha256": _sha256(p)}
+        marker = {"name": name, "n_points": old.get("n_points"), "n_frames": old.get("n_frames"),
+                  "files": files, "format_version": STORE_FORMAT_VERSION}
+        marker.update(fields)
+        atomic_write_text(d / _MARKER, _canonical(marker))
+
+    def _check(self, name: str, shard: str) -> Path:
+        marker = self._marker(name)
+        if marker is None:
+            raise CorruptFileError(f"{self._dir(name)}: scene {name!r} is not in the store "
+                                   f"(no {_MARKER}); known scenes: {len(self.names())}")
+        path = self._dir(name) / shard
+        entry = marker["files"].get(shard)
+        if entry is not None and self.verify == "sha256" and path.is_file():
+            if _sha256(path) != entry["sha256"]:
+                raise CorruptFileError(f"{path}: checksum mismatch (corrupt or modified shard)")
+        return path
+
+    def info(self, name: str) -> dict:
+        """The completion marker of ``name``: ``n_points``, ``n_frames``, shard sizes."""
+        marker = self._marker(name)
+        if marker is None:
+            raise CorruptFileError(f"{self._dir(name)}: scene {name!r} is not in the store")
+        return marker
+
+    def load(self, name: str, *, frames: bool = True) -> Scene:
+        """Read scene ``name`` back; ``frames=False`` skips the (large) frame shard."""
+        marker = self.info(name)
+        size = lambda s: marker["files"][s]["size"] if self.verify != "none" else None  # noqa: E731
+        path = self._check(name, "points.parquet")
+        table = _read_table(path, size("points.parquet"))
+        if table.num_rows != marker["n_points"]:
+            raise CorruptFileError(f"{path}: {table.num_rows} rows, marker says "
+                                   f"{marker['n_points']}")
+        cols = {c: table.column(c).to_numpy() for c in table.column_names}
+        try:
+            info = json.loads((table.schema.metadata or {}).get(b"logosp", b"{}"))
+            xyz = np.stack([cols["x"], cols["y"], cols["z"]], axis=1)
+            rgb = np.stack([cols["r"], cols["g"], cols["b"]], axis=1)
+        except (KeyError, json.JSONDecodeError) as exc:
+            raise CorruptFileError(f"{path}: not a logosp points shard ({exc})") from None
+        normals = (np.stack([cols["nx"], cols["ny"], cols["nz"]], axis=1)
+                   if "nx" in cols else None)
+        frame_list = []
+        if frames:
+            fpath = self._check(name, "frames.parquet")
+            ft = _read_table(fpath, size("frames.parquet")).to_pydict()
+            try:
+                for i in range(len(ft["name"])):
+                    h, w = ft["height"][i], ft["width"][i]
+                    image = np.frombuffer(ft["image"][i], np.uint8).reshape(h, w, 3)
+                    depth = None
+                    if ft["depth"][i] is not None:
+                        depth = np.frombuffer(ft["depth"][i], np.float32).reshape(
+                            ft["depth_height"][i], ft["depth_width"][i])
+                    frame_list.append(Frame(
+                        image=image.copy(), depth=None if depth is None else depth.copy(),
+                        intrinsics=np.asarray(ft["intrinsics"][i]).reshape(3, 3),
+                        cam_to_world=np.asarray(ft["cam_to_world"][i]).reshape(4, 4),
+                        name=ft["name"][i]))
+            except (KeyError, ValueError) as exc:
+                raise CorruptFileError(f"{fpath}: malformed frame row ({exc})") from None
+        return Scene(name=name, xyz=xyz, rgb=rgb, labels=cols.get("label"), normals=normals,
+                     frames=frame_list, num_classes=info.get("num_classes"),
+                     class_names=tuple(info["class_names"]) if info.get("class_names") else None)
+
+    def delete(self, name: str) -> None:
+        """Remove scene ``name`` and all its arrays (no error when absent)."""
+        d = self._dir(name)
+        if d.exists():
+            (d / _MARKER).unlink(missing_ok=True)
+            shutil.rmtree(d)
+
+    # ------------------------------------------------------------------------- arrays
+    def _array_path(self, name: str, key: str) -> Path:
+        if not key.isidentifier() or key in _RESERVED:
+            raise InputError(f"array key: {key!r} must be an identifier and not one of "
+                             f"{sorted(_RESERVED)}")
+        return self._dir(name) / f"{key}.parquet"
+
+    def write_array(self, name: str, key: str, array, meta: Optional[dict] = None) -> None:
+        """Store a per-scene array (e.g. ``features`` float16 (N, D), ``superpoints``
+        int64 (N,)) atomically, with ``meta`` (JSON-serialisable: the settings that made it,
+        used by :meth:`has_array` to decide whether a rerun may skip it)."""
+        if not self.has(name):
+            raise InputError(f"write_array: scene {name!r} is not in the store; write the "
+                             "scene first")
+        array = np.asarray(array)
+        if array.ndim == 0 or array.shape[0] == 0:
+            raise InputError(f"write_array({name!r}, {key!r}): expected a non-empty array with "
+                             f"a leading row axis, got shape {array.shape}")
+        if array.dtype.kind not in "biuf":
+            raise InputError(f"write_array({name!r}, {key!r}): unsupported dtype {array.dtype}")
+        _write_table(self._array_path(name, key), _array_to_table(array, meta or {}))
+
+    def _array_info(self, name: str, key: str) -> dict:
+        path = self._array_path(name, key)
+        if not path.is_file():
+            raise CorruptFileError(f"{path}: no array {key!r} for scene {name!r}")
+        try:
+            md = pq.read_schema(path).metadata or {}
+            return json.loads(md[b"logosp"])
+        except (pa.ArrowException, OSError, KeyError, json.JSONDecodeError) as exc:
+            raise CorruptFileError(f"{path}: cannot read array shard ({exc})") from None
+
+    def has_array(self, name: str, key: str, meta: Optional[dict] = None) -> bool:
+        """Whether array ``key`` of ``name`` exists and, when ``meta`` is given, was made with
+        exactly these settings. A corrupt shard counts as missing, so a rerun rewrites it."""
+        if not self.has(name) or not self._array_path(name, key).is_file():
+            return False
+        try:
+            info = self._array_info(name, key)
+        except CorruptFileError:
+            return False
+        return meta is None or _canonical(info["meta"]) == _canonical(meta)
+
+    def array_meta(self, name: str, key: str) -> dict:
+        """The ``meta`` dict stored with array ``key`` of ``name``."""
+        return self._array_info(name, key)["meta"]
+
+    def array_shape(self, name: str, key: str) -> tuple:
+        """Shape and dtype of array ``key`` of ``name``, from the shard's footer alone."""
+        info = self._array_info(name, key)
+        return tuple(info["shape"]), np.dtype(info["dtype"])
+
+    def load_array(self, name: str, key: str) -> np.ndarray:
+        """Read array ``key`` of scene ``name``."""
+        path = self._array_path(name, key)
+        info = self._array_info(name, key)
+        table = _read_table(path)
+        shape, dtype = tuple(info["shape"]), np.dtype(info["dtype"])
+        col = table.column("value").combine_chunks()
+        try:
+            if len(shape) == 1:
+                arr = col.to_numpy(zero_copy_only=False)
+            else:
+                arr = col.flatten().to_numpy(zero_copy_only=False)
+            arr = np.ascontiguousarray(arr, dtype=dtype).reshape(shape)
+        except ValueError as exc:
+            raise CorruptFileError(f"{path}: array shard does not match its shape "
+                                   f"{shape} ({exc})") from None
+        return arr
+
+    def dask_array(self, key: str, names: Optional[Iterable[str]] = None):
+        """A lazy ``dask.array`` concatenating array ``key`` over scenes (rows in the order of
+        ``names``, default all scenes), one chunk per scene; nothing is read until computed.
+
+        Returns
+        -------
+        array : dask.array.Array of shape (sum of rows, ...)
+        names : list of str
+            The scenes, in row order.
+        """
+        import dask
+        import dask.array as da
+
+        names = list(self.names() if names is None else names)
+        if not names:
+            raise InputError(f"dask_array({key!r}): no scenes")
+        parts = []
+        for n in names:
+            shape, dtype = self.array_shape(n, key)
+            parts.append(da.from_delayed(dask.delayed(self.load_array)(n, key), shape=shape,
+                                         dtype=dtype))
+        return da.concatenate(parts, axis=0), names
+
+    # ----------------------------------------------------------------------- manifest
+    def manifest(self) -> dict:
+        """A summary of the finished scenes: points, frames and arrays of each."""
+        scenes = {}
+        for n in self.names():
+            m = self.info(n)
+            arrays = sorted(p.stem for p in self._dir(n).glob("*.parquet")
+                            if p.stem not in _RESERVED)
+            scenes[n] = {"n_points": m["n_points"], "n_frames": m["n_frames"], "arrays": arrays}
+        return {"format": "logosp-store", "version": STORE_FORMAT_VERSION,
+                "attrs": self.attrs, "n_scenes": len(scenes),
+                "n_points": int(sum(s["n_points"] for s in scenes.values())), "scenes": scenes}
+
+    def write_manifest(self) -> dict:
+        """Write :meth:`manifest` to ``manifest.json`` atomically and return it."""
+        man = self.manifest()
+        atomic_write_text(self.path / "manifest.json", json.dumps(man, indent=1, sort_keys=True))
+        return man
+
+    def __repr__(self) -> str:
+        return f"SceneStore({str(self.path)!r}, scenes={len(self)})"

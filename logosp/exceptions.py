@@ -1,0 +1,36 @@
+"""Exceptions and warnings shared by every stage.
+
+Every error a user can trigger with bad input derives from :class:`LogospError`, so the
+command line can print one clear line instead of a traceback.
+"""
+
+__all__ = [
+    "LogospError",
+    "InputError",
+    "CorruptFileError",
+    "ConfigError",
+    "ConvergenceWarning",
+]
+
+
+class LogospError(Exception):
+    """Base class of the errors logosp raises for bad input, files or configuration."""
+
+
+class InputError(LogospError, ValueError):
+    """An array or argument is not what the function needs (shape, dtype, values)."""
+
+
+class CorruptFileError(LogospError, OSError):
+    """A file exists but cannot be read: truncated, corrupt, or of the wrong format.
+
+    The message always names the file.
+    """
+
+
+class ConfigError(LogospError, ValueError):
+    """A configuration, preset or command-line override is invalid."""
+
+
+class ConvergenceWarning(UserWarning):
+    """An iterative solver stopped before reaching its tolerance."""

@@ -1,0 +1,14 @@
+"""Small helpers shared by the stages: atomic writes, seeding, progress bars."""
+
+from logosp.utils.atomic import atomic_path, atomic_write_bytes, atomic_write_text
+from logosp.utils.progress import progress
+from logosp.utils.random import check_random_state, derive_seed
+
+__all__ = [
+    "atomic_path",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "progress",
+    "check_random_state",
+    "derive_seed",
+]

@@ -1,0 +1,35 @@
+"""Shared fixtures: the real sample data folder and a Ray session."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO.parent / "shared" / "data"
+
+os.environ.setdefault("LOGOSP_NO_PROGRESS", "1")
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """``../shared/data`` (real samples); tests using it skip when it is absent."""
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"real sample data not present at {SHARED_DATA}")
+    return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def ray_local():
+    """A Ray session for the whole test run: the cluster named by ``$RAY_ADDRESS`` (CI starts
+    ``ray start --head --num-cpus 2``), else a local 2-CPU instance started here."""
+    ray = pytest.importorskip("ray")
+    from logosp.distributed import init_ray
+
+    started_here = not ray.is_initialized()
+    init_ray(num_cpus=2)
+    yield ray
+    if started_here:
+        ray.shutdown()
