@@ -56,7 +56,7 @@ def _call(fn, item):
 
 def map_scenes(fn: Callable[[Any], Any], items: Iterable[Any], *, num_workers: int = 1,
                desc: str = "", use_ray: bool = True, num_cpus_per_task: float = 1.0,
-               max_retries: int = 0) -> list:
+               max_retries: int = 0, num_gpus_per_task: float = 0.0) -> list:
     """Run ``fn(item)`` for every item and collect :class:`TaskResult`\\ s in input order.
 
     Parameters
@@ -77,6 +77,8 @@ def map_scenes(fn: Callable[[Any], Any], items: Iterable[Any], *, num_workers: i
     max_retries : int, default=0
         Ray retries of a task whose worker process died (e.g. killed). Exceptions raised by
         ``fn`` are not retried: they are reported.
+    num_gpus_per_task : float, default=0.0
+        Ray GPU request per task (e.g. 0.5 runs two encoder tasks per GPU).
 
     Returns
     -------
@@ -98,7 +100,8 @@ def map_scenes(fn: Callable[[Any], Any], items: Iterable[Any], *, num_workers: i
     import ray
 
     init_ray()
-    remote = ray.remote(num_cpus=num_cpus_per_task, max_retries=max_retries)(_call)
+    remote = ray.remote(num_cpus=num_cpus_per_task, num_gpus=num_gpus_per_task,
+                        max_retries=max_retries)(_call)
     fn_ref = ray.put(fn)
     pending = {}
     next_i = 0

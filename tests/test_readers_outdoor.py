@@ -1,0 +1,345 @@
+"""SemanticKITTI and nuScenes readers: real samples in their shipped formats, and the
+official raw layouts written from them."""
+
+from __future__ import annotations
+
+import json
+import pickle
+import shutil
+
+import numpy as np
+import pytest
+
+from logosp.data._export import write_nuscenes_raw
+from logosp.data.classes import NUSCENES_CLASSES, SEMANTICKITTI_CLASSES
+from logosp.data.nuscenes import (
+    NUSCENES_CAMERAS,
+    NUSCENES_CATEGORIES,
+    NUSCENES_GENERAL_TO_16,
+    NuScenesInfoReader,
+    NuScenesReader,
+    nuscenes_labels,
+)
+from logosp.data.semantickitti import (
+    SEMANTICKITTI_LEARNING_MAP,
+    SemanticKITTINpyReader,
+    SemanticKITTIReader,
+    semantickitti_labels,
+)
+from logosp.exceptions import CorruptFileError, InputError
+
+KITTI_ID = "08_000700"
+
+
+# ------------------------------------------------------------------------ SemanticKITTI
+@pytest.fixture(scope="module")
+def kitti(shared_data):
+    return shared_data / "semantickitti"
+
+
+def test_kitti_npy_sample(kitti):
+    r = SemanticKITTINpyReader(kitti)
+    assert r.scene_ids("val") == [KITTI_ID] and r.scene_ids("train") == []
+    s = r.read(KITTI_ID)
+    learn = np.load(kitti / "sequences/08/000700_labels.npy").reshape(-1)
+    assert s.class_names == SEMANTICKITTI_CLASSES and s.n_points == 85962
+    np.testing.assert_array_equal(np.bincount(s.labels + 1, minlength=20), np.bincount(learn, minlength=20))
+    np.testing.assert_array_equal(s.xyz, np.load(kitti / "sequences/08/000700_points.npy"))
+    # No remission in the npy export: the documented fill is zeros.
+    assert not s.rgb.any()
+    # The sample is mostly vegetation (learning id 15), then road (9) and terrain (17).
+    top = [SEMANTICKITTI_CLASSES[c] for c in np.argsort(np.bincount(s.labels[s.labels >= 0]))[::-1][:3]]
+    assert top == ["vegetation", "road", "terrain"]
+
+
+def _inverse_learning_map():
+    inv = {}
+    for raw, learn in sorted(SEMANTICKITTI_LEARNING_MAP.items()):
+        inv.setdefault(learn, raw)
+    return inv
+
+
+@pytest.fixture(scope="module")
+def kitti_raw(kitti, tmp_path_factory):
+    """The sample in the official layout: .bin with made-up remission, .label with raw ids
+    (a moving-car id where the class allows it) and instance ids in the upper bits."""
+    root = tmp_path_factory.mktemp("kitti_raw")
+    pts = np.load(kitti / "sequences/08/000700_points.npy")
+    learn = np.load(kitti / "sequences/08/000700_labels.npy").reshape(-1)
+    rng = np.random.default_rng(0)
+    remission = rng.random(len(pts)).astype(np.float32)
+    inv = _inverse_learning_map()
+    raw = np.array([inv[int(v)] for v in learn], dtype=np.uint32)
+    raw[(learn == 1) & (np.arange(len(raw)) % 2 == 0)] = 252  # moving-car -> car
+    raw |= (rng.integers(0, 50, len(raw)).astype(np.uint32) << 16)
+    d = root / "sequences" / "08"
+    (d / "velodyne").mkdir(parents=True)
+    (d / "labels").mkdir()
+    np.concatenate([pts, remission[:, None]], axis=1).astype(np.float32).tofile(d / "velodyne/000700.bin")
+    raw.tofile(d / "labels/000700.label")
+    return root, pts, learn, remission
+
+
+def test_kitti_raw_roundtrip(kitti_raw):
+    root, pts, learn, remission = kitti_raw
+    r = SemanticKITTIReader(root)
+    assert r.scene_ids("all") == [KITTI_ID]
+    s = r.read(KITTI_ID)
+    np.testing.assert_array_equal(s.xyz, pts)
+    np.testing.assert_array_equal(s.labels, learn.astype(np.int64) - 1)
+    np.testing.assert_array_equal(s.rgb[:, 0], np.round(remission * 255).astype(np.uint8))
+    assert (s.rgb[:, 0] == s.rgb[:, 2]).all()
+
+
+def test_kitti_raw_max_distance(kitti_raw):
+    root, pts, learn, _ = kitti_raw
+    s = SemanticKITTIReader(root, max_distance=20.0).read(KITTI_ID)
+    far = np.linalg.norm(pts, axis=1) > 20.0
+    assert far.any() and (s.labels[far] == -1).all()
+    np.testing.assert_array_equal(s.labels[~far], learn[~far].astype(np.int64) - 1)
+
+
+@pytest.fixture
+def kitti_copy(kitti_raw, tmp_path):
+    dst = tmp_path / "kitti"
+    shutil.copytree(kitti_raw[0], dst)
+    return dst / "sequences" / "08"
+
+
+def test_kitti_truncated_bin(kitti_copy):
+    p = kitti_copy / "velodyne/000700.bin"
+    p.write_bytes(p.read_bytes()[:-6])
+    with pytest.raises(CorruptFileError, match=r"000700\.bin: .*not a whole number of 4 x float32"):
+        SemanticKITTIReader(kitti_copy.parents[1]).read(KITTI_ID)
+
+
+def test_kitti_label_wrong_length(kitti_copy):
+    p = kitti_copy / "labels/000700.label"
+    p.write_bytes(p.read_bytes()[:-8])
+    with pytest.raises(CorruptFileError, match=r"000700\.label: .* has 85960 rows, expected 85962"):
+        SemanticKITTIReader(kitti_copy.parents[1]).read(KITTI_ID)
+
+
+def test_kitti_label_outside_map(kitti_copy):
+    p = kitti_copy / "labels/000700.label"
+    raw = np.fromfile(p, np.uint32)
+    raw[3] = 77
+    raw.tofile(p)
+    with pytest.raises(CorruptFileError, match=r"000700\.label: semantic ids \[77\]"):
+        SemanticKITTIReader(kitti_copy.parents[1]).read(KITTI_ID)
+
+
+def test_kitti_missing_label_file(kitti_copy):
+    (kitti_copy / "labels/000700.label").unlink()
+    with pytest.raises(InputError, match=r"000700\.label: missing"):
+        SemanticKITTIReader(kitti_copy.parents[1]).read(KITTI_ID)
+
+
+def test_kitti_empty_scan(kitti_copy):
+    (kitti_copy / "velodyne/000700.bin").write_bytes(b"")
+    with pytest.raises(CorruptFileError, match="empty scan"):
+        SemanticKITTIReader(kitti_copy.parents[1]).read(KITTI_ID)
+
+
+def test_kitti_learning_map_and_ids(tmp_path):
+    assert semantickitti_labels(np.array([0, 1, 10, 60, 259, 81], np.uint32)).tolist() == [-1, -1, 0, 8, 4, 18]
+    (tmp_path / "sequences").mkdir()
+    with pytest.raises(InputError, match="sequence"):
+        SemanticKITTIReader(tmp_path).scene_ids("bogus")
+    with pytest.raises(InputError, match="'08_000700'"):
+        SemanticKITTIReader(tmp_path).read("000700")
+    with pytest.raises(InputError, match="sequences/"):
+        SemanticKITTIReader(tmp_path / "nowhere")
+
+
+# ----------------------------------------------------------------------------- nuScenes
+@pytest.fixture(scope="module")
+def nusc_demo(shared_data):
+    d = shared_data / "nuscenes_demo"
+    with open(next(d.glob("*.pkl")), "rb") as fh:
+        info = pickle.load(fh)["data_list"][0]
+    return d, info
+
+
+def _points_in_view(scene, frame, border=5):
+    wc = np.linalg.inv(frame.cam_to_world)
+    p = scene.xyz.astype(np.float64) @ wc[:3, :3].T + wc[:3, 3]
+    z = p[:, 2]
+    uv = p[:, :2] / np.maximum(z, 1e-9)[:, None] @ frame.intrinsics[:2, :2].T + frame.intrinsics[:2, 2]
+    return int(((z > 1) & (uv[:, 0] >= border) & (uv[:, 0] < frame.width - border)
+                & (uv[:, 1] >= border) & (uv[:, 1] < frame.height - border)).sum())
+
+
+def test_nuscenes_info_sample(nusc_demo):
+    d, info = nusc_demo
+    r = NuScenesInfoReader(d)
+    assert r.scene_ids() == [info["token"]]
+    s = r.read(info["token"])
+    assert s.class_names == NUSCENES_CLASSES and s.labels is None
+    pts = np.fromfile(d / info["lidar_points"]["lidar_path"], np.float32).reshape(-1, 5)
+    np.testing.assert_array_equal(s.xyz, pts[:, :3])
+    np.testing.assert_array_equal(s.rgb[:, 1], np.round(pts[:, 3]).astype(np.uint8))  # intensity grey
+    assert [f.name for f in s.frames] == list(NUSCENES_CAMERAS)
+    total = 0
+    for f in s.frames:
+        assert f.image.shape == (900, 1600, 3) and f.depth is None
+        l2c = np.asarray(info["images"][f.name]["lidar2cam"])
+        np.testing.assert_allclose(f.cam_to_world @ l2c, np.eye(4), atol=1e-9)
+        n = _points_in_view(s, f)
+        assert n > 1000  # every camera sees a good share of the sweep
+        total += n
+    # Six cameras cover the full circle: most points within 50 m are seen by some camera.
+    assert total > 0.5 * (np.linalg.norm(pts[:, :3], axis=1) < 50).sum()
+
+
+def test_nuscenes_info_resize(nusc_demo):
+    d, info = nusc_demo
+    f = NuScenesInfoReader(d, image_size=(800, 450)).read(info["token"]).frames[0]
+    k = np.asarray(info["images"]["CAM_FRONT"]["cam2img"])
+    assert f.image.shape == (450, 800, 3)
+    np.testing.assert_allclose(f.intrinsics[0, 0], k[0, 0] / 2)
+
+
+def _synthetic_lidarseg(pts):
+    """Made-up but deterministic lidarseg indices: height and distance bands."""
+    r = np.linalg.norm(pts[:, :2], axis=1)
+    lab = np.where(pts[:, 2] < -1.5, 24, np.where(r < 10, 17, 28)).astype(np.uint8)  # road/car/manmade
+    lab[::97] = 0    # noise -> ignore
+    lab[::89] = 30   # vegetation
+    return lab
+
+
+@pytest.fixture(scope="module")
+def nusc_raw(nusc_demo, tmp_path_factory):
+    d, info = nusc_demo
+    from PIL import Image
+
+    root = tmp_path_factory.mktemp("nusc_raw")
+    pts = np.fromfile(d / info["lidar_points"]["lidar_path"], np.float32).reshape(-1, 5)
+    lab = _synthetic_lidarseg(pts)
+    ego = np.asarray(info["ego2global"])
+    cams = {}
+    for ch in NUSCENES_CAMERAS:
+        c = info["images"][ch]
+        cams[ch] = {"name": c["img_path"], "image": np.asarray(Image.open(d / c["img_path"]).convert("RGB")),
+                    "intrinsics": np.asarray(c["cam2img"]), "cam2ego": np.asarray(c["cam2ego"]),
+                    "ego2global": ego}
+    sample = {"token": info["token"], "scene": "scene-0553", "timestamp": 1532402927647951,
+              "lidar_name": info["lidar_points"]["lidar_path"], "points": pts, "lidarseg": lab,
+              "lidar2ego": np.asarray(info["lidar_points"]["lidar2ego"]), "ego2global": ego,
+              "cams": cams}
+    write_nuscenes_raw(root, "v1.0-mini", [sample])
+    return root, info, pts, lab
+
+
+def test_nuscenes_raw_roundtrip(nusc_raw):
+    root, info, pts, lab = nusc_raw
+    r = NuScenesReader(root)
+    assert r.version == "v1.0-mini"
+    assert r.scene_ids("mini_train") == [info["token"]] and r.scene_ids("mini_val") == []
+    s = r.read(info["token"])
+    np.testing.assert_array_equal(s.xyz, pts[:, :3])
+    far = np.linalg.norm(pts[:, :3], axis=1) > 50
+    expect = nuscenes_labels(lab)
+    expect[far] = -1
+    np.testing.assert_array_equal(s.labels, expect)
+    names = {n: (s.labels == i).sum() for i, n in enumerate(NUSCENES_CLASSES)}
+    assert names["driveable_surface"] > 0 and names["car"] > 0 and names["manmade"] > 0
+    assert names["vegetation"] > 0 and names["bus"] == 0
+    l2e = np.asarray(info["lidar_points"]["lidar2ego"])
+    for f in s.frames:
+        c2e = np.asarray(info["images"][f.name]["cam2ego"])
+        # Same ego pose for lidar and camera here, so cam->lidar = inv(lidar2ego) @ cam2ego.
+        np.testing.assert_allclose(f.cam_to_world, np.linalg.inv(l2e) @ c2e, atol=1e-5)
+        np.testing.assert_allclose(f.intrinsics, np.asarray(info["images"][f.name]["cam2img"]))
+        # And close to the toolkit's lidar2cam, which used each camera's own ego pose.
+        l2c = np.asarray(info["images"][f.name]["lidar2cam"])
+        assert np.abs((f.cam_to_world @ l2c)[:3, 3]).max() < 0.5
+        assert _points_in_view(s, f) > 1000
+
+
+def test_nuscenes_raw_pickles_with_index(nusc_raw):
+    root, info, _, _ = nusc_raw
+    r = NuScenesReader(root)
+    r2 = pickle.loads(pickle.dumps(r))
+    assert r2._index is not None and r2.read(info["token"]).n_points == len(nusc_raw[2])
+
+
+def test_nuscenes_general_map_is_the_official_one():
+    assert len(NUSCENES_CATEGORIES) == 32
+    assert sorted(set(NUSCENES_GENERAL_TO_16.values())) == sorted(NUSCENES_CLASSES)
+    assert all(k in NUSCENES_CATEGORIES for k in NUSCENES_GENERAL_TO_16)
+    lab = nuscenes_labels(np.arange(32))
+    assert (lab >= 0).sum() == 20 and lab[31] == -1 and lab[2] == lab[3] == NUSCENES_CLASSES.index("pedestrian")
+
+
+@pytest.fixture
+def nusc_copy(nusc_raw, tmp_path):
+    dst = tmp_path / "nusc"
+    shutil.copytree(nusc_raw[0], dst)
+    return dst, nusc_raw[1]["token"]
+
+
+def test_nuscenes_lidarseg_wrong_length(nusc_copy):
+    root, tok = nusc_copy
+    p = next((root / "lidarseg/v1.0-mini").glob("*.bin"))
+    p.write_bytes(p.read_bytes()[:-10])
+    with pytest.raises(CorruptFileError, match=r"_lidarseg\.bin: .* rows, expected 34688"):
+        NuScenesReader(root).read(tok)
+
+
+def test_nuscenes_truncated_sweep(nusc_copy):
+    root, tok = nusc_copy
+    p = next((root / "samples/LIDAR_TOP").glob("*.bin"))
+    p.write_bytes(p.read_bytes()[:-3])
+    with pytest.raises(CorruptFileError, match=r"pcd\.bin: .*not a whole number of 5 x float32"):
+        NuScenesReader(root).read(tok)
+
+
+def test_nuscenes_label_outside_categories(nusc_copy):
+    root, tok = nusc_copy
+    p = next((root / "lidarseg/v1.0-mini").glob("*.bin"))
+    raw = np.fromfile(p, np.uint8)
+    raw[0] = 40
+    raw.tofile(p)
+    with pytest.raises(CorruptFileError, match=r"lidarseg indices \[40\]"):
+        NuScenesReader(root).read(tok)
+
+
+def test_nuscenes_missing_camera_image(nusc_copy):
+    root, tok = nusc_copy
+    next((root / "samples/CAM_BACK").glob("*.jpg")).unlink()
+    with pytest.raises(InputError, match="CAM_BACK image of sample"):
+        NuScenesReader(root).read(tok)
+
+
+def test_nuscenes_missing_table_and_split(nusc_copy):
+    root, tok = nusc_copy
+    with pytest.raises(InputError, match="splits/train.txt"):
+        NuScenesReader(root).scene_ids("train")
+    (root / "splits").mkdir()
+    (root / "splits/train.txt").write_text("scene-0553\n")
+    assert NuScenesReader(root).scene_ids("train") == [tok]
+    (root / "v1.0-mini/ego_pose.json").unlink()
+    with pytest.raises(InputError, match=r"ego_pose\.json: missing nuScenes table"):
+        NuScenesReader(root).scene_ids()
+
+
+def test_nuscenes_info_bad_lidar2cam(nusc_demo, tmp_path):
+    d, info = nusc_demo
+    for p in d.iterdir():
+        shutil.copy(p, tmp_path / p.name)
+    pkl = next(tmp_path.glob("*.pkl"))
+    with open(pkl, "rb") as fh:
+        obj = pickle.load(fh)
+    obj["data_list"][0]["images"]["CAM_FRONT"]["lidar2cam"] = np.full((4, 4), np.inf).tolist()
+    with open(pkl, "wb") as fh:
+        pickle.dump(obj, fh)
+    with pytest.raises(CorruptFileError, match=r"images\[CAM_FRONT\]\.lidar2cam"):
+        NuScenesInfoReader(tmp_path).read(info["token"])
+
+
+def test_nuscenes_tables_written_are_json(nusc_raw):
+    root = nusc_raw[0]
+    cats = json.loads((root / "v1.0-mini/category.json").read_text())
+    assert [c["name"] for c in sorted(cats, key=lambda c: c["index"])] == list(NUSCENES_CATEGORIES)
