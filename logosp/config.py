@@ -65,7 +65,10 @@ class ProjectionConfig:
 
 @dataclass(frozen=True)
 class SuperpointConfig:
-    """Initial superpoints (method step 3); distances in voxel units at ``voxel_size``."""
+    """Initial superpoints (method step 3). Indoor lengths are in voxel units at
+    ``voxel_size`` (as the authors' scripts), outdoor ones in metres. Field names are the
+    parameters of :func:`logosp.superpoints.compute`; :meth:`params` selects those the
+    ``method`` takes."""
 
     method: str = "vccs_region_growing"
     voxel_size: float = 0.05
@@ -75,12 +78,31 @@ class SuperpointConfig:
     normal_importance: float = 1.0
     color_importance: float = 0.2
     normal_radius: float = 3.0
-    rg_neighbors: int = 15
-    smoothness_deg: float = 5.0
-    curvature: float = 1.0
-    ransac_distance: float = 0.2
-    euclidean_radius: float = 0.2
-    min_size: int = 10
+    n_refine_iterations: int = 0
+    n_neighbors: int = 15
+    smoothness_threshold: float = 5.0
+    curvature_threshold: float = 1.0
+    #: Region-growing colour test (PCL's RegionGrowingRGB); None = off (the authors).
+    color_threshold: Optional[float] = None
+    #: Also seed cloud pieces the seed grid misses (PCL leaves them unassigned).
+    seed_components: bool = False
+    distance_threshold: float = 0.1
+    cluster_radius: float = 0.2
+    #: Superpoints with fewer points are dropped (-1).
+    min_points: int = 10
+
+    def params(self) -> dict:
+        """Keyword arguments of :func:`logosp.superpoints.compute` for ``method``."""
+        from logosp.superpoints import DEFAULT_PARAMS
+
+        if self.method not in DEFAULT_PARAMS:
+            raise ConfigError(f"superpoints.method: expected one of {sorted(DEFAULT_PARAMS)}, "
+                              f"got {self.method!r}")
+        values = dataclasses.asdict(self)
+        out = {k: values[k] for k in DEFAULT_PARAMS[self.method] if k in values
+               and values[k] is not None}
+        return {"method": self.method, "voxel_size": self.voxel_size,
+                "min_points": self.min_points, **out}
 
 
 @dataclass(frozen=True)
@@ -201,7 +223,7 @@ _SCANNET = Config(
     dataset="scannet", preset="scannet-paper",
     projection=ProjectionConfig(input_size=(952, 1274), border=10, depth_ratio=0.25,
                                 frame_stride=20),
-    superpoints=SuperpointConfig(seed_resolution=10.0, smoothness_deg=5.0),
+    superpoints=SuperpointConfig(seed_resolution=10.0, smoothness_threshold=5.0),
     growing=GrowingConfig(m_first=80, m_last=40, rounds=5, epochs_per_round=10, regrow=True),
     grouper=GrouperConfig(n_classes=20, n_groups=50, gamma=1.0),
     distill=DistillConfig(voxel_size=0.05, epochs=200, batch_size=8, lr=1e-3),
@@ -211,7 +233,7 @@ _S3DIS = Config(
     dataset="s3dis", preset="s3dis-paper",
     projection=ProjectionConfig(input_size=(1078, 1078), border=10, depth_ratio=0.25,
                                 frame_stride=1),
-    superpoints=SuperpointConfig(seed_resolution=5.0, smoothness_deg=3.0),
+    superpoints=SuperpointConfig(seed_resolution=5.0, smoothness_threshold=3.0),
     growing=GrowingConfig(m_first=80, m_last=40, rounds=5, epochs_per_round=10, regrow=True),
     grouper=GrouperConfig(n_classes=12, n_groups=10, gamma=1.0),
     distill=DistillConfig(voxel_size=0.05),
@@ -221,8 +243,9 @@ _NUSCENES = Config(
     dataset="nuscenes", preset="nuscenes-paper",
     projection=ProjectionConfig(input_size=(448, 798), border=5, depth_ratio=None,
                                 frame_stride=1),
+    # Paper: points within 0.2 m of the plane are ground; the authors' script uses 0.1.
     superpoints=SuperpointConfig(method="ransac_euclidean", voxel_size=0.15,
-                                 ransac_distance=0.2, euclidean_radius=0.2),
+                                 distance_threshold=0.2, cluster_radius=0.2),
     growing=GrowingConfig(m_first=80, m_last=40, rounds=5, epochs_per_round=10, regrow=True),
     grouper=GrouperConfig(n_classes=16, n_groups=50, gamma=1.0),
     distill=DistillConfig(voxel_size=0.15, input="xyz"),
@@ -233,7 +256,10 @@ _DEMO = Config(
     dataset="demo", preset="demo-paper",
     projection=ProjectionConfig(input_size=(180, 240), border=4, depth_ratio=0.25,
                                 frame_stride=1),
-    superpoints=SuperpointConfig(seed_resolution=6.0, smoothness_deg=5.0),
+    # Purer superpoints on the small rendered rooms (measured: ~120 per room, purity 0.90).
+    superpoints=SuperpointConfig(seed_resolution=8.0, n_refine_iterations=2,
+                                 color_importance=3.0, color_threshold=20.0,
+                                 seed_components=True),
     growing=GrowingConfig(m_first=40, m_last=20, rounds=3, epochs_per_round=4, regrow=True),
     grouper=GrouperConfig(n_classes=12, n_groups=30, gamma=1.0),
     distill=DistillConfig(voxel_size=0.05, epochs=20, batch_size=4, lr=1e-3),
@@ -244,6 +270,9 @@ _DEMO = Config(
 def _authors(cfg: Config, **growing) -> Config:
     """The published scripts' deviations from the paper (DESIGN.md §2)."""
     return R(cfg, preset=cfg.preset.replace("-paper", "-authors_code"),
+             projection=R(cfg.projection, mode="bicubic"),
+             superpoints=(R(cfg.superpoints, distance_threshold=0.1)
+                          if cfg.superpoints.method == "ransac_euclidean" else cfg.superpoints),
              grouper=R(cfg.grouper, gamma=1 / 384, dtype="float32", max_nodes=30000,
                        kmeans_n_init=10),
              growing=R(cfg.growing, **growing))

@@ -29,14 +29,15 @@ from logosp.data.store import SceneStore
 from logosp.distributed import map_scenes
 from logosp.evaluation import format_metrics_table, segmentation_metrics, write_label_ply
 from logosp.exceptions import InputError, LogospError
-from logosp.pipeline.grouping import (assign_points, build_superpoint_table, kmeans_centroids,
+from logosp.pipeline.grouping import (GROUPING_METHODS, assign_points, build_superpoint_table,
+                                      group_superpoints, kmeans_centroids,
                                       pool_superpoint_features)
 from logosp.utils.atomic import atomic_write_text
 from logosp.utils.random import derive_seed
 
 __all__ = ["run_demo", "GROUPERS"]
 
-GROUPERS = ("sparse", "dense", "kmeans")
+GROUPERS = GROUPING_METHODS
 
 
 def _check_results(results, stage: str) -> None:
@@ -52,7 +53,8 @@ def _generate_one(name: str, *, store_path: str, seed: int, gen: dict) -> int:
 
     store = SceneStore(store_path)
     index = int(name.rsplit("_", 1)[1])
-    scene = make_room(derive_seed(seed, "room", index), name=name, **gen)
+    # Same seeding as make_dataset, so room i of a seed is one room whoever builds it.
+    scene = make_room(derive_seed(seed, index), name=name, **gen)
     store.write(scene)
     return scene.n_points
 
@@ -87,49 +89,19 @@ def _features_one(name: str, *, store_path: str, enc: dict, proj: dict, meta: di
     return float(res.mask.float().mean())
 
 
-def _superpoints_one(name: str, *, store_path: str, sp: dict, meta: dict) -> int:
-    from logosp.superpoints import compute
-
-    store = SceneStore(store_path)
-    scene = store.load(name, frames=False)
-    ids = compute(scene.xyz, scene.rgb, scene.normals, **sp)
-    store.write_array(name, "superpoints", ids, meta=meta)
-    return int(ids.max(initial=-1)) + 1
-
-
 def _grow_one(name: str, *, store_path: str, n_superpoints: int, seed: int, meta: dict) -> int:
     from logosp.superpoints import grow_superpoints
 
     store = SceneStore(store_path)
     ids = store.load_array(name, "superpoints")
     feats = store.load_array(name, "features").astype(np.float32)
-    mask = store.load_array(name, "feature_mask")
-    grown = grow_superpoints(ids, feats, n_superpoints, mask=mask,
+    grown = grow_superpoints(ids, feats, n_superpoints,
                              random_state=derive_seed(seed, "grow", name))
     store.write_array(name, "superpoints_grown", grown, meta=meta)
     return int(grown.max(initial=-1)) + 1
 
 
 # ------------------------------------------------------------------------------- demo
-def _group(method: str, feats: np.ndarray, sizes: np.ndarray, cfg: Config):
-    g = cfg.grouper
-    if method == "kmeans":
-        return kmeans_centroids(feats, g.n_classes, random_state=g.random_state,
-                                n_init=g.kmeans_n_init)
-    from logosp.grouping import GFTGrouper
-
-    if method == "dense":
-        est = GFTGrouper(n_classes=g.n_classes, n_groups=g.n_groups, affinity="dense",
-                         solver="eigh", gamma=g.gamma, energy=g.energy,
-                         random_state=g.random_state)
-    else:
-        est = GFTGrouper(n_classes=g.n_classes, n_groups=g.n_groups, affinity="knn",
-                         n_neighbors=g.n_neighbors, gamma=g.gamma, solver="arpack",
-                         random_state=g.random_state)
-    labels = est.fit_predict(feats)
-    return np.asarray(labels, np.int64), np.asarray(est.cluster_centers_, np.float32), est
-
-
 def _kmeans_xyzrgb(store: SceneStore, names: Sequence[str], n_classes: int, seed: int):
     """Baseline: K-means on per-point xyz (scene-centred) + rgb, fitted on a sample of all
     points of the dataset, every point predicted; reported as ``kmeans_xyzrgb``."""
@@ -233,12 +205,16 @@ def run_demo(out, *, n_scenes: int = 20, seed: int = 0, grouper: str = "sparse",
           "project features")
 
     # 3. superpoints, then growing to the last round's count
-    s = cfg.superpoints
-    sp = {"method": s.method, "voxel_size": s.voxel_size, "seed_resolution": s.seed_resolution,
-          "min_size": s.min_size}
-    smeta = dict(sp)
-    stage("superpoints", partial(_superpoints_one, store_path=sp_path, sp=sp, meta=smeta),
-          [n for n in names if not store.has_array(n, "superpoints", smeta)], "superpoints")
+    from logosp.distributed.superpoints import build_superpoints, superpoint_meta
+
+    sp = cfg.superpoints.params()
+    sp_method, sp_voxel, sp_min = sp.pop("method"), sp.pop("voxel_size"), sp.pop("min_points")
+    smeta = superpoint_meta(sp_method, sp_voxel, sp, sp_min, seed)
+    t = time.time()
+    _check_results(build_superpoints(store, method=sp_method, voxel_size=sp_voxel, params=sp,
+                                     min_points=sp_min, seed=seed, names=names,
+                                     num_workers=workers, use_ray=use_ray), "superpoints")
+    timings["superpoints"] = round(time.time() - t, 2)
     m_grow = cfg.growing.m_last
     gmeta = {"superpoints": smeta, "features": fmeta, "n_superpoints": m_grow, "seed": seed}
     stage("growing", partial(_grow_one, store_path=sp_path, n_superpoints=m_grow, seed=seed,
@@ -255,7 +231,7 @@ def run_demo(out, *, n_scenes: int = 20, seed: int = 0, grouper: str = "sparse",
         per_scene.append(pool_superpoint_features(ids, feats, mask))
         point_data.append((ids, feats, mask))
     table = build_superpoint_table(per_scene, names)
-    sp_labels, centroids, *est = _group(grouper, table.features, table.sizes, cfg)
+    sp_labels, centroids, ginfo = group_superpoints(grouper, table.features, cfg.grouper)
     timings["grouping"] = round(time.time() - t, 2)
 
     # 5. point labels and evaluation
@@ -314,9 +290,7 @@ def run_demo(out, *, n_scenes: int = 20, seed: int = 0, grouper: str = "sparse",
         "timings_s": timings,
         "seconds": round(time.time() - t_start, 2),
     }
-    if est and hasattr(est[0], "n_patterns_"):
-        result["grouper_info"] = {"n_patterns": int(est[0].n_patterns_),
-                                  "captured_energy": float(est[0].captured_energy_)}
+    result["grouper_info"] = ginfo
     import yaml
 
     atomic_write_text(out / "config.yaml", yaml.safe_dump(config_to_dict(cfg), sort_keys=False))

@@ -23,6 +23,9 @@ __all__ = [
     "kmeans_centroids",
     "assign_points",
     "normalize_rows",
+    "GROUPING_METHODS",
+    "make_grouper",
+    "group_superpoints",
 ]
 
 
@@ -181,3 +184,62 @@ def assign_points(ids: np.ndarray, sp_labels: np.ndarray, point_features: np.nda
         _, nn = cKDTree(xyz[known]).query(xyz[rest], k=1)
         out[rest] = out[known[nn]]
     return out
+
+
+#: Grouping methods of the pipeline: the GFT grouper's two paths and the K-means baseline.
+GROUPING_METHODS = ("sparse", "dense", "kmeans")
+
+
+def make_grouper(method: str, g, n_samples: int):
+    """A :class:`~logosp.grouping.GFTGrouper` for ``method`` ("sparse" or "dense") with the
+    values of a :class:`~logosp.config.GrouperConfig` ``g``.
+
+    The sparse path keeps ``max(100, 2 * n_groups)`` patterns, capped at half the graph size
+    so that small datasets (the demo) keep a well-posed partial eigenproblem.
+    """
+    from logosp.grouping import GFTGrouper
+
+    common = dict(n_classes=g.n_classes, n_groups=g.n_groups, gamma=g.gamma, dtype=g.dtype,
+                  n_init=g.kmeans_n_init, max_graph_size=g.max_nodes,
+                  random_state=g.random_state)
+    if method == "dense":
+        return GFTGrouper(affinity="dense", solver="eigh", n_patterns=g.n_patterns or "energy",
+                          energy=g.energy, **common)
+    if method == "sparse":
+        n_pat = g.n_patterns or max(100, 2 * g.n_groups)
+        n_pat = int(max(g.n_groups, min(n_pat, n_samples // 2)))
+        solver = g.solver if g.solver in ("arpack", "lobpcg") else "arpack"
+        return GFTGrouper(affinity="knn", n_neighbors=g.n_neighbors, solver=solver,
+                          n_patterns=n_pat, **common)
+    raise InputError(f"grouper: expected one of {GROUPING_METHODS}, got {method!r}")
+
+
+def group_superpoints(method: str, features: np.ndarray, g, sample_weight=None):
+    """Group unit superpoint features into ``g.n_classes`` classes.
+
+    Parameters
+    ----------
+    method : {"sparse", "dense", "kmeans"}
+    features : ndarray of shape (S, D), float32, unit rows
+    g : GrouperConfig
+    sample_weight : ndarray of shape (S,), optional
+        Superpoint sizes (used by the K-means baseline only; the GFT paths follow the
+        authors and weigh superpoints equally).
+
+    Returns
+    -------
+    labels : ndarray of shape (S,), int64
+    centroids : ndarray of shape (n_classes, D), float32, unit rows
+    info : dict
+        ``method`` and, for the GFT paths, ``n_patterns``, ``captured_energy``, ``timings``.
+    """
+    if method == "kmeans":
+        labels, cent = kmeans_centroids(features, g.n_classes, random_state=g.random_state,
+                                        n_init=g.kmeans_n_init, sample_weight=sample_weight)
+        return labels, cent, {"method": "kmeans"}
+    est = make_grouper(method, g, features.shape[0])
+    labels = np.asarray(est.fit_predict(features), np.int64)
+    info = {"method": method, "n_patterns": int(est.n_patterns_),
+            "captured_energy": float(est.captured_energy_),
+            "timings": {k: round(float(v), 3) for k, v in est.timings_.items()}}
+    return labels, np.asarray(est.cluster_centers_, np.float32), info
