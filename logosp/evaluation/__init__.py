@@ -1,7 +1,12 @@
 """Evaluation: confusion matrices, Hungarian matching, OA / mAcc / mIoU."""
 
 from logosp.evaluation.export import format_metrics_table, label_palette, write_label_ply
+from logosp.evaluation.inference import (centroids_from_features, checkpoint_digest,
+                                         evaluate_store, load_trained, plot_store_patterns,
+                                         predict_labels, predict_store, superpoint_features)
 from logosp.evaluation.metrics import confusion_matrix, hungarian_match, segmentation_metrics
+from logosp.evaluation.plots import (pattern_energy, pattern_signatures, plot_confusion,
+                                     plot_global_patterns, plot_grouper_patterns)
 
 __all__ = [
     "confusion_matrix",
@@ -10,4 +15,17 @@ __all__ = [
     "format_metrics_table",
     "label_palette",
     "write_label_ply",
+    "load_trained",
+    "checkpoint_digest",
+    "predict_labels",
+    "evaluate_store",
+    "predict_store",
+    "superpoint_features",
+    "centroids_from_features",
+    "plot_confusion",
+    "pattern_energy",
+    "pattern_signatures",
+    "plot_global_patterns",
+    "plot_grouper_patterns",
+    "plot_store_patterns",
 ]

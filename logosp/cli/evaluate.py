@@ -1,0 +1,214 @@
+"""``logosp evaluate``: Hungarian OA / mAcc / mIoU of a trained checkpoint on a scene store.
+
+Example::
+
+    logosp evaluate runs/scannet/checkpoint.pt --store stores/scannet --split val.txt
+    logosp evaluate runs/scannet/checkpoint.pt --store stores/s3dis --scenes Area_5_office_1 \\
+        --centroids-from stores/scannet --centroids-split train.txt --out eval/scannet_to_s3dis
+
+Every point takes the class of the nearest centroid in cosine (no superpoints at test time);
+clusters are matched to the true classes by the Hungarian method over the whole split.
+Prints a table and writes ``metrics.json`` and ``confusion.png`` into ``--out`` (default:
+the checkpoint's folder). ``--centroids-from`` is the paper's cross-dataset protocol: the
+model's superpoint features of another store (its training dataset) are clustered by K-means
+into as many centroids as the evaluated dataset has classes, and these classify the points.
+``--patterns`` also groups the split's superpoint features in the graph-frequency domain and
+draws ``patterns.png``: each global pattern's energy and each true class's frequency
+signature.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+from logosp.exceptions import ConfigError, InputError
+
+__all__ = [
+    "add_common_arguments",
+    "read_names_file",
+    "register",
+    "resolve_centroids",
+    "run",
+    "selected_names",
+]
+
+
+def read_names_file(path) -> list:
+    """Scene names of a split file: one per line; blank lines and ``#`` comments skipped."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: split file not found")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read split file ({exc})") from None
+    names = []
+    for line in text.splitlines():
+        line = line.split("#", 1)[0].strip()
+        if line:
+            names.append(line)
+    if not names:
+        raise InputError(f"{path}: split file names no scenes")
+    return names
+
+
+def selected_names(args):
+    """The scenes chosen by ``--split`` / ``--scenes`` (None: all of the store)."""
+    if getattr(args, "split", None):
+        return read_names_file(args.split)
+    if getattr(args, "scenes", None):
+        names = [n.strip() for n in args.scenes.split(",") if n.strip()]
+        if not names:
+            raise InputError(f"--scenes: no scene names in {args.scenes!r}")
+        return names
+    return None
+
+
+def _grow_to(text: str):
+    if text == "auto":
+        return "auto"
+    try:
+        value = int(text)
+    except ValueError:
+        raise ConfigError(f"--grow-to: expected 'auto' or an int, got {text!r}") from None
+    if value < 0:
+        raise ConfigError(f"--grow-to: must be >= 0 (0 = the stored superpoints), got {value}")
+    return None if value == 0 else value
+
+
+def add_common_arguments(p) -> None:
+    """Arguments shared by ``evaluate`` and ``predict``."""
+    p.add_argument("checkpoint", help="checkpoint.pt of a training run")
+    p.add_argument("--store", required=True, help="scene store to process")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--split", default=None, metavar="NAMES_FILE",
+                       help="file of scene names, one per line (default: every scene)")
+    which.add_argument("--scenes", default=None, metavar="A,B,...",
+                       help="comma-separated scene names")
+    p.add_argument("--centroids-from", default=None, metavar="OTHER_STORE",
+                   help="cross-dataset: K-means centroids of the model's superpoint features "
+                        "of this store instead of the checkpoint's centroids")
+    p.add_argument("--centroids-split", default=None, metavar="NAMES_FILE",
+                   help="scenes of OTHER_STORE to cluster (default: all of it)")
+    p.add_argument("--centroids-seed", type=int, default=0,
+                   help="K-means seed for --centroids-from (default 0, as the authors)")
+    p.add_argument("--grow-to", type=_grow_to, default="auto", metavar="M",
+                   help="grow the stored superpoints (of OTHER_STORE, and of STORE for "
+                        "--patterns) to M per scene before pooling ('auto': the config's "
+                        "last round; 0: as stored)")
+    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
+
+
+def _class_names(store, fallback):
+    names = store.attrs.get("class_names")
+    if names:
+        return list(names)
+    first = store.names()[:1]
+    if first:
+        s = store.load(first[0], frames=False)
+        if s.class_names:
+            return list(s.class_names)
+    return list(fallback) if fallback else None
+
+
+def resolve_centroids(args, model, centroids, cfg, n_classes):
+    """The checkpoint's centroids, or with ``--centroids-from`` K-means centroids of the
+    model's features of that store; returns ``(centroids, description dict)``."""
+    if not args.centroids_from:
+        if args.centroids_split:
+            raise ConfigError("--centroids-split: only meaningful with --centroids-from")
+        return centroids, {"source": "checkpoint", "n_centroids": int(centroids.shape[0])}
+    from logosp.data.store import SceneStore
+    from logosp.evaluation.inference import centroids_from_features
+
+    if n_classes is None:
+        raise ConfigError(f"{args.store}: the store has no class_names, so the number of "
+                          "centroids to make with --centroids-from is unknown")
+    other = SceneStore(args.centroids_from, create=False)
+    names = read_names_file(args.centroids_split) if args.centroids_split else None
+    c = centroids_from_features(model, other, names, n_classes, args.centroids_seed, cfg=cfg,
+                                grow_to=args.grow_to)
+    return c, {"source": "kmeans", "store": str(other.path),
+               "split": args.centroids_split, "n_scenes": len(names or other.names()),
+               "n_centroids": int(n_classes), "seed": args.centroids_seed,
+               "grow_to": args.grow_to}
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "evaluate", help="OA / mAcc / mIoU of a trained checkpoint on a store",
+        description=__doc__.split("\n\n")[0])
+    add_common_arguments(p)
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="folder for metrics.json and confusion.png (default: beside the "
+                        "checkpoint)")
+    p.add_argument("--patterns", action="store_true",
+                   help="also group the split's superpoint features and plot the global "
+                        "patterns (patterns.png): their energies and each class's "
+                        "frequency signature")
+    p.add_argument("--patterns-grouper", choices=("sparse", "dense"), default=None,
+                   help="grouper path for --patterns (default: the training run's, sparse "
+                        "for a K-means run)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from logosp.data.store import SceneStore
+    from logosp.evaluation.export import format_metrics_table
+    from logosp.evaluation.inference import (
+        checkpoint_digest,
+        evaluate_store,
+        load_trained,
+    )
+    from logosp.evaluation.plots import plot_confusion
+    from logosp.utils.atomic import atomic_write_text
+
+    t0 = time.perf_counter()
+    model, centroids, cfg, ck_names, info = load_trained(
+        args.checkpoint, require_centroids=not args.centroids_from, device=args.device,
+        return_info=True)
+    store = SceneStore(args.store, create=False)
+    names = selected_names(args)
+    cross = bool(args.centroids_from)
+    class_names = _class_names(store, None if cross else ck_names)
+    n_classes = len(class_names) if class_names else None
+    out = Path(args.out) if args.out else Path(args.checkpoint).resolve().parent
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out: {out} exists and is not a directory")
+    centroids, source = resolve_centroids(args, model, centroids, cfg, n_classes)
+    m = evaluate_store(model, centroids, store, names, cfg=cfg, class_names=class_names)
+    report = {
+        "checkpoint": str(args.checkpoint), "checkpoint_sha256": checkpoint_digest(args.checkpoint),
+        "phase": info["phase"], "round": info["round"], "epoch": info["epoch"],
+        "preset": cfg.preset, "store": str(store.path),
+        "split": args.split or (names if names else "all"),
+        "centroids": source, "class_names": class_names,
+        **{k: m[k] for k in ("OA", "mAcc", "mIoU", "per_class_iou", "per_class_acc",
+                             "n_points", "n_scenes", "n_skipped", "skipped", "n_clusters")},
+        "matching": {str(k): v for k, v in m["matching"].items()},
+        "confusion": m["confusion"], "per_scene": m["per_scene"],
+        "seconds": time.perf_counter() - t0,
+    }
+    atomic_write_text(out / "metrics.json", json.dumps(report, indent=1))
+    title = f"{Path(args.checkpoint).name} on {store.path.name}"
+    plot_confusion(m["confusion"], class_names, out / "confusion.png", title=title)
+    if args.patterns:
+        from logosp.evaluation.inference import plot_store_patterns
+
+        method = args.patterns_grouper or (info["grouper"] if info["grouper"] in
+                                           ("sparse", "dense") else "sparse")
+        pinfo = plot_store_patterns(model, store, names, out / "patterns.png", cfg=cfg,
+                                    method=method, class_names=class_names,
+                                    grow_to=args.grow_to)
+        report["patterns"] = {**pinfo, "grouper": method}
+        atomic_write_text(out / "metrics.json", json.dumps(report, indent=1))
+    label = "logosp" if not cross else f"logosp ({Path(args.centroids_from).name} centroids)"
+    print(format_metrics_table({label: m}, class_names or ()), file=sys.stdout)
+    print(f"\n{m['n_scenes']} scenes, {m['n_points']} points evaluated"
+          + (f"; {m['n_skipped']} scenes without labels skipped" if m["n_skipped"] else "")
+          + f"; wrote {out / 'metrics.json'}, {out / 'confusion.png'}"
+          + (f" and {out / 'patterns.png'}" if args.patterns else ""), file=sys.stdout)
+    return 0
