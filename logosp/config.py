@@ -169,6 +169,8 @@ class SegmentConfig:
     lr: float = 1e-4
     #: Scale of the cosine logits (5 ScanNet, 3 S3DIS and nuScenes).
     logit_scale: float = 5.0
+    #: Learning-rate schedule: "constant" (paper) or "poly" (authors' code, power 0.9).
+    schedule: str = "constant"
     #: Points beyond this range are ignored (nuScenes: 50 m); None = no limit.
     max_range: Optional[float] = None
 
@@ -208,6 +210,9 @@ class Config:
                             ("superpoints.voxel_size", self.superpoints.voxel_size)):
             if not value > 0:
                 raise ConfigError(f"{self.preset}: {name} must be > 0, got {value}")
+        if self.segment.schedule not in ("constant", "poly"):
+            raise ConfigError(f"{self.preset}: segment.schedule must be 'constant' or 'poly', "
+                              f"got {self.segment.schedule!r}")
         if self.grouper.affinity not in ("dense", "knn"):
             raise ConfigError(f"{self.preset}: grouper.affinity must be 'dense' or 'knn', "
                               f"got {self.grouper.affinity!r}")
@@ -282,7 +287,8 @@ PRESETS = {
     "scannet-paper": _SCANNET,
     # ScanNet script: cluster once at 40 superpoints; segmentation batch 10, seed 2022.
     "scannet-authors_code": R(_authors(_SCANNET, regrow=False, m_first=40, m_last=40),
-                              seed=2022, segment=R(_SCANNET.segment, batch_size=10)),
+                              seed=2022, segment=R(_SCANNET.segment, batch_size=10,
+                                                   schedule="poly")),
     "s3dis-paper": _S3DIS,
     # S3DIS script re-clusters every 10 epochs: 80 -> 70 -> ... -> 40.
     "s3dis-authors_code": _authors(_S3DIS, regrow=True, m_first=80, m_last=40, rounds=5),

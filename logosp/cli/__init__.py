@@ -18,6 +18,12 @@ __all__ = ["main", "build_parser"]
 
 #: Subcommand modules, in the order of the pipeline.
 _COMMANDS = (
+    "prepare",
+    "features",
+    "superpoints",
+    "train",
+    "evaluate",
+    "predict",
 )
 
 

@@ -1,0 +1,181 @@
+"""Res16FPN18: the sparse residual FPN that LogoSP distils DINOv2 features into.
+
+The authors' network (``models/fpn.py`` of their code, MinkowskiEngine), rebuilt on
+:mod:`logosp.models.conv`:
+
+- stem: submanifold conv, kernel 5, ``in_channels -> 32``, BN, ReLU (stride 1);
+- four stages, each a 2x2x2 stride-2 conv (same width), BN, ReLU, then two BasicBlocks
+  (3x3x3 submanifold conv, BN, ReLU, conv, BN, + shortcut, ReLU; a 1x1 conv + BN shortcut
+  where the width changes) with planes 32 / 64 / 128 / 256 at strides 2 / 4 / 8 / 16;
+- each stage's output mapped to 128 channels by a bias-free linear layer, upsampled to the
+  finest voxels by trilinear interpolation and summed (the stem's stride-1 output is not part of
+  the sum, as in the authors' net);
+- a linear head 128 -> 384 (the DINOv2 ViT-S/14 width).
+
+One difference, by design: MinkowskiEngine interpolates every level at the input points'
+continuous coordinates; here every level is interpolated at the centres of the stride-1 voxels
+and points read their voxel's row (:meth:`Voxelization.to_points`), so the head runs once per
+voxel instead of once per point. Points that share a 5 cm voxel get the same feature.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from logosp.exceptions import InputError
+from logosp.models.conv import SparseBatchNorm, SparseConv3d, SparseReLU
+from logosp.models.sparse import SparseTensor
+
+__all__ = ["BasicBlock", "Res16FPN18"]
+
+
+class _Upsample(torch.autograd.Function):
+    """Sparse interpolation ``S @ G`` (CSR); the backward multiplies by the COO transpose."""
+
+    @staticmethod
+    def forward(ctx, G, S, S_coo):
+        ctx.S_coo = S_coo
+        return S @ G
+
+    @staticmethod
+    def backward(ctx, grad):
+        return torch.sparse.mm(ctx.S_coo.t(), grad.contiguous()), None, None
+
+
+class BasicBlock(nn.Module):
+    """Residual block of two 3x3x3 submanifold convolutions (MinkowskiEngine's BasicBlock)."""
+
+    def __init__(self, inplanes: int, planes: int, *, bn_momentum: float = 0.1, shortcut_bn_momentum: float = 0.02,
+                 algorithm: str = "pairs"):
+        super().__init__()
+        self.conv1 = SparseConv3d(inplanes, planes, 3, algorithm=algorithm)
+        self.norm1 = SparseBatchNorm(planes, momentum=bn_momentum)
+        self.conv2 = SparseConv3d(planes, planes, 3, algorithm=algorithm)
+        self.norm2 = SparseBatchNorm(planes, momentum=bn_momentum)
+        self.relu = SparseReLU()
+        self.downsample = None
+        if inplanes != planes:
+            self.downsample = nn.Sequential(
+                SparseConv3d(inplanes, planes, 1, algorithm=algorithm),
+                SparseBatchNorm(planes, momentum=shortcut_bn_momentum),
+            )
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        out = self.relu(self.norm1(self.conv1(x)))
+        out = self.norm2(self.conv2(out))
+        res = x if self.downsample is None else self.downsample(x)
+        return x.replace(torch.relu(out.feats + res.feats))
+
+
+class Res16FPN18(nn.Module):
+    """The authors' Res16FPN18 on pure-torch sparse convolutions.
+
+    Parameters
+    ----------
+    in_channels : int, default=3
+        Input width: 3 for ``rgb / 255 - 0.5`` indoors, 3 for ``xyz`` on nuScenes.
+    out_channels : int, default=384
+        Output width (DINOv2 ViT-S/14 features).
+    conv1_kernel_size : int, default=5
+        Kernel of the stem convolution (authors: 5).
+    planes : tuple of int, default=(32, 64, 128, 256)
+        Widths of the four stages.
+    blocks : tuple of int, default=(2, 2, 2, 2)
+        BasicBlocks per stage (2 each: "18").
+    init_dim : int, default=32
+        Width of the stem.
+    fpn_channels : int, default=128
+        Width each stage is mapped to before the sum.
+    bn_momentum : float, default=0.02
+        Momentum of the stem, stage-transition and shortcut batch norms (authors: 0.02; the
+        norms inside the BasicBlocks keep MinkowskiEngine's default 0.1, as in their code).
+    algorithm : {"pairs", "gather"}, default="pairs"
+        Sparse convolution algorithm (:class:`~logosp.models.SparseConv3d`).
+
+    Examples
+    --------
+    >>> import torch
+    >>> from logosp.models import voxelize
+    >>> g = torch.Generator().manual_seed(0)
+    >>> xyz = torch.rand(500, 3, generator=g) * 2.0
+    >>> v = voxelize(xyz, 0.05)
+    >>> net = Res16FPN18().eval()
+    >>> out = net(v.sparse_tensor(torch.zeros(v.n_voxels, 3)))
+    >>> out.shape == (v.n_voxels, 384)
+    True
+    """
+
+    STRIDES = (2, 4, 8, 16)
+
+    def __init__(
+        self,
+        in_channels: int = 3,
+        out_channels: int = 384,
+        *,
+        conv1_kernel_size: int = 5,
+        planes: tuple[int, ...] = (32, 64, 128, 256),
+        blocks: tuple[int, ...] = (2, 2, 2, 2),
+        init_dim: int = 32,
+        fpn_channels: int = 128,
+        bn_momentum: float = 0.02,
+        algorithm: str = "pairs",
+    ):
+        super().__init__()
+        if len(planes) != 4 or len(blocks) != 4:
+            raise InputError(f"planes, blocks: Res16FPN18 has four stages, got planes={planes}, blocks={blocks}")
+        if any(int(b) < 1 for b in blocks):
+            raise InputError(f"blocks: each stage needs at least one BasicBlock, got {blocks}")
+        self.in_channels = in_channels
+        self.out_channels = out_channels
+        self.conv0 = SparseConv3d(in_channels, init_dim, conv1_kernel_size, algorithm=algorithm)
+        self.bn0 = SparseBatchNorm(init_dim, momentum=bn_momentum)
+        self.relu = SparseReLU()
+        downs, norms, stages = [], [], []
+        width = init_dim
+        for p, n in zip(planes, blocks):
+            downs.append(SparseConv3d(width, width, 2, stride=2, algorithm=algorithm))
+            norms.append(SparseBatchNorm(width, momentum=bn_momentum))
+            layers = [BasicBlock(width, p, shortcut_bn_momentum=bn_momentum, algorithm=algorithm)]
+            layers += [BasicBlock(p, p, shortcut_bn_momentum=bn_momentum, algorithm=algorithm) for _ in range(n - 1)]
+            stages.append(nn.Sequential(*layers))
+            width = p
+        self.downs = nn.ModuleList(downs)
+        self.down_norms = nn.ModuleList(norms)
+        self.stages = nn.ModuleList(stages)
+        self.lateral = nn.ModuleList([nn.Linear(p, fpn_channels, bias=False) for p in planes])
+        self.head = nn.Linear(fpn_channels, out_channels)
+        for m in self.modules():
+            if isinstance(m, nn.BatchNorm1d):
+                nn.init.constant_(m.weight, 1.0)
+                nn.init.constant_(m.bias, 0.0)
+
+    def forward_hidden(self, x: SparseTensor) -> torch.Tensor:
+        """The summed 128-d FPN features at the stride-1 voxels, before the head."""
+        if not isinstance(x, SparseTensor):
+            raise InputError(f"x: Res16FPN18 expects a SparseTensor, got {type(x).__name__}")
+        if x.stride != 1:
+            raise InputError(f"x: Res16FPN18 expects a stride-1 input, got stride {x.stride}")
+        if x.feats.shape[1] != self.in_channels:
+            raise InputError(f"x: expected {self.in_channels} input channels, got {x.feats.shape[1]}")
+        out = self.relu(self.bn0(self.conv0(x)))
+        levels = []
+        for down, norm, stage in zip(self.downs, self.down_norms, self.stages):
+            out = stage(self.relu(norm(down(out))))
+            levels.append(out)
+        G = torch.cat([lat(lv.feats) for lat, lv in zip(self.lateral, levels)], 0)
+        S, S_coo = x.manager.upsampling_matrix(tuple(lv.stride for lv in levels))
+        return _Upsample.apply(G, S, S_coo)
+
+    def forward(self, x: SparseTensor) -> torch.Tensor:
+        """Per-voxel output features.
+
+        Parameters
+        ----------
+        x : SparseTensor at stride 1 with ``in_channels`` features
+
+        Returns
+        -------
+        Tensor of shape (n_voxels, out_channels), one row per input voxel, in ``x.coords`` order
+        """
+        return self.head(self.forward_hidden(x))

@@ -1,0 +1,367 @@
+"""Segmentation training on pseudo-labels (DESIGN.md §2, step 6).
+
+The network (initialised from the distilled one) is trained with cross-entropy on *cosine
+logits* against the class centroids of the grouping step: ``logits = scale * cos(f, c_k)``,
+scale 5 on ScanNet, 3 on S3DIS and nuScenes; points labelled ``-1`` are ignored.
+
+Paper vs authors' code (``train_Seg_ScanNet.py``):
+
+- paper: fixed centroids, Adam lr 1e-4 constant, batch 8, 200 epochs;
+- code: the centroid classifier is *trained* with the network (its weights are re-enabled for
+  gradients and added to the optimiser), PolyLR (power 0.9), batch 10, seed 2022, elastic
+  distortion on ScanNet (:data:`~logosp.training.augment.ELASTIC_INDOOR`).
+
+Both are selectable (``train_centroids``, ``schedule``). The loss is the exact per-point mean,
+computed at the voxels from per-voxel label counts (points of a voxel share its prediction):
+``sum_p CE(z_v(p), y_p) = sum_v [n_v * logsumexp(z_v) - sum_k n_vk * z_vk]``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from logosp.exceptions import InputError
+from logosp.models.sparse import SparseTensor
+from logosp.models.voxelize import Voxelization
+from logosp.training._loop import (
+    base_seed,
+    check_training_args,
+    make_adam,
+    poly_lambda,
+    run_epochs,
+)
+from logosp.training.augment import DEFAULT_AUGMENTATION, Augmentation
+from logosp.training.distill import _INPUT_MODES, augment_and_voxelize
+
+__all__ = [
+    "SegmentBatch",
+    "SegmentItem",
+    "SegmentResult",
+    "cosine_logits",
+    "point_features",
+    "prepare_segment_batch",
+    "segmentation_loss",
+    "train_segmentation",
+]
+
+_SCHEDULES = ("constant", "poly")
+
+
+@dataclass(frozen=True, eq=False)
+class SegmentItem:
+    """One training scene with per-point pseudo-labels.
+
+    Parameters
+    ----------
+    xyz : ndarray of shape (n_points, 3), dtype float32
+    labels : ndarray of shape (n_points,), integer dtype
+        Pseudo-label of each point in ``0 .. n_classes-1``, ``-1`` to ignore (no or dropped
+        superpoint, unannotated, clutter, beyond range).
+    rgb : ndarray of shape (n_points, 3), dtype uint8, optional
+        Needed for ``input_mode="rgb"``.
+    name : str, default=""
+    """
+
+    xyz: np.ndarray
+    labels: np.ndarray
+    rgb: np.ndarray | None = None
+    name: str = ""
+
+    def __post_init__(self):
+        who = f"SegmentItem {self.name!r}" if self.name else "SegmentItem"
+        xyz = np.asarray(self.xyz)
+        if xyz.ndim != 2 or xyz.shape[1] != 3 or not np.issubdtype(xyz.dtype, np.floating) or len(xyz) == 0:
+            raise InputError(f"{who}: xyz must be a non-empty float array of shape (n_points, 3), got {xyz.dtype} {xyz.shape}")
+        lab = np.asarray(self.labels)
+        if lab.shape != (len(xyz),) or not np.issubdtype(lab.dtype, np.integer):
+            raise InputError(f"{who}: labels must be an integer array of shape ({len(xyz)},), got {lab.dtype} {lab.shape}")
+        if lab.size and lab.min() < -1:
+            raise InputError(f"{who}: labels must be >= -1 (-1 = ignore), got {int(lab.min())}")
+        if self.rgb is not None and np.asarray(self.rgb).shape != (len(xyz), 3):
+            raise InputError(f"{who}: rgb must have shape ({len(xyz)}, 3), got {np.asarray(self.rgb).shape}")
+
+
+@dataclass(frozen=True, eq=False)
+class SegmentBatch:
+    """Voxelised, augmented scenes with per-voxel label counts.
+
+    Attributes
+    ----------
+    voxels : Voxelization
+    inputs : SparseTensor
+    label_counts : Tensor of shape (n_voxels, n_classes), dtype float32
+        Number of points of each class in each voxel (ignored points not counted).
+    n_labelled : int
+    """
+
+    voxels: Voxelization
+    inputs: SparseTensor
+    label_counts: torch.Tensor
+    n_labelled: int
+
+
+@dataclass(frozen=True, eq=False)
+class SegmentResult:
+    """What :func:`segment` returns: per-epoch records and the (possibly trained) centroids."""
+
+    history: list
+    centroids: torch.Tensor
+
+
+def cosine_logits(feats: torch.Tensor, centroids: torch.Tensor, scale: float = 5.0) -> torch.Tensor:
+    """``scale * cos(f_i, c_k)`` for every row and centroid.
+
+    Parameters
+    ----------
+    feats : Tensor of shape (n, n_features)
+    centroids : Tensor of shape (n_classes, n_features)
+    scale : float, default=5.0
+        ScanNet 5, S3DIS and nuScenes 3.
+
+    Returns
+    -------
+    Tensor of shape (n, n_classes)
+    """
+    if feats.ndim != 2 or centroids.ndim != 2 or feats.shape[1] != centroids.shape[1]:
+        raise InputError(
+            f"feats, centroids: expected (n, D) and (n_classes, D) with the same D, got {tuple(feats.shape)} "
+            f"and {tuple(centroids.shape)}"
+        )
+    return scale * (F.normalize(feats, dim=1) @ F.normalize(centroids, dim=1).t())
+
+
+def prepare_segment_batch(
+    items: Sequence[SegmentItem],
+    n_classes: int,
+    *,
+    voxel_size: float = 0.05,
+    augmentation: Augmentation | None = DEFAULT_AUGMENTATION,
+    input_mode: str = "rgb",
+    random_state=None,
+    device=None,
+) -> SegmentBatch:
+    """Augment, voxelise and batch scenes for one segmentation step.
+
+    Parameters
+    ----------
+    items : sequence of SegmentItem
+    n_classes : int
+        Number of pseudo-classes; every label must be below it.
+    voxel_size, augmentation, input_mode, random_state, device
+        As :func:`~logosp.training.prepare_distill_batch`.
+
+    Returns
+    -------
+    SegmentBatch
+    """
+    if len(items) == 0:
+        raise InputError("items: a batch needs at least one scene")
+    for it in items:
+        if not isinstance(it, SegmentItem):
+            raise InputError(f"items: expected SegmentItem entries, got {type(it).__name__}")
+        lab = np.asarray(it.labels)
+        if lab.size and lab.max() >= n_classes:
+            raise InputError(
+                f"labels: scene {it.name!r} has label {int(lab.max())} but there are only {n_classes} centroids"
+            )
+    vox, inputs = augment_and_voxelize(
+        items, voxel_size=voxel_size, augmentation=augmentation, input_mode=input_mode,
+        random_state=random_state, device=device,
+    )
+    dev = vox.coords.device
+    y = torch.from_numpy(np.concatenate([np.asarray(it.labels, dtype=np.int64) for it in items])).to(dev)
+    keep = y >= 0
+    flat = vox.point_to_voxel[keep] * n_classes + y[keep]
+    counts = torch.bincount(flat, minlength=vox.n_voxels * n_classes).reshape(vox.n_voxels, n_classes)
+    return SegmentBatch(vox, inputs, counts.to(torch.float32), int(keep.sum()))
+
+
+def segmentation_loss(
+    voxel_feats: torch.Tensor, batch: SegmentBatch, centroids: torch.Tensor, *, scale: float = 5.0
+) -> torch.Tensor:
+    """Mean cross-entropy over labelled points of the cosine logits (exact, at the voxels).
+
+    Parameters
+    ----------
+    voxel_feats : Tensor of shape (n_voxels, n_features)
+    batch : SegmentBatch
+    centroids : Tensor of shape (n_classes, n_features)
+    scale : float, default=5.0
+
+    Returns
+    -------
+    Tensor, scalar; 0 when no point of the batch is labelled.
+    """
+    if voxel_feats.shape[0] != batch.label_counts.shape[0]:
+        raise InputError(f"voxel_feats: expected {batch.label_counts.shape[0]} rows (one per voxel), got {voxel_feats.shape[0]}")
+    if centroids.shape[0] != batch.label_counts.shape[1]:
+        raise InputError(f"centroids: expected {batch.label_counts.shape[1]} rows (classes), got {centroids.shape[0]}")
+    if batch.n_labelled == 0:
+        return voxel_feats.sum() * 0.0
+    z = cosine_logits(voxel_feats, centroids, scale)
+    n = batch.label_counts
+    total = (n.sum(1) * torch.logsumexp(z, dim=1)).sum() - (n * z).sum()
+    return total / batch.n_labelled
+
+
+def train_segmentation(
+    model: torch.nn.Module,
+    scenes: Sequence[SegmentItem],
+    centroids,
+    *,
+    epochs: int = 200,
+    batch_size: int = 8,
+    lr: float = 1e-4,
+    scale: float = 5.0,
+    schedule: str = "constant",
+    power: float = 0.9,
+    train_centroids: bool = False,
+    voxel_size: float = 0.05,
+    augmentation: Augmentation | None = DEFAULT_AUGMENTATION,
+    input_mode: str = "rgb",
+    random_state=None,
+    start_epoch: int = 0,
+    end_epoch: int | None = None,
+    optimizer: torch.optim.Optimizer | None = None,
+    scheduler=None,
+    callback: Callable[[dict], None] | None = None,
+    tag: str = "segment",
+    show_progress: bool = True,
+) -> SegmentResult:
+    """Train ``model`` on pseudo-labels with cosine logits against the class centroids.
+
+    Parameters
+    ----------
+    model : torch.nn.Module
+        Stride-1 :class:`SparseTensor` to per-voxel features (width ``n_features``).
+    scenes : sequence of SegmentItem
+    centroids : array-like of shape (n_classes, n_features)
+        Class centroids of the grouping step (normalised here).
+    epochs : int, default=200
+    batch_size : int, default=8
+        Paper 8; authors' ScanNet script 10.
+    lr : float, default=1e-4
+    scale : float, default=5.0
+        Logit scale: ScanNet 5, S3DIS and nuScenes 3.
+    schedule : {"constant", "poly"}, default="constant"
+        Paper: constant; authors' code: PolyLR over ``epochs`` (power ``power``).
+    power : float, default=0.9
+    train_centroids : bool, default=False
+        Paper: fixed. The authors' code trains them with the network.
+    voxel_size, augmentation, input_mode, random_state
+        As :func:`~logosp.training.distill` (pass ``Augmentation(elastic=ELASTIC_INDOOR)``
+        for the authors' ScanNet setting).
+    start_epoch, end_epoch, optimizer, scheduler, callback, show_progress
+        As :func:`~logosp.training.distill`; a given ``optimizer`` must already hold the
+        centroids when ``train_centroids`` is True.
+    tag : str, default="segment"
+        Names the random streams (epoch ``e`` draws from ``(seed, tag, e)``) and the progress
+        bar; give each round its own (e.g. ``"segment-r2"``).
+
+    Returns
+    -------
+    SegmentResult
+        ``history`` (one record per epoch) and ``centroids`` (normalised; trained if asked).
+    """
+    check_training_args(scenes, epochs=epochs, batch_size=batch_size, lr=lr, start_epoch=start_epoch,
+                        end_epoch=end_epoch)
+    if not isinstance(tag, str) or not tag:
+        raise InputError(f"tag: expected a non-empty str, got {tag!r}")
+    if schedule not in _SCHEDULES:
+        raise InputError(f"schedule: expected one of {_SCHEDULES}, got {schedule!r}")
+    if input_mode not in _INPUT_MODES:
+        raise InputError(f"input_mode: expected one of {_INPUT_MODES}, got {input_mode!r}")
+    if not (isinstance(scale, (int, float)) and scale > 0):
+        raise InputError(f"scale: expected a positive float, got {scale!r}")
+    if augmentation is not None:
+        augmentation.validate()
+    device = next(model.parameters()).device
+    c = torch.as_tensor(np.asarray(centroids) if not isinstance(centroids, torch.Tensor) else centroids)
+    if c.ndim != 2 or c.shape[0] < 2 or not c.dtype.is_floating_point or not bool(torch.isfinite(c).all()):
+        raise InputError(f"centroids: expected a finite float array of shape (n_classes >= 2, n_features), got {tuple(c.shape)}")
+    c = F.normalize(c.detach().to(device=device, dtype=torch.float32).clone(), dim=1)
+    if train_centroids:
+        c = torch.nn.Parameter(c)
+    n_classes = c.shape[0]
+    seed = base_seed(random_state)
+    if optimizer is None:
+        params = list(model.parameters()) + ([c] if train_centroids else [])
+        optimizer = make_adam(params, lr)
+    if scheduler is None and schedule == "poly":
+        max_iter = epochs * -(-len(scenes) // batch_size)
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, poly_lambda(max_iter, power))
+
+    def step(items, rng):
+        batch = prepare_segment_batch(
+            items, n_classes, voxel_size=voxel_size, augmentation=augmentation, input_mode=input_mode,
+            random_state=rng, device=device,
+        )
+        return segmentation_loss(model(batch.inputs), batch, c, scale=scale)
+
+    history = run_epochs(
+        model, scenes, step, optimizer, scheduler, epochs=epochs, batch_size=batch_size, seed=seed, tag=tag,
+        start_epoch=start_epoch, end_epoch=epochs if end_epoch is None else end_epoch, callback=callback,
+        show_progress=show_progress,
+    )
+    return SegmentResult(history, F.normalize(c.detach(), dim=1))
+
+
+@torch.no_grad()
+def point_features(
+    model: torch.nn.Module,
+    xyz,
+    rgb=None,
+    *,
+    voxel_size: float = 0.05,
+    input_mode: str = "rgb",
+) -> np.ndarray:
+    """Per-point network features of one scene (evaluation mode, no augmentation).
+
+    The scene is re-centred in x and y (as in training), voxelised, run through ``model`` in
+    eval mode (batch-norm running statistics) and every point reads its voxel's row. The
+    model's train/eval mode is restored afterwards.
+
+    Parameters
+    ----------
+    model : torch.nn.Module
+        Stride-1 :class:`SparseTensor` to per-voxel features.
+    xyz : ndarray of shape (n_points, 3), floating dtype
+    rgb : ndarray of shape (n_points, 3), dtype uint8, optional
+        Needed for ``input_mode="rgb"``.
+    voxel_size : float, default=0.05
+    input_mode : {"rgb", "xyz"}, default="rgb"
+
+    Returns
+    -------
+    ndarray of shape (n_points, n_features), dtype float32
+    """
+    if input_mode not in _INPUT_MODES:
+        raise InputError(f"input_mode: expected one of {_INPUT_MODES}, got {input_mode!r}")
+    xyz = np.asarray(xyz)
+    if xyz.ndim != 2 or xyz.shape[1] != 3 or not np.issubdtype(xyz.dtype, np.floating) or len(xyz) == 0:
+        raise InputError(f"xyz: expected a non-empty float array of shape (n_points, 3), got {xyz.dtype} {xyz.shape}")
+    if rgb is not None and np.asarray(rgb).shape != xyz.shape:
+        raise InputError(f"rgb: expected shape {xyz.shape}, got {np.asarray(rgb).shape}")
+
+    class _Pts:  # the two attributes augment_and_voxelize reads
+        pass
+
+    item = _Pts()
+    item.xyz, item.rgb = xyz, rgb
+    device = next(model.parameters()).device
+    vox, inputs = augment_and_voxelize(
+        [item], voxel_size=voxel_size, augmentation=None, input_mode=input_mode, device=device
+    )
+    was_training = model.training
+    model.eval()
+    try:
+        out = model(inputs)
+    finally:
+        model.train(was_training)
+    return vox.to_points(out).float().cpu().numpy()
+

@@ -1,0 +1,110 @@
+"""Segmentation training: cosine-logit cross-entropy, ignore handling, fixed/trained centroids."""
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from logosp.exceptions import InputError
+from logosp.models import Res16FPN18
+from logosp.training import (
+    SegmentItem,
+    cosine_logits,
+    point_features,
+    prepare_segment_batch,
+    segmentation_loss,
+    train_segmentation,
+)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # Small tensors gain nothing from intra-op threads; on a shared machine they only contend.
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _scene(n=1200, seed=0, n_classes=3, ignore=0.2):
+    rng = np.random.default_rng(seed)
+    k = n // 3
+    u = rng.random((n, 2)) * 1.5
+    xyz = np.concatenate(
+        [np.c_[u[:k, 0], u[:k, 1], np.zeros(k)], np.c_[u[k : 2 * k, 0], np.zeros(k), u[k : 2 * k, 1]],
+         np.c_[np.zeros(n - 2 * k), u[2 * k :, 0], u[2 * k :, 1]]]
+    ).astype(np.float32)
+    part = np.repeat(np.arange(3), [k, k, n - 2 * k]) % n_classes
+    rgb = np.array([[200, 30, 30], [30, 200, 30], [30, 30, 200]], np.uint8)[np.repeat(np.arange(3), [k, k, n - 2 * k])]
+    labels = part.astype(np.int64)
+    labels[rng.random(n) < ignore] = -1
+    return SegmentItem(xyz=xyz, labels=labels, rgb=rgb, name=f"s{seed}")
+
+
+def test_cosine_logits_are_scaled_cosines():
+    f = torch.tensor([[1.0, 0.0], [1.0, 1.0]])
+    c = torch.tensor([[2.0, 0.0], [0.0, 3.0]])
+    z = cosine_logits(f, c, scale=3.0)
+    torch.testing.assert_close(z, torch.tensor([[3.0, 0.0], [3 / 2**0.5, 3 / 2**0.5]]))
+
+
+def test_voxel_level_loss_equals_per_point_cross_entropy_with_ignore():
+    items = [_scene(seed=0), _scene(seed=1)]
+    batch = prepare_segment_batch(items, 3, random_state=0)
+    feats = torch.randn(batch.voxels.n_voxels, 8, requires_grad=True)
+    cent = torch.randn(3, 8)
+    loss = segmentation_loss(feats, batch, cent, scale=5.0)
+    y = torch.from_numpy(np.concatenate([it.labels for it in items]))
+    ref = F.cross_entropy(cosine_logits(batch.voxels.to_points(feats), cent, 5.0), y, ignore_index=-1)
+    torch.testing.assert_close(loss, ref, rtol=1e-5, atol=1e-6)
+    g1, = torch.autograd.grad(loss, feats)
+    g2, = torch.autograd.grad(ref, feats)
+    torch.testing.assert_close(g1, g2, rtol=1e-4, atol=1e-7)
+    assert batch.n_labelled == int((y >= 0).sum())
+
+
+def test_training_lowers_the_loss_and_keeps_fixed_centroids_fixed():
+    torch.manual_seed(0)
+    net = Res16FPN18(out_channels=8)
+    cent = np.random.default_rng(0).standard_normal((3, 8)).astype(np.float32)
+    res = train_segmentation(net, [_scene(seed=0), _scene(seed=1)], cent, epochs=8, batch_size=1, lr=1e-3,
+                             random_state=0, show_progress=False)
+    losses = [h["loss"] for h in res.history]
+    assert losses[-1] < 0.7 * losses[0], losses
+    torch.testing.assert_close(res.centroids, F.normalize(torch.from_numpy(cent), dim=1))
+    assert res.history[-1]["lr"] == 1e-3  # paper: constant learning rate
+
+
+def test_authors_code_variant_trains_the_centroids_with_poly_schedule():
+    torch.manual_seed(0)
+    net = Res16FPN18(out_channels=8)
+    cent = np.random.default_rng(0).standard_normal((3, 8)).astype(np.float32)
+    res = train_segmentation(net, [_scene(seed=0)], cent, epochs=3, batch_size=1, lr=1e-3, train_centroids=True,
+                             schedule="poly", scale=3.0, random_state=0, show_progress=False)
+    assert not torch.allclose(res.centroids, F.normalize(torch.from_numpy(cent), dim=1))
+    assert res.history[-1]["lr"] < 1e-3
+
+
+def test_point_features_are_per_point_and_restore_the_mode():
+    torch.manual_seed(0)
+    net = Res16FPN18(out_channels=8).train()
+    it = _scene()
+    f = point_features(net, it.xyz, it.rgb)
+    assert f.shape == (len(it.xyz), 8) and f.dtype == np.float32
+    assert net.training
+    assert np.array_equal(f, point_features(net, it.xyz, it.rgb))  # eval mode: deterministic
+
+
+def test_segmentation_validation():
+    net = Res16FPN18(out_channels=8)
+    it = _scene()
+    with pytest.raises(InputError, match="only 2 centroids"):
+        train_segmentation(net, [it], np.ones((2, 8), np.float32), epochs=1, show_progress=False)
+    with pytest.raises(InputError, match="schedule"):
+        train_segmentation(net, [it], np.ones((3, 8), np.float32), epochs=1, schedule="cosine")
+    with pytest.raises(InputError, match="centroids: expected"):
+        train_segmentation(net, [it], np.ones(8, np.float32), epochs=1)
+    with pytest.raises(InputError, match="labels must be >= -1"):
+        SegmentItem(xyz=it.xyz, labels=np.full(len(it.xyz), -2), rgb=it.rgb)
+    with pytest.raises(InputError, match="training split is empty"):
+        train_segmentation(net, [], np.ones((3, 8), np.float32), epochs=1)

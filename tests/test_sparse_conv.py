@@ -1,0 +1,255 @@
+"""Sparse convolutions against dense conv3d on a small grid: values and gradients."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from logosp.exceptions import InputError
+from logosp.models import SparseConv3d, SparseTensor
+from logosp.models.sparse import kernel_offsets
+
+G = 8  # grid side
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # Small tensors gain nothing from intra-op threads, and on a shared 2-core machine OpenMP
+    # spinning under oversubscription makes these tests tens of times slower.
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _random_sites(n_batch=2, density=0.3, seed=0, side=G):
+    g = torch.Generator().manual_seed(seed)
+    mask = torch.rand((n_batch, side, side, side), generator=g) < density
+    coords = mask.nonzero()  # (n, 4): batch, x, y, z
+    return coords, mask
+
+
+def _dense(coords, feats, side=G, n_batch=2):
+    d = torch.zeros(n_batch, feats.shape[1], side, side, side, dtype=feats.dtype)
+    d[coords[:, 0], :, coords[:, 1], coords[:, 2], coords[:, 3]] = feats
+    return d
+
+
+def _read(dense, coords, stride=1):
+    c = coords.clone()
+    c[:, 1:] //= stride
+    return dense[c[:, 0], :, c[:, 1], c[:, 2], c[:, 3]]
+
+
+def _dense_weight(conv, transposed=False):
+    k = conv.kernel_size
+    w = conv.weight.detach().reshape(k, k, k, conv.in_channels, conv.out_channels)
+    if transposed:  # conv_transpose3d weight: (C_in, C_out, k, k, k)
+        return w.permute(3, 4, 0, 1, 2).contiguous()
+    return w.permute(4, 3, 0, 1, 2).contiguous()  # conv3d weight: (C_out, C_in, k, k, k)
+
+
+def test_kernel_offsets_order_matches_dense_taps():
+    off = kernel_offsets(3)
+    assert off.shape == (27, 3)
+    assert off[0].tolist() == [-1, -1, -1] and off[13].tolist() == [0, 0, 0] and off[26].tolist() == [1, 1, 1]
+    assert off[1].tolist() == [-1, -1, 0]  # last axis fastest, as w[..., i, j, l]
+    assert kernel_offsets(2)[7].tolist() == [1, 1, 1]
+    assert kernel_offsets(3, dilation=2)[0].tolist() == [-2, -2, -2]
+
+
+@pytest.mark.parametrize("algorithm", ["gather", "pairs"])
+@pytest.mark.parametrize("kernel_size,dilation", [(3, 1), (5, 1), (3, 2)])
+def test_submanifold_matches_dense_on_active_sites(algorithm, kernel_size, dilation):
+    torch.manual_seed(0)
+    coords, _ = _random_sites()
+    feats = torch.randn(len(coords), 3, dtype=torch.float64, requires_grad=True)
+    conv = SparseConv3d(3, 4, kernel_size, dilation=dilation, bias=True, algorithm=algorithm).double()
+    out = conv(SparseTensor(feats, coords))
+    assert out.stride == 1 and torch.equal(out.coords, SparseTensor(feats, coords).coords)
+
+    dfeats = feats.detach().clone().requires_grad_(True)
+    w = _dense_weight(conv).requires_grad_(True)
+    b = conv.bias.detach().clone().requires_grad_(True)
+    ref = F.conv3d(_dense(coords, dfeats), w, b, padding=dilation * (kernel_size // 2), dilation=dilation)
+    # Sparse output rows follow the manager's sorted order; map back through coords.
+    ref_at = _read(ref, out.coords)
+    torch.testing.assert_close(out.feats, ref_at)
+
+    g = torch.randn_like(ref_at)
+    (out.feats * g).sum().backward()
+    (ref_at * g).sum().backward()
+    torch.testing.assert_close(feats.grad, dfeats.grad)
+    k = kernel_size
+    gw = w.grad.permute(2, 3, 4, 1, 0).reshape(k**3, 3, 4)
+    torch.testing.assert_close(conv.weight.grad, gw)
+    torch.testing.assert_close(conv.bias.grad, b.grad)
+
+
+@pytest.mark.parametrize("algorithm", ["gather", "pairs"])
+@pytest.mark.parametrize("kernel_size", [2, 3])
+def test_strided_matches_dense_strided_at_output_sites(algorithm, kernel_size):
+    torch.manual_seed(1)
+    coords, _ = _random_sites(seed=1)
+    feats = torch.randn(len(coords), 2, dtype=torch.float64, requires_grad=True)
+    conv = SparseConv3d(2, 3, kernel_size, stride=2, algorithm=algorithm).double()
+    out = conv(SparseTensor(feats, coords))
+    assert out.stride == 2
+    expected_sites = torch.unique(torch.cat([coords[:, :1], coords[:, 1:] // 2 * 2], 1), dim=0)
+    assert torch.equal(out.coords, expected_sites)
+
+    dfeats = feats.detach().clone().requires_grad_(True)
+    w = _dense_weight(conv).requires_grad_(True)
+    pad = kernel_size // 2 if kernel_size % 2 else 0
+    ref = F.conv3d(_dense(coords, dfeats), w, stride=2, padding=pad)
+    ref_at = _read(ref, out.coords, stride=2)
+    torch.testing.assert_close(out.feats, ref_at)
+
+    g = torch.randn_like(ref_at)
+    (out.feats * g).sum().backward()
+    (ref_at * g).sum().backward()
+    torch.testing.assert_close(feats.grad, dfeats.grad)
+    gw = w.grad.permute(2, 3, 4, 1, 0).reshape(kernel_size**3, 2, 3)
+    torch.testing.assert_close(conv.weight.grad, gw)
+
+
+@pytest.mark.parametrize("algorithm", ["gather", "pairs"])
+@pytest.mark.parametrize("kernel_size", [2, 3])
+def test_transposed_matches_dense_transposed_at_fine_sites(algorithm, kernel_size):
+    torch.manual_seed(2)
+    coords, _ = _random_sites(seed=2)
+    x = SparseTensor(torch.zeros(len(coords), 1, dtype=torch.float64), coords)
+    down = SparseConv3d(1, 1, 2, stride=2).double()(x)  # only for its stride-2 sites
+    coarse = torch.randn(down.feats.shape[0], 3, dtype=torch.float64, requires_grad=True)
+    up = SparseConv3d(3, 2, kernel_size, stride=2, transposed=True, algorithm=algorithm).double()
+    out = up(down.replace(coarse))
+    assert out.stride == 1 and torch.equal(out.coords, x.coords)
+
+    dcoarse = coarse.detach().clone().requires_grad_(True)
+    w = _dense_weight(up, transposed=True).requires_grad_(True)
+    half = G // 2
+    cc = down.coords.clone()
+    cc[:, 1:] //= 2
+    dense_in = torch.zeros(2, 3, half, half, half, dtype=torch.float64)
+    dense_in[cc[:, 0], :, cc[:, 1], cc[:, 2], cc[:, 3]] = dcoarse
+    if kernel_size % 2:
+        ref = F.conv_transpose3d(dense_in, w, stride=2, padding=1, output_padding=1)
+    else:
+        ref = F.conv_transpose3d(dense_in, w, stride=2)
+    ref_at = _read(ref, out.coords)
+    torch.testing.assert_close(out.feats, ref_at)
+
+    g = torch.randn_like(ref_at)
+    (out.feats * g).sum().backward()
+    (ref_at * g).sum().backward()
+    torch.testing.assert_close(coarse.grad, dcoarse.grad)
+    gw = w.grad.permute(2, 3, 4, 0, 1).reshape(kernel_size**3, 3, 2)
+    torch.testing.assert_close(up.weight.grad, gw)
+
+
+def test_gradcheck_float64():
+    coords, _ = _random_sites(n_batch=1, density=0.2, seed=3, side=5)
+    feats = torch.randn(len(coords), 2, dtype=torch.float64, requires_grad=True)
+    conv = SparseConv3d(2, 2, 3).double()
+    x = SparseTensor(feats, coords)
+    assert torch.autograd.gradcheck(lambda f, w: _gather(f, w, x), (feats, conv.weight))
+
+
+def _gather(f, w, x):
+    from logosp.models.conv import sparse_conv
+
+    km = x.manager.kernel_map(1, 1, 3, 1)
+    return sparse_conv(f, w, km, transposed=False, algorithm="gather")
+
+
+def test_sorted_key_lookup_matches_dense_grid(monkeypatch):
+    import logosp.models.sparse as sp
+
+    coords, _ = _random_sites(seed=4)
+    feats = torch.randn(len(coords), 3)
+    conv = SparseConv3d(3, 4, 3)
+    a = conv(SparseTensor(feats, coords)).feats
+    monkeypatch.setattr(sp, "_DENSE_MAX_CELLS", 0)  # force the searchsorted path
+    monkeypatch.setattr(sp, "_DENSE_CELLS_PER_VOXEL", 0)
+    x = SparseTensor(feats, coords)
+    assert not x.manager.lookup(1).dense
+    torch.testing.assert_close(conv(x).feats, a)
+
+
+def test_whole_network_is_the_same_with_sorted_key_lookups(monkeypatch):
+    import logosp.models.sparse as sp
+    from logosp.models import Res16FPN18
+
+    coords, _ = _random_sites(seed=7, side=20, density=0.05)
+    feats = torch.randn(len(coords), 3)
+    torch.manual_seed(0)
+    net = Res16FPN18().eval()
+    a = net(SparseTensor(feats, coords))
+    monkeypatch.setattr(sp, "_DENSE_MAX_CELLS", 0)
+    monkeypatch.setattr(sp, "_DENSE_CELLS_PER_VOXEL", 0)
+    x = SparseTensor(feats, coords)
+    b = net(x)
+    assert not x.manager.lookup(16).dense
+    torch.testing.assert_close(a, b)
+
+
+def test_batch_norm_on_a_single_site_says_what_to_do():
+    from logosp.models import SparseBatchNorm
+
+    x = SparseTensor(torch.ones(1, 2), torch.zeros(1, 4, dtype=torch.int64))
+    with pytest.raises(InputError, match="at least 2 active sites"):
+        SparseBatchNorm(2).train()(x)
+    assert SparseBatchNorm(2).eval()(x).feats.shape == (1, 2)
+
+
+def test_negative_coordinates_and_batches_are_separate():
+    coords = torch.tensor([[0, -3, -3, -3], [0, -2, -3, -3], [1, -2, -3, -3]])
+    x = SparseTensor(torch.ones(3, 1), coords)
+    conv = SparseConv3d(1, 1, 3)
+    with torch.no_grad():
+        conv.weight.fill_(1.0)
+    out = conv(x).feats[:, 0]
+    # Each site of scene 0 sees two active voxels; scene 1's lone site sees only itself.
+    assert out.tolist() == [2.0, 2.0, 1.0]
+
+
+def test_kernel_maps_are_cached_per_stride():
+    coords, _ = _random_sites(seed=5)
+    x = SparseTensor(torch.randn(len(coords), 2), coords)
+    SparseConv3d(2, 2, 3)(x)
+    km = x.manager.kernel_map(1, 1, 3, 1)
+    SparseConv3d(2, 2, 3)(x)
+    assert x.manager.kernel_map(1, 1, 3, 1) is km
+
+
+def test_deterministic_across_runs():
+    coords, _ = _random_sites(seed=6)
+    outs = []
+    for _ in range(2):
+        torch.manual_seed(0)
+        conv = SparseConv3d(2, 3, 3)
+        f = torch.randn(len(coords), 2, requires_grad=True)
+        y = conv(SparseTensor(f, coords)).feats
+        y.square().sum().backward()
+        outs.append((y.detach(), f.grad, conv.weight.grad))
+    for a, b in zip(*outs):
+        assert torch.equal(a, b)
+
+
+def test_validation_messages():
+    with pytest.raises(InputError, match="coords: expected shape"):
+        SparseTensor(torch.ones(2, 1), torch.zeros(2, 3, dtype=torch.int64))
+    with pytest.raises(InputError, match="integer dtype"):
+        SparseTensor(torch.ones(2, 1), torch.zeros(2, 4))
+    with pytest.raises(InputError, match="unique"):
+        SparseTensor(torch.ones(2, 1), torch.zeros(2, 4, dtype=torch.int64))
+    with pytest.raises(InputError, match="feats: expected 1 rows"):
+        SparseTensor(torch.ones(2, 1), torch.zeros(1, 4, dtype=torch.int64))
+    with pytest.raises(InputError, match=r"\|c\| < 32768"):
+        SparseTensor(torch.ones(1, 1), torch.tensor([[0, 40000, 0, 0]]))
+    with pytest.raises(InputError, match="transposed"):
+        SparseConv3d(1, 1, 3, transposed=True)
+    with pytest.raises(InputError, match="algorithm"):
+        SparseConv3d(1, 1, 3, algorithm="magic")
+    x = SparseTensor(torch.ones(1, 2), torch.zeros(1, 4, dtype=torch.int64))
+    with pytest.raises(InputError, match="expected 3 channels"):
+        SparseConv3d(3, 1, 3)(x)

@@ -1,0 +1,112 @@
+"""The training plan: phases, resume, bad configuration. Small rooms, tiny network."""
+
+import numpy as np
+import pytest
+import torch
+
+from logosp.config import apply_overrides, get_preset
+from logosp.data.store import SceneStore
+from logosp.distributed.train import fit
+from logosp.exceptions import ConfigError, InputError
+from logosp.pipeline.demo import run_demo
+from logosp.training.checkpoint import load_checkpoint
+from logosp.training.method import TrainSpec, _shard, check_spec, plan
+
+TINY = dict(n_scenes=3, n_val=1, n_points=5000, n_frames=4, image_size=(60, 80),
+            verbose=False)
+PLANES = (8, 8, 16, 16)
+
+
+@pytest.fixture(scope="module")
+def tiny_store(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny")
+    run_demo(out, train=False, **TINY)
+    return out / "store"
+
+
+def _spec(store, run_dir, **over):
+    cfg = apply_overrides(get_preset("demo"), [
+        "distill.epochs=2", "distill.batch_size=2", "segment.batch_size=2",
+        "growing.rounds=2", "growing.epochs_per_round=1", "growing.m_first=12",
+        "growing.m_last=8", "grouper.n_groups=12"] + over.pop("overrides", []))
+    kw = dict(cfg=cfg, store=str(store), names=("room_0000", "room_0001", "room_0002"),
+              run_dir=str(run_dir), grouper="sparse", model_planes=PLANES)
+    kw.update(over)
+    return TrainSpec(**kw)
+
+
+def test_plan_and_shard():
+    spec = _spec("x", "y")
+    assert plan(spec) == [("distill", -1), ("segment", 0), ("segment", 1)]
+    assert plan(_spec("x", "y", distill=False)) == [("segment", 0), ("segment", 1)]
+    shards = [_shard(list("abcde"), r, 2) for r in range(2)]
+    assert [len(s) for s in shards] == [3, 3]
+    assert set(shards[0]) | set(shards[1]) == set("abcde")
+
+
+def test_fit_then_resume_is_identical(tiny_store, tmp_path):
+    full = _spec(tiny_store, tmp_path / "full")
+    summary = fit(full, log=lambda *a: None, show_progress=False)
+    assert len(summary["pseudo_labels"]) == 2
+    m = summary["pseudo_labels"][-1]["metrics"]
+    assert 0 < m["mIoU"] <= 1 and 0 < m["OA"] <= 1
+    ref = load_checkpoint(tmp_path / "full/checkpoint.pt")
+    assert (ref["phase"], ref["round"], ref["epoch"]) == ("segment", 1, 1)
+
+    # Interrupt the second run after its first distillation epoch, then resume.
+    part = _spec(tiny_store, tmp_path / "part")
+
+    class Stop(Exception):
+        pass
+
+    import logosp.training.method as method
+
+    real = method.save_checkpoint
+
+    def save_then_stop(run_dir, state):
+        real(run_dir, state)
+        if state["phase"] == "distill" and state["epoch"] == 1:
+            raise Stop
+
+    method.save_checkpoint = save_then_stop
+    try:
+        with pytest.raises(Stop):
+            fit(part, log=lambda *a: None, show_progress=False)
+    finally:
+        method.save_checkpoint = real
+    assert load_checkpoint(tmp_path / "part/checkpoint.pt")["epoch"] == 1
+    with pytest.raises(ConfigError, match="--resume"):
+        fit(part, log=lambda *a: None, show_progress=False)
+    fit(part, resume=True, log=lambda *a: None, show_progress=False)
+    got = load_checkpoint(tmp_path / "part/checkpoint.pt")
+    for k, v in ref["model"].items():
+        assert torch.equal(v, got["model"][k]), k
+    np.testing.assert_array_equal(ref["centroids"], got["centroids"])
+    # A finished run resumes to nothing.
+    again = fit(part, resume=True, log=lambda *a: None, show_progress=False)
+    assert again["seconds"] == {}
+
+
+def test_bad_configuration_fails_before_work(tiny_store, tmp_path):
+    with pytest.raises(ConfigError, match="empty"):
+        check_spec(_spec(tiny_store, tmp_path / "a", names=()))
+    with pytest.raises(InputError, match="not in the store"):
+        check_spec(_spec(tiny_store, tmp_path / "a", names=("room_0000", "ghost")))
+    # A scene without features: the val room of the fixture was never projected.
+    with pytest.raises(InputError, match="has no 'features'"):
+        check_spec(_spec(tiny_store, tmp_path / "a", names=("room_0000", "room_0003")))
+    with pytest.raises(ConfigError, match="12 evaluated classes"):
+        check_spec(_spec(tiny_store, tmp_path / "a", overrides=["grouper.n_classes=13"]))
+    # A checkpoint of another configuration is refused.
+    run = tmp_path / "b"
+    fit(_spec(tiny_store, run, overrides=["growing.rounds=1"]), log=lambda *a: None,
+        show_progress=False)
+    with pytest.raises(ConfigError, match="another configuration"):
+        fit(_spec(tiny_store, run), resume=True, log=lambda *a: None, show_progress=False)
+    assert not list(run.glob("pseudo_r1.npz"))
+
+
+def test_store_is_untouched_by_training(tiny_store):
+    store = SceneStore(tiny_store, create=False)
+    assert store.has_array("room_0000", "features")
+    assert not store.has_array("room_0000", "prediction")
