@@ -10,7 +10,13 @@ Stages (each resumable: a rerun skips scenes whose outputs exist with the same s
    bottom-up growing on the projected features;
 4. group all superpoints of the dataset into classes: the GFT grouper (``dense`` = exact
    path, ``sparse`` = kNN graph + partial eigensolver) or ``kmeans`` (GrowSP-style baseline);
-5. evaluate with Hungarian matching against the rooms' labels, next to the baselines.
+5. train the sparse network (:mod:`logosp.training`): distillation of the projected
+   features, then segmentation rounds, each regrowing superpoints on the network's features
+   and regrouping them (``--no-train`` stops after step 4);
+6. evaluate with Hungarian matching against the rooms' labels: the trained network on
+   held-out rooms (no superpoints at test time), the last round's pseudo-labels on the
+   training rooms, and the baselines (K-means on xyz+rgb; K-means and GFT grouping of the
+   projected 2D features without any training).
 """
 
 from __future__ import annotations
@@ -59,36 +65,6 @@ def _generate_one(name: str, *, store_path: str, seed: int, gen: dict) -> int:
     return scene.n_points
 
 
-def _encoder_from(spec: dict):
-    if spec["kind"] == "dinov2":
-        from logosp.features.dinov2 import DINOv2Encoder
-
-        return DINOv2Encoder.from_weights(spec["weights"])
-    from logosp.features.encoders import HandcraftedEncoder
-
-    return HandcraftedEncoder(dim=spec["dim"], stride=spec["stride"], random_state=spec["seed"])
-
-
-def _features_one(name: str, *, store_path: str, enc: dict, proj: dict, meta: dict) -> float:
-    import torch
-
-    from logosp.features.projection import project_features
-
-    store = SceneStore(store_path)
-    scene = store.load(name)
-    encoder = _encoder_from(enc)
-    images = np.stack([f.image for f in scene.frames])
-    depths = [f.depth for f in scene.frames]
-    intr = np.stack([f.intrinsics for f in scene.frames])
-    with torch.no_grad():
-        maps = encoder.encode(images, depths=depths, intrinsics=intr)
-    res = project_features(scene.xyz, scene.frames, maps, border=proj["border"],
-                           depth_ratio=proj["depth_ratio"], mode=proj["mode"])
-    store.write_array(name, "features", res.features.numpy().astype(np.float16), meta=meta)
-    store.write_array(name, "feature_mask", res.mask.numpy(), meta=meta)
-    return float(res.mask.float().mean())
-
-
 def _grow_one(name: str, *, store_path: str, n_superpoints: int, seed: int, meta: dict) -> int:
     from logosp.superpoints import grow_superpoints
 
@@ -123,29 +99,63 @@ def _kmeans_xyzrgb(store: SceneStore, names: Sequence[str], n_classes: int, seed
                                 class_names=DEMO_CLASSES)
 
 
-def run_demo(out, *, n_scenes: int = 20, seed: int = 0, grouper: str = "sparse",
-             workers: int = 1, preset: str = "demo-paper", overrides: Sequence[str] = (),
-             weights: Optional[str] = None, n_points: int = 20000, n_frames: int = 6,
-             image_size=(120, 160), verbose: bool = True) -> dict:
+def _scene_predictions(store, names, table, per_scene, point_data, sp_labels, centroids):
+    """Point labels of every scene from the grouping of their pooled superpoints."""
+    preds = []
+    for i, n in enumerate(names):
+        ids, feats, mask = point_data[i]
+        rows = table.rows_of(i)
+        lab = np.full(per_scene[i][0].shape[0], -1, np.int64)
+        lab[table.local_id[rows]] = sp_labels[rows]
+        preds.append(assign_points(ids, lab, feats, mask, centroids,
+                                   store.load(n, frames=False).xyz))
+    return preds
+
+
+def _strip(m: dict) -> dict:
+    return {k: m[k] for k in ("OA", "mAcc", "mIoU", "per_class_iou")}
+
+
+def run_demo(out, *, n_scenes: int = 20, n_val: Optional[int] = None, seed: int = 0,
+             grouper: str = "sparse", workers: int = 0, preset: str = "demo-paper",
+             overrides: Sequence[str] = (), weights: Optional[str] = None,
+             n_points: int = 20000, n_frames: int = 6, image_size=(120, 160),
+             train: bool = True, resume: bool = False,
+             model_planes=(16, 32, 64, 128), verbose: bool = True) -> dict:
     """Run the demo end to end and write ``out/metrics.json``.
 
     Parameters
     ----------
     out : str or PathLike
-        Output folder: ``store/`` (scenes, features, superpoints), ``metrics.json``,
-        ``config.yaml``, PLY files of one room.
+        Output folder: ``store/`` (rooms, features, superpoints), ``train/`` (checkpoint,
+        pseudo-labels, history), ``metrics.json``, ``config.yaml``, PLY files of one room.
     n_scenes : int, default=20
+        Training rooms.
+    n_val : int, optional
+        Held-out rooms the trained network is evaluated on (default ``max(2, n_scenes // 4)``).
     seed : int, default=0
-        Seeds room generation, growing, K-means and the grouper.
+        Seeds the rooms, growing, K-means, the grouper and training.
     grouper : {"sparse", "dense", "kmeans"}, default="sparse"
-    workers : int, default=1
-        Scenes processed at once; above 1 the per-scene stages run as Ray tasks.
+        Grouping of the pseudo-label rounds: GFT kNN + partial eigensolver, GFT exact dense,
+        or K-means (the GrowSP-style ablation).
+    workers : int, default=0
+        0 runs everything in this process. N >= 1: per-scene stages as N concurrent Ray tasks
+        and training on a Ray Train group of N workers.
     preset : str, default="demo-paper"
-        Configuration preset; ``overrides`` are ``section.field=value`` strings.
+        ``demo-paper`` (rounds of regrowing) or ``demo-authors_code``; ``overrides`` are
+        ``section.field=value`` strings.
     weights : str, optional
         DINOv2 checkpoint; without it the weight-free handcrafted encoder is used.
     n_points, n_frames, image_size
         Size of each generated room and its rendered frames.
+    train : bool, default=True
+        False stops after grouping the projected features (no network).
+    resume : bool, default=False
+        Continue the training run in ``out/train``; without it a previous run there is
+        replaced. Per-scene stages always skip finished scenes.
+    model_planes : tuple of 4 ints, default=(16, 32, 64, 128)
+        Stage widths of Res16FPN18; the demo halves the authors' (32, 64, 128, 256) to fit
+        2 CPU cores.
 
     Returns
     -------
@@ -155,10 +165,13 @@ def run_demo(out, *, n_scenes: int = 20, seed: int = 0, grouper: str = "sparse",
     t_start = time.time()
     if grouper not in GROUPERS:
         raise InputError(f"grouper: expected one of {GROUPERS}, got {grouper!r}")
-    if n_scenes < 1:
-        raise InputError(f"scenes: need at least 1 scene, got {n_scenes}")
-    if workers < 1:
-        raise InputError(f"workers: must be >= 1, got {workers}")
+    if n_scenes < 2:
+        raise InputError(f"scenes: need at least 2 rooms, got {n_scenes}")
+    n_val = max(2, n_scenes // 4) if n_val is None else int(n_val)
+    if n_val < 1:
+        raise InputError(f"n_val: need at least 1 held-out room, got {n_val}")
+    if workers < 0:
+        raise InputError(f"workers: must be >= 0, got {workers}")
     cfg = apply_overrides(get_preset(preset), overrides)
     if cfg.dataset != "demo":
         raise InputError(f"preset {preset!r} is for {cfg.dataset!r}; the demo needs a demo-* "
@@ -171,8 +184,10 @@ def run_demo(out, *, n_scenes: int = 20, seed: int = 0, grouper: str = "sparse",
     store.set_attrs(dataset="demo", class_names=list(DEMO_CLASSES))
     sp_path = str(store.path)
     names = [f"room_{i:04d}" for i in range(n_scenes)]
-    use_ray = workers > 1
-    run = partial(map_scenes, num_workers=workers, use_ray=use_ray)
+    val_names = [f"room_{i:04d}" for i in range(n_scenes, n_scenes + n_val)]
+    all_names = names + val_names
+    use_ray = workers >= 1
+    run = partial(map_scenes, num_workers=max(workers, 1), use_ray=use_ray)
     timings = {}
 
     def stage(key, fn, todo, desc):
@@ -190,19 +205,21 @@ def run_demo(out, *, n_scenes: int = 20, seed: int = 0, grouper: str = "sparse",
             store.delete(n)
         store.set_attrs(generator=gen_key)
     stage("generate", partial(_generate_one, store_path=sp_path, seed=seed, gen=gen),
-          [n for n in names if not store.has(n)], "generate rooms")
+          [n for n in all_names if not store.has(n)], "generate rooms")
 
-    # 2. features
+    # 2. features (training rooms: the distillation targets and the no-training baseline)
+    from logosp.distributed.features import extract_store_features
+
     p = cfg.projection
-    enc = ({"kind": "dinov2", "weights": str(weights)} if weights else
-           {"kind": "handcrafted", "dim": 384, "stride": 4, "seed": seed})
-    fmeta = {"encoder": enc, "border": p.border, "depth_ratio": p.depth_ratio, "mode": p.mode}
-    stage("features", partial(_features_one, store_path=sp_path, enc=enc,
-                              proj={"border": p.border, "depth_ratio": p.depth_ratio,
-                                    "mode": p.mode}, meta=fmeta),
-          [n for n in names if not (store.has_array(n, "features", fmeta)
-                                    and store.has_array(n, "feature_mask", fmeta))],
-          "project features")
+    t = time.time()
+    fsum = extract_store_features(store, encoder="dinov2" if weights else "handcrafted",
+                                  weights=weights, dataset="demo", border=p.border,
+                                  depth_ratio=p.depth_ratio, mode=p.mode, names=names,
+                                  num_workers=max(workers, 1), use_ray=use_ray)
+    if fsum.failed:
+        raise LogospError("features: " + "; ".join(f"{n}: {e}" for n, e in fsum.failed[:5]))
+    fmeta = fsum.meta
+    timings["features"] = round(time.time() - t, 2)
 
     # 3. superpoints, then growing to the last round's count
     from logosp.distributed.superpoints import build_superpoints, superpoint_meta
@@ -213,7 +230,8 @@ def run_demo(out, *, n_scenes: int = 20, seed: int = 0, grouper: str = "sparse",
     t = time.time()
     _check_results(build_superpoints(store, method=sp_method, voxel_size=sp_voxel, params=sp,
                                      min_points=sp_min, seed=seed, names=names,
-                                     num_workers=workers, use_ray=use_ray), "superpoints")
+                                     num_workers=max(workers, 1), use_ray=use_ray),
+                   "superpoints")
     timings["superpoints"] = round(time.time() - t, 2)
     m_grow = cfg.growing.m_last
     gmeta = {"superpoints": smeta, "features": fmeta, "n_superpoints": m_grow, "seed": seed}
@@ -221,7 +239,7 @@ def run_demo(out, *, n_scenes: int = 20, seed: int = 0, grouper: str = "sparse",
                              meta=gmeta),
           [n for n in names if not store.has_array(n, "superpoints_grown", gmeta)], "growing")
 
-    # 4. pool and group every superpoint of the dataset
+    # 4. without training: pool the projected features and group every superpoint
     t = time.time()
     per_scene, point_data = [], []
     for n in names:
@@ -233,69 +251,102 @@ def run_demo(out, *, n_scenes: int = 20, seed: int = 0, grouper: str = "sparse",
     table = build_superpoint_table(per_scene, names)
     sp_labels, centroids, ginfo = group_superpoints(grouper, table.features, cfg.grouper)
     timings["grouping"] = round(time.time() - t, 2)
-
-    # 5. point labels and evaluation
-    preds, gts = [], []
-    for i, n in enumerate(names):
-        ids, feats, mask = point_data[i]
-        rows = table.rows_of(i)
-        lab = np.full(per_scene[i][0].shape[0], -1, np.int64)
-        lab[table.local_id[rows]] = sp_labels[rows]
-        scene = store.load(n, frames=False)
-        preds.append(assign_points(ids, lab, feats, mask, centroids, scene.xyz))
-        gts.append(scene.labels)
     C = cfg.grouper.n_classes
-    pred_all, gt_all = np.concatenate(preds), np.concatenate(gts)
-    method_name = {"sparse": "logosp_gft_sparse", "dense": "logosp_gft_dense",
-                   "kmeans": "kmeans_superpoints"}[grouper]
-    metrics = segmentation_metrics(pred_all, gt_all, C, class_names=DEMO_CLASSES)
+    gt_train = np.concatenate([store.load(n, frames=False).labels for n in names])
+    preds = _scene_predictions(store, names, table, per_scene, point_data, sp_labels,
+                               centroids)
+    grouped = segmentation_metrics(np.concatenate(preds), gt_train, C, class_names=DEMO_CLASSES)
     baselines = {"kmeans_xyzrgb": _kmeans_xyzrgb(store, names, C, seed)}
+    no_train_name = {"sparse": "gft_sparse_projected", "dense": "gft_dense_projected",
+                     "kmeans": "kmeans_superpoints_projected"}[grouper]
+    baselines[no_train_name] = grouped
     if grouper != "kmeans":
         km_labels, km_cent = kmeans_centroids(table.features, C, random_state=seed)
-        km_pred = []
-        for i, n in enumerate(names):
-            ids, feats, mask = point_data[i]
-            rows = table.rows_of(i)
-            lab = np.full(per_scene[i][0].shape[0], -1, np.int64)
-            lab[table.local_id[rows]] = km_labels[rows]
-            km_pred.append(assign_points(ids, lab, feats, mask, km_cent,
-                                         store.load(n, frames=False).xyz))
-        baselines["kmeans_superpoints"] = segmentation_metrics(
-            np.concatenate(km_pred), gt_all, C, class_names=DEMO_CLASSES)
-    timings["evaluate"] = round(time.time() - t - timings["grouping"], 2)
+        baselines["kmeans_superpoints_projected"] = segmentation_metrics(
+            np.concatenate(_scene_predictions(store, names, table, per_scene, point_data,
+                                              km_labels, km_cent)),
+            gt_train, C, class_names=DEMO_CLASSES)
 
-    # Outputs: coloured PLY files of the first room, matched to class colours.
-    match = metrics["matching"]
-    first = store.load(names[0], frames=False)
-    mapped = np.array([match.get(int(c), -1) for c in range(int(preds[0].max()) + 1)])
-    write_label_ply(out / f"{names[0]}_pred.ply", first.xyz, mapped[preds[0]], C)
-    write_label_ply(out / f"{names[0]}_gt.ply", first.xyz, first.labels, C)
-    write_label_ply(out / f"{names[0]}_superpoints.ply", first.xyz, point_data[0][0])
+    result = {"dataset": "demo", "grouper": grouper,
+              "encoder": "dinov2" if weights else "handcrafted", "preset": cfg.preset,
+              "schedule": cfg.preset.split("-", 1)[1], "n_scenes": n_scenes,
+              "n_val_scenes": n_val if train else 0, "seed": seed}
+    first_name, first_pred, first_match = names[0], preds[0], grouped["matching"]
+    table_rows = {}
+    if train:
+        from logosp.distributed.train import fit
+        from logosp.training.checkpoint import load_checkpoint
+        from logosp.training.method import TrainSpec, make_network
+        from logosp.evaluation import evaluate_store
 
-    def strip(m):
-        return {k: m[k] for k in ("OA", "mAcc", "mIoU", "per_class_iou")}
+        run_dir = out / "train"
+        spec = TrainSpec(cfg=cfg, store=sp_path, names=tuple(names), run_dir=str(run_dir),
+                         grouper=grouper, model_planes=tuple(model_planes))
+        if not resume and run_dir.exists():
+            log(f"starting a new training run in {run_dir} (pass --resume to continue one)")
+            import shutil
 
-    result = {
-        "method": method_name,
-        **strip(metrics),
-        "per_class_acc": metrics["per_class_acc"],
-        "baselines": {k: strip(v) for k, v in baselines.items()},
-        "grouper": grouper,
-        "encoder": "dinov2" if weights else "handcrafted",
-        "preset": cfg.preset,
-        "n_scenes": n_scenes,
-        "n_points": int(gt_all.shape[0]),
-        "n_superpoints": len(table),
-        "seed": seed,
-        "timings_s": timings,
-        "seconds": round(time.time() - t_start, 2),
-    }
+            shutil.rmtree(run_dir)
+        t = time.time()
+        summary = fit(spec, num_workers=workers, resume=resume, log=log,
+                      show_progress=verbose)
+        timings["training"] = round(time.time() - t, 2)
+        state = load_checkpoint(run_dir / "checkpoint.pt")
+        model = make_network(model_planes, seed)
+        model.load_state_dict(state["model"])
+        cent = state["centroids"]
+        t = time.time()
+        ev = partial(evaluate_store, model, cent, store, cfg=cfg, class_names=DEMO_CLASSES,
+                     show_progress=False)
+        net = ev(val_names)
+        # The same network on the training rooms, to compare with the pseudo-labels it
+        # learnt from on the same points.
+        net_train = ev(names)
+        timings["evaluate"] = round(time.time() - t, 2)
+        last = summary["pseudo_labels"][-1]
+        method_name = f"logosp_{grouper}"
+        result.update({"method": method_name, **_strip(net),
+                       "per_class_acc": net["per_class_acc"],
+                       "train_split": _strip(net_train),
+                       "pseudo_labels": {**last.get("metrics", {}),
+                                         "round": last["round"],
+                                         "labelled_share": last.get("labelled_share")},
+                       "rounds": [{"round": i["round"], "n_superpoints": i["n_superpoints"],
+                                   "mIoU": i.get("metrics", {}).get("mIoU")}
+                                  for i in summary["pseudo_labels"]],
+                       "training_seconds": summary["seconds"]})
+        table_rows = {f"{method_name} (val)": net, f"{method_name} (train)": net_train,
+                      "pseudo_labels (train)": last.get("metrics", {})}
+        from logosp.evaluation import predict_labels
+
+        first_name, first_match = val_names[0], net["matching"]
+        s0 = store.load(first_name, frames=False)
+        first_pred = predict_labels(model, s0.xyz, s0.rgb, cent,
+                                    voxel_size=cfg.distill.voxel_size,
+                                    input_mode=cfg.distill.input)
+    else:
+        result.update({"method": no_train_name, **_strip(grouped),
+                       "per_class_acc": grouped["per_class_acc"]})
     result["grouper_info"] = ginfo
+    result["baselines"] = {k: _strip(v) for k, v in baselines.items()}
+    result["timings_s"] = timings
+
+    # Outputs: coloured PLY files of one room (held-out when trained), matched to classes.
+    first = store.load(first_name, frames=False)
+    mapped = np.array([first_match.get(int(c), -1) for c in range(int(first_pred.max()) + 1)])
+    write_label_ply(out / f"{first_name}_pred.ply", first.xyz, mapped[first_pred], C)
+    write_label_ply(out / f"{first_name}_gt.ply", first.xyz, first.labels, C)
+    if store.has_array(first_name, "superpoints_grown"):
+        write_label_ply(out / f"{first_name}_superpoints.ply", first.xyz,
+                        store.load_array(first_name, "superpoints_grown"))
+    result["seconds"] = round(time.time() - t_start, 2)
     import yaml
 
     atomic_write_text(out / "config.yaml", yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
     atomic_write_text(out / "metrics.json", json.dumps(result, indent=2))
-    log(format_metrics_table({method_name: metrics, **baselines}, DEMO_CLASSES))
-    log(f"\n{n_scenes} rooms, {gt_all.shape[0]} points, {len(table)} superpoints; "
-        f"{result['seconds']} s; wrote {out / 'metrics.json'}")
+    rows = {**table_rows, **baselines} if train else {no_train_name: grouped, **{
+        k: v for k, v in baselines.items() if k != no_train_name}}
+    log(format_metrics_table(rows, DEMO_CLASSES))
+    log(f"\n{n_scenes} training rooms, {n_val if train else 0} held-out, "
+        f"{len(table)} superpoints; {result['seconds']} s; wrote {out / 'metrics.json'}")
     return result

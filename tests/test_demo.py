@@ -1,0 +1,119 @@
+"""The demo job end to end: grouping only, the full method, kill and resume, Ray Jobs."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from logosp.data.classes import DEMO_CLASSES
+from logosp.exceptions import InputError
+from logosp.pipeline.demo import run_demo
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = ["--scenes", "3", "--val-scenes", "1", "--points", "5000", "--frames", "4",
+        "--image-size", "60x80", "--set", "distill.epochs=3",
+        "--set", "growing.rounds=2", "--set", "growing.epochs_per_round=1",
+        "--set", "growing.m_first=12", "--set", "growing.m_last=8",
+        "--set", "grouper.n_groups=12", "--set", "distill.batch_size=2",
+        "--set", "segment.batch_size=2"]
+ENV = {**os.environ, "LOGOSP_NO_PROGRESS": "1"}
+
+
+def _demo(out, *extra, check=True, **popen):
+    cmd = [sys.executable, str(REPO / "jobs/demo.py"), "--out", str(out), *TINY, *extra]
+    if popen:
+        return subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                text=True, **popen)
+    return subprocess.run(cmd, env=ENV, capture_output=True, text=True, check=check)
+
+
+def test_grouping_only_beats_kmeans_xyzrgb(tmp_path):
+    m = run_demo(tmp_path, n_scenes=6, n_points=12000, n_frames=6, image_size=(90, 120),
+                 train=False, verbose=False)
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved["mIoU"] == pytest.approx(m["mIoU"])
+    for key in ("method", "OA", "mAcc", "mIoU", "per_class_iou", "baselines"):
+        assert key in saved
+    assert set(saved["per_class_iou"]) == set(DEMO_CLASSES)
+    assert 0 <= saved["OA"] <= 1 and 0 <= saved["mIoU"] <= 1
+    base = saved["baselines"]["kmeans_xyzrgb"]["mIoU"]
+    assert saved["mIoU"] > base + 0.03, (saved["mIoU"], base)
+    for suffix in ("pred", "gt", "superpoints"):
+        assert (tmp_path / f"room_0000_{suffix}.ply").stat().st_size > 1000
+    # A rerun resumes every finished stage and gives the same numbers.
+    again = run_demo(tmp_path, n_scenes=6, n_points=12000, n_frames=6, image_size=(90, 120),
+                     train=False, verbose=False)
+    assert again["mIoU"] == m["mIoU"] and again["timings_s"]["features"] < 30
+
+
+def test_bad_arguments_fail_cleanly(tmp_path):
+    with pytest.raises(InputError, match="grouper"):
+        run_demo(tmp_path, grouper="spectral")
+    with pytest.raises(InputError, match="demo-\\* preset"):
+        run_demo(tmp_path, preset="scannet-paper")
+    res = _demo(tmp_path / "x", "--preset", "nope", check=False)
+    assert res.returncode == 2 and "unknown preset" in res.stderr
+    assert res.stderr.count("\n") <= 2, res.stderr
+
+
+@pytest.mark.slow
+def test_kill_and_resume_gives_the_same_metrics(tmp_path):
+    ref = tmp_path / "ref"
+    _demo(ref)
+    want = json.loads((ref / "metrics.json").read_text())
+    for key in ("method", "OA", "mAcc", "mIoU", "per_class_iou", "pseudo_labels", "baselines",
+                "grouper", "encoder", "schedule", "seconds"):
+        assert key in want
+
+    out = tmp_path / "killed"
+    # Reuse the rooms, features and superpoints: only training is interrupted.
+    shutil.copytree(ref / "store", out / "store")
+    proc = _demo(out, popen=True, start_new_session=True)
+    ck = out / "train" / "checkpoint.pt"
+    deadline = time.time() + 600
+    while time.time() < deadline and proc.poll() is None:
+        if ck.is_file() and (out / "train" / "history.csv").read_text().count("\n") >= 2:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, "the run finished before it could be killed"
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "metrics.json").exists()
+    res = _demo(out, "--resume")
+    assert "resuming" in res.stdout
+    got = json.loads((out / "metrics.json").read_text())
+    for key in ("OA", "mAcc", "mIoU"):
+        assert got[key] == pytest.approx(want[key], abs=1e-9), key
+        assert got["pseudo_labels"][key] == pytest.approx(want["pseudo_labels"][key], abs=1e-9)
+
+
+def _dashboard() -> str:
+    url = "http://127.0.0.1:8265"
+    try:
+        urllib.request.urlopen(url + "/api/version", timeout=2)
+    except OSError:
+        pytest.skip("no Ray dashboard at 127.0.0.1:8265 (CI starts `ray start --head`)")
+    return url
+
+
+@pytest.mark.ray
+@pytest.mark.slow
+def test_ray_job_submit_runs_the_demo_on_ray_train(tmp_path):
+    url = _dashboard()
+    out = tmp_path / "job"
+    ray_bin = Path(sys.executable).with_name("ray")
+    cmd = [str(ray_bin), "job", "submit", "--address", url, "--working-dir", str(REPO),
+           "--", "python", "jobs/demo.py", "--out", str(out), *TINY, "--workers", "1"]
+    res = subprocess.run(cmd, env={**ENV, "RAY_ADDRESS": url}, capture_output=True, text=True,
+                         timeout=1200)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert 0 < m["mIoU"] <= 1 and m["pseudo_labels"]["mIoU"] > 0
+    assert (out / "train" / "ray_train").is_dir()
