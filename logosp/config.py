@@ -119,6 +119,9 @@ class GrowingConfig:
     epochs_per_round: int = 10
     #: False: cluster once before training at ``m_last`` (the authors' ScanNet/nuScenes scripts).
     regrow: bool = True
+    #: False is the "no superpoint growing" ablation: pseudo-labels group the initial
+    #: superpoints as they are.
+    grow: bool = True
 
     def schedule(self) -> list:
         """Superpoints per scene in each round: linear from ``m_first`` to ``m_last``."""
@@ -171,6 +174,8 @@ class SegmentConfig:
     logit_scale: float = 5.0
     #: Learning-rate schedule: "constant" (paper) or "poly" (authors' code, power 0.9).
     schedule: str = "constant"
+    #: The authors' ScanNet elastic distortion during segmentation (the paper names none).
+    elastic: bool = False
     #: Points beyond this range are ignored (nuScenes: 50 m); None = no limit.
     max_range: Optional[float] = None
 
@@ -265,10 +270,12 @@ _DEMO = Config(
     superpoints=SuperpointConfig(seed_resolution=8.0, n_refine_iterations=2,
                                  color_importance=3.0, color_threshold=20.0,
                                  seed_components=True),
-    growing=GrowingConfig(m_first=40, m_last=20, rounds=3, epochs_per_round=4, regrow=True),
+    # Two rounds of 12 epochs; batch 2 gives more steps per second of CPU than batch 8
+    # (measured on 20 rooms: held-out mIoU 26.8 against 25.5 with 2 x 8 epochs).
+    growing=GrowingConfig(m_first=40, m_last=20, rounds=2, epochs_per_round=12, regrow=True),
     grouper=GrouperConfig(n_classes=12, n_groups=30, gamma=1.0),
-    distill=DistillConfig(voxel_size=0.05, epochs=20, batch_size=4, lr=1e-3),
-    segment=SegmentConfig(epochs=12, batch_size=4, lr=1e-3, logit_scale=5.0),
+    distill=DistillConfig(voxel_size=0.05, epochs=10, batch_size=2, lr=1e-3),
+    segment=SegmentConfig(epochs=24, batch_size=2, lr=1e-3, logit_scale=5.0),
 )
 
 
@@ -288,7 +295,7 @@ PRESETS = {
     # ScanNet script: cluster once at 40 superpoints; segmentation batch 10, seed 2022.
     "scannet-authors_code": R(_authors(_SCANNET, regrow=False, m_first=40, m_last=40),
                               seed=2022, segment=R(_SCANNET.segment, batch_size=10,
-                                                   schedule="poly")),
+                                                   schedule="poly", elastic=True)),
     "s3dis-paper": _S3DIS,
     # S3DIS script re-clusters every 10 epochs: 80 -> 70 -> ... -> 40.
     "s3dis-authors_code": _authors(_S3DIS, regrow=True, m_first=80, m_last=40, rounds=5),

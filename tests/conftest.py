@@ -13,6 +13,14 @@ SHARED_DATA = REPO.parent / "shared" / "data"
 os.environ.setdefault("LOGOSP_NO_PROGRESS", "1")
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _one_torch_thread():
+    """Tests run torch on one thread (see logosp.utils.threads for why)."""
+    from logosp.utils.threads import limit_torch_threads
+
+    limit_torch_threads()
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """``../shared/data`` (real samples); tests using it skip when it is absent."""

@@ -20,6 +20,7 @@ REPO = Path(__file__).resolve().parents[1]
 TINY = ["--scenes", "3", "--val-scenes", "1", "--points", "5000", "--frames", "4",
         "--image-size", "60x80", "--set", "distill.epochs=3",
         "--set", "growing.rounds=2", "--set", "growing.epochs_per_round=1",
+        "--set", "segment.epochs=2",
         "--set", "growing.m_first=12", "--set", "growing.m_last=8",
         "--set", "grouper.n_groups=12", "--set", "distill.batch_size=2",
         "--set", "segment.batch_size=2"]

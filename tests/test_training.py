@@ -27,12 +27,25 @@ def tiny_store(tmp_path_factory):
 def _spec(store, run_dir, **over):
     cfg = apply_overrides(get_preset("demo"), [
         "distill.epochs=2", "distill.batch_size=2", "segment.batch_size=2",
-        "growing.rounds=2", "growing.epochs_per_round=1", "growing.m_first=12",
+        "growing.rounds=2", "growing.epochs_per_round=1", "segment.epochs=2",
+        "growing.m_first=12",
         "growing.m_last=8", "grouper.n_groups=12"] + over.pop("overrides", []))
     kw = dict(cfg=cfg, store=str(store), names=("room_0000", "room_0001", "room_0002"),
               run_dir=str(run_dir), grouper="sparse", model_planes=PLANES)
     kw.update(over)
     return TrainSpec(**kw)
+
+
+def test_round_schedule():
+    from logosp.training.method import round_schedule
+
+    paper = get_preset("scannet-paper")
+    rs = round_schedule(paper)
+    assert len(rs) == 20 and [m for m, _ in rs[:6]] == [80, 70, 60, 50, 40, 40]
+    assert sum(e for _, e in rs) == 200
+    assert round_schedule(get_preset("scannet-authors_code")) == [(40, 200)]
+    odd = apply_overrides(paper, ["segment.epochs=25"])
+    assert [e for _, e in round_schedule(odd)] == [10, 10, 5]
 
 
 def test_plan_and_shard():
@@ -99,7 +112,7 @@ def test_bad_configuration_fails_before_work(tiny_store, tmp_path):
         check_spec(_spec(tiny_store, tmp_path / "a", overrides=["grouper.n_classes=13"]))
     # A checkpoint of another configuration is refused.
     run = tmp_path / "b"
-    fit(_spec(tiny_store, run, overrides=["growing.rounds=1"]), log=lambda *a: None,
+    fit(_spec(tiny_store, run, overrides=["segment.epochs=1"]), log=lambda *a: None,
         show_progress=False)
     with pytest.raises(ConfigError, match="another configuration"):
         fit(_spec(tiny_store, run), resume=True, log=lambda *a: None, show_progress=False)

@@ -44,6 +44,9 @@ def main(argv=None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 1
+    from logosp.utils.threads import limit_torch_threads
+
+    limit_torch_threads()
     try:
         return int(args.func(args) or 0)
     except LogospError as exc:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Callable
 
 from logosp.exceptions import ConfigError, LogospError
 from logosp.training.checkpoint import latest_checkpoint, load_checkpoint
@@ -73,7 +73,7 @@ def _position(spec: TrainSpec) -> tuple:
     if key not in phases:
         raise ConfigError(f"{ck}: checkpoint phase {key} is not in this run's plan")
     i = phases.index(key)
-    done = int(state["epoch"]) >= _phase_epochs(spec, state["phase"])
+    done = int(state["epoch"]) >= _phase_epochs(spec, state["phase"], state["round"])
     return (i + 1 if done else i), state
 
 

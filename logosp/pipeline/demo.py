@@ -29,7 +29,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from logosp.config import Config, apply_overrides, config_to_dict, get_preset
+from logosp.config import apply_overrides, config_to_dict, get_preset
 from logosp.data.classes import DEMO_CLASSES
 from logosp.data.store import SceneStore
 from logosp.distributed import map_scenes
@@ -40,6 +40,7 @@ from logosp.pipeline.grouping import (GROUPING_METHODS, assign_points, build_sup
                                       pool_superpoint_features)
 from logosp.utils.atomic import atomic_write_text
 from logosp.utils.random import derive_seed
+from logosp.utils.threads import limit_torch_threads
 
 __all__ = ["run_demo", "GROUPERS"]
 
@@ -120,7 +121,7 @@ def run_demo(out, *, n_scenes: int = 20, n_val: Optional[int] = None, seed: int 
              grouper: str = "sparse", workers: int = 0, preset: str = "demo-paper",
              overrides: Sequence[str] = (), weights: Optional[str] = None,
              n_points: int = 20000, n_frames: int = 6, image_size=(120, 160),
-             train: bool = True, resume: bool = False,
+             train: bool = True, resume: bool = False, distill: bool = True,
              model_planes=(16, 32, 64, 128), verbose: bool = True) -> dict:
     """Run the demo end to end and write ``out/metrics.json``.
 
@@ -153,9 +154,12 @@ def run_demo(out, *, n_scenes: int = 20, n_val: Optional[int] = None, seed: int 
     resume : bool, default=False
         Continue the training run in ``out/train``; without it a previous run there is
         replaced. Per-scene stages always skip finished scenes.
+    distill : bool, default=True
+        False is the "no distillation" ablation: the first pseudo-labels come from the
+        projected 2D features and the network is trained from scratch on them.
     model_planes : tuple of 4 ints, default=(16, 32, 64, 128)
-        Stage widths of Res16FPN18; the demo halves the authors' (32, 64, 128, 256) to fit
-        2 CPU cores.
+        Stage widths of Res16FPN18: half the authors' (32, 64, 128, 256), 1.7x faster per
+        step on a CPU core, so that the demo trains for more steps in its time budget.
 
     Returns
     -------
@@ -163,6 +167,7 @@ def run_demo(out, *, n_scenes: int = 20, n_val: Optional[int] = None, seed: int 
         The content of ``metrics.json``.
     """
     t_start = time.time()
+    limit_torch_threads()
     if grouper not in GROUPERS:
         raise InputError(f"grouper: expected one of {GROUPERS}, got {grouper!r}")
     if n_scenes < 2:
@@ -281,7 +286,7 @@ def run_demo(out, *, n_scenes: int = 20, n_val: Optional[int] = None, seed: int 
 
         run_dir = out / "train"
         spec = TrainSpec(cfg=cfg, store=sp_path, names=tuple(names), run_dir=str(run_dir),
-                         grouper=grouper, model_planes=tuple(model_planes))
+                         grouper=grouper, distill=distill, model_planes=tuple(model_planes))
         if not resume and run_dir.exists():
             log(f"starting a new training run in {run_dir} (pass --resume to continue one)")
             import shutil

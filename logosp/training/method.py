@@ -42,6 +42,7 @@ from logosp.utils.random import derive_seed
 __all__ = [
     "TrainSpec",
     "plan",
+    "round_schedule",
     "build_model",
     "make_network",
     "load_distill_items",
@@ -94,15 +95,35 @@ def training_hash(spec: TrainSpec) -> str:
                         "planes": list(spec.model_planes)})
 
 
+def round_schedule(cfg: Config) -> list:
+    """``(superpoints per scene, epochs)`` of every segmentation round.
+
+    With regrowing (the paper), pseudo-labels are refreshed every
+    ``growing.epochs_per_round`` epochs over ``segment.epochs`` epochs, the superpoint count
+    going from ``m_first`` to ``m_last`` over the first ``growing.rounds`` refreshes and
+    staying at ``m_last`` after them. Without (the authors' ScanNet and nuScenes scripts),
+    one clustering at ``m_last`` before all ``segment.epochs`` epochs.
+    """
+    g, total = cfg.growing, cfg.segment.epochs
+    if not g.regrow:
+        return [(g.m_last, total)]
+    counts = g.schedule()
+    n = -(-total // g.epochs_per_round)
+    return [(counts[min(r, len(counts) - 1)], min(g.epochs_per_round, total - r * g.epochs_per_round))
+            for r in range(n)]
+
+
 def plan(spec: TrainSpec) -> list:
     """The phases in order: ``[("distill", -1), ("segment", 0), ...]``."""
     phases = [("distill", -1)] if spec.distill else []
-    phases += [("segment", r) for r in range(len(spec.cfg.growing.schedule()))]
+    phases += [("segment", r) for r in range(len(round_schedule(spec.cfg)))]
     return phases
 
 
-def _phase_epochs(spec: TrainSpec, phase: str) -> int:
-    return spec.cfg.distill.epochs if phase == "distill" else spec.cfg.growing.epochs_per_round
+def _phase_epochs(spec: TrainSpec, phase: str, r: int = -1) -> int:
+    if phase == "distill":
+        return spec.cfg.distill.epochs
+    return round_schedule(spec.cfg)[r][1]
 
 
 def build_model(spec: TrainSpec, seed: Optional[int] = None) -> torch.nn.Module:
@@ -120,8 +141,7 @@ def make_network(planes, seed: int = 0) -> torch.nn.Module:
 
 
 def _augmentation(spec: TrainSpec, phase: str) -> Augmentation:
-    indoor = spec.cfg.distill.input == "rgb"
-    if phase == "segment" and indoor:
+    if phase == "segment" and spec.cfg.segment.elastic:
         return Augmentation(elastic=ELASTIC_INDOOR)
     return Augmentation()
 
@@ -199,7 +219,7 @@ def run_phase(spec: TrainSpec, phase: str, r: int, *, rank: int = 0, world: int 
     ck = latest_checkpoint(run_dir)
     state = load_checkpoint(ck, expected_hash=h) if ck else None
     model = build_model(spec)
-    epochs = _phase_epochs(spec, phase)
+    epochs = _phase_epochs(spec, phase, r)
     start = 0
     same_phase = state is not None and state["phase"] == phase and state["round"] == r
     if state is not None:
@@ -303,7 +323,7 @@ def make_pseudo_labels(spec: TrainSpec, r: int, *, evaluate: bool = True) -> dic
     elif spec.distill:
         raise InputError(f"{run_dir}: no checkpoint to make round {r}'s pseudo-labels from; "
                          "run distillation first")
-    m_r = cfg.growing.schedule()[r]
+    m_r = round_schedule(cfg)[r][0]
     per_scene, point_ids = [], []
     for n in spec.names:
         s = store.load(n, frames=False)
@@ -315,8 +335,9 @@ def make_pseudo_labels(spec: TrainSpec, r: int, *, evaluate: bool = True) -> dic
             feats = store.load_array(n, "features").astype(np.float32)
             mask = store.load_array(n, "feature_mask").astype(bool)
         ids0 = store.load_array(n, "superpoints")
-        ids = grow_superpoints(ids0, feats * mask[:, None], m_r,
-                               random_state=derive_seed(cfg.seed, "grow", r, n))
+        ids = (grow_superpoints(ids0, feats * mask[:, None], m_r,
+                                random_state=derive_seed(cfg.seed, "grow", r, n))
+               if cfg.growing.grow else ids0)
         per_scene.append(pool_superpoint_features(ids, feats, mask))
         point_ids.append(ids)
     table = build_superpoint_table(per_scene, spec.names)
