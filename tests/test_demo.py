@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -27,11 +28,12 @@ TINY = ["--scenes", "3", "--val-scenes", "1", "--points", "5000", "--frames", "4
 ENV = {**os.environ, "LOGOSP_NO_PROGRESS": "1"}
 
 
-def _demo(out, *extra, check=True, **popen):
+def _demo(out, *extra, check=True, background=False):
     cmd = [sys.executable, str(REPO / "jobs/demo.py"), "--out", str(out), *TINY, *extra]
-    if popen:
-        return subprocess.Popen(cmd, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                text=True, **popen)
+    if background:
+        # Own process group, so the kill takes the whole run down at once.
+        return subprocess.Popen(cmd, env=ENV, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL, start_new_session=True)
     return subprocess.run(cmd, env=ENV, capture_output=True, text=True, check=check)
 
 
@@ -76,7 +78,7 @@ def test_kill_and_resume_gives_the_same_metrics(tmp_path):
     out = tmp_path / "killed"
     # Reuse the rooms, features and superpoints: only training is interrupted.
     shutil.copytree(ref / "store", out / "store")
-    proc = _demo(out, popen=True, start_new_session=True)
+    proc = _demo(out, background=True)
     ck = out / "train" / "checkpoint.pt"
     deadline = time.time() + 600
     while time.time() < deadline and proc.poll() is None:
@@ -99,6 +101,8 @@ def _dashboard() -> str:
     url = "http://127.0.0.1:8265"
     try:
         urllib.request.urlopen(url + "/api/version", timeout=2)
+    except urllib.error.HTTPError:
+        pass  # up, and asking for Ray's auth token (which `ray job submit` sends)
     except OSError:
         pytest.skip("no Ray dashboard at 127.0.0.1:8265 (CI starts `ray start --head`)")
     return url
@@ -111,7 +115,7 @@ def test_ray_job_submit_runs_the_demo_on_ray_train(tmp_path):
     out = tmp_path / "job"
     ray_bin = Path(sys.executable).with_name("ray")
     cmd = [str(ray_bin), "job", "submit", "--address", url, "--working-dir", str(REPO),
-           "--", "python", "jobs/demo.py", "--out", str(out), *TINY, "--workers", "1"]
+           "--", sys.executable, "jobs/demo.py", "--out", str(out), *TINY, "--workers", "1"]
     res = subprocess.run(cmd, env={**ENV, "RAY_ADDRESS": url}, capture_output=True, text=True,
                          timeout=1200)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
