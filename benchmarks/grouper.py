@@ -1,0 +1,215 @@
+"""Benchmarks of the GFT grouper; prints one JSON line per case (baseline and candidate of a
+comparison measured in the same run, each in its own child process so that peak RSS is its own).
+
+Workload: ``make_unit_mixture(n, 384, 20, noise=0.15)`` (20 random unit centres plus Gaussian
+noise 0.15 per dimension, renormalised), quality = ARI against the mixture labels.
+
+Cases (``--case``):
+
+``dense_vs_sparse``  (default ``--n 10000``)
+    dense exact path (float64 eigh) vs the ``"sparse"`` preset: seconds, peak RSS, ARI, ratio.
+``vs_sklearn``  (default ``--n 100000``)
+    the ``"sparse"`` preset vs ``sklearn.cluster.SpectralClustering(affinity=
+    "nearest_neighbors", n_neighbors=10, eigen_solver="amg")``.
+``knn``  (default ``--n 100000``)
+    exact (torch matmul) vs the automatic approximate search (IVF on PCA-32, re-ranked):
+    seconds, recall@10, and ARI of the grouper run on each graph.
+``scale``  (default ``--n 1000000``)
+    the ``"sparse"`` preset: seconds per stage, peak RSS, ARI, recall@10 of its kNN on 2,000
+    sampled rows against exact search.
+
+Usage::
+
+    nice python benchmarks/grouper.py --case dense_vs_sparse --n 10000
+    nice python benchmarks/grouper.py --case scale --n 1000000 --threads 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import resource
+import sys
+import time
+import warnings
+
+import numpy as np
+
+
+def _rss_gib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB (Linux)
+
+
+def _data(n, seed):
+    from logosp.grouping import make_unit_mixture
+
+    return make_unit_mixture(n, 384, 20, noise=0.15, random_state=seed)
+
+
+def _grouper(method, n, seed, threads, overrides):
+    import torch
+    from sklearn.metrics import adjusted_rand_score
+
+    from logosp.grouping import GFTGrouper
+
+    torch.set_num_threads(threads)
+    X, y = _data(n, seed)
+    t0 = time.perf_counter()
+    if method == "dense":
+        est = GFTGrouper(n_classes=20, n_groups=50, gamma="auto", dtype="float64")
+    elif method == "dense_authors_code":
+        est = GFTGrouper.from_preset("authors_code", n_classes=20, n_groups=50)
+    else:
+        if overrides.get("verbose"):
+            import logging
+
+            logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                                format="%(asctime)s %(message)s")
+        est = GFTGrouper.from_preset("sparse", n_classes=20, n_groups=50, **overrides)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        est.fit(X)
+    secs = time.perf_counter() - t0
+    overrides = dict(overrides)
+    out = {"method": method, "seconds": round(secs, 2), "peak_rss_gib": round(_rss_gib(), 3),
+           "ari": round(float(adjusted_rand_score(y, est.labels_)), 4),
+           "n_patterns": est.n_patterns_, "captured_energy": round(est.captured_energy_, 4),
+           "solver": est.solver_, "stages_s": {k: round(v, 2) for k, v in est.timings_.items()}}
+    return out
+
+
+def _sklearn_spectral(n, seed, threads, solver):
+    import torch
+    from sklearn.cluster import SpectralClustering
+    from sklearn.metrics import adjusted_rand_score
+
+    torch.set_num_threads(threads)
+    X, y = _data(n, seed)
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        lab = SpectralClustering(n_clusters=20, affinity="nearest_neighbors", n_neighbors=10,
+                                 eigen_solver=solver, random_state=0, n_jobs=threads,
+                                 assign_labels="kmeans").fit_predict(X)
+    return {"method": f"sklearn_spectral_{solver}", "seconds": round(time.perf_counter() - t0, 2),
+            "peak_rss_gib": round(_rss_gib(), 3),
+            "ari": round(float(adjusted_rand_score(y, lab)), 4)}
+
+
+def _knn_case(n, seed, threads):
+    import torch
+    from sklearn.metrics import adjusted_rand_score
+
+    from logosp.grouping import GFTGrouper, knn_recall, knn_search
+
+    torch.set_num_threads(threads)
+    X, y = _data(n, seed)
+    res = {}
+    lists, labels = {}, {}
+    for name, kw in (("exact", dict(index="exact", reduce_dim=None)),
+                     ("approx", dict(index="ivf", reduce_dim="auto"))):
+        t0 = time.perf_counter()
+        lists[name] = knn_search(X, 10, **kw)[0]
+        res[f"{name}_knn_s"] = round(time.perf_counter() - t0, 2)
+        res[f"{name}_same_cluster"] = round(float((y[lists[name]] == y[:, None]).mean()), 4)
+
+        def fixed(_X, k, _l=lists[name], **_):
+            return _l, np.linalg.norm(_X[_l] - _X[:, None, :], axis=2).astype(np.float32)
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            est = GFTGrouper.from_preset("sparse", knn_search=fixed).fit(X)
+        labels[name] = est.labels_
+        res[f"{name}_ari"] = round(float(adjusted_rand_score(y, est.labels_)), 4)
+    res["recall_at_10"] = round(knn_recall(lists["approx"], lists["exact"]), 4)
+    res["ari_exact_vs_approx_labels"] = round(
+        float(adjusted_rand_score(labels["exact"], labels["approx"])), 4)
+    return res
+
+
+def _scale(n, seed, threads, overrides):
+    import torch
+
+    from logosp.grouping import build_knn_index, knn_recall, knn_search
+
+    seen = {}
+
+    def recording_search(F, k, **kw):
+        # the preset's own search, keeping its index to measure recall afterwards
+        kw.pop("verbose", None)
+        idx = build_knn_index(F, k, **kw)
+        seen["index"], seen["F"] = idx, F
+        return knn_search(idx, verbose=bool(overrides.get("verbose")))
+
+    out = _grouper("sparse", n, seed, threads, {**overrides, "knn_search": recording_search})
+    idx, F = seen["index"], seen["F"]
+    rows = np.sort(np.random.default_rng(0).choice(n, 2000, replace=False))
+    approx = np.concatenate([idx.search(int(r), int(r) + 1)[0] for r in rows])
+    exact = []
+    with torch.no_grad():
+        Ft = torch.from_numpy(F)
+        for s in range(0, rows.size, 25):  # 25 x n float32 scores at a time
+            r = torch.from_numpy(rows[s:s + 25])
+            sims = Ft[r] @ Ft.T
+            sims[torch.arange(r.numel()), r] = -np.inf
+            exact.append(torch.topk(sims, 10, dim=1).indices.numpy())
+    out["recall_at_10_sample"] = round(knn_recall(approx, np.concatenate(exact)), 4)
+    out["knn_method"] = idx.method
+    out["reduce_dim"] = idx.reduce_dim
+    out["peak_rss_gib"] = round(_rss_gib(), 3)
+    return out
+
+
+def _child(fn, *args):
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(1) as pool:
+        out = pool.apply(fn, args)
+    # each finished run is printed at once, so a long comparison cut short still reports
+    print(json.dumps({"part": fn.__name__.strip("_"), **out}), file=sys.stderr, flush=True)
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--case", default="dense_vs_sparse",
+                   choices=["dense_vs_sparse", "vs_sklearn", "knn", "scale"])
+    p.add_argument("--n", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--sklearn-solver", default="amg", choices=["amg", "arpack"])
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a 'sparse' preset parameter, e.g. --set n_patterns=100; "
+                        "--set verbose=true logs each stage to stderr as it ends")
+    a = p.parse_args(argv)
+    overrides = {}
+    for kv in a.set:
+        k, v = kv.split("=", 1)
+        overrides[k] = json.loads(v) if v[:1] in "0123456789[{-tfn\"" else v
+    defaults = {"dense_vs_sparse": 10_000, "vs_sklearn": 100_000, "knn": 100_000,
+                "scale": 1_000_000}
+    n = a.n or defaults[a.case]
+    line = {"case": a.case, "n": n, "threads": a.threads}
+    if a.case == "dense_vs_sparse":
+        base = _child(_grouper, "dense", n, a.seed, a.threads, {})
+        cand = _child(_grouper, "sparse", n, a.seed, a.threads, overrides)
+        line.update(baseline=base, candidate=cand, baseline_s=base["seconds"],
+                    candidate_s=cand["seconds"],
+                    ratio=round(base["seconds"] / max(cand["seconds"], 1e-9), 2),
+                    ari_gap=round(base["ari"] - cand["ari"], 4))
+    elif a.case == "vs_sklearn":
+        base = _child(_sklearn_spectral, n, a.seed, a.threads, a.sklearn_solver)
+        cand = _child(_grouper, "sparse", n, a.seed, a.threads, overrides)
+        line.update(baseline=base, candidate=cand, baseline_s=base["seconds"],
+                    candidate_s=cand["seconds"],
+                    ratio=round(base["seconds"] / max(cand["seconds"], 1e-9), 2))
+    elif a.case == "knn":
+        line.update(_child(_knn_case, n, a.seed, a.threads))
+    else:
+        line.update(candidate=_child(_scale, n, a.seed, a.threads, overrides))
+    print(json.dumps(line), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

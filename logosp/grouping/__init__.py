@@ -1,0 +1,41 @@
+"""Top-down grouping of superpoints in the graph-frequency domain (LogoSP's GFT grouper).
+
+The estimator is :class:`GFTGrouper` (scikit-learn contract); the building blocks are plain
+functions on arrays: kNN search and graphs (:mod:`~logosp.grouping.knn_graph`), Laplacians
+(:mod:`~logosp.grouping.laplacian`), eigensolvers (:mod:`~logosp.grouping.eigensolvers`) and
+seeded K-means (:mod:`~logosp.grouping.kmeans`).
+"""
+
+from logosp.grouping.eigensolvers import canonical_sign, dense_eigh, laplacian_eigenpairs
+from logosp.grouping.gft import GROUPER_PRESETS, GFTGrouper, GrouperParameterError
+from logosp.grouping.kmeans import kmeans
+from logosp.grouping.knn_graph import (
+    KnnIndex,
+    build_knn_graph,
+    build_knn_index,
+    knn_graph,
+    knn_recall,
+    knn_search,
+)
+from logosp.grouping.laplacian import dense_affinity, normalized_adjacency, normalized_laplacian
+from logosp.grouping.synthetic import make_unit_mixture
+
+__all__ = [
+    "GROUPER_PRESETS",
+    "GFTGrouper",
+    "GrouperParameterError",
+    "KnnIndex",
+    "build_knn_graph",
+    "build_knn_index",
+    "canonical_sign",
+    "dense_affinity",
+    "dense_eigh",
+    "kmeans",
+    "knn_graph",
+    "knn_recall",
+    "knn_search",
+    "laplacian_eigenpairs",
+    "make_unit_mixture",
+    "normalized_adjacency",
+    "normalized_laplacian",
+]

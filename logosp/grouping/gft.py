@@ -1,0 +1,695 @@
+"""The GFT grouper: top-down grouping of superpoints in the graph-frequency domain.
+
+LogoSP (CVPR 2025, Sec. 3.3; DESIGN.md section 2 step 5). Given unit superpoint features
+``F`` (S x d): build an affinity graph ``a_ij = exp(-gamma ||f_i - f_j||)``, take the
+eigenvectors ``U`` of its normalised Laplacian (the global patterns), compute frequency
+features ``U^T F`` (one row per pattern), drop the constant pattern(s), select patterns,
+K-means the pattern rows into ``n_groups`` groups, average the eigenvectors of each group into
+``V`` (S x n_groups), K-means the rows of ``V`` into ``n_classes`` classes, take the normalised
+mean feature of each class as its centroid, and label every superpoint by cosine argmax to the
+centroids.
+
+Two paths:
+
+- **dense** (``affinity="dense"``, ``solver="eigh"``): the authors' algorithm step for step, on
+  the full S x S graph (or a random ``max_graph_size`` subsample of it, as their code does
+  above 30,000), with their 99 %-energy pattern rule. Cost O(S^3) time, O(S^2) memory.
+- **sparse** (``affinity="knn"``): a symmetrised kNN graph with the same weights, and a partial
+  eigensolver (ARPACK or LOBPCG) for the ``n_patterns`` lowest-frequency nontrivial patterns.
+  The energy rule cannot be used there (on a kNN graph it keeps nearly every pattern, and a
+  partial solver never sees them all), so the sparse path keeps the ``n_patterns``
+  lowest-frequency patterns and reports the share of the (nontrivial) energy they hold in
+  ``captured_energy_``; and it scales each pattern by its amplitude ``||u_i^T F||`` when
+  averaging a group (``pattern_weighting="amplitude"``), because among a kNN graph's lowest
+  patterns many are within-class oscillations carrying almost no feature energy, which the
+  plain average lets into the embedding (measured: 20-class mixture, S = 3,000, 50 patterns:
+  ARI 0.845 plain, 0.999 weighted).
+
+Disconnected graphs: the global constant pattern ``d^{1/2}`` is removed as on a connected
+graph, and the other ``n_components - 1`` null-space patterns (constant per component,
+contrasting components: the most informative patterns such a graph has) are kept as the
+lowest, frequency 0; a :class:`~logosp.exceptions.ConvergenceWarning` reports the components.
+"""
+
+from __future__ import annotations
+
+import logging
+import numbers
+import time
+import warnings
+
+import numpy as np
+from sklearn.base import BaseEstimator, ClusterMixin, TransformerMixin
+from sklearn.utils._param_validation import Interval, InvalidParameterError, StrOptions
+from sklearn.utils.validation import check_is_fitted
+
+from logosp.exceptions import ConfigError, ConvergenceWarning, InputError
+from logosp.grouping._validation import check_features, check_sample_weight
+from logosp.grouping.eigensolvers import (
+    canonical_sign,
+    dense_eigh,
+    laplacian_eigenpairs,
+)
+from logosp.grouping.kmeans import kmeans
+from logosp.grouping.knn_graph import knn_graph, knn_search
+from logosp.grouping.laplacian import (
+    _degrees,
+    dense_affinity,
+    graph_components,
+    normalized_laplacian,
+    trivial_eigenvectors,
+)
+from logosp.utils import check_random_state, derive_seed
+
+__all__ = ["GROUPER_PRESETS", "GFTGrouper", "GrouperParameterError"]
+
+log = logging.getLogger(__name__)
+
+
+class GrouperParameterError(ConfigError, InvalidParameterError):
+    """A :class:`GFTGrouper` parameter is invalid (also a scikit-learn InvalidParameterError)."""
+
+
+#: Named parameter sets for :meth:`GFTGrouper.from_preset`.
+#:
+#: ``"paper"``
+#:     The method as the paper writes it: dense graph of all superpoints, gamma = 1, exact
+#:     float64 ``eigh``, 99 % energy, K-means with 10 restarts. O(S^3).
+#: ``"authors_code"``
+#:     What the published code does: gamma = 1 / n_features, float32 ``eigh``, a random
+#:     30,000-superpoint subsample for the graph when S is larger, scikit-learn
+#:     ``KMeans(random_state=0)`` with the then-default ``n_init=10``, 99 % energy (all patterns
+#:     when fewer than ``n_groups`` reach it), every superpoint labelled by cosine argmax.
+#: ``"sparse"``
+#:     Dataset scale without subsampling: 10-NN graph (exact search up to 50,000 rows, IVF on a
+#:     PCA-32 copy with full-dimension re-ranking beyond), gamma = 1 / n_features, ARPACK
+#:     (tol 1e-4) for the ``max(n_groups, 2 n_classes)`` lowest-frequency patterns (50 for
+#:     ScanNet's 50 groups / 20 classes), amplitude-weighted group averages.
+GROUPER_PRESETS: dict[str, dict] = {
+    "paper": dict(affinity="dense", solver="eigh", gamma=1.0, dtype="float64",
+                  n_patterns="energy", energy=0.99, max_graph_size=None, n_init=10),
+    "authors_code": dict(affinity="dense", solver="eigh", gamma="auto", dtype="float32",
+                         n_patterns="energy", energy=0.99, max_graph_size=30_000, n_init=10,
+                         kmeans_backend="sklearn", random_state=0),
+    "sparse": dict(affinity="knn", n_neighbors=10, solver="arpack", gamma="auto",
+                   dtype="float64", n_patterns="auto", pattern_weighting="amplitude",
+                   index="auto", max_graph_size=None, n_init=10, tol=1e-4),
+}
+
+
+def _stage(timings: dict, name: str, t0: float) -> float:
+    t = time.perf_counter()
+    timings[name] = timings.get(name, 0.0) + (t - t0)
+    log.info("GFTGrouper: %s %.2fs", name, t - t0)
+    return t
+
+
+def _between_component_patterns(Y: np.ndarray, sqrt_d: np.ndarray) -> np.ndarray:
+    """Orthonormal basis of the null space of L orthogonal to the global trivial pattern.
+
+    ``Y`` (n x c) holds one unit vector per component; the global pattern ``d^{1/2}`` is
+    ``Y a`` with ``a_c = ||d_c^{1/2}|| / ||d^{1/2}||``. The c - 1 patterns returned span the
+    rest: frequency 0, constant on each component, contrasting components.
+    """
+    c = Y.shape[1]
+    a = np.array([np.linalg.norm(sqrt_d[Y[:, j] != 0]) for j in range(c)])
+    if np.linalg.norm(a) == 0:  # only isolated nodes: any orthonormal completion will do
+        a = np.ones(c)
+    a /= np.linalg.norm(a)
+    _, Q = np.linalg.eigh(np.eye(c) - np.outer(a, a))  # eigenvalue 0 (a) first, then 1s
+    return canonical_sign(Y @ Q[:, 1:])
+
+
+def _project(U: np.ndarray, F: np.ndarray, block: int = 65536) -> np.ndarray:
+    """``U^T F`` (n_patterns x d) accumulated in U's precision by row blocks, so that a float32
+    F of a million rows is never copied to float64 whole."""
+    out = np.zeros((U.shape[1], F.shape[1]), dtype=np.float64)
+    for s in range(0, F.shape[0], block):
+        out += U[s:s + block].T.astype(np.float64) @ F[s:s + block].astype(np.float64)
+    return out if U.dtype == np.float64 else out.astype(U.dtype)
+
+
+def _all_off_diagonal_positive(A: np.ndarray, block: int = 2048) -> bool:
+    """Whether every off-diagonal entry of a dense affinity is positive (a connected graph),
+    checked by row blocks so no n x n mask is made."""
+    n = A.shape[0]
+    for s in range(0, n, block):
+        rows = A[s:s + block]
+        if np.count_nonzero(rows > 0) + np.count_nonzero(
+                rows[np.arange(rows.shape[0]), np.arange(s, s + rows.shape[0])] <= 0) < rows.size:
+            return False
+    return True
+
+
+def _dense_laplacian_inplace(A: np.ndarray, sqrt_d: np.ndarray) -> np.ndarray:
+    """``I - D^{-1/2} A D^{-1/2}`` written over ``A`` (diagonal ignored, as csgraph)."""
+    inv = np.where(sqrt_d > 0, 1.0 / np.where(sqrt_d > 0, sqrt_d, 1.0), 0.0).astype(A.dtype)
+    for s in range(0, A.shape[0], 2048):
+        blk = A[s:s + 2048]
+        blk *= inv[s:s + 2048, None]
+        blk *= inv[None, :]
+        np.negative(blk, out=blk)
+    A[np.diag_indices_from(A)] = (sqrt_d > 0).astype(A.dtype)
+    return A
+
+
+def _contiguous(labels: np.ndarray) -> np.ndarray:
+    # As the authors' LabelEncoder: sorted unique values -> 0..n-1.
+    return np.unique(labels, return_inverse=True)[1].astype(np.int64)
+
+
+class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
+    """Group superpoint features into classes in the graph-frequency domain (LogoSP).
+
+    Parameters
+    ----------
+    n_classes : int, default=20
+        Classes C (ScanNet 20, S3DIS 12, nuScenes 16).
+    n_groups : int, default=50
+        Pattern groups S' (ScanNet/nuScenes 50, S3DIS 10).
+    affinity : {"dense", "knn"}, default="dense"
+        Full S x S graph or symmetrised kNN graph.
+    n_neighbors : int, default=10
+        Neighbours per node for ``affinity="knn"``.
+    gamma : float or "auto", default=1/384
+        Edge weight ``exp(-gamma * ||f_i - f_j||_2)``. The paper writes gamma = 1; the authors'
+        code uses ``1 / n_features`` (``"auto"``), i.e. 1/384 for DINOv2 ViT-S features.
+    solver : {"auto", "eigh", "arpack", "lobpcg"}, default="auto"
+        ``"auto"``: ``"eigh"`` for dense affinities, ``"arpack"`` for kNN ones. See
+        :mod:`logosp.grouping.eigensolvers` for the fallbacks.
+    n_patterns : int, "energy" or "auto", default="auto"
+        Pattern selection. ``"energy"``: the authors' rule (needs every eigenpair, so
+        ``solver="eigh"``): patterns by descending energy until ``energy`` of the nontrivial
+        energy is reached, all patterns if that keeps no more than ``n_groups``. An int: the
+        ``n_patterns`` lowest-frequency nontrivial patterns. ``"auto"``: ``"energy"`` with
+        ``solver="eigh"``, else ``max(n_groups, 2 * n_classes)`` (ARPACK's cost grows
+        quickly with the number of pairs: 100 pairs cost ~3x 50 pairs at S = 10,000).
+    energy : float, default=0.99
+        Energy share of the ``"energy"`` rule.
+    pattern_weighting : {"auto", "mean", "amplitude"}, default="auto"
+        How each group's eigenvectors are combined into a column of ``V``. ``"mean"``: their
+        plain average (the authors). ``"amplitude"``: each eigenvector scaled by its amplitude
+        ``||u_i^T F||`` before averaging, so that patterns carrying little of the features
+        (the many within-class oscillations a kNN graph's low end holds) weigh little in the
+        embedding. ``"auto"``: ``"mean"`` with the energy rule, ``"amplitude"`` with an int
+        ``n_patterns`` (the sparse path; measured in ``benchmarks/grouper.py``).
+    preconditioner : {None, "amg"}, default=None
+        LOBPCG preconditioner (pyamg smoothed aggregation).
+    index : {"auto", "exact", "flat", "ivf", "hnsw"}, default="auto"
+        kNN search backend (:func:`logosp.grouping.knn_graph.build_knn_index`).
+    reduce_dim : int, None or "auto", default="auto"
+        PCA dimension of the approximate kNN search (candidates re-ranked in full dimension).
+    dtype : {"float64", "float32"}, default="float64"
+        Precision of the affinity and eigensolver. With gamma = 1/384 every nontrivial
+        eigenvalue of the dense Laplacian lies within ~2e-5 of 1, which float32 resolves to a
+        few digits only: a :class:`~logosp.exceptions.ConvergenceWarning` says so when the
+        mean eigenvalue spacing falls below 10x the dtype's resolution. The authors used float32.
+    max_graph_size : int or None, default=None
+        Build the graph on a random subsample of this many rows when S is larger (the authors'
+        code: 30,000); every row is still labelled.
+    n_init : int, default=10
+        K-means restarts (the authors' scikit-learn 1.3 default).
+    kmeans_backend : {"auto", "sklearn", "faiss"}, default="auto"
+        ``"auto"``: scikit-learn, fitted on a random 100,000 rows when there are more and
+        every row then assigned to its nearest centroid (see :func:`logosp.grouping.kmeans`).
+    tol : float, default=1e-6
+        Partial eigensolver tolerance.
+    max_iter : int or None, default=None
+        Partial eigensolver iteration cap.
+    keep_eigenvectors : bool, default=True
+        Keep the selected patterns in ``eigenvectors_`` (S_graph x n_patterns_).
+    knn_search : callable or None, default=None
+        Replaces :func:`logosp.grouping.knn_graph.knn_search` (same signature and result),
+        e.g. :func:`logosp.distributed.knn.sharded_knn_search` to shard it over Ray.
+    random_state : int, Generator or None, default=0
+        Seeds the subsample, eigensolver start and both K-means (an int is handed to
+        K-means as is: 0 reproduces the authors' ``KMeans(random_state=0)``).
+    n_jobs : int or None, default=None
+        Threads for torch and faiss during ``fit`` (default: leave as is).
+    verbose : bool, default=False
+        Log stage timings (logger ``logosp.grouping.gft``) and show kNN progress.
+
+    Attributes
+    ----------
+    labels_ : ndarray of shape (n_samples,), int64
+        Class of every row (cosine argmax to ``cluster_centers_``).
+    cluster_centers_ : ndarray of shape (n_classes, n_features), float32
+        Unit class centroids.
+    eigenvalues_ : ndarray of shape (n_patterns_,), float64
+        Laplacian eigenvalue (frequency) of each selected pattern, in pattern order.
+    eigenvectors_ : ndarray of shape (n_graph_samples_, n_patterns_) or None
+        The selected patterns (``None`` unless ``keep_eigenvectors``).
+    pattern_groups_ : ndarray of shape (n_patterns_,), int64
+        Group of each selected pattern.
+    n_patterns_ : int
+        Patterns selected.
+    captured_energy_ : float
+        Share of the nontrivial energy ``||U^T F||^2`` held by the selected patterns.
+    graph_indices_ : ndarray of shape (n_graph_samples_,), int64
+        Rows of ``X`` that formed the graph (all rows unless subsampled).
+    graph_labels_ : ndarray of shape (n_graph_samples_,), int64
+        K-means classes of the graph rows (before the cosine relabelling).
+    n_graph_components_ : int
+        Connected components of the graph (each one's constant pattern removed).
+    solver_ : str
+        Eigensolver used after any fallback.
+    timings_ : dict of str to float
+        Seconds per stage.
+    n_features_in_ : int
+
+    Warns
+    -----
+    ConvergenceWarning
+        Disconnected graph; eigensolver short of tolerance or sent to dense; dtype too coarse
+        for the spectrum; empty classes.
+
+    See Also
+    --------
+    GROUPER_PRESETS : named parameter sets ("paper", "authors_code", "sparse").
+
+    Notes
+    -----
+    The dense path costs O(S^3) time and 8 S^2 bytes per S x S float64 matrix (about 7 GB at
+    30,000). Eigenvector signs are made canonical (largest-magnitude entry positive) on every
+    path: the grouping depends on them.
+
+    Examples
+    --------
+    >>> from logosp.grouping import GFTGrouper, make_unit_mixture
+    >>> X, y = make_unit_mixture(300, 32, 3, noise=0.05)
+    >>> g = GFTGrouper(n_classes=3, n_groups=5, gamma=1.0).fit(X)
+    >>> g.labels_.shape, g.cluster_centers_.shape
+    ((300,), (3, 32))
+    >>> from sklearn.metrics import adjusted_rand_score
+    >>> bool(adjusted_rand_score(y, g.labels_) > 0.99)
+    True
+    """
+
+    _parameter_constraints: dict = {
+        "n_classes": [Interval(numbers.Integral, 1, None, closed="left")],
+        "n_groups": [Interval(numbers.Integral, 1, None, closed="left")],
+        "affinity": [StrOptions({"dense", "knn"})],
+        "n_neighbors": [Interval(numbers.Integral, 1, None, closed="left")],
+        "gamma": [Interval(numbers.Real, 0, None, closed="neither"), StrOptions({"auto"})],
+        "solver": [StrOptions({"auto", "eigh", "arpack", "lobpcg"})],
+        "n_patterns": [Interval(numbers.Integral, 1, None, closed="left"),
+                       StrOptions({"auto", "energy"})],
+        "energy": [Interval(numbers.Real, 0, 1, closed="right")],
+        "pattern_weighting": [StrOptions({"auto", "mean", "amplitude"})],
+        "preconditioner": [None, StrOptions({"amg"})],
+        "index": [StrOptions({"auto", "exact", "flat", "ivf", "hnsw"})],
+        "reduce_dim": [None, Interval(numbers.Integral, 1, None, closed="left"),
+                       StrOptions({"auto"})],
+        "dtype": [StrOptions({"float64", "float32"})],
+        "max_graph_size": [None, Interval(numbers.Integral, 2, None, closed="left")],
+        "n_init": [Interval(numbers.Integral, 1, None, closed="left")],
+        "kmeans_backend": [StrOptions({"auto", "sklearn", "faiss"})],
+        "tol": [Interval(numbers.Real, 0, None, closed="left")],
+        "max_iter": [None, Interval(numbers.Integral, 1, None, closed="left")],
+        "keep_eigenvectors": ["boolean"],
+        "knn_search": [None, callable],
+        "random_state": ["random_state", np.random.Generator],
+        "n_jobs": [None, Interval(numbers.Integral, 1, None, closed="left")],
+        "verbose": ["verbose"],
+    }
+
+    def __init__(self, n_classes=20, n_groups=50, *, affinity="dense", n_neighbors=10,
+                 gamma=1 / 384, solver="auto", n_patterns="auto", energy=0.99,
+                 pattern_weighting="auto", preconditioner=None, index="auto", reduce_dim="auto", dtype="float64",
+                 max_graph_size=None, n_init=10, kmeans_backend="auto", tol=1e-6,
+                 max_iter=None, keep_eigenvectors=True, knn_search=None, random_state=0,
+                 n_jobs=None, verbose=False):
+        self.n_classes = n_classes
+        self.n_groups = n_groups
+        self.affinity = affinity
+        self.n_neighbors = n_neighbors
+        self.gamma = gamma
+        self.solver = solver
+        self.n_patterns = n_patterns
+        self.energy = energy
+        self.pattern_weighting = pattern_weighting
+        self.preconditioner = preconditioner
+        self.index = index
+        self.reduce_dim = reduce_dim
+        self.dtype = dtype
+        self.max_graph_size = max_graph_size
+        self.n_init = n_init
+        self.kmeans_backend = kmeans_backend
+        self.tol = tol
+        self.max_iter = max_iter
+        self.keep_eigenvectors = keep_eigenvectors
+        self.knn_search = knn_search
+        self.random_state = random_state
+        self.n_jobs = n_jobs
+        self.verbose = verbose
+
+    # ------------------------------------------------------------------ construction helpers
+    @classmethod
+    def from_preset(cls, name: str, **overrides) -> GFTGrouper:
+        """A grouper with the parameters of ``GROUPER_PRESETS[name]``, then ``overrides``.
+
+        Examples
+        --------
+        >>> GFTGrouper.from_preset("authors_code", n_classes=12).get_params()["max_graph_size"]
+        30000
+        """
+        if name not in GROUPER_PRESETS:
+            raise ConfigError(
+                f"preset: unknown grouper preset {name!r}; choose one of {sorted(GROUPER_PRESETS)}"
+            )
+        params = dict(GROUPER_PRESETS[name])
+        params.update(overrides)
+        try:
+            return cls(**params)
+        except TypeError as exc:
+            raise ConfigError(f"preset {name!r}: {exc}") from exc
+
+    def _validate(self):
+        try:
+            self._validate_params()
+        except InvalidParameterError as exc:
+            raise GrouperParameterError(str(exc)) from exc
+        solver = self.solver
+        if solver == "auto":
+            solver = "eigh" if self.affinity == "dense" else "arpack"
+        n_patterns = self.n_patterns
+        if n_patterns == "auto":
+            n_patterns = ("energy" if solver == "eigh"
+                          else max(self.n_groups, 2 * self.n_classes))
+        if n_patterns == "energy" and solver != "eigh":
+            raise GrouperParameterError(
+                f"n_patterns='energy' needs every eigenpair: use solver='eigh', or an int "
+                f"n_patterns with solver={solver!r} (got solver={self.solver!r})")
+        if isinstance(n_patterns, numbers.Integral) and self.n_groups > n_patterns:
+            raise GrouperParameterError(
+                f"n_groups={self.n_groups} is larger than n_patterns={n_patterns}: K-means "
+                "cannot make more groups than there are patterns; lower n_groups or raise "
+                "n_patterns")
+        if self.affinity == "knn" and self.preconditioner is not None and solver != "lobpcg":
+            raise GrouperParameterError(
+                f"preconditioner={self.preconditioner!r} is only used by solver='lobpcg' "
+                f"(got solver={solver!r})")
+        return solver, n_patterns
+
+    # ------------------------------------------------------------------------------ fitting
+    def fit(self, X, y=None, sample_weight=None):
+        """Group the rows of ``X``.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features), dtype float16/32/64
+            Superpoint features (normalised here). Also a torch tensor, a memory map, a dask
+            array, an iterator of row blocks or a callable returning one.
+        y : ignored
+        sample_weight : array-like of shape (n_samples,), optional
+            Superpoint sizes: weight the class centroids and the K-means of the spectral
+            embedding. (The authors weight nothing.)
+
+        Returns
+        -------
+        self : GFTGrouper
+        """
+        self._fit(X, sample_weight)
+        return self
+
+    def fit_predict(self, X, y=None, sample_weight=None):
+        """Fit and return ``labels_`` (the input is read once)."""
+        return self._fit(X, sample_weight)[0]
+
+    def fit_transform(self, X, y=None, sample_weight=None):
+        """Fit and return the cosine similarities of ``X`` to the centroids (input read once)."""
+        F = self._fit(X, sample_weight)[1]
+        return self._similarities(F)
+
+    def _fit(self, X, sample_weight):
+        import torch
+
+        solver, n_patterns = self._validate()
+        timings: dict[str, float] = {}
+        t = time.perf_counter()
+        dense = self.affinity == "dense"
+        wdtype = np.dtype(self.dtype)
+        fdtype = wdtype if dense else np.dtype(np.float32)
+        F = check_features(X, name="X", dtype=fdtype)
+        S, d = F.shape
+        if S < self.n_classes:
+            raise InputError(
+                f"X: has {S} samples, fewer than n_classes={self.n_classes}; give at least "
+                "n_classes superpoints or lower n_classes")
+        w = check_sample_weight(sample_weight, S)
+        gamma = 1.0 / d if self.gamma == "auto" else float(self.gamma)
+
+        if isinstance(self.random_state, numbers.Integral):
+            base = int(self.random_state)
+            km_seed = base
+            sub_rng = np.random.default_rng(derive_seed(base, "subsample"))
+            eig_rng = np.random.default_rng(derive_seed(base, "eigensolver"))
+        else:
+            rng = check_random_state(self.random_state)
+            km_seed = int(rng.integers(2**31 - 1))
+            sub_rng, eig_rng = rng, rng
+
+        old_threads = torch.get_num_threads()
+        if self.n_jobs is not None:
+            torch.set_num_threads(int(self.n_jobs))
+        try:
+            t = _stage(timings, "validate", t)
+            if self.max_graph_size is not None and S > self.max_graph_size:
+                # As the authors' np.random.choice(S, 30000, replace=False): random order kept.
+                gidx = sub_rng.choice(S, self.max_graph_size, replace=False).astype(np.int64)
+                Fg = F[gidx]
+                wg = None if w is None else w[gidx]
+            else:
+                gidx = np.arange(S, dtype=np.int64)
+                Fg, wg = F, w
+            n_graph = Fg.shape[0]
+            if n_graph < self.n_classes:
+                raise InputError(
+                    f"max_graph_size: {n_graph} graph rows are fewer than "
+                    f"n_classes={self.n_classes}")
+            t = _stage(timings, "subsample", t)
+            U, lam, n_comp, used_solver, trivial_energy, t = self._spectrum(
+                Fg, gamma, solver, n_patterns, eig_rng, timings, t)
+            # Frequency features: one row per pattern (authors: eigvectors.T @ feats).
+            P = _project(U, Fg)
+            e = np.einsum("ij,ij->i", P, P, dtype=np.float64)
+            if n_patterns == "energy":
+                total = e.sum()
+                order = np.argsort(-e, kind="stable")
+                acc = np.cumsum(e[order])
+                # Authors' loop: append, then stop once acc > ratio * total.
+                over = np.flatnonzero(acc > total * self.energy)
+                i = int(over[0]) if over.size else len(order) - 1
+                if i < self.n_groups:
+                    sel = np.arange(U.shape[1])  # authors: too few -> keep every pattern
+                else:
+                    sel = order[:i + 1]
+                captured = float(e[sel].sum() / total) if total > 0 else 1.0
+            else:
+                sel = np.arange(U.shape[1])
+                # Nontrivial energy = ||F||^2 - energy of the constant patterns (Parseval).
+                total = float(np.einsum("ij,ij->", Fg, Fg, dtype=np.float64)) - trivial_energy
+                captured = float(e.sum() / total) if total > 0 else 1.0
+            if sel.size < self.n_groups:
+                raise InputError(
+                    f"n_groups={self.n_groups} is larger than the {sel.size} patterns available "
+                    f"({n_graph} graph rows, {n_comp} components); lower n_groups")
+            U = U[:, sel]
+            P = P[sel]
+            lam = lam[sel]
+            t = _stage(timings, "patterns", t)
+            groups = _contiguous(kmeans(
+                P.astype(np.float32), self.n_groups, n_init=self.n_init,
+                backend=self.kmeans_backend, random_state=km_seed)[0])
+            t = _stage(timings, "kmeans_patterns", t)
+            # Average the eigenvectors of each group (authors: scatter_mean over columns).
+            weighting = self.pattern_weighting
+            if weighting == "auto":
+                weighting = "mean" if n_patterns == "energy" else "amplitude"
+            amp = np.sqrt(e[sel]).astype(U.dtype) if weighting == "amplitude" else None
+            counts = np.bincount(groups, minlength=self.n_groups).astype(U.dtype)
+            V = np.zeros((n_graph, counts.size), dtype=U.dtype)
+            for g in range(counts.size):
+                cols = np.flatnonzero(groups == g)
+                block = U[:, cols] if amp is None else U[:, cols] * amp[cols]
+                V[:, g] = block.sum(axis=1) / counts[g]
+            classes = _contiguous(kmeans(
+                V.astype(np.float32), self.n_classes, n_init=self.n_init,
+                backend=self.kmeans_backend, sample_weight=wg, random_state=km_seed)[0])
+            del V
+            t = _stage(timings, "kmeans_embedding", t)
+            centers = self._centroids(Fg, classes, wg)
+            labels = self._argmax(F, centers)
+            t = _stage(timings, "label", t)
+        finally:
+            if self.n_jobs is not None:
+                torch.set_num_threads(old_threads)
+
+        self.labels_ = labels
+        self.cluster_centers_ = centers
+        self.eigenvalues_ = np.asarray(lam, dtype=np.float64)
+        self.eigenvectors_ = U if self.keep_eigenvectors else None
+        self.pattern_groups_ = groups
+        self.n_patterns_ = int(sel.size)
+        self.captured_energy_ = captured
+        self.graph_indices_ = gidx
+        self.graph_labels_ = classes
+        self.n_graph_components_ = int(n_comp)
+        self.solver_ = used_solver
+        self.timings_ = timings
+        self.n_features_in_ = int(d)
+        return labels, F
+
+    def _spectrum(self, Fg, gamma, solver, n_patterns, rng, timings, t):
+        """Nontrivial patterns (ascending frequency) of the graph on ``Fg``."""
+        n_graph = Fg.shape[0]
+        wdtype = np.dtype(self.dtype)
+        if self.affinity == "dense":
+            A = dense_affinity(Fg, gamma, dtype=wdtype)
+        else:
+            if self.n_neighbors >= n_graph:
+                raise InputError(
+                    f"n_neighbors={self.n_neighbors} must be smaller than the number of graph "
+                    f"rows ({n_graph})")
+            search = self.knn_search if self.knn_search is not None else knn_search
+            ind, dist = search(Fg, self.n_neighbors, index=self.index,
+                               reduce_dim=self.reduce_dim, random_state=derive_seed(
+                                   int(rng.integers(2**31 - 1)), "knn"),
+                               n_jobs=self.n_jobs, verbose=bool(self.verbose))
+            t = _stage(timings, "knn", t)
+            A = knn_graph(ind, dist, gamma=gamma, dtype=wdtype)
+        t = _stage(timings, "affinity", t)
+        if self.affinity == "dense" and _all_off_diagonal_positive(A):
+            n_comp, comp = 1, np.zeros(n_graph, dtype=np.int64)  # every edge present
+        else:
+            n_comp, comp = graph_components(A)
+        if n_comp > 1:
+            warnings.warn(
+                f"graph is not connected: {n_comp} components; the global constant pattern is "
+                f"removed and the {n_comp - 1} between-component patterns (frequency 0) are "
+                "kept as the lowest patterns (raise n_neighbors for a connected kNN graph)",
+                ConvergenceWarning, stacklevel=4)
+        sqrt_d = np.sqrt(np.maximum(_degrees(A), 0.0))
+        n_contrast = n_comp - 1
+        if isinstance(n_patterns, numbers.Integral):
+            if n_patterns > n_graph - 1:
+                raise InputError(
+                    f"n_patterns={n_patterns} exceeds the {n_graph - 1} nontrivial patterns "
+                    f"of a {n_graph}-node graph; lower n_patterns")
+            n_solve = n_patterns - n_contrast
+        else:
+            n_solve = None
+        if solver == "eigh":
+            if self.affinity == "dense":
+                L = _dense_laplacian_inplace(A, sqrt_d)  # A's memory becomes L's
+            else:
+                L = normalized_laplacian(A.toarray(), dtype=wdtype)
+            del A
+            t = _stage(timings, "laplacian", t)
+            w, U = dense_eigh(L, dtype=wdtype)
+            del L
+            self._precision_guard(w[n_comp:], wdtype)
+            # The null space (eigenvalue 0, one vector per component) comes first; the
+            # authors drop column 0 of their connected dense graph.
+            U = U[:, n_comp:]
+            lam = w[n_comp:].astype(np.float64)
+            if n_solve is not None:
+                U, lam = U[:, :max(n_solve, 0)], lam[:max(n_solve, 0)]
+            used = "eigh"
+        elif n_solve is not None and n_solve <= 0:
+            U, lam, used = np.zeros((n_graph, 0), dtype=wdtype), np.zeros(0), solver
+        else:
+            res = laplacian_eigenpairs(A, n_solve, solver=solver, tol=self.tol,
+                                       max_iter=self.max_iter, preconditioner=self.preconditioner,
+                                       random_state=rng, dtype=wdtype, components=(n_comp, comp))
+            U, lam, used = res.eigenvectors, res.eigenvalues, res.solver
+        if n_comp > 1:
+            Y = trivial_eigenvectors(sqrt_d, comp)
+            C = _between_component_patterns(Y, sqrt_d)
+            if n_solve is not None and n_solve < 0:
+                C = C[:, :n_patterns]
+            U = np.concatenate([C.astype(U.dtype), U], axis=1)
+            lam = np.concatenate([np.zeros(C.shape[1]), lam])
+        # The removed trivial pattern: d^{1/2} / ||d^{1/2}|| (eigh: column 0 when connected).
+        nd = np.linalg.norm(sqrt_d)
+        g = sqrt_d / nd if nd > 0 else np.full(n_graph, 1.0 / np.sqrt(n_graph))
+        gF = _project(g[:, None], Fg)[0]
+        trivial_energy = float(gF @ gF)
+        t = _stage(timings, "eigensolver", t)
+        return U, lam, n_comp, used, trivial_energy, t
+
+    @staticmethod
+    def _precision_guard(w: np.ndarray, dtype: np.dtype) -> None:
+        if w.size < 2:
+            return
+        spacing = float(w[-1] - w[0]) / (w.size - 1)
+        resolution = float(np.finfo(dtype).eps) * max(1.0, float(np.abs(w).max()))
+        if spacing < 10 * resolution:
+            warnings.warn(
+                f"dtype={dtype.name}: the nontrivial eigenvalues span only "
+                f"{float(w[-1] - w[0]):.2e} (mean spacing {spacing:.1e}, resolution "
+                f"{resolution:.1e}), so eigenvectors are poorly determined; use dtype='float64'",
+                ConvergenceWarning, stacklevel=5)
+
+    def _centroids(self, Fg, classes, wg):
+        d = Fg.shape[1]
+        sums = np.zeros((self.n_classes, d), dtype=np.float64)
+        wt = np.ones(Fg.shape[0]) if wg is None else wg
+        np.add.at(sums, classes, Fg.astype(np.float64) * wt[:, None])
+        mass = np.bincount(classes, weights=wt, minlength=self.n_classes)
+        empty = mass <= 0
+        if empty.any():
+            warnings.warn(
+                f"{int(empty.sum())} of {self.n_classes} classes are empty after K-means; their "
+                "centroids are zero and never win the cosine argmax", ConvergenceWarning,
+                stacklevel=4)
+        norms = np.linalg.norm(sums, axis=1, keepdims=True)
+        centers = np.where(norms > 0, sums / np.where(norms > 0, norms, 1.0), 0.0)
+        return centers.astype(np.float32)
+
+    @staticmethod
+    def _argmax(F, centers, block: int = 65536) -> np.ndarray:
+        out = np.empty(F.shape[0], dtype=np.int64)
+        C = centers.astype(F.dtype)
+        for s in range(0, F.shape[0], block):
+            out[s:s + block] = (F[s:s + block] @ C.T).argmax(axis=1)
+        return out
+
+    def _similarities(self, F) -> np.ndarray:
+        return (F @ self.cluster_centers_.astype(F.dtype).T).astype(np.float32)
+
+    # ---------------------------------------------------------------------------- inference
+    def _check_X(self, X):
+        check_is_fitted(self)
+        # Same precision as fit read the features in, so predict(X_fit) == labels_.
+        dtype = np.dtype(self.dtype) if self.affinity == "dense" else np.dtype(np.float32)
+        return check_features(X, name="X", dtype=dtype, n_features=self.n_features_in_,
+                              owner=type(self).__name__)
+
+    def predict(self, X):
+        """Class of each row: cosine argmax to ``cluster_centers_``.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+
+        Returns
+        -------
+        labels : ndarray of shape (n_samples,), int64
+        """
+        return self._argmax(self._check_X(X), self.cluster_centers_)
+
+    def transform(self, X):
+        """Cosine similarity of each row to each class centroid.
+
+        Returns
+        -------
+        similarities : ndarray of shape (n_samples, n_classes), float32
+        """
+        return self._similarities(self._check_X(X))
+
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.input_tags.allow_nan = False
+        tags.non_deterministic = False
+        return tags

@@ -1,0 +1,416 @@
+"""k-nearest-neighbour search and the kNN-sparsified affinity graph.
+
+Search backends (``index=``):
+
+- ``"exact"``: torch blocked matrix products plus ``topk``; exact, quadratic in the number of
+  rows, the fastest exact search measured on 2 cores (faiss's flat index runs a generic BLAS
+  kernel in the wheel and was 5x slower).
+- ``"flat"``: faiss ``IndexFlatL2`` (exact).
+- ``"ivf"``: faiss ``IndexIVFFlat`` (approximate; ``nlist`` cells, ``nprobe`` visited).
+- ``"hnsw"``: faiss ``IndexHNSWFlat`` (approximate; ``hnsw_m`` links, ``ef_search``).
+- ``"auto"``: ``"exact"`` up to ``exact_max`` rows, ``"ivf"`` beyond.
+
+Approximate backends search a PCA-reduced copy of the rows (``reduce_dim``) for
+``n_candidates`` candidates per row, which are then re-ranked by their exact distance in the
+full dimension. The search is organised as a :class:`KnnIndex` whose ``search(start, stop)``
+answers one block of rows; the in-process :func:`knn_search` and the Ray-sharded
+:func:`logosp.distributed.knn.sharded_knn_search` run the same blocks through the same code,
+so their results are identical.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+
+import numpy as np
+import scipy.sparse as sp
+
+from logosp.exceptions import InputError
+from logosp.grouping._validation import read_rows
+from logosp.utils import check_random_state
+
+__all__ = [
+    "KnnIndex",
+    "build_knn_graph",
+    "build_knn_index",
+    "knn_graph",
+    "knn_recall",
+    "knn_search",
+]
+
+_METHODS = ("auto", "exact", "flat", "ivf", "hnsw")
+
+
+def _faiss():
+    try:
+        import faiss
+    except ImportError as exc:  # pragma: no cover - faiss is a declared dependency
+        raise ImportError("index='flat'|'ivf'|'hnsw' needs faiss: pip install faiss-cpu") from exc
+    return faiss
+
+
+def _pca(X: np.ndarray, n_components: int, block: int = 65536) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and top principal directions (d, r) of X, accumulated in float64 by blocks."""
+    d = X.shape[1]
+    mean = np.zeros(d)
+    cov = np.zeros((d, d))
+    for s in range(0, X.shape[0], block):
+        b = X[s:s + block].astype(np.float64)
+        mean += b.sum(0)
+        cov += b.T @ b
+    n = X.shape[0]
+    mean /= n
+    cov = cov / n - np.outer(mean, mean)
+    _, v = np.linalg.eigh(cov)
+    v = v[:, ::-1][:, :n_components]
+    # Deterministic orientation so that the reduced copy does not depend on LAPACK's signs.
+    v *= np.sign(v[np.abs(v).argmax(0), np.arange(v.shape[1])])
+    return mean.astype(np.float32), np.ascontiguousarray(v, dtype=np.float32)
+
+
+class KnnIndex:
+    """A self-kNN search structure over the rows of a matrix, answered block by block.
+
+    Build it with :func:`build_knn_index`. It pickles (a faiss index is serialised), so it can
+    be put in Ray's object store once and queried from many tasks.
+
+    Attributes
+    ----------
+    n_samples : int
+        Number of indexed rows.
+    n_neighbors : int
+        Neighbours returned per row (the row itself excluded).
+    method : str
+        Resolved backend (``"exact"``, ``"flat"``, ``"ivf"`` or ``"hnsw"``).
+    reduce_dim : int or None
+        Dimension of the PCA-reduced search space, or ``None`` when searching in full dimension.
+    n_candidates : int
+        Candidates re-ranked in full dimension per row (``n_neighbors`` when not reducing).
+    block_size : int
+        Default rows per query block.
+    """
+
+    def __init__(self, X, Z, n_neighbors, method, reduce_dim, n_candidates, block_size,
+                 faiss_index=None, nprobe=None, ef_search=None):
+        self._X = X
+        self._Z = Z
+        self.n_samples = int(X.shape[0])
+        self.n_neighbors = int(n_neighbors)
+        self.method = method
+        self.reduce_dim = reduce_dim
+        self.n_candidates = int(n_candidates)
+        self.block_size = int(block_size)
+        self._index = faiss_index
+        self._nprobe = nprobe
+        self._ef_search = ef_search
+        self._znorm = None
+        self._xnorm = None
+        if reduce_dim is not None:  # squared norms for the full-dimension re-ranking
+            self._xnorm = np.einsum("ij,ij->i", X, X)
+        if method == "exact":
+            self._znorm = np.einsum("ij,ij->i", Z, Z).astype(np.float32)
+
+    # -- pickling: faiss indexes are SWIG objects, serialise them to bytes --------------------
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        if self._index is not None:
+            state["_index"] = _faiss().serialize_index(self._index)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        if self._index is not None:
+            faiss = _faiss()
+            self._index = faiss.deserialize_index(self._index)
+            self._apply_search_params()
+
+    def _apply_search_params(self):
+        faiss = _faiss()
+        if self.method == "ivf":
+            faiss.extract_index_ivf(self._index).nprobe = int(self._nprobe)
+        elif self.method == "hnsw":
+            self._index.hnsw.efSearch = int(self._ef_search)
+
+    def blocks(self, block_size: int | None = None) -> list[tuple[int, int]]:
+        """The ``(start, stop)`` row ranges that together cover every row, in order."""
+        b = int(block_size or self.block_size)
+        return [(s, min(s + b, self.n_samples)) for s in range(0, self.n_samples, b)]
+
+    def search(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
+        """Neighbours of rows ``start:stop`` among all indexed rows (each row itself excluded).
+
+        Returns
+        -------
+        indices : ndarray of shape (stop - start, n_neighbors), dtype int64
+            Neighbour row numbers, nearest first; ``-1`` where an approximate index found too
+            few candidates.
+        distances : ndarray of shape (stop - start, n_neighbors), dtype float32
+            Euclidean distances in the full dimension; ``inf`` where ``indices`` is ``-1``.
+        """
+        import torch
+
+        k = self.n_neighbors
+        c = self.n_candidates + 1  # one more: the row itself is usually among them
+        q = self._Z[start:stop]
+        if self.method == "exact":
+            with torch.no_grad():
+                qt = torch.from_numpy(q)
+                zt = torch.from_numpy(self._Z)
+                # ||q - z||^2 up to the per-query constant ||q||^2, which does not change ranks.
+                score = torch.from_numpy(self._znorm)[None, :] - 2.0 * (qt @ zt.T)
+                c_eff = min(c, self.n_samples)
+                val, cand = torch.topk(score, c_eff, dim=1, largest=False, sorted=True)
+                cand = cand.numpy().astype(np.int64)
+                d2 = (val + (qt * qt).sum(1, keepdim=True)).numpy()
+        else:
+            d2, cand = self._index.search(np.ascontiguousarray(q), min(c, self.n_samples))
+            cand = cand.astype(np.int64)
+        rows = np.arange(start, stop)[:, None]
+        if self.reduce_dim is not None:
+            # Re-rank the candidates by their exact distance in the full dimension.
+            valid = cand >= 0
+            safe = np.where(valid, cand, 0)
+            xq = self._X[start:stop]
+            qn = np.einsum("ij,ij->i", xq, xq)
+            d2 = np.empty(cand.shape, dtype=np.float32)
+            step = max(1, (1 << 24) // max(1, cand.shape[1] * self._X.shape[1]))
+            for s in range(0, cand.shape[0], step):
+                # one gather pass: ||q - x||^2 = ||q||^2 + ||x||^2 - 2 q.x
+                dots = np.einsum("ijk,ik->ij", self._X[safe[s:s + step]], xq[s:s + step])
+                d2[s:s + step] = qn[s:s + step, None] + self._xnorm[safe[s:s + step]] - 2 * dots
+            np.maximum(d2, 0.0, out=d2)
+            d2[~valid] = np.inf
+        else:
+            d2 = d2.astype(np.float32, copy=False)
+            d2[cand < 0] = np.inf
+        d2 = np.where(cand == rows, np.inf, d2)  # exclude the row itself
+        order = np.argsort(d2, axis=1, kind="stable")[:, :k]
+        ind = np.take_along_axis(cand, order, axis=1)
+        dist2 = np.take_along_axis(d2, order, axis=1)
+        if ind.shape[1] < k:  # fewer rows than neighbours asked: pad
+            pad = k - ind.shape[1]
+            ind = np.pad(ind, ((0, 0), (0, pad)), constant_values=-1)
+            dist2 = np.pad(dist2, ((0, 0), (0, pad)), constant_values=np.inf)
+        ind = np.where(np.isfinite(dist2), ind, -1)
+        dist = np.sqrt(np.maximum(dist2, 0.0)).astype(np.float32)
+        return ind, dist
+
+
+def _check_int(value, name, low):
+    if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < low:
+        raise InputError(f"{name}: expected an int >= {low}, got {value!r}")
+    return int(value)
+
+
+def build_knn_index(X, n_neighbors: int = 10, *, index: str = "auto", reduce_dim="auto",
+                    n_candidates: int | None = None, nlist: int | None = None, nprobe: int = 8,
+                    hnsw_m: int = 32, ef_search: int = 64, exact_max: int = 50_000,
+                    block_size: int | None = None, random_state=0,
+                    n_jobs: int | None = None) -> KnnIndex:
+    """Build a :class:`KnnIndex` over the rows of ``X``.
+
+    Parameters
+    ----------
+    X : array-like of shape (n_samples, n_features), dtype float16/32/64
+        Rows to index (and to query: the search is a self-kNN).
+    n_neighbors : int, default=10
+        Neighbours per row, the row itself excluded.
+    index : {"auto", "exact", "flat", "ivf", "hnsw"}, default="auto"
+        Backend (see the module docstring). ``"auto"`` is ``"exact"`` up to ``exact_max`` rows,
+        else ``"ivf"``.
+    reduce_dim : int, None or "auto", default="auto"
+        Search in a PCA-reduced space of this dimension and re-rank ``n_candidates`` candidates
+        in the full one. ``"auto"``: none for ``"exact"``/``"flat"``; 32 for ``"ivf"``/``"hnsw"``
+        when ``n_features > 64`` (measured on the 384-d mixture at 200,000 rows: neighbours in
+        the same component 99.996 % with 32, 99.989 % with 64, the search 1.4x faster).
+    n_candidates : int, optional
+        Candidates per row re-ranked in full dimension when reducing; default
+        ``3 * n_neighbors``.
+    nlist : int, optional
+        IVF cells; default ``round(2 * sqrt(n_samples))`` clipped to [16, 4096], trained on at
+        most ``50 * nlist`` sampled rows.
+    nprobe : int, default=8
+        IVF cells visited per query.
+    hnsw_m, ef_search : int, default=32, 64
+        HNSW graph degree and search breadth.
+    exact_max : int, default=50000
+        Largest ``n_samples`` that ``"auto"`` sends to the exact search.
+    block_size : int, optional
+        Rows per query block; default keeps one block's score matrix near 64 MiB.
+    random_state : int, Generator or None, default=0
+        Seeds the IVF training sample and k-means.
+    n_jobs : int, optional
+        faiss threads (default: faiss's own choice).
+
+    Returns
+    -------
+    KnnIndex
+    """
+    X = read_rows(X, name="X", dtype=np.float32)
+    n, d = X.shape
+    n_neighbors = _check_int(n_neighbors, "n_neighbors", 1)
+    if n_neighbors >= n:
+        raise InputError(f"n_neighbors: {n_neighbors} must be smaller than the number of rows ({n})")
+    if index not in _METHODS:
+        raise InputError(f"index: expected one of {_METHODS}, got {index!r}")
+    method = index
+    if method == "auto":
+        method = "exact" if n <= exact_max else "ivf"
+    if reduce_dim == "auto":
+        reduce_dim = 32 if (method in ("ivf", "hnsw") and d > 64) else None
+    elif reduce_dim is not None:
+        reduce_dim = _check_int(reduce_dim, "reduce_dim", 1)
+        if reduce_dim >= d:
+            reduce_dim = None
+    if n_candidates is None:
+        n_candidates = 3 * n_neighbors if reduce_dim is not None else n_neighbors
+    n_candidates = max(_check_int(n_candidates, "n_candidates", 1), n_neighbors)
+    if reduce_dim is None:
+        n_candidates = n_neighbors
+    rng = check_random_state(random_state)
+    if reduce_dim is not None:
+        mean, comps = _pca(X, reduce_dim)
+        Z = np.empty((n, reduce_dim), dtype=np.float32)
+        for s in range(0, n, 65536):
+            Z[s:s + 65536] = (X[s:s + 65536] - mean) @ comps
+    else:
+        Z = X
+    zd = Z.shape[1]
+    if block_size is None:
+        if method == "exact":
+            block_size = int(np.clip((1 << 24) // n, 16, 4096))
+        else:
+            block_size = 16384
+    block_size = _check_int(block_size, "block_size", 1)
+    faiss_index = None
+    if method != "exact":
+        faiss = _faiss()
+        if n_jobs is not None:
+            faiss.omp_set_num_threads(int(n_jobs))
+        if method == "flat":
+            faiss_index = faiss.IndexFlatL2(zd)
+        elif method == "hnsw":
+            faiss_index = faiss.IndexHNSWFlat(zd, int(hnsw_m))
+            faiss_index.hnsw.efConstruction = max(40, 2 * int(hnsw_m))
+        else:
+            if nlist is None:
+                nlist = int(np.clip(round(2 * math.sqrt(n)), 16, 4096))
+            nlist = min(_check_int(nlist, "nlist", 1), n)
+            quantizer = faiss.IndexFlatL2(zd)
+            faiss_index = faiss.IndexIVFFlat(quantizer, zd, nlist, faiss.METRIC_L2)
+            faiss_index.cp.seed = int(rng.integers(2**31 - 1))
+            # faiss wants >= 39 training points per cell; 50 is enough and keeps training cheap.
+            n_train = min(n, 50 * nlist)
+            train = Z if n_train == n else Z[np.sort(rng.choice(n, n_train, replace=False))]
+            faiss_index.train(np.ascontiguousarray(train))
+        faiss_index.add(Z)
+    idx = KnnIndex(X, Z, n_neighbors, method, reduce_dim, n_candidates, block_size,
+                   faiss_index=faiss_index, nprobe=nprobe, ef_search=ef_search)
+    if faiss_index is not None:
+        idx._apply_search_params()
+    return idx
+
+
+def knn_search(X, n_neighbors: int = 10, *, verbose: bool = False,
+               **index_params) -> tuple[np.ndarray, np.ndarray]:
+    """k nearest neighbours of every row of ``X`` among the rows of ``X`` (itself excluded).
+
+    Parameters
+    ----------
+    X : array-like of shape (n_samples, n_features) or KnnIndex
+        Rows to search, or an index built by :func:`build_knn_index`.
+    n_neighbors : int, default=10
+        Neighbours per row.
+    verbose : bool, default=False
+        Show a progress bar over query blocks.
+    **index_params
+        Passed to :func:`build_knn_index` (``index``, ``reduce_dim``, ``nprobe``, ...).
+
+    Returns
+    -------
+    indices : ndarray of shape (n_samples, n_neighbors), dtype int64
+    distances : ndarray of shape (n_samples, n_neighbors), dtype float32
+        Euclidean distances, nearest first.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> X = np.random.default_rng(0).normal(size=(100, 8)).astype(np.float32)
+    >>> ind, dist = knn_search(X, 5)
+    >>> ind.shape, bool((ind != np.arange(100)[:, None]).all())
+    ((100, 5), True)
+    """
+    from logosp.utils import progress
+
+    idx = X if isinstance(X, KnnIndex) else build_knn_index(X, n_neighbors, **index_params)
+    blocks = idx.blocks()
+    ind = np.empty((idx.n_samples, idx.n_neighbors), dtype=np.int64)
+    dist = np.empty((idx.n_samples, idx.n_neighbors), dtype=np.float32)
+    for start, stop in progress(blocks, desc="knn", disable=None if verbose else True):
+        ind[start:stop], dist[start:stop] = idx.search(start, stop)
+    return ind, dist
+
+
+def knn_graph(indices: np.ndarray, distances: np.ndarray, *, gamma: float,
+              dtype=np.float64) -> sp.csr_matrix:
+    """Symmetric affinity graph from kNN lists, weights ``exp(-gamma * distance)``.
+
+    The graph is the union of the directed kNN edges (``W = max(W_knn, W_knn.T)``), so an
+    edge exists when either end lists the other; the diagonal is zero.
+
+    Parameters
+    ----------
+    indices : ndarray of shape (n_samples, n_neighbors), dtype int
+        Neighbour rows; entries ``-1`` are skipped.
+    distances : ndarray of shape (n_samples, n_neighbors)
+        Euclidean distances matching ``indices``.
+    gamma : float
+        Kernel rate (the paper's gamma; the authors' code uses ``1 / n_features``).
+    dtype : numpy dtype, default=np.float64
+
+    Returns
+    -------
+    W : scipy.sparse.csr_matrix of shape (n_samples, n_samples)
+    """
+    indices = np.asarray(indices)
+    distances = np.asarray(distances)
+    if indices.ndim != 2 or indices.shape != distances.shape:
+        raise InputError(
+            f"indices/distances: expected two arrays of the same shape (n_samples, n_neighbors), "
+            f"got {indices.shape} and {distances.shape}"
+        )
+    n, k = indices.shape
+    rows = np.repeat(np.arange(n, dtype=np.int64), k)
+    cols = indices.reshape(-1).astype(np.int64)
+    keep = (cols >= 0) & (cols != rows)
+    if (cols[keep] >= n).any():
+        raise InputError(f"indices: contains row numbers >= n_samples ({n})")
+    w = np.exp(-float(gamma) * distances.reshape(-1)[keep].astype(np.float64)).astype(dtype)
+    W = sp.csr_matrix((w, (rows[keep], cols[keep])), shape=(n, n))
+    W.sum_duplicates()
+    W = W.maximum(W.T).tocsr()
+    W.sort_indices()
+    return W
+
+
+def build_knn_graph(X, n_neighbors: int = 10, *, gamma: float, dtype=np.float64,
+                    **index_params) -> sp.csr_matrix:
+    """:func:`knn_search` followed by :func:`knn_graph`."""
+    ind, dist = knn_search(X, n_neighbors, **index_params)
+    return knn_graph(ind, dist, gamma=gamma, dtype=dtype)
+
+
+def knn_recall(indices: np.ndarray, exact_indices: np.ndarray) -> float:
+    """Mean recall@k of approximate neighbour lists against exact ones (row-wise sets)."""
+    indices = np.asarray(indices)
+    exact_indices = np.asarray(exact_indices)
+    if indices.shape[0] != exact_indices.shape[0]:
+        raise InputError(
+            f"indices: {indices.shape[0]} rows, exact_indices: {exact_indices.shape[0]} rows"
+        )
+    k = exact_indices.shape[1]
+    hits = 0
+    for a, b in zip(indices, exact_indices):
+        hits += np.intersect1d(a[a >= 0], b).size
+    return hits / float(k * exact_indices.shape[0])

@@ -1,0 +1,342 @@
+"""GFTGrouper: estimator contract, input handling, presets, and the two paths' quality."""
+
+from __future__ import annotations
+
+import pickle
+import warnings
+
+import numpy as np
+import pytest
+from sklearn.base import clone
+from sklearn.metrics import adjusted_rand_score
+
+from logosp.exceptions import ConfigError, ConvergenceWarning, InputError
+from logosp.grouping import (
+    GROUPER_PRESETS,
+    GFTGrouper,
+    GrouperParameterError,
+    make_unit_mixture,
+)
+
+SMALL = dict(n_classes=4, n_groups=6, gamma=1.0)
+
+
+@pytest.fixture(scope="module")
+def mix():
+    return make_unit_mixture(240, 24, 4, noise=0.08, random_state=7)
+
+
+def fit_quiet(est, X, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        return est.fit(X, **kw)
+
+
+# -------------------------------------------------------------------------------- contract
+def test_params_roundtrip_and_clone():
+    g = GFTGrouper(n_classes=7, n_groups=9, affinity="knn", n_neighbors=5, random_state=3)
+    p = g.get_params()
+    assert p["n_classes"] == 7 and p["affinity"] == "knn" and p["random_state"] == 3
+    c = clone(g)
+    assert c is not g and c.get_params() == p
+    g.set_params(n_groups=11)
+    assert g.n_groups == 11 and c.n_groups == 9
+    assert not hasattr(c, "labels_")
+
+
+def test_init_stores_params_only():
+    g = GFTGrouper(gamma="auto", n_patterns=-5)  # invalid, but __init__ must not check
+    assert g.n_patterns == -5
+    with pytest.raises(GrouperParameterError, match="n_patterns"):
+        g.fit(np.eye(30, 8))
+
+
+def test_fit_attributes(mix):
+    X, y = mix
+    g = GFTGrouper(**SMALL)
+    assert fit_quiet(g, X) is g
+    S, d = X.shape
+    assert g.labels_.shape == (S,) and g.labels_.dtype == np.int64
+    assert g.cluster_centers_.shape == (4, d)
+    np.testing.assert_allclose(np.linalg.norm(g.cluster_centers_, axis=1), 1, atol=1e-5)
+    assert g.n_features_in_ == d
+    assert g.eigenvalues_.shape == (g.n_patterns_,)
+    assert g.eigenvectors_.shape == (S, g.n_patterns_)
+    assert g.pattern_groups_.shape == (g.n_patterns_,)
+    assert set(np.unique(g.pattern_groups_)) == set(range(6))
+    assert 0.99 <= g.captured_energy_ <= 1.0 or g.n_patterns_ == S - 1
+    assert g.solver_ == "eigh" and g.n_graph_components_ == 1
+    assert {"affinity", "eigensolver", "kmeans_patterns", "label"} <= set(g.timings_)
+    assert adjusted_rand_score(y, g.labels_) > 0.99
+    np.testing.assert_array_equal(g.predict(X), g.labels_)
+    T = g.transform(X)
+    assert T.shape == (S, 4) and T.dtype == np.float32
+    np.testing.assert_array_equal(T.argmax(1), g.labels_)
+
+
+def test_fit_predict_and_fit_transform_match_fit(mix):
+    X, _ = mix
+    a = fit_quiet(GFTGrouper(**SMALL), X)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        np.testing.assert_array_equal(GFTGrouper(**SMALL).fit_predict(X), a.labels_)
+        np.testing.assert_allclose(GFTGrouper(**SMALL).fit_transform(X), a.transform(X))
+
+
+@pytest.mark.parametrize("affinity", ["dense", "knn"])
+def test_idempotent_and_deterministic(mix, affinity):
+    X, _ = mix
+    kw = dict(SMALL, affinity=affinity, n_neighbors=8, n_patterns=20, solver="auto")
+    if affinity == "dense":
+        kw.pop("n_patterns")
+    g = GFTGrouper(**kw)
+    first = fit_quiet(g, X).labels_.copy()
+    vals = g.eigenvalues_.copy()
+    np.testing.assert_array_equal(fit_quiet(g, X).labels_, first)  # refit: same
+    np.testing.assert_array_equal(g.eigenvalues_, vals)
+    other = fit_quiet(GFTGrouper(**kw), X)
+    np.testing.assert_array_equal(other.labels_, first)  # same seed: same
+    np.testing.assert_array_equal(other.pattern_groups_, g.pattern_groups_)
+
+
+def test_pickle_roundtrip(mix):
+    X, _ = mix
+    g = fit_quiet(GFTGrouper(**SMALL), X)
+    h = pickle.loads(pickle.dumps(g))
+    np.testing.assert_array_equal(h.predict(X), g.predict(X))
+
+
+def test_unfitted_predict_raises():
+    from sklearn.exceptions import NotFittedError
+
+    with pytest.raises(NotFittedError):
+        GFTGrouper().predict(np.eye(3))
+
+
+# ------------------------------------------------------------------------------ bad input
+@pytest.mark.parametrize("bad, match", [
+    (lambda X: np.where(np.arange(X.size).reshape(X.shape) == 5, np.nan, X), "NaN or infinity"),
+    (lambda X: np.where(np.arange(X.size).reshape(X.shape) == 5, np.inf, X), "NaN or infinity"),
+    (lambda X: np.vstack([X[:3], np.zeros((1, X.shape[1])), X[3:]]), r"zero norm \(first: row 3\)"),
+    (lambda X: X[:, 0], "2-D array.*reshape"),
+    (lambda X: (X * 100).astype(np.int64), "floating-point.*astype"),
+    (lambda X: X[:3], "fewer than n_classes=4"),
+    (lambda X: X.astype(object), "dtype object"),
+])
+def test_bad_input_errors(mix, bad, match):
+    X, _ = mix
+    with pytest.raises(InputError, match=match):
+        GFTGrouper(**SMALL).fit(bad(X))
+
+
+def test_bad_parameters_name_the_fix(mix):
+    X, _ = mix
+    with pytest.raises(GrouperParameterError, match="'affinity' parameter of GFTGrouper"):
+        GFTGrouper(affinity="full").fit(X)
+    with pytest.raises(GrouperParameterError, match="n_groups=30 is larger than n_patterns=20"):
+        GFTGrouper(n_classes=4, n_groups=30, affinity="knn", n_patterns=20).fit(X)
+    with pytest.raises(GrouperParameterError, match="solver='eigh'"):
+        GFTGrouper(affinity="knn", solver="arpack", n_patterns="energy").fit(X)
+    with pytest.raises(InputError, match="n_groups=300 is larger than the"):
+        fit_quiet(GFTGrouper(n_classes=4, n_groups=300, gamma=1.0), X)
+    with pytest.raises(InputError, match="n_neighbors=500"):
+        GFTGrouper(n_classes=4, n_groups=6, affinity="knn", n_neighbors=500,
+                   n_patterns=10).fit(X)
+    # these errors are also ValueErrors (scikit-learn conventions) and ConfigErrors (CLI)
+    with pytest.raises(ValueError):
+        GFTGrouper(n_classes=0).fit(X)
+    with pytest.raises(ConfigError):
+        GFTGrouper(n_classes=0).fit(X)
+
+
+def test_predict_checks_features(mix):
+    X, _ = mix
+    g = fit_quiet(GFTGrouper(**SMALL), X)
+    with pytest.raises(InputError, match="X has 5 features, but GFTGrouper is expecting 24"):
+        g.predict(X[:, :5])
+
+
+# ------------------------------------------------------------------------- input kinds
+def test_numpy_torch_memmap_dtypes_agree(mix, tmp_path):
+    torch = pytest.importorskip("torch")
+    X, _ = mix
+    ref = fit_quiet(GFTGrouper(**SMALL, dtype="float32"), X.astype(np.float32)).labels_
+    np.testing.assert_array_equal(
+        fit_quiet(GFTGrouper(**SMALL, dtype="float32"), torch.from_numpy(X.astype(np.float32))).labels_,
+        ref)
+    X16 = X.astype(np.float16)
+    mm = np.lib.format.open_memmap(tmp_path / "f.npy", mode="w+", dtype=np.float16, shape=X.shape)
+    mm[:] = X16
+    mm.flush()
+    mm = np.load(tmp_path / "f.npy", mmap_mode="r")
+    a = fit_quiet(GFTGrouper(**SMALL), X16).labels_
+    np.testing.assert_array_equal(fit_quiet(GFTGrouper(**SMALL), mm).labels_, a)
+    np.testing.assert_array_equal(fit_quiet(GFTGrouper(**SMALL), torch.from_numpy(X16)).labels_, a)
+    assert adjusted_rand_score(a, ref) > 0.99  # half precision input barely matters here
+
+
+def test_lazy_inputs_give_identical_results(mix):
+    da = pytest.importorskip("dask.array")
+    import dask
+
+    X, _ = mix
+    kw = dict(SMALL, affinity="knn", n_neighbors=8, n_patterns=20)
+    ref = fit_quiet(GFTGrouper(**kw), X)
+    blocks = [X[i:i + 50] for i in range(0, X.shape[0], 50)]
+    # a dask array built from delayed per-"scene" loads, as a store's shards would be
+    lazy = da.concatenate([da.from_delayed(dask.delayed(lambda b=b: b)(), shape=b.shape,
+                                           dtype=b.dtype) for b in blocks])
+    for src in (lazy, iter(blocks), lambda: iter(blocks)):
+        g = fit_quiet(GFTGrouper(**kw), src)
+        np.testing.assert_array_equal(g.labels_, ref.labels_)
+        np.testing.assert_array_equal(g.cluster_centers_, ref.cluster_centers_)
+    np.testing.assert_array_equal(ref.predict(lazy), ref.labels_)
+    with pytest.raises(InputError, match="no blocks"):
+        GFTGrouper(**kw).fit(iter([]))
+
+
+def test_sample_weight(mix):
+    X, _ = mix
+    a = fit_quiet(GFTGrouper(**SMALL), X)
+    b = fit_quiet(GFTGrouper(**SMALL), X, sample_weight=np.ones(X.shape[0]))
+    np.testing.assert_array_equal(a.labels_, b.labels_)
+    np.testing.assert_allclose(a.cluster_centers_, b.cluster_centers_, atol=1e-6)
+    w = np.random.default_rng(0).uniform(1, 50, X.shape[0])
+    c = fit_quiet(GFTGrouper(**SMALL), X, sample_weight=w)
+    assert not np.allclose(c.cluster_centers_, a.cluster_centers_)
+    with pytest.raises(InputError, match="sample_weight"):
+        GFTGrouper(**SMALL).fit(X, sample_weight=np.ones(5))
+    with pytest.raises(InputError, match="non-negative"):
+        GFTGrouper(**SMALL).fit(X, sample_weight=-np.ones(X.shape[0]))
+
+
+# ------------------------------------------------------------------------------- presets
+def test_presets():
+    assert set(GROUPER_PRESETS) >= {"paper", "authors_code", "sparse"}
+    a = GFTGrouper.from_preset("authors_code", n_classes=12)
+    assert (a.dtype, a.max_graph_size, a.n_init, a.gamma, a.n_classes) == (
+        "float32", 30000, 10, "auto", 12)
+    assert GFTGrouper.from_preset("sparse").affinity == "knn"
+    assert GFTGrouper.from_preset("paper").gamma == 1.0
+    with pytest.raises(ConfigError, match="unknown grouper preset 'fast'"):
+        GFTGrouper.from_preset("fast")
+
+
+def test_authors_code_subsample_labels_every_row():
+    X, y = make_unit_mixture(500, 24, 4, noise=0.05, random_state=2)
+    g = fit_quiet(GFTGrouper.from_preset("authors_code", n_classes=4, n_groups=6,
+                                         max_graph_size=200), X)
+    assert g.graph_indices_.shape == (200,) and np.unique(g.graph_indices_).size == 200
+    assert g.labels_.shape == (500,) and g.graph_labels_.shape == (200,)
+    assert adjusted_rand_score(y, g.labels_) > 0.95
+    # graph rows keep (nearly all) their K-means class under the cosine relabelling
+    assert adjusted_rand_score(g.graph_labels_, g.labels_[g.graph_indices_]) > 0.95
+
+
+def test_precision_guard():
+    # gamma = 1/384 squeezes the nontrivial spectrum within ~1e-4 of 1: too fine for float32
+    X, _ = make_unit_mixture(600, 384, 4, noise=0.15, random_state=2)
+    with pytest.warns(ConvergenceWarning, match="dtype=float32.*use dtype='float64'"):
+        GFTGrouper(n_classes=4, n_groups=6, gamma="auto", dtype="float32").fit(X)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConvergenceWarning)
+        GFTGrouper(n_classes=4, n_groups=6, gamma="auto", dtype="float64").fit(X)
+
+
+# ------------------------------------------------------------------------- sparse path
+@pytest.mark.parametrize("solver, pre", [("arpack", None), ("lobpcg", None), ("lobpcg", "amg")])
+def test_sparse_path_recovers_mixture(solver, pre):
+    X, y = make_unit_mixture(1500, 32, 6, noise=0.08, random_state=4)
+    g = fit_quiet(GFTGrouper(n_classes=6, n_groups=10, affinity="knn", n_neighbors=10,
+                             n_patterns=30, solver=solver, preconditioner=pre, gamma="auto",
+                             tol=1e-6), X)
+    assert adjusted_rand_score(y, g.labels_) > 0.99
+    assert g.n_patterns_ == 30 and 0 < g.captured_energy_ < 1
+    assert np.all(np.diff(g.eigenvalues_) >= -1e-8)  # lowest frequencies, ascending
+
+
+def test_sparse_disconnected_graph_warns_and_groups():
+    X, y = make_unit_mixture(400, 32, 4, noise=0.02, random_state=5)
+    with pytest.warns(ConvergenceWarning, match="not connected"):
+        g = GFTGrouper(n_classes=4, n_groups=6, affinity="knn", n_neighbors=5, n_patterns=12,
+                       gamma="auto").fit(X)
+    assert g.n_graph_components_ >= 2
+    assert adjusted_rand_score(y, g.labels_) > 0.99
+
+
+# --------------------------------------------------------- exact reproduction of the authors
+def authors_steps(feats: np.ndarray, n_classes: int, n_groups: int, energy: float = 0.99):
+    """The authors' grouping written out straight (DESIGN.md section 2 step 5), float64."""
+    from scipy.linalg import eigh
+    from scipy.sparse.csgraph import laplacian
+    from scipy.spatial.distance import cdist
+    from sklearn.cluster import KMeans
+
+    f = feats / np.linalg.norm(feats, axis=1, keepdims=True)
+    A = np.exp(-(1.0 / f.shape[1]) * cdist(f, f))
+    L = laplacian(A, normed=True)
+    _, U = eigh(L)
+    piv = np.abs(U).argmax(0)  # canonical sign
+    U = U * np.sign(U[piv, np.arange(U.shape[1])])
+    amp = U.T @ f
+    e = (amp[1:] ** 2).sum(-1)
+    U, amp = U[:, 1:], amp[1:]
+    order = np.argsort(-e, kind="stable")
+    acc, keep = 0.0, []
+    for i, j in enumerate(order):
+        acc += e[j]
+        keep.append(j)
+        if acc > e.sum() * energy:
+            break
+    if i >= n_groups:
+        U, amp = U[:, keep], amp[keep]
+    groups = KMeans(n_groups, n_init=10, random_state=0).fit_predict(amp.astype(np.float32))
+    V = np.stack([U[:, groups == g].mean(1) for g in range(n_groups)], axis=1)
+    cls = KMeans(n_classes, n_init=10, random_state=0).fit_predict(V.astype(np.float32))
+    C = np.stack([f[cls == c].mean(0) for c in range(n_classes)])
+    C /= np.linalg.norm(C, axis=1, keepdims=True)
+    return (f @ C.T).argmax(1)
+
+
+@pytest.mark.slow
+def test_dense_path_equals_straight_reimplementation_3000():
+    X, _ = make_unit_mixture(3000, 384, 20, noise=0.15, random_state=11)
+    ref = authors_steps(X.astype(np.float64), 20, 50)
+    g = GFTGrouper(n_classes=20, n_groups=50, gamma="auto", dtype="float64").fit(X)
+    assert adjusted_rand_score(ref, g.labels_) >= 0.99
+
+
+def test_dense_path_equals_straight_reimplementation_small():
+    X, _ = make_unit_mixture(400, 48, 5, noise=0.12, random_state=12)
+    ref = authors_steps(X.astype(np.float64), 5, 8)
+    g = GFTGrouper(n_classes=5, n_groups=8, gamma="auto").fit(X)
+    assert adjusted_rand_score(ref, g.labels_) >= 0.99
+
+
+# ------------------------------------------------------------- scikit-learn's own checks
+_EXPECTED_FAILURES = {
+    "check_estimators_dtypes": "integer X is rejected on purpose (features must be float)",
+    "check_dtype_object": "object X is rejected on purpose (features must be float)",
+    "check_sample_weights_not_an_array": "its X is integer, rejected on purpose",
+    "check_sample_weights_shape": "its X is integer, rejected on purpose",
+    "check_sample_weights_pandas_series": "its X is integer, rejected on purpose",
+    "check_sample_weight_equivalence_on_dense_data":
+        "weights (superpoint sizes) weigh centroids and K-means, not graph nodes, so a weight "
+        "of 2 is not a duplicated node",
+    "check_transformer_n_iter": "n_iter_ is not reported (several solvers, several K-means)",
+}
+
+
+def _expected_failed(est):
+    return _EXPECTED_FAILURES
+
+
+from sklearn.utils.estimator_checks import parametrize_with_checks
+
+
+@parametrize_with_checks([GFTGrouper(n_classes=2, n_groups=3, gamma=1.0)],
+                         expected_failed_checks=_expected_failed)
+def test_sklearn_estimator_checks(estimator, check):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        check(estimator)

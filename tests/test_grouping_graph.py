@@ -1,0 +1,225 @@
+"""kNN search, graph, Laplacian and eigensolver properties (no estimator)."""
+
+from __future__ import annotations
+
+import pickle
+import warnings
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from scipy.sparse.csgraph import laplacian as csgraph_laplacian
+
+from logosp.exceptions import ConvergenceWarning, InputError
+from logosp.grouping import (
+    build_knn_index,
+    canonical_sign,
+    dense_affinity,
+    knn_graph,
+    knn_recall,
+    knn_search,
+    laplacian_eigenpairs,
+    make_unit_mixture,
+    normalized_laplacian,
+)
+
+
+def ring(n: int) -> sp.csr_matrix:
+    i = np.arange(n)
+    W = sp.coo_matrix((np.ones(n), (i, (i + 1) % n)), shape=(n, n))
+    return (W + W.T).tocsr()
+
+
+def path(n: int) -> sp.csr_matrix:
+    i = np.arange(n - 1)
+    W = sp.coo_matrix((np.ones(n - 1), (i, i + 1)), shape=(n, n))
+    return (W + W.T).tocsr()
+
+
+# ------------------------------------------------------------------------------- knn search
+def brute_knn(X, k):
+    d2 = ((X[:, None, :] - X[None, :, :]) ** 2).sum(-1)
+    np.fill_diagonal(d2, np.inf)
+    order = np.argsort(d2, axis=1, kind="stable")[:, :k]
+    return order, np.sqrt(np.take_along_axis(d2, order, axis=1))
+
+
+@pytest.mark.parametrize("index", ["exact", "flat", "hnsw"])
+def test_knn_matches_brute_force(index):
+    X = np.random.default_rng(0).normal(size=(300, 12)).astype(np.float32)
+    ind, dist = knn_search(X, 7, index=index, reduce_dim=None)
+    ref_i, ref_d = brute_knn(X.astype(np.float64), 7)
+    assert knn_recall(ind, ref_i) >= (1.0 if index != "hnsw" else 0.95)
+    if index != "hnsw":
+        np.testing.assert_array_equal(ind, ref_i)
+        np.testing.assert_allclose(dist, ref_d, rtol=1e-4, atol=1e-5)
+    assert (ind != np.arange(300)[:, None]).all()  # never itself
+
+
+def test_knn_reduced_search_reranks_in_full_dimension():
+    X, y = make_unit_mixture(2000, 64, 5, noise=0.05, random_state=1)
+    ind, dist = knn_search(X, 10, index="ivf", reduce_dim=16, nprobe=8)
+    # distances are recomputed in the full dimension
+    full = np.linalg.norm(X[ind] - X[:, None, :], axis=2)
+    np.testing.assert_allclose(dist, full, rtol=1e-4, atol=1e-5)
+    assert (np.diff(dist, axis=1) >= -1e-6).all()  # nearest first
+    assert (y[ind] == y[:, None]).mean() > 0.99  # neighbours stay in their cluster
+
+
+def test_knn_index_pickles_and_blocks_cover_rows():
+    X = np.random.default_rng(2).normal(size=(500, 8)).astype(np.float32)
+    idx = build_knn_index(X, 5, index="ivf", reduce_dim=None, block_size=128, nlist=16)
+    assert idx.blocks()[0] == (0, 128) and idx.blocks()[-1] == (384, 500)
+    clone = pickle.loads(pickle.dumps(idx))
+    a = idx.search(100, 200)
+    b = clone.search(100, 200)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+
+
+def test_knn_bad_input():
+    X = np.zeros((10, 3), np.float32)
+    with pytest.raises(InputError, match="n_neighbors"):
+        knn_search(X, 10)
+    with pytest.raises(InputError, match="index"):
+        knn_search(X, 2, index="annoy")
+    with pytest.raises(InputError, match="floating"):
+        knn_search(np.zeros((10, 3), np.int64), 2)
+
+
+def test_knn_graph_symmetric_union():
+    ind = np.array([[1], [2], [1]])
+    dist = np.array([[1.0], [2.0], [2.0]])
+    W = knn_graph(ind, dist, gamma=0.5).toarray()
+    np.testing.assert_allclose(W, W.T)
+    assert W[0, 1] == pytest.approx(np.exp(-0.5)) and W[1, 0] == W[0, 1]
+    assert W[1, 2] == pytest.approx(np.exp(-1.0))
+    assert W[0, 2] == 0 and np.all(np.diag(W) == 0)
+    # -1 entries (too few neighbours found) are skipped
+    W2 = knn_graph(np.array([[1], [-1]]), np.array([[1.0], [np.inf]]), gamma=1.0)
+    assert W2.nnz == 2
+
+
+# ------------------------------------------------------------------------------ Laplacian
+def test_laplacian_matches_scipy_csgraph():
+    X, _ = make_unit_mixture(60, 8, 3, random_state=3, dtype=np.float64)
+    A = dense_affinity(X, 1.0)
+    assert np.all(np.diag(A) == 0)
+    ref = np.exp(-np.linalg.norm(X[:, None] - X[None], axis=2))
+    np.fill_diagonal(ref, 1.0)  # the authors' A has exp(0) = 1 on the diagonal ...
+    # ... which csgraph.laplacian(normed=True) ignores, as we do
+    np.testing.assert_allclose(normalized_laplacian(A), csgraph_laplacian(ref, normed=True),
+                               atol=1e-12)
+    L = normalized_laplacian(sp.csr_matrix(A)).toarray()
+    np.testing.assert_allclose(L, L.T, atol=1e-14)
+    np.testing.assert_allclose(np.diag(L), 1.0)
+
+
+def test_isolated_node_has_zero_row():
+    A = np.zeros((3, 3))
+    A[0, 1] = A[1, 0] = 1.0
+    L = normalized_laplacian(A)
+    np.testing.assert_allclose(L, csgraph_laplacian(A, normed=True))
+    assert np.all(L[2] == 0)
+
+
+# ---------------------------------------------------------------------------- eigensolvers
+@pytest.mark.parametrize("solver", ["arpack", "lobpcg", "eigh"])
+def test_ring_spectrum_analytic(solver):
+    n, k = 120, 6
+    expect = np.sort(1 - np.cos(2 * np.pi * np.arange(n) / n))[1:k + 1]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConvergenceWarning)
+        res = laplacian_eigenpairs(ring(n), k, solver=solver, tol=1e-10, max_iter=2000,
+                                   random_state=0)
+    np.testing.assert_allclose(res.eigenvalues, expect, atol=1e-6)
+    assert res.n_components == 1
+    L = normalized_laplacian(ring(n))
+    R = L @ res.eigenvectors - res.eigenvectors * res.eigenvalues
+    assert np.abs(R).max() < 1e-5
+    np.testing.assert_allclose(res.eigenvectors.T @ res.eigenvectors, np.eye(k), atol=1e-6)
+
+
+@pytest.mark.parametrize("solver", ["arpack", "lobpcg"])
+def test_path_eigenvectors_agree_with_dense_under_canonical_sign(solver):
+    n, k = 200, 4
+    expect = (1 - np.cos(np.pi * np.arange(n) / (n - 1)))[1:k + 1]
+    dense = laplacian_eigenpairs(path(n), k, solver="eigh")
+    res = laplacian_eigenpairs(path(n), k, solver=solver, tol=1e-10, max_iter=5000,
+                               preconditioner="amg" if solver == "lobpcg" else None)
+    np.testing.assert_allclose(dense.eigenvalues, expect, atol=1e-10)
+    np.testing.assert_allclose(res.eigenvalues, expect, atol=1e-7)
+    np.testing.assert_allclose(res.eigenvectors, dense.eigenvectors, atol=1e-4)  # same signs
+
+
+def weighted_path(n, seed):
+    i = np.arange(n - 1)
+    w = np.random.default_rng(seed).uniform(0.5, 1.5, n - 1)
+    W = sp.coo_matrix((w, (i, i + 1)), shape=(n, n))
+    return (W + W.T).tocsr()
+
+
+@pytest.mark.parametrize("solver", ["arpack", "lobpcg"])
+def test_disconnected_graph_removes_each_constant_vector(solver):
+    W = sp.block_diag([weighted_path(40, 1), weighted_path(70, 2)]).tocsr()
+    with pytest.warns(ConvergenceWarning, match="2 components"):
+        res = laplacian_eigenpairs(W, 3, solver=solver, tol=1e-10, max_iter=3000)
+    assert res.n_components == 2
+    ref = np.linalg.eigvalsh(normalized_laplacian(W).toarray())
+    assert np.abs(ref[:2]).max() < 1e-12  # two zero eigenvalues, one per component
+    np.testing.assert_allclose(res.eigenvalues, ref[2:5], atol=1e-7)
+    assert np.abs(res.null_space.T @ res.eigenvectors).max() < 1e-8
+
+
+def test_small_problem_goes_dense_with_warning():
+    with pytest.warns(ConvergenceWarning, match="dense eigh"):
+        res = laplacian_eigenpairs(ring(12), 4, solver="arpack")
+    assert res.solver == "eigh"
+
+
+def test_eigenpairs_bad_input():
+    with pytest.raises(InputError, match="solver"):
+        laplacian_eigenpairs(ring(50), 3, solver="shift-invert")
+    with pytest.raises(InputError, match="nontrivial"):
+        laplacian_eigenpairs(ring(50), 50, solver="eigh")
+    with pytest.raises(InputError, match="square"):
+        laplacian_eigenpairs(sp.csr_matrix((3, 4)), 1)
+
+
+def test_canonical_sign_rule():
+    U = np.array([[0.5, -0.5, 0.0], [-0.5, 0.5, -2.0], [0.1, 0.0, 1.0]])
+    out = canonical_sign(U.copy())
+    # first of tied largest magnitudes made positive; column 3 flipped
+    np.testing.assert_allclose(out[:, 0], [0.5, -0.5, 0.1])
+    np.testing.assert_allclose(out[:, 1], [0.5, -0.5, 0.0])
+    np.testing.assert_allclose(out[:, 2], [0.0, 2.0, -1.0])
+    assert np.array_equal(canonical_sign(-out.copy()), out)  # sign-invariant
+
+
+def test_docstring_examples_run():
+    import doctest
+    import importlib
+
+    attempted = 0
+    for name in ("knn_graph", "laplacian", "eigensolvers", "gft", "synthetic"):
+        mod = importlib.import_module(f"logosp.grouping.{name}")
+        res = doctest.testmod(mod, optionflags=doctest.NORMALIZE_WHITESPACE)
+        assert res.failed == 0, name
+        attempted += res.attempted
+    assert attempted >= 8
+
+
+def test_kmeans_subsampled_fit_labels_every_row():
+    from sklearn.metrics import adjusted_rand_score
+
+    from logosp.grouping import kmeans
+
+    X, y = make_unit_mixture(3000, 16, 4, noise=0.05, random_state=6)
+    full, _ = kmeans(X, 4, n_init=3, random_state=0)
+    sub, centers = kmeans(X, 4, n_init=3, random_state=0, max_fit_samples=300)
+    assert sub.shape == (3000,) and centers.shape == (4, 16)
+    assert adjusted_rand_score(y, sub) > 0.99 and adjusted_rand_score(full, sub) > 0.99
+    again, _ = kmeans(X, 4, n_init=3, random_state=0, max_fit_samples=300)
+    np.testing.assert_array_equal(again, sub)  # seeded subsample
+    with pytest.raises(InputError, match="backend"):
+        kmeans(X, 4, backend="minibatch")
