@@ -143,6 +143,9 @@ def _scale(n, seed, threads, overrides):
         return knn_search(idx, verbose=bool(overrides.get("verbose")))
 
     out = _grouper("sparse", n, seed, threads, {**overrides, "knn_search": recording_search})
+    # Peak RSS of data + fit (the index kept for the recall check below included), apart
+    # from the recall check's own exact scores.
+    out["fit_peak_rss_gib"] = out.pop("peak_rss_gib")
     idx, F = seen["index"], seen["F"]
     rows = np.sort(np.random.default_rng(0).choice(n, 2000, replace=False))
     approx = np.concatenate([idx.search(int(r), int(r) + 1)[0] for r in rows])
@@ -157,7 +160,7 @@ def _scale(n, seed, threads, overrides):
     out["recall_at_10_sample"] = round(knn_recall(approx, np.concatenate(exact)), 4)
     out["knn_method"] = idx.method
     out["reduce_dim"] = idx.reduce_dim
-    out["peak_rss_gib"] = round(_rss_gib(), 3)
+    out["process_peak_rss_gib"] = round(_rss_gib(), 3)
     return out
 
 

@@ -21,16 +21,6 @@ from logosp.training import (
 from logosp.training._loop import poly_lambda
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Small tensors gain nothing from intra-op threads, and on a shared 2-core machine OpenMP
-    # spinning under oversubscription makes these tests tens of times slower.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _scene(n=1500, seed=0, dim=16):
     """A tiny room corner whose target features depend on the colour (learnable from input)."""
     rng = np.random.default_rng(seed)

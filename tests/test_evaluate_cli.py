@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 from PIL import Image
 
 from logosp.cli import main
@@ -29,15 +28,6 @@ from logosp.training.segment import point_features
 
 PLANES = (8, 16, 16, 16)
 N_CLASSES = len(DEMO_CLASSES)
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Small tensors gain nothing from intra-op threads; on a shared machine they only contend.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _grid_superpoints(xyz: np.ndarray, cell: float = 0.8) -> np.ndarray:

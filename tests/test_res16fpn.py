@@ -12,16 +12,6 @@ from logosp.models import Res16FPN18, SparseTensor, voxelize, voxelize_scenes
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Small tensors gain nothing from intra-op threads, and on a shared 2-core machine OpenMP
-    # spinning under oversubscription makes these tests tens of times slower.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _blob(n=600, seed=0, size=1.5):
     rng = np.random.default_rng(seed)
     return (rng.random((n, 3)) * size).astype(np.float32)

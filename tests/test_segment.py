@@ -17,15 +17,6 @@ from logosp.training import (
 )
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Small tensors gain nothing from intra-op threads; on a shared machine they only contend.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _scene(n=1200, seed=0, n_classes=3, ignore=0.2):
     rng = np.random.default_rng(seed)
     k = n // 3

@@ -11,16 +11,6 @@ from logosp.models.sparse import kernel_offsets
 G = 8  # grid side
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Small tensors gain nothing from intra-op threads, and on a shared 2-core machine OpenMP
-    # spinning under oversubscription makes these tests tens of times slower.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _random_sites(n_batch=2, density=0.3, seed=0, side=G):
     g = torch.Generator().manual_seed(seed)
     mask = torch.rand((n_batch, side, side, side), generator=g) < density

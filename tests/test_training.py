@@ -65,6 +65,9 @@ def test_fit_then_resume_is_identical(tiny_store, tmp_path):
     assert 0 < m["mIoU"] <= 1 and 0 < m["OA"] <= 1
     ref = load_checkpoint(tmp_path / "full/checkpoint.pt")
     assert (ref["phase"], ref["round"], ref["epoch"]) == ("segment", 1, 1)
+    hist = (tmp_path / "full/history.csv").read_text().splitlines()
+    assert hist[0].startswith("phase,round,epoch,loss") and len(hist) == 1 + 4
+    assert list((tmp_path / "full/tensorboard").glob("events.out.tfevents.*"))
 
     # Interrupt the second run after its first distillation epoch, then resume.
     part = _spec(tiny_store, tmp_path / "part")

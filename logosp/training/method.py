@@ -263,6 +263,7 @@ def run_phase(spec: TrainSpec, phase: str, r: int, *, rank: int = 0, world: int 
                 "class_names": SceneStore(spec.store, create=False).attrs.get("class_names"),
             })
             _write_history(run_dir, history)
+            _tensorboard(run_dir, rec, len(history))
         if report is not None:
             report(rec)
 
@@ -286,6 +287,20 @@ def run_phase(spec: TrainSpec, phase: str, r: int, *, rank: int = 0, world: int 
                            scheduler=sched, callback=on_epoch, tag=f"segment-r{r}",
                            show_progress=show_progress and rank == 0)
     return history[-1] if history else {}
+
+
+def _tensorboard(run_dir: Path, rec: dict, step: int) -> None:
+    """Append the epoch's scalars to TensorBoard event files in ``run_dir/tensorboard``
+    (``tensorboard --logdir RUN_DIR/tensorboard``); ``step`` counts epochs over all phases."""
+    from tensorboardX import SummaryWriter
+
+    with SummaryWriter(str(run_dir / "tensorboard"), flush_secs=1) as w:
+        tag = "distill" if rec["phase"] == "distill" else "segment"
+        w.add_scalar(f"{tag}/loss", rec["loss"], step)
+        w.add_scalar(f"{tag}/lr", rec["lr"], step)
+        w.add_scalar(f"{tag}/epoch_seconds", rec["seconds"], step)
+        if rec["phase"] == "segment":
+            w.add_scalar("segment/round", rec["round"], step)
 
 
 def _write_history(run_dir: Path, history: list) -> None:
