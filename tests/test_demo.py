@@ -122,3 +122,27 @@ def test_ray_job_submit_runs_the_demo_on_ray_train(tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert 0 < m["mIoU"] <= 1 and m["pseudo_labels"]["mIoU"] > 0
     assert (out / "train" / "ray_train").is_dir()
+
+
+def test_demo_uses_dinov2_when_weights_are_given(tmp_path):
+    """A randomly initialised ViT-S/14 saved as an official checkpoint stands in for the real
+    weights (none can be downloaded here); metrics.json records the encoder used."""
+    import torch
+
+    from logosp.features.dinov2 import ARCHS, DINOv2ViT, official_state_dict
+
+    torch.manual_seed(0)
+    weights = tmp_path / "dinov2_vits14_pretrain.pth"
+    torch.save(official_state_dict(DINOv2ViT(ARCHS["vits14"])), weights)
+    m = run_demo(tmp_path / "out", n_scenes=3, n_val=1, n_points=4000, n_frames=2,
+                 image_size=(56, 84), weights=str(weights), train=False, verbose=False,
+                 overrides=["growing.m_last=8", "grouper.n_groups=12"])
+    assert m["encoder"] == "dinov2"
+    from logosp.data.store import SceneStore
+
+    meta = SceneStore(tmp_path / "out" / "store").array_meta("room_0000", "features")
+    assert "dinov2" in json.dumps(meta)
+    assert run_demo(tmp_path / "hc", n_scenes=3, n_val=1, n_points=4000, n_frames=2,
+                    image_size=(56, 84), train=False, verbose=False,
+                    overrides=["growing.m_last=8", "grouper.n_groups=12"]
+                    )["encoder"] == "handcrafted"
