@@ -632,10 +632,19 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                 ConvergenceWarning, stacklevel=5)
 
     def _centroids(self, Fg, classes, wg):
-        d = Fg.shape[1]
+        import scipy.sparse as sp
+
+        n, d = Fg.shape
         sums = np.zeros((self.n_classes, d), dtype=np.float64)
-        wt = np.ones(Fg.shape[0]) if wg is None else wg
-        np.add.at(sums, classes, Fg.astype(np.float64) * wt[:, None])
+        wt = np.ones(n) if wg is None else np.asarray(wg, dtype=np.float64)
+        # By blocks of rows: a float64 copy of all of Fg would take 8 * S * d bytes (3 GB at
+        # 1,000,000 x 384, the peak of the whole fit before this was blocked).
+        block = 65536
+        for s in range(0, n, block):
+            e = min(s + block, n)
+            member = sp.csr_matrix((wt[s:e], (classes[s:e], np.arange(e - s))),
+                                   shape=(self.n_classes, e - s))
+            sums += member @ Fg[s:e].astype(np.float64)
         mass = np.bincount(classes, weights=wt, minlength=self.n_classes)
         empty = mass <= 0
         if empty.any():
