@@ -32,7 +32,7 @@ VARIANTS = [
     ("m_last_small", {}, ["growing.m_last=M_LAST_SMALL"], 32.4),
     ("m_first_small", {}, ["growing.m_first=M_FIRST_SMALL"], 32.1),
     ("kmeans_grouping", {"grouper": "kmeans"}, [], 31.4),
-    ("n_groups_small", {}, ["grouper.n_groups=20"], 32.4),
+    ("n_groups_small", {}, ["grouper.n_groups=N_GROUPS_SMALL"], 32.4),
 ]
 
 
@@ -58,7 +58,10 @@ def main(argv=None) -> int:
                   "growing.rounds=2", "grouper.n_groups=12"]
     out = Path(args.out)
     m_first, m_last = 40, 20
-    subst = {"M_LAST_SMALL": str(m_last // 2),
+    # The paper's S' = 30 against its default 50: about 60 % of the default.
+    n_groups = 12 if args.quick else 30
+    subst = {"N_GROUPS_SMALL": str(max(2, round(0.6 * n_groups))),
+             "M_LAST_SMALL": str(m_last // 2),
              "M_FIRST_SMALL": str((m_first + m_last) // 2)}
     rows = []
     store_src = None
