@@ -16,7 +16,8 @@ from typing import Optional, Sequence
 
 from logosp.config import apply_overrides, config_to_dict, get_preset
 from logosp.data.store import SceneStore
-from logosp.exceptions import ConfigError, LogospError
+from logosp.exceptions import ConfigError
+from logosp.pipeline._failures import raise_on_failures
 from logosp.utils.atomic import atomic_write_text
 from logosp.utils.threads import limit_torch_threads
 
@@ -108,17 +109,13 @@ def run_dataset_job(dataset: str, root, out, *, preset: Optional[str] = None,
                  dataset=dataset, input_size=tuple(p.input_size), border=p.border,
                  depth_ratio=p.depth_ratio, mode=p.mode, frame_stride=1, device=device, names=names[train_split],
                  num_workers=workers, use_ray=workers >= 1)
-    if fsum.failed:
-        raise LogospError("features: " + "; ".join(f"{n}: {e}" for n, e in fsum.failed[:5]))
+    raise_on_failures("features", fsum.failed)
     sp = cfg.superpoints.params()
     method, voxel, min_pts = sp.pop("method"), sp.pop("voxel_size"), sp.pop("min_points")
     results = timed("superpoints", build_superpoints, store, method=method, voxel_size=voxel,
                     params=sp, min_points=min_pts, seed=cfg.seed, names=names[train_split],
                     num_workers=workers, use_ray=workers >= 1)
-    failed = [r for r in results if not r.ok]
-    if failed:
-        raise LogospError("superpoints: " + "; ".join(f"{r.item}: {r.error}"
-                                                       for r in failed[:5]))
+    raise_on_failures("superpoints", [(r.item, r.error) for r in results if not r.ok])
     spec = TrainSpec(cfg=cfg, store=str(store.path), names=tuple(names[train_split]),
                      run_dir=str(out / "train"), grouper=grouper)
     check_spec(spec)

@@ -34,7 +34,8 @@ from logosp.data.classes import DEMO_CLASSES
 from logosp.data.store import SceneStore
 from logosp.distributed import map_scenes
 from logosp.evaluation import format_metrics_table, segmentation_metrics, write_label_ply
-from logosp.exceptions import InputError, LogospError
+from logosp.exceptions import InputError
+from logosp.pipeline._failures import raise_on_failures
 from logosp.pipeline.grouping import (GROUPING_METHODS, assign_points, build_superpoint_table,
                                       group_superpoints, kmeans_centroids,
                                       pool_superpoint_features)
@@ -48,10 +49,7 @@ GROUPERS = GROUPING_METHODS
 
 
 def _check_results(results, stage: str) -> None:
-    failed = [r for r in results if not r.ok]
-    if failed:
-        lines = "; ".join(f"{r.item}: {r.error}" for r in failed[:5])
-        raise LogospError(f"{stage}: {len(failed)} scene(s) failed: {lines}")
+    raise_on_failures(stage, [(r.item, r.error) for r in results if not r.ok])
 
 
 # ----------------------------------------------------------------------------- stages
@@ -221,8 +219,7 @@ def run_demo(out, *, n_scenes: int = 20, n_val: Optional[int] = None, seed: int 
                                   weights=weights, dataset="demo", border=p.border,
                                   depth_ratio=p.depth_ratio, mode=p.mode, names=names,
                                   num_workers=max(workers, 1), use_ray=use_ray)
-    if fsum.failed:
-        raise LogospError("features: " + "; ".join(f"{n}: {e}" for n, e in fsum.failed[:5]))
+    raise_on_failures("features", fsum.failed)
     fmeta = fsum.meta
     timings["features"] = round(time.time() - t, 2)
 

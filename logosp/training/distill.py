@@ -45,6 +45,18 @@ __all__ = [
 _INPUT_MODES = ("rgb", "xyz")
 
 
+def check_item_points(who: str, xyz, rgb) -> int:
+    """Check a training scene's ``xyz`` (non-empty float (n, 3)) and optional ``rgb``
+    ((n, 3)); returns ``n``. Shared by distillation and segmentation items."""
+    xyz = np.asarray(xyz)
+    if xyz.ndim != 2 or xyz.shape[1] != 3 or not np.issubdtype(xyz.dtype, np.floating) or len(xyz) == 0:
+        raise InputError(f"{who}: xyz must be a non-empty float array of shape (n_points, 3), got {xyz.dtype} {xyz.shape}")
+    n = len(xyz)
+    if rgb is not None and np.asarray(rgb).shape != (n, 3):
+        raise InputError(f"{who}: rgb must have shape ({n}, 3), got {np.asarray(rgb).shape}")
+    return n
+
+
 @dataclass(frozen=True, eq=False)
 class DistillItem:
     """One training scene for distillation.
@@ -71,20 +83,13 @@ class DistillItem:
 
     def __post_init__(self):
         who = f"DistillItem {self.name!r}" if self.name else "DistillItem"
-        xyz = np.asarray(self.xyz)
-        if xyz.ndim != 2 or xyz.shape[1] != 3 or not np.issubdtype(xyz.dtype, np.floating) or len(xyz) == 0:
-            raise InputError(f"{who}: xyz must be a non-empty float array of shape (n_points, 3), got {xyz.dtype} {xyz.shape}")
-        n = len(xyz)
+        n = check_item_points(who, self.xyz, self.rgb)
         t = np.asarray(self.target)
         if t.ndim != 2 or t.shape[0] != n or not np.issubdtype(t.dtype, np.floating):
             raise InputError(f"{who}: target must be a float array of shape ({n}, n_features), got {t.dtype} {t.shape}")
         hv = np.asarray(self.has_view)
         if hv.shape != (n,) or hv.dtype != np.bool_:
             raise InputError(f"{who}: has_view must be a bool array of shape ({n},), got {hv.dtype} {hv.shape}")
-        if self.rgb is not None:
-            rgb = np.asarray(self.rgb)
-            if rgb.shape != (n, 3):
-                raise InputError(f"{who}: rgb must have shape ({n}, 3), got {rgb.shape}")
 
 
 @dataclass(frozen=True, eq=False)

@@ -36,7 +36,7 @@ from logosp.training._loop import (
     run_epochs,
 )
 from logosp.training.augment import DEFAULT_AUGMENTATION, Augmentation
-from logosp.training.distill import _INPUT_MODES, augment_and_voxelize
+from logosp.training.distill import _INPUT_MODES, augment_and_voxelize, check_item_points
 
 __all__ = [
     "SegmentBatch",
@@ -74,16 +74,12 @@ class SegmentItem:
 
     def __post_init__(self):
         who = f"SegmentItem {self.name!r}" if self.name else "SegmentItem"
-        xyz = np.asarray(self.xyz)
-        if xyz.ndim != 2 or xyz.shape[1] != 3 or not np.issubdtype(xyz.dtype, np.floating) or len(xyz) == 0:
-            raise InputError(f"{who}: xyz must be a non-empty float array of shape (n_points, 3), got {xyz.dtype} {xyz.shape}")
+        n = check_item_points(who, self.xyz, self.rgb)
         lab = np.asarray(self.labels)
-        if lab.shape != (len(xyz),) or not np.issubdtype(lab.dtype, np.integer):
-            raise InputError(f"{who}: labels must be an integer array of shape ({len(xyz)},), got {lab.dtype} {lab.shape}")
+        if lab.shape != (n,) or not np.issubdtype(lab.dtype, np.integer):
+            raise InputError(f"{who}: labels must be an integer array of shape ({n},), got {lab.dtype} {lab.shape}")
         if lab.size and lab.min() < -1:
             raise InputError(f"{who}: labels must be >= -1 (-1 = ignore), got {int(lab.min())}")
-        if self.rgb is not None and np.asarray(self.rgb).shape != (len(xyz), 3):
-            raise InputError(f"{who}: rgb must have shape ({len(xyz)}, 3), got {np.asarray(self.rgb).shape}")
 
 
 @dataclass(frozen=True, eq=False)
