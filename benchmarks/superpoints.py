@@ -9,9 +9,15 @@ Prints one JSON line per case:
   "ratio": baseline / candidate}`` over a batch of demo rooms (``logosp.data.synthetic``), both
   measured in this run after one warm-up.
 
+With ``--purity`` it prints instead, for the real ScanNet sample, the count / purity (NYU40)
+/ paper-style purity mIoU (20 classes) / seconds of every indoor setting below, one JSON line
+each: the authors' values, the finer cut merged back to a target count
+(:func:`logosp.superpoints.merge_adjacent`), and Felzenszwalb at 5 and 2 cm.
+
 Usage::
 
     python benchmarks/superpoints.py [n_scenes=8] [n_points=60000] [repeats=1]
+    python benchmarks/superpoints.py --purity
 """
 
 from __future__ import annotations
@@ -66,7 +72,50 @@ def _time(fn, repeats):
     return best
 
 
+#: Indoor settings of the ``--purity`` frontier (voxel_size in metres, the rest in voxels).
+PURITY_CASES = [
+    ("authors (VCCS+RG, seed 10)", {"method": "vccs_region_growing"}),
+    *[(f"VCCS+RG seed 5 + colour RG, merged to {n}",
+       {"method": "vccs_region_growing", "seed_resolution": 5, "n_refine_iterations": 2,
+        "color_threshold": 15, "n_superpoints": n}) for n in (400, 600, 800)],
+    ("Felzenszwalb 5 cm, min 30", {"method": "felzenszwalb", "min_size": 30}),
+    ("Felzenszwalb 5 cm, min 10", {"method": "felzenszwalb", "min_size": 10}),
+    ("Felzenszwalb 2 cm, min 30", {"method": "felzenszwalb", "voxel_size": 0.02,
+                                   "normal_radius": 4.0, "min_size": 30}),
+]
+
+
+def purity_frontier():
+    from logosp.data.classes import SCANNET_NYU40_IDS
+
+    d = DATA / "scannet" / "scene0000_00"
+    if not (d / "vert.npy").is_file():
+        print(json.dumps({"case": "purity", "skipped": f"{d} not present"}))
+        return
+    v = np.load(d / "vert.npy")
+    nyu = np.load(d / "sem_label_nyu40.npy").astype(np.int64)
+    nyu = np.where(nyu == 0, -1, nyu)
+    lut = np.full(41, -1)
+    lut[list(SCANNET_NYU40_IDS)] = np.arange(20)
+    bench20 = np.where(nyu >= 0, lut[np.maximum(nyu, 0)], -1)
+    for name, kw in PURITY_CASES:
+        kw = {"voxel_size": 0.05, **kw}
+        t0 = time.process_time()
+        ids = S.compute(v[:, :3], v[:, 3:], **kw)
+        cpu = time.process_time() - t0
+        st = S.superpoint_stats(ids)
+        print(json.dumps({"case": "purity", "setting": name, "params": kw,
+                          "n_superpoints": st["n_superpoints"],
+                          "coverage": round(st["coverage"], 4),
+                          "purity_nyu40": round(S.purity(ids, nyu), 4),
+                          "purity_miou_20": round(S.purity_miou(ids, bench20, n_classes=20), 4),
+                          "cpu_s": round(cpu, 2)}), flush=True)
+
+
 def main(argv):
+    if "--purity" in argv:
+        purity_frontier()
+        return
     n_scenes = int(argv[1]) if len(argv) > 1 else 8
     n_points = int(argv[2]) if len(argv) > 2 else 60000
     repeats = int(argv[3]) if len(argv) > 3 else 1

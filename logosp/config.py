@@ -86,6 +86,12 @@ class SuperpointConfig:
     color_threshold: Optional[float] = None
     #: Also seed cloud pieces the seed grid misses (PCL leaves them unassigned).
     seed_components: bool = False
+    #: Merge neighbouring superpoints (size-weighted Ward on colour and normal) down to this
+    #: many per scene; None = off (the authors). Pair with a finer cut, e.g.
+    #: ``seed_resolution=5, n_refine_iterations=2, color_threshold=15``.
+    n_superpoints: Optional[int] = None
+    merge_color_weight: float = 1.0
+    merge_normal_weight: float = 0.5
     distance_threshold: float = 0.1
     cluster_radius: float = 0.2
     #: Superpoints with fewer points are dropped (-1).

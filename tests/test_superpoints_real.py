@@ -47,10 +47,19 @@ def test_scannet_vccs_region_growing(scannet):
     bench20 = np.where(nyu >= 0, lut[np.maximum(nyu, 0)], -1)
     assert S.purity_miou(ids, bench20, n_classes=20) >= 0.65
     assert cpu < 30.0
-    # Finer seeds, refinement and colour give purity >= 0.90 at ~1400 superpoints.
-    fine = S.compute(xyz, rgb, seed_resolution=6, n_refine_iterations=2, color_importance=3.0,
-                     color_threshold=20.0, seed_components=True)
-    assert S.purity(fine, nyu) >= 0.90
+    # Cut finer (seed 5, refinement, colour-aware region growing), then merge back (Ward on
+    # colour and normal over the voxel adjacency): measured 0.871 at 400 superpoints (the
+    # authors' values: 0.830 at 376) and 0.900 at 800 (benchmarks/superpoints.py --purity).
+    fine = dict(seed_resolution=5, n_refine_iterations=2, color_threshold=15.0)
+    few = S.compute(xyz, rgb, n_superpoints=400, **fine)
+    assert S.superpoint_stats(few)["n_superpoints"] <= 400
+    assert S.purity(few, nyu) >= S.purity(ids, nyu) + 0.03
+    t0 = time.process_time()
+    more = S.compute(xyz, rgb, n_superpoints=800, **fine)
+    assert time.process_time() - t0 < 30.0
+    assert 700 <= S.superpoint_stats(more)["n_superpoints"] <= 800
+    assert S.superpoint_stats(more)["coverage"] > 0.99
+    assert S.purity(more, nyu) >= 0.895
 
 
 @pytest.mark.slow

@@ -4,7 +4,8 @@
   the authors' default), ``"felzenszwalb"`` (ScanNet's segmentator on a kNN graph) or
   ``"ransac_euclidean"`` (outdoor: ground plane + Euclidean clusters).
 - The building blocks: :func:`estimate_normals`, :func:`vccs`, :func:`region_growing`,
-  :func:`merge_supervoxels_regions`, :func:`felzenszwalb`, :func:`read_segs_json`,
+  :func:`merge_supervoxels_regions`, :func:`merge_adjacent` (Ward merging to a target count),
+  :func:`felzenszwalb`, :func:`read_segs_json`,
   :func:`ransac_plane`, :func:`euclidean_clusters`, :func:`ground_and_clusters`.
 - Growing: :func:`grow_superpoints`, :func:`growing_schedule`, :func:`superpoint_means`.
 - Quality: :func:`purity`, :func:`purity_miou`, :func:`majority_labels`,
@@ -22,6 +23,7 @@ from logosp.superpoints.growing import (
     growing_schedule,
     superpoint_means,
 )
+from logosp.superpoints.merging import merge_adjacent, surface_features
 from logosp.superpoints.metrics import (
     boundary_recall,
     majority_labels,
@@ -51,6 +53,7 @@ __all__ = [
                                         "grow_superpoints",
                                         "growing_schedule",
                                         "majority_labels",
+                                        "merge_adjacent",
                                         "merge_supervoxels_regions",
                                         "purity",
                                         "purity_miou",
@@ -59,5 +62,6 @@ __all__ = [
                                         "region_growing",
                                         "superpoint_means",
                                         "superpoint_stats",
+                                        "surface_features",
                                         "vccs",
 ]

@@ -16,10 +16,11 @@ from logosp.superpoints._common import (
     voxelize,
 )
 from logosp.superpoints.felzenszwalb import felzenszwalb
+from logosp.superpoints.merging import merge_adjacent, surface_features
 from logosp.superpoints.normals import estimate_normals
 from logosp.superpoints.outdoor import ground_and_clusters
 from logosp.superpoints.region_growing import merge_supervoxels_regions, region_growing
-from logosp.superpoints.vccs import vccs
+from logosp.superpoints.vccs import vccs, voxel_adjacency
 
 __all__ = ["DEFAULT_PARAMS", "METHODS", "compute"]
 
@@ -33,6 +34,7 @@ DEFAULT_PARAMS = {
         "distance": "pcl", "n_refine_iterations": 0, "seed_components": False,
         "n_neighbors": 15, "smoothness_threshold": 5.0, "curvature_threshold": 1.0,
         "color_threshold": None, "min_share": 0.5,
+        "n_superpoints": None, "merge_color_weight": 1.0, "merge_normal_weight": 0.5,
     },
     "felzenszwalb": {
         "normal_radius": 3.0, "n_neighbors": 10, "threshold": 0.01, "min_size": 20,
@@ -71,6 +73,9 @@ def compute(xyz, rgb=None, normals=None, method: str = "vccs_region_growing",
     method : {"vccs_region_growing", "felzenszwalb", "ransac_euclidean"}
         ``vccs_region_growing``: VCCS supervoxels merged with region-growing regions (a
         supervoxel takes its dominant region when it covers > ``min_share`` of it), indoor.
+        With ``n_superpoints`` set, neighbouring superpoints are then merged (size-weighted
+        Ward on colour and normal, :func:`~logosp.superpoints.merge_adjacent`) down to that
+        count: cut finer (smaller ``seed_resolution``, a ``color_threshold``), merge back up.
         ``felzenszwalb``: graph segmentation on the voxels' kNN graph (ScanNet's
         segmentator, without the mesh). ``ransac_euclidean``: a RANSAC ground superpoint
         plus Euclidean clusters, outdoor.
@@ -163,4 +168,12 @@ def compute(xyz, rgb=None, normals=None, method: str = "vccs_region_growing",
                         rgb=vrgb if p["color_threshold"] is not None else None,
                         color_threshold=p["color_threshold"])
     vids = merge_supervoxels_regions(sv, rg, min_share=p["min_share"])
+    if p["n_superpoints"] is not None:
+        target = check_int("n_superpoints", p["n_superpoints"], minimum=1)
+        u, v = voxel_adjacency(cells)
+        feats = surface_features(vrgb, vn, color_weight=check_positive(
+            "merge_color_weight", p["merge_color_weight"], allow_zero=True),
+            normal_weight=check_positive("merge_normal_weight", p["merge_normal_weight"],
+                                         allow_zero=True))
+        vids = merge_adjacent(vids, u, v, feats, target, weights=counts)
     return drop_small(vids[inverse], min_points)

@@ -1,0 +1,179 @@
+"""Adjacency-constrained, size-weighted Ward agglomeration of segments: merges the most
+similar neighbouring superpoints until a target count remains.
+
+The authors' pipeline fixes the count indirectly (seed resolution, then whatever region
+growing joins). Cutting finer (smaller seeds, a colour test in region growing) and then merging
+back up to a chosen count keeps boundaries the coarse grid misses: on ScanNet scene0000_00 at
+5 cm it raises purity at ~400 superpoints from 0.83 (the authors' values) to 0.87, and reaches
+0.90 at ~800 (numbers in ``benchmarks/superpoints.py --purity``).
+
+Ward's criterion is used because it is size-aware: the cost of joining segments ``a`` and ``b``
+is ``w_a w_b / (w_a + w_b) * |mu_a - mu_b|^2`` (the rise in within-segment variance), so small
+fragments are absorbed first and two large, different surfaces are joined last. Merges only
+follow adjacency, so a superpoint stays spatially connected.
+"""
+
+from __future__ import annotations
+
+import heapq
+
+import numpy as np
+
+from logosp.exceptions import InputError
+from logosp.superpoints._common import check_int, relabel
+
+__all__ = ["merge_adjacent", "surface_features"]
+
+
+def surface_features(rgb=None, normals=None, *, color_weight: float = 1.0,
+                     normal_weight: float = 0.5) -> np.ndarray:
+    """Per-element features for :func:`merge_adjacent`: colour and an orientation-free normal.
+
+    Parameters
+    ----------
+    rgb : ndarray of shape (n, 3), optional
+        Colours on the 0..255 scale; scaled to [0, 1] and by ``color_weight``.
+    normals : ndarray of shape (n, 3), optional
+        Unit normals (zero rows = unknown). Encoded as the upper triangle of ``n n^T`` with the
+        off-diagonal terms times sqrt(2), so that the Euclidean distance of two codes is the
+        Frobenius distance of the projectors: ``n`` and ``-n`` get the same code.
+    color_weight, normal_weight : float, default=1.0, 0.5
+        Relative weights of the two parts (0.5 for normals: measured best on ScanNet).
+
+    Returns
+    -------
+    features : ndarray of shape (n, 3 + 6), (n, 3) or (n, 6), dtype float64
+    """
+    parts = []
+    if rgb is not None:
+        parts.append(np.asarray(rgb, dtype=np.float64) / 255.0 * float(color_weight))
+    if normals is not None:
+        nrm = np.asarray(normals, dtype=np.float64)
+        r2 = np.sqrt(2.0)
+        parts.append(np.stack([nrm[:, 0] ** 2, r2 * nrm[:, 0] * nrm[:, 1],
+                               r2 * nrm[:, 0] * nrm[:, 2], nrm[:, 1] ** 2,
+                               r2 * nrm[:, 1] * nrm[:, 2], nrm[:, 2] ** 2], axis=1)
+                     * float(normal_weight))
+    if not parts:
+        raise InputError("surface_features: give rgb, normals or both")
+    return np.concatenate(parts, axis=1)
+
+
+def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None) -> np.ndarray:
+    """Merge adjacent segments, cheapest Ward cost first, down to ``n_segments``.
+
+    Parameters
+    ----------
+    segment_ids : array-like of shape (n,), int
+        Segment of every element (e.g. voxel), -1 for none.
+    u, v : array-like of shape (n_edges,), int
+        Adjacent element pairs (either direction, duplicates allowed).
+    features : array-like of shape (n, d), float
+        Element features (see :func:`surface_features`); a segment is described by the
+        weighted mean of its elements'.
+    n_segments : int
+        Segments to keep. Fewer merges happen when the adjacency runs out first (pieces that
+        touch nothing else are never joined), so the result may hold more.
+    weights : array-like of shape (n,), optional
+        Element weights, e.g. points per voxel (default 1 each).
+
+    Returns
+    -------
+    ids : ndarray of shape (n,), dtype int64
+        Merged segments, contiguous from 0 in increasing order of each merged segment's
+        smallest input id; -1 kept.
+
+    Notes
+    -----
+    A lazy-deletion heap over segment pairs: O(E log E) for E segment adjacencies, seconds for
+    tens of thousands of segments. Ties break on the segment ids, so the result is
+    deterministic.
+
+    Examples
+    --------
+    >>> ids = np.array([0, 1, 2, 3])
+    >>> f = np.array([[0.0], [0.1], [5.0], [5.2]])
+    >>> merge_adjacent(ids, [0, 1, 2], [1, 2, 3], f, n_segments=2).tolist()
+    [0, 0, 1, 1]
+    """
+    ids = np.asarray(segment_ids)
+    if ids.ndim != 1 or ids.dtype.kind not in "iu":
+        raise InputError(f"segment_ids: expected a 1-d integer array, got shape {ids.shape} "
+                         f"dtype {ids.dtype}")
+    ids = ids.astype(np.int64, copy=False)
+    n = ids.shape[0]
+    feats = np.asarray(features, dtype=np.float64)
+    if feats.ndim != 2 or feats.shape[0] != n:
+        raise InputError(f"features: expected shape ({n}, d) to match segment_ids, got "
+                         f"{feats.shape}")
+    if not np.all(np.isfinite(feats)):
+        raise InputError("features: has NaN/inf values")
+    u = np.asarray(u, dtype=np.int64).ravel()
+    v = np.asarray(v, dtype=np.int64).ravel()
+    if u.shape != v.shape:
+        raise InputError(f"u, v: expected equal lengths, got {u.size} and {v.size}")
+    if u.size and (min(u.min(), v.min()) < 0 or max(u.max(), v.max()) >= n):
+        raise InputError(f"u, v: element indices must lie in [0, {n})")
+    n_segments = check_int("n_segments", n_segments, minimum=1)
+    w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64).ravel()
+    if w.shape != (n,) or not np.all(np.isfinite(w)) or (w <= 0).any():
+        raise InputError(f"weights: expected {n} positive finite values")
+
+    has = ids >= 0
+    if not has.any():
+        return ids.copy()
+    m = int(ids.max()) + 1
+    wsum = np.bincount(ids[has], weights=w[has], minlength=m)
+    fsum = np.stack([np.bincount(ids[has], weights=w[has] * feats[has, k], minlength=m)
+                     for k in range(feats.shape[1])], axis=1)
+    present = wsum > 0
+    count = int(present.sum())
+    if count <= n_segments:
+        return relabel(ids)
+
+    a, b = ids[u], ids[v]
+    keep = (a >= 0) & (b >= 0) & (a != b)
+    pairs = np.unique(np.sort(np.c_[a[keep], b[keep]], axis=1), axis=0)
+    neighbours = [set() for _ in range(m)]
+    for x, y in pairs.tolist():
+        neighbours[x].add(y)
+        neighbours[y].add(x)
+
+    def cost(x, y):
+        d = fsum[x] / wsum[x] - fsum[y] / wsum[y]
+        return wsum[x] * wsum[y] / (wsum[x] + wsum[y]) * float(d @ d)
+
+    version = [0] * m
+    heap = [(cost(x, y), x, y, 0, 0) for x, y in pairs.tolist()]
+    heapq.heapify(heap)
+    parent = np.arange(m)
+    while heap and count > n_segments:
+        _, x, y, vx, vy = heapq.heappop(heap)
+        if version[x] != vx or version[y] != vy or parent[x] != x or parent[y] != y:
+            continue  # a stale pair: one side has merged since it was pushed
+        # Keep the smaller id as the survivor (deterministic, and ids stay in scene order).
+        fsum[x] += fsum[y]
+        wsum[x] += wsum[y]
+        parent[y] = x
+        version[x] += 1
+        version[y] += 1
+        for z in neighbours[y]:
+            neighbours[z].discard(y)
+            if z != x:
+                neighbours[z].add(x)
+                neighbours[x].add(z)
+        neighbours[x].discard(y)
+        neighbours[y] = set()
+        for z in neighbours[x]:
+            lo, hi = (x, z) if x < z else (z, x)
+            heapq.heappush(heap, (cost(lo, hi), lo, hi, version[lo], version[hi]))
+        count -= 1
+    # Resolve chains of merges to their surviving root.
+    root = parent.copy()
+    while True:
+        nxt = root[root]
+        if np.array_equal(nxt, root):
+            break
+        root = nxt
+    out = np.where(has, root[np.maximum(ids, 0)], -1)
+    return relabel(out)
