@@ -5,6 +5,8 @@ Example::
     logosp superpoints --store stores/scannet --dataset scannet --workers 8
     logosp superpoints --store stores/nuscenes --method ransac_euclidean --voxel-size 0.15
     logosp superpoints --store stores/demo --param seed_resolution=8 --param n_refine_iterations=2
+    logosp superpoints --store stores/scannet --dataset scannet --param seed_resolution=5 \
+        --param n_refine_iterations=2 --param color_threshold=15 --param n_superpoints=600
 
 Ids go into each scene's ``superpoints`` array with the settings as meta; rerunning the same
 command skips the scenes already done. The report gives superpoint counts, coverage, purity
