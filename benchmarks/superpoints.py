@@ -77,7 +77,7 @@ PURITY_CASES = [
     ("authors (VCCS+RG, seed 10)", {"method": "vccs_region_growing"}),
     *[(f"VCCS+RG seed 5 + colour RG, merged to {n}",
        {"method": "vccs_region_growing", "seed_resolution": 5, "n_refine_iterations": 2,
-        "color_threshold": 15, "n_superpoints": n}) for n in (400, 600, 800)],
+        "color_threshold": 15, "n_superpoints": n}) for n in (400, 500, 600, 650, 800)],
     ("Felzenszwalb 5 cm, min 30", {"method": "felzenszwalb", "min_size": 30}),
     ("Felzenszwalb 5 cm, min 10", {"method": "felzenszwalb", "min_size": 10}),
     ("Felzenszwalb 2 cm, min 30", {"method": "felzenszwalb", "voxel_size": 0.02,

@@ -71,6 +71,36 @@ def test_deterministic_and_reaches_target_on_a_grid():
     assert np.array_equal(a, (g[:, 0] >= 15).astype(np.int64))
 
 
+def test_planarity_term_keeps_offset_parallel_surfaces_apart():
+    # A "wall" (x = 0) and a "curtain" hanging 2 units in front of it (x = 2), both in the
+    # y-z plane with identical features, joined at one edge of elements; and a third patch
+    # continuing the wall. Features alone cannot tell the curtain from the wall patch.
+    g = np.stack(np.meshgrid(np.arange(6), np.arange(6)), -1).reshape(-1, 2).astype(float)
+    wall_a = np.c_[np.zeros(36), g]
+    wall_b = np.c_[np.zeros(36), g + [6, 0]]
+    curtain = np.c_[np.full(36, 2.0), g + [0, 6]]
+    pos = np.r_[wall_a, wall_b, curtain]
+    ids = np.repeat([0, 1, 2], 36)
+    f = np.zeros((108, 1))
+    # Segment adjacency: wall_a touches wall_b and the curtain through one element each.
+    u, v = [5, 0], [36, 72]
+    flat = S.merge_adjacent(ids, u, v, f, 2, positions=pos, planarity_weight=1.0)
+    assert flat[0] == flat[36] != flat[72]
+    # Without the term the two joins cost the same (zero); ties go to the first pair, so
+    # check the cost really decides by putting the curtain first in id order.
+    ids2 = np.repeat([0, 2, 1], 36)
+    plain = S.merge_adjacent(ids2, u, v, f, 2)
+    planar = S.merge_adjacent(ids2, u, v, f, 2, positions=pos, planarity_weight=1.0)
+    assert plain[0] == plain[72] != plain[36]
+    assert planar[0] == planar[36] != planar[72]
+    with pytest.raises(InputError, match="needs positions"):
+        S.merge_adjacent(ids, u, v, f, 2, planarity_weight=1.0)
+    with pytest.raises(InputError, match="positions"):
+        S.merge_adjacent(ids, u, v, f, 2, positions=pos[:3], planarity_weight=1.0)
+    with pytest.raises(InputError, match="planarity_weight"):
+        S.merge_adjacent(ids, u, v, f, 2, positions=pos, planarity_weight=-1.0)
+
+
 def test_target_not_below_current_is_identity_up_to_relabel():
     ids = np.array([5, 5, 8, -1])
     out = S.merge_adjacent(ids, [0, 1], [1, 2], np.zeros((4, 1)), n_segments=10)

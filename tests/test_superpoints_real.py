@@ -48,16 +48,17 @@ def test_scannet_vccs_region_growing(scannet):
     assert S.purity_miou(ids, bench20, n_classes=20) >= 0.65
     assert cpu < 30.0
     # Cut finer (seed 5, refinement, colour-aware region growing), then merge back (Ward on
-    # colour and normal over the voxel adjacency): measured 0.871 at 400 superpoints (the
-    # authors' values: 0.830 at 376) and 0.900 at 800 (benchmarks/superpoints.py --purity).
-    fine = dict(seed_resolution=5, n_refine_iterations=2, color_threshold=15.0)
+    # colour and normal + plane fit, over the voxel adjacency): measured 0.885 at 400
+    # superpoints (the authors' values: 0.830 at 376) and 0.901 at 650
+    # (benchmarks/superpoints.py --purity).
+    fine = {"seed_resolution": 5, "n_refine_iterations": 2, "color_threshold": 15.0}
     few = S.compute(xyz, rgb, n_superpoints=400, **fine)
     assert S.superpoint_stats(few)["n_superpoints"] <= 400
-    assert S.purity(few, nyu) >= S.purity(ids, nyu) + 0.03
+    assert S.purity(few, nyu) >= S.purity(ids, nyu) + 0.05
     t0 = time.process_time()
-    more = S.compute(xyz, rgb, n_superpoints=800, **fine)
+    more = S.compute(xyz, rgb, n_superpoints=650, **fine)
     assert time.process_time() - t0 < 30.0
-    assert 700 <= S.superpoint_stats(more)["n_superpoints"] <= 800
+    assert 600 <= S.superpoint_stats(more)["n_superpoints"] <= 650
     assert S.superpoint_stats(more)["coverage"] > 0.99
     assert S.purity(more, nyu) >= 0.895
 

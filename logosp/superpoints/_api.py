@@ -35,6 +35,7 @@ DEFAULT_PARAMS = {
         "n_neighbors": 15, "smoothness_threshold": 5.0, "curvature_threshold": 1.0,
         "color_threshold": None, "min_share": 0.5,
         "n_superpoints": None, "merge_color_weight": 1.0, "merge_normal_weight": 0.5,
+        "merge_planarity_weight": 0.5,
     },
     "felzenszwalb": {
         "normal_radius": 3.0, "n_neighbors": 10, "threshold": 0.01, "min_size": 20,
@@ -74,8 +75,9 @@ def compute(xyz, rgb=None, normals=None, method: str = "vccs_region_growing",
         ``vccs_region_growing``: VCCS supervoxels merged with region-growing regions (a
         supervoxel takes its dominant region when it covers > ``min_share`` of it), indoor.
         With ``n_superpoints`` set, neighbouring superpoints are then merged (size-weighted
-        Ward on colour and normal, :func:`~logosp.superpoints.merge_adjacent`) down to that
-        count: cut finer (smaller ``seed_resolution``, a ``color_threshold``), merge back up.
+        Ward on colour and normal plus a plane-fit term,
+        :func:`~logosp.superpoints.merge_adjacent`) down to that count: cut finer (smaller
+        ``seed_resolution``, a ``color_threshold``), merge back up.
         ``felzenszwalb``: graph segmentation on the voxels' kNN graph (ScanNet's
         segmentator, without the mesh). ``ransac_euclidean``: a RANSAC ground superpoint
         plus Euclidean clusters, outdoor.
@@ -175,5 +177,8 @@ def compute(xyz, rgb=None, normals=None, method: str = "vccs_region_growing",
             "merge_color_weight", p["merge_color_weight"], allow_zero=True),
             normal_weight=check_positive("merge_normal_weight", p["merge_normal_weight"],
                                          allow_zero=True))
-        vids = merge_adjacent(vids, u, v, feats, target, weights=counts)
+        vids = merge_adjacent(vids, u, v, feats, target, weights=counts, positions=pos,
+                              planarity_weight=check_positive(
+                                  "merge_planarity_weight", p["merge_planarity_weight"],
+                                  allow_zero=True))
     return drop_small(vids[inverse], min_points)

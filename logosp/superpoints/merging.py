@@ -4,13 +4,16 @@ similar neighbouring superpoints until a target count remains.
 The authors' pipeline fixes the count indirectly (seed resolution, then whatever region
 growing joins). Cutting finer (smaller seeds, a colour test in region growing) and then merging
 back up to a chosen count keeps boundaries the coarse grid misses: on ScanNet scene0000_00 at
-5 cm it raises purity at ~400 superpoints from 0.83 (the authors' values) to 0.87, and reaches
-0.90 at ~800 (numbers in ``benchmarks/superpoints.py --purity``).
+5 cm it raises purity at ~400 superpoints from 0.83 (the authors' values) to 0.885 and reaches
+0.90 at ~650 (numbers in ``benchmarks/superpoints.py --purity``).
 
 Ward's criterion is used because it is size-aware: the cost of joining segments ``a`` and ``b``
-is ``w_a w_b / (w_a + w_b) * |mu_a - mu_b|^2`` (the rise in within-segment variance), so small
-fragments are absorbed first and two large, different surfaces are joined last. Merges only
-follow adjacency, so a superpoint stays spatially connected.
+is ``w_a w_b / (w_a + w_b) * |mu_a - mu_b|^2`` (the rise in within-segment variance of the
+features), so small fragments are absorbed first and two large, different surfaces are joined
+last. With positions, the rise in the union's squared distance to its best-fitting plane is
+added (``planarity_weight`` times it): a curtain hanging a few centimetres in front of a wall
+of the same colour, or a box on the floor, costs more to join than another piece of the same
+flat surface. Merges only follow adjacency, so a superpoint stays spatially connected.
 """
 
 from __future__ import annotations
@@ -59,7 +62,15 @@ def surface_features(rgb=None, normals=None, *, color_weight: float = 1.0,
     return np.concatenate(parts, axis=1)
 
 
-def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None) -> np.ndarray:
+def _plane_sse(w, sx, sxx):
+    """Weighted squared distance of a point set to its best plane, from its moments."""
+    mu = sx / w
+    cov = sxx / w - np.outer(mu, mu)
+    return w * max(float(np.linalg.eigvalsh(cov)[0]), 0.0)
+
+
+def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None,
+                   positions=None, planarity_weight: float = 0.0) -> np.ndarray:
     """Merge adjacent segments, cheapest Ward cost first, down to ``n_segments``.
 
     Parameters
@@ -76,6 +87,12 @@ def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None) -
         touch nothing else are never joined), so the result may hold more.
     weights : array-like of shape (n,), optional
         Element weights, e.g. points per voxel (default 1 each).
+    positions : array-like of shape (n, 3), optional
+        Element positions, for the planarity term.
+    planarity_weight : float, default=0.0
+        Weight of the rise in squared plane-fit distance (in squared units of ``positions``,
+        times the weights) added to the Ward cost; 0 turns it off. ``compute`` uses 0.5 on
+        voxel-unit positions.
 
     Returns
     -------
@@ -118,6 +135,16 @@ def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None) -
     w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64).ravel()
     if w.shape != (n,) or not np.all(np.isfinite(w)) or (w <= 0).any():
         raise InputError(f"weights: expected {n} positive finite values")
+    lam = float(planarity_weight)
+    if not np.isfinite(lam) or lam < 0:
+        raise InputError(f"planarity_weight: must be a finite number >= 0, got {planarity_weight}")
+    if lam > 0:
+        if positions is None:
+            raise InputError("planarity_weight > 0 needs positions")
+        pos = np.asarray(positions, dtype=np.float64)
+        if pos.shape != (n, 3) or not np.all(np.isfinite(pos)):
+            raise InputError(f"positions: expected finite values of shape ({n}, 3), got "
+                             f"{pos.shape}")
 
     has = ids >= 0
     if not has.any():
@@ -126,6 +153,16 @@ def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None) -
     wsum = np.bincount(ids[has], weights=w[has], minlength=m)
     fsum = np.stack([np.bincount(ids[has], weights=w[has] * feats[has, k], minlength=m)
                      for k in range(feats.shape[1])], axis=1)
+    if lam > 0:
+        # Plane-fit moments per segment, centred on the cloud to keep the sums well scaled.
+        pc = pos[has] - pos[has].mean(axis=0)
+        wh = w[has]
+        psum = np.stack([np.bincount(ids[has], weights=wh * pc[:, k], minlength=m)
+                         for k in range(3)], axis=1)
+        ppsum = np.stack([np.bincount(ids[has], weights=wh * pc[:, k] * pc[:, q], minlength=m)
+                          for k in range(3) for q in range(3)], axis=1).reshape(m, 3, 3)
+        sse = np.array([_plane_sse(wsum[x], psum[x], ppsum[x]) if wsum[x] > 0 else 0.0
+                        for x in range(m)])
     present = wsum > 0
     count = int(present.sum())
     if count <= n_segments:
@@ -141,7 +178,11 @@ def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None) -
 
     def cost(x, y):
         d = fsum[x] / wsum[x] - fsum[y] / wsum[y]
-        return wsum[x] * wsum[y] / (wsum[x] + wsum[y]) * float(d @ d)
+        c = wsum[x] * wsum[y] / (wsum[x] + wsum[y]) * float(d @ d)
+        if lam > 0:
+            union = _plane_sse(wsum[x] + wsum[y], psum[x] + psum[y], ppsum[x] + ppsum[y])
+            c += lam * (union - sse[x] - sse[y])
+        return c
 
     version = [0] * m
     heap = [(cost(x, y), x, y, 0, 0) for x, y in pairs.tolist()]
@@ -154,6 +195,10 @@ def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None) -
         # Keep the smaller id as the survivor (deterministic, and ids stay in scene order).
         fsum[x] += fsum[y]
         wsum[x] += wsum[y]
+        if lam > 0:
+            psum[x] += psum[y]
+            ppsum[x] += ppsum[y]
+            sse[x] = _plane_sse(wsum[x], psum[x], ppsum[x])
         parent[y] = x
         version[x] += 1
         version[y] += 1
