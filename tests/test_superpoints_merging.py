@@ -27,7 +27,8 @@ def test_merges_most_similar_neighbours_first():
 def test_only_adjacent_segments_merge():
     # Elements 0 and 2 are identical but not adjacent; 1 sits between them and is far.
     f = np.array([[0.0], [10.0], [0.0]])
-    out = S.merge_adjacent(np.arange(3), [0], [1], f, n_segments=1)
+    with pytest.warns(UserWarning, match="adjacency ran out with 2 segments"):
+        out = S.merge_adjacent(np.arange(3), [0], [1], f, n_segments=1)
     # 0-1 is the only edge: one merge, and 2 (touching nothing) stays alone.
     assert out.tolist() == [0, 0, 1]
 
@@ -52,9 +53,23 @@ def test_dropped_elements_and_ids_over_elements():
     ids = np.array([3, 3, -1, 7, 7, 9])
     f = np.array([[0.0], [0.0], [0.0], [0.1], [0.1], [8.0]])
     u, v = _strip(6)
-    out = S.merge_adjacent(ids, u, v, f, n_segments=1)
+    with pytest.warns(UserWarning, match="adjacency ran out"):
+        out = S.merge_adjacent(ids, u, v, f, n_segments=1)
     # 3 and 7 only touch through the dropped element 2: they cannot merge; 7 and 9 can.
     assert out.tolist() == [0, 0, -1, 1, 1, 1]
+
+
+def test_light_fragments_do_not_count_towards_the_target():
+    # Two heavy segments (weight 50) and an isolated light fragment (weight 1) touching
+    # nothing: asked for 2, nothing merges (the fragment is dropped later by min_points)...
+    ids = np.array([0, 1, 2])
+    f = np.array([[0.0], [9.0], [0.0]])
+    w = np.array([50.0, 50.0, 1.0])
+    assert S.merge_adjacent(ids, [0], [1], f, 2, weights=w, min_weight=10).tolist() == [0, 1, 2]
+    # ... while counting it forces the two different heavy segments together.
+    assert S.merge_adjacent(ids, [0], [1], f, 2, weights=w).tolist() == [0, 0, 1]
+    with pytest.raises(InputError, match="min_weight"):
+        S.merge_adjacent(ids, [0], [1], f, 2, weights=w, min_weight=-1)
 
 
 def test_deterministic_and_reaches_target_on_a_grid():
@@ -150,3 +165,23 @@ def test_compute_merges_to_the_requested_count():
     assert S.purity(merged, lab) > 0.97
     with pytest.raises(InputError, match="n_superpoints"):
         S.compute(xyz, rgb, n_superpoints=0)
+
+
+def test_compute_merge_on_a_sparse_synthetic_room():
+    # 20k points over a furnished room: voxels of one surface often do not touch, and some
+    # voxels get no normal (NaN from a degenerate neighbourhood). With the 26-adjacency the
+    # merge runs out of links (and says so); linking voxels within 3 units reaches the target.
+    from logosp.data.synthetic import make_room
+
+    room = make_room(0, n_points=20000, n_frames=1, image_size=(24, 32))
+    fine = {"seed_resolution": 5, "n_refine_iterations": 2, "color_threshold": 15,
+            "seed_components": True}
+    with pytest.warns(UserWarning, match="merge_radius"):
+        S.compute(room.xyz, room.rgb, n_superpoints=120, **fine)
+    ids = S.compute(room.xyz, room.rgb, n_superpoints=120, merge_radius=3.0, **fine)
+    st = S.superpoint_stats(ids)
+    assert st["n_superpoints"] == 120 and st["coverage"] > 0.98
+    unmerged = S.compute(room.xyz, room.rgb, **fine)
+    # Merging absorbs the fragments that would be dropped, at no loss of purity beyond noise.
+    assert st["coverage"] > S.superpoint_stats(unmerged)["coverage"] + 0.1
+    assert S.purity(ids, room.labels) > S.purity(unmerged, room.labels) - 0.03

@@ -4,6 +4,7 @@ authors prepare them (voxelise, segment the voxels, map back, drop small superpo
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from logosp.exceptions import InputError
 from logosp.superpoints._common import (
@@ -35,7 +36,7 @@ DEFAULT_PARAMS = {
         "n_neighbors": 15, "smoothness_threshold": 5.0, "curvature_threshold": 1.0,
         "color_threshold": None, "min_share": 0.5,
         "n_superpoints": None, "merge_color_weight": 1.0, "merge_normal_weight": 0.5,
-        "merge_planarity_weight": 0.5,
+        "merge_planarity_weight": 0.5, "merge_radius": None,
     },
     "felzenszwalb": {
         "normal_radius": 3.0, "n_neighbors": 10, "threshold": 0.01, "min_size": 20,
@@ -77,7 +78,8 @@ def compute(xyz, rgb=None, normals=None, method: str = "vccs_region_growing",
         With ``n_superpoints`` set, neighbouring superpoints are then merged (size-weighted
         Ward on colour and normal plus a plane-fit term,
         :func:`~logosp.superpoints.merge_adjacent`) down to that count: cut finer (smaller
-        ``seed_resolution``, a ``color_threshold``), merge back up.
+        ``seed_resolution``, a ``color_threshold``), merge back up. Merges follow the voxels'
+        26-adjacency, or links within ``merge_radius`` voxels when set (sparse clouds).
         ``felzenszwalb``: graph segmentation on the voxels' kNN graph (ScanNet's
         segmentator, without the mesh). ``ransac_euclidean``: a RANSAC ground superpoint
         plus Euclidean clusters, outdoor.
@@ -172,13 +174,20 @@ def compute(xyz, rgb=None, normals=None, method: str = "vccs_region_growing",
     vids = merge_supervoxels_regions(sv, rg, min_share=p["min_share"])
     if p["n_superpoints"] is not None:
         target = check_int("n_superpoints", p["n_superpoints"], minimum=1)
-        u, v = voxel_adjacency(cells)
-        feats = surface_features(vrgb, vn, color_weight=check_positive(
-            "merge_color_weight", p["merge_color_weight"], allow_zero=True),
-            normal_weight=check_positive("merge_normal_weight", p["merge_normal_weight"],
-                                         allow_zero=True))
+        if p["merge_radius"] is None:
+            u, v = voxel_adjacency(cells)
+        else:
+            # Sparse clouds: voxels of one surface need not touch, so link those within a radius.
+            radius = check_positive("merge_radius", p["merge_radius"])
+            pairs = cKDTree(pos).query_pairs(radius, output_type="ndarray")
+            u, v = pairs[:, 0], pairs[:, 1]
+        w_c = check_positive("merge_color_weight", p["merge_color_weight"], allow_zero=True)
+        w_n = check_positive("merge_normal_weight", p["merge_normal_weight"], allow_zero=True)
+        w_p = check_positive("merge_planarity_weight", p["merge_planarity_weight"],
+                             allow_zero=True)
+        # Voxels whose neighbourhood gave no normal (NaN) count as unknown (a zero code).
+        feats = surface_features(vrgb, np.nan_to_num(vn, nan=0.0), color_weight=w_c,
+                                 normal_weight=w_n)
         vids = merge_adjacent(vids, u, v, feats, target, weights=counts, positions=pos,
-                              planarity_weight=check_positive(
-                                  "merge_planarity_weight", p["merge_planarity_weight"],
-                                  allow_zero=True))
+                              planarity_weight=w_p, min_weight=min_points)
     return drop_small(vids[inverse], min_points)

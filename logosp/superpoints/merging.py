@@ -19,6 +19,7 @@ flat surface. Merges only follow adjacency, so a superpoint stays spatially conn
 from __future__ import annotations
 
 import heapq
+import warnings
 
 import numpy as np
 
@@ -70,7 +71,8 @@ def _plane_sse(w, sx, sxx):
 
 
 def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None,
-                   positions=None, planarity_weight: float = 0.0) -> np.ndarray:
+                   positions=None, planarity_weight: float = 0.0,
+                   min_weight: float = 0.0) -> np.ndarray:
     """Merge adjacent segments, cheapest Ward cost first, down to ``n_segments``.
 
     Parameters
@@ -83,8 +85,9 @@ def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None,
         Element features (see :func:`surface_features`); a segment is described by the
         weighted mean of its elements'.
     n_segments : int
-        Segments to keep. Fewer merges happen when the adjacency runs out first (pieces that
-        touch nothing else are never joined), so the result may hold more.
+        Segments of at least ``min_weight`` to keep. Fewer merges happen when the adjacency
+        runs out first (pieces that touch nothing else are never joined), so the result may
+        hold more.
     weights : array-like of shape (n,), optional
         Element weights, e.g. points per voxel (default 1 each).
     positions : array-like of shape (n, 3), optional
@@ -93,6 +96,10 @@ def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None,
         Weight of the rise in squared plane-fit distance (in squared units of ``positions``,
         times the weights) added to the Ward cost; 0 turns it off. ``compute`` uses 0.5 on
         voxel-unit positions.
+    min_weight : float, default=0.0
+        Segments lighter than this do not count towards ``n_segments`` (``compute`` passes its
+        ``min_points``, below which a superpoint is dropped afterwards): isolated fragments
+        that can merge with nothing then do not force the connected ones to over-merge.
 
     Returns
     -------
@@ -163,8 +170,10 @@ def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None,
                           for k in range(3) for q in range(3)], axis=1).reshape(m, 3, 3)
         sse = np.array([_plane_sse(wsum[x], psum[x], ppsum[x]) if wsum[x] > 0 else 0.0
                         for x in range(m)])
-    present = wsum > 0
-    count = int(present.sum())
+    min_weight = float(min_weight)
+    if not np.isfinite(min_weight) or min_weight < 0:
+        raise InputError(f"min_weight: must be a finite number >= 0, got {min_weight}")
+    count = int(((wsum > 0) & (wsum >= min_weight)).sum())
     if count <= n_segments:
         return relabel(ids)
 
@@ -193,6 +202,8 @@ def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None,
         if version[x] != vx or version[y] != vy or parent[x] != x or parent[y] != y:
             continue  # a stale pair: one side has merged since it was pushed
         # Keep the smaller id as the survivor (deterministic, and ids stay in scene order).
+        count -= int(wsum[x] >= min_weight) + int(wsum[y] >= min_weight)
+        count += int(wsum[x] + wsum[y] >= min_weight)
         fsum[x] += fsum[y]
         wsum[x] += wsum[y]
         if lam > 0:
@@ -212,7 +223,11 @@ def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None,
         for z in neighbours[x]:
             lo, hi = (x, z) if x < z else (z, x)
             heapq.heappush(heap, (cost(lo, hi), lo, hi, version[lo], version[hi]))
-        count -= 1
+    if count > n_segments:
+        warnings.warn(f"merge_adjacent: the adjacency ran out with {count} segments left "
+                      f"(asked for {n_segments}): every connected piece is now one segment. "
+                      f"Link more elements (compute(..., merge_radius=3) for sparse clouds) "
+                      f"or ask for more segments.", UserWarning, stacklevel=2)
     # Resolve chains of merges to their surviving root.
     root = parent.copy()
     while True:
