@@ -92,6 +92,9 @@ class SuperpointConfig:
     n_superpoints: Optional[int] = None
     merge_color_weight: float = 1.0
     merge_normal_weight: float = 0.5
+    merge_planarity_weight: float = 0.5
+    #: Link voxels within this many voxel units for the merge (sparse clouds); None = touching.
+    merge_radius: Optional[float] = None
     distance_threshold: float = 0.1
     cluster_radius: float = 0.2
     #: Superpoints with fewer points are dropped (-1).
@@ -178,10 +181,14 @@ class SegmentConfig:
     lr: float = 1e-4
     #: Scale of the cosine logits (5 ScanNet, 3 S3DIS and nuScenes).
     logit_scale: float = 5.0
-    #: Learning-rate schedule: "constant" (paper) or "poly" (authors' code, power 0.9).
+    #: Learning-rate schedule: "constant" (paper) or "poly" (authors' code, power 0.9); with
+    #: rounds, the poly decay spans each round (every round starts a fresh optimiser).
     schedule: str = "constant"
     #: The authors' ScanNet elastic distortion during segmentation (the paper names none).
     elastic: bool = False
+    #: Train the classifier (initialised from the round's unit centroids) with the network,
+    #: as the authors' ``train_Seg_ScanNet.py``; False keeps the centroids fixed (paper).
+    train_centroids: bool = False
     #: Points beyond this range are ignored (nuScenes: 50 m); None = no limit.
     max_range: Optional[float] = None
 
@@ -276,12 +283,20 @@ _DEMO = Config(
     superpoints=SuperpointConfig(seed_resolution=8.0, n_refine_iterations=2,
                                  color_importance=3.0, color_threshold=20.0,
                                  seed_components=True),
-    # Two rounds of 12 epochs; batch 2 gives more steps per second of CPU than batch 8
-    # (measured on 20 rooms: held-out mIoU 26.8 against 25.5 with 2 x 8 epochs).
-    growing=GrowingConfig(m_first=40, m_last=20, rounds=2, epochs_per_round=12, regrow=True),
+    # Three rounds of 13 epochs, superpoints 40 -> 30 -> 20; batch 2 gives more steps per
+    # second of CPU than batch 8. Measured on 20 rooms (held-out network / last pseudo-labels
+    # mIoU, seeds 0 and 1, with the classifier and schedule below): 2 x 12 epochs 31.2 / 29.7
+    # and 29.6 / 30.0; 3 x 13 epochs 33.7 / 33.0 and 34.0 / 34.8 (the paper's 4 x 10: seed 1
+    # 32.3 / 34.6).
+    growing=GrowingConfig(m_first=40, m_last=20, rounds=3, epochs_per_round=13, regrow=True),
     grouper=GrouperConfig(n_classes=12, n_groups=30, gamma=1.0),
     distill=DistillConfig(voxel_size=0.05, epochs=10, batch_size=2, lr=1e-3),
-    segment=SegmentConfig(epochs=24, batch_size=2, lr=1e-3, logit_scale=5.0),
+    # The authors' code's trained classifier and PolyLR (per round) instead of the paper's
+    # fixed centroids and constant rate: on the few steps the demo affords they matter most
+    # (seed 0, 2 x 12 epochs, held-out mIoU: fixed + constant 26.8, trained + constant 30.0,
+    # trained + poly 31.2).
+    segment=SegmentConfig(epochs=39, batch_size=2, lr=1e-3, logit_scale=5.0, schedule="poly",
+                          train_centroids=True),
 )
 
 
@@ -301,7 +316,8 @@ PRESETS = {
     # ScanNet script: cluster once at 40 superpoints; segmentation batch 10, seed 2022.
     "scannet-authors_code": R(_authors(_SCANNET, regrow=False, m_first=40, m_last=40),
                               seed=2022, segment=R(_SCANNET.segment, batch_size=10,
-                                                   schedule="poly", elastic=True)),
+                                                   schedule="poly", elastic=True,
+                                                   train_centroids=True)),
     "s3dis-paper": _S3DIS,
     # S3DIS script re-clusters every 10 epochs: 80 -> 70 -> ... -> 40.
     "s3dis-authors_code": _authors(_S3DIS, regrow=True, m_first=80, m_last=40, rounds=5),

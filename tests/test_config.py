@@ -23,6 +23,7 @@ def test_paper_vs_authors_values():
     assert paper.growing.schedule() == [80, 70, 60, 50, 40]
     assert code.growing.schedule() == [40]
     assert code.seed == 2022 and code.segment.batch_size == 10
+    assert code.segment.train_centroids and not paper.segment.train_centroids
     assert get_preset("s3dis-authors_code").growing.schedule() == [80, 70, 60, 50, 40]
     assert get_preset("s3dis").grouper.n_groups == 10
     assert get_preset("nuscenes").projection.depth_ratio is None

@@ -80,9 +80,12 @@ def test_kill_and_resume_gives_the_same_metrics(tmp_path):
     shutil.copytree(ref / "store", out / "store")
     proc = _demo(out, background=True)
     ck = out / "train" / "checkpoint.pt"
+    hist = out / "train" / "history.csv"
     deadline = time.time() + 600
     while time.time() < deadline and proc.poll() is None:
-        if ck.is_file() and (out / "train" / "history.csv").read_text().count("\n") >= 2:
+        # The checkpoint is written just before the history: poll both (each is replaced
+        # atomically, so a file that exists reads whole).
+        if ck.is_file() and hist.is_file() and hist.read_text().count("\n") >= 2:
             break
         time.sleep(0.2)
     assert proc.poll() is None, "the run finished before it could be killed"

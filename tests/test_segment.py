@@ -76,6 +76,44 @@ def test_authors_code_variant_trains_the_centroids_with_poly_schedule():
     assert res.history[-1]["lr"] < 1e-3
 
 
+def test_res16fpn_cosine_logits_equal_those_of_its_features():
+    """The fused path (logits in the hidden width) gives the plain path's values and
+    gradients, also with a large head bias."""
+    torch.manual_seed(0)
+    net = Res16FPN18(out_channels=16, planes=(8, 8, 16, 16))
+    torch.nn.init.normal_(net.head.bias, std=0.5)
+    batch = prepare_segment_batch([_scene(seed=0)], 3, random_state=0)
+    grads = []
+    for fused in (False, True):
+        net.zero_grad()
+        cent = torch.randn(3, 16, generator=torch.Generator().manual_seed(1), requires_grad=True)
+        if fused:
+            z = net(batch.inputs, cosine_to=cent, scale=5.0)
+        else:
+            z = cosine_logits(net(batch.inputs), cent, 5.0)
+        (z ** 2).sum().backward()
+        grads.append((z.detach(), cent.grad, [p.grad.clone() for p in net.parameters()]))
+    (z0, c0, p0), (z1, c1, p1) = grads
+    torch.testing.assert_close(z1, z0, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(c1, c0, rtol=1e-3, atol=1e-5)
+    for a, b in zip(p0, p1):  # float32 rounding differs: compare at each tensor's scale
+        assert float((b - a).abs().max()) <= 1e-3 * float(a.abs().max()) + 1e-7
+    with pytest.raises(InputError, match="cosine_to"):
+        net(batch.inputs, cosine_to=torch.ones(3, 8))
+
+
+def test_a_given_centroid_parameter_is_trained_in_place():
+    torch.manual_seed(0)
+    net = Res16FPN18(out_channels=8)
+    cent = torch.nn.Parameter(F.normalize(torch.randn(3, 8), dim=1))
+    start = cent.detach().clone()
+    opt = torch.optim.Adam(list(net.parameters()) + [cent], lr=1e-2)
+    res = train_segmentation(net, [_scene(seed=0)], cent, epochs=2, batch_size=1, train_centroids=True,
+                             optimizer=opt, random_state=0, show_progress=False)
+    assert not torch.allclose(cent.detach(), start)
+    torch.testing.assert_close(res.centroids, F.normalize(cent.detach(), dim=1))
+
+
 def test_point_features_are_per_point_and_restore_the_mode():
     torch.manual_seed(0)
     net = Res16FPN18(out_channels=8).train()
@@ -99,3 +137,35 @@ def test_segmentation_validation():
         SegmentItem(xyz=it.xyz, labels=np.full(len(it.xyz), -2), rgb=it.rgb)
     with pytest.raises(InputError, match="training split is empty"):
         train_segmentation(net, [], np.ones((3, 8), np.float32), epochs=1)
+
+
+def _ddp_rank(rank, world, port, out):
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
+    try:
+        torch.set_num_threads(1)
+        torch.manual_seed(0)
+        net = torch.nn.parallel.DistributedDataParallel(Res16FPN18(out_channels=8, planes=(8, 8, 16, 16)))
+        cent = np.random.default_rng(0).standard_normal((3, 8)).astype(np.float32)
+        # Different scenes per rank: without the all-reduce the classifiers would diverge.
+        res = train_segmentation(net, [_scene(seed=rank)], cent, epochs=2, batch_size=1, lr=1e-2,
+                                 train_centroids=True, random_state=0, show_progress=False)
+        torch.save(res.centroids, f"{out}/c{rank}.pt")
+    finally:
+        dist.destroy_process_group()
+
+
+def test_trained_centroids_stay_equal_across_ddp_ranks(tmp_path):
+    import socket
+
+    import torch.multiprocessing as mp
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    mp.spawn(_ddp_rank, args=(2, port, str(tmp_path)), nprocs=2, join=True)
+    c0, c1 = (torch.load(tmp_path / f"c{r}.pt") for r in range(2))
+    torch.testing.assert_close(c0, c1, rtol=0, atol=0)
+    start = F.normalize(torch.from_numpy(np.random.default_rng(0).standard_normal((3, 8)).astype(np.float32)), dim=1)
+    assert not torch.allclose(c0, start)

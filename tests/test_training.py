@@ -10,7 +10,7 @@ from logosp.distributed.train import fit
 from logosp.exceptions import ConfigError, InputError
 from logosp.pipeline.demo import run_demo
 from logosp.training.checkpoint import load_checkpoint
-from logosp.training.method import TrainSpec, _shard, check_spec, plan
+from logosp.training.method import TrainSpec, _shard, check_spec, load_pseudo_labels, plan
 
 TINY = dict(n_scenes=3, n_val=1, n_points=5000, n_frames=4, image_size=(60, 80),
             verbose=False)
@@ -58,19 +58,24 @@ def test_plan_and_shard():
 
 
 def test_fit_then_resume_is_identical(tiny_store, tmp_path):
-    full = _spec(tiny_store, tmp_path / "full")
+    # The paper's fixed centroids here; the trained classifier has its own test below.
+    fixed = ["segment.train_centroids=false"]
+    full = _spec(tiny_store, tmp_path / "full", overrides=fixed)
     summary = fit(full, log=lambda *a: None, show_progress=False)
     assert len(summary["pseudo_labels"]) == 2
     m = summary["pseudo_labels"][-1]["metrics"]
     assert 0 < m["mIoU"] <= 1 and 0 < m["OA"] <= 1
     ref = load_checkpoint(tmp_path / "full/checkpoint.pt")
     assert (ref["phase"], ref["round"], ref["epoch"]) == ("segment", 1, 1)
+    # The paper: the last round's grouping centroids are the classifier, unchanged.
+    np.testing.assert_array_equal(ref["centroids"], load_pseudo_labels(tmp_path / "full", 1)[1])
+    assert ref["centroid_weights"] is None
     hist = (tmp_path / "full/history.csv").read_text().splitlines()
     assert hist[0].startswith("phase,round,epoch,loss") and len(hist) == 1 + 4
     assert list((tmp_path / "full/tensorboard").glob("events.out.tfevents.*"))
 
     # Interrupt the second run after its first distillation epoch, then resume.
-    part = _spec(tiny_store, tmp_path / "part")
+    part = _spec(tiny_store, tmp_path / "part", overrides=fixed)
 
     class Stop(Exception):
         pass
@@ -101,6 +106,52 @@ def test_fit_then_resume_is_identical(tiny_store, tmp_path):
     # A finished run resumes to nothing.
     again = fit(part, resume=True, log=lambda *a: None, show_progress=False)
     assert again["seconds"] == {}
+
+
+def _stop_at(phase, r, epoch):
+    """Patch ``save_checkpoint`` to raise after saving ``(phase, r, epoch)``; returns undo."""
+    import logosp.training.method as method
+
+    class Stop(Exception):
+        pass
+
+    real = method.save_checkpoint
+
+    def save_then_stop(run_dir, state):
+        real(run_dir, state)
+        if (state["phase"], state["round"], state["epoch"]) == (phase, r, epoch):
+            raise Stop
+
+    method.save_checkpoint = save_then_stop
+    return Stop, lambda: setattr(method, "save_checkpoint", real)
+
+
+def test_trained_centroids_switch_and_resume_mid_round(tiny_store, tmp_path):
+    """``segment.train_centroids`` (the authors' code): the classifier starts at the round's
+    centroids and moves; a run killed inside a round resumes to the same weights."""
+    over = ["segment.train_centroids=true", "segment.epochs=4", "growing.epochs_per_round=2"]
+    full = _spec(tiny_store, tmp_path / "full", overrides=over)
+    fit(full, log=lambda *a: None, show_progress=False)
+    ref = load_checkpoint(tmp_path / "full/checkpoint.pt")
+    grouped = load_pseudo_labels(tmp_path / "full", 1)[1]
+    grouped = grouped / np.linalg.norm(grouped, axis=1, keepdims=True)
+    np.testing.assert_allclose(np.linalg.norm(ref["centroids"], axis=1), 1.0, rtol=1e-5)
+    assert np.abs(ref["centroids"] - grouped).max() > 1e-4
+    assert ref["centroid_weights"].shape == ref["centroids"].shape
+
+    part = _spec(tiny_store, tmp_path / "part", overrides=over)
+    Stop, undo = _stop_at("segment", 1, 1)
+    try:
+        with pytest.raises(Stop):
+            fit(part, log=lambda *a: None, show_progress=False)
+    finally:
+        undo()
+    fit(part, resume=True, log=lambda *a: None, show_progress=False)
+    got = load_checkpoint(tmp_path / "part/checkpoint.pt")
+    assert torch.equal(ref["centroid_weights"], got["centroid_weights"])
+    np.testing.assert_array_equal(ref["centroids"], got["centroids"])
+    for k, v in ref["model"].items():
+        assert torch.equal(v, got["model"][k]), k
 
 
 def test_bad_configuration_fails_before_work(tiny_store, tmp_path):

@@ -167,15 +167,39 @@ class Res16FPN18(nn.Module):
         S, S_coo = x.manager.upsampling_matrix(tuple(lv.stride for lv in levels))
         return _Upsample.apply(G, S, S_coo)
 
-    def forward(self, x: SparseTensor) -> torch.Tensor:
-        """Per-voxel output features.
+    def forward(self, x: SparseTensor, cosine_to: torch.Tensor | None = None, scale: float = 1.0) -> torch.Tensor:
+        """Per-voxel output features, or their scaled cosines to a few unit vectors.
 
         Parameters
         ----------
         x : SparseTensor at stride 1 with ``in_channels`` features
+        cosine_to : Tensor of shape (n_classes, out_channels), optional
+            Class centroids (normalised here). When given, the output is
+            ``scale * cos(f_v, c_k)`` for every voxel ``v`` and centroid ``k``, computed without
+            the (n_voxels, out_channels) features: the head is linear, ``f = W h + b`` with
+            ``W = Q R`` (reduced QR), so ``f = Q u + b_perp`` with ``u = R h + Q^T b`` and
+            ``b_perp = b - Q Q^T b`` orthogonal to ``Q``; hence ``|f|^2 = |u|^2 + |b_perp|^2``
+            and ``f . c = u . Q^T c + b_perp . c``, all in the 128-d hidden width. The
+            segmentation loss needs only these logits; passing the centroids through
+            ``forward`` keeps data-parallel wrappers (DDP) in the loop.
+        scale : float, default=1.0
+            Logit scale (with ``cosine_to``).
 
         Returns
         -------
-        Tensor of shape (n_voxels, out_channels), one row per input voxel, in ``x.coords`` order
+        Tensor of shape (n_voxels, out_channels), or (n_voxels, n_classes) with ``cosine_to``;
+        one row per input voxel, in ``x.coords`` order
         """
-        return self.head(self.forward_hidden(x))
+        h = self.forward_hidden(x)
+        if cosine_to is None:
+            return self.head(h)
+        if cosine_to.ndim != 2 or cosine_to.shape[1] != self.out_channels:
+            raise InputError(f"cosine_to: expected shape (n_classes, {self.out_channels}), got {tuple(cosine_to.shape)}")
+        c = torch.nn.functional.normalize(cosine_to, dim=1)
+        W, b = self.head.weight, self.head.bias
+        Q, R = torch.linalg.qr(W)  # W: (out, hidden) = Q (out, hidden) R (hidden, hidden)
+        qb = Q.t() @ b
+        b_perp = b - Q @ qb
+        u = torch.addmm(qb, h, R.t())
+        norm = torch.sqrt((u * u).sum(1, keepdim=True) + b_perp.dot(b_perp)).clamp_min(1e-12)
+        return (scale * torch.addmm(c @ b_perp, u, (c @ Q).t())) / norm

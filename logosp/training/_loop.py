@@ -82,8 +82,13 @@ def run_epochs(
     end_epoch: int,
     callback: Callable[[dict], None] | None,
     show_progress: bool,
+    after_backward: Callable[[], None] | None = None,
 ) -> list[dict]:
-    """Run epochs ``start_epoch .. end_epoch-1``; ``step_fn(items, rng)`` returns the batch loss."""
+    """Run epochs ``start_epoch .. end_epoch-1``; ``step_fn(items, rng)`` returns the batch loss.
+
+    ``after_backward``, when given, runs between the backward pass and the optimiser step
+    (e.g. to average across ranks the gradient of a parameter that DDP does not own).
+    """
     history = []
     n = len(scenes)
     n_batches = math.ceil(n / batch_size)
@@ -101,6 +106,8 @@ def run_epochs(
             loss = step_fn(items, rng)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            if after_backward is not None:
+                after_backward()
             optimizer.step()
             if scheduler is not None:
                 scheduler.step()

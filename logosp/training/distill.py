@@ -199,7 +199,10 @@ def prepare_distill_batch(
         random_state=random_state, device=device,
     )
     dev = vox.coords.device
-    t = torch.from_numpy(np.concatenate([np.asarray(it.target) for it in items]).astype(np.float32, copy=False)).to(dev)
+    # Concatenate in the stored dtype and widen in torch: numpy's float16 -> float32 cast has
+    # no SIMD path and took ~0.17 s of a 0.85 s step on 2 demo rooms; torch's takes ~0.03 s
+    # (bit-identical values).
+    t = torch.from_numpy(np.concatenate([np.asarray(it.target) for it in items])).to(device=dev, dtype=torch.float32)
     hv = torch.from_numpy(np.concatenate([np.asarray(it.has_view) for it in items])).to(dev)
     n_viewed = int(hv.sum())
     t_unit = F.normalize(t, dim=1) * hv[:, None].to(t.dtype)

@@ -3,8 +3,11 @@
 One *plan* lists the phases in order: ``("distill", -1)`` then ``("segment", r)`` for each
 round ``r`` of the growing schedule. Before round ``r`` trains, its pseudo-labels are made
 from the latest network: per-scene superpoints grown to ``M_r`` on the network's features,
-all superpoints of the training split grouped in the graph-frequency domain, class
-centroids fixed, points labelled from their superpoint.
+all superpoints of the training split grouped in the graph-frequency domain, points labelled
+from their superpoint. The round's class centroids are the classifier: fixed (the paper) or,
+with ``segment.train_centroids``, trained with the network from there (the authors' code);
+each round starts a fresh Adam, and ``segment.schedule="poly"`` decays its learning rate over
+that round's epochs.
 
 Everything a phase needs is on disk in ``run_dir``: ``checkpoint.pt`` (written atomically
 after every epoch), ``pseudo_r{r}.npz`` (pseudo-labels and centroids of round ``r``) and
@@ -25,6 +28,7 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from logosp.config import Config, config_to_dict
 from logosp.data.store import SceneStore
@@ -230,7 +234,19 @@ def run_phase(spec: TrainSpec, phase: str, r: int, *, rank: int = 0, world: int 
     # Equal global batch: each rank takes its share of the configured batch size.
     batch = max(1, p_cfg.batch_size // world)
     lr = p_cfg.lr
-    opt = make_adam(net.parameters(), lr)
+    centroids = None
+    train_c = phase == "segment" and cfg.segment.train_centroids
+    if phase == "segment":
+        labels, centroids, _ = load_pseudo_labels(run_dir, r)
+        if train_c:
+            # The authors' classifier: initialised from the round's unit centroids, trained
+            # with the network; a resumed round continues from the raw weights it saved.
+            init = (state["centroid_weights"] if same_phase
+                    else F.normalize(torch.as_tensor(np.asarray(centroids, np.float32)), dim=1))
+            device = next(model.parameters()).device
+            centroids = torch.nn.Parameter(
+                torch.as_tensor(init, dtype=torch.float32).clone().to(device))
+    opt = make_adam(list(net.parameters()) + ([centroids] if train_c else []), lr)
     shard = _shard(spec.names, rank, world)
     sched = None
     if phase == "distill" or cfg.segment.schedule == "poly":
@@ -242,9 +258,13 @@ def run_phase(spec: TrainSpec, phase: str, r: int, *, rank: int = 0, world: int 
         if sched is not None and state.get("scheduler") is not None:
             sched.load_state_dict(state["scheduler"])
     history = list(state.get("history", [])) if state else []
-    centroids = None
-    if phase == "segment":
-        labels, centroids, _ = load_pseudo_labels(run_dir, r)
+
+    def unit_centroids():
+        if centroids is None:
+            return None
+        if train_c:
+            return F.normalize(centroids.detach(), dim=1).cpu().numpy()
+        return np.asarray(centroids)
 
     def on_epoch(rec):
         rec = {"phase": phase, "round": r, **rec}
@@ -254,7 +274,9 @@ def run_phase(spec: TrainSpec, phase: str, r: int, *, rank: int = 0, world: int 
                 "phase": phase, "round": r, "epoch": rec["epoch"], "config_hash": h,
                 "model": base.state_dict(), "optimizer": opt.state_dict(),
                 "scheduler": sched.state_dict() if sched is not None else None,
-                "centroids": None if centroids is None else np.asarray(centroids),
+                "centroids": unit_centroids(),
+                # Raw trained classifier weights (their scale matters to Adam on resume).
+                "centroid_weights": centroids.detach().cpu().clone() if train_c else None,
                 "pseudo_version": r, "history": history,
                 "torch_rng": torch.get_rng_state(),
                 # Enough to rebuild the network and its classifier without the run folder.
@@ -281,6 +303,7 @@ def run_phase(spec: TrainSpec, phase: str, r: int, *, rank: int = 0, world: int 
         items = load_segment_items(store, shard, labels)
         train_segmentation(net, items, centroids, epochs=epochs, batch_size=batch, lr=lr,
                            scale=cfg.segment.logit_scale, schedule=cfg.segment.schedule,
+                           train_centroids=train_c,
                            voxel_size=cfg.distill.voxel_size,
                            augmentation=_augmentation(spec, phase), input_mode=cfg.distill.input,
                            random_state=seed, start_epoch=start, optimizer=opt,

@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from logosp.exceptions import InputError
+from logosp.models.res16fpn import Res16FPN18
 from logosp.models.sparse import SparseTensor
 from logosp.models.voxelize import Voxelization
 from logosp.training._loop import (
@@ -43,6 +44,7 @@ __all__ = [
     "SegmentItem",
     "SegmentResult",
     "cosine_logits",
+    "logit_loss",
     "point_features",
     "prepare_segment_batch",
     "segmentation_loss",
@@ -128,7 +130,11 @@ def cosine_logits(feats: torch.Tensor, centroids: torch.Tensor, scale: float = 5
             f"feats, centroids: expected (n, D) and (n_classes, D) with the same D, got {tuple(feats.shape)} "
             f"and {tuple(centroids.shape)}"
         )
-    return scale * (F.normalize(feats, dim=1) @ F.normalize(centroids, dim=1).t())
+    # (f . c_hat) / |f| equals F.normalize(f) @ c_hat.T but divides the (n, n_classes)
+    # product instead of the (n, D) features: forward + backward on 34k x 384 on one CPU core
+    # 0.29 s -> 0.12 s (Res16FPN18 avoids even that, see its ``cosine_to``).
+    norm = torch.linalg.vector_norm(feats, dim=1, keepdim=True).clamp_min(1e-12)
+    return (scale * (feats @ F.normalize(centroids, dim=1).t())) / norm
 
 
 def prepare_segment_batch(
@@ -199,9 +205,29 @@ def segmentation_loss(
         raise InputError(f"centroids: expected {batch.label_counts.shape[1]} rows (classes), got {centroids.shape[0]}")
     if batch.n_labelled == 0:
         return voxel_feats.sum() * 0.0
-    z = cosine_logits(voxel_feats, centroids, scale)
+    return logit_loss(cosine_logits(voxel_feats, centroids, scale), batch)
+
+
+def logit_loss(logits: torch.Tensor, batch: SegmentBatch) -> torch.Tensor:
+    """Mean cross-entropy over labelled points of per-voxel logits (exact, at the voxels).
+
+    Parameters
+    ----------
+    logits : Tensor of shape (n_voxels, n_classes)
+        E.g. ``Res16FPN18(inputs, cosine_to=centroids, scale=s)``.
+    batch : SegmentBatch
+
+    Returns
+    -------
+    Tensor, scalar; 0 when no point of the batch is labelled.
+    """
+    if tuple(logits.shape) != tuple(batch.label_counts.shape):
+        raise InputError(f"logits: expected shape {tuple(batch.label_counts.shape)} (voxels x classes), got "
+                         f"{tuple(logits.shape)}")
+    if batch.n_labelled == 0:
+        return logits.sum() * 0.0
     n = batch.label_counts
-    total = (n.sum(1) * torch.logsumexp(z, dim=1)).sum() - (n * z).sum()
+    total = (n.sum(1) * torch.logsumexp(logits, dim=1)).sum() - (n * logits).sum()
     return total / batch.n_labelled
 
 
@@ -248,7 +274,9 @@ def train_segmentation(
         Paper: constant; authors' code: PolyLR over ``epochs`` (power ``power``).
     power : float, default=0.9
     train_centroids : bool, default=False
-        Paper: fixed. The authors' code trains them with the network.
+        Paper: fixed. The authors' code trains them with the network. A
+        ``torch.nn.Parameter`` passed as ``centroids`` is trained in place (it must then be in
+        the given ``optimizer``); any other array is normalised and copied into a new one.
     voxel_size, augmentation, input_mode, random_state
         As :func:`~logosp.training.distill` (pass ``Augmentation(elastic=ELASTIC_INDOOR)``
         for the authors' ScanNet setting).
@@ -280,9 +308,16 @@ def train_segmentation(
     c = torch.as_tensor(np.asarray(centroids) if not isinstance(centroids, torch.Tensor) else centroids)
     if c.ndim != 2 or c.shape[0] < 2 or not c.dtype.is_floating_point or not bool(torch.isfinite(c).all()):
         raise InputError(f"centroids: expected a finite float array of shape (n_classes >= 2, n_features), got {tuple(c.shape)}")
-    c = F.normalize(c.detach().to(device=device, dtype=torch.float32).clone(), dim=1)
-    if train_centroids:
-        c = torch.nn.Parameter(c)
+    if train_centroids and isinstance(centroids, torch.nn.Parameter):
+        # The caller's classifier, already in its optimiser (a resumed round): train it in place.
+        if centroids.device != device or centroids.dtype != torch.float32:
+            raise InputError(f"centroids: a Parameter to train must be float32 on {device}, got "
+                             f"{centroids.dtype} on {centroids.device}")
+        c = centroids
+    else:
+        c = F.normalize(c.detach().to(device=device, dtype=torch.float32).clone(), dim=1)
+        if train_centroids:
+            c = torch.nn.Parameter(c)
     n_classes = c.shape[0]
     seed = base_seed(random_state)
     if optimizer is None:
@@ -292,17 +327,37 @@ def train_segmentation(
         max_iter = epochs * -(-len(scenes) // batch_size)
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, poly_lambda(max_iter, power))
 
+    # Res16FPN18 (also inside a DDP wrapper) computes the cosine logits in its hidden width,
+    # the same values without the 384-d output: a demo step (2 rooms, 34k voxels, one CPU
+    # core) 0.67 s -> 0.47 s forward + backward.
+    fused = isinstance(getattr(model, "module", model), Res16FPN18)
+    sync = None
+    dist = torch.distributed
+    if train_centroids and dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+        world = dist.get_world_size()
+
+        def sync():
+            # DDP averages the model's gradients, not this tensor's: average it the same way,
+            # so every rank keeps the same classifier. Every rank calls the collective every
+            # step (a zero gradient where a batch had no labelled point), so none waits alone.
+            if c.grad is None:
+                c.grad = torch.zeros_like(c)
+            dist.all_reduce(c.grad)
+            c.grad.div_(world)
+
     def step(items, rng):
         batch = prepare_segment_batch(
             items, n_classes, voxel_size=voxel_size, augmentation=augmentation, input_mode=input_mode,
             random_state=rng, device=device,
         )
+        if fused:
+            return logit_loss(model(batch.inputs, cosine_to=c, scale=scale), batch)
         return segmentation_loss(model(batch.inputs), batch, c, scale=scale)
 
     history = run_epochs(
         model, scenes, step, optimizer, scheduler, epochs=epochs, batch_size=batch_size, seed=seed, tag=tag,
         start_epoch=start_epoch, end_epoch=epochs if end_epoch is None else end_epoch, callback=callback,
-        show_progress=show_progress,
+        show_progress=show_progress, after_backward=sync,
     )
     return SegmentResult(history, F.normalize(c.detach(), dim=1))
 
