@@ -7,6 +7,10 @@ the training rooms) next to the paper's ScanNet number for the same switch, then
 line with the rank correlation of the two orderings.
 
     python benchmarks/ablations.py [--scenes 12] [--out /tmp/ablations] [--quick]
+                                   [--variants full,no_growing,...]
+
+``--variants`` runs a subset (e.g. two halves in two processes with two ``--out`` folders);
+the summary's rank correlation then covers only those variants.
 
 ``--quick`` shrinks rooms and epochs so that the whole table runs in minutes (for checking
 the plumbing, not the numbers).
@@ -49,7 +53,14 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="/tmp/logosp_ablations")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true")
+    names = [v[0] for v in VARIANTS]
+    ap.add_argument("--variants", default=",".join(names),
+                    help=f"comma-separated subset of: {', '.join(names)}")
     args = ap.parse_args(argv)
+    chosen = [v.strip() for v in args.variants.split(",") if v.strip()]
+    unknown = sorted(set(chosen) - set(names))
+    if unknown or not chosen:
+        ap.error(f"--variants: unknown {unknown}; choose from {names}")
     base = {"n_scenes": args.scenes, "seed": args.seed, "verbose": False}
     common = []
     if args.quick:
@@ -66,6 +77,8 @@ def main(argv=None) -> int:
     rows = []
     store_src = None
     for name, kwargs, overrides, paper in VARIANTS:
+        if name not in chosen:
+            continue
         run_out = out / name
         if store_src is not None and not (run_out / "store").exists():
             # Rooms, features and superpoints are shared: only training differs.
@@ -79,11 +92,10 @@ def main(argv=None) -> int:
                "paper_scannet_mIoU": paper, "seconds": m["seconds"]}
         rows.append(row)
         print(json.dumps(row), flush=True)
-    print(json.dumps({"case": "summary",
-                      "spearman_vs_paper": round(_spearman([r["mIoU"] for r in rows],
-                                                           [r["paper_scannet_mIoU"]
-                                                            for r in rows]), 3),
-                      "n_variants": len(rows)}))
+    rho = (round(_spearman([r["mIoU"] for r in rows],
+                           [r["paper_scannet_mIoU"] for r in rows]), 3)
+           if len(rows) >= 3 else None)
+    print(json.dumps({"case": "summary", "spearman_vs_paper": rho, "n_variants": len(rows)}))
     return 0
 
 
