@@ -86,18 +86,16 @@ PURITY_CASES = [
 
 
 def purity_frontier():
-    from logosp.data.classes import SCANNET_NYU40_IDS
+    from logosp.data.scannet import nyu40_to_scannet20
 
     d = DATA / "scannet" / "scene0000_00"
     if not (d / "vert.npy").is_file():
         print(json.dumps({"case": "purity", "skipped": f"{d} not present"}))
         return
     v = np.load(d / "vert.npy")
-    nyu = np.load(d / "sem_label_nyu40.npy").astype(np.int64)
-    nyu = np.where(nyu == 0, -1, nyu)
-    lut = np.full(41, -1)
-    lut[list(SCANNET_NYU40_IDS)] = np.arange(20)
-    bench20 = np.where(nyu >= 0, lut[np.maximum(nyu, 0)], -1)
+    raw = np.load(d / "sem_label_nyu40.npy").astype(np.int64)
+    nyu = np.where(raw == 0, -1, raw)
+    bench20 = nyu40_to_scannet20(raw)
     for name, kw in PURITY_CASES:
         kw = {"voxel_size": 0.05, **kw}
         t0 = time.process_time()

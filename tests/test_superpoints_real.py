@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import logosp.superpoints as S
-from logosp.data.classes import SCANNET_NYU40_IDS
+from logosp.data.scannet import nyu40_to_scannet20
 
 # SemanticKITTI learning ids (official learning_map order, 0 = unlabelled): 9 road,
 # 10 parking, 11 sidewalk, 12 other-ground, 17 terrain are the ground classes.
@@ -42,9 +42,7 @@ def test_scannet_vccs_region_growing(scannet):
     # The authors' settings: ~0.83 against NYU40 on this scene (walls and coplanar curtains,
     # windows and boards share normals and colours, and region growing joins them).
     assert S.purity(ids, nyu) >= 0.80
-    lut = np.full(41, -1)
-    lut[list(SCANNET_NYU40_IDS)] = np.arange(20)
-    bench20 = np.where(nyu >= 0, lut[np.maximum(nyu, 0)], -1)
+    bench20 = nyu40_to_scannet20(np.maximum(nyu, 0))  # -1 (unannotated) is NYU40 id 0
     assert S.purity_miou(ids, bench20, n_classes=20) >= 0.65
     assert cpu < 30.0
     # Cut finer (seed 5, refinement, colour-aware region growing), then merge back (Ward on
