@@ -26,6 +26,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _quick import QUICK_DEMO, QUICK_OVERRIDES  # noqa: E402  (this folder)
+
 from logosp.pipeline.demo import run_demo  # noqa: E402
 
 #: (name, run_demo keyword arguments, config overrides, paper mIoU on ScanNet val)
@@ -64,9 +66,8 @@ def main(argv=None) -> int:
     base = {"n_scenes": args.scenes, "seed": args.seed, "verbose": False}
     common = []
     if args.quick:
-        base.update(n_points=6000, n_frames=4, image_size=(60, 80), n_val=2)
-        common = ["distill.epochs=2", "segment.epochs=2", "growing.epochs_per_round=1",
-                  "growing.rounds=2", "grouper.n_groups=12"]
+        base.update(QUICK_DEMO)
+        common = list(QUICK_OVERRIDES)
     out = Path(args.out)
     m_first, m_last = 40, 20
     # The paper's S' = 30 against its default 50: about 60 % of the default.

@@ -18,6 +18,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from _quick import QUICK_DEMO, QUICK_OVERRIDES  # noqa: E402  (this folder)
+
 from logosp.pipeline.demo import run_demo  # noqa: E402
 
 
@@ -30,9 +32,8 @@ def main(argv=None) -> int:
     kw = {"n_scenes": args.scenes, "verbose": False}
     ov = []
     if args.quick:
-        kw.update(n_points=6000, n_frames=4, image_size=(60, 80), n_val=2)
-        ov = ["distill.epochs=2", "segment.epochs=2", "growing.epochs_per_round=1",
-              "growing.rounds=2", "grouper.n_groups=12"]
+        kw.update(QUICK_DEMO)
+        ov = list(QUICK_OVERRIDES)
     out = Path(args.out)
     rows = {}
     for workers in (1, 2):
