@@ -130,6 +130,20 @@ def compute(xyz, rgb=None, normals=None, method: str = "vccs_region_growing",
     normals = check_normals(normals, n)
     voxel_size = check_positive("voxel_size", voxel_size)
     min_points = check_int("min_points", min_points, minimum=1)
+    merge = None
+    if method == "vccs_region_growing" and p["n_superpoints"] is not None:
+        # Checked here, before the segmentation runs, not after it.
+        merge = {
+            "target": check_int("n_superpoints", p["n_superpoints"], minimum=1),
+            "radius": (None if p["merge_radius"] is None
+                       else check_positive("merge_radius", p["merge_radius"])),
+            "w_c": check_positive("merge_color_weight", p["merge_color_weight"],
+                                  allow_zero=True),
+            "w_n": check_positive("merge_normal_weight", p["merge_normal_weight"],
+                                  allow_zero=True),
+            "w_p": check_positive("merge_planarity_weight", p["merge_planarity_weight"],
+                                  allow_zero=True),
+        }
     if n == 0:
         return np.zeros(0, np.int64)
 
@@ -172,22 +186,16 @@ def compute(xyz, rgb=None, normals=None, method: str = "vccs_region_growing",
                         rgb=vrgb if p["color_threshold"] is not None else None,
                         color_threshold=p["color_threshold"])
     vids = merge_supervoxels_regions(sv, rg, min_share=p["min_share"])
-    if p["n_superpoints"] is not None:
-        target = check_int("n_superpoints", p["n_superpoints"], minimum=1)
-        if p["merge_radius"] is None:
+    if merge is not None:
+        if merge["radius"] is None:
             u, v = voxel_adjacency(cells)
         else:
             # Sparse clouds: voxels of one surface need not touch, so link those within a radius.
-            radius = check_positive("merge_radius", p["merge_radius"])
-            pairs = cKDTree(pos).query_pairs(radius, output_type="ndarray")
+            pairs = cKDTree(pos).query_pairs(merge["radius"], output_type="ndarray")
             u, v = pairs[:, 0], pairs[:, 1]
-        w_c = check_positive("merge_color_weight", p["merge_color_weight"], allow_zero=True)
-        w_n = check_positive("merge_normal_weight", p["merge_normal_weight"], allow_zero=True)
-        w_p = check_positive("merge_planarity_weight", p["merge_planarity_weight"],
-                             allow_zero=True)
         # Voxels whose neighbourhood gave no normal (NaN) count as unknown (a zero code).
-        feats = surface_features(vrgb, np.nan_to_num(vn, nan=0.0), color_weight=w_c,
-                                 normal_weight=w_n)
-        vids = merge_adjacent(vids, u, v, feats, target, weights=counts, positions=pos,
-                              planarity_weight=w_p, min_weight=min_points)
+        feats = surface_features(vrgb, np.nan_to_num(vn, nan=0.0), color_weight=merge["w_c"],
+                                 normal_weight=merge["w_n"])
+        vids = merge_adjacent(vids, u, v, feats, merge["target"], weights=counts, positions=pos,
+                              planarity_weight=merge["w_p"], min_weight=min_points)
     return drop_small(vids[inverse], min_points)

@@ -142,6 +142,9 @@ def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None,
     w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64).ravel()
     if w.shape != (n,) or not np.all(np.isfinite(w)) or (w <= 0).any():
         raise InputError(f"weights: expected {n} positive finite values")
+    min_weight = float(min_weight)
+    if not np.isfinite(min_weight) or min_weight < 0:
+        raise InputError(f"min_weight: must be a finite number >= 0, got {min_weight}")
     lam = float(planarity_weight)
     if not np.isfinite(lam) or lam < 0:
         raise InputError(f"planarity_weight: must be a finite number >= 0, got {planarity_weight}")
@@ -170,9 +173,6 @@ def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None,
                           for k in range(3) for q in range(3)], axis=1).reshape(m, 3, 3)
         sse = np.array([_plane_sse(wsum[x], psum[x], ppsum[x]) if wsum[x] > 0 else 0.0
                         for x in range(m)])
-    min_weight = float(min_weight)
-    if not np.isfinite(min_weight) or min_weight < 0:
-        raise InputError(f"min_weight: must be a finite number >= 0, got {min_weight}")
     count = int(((wsum > 0) & (wsum >= min_weight)).sum())
     if count <= n_segments:
         return relabel(ids)
@@ -199,8 +199,8 @@ def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None,
     parent = np.arange(m)
     while heap and count > n_segments:
         _, x, y, vx, vy = heapq.heappop(heap)
-        if version[x] != vx or version[y] != vy or parent[x] != x or parent[y] != y:
-            continue  # a stale pair: one side has merged since it was pushed
+        if version[x] != vx or version[y] != vy:
+            continue  # a stale pair: one side has merged (or grown) since it was pushed
         # Keep the smaller id as the survivor (deterministic, and ids stay in scene order).
         count -= int(wsum[x] >= min_weight) + int(wsum[y] >= min_weight)
         count += int(wsum[x] + wsum[y] >= min_weight)
