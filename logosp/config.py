@@ -131,6 +131,10 @@ class GrowingConfig:
     #: False is the "no superpoint growing" ablation: pseudo-labels group the initial
     #: superpoints as they are.
     grow: bool = True
+    #: True: the ``rounds``-th refresh (at ``m_last``) is the last one and its round trains
+    #: for all remaining epochs; False (paper): refresh every ``epochs_per_round`` epochs
+    #: until ``segment.epochs``.
+    hold_last_round: bool = False
 
     def schedule(self) -> list:
         """Superpoints per scene in each round: linear from ``m_first`` to ``m_last``."""
@@ -189,6 +193,9 @@ class SegmentConfig:
     #: Train the classifier (initialised from the round's unit centroids) with the network,
     #: as the authors' ``train_Seg_ScanNet.py``; False keeps the centroids fixed (paper).
     train_centroids: bool = False
+    #: Class-balanced loss: each pseudo-class weighs (its point count) ** -class_balance,
+    #: counted over the round's training split; 0 = every point the same (paper and code).
+    class_balance: float = 0.0
     #: Points beyond this range are ignored (nuScenes: 50 m); None = no limit.
     max_range: Optional[float] = None
 
@@ -228,6 +235,9 @@ class Config:
                             ("superpoints.voxel_size", self.superpoints.voxel_size)):
             if not value > 0:
                 raise ConfigError(f"{self.preset}: {name} must be > 0, got {value}")
+        if not (self.segment.class_balance >= 0):
+            raise ConfigError(f"{self.preset}: segment.class_balance must be >= 0 (0 = plain "
+                              f"cross-entropy), got {self.segment.class_balance!r}")
         if self.segment.schedule not in ("constant", "poly"):
             raise ConfigError(f"{self.preset}: segment.schedule must be 'constant' or 'poly', "
                               f"got {self.segment.schedule!r}")
@@ -283,20 +293,27 @@ _DEMO = Config(
     superpoints=SuperpointConfig(seed_resolution=8.0, n_refine_iterations=2,
                                  color_importance=3.0, color_threshold=20.0,
                                  seed_components=True),
-    # Three rounds of 13 epochs, superpoints 40 -> 30 -> 20; batch 2 gives more steps per
-    # second of CPU than batch 8. Measured on 20 rooms (held-out network / last pseudo-labels
-    # mIoU, seeds 0 and 1, with the classifier and schedule below): 2 x 12 epochs 31.2 / 29.7
-    # and 29.6 / 30.0; 3 x 13 epochs 33.7 / 33.0 and 34.0 / 34.8 (the paper's 4 x 10: seed 1
-    # 32.3 / 34.6).
-    growing=GrowingConfig(m_first=40, m_last=20, rounds=3, epochs_per_round=13, regrow=True),
+    # Three rounds, superpoints 40 -> 30 -> 20, of 10, 10 and 19 epochs (the last refresh's
+    # labels are trained on longest); batch 2 gives more steps per second of CPU than batch
+    # 8. Measured on 20 rooms (held-out network / last pseudo-labels mIoU, with the classifier
+    # and schedule below): 2 x 12 epochs, seeds 0 and 1: 31.2 / 29.7 and 29.6 / 30.0;
+    # 3 x 13, seeds 0-2: 33.7 / 33.0, 34.0 / 34.8, 32.6 / 32.4 (the paper's 4 x 10: seed 1
+    # 32.3 / 34.6); 10 + 10 + 19 with the class-balanced loss below, seeds 0-3: 34.3 / 33.9,
+    # 32.1 / 30.6, 36.7 / 34.1, 31.2 / 33.5 (the network on the training rooms, the labels'
+    # own points: 35.5, 32.3, 36.5, 34.6).
+    growing=GrowingConfig(m_first=40, m_last=20, rounds=3, epochs_per_round=10, regrow=True,
+                          hold_last_round=True),
     grouper=GrouperConfig(n_classes=12, n_groups=30, gamma=1.0),
     distill=DistillConfig(voxel_size=0.05, epochs=10, batch_size=2, lr=1e-3),
     # The authors' code's trained classifier and PolyLR (per round) instead of the paper's
     # fixed centroids and constant rate: on the few steps the demo affords they matter most
     # (seed 0, 2 x 12 epochs, held-out mIoU: fixed + constant 26.8, trained + constant 30.0,
-    # trained + poly 31.2).
+    # trained + poly 31.2). class_balance=0.5 (not in the paper or the code) weighs each
+    # pseudo-class by count ** -0.5: with plain cross-entropy the network gave up the small
+    # classes the labels had (chair, cabinet, door); 3 x 13, seeds 0-2, held-out / labels:
+    # 37.9 / 35.7, 32.1 / 31.8, 35.1 / 35.7 (power 1.0, seed 1: 29.9 / 33.0).
     segment=SegmentConfig(epochs=39, batch_size=2, lr=1e-3, logit_scale=5.0, schedule="poly",
-                          train_centroids=True),
+                          train_centroids=True, class_balance=0.5),
 )
 
 
@@ -325,7 +342,9 @@ PRESETS = {
     # nuScenes script: cluster once at 20 superpoints per scan.
     "nuscenes-authors_code": _authors(_NUSCENES, regrow=False, m_first=20, m_last=20),
     "demo-paper": _DEMO,
-    "demo-authors_code": _authors(_DEMO, regrow=False, m_first=20, m_last=20),
+    # The authors' loss too: plain cross-entropy.
+    "demo-authors_code": R(_authors(_DEMO, regrow=False, m_first=20, m_last=20),
+                           segment=R(_DEMO.segment, class_balance=0.0)),
 }
 
 

@@ -9,6 +9,7 @@ from logosp.exceptions import InputError
 from logosp.models import Res16FPN18
 from logosp.training import (
     SegmentItem,
+    balanced_class_weights,
     cosine_logits,
     point_features,
     prepare_segment_batch,
@@ -52,6 +53,64 @@ def test_voxel_level_loss_equals_per_point_cross_entropy_with_ignore():
     g2, = torch.autograd.grad(ref, feats)
     torch.testing.assert_close(g1, g2, rtol=1e-4, atol=1e-7)
     assert batch.n_labelled == int((y >= 0).sum())
+
+
+def test_class_weighted_loss_equals_weighted_cross_entropy():
+    items = [_scene(seed=0), _scene(seed=1)]
+    batch = prepare_segment_batch(items, 3, random_state=0)
+    feats = torch.randn(batch.voxels.n_voxels, 8, requires_grad=True)
+    cent = torch.randn(3, 8)
+    w = torch.tensor([0.2, 1.0, 3.0])
+    loss = segmentation_loss(feats, batch, cent, scale=5.0, class_weights=w)
+    y = torch.from_numpy(np.concatenate([it.labels for it in items]))
+    ref = F.cross_entropy(cosine_logits(batch.voxels.to_points(feats), cent, 5.0), y, weight=w,
+                          ignore_index=-1)
+    torch.testing.assert_close(loss, ref, rtol=1e-5, atol=1e-6)
+    g1, = torch.autograd.grad(loss, feats)
+    g2, = torch.autograd.grad(ref, feats)
+    torch.testing.assert_close(g1, g2, rtol=1e-4, atol=1e-7)
+    # All-ones weights are the plain loss.
+    torch.testing.assert_close(segmentation_loss(feats, batch, cent, class_weights=torch.ones(3)),
+                               segmentation_loss(feats, batch, cent))
+
+
+def test_balanced_class_weights():
+    counts = np.array([900, 100, 0, 400])
+    w = balanced_class_weights(counts, power=0.5)
+    assert w.dtype == np.float32 and w[2] == 0
+    # Mean weight per labelled point is 1, rarer classes weigh more, ratio as the power says.
+    assert np.isclose((counts * w).sum(), counts.sum(), rtol=1e-6)
+    assert w[1] > w[3] > w[0]
+    assert np.isclose(w[1] / w[0], 3.0, rtol=1e-6)
+    np.testing.assert_allclose(balanced_class_weights(counts, power=0.0), [1, 1, 0, 1])
+    with pytest.raises(InputError, match="power"):
+        balanced_class_weights(counts, power=-1)
+    with pytest.raises(InputError, match="no labelled point"):
+        balanced_class_weights([0, 0])
+    with pytest.raises(InputError, match="non-negative"):
+        balanced_class_weights([3, -1])
+
+
+def test_class_weights_shift_training_towards_a_rare_class():
+    """A weighted class is fitted better: its training loss falls further than unweighted."""
+    it = _scene(seed=0)
+    lab = it.labels.copy()
+    lab[(lab == 2) & (np.random.default_rng(1).random(len(lab)) < 0.9)] = -1  # class 2 rare
+    it = SegmentItem(xyz=it.xyz, labels=lab, rgb=it.rgb, name="rare")
+    cent = np.random.default_rng(0).standard_normal((3, 8)).astype(np.float32)
+    batch = prepare_segment_batch([it], 3, augmentation=None, random_state=0)
+    only_rare = torch.tensor([0.0, 0.0, 1.0])
+    rare_loss = {}
+    for name, w in (("plain", None), ("weighted", balanced_class_weights(np.bincount(lab[lab >= 0]), 1.0))):
+        torch.manual_seed(0)
+        net = Res16FPN18(out_channels=8, planes=(8, 8, 16, 16))
+        train_segmentation(net, [it], cent, epochs=4, batch_size=1, lr=1e-2, class_weights=w,
+                           augmentation=None, random_state=0, show_progress=False)
+        net.eval()
+        with torch.no_grad():
+            rare_loss[name] = float(segmentation_loss(net(batch.inputs), batch,
+                                                      torch.from_numpy(cent), class_weights=only_rare))
+    assert rare_loss["weighted"] < rare_loss["plain"], rare_loss
 
 
 def test_training_lowers_the_loss_and_keeps_fixed_centroids_fixed():
@@ -137,6 +196,8 @@ def test_segmentation_validation():
         SegmentItem(xyz=it.xyz, labels=np.full(len(it.xyz), -2), rgb=it.rgb)
     with pytest.raises(InputError, match="training split is empty"):
         train_segmentation(net, [], np.ones((3, 8), np.float32), epochs=1)
+    with pytest.raises(InputError, match="class_weights: expected 3"):
+        train_segmentation(net, [it], np.ones((3, 8), np.float32), epochs=1, class_weights=[1.0, 2.0])
 
 
 def _ddp_rank(rank, world, port, out):

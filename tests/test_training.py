@@ -46,6 +46,15 @@ def test_round_schedule():
     assert round_schedule(get_preset("scannet-authors_code")) == [(40, 200)]
     odd = apply_overrides(paper, ["segment.epochs=25"])
     assert [e for _, e in round_schedule(odd)] == [10, 10, 5]
+    # hold_last_round: the T-th refresh is the last; its round takes the remaining epochs.
+    held = apply_overrides(paper, ["growing.hold_last_round=true"])
+    assert round_schedule(held) == [(80, 10), (70, 10), (60, 10), (50, 10), (40, 160)]
+    demo = apply_overrides(get_preset("demo-paper"), ["growing.epochs_per_round=10",
+                                                      "growing.hold_last_round=true"])
+    assert round_schedule(demo) == [(40, 10), (30, 10), (20, 19)]
+    # Fewer epochs than T rounds: nothing to hold, the plain schedule.
+    short = apply_overrides(held, ["segment.epochs=25"])
+    assert round_schedule(short) == round_schedule(odd)
 
 
 def test_plan_and_shard():

@@ -39,7 +39,8 @@ from logosp.training.augment import ELASTIC_INDOOR, Augmentation
 from logosp.training.checkpoint import (config_hash, latest_checkpoint, load_checkpoint,
                                         save_checkpoint)
 from logosp.training.distill import DistillItem, distill
-from logosp.training.segment import SegmentItem, point_features, train_segmentation
+from logosp.training.segment import (SegmentItem, balanced_class_weights, point_features,
+                                     train_segmentation)
 from logosp.utils.atomic import atomic_path, atomic_write_text
 from logosp.utils.random import derive_seed
 
@@ -105,16 +106,22 @@ def round_schedule(cfg: Config) -> list:
     With regrowing (the paper), pseudo-labels are refreshed every
     ``growing.epochs_per_round`` epochs over ``segment.epochs`` epochs, the superpoint count
     going from ``m_first`` to ``m_last`` over the first ``growing.rounds`` refreshes and
-    staying at ``m_last`` after them. Without (the authors' ScanNet and nuScenes scripts),
-    one clustering at ``m_last`` before all ``segment.epochs`` epochs.
+    staying at ``m_last`` after them; with ``growing.hold_last_round`` the ``rounds``-th
+    refresh is the last and its round takes all remaining epochs. Without (the authors'
+    ScanNet and nuScenes scripts), one clustering at ``m_last`` before all ``segment.epochs``
+    epochs.
     """
     g, total = cfg.growing, cfg.segment.epochs
     if not g.regrow:
         return [(g.m_last, total)]
     counts = g.schedule()
     n = -(-total // g.epochs_per_round)
-    return [(counts[min(r, len(counts) - 1)], min(g.epochs_per_round, total - r * g.epochs_per_round))
-            for r in range(n)]
+    rounds = [(counts[min(r, len(counts) - 1)], min(g.epochs_per_round, total - r * g.epochs_per_round))
+              for r in range(n)]
+    if g.hold_last_round and len(rounds) > len(counts):
+        k = len(counts)
+        rounds = rounds[:k - 1] + [(counts[-1], total - (k - 1) * g.epochs_per_round)]
+    return rounds
 
 
 def plan(spec: TrainSpec) -> list:
@@ -235,9 +242,15 @@ def run_phase(spec: TrainSpec, phase: str, r: int, *, rank: int = 0, world: int 
     batch = max(1, p_cfg.batch_size // world)
     lr = p_cfg.lr
     centroids = None
+    class_weights = None
     train_c = phase == "segment" and cfg.segment.train_centroids
     if phase == "segment":
         labels, centroids, _ = load_pseudo_labels(run_dir, r)
+        if cfg.segment.class_balance > 0:
+            # Counted over the whole split (not this rank's shard): every rank weighs alike.
+            lab = np.concatenate([labels[n] for n in spec.names])
+            counts = np.bincount(lab[lab >= 0], minlength=len(centroids))
+            class_weights = balanced_class_weights(counts, cfg.segment.class_balance)
         if train_c:
             # The authors' classifier: initialised from the round's unit centroids, trained
             # with the network; a resumed round continues from the raw weights it saved.
@@ -303,7 +316,7 @@ def run_phase(spec: TrainSpec, phase: str, r: int, *, rank: int = 0, world: int 
         items = load_segment_items(store, shard, labels)
         train_segmentation(net, items, centroids, epochs=epochs, batch_size=batch, lr=lr,
                            scale=cfg.segment.logit_scale, schedule=cfg.segment.schedule,
-                           train_centroids=train_c,
+                           train_centroids=train_c, class_weights=class_weights,
                            voxel_size=cfg.distill.voxel_size,
                            augmentation=_augmentation(spec, phase), input_mode=cfg.distill.input,
                            random_state=seed, start_epoch=start, optimizer=opt,

@@ -43,6 +43,7 @@ __all__ = [
     "SegmentBatch",
     "SegmentItem",
     "SegmentResult",
+    "balanced_class_weights",
     "cosine_logits",
     "logit_loss",
     "point_features",
@@ -137,6 +138,44 @@ def cosine_logits(feats: torch.Tensor, centroids: torch.Tensor, scale: float = 5
     return (scale * (feats @ F.normalize(centroids, dim=1).t())) / norm
 
 
+def balanced_class_weights(counts, power: float = 0.5) -> np.ndarray:
+    """Per-class loss weights ``w_k ∝ n_k ** -power`` from pseudo-label counts.
+
+    Normalised so the mean weight per labelled point is 1 (``sum_k n_k w_k = sum_k n_k``);
+    a class without points gets weight 0. ``power=0`` gives all-ones (plain cross-entropy),
+    ``power=1`` inverse frequency. Counts are taken over the whole training split, not a
+    worker's shard, so every worker weighs a class the same.
+
+    Parameters
+    ----------
+    counts : array-like of shape (n_classes,), non-negative
+        Points per pseudo-class.
+    power : float, default=0.5
+        Exponent, >= 0.
+
+    Returns
+    -------
+    ndarray of shape (n_classes,), dtype float32
+
+    Examples
+    --------
+    >>> [round(float(w), 3) for w in balanced_class_weights([300, 100, 0], power=1.0)]
+    [0.667, 2.0, 0.0]
+    """
+    n = np.asarray(counts, dtype=np.float64)
+    if n.ndim != 1 or n.size == 0 or not np.all(np.isfinite(n)) or np.any(n < 0):
+        raise InputError(f"counts: expected a 1-d array of non-negative counts, got {n.shape} {n[:5]}")
+    if not (isinstance(power, (int, float)) and np.isfinite(power) and power >= 0):
+        raise InputError(f"power: expected a float >= 0, got {power!r}")
+    if n.sum() == 0:
+        raise InputError("counts: no labelled point in any class; nothing to weigh")
+    w = np.zeros_like(n)
+    has = n > 0
+    w[has] = n[has] ** -float(power)
+    w *= n.sum() / float((n * w).sum())
+    return w.astype(np.float32)
+
+
 def prepare_segment_batch(
     items: Sequence[SegmentItem],
     n_classes: int,
@@ -184,7 +223,8 @@ def prepare_segment_batch(
 
 
 def segmentation_loss(
-    voxel_feats: torch.Tensor, batch: SegmentBatch, centroids: torch.Tensor, *, scale: float = 5.0
+    voxel_feats: torch.Tensor, batch: SegmentBatch, centroids: torch.Tensor, *, scale: float = 5.0,
+    class_weights: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Mean cross-entropy over labelled points of the cosine logits (exact, at the voxels).
 
@@ -194,6 +234,8 @@ def segmentation_loss(
     batch : SegmentBatch
     centroids : Tensor of shape (n_classes, n_features)
     scale : float, default=5.0
+    class_weights : Tensor of shape (n_classes,), optional
+        As :func:`logit_loss`.
 
     Returns
     -------
@@ -205,10 +247,11 @@ def segmentation_loss(
         raise InputError(f"centroids: expected {batch.label_counts.shape[1]} rows (classes), got {centroids.shape[0]}")
     if batch.n_labelled == 0:
         return voxel_feats.sum() * 0.0
-    return logit_loss(cosine_logits(voxel_feats, centroids, scale), batch)
+    return logit_loss(cosine_logits(voxel_feats, centroids, scale), batch, class_weights)
 
 
-def logit_loss(logits: torch.Tensor, batch: SegmentBatch) -> torch.Tensor:
+def logit_loss(logits: torch.Tensor, batch: SegmentBatch,
+               class_weights: torch.Tensor | None = None) -> torch.Tensor:
     """Mean cross-entropy over labelled points of per-voxel logits (exact, at the voxels).
 
     Parameters
@@ -216,6 +259,9 @@ def logit_loss(logits: torch.Tensor, batch: SegmentBatch) -> torch.Tensor:
     logits : Tensor of shape (n_voxels, n_classes)
         E.g. ``Res16FPN18(inputs, cosine_to=centroids, scale=s)``.
     batch : SegmentBatch
+    class_weights : Tensor of shape (n_classes,), optional
+        Per-class weights (:func:`balanced_class_weights`); the loss is then the weighted
+        mean, ``sum_p w_{y_p} CE_p / sum_p w_{y_p}``, as ``F.cross_entropy(weight=...)``.
 
     Returns
     -------
@@ -227,8 +273,17 @@ def logit_loss(logits: torch.Tensor, batch: SegmentBatch) -> torch.Tensor:
     if batch.n_labelled == 0:
         return logits.sum() * 0.0
     n = batch.label_counts
+    if class_weights is not None:
+        if tuple(class_weights.shape) != (n.shape[1],):
+            raise InputError(f"class_weights: expected shape ({n.shape[1]},), got {tuple(class_weights.shape)}")
+        n = n * class_weights.to(n)[None, :]
+        denom = n.sum()
+        if not denom > 0:  # every labelled point of this batch in a weight-0 class
+            return logits.sum() * 0.0
+    else:
+        denom = batch.n_labelled
     total = (n.sum(1) * torch.logsumexp(logits, dim=1)).sum() - (n * logits).sum()
-    return total / batch.n_labelled
+    return total / denom
 
 
 def train_segmentation(
@@ -243,6 +298,7 @@ def train_segmentation(
     schedule: str = "constant",
     power: float = 0.9,
     train_centroids: bool = False,
+    class_weights=None,
     voxel_size: float = 0.05,
     augmentation: Augmentation | None = DEFAULT_AUGMENTATION,
     input_mode: str = "rgb",
@@ -277,6 +333,9 @@ def train_segmentation(
         Paper: fixed. The authors' code trains them with the network. A
         ``torch.nn.Parameter`` passed as ``centroids`` is trained in place (it must then be in
         the given ``optimizer``); any other array is normalised and copied into a new one.
+    class_weights : array-like of shape (n_classes,), optional
+        Per-class loss weights (e.g. :func:`balanced_class_weights` of the pseudo-label
+        counts); default: every labelled point weighs the same (paper and authors' code).
     voxel_size, augmentation, input_mode, random_state
         As :func:`~logosp.training.distill` (pass ``Augmentation(elastic=ELASTIC_INDOOR)``
         for the authors' ScanNet setting).
@@ -319,6 +378,12 @@ def train_segmentation(
         if train_centroids:
             c = torch.nn.Parameter(c)
     n_classes = c.shape[0]
+    w = None
+    if class_weights is not None:
+        w = torch.as_tensor(np.asarray(class_weights, dtype=np.float32)).to(device)
+        if tuple(w.shape) != (n_classes,) or not bool(torch.isfinite(w).all()) or bool((w < 0).any()):
+            raise InputError(f"class_weights: expected {n_classes} finite non-negative weights (one per "
+                             f"centroid), got shape {tuple(w.shape)}")
     seed = base_seed(random_state)
     if optimizer is None:
         params = list(model.parameters()) + ([c] if train_centroids else [])
@@ -351,8 +416,8 @@ def train_segmentation(
             random_state=rng, device=device,
         )
         if fused:
-            return logit_loss(model(batch.inputs, cosine_to=c, scale=scale), batch)
-        return segmentation_loss(model(batch.inputs), batch, c, scale=scale)
+            return logit_loss(model(batch.inputs, cosine_to=c, scale=scale), batch, w)
+        return segmentation_loss(model(batch.inputs), batch, c, scale=scale, class_weights=w)
 
     history = run_epochs(
         model, scenes, step, optimizer, scheduler, epochs=epochs, batch_size=batch_size, seed=seed, tag=tag,
