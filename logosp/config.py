@@ -190,6 +190,8 @@ class SegmentConfig:
     schedule: str = "constant"
     #: The authors' ScanNet elastic distortion during segmentation (the paper names none).
     elastic: bool = False
+    #: Probability of mirroring x, and independently y, during segmentation (authors: 0).
+    flip_p: float = 0.0
     #: Train the classifier (initialised from the round's unit centroids) with the network,
     #: as the authors' ``train_Seg_ScanNet.py``; False keeps the centroids fixed (paper).
     train_centroids: bool = False
@@ -238,6 +240,9 @@ class Config:
         if not (self.segment.class_balance >= 0):
             raise ConfigError(f"{self.preset}: segment.class_balance must be >= 0 (0 = plain "
                               f"cross-entropy), got {self.segment.class_balance!r}")
+        if not (0 <= self.segment.flip_p <= 1):
+            raise ConfigError(f"{self.preset}: segment.flip_p must be a probability in [0, 1], "
+                              f"got {self.segment.flip_p!r}")
         if self.segment.schedule not in ("constant", "poly"):
             raise ConfigError(f"{self.preset}: segment.schedule must be 'constant' or 'poly', "
                               f"got {self.segment.schedule!r}")
@@ -298,9 +303,9 @@ _DEMO = Config(
     # 8. Measured on 20 rooms (held-out network / last pseudo-labels mIoU, with the classifier
     # and schedule below): 2 x 12 epochs, seeds 0 and 1: 31.2 / 29.7 and 29.6 / 30.0;
     # 3 x 13, seeds 0-2: 33.7 / 33.0, 34.0 / 34.8, 32.6 / 32.4 (the paper's 4 x 10: seed 1
-    # 32.3 / 34.6); 10 + 10 + 19 with the class-balanced loss below, seeds 0-3: 34.3 / 33.9,
-    # 32.1 / 30.6, 36.7 / 34.1, 31.2 / 33.5 (the network on the training rooms, the labels'
-    # own points: 35.5, 32.3, 36.5, 34.6).
+    # 32.3 / 34.6); 10 + 10 + 19 with the class-balanced loss below, seeds 0-5: 34.3 / 33.9,
+    # 32.1 / 30.6, 36.7 / 34.1, 31.2 / 33.5, 33.1 / 33.0, 32.1 / 32.8 (the network on the
+    # training rooms, the labels' own points: 35.5, 32.3, 36.5, 34.6, 33.6, 33.0).
     growing=GrowingConfig(m_first=40, m_last=20, rounds=3, epochs_per_round=10, regrow=True,
                           hold_last_round=True),
     grouper=GrouperConfig(n_classes=12, n_groups=30, gamma=1.0),
@@ -311,7 +316,11 @@ _DEMO = Config(
     # trained + poly 31.2). class_balance=0.5 (not in the paper or the code) weighs each
     # pseudo-class by count ** -0.5: with plain cross-entropy the network gave up the small
     # classes the labels had (chair, cabinet, door); 3 x 13, seeds 0-2, held-out / labels:
-    # 37.9 / 35.7, 32.1 / 31.8, 35.1 / 35.7 (power 1.0, seed 1: 29.9 / 33.0).
+    # 37.9 / 35.7, 32.1 / 31.8, 35.1 / 35.7 (power 1.0, seed 1: 29.9 / 33.0). Mirror flips
+    # (flip_p=0.5, not in the authors' code) measured and left off: seeds 0-5, held-out /
+    # labels 37.3 / 35.5, 32.5 / 31.2, 29.0 / 30.8, 33.7 / 32.0, 35.8 / 35.7, 31.4 / 30.5
+    # against 34.3 / 33.9, 32.1 / 30.6, 36.7 / 34.1, 31.2 / 33.5, 33.1 / 33.0, 32.1 / 32.8
+    # without (the same mean network, 33.3).
     segment=SegmentConfig(epochs=39, batch_size=2, lr=1e-3, logit_scale=5.0, schedule="poly",
                           train_centroids=True, class_balance=0.5),
 )

@@ -56,3 +56,9 @@ def test_bad_configs(tmp_path):
         load_config(p)
     with pytest.raises(ConfigError, match="not found"):
         load_config(tmp_path / "missing.yaml")
+    with pytest.raises(ConfigError, match="segment.class_balance must be >= 0"):
+        config_from_dict({"preset": "demo-paper", "dataset": "demo", "grouper": {"n_classes": 12},
+                          "segment": {"class_balance": -0.5}})
+    with pytest.raises(ConfigError, match="segment.flip_p must be a probability"):
+        config_from_dict({"preset": "demo-paper", "dataset": "demo", "grouper": {"n_classes": 12},
+                          "segment": {"flip_p": 1.5}})

@@ -36,6 +36,20 @@ def _spec(store, run_dir, **over):
     return TrainSpec(**kw)
 
 
+def test_segmentation_augmentation_follows_the_config(tmp_path):
+    from logosp.training.augment import ELASTIC_INDOOR
+    from logosp.training.method import _augmentation
+
+    plain = _spec(tmp_path, tmp_path)
+    assert _augmentation(plain, "segment") == _augmentation(plain, "distill")
+    assert _augmentation(plain, "segment").flip_p == 0 and _augmentation(plain, "segment").elastic == ()
+    both = _spec(tmp_path, tmp_path, overrides=["segment.flip_p=0.5", "segment.elastic=true"])
+    aug = _augmentation(both, "segment")
+    assert aug.flip_p == 0.5 and aug.elastic == ELASTIC_INDOOR
+    # Distillation keeps the authors' distillation augmentation whatever segmentation uses.
+    assert _augmentation(both, "distill") == _augmentation(plain, "distill")
+
+
 def test_round_schedule():
     from logosp.training.method import round_schedule
 

@@ -152,9 +152,10 @@ def make_network(planes, seed: int = 0) -> torch.nn.Module:
 
 
 def _augmentation(spec: TrainSpec, phase: str) -> Augmentation:
-    if phase == "segment" and spec.cfg.segment.elastic:
-        return Augmentation(elastic=ELASTIC_INDOOR)
-    return Augmentation()
+    if phase != "segment":
+        return Augmentation()
+    seg = spec.cfg.segment
+    return Augmentation(elastic=ELASTIC_INDOOR if seg.elastic else (), flip_p=seg.flip_p)
 
 
 def load_distill_items(store: SceneStore, names: Sequence[str]) -> list:

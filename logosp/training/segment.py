@@ -11,9 +11,12 @@ Paper vs authors' code (``train_Seg_ScanNet.py``):
   gradients and added to the optimiser), PolyLR (power 0.9), batch 10, seed 2022, elastic
   distortion on ScanNet (:data:`~logosp.training.augment.ELASTIC_INDOOR`).
 
-Both are selectable (``train_centroids``, ``schedule``). The loss is the exact per-point mean,
-computed at the voxels from per-voxel label counts (points of a voxel share its prediction):
-``sum_p CE(z_v(p), y_p) = sum_v [n_v * logsumexp(z_v) - sum_k n_vk * z_vk]``.
+Both are selectable (``train_centroids``, ``schedule``). Neither weighs classes; optional
+``class_weights`` (:func:`balanced_class_weights`, config ``segment.class_balance``) make the
+loss a class-weighted mean, which the embedded demo uses. Either way the loss is exact over
+points, computed at the voxels from per-voxel label counts (points of a voxel share its
+prediction): ``sum_p CE(z_v(p), y_p) = sum_v [n_v * logsumexp(z_v) - sum_k n_vk * z_vk]``
+(with weights, ``n_vk`` becomes ``w_k n_vk``).
 """
 
 from __future__ import annotations
