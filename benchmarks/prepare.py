@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 os.environ.setdefault("LOGOSP_NO_PROGRESS", "1")
 
-from logosp.data._export import scannet_sample_to_raw
+from logosp.testing.layouts import scannet_sample_to_raw
 from logosp.data.readers import get_reader
 from logosp.distributed import init_ray
 from logosp.distributed.prepare import prepare_dataset

@@ -29,7 +29,7 @@ import torch
 
 from logosp.models import Res16FPN18, SparseConv3d, SparseTensor, voxelize
 from logosp.training import DistillItem, distillation_loss, prepare_distill_batch
-from logosp.training._loop import make_adam
+from logosp.training import make_adam
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 

@@ -34,6 +34,7 @@ __all__ = [
     "SuperpointConfig",
     "GrowingConfig",
     "GrouperConfig",
+    "NetworkConfig",
     "DistillConfig",
     "SegmentConfig",
     "Config",
@@ -49,16 +50,18 @@ __all__ = [
 
 @dataclass(frozen=True)
 class ProjectionConfig:
-    """2D -> 3D feature projection (method step 1)."""
+    """2D -> 3D feature projection (method step 1): the features stage reads every field."""
 
-    #: Encoder input size (H, W), multiples of 14 for DINOv2.
-    input_size: Tuple[int, int] = (952, 1274)
+    #: DINOv2 input size (height, width), multiples of 14; None = each frame's own size
+    #: rounded to 14 (the weight-free encoder always works at the frame's size).
+    input_size: Optional[Tuple[int, int]] = (952, 1274)
     #: Pixels discarded at the image border.
     border: int = 10
     #: Depth test |d(pixel) - z| <= ratio * d(pixel); None disables it (nuScenes).
     depth_ratio: Optional[float] = 0.25
-    #: Use every n-th frame of a sequence (authors: 20 on ScanNet).
-    frame_stride: int = 20
+    #: Use every n-th frame the store holds (the readers' own ``frame_stride`` chooses which
+    #: frames are stored: the ScanNet raw reader keeps every 20th, as the authors).
+    frame_stride: int = 1
     #: Feature lookup: "bicubic" upsampling as the authors, or direct "bilinear"/"nearest".
     mode: str = "bilinear"
 
@@ -146,34 +149,55 @@ class GrowingConfig:
 
 @dataclass(frozen=True)
 class GrouperConfig:
-    """Top-down grouping in the graph-frequency domain (method step 5)."""
+    """Top-down grouping in the graph-frequency domain (method step 5).
+
+    Field names are :class:`~logosp.grouping.GFTGrouper` parameters. The grouping method
+    (``--grouper sparse|dense|kmeans``, :class:`~logosp.training.TrainSpec` ``grouper``)
+    picks the affinity: ``dense`` is the authors' exact path (``eigh``, energy rule),
+    ``sparse`` a kNN graph with a partial eigensolver (:func:`~logosp.grouping.make_grouper`).
+    """
 
     n_classes: int = 20
     n_groups: int = 50
-    affinity: str = "dense"
-    solver: str = "eigh"
+    #: Eigensolver of the sparse path: "arpack", "lobpcg" or "eigh" (dense solve of the kNN
+    #: Laplacian); the dense path always solves exactly.
+    solver: str = "arpack"
     gamma: float = 1.0
+    #: kNN graph neighbours (sparse path).
     n_neighbors: int = 10
+    #: Energy share of the pattern rule (dense path).
     energy: float = 0.99
+    #: Patterns kept; None = the estimator's rule (dense: energy; sparse:
+    #: :func:`~logosp.grouping.auto_n_patterns`).
     n_patterns: Optional[int] = None
     dtype: str = "float64"
     #: Random subsample of graph nodes when there are more (authors: 30,000); None = all.
-    max_nodes: Optional[int] = None
-    kmeans_n_init: int = 10
+    max_graph_size: Optional[int] = None
+    #: K-means restarts (pattern groups, and the K-means grouping).
+    n_init: int = 10
     random_state: int = 0
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """The 3D network's settings that distillation, segmentation and evaluation share."""
+
+    #: Voxel edge of the sparse network (5 cm indoor, 15 cm nuScenes).
+    voxel_size: float = 0.05
+    #: Network input: "rgb" (rgb/255 - 0.5, indoor) or "xyz" (nuScenes).
+    input: str = "rgb"
+    #: Power of the poly learning-rate decay (distillation, and segmentation with
+    #: ``segment.schedule="poly"``).
+    poly_power: float = 0.9
 
 
 @dataclass(frozen=True)
 class DistillConfig:
     """Distillation of 2D features into the 3D network (method step 2)."""
 
-    voxel_size: float = 0.05
     epochs: int = 200
     batch_size: int = 8
     lr: float = 1e-3
-    poly_power: float = 0.9
-    #: Network input: "rgb" (rgb/255 - 0.5, indoor) or "xyz" (nuScenes).
-    input: str = "rgb"
 
 
 @dataclass(frozen=True)
@@ -198,8 +222,6 @@ class SegmentConfig:
     #: Class-balanced loss: each pseudo-class weighs (its point count) ** -class_balance,
     #: counted over the round's training split; 0 = every point the same (paper and code).
     class_balance: float = 0.0
-    #: Points beyond this range are ignored (nuScenes: 50 m); None = no limit.
-    max_range: Optional[float] = None
 
 
 @dataclass(frozen=True)
@@ -213,6 +235,7 @@ class Config:
     superpoints: SuperpointConfig = field(default_factory=SuperpointConfig)
     growing: GrowingConfig = field(default_factory=GrowingConfig)
     grouper: GrouperConfig = field(default_factory=GrouperConfig)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
     distill: DistillConfig = field(default_factory=DistillConfig)
     segment: SegmentConfig = field(default_factory=SegmentConfig)
 
@@ -233,6 +256,7 @@ class Config:
             raise ConfigError(f"{self.preset}: growing.m_last={self.growing.m_last} must be <= "
                               f"growing.m_first={self.growing.m_first}")
         for name, value in (("grouper.gamma", self.grouper.gamma), ("distill.lr", self.distill.lr),
+                            ("network.voxel_size", self.network.voxel_size),
                             ("segment.lr", self.segment.lr),
                             ("superpoints.voxel_size", self.superpoints.voxel_size)):
             if not value > 0:
@@ -246,12 +270,12 @@ class Config:
         if self.segment.schedule not in ("constant", "poly"):
             raise ConfigError(f"{self.preset}: segment.schedule must be 'constant' or 'poly', "
                               f"got {self.segment.schedule!r}")
-        if self.grouper.affinity not in ("dense", "knn"):
-            raise ConfigError(f"{self.preset}: grouper.affinity must be 'dense' or 'knn', "
-                              f"got {self.grouper.affinity!r}")
-        if self.grouper.solver not in ("eigh", "arpack", "lobpcg", "auto"):
-            raise ConfigError(f"{self.preset}: grouper.solver must be one of eigh, arpack, "
-                              f"lobpcg, auto; got {self.grouper.solver!r}")
+        if self.grouper.solver not in ("arpack", "lobpcg", "eigh"):
+            raise ConfigError(f"{self.preset}: grouper.solver (the sparse path's eigensolver) "
+                              f"must be one of arpack, lobpcg, eigh; got {self.grouper.solver!r}")
+        if self.network.input not in ("rgb", "xyz"):
+            raise ConfigError(f"{self.preset}: network.input must be 'rgb' or 'xyz', got "
+                              f"{self.network.input!r}")
         return self
 
 
@@ -259,68 +283,60 @@ R = dataclasses.replace
 
 _SCANNET = Config(
     dataset="scannet", preset="scannet-paper",
-    projection=ProjectionConfig(input_size=(952, 1274), border=10, depth_ratio=0.25,
-                                frame_stride=20),
+    projection=ProjectionConfig(input_size=(952, 1274), border=10, depth_ratio=0.25),
     superpoints=SuperpointConfig(seed_resolution=10.0, smoothness_threshold=5.0),
     growing=GrowingConfig(m_first=80, m_last=40, rounds=5, epochs_per_round=10, regrow=True),
     grouper=GrouperConfig(n_classes=20, n_groups=50, gamma=1.0),
-    distill=DistillConfig(voxel_size=0.05, epochs=200, batch_size=8, lr=1e-3),
+    network=NetworkConfig(voxel_size=0.05, input="rgb"),
+    distill=DistillConfig(epochs=200, batch_size=8, lr=1e-3),
     segment=SegmentConfig(epochs=200, batch_size=8, lr=1e-4, logit_scale=5.0),
 )
 _S3DIS = Config(
     dataset="s3dis", preset="s3dis-paper",
-    projection=ProjectionConfig(input_size=(1078, 1078), border=10, depth_ratio=0.25,
-                                frame_stride=1),
+    projection=ProjectionConfig(input_size=(1078, 1078), border=10, depth_ratio=0.25),
     superpoints=SuperpointConfig(seed_resolution=5.0, smoothness_threshold=3.0),
     growing=GrowingConfig(m_first=80, m_last=40, rounds=5, epochs_per_round=10, regrow=True),
     grouper=GrouperConfig(n_classes=12, n_groups=10, gamma=1.0),
-    distill=DistillConfig(voxel_size=0.05),
+    network=NetworkConfig(voxel_size=0.05, input="rgb"),
     segment=SegmentConfig(logit_scale=3.0),
 )
 _NUSCENES = Config(
     dataset="nuscenes", preset="nuscenes-paper",
-    projection=ProjectionConfig(input_size=(448, 798), border=5, depth_ratio=None,
-                                frame_stride=1),
+    projection=ProjectionConfig(input_size=(448, 798), border=5, depth_ratio=None),
     # Paper: points within 0.2 m of the plane are ground; the authors' script uses 0.1.
     superpoints=SuperpointConfig(method="ransac_euclidean", voxel_size=0.15,
                                  distance_threshold=0.2, cluster_radius=0.2),
     growing=GrowingConfig(m_first=80, m_last=40, rounds=5, epochs_per_round=10, regrow=True),
     grouper=GrouperConfig(n_classes=16, n_groups=50, gamma=1.0),
-    distill=DistillConfig(voxel_size=0.15, input="xyz"),
-    segment=SegmentConfig(logit_scale=3.0, max_range=50.0),
+    network=NetworkConfig(voxel_size=0.15, input="xyz"),
+    segment=SegmentConfig(logit_scale=3.0),
+)
+# Not in the paper: outdoor scans without camera frames, superpoints from RANSAC ground and
+# Euclidean clusters (0.2 m) at 5 cm voxels; the rest as nuScenes.
+_SEMANTICKITTI = R(
+    _NUSCENES, dataset="semantickitti", preset="semantickitti-paper",
+    superpoints=SuperpointConfig(method="ransac_euclidean", voxel_size=0.05,
+                                 distance_threshold=0.2, cluster_radius=0.2),
+    grouper=R(_NUSCENES.grouper, n_classes=19),
 )
 # The embedded demo: small rooms, few epochs, the same method.
 _DEMO = Config(
     dataset="demo", preset="demo-paper",
-    projection=ProjectionConfig(input_size=(180, 240), border=4, depth_ratio=0.25,
-                                frame_stride=1),
-    # Purer superpoints on the small rendered rooms (measured: ~120 per room, purity 0.90).
+    # DINOv2 (with --weights) reads the rendered frames at their own size.
+    projection=ProjectionConfig(input_size=None, border=4, depth_ratio=0.25),
+    # Purer superpoints on the small rendered rooms (benchmarks/README.md, "Demo preset").
     superpoints=SuperpointConfig(seed_resolution=8.0, n_refine_iterations=2,
                                  color_importance=3.0, color_threshold=20.0,
                                  seed_components=True),
-    # Three rounds, superpoints 40 -> 30 -> 20, of 10, 10 and 19 epochs (the last refresh's
-    # labels are trained on longest); batch 2 gives more steps per second of CPU than batch
-    # 8. Measured on 20 rooms (held-out network / last pseudo-labels mIoU, with the classifier
-    # and schedule below): 2 x 12 epochs, seeds 0 and 1: 31.2 / 29.7 and 29.6 / 30.0;
-    # 3 x 13, seeds 0-2: 33.7 / 33.0, 34.0 / 34.8, 32.6 / 32.4 (the paper's 4 x 10: seed 1
-    # 32.3 / 34.6); 10 + 10 + 19 with the class-balanced loss below, seeds 0-5: 34.3 / 33.9,
-    # 32.1 / 30.6, 36.7 / 34.1, 31.2 / 33.5, 33.1 / 33.0, 32.1 / 32.8 (the network on the
-    # training rooms, the labels' own points: 35.5, 32.3, 36.5, 34.6, 33.6, 33.0).
+    # Three rounds, superpoints 40 -> 30 -> 20, of 10, 10 and 19 epochs: the last refresh's
+    # labels are trained on longest; batch 2 gives more steps per CPU second than batch 8.
     growing=GrowingConfig(m_first=40, m_last=20, rounds=3, epochs_per_round=10, regrow=True,
                           hold_last_round=True),
     grouper=GrouperConfig(n_classes=12, n_groups=30, gamma=1.0),
-    distill=DistillConfig(voxel_size=0.05, epochs=10, batch_size=2, lr=1e-3),
-    # The authors' code's trained classifier and PolyLR (per round) instead of the paper's
-    # fixed centroids and constant rate: on the few steps the demo affords they matter most
-    # (seed 0, 2 x 12 epochs, held-out mIoU: fixed + constant 26.8, trained + constant 30.0,
-    # trained + poly 31.2). class_balance=0.5 (not in the paper or the code) weighs each
-    # pseudo-class by count ** -0.5: with plain cross-entropy the network gave up the small
-    # classes the labels had (chair, cabinet, door); 3 x 13, seeds 0-2, held-out / labels:
-    # 37.9 / 35.7, 32.1 / 31.8, 35.1 / 35.7 (power 1.0, seed 1: 29.9 / 33.0). Mirror flips
-    # (flip_p=0.5, not in the authors' code) measured and left off: seeds 0-5, held-out /
-    # labels 37.3 / 35.5, 32.5 / 31.2, 29.0 / 30.8, 33.7 / 32.0, 35.8 / 35.7, 31.4 / 30.5
-    # against 34.3 / 33.9, 32.1 / 30.6, 36.7 / 34.1, 31.2 / 33.5, 33.1 / 33.0, 32.1 / 32.8
-    # without (the same mean network, 33.3).
+    network=NetworkConfig(voxel_size=0.05, input="rgb"),
+    distill=DistillConfig(epochs=10, batch_size=2, lr=1e-3),
+    # The authors' code's trained classifier and per-round PolyLR matter most on the few
+    # steps the demo affords; the class-balanced loss keeps the small classes the labels have.
     segment=SegmentConfig(epochs=39, batch_size=2, lr=1e-3, logit_scale=5.0, schedule="poly",
                           train_centroids=True, class_balance=0.5),
 )
@@ -332,8 +348,8 @@ def _authors(cfg: Config, **growing) -> Config:
              projection=R(cfg.projection, mode="bicubic"),
              superpoints=(R(cfg.superpoints, distance_threshold=0.1)
                           if cfg.superpoints.method == "ransac_euclidean" else cfg.superpoints),
-             grouper=R(cfg.grouper, gamma=1 / 384, dtype="float32", max_nodes=30000,
-                       kmeans_n_init=10),
+             grouper=R(cfg.grouper, gamma=1 / 384, dtype="float32", max_graph_size=30000,
+                       n_init=10),
              growing=R(cfg.growing, **growing))
 
 
@@ -350,6 +366,7 @@ PRESETS = {
     "nuscenes-paper": _NUSCENES,
     # nuScenes script: cluster once at 20 superpoints per scan.
     "nuscenes-authors_code": _authors(_NUSCENES, regrow=False, m_first=20, m_last=20),
+    "semantickitti-paper": _SEMANTICKITTI,
     "demo-paper": _DEMO,
     # The authors' loss too: plain cross-entropy.
     "demo-authors_code": R(_authors(_DEMO, regrow=False, m_first=20, m_last=20),
@@ -366,6 +383,50 @@ def get_preset(name: str) -> Config:
     except KeyError:
         raise ConfigError(f"preset: unknown preset {name!r}; known: {', '.join(sorted(PRESETS))}"
                           ) from None
+
+
+#: Fields that moved: old ``section.field`` -> new. Configs saved before the move (e.g. in
+#: checkpoints) and overrides with the old key keep working.
+RENAMED_FIELDS = {
+    "distill.voxel_size": "network.voxel_size",
+    "distill.input": "network.input",
+    "distill.poly_power": "network.poly_power",
+    "grouper.max_nodes": "grouper.max_graph_size",
+    "grouper.kmeans_n_init": "grouper.n_init",
+}
+#: Fields that were removed because no stage read them, and why.
+REMOVED_FIELDS = {
+    "grouper.affinity": "the grouping method (--grouper sparse|dense|kmeans, TrainSpec.grouper) "
+                        "picks the affinity",
+    "segment.max_range": "no stage read it",
+}
+
+
+def _upgrade(data: dict) -> dict:
+    """A config dict written before fields moved, with the current names (a copy).
+
+    A stored ``grouper.solver="eigh"`` next to the removed ``grouper.affinity`` is what the
+    sparse path then ran as ARPACK; it becomes ``"arpack"`` so the run means the same.
+    """
+    data = {k: (dict(v) if isinstance(v, dict) else v) for k, v in data.items()}
+    grouper = data.get("grouper")
+    old_format = isinstance(grouper, dict) and "affinity" in grouper
+    if old_format and grouper.get("solver") in ("eigh", "auto"):
+        grouper["solver"] = "arpack"
+    for old, new in RENAMED_FIELDS.items():
+        (sec, key), (nsec, nkey) = old.split("."), new.split(".")
+        if isinstance(data.get(sec), dict) and key in data[sec]:
+            data.setdefault(nsec, {})
+            data[nsec].setdefault(nkey, data[sec].pop(key))
+    for old in REMOVED_FIELDS:
+        sec, key = old.split(".")
+        if isinstance(data.get(sec), dict):
+            data[sec].pop(key, None)
+    proj = data.get("projection")
+    if old_format and isinstance(proj, dict):
+        # Older configs' frame_stride was never read (the stage used every stored frame).
+        proj["frame_stride"] = 1
+    return data
 
 
 def config_to_dict(cfg) -> dict:
@@ -426,7 +487,7 @@ def _from_dict(cls, data: dict, where: str):
 def config_from_dict(data: dict) -> Config:
     """Build a :class:`Config` from a dict. When ``preset`` is given, the dict's fields
     override that preset; unknown fields raise :class:`ConfigError`."""
-    data = dict(data)
+    data = _upgrade(dict(data))
     base = get_preset(data["preset"]) if "preset" in data else Config()
     merged = config_to_dict(base)
     for key, value in data.items():
@@ -444,6 +505,9 @@ def apply_overrides(cfg: Config, overrides) -> Config:
         if "=" not in item:
             raise ConfigError(f"override {item!r}: expected KEY=VALUE, e.g. grouper.gamma=1.0")
         key, value = item.split("=", 1)
+        key = RENAMED_FIELDS.get(key.strip(), key.strip())
+        if key in REMOVED_FIELDS:
+            raise ConfigError(f"override {item!r}: {key} was removed ({REMOVED_FIELDS[key]})")
         node = data
         parts = key.strip().split(".")
         for p in parts[:-1]:

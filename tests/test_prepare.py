@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from logosp.cli import main
-from logosp.data._export import scannet_sample_to_raw
+from logosp.testing.layouts import scannet_sample_to_raw
 from logosp.data.classes import SCANNET_CLASSES
 from logosp.data.readers import get_reader
 from logosp.data.scannet import ScanNetToolkitReader

@@ -10,7 +10,7 @@ import shutil
 import numpy as np
 import pytest
 
-from logosp.data._export import write_nuscenes_raw
+from logosp.testing.layouts import write_nuscenes_raw
 from logosp.data.classes import NUSCENES_CLASSES, SEMANTICKITTI_CLASSES
 from logosp.data.nuscenes import (
     NUSCENES_CAMERAS,

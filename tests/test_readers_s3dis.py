@@ -8,7 +8,7 @@ import shutil
 import numpy as np
 import pytest
 
-from logosp.data._export import render_depth, write_2d3ds_frame, write_s3dis_room
+from logosp.testing.layouts import render_depth, write_2d3ds_frame, write_s3dis_room
 from logosp.data.classes import S3DIS_CLASSES
 from logosp.data.s3dis import S3DISReader, s3dis_split_areas
 from logosp.data.scannet import ScanNetToolkitReader

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from logosp.data import Scene
-from logosp.data._export import scannet_sample_to_raw
-from logosp.data._io import write_ply
+from logosp.testing.layouts import scannet_sample_to_raw
+from logosp.data.io import write_ply
 from logosp.data.classes import SCANNET_CLASSES, SCANNET_NYU40_IDS
 from logosp.data.scannet import (
     ScanNetRawReader,

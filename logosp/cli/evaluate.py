@@ -122,7 +122,7 @@ def resolve_centroids(args, model, centroids, cfg, n_classes):
             raise ConfigError("--centroids-split: only meaningful with --centroids-from")
         return centroids, {"source": "checkpoint", "n_centroids": int(centroids.shape[0])}
     from logosp.data.store import SceneStore
-    from logosp.evaluation.inference import centroids_from_features
+    from logosp.evaluation import centroids_from_features
 
     if n_classes is None:
         raise ConfigError(f"{args.store}: the store has no class_names, so the number of "
@@ -158,7 +158,7 @@ def register(subparsers) -> None:
 def run(args) -> int:
     from logosp.data.store import SceneStore
     from logosp.evaluation.export import format_metrics_table
-    from logosp.evaluation.inference import (
+    from logosp.evaluation import (
         checkpoint_digest,
         evaluate_store,
         load_trained,
@@ -196,7 +196,7 @@ def run(args) -> int:
     title = f"{Path(args.checkpoint).name} on {store.path.name}"
     plot_confusion(m["confusion"], class_names, out / "confusion.png", title=title)
     if args.patterns:
-        from logosp.evaluation.inference import plot_store_patterns
+        from logosp.evaluation import plot_store_patterns
 
         method = args.patterns_grouper or (info["grouper"] if info["grouper"] in
                                            ("sparse", "dense") else "sparse")

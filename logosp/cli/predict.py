@@ -41,7 +41,7 @@ def register(subparsers) -> None:
 def run(args) -> int:
     from logosp.cli.evaluate import _class_names
     from logosp.data.store import SceneStore
-    from logosp.evaluation.inference import (
+    from logosp.evaluation import (
         checkpoint_digest,
         load_trained,
         predict_store,

@@ -23,16 +23,22 @@ from logosp.exceptions import ConfigError
 
 __all__ = ["DATASET_PRESETS", "register", "run"]
 
-#: The authors' settings per dataset: (method, voxel size in m, method parameters).
-DATASET_PRESETS = {
-    "scannet": ("vccs_region_growing", 0.05, {"seed_resolution": 10.0,
-                                              "smoothness_threshold": 5.0}),
-    "s3dis": ("vccs_region_growing", 0.05, {"seed_resolution": 5.0,
-                                            "smoothness_threshold": 3.0}),
-    "nuscenes": ("ransac_euclidean", 0.15, {"distance_threshold": 0.1, "cluster_radius": 0.2}),
-    "semantickitti": ("ransac_euclidean", 0.05, {"distance_threshold": 0.2,
-                                                 "cluster_radius": 0.2}),
-}
+def _preset_settings(dataset: str) -> tuple:
+    """(method, voxel size in m, method parameters) of the dataset's ``-authors_code`` preset
+    (its ``-paper`` one where the authors published no script)."""
+    from logosp.config import PRESETS, get_preset
+
+    name = f"{dataset}-authors_code"
+    sp = get_preset(name if name in PRESETS else f"{dataset}-paper").superpoints.params()
+    method, voxel = sp.pop("method"), sp.pop("voxel_size")
+    sp.pop("min_points")
+    return method, voxel, sp
+
+
+#: The authors' settings per dataset, read from the config presets (the one source):
+#: (method, voxel size in m, method parameters).
+DATASET_PRESETS = {ds: _preset_settings(ds) for ds in ("scannet", "s3dis", "nuscenes",
+                                                       "semantickitti")}
 
 
 def _param(text: str):

@@ -38,7 +38,7 @@ def load_train_file(path):
     """Read a train CONFIG file into ``(TrainSpec, run options dict)``."""
     from logosp.config import config_from_dict
     from logosp.data.store import SceneStore
-    from logosp.training.method import TrainSpec
+    from logosp.training.spec import TrainSpec
 
     path = Path(path)
     if not path.is_file():
@@ -97,8 +97,8 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from logosp.distributed.train import fit
-    from logosp.training.method import check_spec
+    from logosp.pipeline.train import fit
+    from logosp.training.spec import check_spec
 
     spec, opts = load_train_file(args.config)
     workers = opts["workers"] if args.workers is None else args.workers

@@ -30,7 +30,7 @@ from typing import Optional
 
 import numpy as np
 
-from logosp.data._io import (
+from logosp.data.io import (
     read_binary,
     read_image,
     read_json,

@@ -28,7 +28,7 @@ from typing import Optional
 
 import numpy as np
 
-from logosp.data._io import read_image, read_json, read_png_uint16
+from logosp.data.io import read_image, read_json, read_png_uint16
 from logosp.data.classes import S3DIS_CLASSES
 from logosp.data.scene import Frame, Scene
 from logosp.exceptions import CorruptFileError, InputError

@@ -36,7 +36,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from logosp.data._io import (
+from logosp.data.io import (
     _natural_key,
     read_image,
     read_json,
@@ -141,7 +141,9 @@ def _read_axis_alignment(path: Path) -> np.ndarray:
     return np.eye(4)
 
 
-def _scaled_intrinsics(k: np.ndarray, src_wh, dst_wh) -> np.ndarray:
+def scale_intrinsics(k: np.ndarray, src_wh, dst_wh) -> np.ndarray:
+    """The 3x3 pinhole intrinsics ``k`` of an image of size ``src_wh`` (width, height)
+    rescaled to an image of size ``dst_wh``; float64."""
     k = np.array(k[:3, :3], dtype=np.float64)
     sx, sy = dst_wh[0] / src_wh[0], dst_wh[1] / src_wh[1]
     k[0] *= sx
@@ -374,7 +376,7 @@ class ScanNetRawReader:
             out_wh = self.image_size or cam_wh
             if out_wh != native:
                 image = read_image(cpath, size=out_wh)
-            k = _scaled_intrinsics(k, cam_wh, out_wh)
+            k = scale_intrinsics(k, cam_wh, out_wh)
             if transform is not None:
                 pose = transform @ pose
             frames.append(Frame(image=image, intrinsics=k, cam_to_world=pose, depth=depth,
@@ -570,7 +572,7 @@ class ScanNetToolkitReader:
             kk = k[:3, :3]
             if self.image_size and self.image_size != native:
                 image = read_image(img_path, size=self.image_size)
-                kk = _scaled_intrinsics(k, native, self.image_size)
+                kk = scale_intrinsics(k, native, self.image_size)
             dpath = img_path.with_suffix(".png")
             depth = None
             if dpath.is_file() and dpath != img_path:

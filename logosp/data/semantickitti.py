@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from logosp.data._io import read_binary, require_file
+from logosp.data.io import read_binary, require_file
 from logosp.data.classes import SEMANTICKITTI_CLASSES
 from logosp.data.scene import Scene
 from logosp.exceptions import CorruptFileError, InputError

@@ -35,7 +35,6 @@ test matters. Generation is vectorised numpy and deterministic from the seed.
 from __future__ import annotations
 
 import math
-import numbers
 from dataclasses import dataclass
 from typing import Optional
 
@@ -46,6 +45,7 @@ from logosp.data.scene import Frame, Scene
 from logosp.exceptions import InputError
 from logosp.utils.progress import progress
 from logosp.utils.random import check_random_state, derive_seed
+from logosp.utils.validation import check_int as _check_int
 
 __all__ = ["make_room", "make_dataset", "SCANNET_DEPTH_FOCAL"]
 
@@ -1296,14 +1296,6 @@ def _render(parts: _Parts, pose: np.ndarray, K: np.ndarray, H: int, W: int,
 # --------------------------------------------------------------------------------------
 # Public API
 # --------------------------------------------------------------------------------------
-
-def _check_int(name, value, minimum):
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise InputError(f"{name}: expected an int, got {type(value).__name__} {value!r}")
-    if value < minimum:
-        raise InputError(f"{name}: must be >= {minimum}, got {value}")
-    return int(value)
-
 
 def make_room(seed: int, *, n_points: int = 30000, n_frames: int = 8,
               image_size: tuple = (180, 240), name: Optional[str] = None) -> Scene:

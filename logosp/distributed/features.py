@@ -29,7 +29,7 @@ from logosp.data.store import SceneStore
 from logosp.distributed.scenes import map_scenes
 from logosp.exceptions import InputError
 from logosp.features.extract import (
-    _check_settings,
+    check_settings,
     dataset_settings,
     encoder_settings,
     extract_scene_features,
@@ -214,7 +214,7 @@ def extract_store_features(store, *, encoder: str = "dinov2", weights=None,
         if unknown:
             raise InputError(f"names: not in the store {store.path}: {', '.join(unknown[:10])}"
                              + (" ..." if len(unknown) > 10 else ""))
-    _check_settings(border, depth_ratio, mode, frame_stride, batch_size)
+    check_settings(border, depth_ratio, mode, frame_stride, batch_size)
     spec = {"encoder": encoder, "device": None if device is None else str(device),
             "half": bool(half)}
     if encoder == "dinov2":

@@ -1,9 +1,11 @@
-"""Evaluation: confusion matrices, Hungarian matching, OA / mAcc / mIoU."""
+"""Evaluation: confusion matrices, Hungarian matching, OA / mAcc / mIoU; inference with a
+trained network, cross-dataset centroids and pattern plots."""
 
 from logosp.evaluation.export import format_metrics_table, label_palette, write_label_ply
-from logosp.evaluation.inference import (centroids_from_features, checkpoint_digest,
-                                         evaluate_store, load_trained, plot_store_patterns,
-                                         predict_labels, predict_store, superpoint_features)
+from logosp.evaluation.cross_dataset import centroids_from_features, superpoint_features
+from logosp.evaluation.evaluate import evaluate_store
+from logosp.evaluation.patterns import plot_store_patterns
+from logosp.evaluation.predict import checkpoint_digest, load_trained, predict_labels, predict_store
 from logosp.evaluation.metrics import confusion_matrix, hungarian_match, segmentation_metrics
 from logosp.evaluation.plots import (pattern_energy, pattern_signatures, plot_confusion,
                                      plot_global_patterns, plot_grouper_patterns)

@@ -7,8 +7,9 @@ feature maps are projected onto the points at once with
 that memory holds one batch of maps, not a scene's worth (a ScanNet scene has hundreds of
 frames of 384 x 68 x 91 floats).
 
-Dataset settings (paper Sec. 4 and the authors' ``project_*.py``) are in
-:data:`DATASET_SETTINGS`:
+Dataset settings (paper Sec. 4 and the authors' ``project_*.py``) are the ``projection``
+section of each dataset's ``-paper`` preset (:mod:`logosp.config`, the one source);
+:data:`DATASET_SETTINGS` is a view of them:
 
 ========  ==================  ======  ==========  ==========================================
 dataset   network input       border  depth test  frames
@@ -42,29 +43,33 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from logosp.config import get_preset
 from logosp.data.scene import Scene
 from logosp.exceptions import InputError
 from logosp.features.encoders import PixelEncoder
 from logosp.features.projection import project_features
+from logosp.utils.validation import check_int
 
 _MODES = ("bilinear", "nearest", "bicubic")
 
-__all__ = ["DATASET_SETTINGS", "ENCODERS", "SceneFeatures", "dataset_settings",
+__all__ = ["DATASET_SETTINGS", "ENCODERS", "SceneFeatures", "check_settings", "dataset_settings",
            "encoder_settings", "extract_scene_features", "make_encoder"]
 
-#: Per-dataset settings: ``input_size`` (height, width) for the encoder, the rest keyword
-#: arguments of :func:`extract_scene_features`. Values of the paper and the authors' code.
-DATASET_SETTINGS = {
-    "scannet": {"input_size": (952, 1274), "border": 10, "depth_ratio": 0.25},
-    "s3dis": {"input_size": (1078, 1078), "border": 10, "depth_ratio": 0.25},
-    "nuscenes": {"input_size": (448, 798), "border": 5, "depth_ratio": None},
-    # The embedded demo: indoor RGB-D frames at their own size (rounded to 14).
-    "demo": {"input_size": None, "border": 10, "depth_ratio": 0.25},
-}
+
+def _preset_settings(name: str) -> dict:
+    p = get_preset(name).projection
+    return {"input_size": p.input_size, "border": p.border, "depth_ratio": p.depth_ratio}
+
+
+#: Per-dataset settings read from the ``<dataset>-paper`` presets: ``input_size`` (height,
+#: width) for the encoder (None: each frame's own size), the rest keyword arguments of
+#: :func:`extract_scene_features`.
+DATASET_SETTINGS = {ds: _preset_settings(f"{ds}-paper")
+                    for ds in ("scannet", "s3dis", "nuscenes", "demo")}
 
 
 def dataset_settings(dataset: str) -> dict:
-    """A copy of :data:`DATASET_SETTINGS` ``[dataset]``.
+    """A copy of :data:`DATASET_SETTINGS` ``[dataset]`` (the preset's projection settings).
 
     Raises
     ------
@@ -105,14 +110,9 @@ class SceneFeatures:
         return float(self.mask.mean()) if self.mask.size else 0.0
 
 
-def _check_int(name, value, low=1):
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
-        raise InputError(f"{name}: expected an int >= {low}, got {value!r}")
-    return int(value)
-
-
-def _check_settings(border, depth_ratio, mode, frame_stride, batch_size) -> None:
-    _check_int("border", border, low=0)
+def check_settings(border, depth_ratio, mode, frame_stride, batch_size) -> None:
+    """Check the projection settings of :func:`extract_scene_features` (before any work)."""
+    check_int("border", border, 0)
     if depth_ratio is not None and (isinstance(depth_ratio, bool)
                                     or not isinstance(depth_ratio, numbers.Real)
                                     or not np.isfinite(depth_ratio) or depth_ratio <= 0):
@@ -120,8 +120,8 @@ def _check_settings(border, depth_ratio, mode, frame_stride, batch_size) -> None
                          f"got {depth_ratio!r}")
     if mode not in _MODES:
         raise InputError(f"mode: expected one of {_MODES}, got {mode!r}")
-    _check_int("frame_stride", frame_stride)
-    _check_int("batch_size", batch_size)
+    check_int("frame_stride", frame_stride, 1)
+    check_int("batch_size", batch_size, 1)
 
 
 def extract_scene_features(scene: Scene, encoder: PixelEncoder, *, border: int = 10,
@@ -181,7 +181,7 @@ def extract_scene_features(scene: Scene, encoder: PixelEncoder, *, border: int =
             hasattr(encoder, a) for a in ("encode", "dim", "name")):
         raise InputError(f"encoder: expected a PixelEncoder (encode, dim, name), got "
                          f"{type(encoder).__name__}")
-    _check_settings(border, depth_ratio, mode, frame_stride, batch_size)
+    check_settings(border, depth_ratio, mode, frame_stride, batch_size)
     frames = scene.frames[::frame_stride]
     if not frames:
         raise InputError(f"scene {scene.name!r}: has no frames to take features from; store "

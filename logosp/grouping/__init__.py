@@ -3,11 +3,12 @@
 The estimator is :class:`GFTGrouper` (scikit-learn contract); the building blocks are plain
 functions on arrays: kNN search and graphs (:mod:`~logosp.grouping.knn_graph`), Laplacians
 (:mod:`~logosp.grouping.laplacian`), eigensolvers (:mod:`~logosp.grouping.eigensolvers`) and
-seeded K-means (:mod:`~logosp.grouping.kmeans`).
+seeded K-means (:mod:`~logosp.grouping.kmeans`); :mod:`~logosp.grouping.superpoint_table`
+pools per-scene superpoints into one table and groups it (the pipeline's step 5).
 """
 
 from logosp.grouping.eigensolvers import canonical_sign, dense_eigh, laplacian_eigenpairs
-from logosp.grouping.gft import GROUPER_PRESETS, GFTGrouper, GrouperParameterError
+from logosp.grouping.gft import GROUPER_PRESETS, GFTGrouper, GrouperParameterError, auto_n_patterns
 from logosp.grouping.kmeans import kmeans
 from logosp.grouping.knn_graph import (
     KnnIndex,
@@ -18,9 +19,30 @@ from logosp.grouping.knn_graph import (
     knn_search,
 )
 from logosp.grouping.laplacian import dense_affinity, normalized_adjacency, normalized_laplacian
+from logosp.grouping.superpoint_table import (
+    GROUPING_METHODS,
+    SuperpointTable,
+    assign_points,
+    build_superpoint_table,
+    group_superpoints,
+    kmeans_centroids,
+    make_grouper,
+    normalize_rows,
+    pool_superpoint_features,
+)
 from logosp.grouping.synthetic import make_unit_mixture
 
 __all__ = [
+    "GROUPING_METHODS",
+    "SuperpointTable",
+    "assign_points",
+    "auto_n_patterns",
+    "build_superpoint_table",
+    "group_superpoints",
+    "kmeans_centroids",
+    "make_grouper",
+    "normalize_rows",
+    "pool_superpoint_features",
     "GROUPER_PRESETS",
     "GFTGrouper",
     "GrouperParameterError",

@@ -83,8 +83,8 @@ class GrouperParameterError(ConfigError, InvalidParameterError):
 #: ``"sparse"``
 #:     Dataset scale without subsampling: 10-NN graph (exact search up to 50,000 rows, IVF on a
 #:     PCA-32 copy with full-dimension re-ranking beyond), gamma = 1 / n_features, ARPACK
-#:     (tol 1e-4) for the ``max(n_groups, 2 n_classes)`` lowest-frequency patterns (50 for
-#:     ScanNet's 50 groups / 20 classes), amplitude-weighted group averages.
+#:     (tol 1e-4) for the :func:`auto_n_patterns` lowest-frequency patterns (100 for
+#:     ScanNet's 50 groups), amplitude-weighted group averages.
 GROUPER_PRESETS: dict[str, dict] = {
     "paper": dict(affinity="dense", solver="eigh", gamma=1.0, dtype="float64",
                   n_patterns="energy", energy=0.99, max_graph_size=None, n_init=10),
@@ -95,6 +95,18 @@ GROUPER_PRESETS: dict[str, dict] = {
                    dtype="float64", n_patterns="auto", pattern_weighting="amplitude",
                    index="auto", max_graph_size=None, n_init=10, tol=1e-4),
 }
+
+
+def auto_n_patterns(n_groups: int, n_samples: int) -> int:
+    """Patterns the sparse path keeps for ``n_patterns="auto"``.
+
+    ``max(100, 2 * n_groups)``, capped at half the graph rows so that a small graph keeps a
+    well-posed partial eigenproblem, and never fewer than ``n_groups``.
+
+    >>> auto_n_patterns(50, 100_000), auto_n_patterns(30, 76)
+    (100, 38)
+    """
+    return int(max(n_groups, min(max(100, 2 * n_groups), n_samples // 2)))
 
 
 def _stage(timings: dict, name: str, t0: float) -> float:
@@ -182,8 +194,8 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         ``solver="eigh"``): patterns by descending energy until ``energy`` of the nontrivial
         energy is reached, all patterns if that keeps no more than ``n_groups``. An int: the
         ``n_patterns`` lowest-frequency nontrivial patterns. ``"auto"``: ``"energy"`` with
-        ``solver="eigh"``, else ``max(n_groups, 2 * n_classes)`` (ARPACK's cost grows
-        quickly with the number of pairs: 100 pairs cost ~3x 50 pairs at S = 10,000).
+        ``solver="eigh"``, else :func:`auto_n_patterns` of the graph rows (the pipeline's
+        rule too).
     energy : float, default=0.99
         Energy share of the ``"energy"`` rule.
     pattern_weighting : {"auto", "mean", "amplitude"}, default="auto"
@@ -373,9 +385,8 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         if solver == "auto":
             solver = "eigh" if self.affinity == "dense" else "arpack"
         n_patterns = self.n_patterns
-        if n_patterns == "auto":
-            n_patterns = ("energy" if solver == "eigh"
-                          else max(self.n_groups, 2 * self.n_classes))
+        if n_patterns == "auto" and solver == "eigh":
+            n_patterns = "energy"  # with another solver, auto_n_patterns once S is known
         if n_patterns == "energy" and solver != "eigh":
             raise GrouperParameterError(
                 f"n_patterns='energy' needs every eigenpair: use solver='eigh', or an int "
@@ -467,6 +478,8 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                 raise InputError(
                     f"max_graph_size: {n_graph} graph rows are fewer than "
                     f"n_classes={self.n_classes}")
+            if n_patterns == "auto":
+                n_patterns = auto_n_patterns(self.n_groups, n_graph)
             t = _stage(timings, "subsample", t)
             U, lam, n_comp, used_solver, trivial_energy, t = self._spectrum(
                 Fg, gamma, solver, n_patterns, eig_rng, timings, t)

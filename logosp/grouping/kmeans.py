@@ -13,20 +13,13 @@ the subsampled scikit-learn fit gives ~1.0), so it is never chosen automatically
 
 from __future__ import annotations
 
-import numbers
 
 import numpy as np
 
 from logosp.exceptions import InputError
-from logosp.utils import check_random_state
+from logosp.utils import int_seed
 
 __all__ = ["kmeans"]
-
-
-def _int_seed(random_state) -> int:
-    if isinstance(random_state, numbers.Integral) and not isinstance(random_state, bool):
-        return int(random_state)
-    return int(check_random_state(random_state).integers(2**31 - 1))
 
 
 def kmeans(X: np.ndarray, n_clusters: int, *, n_init: int = 10, max_iter: int = 300,
@@ -64,7 +57,7 @@ def kmeans(X: np.ndarray, n_clusters: int, *, n_init: int = 10, max_iter: int = 
     n = X.shape[0]
     if n_clusters > n:
         raise InputError(f"n_clusters: {n_clusters} clusters asked of only {n} rows")
-    seed = _int_seed(random_state)
+    seed = int_seed(random_state)
     if backend == "auto":
         backend = "sklearn"
     if backend == "faiss" and sample_weight is not None:

@@ -1,11 +1,22 @@
-"""Sparse 3D convolution in pure torch, voxelisation, and the authors' Res16FPN18 network."""
+"""Sparse 3D convolution in pure torch, voxelisation, the authors' Res16FPN18 network, its
+factory, per-point inference and checkpoint files."""
 
+from logosp.models.checkpoint import config_hash, latest_checkpoint, load_checkpoint, save_checkpoint
 from logosp.models.conv import SparseBatchNorm, SparseConv3d, SparseLinear, SparseReLU
+from logosp.models.network import INPUT_MODES, make_network, network_inputs, point_features
 from logosp.models.res16fpn import Res16FPN18
 from logosp.models.sparse import SparseTensor
 from logosp.models.voxelize import Voxelization, voxelize, voxelize_scenes
 
 __all__ = [
+    "INPUT_MODES",
+    "config_hash",
+    "latest_checkpoint",
+    "load_checkpoint",
+    "make_network",
+    "network_inputs",
+    "point_features",
+    "save_checkpoint",
     "Res16FPN18",
     "SparseBatchNorm",
     "SparseConv3d",

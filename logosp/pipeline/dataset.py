@@ -66,9 +66,9 @@ def run_dataset_job(dataset: str, root, out, *, preset: Optional[str] = None,
     from logosp.distributed.features import extract_store_features
     from logosp.distributed.prepare import prepare_dataset
     from logosp.distributed.superpoints import build_superpoints
-    from logosp.distributed.train import fit
     from logosp.evaluation import evaluate_store, format_metrics_table, load_trained
-    from logosp.training.method import TrainSpec, check_spec
+    from logosp.pipeline.train import fit
+    from logosp.training.spec import TrainSpec, check_spec
 
     t0 = time.time()
     limit_torch_threads()
@@ -106,8 +106,9 @@ def run_dataset_job(dataset: str, root, out, *, preset: Optional[str] = None,
     store = SceneStore(store_path)
     p = cfg.projection
     fsum = timed("features", extract_store_features, store, encoder="dinov2", weights=weights,
-                 dataset=dataset, input_size=tuple(p.input_size), border=p.border,
-                 depth_ratio=p.depth_ratio, mode=p.mode, frame_stride=1, device=device, names=names[train_split],
+                 dataset=dataset, input_size=p.input_size, border=p.border,
+                 depth_ratio=p.depth_ratio, mode=p.mode, frame_stride=p.frame_stride,
+                 device=device, names=names[train_split],
                  num_workers=workers, use_ray=workers >= 1)
     raise_on_failures("features", fsum.failed)
     sp = cfg.superpoints.params()

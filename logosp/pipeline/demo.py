@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 from typing import Optional, Sequence
@@ -35,10 +36,10 @@ from logosp.data.store import SceneStore
 from logosp.distributed import map_scenes
 from logosp.evaluation import format_metrics_table, segmentation_metrics, write_label_ply
 from logosp.exceptions import InputError
+from logosp.grouping.superpoint_table import (GROUPING_METHODS, assign_points,
+                                              build_superpoint_table, group_superpoints,
+                                              kmeans_centroids, pool_superpoint_features)
 from logosp.pipeline._failures import raise_on_failures
-from logosp.pipeline.grouping import (GROUPING_METHODS, assign_points, build_superpoint_table,
-                                      group_superpoints, kmeans_centroids,
-                                      pool_superpoint_features)
 from logosp.utils.atomic import atomic_write_text
 from logosp.utils.random import derive_seed
 from logosp.utils.threads import limit_torch_threads
@@ -115,6 +116,200 @@ def _strip(m: dict) -> dict:
     return {k: m[k] for k in ("OA", "mAcc", "mIoU", "per_class_iou")}
 
 
+def _demo_config(*, n_scenes, n_val, seed, grouper, workers, preset, overrides):
+    """Check the demo's arguments; the run's config (the preset, overrides, the seed) and
+    the held-out room count."""
+    if grouper not in GROUPERS:
+        raise InputError(f"grouper: expected one of {GROUPERS}, got {grouper!r}")
+    if n_scenes < 2:
+        raise InputError(f"scenes: need at least 2 rooms, got {n_scenes}")
+    n_val = max(2, n_scenes // 4) if n_val is None else int(n_val)
+    if n_val < 1:
+        raise InputError(f"n_val: need at least 1 held-out room, got {n_val}")
+    if workers < 0:
+        raise InputError(f"workers: must be >= 0, got {workers}")
+    cfg = apply_overrides(get_preset(preset), overrides)
+    if cfg.dataset != "demo":
+        raise InputError(f"preset {preset!r} is for {cfg.dataset!r}; the demo needs a demo-* "
+                         "preset")
+    return apply_overrides(cfg, [f"seed={seed}", f"grouper.random_state={seed}"]), n_val
+
+
+@dataclass
+class _Stages:
+    """What every demo stage shares: the store, the seed, how scenes are mapped (in this
+    process, or as Ray tasks) and the timings so far."""
+
+    store: SceneStore
+    seed: int
+    workers: int
+    timings: dict = field(default_factory=dict)
+
+    @property
+    def use_ray(self) -> bool:
+        return self.workers >= 1
+
+    @property
+    def n_tasks(self) -> int:
+        return max(self.workers, 1)
+
+    def map(self, key, fn, todo, desc):
+        t = time.time()
+        res = map_scenes(fn, todo, num_workers=self.n_tasks, use_ray=self.use_ray, desc=desc)
+        _check_results(res, desc)
+        self.timings[key] = round(time.time() - t, 2)
+        return res
+
+
+def _generate_rooms(ctx: _Stages, all_names, gen: dict) -> None:
+    """Step 1: the rooms (a rerun with another generator setting must not reuse old rooms)."""
+    store = ctx.store
+    gen_key = json.dumps({"seed": ctx.seed, **gen}, sort_keys=True)
+    if store.attrs.get("generator") != gen_key:
+        for n in store.names():
+            store.delete(n)
+        store.set_attrs(generator=gen_key)
+    ctx.map("generate", partial(_generate_one, store_path=str(store.path), seed=ctx.seed, gen=gen),
+            [n for n in all_names if not store.has(n)], "generate rooms")
+
+
+def _project_features(ctx: _Stages, cfg, weights, names) -> dict:
+    """Step 2: features of the training rooms (the distillation targets and the
+    no-training baseline), with the preset's projection settings; returns their meta."""
+    from logosp.distributed.features import extract_store_features
+
+    p = cfg.projection
+    t = time.time()
+    fsum = extract_store_features(ctx.store, encoder="dinov2" if weights else "handcrafted",
+                                  weights=weights, dataset="demo", input_size=p.input_size,
+                                  border=p.border, depth_ratio=p.depth_ratio, mode=p.mode,
+                                  frame_stride=p.frame_stride, names=names,
+                                  num_workers=ctx.n_tasks, use_ray=ctx.use_ray)
+    raise_on_failures("features", fsum.failed)
+    ctx.timings["features"] = round(time.time() - t, 2)
+    return fsum.meta
+
+
+def _build_superpoints(ctx: _Stages, cfg, names, fmeta: dict) -> None:
+    """Step 3: initial superpoints, then growing to the last round's count."""
+    from logosp.distributed.superpoints import build_superpoints, superpoint_meta
+
+    store, seed = ctx.store, ctx.seed
+    sp = cfg.superpoints.params()
+    sp_method, sp_voxel, sp_min = sp.pop("method"), sp.pop("voxel_size"), sp.pop("min_points")
+    smeta = superpoint_meta(sp_method, sp_voxel, sp, sp_min, seed)
+    t = time.time()
+    _check_results(build_superpoints(store, method=sp_method, voxel_size=sp_voxel, params=sp,
+                                     min_points=sp_min, seed=seed, names=names,
+                                     num_workers=ctx.n_tasks, use_ray=ctx.use_ray),
+                   "superpoints")
+    ctx.timings["superpoints"] = round(time.time() - t, 2)
+    m_grow = cfg.growing.m_last
+    gmeta = {"superpoints": smeta, "features": fmeta, "n_superpoints": m_grow, "seed": seed}
+    ctx.map("growing", partial(_grow_one, store_path=str(store.path), n_superpoints=m_grow,
+                               seed=seed, meta=gmeta),
+            [n for n in names if not store.has_array(n, "superpoints_grown", gmeta)], "growing")
+
+
+def _group_projected(ctx: _Stages, cfg, names, grouper: str) -> dict:
+    """Step 4, without training: pool the projected features per grown superpoint, group
+    every superpoint, label the points; and the K-means baseline on the same table."""
+    store, seed = ctx.store, ctx.seed
+    t = time.time()
+    per_scene, point_data = [], []
+    for n in names:
+        ids = store.load_array(n, "superpoints_grown")
+        feats = store.load_array(n, "features").astype(np.float32)
+        mask = store.load_array(n, "feature_mask")
+        per_scene.append(pool_superpoint_features(ids, feats, mask))
+        point_data.append((ids, feats, mask))
+    table = build_superpoint_table(per_scene, names)
+    sp_labels, centroids, ginfo = group_superpoints(grouper, table.features, cfg.grouper)
+    ctx.timings["grouping"] = round(time.time() - t, 2)
+    C = cfg.grouper.n_classes
+    gt_train = np.concatenate([store.load(n, frames=False).labels for n in names])
+    preds = _scene_predictions(store, names, table, per_scene, point_data, sp_labels,
+                               centroids)
+    grouped = segmentation_metrics(np.concatenate(preds), gt_train, C, class_names=DEMO_CLASSES)
+    no_train_name = {"sparse": "gft_sparse_projected", "dense": "gft_dense_projected",
+                     "kmeans": "kmeans_superpoints_projected"}[grouper]
+    baselines = {no_train_name: grouped}
+    if grouper != "kmeans":
+        km_labels, km_cent = kmeans_centroids(table.features, C, random_state=seed)
+        baselines["kmeans_superpoints_projected"] = segmentation_metrics(
+            np.concatenate(_scene_predictions(store, names, table, per_scene, point_data,
+                                              km_labels, km_cent)),
+            gt_train, C, class_names=DEMO_CLASSES)
+    return {"grouped": grouped, "preds": preds, "baselines": baselines, "info": ginfo,
+            "n_superpoints": len(table)}
+
+
+def _train_and_evaluate(ctx: _Stages, cfg, names, val_names, run_dir: Path, *, grouper,
+                        distill, model_planes, resume, log, verbose) -> dict:
+    """Steps 5 and 6: train the network (distillation, rounds), evaluate it on the held-out
+    and the training rooms; the metrics entries, table rows and the room shown as PLY."""
+    from logosp.evaluation import evaluate_store, predict_labels
+    from logosp.models.checkpoint import load_checkpoint
+    from logosp.models.network import make_network
+    from logosp.pipeline.train import fit
+    from logosp.training.spec import TrainSpec
+
+    store = ctx.store
+    spec = TrainSpec(cfg=cfg, store=str(store.path), names=tuple(names), run_dir=str(run_dir),
+                     grouper=grouper, distill=distill, model_planes=tuple(model_planes))
+    if not resume and run_dir.exists():
+        log(f"starting a new training run in {run_dir} (pass --resume to continue one)")
+        import shutil
+
+        shutil.rmtree(run_dir)
+    t = time.time()
+    summary = fit(spec, num_workers=ctx.workers, resume=resume, log=log, show_progress=verbose)
+    ctx.timings["training"] = round(time.time() - t, 2)
+    state = load_checkpoint(run_dir / "checkpoint.pt")
+    model = make_network(model_planes, ctx.seed)
+    model.load_state_dict(state["model"])
+    cent = state["centroids"]
+    t = time.time()
+    ev = partial(evaluate_store, model, cent, store, cfg=cfg, class_names=DEMO_CLASSES,
+                 show_progress=False)
+    net = ev(val_names)
+    # The same network on the training rooms, to compare with the pseudo-labels it
+    # learnt from on the same points.
+    net_train = ev(names)
+    ctx.timings["evaluate"] = round(time.time() - t, 2)
+    last = summary["pseudo_labels"][-1]
+    method_name = f"logosp_{grouper}"
+    result = {"method": method_name, **_strip(net),
+              "per_class_acc": net["per_class_acc"],
+              "train_split": _strip(net_train),
+              "pseudo_labels": {**last.get("metrics", {}),
+                                "round": last["round"],
+                                "labelled_share": last.get("labelled_share")},
+              "rounds": [{"round": i["round"], "n_superpoints": i["n_superpoints"],
+                          "mIoU": i.get("metrics", {}).get("mIoU")}
+                         for i in summary["pseudo_labels"]],
+              "training_seconds": summary["seconds"]}
+    table_rows = {f"{method_name} (val)": net, f"{method_name} (train)": net_train,
+                  "pseudo_labels (train)": last.get("metrics", {})}
+    s0 = store.load(val_names[0], frames=False)
+    pred = predict_labels(model, s0.xyz, s0.rgb, cent, voxel_size=cfg.network.voxel_size,
+                          input_mode=cfg.network.input)
+    return {"result": result, "table_rows": table_rows,
+            "shown": (val_names[0], pred, net["matching"])}
+
+
+def _write_room_plys(store, out: Path, name, pred, matching, n_classes) -> None:
+    """Coloured PLY files of one room (held-out when trained): the prediction matched to
+    classes, the truth and the grown superpoints."""
+    room = store.load(name, frames=False)
+    mapped = np.array([matching.get(int(c), -1) for c in range(int(pred.max()) + 1)])
+    write_label_ply(out / f"{name}_pred.ply", room.xyz, mapped[pred], n_classes)
+    write_label_ply(out / f"{name}_gt.ply", room.xyz, room.labels, n_classes)
+    if store.has_array(name, "superpoints_grown"):
+        write_label_ply(out / f"{name}_superpoints.ply", room.xyz,
+                        store.load_array(name, "superpoints_grown"))
+
+
 def run_demo(out, *, n_scenes: int = 20, n_val: Optional[int] = None, seed: int = 0,
              grouper: str = "sparse", workers: int = 0, preset: str = "demo-paper",
              overrides: Sequence[str] = (), weights: Optional[str] = None,
@@ -166,181 +361,45 @@ def run_demo(out, *, n_scenes: int = 20, n_val: Optional[int] = None, seed: int 
     """
     t_start = time.time()
     limit_torch_threads()
-    if grouper not in GROUPERS:
-        raise InputError(f"grouper: expected one of {GROUPERS}, got {grouper!r}")
-    if n_scenes < 2:
-        raise InputError(f"scenes: need at least 2 rooms, got {n_scenes}")
-    n_val = max(2, n_scenes // 4) if n_val is None else int(n_val)
-    if n_val < 1:
-        raise InputError(f"n_val: need at least 1 held-out room, got {n_val}")
-    if workers < 0:
-        raise InputError(f"workers: must be >= 0, got {workers}")
-    cfg = apply_overrides(get_preset(preset), overrides)
-    if cfg.dataset != "demo":
-        raise InputError(f"preset {preset!r} is for {cfg.dataset!r}; the demo needs a demo-* "
-                         "preset")
-    cfg = apply_overrides(cfg, [f"seed={seed}", f"grouper.random_state={seed}"])
+    cfg, n_val = _demo_config(n_scenes=n_scenes, n_val=n_val, seed=seed, grouper=grouper,
+                              workers=workers, preset=preset, overrides=overrides)
     log = print if verbose else (lambda *a, **k: None)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     store = SceneStore(out / "store")
     store.set_attrs(dataset="demo", class_names=list(DEMO_CLASSES))
-    sp_path = str(store.path)
     names = [f"room_{i:04d}" for i in range(n_scenes)]
     val_names = [f"room_{i:04d}" for i in range(n_scenes, n_scenes + n_val)]
-    all_names = names + val_names
-    use_ray = workers >= 1
-    run = partial(map_scenes, num_workers=max(workers, 1), use_ray=use_ray)
-    timings = {}
-
-    def stage(key, fn, todo, desc):
-        t = time.time()
-        res = run(fn, todo, desc=desc)
-        _check_results(res, desc)
-        timings[key] = round(time.time() - t, 2)
-        return res
-
-    # 1. rooms (a rerun with another generator setting must not reuse old rooms)
+    ctx = _Stages(store=store, seed=seed, workers=workers)
     gen = {"n_points": n_points, "n_frames": n_frames, "image_size": tuple(image_size)}
-    gen_key = json.dumps({"seed": seed, **gen}, sort_keys=True)
-    if store.attrs.get("generator") != gen_key:
-        for n in store.names():
-            store.delete(n)
-        store.set_attrs(generator=gen_key)
-    stage("generate", partial(_generate_one, store_path=sp_path, seed=seed, gen=gen),
-          [n for n in all_names if not store.has(n)], "generate rooms")
-
-    # 2. features (training rooms: the distillation targets and the no-training baseline)
-    from logosp.distributed.features import extract_store_features
-
-    p = cfg.projection
-    t = time.time()
-    fsum = extract_store_features(store, encoder="dinov2" if weights else "handcrafted",
-                                  weights=weights, dataset="demo", border=p.border,
-                                  depth_ratio=p.depth_ratio, mode=p.mode, names=names,
-                                  num_workers=max(workers, 1), use_ray=use_ray)
-    raise_on_failures("features", fsum.failed)
-    fmeta = fsum.meta
-    timings["features"] = round(time.time() - t, 2)
-
-    # 3. superpoints, then growing to the last round's count
-    from logosp.distributed.superpoints import build_superpoints, superpoint_meta
-
-    sp = cfg.superpoints.params()
-    sp_method, sp_voxel, sp_min = sp.pop("method"), sp.pop("voxel_size"), sp.pop("min_points")
-    smeta = superpoint_meta(sp_method, sp_voxel, sp, sp_min, seed)
-    t = time.time()
-    _check_results(build_superpoints(store, method=sp_method, voxel_size=sp_voxel, params=sp,
-                                     min_points=sp_min, seed=seed, names=names,
-                                     num_workers=max(workers, 1), use_ray=use_ray),
-                   "superpoints")
-    timings["superpoints"] = round(time.time() - t, 2)
-    m_grow = cfg.growing.m_last
-    gmeta = {"superpoints": smeta, "features": fmeta, "n_superpoints": m_grow, "seed": seed}
-    stage("growing", partial(_grow_one, store_path=sp_path, n_superpoints=m_grow, seed=seed,
-                             meta=gmeta),
-          [n for n in names if not store.has_array(n, "superpoints_grown", gmeta)], "growing")
-
-    # 4. without training: pool the projected features and group every superpoint
-    t = time.time()
-    per_scene, point_data = [], []
-    for n in names:
-        ids = store.load_array(n, "superpoints_grown")
-        feats = store.load_array(n, "features").astype(np.float32)
-        mask = store.load_array(n, "feature_mask")
-        per_scene.append(pool_superpoint_features(ids, feats, mask))
-        point_data.append((ids, feats, mask))
-    table = build_superpoint_table(per_scene, names)
-    sp_labels, centroids, ginfo = group_superpoints(grouper, table.features, cfg.grouper)
-    timings["grouping"] = round(time.time() - t, 2)
-    C = cfg.grouper.n_classes
-    gt_train = np.concatenate([store.load(n, frames=False).labels for n in names])
-    preds = _scene_predictions(store, names, table, per_scene, point_data, sp_labels,
-                               centroids)
-    grouped = segmentation_metrics(np.concatenate(preds), gt_train, C, class_names=DEMO_CLASSES)
-    baselines = {"kmeans_xyzrgb": _kmeans_xyzrgb(store, names, C, seed)}
+    _generate_rooms(ctx, names + val_names, gen)
+    fmeta = _project_features(ctx, cfg, weights, names)
+    _build_superpoints(ctx, cfg, names, fmeta)
+    projected = _group_projected(ctx, cfg, names, grouper)
+    grouped = projected["grouped"]
     no_train_name = {"sparse": "gft_sparse_projected", "dense": "gft_dense_projected",
                      "kmeans": "kmeans_superpoints_projected"}[grouper]
-    baselines[no_train_name] = grouped
-    if grouper != "kmeans":
-        km_labels, km_cent = kmeans_centroids(table.features, C, random_state=seed)
-        baselines["kmeans_superpoints_projected"] = segmentation_metrics(
-            np.concatenate(_scene_predictions(store, names, table, per_scene, point_data,
-                                              km_labels, km_cent)),
-            gt_train, C, class_names=DEMO_CLASSES)
-
+    baselines = {"kmeans_xyzrgb": _kmeans_xyzrgb(store, names, cfg.grouper.n_classes, seed),
+                 **projected["baselines"]}
     result = {"dataset": "demo", "grouper": grouper,
               "encoder": "dinov2" if weights else "handcrafted", "preset": cfg.preset,
               "schedule": cfg.preset.split("-", 1)[1], "n_scenes": n_scenes,
               "n_val_scenes": n_val if train else 0, "seed": seed}
-    first_name, first_pred, first_match = names[0], preds[0], grouped["matching"]
+    shown = (names[0], projected["preds"][0], grouped["matching"])
     table_rows = {}
     if train:
-        from logosp.distributed.train import fit
-        from logosp.training.checkpoint import load_checkpoint
-        from logosp.training.method import TrainSpec, make_network
-        from logosp.evaluation import evaluate_store
-
-        run_dir = out / "train"
-        spec = TrainSpec(cfg=cfg, store=sp_path, names=tuple(names), run_dir=str(run_dir),
-                         grouper=grouper, distill=distill, model_planes=tuple(model_planes))
-        if not resume and run_dir.exists():
-            log(f"starting a new training run in {run_dir} (pass --resume to continue one)")
-            import shutil
-
-            shutil.rmtree(run_dir)
-        t = time.time()
-        summary = fit(spec, num_workers=workers, resume=resume, log=log,
-                      show_progress=verbose)
-        timings["training"] = round(time.time() - t, 2)
-        state = load_checkpoint(run_dir / "checkpoint.pt")
-        model = make_network(model_planes, seed)
-        model.load_state_dict(state["model"])
-        cent = state["centroids"]
-        t = time.time()
-        ev = partial(evaluate_store, model, cent, store, cfg=cfg, class_names=DEMO_CLASSES,
-                     show_progress=False)
-        net = ev(val_names)
-        # The same network on the training rooms, to compare with the pseudo-labels it
-        # learnt from on the same points.
-        net_train = ev(names)
-        timings["evaluate"] = round(time.time() - t, 2)
-        last = summary["pseudo_labels"][-1]
-        method_name = f"logosp_{grouper}"
-        result.update({"method": method_name, **_strip(net),
-                       "per_class_acc": net["per_class_acc"],
-                       "train_split": _strip(net_train),
-                       "pseudo_labels": {**last.get("metrics", {}),
-                                         "round": last["round"],
-                                         "labelled_share": last.get("labelled_share")},
-                       "rounds": [{"round": i["round"], "n_superpoints": i["n_superpoints"],
-                                   "mIoU": i.get("metrics", {}).get("mIoU")}
-                                  for i in summary["pseudo_labels"]],
-                       "training_seconds": summary["seconds"]})
-        table_rows = {f"{method_name} (val)": net, f"{method_name} (train)": net_train,
-                      "pseudo_labels (train)": last.get("metrics", {})}
-        from logosp.evaluation import predict_labels
-
-        first_name, first_match = val_names[0], net["matching"]
-        s0 = store.load(first_name, frames=False)
-        first_pred = predict_labels(model, s0.xyz, s0.rgb, cent,
-                                    voxel_size=cfg.distill.voxel_size,
-                                    input_mode=cfg.distill.input)
+        trained = _train_and_evaluate(ctx, cfg, names, val_names, out / "train", grouper=grouper,
+                                      distill=distill, model_planes=model_planes,
+                                      resume=resume, log=log, verbose=verbose)
+        result.update(trained["result"])
+        table_rows, shown = trained["table_rows"], trained["shown"]
     else:
         result.update({"method": no_train_name, **_strip(grouped),
                        "per_class_acc": grouped["per_class_acc"]})
-    result["grouper_info"] = ginfo
+    result["grouper_info"] = projected["info"]
     result["baselines"] = {k: _strip(v) for k, v in baselines.items()}
-    result["timings_s"] = timings
-
-    # Outputs: coloured PLY files of one room (held-out when trained), matched to classes.
-    first = store.load(first_name, frames=False)
-    mapped = np.array([first_match.get(int(c), -1) for c in range(int(first_pred.max()) + 1)])
-    write_label_ply(out / f"{first_name}_pred.ply", first.xyz, mapped[first_pred], C)
-    write_label_ply(out / f"{first_name}_gt.ply", first.xyz, first.labels, C)
-    if store.has_array(first_name, "superpoints_grown"):
-        write_label_ply(out / f"{first_name}_superpoints.ply", first.xyz,
-                        store.load_array(first_name, "superpoints_grown"))
+    result["timings_s"] = ctx.timings
+    _write_room_plys(store, out, *shown, cfg.grouper.n_classes)
     result["seconds"] = round(time.time() - t_start, 2)
     import yaml
 
@@ -350,5 +409,6 @@ def run_demo(out, *, n_scenes: int = 20, n_val: Optional[int] = None, seed: int 
         k: v for k, v in baselines.items() if k != no_train_name}}
     log(format_metrics_table(rows, DEMO_CLASSES))
     log(f"\n{n_scenes} training rooms, {n_val if train else 0} held-out, "
-        f"{len(table)} superpoints; {result['seconds']} s; wrote {out / 'metrics.json'}")
+        f"{projected['n_superpoints']} superpoints; {result['seconds']} s; wrote "
+        f"{out / 'metrics.json'}")
     return result

@@ -11,6 +11,7 @@ import numbers
 import numpy as np
 
 from logosp.exceptions import InputError
+from logosp.utils.validation import check_int as _check_int
 
 __all__ = [
     "check_ids",
@@ -114,11 +115,8 @@ def check_positive(name: str, value, *, allow_zero: bool = False) -> float:
 
 
 def check_int(name: str, value, *, minimum: int = 0) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise InputError(f"{name}: expected an integer, got {value!r}")
-    if value < minimum:
-        raise InputError(f"{name}: must be >= {minimum}, got {value!r}")
-    return int(value)
+    """:func:`logosp.utils.validation.check_int` (keyword ``minimum``)."""
+    return _check_int(name, value, minimum)
 
 
 def voxelize(xyz: np.ndarray, size: float):

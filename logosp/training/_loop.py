@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from logosp.exceptions import InputError
-from logosp.utils import check_random_state, derive_seed, progress
+from logosp.utils import derive_seed, int_seed, progress
 
 __all__ = ["base_seed", "check_training_args", "epoch_rng", "make_adam", "poly_lambda", "run_epochs"]
 
@@ -37,11 +37,8 @@ def poly_lambda(max_iter: int, power: float = 0.9) -> Callable[[int], float]:
     return lambda step: max(0.0, 1.0 - step / (max_iter + 1)) ** power
 
 
-def base_seed(random_state) -> int:
-    """One int seed from ``random_state`` (int kept as is; a generator draws one)."""
-    if isinstance(random_state, (int, np.integer)) and not isinstance(random_state, bool):
-        return int(random_state)
-    return int(check_random_state(random_state).integers(0, 2**31 - 1))
+#: One int seed from ``random_state`` (int kept as is; a generator draws one).
+base_seed = int_seed
 
 
 def epoch_rng(seed: int, tag: str, epoch: int) -> np.random.Generator:

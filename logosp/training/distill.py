@@ -22,6 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from logosp.exceptions import InputError
+from logosp.models.network import INPUT_MODES, network_inputs
 from logosp.models.sparse import SparseTensor
 from logosp.models.voxelize import Voxelization, voxelize_scenes
 from logosp.training._loop import (
@@ -42,7 +43,6 @@ __all__ = [
     "prepare_distill_batch",
 ]
 
-_INPUT_MODES = ("rgb", "xyz")
 
 
 def check_item_points(who: str, xyz, rgb) -> int:
@@ -111,22 +111,6 @@ class DistillBatch:
     inputs: SparseTensor
     target_sum: torch.Tensor
     n_viewed: int
-
-
-def network_inputs(xyz: np.ndarray, rgb: np.ndarray | None, input_mode: str = "rgb") -> np.ndarray:
-    """Per-point network input: ``rgb / 255 - 0.5`` indoors, the (augmented) ``xyz`` outdoors.
-
-    Returns
-    -------
-    ndarray of shape (n_points, 3), dtype float32
-    """
-    if input_mode == "rgb":
-        if rgb is None:
-            raise InputError("rgb: input_mode='rgb' needs colours; pass rgb or use input_mode='xyz'")
-        return np.asarray(rgb, dtype=np.float32) / 255.0 - 0.5
-    if input_mode == "xyz":
-        return np.asarray(xyz, dtype=np.float32)
-    raise InputError(f"input_mode: expected one of {_INPUT_MODES}, got {input_mode!r}")
 
 
 def augment_and_voxelize(
@@ -311,8 +295,8 @@ def distill(
     """
     check_training_args(scenes, epochs=epochs, batch_size=batch_size, lr=lr, start_epoch=start_epoch,
                         end_epoch=end_epoch)
-    if input_mode not in _INPUT_MODES:
-        raise InputError(f"input_mode: expected one of {_INPUT_MODES}, got {input_mode!r}")
+    if input_mode not in INPUT_MODES:
+        raise InputError(f"input_mode: expected one of {INPUT_MODES}, got {input_mode!r}")
     if augmentation is not None:
         augmentation.validate()
     device = next(model.parameters()).device

@@ -40,7 +40,8 @@ from logosp.training._loop import (
     run_epochs,
 )
 from logosp.training.augment import DEFAULT_AUGMENTATION, Augmentation
-from logosp.training.distill import _INPUT_MODES, augment_and_voxelize, check_item_points
+from logosp.models.network import INPUT_MODES, point_features
+from logosp.training.distill import augment_and_voxelize, check_item_points
 
 __all__ = [
     "SegmentBatch",
@@ -360,8 +361,8 @@ def train_segmentation(
         raise InputError(f"tag: expected a non-empty str, got {tag!r}")
     if schedule not in _SCHEDULES:
         raise InputError(f"schedule: expected one of {_SCHEDULES}, got {schedule!r}")
-    if input_mode not in _INPUT_MODES:
-        raise InputError(f"input_mode: expected one of {_INPUT_MODES}, got {input_mode!r}")
+    if input_mode not in INPUT_MODES:
+        raise InputError(f"input_mode: expected one of {INPUT_MODES}, got {input_mode!r}")
     if not (isinstance(scale, (int, float)) and scale > 0):
         raise InputError(f"scale: expected a positive float, got {scale!r}")
     if augmentation is not None:
@@ -428,59 +429,3 @@ def train_segmentation(
         show_progress=show_progress, after_backward=sync,
     )
     return SegmentResult(history, F.normalize(c.detach(), dim=1))
-
-
-@torch.no_grad()
-def point_features(
-    model: torch.nn.Module,
-    xyz,
-    rgb=None,
-    *,
-    voxel_size: float = 0.05,
-    input_mode: str = "rgb",
-) -> np.ndarray:
-    """Per-point network features of one scene (evaluation mode, no augmentation).
-
-    The scene is re-centred in x and y (as in training), voxelised, run through ``model`` in
-    eval mode (batch-norm running statistics) and every point reads its voxel's row. The
-    model's train/eval mode is restored afterwards.
-
-    Parameters
-    ----------
-    model : torch.nn.Module
-        Stride-1 :class:`SparseTensor` to per-voxel features.
-    xyz : ndarray of shape (n_points, 3), floating dtype
-    rgb : ndarray of shape (n_points, 3), dtype uint8, optional
-        Needed for ``input_mode="rgb"``.
-    voxel_size : float, default=0.05
-    input_mode : {"rgb", "xyz"}, default="rgb"
-
-    Returns
-    -------
-    ndarray of shape (n_points, n_features), dtype float32
-    """
-    if input_mode not in _INPUT_MODES:
-        raise InputError(f"input_mode: expected one of {_INPUT_MODES}, got {input_mode!r}")
-    xyz = np.asarray(xyz)
-    if xyz.ndim != 2 or xyz.shape[1] != 3 or not np.issubdtype(xyz.dtype, np.floating) or len(xyz) == 0:
-        raise InputError(f"xyz: expected a non-empty float array of shape (n_points, 3), got {xyz.dtype} {xyz.shape}")
-    if rgb is not None and np.asarray(rgb).shape != xyz.shape:
-        raise InputError(f"rgb: expected shape {xyz.shape}, got {np.asarray(rgb).shape}")
-
-    class _Pts:  # the two attributes augment_and_voxelize reads
-        pass
-
-    item = _Pts()
-    item.xyz, item.rgb = xyz, rgb
-    device = next(model.parameters()).device
-    vox, inputs = augment_and_voxelize(
-        [item], voxel_size=voxel_size, augmentation=None, input_mode=input_mode, device=device
-    )
-    was_training = model.training
-    model.eval()
-    try:
-        out = model(inputs)
-    finally:
-        model.train(was_training)
-    return vox.to_points(out).float().cpu().numpy()
-

@@ -7,7 +7,7 @@ import numbers
 
 import numpy as np
 
-__all__ = ["check_random_state", "derive_seed"]
+__all__ = ["check_random_state", "derive_seed", "int_seed"]
 
 
 def check_random_state(seed: None | int | np.random.Generator) -> np.random.Generator:
@@ -26,6 +26,14 @@ def check_random_state(seed: None | int | np.random.Generator) -> np.random.Gene
     if isinstance(seed, numbers.Integral):
         return np.random.default_rng(int(seed))
     raise ValueError(f"random_state: expected None, an int or a numpy Generator, got {seed!r}")
+
+
+def int_seed(random_state) -> int:
+    """One int seed from ``random_state``: an int is kept as is; None or a generator draws
+    one in ``[0, 2**31 - 1)`` (for backends that take an int, e.g. scikit-learn)."""
+    if isinstance(random_state, numbers.Integral) and not isinstance(random_state, bool):
+        return int(random_state)
+    return int(check_random_state(random_state).integers(2**31 - 1))
 
 
 def derive_seed(seed: int, *keys: object) -> int:

@@ -1,4 +1,4 @@
-"""Writers of the datasets' own raw layouts, from arrays.
+"""Writers of the datasets' own raw layouts, from arrays (test support).
 
 Tests and benchmarks use these to turn the real samples (shipped in toolkit formats) into
 the layouts the owners publish, then read them back with the readers. The readers never
@@ -13,7 +13,7 @@ from typing import Optional
 
 import numpy as np
 
-from logosp.data._io import write_ply, write_png_uint16
+from logosp.data.io import write_ply, write_png_uint16
 from logosp.data.scannet import read_scannet_label_map
 from logosp.utils.atomic import atomic_path, atomic_write_bytes, atomic_write_text
 
@@ -297,7 +297,7 @@ def scannet_sample_to_raw(sample_dir, label_map_file, root, scene_ids, *, n_fram
 
     from PIL import Image
 
-    from logosp.data.scannet import _scaled_intrinsics
+    from logosp.data.scannet import scale_intrinsics
 
     sample_dir = Path(sample_dir)
     with open(sample_dir / "scannet_infos.pkl", "rb") as fh:
@@ -309,7 +309,7 @@ def scannet_sample_to_raw(sample_dir, label_map_file, root, scene_ids, *, n_fram
     k_color = np.asarray(info["intrinsics"], dtype=np.float64)[:3, :3]
     images = [np.asarray(Image.open(sample_dir / "color" / Path(p).name).convert("RGB"))
               for p in info["img_paths"]]
-    k_depth = _scaled_intrinsics(k_color, (images[0].shape[1], images[0].shape[0]), depth_size)
+    k_depth = scale_intrinsics(k_color, (images[0].shape[1], images[0].shape[0]), depth_size)
     poses = [np.asarray(p, dtype=np.float64) for p in info["extrinsics"]]
     depths = [render_depth(raw, p, k_depth, *depth_size) for p in poses]
     if n_frames is None:

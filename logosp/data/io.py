@@ -1,0 +1,358 @@
+"""File readers shared by the dataset readers: PLY, images, 16-bit PNGs, raw binaries, json,
+text matrices and pickles, each raising an error that names the file.
+
+Readers find files by each dataset's own layout; everything here takes a path and either
+returns arrays of a documented shape and dtype or raises:
+
+- :class:`~logosp.exceptions.InputError` when a required file is missing (the message names
+  the path and what it should hold);
+- :class:`~logosp.exceptions.CorruptFileError` when a file exists but cannot be read as the
+  format it should have (truncated binary, PLY without colours, malformed json, ...).
+
+The writers (:func:`write_ply`, :func:`write_png_uint16`) exist so that tests and benchmarks
+can produce the datasets' raw layouts; they write atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+from logosp.exceptions import CorruptFileError, InputError
+from logosp.utils.atomic import atomic_path
+
+__all__ = [
+    "require_file",
+    "read_ply",
+    "read_ply_vertices",
+    "write_ply",
+    "read_image",
+    "read_png_uint16",
+    "write_png_uint16",
+    "read_binary",
+    "read_json",
+    "read_matrix_txt",
+    "read_pickle",
+]
+
+
+def require_file(path, what: str) -> Path:
+    """Return ``path`` as a Path, or raise InputError saying which file is missing.
+
+    Parameters
+    ----------
+    path : str or PathLike
+    what : str
+        What the file should hold, e.g. ``"ScanNet mesh (<scene>_vh_clean_2.ply)"``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: missing {what}")
+    return path
+
+
+# ----------------------------------------------------------------------------- PLY
+def read_ply(path) -> dict:
+    """Read a PLY file (ascii or binary) into arrays.
+
+    Parameters
+    ----------
+    path : str or PathLike
+
+    Returns
+    -------
+    data : dict
+        ``data["vertex"]`` maps each vertex property name to an ndarray of shape (n_vertices,);
+        ``data["faces"]`` is an int64 ndarray of shape (n_faces, 3) for triangle meshes, or
+        None when the file has no ``face`` element.
+
+    Raises
+    ------
+    InputError
+        The file does not exist.
+    CorruptFileError
+        The file is not a readable PLY or has no ``vertex`` element.
+    """
+    from plyfile import PlyData, PlyParseError
+
+    path = require_file(path, "PLY file")
+    try:
+        ply = PlyData.read(str(path))
+    except (PlyParseError, ValueError, EOFError, OSError, IndexError, KeyError,
+            UnicodeDecodeError) as exc:
+        raise CorruptFileError(f"{path}: cannot read PLY ({type(exc).__name__}: {exc})") from None
+    names = [e.name for e in ply.elements]
+    if "vertex" not in names:
+        raise CorruptFileError(f"{path}: PLY has no 'vertex' element (elements: {names})")
+    vert = ply["vertex"].data
+    out = {"vertex": {p: np.asarray(vert[p]) for p in vert.dtype.names}, "faces": None}
+    if "face" in names and ply["face"].count:
+        fdata = ply["face"].data
+        key = "vertex_indices" if "vertex_indices" in fdata.dtype.names else fdata.dtype.names[0]
+        try:
+            faces = np.stack([np.asarray(f, dtype=np.int64) for f in fdata[key]])
+        except ValueError:
+            raise CorruptFileError(f"{path}: faces are not all triangles") from None
+        if faces.ndim != 2 or faces.shape[1] != 3:
+            raise CorruptFileError(f"{path}: expected triangle faces, got shape {faces.shape}")
+        out["faces"] = faces
+    return out
+
+
+def read_ply_vertices(path, *, require_colors: bool = True):
+    """Vertex coordinates and colours of a PLY mesh or point cloud.
+
+    Parameters
+    ----------
+    path : str or PathLike
+    require_colors : bool, default=True
+        When true a PLY without ``red green blue`` properties raises; when false such a file
+        gives ``rgb=None``.
+
+    Returns
+    -------
+    xyz : ndarray of shape (n_vertices, 3), dtype float32
+    rgb : ndarray of shape (n_vertices, 3), dtype uint8, or None
+
+    Raises
+    ------
+    CorruptFileError
+        Missing ``x y z`` (or colour) properties, or colours outside [0, 255].
+    """
+    data = read_ply(path)
+    v = data["vertex"]
+    missing = [p for p in ("x", "y", "z") if p not in v]
+    if missing:
+        raise CorruptFileError(f"{path}: PLY vertices lack {missing} (have {sorted(v)})")
+    xyz = np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float32)
+    names = next((c for c in (("red", "green", "blue"), ("r", "g", "b"),
+                              ("diffuse_red", "diffuse_green", "diffuse_blue"))
+                  if all(k in v for k in c)), None)
+    if names is None:
+        if require_colors:
+            raise CorruptFileError(f"{path}: PLY vertices have no colours (need red/green/blue "
+                                   f"properties; have {sorted(v)})")
+        return xyz, None
+    rgb = np.stack([v[k] for k in names], axis=1)
+    if rgb.dtype.kind == "f":
+        # Some writers store colours as floats in [0, 1].
+        rgb = rgb * 255.0 if rgb.size and rgb.max() <= 1.0 else rgb
+        rgb = np.round(rgb)
+    if rgb.size and (rgb.min() < 0 or rgb.max() > 255):
+        raise CorruptFileError(f"{path}: colours outside [0, 255] "
+                               f"(range [{rgb.min()}, {rgb.max()}])")
+    return xyz, rgb.astype(np.uint8)
+
+
+def write_ply(path, xyz, rgb=None, *, faces=None, alpha: bool = True, binary: bool = True) -> None:
+    """Write a PLY mesh/point cloud with ScanNet's vertex layout, atomically.
+
+    Parameters
+    ----------
+    path : str or PathLike
+    xyz : array-like of shape (n_vertices, 3)
+        Stored as float32 ``x y z``.
+    rgb : array-like of shape (n_vertices, 3), dtype uint8, optional
+        Stored as uchar ``red green blue`` (plus ``alpha`` = 255 when ``alpha``).
+    faces : array-like of shape (n_faces, 3), optional
+        Triangle vertex indices, stored as ``vertex_indices`` lists.
+    alpha : bool, default=True
+    binary : bool, default=True
+        Binary little endian (as ScanNet ships) or ascii.
+    """
+    from plyfile import PlyData, PlyElement
+
+    xyz = np.asarray(xyz, dtype=np.float32)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise InputError(f"xyz: expected shape (n_vertices, 3), got {xyz.shape}")
+    fields = [("x", "f4"), ("y", "f4"), ("z", "f4")]
+    if rgb is not None:
+        rgb = np.asarray(rgb)
+        if rgb.shape != xyz.shape:
+            raise InputError(f"rgb: expected shape {xyz.shape}, got {rgb.shape}")
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")] + ([("alpha", "u1")] if alpha else [])
+    vert = np.empty(len(xyz), dtype=fields)
+    vert["x"], vert["y"], vert["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    if rgb is not None:
+        rgb = rgb.astype(np.uint8)
+        vert["red"], vert["green"], vert["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+        if alpha:
+            vert["alpha"] = 255
+    elements = [PlyElement.describe(vert, "vertex")]
+    if faces is not None:
+        faces = np.asarray(faces, dtype=np.int32)
+        if faces.ndim != 2 or faces.shape[1] != 3:
+            raise InputError(f"faces: expected shape (n_faces, 3), got {faces.shape}")
+        fa = np.empty(len(faces), dtype=[("vertex_indices", "i4", (3,))])
+        fa["vertex_indices"] = faces
+        elements.append(PlyElement.describe(fa, "face", len_types={"vertex_indices": "u1"},
+                                            val_types={"vertex_indices": "i4"}))
+    with atomic_path(path) as tmp:
+        PlyData(elements, text=not binary, byte_order="<").write(str(tmp))
+
+
+# -------------------------------------------------------------------------- images
+def read_image(path, *, size: Optional[Sequence[int]] = None) -> np.ndarray:
+    """Read a colour image as RGB.
+
+    Parameters
+    ----------
+    path : str or PathLike
+    size : (width, height), optional
+        Resize with bilinear filtering to this size.
+
+    Returns
+    -------
+    image : ndarray of shape (H, W, 3), dtype uint8
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    path = require_file(path, "image")
+    try:
+        with Image.open(path) as im:
+            im = im.convert("RGB")
+            if size is not None:
+                im = im.resize((int(size[0]), int(size[1])), Image.BILINEAR)
+            return np.asarray(im, dtype=np.uint8).copy()
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+        raise CorruptFileError(f"{path}: cannot read image ({exc})") from None
+
+
+def read_png_uint16(path) -> np.ndarray:
+    """Read a single-channel 16-bit PNG (depth maps) without any rescaling.
+
+    Returns
+    -------
+    image : ndarray of shape (H, W), dtype uint16
+
+    Raises
+    ------
+    CorruptFileError
+        Unreadable file, or an image that is not single-channel 16-bit (an 8-bit or RGB
+        "depth" would give wrong metres silently).
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    path = require_file(path, "16-bit depth PNG")
+    try:
+        with Image.open(path) as im:
+            mode = im.mode
+            arr = np.asarray(im)
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+        raise CorruptFileError(f"{path}: cannot read PNG ({exc})") from None
+    if mode not in ("I;16", "I;16B", "I;16L", "I") or arr.ndim != 2:
+        raise CorruptFileError(f"{path}: expected a single-channel 16-bit PNG, got mode "
+                               f"{mode!r} with shape {arr.shape}")
+    if arr.dtype != np.uint16:
+        if arr.size and (arr.min() < 0 or arr.max() > 65535):
+            raise CorruptFileError(f"{path}: values outside the uint16 range")
+        arr = arr.astype(np.uint16)
+    return np.ascontiguousarray(arr)
+
+
+def write_png_uint16(path, array) -> None:
+    """Write an (H, W) uint16 array as a 16-bit grey PNG, atomically."""
+    from PIL import Image
+
+    array = np.asarray(array)
+    if array.ndim != 2 or array.dtype != np.uint16:
+        raise InputError(f"array: expected (H, W) uint16, got {array.shape} {array.dtype}")
+    with atomic_path(path) as tmp:
+        Image.fromarray(array).save(tmp, format="PNG")
+
+
+# ------------------------------------------------------------------------ binaries
+def read_binary(path, dtype, n_columns: int = 1, *, expected_rows: Optional[int] = None,
+                what: str = "binary file") -> np.ndarray:
+    """Read a headerless binary array with size checks.
+
+    Parameters
+    ----------
+    path : str or PathLike
+    dtype : numpy dtype
+        Element type, e.g. ``np.float32`` for LiDAR sweeps, ``np.uint32`` for labels.
+    n_columns : int, default=1
+        Values per row (5 for nuScenes ``.pcd.bin``, 4 for KITTI ``.bin``).
+    expected_rows : int, optional
+        When given, the number of rows must match (e.g. one label per point).
+    what : str
+        Used in messages.
+
+    Returns
+    -------
+    array : ndarray of shape (n_rows, n_columns), or (n_rows,) when ``n_columns == 1``
+
+    Raises
+    ------
+    CorruptFileError
+        The size is not a whole number of rows (truncated file), or the row count differs
+        from ``expected_rows``.
+    """
+    path = require_file(path, what)
+    dtype = np.dtype(dtype)
+    row = dtype.itemsize * int(n_columns)
+    size = path.stat().st_size
+    if size % row:
+        raise CorruptFileError(
+            f"{path}: {what} of {size} bytes is not a whole number of {n_columns} x "
+            f"{dtype.name} rows ({row} bytes each); the file is truncated or not this format")
+    n = size // row
+    if expected_rows is not None and n != expected_rows:
+        raise CorruptFileError(f"{path}: {what} has {n} rows, expected {expected_rows} "
+                               "(one per point)")
+    arr = np.fromfile(path, dtype=dtype)
+    return arr if n_columns == 1 else arr.reshape(n, n_columns)
+
+
+# ---------------------------------------------------------------------- text, json
+def read_json(path, *, what: str = "json file"):
+    """Parse a json file; errors name the file."""
+    path = require_file(path, what)
+    try:
+        with open(path, "rb") as fh:
+            return json.loads(fh.read())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CorruptFileError(f"{path}: {what} is not valid JSON ({exc})") from None
+
+
+def read_matrix_txt(path, shape: Sequence[int], *, what: str = "matrix") -> np.ndarray:
+    """Read whitespace-separated numbers (e.g. a 4x4 pose) into float64 of ``shape``.
+
+    Non-finite values such as ``-inf`` are returned as read; callers decide (ScanNet marks
+    invalid poses with ``-inf``).
+    """
+    path = require_file(path, what)
+    try:
+        values = np.array(path.read_text().split(), dtype=np.float64)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise CorruptFileError(f"{path}: {what} is not whitespace-separated numbers ({exc})") from None
+    if values.size != int(np.prod(shape)):
+        raise CorruptFileError(f"{path}: {what} has {values.size} numbers, expected "
+                               f"{int(np.prod(shape))} for shape {tuple(shape)}")
+    return values.reshape(shape)
+
+
+def read_pickle(path, *, what: str = "pickle file"):
+    """Load a pickle (the detection toolkits' info files).
+
+    Unpickling runs code chosen by whoever wrote the file: read only pickles you trust (the
+    info files you generated with the toolkit).
+    """
+    path = require_file(path, what)
+    try:
+        with open(path, "rb") as fh:
+            return pickle.load(fh)
+    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError,
+            ValueError, TypeError) as exc:
+        raise CorruptFileError(f"{path}: cannot unpickle {what} ({type(exc).__name__}: {exc})") from None
+
+
+def _natural_key(path: os.PathLike):
+    """Sort key ordering ``2.jpg`` before ``10.jpg`` (numeric stems), then by name."""
+    stem = Path(path).stem
+    return (0, int(stem), "") if stem.isdigit() else (1, 0, stem)

@@ -1,0 +1,227 @@
+"""One phase of the training plan (distillation, or one segmentation round), resumable.
+
+Each round's class centroids are the classifier: fixed (the paper) or, with
+``segment.train_centroids``, trained with the network from there (the authors' code); each
+round starts a fresh Adam, and ``segment.schedule="poly"`` decays its learning rate over
+that round's epochs. Rank 0 writes ``checkpoint.pt`` atomically after every epoch, with the
+per-epoch random streams derived from ``(seed, phase, epoch)``, so a killed run restarts
+from the last finished epoch and computes what the uninterrupted run computes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Optional, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from logosp.config import config_to_dict
+from logosp.data.store import SceneStore
+from logosp.models.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from logosp.training._loop import make_adam, poly_lambda
+from logosp.training.augment import ELASTIC_INDOOR, Augmentation
+from logosp.training.distill import DistillItem, distill
+from logosp.training.logs import write_history, write_tensorboard
+from logosp.training.pseudo_labels import load_pseudo_labels
+from logosp.training.schedule import phase_epochs
+from logosp.training.segment import SegmentItem, balanced_class_weights, train_segmentation
+from logosp.training.spec import TrainSpec, build_model, training_hash
+from logosp.utils.random import derive_seed
+
+__all__ = ["run_phase", "load_distill_items", "load_segment_items", "phase_augmentation",
+           "shard_names"]
+
+
+def phase_augmentation(spec: TrainSpec, phase: str) -> Augmentation:
+    """The point augmentation of ``phase``: none for distillation, the segment settings'."""
+    if phase != "segment":
+        return Augmentation()
+    seg = spec.cfg.segment
+    return Augmentation(elastic=ELASTIC_INDOOR if seg.elastic else (), flip_p=seg.flip_p)
+
+
+def load_distill_items(store: SceneStore, names: Sequence[str]) -> list:
+    """Distillation items (points, projected targets, view mask) of ``names``."""
+    items = []
+    for n in names:
+        s = store.load(n, frames=False)
+        items.append(DistillItem(xyz=s.xyz, target=store.load_array(n, "features"),
+                                 has_view=store.load_array(n, "feature_mask").astype(bool),
+                                 rgb=s.rgb, name=n))
+    return items
+
+
+def load_segment_items(store: SceneStore, names: Sequence[str], labels: dict) -> list:
+    """Segmentation items with the pseudo-labels of ``labels[name]``."""
+    items = []
+    for n in names:
+        s = store.load(n, frames=False)
+        items.append(SegmentItem(xyz=s.xyz, labels=labels[n], rgb=s.rgb, name=n))
+    return items
+
+
+def shard_names(names: Sequence[str], rank: int, world: int) -> list:
+    """Rank ``rank``'s scenes; every rank gets the same count (the last ones repeat) so that
+    DDP ranks run the same number of steps."""
+    names = list(names)
+    per = -(-len(names) // world)
+    padded = (names * (per * world // max(len(names), 1) + 1))[: per * world]
+    return padded[rank::world]
+
+
+@dataclass
+class _Classifier:
+    """A segmentation round's classifier: its pseudo-labels, centroids and class weights."""
+
+    labels: dict
+    centroids: Any  # ndarray (fixed) or torch.nn.Parameter (trained)
+    class_weights: Optional[np.ndarray]
+    trained: bool
+
+    def unit_centroids(self):
+        if self.trained:
+            return F.normalize(self.centroids.detach(), dim=1).cpu().numpy()
+        return np.asarray(self.centroids)
+
+
+def _restore(spec: TrainSpec, phase: str, r: int):
+    """The latest checkpoint's state (or None), a fresh network with its weights, and whether
+    the checkpoint is of this very phase (then its epoch and optimiser continue)."""
+    ck = latest_checkpoint(Path(spec.run_dir))
+    state = load_checkpoint(ck, expected_hash=training_hash(spec)) if ck else None
+    model = build_model(spec)
+    same_phase = state is not None and state["phase"] == phase and state["round"] == r
+    if state is not None:
+        model.load_state_dict(state["model"])
+    return state, model, same_phase
+
+
+def _round_classifier(spec: TrainSpec, r: int, model, state, same_phase: bool) -> _Classifier:
+    """Round ``r``'s pseudo-labels, its centroids (a trainable parameter with
+    ``segment.train_centroids``) and the class-balanced loss weights."""
+    seg = spec.cfg.segment
+    labels, centroids, _ = load_pseudo_labels(spec.run_dir, r)
+    class_weights = None
+    if seg.class_balance > 0:
+        # Counted over the whole split (not this rank's shard): every rank weighs alike.
+        lab = np.concatenate([labels[n] for n in spec.names])
+        counts = np.bincount(lab[lab >= 0], minlength=len(centroids))
+        class_weights = balanced_class_weights(counts, seg.class_balance)
+    if seg.train_centroids:
+        # The authors' classifier: initialised from the round's unit centroids, trained
+        # with the network; a resumed round continues from the raw weights it saved.
+        init = (state["centroid_weights"] if same_phase
+                else F.normalize(torch.as_tensor(np.asarray(centroids, np.float32)), dim=1))
+        device = next(model.parameters()).device
+        centroids = torch.nn.Parameter(
+            torch.as_tensor(init, dtype=torch.float32).clone().to(device))
+    return _Classifier(labels, centroids, class_weights, bool(seg.train_centroids))
+
+
+def _optimiser(spec: TrainSpec, phase: str, net, clf, epochs: int, n_items: int, batch: int,
+               lr: float, state, same_phase: bool):
+    """A fresh Adam (and the poly schedule where the phase uses one), restored from the
+    checkpoint when it is of this phase; returns ``(optimizer, scheduler, start_epoch)``."""
+    trained = clf is not None and clf.trained
+    opt = make_adam(list(net.parameters()) + ([clf.centroids] if trained else []), lr)
+    sched = None
+    if phase == "distill" or spec.cfg.segment.schedule == "poly":
+        max_iter = epochs * -(-n_items // batch)
+        sched = torch.optim.lr_scheduler.LambdaLR(
+            opt, poly_lambda(max_iter, spec.cfg.network.poly_power))
+    start = 0
+    if same_phase:
+        start = int(state["epoch"])
+        opt.load_state_dict(state["optimizer"])
+        if sched is not None and state.get("scheduler") is not None:
+            sched.load_state_dict(state["scheduler"])
+    return opt, sched, start
+
+
+def _epoch_recorder(spec: TrainSpec, phase: str, r: int, rank: int, model, opt, sched, clf,
+                    history: list, report: Optional[Callable]) -> Callable:
+    """The per-epoch callback: append to ``history``; rank 0 checkpoints and logs."""
+    cfg, run_dir, h = spec.cfg, Path(spec.run_dir), training_hash(spec)
+    trained = clf is not None and clf.trained
+
+    def on_epoch(rec):
+        rec = {"phase": phase, "round": r, **rec}
+        history.append(rec)
+        if rank == 0:
+            save_checkpoint(run_dir, {
+                "phase": phase, "round": r, "epoch": rec["epoch"], "config_hash": h,
+                "model": model.state_dict(), "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict() if sched is not None else None,
+                "centroids": clf.unit_centroids() if clf is not None else None,
+                # Raw trained classifier weights (their scale matters to Adam on resume).
+                "centroid_weights": clf.centroids.detach().cpu().clone() if trained else None,
+                "pseudo_version": r, "history": history,
+                "torch_rng": torch.get_rng_state(),
+                # Enough to rebuild the network and its classifier without the run folder.
+                "config": config_to_dict(cfg), "model_planes": list(spec.model_planes),
+                "grouper": spec.grouper,
+                "class_names": SceneStore(spec.store, create=False).attrs.get("class_names"),
+            })
+            write_history(run_dir, history)
+            write_tensorboard(run_dir, rec, len(history))
+        if report is not None:
+            report(rec)
+
+    return on_epoch
+
+
+def run_phase(spec: TrainSpec, phase: str, r: int, *, rank: int = 0, world: int = 1,
+              wrap: Optional[Callable] = None, report: Optional[Callable] = None,
+              show_progress: bool = True) -> dict:
+    """Run (or resume) one phase on this worker's shard; rank 0 checkpoints every epoch.
+
+    Parameters
+    ----------
+    spec : TrainSpec
+    phase : {"distill", "segment"}
+    r : int
+        Round (``-1`` for distillation).
+    rank, world : int
+        This worker and the worker count (DDP when ``world > 1``).
+    wrap : callable, optional
+        Wraps the model for data-parallel training (e.g. Ray Train's ``prepare_model``).
+    report : callable, optional
+        Called with each epoch's metrics (e.g. ``ray.train.report``).
+    show_progress : bool, default=True
+
+    Returns
+    -------
+    dict : the last epoch's record
+    """
+    cfg = spec.cfg
+    store = SceneStore(spec.store, create=False)
+    state, model, same_phase = _restore(spec, phase, r)
+    epochs = phase_epochs(spec, phase, r)
+    net = wrap(model) if wrap is not None else model
+    p_cfg = cfg.distill if phase == "distill" else cfg.segment
+    # Equal global batch: each rank takes its share of the configured batch size.
+    batch = max(1, p_cfg.batch_size // world)
+    clf = _round_classifier(spec, r, model, state, same_phase) if phase == "segment" else None
+    shard = shard_names(spec.names, rank, world)
+    opt, sched, start = _optimiser(spec, phase, net, clf, epochs, len(shard), batch, p_cfg.lr,
+                                   state, same_phase)
+    history = list(state.get("history", [])) if state else []
+    on_epoch = _epoch_recorder(spec, phase, r, rank, model, opt, sched, clf, history, report)
+    if start >= epochs:
+        return history[-1] if history else {}
+    common = dict(epochs=epochs, batch_size=batch, lr=p_cfg.lr,
+                  voxel_size=cfg.network.voxel_size, augmentation=phase_augmentation(spec, phase),
+                  input_mode=cfg.network.input, random_state=derive_seed(cfg.seed, phase, r),
+                  start_epoch=start, optimizer=opt, scheduler=sched, callback=on_epoch,
+                  show_progress=show_progress and rank == 0)
+    if phase == "distill":
+        distill(net, load_distill_items(store, shard), power=cfg.network.poly_power, **common)
+    else:
+        train_segmentation(net, load_segment_items(store, shard, clf.labels), clf.centroids,
+                           scale=cfg.segment.logit_scale, schedule=cfg.segment.schedule,
+                           train_centroids=clf.trained, class_weights=clf.class_weights,
+                           tag=f"segment-r{r}", **common)
+    return history[-1] if history else {}

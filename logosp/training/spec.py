@@ -1,0 +1,82 @@
+"""What a training run is (:class:`TrainSpec`), its hash, its network and its input checks."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+
+from logosp.config import Config, config_to_dict
+from logosp.data.store import SceneStore
+from logosp.exceptions import ConfigError, InputError
+from logosp.models.checkpoint import config_hash, latest_checkpoint, load_checkpoint
+from logosp.models.network import make_network
+
+__all__ = ["TrainSpec", "training_hash", "build_model", "check_spec"]
+
+
+@dataclass(frozen=True)
+class TrainSpec:
+    """What a training run is: its config, store, split and grouping method.
+
+    Parameters
+    ----------
+    cfg : Config
+    store : str
+        Scene store path (must hold ``features``, ``feature_mask`` and ``superpoints``).
+    names : tuple of str
+        Training scenes.
+    run_dir : str
+        Checkpoints, pseudo-labels and logs.
+    grouper : {"sparse", "dense", "kmeans"}
+        ``kmeans`` is the GrowSP-style ablation (no frequency-domain grouping).
+    distill : bool
+        False is the "no distillation" ablation: the network is trained from scratch on
+        pseudo-labels made from the projected 2D features.
+    model_planes : tuple of 4 ints
+        Widths of the four stages (the authors: 32, 64, 128, 256).
+    """
+
+    cfg: Config
+    store: str
+    names: tuple
+    run_dir: str
+    grouper: str = "sparse"
+    distill: bool = True
+    model_planes: tuple = (32, 64, 128, 256)
+
+
+def training_hash(spec: TrainSpec) -> str:
+    """Hash of everything that changes what training computes (a checkpoint from another
+    spec is refused)."""
+    return config_hash({"cfg": config_to_dict(spec.cfg), "names": list(spec.names),
+                        "grouper": spec.grouper, "distill": spec.distill,
+                        "planes": list(spec.model_planes)})
+
+
+def build_model(spec: TrainSpec, seed: Optional[int] = None) -> torch.nn.Module:
+    """Res16FPN18 with the spec's widths, initialised from ``seed`` (default the config's)."""
+    return make_network(spec.model_planes, spec.cfg.seed if seed is None else seed)
+
+
+def check_spec(spec: TrainSpec) -> None:
+    """Fail before any work on a bad configuration or missing inputs."""
+    spec.cfg.validate()
+    if not spec.names:
+        raise ConfigError("training split: empty; nothing to train on")
+    store = SceneStore(spec.store, create=False)
+    attrs = store.attrs
+    if attrs.get("class_names") and len(attrs["class_names"]) != spec.cfg.grouper.n_classes:
+        raise ConfigError(f"{spec.cfg.preset}: grouper.n_classes={spec.cfg.grouper.n_classes} "
+                          f"but the store's dataset has {len(attrs['class_names'])} classes")
+    for n in spec.names:
+        if not store.has(n):
+            raise InputError(f"{store.path}: scene {n!r} of the training split is not in the store")
+        for key in ("features", "feature_mask", "superpoints"):
+            if not store.has_array(n, key):
+                raise InputError(f"{store.path}: scene {n!r} has no {key!r}; run the "
+                                 f"{'features' if 'feature' in key else 'superpoints'} stage first")
+    ck = latest_checkpoint(spec.run_dir)
+    if ck is not None:
+        load_checkpoint(ck, expected_hash=training_hash(spec))
