@@ -19,7 +19,7 @@ def test_presets_validate_and_roundtrip(name, tmp_path):
 def test_paper_vs_authors_values():
     paper, code = get_preset("scannet-paper"), get_preset("scannet-authors_code")
     assert paper.grouper.gamma == 1.0 and code.grouper.gamma == pytest.approx(1 / 384)
-    assert code.grouper.max_nodes == 30000 and paper.grouper.max_nodes is None
+    assert code.grouper.max_graph_size == 30000 and paper.grouper.max_graph_size is None
     assert paper.growing.schedule() == [80, 70, 60, 50, 40]
     assert code.growing.schedule() == [40]
     assert code.seed == 2022 and code.segment.batch_size == 10
@@ -27,7 +27,8 @@ def test_paper_vs_authors_values():
     assert get_preset("s3dis-authors_code").growing.schedule() == [80, 70, 60, 50, 40]
     assert get_preset("s3dis").grouper.n_groups == 10
     assert get_preset("nuscenes").projection.depth_ratio is None
-    assert get_preset("nuscenes").segment.max_range == 50.0
+    assert get_preset("nuscenes").network.input == "xyz"
+    assert get_preset("nuscenes").network.voxel_size == 0.15
 
 
 def test_overrides():

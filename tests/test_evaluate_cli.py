@@ -76,11 +76,11 @@ def test_load_trained_rebuilds_model_and_centroids(checkpoint, store):
     m2, c2, cfg2, names = load_trained(path)
     assert not m2.training
     assert names == list(DEMO_CLASSES)
-    assert cfg2.distill.voxel_size == cfg.distill.voxel_size and cfg2.preset == cfg.preset
+    assert cfg2.network.voxel_size == cfg.network.voxel_size and cfg2.preset == cfg.preset
     np.testing.assert_allclose(c2, c, atol=1e-6)
     s = store.load("room_0", frames=False)
-    f1 = point_features(model, s.xyz, s.rgb, voxel_size=cfg.distill.voxel_size)
-    f2 = point_features(m2, s.xyz, s.rgb, voxel_size=cfg.distill.voxel_size)
+    f1 = point_features(model, s.xyz, s.rgb, voxel_size=cfg.network.voxel_size)
+    f2 = point_features(m2, s.xyz, s.rgb, voxel_size=cfg.network.voxel_size)
     np.testing.assert_allclose(f1, f2, atol=1e-5)
 
 
@@ -101,7 +101,7 @@ def test_evaluate_cli_writes_metrics_and_confusion(checkpoint, store, tmp_path, 
     preds, gts = [], []
     for n in ("room_0", "room_1"):
         s = store.load(n, frames=False)
-        f = point_features(model, s.xyz, s.rgb, voxel_size=cfg.distill.voxel_size)
+        f = point_features(model, s.xyz, s.rgb, voxel_size=cfg.network.voxel_size)
         preds.append(np.argmax(f @ c.T, axis=1))
         gts.append(s.labels)
     ref = segmentation_metrics(np.concatenate(preds), np.concatenate(gts), N_CLASSES)
@@ -141,10 +141,10 @@ def test_predict_cli_labels_ply_and_store(checkpoint, store, tmp_path, capsys):
     for n in ("room_0", "room_1"):
         s = store.load(n, frames=False)
         labels = np.load(out / f"{n}.npy")
-        f = point_features(model, s.xyz, s.rgb, voxel_size=cfg.distill.voxel_size)
+        f = point_features(model, s.xyz, s.rgb, voxel_size=cfg.network.voxel_size)
         np.testing.assert_array_equal(labels, np.argmax(f @ c.T, axis=1))
         np.testing.assert_array_equal(
-            labels, predict_labels(model, s.xyz, s.rgb, c, voxel_size=cfg.distill.voxel_size))
+            labels, predict_labels(model, s.xyz, s.rgb, c, voxel_size=cfg.network.voxel_size))
         np.testing.assert_array_equal(store.load_array(n, "prediction"), labels)
         assert store.array_meta(n, "prediction")["checkpoint"]
         ply = PlyData.read(str(out / f"{n}.ply"))

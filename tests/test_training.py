@@ -10,7 +10,8 @@ from logosp.distributed.train import fit
 from logosp.exceptions import ConfigError, InputError
 from logosp.pipeline.demo import run_demo
 from logosp.training.checkpoint import load_checkpoint
-from logosp.training.method import TrainSpec, _shard, check_spec, load_pseudo_labels, plan
+from logosp.training.method import TrainSpec, check_spec, load_pseudo_labels, plan
+from logosp.training.phase import shard_names
 
 TINY = dict(n_scenes=3, n_val=1, n_points=5000, n_frames=4, image_size=(60, 80),
             verbose=False)
@@ -38,7 +39,7 @@ def _spec(store, run_dir, **over):
 
 def test_segmentation_augmentation_follows_the_config(tmp_path):
     from logosp.training.augment import ELASTIC_INDOOR
-    from logosp.training.method import _augmentation
+    from logosp.training.phase import phase_augmentation as _augmentation
 
     plain = _spec(tmp_path, tmp_path)
     assert _augmentation(plain, "segment") == _augmentation(plain, "distill")
@@ -75,7 +76,7 @@ def test_plan_and_shard():
     spec = _spec("x", "y")
     assert plan(spec) == [("distill", -1), ("segment", 0), ("segment", 1)]
     assert plan(_spec("x", "y", distill=False)) == [("segment", 0), ("segment", 1)]
-    shards = [_shard(list("abcde"), r, 2) for r in range(2)]
+    shards = [shard_names(list("abcde"), r, 2) for r in range(2)]
     assert [len(s) for s in shards] == [3, 3]
     assert set(shards[0]) | set(shards[1]) == set("abcde")
 

@@ -21,18 +21,9 @@ nuscenes  448 x 798 (32x57)   5 px    none        6 cameras of the keyframe
 
 Reading a map at a pixel: the authors upsample every map bicubically to the frame size and
 read the rounded pixel (``mode="bicubic"``); ``mode="bilinear"`` (the default) reads the
-small map directly, bilinearly, at the same pixel. ``benchmarks/projection.py`` measured both
-on the real ScanNet sample (12 frames of 320x240, smooth image-derived 384-d maps):
-
-- the features are close but not equal, since the kernels differ: per-point cosine
-  similarity 0.991 on average, 0.85 at the 1st percentile (high-frequency spots, where
-  bicubic overshoots); the visibility (which points get a view) is identical;
-- bilinear never builds the ``D x H x W`` upsampled map (112 MiB per 320x240 frame, 1.8 GiB
-  per 1296x968 frame): peak extra memory 0.2 GiB against 3.9 GiB for the authors' loop at
-  1296x968, and it is 4-37x faster on CPU (contended 2-core machine; 37x single-threaded).
-
-Bilinear is therefore the default; ``mode="bicubic"`` reproduces the authors' features (to
-float32 rounding of a few pixel ties: 5 of 18,091 points read a neighbouring pixel).
+small map directly, bilinearly, at the same pixel. Bilinear is the default because it never
+builds the ``D x H x W`` upsampled map (memory and time: ``benchmarks/README.md``, "Feature
+lookup"); ``mode="bicubic"`` reproduces the authors' features.
 """
 
 from __future__ import annotations
@@ -53,7 +44,7 @@ from logosp.utils.validation import check_int
 _MODES = ("bilinear", "nearest", "bicubic")
 
 __all__ = ["DATASET_SETTINGS", "ENCODERS", "SceneFeatures", "check_settings", "dataset_settings",
-           "encoder_settings", "extract_scene_features", "make_encoder"]
+           "encoder_settings", "extract_scene_features", "make_encoder", "projection_settings"]
 
 
 def _preset_settings(name: str) -> dict:
@@ -66,6 +57,16 @@ def _preset_settings(name: str) -> dict:
 #: :func:`extract_scene_features`.
 DATASET_SETTINGS = {ds: _preset_settings(f"{ds}-paper")
                     for ds in ("scannet", "s3dis", "nuscenes", "demo")}
+
+
+def projection_settings(cfg) -> dict:
+    """The features stage's keyword arguments from a config's ``projection`` section
+    (``input_size``, ``border``, ``depth_ratio``, ``mode``, ``frame_stride``): what the
+    demo and the dataset jobs hand to :func:`logosp.distributed.extract_store_features`."""
+    p = cfg.projection
+    return {"input_size": None if p.input_size is None else tuple(p.input_size),
+            "border": p.border, "depth_ratio": p.depth_ratio, "mode": p.mode,
+            "frame_stride": p.frame_stride}
 
 
 def dataset_settings(dataset: str) -> dict:

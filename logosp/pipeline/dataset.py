@@ -67,6 +67,7 @@ def run_dataset_job(dataset: str, root, out, *, preset: Optional[str] = None,
     from logosp.distributed.prepare import prepare_dataset
     from logosp.distributed.superpoints import build_superpoints
     from logosp.evaluation import evaluate_store, format_metrics_table, load_trained
+    from logosp.features.extract import projection_settings
     from logosp.pipeline.train import fit
     from logosp.training.spec import TrainSpec, check_spec
 
@@ -104,11 +105,9 @@ def run_dataset_job(dataset: str, root, out, *, preset: Optional[str] = None,
         stages[f"prepare_{split}"] = {k: summary[k] for k in ("n_scenes", "n_written",
                                                                "n_skipped", "n_failed")}
     store = SceneStore(store_path)
-    p = cfg.projection
     fsum = timed("features", extract_store_features, store, encoder="dinov2", weights=weights,
-                 dataset=dataset, input_size=p.input_size, border=p.border,
-                 depth_ratio=p.depth_ratio, mode=p.mode, frame_stride=p.frame_stride,
-                 device=device, names=names[train_split],
+                 dataset=dataset, **projection_settings(cfg), device=device,
+                 names=names[train_split],
                  num_workers=workers, use_ray=workers >= 1)
     raise_on_failures("features", fsum.failed)
     sp = cfg.superpoints.params()

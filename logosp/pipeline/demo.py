@@ -178,13 +178,13 @@ def _project_features(ctx: _Stages, cfg, weights, names) -> dict:
     no-training baseline), with the preset's projection settings; returns their meta."""
     from logosp.distributed.features import extract_store_features
 
-    p = cfg.projection
+    from logosp.features.extract import projection_settings
+
     t = time.time()
     fsum = extract_store_features(ctx.store, encoder="dinov2" if weights else "handcrafted",
-                                  weights=weights, dataset="demo", input_size=p.input_size,
-                                  border=p.border, depth_ratio=p.depth_ratio, mode=p.mode,
-                                  frame_stride=p.frame_stride, names=names,
-                                  num_workers=ctx.n_tasks, use_ray=ctx.use_ray)
+                                  weights=weights, dataset="demo", names=names,
+                                  num_workers=ctx.n_tasks, use_ray=ctx.use_ray,
+                                  **projection_settings(cfg))
     raise_on_failures("features", fsum.failed)
     ctx.timings["features"] = round(time.time() - t, 2)
     return fsum.meta
@@ -351,8 +351,8 @@ def run_demo(out, *, n_scenes: int = 20, n_val: Optional[int] = None, seed: int 
         False is the "no distillation" ablation: the first pseudo-labels come from the
         projected 2D features and the network is trained from scratch on them.
     model_planes : tuple of 4 ints, default=(16, 32, 64, 128)
-        Stage widths of Res16FPN18: half the authors' (32, 64, 128, 256), 1.7x faster per
-        step on a CPU core, so that the demo trains for more steps in its time budget.
+        Stage widths of Res16FPN18: half the authors' (32, 64, 128, 256), faster per step on
+        a CPU core (``benchmarks/README.md``), so that the demo trains for more steps.
 
     Returns
     -------

@@ -22,7 +22,7 @@ __all__ = ["base_seed", "check_training_args", "epoch_rng", "make_adam", "poly_l
 
 
 def make_adam(params, lr: float) -> torch.optim.Adam:
-    """Adam, fused where this torch build supports it (about 10x faster steps on CPU)."""
+    """Adam, fused where this torch build supports it (much faster steps on CPU)."""
     params = list(params)
     try:
         return torch.optim.Adam(params, lr=lr, fused=True)

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from logosp.config import config_to_dict
+from logosp.config import Config, config_to_dict
 from logosp.data.store import SceneStore
 from logosp.models.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from logosp.training._loop import make_adam, poly_lambda
@@ -26,21 +26,59 @@ from logosp.training.augment import ELASTIC_INDOOR, Augmentation
 from logosp.training.distill import DistillItem, distill
 from logosp.training.logs import write_history, write_tensorboard
 from logosp.training.pseudo_labels import load_pseudo_labels
-from logosp.training.schedule import phase_epochs
+from logosp.training.schedule import round_schedule
 from logosp.training.segment import SegmentItem, balanced_class_weights, train_segmentation
 from logosp.training.spec import TrainSpec, build_model, training_hash
 from logosp.utils.random import derive_seed
 
-__all__ = ["run_phase", "load_distill_items", "load_segment_items", "phase_augmentation",
-           "shard_names"]
+__all__ = ["run_phase", "phase_settings", "load_distill_items", "load_segment_items",
+           "phase_augmentation", "shard_names"]
 
 
 def phase_augmentation(spec: TrainSpec, phase: str) -> Augmentation:
     """The point augmentation of ``phase``: none for distillation, the segment settings'."""
+    return _augmentation(spec.cfg, phase)
+
+
+def _augmentation(cfg: Config, phase: str) -> Augmentation:
     if phase != "segment":
         return Augmentation()
-    seg = spec.cfg.segment
+    seg = cfg.segment
     return Augmentation(elastic=ELASTIC_INDOOR if seg.elastic else (), flip_p=seg.flip_p)
+
+
+def phase_settings(cfg: Config, phase: str, r: int = -1) -> dict:
+    """Everything a phase reads from the config: the one place :func:`run_phase` takes its
+    settings from.
+
+    Parameters
+    ----------
+    cfg : Config
+    phase : {"distill", "segment"}
+    r : int, default=-1
+        The segmentation round.
+
+    Returns
+    -------
+    dict
+        ``epochs``, ``batch_size`` (global), ``lr``, ``voxel_size``, ``input_mode``,
+        ``poly_power``, ``schedule`` ("poly" or "constant"), ``augmentation``,
+        ``random_state``; for segmentation also ``logit_scale``, ``train_centroids`` and
+        ``class_balance``.
+    """
+    net = cfg.network
+    p_cfg = cfg.distill if phase == "distill" else cfg.segment
+    out = {"epochs": cfg.distill.epochs if phase == "distill" else round_schedule(cfg)[r][1],
+           "batch_size": p_cfg.batch_size, "lr": p_cfg.lr, "voxel_size": net.voxel_size,
+           "input_mode": net.input, "poly_power": net.poly_power,
+           "schedule": "poly" if phase == "distill" else cfg.segment.schedule,
+           "augmentation": _augmentation(cfg, phase),
+           "random_state": derive_seed(cfg.seed, phase, r)}
+    if phase == "segment":
+        seg = cfg.segment
+        out.update(logit_scale=seg.logit_scale, train_centroids=bool(seg.train_centroids),
+                   class_balance=seg.class_balance)
+    return out
 
 
 def load_distill_items(store: SceneStore, names: Sequence[str]) -> list:
@@ -99,18 +137,18 @@ def _restore(spec: TrainSpec, phase: str, r: int):
     return state, model, same_phase
 
 
-def _round_classifier(spec: TrainSpec, r: int, model, state, same_phase: bool) -> _Classifier:
+def _round_classifier(spec: TrainSpec, r: int, st: dict, model, state,
+                      same_phase: bool) -> _Classifier:
     """Round ``r``'s pseudo-labels, its centroids (a trainable parameter with
     ``segment.train_centroids``) and the class-balanced loss weights."""
-    seg = spec.cfg.segment
     labels, centroids, _ = load_pseudo_labels(spec.run_dir, r)
     class_weights = None
-    if seg.class_balance > 0:
+    if st["class_balance"] > 0:
         # Counted over the whole split (not this rank's shard): every rank weighs alike.
         lab = np.concatenate([labels[n] for n in spec.names])
         counts = np.bincount(lab[lab >= 0], minlength=len(centroids))
-        class_weights = balanced_class_weights(counts, seg.class_balance)
-    if seg.train_centroids:
+        class_weights = balanced_class_weights(counts, st["class_balance"])
+    if st["train_centroids"]:
         # The authors' classifier: initialised from the round's unit centroids, trained
         # with the network; a resumed round continues from the raw weights it saved.
         init = (state["centroid_weights"] if same_phase
@@ -118,20 +156,18 @@ def _round_classifier(spec: TrainSpec, r: int, model, state, same_phase: bool) -
         device = next(model.parameters()).device
         centroids = torch.nn.Parameter(
             torch.as_tensor(init, dtype=torch.float32).clone().to(device))
-    return _Classifier(labels, centroids, class_weights, bool(seg.train_centroids))
+    return _Classifier(labels, centroids, class_weights, st["train_centroids"])
 
 
-def _optimiser(spec: TrainSpec, phase: str, net, clf, epochs: int, n_items: int, batch: int,
-               lr: float, state, same_phase: bool):
+def _optimiser(st: dict, net, clf, n_items: int, batch: int, state, same_phase: bool):
     """A fresh Adam (and the poly schedule where the phase uses one), restored from the
     checkpoint when it is of this phase; returns ``(optimizer, scheduler, start_epoch)``."""
     trained = clf is not None and clf.trained
-    opt = make_adam(list(net.parameters()) + ([clf.centroids] if trained else []), lr)
+    opt = make_adam(list(net.parameters()) + ([clf.centroids] if trained else []), st["lr"])
     sched = None
-    if phase == "distill" or spec.cfg.segment.schedule == "poly":
-        max_iter = epochs * -(-n_items // batch)
-        sched = torch.optim.lr_scheduler.LambdaLR(
-            opt, poly_lambda(max_iter, spec.cfg.network.poly_power))
+    if st["schedule"] == "poly":
+        max_iter = st["epochs"] * -(-n_items // batch)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, poly_lambda(max_iter, st["poly_power"]))
     start = 0
     if same_phase:
         start = int(state["epoch"])
@@ -196,32 +232,30 @@ def run_phase(spec: TrainSpec, phase: str, r: int, *, rank: int = 0, world: int 
     -------
     dict : the last epoch's record
     """
-    cfg = spec.cfg
+    st = phase_settings(spec.cfg, phase, r)
     store = SceneStore(spec.store, create=False)
     state, model, same_phase = _restore(spec, phase, r)
-    epochs = phase_epochs(spec, phase, r)
+    epochs = st["epochs"]
     net = wrap(model) if wrap is not None else model
-    p_cfg = cfg.distill if phase == "distill" else cfg.segment
     # Equal global batch: each rank takes its share of the configured batch size.
-    batch = max(1, p_cfg.batch_size // world)
-    clf = _round_classifier(spec, r, model, state, same_phase) if phase == "segment" else None
+    batch = max(1, st["batch_size"] // world)
+    clf = (_round_classifier(spec, r, st, model, state, same_phase) if phase == "segment"
+           else None)
     shard = shard_names(spec.names, rank, world)
-    opt, sched, start = _optimiser(spec, phase, net, clf, epochs, len(shard), batch, p_cfg.lr,
-                                   state, same_phase)
+    opt, sched, start = _optimiser(st, net, clf, len(shard), batch, state, same_phase)
     history = list(state.get("history", [])) if state else []
     on_epoch = _epoch_recorder(spec, phase, r, rank, model, opt, sched, clf, history, report)
     if start >= epochs:
         return history[-1] if history else {}
-    common = dict(epochs=epochs, batch_size=batch, lr=p_cfg.lr,
-                  voxel_size=cfg.network.voxel_size, augmentation=phase_augmentation(spec, phase),
-                  input_mode=cfg.network.input, random_state=derive_seed(cfg.seed, phase, r),
-                  start_epoch=start, optimizer=opt, scheduler=sched, callback=on_epoch,
-                  show_progress=show_progress and rank == 0)
+    common = dict(epochs=epochs, batch_size=batch, lr=st["lr"], voxel_size=st["voxel_size"],
+                  augmentation=st["augmentation"], input_mode=st["input_mode"],
+                  random_state=st["random_state"], start_epoch=start, optimizer=opt,
+                  scheduler=sched, callback=on_epoch, show_progress=show_progress and rank == 0)
     if phase == "distill":
-        distill(net, load_distill_items(store, shard), power=cfg.network.poly_power, **common)
+        distill(net, load_distill_items(store, shard), power=st["poly_power"], **common)
     else:
         train_segmentation(net, load_segment_items(store, shard, clf.labels), clf.centroids,
-                           scale=cfg.segment.logit_scale, schedule=cfg.segment.schedule,
+                           scale=st["logit_scale"], schedule=st["schedule"],
                            train_centroids=clf.trained, class_weights=clf.class_weights,
                            tag=f"segment-r{r}", **common)
     return history[-1] if history else {}

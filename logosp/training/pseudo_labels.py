@@ -25,7 +25,7 @@ from logosp.training.spec import TrainSpec, build_model, training_hash
 from logosp.utils.atomic import atomic_path
 from logosp.utils.random import derive_seed
 
-__all__ = ["make_pseudo_labels", "pseudo_label_path", "load_pseudo_labels"]
+__all__ = ["make_pseudo_labels", "pseudo_label_settings", "pseudo_label_path", "load_pseudo_labels"]
 
 
 def pseudo_label_path(run_dir, r: int) -> Path:
@@ -44,6 +44,15 @@ def load_pseudo_labels(run_dir, r: int) -> tuple:
         return labels, z["centroids"], json.loads(str(z["info"]))
 
 
+def pseudo_label_settings(cfg, r: int) -> dict:
+    """Everything round ``r``'s pseudo-labels read from the config (besides ``cfg.grouper``,
+    which goes to :func:`~logosp.grouping.group_superpoints` as it is): ``n_superpoints``
+    per scene, ``grow``, the network's ``voxel_size`` and ``input_mode``, ``n_classes``."""
+    return {"n_superpoints": round_schedule(cfg)[r][0], "grow": bool(cfg.growing.grow),
+            "voxel_size": cfg.network.voxel_size, "input_mode": cfg.network.input,
+            "n_classes": cfg.grouper.n_classes, "seed": cfg.seed}
+
+
 def _latest_network(spec: TrainSpec, r: int):
     """The latest checkpoint's network, or None before any training without distillation."""
     run_dir = Path(spec.run_dir)
@@ -59,23 +68,22 @@ def _latest_network(spec: TrainSpec, r: int):
     return None
 
 
-def _grown_superpoints(spec: TrainSpec, store: SceneStore, model, r: int, m_r: int) -> tuple:
+def _grown_superpoints(spec: TrainSpec, store: SceneStore, model, r: int, st: dict) -> tuple:
     """Per scene: the pooled superpoint features and the point ids of the grown superpoints."""
-    cfg = spec.cfg
     per_scene, point_ids = [], []
     for n in spec.names:
         s = store.load(n, frames=False)
         if model is not None:
-            feats = point_features(model, s.xyz, s.rgb, voxel_size=cfg.network.voxel_size,
-                                   input_mode=cfg.network.input)
+            feats = point_features(model, s.xyz, s.rgb, voxel_size=st["voxel_size"],
+                                   input_mode=st["input_mode"])
             mask = np.ones(s.n_points, bool)
         else:
             feats = store.load_array(n, "features").astype(np.float32)
             mask = store.load_array(n, "feature_mask").astype(bool)
         ids0 = store.load_array(n, "superpoints")
-        ids = (grow_superpoints(ids0, feats * mask[:, None], m_r,
-                                random_state=derive_seed(cfg.seed, "grow", r, n))
-               if cfg.growing.grow else ids0)
+        ids = (grow_superpoints(ids0, feats * mask[:, None], st["n_superpoints"],
+                                random_state=derive_seed(st["seed"], "grow", r, n))
+               if st["grow"] else ids0)
         per_scene.append(pool_superpoint_features(ids, feats, mask))
         point_ids.append(ids)
     return per_scene, point_ids
@@ -95,13 +103,13 @@ def _point_labels(table, sp_labels, per_scene, point_ids) -> tuple:
     return labels, offsets
 
 
-def _label_metrics(spec: TrainSpec, store: SceneStore, labels: list) -> dict:
+def _label_metrics(spec: TrainSpec, store: SceneStore, labels: list, n_classes: int) -> dict:
     """Hungarian-matched metrics of the pseudo-labels when every scene has true labels."""
     gts = [store.load(n, frames=False).labels for n in spec.names]
     if not all(g is not None for g in gts):
         return {}
     pred = np.concatenate(labels)
-    m = segmentation_metrics(pred, np.concatenate(gts), spec.cfg.grouper.n_classes,
+    m = segmentation_metrics(pred, np.concatenate(gts), n_classes,
                              class_names=store.attrs.get("class_names"))
     return {"metrics": {k: m[k] for k in ("OA", "mAcc", "mIoU", "per_class_iou")},
             "labelled_share": float((pred >= 0).mean())}
@@ -118,16 +126,16 @@ def make_pseudo_labels(spec: TrainSpec, r: int, *, evaluate: bool = True) -> dic
         ``metrics`` of the pseudo-labels against them (Hungarian-matched).
     """
     store = SceneStore(spec.store, create=False)
+    st = pseudo_label_settings(spec.cfg, r)
     model = _latest_network(spec, r)
-    m_r = round_schedule(spec.cfg)[r][0]
-    per_scene, point_ids = _grown_superpoints(spec, store, model, r, m_r)
+    per_scene, point_ids = _grown_superpoints(spec, store, model, r, st)
     table = build_superpoint_table(per_scene, spec.names)
     sp_labels, centroids, ginfo = group_superpoints(spec.grouper, table.features, spec.cfg.grouper)
     labels, offsets = _point_labels(table, sp_labels, per_scene, point_ids)
-    info = {"round": r, "n_superpoints_per_scene": m_r, "n_superpoints": len(table),
+    info = {"round": r, "n_superpoints_per_scene": st["n_superpoints"], "n_superpoints": len(table),
             "grouping": ginfo}
     if evaluate:
-        info.update(_label_metrics(spec, store, labels))
+        info.update(_label_metrics(spec, store, labels, st["n_classes"]))
     with atomic_path(pseudo_label_path(spec.run_dir, r)) as tmp:
         with open(tmp, "wb") as fh:
             np.savez(fh, names=np.array(list(spec.names)), offsets=np.array(offsets),
