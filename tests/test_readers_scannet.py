@@ -10,7 +10,7 @@ import pytest
 
 from logosp.data import Scene
 from logosp.testing.layouts import scannet_sample_to_raw
-from logosp.data.io import write_ply
+from logosp.testing.layouts import write_ply
 from logosp.data.classes import SCANNET_CLASSES, SCANNET_NYU40_IDS
 from logosp.data.scannet import (
     ScanNetRawReader,

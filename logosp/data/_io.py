@@ -10,18 +10,14 @@ from logosp.data.io import (
     read_ply_vertices,
     read_png_uint16,
     require_file,
-    write_ply,
-    write_png_uint16,
 )
 
 __all__ = [
     "require_file",
     "read_ply",
     "read_ply_vertices",
-    "write_ply",
     "read_image",
     "read_png_uint16",
-    "write_png_uint16",
     "read_binary",
     "read_json",
     "read_matrix_txt",

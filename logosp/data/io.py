@@ -9,8 +9,8 @@ returns arrays of a documented shape and dtype or raises:
 - :class:`~logosp.exceptions.CorruptFileError` when a file exists but cannot be read as the
   format it should have (truncated binary, PLY without colours, malformed json, ...).
 
-The writers (:func:`write_ply`, :func:`write_png_uint16`) exist so that tests and benchmarks
-can produce the datasets' raw layouts; they write atomically.
+The writers tests and benchmarks use to produce the datasets' raw layouts are in
+:mod:`logosp.testing.layouts`.
 """
 
 from __future__ import annotations
@@ -30,10 +30,8 @@ __all__ = [
     "require_file",
     "read_ply",
     "read_ply_vertices",
-    "write_ply",
     "read_image",
     "read_png_uint16",
-    "write_png_uint16",
     "read_binary",
     "read_json",
     "read_matrix_txt",
@@ -149,53 +147,6 @@ def read_ply_vertices(path, *, require_colors: bool = True):
     return xyz, rgb.astype(np.uint8)
 
 
-def write_ply(path, xyz, rgb=None, *, faces=None, alpha: bool = True, binary: bool = True) -> None:
-    """Write a PLY mesh/point cloud with ScanNet's vertex layout, atomically.
-
-    Parameters
-    ----------
-    path : str or PathLike
-    xyz : array-like of shape (n_vertices, 3)
-        Stored as float32 ``x y z``.
-    rgb : array-like of shape (n_vertices, 3), dtype uint8, optional
-        Stored as uchar ``red green blue`` (plus ``alpha`` = 255 when ``alpha``).
-    faces : array-like of shape (n_faces, 3), optional
-        Triangle vertex indices, stored as ``vertex_indices`` lists.
-    alpha : bool, default=True
-    binary : bool, default=True
-        Binary little endian (as ScanNet ships) or ascii.
-    """
-    from plyfile import PlyData, PlyElement
-
-    xyz = np.asarray(xyz, dtype=np.float32)
-    if xyz.ndim != 2 or xyz.shape[1] != 3:
-        raise InputError(f"xyz: expected shape (n_vertices, 3), got {xyz.shape}")
-    fields = [("x", "f4"), ("y", "f4"), ("z", "f4")]
-    if rgb is not None:
-        rgb = np.asarray(rgb)
-        if rgb.shape != xyz.shape:
-            raise InputError(f"rgb: expected shape {xyz.shape}, got {rgb.shape}")
-        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")] + ([("alpha", "u1")] if alpha else [])
-    vert = np.empty(len(xyz), dtype=fields)
-    vert["x"], vert["y"], vert["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    if rgb is not None:
-        rgb = rgb.astype(np.uint8)
-        vert["red"], vert["green"], vert["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
-        if alpha:
-            vert["alpha"] = 255
-    elements = [PlyElement.describe(vert, "vertex")]
-    if faces is not None:
-        faces = np.asarray(faces, dtype=np.int32)
-        if faces.ndim != 2 or faces.shape[1] != 3:
-            raise InputError(f"faces: expected shape (n_faces, 3), got {faces.shape}")
-        fa = np.empty(len(faces), dtype=[("vertex_indices", "i4", (3,))])
-        fa["vertex_indices"] = faces
-        elements.append(PlyElement.describe(fa, "face", len_types={"vertex_indices": "u1"},
-                                            val_types={"vertex_indices": "i4"}))
-    with atomic_path(path) as tmp:
-        PlyData(elements, text=not binary, byte_order="<").write(str(tmp))
-
-
 # -------------------------------------------------------------------------- images
 def read_image(path, *, size: Optional[Sequence[int]] = None) -> np.ndarray:
     """Read a colour image as RGB.
@@ -253,17 +204,6 @@ def read_png_uint16(path) -> np.ndarray:
             raise CorruptFileError(f"{path}: values outside the uint16 range")
         arr = arr.astype(np.uint16)
     return np.ascontiguousarray(arr)
-
-
-def write_png_uint16(path, array) -> None:
-    """Write an (H, W) uint16 array as a 16-bit grey PNG, atomically."""
-    from PIL import Image
-
-    array = np.asarray(array)
-    if array.ndim != 2 or array.dtype != np.uint16:
-        raise InputError(f"array: expected (H, W) uint16, got {array.shape} {array.dtype}")
-    with atomic_path(path) as tmp:
-        Image.fromarray(array).save(tmp, format="PNG")
 
 
 # ------------------------------------------------------------------------ binaries

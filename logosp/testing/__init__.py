@@ -11,6 +11,8 @@ from logosp.testing.layouts import (
     scannet_sample_to_raw,
     write_2d3ds_frame,
     write_nuscenes_raw,
+    write_ply,
+    write_png_uint16,
     write_s3dis_room,
     write_scannet_raw_scene,
 )
@@ -21,5 +23,7 @@ __all__ = [
     "write_2d3ds_frame",
     "write_nuscenes_raw",
     "render_depth",
+    "write_ply",
+    "write_png_uint16",
     "scannet_sample_to_raw",
 ]

@@ -13,11 +13,13 @@ from typing import Optional
 
 import numpy as np
 
-from logosp.data.io import write_ply, write_png_uint16
 from logosp.data.scannet import read_scannet_label_map
+from logosp.exceptions import InputError
 from logosp.utils.atomic import atomic_path, atomic_write_bytes, atomic_write_text
 
 __all__ = [
+    "write_ply",
+    "write_png_uint16",
     "write_scannet_raw_scene",
     "write_s3dis_room",
     "write_2d3ds_frame",
@@ -25,6 +27,64 @@ __all__ = [
     "render_depth",
     "scannet_sample_to_raw",
 ]
+
+
+def write_ply(path, xyz, rgb=None, *, faces=None, alpha: bool = True, binary: bool = True) -> None:
+    """Write a PLY mesh/point cloud with ScanNet's vertex layout, atomically.
+
+    Parameters
+    ----------
+    path : str or PathLike
+    xyz : array-like of shape (n_vertices, 3)
+        Stored as float32 ``x y z``.
+    rgb : array-like of shape (n_vertices, 3), dtype uint8, optional
+        Stored as uchar ``red green blue`` (plus ``alpha`` = 255 when ``alpha``).
+    faces : array-like of shape (n_faces, 3), optional
+        Triangle vertex indices, stored as ``vertex_indices`` lists.
+    alpha : bool, default=True
+    binary : bool, default=True
+        Binary little endian (as ScanNet ships) or ascii.
+    """
+    from plyfile import PlyData, PlyElement
+
+    xyz = np.asarray(xyz, dtype=np.float32)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise InputError(f"xyz: expected shape (n_vertices, 3), got {xyz.shape}")
+    fields = [("x", "f4"), ("y", "f4"), ("z", "f4")]
+    if rgb is not None:
+        rgb = np.asarray(rgb)
+        if rgb.shape != xyz.shape:
+            raise InputError(f"rgb: expected shape {xyz.shape}, got {rgb.shape}")
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")] + ([("alpha", "u1")] if alpha else [])
+    vert = np.empty(len(xyz), dtype=fields)
+    vert["x"], vert["y"], vert["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    if rgb is not None:
+        rgb = rgb.astype(np.uint8)
+        vert["red"], vert["green"], vert["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+        if alpha:
+            vert["alpha"] = 255
+    elements = [PlyElement.describe(vert, "vertex")]
+    if faces is not None:
+        faces = np.asarray(faces, dtype=np.int32)
+        if faces.ndim != 2 or faces.shape[1] != 3:
+            raise InputError(f"faces: expected shape (n_faces, 3), got {faces.shape}")
+        fa = np.empty(len(faces), dtype=[("vertex_indices", "i4", (3,))])
+        fa["vertex_indices"] = faces
+        elements.append(PlyElement.describe(fa, "face", len_types={"vertex_indices": "u1"},
+                                            val_types={"vertex_indices": "i4"}))
+    with atomic_path(path) as tmp:
+        PlyData(elements, text=not binary, byte_order="<").write(str(tmp))
+
+
+def write_png_uint16(path, array) -> None:
+    """Write an (H, W) uint16 array as a 16-bit grey PNG, atomically."""
+    from PIL import Image
+
+    array = np.asarray(array)
+    if array.ndim != 2 or array.dtype != np.uint16:
+        raise InputError(f"array: expected (H, W) uint16, got {array.shape} {array.dtype}")
+    with atomic_path(path) as tmp:
+        Image.fromarray(array).save(tmp, format="PNG")
 
 
 def _save_image(path, image, fmt: str) -> None:

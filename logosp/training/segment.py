@@ -290,6 +290,68 @@ def logit_loss(logits: torch.Tensor, batch: SegmentBatch,
     return total / denom
 
 
+def _check_segment_args(scenes, *, epochs, batch_size, lr, start_epoch, end_epoch, tag,
+                        schedule, input_mode, scale, augmentation) -> None:
+    check_training_args(scenes, epochs=epochs, batch_size=batch_size, lr=lr, start_epoch=start_epoch,
+                        end_epoch=end_epoch)
+    if not isinstance(tag, str) or not tag:
+        raise InputError(f"tag: expected a non-empty str, got {tag!r}")
+    if schedule not in _SCHEDULES:
+        raise InputError(f"schedule: expected one of {_SCHEDULES}, got {schedule!r}")
+    if input_mode not in INPUT_MODES:
+        raise InputError(f"input_mode: expected one of {INPUT_MODES}, got {input_mode!r}")
+    if not (isinstance(scale, (int, float)) and scale > 0):
+        raise InputError(f"scale: expected a positive float, got {scale!r}")
+    if augmentation is not None:
+        augmentation.validate()
+
+
+def _classifier(centroids, train_centroids: bool, device) -> torch.Tensor:
+    """The unit class centroids on ``device``: a new Parameter when they are trained, or the
+    caller's own Parameter (a resumed round, already in its optimiser), trained in place."""
+    c = torch.as_tensor(np.asarray(centroids) if not isinstance(centroids, torch.Tensor) else centroids)
+    if c.ndim != 2 or c.shape[0] < 2 or not c.dtype.is_floating_point or not bool(torch.isfinite(c).all()):
+        raise InputError(f"centroids: expected a finite float array of shape (n_classes >= 2, n_features), got {tuple(c.shape)}")
+    if train_centroids and isinstance(centroids, torch.nn.Parameter):
+        if centroids.device != device or centroids.dtype != torch.float32:
+            raise InputError(f"centroids: a Parameter to train must be float32 on {device}, got "
+                             f"{centroids.dtype} on {centroids.device}")
+        return centroids
+    c = F.normalize(c.detach().to(device=device, dtype=torch.float32).clone(), dim=1)
+    return torch.nn.Parameter(c) if train_centroids else c
+
+
+def _loss_weights(class_weights, n_classes: int, device):
+    """``class_weights`` as a checked float32 tensor on ``device`` (None: unweighted)."""
+    if class_weights is None:
+        return None
+    w = torch.as_tensor(np.asarray(class_weights, dtype=np.float32)).to(device)
+    if tuple(w.shape) != (n_classes,) or not bool(torch.isfinite(w).all()) or bool((w < 0).any()):
+        raise InputError(f"class_weights: expected {n_classes} finite non-negative weights (one per "
+                         f"centroid), got shape {tuple(w.shape)}")
+    return w
+
+
+def _centroid_grad_sync(c: torch.Tensor):
+    """Under DDP with several ranks, a hook averaging the trained centroids' gradient over
+    the ranks after each backward (None otherwise)."""
+    dist = torch.distributed
+    if not (dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
+        return None
+    world = dist.get_world_size()
+
+    def sync():
+        # DDP averages the model's gradients, not this tensor's: average it the same way,
+        # so every rank keeps the same classifier. Every rank calls the collective every
+        # step (a zero gradient where a batch had no labelled point), so none waits alone.
+        if c.grad is None:
+            c.grad = torch.zeros_like(c)
+        dist.all_reduce(c.grad)
+        c.grad.div_(world)
+
+    return sync
+
+
 def train_segmentation(
     model: torch.nn.Module,
     scenes: Sequence[SegmentItem],
@@ -355,39 +417,14 @@ def train_segmentation(
     SegmentResult
         ``history`` (one record per epoch) and ``centroids`` (normalised; trained if asked).
     """
-    check_training_args(scenes, epochs=epochs, batch_size=batch_size, lr=lr, start_epoch=start_epoch,
-                        end_epoch=end_epoch)
-    if not isinstance(tag, str) or not tag:
-        raise InputError(f"tag: expected a non-empty str, got {tag!r}")
-    if schedule not in _SCHEDULES:
-        raise InputError(f"schedule: expected one of {_SCHEDULES}, got {schedule!r}")
-    if input_mode not in INPUT_MODES:
-        raise InputError(f"input_mode: expected one of {INPUT_MODES}, got {input_mode!r}")
-    if not (isinstance(scale, (int, float)) and scale > 0):
-        raise InputError(f"scale: expected a positive float, got {scale!r}")
-    if augmentation is not None:
-        augmentation.validate()
+    _check_segment_args(scenes, epochs=epochs, batch_size=batch_size, lr=lr,
+                        start_epoch=start_epoch, end_epoch=end_epoch, tag=tag,
+                        schedule=schedule, input_mode=input_mode, scale=scale,
+                        augmentation=augmentation)
     device = next(model.parameters()).device
-    c = torch.as_tensor(np.asarray(centroids) if not isinstance(centroids, torch.Tensor) else centroids)
-    if c.ndim != 2 or c.shape[0] < 2 or not c.dtype.is_floating_point or not bool(torch.isfinite(c).all()):
-        raise InputError(f"centroids: expected a finite float array of shape (n_classes >= 2, n_features), got {tuple(c.shape)}")
-    if train_centroids and isinstance(centroids, torch.nn.Parameter):
-        # The caller's classifier, already in its optimiser (a resumed round): train it in place.
-        if centroids.device != device or centroids.dtype != torch.float32:
-            raise InputError(f"centroids: a Parameter to train must be float32 on {device}, got "
-                             f"{centroids.dtype} on {centroids.device}")
-        c = centroids
-    else:
-        c = F.normalize(c.detach().to(device=device, dtype=torch.float32).clone(), dim=1)
-        if train_centroids:
-            c = torch.nn.Parameter(c)
+    c = _classifier(centroids, train_centroids, device)
     n_classes = c.shape[0]
-    w = None
-    if class_weights is not None:
-        w = torch.as_tensor(np.asarray(class_weights, dtype=np.float32)).to(device)
-        if tuple(w.shape) != (n_classes,) or not bool(torch.isfinite(w).all()) or bool((w < 0).any()):
-            raise InputError(f"class_weights: expected {n_classes} finite non-negative weights (one per "
-                             f"centroid), got shape {tuple(w.shape)}")
+    w = _loss_weights(class_weights, n_classes, device)
     seed = base_seed(random_state)
     if optimizer is None:
         params = list(model.parameters()) + ([c] if train_centroids else [])
@@ -395,24 +432,10 @@ def train_segmentation(
     if scheduler is None and schedule == "poly":
         max_iter = epochs * -(-len(scenes) // batch_size)
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, poly_lambda(max_iter, power))
-
-    # Res16FPN18 (also inside a DDP wrapper) computes the cosine logits in its hidden width,
-    # the same values without the 384-d output: a demo step (2 rooms, 34k voxels, one CPU
-    # core) 0.67 s -> 0.47 s forward + backward.
+    # Res16FPN18 (also inside a DDP wrapper) computes the cosine logits in its hidden width:
+    # the same values without the 384-d output, so a faster step (benchmarks/README.md).
     fused = isinstance(getattr(model, "module", model), Res16FPN18)
-    sync = None
-    dist = torch.distributed
-    if train_centroids and dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
-        world = dist.get_world_size()
-
-        def sync():
-            # DDP averages the model's gradients, not this tensor's: average it the same way,
-            # so every rank keeps the same classifier. Every rank calls the collective every
-            # step (a zero gradient where a batch had no labelled point), so none waits alone.
-            if c.grad is None:
-                c.grad = torch.zeros_like(c)
-            dist.all_reduce(c.grad)
-            c.grad.div_(world)
+    sync = _centroid_grad_sync(c) if train_centroids else None
 
     def step(items, rng):
         batch = prepare_segment_batch(
