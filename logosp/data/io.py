@@ -24,7 +24,6 @@ from typing import Optional, Sequence
 import numpy as np
 
 from logosp.exceptions import CorruptFileError, InputError
-from logosp.utils.atomic import atomic_path
 
 __all__ = [
     "require_file",
