@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from logosp.cli import main
+from logosp.config import get_preset
 from logosp.data.store import SceneStore
 from logosp.data.synthetic import make_room
 from logosp.distributed.features import FEATURE_KEYS, extract_store_features
@@ -87,7 +88,9 @@ def test_handcrafted_in_process(demo_store, tmp_path, capsys):
     assert 0.3 < mask.mean() <= 1.0
     assert np.all(feats[~mask] == 0) and np.abs(feats[mask].astype(np.float32)).sum(1).min() > 0
     meta = s.array_meta("room_0", "features")
-    assert meta["encoder"].startswith("handcrafted") and meta["projection"]["border"] == 10
+    # `logosp features demo` reads the demo preset's projection settings (the one source).
+    assert meta["encoder"].startswith("handcrafted")
+    assert meta["projection"]["border"] == get_preset("demo-paper").projection.border == 4
     assert meta["projection"]["depth_ratio"] == 0.25
     assert not s.has_array("room_2", "features")
     # Rerun: nothing recomputed. Other settings: recomputed.

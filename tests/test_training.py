@@ -104,7 +104,7 @@ def test_fit_then_resume_is_identical(tiny_store, tmp_path):
     class Stop(Exception):
         pass
 
-    import logosp.training.method as method
+    import logosp.training.phase as method  # the module that saves checkpoints
 
     real = method.save_checkpoint
 
@@ -134,7 +134,7 @@ def test_fit_then_resume_is_identical(tiny_store, tmp_path):
 
 def _stop_at(phase, r, epoch):
     """Patch ``save_checkpoint`` to raise after saving ``(phase, r, epoch)``; returns undo."""
-    import logosp.training.method as method
+    import logosp.training.phase as method  # the module that saves checkpoints
 
     class Stop(Exception):
         pass
