@@ -90,6 +90,29 @@ def region_growing(xyz, normals, curvature=None, *, n_neighbors: int = 15,
     >>> int(ids.max()) + 1, bool((ids[:100] == ids[0]).all())
     (2, True)
     """
+    xyz, normals, curvature, rgb, opts = _check_region_growing(
+        xyz, normals, curvature, n_neighbors, smoothness_threshold, curvature_threshold,
+        min_cluster_size, max_cluster_size, rgb, color_threshold)
+    n = xyz.shape[0]
+    if n == 0:
+        return np.zeros(0, np.int64)
+    known = np.abs(normals).sum(axis=1) > 0
+    can_grow, rank = _seed_order(curvature, known, opts["curvature_threshold"])
+    src, dst = _smooth_edges(xyz, normals, known, opts["n_neighbors"],
+                             opts["smoothness_threshold"], rgb, opts["color_threshold"])
+    labels, starts = _grow_from_seeds(n, src, dst, can_grow, rank)
+    labels, starts = _seed_the_rest(labels, starts, src, dst, rank)
+    return _order_and_filter(labels, starts, opts["min_cluster_size"],
+                             opts["max_cluster_size"])
+
+
+_NO_RANK = np.iinfo(np.int64).max  # "no seed": sorts after every real rank
+
+
+def _check_region_growing(xyz, normals, curvature, n_neighbors, smoothness_threshold,
+                          curvature_threshold, min_cluster_size, max_cluster_size, rgb,
+                          color_threshold):
+    """Validate :func:`region_growing`'s inputs; returns the arrays and the options."""
     xyz = check_xyz(xyz)
     n = xyz.shape[0]
     if normals is None:
@@ -101,146 +124,174 @@ def region_growing(xyz, normals, curvature=None, *, n_neighbors: int = 15,
         if curvature.shape[0] != n:
             raise InputError(f"curvature: expected {n} values to match xyz, got "
                              f"{curvature.shape[0]}")
-    k = check_int("n_neighbors", n_neighbors, minimum=1)
     theta = check_positive("smoothness_threshold", smoothness_threshold, allow_zero=True)
     if theta > 180:
         raise InputError(f"smoothness_threshold: an angle in degrees in [0, 180], got {theta}")
-    curv_thr = check_positive("curvature_threshold", curvature_threshold, allow_zero=True)
-    min_size = check_int("min_cluster_size", min_cluster_size, minimum=1)
-    max_size = None if max_cluster_size is None else check_int(
-        "max_cluster_size", max_cluster_size, minimum=1)
+    opts = {
+        "n_neighbors": check_int("n_neighbors", n_neighbors, minimum=1),
+        "smoothness_threshold": theta,
+        "curvature_threshold": check_positive("curvature_threshold", curvature_threshold,
+                                              allow_zero=True),
+        "min_cluster_size": check_int("min_cluster_size", min_cluster_size, minimum=1),
+        "max_cluster_size": None if max_cluster_size is None else check_int(
+            "max_cluster_size", max_cluster_size, minimum=1),
+        "color_threshold": None,
+    }
     if color_threshold is not None:
-        color_threshold = check_positive("color_threshold", color_threshold, allow_zero=True)
+        opts["color_threshold"] = check_positive("color_threshold", color_threshold,
+                                                 allow_zero=True)
         if rgb is None:
             raise InputError("color_threshold: needs rgb colours")
         rgb = check_rgb(rgb, n)
-    if n == 0:
-        return np.zeros(0, np.int64)
+    return xyz, normals, curvature, rgb, opts
 
-    known = np.abs(normals).sum(axis=1) > 0
+
+def _seed_order(curvature, known, curvature_threshold):
+    """Which points may propagate, and every point's seed rank (increasing curvature, ties by
+    index; points without a normal last)."""
+    n = known.shape[0]
     if curvature is None:
         curv = np.zeros(n)
     else:
         curv = np.where(np.isfinite(curvature), curvature, np.inf)
     curv = np.where(known, curv, np.inf)
-    can_grow = curv <= curv_thr
-    # Seed order: increasing curvature, ties by index (stable sort).
+    can_grow = curv <= curvature_threshold
     rank = np.empty(n, dtype=np.int64)
-    order = np.argsort(curv, kind="stable")
-    rank[order] = np.arange(n)
+    rank[np.argsort(curv, kind="stable")] = np.arange(n)
+    return can_grow, rank
 
-    kk = min(k, n)
+
+def _smooth_edges(xyz, normals, known, n_neighbors, smoothness_threshold, rgb,
+                  color_threshold):
+    """Directed kNN edges ``src -> dst`` between points whose normals (and colours, with a
+    threshold) agree: the edges a region may flood along."""
+    n = xyz.shape[0]
+    kk = min(n_neighbors, n)
     _, nbr = cKDTree(xyz).query(xyz, k=kk)
-    nbr = nbr.reshape(n, kk)
     src = np.repeat(np.arange(n), kk)
-    dst = nbr.reshape(-1)
-    cos_thr = np.cos(np.deg2rad(theta))
+    dst = nbr.reshape(n, kk).reshape(-1)
+    cos_thr = np.cos(np.deg2rad(smoothness_threshold))
     smooth = (src != dst) & known[src] & known[dst]
     smooth &= np.abs(np.einsum("ij,ij->i", normals[src], normals[dst])) >= cos_thr - 1e-12
     if color_threshold is not None:
         dc = rgb[src] - rgb[dst]
         smooth &= np.einsum("ij,ij->i", dc, dc) <= color_threshold ** 2
-    src, dst = src[smooth], dst[smooth]
+    return src[smooth], dst[smooth]
 
+
+def _grow_from_seeds(n, src, dst, can_grow, rank):
+    """Phase 1: the regions grown from seeds that may propagate, computed on the strong
+    components of the propagation graph (see the module docstring).
+
+    Returns the labels (-1 where no region reached) and every region's seed rank."""
     labels = np.full(n, -1, dtype=np.int64)
     grow = can_grow[src]
     gs, gd = src[grow], dst[grow]
     graph = coo_matrix((np.ones(gs.size, np.int8), (gs, gd)), shape=(n, n)).tocsr()
     n_scc, scc = connected_components(graph, directed=True, connection="strong")
     n_wcc, wcc = connected_components(graph, directed=True, connection="weak")
-
-    # Rank of the first seed of each strong component (only components that can start
-    # growing in phase 1: those holding a point allowed to propagate).
-    scc_rank = np.full(n_scc, np.iinfo(np.int64).max)
+    # Rank of the first seed of each strong component (only components holding a point
+    # allowed to propagate can start a region here).
+    scc_rank = np.full(n_scc, _NO_RANK)
     np.minimum.at(scc_rank, scc[can_grow], rank[can_grow])
     scc_per_wcc = np.bincount(wcc[np.unique(scc, return_index=True)[1]], minlength=n_wcc)
-
-    region_start = []  # seed rank of every region, for ordering ids
-    next_id = 0
-    # (a) weak components that are one strong component: one region each.
     simple_wcc = scc_per_wcc == 1
-    simple_pt = simple_wcc[wcc] & (scc_rank[scc] < np.iinfo(np.int64).max)
-    if simple_pt.any():
-        comp_ids, local = np.unique(wcc[simple_pt], return_inverse=True)
-        labels[simple_pt] = local + next_id
-        first = np.full(comp_ids.size, np.iinfo(np.int64).max)
-        np.minimum.at(first, local, rank[simple_pt])
-        region_start.extend(first.tolist())
-        next_id += comp_ids.size
-
-    # (b) the others: walk the DAG of strong components in seed order.
+    starts = _label_simple_components(labels, wcc, scc, scc_rank, simple_wcc, rank)
     complex_pt = ~simple_wcc[wcc]
     if complex_pt.any():
-        cs = scc[gs]
-        cd = scc[gd]
-        cross = (cs != cd) & complex_pt[gs]
-        pairs = np.unique(np.stack([cs[cross], cd[cross]], axis=1), axis=0)
-        # CSR of the condensed DAG.
-        dag_ptr = np.zeros(n_scc + 1, dtype=np.int64)
-        np.add.at(dag_ptr, pairs[:, 0] + 1, 1)
-        dag_ptr = np.cumsum(dag_ptr)
-        dag_dst = pairs[:, 1].tolist()
-        dag_ptr = dag_ptr.tolist()
-        comp_of_scc = np.zeros(n_scc, dtype=bool)
-        comp_of_scc[scc[complex_pt]] = True
-        starts = np.nonzero(comp_of_scc & (scc_rank < np.iinfo(np.int64).max))[0]
-        starts = starts[np.argsort(scc_rank[starts], kind="stable")]
-        scc_label = np.full(n_scc, -1, dtype=np.int64)
-        lab = scc_label.tolist()
-        for s in starts.tolist():
-            if lab[s] != -1:
-                continue
-            rid = next_id
-            next_id += 1
-            region_start.append(int(scc_rank[s]))
-            lab[s] = rid
-            queue = deque([s])
-            while queue:
-                c = queue.popleft()
-                for j in range(dag_ptr[c], dag_ptr[c + 1]):
-                    t = dag_dst[j]
-                    if lab[t] == -1:
-                        lab[t] = rid
-                        queue.append(t)
-        scc_label = np.asarray(lab, dtype=np.int64)
-        labels[complex_pt] = scc_label[scc[complex_pt]]
+        starts += _walk_component_dag(labels, scc, n_scc, scc_rank, complex_pt, gs, gd,
+                                      next_id=len(starts))
+    return labels, starts
 
-    # Phase 2: points still unlabelled cannot propagate; each, in seed order, starts a region
-    # holding itself and its unlabelled smooth neighbours (PCL expands an initial seed even
-    # when its own curvature is too high).
+
+def _label_simple_components(labels, wcc, scc, scc_rank, simple_wcc, rank):
+    """A weak component made of one strong component is one region outright; labels them in
+    place and returns their seed ranks."""
+    simple_pt = simple_wcc[wcc] & (scc_rank[scc] < _NO_RANK)
+    if not simple_pt.any():
+        return []
+    comp_ids, local = np.unique(wcc[simple_pt], return_inverse=True)
+    labels[simple_pt] = local
+    first = np.full(comp_ids.size, _NO_RANK)
+    np.minimum.at(first, local, rank[simple_pt])
+    return first.tolist()
+
+
+def _walk_component_dag(labels, scc, n_scc, scc_rank, complex_pt, gs, gd, next_id):
+    """The other weak components: walk the DAG of their strong components in seed order, each
+    unlabelled start flooding what it reaches. Labels in place from ``next_id``; returns the
+    new regions' seed ranks."""
+    cs, cd = scc[gs], scc[gd]
+    cross = (cs != cd) & complex_pt[gs]
+    pairs = np.unique(np.stack([cs[cross], cd[cross]], axis=1), axis=0)
+    # CSR of the condensed DAG, as Python lists: the walk is over components, not points.
+    dag_ptr = np.zeros(n_scc + 1, dtype=np.int64)
+    np.add.at(dag_ptr, pairs[:, 0] + 1, 1)
+    dag_ptr = np.cumsum(dag_ptr).tolist()
+    dag_dst = pairs[:, 1].tolist()
+    in_complex = np.zeros(n_scc, dtype=bool)
+    in_complex[scc[complex_pt]] = True
+    seeds = np.nonzero(in_complex & (scc_rank < _NO_RANK))[0]
+    seeds = seeds[np.argsort(scc_rank[seeds], kind="stable")]
+    lab = [-1] * n_scc
+    starts = []
+    for s in seeds.tolist():
+        if lab[s] != -1:
+            continue
+        rid = next_id + len(starts)
+        starts.append(int(scc_rank[s]))
+        lab[s] = rid
+        queue = deque([s])
+        while queue:
+            c = queue.popleft()
+            for j in range(dag_ptr[c], dag_ptr[c + 1]):
+                t = dag_dst[j]
+                if lab[t] == -1:
+                    lab[t] = rid
+                    queue.append(t)
+    labels[complex_pt] = np.asarray(lab, dtype=np.int64)[scc[complex_pt]]
+    return starts
+
+
+def _seed_the_rest(labels, starts, src, dst, rank):
+    """Phase 2: points still unlabelled cannot propagate; each, in seed order, starts a region
+    holding itself and its unlabelled smooth neighbours (PCL expands an initial seed even when
+    its own curvature is too high)."""
+    n = labels.shape[0]
     rest = np.nonzero(labels == -1)[0]
-    if rest.size:
-        rest = rest[np.argsort(rank[rest], kind="stable")]
-        ptr = np.zeros(n + 1, dtype=np.int64)
-        np.add.at(ptr, src + 1, 1)
-        ptr = np.cumsum(ptr)
-        srt = np.argsort(src, kind="stable")
-        nb = dst[srt]
-        lab = labels
-        for s in rest.tolist():
-            if lab[s] != -1:
-                continue
-            rid = next_id
-            next_id += 1
-            region_start.append(int(rank[s]))
-            lab[s] = rid
-            cand = nb[ptr[s]:ptr[s + 1]]
-            if cand.size:
-                cand = cand[lab[cand] == -1]
-                lab[cand] = rid
+    if not rest.size:
+        return labels, starts
+    rest = rest[np.argsort(rank[rest], kind="stable")]
+    ptr = np.zeros(n + 1, dtype=np.int64)
+    np.add.at(ptr, src + 1, 1)
+    ptr = np.cumsum(ptr)
+    nb = dst[np.argsort(src, kind="stable")]
+    starts = list(starts)
+    for s in rest.tolist():
+        if labels[s] != -1:
+            continue
+        rid = len(starts)
+        starts.append(int(rank[s]))
+        labels[s] = rid
+        cand = nb[ptr[s]:ptr[s + 1]]
+        if cand.size:
+            cand = cand[labels[cand] == -1]
+            labels[cand] = rid
+    return labels, starts
 
-    # Ids in seed order, then PCL's size limits.
-    start = np.asarray(region_start, dtype=np.int64)
-    remap = np.empty(next_id, dtype=np.int64)
-    remap[np.argsort(start, kind="stable")] = np.arange(next_id)
+
+def _order_and_filter(labels, starts, min_size, max_size):
+    """Region ids in seed order, then PCL's size limits (regions outside them become -1)."""
+    n_regions = len(starts)
+    remap = np.empty(n_regions, dtype=np.int64)
+    remap[np.argsort(np.asarray(starts, dtype=np.int64), kind="stable")] = np.arange(n_regions)
     labels = remap[labels]
-    sizes = np.bincount(labels, minlength=next_id)
+    sizes = np.bincount(labels, minlength=n_regions)
     bad = sizes < min_size
     if max_size is not None:
         bad |= sizes > max_size
     if bad.any():
-        labels = np.where(bad[labels], -1, labels)
-        labels = relabel(labels)
+        labels = relabel(np.where(bad[labels], -1, labels))
     return labels
 
 
