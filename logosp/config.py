@@ -71,35 +71,44 @@ class SuperpointConfig:
     """Initial superpoints (method step 3). Indoor lengths are in voxel units at
     ``voxel_size`` (as the authors' scripts), outdoor ones in metres. Field names are the
     parameters of :func:`logosp.superpoints.compute`; :meth:`params` selects those the
-    ``method`` takes."""
+    ``method`` takes. The defaults are :data:`logosp.superpoints.DEFAULT_PARAMS` (a finer cut
+    merged back to 1000 per scene; the refined outdoor ground and clusters); the
+    ``*-authors_code`` presets pin :data:`logosp.superpoints.AUTHORS_PARAMS`."""
 
     method: str = "vccs_region_growing"
     voxel_size: float = 0.05
     voxel_resolution: float = 1.0
-    seed_resolution: float = 10.0
+    seed_resolution: float = 5.0
     spatial_importance: float = 0.4
     normal_importance: float = 1.0
     color_importance: float = 0.2
     normal_radius: float = 3.0
-    n_refine_iterations: int = 0
+    n_refine_iterations: int = 1
     n_neighbors: int = 15
     smoothness_threshold: float = 5.0
     curvature_threshold: float = 1.0
     #: Region-growing colour test (PCL's RegionGrowingRGB); None = off (the authors).
-    color_threshold: Optional[float] = None
+    color_threshold: Optional[float] = 15.0
     #: Also seed cloud pieces the seed grid misses (PCL leaves them unassigned).
     seed_components: bool = False
     #: Merge neighbouring superpoints (size-weighted Ward on colour and normal) down to this
-    #: many per scene; None = off (the authors). Pair with a finer cut, e.g.
-    #: ``seed_resolution=5, n_refine_iterations=2, color_threshold=15``.
-    n_superpoints: Optional[int] = None
+    #: many per scene; None = off (the authors). Pairs with the finer cut above.
+    n_superpoints: Optional[int] = 1000
     merge_color_weight: float = 1.0
     merge_normal_weight: float = 0.5
     merge_planarity_weight: float = 0.5
     #: Link voxels within this many voxel units for the merge (sparse clouds); None = touching.
     merge_radius: Optional[float] = None
-    distance_threshold: float = 0.1
+    distance_threshold: float = 0.2
     cluster_radius: float = 0.2
+    #: Outdoor ground widened to the local ground level (metres) and cleared of points
+    #: steeper than ``ground_slope`` degrees; clusters cut between surfaces more than
+    #: ``normal_angle`` degrees apart. None = off (the authors).
+    ground_band: Optional[float] = 0.15
+    ground_slope: Optional[float] = 40.0
+    normal_angle: Optional[float] = 20.0
+    #: Outdoor fragments below ``min_points`` join the nearest superpoint this close (metres).
+    absorb_radius: Optional[float] = 0.5
     #: Superpoints with fewer points are dropped (-1).
     min_points: int = 10
 
@@ -111,8 +120,8 @@ class SuperpointConfig:
             raise ConfigError(f"superpoints.method: expected one of {sorted(DEFAULT_PARAMS)}, "
                               f"got {self.method!r}")
         values = dataclasses.asdict(self)
-        out = {k: values[k] for k in DEFAULT_PARAMS[self.method] if k in values
-               and values[k] is not None}
+        # None is a value here (a step switched off), not "use compute's default".
+        out = {k: values[k] for k in DEFAULT_PARAMS[self.method] if k in values}
         return {"method": self.method, "voxel_size": self.voxel_size,
                 "min_points": self.min_points, **out}
 
@@ -284,7 +293,7 @@ R = dataclasses.replace
 _SCANNET = Config(
     dataset="scannet", preset="scannet-paper",
     projection=ProjectionConfig(input_size=(952, 1274), border=10, depth_ratio=0.25),
-    superpoints=SuperpointConfig(seed_resolution=10.0, smoothness_threshold=5.0),
+    superpoints=SuperpointConfig(),
     growing=GrowingConfig(m_first=80, m_last=40, rounds=5, epochs_per_round=10, regrow=True),
     grouper=GrouperConfig(n_classes=20, n_groups=50, gamma=1.0),
     network=NetworkConfig(voxel_size=0.05, input="rgb"),
@@ -294,7 +303,8 @@ _SCANNET = Config(
 _S3DIS = Config(
     dataset="s3dis", preset="s3dis-paper",
     projection=ProjectionConfig(input_size=(1078, 1078), border=10, depth_ratio=0.25),
-    superpoints=SuperpointConfig(seed_resolution=5.0, smoothness_threshold=3.0),
+    # The authors' S3DIS smoothness (3 degrees), on the finer cut + merge.
+    superpoints=SuperpointConfig(smoothness_threshold=3.0),
     growing=GrowingConfig(m_first=80, m_last=40, rounds=5, epochs_per_round=10, regrow=True),
     grouper=GrouperConfig(n_classes=12, n_groups=10, gamma=1.0),
     network=NetworkConfig(voxel_size=0.05, input="rgb"),
@@ -311,8 +321,8 @@ _NUSCENES = Config(
     network=NetworkConfig(voxel_size=0.15, input="xyz"),
     segment=SegmentConfig(logit_scale=3.0),
 )
-# Not in the paper: outdoor scans without camera frames, superpoints from RANSAC ground and
-# Euclidean clusters (0.2 m) at 5 cm voxels; the rest as nuScenes.
+# Not in the paper: outdoor scans without camera frames, superpoints from the RANSAC ground
+# and clusters (0.2 m links, the default refinements) at 5 cm voxels; the rest as nuScenes.
 _SEMANTICKITTI = R(
     _NUSCENES, dataset="semantickitti", preset="semantickitti-paper",
     superpoints=SuperpointConfig(method="ransac_euclidean", voxel_size=0.05,
@@ -327,7 +337,7 @@ _DEMO = Config(
     # Purer superpoints on the small rendered rooms (benchmarks/README.md, "Demo preset").
     superpoints=SuperpointConfig(seed_resolution=8.0, n_refine_iterations=2,
                                  color_importance=3.0, color_threshold=20.0,
-                                 seed_components=True),
+                                 seed_components=True, n_superpoints=None),
     # Three rounds, superpoints 40 -> 30 -> 20, of 10, 10 and 19 epochs: the last refresh's
     # labels are trained on longest; batch 2 gives more steps per CPU second than batch 8.
     growing=GrowingConfig(m_first=40, m_last=20, rounds=3, epochs_per_round=10, regrow=True,
@@ -342,12 +352,28 @@ _DEMO = Config(
 )
 
 
+def _authors_superpoints(sp: SuperpointConfig, **dataset) -> SuperpointConfig:
+    """``sp`` with the authors' superpoint values (logosp.superpoints.AUTHORS_PARAMS) and the
+    dataset's own (``dataset``)."""
+    from logosp.superpoints import AUTHORS_PARAMS
+
+    names = {f.name for f in dataclasses.fields(SuperpointConfig)}
+    authors = {k: v for k, v in AUTHORS_PARAMS[sp.method].items() if k in names}
+    return R(sp, **{**authors, **dataset})
+
+
 def _authors(cfg: Config, **growing) -> Config:
     """The published scripts' deviations from the paper (DESIGN.md §2)."""
+    if cfg.dataset == "demo":  # the demo's rendered rooms keep their own superpoints
+        superpoints = cfg.superpoints
+    elif cfg.dataset == "s3dis":
+        superpoints = _authors_superpoints(cfg.superpoints, seed_resolution=5.0,
+                                           smoothness_threshold=3.0)
+    else:
+        superpoints = _authors_superpoints(cfg.superpoints)
     return R(cfg, preset=cfg.preset.replace("-paper", "-authors_code"),
              projection=R(cfg.projection, mode="bicubic"),
-             superpoints=(R(cfg.superpoints, distance_threshold=0.1)
-                          if cfg.superpoints.method == "ransac_euclidean" else cfg.superpoints),
+             superpoints=superpoints,
              grouper=R(cfg.grouper, gamma=1 / 384, dtype="float32", max_graph_size=30000,
                        n_init=10),
              growing=R(cfg.growing, **growing))

@@ -284,6 +284,64 @@ def test_ransac_plane_and_clusters():
     assert g_free[-9000:].mean() > 0.9 and g_prior[:6000].mean() > 0.99
 
 
+def test_outdoor_refinements_ground_band_slope_and_normal_cuts():
+    rng = np.random.default_rng(0)
+    road = np.c_[rng.uniform(-10, 0, 4000), rng.uniform(-10, 10, 4000), np.zeros(4000)]
+    x = rng.uniform(0, 4, 1500)  # terrain rising 12 % beside the road
+    ramp = np.c_[x, rng.uniform(-10, 10, 1500), 0.12 * x]
+    side = np.c_[np.full(600, -5.0), rng.uniform(2, 4, 600), rng.uniform(0, 1.2, 600)]  # a car
+    xyz = np.r_[road, ramp, side] + rng.normal(0, 0.005, (6100, 3))
+    inl, plane = S.ransac_plane(xyz, distance_threshold=0.1, random_state=0)
+    near = S.local_ground(xyz, inl, plane, band=0.15)
+    assert (near & ~inl)[4000:5500].sum() > 300  # the ramp beyond the plane's reach
+    assert near[:4000].all() and not near[5500:][xyz[5500:, 2] > 0.3].any()
+    plain, g_plain, _ = S.ground_and_clusters(xyz, random_state=0)
+    _, g_slope, _ = S.ground_and_clusters(xyz, ground_slope=40, random_state=0)
+    low_side = np.zeros(6100, bool)
+    low_side[5500:] = xyz[5500:, 2] < 0.08
+    assert g_plain[low_side].mean() > 0.9 and not g_slope[low_side].any()  # the car's base
+    assert g_slope[:4000].mean() > 0.99
+    # A shelf board touching a wall: one Euclidean cluster, two when orientations cut links.
+    wall = np.c_[rng.uniform(0, 2, 3000), np.zeros(3000), rng.uniform(0, 2, 3000)]
+    board = np.c_[rng.uniform(0, 2, 1500), rng.uniform(0.02, 0.5, 1500), np.full(1500, 1.0)]
+    pts = np.r_[wall, board] + rng.normal(0, 0.003, (4500, 3))
+    truth = np.r_[np.zeros(3000, int), np.ones(1500, int)]
+    assert S.euclidean_clusters(pts, radius=0.1).max() == 0
+    n, c = S.estimate_normals(pts, n_neighbors=16, viewpoint=None)
+    cut = S.euclidean_clusters(pts, radius=0.1, normals=n, curvature=c, normal_angle=20)
+    two = np.argsort(-np.bincount(cut))[:2]  # the wall and the board; the fold's edge aside
+    main = np.where(np.isin(cut, two), cut, -1)
+    assert (main >= 0).mean() > 0.85 and S.purity(main, truth) > 0.99
+    with pytest.raises(InputError, match="normal_angle: needs normals and curvature"):
+        S.euclidean_clusters(pts, normal_angle=20)
+    # Fragments join the nearest kept segment within the radius; far ones and -1 stay.
+    line = np.c_[np.r_[np.arange(12) * 0.1, 1.5, 1.55, 9.0, 0.05], np.zeros((16, 2))]
+    ids = np.r_[np.zeros(12, int), 1, 1, 2, -1]
+    out = S.absorb_fragments(line, ids, radius=0.5, min_weight=10)
+    assert out.tolist() == [0] * 14 + [2, -1]
+    assert S.absorb_fragments(line, ids, radius=0.5, min_weight=10,
+                              weights=np.r_[np.ones(12), 5, 5, 10, 1]).tolist() == ids.tolist()
+
+
+def test_presets_pin_the_authors_superpoints():
+    from logosp.config import SuperpointConfig, get_preset
+
+    for method in ("vccs_region_growing", "ransac_euclidean"):
+        params = SuperpointConfig(method=method).params()
+        for key, value in params.items():
+            if key in S.DEFAULT_PARAMS[method]:
+                assert value == S.DEFAULT_PARAMS[method][key], key
+    for name, method in (("scannet", "vccs_region_growing"), ("nuscenes", "ransac_euclidean")):
+        authors = get_preset(f"{name}-authors_code").superpoints.params()
+        paper = get_preset(f"{name}-paper").superpoints.params()
+        pinned = {k: authors[k] for k in S.AUTHORS_PARAMS[method] if k in authors}
+        assert pinned == {k: S.AUTHORS_PARAMS[method][k] for k in pinned}
+        assert paper != authors
+    assert get_preset("scannet-paper").superpoints.params()["n_superpoints"] == 1000
+    s3dis = get_preset("s3dis-authors_code").superpoints
+    assert (s3dis.seed_resolution, s3dis.smoothness_threshold, s3dis.n_superpoints) == (5, 3, None)
+
+
 def test_outdoor_degenerate():
     inl, plane = S.ransac_plane(np.c_[np.arange(10.0), np.zeros(10), np.zeros(10)])
     assert not inl.any() and np.isnan(plane).all()  # colinear: no plane
@@ -354,9 +412,11 @@ def test_compute_contract(method):
     assert S.purity(ids, lab) > 0.9
     assert np.array_equal(ids, S.compute(xyz, rgb, method=method))  # deterministic
     if method == "vccs_region_growing":
-        # Seeding the pieces the seed grid missed recovers the sparse parts.
-        more = S.compute(xyz, rgb, method=method, seed_components=True)
-        assert (more >= 0).mean() > max(0.92, (ids >= 0).mean())
+        # Seeding the pieces the authors' coarse seed grid missed recovers the sparse parts.
+        authors = S.compute(xyz, rgb, method=method, **S.AUTHORS_PARAMS[method])
+        more = S.compute(xyz, rgb, method=method,
+                         **{**S.AUTHORS_PARAMS[method], "seed_components": True})
+        assert (more >= 0).mean() > max(0.92, (authors >= 0).mean())
 
 
 def test_compute_degenerate_inputs():

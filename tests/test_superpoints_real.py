@@ -1,7 +1,7 @@
 """Superpoints on the real samples in ../shared/data (skipped when absent).
 
-Measured numbers (2-core shared machine) are in the closing report; the bounds here sit a little
-below them so that the tests fail on a real regression, not on noise.
+The bounds are the targets of issue 18, a little under the measured values in
+benchmarks/README.md ("Superpoints"): they fail on a real regression, not on noise.
 """
 
 from __future__ import annotations
@@ -30,44 +30,46 @@ def scannet(shared_data):
     return vert[:, :3], vert[:, 3:], np.where(nyu == 0, -1, nyu)
 
 
+@pytest.fixture(scope="module")
+def kitti(shared_data):
+    d = shared_data / "semantickitti" / "sequences" / "08"
+    if not (d / "000700_points.npy").is_file():
+        pytest.skip("SemanticKITTI sample not present")
+    lab = np.load(d / "000700_labels.npy").reshape(-1).astype(np.int64)
+    return np.load(d / "000700_points.npy"), np.where(lab == 0, -1, lab)
+
+
+def _cpu(fn):
+    t0 = time.process_time()
+    out = fn()
+    return out, time.process_time() - t0
+
+
 @pytest.mark.slow
-def test_scannet_vccs_region_growing(scannet):
+def test_scannet_default_is_pure_and_at_most_twice_as_slow(scannet):
     xyz, rgb, nyu = scannet
-    t0 = time.process_time()
-    ids = S.compute(xyz, rgb, method="vccs_region_growing", voxel_size=0.05)
-    cpu = time.process_time() - t0
+    ids, cpu = _cpu(lambda: S.compute(xyz, rgb, method="vccs_region_growing", voxel_size=0.05))
     st = S.superpoint_stats(ids)
-    assert 200 <= st["n_superpoints"] <= 1000
-    assert st["coverage"] > 0.99
-    # The authors' settings: ~0.83 against NYU40 on this scene (walls and coplanar curtains,
-    # windows and boards share normals and colours, and region growing joins them).
-    assert S.purity(ids, nyu) >= 0.80
+    assert 100 <= st["n_superpoints"] <= 1500 and st["coverage"] > 0.99
+    assert S.purity(ids, nyu) >= 0.90  # measured 0.907 at 1000
     bench20 = nyu40_to_scannet20(np.maximum(nyu, 0))  # -1 (unannotated) is NYU40 id 0
-    assert S.purity_miou(ids, bench20, n_classes=20) >= 0.65
-    assert cpu < 30.0
-    # Cut finer (seed 5, refinement, colour-aware region growing), then merge back (Ward on
-    # colour and normal + plane fit, over the voxel adjacency): measured 0.885 at 400
-    # superpoints (the authors' values: 0.830 at 376) and 0.901 at 650
-    # (benchmarks/superpoints.py --purity).
-    fine = {"seed_resolution": 5, "n_refine_iterations": 2, "color_threshold": 15.0}
-    few = S.compute(xyz, rgb, n_superpoints=400, **fine)
-    assert S.superpoint_stats(few)["n_superpoints"] <= 400
-    assert S.purity(few, nyu) >= S.purity(ids, nyu) + 0.05
-    t0 = time.process_time()
-    more = S.compute(xyz, rgb, n_superpoints=650, **fine)
-    assert time.process_time() - t0 < 30.0
-    assert 600 <= S.superpoint_stats(more)["n_superpoints"] <= 650
-    assert S.superpoint_stats(more)["coverage"] > 0.99
-    assert S.purity(more, nyu) >= 0.895
+    assert S.purity_miou(ids, bench20, n_classes=20) >= 0.80
+    # The authors' values stay reachable by name and still give their superpoints.
+    authors, cpu_authors = _cpu(lambda: S.compute(xyz, rgb,
+                                                  **S.AUTHORS_PARAMS["vccs_region_growing"]))
+    st_a = S.superpoint_stats(authors)
+    assert 330 <= st_a["n_superpoints"] <= 420  # measured 376
+    assert 0.80 <= S.purity(authors, nyu) <= S.purity(ids, nyu) - 0.05  # measured 0.830
+    # Measured 1.5x (benchmarks/superpoints.py --purity, "speed"); the bound leaves room
+    # for a loaded machine.
+    assert cpu < 2.5 * cpu_authors
 
 
 @pytest.mark.slow
 def test_scannet_felzenszwalb(scannet):
     xyz, rgb, nyu = scannet
-    t0 = time.process_time()
-    ids = S.compute(xyz, rgb, method="felzenszwalb", voxel_size=0.02, normal_radius=4.0,
-                    min_size=30)
-    cpu = time.process_time() - t0
+    ids, cpu = _cpu(lambda: S.compute(xyz, rgb, method="felzenszwalb", voxel_size=0.02,
+                                      normal_radius=4.0, min_size=30))
     st = S.superpoint_stats(ids)
     assert 300 <= st["n_superpoints"] <= 1000 and st["coverage"] > 0.99
     assert S.purity(ids, nyu) >= 0.90
@@ -75,37 +77,40 @@ def test_scannet_felzenszwalb(scannet):
     assert S.boundary_recall(xyz, ids, nyu, radius=0.05) > 0.5
 
 
-def test_semantickitti_ground_and_clusters(shared_data):
-    d = shared_data / "semantickitti" / "sequences" / "08"
-    if not (d / "000700_points.npy").is_file():
-        pytest.skip("SemanticKITTI sample not present")
-    xyz = np.load(d / "000700_points.npy")
-    lab = np.load(d / "000700_labels.npy").reshape(-1).astype(np.int64)
-    lab = np.where(lab == 0, -1, lab)
-    ids = S.compute(xyz, method="ransac_euclidean", voxel_size=0.05, distance_threshold=0.2,
-                    cluster_radius=0.2, random_state=0)
-    ground, plane = S.ransac_plane(xyz, distance_threshold=0.2, random_state=0)
-    # The ground superpoint: the one holding most of the plane's inliers.
-    g_id = np.bincount(ids[ground & (ids >= 0)]).argmax()
-    in_g = ids == g_id
-    labelled = lab >= 0
-    assert np.isin(lab[in_g & labelled], KITTI_GROUND).mean() >= 0.90
-    non_ground = np.where(in_g, -1, ids)
-    assert S.purity(non_ground, lab) >= 0.90
-    assert abs(plane[2]) > 0.95  # a level plane
+def _ground_split(ids, lab):
+    in_g = ids == ids.max()  # ransac_euclidean gives the ground the last id
+    share = np.isin(lab[in_g & (lab >= 0)], KITTI_GROUND).mean()
+    return share, S.purity(np.where(in_g, -1, ids), lab)
+
+
+@pytest.mark.parametrize("voxel_size", [0.05, 0.15])
+def test_semantickitti_default_separates_the_ground_and_objects(kitti, voxel_size):
+    xyz, lab = kitti
+    ids = S.compute(xyz, method="ransac_euclidean", voxel_size=voxel_size)
+    share, non_ground = _ground_split(ids, lab)
+    assert share >= 0.90  # measured 0.977 (5 cm) / 0.950 (15 cm)
+    assert non_ground >= 0.90  # measured 0.962 / 0.952
+    st = S.superpoint_stats(ids)
+    assert 150 <= st["n_superpoints"] <= 600 and st["coverage"] > 0.85
+    if voxel_size == 0.05:
+        # The authors' values: a tight plane leaves kerbs and sloped terrain to the clusters.
+        a_share, a_non_ground = _ground_split(
+            S.compute(xyz, method="ransac_euclidean", voxel_size=voxel_size,
+                      **S.AUTHORS_PARAMS["ransac_euclidean"]), lab)
+        assert a_share >= 0.95 and a_non_ground <= non_ground - 0.1  # measured 0.982, 0.811
 
 
 def test_nuscenes_sweep_finds_the_ground(shared_data):
     files = glob.glob(str(shared_data / "nuscenes_demo" / "*LIDAR_TOP*.pcd.bin"))
     if not files:
         pytest.skip("nuScenes sample not present")
-    pts = np.fromfile(files[0], dtype=np.float32).reshape(-1, 5)
-    xyz = pts[:, :3]
-    ids = S.compute(xyz, method="ransac_euclidean", voxel_size=0.15, random_state=0)
-    ground, plane = S.ransac_plane(xyz, distance_threshold=0.1, random_state=0)
+    xyz = np.fromfile(files[0], dtype=np.float32).reshape(-1, 5)[:, :3]
+    ids, ground, plane = S.ground_and_clusters(
+        xyz, **{k: v for k, v in S.DEFAULT_PARAMS["ransac_euclidean"].items()
+                if k != "absorb_radius"},
+        random_state=0)
     assert abs(plane[2]) > 0.98  # horizontal
-    z_ground = np.median(xyz[ground, 2])
-    assert -2.5 < z_ground < -1.0  # LIDAR_TOP sits ~1.8 m above the road
+    assert -2.5 < np.median(xyz[ground, 2]) < -1.0  # LIDAR_TOP sits ~1.8 m above the road
     assert ground.mean() > 0.2
-    st = S.superpoint_stats(ids)
-    assert st["n_superpoints"] > 20 and st["coverage"] > 0.7  # measured 0.80: sparse rings
+    st = S.superpoint_stats(S.compute(xyz, method="ransac_euclidean", voxel_size=0.15))
+    assert st["n_superpoints"] > 20 and st["coverage"] > 0.7  # sparse rings

@@ -1,18 +1,21 @@
 """Initial superpoints and their bottom-up growing (LogoSP steps 3-4), in numpy/scipy/sklearn.
 
 - :func:`compute` — one scene's initial superpoints by ``"vccs_region_growing"`` (indoor,
-  the authors' default), ``"felzenszwalb"`` (ScanNet's segmentator on a kNN graph) or
-  ``"ransac_euclidean"`` (outdoor: ground plane + Euclidean clusters).
+  the authors' method), ``"felzenszwalb"`` (ScanNet's segmentator on a kNN graph) or
+  ``"ransac_euclidean"`` (outdoor: ground plane + Euclidean clusters). Its defaults are
+  :data:`DEFAULT_PARAMS` (purer than the authors' values on real scans); the authors' values
+  are :data:`AUTHORS_PARAMS`.
 - The building blocks: :func:`estimate_normals`, :func:`vccs`, :func:`region_growing`,
   :func:`merge_supervoxels_regions`, :func:`merge_adjacent` (Ward merging to a target count),
   :func:`felzenszwalb`, :func:`read_segs_json`,
-  :func:`ransac_plane`, :func:`euclidean_clusters`, :func:`ground_and_clusters`.
+  :func:`ransac_plane`, :func:`local_ground`, :func:`euclidean_clusters`,
+  :func:`ground_and_clusters`, :func:`absorb_fragments`.
 - Growing: :func:`grow_superpoints`, :func:`growing_schedule`, :func:`superpoint_means`.
 - Quality: :func:`purity`, :func:`purity_miou`, :func:`majority_labels`,
   :func:`boundary_recall`, :func:`superpoint_stats`.
 """
 
-from logosp.superpoints._api import DEFAULT_PARAMS, METHODS, compute
+from logosp.superpoints._api import AUTHORS_PARAMS, DEFAULT_PARAMS, METHODS, compute
 from logosp.superpoints.felzenszwalb import (
     felzenszwalb,
     felzenszwalb_graph,
@@ -33,16 +36,20 @@ from logosp.superpoints.metrics import (
 )
 from logosp.superpoints.normals import estimate_normals
 from logosp.superpoints.outdoor import (
+    absorb_fragments,
     euclidean_clusters,
     ground_and_clusters,
+    local_ground,
     ransac_plane,
 )
 from logosp.superpoints.region_growing import merge_supervoxels_regions, region_growing
 from logosp.superpoints.vccs import vccs
 
 __all__ = [
+                                        "AUTHORS_PARAMS",
                                         "DEFAULT_PARAMS",
                                         "METHODS",
+                                        "absorb_fragments",
                                         "boundary_recall",
                                         "compute",
                                         "estimate_normals",
@@ -50,6 +57,7 @@ __all__ = [
                                         "felzenszwalb",
                                         "felzenszwalb_graph",
                                         "ground_and_clusters",
+                                        "local_ground",
                                         "grow_superpoints",
                                         "growing_schedule",
                                         "majority_labels",

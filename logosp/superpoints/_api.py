@@ -19,16 +19,18 @@ from logosp.superpoints._common import (
 from logosp.superpoints.felzenszwalb import felzenszwalb
 from logosp.superpoints.merging import merge_adjacent, surface_features
 from logosp.superpoints.normals import estimate_normals
-from logosp.superpoints.outdoor import ground_and_clusters
+from logosp.superpoints.outdoor import absorb_fragments, ground_and_clusters
 from logosp.superpoints.region_growing import merge_supervoxels_regions, region_growing
 from logosp.superpoints.vccs import vccs, voxel_adjacency
 
-__all__ = ["DEFAULT_PARAMS", "METHODS", "compute"]
+__all__ = ["AUTHORS_PARAMS", "DEFAULT_PARAMS", "METHODS", "compute"]
 
-#: Every method's parameters and their defaults (the paper's / authors' ScanNet values).
-#: Lengths of the indoor methods are in voxel units (multiples of ``voxel_size``), as in the
-#: authors' scripts; those of ``ransac_euclidean`` are in metres.
-DEFAULT_PARAMS = {
+#: The authors' published values (their ScanNet script for ``vccs_region_growing``, their
+#: nuScenes script for ``ransac_euclidean``; S3DIS: ``seed_resolution=5,
+#: smoothness_threshold=3``). Pass them to reproduce the authors' superpoints,
+#: ``compute(xyz, rgb, **AUTHORS_PARAMS["vccs_region_growing"])``; the ``*-authors_code``
+#: presets pin them. The authors do not use ``felzenszwalb``.
+AUTHORS_PARAMS = {
     "vccs_region_growing": {
         "voxel_resolution": 1.0, "seed_resolution": 10.0, "spatial_importance": 0.4,
         "normal_importance": 1.0, "color_importance": 0.2, "normal_radius": 3.0,
@@ -38,13 +40,41 @@ DEFAULT_PARAMS = {
         "n_superpoints": None, "merge_color_weight": 1.0, "merge_normal_weight": 0.5,
         "merge_planarity_weight": 0.5, "merge_radius": None,
     },
+    "ransac_euclidean": {
+        "distance_threshold": 0.1, "cluster_radius": 0.2, "n_iterations": 1000,
+        "max_tilt": None, "ground_band": None, "ground_radius": 2.0, "ground_slope": None,
+        "normal_angle": None, "scatter_curvature": 0.05, "n_normal_neighbors": 16,
+        "absorb_radius": None,
+    },
+}
+
+#: Every method's parameters and their defaults. Lengths of the indoor methods are in voxel
+#: units (multiples of ``voxel_size``), as in the authors' scripts; those of
+#: ``ransac_euclidean`` are in metres. They differ from :data:`AUTHORS_PARAMS` where the
+#: real samples measured purer superpoints (benchmarks/README.md, "Superpoints"):
+#:
+#: - ``vccs_region_growing``: cut finer (``seed_resolution=5``, ``n_refine_iterations=1``, a
+#:   region-growing colour test ``color_threshold=15``), then merge neighbours back to
+#:   ``n_superpoints=1000`` per scene (:func:`~logosp.superpoints.merge_adjacent`);
+#: - ``ransac_euclidean``: the paper's 0.2 m ground threshold, the ground widened to the
+#:   local ground level (``ground_band=0.15``) and cleared of steep points
+#:   (``ground_slope=40``), clusters cut between surfaces more than ``normal_angle=20``
+#:   degrees apart, and fragments too small to keep joined to the nearest superpoint within
+#:   ``absorb_radius=0.5`` m.
+DEFAULT_PARAMS = {
+    "vccs_region_growing": {
+        **AUTHORS_PARAMS["vccs_region_growing"],
+        "seed_resolution": 5.0, "n_refine_iterations": 1, "color_threshold": 15.0,
+        "n_superpoints": 1000,
+    },
     "felzenszwalb": {
         "normal_radius": 3.0, "n_neighbors": 10, "threshold": 0.01, "min_size": 20,
         "color_weight": 0.0,
     },
     "ransac_euclidean": {
-        "distance_threshold": 0.1, "cluster_radius": 0.2, "n_iterations": 1000,
-        "max_tilt": None,
+        **AUTHORS_PARAMS["ransac_euclidean"],
+        "distance_threshold": 0.2, "ground_band": 0.15, "ground_slope": 40.0,
+        "normal_angle": 20.0, "absorb_radius": 0.5,
     },
 }
 METHODS = tuple(DEFAULT_PARAMS)
@@ -75,14 +105,19 @@ def compute(xyz, rgb=None, normals=None, method: str = "vccs_region_growing",
     method : {"vccs_region_growing", "felzenszwalb", "ransac_euclidean"}
         ``vccs_region_growing``: VCCS supervoxels merged with region-growing regions (a
         supervoxel takes its dominant region when it covers > ``min_share`` of it), indoor.
-        With ``n_superpoints`` set, neighbouring superpoints are then merged (size-weighted
-        Ward on colour and normal plus a plane-fit term,
-        :func:`~logosp.superpoints.merge_adjacent`) down to that count: cut finer (smaller
-        ``seed_resolution``, a ``color_threshold``), merge back up. Merges follow the voxels'
-        26-adjacency, or links within ``merge_radius`` voxels when set (sparse clouds).
+        With ``n_superpoints`` set (the default, 1000), neighbouring superpoints are then
+        merged (size-weighted Ward on colour and normal plus a plane-fit term,
+        :func:`~logosp.superpoints.merge_adjacent`) down to that count: the defaults cut
+        finer than the authors (``seed_resolution=5``, refinement, a ``color_threshold``) and
+        merge back up (``color_threshold`` applies only when ``rgb`` is given). Merges
+        follow the voxels' 26-adjacency, or links within ``merge_radius`` voxels when set
+        (sparse clouds).
         ``felzenszwalb``: graph segmentation on the voxels' kNN graph (ScanNet's
         segmentator, without the mesh). ``ransac_euclidean``: a RANSAC ground superpoint
-        plus Euclidean clusters, outdoor.
+        (widened to the local ground level, steep points removed) plus Euclidean clusters cut
+        between differently oriented surfaces, outdoor (:func:`ground_and_clusters`); then
+        fragments lighter than ``min_points`` join the nearest superpoint within
+        ``absorb_radius`` metres (:func:`absorb_fragments`). The ground is the last id.
     voxel_size : float, default=0.05
         Voxel edge in metres; the methods run on voxels (one per occupied cell) and every point
         inherits its voxel's superpoint. Authors: 0.05 indoor; use 0.05-0.15 outdoor.
@@ -92,10 +127,10 @@ def compute(xyz, rgb=None, normals=None, method: str = "vccs_region_growing",
         Seeds RANSAC (the other methods are deterministic).
     **params
         Method parameters, see ``DEFAULT_PARAMS[method]`` and :func:`vccs`,
-        :func:`region_growing`, :func:`felzenszwalb`, :func:`ground_and_clusters`.
-        Authors' values: ScanNet ``seed_resolution=10, smoothness_threshold=5``; S3DIS
-        ``seed_resolution=5, smoothness_threshold=3``; nuScenes ``distance_threshold=0.1,
-        cluster_radius=0.2``.
+        :func:`region_growing`, :func:`merge_adjacent`, :func:`felzenszwalb`,
+        :func:`ground_and_clusters`. ``AUTHORS_PARAMS[method]`` holds the authors' values
+        (their ScanNet and nuScenes scripts); on S3DIS they use ``seed_resolution=5,
+        smoothness_threshold=3``.
 
     Returns
     -------
@@ -154,8 +189,11 @@ def compute(xyz, rgb=None, normals=None, method: str = "vccs_region_growing",
         vxyz = np.stack([np.bincount(inverse, weights=xyz[:, d], minlength=n_vox)
                          for d in range(3)], axis=1) / counts[:, None]
         vids, _, _ = ground_and_clusters(
-            vxyz, distance_threshold=p["distance_threshold"], cluster_radius=p["cluster_radius"],
-            n_iterations=p["n_iterations"], max_tilt=p["max_tilt"], random_state=random_state)
+            vxyz, **{k: p[k] for k in DEFAULT_PARAMS[method] if k != "absorb_radius"},
+            random_state=random_state)
+        if p["absorb_radius"] is not None:
+            vids = absorb_fragments(vxyz, vids, radius=p["absorb_radius"],
+                                    min_weight=min_points, weights=counts)
         return drop_small(vids[inverse], min_points)
 
     pos = cells.astype(np.float64)  # integer voxel coordinates, as the authors' scripts
@@ -183,8 +221,9 @@ def compute(xyz, rgb=None, normals=None, method: str = "vccs_region_growing",
     rg = region_growing(pos, vn, curv, n_neighbors=p["n_neighbors"],
                         smoothness_threshold=p["smoothness_threshold"],
                         curvature_threshold=p["curvature_threshold"],
-                        rgb=vrgb if p["color_threshold"] is not None else None,
-                        color_threshold=p["color_threshold"])
+                        rgb=vrgb,
+                        # Clouds without colours skip the colour test.
+                        color_threshold=None if vrgb is None else p["color_threshold"])
     vids = merge_supervoxels_regions(sv, rg, min_share=p["min_share"])
     if merge is not None:
         if merge["radius"] is None:

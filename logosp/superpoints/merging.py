@@ -3,9 +3,8 @@ similar neighbouring superpoints until a target count remains.
 
 The authors' pipeline fixes the count indirectly (seed resolution, then whatever region
 growing joins). Cutting finer (smaller seeds, a colour test in region growing) and then merging
-back up to a chosen count keeps boundaries the coarse grid misses: on ScanNet scene0000_00 at
-5 cm it raises purity at ~400 superpoints from 0.83 (the authors' values) to 0.885 and reaches
-0.90 at ~650 (numbers in ``benchmarks/superpoints.py --purity``).
+back up to a chosen count keeps boundaries the coarse grid misses (the count / purity frontier
+is in benchmarks/README.md, "Superpoints", from ``benchmarks/superpoints.py --purity``).
 
 Ward's criterion is used because it is size-aware: the cost of joining segments ``a`` and ``b``
 is ``w_a w_b / (w_a + w_b) * |mu_a - mu_b|^2`` (the rise in within-segment variance of the
@@ -19,6 +18,7 @@ flat surface. Merges only follow adjacency, so a superpoint stays spatially conn
 from __future__ import annotations
 
 import heapq
+import math
 import warnings
 
 import numpy as np
@@ -42,7 +42,9 @@ def surface_features(rgb=None, normals=None, *, color_weight: float = 1.0,
         off-diagonal terms times sqrt(2), so that the Euclidean distance of two codes is the
         Frobenius distance of the projectors: ``n`` and ``-n`` get the same code.
     color_weight, normal_weight : float, default=1.0, 0.5
-        Relative weights of the two parts (0.5 for normals: measured best on ScanNet).
+        Relative weights of the two parts (features on [0, 1] colour scale; a normal
+        projector's code has norm 1, so 0.5 weighs a right-angle fold like a colour step of
+        about 0.7).
 
     Returns
     -------
@@ -64,10 +66,24 @@ def surface_features(rgb=None, normals=None, *, color_weight: float = 1.0,
 
 
 def _plane_sse(w, sx, sxx):
-    """Weighted squared distance of a point set to its best plane, from its moments."""
-    mu = sx / w
-    cov = sxx / w - np.outer(mu, mu)
-    return w * max(float(np.linalg.eigvalsh(cov)[0]), 0.0)
+    """Weighted squared distance of a point set to its best plane, from its moments: ``w``
+    times the smallest eigenvalue of the covariance, in closed form (Smith 1961's
+    trigonometric solution for symmetric 3x3 matrices; the merge calls this once per
+    candidate pair, where a LAPACK call costs several times more than the arithmetic)."""
+    x, y, z = (float(t) / w for t in sx)
+    (a, b, c), (_, d, e), (_, _, f) = sxx.tolist()
+    a, d, f = a / w - x * x, d / w - y * y, f / w - z * z
+    b, c, e = b / w - x * y, c / w - x * z, e / w - y * z
+    q = (a + d + f) / 3.0
+    a, d, f = a - q, d - q, f - q
+    p2 = a * a + d * d + f * f + 2.0 * (b * b + c * c + e * e)
+    if p2 <= 0.0:  # isotropic (or a single point): all eigenvalues equal q
+        return w * max(q, 0.0)
+    p = math.sqrt(p2 / 6.0)
+    det = a * (d * f - e * e) - b * (b * f - e * c) + c * (b * e - d * c)
+    r = max(-1.0, min(1.0, det / (2.0 * p ** 3)))
+    smallest = q + 2.0 * p * math.cos(math.acos(r) / 3.0 + 2.0 * math.pi / 3.0)
+    return w * max(smallest, 0.0)
 
 
 def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None,
