@@ -11,7 +11,8 @@ Prints one JSON line per case:
 
 With ``--purity`` it prints instead the count-vs-purity frontier of every method on the real
 samples in ``../shared/data``, one ``{"case": "purity", ...}`` line per setting: ScanNet
-scene0000_00 (purity against NYU40, the paper's purity mIoU on the 20 benchmark classes),
+scene0000_00 (purity against NYU40, the paper's purity mIoU on the 20 benchmark classes, purity
+against the annotated instances),
 SemanticKITTI 08/000700 (purity on the 19 classes; for ``ransac_euclidean`` also the purity of
 the non-ground superpoints, the ground superpoint's share of ground classes and the share of
 ground-class points it holds) and the nuScenes sweep (no labels: counts), with CPU seconds;
@@ -159,7 +160,9 @@ def _scannet():
 
     v = np.load(d / "vert.npy")
     raw = np.load(d / "sem_label_nyu40.npy").astype(np.int64)
-    return v[:, :3], v[:, 3:], np.where(raw == 0, -1, raw), nyu40_to_scannet20(raw)
+    # Instances of the annotated points: a second, stricter view of the same scan.
+    inst = np.where(raw == 0, -1, np.load(d / "ins_label.npy").astype(np.int64))
+    return v[:, :3], v[:, 3:], np.where(raw == 0, -1, raw), nyu40_to_scannet20(raw), inst
 
 
 def _kitti():
@@ -221,12 +224,13 @@ def purity_frontier():
     if scan is None:
         print(json.dumps({"case": "purity", "skipped": "ScanNet sample not present"}))
     else:
-        xyz, rgb, nyu, bench20 = scan
+        xyz, rgb, nyu, bench20, inst = scan
         for name, kw in INDOOR_CASES:
             kw, ids, cpu = _run(xyz, rgb, kw)
             _line("scannet/scene0000_00", name, kw, ids, cpu,
                   purity_nyu40=round(S.purity(ids, nyu), 4),
-                  purity_miou_20=round(S.purity_miou(ids, bench20, n_classes=20), 4))
+                  purity_miou_20=round(S.purity_miou(ids, bench20, n_classes=20), 4),
+                  purity_instances=round(S.purity(ids, inst), 4))
         speed(xyz, rgb, "scannet/scene0000_00", AUTHORS_IN, {})
     if kitti is None:
         print(json.dumps({"case": "purity", "skipped": "SemanticKITTI sample not present"}))
@@ -268,7 +272,7 @@ def sensitivity():
     """Purity at the neighbouring values of each default parameter, one at a time."""
     scan, kitti = _scannet(), _kitti()
     if scan is not None:
-        xyz, rgb, nyu, _ = scan
+        xyz, rgb, nyu, _, _ = scan
         for key, values in [("default", (None,)), *INDOOR_SENSITIVITY]:
             for value in values:
                 kw = {} if key == "default" else {key: value}

@@ -31,6 +31,12 @@ def scannet(shared_data):
 
 
 @pytest.fixture(scope="module")
+def scannet_instances(shared_data, scannet):
+    ins = np.load(shared_data / "scannet" / "scene0000_00" / "ins_label.npy").astype(np.int64)
+    return np.where(scannet[2] < 0, -1, ins)
+
+
+@pytest.fixture(scope="module")
 def kitti(shared_data):
     d = shared_data / "semantickitti" / "sequences" / "08"
     if not (d / "000700_points.npy").is_file():
@@ -46,14 +52,15 @@ def _cpu(fn):
 
 
 @pytest.mark.slow
-def test_scannet_default_is_pure_and_at_most_twice_as_slow(scannet):
+def test_scannet_default_is_pure_and_at_most_twice_as_slow(scannet, scannet_instances):
     xyz, rgb, nyu = scannet
     ids, cpu = _cpu(lambda: S.compute(xyz, rgb, method="vccs_region_growing", voxel_size=0.05))
     st = S.superpoint_stats(ids)
     assert 100 <= st["n_superpoints"] <= 1500 and st["coverage"] > 0.99
     assert S.purity(ids, nyu) >= 0.90  # measured 0.907 at 1000
     bench20 = nyu40_to_scannet20(np.maximum(nyu, 0))  # -1 (unannotated) is NYU40 id 0
-    assert S.purity_miou(ids, bench20, n_classes=20) >= 0.80
+    assert S.purity_miou(ids, bench20, n_classes=20) >= 0.80  # measured 0.836
+    assert S.purity(ids, scannet_instances) >= 0.88  # measured 0.902 (authors' values: 0.817)
     # The authors' values stay reachable by name and still give their superpoints.
     authors, cpu_authors = _cpu(lambda: S.compute(xyz, rgb,
                                                   **S.AUTHORS_PARAMS["vccs_region_growing"]))
