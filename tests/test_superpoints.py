@@ -314,6 +314,10 @@ def test_outdoor_refinements_ground_band_slope_and_normal_cuts():
     assert (main >= 0).mean() > 0.85 and S.purity(main, truth) > 0.99
     with pytest.raises(InputError, match="normal_angle: needs normals and curvature"):
         S.euclidean_clusters(pts, normal_angle=20)
+    with pytest.raises(InputError, match="ground_band: must be >= 0"):
+        S.compute(xyz, method="ransac_euclidean", ground_band=-1)
+    with pytest.raises(InputError, match="absorb_radius: must be > 0"):
+        S.compute(xyz, method="ransac_euclidean", absorb_radius=0)
     # Fragments join the nearest kept segment within the radius; far ones and -1 stay.
     line = np.c_[np.r_[np.arange(12) * 0.1, 1.5, 1.55, 9.0, 0.05], np.zeros((16, 2))]
     ids = np.r_[np.zeros(12, int), 1, 1, 2, -1]

@@ -117,7 +117,8 @@ def compute(xyz, rgb=None, normals=None, method: str = "vccs_region_growing",
         (widened to the local ground level, steep points removed) plus Euclidean clusters cut
         between differently oriented surfaces, outdoor (:func:`ground_and_clusters`); then
         fragments lighter than ``min_points`` join the nearest superpoint within
-        ``absorb_radius`` metres (:func:`absorb_fragments`). The ground is the last id.
+        ``absorb_radius`` metres (:func:`absorb_fragments`). The ground (when kept) is the
+        last id.
     voxel_size : float, default=0.05
         Voxel edge in metres; the methods run on voxels (one per occupied cell) and every point
         inherits its voxel's superpoint. Authors: 0.05 indoor; use 0.05-0.15 outdoor.
@@ -179,6 +180,8 @@ def compute(xyz, rgb=None, normals=None, method: str = "vccs_region_growing",
             "w_p": check_positive("merge_planarity_weight", p["merge_planarity_weight"],
                                   allow_zero=True),
         }
+    if method == "ransac_euclidean" and p["absorb_radius"] is not None:
+        p["absorb_radius"] = check_positive("absorb_radius", p["absorb_radius"])
     if n == 0:
         return np.zeros(0, np.int64)
 

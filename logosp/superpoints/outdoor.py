@@ -316,8 +316,15 @@ def ground_and_clusters(xyz, *, distance_threshold: float = 0.1, cluster_radius:
     plane : ndarray of shape (4,)
     """
     xyz = check_xyz(xyz)
+    # Checked before RANSAC runs, not after it.
+    if ground_band is not None:
+        ground_band = check_positive("ground_band", ground_band, allow_zero=True)
+    ground_radius = check_positive("ground_radius", ground_radius)
     if ground_slope is not None:
         ground_slope = check_positive("ground_slope", ground_slope, allow_zero=True)
+    if normal_angle is not None:
+        normal_angle = check_positive("normal_angle", normal_angle, allow_zero=True)
+    scatter_curvature = check_positive("scatter_curvature", scatter_curvature, allow_zero=True)
     k = check_int("n_normal_neighbors", n_normal_neighbors, minimum=3)
     if xyz.shape[0] == 0:
         return np.zeros(0, np.int64), np.zeros(0, bool), np.full(4, np.nan)
