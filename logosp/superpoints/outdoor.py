@@ -212,8 +212,14 @@ def local_ground(xyz, inliers, plane, *, band: float, radius: float = 2.0,
     found = np.isfinite(dist)
     h = np.where(found, height[gi][np.minimum(nb, gi.size - 1)], np.nan)
     has = found.any(axis=1)
+    # Row medians over the found neighbours: NaN sorts last, so the middle of each row's
+    # first c entries (np.nanmedian's masked arrays are several times slower).
+    hs = np.sort(h[has], axis=1)
+    c = found[has].sum(axis=1)
+    lo = np.take_along_axis(hs, ((c - 1) // 2)[:, None], axis=1)[:, 0]
+    hi = np.take_along_axis(hs, (c // 2)[:, None], axis=1)[:, 0]
     level = np.zeros(xyz.shape[0])
-    level[has] = np.nanmedian(h[has], axis=1)
+    level[has] = 0.5 * (lo + hi)
     return inliers | (has & (np.abs(height - level) <= band))
 
 
