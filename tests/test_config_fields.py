@@ -84,9 +84,10 @@ SUPERPOINT_VALUES = {
     "seed_resolution": 8.0, "spatial_importance": 0.5, "normal_importance": 2.0,
     "color_importance": 0.5, "normal_radius": 2.0, "n_refine_iterations": 2,
     "n_neighbors": 12, "smoothness_threshold": 4.0, "curvature_threshold": 0.5,
-    "color_threshold": 15.0, "seed_components": True, "n_superpoints": 100,
+    "color_threshold": 25.0, "seed_components": True, "n_superpoints": 100,
     "merge_color_weight": 2.0, "merge_normal_weight": 1.0, "merge_planarity_weight": 1.0,
     "merge_radius": 2.0, "distance_threshold": 0.3, "cluster_radius": 0.5, "min_points": 5,
+    "ground_band": 0.3, "ground_slope": 30.0, "normal_angle": 30.0, "absorb_radius": 1.0,
 }
 
 
