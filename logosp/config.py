@@ -26,7 +26,7 @@ from typing import Optional, Tuple
 
 import yaml
 
-from logosp.data.classes import class_names
+from logosp.data.classes import USER_CLASS_DATASETS, class_names
 from logosp.exceptions import ConfigError
 
 __all__ = [
@@ -254,8 +254,9 @@ class Config:
 
     def validate(self) -> "Config":
         """Cross-field checks; raises :class:`ConfigError` naming preset and field."""
-        n = len(class_names(self.dataset))
-        if self.grouper.n_classes != n:
+        n = (self.grouper.n_classes if self.dataset in USER_CLASS_DATASETS
+             else len(class_names(self.dataset)))
+        if self.grouper.n_classes != n or n < 1:
             raise ConfigError(f"{self.preset}: grouper.n_classes={self.grouper.n_classes} but "
                               f"dataset {self.dataset!r} has {n} evaluated classes")
         if self.grouper.n_groups < 1:
@@ -362,6 +363,21 @@ def _authors_superpoints(sp: SuperpointConfig, **dataset) -> SuperpointConfig:
     return R(sp, **{**authors, **dataset})
 
 
+# Your own scans (``jobs/scans.py``): ScanNet-like indoor settings; the class count is the
+# user's (``--classes N`` sets grouper.n_classes). Frames are fed at 476 x 644 (34 x 46
+# patches), the 4:3 aspect of RGB-D and phone cameras, at half ScanNet's cost per frame.
+_SCANS = Config(
+    dataset="scans", preset="scans-paper",
+    projection=ProjectionConfig(input_size=(476, 644), border=10, depth_ratio=0.25),
+    superpoints=SuperpointConfig(),
+    growing=GrowingConfig(m_first=80, m_last=40, rounds=5, epochs_per_round=10, regrow=True),
+    grouper=GrouperConfig(n_classes=20, n_groups=50, gamma=1.0),
+    network=NetworkConfig(voxel_size=0.05, input="rgb"),
+    distill=DistillConfig(epochs=200, batch_size=8, lr=1e-3),
+    segment=SegmentConfig(epochs=200, batch_size=8, lr=1e-4, logit_scale=5.0),
+)
+
+
 def _authors(cfg: Config, **growing) -> Config:
     """The published scripts' deviations from the paper (DESIGN.md §2)."""
     if cfg.dataset == "demo":  # the demo's rendered rooms keep their own superpoints
@@ -393,6 +409,8 @@ PRESETS = {
     # nuScenes script: cluster once at 20 superpoints per scan.
     "nuscenes-authors_code": _authors(_NUSCENES, regrow=False, m_first=20, m_last=20),
     "semantickitti-paper": _SEMANTICKITTI,
+    "scans-paper": _SCANS,
+    "scans-authors_code": _authors(_SCANS, regrow=False, m_first=40, m_last=40),
     "demo-paper": _DEMO,
     # The authors' loss too: plain cross-entropy.
     "demo-authors_code": R(_authors(_DEMO, regrow=False, m_first=20, m_last=20),

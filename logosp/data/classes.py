@@ -15,6 +15,7 @@ __all__ = [
     "NUSCENES_CLASSES",
     "SEMANTICKITTI_CLASSES",
     "DEMO_CLASSES",
+    "USER_CLASS_DATASETS",
     "class_names",
 ]
 
@@ -52,6 +53,10 @@ DEMO_CLASSES = (
     "wall", "floor", "ceiling", "table", "chair", "bed", "sofa", "cabinet", "door",
     "window", "bookshelf", "picture",
 )
+
+#: Datasets whose class count the user chooses (your own scans: ``--classes N``); they have
+#: no class table.
+USER_CLASS_DATASETS = ("scans",)
 
 _TABLES = {
     "scannet": SCANNET_CLASSES,

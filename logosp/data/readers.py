@@ -21,6 +21,7 @@ nuscenes       raw       v1.0 release (``v1.0-*/*.json``, ``samples/``, ``lidars
 nuscenes       info      detection-toolkit info pickles (``data_list``)
 semantickitti  raw       ``sequences/NN/velodyne/*.bin`` + ``labels/*.label``
 semantickitti  npy       ``sequences/NN/<frame>_points.npy`` + ``_labels.npy``
+scans          raw       your own ``<scan>.ply|pcd|las|laz|npy`` (+ ``<scan>/`` frames)
 =============  ========  ==========================================================
 """
 
@@ -32,6 +33,7 @@ from typing import Optional
 
 from logosp.data.nuscenes import NuScenesInfoReader, NuScenesReader
 from logosp.data.s3dis import S3DISReader
+from logosp.data.scans import ScansReader
 from logosp.data.scannet import ScanNetRawReader, ScanNetToolkitReader
 from logosp.data.semantickitti import SemanticKITTINpyReader, SemanticKITTIReader
 from logosp.exceptions import ConfigError, InputError
@@ -47,6 +49,7 @@ READERS = {
     ("nuscenes", "info"): NuScenesInfoReader,
     ("semantickitti", "raw"): SemanticKITTIReader,
     ("semantickitti", "npy"): SemanticKITTINpyReader,
+    ("scans", "raw"): ScansReader,
 }
 
 
@@ -72,7 +75,7 @@ def detect_format(dataset: str, root) -> str:
                 (root / "scannet_instance_data").is_dir():
             return "toolkit"
         looked = "scans/ or */<scene>_vh_clean_2.ply (raw), */vert.npy or scannet_instance_data/ (toolkit)"
-    elif dataset == "s3dis":
+    elif dataset in ("s3dis", "scans"):
         return "raw"
     elif dataset == "nuscenes":
         if any(root.glob("v1.0-*/sample.json")):
@@ -113,7 +116,7 @@ def get_reader(dataset: str, root, format: Optional[str] = None, **options):
 
     Parameters
     ----------
-    dataset : {"scannet", "s3dis", "nuscenes", "semantickitti"}
+    dataset : {"scannet", "s3dis", "nuscenes", "semantickitti", "scans"}
     root : str or PathLike
         The dataset folder, as its owners publish it (see each reader).
     format : str, optional

@@ -67,7 +67,9 @@ def prepare_scene(scene_id: str, *, reader, store_path: str, overwrite: bool = F
 def _class_names(reader) -> tuple:
     from logosp.data.classes import class_names
 
-    return class_names(reader.dataset)
+    # Readers of user-defined classes (your own scans) carry their names.
+    own = getattr(reader, "class_names", None)
+    return tuple(own) if own is not None else class_names(reader.dataset)
 
 
 def prepare_dataset(reader, store_path, *, split: str = "all", num_workers: int = 1,

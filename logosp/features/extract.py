@@ -56,7 +56,7 @@ def _preset_settings(name: str) -> dict:
 #: width) for the encoder (None: each frame's own size), the rest keyword arguments of
 #: :func:`extract_scene_features`.
 DATASET_SETTINGS = {ds: _preset_settings(f"{ds}-paper")
-                    for ds in ("scannet", "s3dis", "nuscenes", "demo")}
+                    for ds in ("scannet", "s3dis", "nuscenes", "demo", "scans")}
 
 
 def projection_settings(cfg) -> dict:
