@@ -35,7 +35,7 @@ TINY = ["distill.epochs=1", "segment.epochs=2", "growing.rounds=2", "growing.epo
 
 
 # ------------------------------------------------------------------------ fixture data
-def _fuse_redwood(src: Path, voxel: float = 0.03):
+def _fuse_redwood(src: Path, voxel: float = 0.04):
     """Back-project every Redwood depth frame with its pose; one point per voxel."""
     from logosp.data._io import read_image, read_png_uint16
 
@@ -117,10 +117,10 @@ def scans_src(shared_data, tmp_path_factory):
     _copy_frames(shared_data / "redwood_rgbd", root / "room")
     vert = np.load(shared_data / "scannet" / "scene0000_00" / "vert.npy")
     nyu = np.load(shared_data / "scannet" / "scene0000_00" / "sem_label_nyu40.npy")
-    a = vert[::8]
+    a = vert[::12]
     write_las(root / "office_las.las", a[:, :3].astype(np.float64), a[:, 3:6].astype(np.uint8))
-    np.save(root / "office_las.labels.npy", _scannet20(nyu[::8]))
-    b = vert[4::8]
+    np.save(root / "office_las.labels.npy", _scannet20(nyu[::12]))
+    b = vert[6::12]
     write_pcd(root / "office_pcd.pcd", b[:, :3], b[:, 3:6].astype(np.uint8))
     return root
 
@@ -324,3 +324,43 @@ def _history(run_dir):
 
     with open(Path(run_dir) / "history.csv") as fh:
         return list(csv.DictReader(fh))
+
+
+def test_cli_prepare_and_the_rest_on_your_scans(scans_src, tmp_path):
+    """``logosp prepare scans`` then features (frameless), superpoints, train, predict."""
+    import yaml
+
+    root = tmp_path / "scans"
+    root.mkdir()
+    for f in ("office_las.las", "office_las.labels.npy", "office_pcd.pcd"):
+        shutil.copy(scans_src / f, root / f)
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+
+    def cli(*args):
+        r = subprocess.run([sys.executable, "-m", "logosp", *map(str, args)], env=env,
+                           capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, (args, r.stdout[-2000:], r.stderr[-2000:])
+        return r.stdout
+
+    store, run = tmp_path / "store", tmp_path / "run"
+    out = cli("prepare", "scans", "--root", root, "--out", store, "--classes", 20, "--no-ray")
+    assert "scenes: 2 (2 written" in out
+    assert "without frames (points)" in cli("features", "scans", "--store", store,
+                                            "--frameless", "auto", "--no-ray")
+    # The stages that know nothing of scans run in-process through the same entry point
+    # (each subprocess costs a full torch + Ray import).
+    from logosp.cli import main as logosp_main
+
+    def cli_here(*args):
+        assert logosp_main([str(a) for a in args]) == 0, args
+
+    cli_here("superpoints", "--store", store, "--no-ray")
+    cfg = {"preset": "scans-paper", "grouper": {"n_classes": 20, "n_groups": 10},
+           "segment": {"epochs": 1, "batch_size": 2},
+           "growing": {"rounds": 1, "epochs_per_round": 1, "m_first": 12, "m_last": 12},
+           "run": {"store": str(store), "out": str(run), "workers": 0, "distill": False}}
+    (tmp_path / "train.yaml").write_text(yaml.safe_dump(cfg))
+    cli_here("train", tmp_path / "train.yaml")
+    cli_here("predict", run / "checkpoint.pt", "--store", store, "--out", tmp_path / "pred")
+    lab = np.load(tmp_path / "pred" / "office_las.npy")
+    assert lab.shape == (read_point_cloud(root / "office_las.las").n_points,)

@@ -79,13 +79,43 @@ def register(subparsers) -> None:
                         "authors' bicubic upsampling to the frame")
     g.add_argument("--frame-stride", type=int, default=1, help="use every Nth frame")
     g.add_argument("--batch-size", type=int, default=8, help="frames per encoder batch")
+    p.add_argument("--frameless", choices=("no_target", "points", "auto"), default=None,
+                   help="scenes without frames (your own scans): no distillation target, or "
+                        "point colour+normal descriptors for training without distillation; "
+                        "auto: no_target when some scene has frames, else points (default: "
+                        "such a scene fails)")
     p.add_argument("--json", default=None, help="also write the summary as JSON here")
     p.set_defaults(func=run)
+
+
+def _run_frameless(args) -> tuple:
+    """Split off the scenes without frames and give them their arrays (``--frameless``).
+
+    Returns ``(scenes with frames, {scene: error} of the frameless ones that failed)``."""
+    from logosp.data.store import SceneStore
+    from logosp.distributed.frameless import store_frameless_features
+
+    store = SceneStore(args.store, create=False)
+    names = args.scenes or store.names()
+    bare = [n for n in names if store.has(n) and not store.info(n)["n_frames"]]
+    framed = [n for n in names if n not in bare]
+    mode = args.frameless if args.frameless != "auto" else ("no_target" if framed else "points")
+    res = store_frameless_features(store, bare, mode=mode, num_workers=max(args.workers, 1),
+                                   use_ray=not args.no_ray, overwrite=args.overwrite)
+    print(f"features: {len(bare)} scenes without frames ({mode})")
+    return framed, {r.item: r.error for r in res if not r.ok}
 
 
 def run(args) -> int:
     from logosp.distributed.features import extract_store_features
 
+    bare_failed = {}
+    if args.frameless:
+        args.scenes, bare_failed = _run_frameless(args)
+        for name, err in bare_failed.items():
+            print(f"  FAILED {name}: {err}", file=sys.stderr)
+        if not args.scenes:
+            return 1 if bare_failed else 0
     if args.encoder == "dinov2" and args.weights is None:
         raise ConfigError("no --weights given: pass a DINOv2 checkpoint (a .pth file, a Hugging "
                           "Face folder, or 'hub' for the torch hub cache; nothing is "
@@ -121,4 +151,4 @@ def run(args) -> int:
         from logosp.utils.atomic import atomic_write_text
 
         atomic_write_text(args.json, json.dumps(summary.to_dict(), indent=1, sort_keys=True))
-    return 1 if summary.failed else 0
+    return 1 if summary.failed or bare_failed else 0

@@ -4,6 +4,7 @@ Example::
 
     logosp prepare scannet --root /data/scannet --out stores/scannet --split train --workers 8
     logosp prepare nuscenes --root /data/nuscenes --format raw --out stores/nuscenes
+    logosp prepare scans --root my_scans --out stores/mine --classes 12
 
 Scenes are read by Ray tasks (``--workers`` at once) and written atomically; rerunning the
 same command resumes, skipping the scenes already finished. The summary lists scenes,
@@ -19,7 +20,7 @@ from logosp.exceptions import ConfigError
 
 __all__ = ["register", "run"]
 
-_DATASETS = ("scannet", "s3dis", "nuscenes", "semantickitti")
+_DATASETS = ("scannet", "s3dis", "nuscenes", "semantickitti", "scans")
 
 
 def _image_size(text: str):
@@ -63,6 +64,9 @@ def register(subparsers) -> None:
                    help="where frames live (ScanNet .sens exports, S3DIS 2D-3D-S folder)")
     g.add_argument("--version", dest="nusc_version", default=None,
                    help="nuScenes table version, e.g. v1.0-mini")
+    g.add_argument("--classes", dest="num_classes", type=int, default=None,
+                   help="your own scans: the number of classes (labels files are checked "
+                        "against it)")
     p.add_argument("--json", default=None, help="also write the summary as JSON here")
     p.set_defaults(func=run)
 
@@ -75,10 +79,12 @@ def _options(args, accepted) -> dict:
         "max_distance": args.max_distance,
         "frames_root": args.frames_root,
         "version": args.nusc_version,
+        "num_classes": args.num_classes,
     }
     flags = {"frame_stride": "--frame-stride", "image_size": "--image-size",
              "load_frames": "--no-frames", "max_distance": "--max-distance",
-             "frames_root": "--frames-root", "version": "--version"}
+             "frames_root": "--frames-root", "version": "--version",
+             "num_classes": "--classes"}
     opts = {}
     for k, v in given.items():
         if v is None:
