@@ -293,7 +293,7 @@ def test_each_bad_scan_is_skipped_with_a_one_line_reason(job_run):
 def test_job_rerun_resumes_and_needs_weights_only_with_frames(job_run, scans_src, tmp_path):
     r = job_run["again"]
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "resuming at the end" in r.stdout and "0 read, 3 already there" in r.stdout
+    assert "resuming at the end" in r.stdout and "0 read, 4 already there" in r.stdout
     # Frames but no --weights: refused before any work, naming the scan folder.
     r = _run_job(["--root", scans_src, "--out", tmp_path / "o", "--classes", 5], tmp_path)
     assert r.returncode == 2 and "--weights" in r.stderr and "room" in r.stderr
