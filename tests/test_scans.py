@@ -159,6 +159,19 @@ def test_pcd_ascii_open3d_float_colours_and_intensity(tmp_path):
     assert c.rgb is None and np.isnan(c.intensity[0]) and c.intensity[2] == 10
 
 
+@pytest.mark.parametrize("module, suffix", [("laspy", ".laz"), ("pypcd4", ".pcd")])
+def test_missing_optional_reader_names_the_extra(tmp_path, monkeypatch, module, suffix):
+    path = tmp_path / f"a{suffix}"
+    if suffix == ".pcd":
+        write_pcd(path, np.zeros((3, 3)), np.zeros((3, 3), np.uint8), "binary")
+    else:
+        write_las(path, np.zeros((3, 3)))
+    monkeypatch.setitem(sys.modules, module, None)  # as if not installed
+    with pytest.raises(InputError, match=r'a\.(laz|pcd): reading .* needs .*pip install '
+                                         r'"logosp\[scans\]"'):
+        read_point_cloud(path)
+
+
 def test_reader_layout_labels_and_nan_points(tmp_path):
     rng = np.random.default_rng(0)
     xyz = rng.random((50, 3)).astype(np.float32)

@@ -36,7 +36,7 @@ from typing import Optional
 
 import numpy as np
 
-from logosp.data._io import _natural_key, read_image, read_json, read_png_uint16
+from logosp.data._io import read_image, read_json, read_png_uint16
 from logosp.data.clouds import CLOUD_SUFFIXES, PointCloud, intensity_to_rgb, read_point_cloud
 from logosp.data.scene import Frame, Scene, check_pose
 from logosp.exceptions import CorruptFileError, InputError
@@ -50,6 +50,12 @@ LABELS_SUFFIX = ".labels.npy"
 _IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 _FAR = 1e4  # metres: beyond this float32 keeps less than a centimetre
 _DEPTH_SCALE = 1000.0  # Open3D's default depth_scale: uint16 millimetres
+
+
+def _natural_key(path) -> tuple:
+    """Order ``2.jpg`` before ``10.jpg`` (numeric stems first), then by name."""
+    stem = Path(path).stem
+    return (0, int(stem), "") if stem.isdigit() else (1, 0, stem)
 
 
 def read_trajectory_log(path) -> np.ndarray:
