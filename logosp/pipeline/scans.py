@@ -191,6 +191,7 @@ def run_scans_job(root, out, *, classes: int, weights=None, preset: str = "scans
                          ".npy files)")
     with_frames = [s for s in ids if reader.frames_dir(s) is not None]
     p = cfg.projection
+    input_size = None if p.input_size is None else tuple(p.input_size)  # None: frame size
     if with_frames:
         if weights is None:
             raise ConfigError(f"--weights: {len(with_frames)} scan(s) have frames (e.g. "
@@ -200,7 +201,7 @@ def run_scans_job(root, out, *, classes: int, weights=None, preset: str = "scans
         from logosp.features.extract import make_encoder
 
         # Fails now, not after every scan is prepared, on a wrong or missing checkpoint.
-        make_encoder("dinov2", weights=str(weights), input_size=tuple(p.input_size))
+        make_encoder("dinov2", weights=str(weights), input_size=input_size)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     store_path = out / "store"
@@ -248,7 +249,7 @@ def run_scans_job(root, out, *, classes: int, weights=None, preset: str = "scans
     if framed:
         fsum = extract_store_features(
             store, encoder="dinov2", weights=weights, dataset="scans",
-            input_size=tuple(p.input_size), border=p.border, depth_ratio=p.depth_ratio,
+            input_size=input_size, border=p.border, depth_ratio=p.depth_ratio,
             mode=p.mode, frame_stride=1, device=device, names=framed, num_workers=nw,
             use_ray=use_ray)
         for scan, err in fsum.failed:
