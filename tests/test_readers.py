@@ -13,7 +13,7 @@ from logosp.exceptions import ConfigError, InputError
 
 def test_every_dataset_has_a_raw_reader_with_the_interface():
     datasets = {d for d, _ in READERS}
-    assert datasets == {"scannet", "s3dis", "nuscenes", "semantickitti"}
+    assert datasets == {"scannet", "s3dis", "nuscenes", "semantickitti", "scans"}
     for (d, f), cls in READERS.items():
         assert cls.dataset == d and cls.format == f
         for attr in ("scene_ids", "read", "options", "splits"):
