@@ -52,7 +52,10 @@ def _fuse_redwood(src: Path, voxel: float = 0.04):
         pts.append((cam @ pose.T)[:, :3])
         cols.append(im[v, u])
     p, c = np.concatenate(pts), np.concatenate(cols)
-    _, first = np.unique(np.floor(p / voxel).astype(np.int64), axis=0, return_index=True)
+    v = np.floor(p / voxel).astype(np.int64)
+    v -= v.min(axis=0)
+    key = (v[:, 0] * (v[:, 1].max() + 1) + v[:, 1]) * (v[:, 2].max() + 1) + v[:, 2]
+    _, first = np.unique(key, return_index=True)
     first.sort()
     return p[first], c[first]
 
@@ -303,13 +306,21 @@ def test_each_bad_scan_is_skipped_with_a_one_line_reason(job_run):
         assert f"{f['scene']} skipped: " in job_run["first"].stdout
 
 
-def test_job_rerun_resumes_and_needs_weights_only_with_frames(job_run, scans_src, tmp_path):
+def test_job_rerun_resumes_and_needs_weights_only_with_frames(job_run, scans_src, tmp_path,
+                                                              capsys):
     r = job_run["again"]
     assert r.returncode == 0, r.stderr[-3000:]
     assert "resuming at the end" in r.stdout and "0 read, 4 already there" in r.stdout
-    # Frames but no --weights: refused before any work, naming the scan folder.
-    r = _run_job(["--root", scans_src, "--out", tmp_path / "o", "--classes", 5], tmp_path)
-    assert r.returncode == 2 and "--weights" in r.stderr and "room" in r.stderr
+    # Frames but no --weights: refused before any work, naming the scan folder (the job's
+    # own main, in this process: a subprocess would only add a torch + Ray import).
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("scans_job", REPO / "jobs" / "scans.py")
+    job = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(job)
+    assert job.main(["--root", str(scans_src), "--out", str(tmp_path / "o"), "--classes", "5"]) == 2
+    err = capsys.readouterr().err
+    assert "--weights" in err and str(scans_src / "room") in err
     assert not (tmp_path / "o").exists()
 
 
@@ -339,7 +350,7 @@ def _history(run_dir):
         return list(csv.DictReader(fh))
 
 
-def test_cli_prepare_and_the_rest_on_your_scans(scans_src, tmp_path):
+def test_cli_prepare_and_the_rest_on_your_scans(scans_src, tmp_path, capsys):
     """``logosp prepare scans`` then features (frameless), superpoints, train, predict."""
     import yaml
 
@@ -358,15 +369,15 @@ def test_cli_prepare_and_the_rest_on_your_scans(scans_src, tmp_path):
     store, run = tmp_path / "store", tmp_path / "run"
     out = cli("prepare", "scans", "--root", root, "--out", store, "--classes", 20, "--no-ray")
     assert "scenes: 2 (2 written" in out
-    assert "without frames (points)" in cli("features", "scans", "--store", store,
-                                            "--frameless", "auto", "--no-ray")
-    # The stages that know nothing of scans run in-process through the same entry point
-    # (each subprocess costs a full torch + Ray import).
+    # The later stages run in-process through the same entry point (each subprocess costs
+    # a full torch + Ray import).
     from logosp.cli import main as logosp_main
 
     def cli_here(*args):
         assert logosp_main([str(a) for a in args]) == 0, args
 
+    cli_here("features", "scans", "--store", store, "--frameless", "auto", "--no-ray")
+    assert "without frames (points)" in capsys.readouterr().out
     cli_here("superpoints", "--store", store, "--no-ray")
     cfg = {"preset": "scans-paper", "grouper": {"n_classes": 20, "n_groups": 10},
            "segment": {"epochs": 1, "batch_size": 2},
