@@ -188,6 +188,8 @@ def test_reader_layout_labels_and_nan_points(tmp_path):
     assert len(set(s.rgb[:, 0])) > 10  # grey from intensity
     with pytest.raises(CorruptFileError, match=r"s\.labels\.npy: label 2 is not below"):
         get_reader("scans", tmp_path, num_classes=2).read("s")
+    with pytest.raises(InputError, match=r"s\.labels\.npy: labels need the number of classes"):
+        get_reader("scans", tmp_path).read("s")
     np.save(tmp_path / "far.npy", xyz[:10] + np.array([500000.0, 4e6, 10.0]))
     assert np.abs(r.read("far").xyz).max() < 100 and r.offset("far")[0] == 500000.0
 

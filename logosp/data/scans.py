@@ -25,7 +25,7 @@ much. Colours: the file's rgb, else grey from intensity (1st-99th percentile ran
 mid-grey.
 
 Labels (``<scan>.labels.npy``, one integer per point of the file, negative = ignore) are
-used only to evaluate; with ``num_classes`` they must lie below it.
+used only to evaluate; they must lie below ``num_classes``, which they need.
 """
 
 from __future__ import annotations
@@ -267,6 +267,9 @@ class ScansReader:
         path = self.labels_path(scan)
         if not path.is_file():
             return None
+        if self.num_classes is None:
+            raise InputError(f"{path}: labels need the number of classes they are ids of; give "
+                             "num_classes (--classes N)")
         try:
             lab = np.load(path, allow_pickle=False)
         except (ValueError, OSError, EOFError) as exc:
