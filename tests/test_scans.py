@@ -190,8 +190,13 @@ def test_reader_layout_labels_and_nan_points(tmp_path):
         get_reader("scans", tmp_path, num_classes=2).read("s")
     with pytest.raises(InputError, match=r"s\.labels\.npy: labels need the number of classes"):
         get_reader("scans", tmp_path).read("s")
-    np.save(tmp_path / "far.npy", xyz[:10] + np.array([500000.0, 4e6, 10.0]))
+    far = xyz[:10].astype(np.float64) + np.array([500000.0, 4e6, 10.0])
+    np.save(tmp_path / "far.npy", far)
     assert np.abs(r.read("far").xyz).max() < 100 and r.offset("far")[0] == 500000.0
+    # Outputs keep the file's coordinates: far clouds are written in double precision.
+    write_labelled_ply(tmp_path / "far.ply", far, np.zeros((10, 3), np.uint8), np.arange(10))
+    back = read_point_cloud(tmp_path / "far.ply").xyz
+    np.testing.assert_array_equal(back[np.isfinite(back)], far[np.isfinite(far)])
 
 
 def test_intrinsics_in_another_format_and_short_trajectory(scans_src, tmp_path):
