@@ -194,7 +194,7 @@ class ScansReader:
     def _clouds(self) -> dict:
         found = {}
         for p in sorted(self.root.iterdir()):
-            if not p.is_file() or p.suffix.lower() not in CLOUD_SUFFIXES:
+            if not p.is_file() or p.suffix.lower() not in CLOUD_SUFFIXES or p.name.startswith("."):
                 continue
             if p.name.lower().endswith(LABELS_SUFFIX):
                 continue
