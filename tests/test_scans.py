@@ -37,7 +37,7 @@ TINY = ["distill.epochs=1", "segment.epochs=2", "growing.rounds=2", "growing.epo
 # ------------------------------------------------------------------------ fixture data
 def _fuse_redwood(src: Path, voxel: float = 0.04):
     """Back-project every Redwood depth frame with its pose; one point per voxel."""
-    from logosp.data._io import read_image, read_png_uint16
+    from logosp.data.io import read_image, read_png_uint16
 
     poses = read_trajectory_log(src / "trajectory.log")
     k, _ = read_pinhole_intrinsic(src / "camera_primesense.json")

@@ -38,7 +38,7 @@ from typing import Optional
 
 import numpy as np
 
-from logosp.data._io import read_ply, require_file
+from logosp.data.io import read_ply, require_file
 from logosp.exceptions import CorruptFileError, InputError
 from logosp.utils.atomic import atomic_path
 

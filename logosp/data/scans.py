@@ -36,7 +36,7 @@ from typing import Optional
 
 import numpy as np
 
-from logosp.data._io import read_image, read_json, read_png_uint16
+from logosp.data.io import read_image, read_json, read_png_uint16
 from logosp.data.clouds import CLOUD_SUFFIXES, PointCloud, intensity_to_rgb, read_point_cloud
 from logosp.data.scene import Frame, Scene, check_pose
 from logosp.exceptions import CorruptFileError, InputError

@@ -62,7 +62,7 @@ _MODELS: dict = {}
 
 
 def _model(checkpoint: str, device):
-    from logosp.evaluation.inference import load_trained
+    from logosp.evaluation import load_trained
 
     if checkpoint not in _MODELS:
         _MODELS.clear()
@@ -85,7 +85,7 @@ def predict_scan(scan: str, *, store_path: str, reader, checkpoint: str, digest:
         ``n_unlabelled`` (points with NaN/inf coordinates: label -1).
     """
     from logosp.data.clouds import write_labelled_ply
-    from logosp.evaluation.inference import predict_labels
+    from logosp.evaluation import predict_labels
 
     store = SceneStore(store_path, create=False)
     out = Path(out_dir)
@@ -97,8 +97,8 @@ def predict_scan(scan: str, *, store_path: str, reader, checkpoint: str, digest:
         return {"status": "skipped", "n_points": n, "n_unlabelled": None}
     model, centroids, cfg, _ = _model(checkpoint, device)
     s = store.load(scan, frames=False)
-    labels = predict_labels(model, s.xyz, s.rgb, centroids, voxel_size=cfg.distill.voxel_size,
-                            input_mode=cfg.distill.input)
+    labels = predict_labels(model, s.xyz, s.rgb, centroids, voxel_size=cfg.network.voxel_size,
+                            input_mode=cfg.network.input)
     cloud, rgb, kept = reader.source_points(scan)
     if int(kept.sum()) != s.n_points:
         raise InputError(f"{cloud.path}: the cloud has {int(kept.sum())} points now, the stored "
@@ -168,10 +168,10 @@ def run_scans_job(root, out, *, classes: int, weights=None, preset: str = "scans
     from logosp.distributed.prepare import prepare_dataset
     from logosp.distributed.scenes import map_scenes
     from logosp.distributed.superpoints import build_superpoints
-    from logosp.distributed.train import fit
-    from logosp.evaluation import format_metrics_table, segmentation_metrics
-    from logosp.evaluation.inference import checkpoint_digest
-    from logosp.training.method import TrainSpec, check_spec, training_hash
+    from logosp.evaluation import checkpoint_digest, format_metrics_table, segmentation_metrics
+    from logosp.features.extract import projection_settings
+    from logosp.pipeline.train import fit
+    from logosp.training.spec import TrainSpec, check_spec, training_hash
 
     t0 = time.time()
     limit_torch_threads()
@@ -190,8 +190,7 @@ def run_scans_job(root, out, *, classes: int, weights=None, preset: str = "scans
         raise InputError(f"{reader.root}: no point clouds (expected <scan>.ply|.pcd|.las|.laz|"
                          ".npy files)")
     with_frames = [s for s in ids if reader.frames_dir(s) is not None]
-    p = cfg.projection
-    input_size = None if p.input_size is None else tuple(p.input_size)  # None: frame size
+    proj = projection_settings(cfg)  # input_size None: each frame's own size
     if with_frames:
         if weights is None:
             raise ConfigError(f"--weights: {len(with_frames)} scan(s) have frames (e.g. "
@@ -201,7 +200,7 @@ def run_scans_job(root, out, *, classes: int, weights=None, preset: str = "scans
         from logosp.features.extract import make_encoder
 
         # Fails now, not after every scan is prepared, on a wrong or missing checkpoint.
-        make_encoder("dinov2", weights=str(weights), input_size=input_size)
+        make_encoder("dinov2", weights=str(weights), input_size=proj["input_size"])
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     store_path = out / "store"
@@ -248,10 +247,8 @@ def run_scans_job(root, out, *, classes: int, weights=None, preset: str = "scans
     fstage = {"with_frames": [], "without_frames": []}
     if framed:
         fsum = extract_store_features(
-            store, encoder="dinov2", weights=weights, dataset="scans",
-            input_size=input_size, border=p.border, depth_ratio=p.depth_ratio,
-            mode=p.mode, frame_stride=1, device=device, names=framed, num_workers=nw,
-            use_ray=use_ray)
+            store, encoder="dinov2", weights=weights, dataset="scans", **proj, device=device,
+            names=framed, num_workers=nw, use_ray=use_ray)
         for scan, err in fsum.failed:
             fail(scan, "features", err, reader.frames_dir(scan) or cloud_of(scan))
         bad = {s for s, _ in fsum.failed}
