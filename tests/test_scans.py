@@ -238,11 +238,27 @@ def _weights(tmp: Path) -> Path:
 
 
 def _run_job(args, tmp: Path) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(REPO), "RAY_TMPDIR": os.environ.get(
-        "RAY_TMPDIR", str(tmp / "ray"))}
-    env.pop("RAY_ADDRESS", None)
+    """``python jobs/scans.py ...`` as a user runs it: on the cluster of ``$RAY_ADDRESS``
+    when set (CI's head), else on a local Ray instance it starts."""
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
     return subprocess.run([sys.executable, str(REPO / "jobs" / "scans.py"), *map(str, args)],
                           capture_output=True, text=True, env=env, timeout=900)
+
+
+def _job_here(args) -> subprocess.CompletedProcess:
+    """``jobs/scans.py``'s own ``main`` in this process (what a rerun or a second run needs
+    to show, without another torch + Ray import); output captured like a subprocess's."""
+    import contextlib
+    import importlib.util
+    import io
+
+    spec = importlib.util.spec_from_file_location("scans_job", REPO / "jobs" / "scans.py")
+    job = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(job)
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = job.main([str(a) for a in args])
+    return subprocess.CompletedProcess(args, rc, out.getvalue(), err.getvalue())
 
 
 @pytest.fixture(scope="session")
@@ -267,7 +283,7 @@ def job_run(scans_src, tmp_path_factory):
     args = ["--root", root, "--out", out, "--classes", 20, "--weights", _weights(tmp),
             "--train-workers", 0, "--max-failed", 4, *sum((["--set", o] for o in TINY), [])]
     first = _run_job([*args, "--workers", 1], tmp)
-    again = _run_job([*args, "--workers", 0], tmp)
+    again = _job_here([*args, "--workers", 0])
     return {"root": root, "out": out, "first": first, "again": again}
 
 
@@ -313,21 +329,13 @@ def test_each_bad_scan_is_skipped_with_a_one_line_reason(job_run):
         assert f"{f['scene']} skipped: " in job_run["first"].stdout
 
 
-def test_job_rerun_resumes_and_needs_weights_only_with_frames(job_run, scans_src, tmp_path,
-                                                              capsys):
+def test_job_rerun_resumes_and_needs_weights_only_with_frames(job_run, scans_src, tmp_path):
     r = job_run["again"]
     assert r.returncode == 0, r.stderr[-3000:]
     assert "resuming at the end" in r.stdout and "0 read, 4 already there" in r.stdout
-    # Frames but no --weights: refused before any work, naming the scan folder (the job's
-    # own main, in this process: a subprocess would only add a torch + Ray import).
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("scans_job", REPO / "jobs" / "scans.py")
-    job = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(job)
-    assert job.main(["--root", str(scans_src), "--out", str(tmp_path / "o"), "--classes", "5"]) == 2
-    err = capsys.readouterr().err
-    assert "--weights" in err and str(scans_src / "room") in err
+    # Frames but no --weights: refused before any work, naming the scan folder.
+    r = _job_here(["--root", scans_src, "--out", tmp_path / "o", "--classes", 5])
+    assert r.returncode == 2 and "--weights" in r.stderr and str(scans_src / "room") in r.stderr
     assert not (tmp_path / "o").exists()
 
 
@@ -337,8 +345,8 @@ def test_scans_without_frames_train_without_distillation(scans_src, tmp_path):
     for f in ("office_las.las", "office_las.labels.npy", "office_pcd.pcd"):
         shutil.copy(scans_src / f, root / f)
     out = tmp_path / "out"
-    r = _run_job(["--root", root, "--out", out, "--classes", 20, "--workers", 0,
-                  "--train-workers", 0, *sum((["--set", o] for o in TINY), [])], tmp_path)
+    r = _job_here(["--root", root, "--out", out, "--classes", 20, "--workers", 0,
+                   "--train-workers", 0, *sum((["--set", o] for o in TINY), [])])
     assert r.returncode == 0, r.stderr[-3000:]
     assert "no scan has frames: training without distillation" in r.stdout
     m = json.loads((out / "metrics.json").read_text())
