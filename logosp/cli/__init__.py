@@ -24,6 +24,7 @@ _COMMANDS = (
     "train",
     "evaluate",
     "predict",
+    "view",
 )
 
 

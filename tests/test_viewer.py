@@ -1,0 +1,288 @@
+"""The viewer: views from arrays, stores and prediction files; the page in headless Chromium.
+
+The browser tests open pages in Debian's Chromium (SwiftShader WebGL) through Selenium and
+skip only when the browser is not installed (``.ci/run`` installs it).
+"""
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from logosp.data.store import SceneStore
+from logosp.data.classes import DEMO_CLASSES
+from logosp.exceptions import InputError
+from logosp.viewer import make_view, render_view, superpoint_patterns, write_view
+from logosp.viewer.sources import load_view
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).parent))
+import _browser  # noqa: E402
+
+C = len(DEMO_CLASSES)
+N_POINTS = 20000
+
+
+def _features(labels, rng, dim=16):
+    """Per-point features that separate the classes (a class direction plus noise)."""
+    basis = np.random.default_rng(123).standard_normal((C, dim))
+    f = basis[np.maximum(labels, 0)] + 0.3 * rng.standard_normal((labels.size, dim))
+    return f.astype(np.float32)
+
+
+@pytest.fixture(scope="session")
+def view_store(tmp_path_factory):
+    """A store of three generated rooms: two 'training' rooms with features, superpoints and
+    a prediction (true labels, permuted, 15 % noise), one held-out room with points only."""
+    from logosp.config import get_preset
+    from logosp.data.synthetic import make_room
+    from logosp.superpoints import compute
+
+    sp = get_preset("demo-paper").superpoints.params()
+    method, voxel, min_pts = sp.pop("method"), sp.pop("voxel_size"), sp.pop("min_points")
+    root = tmp_path_factory.mktemp("viewer") / "store"
+    store = SceneStore(root)
+    store.set_attrs(dataset="demo", class_names=list(DEMO_CLASSES))
+    rng = np.random.default_rng(0)
+    perm = rng.permutation(C)
+    for i in range(3):
+        s = make_room(i, n_points=N_POINTS, n_frames=0, name=f"room_{i:04d}")
+        store.write(s)
+        if i == 2:
+            continue
+        store.write_array(s.name, "features", _features(s.labels, rng))
+        store.write_array(s.name, "feature_mask", np.ones(s.n_points, bool))
+        store.write_array(s.name, "superpoints", compute(
+            s.xyz, s.rgb, method=method, voxel_size=voxel, min_points=min_pts, **sp))
+        pred = perm[s.labels]
+        noise = rng.random(s.n_points) < 0.15
+        pred[noise] = rng.integers(0, C, int(noise.sum()))
+        store.write_array(s.name, "prediction", pred.astype(np.int64))
+    return root
+
+
+@pytest.fixture(scope="session")
+def store_page(view_store, tmp_path_factory):
+    view = load_view(view_store, scene="room_0000")
+    return write_view(tmp_path_factory.mktemp("pages") / "room.html", view), view
+
+
+@pytest.fixture(scope="module")
+def browser():
+    why = _browser.missing()
+    if why:
+        pytest.skip(why)
+    with _browser.Browser(width=1100, height=700) as b:
+        yield b
+
+
+# --------------------------------------------------------------------- without a browser
+def test_make_view_matches_clusters_to_classes():
+    rng = np.random.default_rng(1)
+    gt = rng.integers(0, 4, 500)
+    gt[:10] = -1
+    perm = np.array([2, 0, 3, 1])
+    v = make_view("s", rng.random((500, 3)), prediction=perm[np.maximum(gt, 0)],
+                  ground_truth=gt, class_names=["a", "b", "c", "d"])
+    assert np.array_equal(v.prediction[10:], gt[10:])          # matched back to classes
+    assert v.class_iou["a"] == pytest.approx(1.0) and v.metrics["OA"] == pytest.approx(1.0)
+    assert v.modes == ["prediction", "ground_truth"]
+    # Without ground truth the ids are clusters, and the page says so.
+    u = make_view("s", rng.random((500, 3)), prediction=gt)
+    assert u.prediction_names[0] == "cluster 0" and u.class_iou is None
+
+
+def test_make_view_rejects_bad_arrays():
+    xyz = np.zeros((5, 3))
+    with pytest.raises(InputError, match=r"xyz: expected shape \(n_points, 3\)"):
+        make_view("s", np.zeros((5, 2)))
+    with pytest.raises(InputError, match=r"prediction: expected shape \(5,\)"):
+        make_view("s", xyz, prediction=np.zeros(4, int))
+    with pytest.raises(InputError, match="ground_truth: class id 3 but only 2"):
+        make_view("s", xyz, ground_truth=[0, 1, 3, 0, 0], class_names=["a", "b"])
+    with pytest.raises(InputError, match="patterns: given without superpoints"):
+        make_view("s", xyz, patterns=np.zeros((2, 2)))
+
+
+def test_patterns_are_the_graph_eigenvectors_and_extend_to_new_superpoints():
+    from logosp.grouping import GFTGrouper, make_unit_mixture
+
+    X, _ = make_unit_mixture(200, 16, 4, noise=0.1, random_state=0)
+    g = GFTGrouper(n_classes=4, n_groups=6, affinity="dense", solver="eigh", gamma=1.0)
+    vals, info, summ = superpoint_patterns(g, X, scene_rows=np.arange(10), n_show=5)
+    U = g.eigenvectors_
+    energy = np.sum((U.T @ X) ** 2, axis=1)
+    top = np.argsort(-energy)[:5]
+    assert np.allclose(vals, U[:10][:, top], atol=1e-6)
+    assert [p["rank"] for p in info] == [1, 2, 3, 4, 5] and summ["extended"] == 0
+    assert info[0]["energy"] >= info[1]["energy"] > 0
+    # A superpoint outside the graph: the affinity-weighted mean of its nearest rows, so a
+    # copy of a graph row with one neighbour gets exactly that row's values.
+    ext, _, summ = superpoint_patterns(g, X, X[:3], n_show=5, n_neighbors=1)
+    assert np.allclose(ext, vals[:3], atol=1e-5) and summ["extended"] == 3
+
+
+def test_load_view_from_a_store_scene_and_a_prediction_file(view_store, tmp_path):
+    v = load_view(view_store, scene="room_0001")
+    assert v.modes == ["rgb", "prediction", "ground_truth", "superpoints", "patterns"]
+    assert v.metrics["OA"] > 0.8                     # 15 % noise, clusters matched back
+    assert v.patterns.shape[0] >= v.superpoints.max() + 1
+    assert any("nodes of that graph" in n for n in v.notes)
+    # The held-out room has no superpoints: no superpoint or pattern mode, and no error.
+    held = load_view(view_store, scene="room_0002")
+    assert held.modes == ["rgb", "ground_truth"]
+    # A .npy prediction with its store; the scene is named after the file.
+    labels = np.zeros(N_POINTS, np.int64)
+    np.save(tmp_path / "room_0002.npy", labels)
+    p = load_view(tmp_path / "room_0002.npy", cloud=view_store)
+    assert p.name == "room_0002" and "prediction" in p.modes
+    with pytest.raises(InputError, match=r"needs its cloud"):
+        load_view(tmp_path / "room_0002.npy")
+    with pytest.raises(InputError, match="no such file or folder"):
+        load_view(tmp_path / "missing")
+
+
+def test_page_is_self_contained(store_page):
+    path, view = store_page
+    html = path.read_text(encoding="utf-8")
+    # plotly.js is inlined whole; its bundle names map-tile servers and its own site for
+    # traces and buttons this page never uses (the browser test checks nothing is fetched).
+    # Everything else (markup, style, data, controller) has no URL at all.
+    start = html.index("window.PlotlyConfig")
+    end = html.index("</script>", html.index("<script>", start + 30) + 8)
+    outside = html[:start] + html[end:]
+    assert not re.search(r"https?://|//[a-z0-9.-]+\.[a-z]{2,}/", outside, re.I), \
+        re.findall(r"https?://\S{0,40}", outside)[:3]
+    assert not re.search(r"""<(script|link|img|iframe)[^>]+(src|href)\s*=""", outside, re.I)
+    assert "@import" not in outside and "url(" not in outside
+    assert html.count("<script") == 4      # data (JSON), plotly config, plotly.js, controller
+    assert len(html) > 4_000_000           # plotly.js is inlined, not linked
+
+
+def test_page_budget_and_sample_are_stated():
+    rng = np.random.default_rng(0)
+    v = make_view("big", rng.random((30000, 3)))
+    html = render_view(v, budget=5000, max_points=20000)
+    data = re.search(r'id="logosp-data">(.*?)</script>', html, re.S).group(1)
+    import json
+
+    d = json.loads(data)
+    assert (d["n_points"], d["n_embedded"], d["budget"]) == (30000, 20000, 5000)
+    with pytest.raises(InputError, match="budget: expected an int >= 1"):
+        render_view(v, budget=0)
+
+
+# ------------------------------------------------------------------------- in a browser
+def _plot_pixels(b):
+    return b.element_screenshot("plot").astype(np.int16)
+
+
+def test_page_draws_and_each_colour_mode_changes_the_pixels(browser, store_page):
+    path, view = store_page
+    browser.requests()                             # drop the log of the start page
+    browser.open(path)
+    assert browser.js("return document.getElementById('loading').style.display") == "none"
+    rgb = _plot_pixels(browser)
+    bg = np.array([0x1b, 0x1d, 0x21])
+    drawn = np.abs(rgb - bg).sum(axis=2) > 30
+    assert drawn.mean() > 0.05, f"only {drawn.mean():.3f} of the plot is not background"
+    assert rgb[drawn].std(axis=0).mean() > 10      # colours, not one flat fill
+    shots = {"rgb": rgb}
+    for mode in ("prediction", "ground_truth", "superpoints", "patterns"):
+        browser.call("setMode", mode)
+        shots[mode] = _plot_pixels(browser)
+    for a, b in [("rgb", "prediction"), ("prediction", "superpoints"),
+                 ("superpoints", "patterns"), ("rgb", "ground_truth")]:
+        diff = np.abs(shots[a] - shots[b]).sum(axis=2) > 30
+        assert diff.mean() > 0.02, f"{a} -> {b}: only {diff.mean():.4f} of pixels changed"
+    # Another pattern recolours the points too.
+    browser.call("setPattern", 1)
+    diff = np.abs(_plot_pixels(browser) - shots["patterns"]).sum(axis=2) > 30
+    assert diff.mean() > 0.005
+    # Ground truth and prediction legends list every class with its IoU.
+    browser.call("setMode", "ground_truth")
+    legend = browser.js("return document.getElementById('legend').innerText")
+    for name in DEMO_CLASSES:
+        assert name in legend
+    assert legend.count("%") >= C and "IoU" in legend
+    browser.call("setMode", "prediction")
+    legend = browser.js("return document.getElementById('legend').innerText")
+    assert all(name in legend for name in DEMO_CLASSES)
+    # It fetched nothing: the page's requests were the file itself (or in-memory data/blob
+    # URLs), and nothing at all went to the network.
+    reqs = browser.requests()
+    page = [u for u, doc in reqs if doc.startswith("file:")]
+    assert page and all(u.split(":", 1)[0] in ("file", "data", "blob") for u in page), page
+    assert not [u for u, _ in reqs if u.split(":", 1)[0] in ("http", "https", "ws", "wss")]
+
+
+def test_clicking_a_point_shows_its_class_superpoint_and_coordinates(browser, store_page):
+    from selenium.webdriver.common.action_chains import ActionChains
+
+    path, view = store_page
+    browser.open(path)
+    browser.call("setSize", 6)
+    plot = browser.driver.find_element("id", "plot")
+    w, h = plot.size["width"], plot.size["height"]
+    info = ""
+    # Click around the centre of the view until a point is under the cursor.
+    for dx, dy in [(0, 0), (0.1, 0.1), (-0.1, 0.1), (0.1, -0.1), (-0.1, -0.1), (0.2, 0),
+                   (-0.2, 0), (0, 0.2), (0, -0.2), (0.25, 0.25), (-0.25, 0.25)]:
+        x, y = int(w * (0.5 + dx)) - w // 2, int(h * (0.5 + dy)) - h // 2
+        ActionChains(browser.driver, duration=0).move_to_element_with_offset(plot, x, y) \
+            .pause(0.3).click().perform()
+        browser.wait("return true")
+        info = browser.js("return document.getElementById('info').innerText")
+        if "superpoint" in info:
+            break
+    assert "superpoint" in info and "x, y, z" in info, info
+    sel = browser.js("return window.logospViewer.data && document.getElementById('plot')"
+                     ".data[1].x.length")
+    assert sel == 1                                 # the clicked point is marked
+    i = browser.js("return +document.getElementById('info').innerText"
+                   ".match(/#([0-9,]+) of the scene/)[1].replace(/,/g, '')")
+    xyz = view.xyz[i]
+    shown = re.search(r"x, y, z\s+([-0-9.]+), ([-0-9.]+), ([-0-9.]+) m", info)
+    assert np.allclose([float(g) for g in shown.groups()], xyz, atol=2e-3)
+    assert view.class_names[view.ground_truth[i]] in info if view.ground_truth[i] >= 0 else True
+    assert f"superpoint\t{view.superpoints[i]}" in info or \
+        f"superpoint {view.superpoints[i]}" in info
+
+
+def test_point_budget_draws_a_sample_and_the_slider_raises_it(browser, tmp_path):
+    rng = np.random.default_rng(0)
+    n = 40000
+    v = make_view("budget", rng.random((n, 3)) * [8, 6, 3], rng.integers(0, 255, (n, 3)))
+    path = write_view(tmp_path / "b.html", v, budget=10000)
+    browser.open(path)
+    assert browser.js("return document.getElementById('plot').data[0].x.length") == 10000
+    assert "10,000 of 40,000" in browser.js("return document.getElementById('budget-note')"
+                                            ".innerText")
+    browser.call("setShown", n)
+    assert browser.js("return document.getElementById('plot').data[0].x.length") == n
+
+
+# ------------------------------------------------------------------------------- CLI
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "logosp", "view", *map(str, args)],
+                          capture_output=True, text=True, cwd=REPO)
+
+
+def test_cli_writes_pages_and_fails_in_one_line(view_store, tmp_path, capsys):
+    r = _cli(view_store / "scenes" / "room_0001", "--out", tmp_path / "a.html",
+             "--budget", "2000")
+    assert r.returncode == 0, r.stderr
+    assert "modes rgb, prediction, ground_truth, superpoints, patterns" in r.stdout
+    assert (tmp_path / "a.html").stat().st_size > 4_000_000
+    bad = _cli(tmp_path / "nothing", "--out", tmp_path / "b.html")
+    assert bad.returncode == 2 and "no such file or folder" in bad.stderr
+    assert bad.stderr.strip().count("\n") == 0, bad.stderr
+    from logosp.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["view", "--help"])
+    helptext = capsys.readouterr().out
+    assert "logosp view out/demo --out room.html" in helptext and "--budget" in helptext
