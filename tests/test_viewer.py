@@ -95,6 +95,22 @@ def test_make_view_matches_clusters_to_classes():
     assert u.prediction_names[0] == "cluster 0" and u.class_iou is None
 
 
+def test_view_metrics_follow_the_evaluation():
+    from logosp.evaluation import segmentation_metrics
+
+    rng = np.random.default_rng(2)
+    gt = rng.integers(-1, 6, 3000)
+    pred = np.where(rng.random(3000) < 0.6, gt + 7, rng.integers(0, 9, 3000))   # 13 clusters
+    names = list("abcdef")
+    v = make_view("s", rng.random((3000, 3)), prediction=pred, ground_truth=gt,
+                  class_names=names)
+    m = segmentation_metrics(pred, gt, 6, class_names=names)
+    for k in ("OA", "mAcc", "mIoU"):
+        assert v.metrics[k] == pytest.approx(m[k])
+    assert v.class_iou == pytest.approx(m["per_class_iou"])
+    assert v.prediction_names[6:] and all("unmatched" in n for n in v.prediction_names[6:])
+
+
 def test_make_view_rejects_bad_arrays():
     xyz = np.zeros((5, 3))
     with pytest.raises(InputError, match=r"xyz: expected shape \(n_points, 3\)"):

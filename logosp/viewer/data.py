@@ -103,6 +103,41 @@ def _ids(name: str, a, n: int) -> Optional[np.ndarray]:
     return np.where(arr < 0, -1, arr)
 
 
+def _scene_metrics(pred: np.ndarray, gt: np.ndarray, names: list, matching=None) -> tuple:
+    """``(matching, per-class IoU, {OA, mAcc, mIoU})`` of one scene by the evaluation's rule
+    (:func:`logosp.evaluation.segmentation_metrics`: Hungarian matching on the confusion,
+    unmatched clusters' points are misses, mIoU over classes with a non-empty union).
+
+    The viewer sits in the evaluation's layer and so cannot import it; a test checks that
+    both give the same numbers.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    c = len(names)
+    keep = (gt >= 0) & (gt < c)
+    n_pred = int(pred.max(initial=-1)) + 1
+    ok = keep & (pred >= 0)
+    cm = np.bincount(pred[ok] * c + gt[ok], minlength=max(n_pred, 1) * c).reshape(-1, c)
+    if matching is None:
+        rows, cols = linear_sum_assignment(cm, maximize=True)
+        matching = {int(r): int(k) for r, k in zip(rows, cols)}
+    conf = np.zeros((c, c), np.int64)
+    for r, k in matching.items():
+        if r < cm.shape[0]:
+            conf[k] += cm[r]
+    tp = np.diag(conf).astype(np.float64)
+    gt_count = np.bincount(gt[keep], minlength=c).astype(np.float64)
+    union = gt_count + conf.sum(axis=1) - tp
+    with np.errstate(divide="ignore", invalid="ignore"):
+        iou = np.where(union > 0, tp / union, np.nan)
+        acc = np.where(gt_count > 0, tp / gt_count, np.nan)
+    n_eval = max(int(keep.sum()), 1)
+    metrics = {"OA": float(tp.sum() / n_eval), "mAcc": float(np.nanmean(acc[gt_count > 0])),
+               "mIoU": float(np.nanmean(iou))}
+    per_class = {names[i]: (None if np.isnan(iou[i]) else float(iou[i])) for i in range(c)}
+    return matching, per_class, metrics
+
+
 def make_view(name: str, xyz, rgb=None, *, prediction=None, ground_truth=None,
               class_names: Optional[Sequence[str]] = None, superpoints=None, patterns=None,
               pattern_info: Sequence[dict] = (), notes: Sequence[str] = (),
@@ -167,13 +202,10 @@ def make_view(name: str, xyz, rgb=None, *, prediction=None, ground_truth=None,
     if pred is not None:
         n_pred = int(pred.max(initial=-1)) + 1
         if gt is not None and match and np.any(gt >= 0):
-            from logosp.evaluation.metrics import segmentation_metrics
-
-            m = segmentation_metrics(pred, gt, len(names), class_names=names)
-            class_iou, metrics = m["per_class_iou"], {k: m[k] for k in ("OA", "mAcc", "mIoU")}
+            matching, class_iou, metrics = _scene_metrics(pred, gt, names)
             # Matched clusters take their class's id (and colour); the others follow.
             lut = np.full(max(n_pred, 1), -1, np.int64)
-            for p, c in m["matching"].items():
+            for p, c in matching.items():
                 lut[p] = c
             extra = [p for p in range(n_pred) if lut[p] < 0 and np.any(pred == p)]
             for k, p in enumerate(extra):
@@ -186,12 +218,8 @@ def make_view(name: str, xyz, rgb=None, *, prediction=None, ground_truth=None,
                                  "(pass match=True to match clusters to classes)")
             pred_names = list(names)
             if np.any(gt >= 0):
-                from logosp.evaluation.metrics import segmentation_metrics
-
-                ident = {c: c for c in range(len(names))}
-                m = segmentation_metrics(pred, gt, len(names), class_names=names,
-                                         matching=ident)
-                class_iou, metrics = m["per_class_iou"], {k: m[k] for k in ("OA", "mAcc", "mIoU")}
+                _, class_iou, metrics = _scene_metrics(pred, gt, names,
+                                                       {c: c for c in range(len(names))})
         else:
             # Without ground truth the ids are clusters, not classes: say so.
             pred_names = [f"cluster {i}" for i in range(n_pred)]

@@ -58,7 +58,7 @@ def _plotly_js() -> str:
 
 def _payload(view: ViewData, budget: int, max_points: int, seed: int,
              point_size: float) -> dict:
-    from logosp.evaluation.export import label_palette
+    from logosp.utils.palette import label_palette
 
     n = view.n_points
     order = np.random.default_rng(seed).permutation(n)[:max_points]

@@ -32,8 +32,8 @@ from logosp.utils.random import derive_seed
 from logosp.viewer.data import ViewData, make_view
 from logosp.viewer.patterns import superpoint_patterns
 
-__all__ = ["load_view", "scene_view", "PatternGraph", "build_pattern_graph", "find_run",
-           "held_out_names"]
+__all__ = ["load_view", "scene_view", "write_scene_pages", "PatternGraph",
+           "build_pattern_graph", "find_run", "held_out_names"]
 
 FeaturesFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -463,3 +463,42 @@ def load_view(source, *, scene: Optional[str] = None, cloud=None, cfg=None,
                          "features.")
     return scene_view(store, scene, cfg=cfg, features_fn=features_fn, centroids=centroids,
                       graph=graph, n_patterns=n_patterns, seed=seed, notes=notes)
+
+
+# ----------------------------------------------------------------------- pages of a run
+def write_scene_pages(store: SceneStore, pages: dict, *, train_names: Sequence[str], cfg=None,
+                      features_fn: Optional[FeaturesFn] = None, centroids=None,
+                      make_grouper=None, graph_scenes: int = 50, seed: int = 0,
+                      notes: Sequence[str] = (), **page_kwargs) -> list:
+    """Write the pages of several scenes of a run, fitting the pattern graph once.
+
+    Parameters
+    ----------
+    store : SceneStore
+    pages : dict of str to path
+        Scene name -> page file.
+    train_names : sequence of str
+        The training split (the pattern graph's scenes).
+    cfg, features_fn, centroids, make_grouper, graph_scenes, seed
+        As :func:`load_view`.
+    notes : sequence of str
+        Lines added to every page.
+    **page_kwargs
+        Passed to :func:`~logosp.viewer.write_view` (``budget``, ``max_points``, ...).
+
+    Returns
+    -------
+    paths : list of Path
+    """
+    from logosp.viewer.page import write_view
+
+    graph = build_pattern_graph(store, train_names, cfg=cfg, features_fn=features_fn,
+                                make_grouper=make_grouper, max_scenes=graph_scenes, seed=seed)
+    train = set(train_names)
+    out = []
+    for name, path in pages.items():
+        lines = [*notes, f"Scene {name} is {'in the training split' if name in train else 'held out'}."]
+        view = scene_view(store, name, cfg=cfg, features_fn=features_fn, centroids=centroids,
+                          graph=graph, seed=seed, notes=lines)
+        out.append(write_view(path, view, seed=seed, **page_kwargs))
+    return out
