@@ -72,7 +72,7 @@ def _payload(view: ViewData, budget: int, max_points: int, seed: int,
          "order": _b64(order.astype(np.int32)), "xyz": _b64(xyz),
          "modes": [[m, _MODE_LABELS[m]] for m in view.modes], "notes": list(view.notes),
          "class_names": list(view.class_names), "prediction_names": list(view.prediction_names),
-         "class_iou": view.class_iou, "metrics": view.metrics}
+         "class_iou": _finite(view.class_iou), "metrics": _finite(view.metrics)}
     n_lab = max(len(view.prediction_names), len(view.class_names), 1)
     d["palette"] = label_palette(n_lab).tolist()
     if view.rgb is not None:
@@ -93,6 +93,13 @@ def _payload(view: ViewData, budget: int, max_points: int, seed: int,
             d["n_patterns"] = int(view.patterns.shape[1])
             d["pattern_info"] = [dict(p) for p in view.pattern_info]
     return d
+
+
+def _finite(d):
+    """``d`` with NaN / inf values as None (JSON has no NaN)."""
+    if d is None:
+        return None
+    return {k: (float(v) if v is not None and np.isfinite(v) else None) for k, v in d.items()}
 
 
 def _json_for_html(obj) -> str:

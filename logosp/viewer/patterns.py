@@ -116,7 +116,8 @@ def superpoint_patterns(grouper, graph_features, scene_features=None, *,
     values = np.zeros((n_scene, keep.size), np.float64)
     inside = graph_row >= 0
     values[inside] = Uk[graph_row[inside]]
-    outside = np.flatnonzero(~inside)
+    # Without features, a scene superpoint that is not a graph row (no feature) stays 0.
+    outside = np.flatnonzero(~inside) if scene_features is not None else np.zeros(0, np.int64)
     if outside.size:
         k = int(min(n_neighbors, Fg.shape[0]))
         idx, dist = _nearest(Fg, Q[outside], k)

@@ -469,7 +469,8 @@ def load_view(source, *, scene: Optional[str] = None, cloud=None, cfg=None,
 def write_scene_pages(store: SceneStore, pages: dict, *, train_names: Sequence[str], cfg=None,
                       features_fn: Optional[FeaturesFn] = None, centroids=None,
                       make_grouper=None, graph_scenes: int = 50, seed: int = 0,
-                      notes: Sequence[str] = (), **page_kwargs) -> list:
+                      predictions: Optional[dict] = None, notes: Sequence[str] = (),
+                      **page_kwargs) -> list:
     """Write the pages of several scenes of a run, fitting the pattern graph once.
 
     Parameters
@@ -481,6 +482,8 @@ def write_scene_pages(store: SceneStore, pages: dict, *, train_names: Sequence[s
         The training split (the pattern graph's scenes).
     cfg, features_fn, centroids, make_grouper, graph_scenes, seed
         As :func:`load_view`.
+    predictions : dict of str to ndarray, optional
+        Per-point predictions of some scenes (instead of the network's or the store's).
     notes : sequence of str
         Lines added to every page.
     **page_kwargs
@@ -498,7 +501,9 @@ def write_scene_pages(store: SceneStore, pages: dict, *, train_names: Sequence[s
     out = []
     for name, path in pages.items():
         lines = [*notes, f"Scene {name} is {'in the training split' if name in train else 'held out'}."]
+        pred = (predictions or {}).get(name)
         view = scene_view(store, name, cfg=cfg, features_fn=features_fn, centroids=centroids,
-                          graph=graph, seed=seed, notes=lines)
+                          graph=graph, seed=seed, notes=lines, prediction=pred,
+                          prediction_note="the run's")
         out.append(write_view(path, view, seed=seed, **page_kwargs))
     return out
