@@ -7,7 +7,7 @@ WebGL: no GPU) through Selenium. Prints one JSON line per case: ``write_s`` (Pyt
 ``size_mib``, ``first_frame_s`` (navigation to the first drawn frame, as the page reports
 it), ``mode_switch_s`` (RGB -> prediction) and the page's own timings.
 
-    python benchmarks/viewer_load.py [--points 1000000] [--budget 150000] [--full]
+    python benchmarks/viewer_load.py [--points 1000000] [--budget 150000[,50000,...]] [--full]
 """
 
 from __future__ import annotations
@@ -50,7 +50,8 @@ def _view(n: int, seed: int = 0):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--points", type=int, default=1_000_000)
-    ap.add_argument("--budget", type=int, default=DEFAULT_BUDGET)
+    ap.add_argument("--budget", default=str(DEFAULT_BUDGET),
+                    help="points drawn at first; a comma list measures several")
     ap.add_argument("--full", action="store_true", help="also draw every embedded point")
     args = ap.parse_args()
     why = _browser.missing()
@@ -59,7 +60,7 @@ def main() -> None:
     t = time.perf_counter()
     view = _view(args.points)
     make_s = time.perf_counter() - t
-    budgets = [args.budget] + ([args.points] if args.full else [])
+    budgets = [int(b) for b in args.budget.split(",")] + ([args.points] if args.full else [])
     with tempfile.TemporaryDirectory() as tmp, _browser.Browser() as b:
         # Warm-up: the first page load of a fresh browser pays for starting its GPU process.
         small = write_view(Path(tmp) / "warm.html", make_view("warm", np.random.rand(1000, 3)))
@@ -73,6 +74,8 @@ def main() -> None:
             t = time.perf_counter()
             b.call("setMode", "prediction", timeout=600)
             switch = time.perf_counter() - t
+            load = Path("/proc/loadavg").read_text().split()[0] \
+                if Path("/proc/loadavg").is_file() else None
             print(json.dumps({
                 "case": "viewer_first_frame", "n_points": args.points, "budget": budget,
                 "drawn": b.js("return document.getElementById('plot').data[0].x.length"),
@@ -80,6 +83,7 @@ def main() -> None:
                 "size_mib": round(page.stat().st_size / 2 ** 20, 1),
                 "first_frame_s": round(timings["first_frame_since_navigation_ms"] / 1000, 2),
                 "open_wall_s": round(wall, 2), "mode_switch_s": round(switch, 2),
+                "load_average": load,
                 "page_timings_ms": {k: round(v) for k, v in timings.items()}}), flush=True)
 
 

@@ -28,9 +28,10 @@ from logosp.viewer.data import ViewData
 
 __all__ = ["render_view", "write_view", "DEFAULT_BUDGET", "DEFAULT_MAX_POINTS"]
 
-#: Points drawn when the page opens: plotly's scatter3d builds one quad per point on the CPU,
-#: and without a GPU (software WebGL) the first frame of 150,000 points takes a few seconds.
-DEFAULT_BUDGET = 150_000
+#: Points drawn when the page opens: plotly's scatter3d builds a quad per point on the CPU
+#: and redraws every drawn point on each camera move, so without a GPU (software WebGL) the
+#: first frame's time grows with this count (benchmarks/viewer_load.py).
+DEFAULT_BUDGET = 100_000
 #: Points embedded in the file (about 20 bytes each with every colouring).
 DEFAULT_MAX_POINTS = 1_000_000
 
@@ -137,7 +138,7 @@ def render_view(view: ViewData, *, budget: int = DEFAULT_BUDGET,
     Parameters
     ----------
     view : ViewData
-    budget : int, default=150_000
+    budget : int, default=100_000
         Points drawn when the page opens (a slider on the page changes it).
     max_points : int, default=1_000_000
         Points embedded; larger scenes are embedded as a uniform random sample.
