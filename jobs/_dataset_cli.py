@@ -27,6 +27,9 @@ def main(dataset: str, doc: str, argv=None) -> int:
     ap.add_argument("--train-workers", type=int, default=1, help="Ray Train workers")
     ap.add_argument("--gpu", action="store_true", help="train on GPUs (nccl)")
     ap.add_argument("--grouper", choices=("sparse", "dense", "kmeans"), default="sparse")
+    ap.add_argument("--views", type=int, default=10, metavar="N",
+                    help="write OUT/views/<scene>.html for the first N evaluated scenes "
+                         "(logosp view pages; 0: none)")
     ap.add_argument("--set", dest="overrides", action="append", default=[],
                     metavar="KEY=VALUE", help="config override, e.g. segment.epochs=100")
     args = ap.parse_args(argv)
@@ -35,7 +38,7 @@ def main(dataset: str, doc: str, argv=None) -> int:
                         overrides=args.overrides, fmt=args.format, weights=args.weights,
                         device=args.device, workers=args.workers,
                         train_workers=args.train_workers, use_gpu=args.gpu,
-                        grouper=args.grouper)
+                        grouper=args.grouper, n_views=args.views)
     except LogospError as exc:
         print(f"{dataset}: error: {exc}", file=sys.stderr)
         return 2

@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -37,6 +38,12 @@ def _demo(out, *extra, check=True, background=False):
     return subprocess.run(cmd, env=ENV, capture_output=True, text=True, check=check)
 
 
+def _page_data(path) -> dict:
+    """The arrays' header of a viewer page (the JSON block it embeds)."""
+    html = Path(path).read_text(encoding="utf-8")
+    return json.loads(re.search(r'id="logosp-data">(.*?)</script>', html, re.S).group(1))
+
+
 def test_grouping_only_beats_kmeans_xyzrgb(tmp_path):
     m = run_demo(tmp_path, n_scenes=6, n_points=12000, n_frames=6, image_size=(90, 120),
                  train=False, verbose=False)
@@ -50,6 +57,11 @@ def test_grouping_only_beats_kmeans_xyzrgb(tmp_path):
     assert saved["mIoU"] > base + 0.03, (saved["mIoU"], base)
     for suffix in ("pred", "gt", "superpoints"):
         assert (tmp_path / f"room_0000_{suffix}.ply").stat().st_size > 1000
+    # The same room's page: the projected features' prediction, its superpoints, patterns.
+    page = _page_data(tmp_path / "view.html")
+    assert page["name"] == "room_0000" and page["n_points"] == 12000
+    assert [m for m, _ in page["modes"]] == ["rgb", "prediction", "ground_truth",
+                                             "superpoints", "patterns"]
     # A rerun resumes every finished stage and gives the same numbers.
     again = run_demo(tmp_path, n_scenes=6, n_points=12000, n_frames=6, image_size=(90, 120),
                      train=False, verbose=False)
@@ -70,6 +82,10 @@ def test_bad_arguments_fail_cleanly(tmp_path):
 def test_kill_and_resume_gives_the_same_metrics(tmp_path):
     ref = tmp_path / "ref"
     _demo(ref)
+    # The held-out room's page, with the trained network's prediction and patterns.
+    page = _page_data(ref / "view.html")
+    assert page["name"] == "room_0003" and "prediction" in [m for m, _ in page["modes"]]
+    assert page["metrics"]["mIoU"] > 0 and page["class_names"] == list(DEMO_CLASSES)
     want = json.loads((ref / "metrics.json").read_text())
     for key in ("method", "OA", "mAcc", "mIoU", "per_class_iou", "pseudo_labels", "baselines",
                 "grouper", "encoder", "schedule", "seconds"):

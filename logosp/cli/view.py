@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from functools import partial
 from pathlib import Path
 
 __all__ = ["register", "run"]
@@ -73,8 +72,8 @@ def network(checkpoint, device: str = "cpu"):
     """``(features_fn, centroids, cfg, grouper_method)`` of a trained checkpoint."""
     import torch
 
-    from logosp.evaluation.inference import load_trained
-    from logosp.training.segment import point_features
+    from logosp.evaluation import load_trained
+    from logosp.models.network import point_features
 
     model, centroids, cfg, _, info = load_trained(checkpoint, require_centroids=False,
                                                   device=device, return_info=True)
@@ -82,15 +81,15 @@ def network(checkpoint, device: str = "cpu"):
 
     def features_fn(xyz, rgb):
         with torch.no_grad():
-            return point_features(model, xyz, rgb, voxel_size=cfg.distill.voxel_size,
-                                  input_mode=cfg.distill.input)
+            return point_features(model, xyz, rgb, voxel_size=cfg.network.voxel_size,
+                                  input_mode=cfg.network.input)
 
     return features_fn, centroids, cfg, method
 
 
 def run(args) -> int:
     from logosp.exceptions import InputError
-    from logosp.pipeline.grouping import make_grouper
+    from logosp.grouping import make_grouper
     from logosp.viewer import write_view
     from logosp.viewer.sources import find_run, load_view
 
@@ -111,7 +110,7 @@ def run(args) -> int:
         features_fn, centroids, cfg, method = network(ck, args.device)
         kw = dict(features_fn=features_fn, centroids=centroids, cfg=cfg)
         if method in ("sparse", "dense"):
-            kw["make_grouper"] = partial(make_grouper, method, cfg.grouper)
+            kw["make_grouper"] = lambda n: make_grouper(method, cfg.grouper)
     view = load_view(src, scene=args.scene, cloud=args.cloud, patterns=not args.no_patterns,
                      n_patterns=args.patterns, graph_scenes=args.graph_scenes, seed=args.seed,
                      **kw)

@@ -20,6 +20,7 @@ from logosp.exceptions import ConfigError
 from logosp.pipeline._failures import raise_on_failures
 from logosp.utils.atomic import atomic_write_text
 from logosp.utils.threads import limit_torch_threads
+from logosp.viewer.sources import write_run_pages
 
 __all__ = ["run_dataset_job", "DEFAULT_SPLITS"]
 
@@ -33,7 +34,7 @@ def run_dataset_job(dataset: str, root, out, *, preset: Optional[str] = None,
                     weights=None, device: Optional[str] = None, workers: int = 2,
                     train_workers: int = 1, use_gpu: bool = False, grouper: str = "sparse",
                     splits: Optional[tuple] = None, reader_options: Optional[dict] = None,
-                    resume: bool = True, log=print) -> dict:
+                    resume: bool = True, n_views: int = 10, log=print) -> dict:
     """Run the whole method on a dataset in its published layout.
 
     Parameters
@@ -61,6 +62,9 @@ def run_dataset_job(dataset: str, root, out, *, preset: Optional[str] = None,
         Reader split names for training and evaluation (default :data:`DEFAULT_SPLITS`).
     resume : bool, default=True
         Continue an interrupted training run in ``out/train``.
+    n_views : int, default=10
+        Write ``out/views/<scene>.html`` (:mod:`logosp.viewer`) for this many evaluated
+        scenes (0: none).
     """
     from logosp.data.readers import get_reader
     from logosp.distributed.features import extract_store_features
@@ -124,6 +128,10 @@ def run_dataset_job(dataset: str, root, out, *, preset: Optional[str] = None,
     model, cent, _, class_names = load_trained(out / "train" / "checkpoint.pt")
     metrics = timed("evaluate", evaluate_store, model, cent, store, names[eval_split], cfg=cfg,
                     class_names=class_names)
+    # Interactive pages of the first evaluated scenes (logosp.viewer): OUT/views/<scene>.html.
+    timed("views", write_run_pages, store,
+          {n: out / "views" / f"{n}.html" for n in names[eval_split][:max(n_views, 0)]},
+          train_names=names[train_split], cfg=cfg, model=model, centroids=cent, grouper=grouper)
     result = {"dataset": dataset, "preset": cfg.preset, "grouper": grouper,
               "encoder": "dinov2", "split": {"train": train_split, "eval": eval_split},
               **{k: metrics[k] for k in ("OA", "mAcc", "mIoU", "per_class_iou")},

@@ -43,6 +43,7 @@ from logosp.pipeline._failures import raise_on_failures
 from logosp.utils.atomic import atomic_write_text
 from logosp.utils.random import derive_seed
 from logosp.utils.threads import limit_torch_threads
+from logosp.viewer.sources import write_run_pages
 
 __all__ = ["run_demo", "GROUPERS"]
 
@@ -295,7 +296,7 @@ def _train_and_evaluate(ctx: _Stages, cfg, names, val_names, run_dir: Path, *, g
     pred = predict_labels(model, s0.xyz, s0.rgb, cent, voxel_size=cfg.network.voxel_size,
                           input_mode=cfg.network.input)
     return {"result": result, "table_rows": table_rows,
-            "shown": (val_names[0], pred, net["matching"])}
+            "shown": (val_names[0], pred, net["matching"]), "network": (model, cent)}
 
 
 def _write_room_plys(store, out: Path, name, pred, matching, n_classes) -> None:
@@ -322,7 +323,8 @@ def run_demo(out, *, n_scenes: int = 20, n_val: Optional[int] = None, seed: int 
     ----------
     out : str or PathLike
         Output folder: ``store/`` (rooms, features, superpoints), ``train/`` (checkpoint,
-        pseudo-labels, history), ``metrics.json``, ``config.yaml``, PLY files of one room.
+        pseudo-labels, history), ``metrics.json``, ``config.yaml``, PLY files of one room
+        and ``view.html``, its interactive page (:mod:`logosp.viewer`).
     n_scenes : int, default=20
         Training rooms.
     n_val : int, optional
@@ -386,13 +388,13 @@ def run_demo(out, *, n_scenes: int = 20, n_val: Optional[int] = None, seed: int 
               "schedule": cfg.preset.split("-", 1)[1], "n_scenes": n_scenes,
               "n_val_scenes": n_val if train else 0, "seed": seed}
     shown = (names[0], projected["preds"][0], grouped["matching"])
-    table_rows = {}
+    table_rows, network = {}, (None, None)
     if train:
         trained = _train_and_evaluate(ctx, cfg, names, val_names, out / "train", grouper=grouper,
                                       distill=distill, model_planes=model_planes,
                                       resume=resume, log=log, verbose=verbose)
         result.update(trained["result"])
-        table_rows, shown = trained["table_rows"], trained["shown"]
+        table_rows, shown, network = trained["table_rows"], trained["shown"], trained["network"]
     else:
         result.update({"method": no_train_name, **_strip(grouped),
                        "per_class_acc": grouped["per_class_acc"]})
@@ -400,6 +402,12 @@ def run_demo(out, *, n_scenes: int = 20, n_val: Optional[int] = None, seed: int 
     result["baselines"] = {k: _strip(v) for k, v in baselines.items()}
     result["timings_s"] = ctx.timings
     _write_room_plys(store, out, *shown, cfg.grouper.n_classes)
+    # The same room as an interactive page (logosp.viewer): out/view.html.
+    t_view = time.time()
+    write_run_pages(store, {shown[0]: out / "view.html"}, train_names=names, cfg=cfg,
+                    model=network[0], centroids=network[1], grouper=grouper,
+                    predictions=None if train else {shown[0]: shown[1]})
+    ctx.timings["view"] = round(time.time() - t_view, 2)
     result["seconds"] = round(time.time() - t_start, 2)
     import yaml
 

@@ -27,12 +27,12 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from logosp.data.store import SceneStore
-from logosp.exceptions import InputError
+from logosp.exceptions import InputError, LogospError
 from logosp.utils.random import derive_seed
 from logosp.viewer.data import ViewData, make_view
 from logosp.viewer.patterns import superpoint_patterns
 
-__all__ = ["load_view", "scene_view", "write_scene_pages", "PatternGraph",
+__all__ = ["load_view", "scene_view", "write_scene_pages", "write_run_pages", "PatternGraph",
            "build_pattern_graph", "find_run", "held_out_names"]
 
 FeaturesFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -89,9 +89,14 @@ def _scene_superpoints(store: SceneStore, name: str, feats: Optional[np.ndarray]
             s = store.load(name, frames=False)
             sp = cfg.superpoints.params()
             method, voxel, min_pts = sp.pop("method"), sp.pop("voxel_size"), sp.pop("min_points")
-            ids = np.asarray(compute(s.xyz, s.rgb, s.normals, method=method, voxel_size=voxel,
-                                     min_points=min_pts, random_state=derive_seed(seed, name),
-                                     **sp), np.int64)
+            try:
+                ids = np.asarray(compute(s.xyz, s.rgb, s.normals, method=method,
+                                         voxel_size=voxel, min_points=min_pts,
+                                         random_state=derive_seed(seed, name), **sp), np.int64)
+            except LogospError as exc:
+                # A page without superpoints beats no page (e.g. a method that needs inputs
+                # the store lacks); the page says why.
+                return None, f"none ({method} failed on this scene: {exc})"
             src = f"{method} superpoints computed for this page"
         else:
             return None, "no superpoints in the store"
@@ -137,17 +142,18 @@ class PatternGraph:
 
 
 def _default_grouper(cfg, n_rows: int):
-    from logosp.grouping import GFTGrouper
+    """The exact dense path up to 4,000 superpoints (every pattern; a few seconds), else the
+    sparse kNN path, with the run's grouper settings when there is a config."""
+    from logosp.grouping import GFTGrouper, make_grouper
 
-    g = cfg.grouper if cfg is not None else None
-    common = dict(n_classes=g.n_classes if g else 10, n_groups=g.n_groups if g else 20,
-                  gamma=g.gamma if g else "auto", random_state=g.random_state if g else 0)
-    if n_rows <= 4000:
-        # Exact: every pattern of the dense graph (O(S^3), under a few seconds at 4,000).
-        return GFTGrouper(affinity="dense", solver="eigh", n_patterns="energy", **common)
-    n_pat = int(max(common["n_groups"], min(100, n_rows // 2)))
-    return GFTGrouper(affinity="knn", n_neighbors=g.n_neighbors if g else 10, solver="arpack",
-                      n_patterns=n_pat, **common)
+    method = "dense" if n_rows <= 4000 else "sparse"
+    if cfg is not None:
+        return make_grouper(method, cfg.grouper)
+    if method == "dense":
+        return GFTGrouper(n_classes=10, n_groups=20, affinity="dense", solver="eigh",
+                          gamma="auto", n_patterns="energy")
+    return GFTGrouper(n_classes=10, n_groups=20, affinity="knn", solver="arpack",
+                      gamma="auto", n_patterns="auto")
 
 
 def build_pattern_graph(store: SceneStore, names: Sequence[str], *, cfg=None,
@@ -165,7 +171,8 @@ def build_pattern_graph(store: SceneStore, names: Sequence[str], *, cfg=None,
     features_fn : callable (xyz, rgb) -> (n_points, n_features), optional
         The network's per-point features; without it the store's projected ``features``.
     make_grouper : callable (n_rows) -> GFTGrouper, optional
-        Default: exact dense ``eigh`` up to 4,000 superpoints, else kNN + ARPACK.
+        Default: exact dense ``eigh`` up to 4,000 superpoints, else the sparse kNN path
+        (:func:`logosp.grouping.make_grouper` with ``cfg.grouper``).
     max_scenes : int, default=50
         A seeded random subset of the split above this many scenes (bounds the cost).
     seed : int, default=0
@@ -507,3 +514,42 @@ def write_scene_pages(store: SceneStore, pages: dict, *, train_names: Sequence[s
                           prediction_note="the run's")
         out.append(write_view(path, view, seed=seed, **page_kwargs))
     return out
+
+
+def write_run_pages(store: SceneStore, pages: dict, *, train_names: Sequence[str], cfg,
+                    model=None, centroids=None, grouper: str = "sparse",
+                    predictions: Optional[dict] = None, **kwargs) -> list:
+    """:func:`write_scene_pages` for a run in hand: its network (or none), its grouping method.
+
+    Parameters
+    ----------
+    store, pages, train_names
+        As :func:`write_scene_pages`.
+    cfg : Config
+        The run's settings (``network`` for the features, ``grouper``, ``growing``,
+        ``superpoints``).
+    model : torch.nn.Module, optional
+        The trained network; None shows the store's arrays (and ``predictions``).
+    centroids : ndarray of shape (n_classes, n_features), optional
+    grouper : {"sparse", "dense", "kmeans"}, default="sparse"
+        The run's grouping; its GFT path makes the pattern graph (K-means runs, which have no
+        patterns, get the viewer's default GFT grouper).
+    predictions : dict of str to ndarray, optional
+    **kwargs
+        Passed to :func:`write_scene_pages`.
+    """
+    from functools import partial
+
+    from logosp.grouping import make_grouper
+
+    features_fn = None
+    if model is not None:
+        from logosp.models.network import point_features
+
+        features_fn = partial(point_features, model, voxel_size=cfg.network.voxel_size,
+                              input_mode=cfg.network.input)
+    make = (lambda n: make_grouper(grouper, cfg.grouper)) if grouper in ("sparse", "dense") \
+        else None
+    return write_scene_pages(store, pages, train_names=train_names, cfg=cfg,
+                             features_fn=features_fn, centroids=centroids, make_grouper=make,
+                             predictions=predictions, **kwargs)
