@@ -173,45 +173,51 @@ function patternScale(k) {
   return m > 0 ? m : 1;
 }
 
-function colours(mode, k) {
-  var key = mode === "patterns" ? mode + ":" + k : mode;
-  if (colourCache[key]) return colourCache[key];
-  var t = performance.now(), c = new Array(N), i, v;
-  if (mode === "rgb") {
-    for (i = 0; i < N; i++) c[i] = "rgb(" + RGB[3 * i] + "," + RGB[3 * i + 1] + "," + RGB[3 * i + 2] + ")";
-  } else if (mode === "prediction" || mode === "ground_truth") {
+var ZLO = Infinity, ZHI = -Infinity;
+for (var zi = 0; zi < N; zi++) { if (Z[zi] < ZLO) ZLO = Z[zi]; if (Z[zi] > ZHI) ZHI = Z[zi]; }
+function colourFn(mode, k) {
+  // The colour string of point i in a mode (look-up tables built once per mode).
+  if (mode === "rgb") return function (i) {
+    return "rgb(" + RGB[3 * i] + "," + RGB[3 * i + 1] + "," + RGB[3 * i + 2] + ")"; };
+  if (mode === "prediction" || mode === "ground_truth") {
     var lab = LAB[mode], lut = PAL.map(rgbStr);
-    for (i = 0; i < N; i++) { v = lab[i]; c[i] = v < 0 ? NONE : lut[v % lut.length]; }
-  } else if (mode === "superpoints") {
-    var n = SP_PAL.length / 3, spl = new Array(n);
-    for (i = 0; i < n; i++) spl[i] = "rgb(" + SP_PAL[3 * i] + "," + SP_PAL[3 * i + 1] + "," + SP_PAL[3 * i + 2] + ")";
-    for (i = 0; i < N; i++) { v = SP[i]; c[i] = v < 0 ? NONE : spl[v % n]; }
-  } else if (mode === "patterns") {
-    var scale = patternScale(k), cache = {};
-    for (i = 0; i < N; i++) {
-      v = SP[i];
-      if (v < 0) { c[i] = NONE; continue; }
-      if (!(v in cache)) cache[v] = rgbStr(diverging(PAT[v * NPAT + k] / scale));
-      c[i] = cache[v];
-    }
-  } else {  // height
-    var lo = Infinity, hi = -Infinity;
-    for (i = 0; i < N; i++) { lo = Math.min(lo, Z[i]); hi = Math.max(hi, Z[i]); }
-    var lut2 = [];
-    for (i = 0; i < 64; i++) lut2.push(rgbStr(sequential(i / 63)));
-    for (i = 0; i < N; i++) c[i] = lut2[Math.round(63 * (Z[i] - lo) / Math.max(hi - lo, 1e-9))];
+    return function (i) { var v = lab[i]; return v < 0 ? NONE : lut[v % lut.length]; };
   }
-  viewer.timings["colours_" + key + "_ms"] = performance.now() - t;
-  colourCache[key] = c;
-  return c;
+  if (mode === "superpoints") {
+    var n = SP_PAL.length / 3, spl = new Array(n);
+    for (var j = 0; j < n; j++) spl[j] = "rgb(" + SP_PAL[3 * j] + "," + SP_PAL[3 * j + 1] + "," + SP_PAL[3 * j + 2] + ")";
+    return function (i) { var v = SP[i]; return v < 0 ? NONE : spl[v % n]; };
+  }
+  if (mode === "patterns") {
+    var scale = patternScale(k), cache = {};
+    return function (i) {
+      var v = SP[i];
+      if (v < 0) return NONE;
+      if (!(v in cache)) cache[v] = rgbStr(diverging(PAT[v * NPAT + k] / scale));
+      return cache[v];
+    };
+  }
+  var lut2 = [];
+  for (var q = 0; q < 64; q++) lut2.push(rgbStr(sequential(q / 63)));
+  return function (i) { return lut2[Math.round(63 * (Z[i] - ZLO) / Math.max(ZHI - ZLO, 1e-9))]; };
+}
+function colours(mode, k, upto) {
+  // Colours of the first `upto` points, extended on demand: only drawn points are coloured.
+  var key = mode === "patterns" ? mode + ":" + k : mode, e = colourCache[key];
+  if (!e) e = colourCache[key] = {c: [], n: 0, f: colourFn(mode, k)};
+  if (e.n < upto) {
+    var t = performance.now();
+    for (var i = e.n; i < upto; i++) e.c[i] = e.f(i);
+    e.n = upto;
+    viewer.timings["colours_" + key + "_ms"] = performance.now() - t;
+  }
+  return e.c;
 }
 
 function hiddenSet() {
   var h = state.hidden[state.mode];
   return h && Object.keys(h).length ? h : null;
 }
-var ZLO = Infinity, ZHI = -Infinity;
-for (var zi = 0; zi < N; zi++) { if (Z[zi] < ZLO) ZLO = Z[zi]; if (Z[zi] > ZHI) ZHI = Z[zi]; }
 function buildIndex() {
   // Hidden classes (legend clicks) and the height clip (e.g. to look into a room from above).
   var h = hiddenSet(), clip = state.clip < 100;
@@ -227,7 +233,7 @@ function buildIndex() {
 }
 
 function baseTrace() {
-  var c = colours(state.mode, state.pattern), x, y, z, col;
+  var c = colours(state.mode, state.pattern, state.shown), x, y, z, col;
   shownIdx = buildIndex();
   if (!shownIdx) {
     x = X.subarray(0, state.shown); y = Y.subarray(0, state.shown); z = Z.subarray(0, state.shown);
