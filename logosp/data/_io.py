@@ -15,6 +15,7 @@ can produce the datasets' raw layouts; they write atomically.
 
 from __future__ import annotations
 
+import _compat_pickle
 import json
 import os
 import pickle
@@ -38,6 +39,9 @@ __all__ = [
     "read_json",
     "read_matrix_txt",
     "read_pickle",
+    "read_npy",
+    "check_finite",
+    "SAFE_PICKLE_GLOBALS",
 ]
 
 
@@ -129,7 +133,11 @@ def read_ply_vertices(path, *, require_colors: bool = True):
     missing = [p for p in ("x", "y", "z") if p not in v]
     if missing:
         raise CorruptFileError(f"{path}: PLY vertices lack {missing} (have {sorted(v)})")
-    xyz = np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float32)
+    try:
+        xyz = np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float32)
+    except (TypeError, ValueError) as exc:
+        raise CorruptFileError(f"{path}: PLY x y z are not numbers ({exc})") from None
+    check_finite(path, xyz, "PLY vertex coordinates")
     names = next((c for c in (("red", "green", "blue"), ("r", "g", "b"),
                               ("diffuse_red", "diffuse_green", "diffuse_blue"))
                   if all(k in v for k in c)), None)
@@ -139,6 +147,9 @@ def read_ply_vertices(path, *, require_colors: bool = True):
                                    f"properties; have {sorted(v)})")
         return xyz, None
     rgb = np.stack([v[k] for k in names], axis=1)
+    if rgb.dtype.kind not in "iuf":
+        raise CorruptFileError(f"{path}: PLY colours have dtype {rgb.dtype}, expected numbers")
+    check_finite(path, rgb, "PLY vertex colours")
     if rgb.dtype.kind == "f":
         # Some writers store colours as floats in [0, 1].
         rgb = rgb * 255.0 if rgb.size and rgb.max() <= 1.0 else rgb
@@ -309,6 +320,92 @@ def read_binary(path, dtype, n_columns: int = 1, *, expected_rows: Optional[int]
     return arr if n_columns == 1 else arr.reshape(n, n_columns)
 
 
+# ----------------------------------------------------------------------------- .npy
+def read_npy(path, *, what: str = ".npy file", kinds: str = "biuf",
+             ndim: Optional[Sequence[int]] = None, min_columns: Optional[int] = None,
+             finite: bool = False) -> np.ndarray:
+    """Read a ``.npy`` array, checking its header against the file before reading the data.
+
+    Parameters
+    ----------
+    path : str or PathLike
+    what : str
+        What the file holds; used in messages.
+    kinds : str, default="biuf"
+        Allowed numpy dtype kinds (``"f"`` floats, ``"iu"`` integers, ``"b"`` booleans).
+        Object arrays (pickled data) are always refused.
+    ndim : sequence of int, optional
+        Allowed numbers of dimensions.
+    min_columns : int, optional
+        For 2-D arrays, the fewest columns accepted (e.g. 3 for x y z).
+    finite : bool, default=False
+        Refuse NaN/inf values (coordinates).
+
+    Returns
+    -------
+    array : ndarray of the file's shape and dtype
+
+    Raises
+    ------
+    InputError
+        The file does not exist.
+    CorruptFileError
+        Not a ``.npy`` file, a header that does not match the file's size (truncated or
+        padded), a dtype, shape or value outside what is asked for.
+    """
+    path = require_file(path, what)
+    fmt = np.lib.format
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as fh:
+            version = fmt.read_magic(fh)
+            if version == (1, 0):
+                shape, fortran, dtype = fmt.read_array_header_1_0(fh)
+            elif version == (2, 0):
+                shape, fortran, dtype = fmt.read_array_header_2_0(fh)
+            else:
+                shape, fortran, dtype = fmt._read_array_header(fh, version)
+            if dtype.hasobject:
+                raise CorruptFileError(f"{path}: {what} holds Python objects (dtype {dtype}); "
+                                       "only numeric arrays are read (no pickled data)")
+            count = int(np.prod(shape, dtype=np.int64)) if shape else 1
+            need = count * dtype.itemsize
+            have = size - fh.tell()
+            if have != need:
+                raise CorruptFileError(
+                    f"{path}: {what} header declares {dtype.str} {tuple(shape)} ({need} bytes) "
+                    f"but the file holds {have} bytes of data; the file is "
+                    f"{'truncated' if have < need else 'padded or not this format'}")
+            arr = np.fromfile(fh, dtype=dtype, count=count)
+    except CorruptFileError:
+        raise
+    except (ValueError, OSError, EOFError, SyntaxError, TypeError, OverflowError,
+            MemoryError, UnicodeDecodeError) as exc:
+        raise CorruptFileError(f"{path}: cannot read {what} as .npy "
+                               f"({type(exc).__name__}: {exc})") from None
+    arr = arr.reshape(shape, order="F" if fortran else "C")
+    if dtype.kind not in kinds:
+        raise CorruptFileError(f"{path}: {what} has dtype {dtype}, expected kind(s) {kinds!r}")
+    if ndim is not None and arr.ndim not in tuple(ndim):
+        raise CorruptFileError(f"{path}: {what} has shape {arr.shape}, expected "
+                               f"{' or '.join(f'{d}-D' for d in ndim)}")
+    if min_columns is not None and (arr.ndim != 2 or arr.shape[1] < min_columns):
+        raise CorruptFileError(f"{path}: {what} has shape {arr.shape}, expected (N, >= "
+                               f"{min_columns})")
+    if finite:
+        check_finite(path, arr, what)
+    return np.ascontiguousarray(arr)
+
+
+def check_finite(path, array, what: str) -> None:
+    """Raise CorruptFileError naming ``path`` when a float ``array`` holds NaN/inf."""
+    array = np.asarray(array)
+    if array.dtype.kind == "f" and not np.all(np.isfinite(array)):
+        rows = array.reshape(array.shape[0], -1) if array.ndim else array.reshape(1, 1)
+        bad = int((~np.isfinite(rows)).any(axis=1).sum())
+        raise CorruptFileError(f"{path}: {what} has NaN/inf values in {bad} of {len(rows)} rows")
+
+
 # ---------------------------------------------------------------------- text, json
 def read_json(path, *, what: str = "json file"):
     """Parse a json file; errors name the file."""
@@ -337,18 +434,80 @@ def read_matrix_txt(path, shape: Sequence[int], *, what: str = "matrix") -> np.n
     return values.reshape(shape)
 
 
-def read_pickle(path, *, what: str = "pickle file"):
-    """Load a pickle (the detection toolkits' info files).
+#: The globals a detection-toolkit info pickle may name: numpy arrays, scalars and dtypes
+#: (under numpy 1's and numpy 2's module names), the codec numpy uses for raw bytes in
+#: protocol 2, and a few inert builtin containers. Nothing here can run other code.
+SAFE_PICKLE_GLOBALS = frozenset({
+    ("numpy", "ndarray"), ("numpy", "dtype"),
+    ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
+    ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
+    ("numpy.core.numeric", "_frombuffer"), ("numpy._core.numeric", "_frombuffer"),
+    ("_codecs", "encode"),
+    ("builtins", "set"), ("builtins", "frozenset"), ("builtins", "complex"),
+    ("builtins", "slice"), ("builtins", "bytearray"),
+    ("collections", "OrderedDict"),
+})
 
-    Unpickling runs code chosen by whoever wrote the file: read only pickles you trust (the
-    info files you generated with the toolkit).
+
+class _RestrictedUnpickler(pickle.Unpickler):
+    """An unpickler that resolves only :data:`SAFE_PICKLE_GLOBALS`.
+
+    Code runs in a pickle only through a global it names (a callable for ``REDUCE`` or a
+    class for ``BUILD``/``NEWOBJ``); refusing every other global in :meth:`find_class` stops
+    a payload before any of its calls happen.
+    """
+
+    def __init__(self, fh, path: Path, what: str):
+        super().__init__(fh)
+        self._path, self._what = path, what
+
+    def find_class(self, module, name):
+        # Python 2 names, which protocols 0-2 write (``__builtin__.set``).
+        module, name = _compat_pickle.NAME_MAPPING.get(
+            (module, name), (_compat_pickle.IMPORT_MAPPING.get(module, module), name))
+        if (module, name) not in SAFE_PICKLE_GLOBALS:
+            raise CorruptFileError(
+                f"{self._path}: {self._what} refers to {module}.{name}, which an info pickle "
+                "never needs (only numpy arrays and plain Python values are read); refusing "
+                "to load it, since unpickling it could run code")
+        import importlib
+        return getattr(importlib.import_module(module), name)
+
+    def persistent_load(self, pid):
+        raise CorruptFileError(f"{self._path}: {self._what} uses persistent ids, which an info "
+                               "pickle never does; refusing to load it")
+
+
+def read_pickle(path, *, what: str = "pickle file"):
+    """Load a detection-toolkit info pickle without running any code from it.
+
+    Only plain Python values (dict, list, tuple, str, numbers, None, sets) and numpy arrays,
+    scalars and dtypes are admitted (:data:`SAFE_PICKLE_GLOBALS`); a pickle naming any other
+    global -- a class, a function, a ``__reduce__`` payload -- is refused before it can run.
+
+    Parameters
+    ----------
+    path : str or PathLike
+    what : str
+        Used in messages.
+
+    Raises
+    ------
+    InputError
+        The file does not exist.
+    CorruptFileError
+        The file is truncated or not a pickle, or names a global outside the allowed set
+        (the message names the file and the global).
     """
     path = require_file(path, what)
     try:
         with open(path, "rb") as fh:
-            return pickle.load(fh)
-    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError,
-            ValueError, TypeError) as exc:
+            return _RestrictedUnpickler(fh, path, what).load()
+    except CorruptFileError:
+        raise
+    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError, KeyError,
+            ValueError, TypeError, OverflowError, MemoryError, RecursionError,
+            UnicodeDecodeError) as exc:
         raise CorruptFileError(f"{path}: cannot unpickle {what} ({type(exc).__name__}: {exc})") from None
 
 

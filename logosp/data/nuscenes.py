@@ -31,6 +31,7 @@ from typing import Optional
 import numpy as np
 
 from logosp.data._io import (
+    check_finite,
     read_binary,
     read_image,
     read_json,
@@ -188,15 +189,25 @@ def _check_size(image_size):
     return (w, h)
 
 
-def _frame(path: Path, k, cam_to_world, image_size, name) -> Frame:
+def _frame(path: Path, k, cam_to_world, image_size, name, source=None) -> Frame:
+    """One camera frame; a calibration that is not a valid camera raises naming ``source``
+    (the file it came from)."""
     image = read_image(path)
-    k = np.array(k, dtype=np.float64)[:3, :3]
-    if image_size and image_size != (image.shape[1], image.shape[0]):
-        sx, sy = image_size[0] / image.shape[1], image_size[1] / image.shape[0]
-        image = read_image(path, size=image_size)
-        k[0] *= sx
-        k[1] *= sy
-    return Frame(image=image, intrinsics=k, cam_to_world=cam_to_world, name=name)
+    try:
+        k = np.array(k, dtype=np.float64)
+        if k.ndim != 2 or k.shape[0] < 3 or k.shape[1] < 3:
+            raise InputError(f"{name}: camera matrix of shape {k.shape}, expected (3, 3)")
+        k = k[:3, :3]
+        if image_size and image_size != (image.shape[1], image.shape[0]):
+            sx, sy = image_size[0] / image.shape[1], image_size[1] / image.shape[0]
+            image = read_image(path, size=image_size)
+            k[0] *= sx
+            k[1] *= sy
+        return Frame(image=image, intrinsics=k, cam_to_world=cam_to_world, name=name)
+    except (InputError, TypeError, ValueError) as exc:
+        if isinstance(exc, CorruptFileError):
+            raise
+        raise CorruptFileError(f"{source or path}: calibration of {name}: {exc}") from None
 
 
 class NuScenesReader:
@@ -352,6 +363,7 @@ class NuScenesReader:
                           "intensity ring)")
         if pts.shape[0] == 0:
             raise CorruptFileError(f"{lpath}: empty sweep (0 points)")
+        check_finite(lpath, pts, "nuScenes LiDAR sweep")
         labels = None
         if entry["lidarseg"]:
             spath = self.root / entry["lidarseg"]
@@ -364,7 +376,8 @@ class NuScenesReader:
         if self.load_frames:
             for ch, cam in entry["cams"].items():
                 path = require_file(self.root / cam["filename"], f"{ch} image of sample {scene_id}")
-                frames.append(_frame(path, cam["k"], cam["cam_to_lidar"], self.image_size, ch))
+                frames.append(_frame(path, cam["k"], cam["cam_to_lidar"], self.image_size, ch,
+                                     source=self.root / self.version))
         return Scene(name=scene_id, xyz=pts[:, :3], rgb=_points_rgb(pts), labels=labels,
                      frames=frames, class_names=NUSCENES_CLASSES)
 
@@ -455,12 +468,15 @@ class NuScenesInfoReader:
             lidar = e["lidar_points"]
             lpath = self._find(lidar["lidar_path"], "LIDAR_TOP")
             n_feats = int(lidar.get("num_pts_feats", 5))
-        except (KeyError, TypeError, ValueError) as exc:
+            if n_feats < 4:
+                raise ValueError(f"num_pts_feats={n_feats} < 4 (need x y z intensity)")
+        except (KeyError, TypeError, ValueError, AttributeError, OverflowError) as exc:
             raise CorruptFileError(f"{ipath}: malformed lidar_points of {scene_id} ({exc})") from None
         pts = read_binary(lpath, np.float32, n_feats, what=f"nuScenes LiDAR sweep (float32 x "
                           f"{n_feats})")
         if pts.shape[0] == 0:
             raise CorruptFileError(f"{lpath}: empty sweep (0 points)")
+        check_finite(lpath, pts[:, :4], "nuScenes LiDAR sweep (x y z intensity)")
         labels = None
         if e.get("pts_semantic_mask_path"):
             spath = self._find(e["pts_semantic_mask_path"], "lidarseg")
@@ -472,19 +488,22 @@ class NuScenesInfoReader:
         frames = []
         if self.load_frames:
             for ch in NUSCENES_CAMERAS:
-                cam = (e.get("images") or {}).get(ch)
+                images = e.get("images") or {}
+                cam = images.get(ch) if isinstance(images, dict) else None
                 if cam is None:
                     continue
                 try:
                     l2c = np.asarray(cam["lidar2cam"], dtype=np.float64)
                     k = np.asarray(cam["cam2img"], dtype=np.float64)
-                    img = cam["img_path"]
+                    img = str(cam["img_path"])
                 except (KeyError, TypeError, ValueError) as exc:
                     raise CorruptFileError(f"{ipath}: images[{ch}] of {scene_id} lacks "
                                            f"lidar2cam/cam2img/img_path ({exc})") from None
-                if l2c.shape != (4, 4) or not np.all(np.isfinite(l2c)):
+                if (l2c.shape != (4, 4) or not np.all(np.isfinite(l2c))
+                        or abs(np.linalg.det(l2c)) < 1e-12):
                     raise CorruptFileError(f"{ipath}: images[{ch}].lidar2cam of {scene_id} is not "
-                                           f"a finite 4x4 matrix")
-                frames.append(_frame(self._find(img, ch), k, np.linalg.inv(l2c), self.image_size, ch))
+                                           f"a finite invertible 4x4 matrix")
+                frames.append(_frame(self._find(img, ch), k, np.linalg.inv(l2c), self.image_size,
+                                     ch, source=ipath))
         return Scene(name=scene_id, xyz=pts[:, :3], rgb=_points_rgb(pts), labels=labels,
                      frames=frames, class_names=NUSCENES_CLASSES)

@@ -28,7 +28,7 @@ from typing import Optional
 
 import numpy as np
 
-from logosp.data._io import read_image, read_json, read_png_uint16
+from logosp.data._io import check_finite, read_image, read_json, read_png_uint16
 from logosp.data.classes import S3DIS_CLASSES
 from logosp.data.scene import Frame, Scene
 from logosp.exceptions import CorruptFileError, InputError
@@ -93,6 +93,7 @@ def _read_points_txt(path: Path) -> np.ndarray:
         arr = np.array(tokens, dtype=np.float64).reshape(-1, 6)
     except ValueError as exc:
         raise CorruptFileError(f"{path}: non-numeric value ({exc})") from None
+    check_finite(path, arr, "S3DIS points (x y z r g b)")
     return arr
 
 
@@ -212,7 +213,11 @@ class S3DISReader:
                              "the Aligned_Version rooms (pass aligned=False for the unaligned "
                              "release)")
         angle = None
-        for line in path.read_text().splitlines():
+        try:
+            text = path.read_text()
+        except UnicodeDecodeError as exc:
+            raise CorruptFileError(f"{path}: alignment angles are not text ({exc})") from None
+        for line in text.splitlines():
             parts = line.split()
             if len(parts) >= 2 and parts[0] == room:
                 try:
@@ -292,6 +297,13 @@ class S3DISReader:
                     raise InputError(f"{depth_path}: missing depth of frame {rgb_path}")
                 raw = read_png_uint16(depth_path)
                 depth = np.where(raw == _DEPTH_MISSING, 0, raw).astype(np.float32) / _DEPTH_UNITS
-            frames.append(Frame(image=image, intrinsics=k, cam_to_world=align @ np.linalg.inv(w2c),
-                                depth=depth, name=f"{cam}_{i}"))
+            try:
+                frames.append(Frame(image=image, intrinsics=k,
+                                    cam_to_world=align @ np.linalg.inv(w2c), depth=depth,
+                                    name=f"{cam}_{i}"))
+            except (InputError, np.linalg.LinAlgError) as exc:
+                raise CorruptFileError(f"{ppath}: not a valid camera ({exc})") from None
+        if not frames:
+            log.warning("%s: all %d poses of room %s are invalid (non-finite); the room is kept "
+                        "without frames", files[0][2].parent, len(files), room)
         return frames

@@ -39,6 +39,7 @@ import numpy as np
 from logosp.data._io import (
     _natural_key,
     read_image,
+    read_npy,
     read_json,
     read_matrix_txt,
     read_pickle,
@@ -48,7 +49,7 @@ from logosp.data._io import (
 )
 from logosp.data.classes import SCANNET_CLASSES, SCANNET_NYU40_IDS
 from logosp.data.scene import Frame, Scene
-from logosp.exceptions import CorruptFileError, InputError
+from logosp.exceptions import CorruptFileError, InputError, LogospError
 
 __all__ = [
     "ScanNetRawReader",
@@ -110,25 +111,32 @@ def read_scannet_label_map(path, *, label_from: str = "raw_category",
     mapping : dict of str to int
     """
     path = require_file(path, f"ScanNet label map ({LABEL_MAP_FILE})")
-    with open(path, newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh, delimiter="\t")
-        cols = reader.fieldnames or []
-        if label_from not in cols or label_to not in cols:
-            raise CorruptFileError(f"{path}: label map needs columns {label_from!r} and "
-                                   f"{label_to!r}; has {cols}")
-        mapping = {}
-        for i, row in enumerate(reader, start=2):
-            try:
-                mapping[row[label_from]] = int(row[label_to])
-            except (TypeError, ValueError):
-                raise CorruptFileError(f"{path}: line {i}: {label_to}={row[label_to]!r} is not "
-                                       "an integer") from None
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh, delimiter="\t")
+            cols = reader.fieldnames or []
+            if label_from not in cols or label_to not in cols:
+                raise CorruptFileError(f"{path}: label map needs columns {label_from!r} and "
+                                       f"{label_to!r}; has {cols}")
+            mapping = {}
+            for i, row in enumerate(reader, start=2):
+                try:
+                    mapping[row[label_from]] = int(row[label_to])
+                except (TypeError, ValueError):
+                    raise CorruptFileError(f"{path}: line {i}: {label_to}={row[label_to]!r} is "
+                                           "not an integer") from None
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise CorruptFileError(f"{path}: not a UTF-8 tab-separated label map ({exc})") from None
     return mapping
 
 
 def _read_axis_alignment(path: Path) -> np.ndarray:
     """The ``axisAlignment`` 4x4 matrix of a ``<scene>.txt`` (identity when absent)."""
-    for line in path.read_text().splitlines():
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError as exc:
+        raise CorruptFileError(f"{path}: scene meta file is not text ({exc})") from None
+    for line in text.splitlines():
         if line.strip().startswith("axisAlignment"):
             try:
                 values = np.array(line.split("=", 1)[1].split(), dtype=np.float64)
@@ -301,10 +309,13 @@ class ScanNetRawReader:
         agg = read_json(agg_path, what="ScanNet aggregation file")
         try:
             seg = np.asarray(segs["segIndices"], dtype=np.int64)
-            groups = agg["segGroups"]
-        except (KeyError, TypeError, ValueError) as exc:
-            raise CorruptFileError(f"{segs_path if 'segIndices' not in segs else agg_path}: "
-                                   f"missing or malformed field ({exc})") from None
+        except (KeyError, TypeError, ValueError, OverflowError) as exc:
+            raise CorruptFileError(f"{segs_path}: missing or malformed segIndices "
+                                   f"({type(exc).__name__}: {exc})") from None
+        groups = agg.get("segGroups") if isinstance(agg, dict) else None
+        if not isinstance(groups, list) or not all(isinstance(g, dict) for g in groups):
+            raise CorruptFileError(f"{agg_path}: missing or malformed segGroups (expected a "
+                                   "list of objects)")
         if seg.ndim != 1 or seg.shape[0] != n_vertices:
             raise CorruptFileError(f"{segs_path}: {seg.shape[0] if seg.ndim == 1 else seg.shape} "
                                    f"segment indices for {n_vertices} mesh vertices")
@@ -315,7 +326,9 @@ class ScanNetRawReader:
         for g in groups:  # later groups win on overlap, as in the benchmark's export code
             try:
                 label, segments = g["label"], np.asarray(g["segments"], dtype=np.int64)
-            except (KeyError, TypeError, ValueError) as exc:
+                if segments.ndim != 1 or not isinstance(label, str):
+                    raise ValueError("label must be a string and segments a list of ints")
+            except (KeyError, TypeError, ValueError, OverflowError) as exc:
                 raise CorruptFileError(f"{agg_path}: malformed segGroup ({exc})") from None
             if label not in mapping:
                 raise CorruptFileError(
@@ -377,8 +390,15 @@ class ScanNetRawReader:
             k = _scaled_intrinsics(k, cam_wh, out_wh)
             if transform is not None:
                 pose = transform @ pose
-            frames.append(Frame(image=image, intrinsics=k, cam_to_world=pose, depth=depth,
-                                name=cpath.stem))
+            try:
+                frames.append(Frame(image=image, intrinsics=k, cam_to_world=pose, depth=depth,
+                                    name=cpath.stem))
+            except InputError as exc:
+                raise CorruptFileError(f"{ppath} (intrinsics {fdir / 'intrinsic' / k_name}): "
+                                       f"{exc}") from None
+        if not frames:
+            log.warning("%s: all %d poses of the selected frames are invalid (non-finite); "
+                        "scene %s is kept without frames", pdir, len(colors), scene_dir.name)
         return frames
 
     def read(self, scene_id: str) -> Scene:
@@ -508,14 +528,14 @@ class ScanNetToolkitReader:
 
     def read(self, scene_id: str) -> Scene:
         files = self._files(scene_id)
-        vert = np.load(files["vert"], allow_pickle=False)
-        if vert.ndim != 2 or vert.shape[1] < 6:
-            raise CorruptFileError(f"{files['vert']}: expected (N, 6) x y z r g b, got {vert.shape}")
+        vert = read_npy(files["vert"], what="ScanNet vertices ((N, 6) x y z r g b)", kinds="fiu",
+                        min_columns=6, finite=True)
         if vert.shape[0] == 0:
             raise CorruptFileError(f"{files['vert']}: no vertices (empty scene)")
         labels = None
         if files["sem"] is not None:
-            sem = np.load(files["sem"], allow_pickle=False).reshape(-1)
+            sem = read_npy(files["sem"], what="ScanNet NYU40 labels", kinds="iu",
+                           ndim=(1, 2)).reshape(-1)
             if sem.shape[0] != vert.shape[0]:
                 raise CorruptFileError(f"{files['sem']}: {sem.shape[0]} labels for "
                                        f"{vert.shape[0]} vertices")
@@ -530,7 +550,15 @@ class ScanNetToolkitReader:
         found = self._info(scene_id, files) if self.load_frames else None
         if found is not None:
             info, ipath = found
-            frames = self._frames(scene_id, info, ipath, files)
+            try:
+                frames = self._frames(scene_id, info, ipath, files)
+            except LogospError:
+                raise
+            except (TypeError, ValueError, KeyError, IndexError, AttributeError) as exc:
+                # Entries of the wrong type inside the infos (a path that is a number, ...).
+                raise CorruptFileError(f"{ipath}: malformed infos of {scene_id!r} "
+                                       f"({type(exc).__name__}: {exc})") from None
+            _warn_no_frames(scene_id, ipath, info, frames)
         return Scene(name=scene_id, xyz=vert[:, :3].astype(np.float32),
                      rgb=np.round(rgb).astype(np.uint8), labels=labels, frames=frames,
                      class_names=SCANNET_CLASSES)
@@ -550,7 +578,8 @@ class ScanNetToolkitReader:
             if isinstance(info.get("annos"), dict) and "axis_align_matrix" in info["annos"]:
                 align = np.asarray(info["annos"]["axis_align_matrix"], dtype=np.float64)
             elif files.get("align") is not None and files["align"].is_file():
-                align = np.load(files["align"]).astype(np.float64)
+                align = read_npy(files["align"], what="axis_align_matrix", kinds="f",
+                                 finite=True).astype(np.float64)
             else:
                 raise CorruptFileError(f"{ipath}: no axis_align_matrix for {scene_id!r}; the "
                                        "aligned vertices cannot be matched to the raw poses "
@@ -575,9 +604,21 @@ class ScanNetToolkitReader:
             depth = None
             if dpath.is_file() and dpath != img_path:
                 depth = read_png_uint16(dpath).astype(np.float32) / 1000.0
-            frames.append(Frame(image=image, intrinsics=kk, cam_to_world=align @ pose,
-                                depth=depth, name=img_path.stem))
+            try:
+                frames.append(Frame(image=image, intrinsics=kk, cam_to_world=align @ pose,
+                                    depth=depth, name=img_path.stem))
+            except InputError as exc:
+                raise CorruptFileError(f"{ipath}: frame {i} of {scene_id!r}: {exc}") from None
         return frames
+
+
+def _warn_no_frames(scene_id, ipath, info, frames) -> None:
+    """Warn when a scene lists frames but none has a valid pose: it is kept without frames
+    (features then mark all its points unseen) rather than failing later."""
+    listed = len(info.get("extrinsics", ())) if isinstance(info, dict) else 0
+    if listed and not frames:
+        log.warning("%s: all %d poses of scene %r are invalid (non-finite); the scene is "
+                    "kept without frames", ipath, listed, scene_id)
 
 
 def _info_list(obj, path) -> list:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from logosp.data._io import read_binary, require_file
+from logosp.data._io import check_finite, read_binary, read_npy, require_file
 from logosp.data.classes import SEMANTICKITTI_CLASSES
 from logosp.data.scene import Scene
 from logosp.exceptions import CorruptFileError, InputError
@@ -163,6 +163,7 @@ class SemanticKITTIReader:
                           what="SemanticKITTI scan (float32 x y z remission)")
         if pts.shape[0] == 0:
             raise CorruptFileError(f"{sdir / 'velodyne' / (frame + '.bin')}: empty scan (0 points)")
+        check_finite(sdir / "velodyne" / f"{frame}.bin", pts, "SemanticKITTI scan")
         labels = None
         lpath = sdir / "labels" / f"{frame}.label"
         if lpath.is_file() or (sdir / "labels").is_dir():
@@ -215,19 +216,16 @@ class SemanticKITTINpyReader:
         seq, frame = _parse_id(scene_id)
         sdir = self.root / "sequences" / seq
         ppath = require_file(sdir / f"{frame}_points.npy", "SemanticKITTI points (.npy)")
-        try:
-            pts = np.load(ppath, allow_pickle=False)
-        except ValueError as exc:
-            raise CorruptFileError(f"{ppath}: cannot read .npy ({exc})") from None
-        if pts.ndim != 2 or pts.shape[1] < 3:
-            raise CorruptFileError(f"{ppath}: expected (N, 3) or (N, 4) points, got {pts.shape}")
+        pts = read_npy(ppath, what="SemanticKITTI points ((N, 3) or (N, 4))", kinds="fiu",
+                       min_columns=3, finite=True)
         if pts.shape[0] == 0:
             raise CorruptFileError(f"{ppath}: empty scan (0 points)")
         rgb = _grey(pts[:, 3]) if pts.shape[1] >= 4 else np.zeros((pts.shape[0], 3), np.uint8)
         labels = None
         lpath = sdir / f"{frame}_labels.npy"
         if lpath.is_file():
-            learn = np.load(lpath, allow_pickle=False).reshape(-1)
+            learn = read_npy(lpath, what="SemanticKITTI learning ids", kinds="iu",
+                             ndim=(1, 2)).reshape(-1)
             if learn.shape[0] != pts.shape[0]:
                 raise CorruptFileError(f"{lpath}: {learn.shape[0]} labels for {pts.shape[0]} points")
             if learn.size and (learn.min() < 0 or learn.max() > 19):

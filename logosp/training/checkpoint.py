@@ -11,6 +11,8 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import pickle
+import re
 from pathlib import Path
 from typing import Optional
 
@@ -52,8 +54,25 @@ def load_checkpoint(path, *, expected_hash: Optional[str] = None) -> dict:
     path = Path(path)
     if not path.is_file():
         raise CorruptFileError(f"{path}: checkpoint not found")
+    # weights_only: tensors, plain containers and the numpy arrays/scalars a checkpoint holds
+    # (centroids, metrics) and nothing else, so a file from elsewhere cannot run code.
+    import numpy as np
+
+    multiarray = np._core.multiarray if hasattr(np, "_core") else np.core.multiarray
+    safe = [multiarray._reconstruct, multiarray.scalar, np.ndarray, np.dtype,
+            *{type(np.dtype(t)) for t in ("f2", "f4", "f8", "i1", "i2", "i4", "i8", "u1", "u2",
+                                          "u4", "u8", "?")}]
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        with torch.serialization.safe_globals(safe):
+            state = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        glob = re.search(r"GLOBAL ([\w.]+)", str(exc))
+        if glob or "weights_only" in str(exc):
+            raise CorruptFileError(
+                f"{path}: refusing to load checkpoint: it refers to "
+                f"{glob.group(1) if glob else 'an object'}, not a tensor, number or numpy array; "
+                "a logosp checkpoint never does, and loading it could run code") from None
+        raise CorruptFileError(f"{path}: cannot read checkpoint (UnpicklingError: {exc})") from None
     except Exception as exc:  # torch raises many types for a truncated zip
         raise CorruptFileError(f"{path}: cannot read checkpoint ({type(exc).__name__}: {exc})"
                                ) from None
