@@ -81,7 +81,12 @@ def _read_table(path: Path, expected_size: Optional[int] = None) -> pa.Table:
     try:
         return pq.read_table(path)
     except (pa.ArrowException, OSError, ValueError) as exc:
-        raise CorruptFileError(f"{path}: cannot read Parquet shard ({exc})") from None
+        raise CorruptFileError(f"{path}: cannot read Parquet shard ({_one_line(exc)})") from None
+
+
+def _one_line(exc) -> str:
+    """An exception's text on one line (Arrow's messages carry newlines)."""
+    return " ".join(str(exc).split())
 
 
 def _array_to_table(array: np.ndarray, meta: dict) -> pa.Table:
@@ -305,11 +310,18 @@ class SceneStore:
                         intrinsics=np.asarray(ft["intrinsics"][i]).reshape(3, 3),
                         cam_to_world=np.asarray(ft["cam_to_world"][i]).reshape(4, 4),
                         name=ft["name"][i]))
-            except (KeyError, ValueError) as exc:
-                raise CorruptFileError(f"{fpath}: malformed frame row ({exc})") from None
-        return Scene(name=name, xyz=xyz, rgb=rgb, labels=cols.get("label"), normals=normals,
-                     frames=frame_list, num_classes=info.get("num_classes"),
-                     class_names=tuple(info["class_names"]) if info.get("class_names") else None)
+            except (KeyError, ValueError, TypeError) as exc:
+                # InputError (a ValueError) too: a frame that fails validation was damaged
+                # after it was written from a validated scene.
+                raise CorruptFileError(f"{fpath}: malformed frame row ({_one_line(exc)})") from None
+        try:
+            return Scene(name=name, xyz=xyz, rgb=rgb, labels=cols.get("label"), normals=normals,
+                         frames=frame_list, num_classes=info.get("num_classes"),
+                         class_names=tuple(info["class_names"]) if info.get("class_names") else None)
+        except (InputError, TypeError) as exc:
+            # Shards are written from validated scenes: invalid values mean a damaged shard.
+            raise CorruptFileError(f"{path}: damaged points shard ({_one_line(exc)}); rewrite "
+                                   "the scene") from None
 
     def delete(self, name: str) -> None:
         """Remove scene ``name`` and all its arrays (no error when absent)."""
@@ -348,7 +360,7 @@ class SceneStore:
             md = pq.read_schema(path).metadata or {}
             return json.loads(md[b"logosp"])
         except (pa.ArrowException, OSError, KeyError, json.JSONDecodeError) as exc:
-            raise CorruptFileError(f"{path}: cannot read array shard ({exc})") from None
+            raise CorruptFileError(f"{path}: cannot read array shard ({_one_line(exc)})") from None
 
     def has_array(self, name: str, key: str, meta: Optional[dict] = None) -> bool:
         """Whether array ``key`` of ``name`` exists and, when ``meta`` is given, was made with
