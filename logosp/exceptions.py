@@ -9,6 +9,7 @@ __all__ = [
     "InputError",
     "CorruptFileError",
     "ConfigError",
+    "MemoryLimitError",
     "ConvergenceWarning",
 ]
 
@@ -30,6 +31,13 @@ class CorruptFileError(LogospError, OSError):
 
 class ConfigError(LogospError, ValueError):
     """A configuration, preset or command-line override is invalid."""
+
+
+class MemoryLimitError(LogospError, MemoryError):
+    """An allocation would exceed the memory available; raised before it is made.
+
+    The message names the size needed, the memory available and the setting to change.
+    """
 
 
 class ConvergenceWarning(UserWarning):

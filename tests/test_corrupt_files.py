@@ -164,6 +164,32 @@ def _nuscenes_info(shared, root):
     return (lambda r: get_reader("nuscenes", r, "info")), False
 
 
+def _nuscenes_raw(shared, root):
+    src = shared / "nuscenes_demo"
+    with open(next(src.glob("*.pkl")), "rb") as fh:
+        e = pickle.load(fh)["data_list"][0]
+    pts = np.fromfile(src / e["lidar_points"]["lidar_path"], np.float32).reshape(-1, 5)[:N_PTS]
+    cam = e["images"]["CAM_FRONT"]
+    from PIL import Image
+
+    with Image.open(src / cam["img_path"]) as im:
+        w, h = im.size
+    k = np.asarray(cam["cam2img"], np.float64)[:3, :3].copy()
+    k[0] *= 64 / w
+    k[1] *= 36 / h
+    ego = np.asarray(e["ego2global"])
+    lab = np.where(pts[:, 2] < -1.5, 24, 28).astype(np.uint8)
+    layouts.write_nuscenes_raw(root, "v1.0-mini", [{
+        "token": e["token"], "scene": "scene-0553", "timestamp": 1532402927647951,
+        "lidar_name": e["lidar_points"]["lidar_path"], "points": pts, "lidarseg": lab,
+        "lidar2ego": np.asarray(e["lidar_points"]["lidar2ego"]), "ego2global": ego,
+        "cams": {"CAM_FRONT": {"name": cam["img_path"],
+                               "image": _small_image(src / cam["img_path"], (64, 36)),
+                               "intrinsics": k, "cam2ego": np.asarray(cam["cam2ego"]),
+                               "ego2global": ego}}}])
+    return (lambda r: get_reader("nuscenes", r, "raw")), True
+
+
 def _s3dis(shared, root):
     pts, _ = _kitti_points(shared)  # any real geometry will do; classes from position
     xyz = (pts[:600] / 20.0).astype(np.float64)
@@ -219,6 +245,7 @@ FORMATS = {
     "semantickitti_raw": _kitti_raw,
     "semantickitti_npy": _kitti_npy,
     "nuscenes_info": _nuscenes_info,
+    "nuscenes_raw": _nuscenes_raw,
     "s3dis_raw": _s3dis,
     "store_parquet": _store,
 }
@@ -312,20 +339,34 @@ def test_damaged_file_fails_clearly_or_reads_valid(dataset, tmp_path_factory, da
 def test_nan_coordinates_name_the_file(dataset, tmp_path):
     """NaN/inf coordinates written into the points file are refused, naming it."""
     fmt, root0, make, *_ = dataset
-    if fmt in ("store_parquet", "s3dis_raw", "scannet_raw"):
-        pytest.skip("store shards are written from validated scenes; text/PLY: see fuzz")
+    if fmt == "store_parquet":
+        pytest.skip("store shards are written from validated scenes (damage: the fuzz test)")
     root = tmp_path / "d"
     shutil.copytree(root0, root)
-    target = next(p for p in root.rglob("*") if p.name.endswith(("vert.npy", "_points.npy",
-                                                                  ".bin")) and "label" not in p.name)
-    if target.suffix == ".npy":
-        a = np.load(target)
-        a[5, 0] = np.nan
-        np.save(target, a)
+    if fmt == "scannet_raw":
+        from logosp.data._io import read_ply_vertices, write_ply
+
+        target = next(root.rglob("*_vh_clean_2.ply"))
+        xyz, rgb = read_ply_vertices(target)
+        xyz[5, 1] = np.nan
+        write_ply(target, xyz, rgb)
+    elif fmt == "s3dis_raw":
+        target = next(root.rglob("Annotations/chair_1.txt"))
+        lines = target.read_text().splitlines()
+        lines[3] = "nan 0.5 0.5 10 20 30"
+        target.write_text("\n".join(lines) + "\n")
     else:
-        a = np.fromfile(target, np.float32)
-        a[0] = np.inf
-        a.tofile(target)
+        target = next(p for p in root.rglob("*")
+                      if p.name.endswith(("vert.npy", "_points.npy", ".bin"))
+                      and "label" not in p.name and "lidarseg" not in p.name)
+        if target.suffix == ".npy":
+            a = np.load(target)
+            a[5, 0] = np.nan
+            np.save(target, a)
+        else:
+            a = np.fromfile(target, np.float32)
+            a[0] = np.inf
+            a.tofile(target)
     reader = make(root)
     with pytest.raises(LogospError, match="NaN/inf") as err:
         for i in reader.scene_ids("all"):
@@ -372,3 +413,51 @@ def test_png_depth_of_wrong_kind(shared_data, tmp_path):
     assert str(d) in str(err.value)
     write_png_uint16(d, np.zeros((48, 64), np.uint16))
     assert reader.read(SCENE).frames[0].depth.max() == 0
+
+
+def test_scene_without_frames_does_not_abort_features(shared_data, tmp_path, capsys):
+    """The scene whose poses are all invalid goes through ``logosp prepare`` and
+    ``logosp features`` next to a normal one: its points are unseen, nothing fails."""
+    from logosp.cli import main
+
+    root = tmp_path / "data"
+    _scannet_toolkit(shared_data, root)
+    shutil.copytree(root / SCENE, root / "scene0000_01")
+    pkl = root / "scene0000_01" / "scannet_infos.pkl"
+    with open(pkl, "rb") as fh:
+        infos = pickle.load(fh)
+    infos[0]["extrinsics"] = [np.full((4, 4), -np.inf) for _ in infos[0]["extrinsics"]]
+    infos[0]["point_cloud"]["lidar_idx"] = "scene0000_01"
+    with open(pkl, "wb") as fh:
+        pickle.dump(infos, fh)
+    store = tmp_path / "store"
+    assert main(["prepare", "scannet", "--root", str(root), "--out", str(store), "--no-ray"]) == 0
+    st_ = SceneStore(store, create=False)
+    assert st_.info("scene0000_01")["n_frames"] == 0 and st_.info(SCENE)["n_frames"] == 2
+    capsys.readouterr()
+    rc = main(["features", "scannet", "--store", str(store), "--encoder", "handcrafted",
+               "--no-ray"])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert "1 scene(s) have no frames" in err and "scene0000_01" in err
+    assert not st_.load_array("scene0000_01", "feature_mask").any()
+    assert st_.array_shape(SCENE, "features")[0][0] == N_PTS
+
+
+@pytest.mark.parametrize("name,array,match", [
+    ("vert.npy", np.zeros((N_PTS, 3), np.float32), r"expected \(N, >= 6\)"),
+    ("vert.npy", np.zeros(N_PTS, np.float32), r"expected \(N, >= 6\)"),
+    ("vert.npy", np.array([["a"] * 6] * N_PTS), "dtype <U1"),
+    ("vert.npy", np.array([[1 + 2j] * 6] * N_PTS), "dtype complex128"),
+    ("sem_label_nyu40.npy", np.zeros(N_PTS, np.float32), "dtype float32"),
+    ("sem_label_nyu40.npy", np.zeros(N_PTS - 1, np.uint32), "1999 labels for 2000"),
+    ("sem_label_nyu40.npy", np.zeros((2, N_PTS, 1), np.uint32), "expected 1-D or 2-D"),
+    ("sem_label_nyu40.npy", np.array([{"a": 1}] * N_PTS, dtype=object), "Python objects"),
+])
+def test_wrong_shapes_and_dtypes(shared_data, tmp_path, name, array, match):
+    make, _ = _scannet_toolkit(shared_data, tmp_path)
+    target = tmp_path / SCENE / name
+    np.save(target, array, allow_pickle=True)
+    with pytest.raises(LogospError, match=match) as err:
+        make(tmp_path).read(SCENE)
+    assert str(target) in str(err.value)

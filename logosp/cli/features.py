@@ -115,6 +115,10 @@ def run(args) -> int:
           + f", input {meta.get('input_size') or 'frame size'}, projection "
           f"{json.dumps(meta['projection'], sort_keys=True)}")
     print(f"  points: {seen} with a view{share}, {summary.n_without_view} without (no target)")
+    if summary.no_frames:
+        print(f"  warning: {len(summary.no_frames)} scene(s) have no frames (all poses invalid); "
+              f"their points have no feature: {', '.join(summary.no_frames[:5])}",
+              file=sys.stderr)
     for name, err in summary.failed:
         print(f"  FAILED {name}: {err}", file=sys.stderr)
     if args.json:

@@ -19,6 +19,7 @@ system every Ray worker sees.
 from __future__ import annotations
 
 import json
+import logging
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -29,6 +30,7 @@ from logosp.data.store import SceneStore
 from logosp.distributed.scenes import map_scenes
 from logosp.exceptions import InputError
 from logosp.features.extract import (
+    SceneFeatures,
     _check_settings,
     dataset_settings,
     encoder_settings,
@@ -41,6 +43,8 @@ __all__ = ["FEATURE_KEYS", "FeatureJobSummary", "extract_store_features", "featu
 #: The per-scene arrays written, in write order (the last one marks the scene done).
 FEATURE_KEYS = ("features", "feature_views", "feature_mask")
 _FORMAT = 1
+
+log = logging.getLogger("logosp.features")
 
 # One encoder per worker process and spec: a DINOv2 checkpoint is read once per worker,
 # not once per scene.
@@ -57,6 +61,8 @@ class FeatureJobSummary:
         Scenes projected now, and scenes already done with the same settings.
     failed : list of (str, str)
         Scene name and one-line error.
+    no_frames : list of str
+        Computed scenes that have no frames (all poses invalid): all their points unseen.
     n_points, n_with_view : int
         Points of the finished scenes, and those of them with at least one view.
     meta : dict
@@ -68,6 +74,7 @@ class FeatureJobSummary:
     computed: list = field(default_factory=list)
     skipped: list = field(default_factory=list)
     failed: list = field(default_factory=list)
+    no_frames: list = field(default_factory=list)
     n_points: int = 0
     n_with_view: int = 0
     meta: dict = field(default_factory=dict)
@@ -79,7 +86,8 @@ class FeatureJobSummary:
 
     def to_dict(self) -> dict:
         return {"computed": self.computed, "skipped": self.skipped,
-                "failed": [list(f) for f in self.failed], "n_points": self.n_points,
+                "failed": [list(f) for f in self.failed], "no_frames": self.no_frames,
+                "n_points": self.n_points,
                 "n_with_view": self.n_with_view, "n_without_view": self.n_without_view,
                 "meta": self.meta, "per_scene": self.per_scene}
 
@@ -122,7 +130,18 @@ class _SceneTask:
             return {"status": "skipped", "n_points": int(views.shape[0]),
                     "n_with_view": int((views > 0).sum()), "seconds": 0.0}
         scene = store.load(name, frames=True)
-        res = extract_scene_features(scene, _encoder(self.spec), **self.extract_kwargs)
+        encoder = _encoder(self.spec)
+        if not scene.frames[::self.extract_kwargs["frame_stride"]]:
+            # A scene kept without frames (all its poses invalid): every point is unseen,
+            # exactly as a scene whose frames see none of it, so training and grouping
+            # skip its points instead of the whole job failing here.
+            log.warning("scene %r has no frames: its %d points get no feature (unseen)",
+                        name, scene.n_points)
+            res = SceneFeatures(features=np.zeros((scene.n_points, int(encoder.dim)), np.float32),
+                                n_views=np.zeros(scene.n_points, np.int32),
+                                mask=np.zeros(scene.n_points, bool), n_frames=0)
+        else:
+            res = extract_scene_features(scene, encoder, **self.extract_kwargs)
         feats = res.features.astype(np.float16)
         if not np.all(np.isfinite(feats)):
             raise InputError(f"scene {name!r}: features exceed the float16 range (max |x| = "
@@ -132,7 +151,8 @@ class _SceneTask:
         store.write_array(name, "features", feats, meta=self.meta)
         store.write_array(name, "feature_views", res.n_views.astype(np.int32), meta=self.meta)
         store.write_array(name, "feature_mask", res.mask, meta=self.meta)
-        return {"status": "computed", "n_points": int(res.mask.shape[0]),
+        return {"status": "computed" if res.n_frames else "no_frames",
+                "n_points": int(res.mask.shape[0]),
                 "n_with_view": int(res.mask.sum()), "seconds": time.perf_counter() - t0}
 
 
@@ -243,7 +263,9 @@ def extract_store_features(store, *, encoder: str = "dinov2", weights=None,
             summary.failed.append((r.item, r.error))
             continue
         v = r.value
-        (summary.computed if v["status"] == "computed" else summary.skipped).append(r.item)
+        (summary.skipped if v["status"] == "skipped" else summary.computed).append(r.item)
+        if v["status"] == "no_frames":
+            summary.no_frames.append(r.item)
         summary.n_points += v["n_points"]
         summary.n_with_view += v["n_with_view"]
         summary.per_scene[r.item] = v

@@ -60,6 +60,7 @@ from logosp.grouping.laplacian import (
     trivial_eigenvectors,
 )
 from logosp.utils import check_random_state, derive_seed
+from logosp.utils.memory import check_memory
 
 __all__ = ["GROUPER_PRESETS", "GFTGrouper", "GrouperParameterError"]
 
@@ -468,6 +469,11 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                     f"max_graph_size: {n_graph} graph rows are fewer than "
                     f"n_classes={self.n_classes}")
             t = _stage(timings, "subsample", t)
+            if solver == "eigh":  # the S x S matrix, then eigh's S x S vectors and workspace
+                check_memory(3.0 * n_graph ** 2 * wdtype.itemsize,
+                             what=f"the dense {n_graph} x {n_graph} {wdtype} graph and its eigh",
+                             fix="set max_graph_size (logosp config: --set grouper.max_nodes="
+                                 "30000) or use affinity='knn' (--set grouper.affinity=knn)")
             U, lam, n_comp, used_solver, trivial_energy, t = self._spectrum(
                 Fg, gamma, solver, n_patterns, eig_rng, timings, t)
             # Frequency features: one row per pattern (authors: eigvectors.T @ feats).

@@ -160,6 +160,12 @@ def _augmentation(spec: TrainSpec, phase: str) -> Augmentation:
 
 def load_distill_items(store: SceneStore, names: Sequence[str]) -> list:
     """Distillation items (points, projected targets, view mask) of ``names``."""
+    from logosp.utils.memory import check_memory
+
+    shapes = [store.array_shape(n, "features") for n in names]  # footers only: nothing read
+    check_memory(sum(int(np.prod(sh)) * dt.itemsize + sh[0] * 17 for sh, dt in shapes),
+                 what=f"the distillation targets of {len(names)} scenes (points x feature dim)",
+                 fix="train on fewer scenes per worker (more Ray Train workers or nodes)")
     items = []
     for n in names:
         s = store.load(n, frames=False)
