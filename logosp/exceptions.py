@@ -10,6 +10,7 @@ __all__ = [
     "CorruptFileError",
     "ConfigError",
     "MemoryLimitError",
+    "WriteError",
     "ConvergenceWarning",
 ]
 
@@ -38,6 +39,11 @@ class MemoryLimitError(LogospError, MemoryError):
 
     The message names the size needed, the memory available and the setting to change.
     """
+
+
+class WriteError(LogospError, OSError):
+    """Writing a file failed (disk full, permissions, ...); the previous version of the file
+    (or of the scene) is left as it was, and the message says so."""
 
 
 class ConvergenceWarning(UserWarning):

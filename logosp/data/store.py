@@ -19,9 +19,14 @@ the file when it is truncated or unreadable.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
+import os
+import re
 import shutil
+import uuid
 from pathlib import Path
 from typing import Iterable, Optional
 
@@ -30,7 +35,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from logosp.data.scene import Frame, Scene
-from logosp.exceptions import CorruptFileError, InputError
+from logosp.exceptions import CorruptFileError, InputError, LogospError, WriteError
 from logosp.utils.atomic import atomic_path, atomic_write_text
 
 __all__ = ["SceneStore", "STORE_FORMAT_VERSION"]
@@ -160,10 +165,26 @@ class SceneStore:
 
     def set_attrs(self, **attrs) -> None:
         """Merge ``attrs`` (JSON-serialisable) into ``store.json`` atomically."""
-        merged = self.attrs
-        merged.update(attrs)
-        atomic_write_text(self.path / "store.json", _canonical(
-            {"format": "logosp-store", "version": STORE_FORMAT_VERSION, "attrs": merged}))
+        with self._lock(self.path / ".store.lock"):  # read-modify-write: one process at a time
+            merged = self.attrs
+            merged.update(attrs)
+            atomic_write_text(self.path / "store.json", _canonical(
+                {"format": "logosp-store", "version": STORE_FORMAT_VERSION, "attrs": merged}))
+
+    @staticmethod
+    @contextlib.contextmanager
+    def _lock(path: Path):
+        """An exclusive ``flock`` on ``path`` (created): writers of one scene, or of
+        ``store.json``, from any process on this machine take turns. (``flock`` is per host
+        on most network file systems: stores shared by several nodes rely on every scene
+        being written by one task at a time, which the jobs guarantee.)"""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "a+b") as fh:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
 
     # ------------------------------------------------------------------------- scenes
     def _dir(self, name: str) -> Path:
@@ -190,7 +211,9 @@ class SceneStore:
         root = self.path / "scenes"
         if not root.is_dir():
             return []
-        return sorted(p.parent.name for p in root.glob(f"*/{_MARKER}"))
+        # Dot-folders are scenes being written (or left by a killed writer): not scenes.
+        return sorted(p.parent.name for p in root.glob(f"*/{_MARKER}")
+                      if not p.parent.name.startswith("."))
 
     def __len__(self) -> int:
         return len(self.names())
@@ -201,16 +224,51 @@ class SceneStore:
     def write(self, scene: Scene) -> None:
         """Write ``scene`` (points, labels, normals, frames) atomically, replacing any
         previous version. Per-scene arrays of a replaced scene are removed, since they
-        described the old points."""
+        described the old points.
+
+        The scene is written whole into a hidden sibling folder, then swapped in by two
+        renames, under a per-scene lock: two processes writing one scene take turns (the
+        second replaces the first's complete version), a killed writer leaves only a hidden
+        folder (removed by the next writer), and a failed write (disk full) leaves the
+        previous version in place.
+
+        Raises
+        ------
+        WriteError
+            The scene could not be written (the message says the store keeps its previous
+            version of it).
+        """
         if not isinstance(scene, Scene):
             raise InputError(f"scene: expected a logosp.data.Scene, got {type(scene).__name__}")
-        d = self._dir(scene.name)
-        if d.exists():
-            # Remove the marker first: a crash from here on leaves an incomplete scene,
-            # which has() reports as missing, never a mix of old and new shards.
-            (d / _MARKER).unlink(missing_ok=True)
-            shutil.rmtree(d)
-        d.mkdir(parents=True, exist_ok=True)
+        final = self._dir(scene.name)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        with self._lock(final.parent / f".{scene.name}.lock"):
+            own = re.compile(rf"\.{re.escape(scene.name)}\.[0-9a-f]{{8}}\.tmp")
+            for stale in final.parent.glob(f".{scene.name}.*.tmp"):
+                if own.fullmatch(stale.name):  # a killed writer's (we hold the lock)
+                    shutil.rmtree(stale, ignore_errors=True)
+            tmp = final.parent / f".{scene.name}.{uuid.uuid4().hex[:8]}.tmp"
+            try:
+                tmp.mkdir()
+                self._write_scene_files(scene, tmp)
+                if final.exists():
+                    old = final.parent / f".{scene.name}.{uuid.uuid4().hex[:8]}.tmp"
+                    os.rename(final, old)   # between the renames has() is False: redo,
+                    os.rename(tmp, final)   # never a mix of old and new shards
+                    shutil.rmtree(old, ignore_errors=True)
+                else:
+                    os.rename(tmp, final)
+            except OSError as exc:
+                shutil.rmtree(tmp, ignore_errors=True)
+                if isinstance(exc, LogospError) and not isinstance(exc, WriteError):
+                    raise
+                kept = ("the store keeps its previous version of it" if (final / _MARKER).is_file()
+                        else "it is not in the store")
+                cause = exc.__cause__ if isinstance(exc, WriteError) and exc.__cause__ else exc
+                raise WriteError(f"{self.path}: cannot write scene {scene.name!r} "
+                                 f"({getattr(cause, 'strerror', None) or cause}); {kept}") from exc
+
+    def _write_scene_files(self, scene: Scene, d: Path) -> None:
 
         cols = {"x": scene.xyz[:, 0], "y": scene.xyz[:, 1], "z": scene.xyz[:, 2],
                 "r": scene.rgb[:, 0], "g": scene.rgb[:, 1], "b": scene.rgb[:, 2]}
@@ -242,11 +300,11 @@ class SceneStore:
                                      pa.list_(pa.float64(), 16)),
         })
         _write_table(d / "frames.parquet", ftable)
-        self._write_marker(scene.name, n_points=scene.n_points, n_frames=len(frames))
+        self._write_marker(scene.name, d, n_points=scene.n_points, n_frames=len(frames))
 
-    def _write_marker(self, name: str, **fields) -> None:
-        d = self._dir(name)
-        old = self._marker(name) or {}
+    def _write_marker(self, name: str, d: Optional[Path] = None, **fields) -> None:
+        d = self._dir(name) if d is None else d
+        old = (self._marker(name) or {}) if d == self._dir(name) else {}
         files = {}
         for shard in ("points.parquet", "frames.parquet"):
             p = d / shard

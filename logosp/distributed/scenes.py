@@ -56,7 +56,7 @@ def _call(fn, item):
 
 def map_scenes(fn: Callable[[Any], Any], items: Iterable[Any], *, num_workers: int = 1,
                desc: str = "", use_ray: bool = True, num_cpus_per_task: float = 1.0,
-               max_retries: int = 0, num_gpus_per_task: float = 0.0) -> list:
+               max_retries: int = 3, num_gpus_per_task: float = 0.0) -> list:
     """Run ``fn(item)`` for every item and collect :class:`TaskResult`\\ s in input order.
 
     Parameters
@@ -74,9 +74,10 @@ def map_scenes(fn: Callable[[Any], Any], items: Iterable[Any], *, num_workers: i
         False runs in this process, one item after another (no Ray needed).
     num_cpus_per_task : float, default=1.0
         Ray CPU request per task.
-    max_retries : int, default=0
-        Ray retries of a task whose worker process died (e.g. killed). Exceptions raised by
-        ``fn`` are not retried: they are reported.
+    max_retries : int, default=3
+        Ray retries of a task whose worker process died (killed, node lost; Ray's own
+        default). Safe because every per-scene write is atomic and a rerun of a scene gives
+        the same bytes. Exceptions raised by ``fn`` are not retried: they are reported.
     num_gpus_per_task : float, default=0.0
         Ray GPU request per task (e.g. 0.5 runs two encoder tasks per GPU).
 

@@ -37,8 +37,8 @@ def train_loop_per_worker(config: dict) -> None:
 
 
 def _run_ray_phase(spec: TrainSpec, phase: str, r: int, num_workers: int, use_gpu: bool,
-                   show_progress: bool) -> None:
-    from ray.train import RunConfig, ScalingConfig
+                   show_progress: bool, max_failures: int = 3) -> None:
+    from ray.train import FailureConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchConfig, TorchTrainer
 
     trainer = TorchTrainer(
@@ -47,8 +47,11 @@ def _run_ray_phase(spec: TrainSpec, phase: str, r: int, num_workers: int, use_gp
                            "show_progress": show_progress},
         scaling_config=ScalingConfig(num_workers=num_workers, use_gpu=use_gpu),
         torch_config=TorchConfig(backend="nccl" if use_gpu else "gloo"),
+        # A worker that dies (killed, node lost) restarts the group, which resumes from the
+        # epoch checkpoint rank 0 writes in run_dir: the same result as an uninterrupted run.
         run_config=RunConfig(name=f"{phase}-r{r}-{int(time.time())}",
-                             storage_path=str(Path(spec.run_dir).resolve() / "ray_train")),
+                             storage_path=str(Path(spec.run_dir).resolve() / "ray_train"),
+                             failure_config=FailureConfig(max_failures=max_failures)),
     )
     try:
         trainer.fit()
@@ -78,7 +81,7 @@ def _position(spec: TrainSpec) -> tuple:
 
 
 def fit(spec: TrainSpec, *, num_workers: int = 0, resume: bool = False, use_gpu: bool = False,
-        log: Callable = print, show_progress: bool = True) -> dict:
+        log: Callable = print, show_progress: bool = True, max_failures: int = 3) -> dict:
     """Run (or resume) the whole training plan.
 
     Parameters
@@ -91,6 +94,9 @@ def fit(spec: TrainSpec, *, num_workers: int = 0, resume: bool = False, use_gpu:
         Continue from ``run_dir``'s checkpoint. Without it an existing checkpoint is an error
         (a run is never silently overwritten or mixed).
     use_gpu : bool, default=False
+    max_failures : int, default=3
+        Ray Train restarts of a phase whose worker died (``FailureConfig``); each restart
+        resumes from the last epoch checkpoint. The pseudo-label task is retried as often.
 
     Returns
     -------
@@ -115,7 +121,7 @@ def fit(spec: TrainSpec, *, num_workers: int = 0, resume: bool = False, use_gpu:
         from logosp.distributed.scenes import init_ray
 
         init_ray()
-        pseudo_task = ray.remote(num_cpus=1, max_retries=1)(make_pseudo_labels)
+        pseudo_task = ray.remote(num_cpus=1, max_retries=max_failures)(make_pseudo_labels)
     seconds, infos = {}, {}
     for i, (phase, r) in enumerate(phases):
         if phase == "segment":
@@ -134,7 +140,7 @@ def fit(spec: TrainSpec, *, num_workers: int = 0, resume: bool = False, use_gpu:
             continue
         t = time.time()
         if use_ray:
-            _run_ray_phase(spec, phase, r, num_workers, use_gpu, show_progress)
+            _run_ray_phase(spec, phase, r, num_workers, use_gpu, show_progress, max_failures)
         else:
             run_phase(spec, phase, r, show_progress=show_progress)
         seconds[f"{phase}" + (f"_r{r}" if r >= 0 else "")] = round(time.time() - t, 2)

@@ -12,6 +12,8 @@ import uuid
 from pathlib import Path
 from typing import Iterator
 
+from logosp.exceptions import LogospError, WriteError
+
 __all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text"]
 
 
@@ -29,6 +31,12 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     tmp : Path
         Where the caller writes. On an exception the temporary file is removed and
         ``path`` is left untouched.
+
+    Raises
+    ------
+    WriteError
+        An ``OSError`` while writing or renaming (e.g. ``ENOSPC``, disk full); ``path`` keeps
+        its previous content.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -41,6 +49,12 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
             with open(tmp, "rb") as fh:
                 os.fsync(fh.fileno())
         os.replace(tmp, path)
+    except OSError as exc:
+        if isinstance(exc, LogospError):
+            raise
+        # Disk full, read-only or vanished folder: the final name was never touched.
+        kept = "the previous version is unchanged" if path.exists() else "nothing was written"
+        raise WriteError(f"{path}: write failed ({exc.strerror or exc}); {kept}") from exc
     finally:
         if tmp.exists():
             tmp.unlink()

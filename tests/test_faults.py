@@ -1,0 +1,347 @@
+"""Faults survived, nothing lost: killed Ray workers are retried, two writers of one store
+take turns, a failed write keeps the previous state, a killed driver resumes.
+
+The processes killed here are always descendants of a driver this test started (found
+through ``/proc``), never anything else on the machine.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from logosp.data._export import scannet_sample_to_raw
+from logosp.data.readers import get_reader
+from logosp.data.store import SceneStore
+from logosp.distributed.prepare import prepare_dataset
+from logosp.exceptions import WriteError
+
+REPO = Path(__file__).resolve().parents[1]
+SCENES = [f"scene{i:04d}_00" for i in range(3)]
+
+
+def _env(tmp_path) -> dict:
+    """A driver that starts its own local Ray (never a shared cluster) with this checkout."""
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    env.update(PYTHONPATH=str(REPO), LOGOSP_NO_PROGRESS="1",
+               RAY_TMPDIR=os.environ.get("RAY_TMPDIR", "/tmp/ray-logosp-tests"))
+    return env
+
+
+def _descendants(pid: int) -> list:
+    """(pid, cmdline) of every live descendant of ``pid``, from /proc."""
+    parent = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+                parent[int(d.name)] = int(stat.rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+    out, frontier = [], {pid}
+    while frontier:
+        kids = {p for p, pp in parent.items() if pp in frontier}
+        for k in kids:
+            try:
+                cmd = (Path("/proc") / str(k) / "cmdline").read_bytes().replace(b"\0", b" ")
+            except OSError:
+                continue
+            out.append((k, cmd.decode(errors="replace").strip()))
+        frontier = kids
+    return out
+
+
+def _kill_first(driver: subprocess.Popen, prefix: str, timeout: float = 300) -> int:
+    """SIGKILL the first descendant of ``driver`` whose process title starts with ``prefix``
+    (Ray titles a worker ``ray::<task>`` while it runs one); return its pid."""
+    deadline = time.time() + timeout
+    while time.time() < deadline and driver.poll() is None:
+        for pid, cmd in _descendants(driver.pid):
+            if cmd.startswith(prefix):
+                os.kill(pid, signal.SIGKILL)
+                return pid
+        time.sleep(0.1)
+    raise AssertionError(f"no {prefix!r} process appeared under the driver "
+                         f"(driver exit {driver.poll()})")
+
+
+def _store_bytes(store: Path) -> dict:
+    """Every file of the store's scenes (lock files are empty and equal)."""
+    return {str(p.relative_to(store)): p.read_bytes()
+            for p in sorted((store / "scenes").rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def raw_root(shared_data, tmp_path_factory):
+    root = tmp_path_factory.mktemp("faults_raw")
+    s = shared_data / "scannet"
+    scannet_sample_to_raw(s / "scene0000_00", s / "scannetv2-labels.combined.tsv", root, SCENES)
+    return root
+
+
+@pytest.fixture(scope="module")
+def reference(raw_root, tmp_path_factory):
+    out = tmp_path_factory.mktemp("faults_ref") / "store"
+    prepare_dataset(get_reader("scannet", raw_root, "raw"), out, use_ray=False)
+    return out
+
+
+def _prepare_cmd(raw_root, out, *extra):
+    return [sys.executable, "-m", "logosp", "prepare", "scannet", "--root", str(raw_root),
+            "--out", str(out), *extra]
+
+
+# ---------------------------------------------------------------- two writers, one store
+def test_two_prepare_processes_on_one_store(raw_root, reference, tmp_path):
+    """Both rewrite every scene at once (--overwrite): the per-scene lock makes them take
+    turns, so the store ends complete and equal byte for byte to a single run."""
+    out = tmp_path / "store"
+    cmd = _prepare_cmd(raw_root, out, "--no-ray", "--overwrite")
+    procs = [subprocess.Popen(cmd, env=_env(tmp_path), stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    results = [p.communicate(timeout=600) for p in procs]
+    for p, (so, se) in zip(procs, results):
+        assert p.returncode == 0, se[-2000:]
+    assert SceneStore(out).names() == SCENES
+    assert _store_bytes(out) == _store_bytes(reference)
+    assert not [p for p in (out / "scenes").iterdir() if p.name.endswith(".tmp")]
+
+
+def test_interleaved_writers_in_threads_never_expose_a_mix(tmp_path):
+    """Many writers of one scene with different contents: every read sees one whole version."""
+    import threading
+
+    from logosp.data import Scene
+
+    store = SceneStore(tmp_path / "s")
+    versions = [Scene("s0", np.full((2000, 3), v, np.float32), np.full((2000, 3), v, np.uint8),
+                      labels=np.full(2000, v, np.int64)) for v in range(4)]
+    errors = []
+
+    def writer(v):
+        try:
+            for _ in range(5):
+                store.write(versions[v])
+        except Exception as exc:  # noqa: BLE001 - collected and asserted empty
+            errors.append(exc)
+
+    threads = [threading.Thread(target=writer, args=(v,)) for v in range(4)]
+    for t in threads:
+        t.start()
+    seen = set()
+    while any(t.is_alive() for t in threads):
+        if store.has("s0"):
+            try:
+                s = store.load("s0", frames=False)
+            except Exception:  # noqa: BLE001 - swapped away between has() and load()
+                continue
+            v = int(s.xyz[0, 0])
+            assert (s.xyz == v).all() and (s.rgb == v).all() and (s.labels == v).all()
+            seen.add(v)
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    assert store.names() == ["s0"] and int(store.load("s0").xyz[0, 0]) in range(4)
+
+
+# ----------------------------------------------------------------------- disk full
+def test_disk_full_keeps_the_previous_scene(raw_root, tmp_path, monkeypatch):
+    import pyarrow.parquet as pq
+
+    from logosp.data import store as store_mod
+
+    reader = get_reader("scannet", raw_root, "raw", load_frames=False)
+    store = SceneStore(tmp_path / "s")
+    old = reader.read(SCENES[0])
+    store.write(old)
+    before = _store_bytes(store.path)
+    real = pq.write_table
+    calls = {"n": 0}
+
+    def full(table, where, **kw):
+        calls["n"] += 1
+        if calls["n"] == 2:  # the frames shard of the new version: the disk fills up
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real(table, where, **kw)
+
+    monkeypatch.setattr(store_mod.pq, "write_table", full)
+    new = reader.read(SCENES[1])
+    new.name = SCENES[0]
+    with pytest.raises(WriteError) as err:
+        store.write(new)
+    msg = str(err.value)
+    assert "No space left on device" in msg and "keeps its previous version" in msg
+    assert SCENES[0] in msg and "\n" not in msg
+    monkeypatch.setattr(store_mod.pq, "write_table", real)
+    assert _store_bytes(store.path) == before  # nothing half-written, nothing lost
+    np.testing.assert_array_equal(store.load(SCENES[0]).xyz, old.xyz)
+
+    # A per-scene array: the previous array stays readable, the message says so.
+    store.write_array(SCENES[0], "superpoints", np.zeros(old.n_points, np.int64))
+    monkeypatch.setattr(store_mod.pq, "write_table",
+                        lambda *a, **k: (_ for _ in ()).throw(OSError(errno.ENOSPC, "No space left on device")))
+    with pytest.raises(WriteError, match="previous version is unchanged"):
+        store.write_array(SCENES[0], "superpoints", np.ones(old.n_points, np.int64))
+    monkeypatch.setattr(store_mod.pq, "write_table", real)
+    assert not store.load_array(SCENES[0], "superpoints").any()
+
+
+def test_disk_full_through_the_cli(raw_root, tmp_path):
+    """``logosp prepare`` into a tiny full file system (a 1 MiB tmpfs is not available to
+    an unprivileged test; RLIMIT_FSIZE gives the same ENOSPC-like failure: EFBIG)."""
+    out = tmp_path / "store"
+    code = ("import resource, sys; resource.setrlimit(resource.RLIMIT_FSIZE, (200000, 200000));"
+            "import signal; signal.signal(signal.SIGXFSZ, signal.SIG_IGN);"
+            "from logosp.cli import main; sys.exit(main(sys.argv[1:]))")
+    res = subprocess.run([sys.executable, "-c", code, *_prepare_cmd(raw_root, out, "--no-ray",
+                                                                     "--no-frames")[3:]],
+                         env=_env(tmp_path), capture_output=True, text=True, timeout=300)
+    assert res.returncode == 1, res.stderr[-2000:]
+    assert "cannot write scene" in res.stdout + res.stderr and "Traceback" not in res.stderr
+    assert SceneStore(out).names() == []  # nothing half-written is listed as a scene
+
+
+# ----------------------------------------------------------------- killed Ray workers
+@pytest.mark.slow
+def test_killed_ray_task_worker_during_prepare_is_retried(raw_root, reference, tmp_path):
+    out = tmp_path / "store"
+    summary = tmp_path / "summary.json"
+    proc = subprocess.Popen(_prepare_cmd(raw_root, out, "--workers", "2", "--json", str(summary)),
+                            env=_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        _kill_first(proc, "ray::_call")
+        so, se = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, se[-3000:]
+    s = json.loads(summary.read_text())
+    assert s["n_failed"] == 0 and s["n_written"] == len(SCENES)
+    assert _store_bytes(out) == _store_bytes(reference)
+
+
+# ------------------------------------------------------------------------ training
+TINY = ["--scenes", "3", "--val-scenes", "1", "--points", "5000", "--frames", "4",
+        "--image-size", "60x80", "--set", "distill.epochs=3",
+        "--set", "growing.rounds=2", "--set", "growing.epochs_per_round=1",
+        "--set", "segment.epochs=2",
+        "--set", "growing.m_first=12", "--set", "growing.m_last=8",
+        "--set", "grouper.n_groups=12", "--set", "distill.batch_size=2",
+        "--set", "segment.batch_size=2"]
+METRIC_KEYS = ("OA", "mAcc", "mIoU", "per_class_iou")
+
+
+def _demo_cmd(out, *extra):
+    return [sys.executable, str(REPO / "jobs/demo.py"), "--out", str(out), *TINY, *extra]
+
+
+@pytest.fixture(scope="module")
+def demo_ref(tmp_path_factory):
+    """An uninterrupted tiny demo, trained in this process (no Ray)."""
+    out = tmp_path_factory.mktemp("demo_ref") / "run"
+    res = subprocess.run(_demo_cmd(out), env=_env(out), capture_output=True, text=True,
+                         timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return out, json.loads((out / "metrics.json").read_text())
+
+
+def _same_metrics(got: dict, want: dict) -> None:
+    for key in METRIC_KEYS:
+        assert got[key] == want[key], key
+        assert got["pseudo_labels"][key] == want["pseudo_labels"][key], key
+
+
+def _history_lines(out: Path) -> int:
+    hist = out / "train" / "history.csv"
+    return hist.read_text().count("\n") if hist.is_file() else 0
+
+
+@pytest.mark.slow
+def test_driver_killed_during_pseudo_labels_resumes_to_the_same_metrics(demo_ref, tmp_path):
+    """SIGKILL the whole run while it groups superpoints into the first pseudo-labels (after
+    the last distillation epoch, before ``pseudo_r0.npz``); ``--resume`` matches exactly."""
+    ref, want = demo_ref
+    out = tmp_path / "killed"
+    shutil.copytree(ref / "store", out / "store")  # reuse rooms/features/superpoints
+    proc = subprocess.Popen(_demo_cmd(out), env=_env(out), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    pseudo = out / "train" / "pseudo_r0.npz"
+    deadline = time.time() + 600
+    while time.time() < deadline and proc.poll() is None:
+        if _history_lines(out) >= 4:  # header + the 3 distillation epochs
+            break
+        time.sleep(0.02)
+    in_grouping = not pseudo.exists()
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert in_grouping, "pseudo-labels were already written when the run was killed"
+    assert not (out / "metrics.json").exists()
+    res = subprocess.run(_demo_cmd(out, "--resume"), env=_env(out), capture_output=True,
+                         text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "resuming" in res.stdout
+    _same_metrics(json.loads((out / "metrics.json").read_text()), want)
+
+
+@pytest.mark.slow
+def test_killed_ray_train_worker_is_restarted_to_the_same_metrics(demo_ref, tmp_path):
+    """SIGKILL the Ray Train worker in the middle of distillation: FailureConfig restarts the
+    worker group, which resumes from the epoch checkpoint; the run finishes by itself with
+    the metrics of the uninterrupted run."""
+    ref, want = demo_ref
+    out = tmp_path / "ray"
+    shutil.copytree(ref / "store", out / "store")
+    proc = subprocess.Popen(_demo_cmd(out, "--workers", "1"), env=_env(out),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.time() + 600
+        while time.time() < deadline and proc.poll() is None and _history_lines(out) < 2:
+            time.sleep(0.05)  # one distillation epoch done: the kill lands mid-phase
+        _kill_first(proc, "ray::RayTrainWorker", timeout=60)
+        log, _ = proc.communicate(timeout=900)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, log[-3000:]
+    _same_metrics(json.loads((out / "metrics.json").read_text()), want)
+
+
+# -------------------------------------------------------------------------- determinism
+@pytest.mark.slow
+def test_same_command_beside_a_busy_process_gives_the_same_metrics(demo_ref, tmp_path):
+    """The whole tiny demo again (rooms, features, superpoints, training, grouping) while
+    two processes keep the CPUs and BLAS busy: every metric equal, to the last bit
+    (timings excluded)."""
+    ref, want = demo_ref
+    burn = ("import numpy as np, time\n"
+            "a = np.random.default_rng(0).random((400, 400))\n"
+            "t = time.time()\n"
+            "while time.time() - t < 900:\n"
+            "    a = np.tanh(a @ a)\n")
+    busy = [subprocess.Popen([sys.executable, "-c", burn]) for _ in range(2)]
+    try:
+        out = tmp_path / "busy"
+        res = subprocess.run(_demo_cmd(out), env=_env(out), capture_output=True, text=True,
+                             timeout=900)
+    finally:
+        for b in busy:
+            b.kill()
+            b.wait()
+    assert res.returncode == 0, res.stderr[-3000:]
+    got = json.loads((out / "metrics.json").read_text())
+    _same_metrics(got, want)
+    for key in ("per_class_acc", "train_split", "pseudo_labels", "rounds", "baselines"):
+        assert got[key] == want[key], key
+    strip = lambda info: {k: v for k, v in info.items() if k != "timings"}  # noqa: E731
+    assert strip(got["grouper_info"]) == strip(want["grouper_info"])
