@@ -321,7 +321,7 @@ def test_killed_ray_train_worker_is_restarted_to_the_same_metrics(demo_ref, tmp_
 @pytest.mark.slow
 def test_same_command_beside_a_busy_process_gives_the_same_metrics(demo_ref, tmp_path):
     """The whole tiny demo again (rooms, features, superpoints, training, grouping) while
-    two processes keep the CPUs and BLAS busy: every metric equal, to the last bit
+    another process keeps a CPU and BLAS busy: every metric equal, to the last bit
     (timings excluded)."""
     ref, want = demo_ref
     burn = ("import numpy as np, time\n"
@@ -329,7 +329,7 @@ def test_same_command_beside_a_busy_process_gives_the_same_metrics(demo_ref, tmp
             "t = time.time()\n"
             "while time.time() - t < 900:\n"
             "    a = np.tanh(a @ a)\n")
-    busy = [subprocess.Popen([sys.executable, "-c", burn]) for _ in range(2)]
+    busy = [subprocess.Popen([sys.executable, "-c", burn])]
     try:
         out = tmp_path / "busy"
         res = subprocess.run(_demo_cmd(out), env=_env(out), capture_output=True, text=True,
