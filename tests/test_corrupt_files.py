@@ -24,13 +24,11 @@ hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-# The writers of the published layouts (moving to a testing module): imported in one place.
-from logosp.data import _export as layouts  # noqa: E402
-from logosp.data._io import write_png_uint16  # noqa: E402
 from logosp.data.readers import get_reader  # noqa: E402
 from logosp.data.scene import Frame, Scene  # noqa: E402
 from logosp.data.store import SceneStore  # noqa: E402
 from logosp.exceptions import LogospError  # noqa: E402
+from logosp.testing import layouts  # noqa: E402
 
 N_EXAMPLES = int(os.environ.get("LOGOSP_FUZZ_EXAMPLES", "40"))
 SCENE = "scene0000_00"
@@ -344,12 +342,12 @@ def test_nan_coordinates_name_the_file(dataset, tmp_path):
     root = tmp_path / "d"
     shutil.copytree(root0, root)
     if fmt == "scannet_raw":
-        from logosp.data._io import read_ply_vertices, write_ply
+        from logosp.data.io import read_ply_vertices
 
         target = next(root.rglob("*_vh_clean_2.ply"))
         xyz, rgb = read_ply_vertices(target)
         xyz[5, 1] = np.nan
-        write_ply(target, xyz, rgb)
+        layouts.write_ply(target, xyz, rgb)
     elif fmt == "s3dis_raw":
         target = next(root.rglob("Annotations/chair_1.txt"))
         lines = target.read_text().splitlines()
@@ -411,7 +409,7 @@ def test_png_depth_of_wrong_kind(shared_data, tmp_path):
     with pytest.raises(LogospError, match="16-bit") as err:
         reader.read(SCENE)
     assert str(d) in str(err.value)
-    write_png_uint16(d, np.zeros((48, 64), np.uint16))
+    layouts.write_png_uint16(d, np.zeros((48, 64), np.uint16))
     assert reader.read(SCENE).frames[0].depth.max() == 0
 
 

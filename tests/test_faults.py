@@ -20,11 +20,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from logosp.data._export import scannet_sample_to_raw
 from logosp.data.readers import get_reader
 from logosp.data.store import SceneStore
 from logosp.distributed.prepare import prepare_dataset
 from logosp.exceptions import WriteError
+from logosp.testing.layouts import scannet_sample_to_raw
 
 REPO = Path(__file__).resolve().parents[1]
 SCENES = [f"scene{i:04d}_00" for i in range(3)]

@@ -50,9 +50,9 @@ def test_dense_grouper_refuses_before_allocating(monkeypatch):
     # 3 x 1200^2 x 8 bytes = 33 MiB needed; pretend 16 MiB are free.
     monkeypatch.setenv("LOGOSP_MEMORY_LIMIT", "16M")
     g = GFTGrouper(n_classes=4, n_groups=8, random_state=0)
-    with pytest.raises(MemoryLimitError, match=r"1200 x 1200 float64.*grouper\.max_nodes") as e:
+    with pytest.raises(MemoryLimitError, match=r"1200 x 1200 float64.*grouper\.max_graph_size") as e:
         g.fit(X)
-    assert "affinity=knn" in str(e.value)
+    assert "--grouper sparse" in str(e.value)
     # The fix the message names works: a subsampled graph fits.
     g = GFTGrouper(n_classes=4, n_groups=8, random_state=0, max_graph_size=400).fit(X)
     assert g.labels_.shape == (1200,)
@@ -70,7 +70,7 @@ def test_refused_in_a_subprocess_not_killed(tmp_path):
     res = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
                          env={**os.environ, "LOGOSP_MEMORY_LIMIT": "16M"}, timeout=120)
     assert res.returncode == 1 and "MemoryLimitError" in res.stderr
-    assert "grouper.max_nodes" in res.stderr
+    assert "grouper.max_graph_size" in res.stderr
 
 
 def test_distillation_targets_checked_from_shard_footers(tmp_path, monkeypatch):

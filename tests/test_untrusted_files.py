@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import torch
 
-from logosp.data._io import SAFE_PICKLE_GLOBALS, read_pickle
+from logosp.data.io import SAFE_PICKLE_GLOBALS, read_pickle
 from logosp.data.nuscenes import NuScenesInfoReader
 from logosp.data.scannet import ScanNetToolkitReader
 from logosp.exceptions import CorruptFileError, LogospError
