@@ -231,6 +231,30 @@ def test_killed_ray_task_worker_during_prepare_is_retried(raw_root, reference, t
     assert _store_bytes(out) == _store_bytes(reference)
 
 
+@pytest.mark.slow
+def test_killed_ray_task_worker_during_superpoints_is_retried(reference, tmp_path):
+    """The same for ``logosp superpoints --workers 2``: the killed scene is recomputed and
+    every superpoint shard equals the in-process run's byte for byte."""
+    ref = tmp_path / "ref"
+    shutil.copytree(reference, ref)
+    base = [sys.executable, "-m", "logosp", "superpoints", "--dataset", "scannet"]
+    res = subprocess.run(base + ["--store", str(ref), "--no-ray"], env=_env(tmp_path),
+                         capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-2000:]
+    out = tmp_path / "killed"
+    shutil.copytree(reference, out)
+    proc = subprocess.Popen(base + ["--store", str(out), "--workers", "2"], env=_env(tmp_path),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _kill_first(proc, "ray::_call")
+        so, se = proc.communicate(timeout=900)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, se[-3000:]
+    assert _store_bytes(out) == _store_bytes(ref)
+
+
 # ------------------------------------------------------------------------ training
 TINY = ["--scenes", "3", "--val-scenes", "1", "--points", "5000", "--frames", "4",
         "--image-size", "60x80", "--set", "distill.epochs=3",
