@@ -459,3 +459,66 @@ def test_wrong_shapes_and_dtypes(shared_data, tmp_path, name, array, match):
     with pytest.raises(LogospError, match=match) as err:
         make(tmp_path).read(SCENE)
     assert str(target) in str(err.value)
+
+
+# ------------------------------------------------------- your own scans: PLY/PCD/LAS/npy
+@pytest.fixture(scope="module")
+def clouds(shared_data, tmp_path_factory):
+    """One real ScanNet room cut to 2000 points, in every format ``read_point_cloud`` reads."""
+    laspy = pytest.importorskip("laspy")
+    pypcd4 = pytest.importorskip("pypcd4")
+    vert = np.load(shared_data / "scannet" / SCENE / "vert.npy")[:N_PTS]
+    xyz, rgb = vert[:, :3].astype(np.float64), np.round(vert[:, 3:6]).astype(np.uint8)
+    root = tmp_path_factory.mktemp("clouds")
+    layouts.write_ply(root / "a.ply", xyz, rgb)
+    layouts.write_ply(root / "ascii.ply", xyz, rgb, binary=False)
+    np.save(root / "a.npy", np.column_stack([xyz, rgb]).astype(np.float32))
+    hdr = laspy.LasHeader(point_format=3, version="1.2")
+    hdr.scales = np.array([0.001, 0.001, 0.001])
+    hdr.offsets = np.zeros(3)
+    las = laspy.LasData(hdr)
+    las.x, las.y, las.z = xyz.T
+    las.red, las.green, las.blue = (rgb.astype(np.uint16) * 257).T
+    las.write(str(root / "a.las"))
+    packed = pypcd4.PointCloud.encode_rgb(rgb)
+    pc = pypcd4.PointCloud.from_xyzrgb_points(np.column_stack([xyz.astype(np.float32), packed]))
+    for enc in ("binary", "binary_compressed", "ascii"):
+        pc.save(root / f"{enc}.pcd", encoding=pypcd4.Encoding(enc))
+    return root, sorted(p.name for p in root.iterdir())
+
+
+@FUZZ
+@given(data=st.data())
+def test_damaged_point_cloud_fails_clearly_or_reads_valid(clouds, tmp_path_factory, data):
+    from logosp.data.clouds import read_point_cloud
+
+    root0, names = clouds
+    name = data.draw(st.sampled_from(names), label="file")
+    mode = data.draw(st.sampled_from(["truncate", "overwrite", "insert", "empty", "garbage"]),
+                     label="mode")
+    where = data.draw(st.floats(0.0, 1.0), label="offset")
+    junk = data.draw(st.binary(min_size=1, max_size=24), label="bytes")
+    d = tmp_path_factory.mktemp("cloud")
+    path = d / name
+    shutil.copy(root0 / name, path)
+    _damage(path, mode, where, junk)
+    old = signal.signal(signal.SIGALRM, _alarm)
+    signal.alarm(20)
+    try:
+        cloud = read_point_cloud(path)
+    except LogospError as exc:
+        msg = str(exc)
+        assert "\n" not in msg.strip(), f"{name} {mode}: error spans lines: {msg!r}"
+        assert str(path) in msg, f"{name} {mode}: error names no file: {msg!r}"
+        return
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+    n = cloud.xyz.shape[0]
+    # NaN/inf coordinates are allowed here (organised PCDs mark missing returns so; the
+    # scans reader leaves them out of the scene).
+    assert cloud.xyz.shape == (n, 3) and cloud.xyz.dtype == np.float64, name
+    if name.endswith((".las", ".npy", ".pcd", ".ply")):
+        assert n == N_PTS, f"{name} {mode}: {n} points read, {N_PTS} written"
+    if cloud.rgb is not None:
+        assert cloud.rgb.shape == (n, 3) and cloud.rgb.dtype == np.uint8

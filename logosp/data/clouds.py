@@ -290,6 +290,10 @@ def _read_las_cloud(path: Path) -> PointCloud:
         if "backend" in msg.lower() or ("laz" in msg.lower() and "decompress" in msg.lower()):
             raise InputError(f"{path}: reading LAZ needs lazrs ({msg}); {EXTRA_HINT}") from None
         raise CorruptFileError(f"{path}: cannot read LAS/LAZ ({type(exc).__name__}: {msg})") from None
+    if len(las.points) != las.header.point_count:
+        # laspy reads a truncated file's remaining points without complaint.
+        raise CorruptFileError(f"{path}: LAS header declares {las.header.point_count} points, "
+                               f"the file holds {len(las.points)}; it is truncated or damaged")
     xyz = np.stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)], axis=1).astype(np.float64)
     dims = set(las.point_format.dimension_names)
     rgb = None

@@ -90,6 +90,7 @@ def read_ply(path) -> dict:
     names = [e.name for e in ply.elements]
     if "vertex" not in names:
         raise CorruptFileError(f"{path}: PLY has no 'vertex' element (elements: {names})")
+    _check_binary_ply_size(path, ply)
     vert = ply["vertex"].data
     out = {"vertex": {p: np.asarray(vert[p]) for p in vert.dtype.names}, "faces": None}
     if "face" in names and ply["face"].count:
@@ -103,6 +104,28 @@ def read_ply(path) -> dict:
             raise CorruptFileError(f"{path}: expected triangle faces, got shape {faces.shape}")
         out["faces"] = faces
     return out
+
+
+def _check_binary_ply_size(path: Path, ply) -> None:
+    """A binary PLY of fixed-size rows has exactly header + rows x row size bytes; any other
+    size means bytes were lost or inserted, which would shift every later value silently
+    (plyfile ignores trailing data)."""
+    from plyfile import PlyListProperty
+
+    if ply.text or any(isinstance(p, PlyListProperty) for e in ply.elements
+                       for p in e.properties):
+        return
+    with open(path, "rb") as fh:
+        head = fh.read(1 << 16)
+    end = head.find(b"end_header")
+    if end < 0:
+        return
+    body_start = head.index(b"\n", end) + 1
+    need = sum(e.count * e.dtype().itemsize for e in ply.elements)
+    have = path.stat().st_size - body_start
+    if have != need:
+        raise CorruptFileError(f"{path}: binary PLY body holds {have} bytes, its header declares "
+                               f"{need}; the file is truncated or damaged")
 
 
 def read_ply_vertices(path, *, require_colors: bool = True):
