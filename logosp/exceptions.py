@@ -9,6 +9,8 @@ __all__ = [
     "InputError",
     "CorruptFileError",
     "ConfigError",
+    "MemoryLimitError",
+    "WriteError",
     "ConvergenceWarning",
 ]
 
@@ -30,6 +32,18 @@ class CorruptFileError(LogospError, OSError):
 
 class ConfigError(LogospError, ValueError):
     """A configuration, preset or command-line override is invalid."""
+
+
+class MemoryLimitError(LogospError, MemoryError):
+    """An allocation would exceed the memory available; raised before it is made.
+
+    The message names the size needed, the memory available and the setting to change.
+    """
+
+
+class WriteError(LogospError, OSError):
+    """Writing a file failed (disk full, permissions, ...); the previous version of the file
+    (or of the scene) is left as it was, and the message says so."""
 
 
 class ConvergenceWarning(UserWarning):

@@ -29,6 +29,7 @@ from logosp.training.pseudo_labels import load_pseudo_labels
 from logosp.training.schedule import round_schedule
 from logosp.training.segment import SegmentItem, balanced_class_weights, train_segmentation
 from logosp.training.spec import TrainSpec, build_model, training_hash
+from logosp.utils.memory import check_memory
 from logosp.utils.random import derive_seed
 
 __all__ = ["run_phase", "phase_settings", "load_distill_items", "load_segment_items",
@@ -83,6 +84,10 @@ def phase_settings(cfg: Config, phase: str, r: int = -1) -> dict:
 
 def load_distill_items(store: SceneStore, names: Sequence[str]) -> list:
     """Distillation items (points, projected targets, view mask) of ``names``."""
+    shapes = [store.array_shape(n, "features") for n in names]  # footers only: nothing read
+    check_memory(sum(int(np.prod(sh)) * dt.itemsize + sh[0] * 17 for sh, dt in shapes),
+                 what=f"the distillation targets of {len(names)} scenes (points x feature dim)",
+                 fix="train on fewer scenes per worker (more Ray Train workers or nodes)")
     items = []
     for n in names:
         s = store.load(n, frames=False)
