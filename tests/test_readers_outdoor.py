@@ -19,6 +19,7 @@ from logosp.data.nuscenes import (
     NuScenesInfoReader,
     NuScenesReader,
     nuscenes_labels,
+    nuscenes_split_scenes,
 )
 from logosp.data.semantickitti import (
     SEMANTICKITTI_LEARNING_MAP,
@@ -315,14 +316,47 @@ def test_nuscenes_missing_camera_image(nusc_copy):
 
 def test_nuscenes_missing_table_and_split(nusc_copy):
     root, tok = nusc_copy
-    with pytest.raises(InputError, match="splits/train.txt"):
-        NuScenesReader(root).scene_ids("train")
+    # A v1.0-mini tree: train/val are the official mini_train/mini_val, no file needed.
+    r = NuScenesReader(root)
+    assert r.scene_ids("train") == [tok] and r.scene_ids("val") == []
+    with pytest.raises(InputError, match="v1.0-mini has no test scenes"):
+        r.scene_ids("test")
     (root / "splits").mkdir()
-    (root / "splits/train.txt").write_text("scene-0553\n")
-    assert NuScenesReader(root).scene_ids("train") == [tok]
+    (root / "splits/val.txt").write_text("scene-0553\n")  # the user's own list wins
+    assert NuScenesReader(root).scene_ids("val") == [tok]
     (root / "v1.0-mini/ego_pose.json").unlink()
     with pytest.raises(InputError, match=r"ego_pose\.json: missing nuScenes table"):
         NuScenesReader(root).scene_ids()
+
+
+def test_nuscenes_official_split_lists():
+    """The shipped lists are nuscenes-devkit's: 700 train, 150 val, 150 test scenes, unique,
+    pairwise disjoint, and the mini splits are drawn from trainval."""
+    train, val, test = (nuscenes_split_scenes(s) for s in ("train", "val", "test"))
+    assert (len(train), len(val), len(test)) == (700, 150, 150)
+    assert len(set(train)) == 700 and len(set(val)) == 150 and len(set(test)) == 150
+    assert not set(train) & set(val) and not set(train) & set(test) and not set(val) & set(test)
+    assert all(n.startswith("scene-") and len(n) == 10 for n in train + val + test)
+    mini = set(nuscenes_split_scenes("mini_train")) | set(nuscenes_split_scenes("mini_val"))
+    assert len(mini) == 10 and mini <= set(train) | set(val)
+    # Spot checks against the devkit's file: first and last names of each list.
+    assert (train[0], train[-1], val[0], val[-1]) == ("scene-0001", "scene-1110", "scene-0003",
+                                                      "scene-1073")
+    with pytest.raises(InputError, match="split"):
+        nuscenes_split_scenes("bogus")
+
+
+def test_nuscenes_trainval_uses_shipped_lists(nusc_copy):
+    root, tok = nusc_copy
+    (root / "v1.0-mini").rename(root / "v1.0-trainval")
+    r = NuScenesReader(root)
+    assert r.version == "v1.0-trainval"
+    # scene-0553 is a val scene of the official trainval lists (a mini_train one in mini).
+    assert r.scene_ids("val") == [tok] and r.scene_ids("train") == []
+    shutil.copytree(root / "v1.0-trainval", root / "v1.0-mini")
+    with pytest.raises(InputError, match=r"v1.0-mini', 'v1.0-trainval'.*--version"):
+        NuScenesReader(root)
+    assert NuScenesReader(root, version="v1.0-mini").scene_ids("train") == [tok]
 
 
 def test_nuscenes_info_bad_lidar2cam(nusc_demo, tmp_path):

@@ -49,6 +49,7 @@ __all__ = [
     "NUSCENES_GENERAL_TO_16",
     "NUSCENES_CAMERAS",
     "nuscenes_labels",
+    "nuscenes_split_scenes",
 ]
 
 log = logging.getLogger("logosp.data")
@@ -102,6 +103,38 @@ _MINI_SPLITS = {
                    "scene-1077", "scene-1094", "scene-1100"),
     "mini_val": ("scene-0103", "scene-0916"),
 }
+
+
+def nuscenes_split_scenes(split: str) -> tuple:
+    """Scene names of an official nuScenes split.
+
+    Parameters
+    ----------
+    split : {"train", "val", "test", "mini_train", "mini_val"}
+        ``train``/``val`` (700/150 scenes of v1.0-trainval) and ``test`` (150 scenes of
+        v1.0-test) are the lists of nuscenes-devkit's ``nuscenes/utils/splits.py``
+        (``train`` = ``train_detect`` + ``train_track``), shipped as
+        ``logosp/data/splits/nuscenes_<split>.txt``.
+
+    Returns
+    -------
+    names : tuple of str
+        Sorted scene names such as ``"scene-0001"``.
+
+    Examples
+    --------
+    >>> len(nuscenes_split_scenes("train")), len(nuscenes_split_scenes("val"))
+    (700, 150)
+    """
+    if split in _MINI_SPLITS:
+        return tuple(sorted(_MINI_SPLITS[split]))
+    if split not in ("train", "val", "test"):
+        raise InputError(f"split: expected train, val, test, mini_train or mini_val, got "
+                         f"{split!r}")
+    from importlib.resources import files
+
+    text = files("logosp.data").joinpath("splits", f"nuscenes_{split}.txt").read_text()
+    return tuple(sorted(text.split()))
 
 
 def _lut_from_names(names) -> np.ndarray:
@@ -228,9 +261,12 @@ class NuScenesReader:
 
     Notes
     -----
-    Splits: ``all`` (every sample of ``version``), ``mini_train``/``mini_val`` (official mini
-    splits), and ``train``/``val``/``test`` from ``nuscenes-devkit``'s official lists when that
-    package is importable, else from ``ROOT/splits/<split>.txt`` (one scene name per line).
+    Splits: ``all`` (every sample of ``version``), ``mini_train``/``mini_val`` (the official
+    mini splits), and ``train``/``val``/``test``: on a v1.0-mini tree ``train``/``val`` are
+    ``mini_train``/``mini_val``; on the others they are the official 700/150/150 scene lists
+    of nuscenes-devkit, shipped with logosp (:func:`nuscenes_split_scenes`; no devkit
+    needed). A file ``ROOT/splits/<split>.txt`` (one scene name per line) replaces the
+    official list of that split.
     """
 
     dataset = "nuscenes"
@@ -246,7 +282,8 @@ class NuScenesReader:
             found = sorted(p.name for p in self.root.glob("v1.0-*") if (p / "sample.json").is_file())
             if len(found) != 1:
                 raise InputError(f"{self.root}: expected exactly one nuScenes table folder "
-                                 f"v1.0-*/sample.json, found {found or 'none'}; pass version=")
+                                 f"v1.0-*/sample.json, found {found or 'none'}; pass version= (the "
+                                 "jobs' --version)")
             version = found[0]
         self.version = version
         self.max_distance = _check_distance(max_distance)
@@ -337,15 +374,14 @@ class NuScenesReader:
             return set(_MINI_SPLITS[split])
         if split in ("train", "val", "test"):
             listing = self.root / "splits" / f"{split}.txt"
-            if listing.is_file():
+            if listing.is_file():  # the user's own scene list wins
                 return set(listing.read_text().split())
-            try:
-                from nuscenes.utils.splits import create_splits_scenes
-            except ImportError:
-                raise InputError(f"{listing}: missing scene list of split {split!r}; install "
-                                 "nuscenes-devkit (official lists) or write one scene name per "
-                                 "line there, or use split='all'") from None
-            return set(create_splits_scenes()[split])
+            if self.version == "v1.0-mini":
+                if split == "test":
+                    raise InputError(f"split: v1.0-mini has no test scenes; use train, val "
+                                     f"(its official mini_train/mini_val) or all")
+                return set(_MINI_SPLITS[f"mini_{split}"])
+            return set(nuscenes_split_scenes(split))
         raise InputError(f"split: expected one of {self.splits} for nuScenes, got {split!r}")
 
     def scene_ids(self, split: str = "all") -> list:
