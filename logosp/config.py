@@ -1,7 +1,8 @@
 """Typed configuration with named presets: the paper's values and the authors' code's.
 
 A configuration is a frozen tree of dataclasses. Presets are named ``<dataset>-<variant>``
-(``scannet-paper``, ``scannet-authors_code``, ``s3dis-paper``, ..., ``demo-paper``); values
+(``scannet-paper``, ``scannet-authors_code``, ``s3dis-paper``, ..., ``semantickitti-paper``,
+``demo-paper``); values
 come from DESIGN.md §2 (the paper's text and the published scripts, where they differ).
 Configs serialise to and from YAML/JSON, and dotted overrides such as
 ``grouper.gamma=1.0`` or ``segment.epochs=50`` replace single fields.
@@ -322,10 +323,13 @@ _NUSCENES = Config(
     network=NetworkConfig(voxel_size=0.15, input="xyz"),
     segment=SegmentConfig(logit_scale=3.0),
 )
-# Not in the paper: outdoor scans without camera frames, superpoints from the RANSAC ground
-# and clusters (0.2 m links, the default refinements) at 5 cm voxels; the rest as nuScenes.
+# Not in the paper (it has no SemanticKITTI experiment): its outdoor settings on the KITTI
+# odometry scans, superpoints from RANSAC ground and Euclidean clusters (0.2 m) at 5 cm
+# voxels (0.2 m links, the default refinements); DINOv2 on the colour camera (image_2,
+# 1241x376, fed at 1246x378) where present.
 _SEMANTICKITTI = R(
     _NUSCENES, dataset="semantickitti", preset="semantickitti-paper",
+    projection=R(_NUSCENES.projection, input_size=(378, 1246)),
     superpoints=SuperpointConfig(method="ransac_euclidean", voxel_size=0.05,
                                  distance_threshold=0.2, cluster_radius=0.2),
     grouper=R(_NUSCENES.grouper, n_classes=19),
@@ -411,6 +415,9 @@ PRESETS = {
     "semantickitti-paper": _SEMANTICKITTI,
     "scans-paper": _SCANS,
     "scans-authors_code": _authors(_SCANS, regrow=False, m_first=40, m_last=40),
+    # As the authors' nuScenes script: cluster once at 20 superpoints per scan.
+    "semantickitti-authors_code": _authors(_SEMANTICKITTI, regrow=False, m_first=20,
+                                           m_last=20),
     "demo-paper": _DEMO,
     # The authors' loss too: plain cross-entropy.
     "demo-authors_code": R(_authors(_DEMO, regrow=False, m_first=20, m_last=20),

@@ -17,7 +17,18 @@ ids 0..19, where 0 is ignore; learning id ``k >= 1`` becomes class ``k - 1`` of
 
 Scene names are ``<NN>_<frame>`` (e.g. ``08_000700``). LiDAR scans have no colour: ``rgb``
 is the remission as grey (``round(255 * clip(remission, 0, 1))`` in all three channels) when
-the file has it, else zeros. No frames are attached (KITTI camera images are not read).
+the file has it, else zeros.
+
+Camera (KITTI odometry colour camera, optional, both layouts)::
+
+    ROOT/sequences/<NN>/image_2/<frame>.png    # left colour camera
+    ROOT/sequences/<NN>/calib.txt              # "P2: 12 numbers" and "Tr: 12 numbers"
+
+Where both exist the scan gets the image as its one :class:`~logosp.data.scene.Frame`
+(intrinsics ``P2[:, :3]``; LiDAR-to-camera ``[I | K^-1 P2[:, 3]] @ Tr``, ``Tr`` being the
+LiDAR to rectified camera-0 transform of the odometry benchmark), and every point the camera
+sees takes its colour from the image (the others keep the remission grey). Without images
+the scan has no frames: the dataset jobs then train without distillation and say so.
 """
 
 from __future__ import annotations
@@ -26,9 +37,9 @@ from pathlib import Path
 
 import numpy as np
 
-from logosp.data.io import check_finite, read_binary, read_npy, require_file
+from logosp.data.io import check_finite, read_binary, read_image, read_npy, require_file
 from logosp.data.classes import SEMANTICKITTI_CLASSES
-from logosp.data.scene import Scene
+from logosp.data.scene import Frame, Scene
 from logosp.exceptions import CorruptFileError, InputError
 
 __all__ = [
@@ -37,6 +48,7 @@ __all__ = [
     "SEMANTICKITTI_LEARNING_MAP",
     "SEMANTICKITTI_SPLITS",
     "semantickitti_labels",
+    "read_kitti_calib",
 ]
 
 #: Official ``learning_map`` of ``semantic-kitti.yaml``: raw semantic id -> learning id (0 = ignore).
@@ -117,7 +129,112 @@ def _grey(remission: np.ndarray) -> np.ndarray:
     return np.repeat(g[:, None], 3, axis=1)
 
 
-class SemanticKITTIReader:
+def read_kitti_calib(path) -> tuple:
+    """``(K, lidar_to_cam)`` of the colour camera 2 from an odometry ``calib.txt``.
+
+    Returns
+    -------
+    k : ndarray of shape (3, 3), dtype float64
+        ``P2[:, :3]``.
+    lidar_to_cam : ndarray of shape (4, 4), dtype float64
+        ``[I | K^-1 P2[:, 3]] @ Tr``: LiDAR points into camera 2 (x right, y down, z ahead).
+    """
+    path = require_file(path, "KITTI odometry calibration (calib.txt with P2: and Tr:)")
+    rows = {}
+    for line in path.read_text().splitlines():
+        key, sep, rest = line.partition(":")
+        if sep:
+            try:
+                rows[key.strip()] = np.array(rest.split(), dtype=np.float64)
+            except ValueError:
+                raise CorruptFileError(f"{path}: {key.strip()}: is not 12 numbers") from None
+    for key in ("P2", "Tr"):
+        if key not in rows or rows[key].size != 12 or not np.all(np.isfinite(rows[key])):
+            raise CorruptFileError(f"{path}: needs a line '{key}: ' with 12 finite numbers "
+                                   "(the odometry benchmark's calib.txt)")
+    p2 = rows["P2"].reshape(3, 4)
+    k = p2[:, :3].copy()
+    rect = np.eye(4)
+    try:
+        rect[:3, 3] = np.linalg.solve(k, p2[:, 3])
+    except np.linalg.LinAlgError:
+        raise CorruptFileError(f"{path}: P2's left 3x3 block is singular") from None
+    tr = np.eye(4)
+    tr[:3] = rows["Tr"].reshape(3, 4)
+    return k, rect @ tr
+
+
+def _camera(sdir: Path, frame: str, image_size):
+    """The image_2 frame of a scan, or None when the sequence has no images."""
+    ipath = sdir / "image_2" / f"{frame}.png"
+    if not ipath.is_file():
+        if (sdir / "image_2").is_dir():
+            raise InputError(f"{ipath}: missing colour image of scan {sdir.name}_{frame} "
+                             "(image_2/ holds others)")
+        return None
+    k, lidar_to_cam = read_kitti_calib(sdir / "calib.txt")
+    image = read_image(ipath)
+    if image_size is not None and tuple(image_size) != (image.shape[1], image.shape[0]):
+        sx, sy = image_size[0] / image.shape[1], image_size[1] / image.shape[0]
+        image = read_image(ipath, size=tuple(image_size))
+        k = k.copy()
+        k[0] *= sx
+        k[1] *= sy
+    return Frame(image=image, intrinsics=k, cam_to_world=np.linalg.inv(lidar_to_cam),
+                 name=f"image_2/{frame}")
+
+
+def _colour_from(frame, xyz: np.ndarray, rgb: np.ndarray) -> np.ndarray:
+    """Points the camera sees take the pixel colour (nearest pixel); others keep ``rgb``."""
+    w2c = np.linalg.inv(frame.cam_to_world)
+    p = xyz.astype(np.float64) @ w2c[:3, :3].T + w2c[:3, 3]
+    z = p[:, 2]
+    front = z > 0.1
+    k = frame.intrinsics
+    u = np.full(len(z), -1, np.int64)
+    v = np.full(len(z), -1, np.int64)
+    u[front] = np.floor(k[0, 0] * p[front, 0] / z[front] + k[0, 2]).astype(np.int64)
+    v[front] = np.floor(k[1, 1] * p[front, 1] / z[front] + k[1, 2]).astype(np.int64)
+    h, w = frame.image.shape[:2]
+    seen = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    out = rgb.copy()
+    out[seen] = frame.image[v[seen], u[seen]]
+    return out
+
+
+def _check_size(image_size):
+    if image_size is None:
+        return None
+    try:
+        w, h = (int(v) for v in image_size)
+    except (TypeError, ValueError):
+        raise InputError(f"image_size: expected (width, height), got {image_size!r}") from None
+    if w < 1 or h < 1:
+        raise InputError(f"image_size: expected positive (width, height), got {image_size!r}")
+    return (w, h)
+
+
+class _CameraMixin:
+    """The optional image_2 camera shared by both layouts."""
+
+    def has_frames(self, scene_ids) -> bool:
+        """True when some of ``scene_ids`` has an ``image_2`` image (and frames are loaded)."""
+        if not self.load_frames:
+            return False
+        for sid in scene_ids:
+            seq, frame = _parse_id(sid)
+            if (self.root / "sequences" / seq / "image_2" / f"{frame}.png").is_file():
+                return True
+        return False
+
+    def _with_camera(self, sdir: Path, frame: str, xyz, rgb):
+        cam = _camera(sdir, frame, self.image_size) if self.load_frames else None
+        if cam is None:
+            return rgb, []
+        return _colour_from(cam, xyz, rgb), [cam]
+
+
+class SemanticKITTIReader(_CameraMixin):
     """Read SemanticKITTI scans from the official ``velodyne``/``labels`` layout.
 
     Parameters
@@ -126,6 +243,11 @@ class SemanticKITTIReader:
         Folder holding ``sequences/``.
     max_distance : float, optional
         Label points farther than this (metres, from the sensor) ``-1``; default keep all.
+    load_frames : bool, default=True
+        Attach the ``image_2`` colour image (where the sequence has one) and colour the
+        points it sees.
+    image_size : (width, height), optional
+        Resize the images, scaling the intrinsics.
 
     Notes
     -----
@@ -136,7 +258,7 @@ class SemanticKITTIReader:
     format = "raw"
     splits = ("train", "val", "test", "all")
 
-    def __init__(self, root, *, max_distance=None):
+    def __init__(self, root, *, max_distance=None, load_frames: bool = True, image_size=None):
         self.root = Path(root)
         if not (self.root / "sequences").is_dir():
             raise InputError(f"root: {self.root} has no sequences/ folder (expected the "
@@ -144,9 +266,12 @@ class SemanticKITTIReader:
         if max_distance is not None and not max_distance > 0:
             raise InputError(f"max_distance: expected a positive number or None, got {max_distance!r}")
         self.max_distance = max_distance
+        self.load_frames = bool(load_frames)
+        self.image_size = _check_size(image_size)
 
     def options(self) -> dict:
-        return {"max_distance": self.max_distance}
+        return {"max_distance": self.max_distance, "load_frames": self.load_frames,
+                "image_size": self.image_size}
 
     def scene_ids(self, split: str = "all") -> list:
         ids = []
@@ -172,11 +297,12 @@ class SemanticKITTIReader:
             labels = semantickitti_labels(raw, source=str(lpath))
             if self.max_distance is not None:
                 labels[np.linalg.norm(pts[:, :3], axis=1) > self.max_distance] = -1
-        return Scene(name=scene_id, xyz=pts[:, :3], rgb=_grey(pts[:, 3]), labels=labels,
+        rgb, frames = self._with_camera(sdir, frame, pts[:, :3], _grey(pts[:, 3]))
+        return Scene(name=scene_id, xyz=pts[:, :3], rgb=rgb, labels=labels, frames=frames,
                      class_names=SEMANTICKITTI_CLASSES)
 
 
-class SemanticKITTINpyReader:
+class SemanticKITTINpyReader(_CameraMixin):
     """Read SemanticKITTI scans exported as ``<frame>_points.npy`` + ``<frame>_labels.npy``
     (learning ids 0..19; 0 → -1, ``k`` → ``k - 1``).
 
@@ -184,7 +310,7 @@ class SemanticKITTINpyReader:
     ----------
     root : str or PathLike
         Folder holding ``sequences/<NN>/``.
-    max_distance : float, optional
+    max_distance, load_frames, image_size
         As in :class:`SemanticKITTIReader`.
     """
 
@@ -192,16 +318,19 @@ class SemanticKITTINpyReader:
     format = "npy"
     splits = ("train", "val", "test", "all")
 
-    def __init__(self, root, *, max_distance=None):
+    def __init__(self, root, *, max_distance=None, load_frames: bool = True, image_size=None):
         self.root = Path(root)
         if not (self.root / "sequences").is_dir():
             raise InputError(f"root: {self.root} has no sequences/ folder")
         if max_distance is not None and not max_distance > 0:
             raise InputError(f"max_distance: expected a positive number or None, got {max_distance!r}")
         self.max_distance = max_distance
+        self.load_frames = bool(load_frames)
+        self.image_size = _check_size(image_size)
 
     def options(self) -> dict:
-        return {"max_distance": self.max_distance}
+        return {"max_distance": self.max_distance, "load_frames": self.load_frames,
+                "image_size": self.image_size}
 
     def scene_ids(self, split: str = "all") -> list:
         ids = []
@@ -234,5 +363,7 @@ class SemanticKITTINpyReader:
             labels = learn.astype(np.int64) - 1
             if self.max_distance is not None:
                 labels[np.linalg.norm(pts[:, :3], axis=1) > self.max_distance] = -1
-        return Scene(name=scene_id, xyz=pts[:, :3].astype(np.float32), rgb=rgb, labels=labels,
+        xyz = pts[:, :3].astype(np.float32)
+        rgb, frames = self._with_camera(sdir, frame, xyz, rgb)
+        return Scene(name=scene_id, xyz=xyz, rgb=rgb, labels=labels, frames=frames,
                      class_names=SEMANTICKITTI_CLASSES)

@@ -16,7 +16,9 @@ from typing import Callable
 from logosp.exceptions import LogospError
 from logosp.training import driver
 from logosp.training.phase import run_phase
+from logosp.training.logs import epoch_line
 from logosp.training.pseudo_labels import make_pseudo_labels
+from logosp.training.schedule import phase_epochs
 from logosp.training.spec import TrainSpec, check_spec
 
 __all__ = ["fit", "train_loop_per_worker"]
@@ -28,30 +30,41 @@ def train_loop_per_worker(config: dict) -> None:
     import ray.train.torch
 
     ctx = ray.train.get_context()
-    world = ctx.get_world_size()
-    run_phase(config["spec"], config["phase"], config["round"], rank=ctx.get_world_rank(),
-              world=world, wrap=ray.train.torch.prepare_model,
-              report=lambda rec: ray.train.report(
-                  {k: v for k, v in rec.items() if isinstance(v, (int, float, str))}),
-              show_progress=config.get("show_progress", True))
+    world, rank = ctx.get_world_size(), ctx.get_world_rank()
+    spec, phase, r = config["spec"], config["phase"], config["round"]
+    epochs = phase_epochs(spec, phase, r)
+
+    def report(rec):
+        if rank == 0 and config.get("log_epochs"):
+            # A plain stdout line: Ray forwards it to the driver's (the job's) log.
+            print(epoch_line(rec, epochs), flush=True)
+        ray.train.report({k: v for k, v in rec.items() if isinstance(v, (int, float, str))})
+
+    run_phase(spec, phase, r, rank=rank, world=world, wrap=ray.train.torch.prepare_model,
+              report=report, show_progress=config.get("show_progress", True))
 
 
 def _run_ray_phase(spec: TrainSpec, phase: str, r: int, num_workers: int, use_gpu: bool,
-                   show_progress: bool, max_failures: int = 3) -> None:
-    from ray.train import FailureConfig, RunConfig, ScalingConfig
+                   show_progress: bool, max_failures: int = 3,
+                   log_epochs: bool = False) -> None:
+    from ray.train import FailureConfig, LoggingConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchConfig, TorchTrainer
 
     trainer = TorchTrainer(
         train_loop_per_worker,
         train_loop_config={"spec": spec, "phase": phase, "round": r,
-                           "show_progress": show_progress},
+                           "show_progress": show_progress, "log_epochs": log_epochs},
         scaling_config=ScalingConfig(num_workers=num_workers, use_gpu=use_gpu),
         torch_config=TorchConfig(backend="nccl" if use_gpu else "gloo"),
         # A worker that dies (killed, node lost) restarts the group, which resumes from the
         # epoch checkpoint rank 0 writes in run_dir: the same result as an uninterrupted run.
         run_config=RunConfig(name=f"{phase}-r{r}-{int(time.time())}",
                              storage_path=str(Path(spec.run_dir).resolve() / "ray_train"),
-                             failure_config=FailureConfig(max_failures=max_failures)),
+                             failure_config=FailureConfig(max_failures=max_failures),
+                             # Ray Train's own console lines (resource requests, worker
+                             # group start, every report) at ERROR: the epoch lines say what
+                             # happened; its log files in the Ray session keep the rest.
+                             logging_config=LoggingConfig(log_level="ERROR")),
     )
     try:
         trainer.fit()
@@ -66,7 +79,8 @@ def _run_ray_phase(spec: TrainSpec, phase: str, r: int, num_workers: int, use_gp
 
 
 def fit(spec: TrainSpec, *, num_workers: int = 0, resume: bool = False, use_gpu: bool = False,
-        log: Callable = print, show_progress: bool = True, max_failures: int = 3) -> dict:
+        log: Callable = print, show_progress: bool = True, max_failures: int = 3,
+        log_epochs: bool = False) -> dict:
     """Run (or resume) the whole training plan on a Ray Train worker group.
 
     Parameters
@@ -85,6 +99,8 @@ def fit(spec: TrainSpec, *, num_workers: int = 0, resume: bool = False, use_gpu:
     max_failures : int, default=3
         Ray Train restarts of a phase whose worker died (``FailureConfig``); each restart
         resumes from the last epoch checkpoint. The pseudo-label task is retried as often.
+    log_epochs : bool, default=False
+        One line per epoch (printed by rank 0, forwarded to the driver's log by Ray).
 
     Returns
     -------
@@ -93,7 +109,8 @@ def fit(spec: TrainSpec, *, num_workers: int = 0, resume: bool = False, use_gpu:
         ``seconds`` per phase.
     """
     if num_workers < 1:
-        return driver.fit(spec, resume=resume, log=log, show_progress=show_progress)
+        return driver.fit(spec, resume=resume, log=log, show_progress=show_progress,
+                          log_epochs=log_epochs)
     check_spec(spec)
     import ray
 
@@ -105,4 +122,4 @@ def fit(spec: TrainSpec, *, num_workers: int = 0, resume: bool = False, use_gpu:
         spec, resume=resume, log=log,
         make_labels=lambda s, r: ray.get(pseudo_task.remote(s, r)),
         run=lambda s, phase, r: _run_ray_phase(s, phase, r, num_workers, use_gpu, show_progress,
-                                               max_failures))
+                                               max_failures, log_epochs))

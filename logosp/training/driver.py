@@ -15,6 +15,7 @@ from typing import Callable
 
 from logosp.exceptions import ConfigError
 from logosp.models.checkpoint import latest_checkpoint, load_checkpoint
+from logosp.training.logs import epoch_line
 from logosp.training.phase import run_phase
 from logosp.training.pseudo_labels import (load_pseudo_labels, make_pseudo_labels,
                                            pseudo_label_path)
@@ -81,7 +82,7 @@ def run_plan(spec: TrainSpec, *, run: Callable, make_labels: Callable, resume: b
 
 
 def fit(spec: TrainSpec, *, resume: bool = False, log: Callable = print,
-        show_progress: bool = True) -> dict:
+        show_progress: bool = True, log_epochs: bool = False) -> dict:
     """Run (or resume) the whole training plan in this process, without Ray.
 
     Parameters
@@ -92,6 +93,8 @@ def fit(spec: TrainSpec, *, resume: bool = False, log: Callable = print,
         (a run is never silently overwritten or mixed).
     log : callable, default=print
     show_progress : bool, default=True
+    log_epochs : bool, default=False
+        Also ``log`` one line per epoch (:func:`~logosp.training.logs.epoch_line`).
 
     Returns
     -------
@@ -99,5 +102,9 @@ def fit(spec: TrainSpec, *, resume: bool = False, log: Callable = print,
         ``pseudo_labels``: the info of every round (grouping, metrics on the training split),
         ``seconds`` per phase.
     """
-    return run_plan(spec, resume=resume, log=log, make_labels=make_pseudo_labels,
-                    run=lambda s, phase, r: run_phase(s, phase, r, show_progress=show_progress))
+    def run(s, phase, r):
+        epochs = phase_epochs(s, phase, r)
+        report = (lambda rec: log(epoch_line(rec, epochs))) if log_epochs else None
+        run_phase(s, phase, r, show_progress=show_progress, report=report)
+
+    return run_plan(spec, resume=resume, log=log, make_labels=make_pseudo_labels, run=run)

@@ -8,7 +8,14 @@ from pathlib import Path
 
 from logosp.utils.atomic import atomic_write_text
 
-__all__ = ["write_history", "write_tensorboard"]
+__all__ = ["write_history", "write_tensorboard", "epoch_line"]
+
+
+def epoch_line(rec: dict, epochs: int) -> str:
+    """One log line for an epoch record: ``distill: epoch 3/10 loss 0.8123 (4.2 s)``."""
+    name = "distill" if rec["phase"] == "distill" else f"segment round {rec['round']}"
+    return (f"{name}: epoch {rec['epoch']}/{epochs} loss {rec['loss']:.4f} "
+            f"({rec['seconds']:.1f} s)")
 
 
 def write_tensorboard(run_dir: Path, rec: dict, step: int) -> None:

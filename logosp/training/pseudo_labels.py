@@ -65,6 +65,8 @@ def _latest_network(spec: TrainSpec, r: int):
     if spec.distill:
         raise InputError(f"{run_dir}: no checkpoint to make round {r}'s pseudo-labels from; "
                          "run distillation first")
+    if spec.init_features == "network":  # no 2D features: the network as initialised
+        return build_model(spec)
     return None
 
 

@@ -36,6 +36,10 @@ class TrainSpec:
         pseudo-labels made from the projected 2D features.
     model_planes : tuple of 4 ints
         Widths of the four stages (the authors: 32, 64, 128, 256).
+    init_features : {"projected", "network"}
+        What round 0's pseudo-labels group when there is no distillation: the projected 2D
+        features of the store, or (a dataset without camera images) the randomly
+        initialised network's features, GrowSP-style.
     """
 
     cfg: Config
@@ -45,14 +49,17 @@ class TrainSpec:
     grouper: str = "sparse"
     distill: bool = True
     model_planes: tuple = (32, 64, 128, 256)
+    init_features: str = "projected"
 
 
 def training_hash(spec: TrainSpec) -> str:
     """Hash of everything that changes what training computes (a checkpoint from another
     spec is refused)."""
-    return config_hash({"cfg": config_to_dict(spec.cfg), "names": list(spec.names),
-                        "grouper": spec.grouper, "distill": spec.distill,
-                        "planes": list(spec.model_planes)})
+    key = {"cfg": config_to_dict(spec.cfg), "names": list(spec.names),
+           "grouper": spec.grouper, "distill": spec.distill, "planes": list(spec.model_planes)}
+    if spec.init_features != "projected":  # keeps the hashes of earlier runs
+        key["init_features"] = spec.init_features
+    return config_hash(key)
 
 
 def build_model(spec: TrainSpec, seed: Optional[int] = None) -> torch.nn.Module:
@@ -63,6 +70,12 @@ def build_model(spec: TrainSpec, seed: Optional[int] = None) -> torch.nn.Module:
 def check_spec(spec: TrainSpec) -> None:
     """Fail before any work on a bad configuration or missing inputs."""
     spec.cfg.validate()
+    if spec.init_features not in ("projected", "network"):
+        raise ConfigError(f"init_features: expected 'projected' or 'network', got "
+                          f"{spec.init_features!r}")
+    if spec.distill and spec.init_features != "projected":
+        raise ConfigError("init_features='network' is for training without distillation "
+                          "(distill=False)")
     if not spec.names:
         raise ConfigError("training split: empty; nothing to train on")
     store = SceneStore(spec.store, create=False)
@@ -73,7 +86,8 @@ def check_spec(spec: TrainSpec) -> None:
     for n in spec.names:
         if not store.has(n):
             raise InputError(f"{store.path}: scene {n!r} of the training split is not in the store")
-        for key in ("features", "feature_mask", "superpoints"):
+        needed = ("features", "feature_mask") if spec.init_features == "projected" else ()
+        for key in needed + ("superpoints",):
             if not store.has_array(n, key):
                 raise InputError(f"{store.path}: scene {n!r} has no {key!r}; run the "
                                  f"{'features' if 'feature' in key else 'superpoints'} stage first")

@@ -1,4 +1,5 @@
-"""Progress bars that stay quiet when asked to, or when output is not a terminal in CI."""
+"""Progress bars on a terminal only: off when stderr is not a TTY (a Ray job's log, CI, a
+file) or when ``LOGOSP_NO_PROGRESS`` is set; callers log one line per stage/epoch instead."""
 
 from __future__ import annotations
 
@@ -26,10 +27,13 @@ def progress(iterable: Iterable[T] | None = None, *, desc: str = "", total: int 
     total : int, optional
         Length when ``iterable`` has none.
     disable : bool, optional
-        Force the bar off (True) or on (False). By default it is off when the
-        environment variable ``LOGOSP_NO_PROGRESS`` is set.
+        True forces the bar off. By default (None) it is off when the environment variable
+        ``LOGOSP_NO_PROGRESS`` is set and otherwise follows tqdm's own TTY detection: no bar
+        unless stderr is a terminal, so logs hold no bar fragments.
     """
-    if disable is None:
-        disable = bool(os.environ.get("LOGOSP_NO_PROGRESS"))
+    if disable is None and os.environ.get("LOGOSP_NO_PROGRESS"):
+        disable = True
+    elif disable is False:
+        disable = None  # even when asked, never draw a bar into a file or pipe
     return tqdm(iterable, desc=desc, total=total, disable=disable, unit=unit,
                 leave=leave, file=sys.stderr, dynamic_ncols=True, mininterval=0.5)
