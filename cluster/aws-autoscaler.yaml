@@ -1,5 +1,13 @@
-# Ray autoscaler config: `ray up cluster/aws-autoscaler.yaml`, then
-#   ray job submit --address http://<head>:8265 --working-dir . -- python jobs/scannet.py --root /data/scannet
+# Ray autoscaler config: `ray up cluster/aws-autoscaler.yaml`, then from this checkout
+#
+#   ray job submit --address http://<head>:8265 --working-dir . -- python jobs/scannet.py --root /data/scannet --out /data/runs/scannet --weights /data/models/dinov2_vits14_pretrain.pth --device cuda --gpu --workers 8 --train-workers 1
+#
+# Shared file system: an EFS file system (replace fs-XXXXXXXX) mounted at /data on every node
+# by the setup commands; it holds the datasets, the DINOv2 checkpoint (/data/models/, nothing
+# is downloaded) and the job outputs (/data/runs/<dataset>), which every worker reads and
+# writes. GPU workers (g5) run DINOv2 feature extraction (`--device cuda`) and Ray Train
+# (`--gpu`); CPU workers the per-scene stages. Both images install ray==2.61.0
+# (docker/Dockerfile.*): the head and workers run the same Ray.
 cluster_name: logosp
 max_workers: 8
 upscaling_speed: 1.0
@@ -7,9 +15,10 @@ idle_timeout_minutes: 10
 
 docker:
   image: logosp:cpu          # built from docker/Dockerfile.cpu and pushed to your registry
-  worker_image: logosp:cuda  # GPU workers for DINOv2 features and training
+  worker_image: logosp:cpu
   container_name: logosp
   pull_before_run: true
+  run_options: ["--volume /data:/data"]
 
 provider:
   type: aws
@@ -32,17 +41,25 @@ available_node_types:
     max_workers: 6
     resources: {}
     node_config:
-      InstanceType: c6i.4xlarge   # superpoints, projection, sparse graph
+      InstanceType: c6i.4xlarge   # superpoints, scene preparation, sparse graph
   gpu_worker:
-    min_workers: 0
+    min_workers: 1
     max_workers: 2
-    resources: {}
+    resources: {"GPU": 1}
     node_config:
       InstanceType: g5.2xlarge    # DINOv2 features, Ray Train
+    docker:
+      worker_image: logosp:cuda
+      worker_run_options: ["--gpus all"]
 
 head_node_type: head
 
 file_mounts: {}
+initialization_commands:
+  # Mount the shared EFS file system at /data on the host (the containers see it via
+  # run_options) before Docker starts.
+  - sudo mkdir -p /data
+  - mountpoint -q /data || sudo mount -t nfs4 -o nfsvers=4.1 fs-XXXXXXXX.efs.us-west-2.amazonaws.com:/ /data
 setup_commands: []
 head_start_ray_commands:
   - ray stop

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from logosp.data._export import (render_depth, write_2d3ds_frame, write_nuscenes_raw,
+from logosp.testing import (render_depth, write_2d3ds_frame, write_nuscenes_raw,
                                  write_s3dis_room, write_scannet_raw_scene)
 
 __all__ = ["scannet_raw", "scannet_toolkit", "s3dis", "nuscenes_raw", "nuscenes_info",
@@ -151,9 +151,10 @@ def _synthetic_lidarseg(pts: np.ndarray) -> np.ndarray:
     return lab
 
 
-#: Keyframes of the fixture: (token, scene); scene-0061/0553 are mini_train, 0103 mini_val.
+#: Keyframes of the fixture: (token, scene); scene-0061/0553/0655 are mini_train, 0103
+#: mini_val.
 NUSCENES_SAMPLES = (("tok0061", "scene-0061"), ("tok0553", "scene-0553"),
-                    ("tok0103", "scene-0103"))
+                    ("tok0655", "scene-0655"), ("tok0103", "scene-0103"))
 
 
 def _nuscenes_samples(shared: Path) -> list:
@@ -185,7 +186,7 @@ def _nuscenes_samples(shared: Path) -> list:
 
 def nuscenes_raw(shared: Path, root: Path, version: str = "v1.0-mini") -> Path:
     """The v1.0 release layout (json tables, sweeps, camera JPEGs at 1/8 size, lidarseg)
-    of three keyframes made from the real sample: two mini_train scenes, one mini_val."""
+    of four keyframes made from the real sample: three mini_train scenes, one mini_val."""
     write_nuscenes_raw(root, version, _nuscenes_samples(shared))
     return root
 

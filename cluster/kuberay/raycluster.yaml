@@ -1,11 +1,20 @@
-# KubeRay RayCluster for logosp: `kubectl apply -f cluster/kuberay/raycluster.yaml`.
-# Datasets and the scene store live on a shared volume (PVC `logosp-data`) mounted at /data.
+# KubeRay RayCluster for logosp: `kubectl apply -f cluster/kuberay/raycluster.yaml`, then
+# submit any dataset job to its dashboard (port-forward 8265), e.g.
+#
+#   ray job submit --address http://127.0.0.1:8265 -- python /opt/logosp/jobs/scannet.py --root /data/scannet --out /data/runs/scannet --weights /data/models/dinov2_vits14_pretrain.pth --device cuda --gpu --workers 8 --train-workers 1
+#
+# Shared file system: the PVC `logosp-data` (ReadWriteMany) is mounted at /data on every
+# pod: datasets, the DINOv2 checkpoint (/data/models/; nothing is downloaded) and job
+# outputs (/data/runs/<dataset>). The gpu group runs feature extraction (`--device cuda`)
+# and Ray Train (`--gpu`); the cpu group the per-scene stages. The images install
+# ray==2.61.0 (docker/Dockerfile.*), the same as rayVersion below.
 apiVersion: ray.io/v1
 kind: RayCluster
 metadata:
   name: logosp
 spec:
   rayVersion: "2.61.0"
+  enableInTreeAutoscaling: true
   headGroupSpec:
     rayStartParams:
       dashboard-host: "0.0.0.0"
@@ -47,10 +56,10 @@ spec:
             - name: data
               persistentVolumeClaim: {claimName: logosp-data}
     - groupName: gpu
-      replicas: 0
+      replicas: 1
       minReplicas: 0
       maxReplicas: 2
-      rayStartParams: {}
+      rayStartParams: {num-gpus: "1"}
       template:
         spec:
           containers:

@@ -285,6 +285,10 @@ class NuScenesReader:
                                  f"v1.0-*/sample.json, found {found or 'none'}; pass version= (the "
                                  "jobs' --version)")
             version = found[0]
+        elif not (self.root / str(version) / "sample.json").is_file():
+            found = sorted(p.name for p in self.root.glob("v1.0-*") if (p / "sample.json").is_file())
+            raise InputError(f"{self.root / str(version)}: no nuScenes tables of version "
+                             f"{version!r} (found {found or 'none'})")
         self.version = version
         self.max_distance = _check_distance(max_distance)
         self.load_frames = bool(load_frames)

@@ -14,14 +14,19 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 
-__all__ = ["quiet_ray", "RAY_LOGGING_ENV", "worker_logging_setup"]
+__all__ = ["quiet_ray", "RAY_LOGGING_ENV", "worker_logging_setup", "ray_init_kwargs"]
 
-#: Environment for the job's Ray workers (set before ``ray.init``; Ray passes its own
-#: ``RAY_*`` settings on to the workers it starts for the job).
+#: Set in the driver before Ray starts (Ray Train passes its ``RAY_TRAIN_*`` settings on to
+#: its controller and workers).
 RAY_LOGGING_ENV = {
     "RAY_DEDUP_LOGS": "1",
-    # Ray Train V2 structured-log files stay; their copies on stdout go.
+    # The preemption watcher is for spot instances; its actor logs a core-worker error
+    # about restartable constructor arguments on every phase.
+    "RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0",
+    # print() in a Train worker stays a plain stdout line (the patch also logs it, which
+    # shows every line twice on the console).
     "RAY_TRAIN_ENABLE_PRINT_PATCH": "0",
 }
 
@@ -33,9 +38,39 @@ _NOISY = ("ray.train.v2._internal.execution.controller",
 
 def worker_logging_setup() -> None:
     """Levels for one process (the driver, or a Ray worker through its setup hook)."""
+    import ray
+
     logging.getLogger("ray").setLevel(logging.WARNING)
     for name in _NOISY:
         logging.getLogger(name).setLevel(logging.ERROR)
+    # Ray Train's per-report INFO line comes from a logger named by its file's path (so
+    # Train's own log-level setting misses it); it repeats every epoch.
+    context = os.path.join(os.path.dirname(ray.__file__), "train", "v2", "_internal",
+                           "execution", "context.py")
+    logging.getLogger(context).setLevel(logging.WARNING)
+
+
+def ray_init_kwargs(address: str | None = None) -> dict:
+    """Keyword arguments of ``ray.init`` that give the job's processes these levels.
+
+    ``address`` (a ``host:port`` GCS address, as ``ray job submit`` gives its driver) is
+    also passed to the job's workers as ``RAY_ADDRESS``: Ray Train's detached
+    placement-group cleaner finds its cluster through that variable, and on a machine
+    running several Ray instances dies with a traceback in the log without it.
+    """
+    import json
+
+    import ray
+
+    env = {"worker_process_setup_hook": "logosp.distributed.logging.worker_logging_setup"}
+    if address and re.fullmatch(r"[\w.\-]+:\d+", address):
+        job = json.loads(os.environ.get("RAY_JOB_CONFIG_JSON_ENV_VAR", "{}") or "{}")
+        job_env = (job.get("runtime_env") or {}).get("env_vars") or {}
+        if "RAY_ADDRESS" not in job_env:  # the submitter's own setting wins
+            env["env_vars"] = {"RAY_ADDRESS": address}
+    return {"logging_level": logging.WARNING,
+            "logging_config": ray.LoggingConfig(encoding="TEXT", log_level="WARNING"),
+            "runtime_env": env}
 
 
 def quiet_ray() -> None:

@@ -35,11 +35,16 @@ def init_ray(address: Optional[str] = None, num_cpus: Optional[int] = None) -> N
     instance with ``num_cpus`` CPUs. A no-op when Ray is already initialised."""
     import ray
 
+    from logosp.distributed.logging import quiet_ray, ray_init_kwargs
+
     if ray.is_initialized():
         return
+    quiet_ray()
     address = address or os.environ.get("RAY_ADDRESS")
-    kwargs = {"ignore_reinit_error": True, "log_to_driver": True,
-              "include_dashboard": False} if not address else {"ignore_reinit_error": True}
+    # Worker output reaches the driver (per-epoch lines), at WARNING for Ray's own loggers.
+    kwargs = {"ignore_reinit_error": True, "log_to_driver": True, **ray_init_kwargs(address)}
+    if not address:
+        kwargs["include_dashboard"] = False
     if address:
         ray.init(address=address, **kwargs)
     else:

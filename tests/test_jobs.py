@@ -1,0 +1,286 @@
+"""The dataset jobs as users run them: ``python jobs/<dataset>.py`` (and ``ray job submit``)
+on tiny datasets in their published layouts, built from the real samples, with a random
+ViT-S/14 checkpoint and one epoch per phase."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import _layouts as layouts
+
+REPO = Path(__file__).resolve().parents[1]
+ENV = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+ENV.pop("LOGOSP_NO_PROGRESS", None)  # the jobs must stay quiet on a pipe by themselves
+
+COMMON = ["distill.epochs=1", "segment.epochs=1", "growing.rounds=1",
+          "growing.epochs_per_round=1", "projection.input_size=[56,84]",
+          "growing.m_first=16", "growing.m_last=16", "grouper.n_groups=12"]
+OUTDOOR = ["superpoints.cluster_radius=1.0", "superpoints.min_points=3"]
+INDOOR = ["superpoints.voxel_size=0.2"]
+
+
+def _sets(*groups) -> list:
+    return [a for g in groups for item in g for a in ("--set", item)]
+
+
+@pytest.fixture(scope="session")
+def weights(tmp_path_factory) -> Path:
+    return layouts.random_vits14(tmp_path_factory.mktemp("weights") / "dinov2_vits14.pth")
+
+
+@pytest.fixture(scope="session")
+def data(shared_data, tmp_path_factory):
+    """Every fixture dataset, built once per session (a second or two in all)."""
+    base = tmp_path_factory.mktemp("datasets")
+    return {
+        "scannet_raw": layouts.scannet_raw(shared_data, base / "scannet_raw"),
+        "scannet_toolkit": layouts.scannet_toolkit(shared_data, base / "scannet_toolkit"),
+        "s3dis": layouts.s3dis(shared_data, base / "s3dis"),
+        "nuscenes_raw": layouts.nuscenes_raw(shared_data, base / "nuscenes"),
+        "nuscenes_info": layouts.nuscenes_info(shared_data, base / "nuscenes_info"),
+        "kitti": layouts.semantickitti(shared_data, base / "kitti"),
+        "kitti_noimg": layouts.semantickitti(shared_data, base / "kitti_noimg", images=False),
+    }
+
+
+def _job(dataset, root, out, weights, *extra, sets=()):
+    cmd = [sys.executable, str(REPO / "jobs" / f"{dataset}.py"), "--root", str(root),
+           "--out", str(out), "--workers", "0", "--train-workers", "0", *extra]
+    if weights is not None:
+        cmd += ["--weights", str(weights)]
+    cmd += _sets(COMMON, sets)
+    return subprocess.run(cmd, env=ENV, capture_output=True, text=True, timeout=600)
+
+
+def _readable(text: str) -> None:
+    """No progress-bar fragments and no Ray noise in a job's log."""
+    assert "\r" not in text and "it/s" not in text, text[-2000:]
+    for noise in ("PlacementGroupCleaner", "Failed to query Ray Train", "TrainController",
+                  "Reporting training result", "INFO worker.py", "Traceback"):
+        assert noise not in text, (noise, text[-3000:])
+
+
+CASES = {
+    # case: (job, data key, extra args, overrides)
+    "scannet-raw": ("scannet", "scannet_raw", ["--option", "frame_stride=1"], INDOOR),
+    "scannet-toolkit": ("scannet", "scannet_toolkit", ["--format", "toolkit"], INDOOR),
+    "s3dis": ("s3dis", "s3dis", ["--option", "frame_stride=1"], INDOOR),
+    "nuscenes-info": ("nuscenes", "nuscenes_info", [], OUTDOOR),
+    "semantickitti": ("semantickitti", "kitti", [], OUTDOOR),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_job_end_to_end(case, data, weights, tmp_path):
+    job, key, extra, sets = CASES[case]
+    out = tmp_path / "out"
+    res = _job(job, data[key], out, weights, *extra, sets=sets)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    _readable(res.stdout + res.stderr)
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["dataset"] == job and m["distillation"] is True and m["encoder"] == "dinov2"
+    assert 0 <= m["mIoU"] <= 1 and m["n_train_scenes"] >= 2 and m["n_eval_scenes"] >= 1
+    assert (out / m["run"] / "checkpoint.pt").is_file() and m["run"].startswith("runs/")
+    assert json.loads((out / "failures.json").read_text()) == []
+    for stage in ("prepare train", "features", "superpoints", "evaluate"):
+        assert m["stages"][stage]["failed"] == 0
+        assert f"{stage}: " in res.stdout
+    assert "distill: epoch 1/1" in res.stdout and "segment round 0: epoch 1/1" in res.stdout
+
+
+def test_semantickitti_without_images_trains_without_distillation(data, tmp_path):
+    out = tmp_path / "out"
+    res = _job("semantickitti", data["kitti_noimg"], out, None, sets=OUTDOOR)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["distillation"] is False and m["encoder"] is None
+    assert any("without distillation" in n for n in m["notes"])
+    assert "trains without distillation" in res.stdout
+    assert "features" not in m["stages"] and "distill: epoch" not in res.stdout
+    assert 0 <= m["mIoU"] <= 1
+
+
+def test_nuscenes_rerun_reuses_stages_and_trains_a_new_run_folder(data, weights, tmp_path):
+    out = tmp_path / "out"
+    first = _job("nuscenes", data["nuscenes_raw"], out, weights, sets=OUTDOOR)
+    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    m1 = json.loads((out / "metrics.json").read_text())
+    assert m1["split"] == {"train": "train", "eval": "val"} and m1["n_train_scenes"] == 3
+    # Another training setting: the store, features and superpoints are reused.
+    second = _job("nuscenes", data["nuscenes_raw"], out, weights, sets=OUTDOOR + [
+        "segment.logit_scale=5.0"])
+    assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-3000:]
+    for line in ("prepare train: 3 scenes: 0 done, 3 already done",
+                 "features: 3 scenes: 0 done, 3 already done",
+                 "superpoints: 3 scenes: 0 done, 3 already done"):
+        assert line in second.stdout, second.stdout
+    m2 = json.loads((out / "metrics.json").read_text())
+    assert m2["run"] != m1["run"] and (out / m1["run"] / "metrics.json").is_file()
+    assert json.loads((out / m2["run"] / "metrics.json").read_text())["run"] == m2["run"]
+    # The same configuration again: nothing to train, same numbers.
+    third = _job("nuscenes", data["nuscenes_raw"], out, weights, sets=OUTDOOR + [
+        "segment.logit_scale=5.0"])
+    assert third.returncode == 0 and ": epoch" not in third.stdout
+    assert json.loads((out / "metrics.json").read_text())["mIoU"] == m2["mIoU"]
+
+
+def test_failing_scenes_are_skipped_recorded_and_fail_the_exit_code(data, weights, tmp_path):
+    root = tmp_path / "nusc"
+    shutil.copytree(data["nuscenes_raw"], root)
+    bad = root / "samples" / "LIDAR_TOP" / "tok0655__LIDAR_TOP.pcd.bin"
+    bad.write_bytes(bad.read_bytes()[:-3])
+    out = tmp_path / "out"
+    res = _job("nuscenes", root, out, weights, sets=OUTDOOR)
+    assert res.returncode == 1, res.stdout[-3000:] + res.stderr[-3000:]
+    fails = json.loads((out / "failures.json").read_text())
+    assert fails == [{"scene": "tok0655", "stage": "prepare", "file": str(bad),
+                      "error": fails[0]["error"]}]
+    assert "not a whole number" in fails[0]["error"]
+    assert "prepare: skipped scene tok0655" in res.stdout and "exiting with status 1" in res.stdout
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["n_failed"] == 1 and m["n_train_scenes"] == 2 and m["stages"]["prepare train"][
+        "failed"] == 1
+    again = _job("nuscenes", root, out, weights, "--max-failed", "1", sets=OUTDOOR)
+    assert again.returncode == 0, again.stdout[-2000:]
+    assert "within --max-failed 1" in again.stdout
+
+
+def test_feature_and_superpoint_failures_skip_the_scene(data, weights, tmp_path, monkeypatch):
+    """The same policy for the later stages (in process: a patched stage fails one scene)."""
+    import logosp.distributed.features as features
+    import logosp.superpoints as superpoints
+    from logosp.pipeline.dataset import run_dataset_job
+
+    real_extract, real_compute = features.extract_scene_features, superpoints.compute
+
+    def extract(scene, *a, **k):
+        if scene.name == "tok0061":
+            raise ValueError("projection exploded")
+        return real_extract(scene, *a, **k)
+
+    calls = []
+
+    def compute(xyz, *a, **k):
+        calls.append(len(xyz))
+        if len(calls) == 1:
+            raise RuntimeError("region growing exploded")
+        return real_compute(xyz, *a, **k)
+
+    monkeypatch.setattr(features, "extract_scene_features", extract)
+    monkeypatch.setattr(superpoints, "compute", compute)
+    lines = []
+    res = run_dataset_job("nuscenes", data["nuscenes_raw"], tmp_path / "out",
+                          weights=weights, workers=0, train_workers=0,
+                          overrides=COMMON + OUTDOOR,
+                          log=lines.append)
+    stages = [(f["scene"], f["stage"]) for f in res.failures]
+    assert stages == [("tok0061", "features"), ("tok0553", "superpoints")], res.failures
+    assert res.exit_code == 1 and res.metrics["n_train_scenes"] == 1
+    assert "features: skipped scene tok0061: ValueError: projection exploded" in lines
+
+
+def _main(dataset, argv, capsys):
+    sys.path.insert(0, str(REPO / "jobs"))
+    from _dataset_cli import main
+
+    code = main(dataset, "", [str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_check_prints_the_plan_and_does_no_work(data, weights, tmp_path, capsys):
+    out = tmp_path / "out"
+    code, text, err = _main("nuscenes", ["--root", data["nuscenes_raw"], "--out", out,
+                                         "--weights", weights, "--check",
+                                         "--option", "max_distance=40"], capsys)
+    assert code == 0, err
+    assert "splits    train=train (3 scenes), eval=val (1 scenes)" in text
+    assert "max_distance=40" in text and "version=v1.0-mini" in text and "check: " in text
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--preset", "scannet-paper"], "preset: 'scannet-paper' is for 'scannet'"),
+    (["--set", "segment.epoch=3"], "unknown field 'segment.epoch'"),
+    (["--option", "frame_stride=2"], "do not apply to the nuscenes raw reader"),
+    (["--version", "v1.0-trainval"], "v1.0-trainval"),
+    (["--train-split", "test"], "v1.0-mini has no test scenes"),
+    (["--eval-split", "mini_train", "--train-split", "bogus"], "split: expected one of"),
+])
+def test_bad_inputs_fail_at_once_in_one_line(argv, message, data, weights, tmp_path, capsys):
+    out = tmp_path / "out"
+    code, _, err = _main("nuscenes", ["--root", data["nuscenes_raw"], "--out", out,
+                                      "--weights", weights, *argv], capsys)
+    assert code == 2 and message in err and err.count("\n") == 1, err
+    assert not out.exists()
+
+
+def test_mistyped_weights_fail_before_any_work(data, tmp_path):
+    out = tmp_path / "out"
+    wrong = tmp_path / "dinov2_vits14_pretrian.pth"
+    res = subprocess.run([sys.executable, str(REPO / "jobs/scannet.py"), "--root",
+                          str(data["scannet_raw"]), "--out", str(out), "--weights", str(wrong)],
+                         env=ENV, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2
+    assert res.stderr.startswith(f"scannet: error: {wrong}: no such file")
+    assert res.stderr.count("\n") == 1 and not (out / "store").exists()
+
+
+def test_parsers_of_every_job_take_the_shared_options():
+    sys.path.insert(0, str(REPO / "jobs"))
+    from _dataset_cli import build_parser, reader_options
+
+    for dataset in ("scannet", "s3dis", "nuscenes", "semantickitti"):
+        assert (REPO / "jobs" / f"{dataset}.py").is_file()
+        args = build_parser(dataset).parse_args(
+            ["--root", "r", "--out", "o", "--train-split", "all", "--eval-split", "val",
+             "--option", "image_size=[798, 448]", "--max-failed", "3", "--check"])
+        assert args.check and args.max_failed == 3 and args.train_split == "all"
+        assert reader_options(dataset, args) == {"image_size": [798, 448]}
+    args = build_parser("nuscenes").parse_args(["--root", "r", "--out", "o", "--version",
+                                                "v1.0-mini", "--option", "version=x"])
+    assert reader_options("nuscenes", args) == {"version": "v1.0-mini"}
+
+
+def _dashboard() -> str:
+    import urllib.error
+    import urllib.request
+
+    url = "http://127.0.0.1:8265"
+    try:
+        urllib.request.urlopen(url + "/api/version", timeout=2)
+    except urllib.error.HTTPError:
+        pass  # up, and asking for Ray's auth token (which `ray job submit` sends)
+    except OSError:
+        pytest.skip("no Ray dashboard at 127.0.0.1:8265 (CI starts `ray start --head`)")
+    return url
+
+
+@pytest.mark.ray
+@pytest.mark.slow
+def test_nuscenes_through_ray_job_submit(data, weights, tmp_path):
+    """v1.0-mini as it ships (no split files): Ray tasks per scene, Ray Train for training."""
+    url = _dashboard()
+    out = tmp_path / "job"
+    ray_bin = Path(sys.executable).with_name("ray")
+    cmd = [str(ray_bin), "job", "submit", "--address", url, "--working-dir", str(REPO),
+           "--", sys.executable, "jobs/nuscenes.py", "--root", str(data["nuscenes_raw"]),
+           "--out", str(out), "--weights", str(weights), "--workers", "1",
+           "--train-workers", "1", *_sets(COMMON, OUTDOOR)]
+    res = subprocess.run(cmd, env={**ENV, "RAY_ADDRESS": url}, capture_output=True, text=True,
+                         timeout=900)
+    assert res.returncode == 0, res.stdout[-4000:] + res.stderr[-3000:]
+    job_log = res.stdout.split("------", 1)[-1]
+    _readable(job_log.split("Job 'raysubmit")[0])
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["split"] == {"train": "train", "eval": "val"} and m["n_train_scenes"] == 3
+    assert 0 <= m["mIoU"] <= 1 and (out / m["run"] / "ray_train").is_dir()
+    assert "distill: epoch 1/1" in res.stdout and "evaluate: 1 scenes: 1 done" in res.stdout
