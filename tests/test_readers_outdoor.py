@@ -377,3 +377,51 @@ def test_nuscenes_tables_written_are_json(nusc_raw):
     root = nusc_raw[0]
     cats = json.loads((root / "v1.0-mini/category.json").read_text())
     assert [c["name"] for c in sorted(cats, key=lambda c: c["index"])] == list(NUSCENES_CATEGORIES)
+
+
+# ----------------------------------------------------------- SemanticKITTI colour camera
+def test_kitti_camera_frame_and_colours(shared_data, tmp_path):
+    """image_2 + calib.txt: the scan gets the image as its frame, with the odometry
+    convention (LiDAR -> camera 2 = [I | K^-1 P2[:, 3]] @ Tr); the points it sees take the
+    colour of the pixel they project to, which in the made-up image is their class colour."""
+    import _layouts as layouts
+
+    from logosp.data.semantickitti import read_kitti_calib
+
+    root = layouts.semantickitti(shared_data, tmp_path / "kitti")
+    r = SemanticKITTIReader(root)
+    assert r.has_frames(["00_000000"])
+    s = r.read("00_000000")
+    (frame,) = s.frames
+    k, l2c = read_kitti_calib(root / "sequences/00/calib.txt")
+    np.testing.assert_allclose(frame.intrinsics, k)
+    np.testing.assert_allclose(frame.cam_to_world @ l2c, np.eye(4), atol=1e-9)
+    # The camera looks along the LiDAR's +x: points ahead are in front of it.
+    ahead = s.xyz[:, 0] > 5
+    z = (s.xyz.astype(np.float64) @ l2c[:3, :3].T + l2c[:3, 3])[:, 2]
+    assert (z[ahead] > 0).all() and (z[s.xyz[:, 0] < -5] < 0).all()
+    coloured = (s.rgb != np.round(
+        255 * np.clip(np.fromfile(root / "sequences/00/velodyne/000000.bin",
+                                  np.float32).reshape(-1, 4)[:, 3], 0, 1))[:, None]).any(1)
+    assert 0.05 < coloured.mean() < 0.6  # the front camera sees a part of the 360-degree scan
+    assert not coloured[s.xyz[:, 0] < 0].any()
+    # Resized images scale the intrinsics; no images: no frames, the remission grey stays.
+    small = SemanticKITTIReader(root, image_size=(155, 47)).read("00_000000").frames[0]
+    assert small.image.shape == (47, 155, 3)
+    np.testing.assert_allclose(small.intrinsics[0, 0], k[0, 0] / 2)
+    bare = SemanticKITTIReader(root, load_frames=False)
+    assert not bare.has_frames(["00_000000"]) and bare.read("00_000000").frames == []
+
+
+def test_kitti_bad_calibration(shared_data, tmp_path):
+    import _layouts as layouts
+
+    root = layouts.semantickitti(shared_data, tmp_path / "kitti")
+    calib = root / "sequences/00/calib.txt"
+    calib.write_text("\n".join(line for line in calib.read_text().splitlines()
+                               if not line.startswith("Tr")))
+    with pytest.raises(CorruptFileError, match=r"calib\.txt: needs a line 'Tr: '"):
+        SemanticKITTIReader(root).read("00_000000")
+    (root / "sequences/00/image_2/000001.png").unlink()
+    with pytest.raises(InputError, match=r"000001\.png: missing colour image"):
+        SemanticKITTIReader(root).read("00_000001")

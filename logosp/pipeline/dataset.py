@@ -344,10 +344,13 @@ def run_dataset_job(dataset: str, root, out, *, preset: Optional[str] = None,
         train = _features(plan, store, train, failures, stages)
     if train:
         train = _superpoints(plan, store, train, failures, stages)
-    if not train:
-        failures.write(out / "failures.json")
-        raise LogospError(f"train split {plan.splits[0]!r}: all {len(plan.train_ids)} scenes "
-                          f"failed; see {out / 'failures.json'}")
+    for what, left, n in (("train", train, len(plan.train_ids)),
+                          ("eval", kept["eval"], len(plan.eval_ids))):
+        if not left:
+            failures.write(out / "failures.json")
+            split = plan.splits[0 if what == "train" else 1]
+            raise LogospError(f"{what} split {split!r}: all {n} scenes failed; see "
+                              f"{out / 'failures.json'}")
     result = _train_and_evaluate(plan, store, train, kept["eval"], stages, log)
     result["seconds"] = round(time.time() - t0, 2)
     result["n_failed"] = len(failures)
@@ -389,8 +392,6 @@ def _train_and_evaluate(plan: JobPlan, store: SceneStore, train: list, evals: li
     log(f"train: done ({time.time() - t:.1f} s)")
     model, cent, _, class_names = load_trained(run_dir / "checkpoint.pt")
     t = time.time()
-    if not evals:
-        raise LogospError(f"eval split {plan.splits[1]!r}: every scene failed to prepare")
     metrics = evaluate_store(model, cent, store, evals, cfg=cfg, class_names=class_names)
     stages.record("evaluate", done=metrics.get("n_scenes", len(evals)),
                   skipped=metrics.get("n_skipped", 0), failed=0, seconds=time.time() - t,
