@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from logosp.testing import (render_depth, write_2d3ds_frame, write_nuscenes_raw,
-                                 write_s3dis_room, write_scannet_raw_scene)
+                            write_s3dis_room, write_scannet_raw_scene)
 
 __all__ = ["scannet_raw", "scannet_toolkit", "s3dis", "nuscenes_raw", "nuscenes_info",
            "semantickitti", "random_vits14"]
