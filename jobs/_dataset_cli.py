@@ -74,6 +74,9 @@ def build_parser(dataset: str, doc: str = "") -> argparse.ArgumentParser:
                     help="Ray Train workers (0: train in this process)")
     ap.add_argument("--gpu", action="store_true", help="Ray Train workers on GPUs (nccl)")
     ap.add_argument("--grouper", choices=GROUPERS, default="sparse")
+    ap.add_argument("--views", type=int, default=10, metavar="N",
+                    help="write OUT/views/<scene>.html for the first N evaluated scenes "
+                         "(logosp view pages; 0: none)")
     ap.add_argument("--max-failed", type=int, default=0, metavar="K",
                     help="exit 0 although up to K scenes failed (default 0)")
     ap.add_argument("--check", action="store_true",
@@ -110,7 +113,7 @@ def main(dataset: str, doc: str, argv=None) -> int:
             train_workers=args.train_workers, use_gpu=args.gpu, grouper=args.grouper,
             splits=(args.train_split, args.eval_split),
             reader_options=reader_options(dataset, args), max_failed=args.max_failed,
-            check=args.check, log=_log)
+            check=args.check, n_views=args.views, log=_log)
     except LogospError as exc:
         print(f"{dataset}: error: {' '.join(str(exc).split())}", file=sys.stderr, flush=True)
         return 2

@@ -81,6 +81,7 @@ class JobPlan:
     train_workers: int
     use_gpu: bool
     max_failed: int
+    n_views: int = 10
     notes: list = field(default_factory=list)
 
     def describe(self) -> list:
@@ -130,7 +131,7 @@ def plan_dataset_job(dataset: str, root, out, *, preset: Optional[str] = None,
                      device: Optional[str] = None, workers: int = 2, train_workers: int = 1,
                      use_gpu: bool = False, grouper: str = "sparse",
                      splits: Optional[tuple] = None, reader_options: Optional[dict] = None,
-                     max_failed: int = 0) -> JobPlan:
+                     max_failed: int = 0, n_views: int = 10) -> JobPlan:
     """Check every input of a dataset job and return its plan; does no work.
 
     Raises
@@ -185,7 +186,7 @@ def plan_dataset_job(dataset: str, root, out, *, preset: Optional[str] = None,
                    eval_ids=ids["eval"], weights=None if weights is None else str(weights),
                    has_frames=has_frames, grouper=grouper, device=device, workers=workers,
                    train_workers=train_workers, use_gpu=use_gpu, max_failed=max_failed,
-                   notes=notes)
+                   n_views=n_views, notes=notes)
 
 
 class _Stages:
@@ -277,7 +278,7 @@ def run_dataset_job(dataset: str, root, out, *, preset: Optional[str] = None,
                     weights=None, device: Optional[str] = None, workers: int = 2,
                     train_workers: int = 1, use_gpu: bool = False, grouper: str = "sparse",
                     splits: Optional[tuple] = None, reader_options: Optional[dict] = None,
-                    max_failed: int = 0, check: bool = False,
+                    max_failed: int = 0, check: bool = False, n_views: int = 10,
                     log: Callable = print) -> JobResult | JobPlan:
     """Run the whole method on a dataset in its published layout.
 
@@ -314,6 +315,9 @@ def run_dataset_job(dataset: str, root, out, *, preset: Optional[str] = None,
         Failed scenes tolerated before the exit code says the job failed.
     check : bool, default=False
         Validate and log the plan only; returns the :class:`JobPlan`.
+    n_views : int, default=10
+        Write ``OUT/views/<scene>.html`` (:mod:`logosp.viewer` pages) for the first
+        ``n_views`` evaluated scenes; 0 writes none.
     log : callable, default=print
 
     Returns
@@ -325,7 +329,7 @@ def run_dataset_job(dataset: str, root, out, *, preset: Optional[str] = None,
                             weights=weights, device=device, workers=workers,
                             train_workers=train_workers, use_gpu=use_gpu, grouper=grouper,
                             splits=splits, reader_options=reader_options,
-                            max_failed=max_failed)
+                            max_failed=max_failed, n_views=n_views)
     for line in plan.describe():
         log(line)
     if check:
@@ -398,6 +402,16 @@ def _train_and_evaluate(plan: JobPlan, store: SceneStore, train: list, evals: li
                   extra=(f"; mIoU {100 * metrics['mIoU']:.1f}" if metrics.get("mIoU")
                          is not None else ""))
     log(format_metrics_table({f"logosp ({plan.splits[1]})": metrics}, class_names or ()))
+    if plan.n_views > 0:
+        from logosp.viewer.sources import write_run_pages
+
+        # Interactive pages of the first evaluated scenes (logosp.viewer): OUT/views/<scene>.html.
+        t = time.time()
+        pages = {n: plan.out / "views" / f"{n}.html" for n in evals[:plan.n_views]}
+        write_run_pages(store, pages, train_names=train, cfg=cfg, model=model, centroids=cent,
+                        grouper=plan.grouper)
+        stages.table["views"] = {"pages": len(pages), "seconds": round(time.time() - t, 2)}
+        log(f"views: {len(pages)} page(s) in {plan.out / 'views'} ({time.time() - t:.1f} s)")
     notes = list(plan.notes)
     return {"dataset": plan.dataset, "format": plan.reader.format, "preset": cfg.preset,
             "run": rel, "run_dir": str(run_dir), "grouper": plan.grouper,
