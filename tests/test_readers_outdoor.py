@@ -19,6 +19,7 @@ from logosp.data.nuscenes import (
     NuScenesInfoReader,
     NuScenesReader,
     nuscenes_labels,
+    nuscenes_split_scenes,
 )
 from logosp.data.semantickitti import (
     SEMANTICKITTI_LEARNING_MAP,
@@ -315,14 +316,47 @@ def test_nuscenes_missing_camera_image(nusc_copy):
 
 def test_nuscenes_missing_table_and_split(nusc_copy):
     root, tok = nusc_copy
-    with pytest.raises(InputError, match="splits/train.txt"):
-        NuScenesReader(root).scene_ids("train")
+    # A v1.0-mini tree: train/val are the official mini_train/mini_val, no file needed.
+    r = NuScenesReader(root)
+    assert r.scene_ids("train") == [tok] and r.scene_ids("val") == []
+    with pytest.raises(InputError, match="v1.0-mini has no test scenes"):
+        r.scene_ids("test")
     (root / "splits").mkdir()
-    (root / "splits/train.txt").write_text("scene-0553\n")
-    assert NuScenesReader(root).scene_ids("train") == [tok]
+    (root / "splits/val.txt").write_text("scene-0553\n")  # the user's own list wins
+    assert NuScenesReader(root).scene_ids("val") == [tok]
     (root / "v1.0-mini/ego_pose.json").unlink()
     with pytest.raises(InputError, match=r"ego_pose\.json: missing nuScenes table"):
         NuScenesReader(root).scene_ids()
+
+
+def test_nuscenes_official_split_lists():
+    """The shipped lists are nuscenes-devkit's: 700 train, 150 val, 150 test scenes, unique,
+    pairwise disjoint, and the mini splits are drawn from trainval."""
+    train, val, test = (nuscenes_split_scenes(s) for s in ("train", "val", "test"))
+    assert (len(train), len(val), len(test)) == (700, 150, 150)
+    assert len(set(train)) == 700 and len(set(val)) == 150 and len(set(test)) == 150
+    assert not set(train) & set(val) and not set(train) & set(test) and not set(val) & set(test)
+    assert all(n.startswith("scene-") and len(n) == 10 for n in train + val + test)
+    mini = set(nuscenes_split_scenes("mini_train")) | set(nuscenes_split_scenes("mini_val"))
+    assert len(mini) == 10 and mini <= set(train) | set(val)
+    # Spot checks against the devkit's file: first and last names of each list.
+    assert (train[0], train[-1], val[0], val[-1]) == ("scene-0001", "scene-1110", "scene-0003",
+                                                      "scene-1073")
+    with pytest.raises(InputError, match="split"):
+        nuscenes_split_scenes("bogus")
+
+
+def test_nuscenes_trainval_uses_shipped_lists(nusc_copy):
+    root, tok = nusc_copy
+    (root / "v1.0-mini").rename(root / "v1.0-trainval")
+    r = NuScenesReader(root)
+    assert r.version == "v1.0-trainval"
+    # scene-0553 is a val scene of the official trainval lists (a mini_train one in mini).
+    assert r.scene_ids("val") == [tok] and r.scene_ids("train") == []
+    shutil.copytree(root / "v1.0-trainval", root / "v1.0-mini")
+    with pytest.raises(InputError, match=r"v1.0-mini', 'v1.0-trainval'.*--version"):
+        NuScenesReader(root)
+    assert NuScenesReader(root, version="v1.0-mini").scene_ids("train") == [tok]
 
 
 def test_nuscenes_info_bad_lidar2cam(nusc_demo, tmp_path):
@@ -343,3 +377,51 @@ def test_nuscenes_tables_written_are_json(nusc_raw):
     root = nusc_raw[0]
     cats = json.loads((root / "v1.0-mini/category.json").read_text())
     assert [c["name"] for c in sorted(cats, key=lambda c: c["index"])] == list(NUSCENES_CATEGORIES)
+
+
+# ----------------------------------------------------------- SemanticKITTI colour camera
+def test_kitti_camera_frame_and_colours(shared_data, tmp_path):
+    """image_2 + calib.txt: the scan gets the image as its frame, with the odometry
+    convention (LiDAR -> camera 2 = [I | K^-1 P2[:, 3]] @ Tr); the points it sees take the
+    colour of the pixel they project to, which in the made-up image is their class colour."""
+    import _layouts as layouts
+
+    from logosp.data.semantickitti import read_kitti_calib
+
+    root = layouts.semantickitti(shared_data, tmp_path / "kitti")
+    r = SemanticKITTIReader(root)
+    assert r.has_frames(["00_000000"])
+    s = r.read("00_000000")
+    (frame,) = s.frames
+    k, l2c = read_kitti_calib(root / "sequences/00/calib.txt")
+    np.testing.assert_allclose(frame.intrinsics, k)
+    np.testing.assert_allclose(frame.cam_to_world @ l2c, np.eye(4), atol=1e-9)
+    # The camera looks along the LiDAR's +x: points ahead are in front of it.
+    ahead = s.xyz[:, 0] > 5
+    z = (s.xyz.astype(np.float64) @ l2c[:3, :3].T + l2c[:3, 3])[:, 2]
+    assert (z[ahead] > 0).all() and (z[s.xyz[:, 0] < -5] < 0).all()
+    coloured = (s.rgb != np.round(
+        255 * np.clip(np.fromfile(root / "sequences/00/velodyne/000000.bin",
+                                  np.float32).reshape(-1, 4)[:, 3], 0, 1))[:, None]).any(1)
+    assert 0.05 < coloured.mean() < 0.6  # the front camera sees a part of the 360-degree scan
+    assert not coloured[s.xyz[:, 0] < 0].any()
+    # Resized images scale the intrinsics; no images: no frames, the remission grey stays.
+    small = SemanticKITTIReader(root, image_size=(155, 47)).read("00_000000").frames[0]
+    assert small.image.shape == (47, 155, 3)
+    np.testing.assert_allclose(small.intrinsics[0, 0], k[0, 0] / 2)
+    bare = SemanticKITTIReader(root, load_frames=False)
+    assert not bare.has_frames(["00_000000"]) and bare.read("00_000000").frames == []
+
+
+def test_kitti_bad_calibration(shared_data, tmp_path):
+    import _layouts as layouts
+
+    root = layouts.semantickitti(shared_data, tmp_path / "kitti")
+    calib = root / "sequences/00/calib.txt"
+    calib.write_text("\n".join(line for line in calib.read_text().splitlines()
+                               if not line.startswith("Tr")))
+    with pytest.raises(CorruptFileError, match=r"calib\.txt: needs a line 'Tr: '"):
+        SemanticKITTIReader(root).read("00_000000")
+    (root / "sequences/00/image_2/000001.png").unlink()
+    with pytest.raises(InputError, match=r"000001\.png: missing colour image"):
+        SemanticKITTIReader(root).read("00_000001")
