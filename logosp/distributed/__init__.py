@@ -1,7 +1,10 @@
-"""Ray glue: per-scene task maps and sharded graph construction. Algorithms live elsewhere
-and run without a cluster; this package only distributes them."""
+"""Ray glue: per-scene task maps, sharded graph construction and the GFT grouper with its rows
+on Ray workers. Algorithms live elsewhere and run without a cluster; this package only
+distributes them."""
 
+from logosp.distributed.gft import DistributedGFTGrouper, WorkerLostError
 from logosp.distributed.knn import sharded_knn_search
 from logosp.distributed.scenes import TaskResult, init_ray, map_scenes
 
-__all__ = ["TaskResult", "init_ray", "map_scenes", "sharded_knn_search"]
+__all__ = ["DistributedGFTGrouper", "TaskResult", "WorkerLostError", "init_ray", "map_scenes",
+           "sharded_knn_search"]

@@ -1,0 +1,455 @@
+"""The sparse GFT grouper over row blocks: every S-row array stays in the blocks.
+
+:func:`fit_blocks` runs the stages of ``GFTGrouper(affinity="knn")`` on an executor of
+:class:`~logosp.grouping.row_block.RowBlock` objects (in this process:
+:class:`~logosp.grouping.block_eigen.LocalExecutor`; over Ray actors:
+:mod:`logosp.distributed.gft`). The caller holds only what does not grow with S beyond the
+final labels: PCA statistics (d x d), a bounded sample for the quantizer (<= 55 rows per cell)
+and for the K-means seeding (<= ``kmeans_sample`` rows of the n_groups-wide embedding), the
+cell centroids, b x b reductions of the eigensolver, the n_patterns x d frequency features and
+the centroids.
+
+Stages:
+
+1. **load** -- each block reads its shards (memory-mapped ``.npy`` or arrays) and checks them.
+2. **placement** -- PCA from summed d x d statistics; a coarse quantizer (the IVF cells,
+   ``round(2 sqrt(S))``) trained on a sample; cells assigned to blocks by a K-means of the
+   cell centroids weighted by their counts and then balanced (each block within 2 % of S / W);
+   every row moved to the block owning its cell. Neighbours are similar features, so most
+   kNN edges stay inside a block (``cut_edge_share``).
+3. **knn** -- each block indexes its own rows (IVF with the shared cells, or exact); each row
+   is searched in its own block and, for IVF, in the blocks owning the other cells its search
+   probes (the same candidates a single IVF index over all rows would visit; exact search asks
+   every block); candidates merged, re-ranked in full dimension, top k kept. recall@k against
+   exact search over all blocks on a hash-sampled set of rows.
+4. **affinity** -- ``max(W, W^T)`` with reversed edges sent to the owner of their row; halo
+   lists; degrees; ``M = D^{-1/2} W D^{-1/2}``; connected components (local components joined
+   through cut edges by a union-find over the components only).
+5. **eigensolver** -- :func:`~logosp.grouping.block_eigen.chebyshev_eigenpairs`.
+6. **patterns** -- frequency features ``U^T F`` as per-block partial sums; the pattern
+   K-means (n_patterns rows) as in GFTGrouper; group embedding ``V`` per block.
+7. **kmeans_embedding** -- scikit-learn K-means (k-means++, ``n_init`` restarts) on a
+   hash-sampled subset of V's rows, then Lloyd iterations over all rows (per-block centroid
+   partial sums) until no label changes.
+8. **label** -- class centroids from per-block partial sums; cosine argmax per block.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+import warnings
+
+import numpy as np
+
+from logosp.exceptions import ConvergenceWarning, InputError
+from logosp.grouping.block_eigen import block_canonical_sign, chebyshev_eigenpairs
+from logosp.grouping.kmeans import kmeans
+from logosp.utils import derive_seed
+
+__all__ = ["balance_cells", "fit_blocks"]
+
+log = logging.getLogger(__name__)
+
+
+def _sum(parts):
+    out = parts[0]
+    for p in parts[1:]:
+        out = out + p
+    return out
+
+
+def balance_cells(centroids: np.ndarray, counts: np.ndarray, n_blocks: int, *,
+                  random_state: int = 0, slack: float = 0.02) -> np.ndarray:
+    """Assign quantizer cells to ``n_blocks`` blocks: nearby cells together, loads balanced.
+
+    A K-means of the cell centroids (weighted by their row counts) into ``n_blocks`` groups,
+    then greedy moves of the cells cheapest to move (smallest increase of squared distance to
+    their group's centre) out of any block above ``(1 + slack) * S / n_blocks``.
+
+    Returns
+    -------
+    owner : ndarray of shape (n_cells,), int64
+    """
+    n_cells = centroids.shape[0]
+    if n_blocks == 1:
+        return np.zeros(n_cells, dtype=np.int64)
+    from sklearn.cluster import KMeans
+
+    counts = np.asarray(counts, dtype=np.int64)
+    nz = counts > 0
+    C = centroids.astype(np.float64)
+    k = min(n_blocks, int(nz.sum()))
+    km = KMeans(k, n_init=4, random_state=random_state).fit(C[nz], sample_weight=counts[nz])
+    G = km.cluster_centers_
+    if k < n_blocks:  # fewer non-empty cells than blocks: the rest stay empty
+        G = np.concatenate([G, np.repeat(G[:1], n_blocks - k, axis=0)])
+    D = ((C[:, None, :] - G[None, :, :]) ** 2).sum(-1)
+    owner = D.argmin(1)
+    owner[nz] = km.labels_
+    cap = int(math.ceil(counts.sum() / n_blocks * (1.0 + slack)))
+    load = np.bincount(owner, weights=counts, minlength=n_blocks)
+    for _ in range(n_cells):
+        over = int(load.argmax())
+        if load[over] <= cap:
+            break
+        cells = np.flatnonzero((owner == over) & nz)
+        cost = D[cells] - D[cells, over][:, None]
+        room = cap - load
+        cost[:, over] = np.inf
+        cost[counts[cells][:, None] > room[None, :]] = np.inf
+        if not np.isfinite(cost).any():
+            break
+        i, g = np.unravel_index(np.argmin(cost), cost.shape)
+        c = cells[i]
+        owner[c] = g
+        load[over] -= counts[c]
+        load[g] += counts[c]
+    return owner.astype(np.int64)
+
+
+def _pca(n, s, c, r):
+    mean = s / n
+    cov = c / n - np.outer(mean, mean)
+    _, v = np.linalg.eigh(cov)
+    v = v[:, ::-1][:, :r]
+    # the orientation of logosp.grouping.knn_graph._pca: largest-magnitude entry positive
+    v *= np.sign(v[np.abs(v).argmax(0), np.arange(v.shape[1])])
+    return mean.astype(np.float32), np.ascontiguousarray(v, dtype=np.float32)
+
+
+def _contiguous_map(mass: np.ndarray) -> np.ndarray:
+    """Cluster numbers -> 0..m-1 over the non-empty ones, in order (as a LabelEncoder)."""
+    present = mass > 0
+    mapping = np.full(mass.size, -1, dtype=np.int64)
+    mapping[present] = np.arange(int(present.sum()))
+    return mapping
+
+
+def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: int,
+               n_neighbors: int, gamma: float, n_patterns: int, pattern_weighting: str,
+               index: str = "auto", reduce_dim="auto", n_candidates: int | None = None,
+               nprobe: int = 8, exact_max: int = 50_000, n_init: int = 10, tol: float = 1e-6,
+               max_iter: int | None = None, random_state: int = 0,
+               kmeans_sample: int = 100_000, kmeans_max_iter: int = 100,
+               recall_sample: int = 2000, callback=None) -> dict:
+    """Fit the sparse GFT grouper on row blocks.
+
+    Parameters
+    ----------
+    ex : executor
+        Over ``n_blocks`` fresh :class:`~logosp.grouping.row_block.RowBlock` objects.
+    sources : list of lists
+        Per block: ``(shard_number, row_offset, data, weight)`` tuples
+        (see :meth:`RowBlock.load`).
+    n_features : int
+        Width of every shard.
+    n_classes, n_groups, n_neighbors, gamma, pattern_weighting, index, reduce_dim, n_init,
+    tol, max_iter
+        As :class:`~logosp.grouping.GFTGrouper` (``gamma`` a number, ``n_patterns`` an int,
+        ``pattern_weighting`` ``"mean"`` or ``"amplitude"``, ``index`` ``"auto"``, ``"exact"``,
+        ``"flat"`` (= exact) or ``"ivf"``).
+    n_candidates, nprobe, exact_max
+        As :func:`~logosp.grouping.build_knn_index`.
+    random_state : int
+        Base seed (K-means gets it as is, as GFTGrouper).
+    kmeans_sample : int, default=100000
+        Rows (about) of the embedding the K-means seeding is fitted on.
+    kmeans_max_iter : int, default=100
+        Lloyd iterations over all rows after the seeding.
+    recall_sample : int, default=2000
+        Rows (about) of the recall@k check (0: none).
+    callback : callable, optional
+        ``callback(stage, info)`` after each stage (``stage="eigensolver_iteration"`` after
+        each outer eigensolver iteration).
+
+    Returns
+    -------
+    dict
+        ``labels``, ``graph_labels`` (int64 (S,)), ``cluster_centers``, ``eigenvalues``,
+        ``pattern_groups``, ``n_patterns``, ``captured_energy``, ``n_components``,
+        ``timings``, ``knn_recall``, ``cut_edge_share``, ``eigensolver`` (iterations,
+        products, residuals), ``blocks`` (per-block rows, peak RSS, bytes sent per stage),
+        ``knn_method``.
+    """
+    W = ex.n_blocks
+    timings: dict[str, float] = {}
+    t = [time.perf_counter()]
+    info: dict = {}
+
+    def stage(name, **extra):
+        now = time.perf_counter()
+        timings[name] = timings.get(name, 0.0) + now - t[0]
+        log.info("DistributedGFT: %s %.2fs", name, now - t[0])
+        t[0] = now
+        if callback is not None:
+            callback(name, extra)
+
+    # 1. load ---------------------------------------------------------------------------
+    loaded = ex.call_each("load", [(s, n_features) for s in sources])
+    S = int(sum(r for r, _ in loaded))
+    d = int(n_features)
+    if S < n_classes:
+        raise InputError(
+            f"X: has {S} samples, fewer than n_classes={n_classes}; give at least "
+            "n_classes superpoints or lower n_classes")
+    if n_neighbors >= S:
+        raise InputError(
+            f"n_neighbors={n_neighbors} must be smaller than the number of graph rows ({S})")
+    if n_patterns > S - 1:
+        raise InputError(
+            f"n_patterns={n_patterns} exceeds the {S - 1} nontrivial patterns of a {S}-node "
+            "graph; lower n_patterns")
+    stage("load")
+
+    # 2. placement ----------------------------------------------------------------------
+    method = index
+    if method == "auto":
+        method = "exact" if S <= exact_max else "ivf"
+    if method == "flat":
+        method = "exact"
+    if reduce_dim == "auto":
+        reduce_dim = 32 if (method == "ivf" and d > 64) else None
+    elif reduce_dim is not None and reduce_dim >= d:
+        reduce_dim = None
+    if n_candidates is None:
+        n_candidates = 3 * n_neighbors if reduce_dim is not None else n_neighbors
+    n_candidates = max(int(n_candidates), n_neighbors)
+    if reduce_dim is not None:
+        parts = ex.call("pca_stats")
+        mean, comps = _pca(sum(p[0] for p in parts), _sum([p[1] for p in parts]),
+                           _sum([p[2] for p in parts]), int(reduce_dim))
+        del parts
+    else:
+        mean = comps = None
+    ex.call("set_projection", mean, comps)
+    centroids = None
+    cell_owner = None
+    if method == "ivf" or W > 1:
+        import faiss
+
+        nlist = min(int(np.clip(round(2 * math.sqrt(S)), 16, 4096)), S)
+        if method != "ivf":  # cells only place rows: keep >= 40 training rows per cell
+            nlist = max(min(nlist, S // 40), min(W, S))
+        frac = min(1.0, 55.0 * nlist / S)
+        samp = ex.call("sample_search_rows", frac, derive_seed(random_state, "quantizer"))
+        ids = np.concatenate([s[0] for s in samp])
+        Zs = np.concatenate([s[1] for s in samp if s[1] is not None])
+        Zs = Zs[np.argsort(ids, kind="stable")]
+        del samp
+        if Zs.shape[0] < nlist:
+            nlist = max(1, Zs.shape[0])
+        quant = faiss.IndexFlatL2(Zs.shape[1])
+        ivf = faiss.IndexIVFFlat(quant, Zs.shape[1], nlist, faiss.METRIC_L2)
+        ivf.cp.seed = derive_seed(random_state, "cells") % (2**31 - 1)
+        ivf.train(np.ascontiguousarray(Zs))
+        centroids = quant.reconstruct_n(0, nlist)
+        del Zs, ivf, quant
+        counts = _sum(ex.call("cell_counts", centroids))
+        cell_owner = balance_cells(centroids, counts, W,
+                                   random_state=derive_seed(random_state, "placement"))
+    else:
+        ex.call("cell_counts", np.zeros((1, d if comps is None else comps.shape[1]),
+                                        np.float32))
+        cell_owner = np.zeros(1, dtype=np.int64)
+    sizes = ex.route("place_send", (cell_owner,), "place_recv", ())
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    ex.call("set_offsets", offsets)
+    info["block_rows"] = [int(s) for s in sizes]
+    stage("placement", block_rows=info["block_rows"])
+
+    # 3. kNN ----------------------------------------------------------------------------
+    ex.call("knn_build", centroids, method, n_neighbors, n_candidates, nprobe, cell_owner)
+    asked = ex.route("knn_send", (False,), "knn_answer", (False,))
+    remote_rows = ex.route("knn_reply", (), "knn_merge", ())
+    info["knn_remote_queries"] = int(sum(asked))
+    info["knn_rows_asked_elsewhere"] = int(sum(remote_rows))
+    stage("knn")
+    recall = None
+    if recall_sample:
+        rows = ex.call("recall_rows", min(1.0, recall_sample / S),
+                       derive_seed(random_state, "recall"))
+        ex.route("knn_send", (True,), "knn_answer", (True,), send_each=[(r,) for r in rows])
+        hits = ex.route("knn_reply", (), "knn_merge", ())
+        total = sum(h[1] for h in hits)
+        recall = float(sum(h[0] for h in hits) / total) if total else 1.0
+        stage("knn_recall", recall=recall)
+
+    # 4. affinity and Laplacian -----------------------------------------------------------
+    gstats = ex.route("graph_send", (float(gamma),), "graph_recv", ())
+    nnz = sum(g["nnz"] for g in gstats)
+    cut = sum(g["cut_nnz"] for g in gstats)
+    info["graph_nnz"] = int(nnz)
+    info["cut_edge_share"] = float(cut / nnz) if nnz else 0.0
+    info["halo_rows"] = [int(g["halo"]) for g in gstats]
+    ex.route("halo_request_send", (), "halo_request_recv", ())
+    ex.call("degrees")
+    ex.route("halo_send", ("inv_sqrt_d", "graph"), "normalize_recv", ())
+    n_local = ex.call("components_local")
+    pairs = ex.route("halo_send", ("local_comp", "graph"), "components_recv", ())
+    n_comp, mappings = _join_components(n_local, pairs)
+    sums = _sum(ex.call_each("set_components", [(m, n_comp) for m in mappings]))
+    ex.call("set_null_space", np.sqrt(sums[0]))
+    if n_comp > 1:
+        warnings.warn(
+            f"graph is not connected: {n_comp} components; the global constant pattern is "
+            f"removed and the {n_comp - 1} between-component patterns (frequency 0) are "
+            "kept as the lowest patterns (raise n_neighbors for a connected kNN graph)",
+            ConvergenceWarning, stacklevel=3)
+    stage("affinity", cut_edge_share=info["cut_edge_share"])
+
+    # 5. eigensolver --------------------------------------------------------------------
+    n_contrast = n_comp - 1
+    n_solve = n_patterns - n_contrast
+    n_avail = S - n_comp
+    if n_solve > n_avail:
+        raise InputError(
+            f"n: asked for {n_solve} nontrivial eigenpairs, the graph has {n_avail} "
+            f"({S} nodes, {n_comp} components)")
+    if n_solve > 0:
+        mu, einfo = chebyshev_eigenpairs(
+            ex, n_solve, n_avail=n_avail, tol=tol, max_iter=max_iter,
+            seed=derive_seed(random_state, "eigensolver"),
+            callback=None if callback is None else
+            (lambda it, res: callback("eigensolver_iteration", {"iteration": it,
+                                                                "residual": float(res.max())})))
+        lam = 1.0 - mu
+    else:
+        ex.call("random_block", "U", 0, 0)
+        lam, einfo = np.zeros(0), {"iterations": 0, "products": 0, "residuals": np.zeros(0)}
+    if n_comp > 1:
+        a = np.sqrt(np.maximum(sums[1], 0.0))
+        if np.linalg.norm(a) == 0:
+            a = np.ones(n_comp)
+        a /= np.linalg.norm(a)
+        _, Q = np.linalg.eigh(np.eye(n_comp) - np.outer(a, a))
+        ex.call("between_components", "C", Q[:, 1:])
+        block_canonical_sign(ex, "C")
+        if n_solve < 0:
+            ex.call("transform", "C", np.eye(n_contrast)[:, :n_patterns])
+        ex.call("hstack", "U", "C", "U")
+        lam = np.concatenate([np.zeros(min(n_contrast, n_patterns)), lam])
+    g_parts = ex.call("trivial_stats")
+    gF, colsum = _sum([g[0] for g in g_parts]), _sum([g[1] for g in g_parts])
+    fnorm2 = float(sum(g[2] for g in g_parts))
+    nd = math.sqrt(float(sums[1].sum()))
+    gF = gF / nd if nd > 0 else colsum / math.sqrt(S)
+    trivial_energy = float(gF @ gF)
+    info["eigensolver"] = {k: (v.tolist() if isinstance(v, np.ndarray) else v)
+                           for k, v in einfo.items() if k != "residuals"}
+    info["eigensolver"]["max_residual"] = (float(np.max(einfo["residuals"]))
+                                           if len(einfo["residuals"]) else 0.0)
+    stage("eigensolver", **info["eigensolver"])
+
+    # 6. patterns -----------------------------------------------------------------------
+    P = _sum(ex.call("project_features", "U"))
+    e = np.einsum("ij,ij->i", P, P, dtype=np.float64)
+    total = fnorm2 - trivial_energy
+    captured = float(e.sum() / total) if total > 0 else 1.0
+    if e.size < n_groups:
+        raise InputError(
+            f"n_groups={n_groups} is larger than the {e.size} patterns available "
+            f"({S} graph rows, {n_comp} components); lower n_groups")
+    stage("patterns")
+    groups = np.unique(kmeans(P.astype(np.float32), n_groups, n_init=n_init,
+                              random_state=random_state)[0], return_inverse=True)[1]
+    groups = groups.astype(np.int64)
+    stage("kmeans_patterns")
+    counts = np.bincount(groups, minlength=n_groups).astype(np.float64)
+    amp = np.sqrt(e) if pattern_weighting == "amplitude" else np.ones(e.size)
+    G = np.zeros((e.size, counts.size))
+    G[np.arange(e.size), groups] = amp / counts[groups]
+    ex.call("make_embedding", "U", G)
+
+    # 7. K-means of the embedding rows ----------------------------------------------------
+    samp = ex.call("sample_embedding", min(1.0, kmeans_sample / S),
+                   derive_seed(random_state, "kmeans_sample"))
+    ids = np.concatenate([s[0] for s in samp])
+    order = np.argsort(ids, kind="stable")
+    Vs = np.concatenate([s[1] for s in samp])[order]
+    ws = None if samp[0][2] is None else np.concatenate([s[2] for s in samp])[order]
+    del samp
+    if Vs.shape[0] < n_classes:
+        raise InputError(
+            f"kmeans_sample={kmeans_sample}: the sample holds {Vs.shape[0]} rows, fewer than "
+            f"n_classes={n_classes}; raise kmeans_sample")
+    centers = kmeans(Vs, n_classes, n_init=n_init, sample_weight=ws, random_state=random_state,
+                     max_fit_samples=None)[1].astype(np.float64)
+    del Vs, ws
+    lloyd = 0
+    changed = S
+    while lloyd < kmeans_max_iter:
+        parts = ex.call("lloyd", centers)
+        lloyd += 1
+        sums_k = _sum([p[0] for p in parts])
+        mass = _sum([p[1] for p in parts])
+        changed = sum(p[3] for p in parts)
+        new = np.where(mass[:, None] > 0, sums_k / np.where(mass > 0, mass, 1.0)[:, None],
+                       centers)
+        centers = new
+        if changed == 0 and lloyd > 1:
+            break
+    mapping = _contiguous_map(mass)
+    ex.call("relabel", mapping)
+    info["lloyd_iterations"] = lloyd
+    info["lloyd_changed_last"] = int(changed)
+    stage("kmeans_embedding", lloyd_iterations=lloyd)
+
+    # 8. labels -------------------------------------------------------------------------
+    parts = ex.call("class_sums", n_classes)
+    csum = _sum([p[0] for p in parts])
+    cmass = _sum([p[1] for p in parts])
+    empty = cmass <= 0
+    if empty.any():
+        warnings.warn(
+            f"{int(empty.sum())} of {n_classes} classes are empty after K-means; their "
+            "centroids are zero and never win the cosine argmax", ConvergenceWarning,
+            stacklevel=3)
+    norms = np.linalg.norm(csum, axis=1, keepdims=True)
+    centers_f = np.where(norms > 0, csum / np.where(norms > 0, norms, 1.0), 0.0).astype(
+        np.float32)
+    ex.call("assign", centers_f)
+    labels = np.empty(S, dtype=np.int64)
+    graph_labels = np.empty(S, dtype=np.int64)
+    for orig, lab, km in ex.call("results"):
+        labels[orig] = lab
+        graph_labels[orig] = km
+    stage("label")
+    info["blocks"] = ex.call("stats")
+    return {"labels": labels, "graph_labels": graph_labels, "cluster_centers": centers_f,
+            "eigenvalues": np.asarray(lam, dtype=np.float64), "pattern_groups": groups,
+            "n_patterns": int(e.size), "captured_energy": captured,
+            "n_components": int(n_comp), "timings": timings, "knn_recall": recall,
+            "knn_method": method, "n_samples": S, **info}
+
+
+def _join_components(n_local: list, pairs: list):
+    """Global components from each block's local ones and the cut-edge pairs between them,
+    numbered by their smallest input row (as scipy's connected_components on the whole graph).
+
+    Returns (n_components, per-block arrays local component -> global component).
+    """
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    base = np.concatenate([[0], np.cumsum(n_local)]).astype(np.int64)
+    N = int(base[-1])
+    firsts = np.concatenate([p[0] for p in pairs]) if N else np.zeros(0, np.int64)
+    src, dst = [], []
+    for b, (_, pr) in enumerate(pairs):
+        if pr.shape[0]:
+            src.append(base[b] + pr[:, 0])
+            dst.append(base[pr[:, 1]] + pr[:, 2])
+    if src:
+        src, dst = np.concatenate(src), np.concatenate(dst)
+    else:
+        src = dst = np.zeros(0, np.int64)
+    G = sp.csr_matrix((np.ones(src.size), (src, dst)), shape=(N, N))
+    nc, lab = connected_components(G, directed=False)
+    first = np.full(nc, np.iinfo(np.int64).max, dtype=np.int64)
+    np.minimum.at(first, lab, firsts)
+    rank = np.empty(nc, dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(nc)
+    glob = rank[lab]
+    return int(nc), [glob[base[b]:base[b + 1]] for b in range(len(n_local))]

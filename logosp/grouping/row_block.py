@@ -1,0 +1,845 @@
+"""One block of rows of the sparse GFT grouper: its features, kNN part, graph rows and the
+eigensolver's basis rows.
+
+A :class:`RowBlock` holds the rows one worker owns and runs every per-row step of the sparse
+GFT grouper on them; everything it returns to the caller is small (k x k Gram matrices,
+patterns x d projections, centroid partial sums, per-cell counts) or is a *payload* addressed
+to another block (rows moved to their owner, kNN queries, reversed graph edges, halo rows of a
+block product). Which process holds the block, and how payloads travel, is the executor's
+business (:class:`logosp.grouping.block_eigen.LocalExecutor` in-process, or Ray actors in
+:mod:`logosp.distributed.gft`); the algorithm is the same.
+
+Row numbering. Rows arrive in input order (``orig``: their position in the concatenated
+shards). After placement, block ``r`` owns the contiguous *placed* ids
+``offsets[r]:offsets[r + 1]``, its rows sorted by ``orig``; kNN lists and graph columns use
+placed ids, so the owner of a column is ``searchsorted(offsets, id)`` and no S-length map is
+needed anywhere. Random choices that must not depend on the placement (the eigensolver start,
+the samples) are functions of ``orig`` (:func:`hash_uniform`).
+
+Halo. A block's graph rows have columns owned by other blocks; those distinct columns are its
+*halo*, sorted by placed id (hence grouped by owner in block order). Each block product moves
+only the halo rows of the basis (``halo_send`` -> ``*_recv``), so its cost is the cut-edge
+share, which the placement (cells of a coarse quantizer assigned to blocks) keeps small.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+
+import numpy as np
+import scipy.sparse as sp
+
+from logosp.exceptions import CorruptFileError, InputError
+from logosp.grouping._validation import check_features
+
+__all__ = ["RowBlock", "hash_uniform", "open_shard", "peak_rss_gib", "reset_peak_rss"]
+
+_M1 = np.uint64(0x9E3779B97F4A7C15)
+_M2 = np.uint64(0xBF58476D1CE4E5B9)
+_M3 = np.uint64(0x94D049BB133111EB)
+
+
+def _splitmix(x: np.ndarray) -> np.ndarray:
+    with np.errstate(over="ignore"):
+        z = x + _M1
+        z = (z ^ (z >> np.uint64(30))) * _M2
+        z = (z ^ (z >> np.uint64(27))) * _M3
+        return z ^ (z >> np.uint64(31))
+
+
+def hash_uniform(ids: np.ndarray, n_cols: int, seed: int) -> np.ndarray:
+    """Uniform numbers in [0, 1) that depend only on (seed, row id, column): a counter-based
+    generator, so a row draws the same values whichever block holds it.
+
+    Returns
+    -------
+    U : ndarray of shape (len(ids), n_cols), float64
+    """
+    ids = np.asarray(ids, dtype=np.uint64)
+    key = _splitmix(np.array([seed & 0xFFFFFFFFFFFFFFFF], dtype=np.uint64))[0]
+    out = np.empty((ids.size, n_cols), dtype=np.float64)
+    cols = np.arange(n_cols, dtype=np.uint64)
+    step = 1 << 16
+    with np.errstate(over="ignore"):
+        for s in range(0, ids.size, step):
+            z = _splitmix((ids[s:s + step, None] * np.uint64(n_cols) + cols[None, :]) ^ key)
+            out[s:s + step] = (z >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))
+    return out
+
+
+def open_shard(data, name: str):
+    """A shard as an array: an ndarray as is, a ``.npy`` path memory-mapped (never pickled)."""
+    if isinstance(data, (str, os.PathLike)):
+        path = os.fspath(data)
+        if not os.path.isfile(path):
+            raise InputError(f"{name}: no such file {path!r}; check the shard list")
+        try:
+            return np.load(path, mmap_mode="r", allow_pickle=False)
+        except (ValueError, OSError, EOFError) as exc:
+            raise CorruptFileError(
+                f"{name}: {path!r} is not a readable .npy array ({exc}); rewrite the shard "
+                "with np.save") from exc
+    return data
+
+
+def peak_rss_gib() -> float:
+    """Peak resident set size of this process in GiB: ``VmHWM`` (which
+    :func:`reset_peak_rss` resets) where /proc has it, else ``ru_maxrss``."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 2**20
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+
+
+def reset_peak_rss() -> bool:
+    """Restart this process's peak RSS count (Linux ``clear_refs``); whether it could."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _torch_csr(M: sp.csr_matrix):
+    """A torch CSR tensor sharing ``M``'s arrays (torch's sparse x dense product was measured
+    ~2x faster than scipy's on one thread for kNN-sized rows and b ~ 50 columns)."""
+    import warnings
+
+    import torch
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # "sparse CSR support is in beta"
+        return torch.sparse_csr_tensor(
+            torch.from_numpy(M.indptr.astype(np.int64)),
+            torch.from_numpy(M.indices.astype(np.int64)), torch.from_numpy(M.data),
+            size=M.shape)
+
+
+def _chunks(n: int, step: int = 65536):
+    for s in range(0, n, step):
+        yield s, min(s + step, n)
+
+
+class RowBlock:
+    """The rows of one block and every per-row step of the sparse GFT grouper on them.
+
+    Parameters
+    ----------
+    index : int
+        This block's number in ``0..n_blocks-1``.
+    n_blocks : int
+        Blocks in all.
+    dtype : {"float64", "float32"}, default="float64"
+        Precision of the affinity and the eigensolver basis.
+
+    Notes
+    -----
+    Methods ending in ``_send`` return a list of ``n_blocks`` payloads (``None`` for itself and
+    for blocks it has nothing for); the matching ``_recv`` method takes the list of payloads
+    addressed to this block, in sender order. Other methods return small reductions that the
+    caller sums over blocks.
+    """
+
+    def __init__(self, index: int, n_blocks: int, dtype: str = "float64"):
+        self.index = int(index)
+        self.n_blocks = int(n_blocks)
+        self.dtype = np.dtype(dtype)
+        self._parts: list[dict] = []  # loaded shards, before placement
+        self.F = None        # (n, d) float32 unit rows, owned after placement
+        self.orig = None     # (n,) int64 input row numbers
+        self.weight = None   # (n,) float64 or None
+        self.Z = None        # (n, r) float32 search-space rows
+        self.offsets = None  # (n_blocks + 1,) placed-id ranges
+        self.basis: dict[str, np.ndarray] = {}
+        self.sent_bytes: dict[str, int] = {}
+
+    # ----------------------------------------------------------------------- bookkeeping
+    @property
+    def n(self) -> int:
+        return 0 if self.F is None else int(self.F.shape[0])
+
+    def _account(self, stage: str, payloads: list) -> list:
+        total = 0
+        for j, p in enumerate(payloads):
+            if p is None or j == self.index:
+                continue
+            items = p.values() if isinstance(p, dict) else (p if isinstance(p, tuple) else (p,))
+            total += sum(int(getattr(a, "nbytes", 0)) for a in items)
+        self.sent_bytes[stage] = self.sent_bytes.get(stage, 0) + total
+        return payloads
+
+    def stats(self) -> dict:
+        """Peak RSS of this process (GiB, since :func:`reset_peak_rss`), pid, rows held,
+        bytes sent per stage."""
+        return {"block": self.index, "pid": os.getpid(), "rows": self.n,
+                "peak_rss_gib": peak_rss_gib(), "sent_bytes": dict(self.sent_bytes)}
+
+    def ping(self) -> int:
+        return os.getpid()
+
+    # ----------------------------------------------------------------------------- loading
+    def describe(self, sources: list) -> list:
+        """Shape and dtype of each shard (a path's header only), checked as
+        :func:`~logosp.grouping._validation.check_features` checks an array's.
+
+        Parameters
+        ----------
+        sources : list of (shard_number, data)
+
+        Returns
+        -------
+        list of (shard_number, shape, dtype name)
+        """
+        from logosp.grouping._validation import (
+            _check_block_dtype,
+            _check_block_shape,
+            _to_numpy_block,
+        )
+
+        out = []
+        for shard, data in sources:
+            name = f"shards[{shard}]"
+            arr = _to_numpy_block(open_shard(data, name), name)
+            _check_block_dtype(arr, name)
+            _check_block_shape(arr, name, None)
+            out.append((shard, tuple(int(x) for x in arr.shape), arr.dtype.name))
+        return out
+
+    def load(self, sources: list, n_features: int) -> tuple[int, int]:
+        """Read and check this block's shards.
+
+        Parameters
+        ----------
+        sources : list of (shard_number, row_offset, data, weight)
+            ``data``: an ndarray or a ``.npy`` path (memory-mapped); ``weight``: None or an
+            array of the shard's rows.
+        n_features : int
+            Width every shard must have (the first shard's).
+
+        Returns
+        -------
+        (rows, bytes) read.
+        """
+        nbytes = 0
+        self._d = int(n_features)
+        for shard, offset, data, weight in sources:
+            name = f"shards[{shard}]"
+            arr = open_shard(data, name)
+            F = check_features(arr, name=name, dtype=np.float32, n_features=self._d,
+                               owner="shards[0]")
+            w = None if weight is None else np.asarray(weight, dtype=np.float64)
+            self._parts.append({"F": F, "orig": np.arange(offset, offset + F.shape[0],
+                                                          dtype=np.int64), "w": w})
+            nbytes += F.nbytes
+        return sum(p["F"].shape[0] for p in self._parts), nbytes
+
+    def pca_stats(self) -> tuple[int, np.ndarray, np.ndarray]:
+        """(rows, column sums (d,), X^T X (d, d)), float64, for a PCA of all blocks' rows."""
+        d = self._parts[0]["F"].shape[1] if self._parts else 0
+        s, c, n = np.zeros(d), np.zeros((d, d)), 0
+        for p in self._parts:
+            for a, b in _chunks(p["F"].shape[0]):
+                blk = p["F"][a:b].astype(np.float64)
+                s += blk.sum(0)
+                c += blk.T @ blk
+            n += p["F"].shape[0]
+        return n, s, c
+
+    def set_projection(self, mean, comps) -> None:
+        """Search-space rows ``Z = (F - mean) @ comps`` (``comps`` None: Z is F)."""
+        self._mean, self._comps = mean, comps
+        for p in self._parts:
+            p["Z"] = self._project(p["F"])
+
+    def _project(self, F):
+        if self._comps is None:
+            return F
+        Z = np.empty((F.shape[0], self._comps.shape[1]), dtype=np.float32)
+        for a, b in _chunks(F.shape[0]):
+            Z[a:b] = (F[a:b] - self._mean) @ self._comps
+        return Z
+
+    def sample_search_rows(self, fraction: float, seed: int):
+        """Search-space rows whose hash of ``orig`` falls below ``fraction``: (orig, Z)."""
+        ids, rows = [], []
+        for p in self._parts:
+            keep = hash_uniform(p["orig"], 1, seed)[:, 0] < fraction
+            ids.append(p["orig"][keep])
+            rows.append(p["Z"][keep])
+        if not ids:
+            return np.zeros(0, np.int64), None
+        return np.concatenate(ids), np.concatenate(rows)
+
+    # --------------------------------------------------------------------------- placement
+    def cell_counts(self, centroids: np.ndarray) -> np.ndarray:
+        """Assign every loaded row to its nearest cell; rows per cell, int64 (n_cells,)."""
+        import faiss
+
+        q = faiss.IndexFlatL2(centroids.shape[1])
+        q.add(np.ascontiguousarray(centroids, dtype=np.float32))
+        counts = np.zeros(centroids.shape[0], dtype=np.int64)
+        for p in self._parts:
+            cell = np.empty(p["Z"].shape[0], dtype=np.int64)
+            for a, b in _chunks(p["Z"].shape[0]):
+                cell[a:b] = q.search(np.ascontiguousarray(p["Z"][a:b]), 1)[1][:, 0]
+            p["cell"] = cell
+            counts += np.bincount(cell, minlength=centroids.shape[0])
+        return counts
+
+    def place_send(self, cell_owner: np.ndarray) -> list:
+        """Rows addressed to the block owning their cell (features, orig, weight)."""
+        parts = self._parts
+        self._parts = []
+        out = [None] * self.n_blocks
+        for j in range(self.n_blocks):
+            sel = [(p, cell_owner[p["cell"]] == j) for p in parts]
+            if not any(m.any() for _, m in sel):
+                continue
+            out[j] = {"F": np.concatenate([p["F"][m] for p, m in sel]),
+                      "orig": np.concatenate([p["orig"][m] for p, m in sel]),
+                      "w": None if parts[0]["w"] is None
+                      else np.concatenate([p["w"][m] for p, m in sel])}
+        return self._account("placement", out)
+
+    def place_recv(self, payloads: list) -> int:
+        got = [p for p in payloads if p is not None]
+        if not got:
+            d = self._d
+            self.F, self.orig = np.zeros((0, d), np.float32), np.zeros(0, np.int64)
+            self.weight = None
+            return 0
+        orig = np.concatenate([p["orig"] for p in got])
+        order = np.argsort(orig, kind="stable")
+        self.orig = orig[order]
+        F = np.empty((orig.size, got[0]["F"].shape[1]), dtype=np.float32)
+        start = 0
+        # scatter each payload into place: no second full-size copy of the features
+        inv = np.empty_like(order)
+        inv[order] = np.arange(order.size)
+        for p in got:
+            k = p["orig"].size
+            F[inv[start:start + k]] = p["F"]
+            start += k
+        self.F = F
+        self.weight = (None if got[0]["w"] is None
+                       else np.concatenate([p["w"] for p in got])[order])
+        return int(orig.size)
+
+    def set_offsets(self, offsets) -> None:
+        """Placed-id ranges of every block; computes this block's search-space rows."""
+        self.offsets = np.asarray(offsets, dtype=np.int64)
+        self.off = int(self.offsets[self.index])
+        self.Z = self._project(self.F) if self.n else np.zeros((0, 1), np.float32)
+
+    def _owner(self, gids: np.ndarray) -> np.ndarray:
+        return np.searchsorted(self.offsets, gids, side="right") - 1
+
+    # --------------------------------------------------------------------------------- kNN
+    def knn_build(self, centroids, method: str, n_neighbors: int, n_candidates: int,
+                  nprobe: int, cell_owner) -> None:
+        """This block's part of the kNN index: its own rows (IVF cells or exact)."""
+        self._k = int(n_neighbors)
+        self._method = method
+        self._reduce = self._comps is not None
+        self._c = (int(n_candidates) if self._reduce else int(n_neighbors)) + 1
+        self._cell_owner = None if cell_owner is None else np.asarray(cell_owner)
+        self._xnorm = np.einsum("ij,ij->i", self.F, self.F) if self.n else np.zeros(0, np.float32)
+        if method == "ivf":
+            import faiss
+
+            self._quant = faiss.IndexFlatL2(centroids.shape[1])
+            self._quant.add(np.ascontiguousarray(centroids, dtype=np.float32))
+            self._ivf = faiss.IndexIVFFlat(self._quant, centroids.shape[1],
+                                           centroids.shape[0], faiss.METRIC_L2)
+            if self.n:
+                self._ivf.add_with_ids(np.ascontiguousarray(self.Z),
+                                       np.arange(self.off, self.off + self.n, dtype=np.int64))
+            self._ivf.nprobe = int(nprobe)
+            self._nprobe = int(nprobe)
+        else:
+            self._znorm = np.einsum("ij,ij->i", self.Z, self.Z).astype(np.float32)
+
+    def _search_part(self, Zq, Xq, c, exact_full=False):
+        """Top ``c`` candidates among this block's rows: (placed ids, search d2, full d2)."""
+        import torch
+
+        nq = Zq.shape[0]
+        if not Zq.flags.writeable:  # a payload read from the object store: torch wants a copy
+            Zq = np.array(Zq)
+        if self.n == 0 or nq == 0:
+            return (np.full((nq, c), -1, np.int64), np.full((nq, c), np.inf, np.float32),
+                    np.full((nq, c), np.inf, np.float32))
+        if exact_full or self._method == "exact":
+            Zp, zn = (self.F, self._xnorm) if exact_full else (self.Z, self._znorm)
+            ce = min(c, self.n)
+            cand = np.empty((nq, ce), np.int64)
+            sd2 = np.empty((nq, ce), np.float32)
+            step = int(np.clip((1 << 24) // max(1, self.n), 16, 4096))
+            with torch.no_grad():
+                zt = torch.from_numpy(np.ascontiguousarray(Zp))
+                znt = torch.from_numpy(np.ascontiguousarray(zn, dtype=np.float32))
+                for a in range(0, nq, step):
+                    qt = torch.from_numpy(np.ascontiguousarray(Zq[a:a + step]))
+                    score = znt[None, :] - 2.0 * (qt @ zt.T)
+                    val, ix = torch.topk(score, ce, dim=1, largest=False, sorted=True)
+                    cand[a:a + step] = ix.numpy()
+                    sd2[a:a + step] = (val + (qt * qt).sum(1, keepdim=True)).numpy()
+            cand += self.off
+            if ce < c:
+                cand = np.pad(cand, ((0, 0), (0, c - ce)), constant_values=-1)
+                sd2 = np.pad(sd2, ((0, 0), (0, c - ce)), constant_values=np.inf)
+        else:
+            sd2, cand = self._ivf.search(np.ascontiguousarray(Zq), c)
+            cand = cand.astype(np.int64)
+            sd2 = np.where(cand >= 0, sd2, np.inf).astype(np.float32)
+        if exact_full or not self._reduce:
+            return cand, sd2, np.maximum(sd2, 0.0)
+        # re-rank in full dimension with this block's rows
+        valid = cand >= 0
+        loc = np.where(valid, cand - self.off, 0)
+        qn = np.einsum("ij,ij->i", Xq, Xq)
+        fd2 = np.empty(cand.shape, np.float32)
+        step = max(1, (1 << 24) // max(1, c * self.F.shape[1]))
+        for a in range(0, nq, step):
+            dots = np.einsum("ijk,ik->ij", self.F[loc[a:a + step]], Xq[a:a + step])
+            fd2[a:a + step] = qn[a:a + step, None] + self._xnorm[loc[a:a + step]] - 2 * dots
+        np.maximum(fd2, 0.0, out=fd2)
+        fd2[~valid] = np.inf
+        return cand, sd2, fd2
+
+    def knn_send(self, exact_full: bool = False, rows=None) -> list:
+        """Search own rows in own part; queries for the blocks owning other probed cells.
+
+        ``exact_full``: exact search in full dimension sent to every block (the recall
+        check); ``rows``: only these local rows (default all).
+        """
+        rows = np.arange(self.n) if rows is None else np.asarray(rows, dtype=np.int64)
+        c = self._k + 1 if exact_full else self._c
+        X = self.F[rows]
+        Zq = X if exact_full else self.Z[rows]
+        self._q = {"rows": rows, "c": c, "exact_full": exact_full}
+        self._q["cand"], self._q["sd2"], self._q["fd2"] = self._search_part(
+            Zq, X, c, exact_full=exact_full)
+        out = [None] * self.n_blocks
+        self._q["sent"] = {}
+        route = None
+        if not (exact_full or self._method == "exact") and self.n_blocks > 1 and rows.size:
+            # the cells an IVF search of each row visits: only their owners are asked
+            probes = self._quant.search(np.ascontiguousarray(Zq), self._nprobe)[1]
+            route = self._cell_owner[np.maximum(probes, 0)]
+        for j in range(self.n_blocks):
+            if j == self.index or self.offsets[j + 1] == self.offsets[j]:
+                continue
+            m = np.arange(rows.size) if route is None else np.flatnonzero((route == j).any(1))
+            if m.size == 0:
+                continue
+            self._q["sent"][j] = m
+            out[j] = {"Z": np.ascontiguousarray(Zq[m]),
+                      "X": None if (exact_full or not self._reduce)
+                      else np.ascontiguousarray(X[m])}
+        return self._account("knn_recall" if exact_full else "knn", out)
+
+    def knn_answer(self, exact_full: bool, payloads: list) -> int:
+        """Answer other blocks' queries against this block's part (kept for ``knn_reply``)."""
+        c = self._k + 1 if exact_full else self._c
+        out = [None] * self.n_blocks
+        for i, p in enumerate(payloads):
+            if p is None:
+                continue
+            X = p["Z"] if p["X"] is None else p["X"]
+            out[i] = self._search_part(p["Z"], X, c, exact_full=exact_full)
+        self._answers = self._account("knn_recall" if exact_full else "knn", out)
+        return int(sum(p["Z"].shape[0] for p in payloads if p is not None))
+
+    def knn_reply(self) -> list:
+        """The answers of :meth:`knn_answer`, one payload per asking block."""
+        out, self._answers = self._answers, None
+        return out
+
+    def knn_merge(self, payloads: list):
+        """Merge the answers into the top-k lists of own rows.
+
+        Returns the number of own rows that were queried on other blocks. For the recall
+        check (``knn_send(exact_full=True)``) returns (hits, queries) against own lists.
+        """
+        q = self._q
+        cand, sd2, fd2 = q["cand"], q["sd2"], q["fd2"]
+        c = q["c"]
+        for j, ans in enumerate(payloads):
+            if ans is None:
+                continue
+            m = q["sent"][j]
+            cc = np.concatenate([cand[m], ans[0]], axis=1)
+            ss = np.concatenate([sd2[m], ans[1]], axis=1)
+            ff = np.concatenate([fd2[m], ans[2]], axis=1)
+            order = np.argsort(ss, axis=1, kind="stable")[:, :c]
+            cand[m] = np.take_along_axis(cc, order, 1)
+            sd2[m] = np.take_along_axis(ss, order, 1)
+            fd2[m] = np.take_along_axis(ff, order, 1)
+        gid = (self.off + q["rows"])[:, None]
+        fd2 = np.where((cand == gid) | (cand < 0), np.inf, fd2)
+        order = np.argsort(fd2, axis=1, kind="stable")[:, :self._k]
+        ind = np.take_along_axis(cand, order, 1)
+        d2 = np.take_along_axis(fd2, order, 1)
+        ind = np.where(np.isfinite(d2), ind, -1)
+        n_remote = len(np.unique(np.concatenate([np.zeros(0, np.int64)]
+                                                + list(q["sent"].values()))))
+        self._q = None
+        if q["exact_full"]:
+            approx = self.knn_ind[q["rows"]]
+            hits = sum(np.intersect1d(a[a >= 0], b[b >= 0]).size for a, b in zip(approx, ind))
+            return hits, int(ind.shape[0] * self._k)
+        self.knn_ind = ind
+        self.knn_dist = np.sqrt(np.maximum(d2, 0.0)).astype(np.float32)
+        return n_remote
+
+    def recall_rows(self, fraction: float, seed: int) -> np.ndarray:
+        """Local rows sampled (by hash of orig) for the recall check."""
+        return np.flatnonzero(hash_uniform(self.orig, 1, seed)[:, 0] < fraction)
+
+    # ------------------------------------------------------------------------------- graph
+    def graph_send(self, gamma: float) -> list:
+        """Directed kNN edges with weights ``exp(-gamma d)``; reversed ones go to the owner
+        of their target, so every block can form ``max(W, W^T)`` for its rows."""
+        k = self.knn_ind.shape[1]
+        rows = np.repeat(np.arange(self.off, self.off + self.n, dtype=np.int64), k)
+        cols = self.knn_ind.reshape(-1)
+        keep = (cols >= 0) & (cols != rows)
+        w = np.exp(-float(gamma) * self.knn_dist.reshape(-1)[keep].astype(np.float64)).astype(
+            self.dtype)
+        rows, cols = rows[keep], cols[keep]
+        del self.knn_dist
+        self.knn_ind = None
+        self._edges = (rows, cols, w)
+        owner = self._owner(cols)
+        out = [None] * self.n_blocks
+        for j in range(self.n_blocks):
+            if j == self.index:
+                continue
+            m = owner == j
+            if m.any():
+                out[j] = (cols[m], rows[m], w[m])  # reversed: row = target
+        return self._account("graph", out)
+
+    def graph_recv(self, payloads: list) -> dict:
+        """This block's rows of the symmetric affinity, columns remapped to local + halo."""
+        rows, cols, w = self._edges
+        del self._edges
+        S = int(self.offsets[-1])
+        n = self.n
+        W1 = sp.csr_matrix((w, (rows - self.off, cols)), shape=(n, S))
+        W1.sum_duplicates()
+        own = self._owner(cols) == self.index
+        rr = [cols[own]] + [p[0] for p in payloads if p is not None]
+        cc = [rows[own]] + [p[1] for p in payloads if p is not None]
+        ww = [w[own]] + [p[2] for p in payloads if p is not None]
+        W2 = sp.csr_matrix((np.concatenate(ww), (np.concatenate(rr) - self.off,
+                                                 np.concatenate(cc))), shape=(n, S))
+        W2.sum_duplicates()
+        W = W1.maximum(W2).tocsr()
+        del W1, W2
+        W.sort_indices()
+        gcol = W.indices.astype(np.int64)
+        local = (gcol >= self.off) & (gcol < self.off + n)
+        self.halo = np.unique(gcol[~local])
+        idx = np.where(local, gcol - self.off, n + np.searchsorted(self.halo, gcol))
+        W = sp.csr_matrix((W.data, idx, W.indptr), shape=(n, n + self.halo.size))
+        self._W = W
+        self._halo_owner = self._owner(self.halo)
+        return {"nnz": int(W.nnz), "cut_nnz": int((~local).sum()), "halo": int(self.halo.size)}
+
+    def halo_request_send(self) -> list:
+        out = [None] * self.n_blocks
+        for j in range(self.n_blocks):
+            if j != self.index:
+                m = self._halo_owner == j
+                if m.any():
+                    out[j] = self.halo[m]
+        return self._account("graph", out)
+
+    def halo_request_recv(self, payloads: list) -> int:
+        """Remember which own rows each other block needs in every block product."""
+        self._send_idx = {i: p - self.off for i, p in enumerate(payloads) if p is not None}
+        return int(sum(v.size for v in self._send_idx.values()))
+
+    def _vec(self, name):
+        return getattr(self, name) if isinstance(name, str) and not name.startswith("@") \
+            else self.basis[name[1:]]
+
+    def halo_send(self, name: str, stage: str = "eigensolver") -> list:
+        """Rows of ``name`` (an attribute, or ``"@key"`` for a basis block) other blocks need."""
+        arr = self._vec(name)
+        out = [None] * self.n_blocks
+        for i, idx in self._send_idx.items():
+            out[i] = np.ascontiguousarray(arr[idx])
+        return self._account(stage, out)
+
+    def _halo(self, payloads, like):
+        got = [p for p in payloads if p is not None]
+        if not got:
+            return np.zeros((0,) + like.shape[1:], dtype=like.dtype)
+        return np.concatenate(got)
+
+    # ------------------------------------------------------------------ normalised Laplacian
+    def degrees(self) -> tuple[float, int]:
+        """Degrees of own rows (diagonal is empty): (sum, zero-degree rows)."""
+        d = np.asarray(self._W.sum(axis=1)).ravel().astype(np.float64)
+        self.sqrt_d = np.sqrt(np.maximum(d, 0.0))
+        self.inv_sqrt_d = np.where(self.sqrt_d > 0, 1.0 / np.where(self.sqrt_d > 0,
+                                                                    self.sqrt_d, 1.0), 0.0)
+        return float(d.sum()), int((d <= 0).sum())
+
+    def normalize_recv(self, payloads: list) -> None:
+        """``M = D^{-1/2} W D^{-1/2}`` on own rows, with the halo's ``d^{-1/2}``, split into
+        local and halo columns (so a block product needs no stacked copy of the basis)."""
+        ext = np.concatenate([self.inv_sqrt_d, self._halo(payloads, self.inv_sqrt_d)])
+        W = self._W
+        del self._W
+        M = sp.diags(self.inv_sqrt_d) @ W @ sp.diags(ext)
+        M = M.tocsr().astype(self.dtype)
+        M.sort_indices()
+        n = self.n
+        self._Mloc = _torch_csr(M[:, :n].tocsr())
+        self._Mhalo = _torch_csr(M[:, n:].tocsr())
+        self._Mloc_sp = M[:, :n].tocsr()  # scipy copy for the component search
+        self.graph_nnz = int(M.nnz)
+
+    def _Mhalo_coo(self):
+        M = self._Mhalo
+        rows = np.repeat(np.arange(self.n), np.diff(M.crow_indices().numpy()))
+        return sp.coo_matrix((M.values().numpy(), (rows, M.col_indices().numpy())),
+                             shape=tuple(M.shape))
+
+    def components_local(self) -> int:
+        """Connected components of the local subgraph; number of them."""
+        from scipy.sparse.csgraph import connected_components
+
+        nc, lab = connected_components(self._Mloc_sp, directed=False)
+        self.local_comp = lab.astype(np.int64)
+        self._Mloc_sp = None
+        return int(nc)
+
+    def components_recv(self, payloads: list):
+        """Pairs (own local component, other block, its local component) joined by cut edges,
+        and the smallest ``orig`` of every local component."""
+        halo_comp = self._halo(payloads, self.local_comp)
+        nc = int(self.local_comp.max()) + 1 if self.n else 0
+        first = np.full(nc, np.iinfo(np.int64).max, dtype=np.int64)
+        np.minimum.at(first, self.local_comp, self.orig)
+        H = self._Mhalo_coo()
+        if H.nnz:
+            pairs = np.stack([self.local_comp[H.row], self._halo_owner[H.col],
+                              halo_comp[H.col]], axis=1)
+            pairs = np.unique(pairs, axis=0)
+        else:
+            pairs = np.zeros((0, 3), np.int64)
+        return first, pairs
+
+    def set_components(self, mapping: np.ndarray, n_comp: int) -> np.ndarray:
+        """Global component of every row. Returns partial sums per component (2, n_comp):
+        ``v^2`` (``v = d^{1/2}``, 1 for isolated rows: the null-space norms) and ``d``."""
+        self.comp = np.asarray(mapping, dtype=np.int64)[self.local_comp]
+        del self.local_comp
+        self.n_comp = int(n_comp)
+        self._v = np.where(self.sqrt_d > 0, self.sqrt_d, 1.0)
+        return np.stack([np.bincount(self.comp, weights=self._v**2, minlength=self.n_comp),
+                         np.bincount(self.comp, weights=self.sqrt_d**2,
+                                     minlength=self.n_comp)])
+
+    def set_null_space(self, norms: np.ndarray) -> None:
+        """Null space of L on own rows: ``y = v / ||v_c||`` on component c."""
+        self.ynull = self._v / np.asarray(norms)[self.comp]
+        del self._v
+
+    # --------------------------------------------------------------- eigensolver primitives
+    def random_block(self, name: str, b: int, seed: int) -> None:
+        self.basis[name] = (2.0 * hash_uniform(self.orig, b, seed) - 1.0).astype(self.dtype)
+
+    def null_coeffs(self, name: str) -> np.ndarray:
+        """``Y^T X`` partial (n_comp, b): coefficients of the null space in ``X``."""
+        X = self.basis[name]
+        if self.n_comp == 1:
+            return (self.ynull @ X)[None, :].astype(np.float64)
+        Yi = sp.csr_matrix((self.ynull, (self.comp, np.arange(self.n))),
+                           shape=(self.n_comp, self.n))
+        return np.asarray(Yi @ X, dtype=np.float64)
+
+    def null_subtract(self, name: str, C: np.ndarray) -> None:
+        X = self.basis[name]
+        C = np.asarray(C, dtype=X.dtype)
+        for a, b in _chunks(self.n):
+            X[a:b] -= self.ynull[a:b, None].astype(X.dtype) * C[self.comp[a:b]]
+
+    def gram(self, a: str, b: str) -> np.ndarray:
+        """``A^T B`` partial (float64)."""
+        A, B = self.basis[a], self.basis[b]
+        return (A.T @ B).astype(np.float64)
+
+    def transform(self, name: str, Q: np.ndarray, out: str | None = None) -> None:
+        """``out = name @ Q`` (in place of ``name`` when ``out`` is None)."""
+        self.basis[out or name] = self.basis[name] @ np.asarray(Q, dtype=self.dtype)
+
+    def drop(self, *names: str) -> None:
+        for nm in names:
+            self.basis.pop(nm, None)
+
+    def rename(self, src: str, dst: str) -> None:
+        self.basis[dst] = self.basis.pop(src)
+
+    def product_recv(self, src: str, dst: str, coefs, payloads: list) -> None:
+        """``dst = a1 * (M src) + a0 * src + ap * prev`` with the halo rows of ``src``.
+
+        ``coefs``: (a1, a0, ap, prev name or None). ``(1, 0, 0, None)`` is ``M src``.
+        """
+        import torch
+
+        a1, a0, ap, prev = coefs
+        X = self.basis[src]
+        H = self._halo(payloads, X)
+        with torch.no_grad():
+            Z = (self._Mloc @ torch.from_numpy(X)).numpy()
+            if H.shape[0]:
+                Z += (self._Mhalo @ torch.from_numpy(np.array(H))).numpy()
+        if a1 != 1.0:
+            Z *= a1
+        if a0 != 0.0:
+            Z += a0 * X
+        if prev is not None and ap != 0.0:
+            Z += ap * self.basis[prev]
+        self.basis[dst] = Z
+
+    def axpby(self, dst: str, a: str, alpha: float, b: str, beta: float) -> None:
+        """``dst = alpha * a + beta * b`` (local)."""
+        self.basis[dst] = alpha * self.basis[a] + beta * self.basis[b]
+
+    def residual_sq(self, x: str, mx: str, mu: np.ndarray) -> np.ndarray:
+        """Partial ``||M x_j - mu_j x_j||^2`` per column."""
+        R = self.basis[mx] - self.basis[x] * np.asarray(mu, dtype=self.dtype)[None, :]
+        return np.einsum("ij,ij->j", R, R, dtype=np.float64)
+
+    def col_absmax(self, name: str) -> np.ndarray:
+        X = self.basis[name]
+        if X.shape[0] == 0:
+            return np.zeros(X.shape[1])
+        return np.abs(X).max(axis=0).astype(np.float64)
+
+    def col_pivot(self, name: str, top: np.ndarray, rtol: float):
+        """Per column: smallest ``orig`` among rows within ``rtol`` of the global largest
+        magnitude ``top``, and the sign there (canonical_sign's pivot, in input order)."""
+        X = self.basis[name]
+        b = X.shape[1]
+        first = np.full(b, np.iinfo(np.int64).max, dtype=np.int64)
+        sign = np.ones(b)
+        if X.shape[0] == 0:
+            return first, sign
+        near = np.abs(X) >= (np.asarray(top) * (1.0 - rtol))[None, :]
+        for j in np.flatnonzero(near.any(0)):
+            rows = np.flatnonzero(near[:, j])
+            r = rows[np.argmin(self.orig[rows])]
+            first[j] = self.orig[r]
+            sign[j] = 1.0 if X[r, j] >= 0 else -1.0
+        return first, sign
+
+    def scale_columns(self, name: str, s: np.ndarray) -> None:
+        self.basis[name] *= np.asarray(s, dtype=self.dtype)[None, :]
+
+    def between_components(self, name: str, Q: np.ndarray) -> None:
+        """Basis block of the between-component patterns ``Y Q`` (``Y`` the null space
+        columns, one per component; ``Q`` (n_comp, n_comp - 1))."""
+        self.basis[name] = (self.ynull[:, None] * np.asarray(Q)[self.comp]).astype(self.dtype)
+
+    # ----------------------------------------------------------------- features and K-means
+    def project_features(self, name: str) -> np.ndarray:
+        """``U^T F`` partial (b, d), float64, by row chunks."""
+        U = self.basis[name]
+        out = np.zeros((U.shape[1], self.F.shape[1]))
+        for a, b in _chunks(self.n):
+            out += U[a:b].T.astype(np.float64) @ self.F[a:b].astype(np.float64)
+        return out
+
+    def trivial_stats(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """(``(d^{1/2})^T F`` partial (d,), column sums of F (d,), ``sum ||f||^2``)."""
+        g = np.zeros(self.F.shape[1])
+        cs = np.zeros(self.F.shape[1])
+        e = 0.0
+        for a, b in _chunks(self.n):
+            blk = self.F[a:b].astype(np.float64)
+            g += self.sqrt_d[a:b] @ blk
+            cs += blk.sum(0)
+            e += float(np.einsum("ij,ij->", blk, blk))
+        return g, cs, e
+
+    def make_embedding(self, name: str, G: np.ndarray) -> None:
+        """Group embedding ``V = U G`` (float32); frees the eigensolver blocks and graph."""
+        U = self.basis[name]
+        V = U @ np.asarray(G, dtype=U.dtype)
+        self.V = V.astype(np.float32)
+        self.basis.clear()
+        self._Mloc = self._Mhalo = None
+
+    def sample_embedding(self, fraction: float, seed: int):
+        """(orig, V rows, weights) of the rows whose hash falls below ``fraction``."""
+        keep = hash_uniform(self.orig, 1, seed)[:, 0] < fraction
+        return (self.orig[keep], self.V[keep],
+                None if self.weight is None else self.weight[keep])
+
+    def lloyd(self, centers: np.ndarray):
+        """One Lloyd step: assign own embedding rows to the nearest center.
+
+        Returns
+        -------
+        (sums (k, m) float64, weights (k,), inertia, rows whose label changed)
+        """
+        C = np.asarray(centers, dtype=np.float32)
+        cn = np.einsum("ij,ij->i", C, C)
+        k = C.shape[0]
+        labels = np.empty(self.n, dtype=np.int64)
+        inertia = 0.0
+        for a, b in _chunks(self.n):
+            blk = self.V[a:b]
+            d2 = cn[None, :] - 2.0 * (blk @ C.T)
+            labels[a:b] = d2.argmin(1)
+            best = d2[np.arange(b - a), labels[a:b]] + np.einsum("ij,ij->i", blk, blk)
+            w = 1.0 if self.weight is None else self.weight[a:b]
+            inertia += float((np.maximum(best, 0.0) * w).sum())
+        w = np.ones(self.n) if self.weight is None else self.weight
+        sums = np.zeros((k, C.shape[1]))
+        np.add.at(sums, labels, self.V.astype(np.float64) * w[:, None])
+        mass = np.bincount(labels, weights=w, minlength=k)
+        prev = getattr(self, "km_labels", None)
+        changed = self.n if prev is None else int((prev != labels).sum())
+        self.km_labels = labels
+        return sums, mass, inertia, changed
+
+    def class_sums(self, n_classes: int):
+        """Per class: weighted feature sums (C, d) float64 and mass (C,)."""
+        w = np.ones(self.n) if self.weight is None else self.weight
+        sums = np.zeros((n_classes, self.F.shape[1]))
+        for a, b in _chunks(self.n):
+            member = sp.csr_matrix((w[a:b], (self.km_labels[a:b], np.arange(b - a))),
+                                   shape=(n_classes, b - a))
+            sums += member @ self.F[a:b].astype(np.float64)
+        return sums, np.bincount(self.km_labels, weights=w, minlength=n_classes)
+
+    def relabel(self, mapping: np.ndarray) -> None:
+        self.km_labels = np.asarray(mapping, dtype=np.int64)[self.km_labels]
+
+    def hstack(self, dst: str, a: str, b: str) -> None:
+        self.basis[dst] = np.concatenate([self.basis.pop(a), self.basis.pop(b)], axis=1)
+
+    def assign(self, centers: np.ndarray) -> None:
+        """Labels of own rows: cosine argmax to the class centroids (worker-local)."""
+        C = np.asarray(centers, dtype=np.float32)
+        self.labels = np.empty(self.n, dtype=np.int64)
+        for a, b in _chunks(self.n):
+            self.labels[a:b] = (self.F[a:b] @ C.T).argmax(axis=1)
+
+    def results(self):
+        """(orig, labels, K-means classes) of own rows, int64."""
+        return self.orig, self.labels, self.km_labels

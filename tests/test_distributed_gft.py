@@ -1,0 +1,207 @@
+"""The GFT grouper over row blocks (in-process and on Ray workers) against GFTGrouper."""
+
+from __future__ import annotations
+
+import os
+import signal
+import warnings
+
+import numpy as np
+import pytest
+from sklearn.metrics import adjusted_rand_score
+
+from logosp.exceptions import ConvergenceWarning, CorruptFileError, InputError
+from logosp.grouping import GFTGrouper, make_unit_mixture
+from logosp.grouping.block_eigen import LocalExecutor
+from logosp.grouping.block_gft import balance_cells, fit_blocks
+from logosp.grouping.row_block import RowBlock, hash_uniform
+
+KW = dict(n_classes=6, n_groups=10, n_neighbors=8, n_patterns=16, gamma="auto")
+
+
+def _sources(shards, n_blocks):
+    offs = np.concatenate([[0], np.cumsum([len(s) for s in shards])])
+    out = [[] for _ in range(n_blocks)]
+    for i, s in enumerate(shards):
+        out[i % n_blocks].append((i, int(offs[i]), s, None))
+    return out
+
+
+def _fit_local(X, n_blocks, n_shards=5, **over):
+    params = dict(n_classes=6, n_groups=10, n_neighbors=8, n_patterns=16,
+                  pattern_weighting="amplitude", gamma=1.0 / X.shape[1], tol=1e-6)
+    params.update(over)
+    ex = LocalExecutor([RowBlock(i, n_blocks) for i in range(n_blocks)])
+    return fit_blocks(ex, _sources(np.array_split(X, n_shards), n_blocks),
+                      n_features=X.shape[1], **params)
+
+
+@pytest.fixture(scope="module")
+def mixture():
+    # noise 0.3 in 32-d: one connected kNN graph
+    return make_unit_mixture(1500, 32, 6, noise=0.3, random_state=2)
+
+
+@pytest.fixture(scope="module")
+def reference(mixture):
+    X, _ = mixture
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        return GFTGrouper(affinity="knn", **KW).fit(X)
+
+
+def test_hash_uniform_depends_on_ids_only():
+    a = hash_uniform(np.array([5, 9, 2]), 4, seed=7)
+    b = hash_uniform(np.array([2, 5]), 4, seed=7)
+    np.testing.assert_array_equal(a[[2, 0]], b)
+    assert ((a >= 0) & (a < 1)).all()
+    assert not np.array_equal(a, hash_uniform(np.array([5, 9, 2]), 4, seed=8))
+
+
+def test_balance_cells_balances_and_keeps_groups():
+    rng = np.random.default_rng(0)
+    centroids = np.concatenate([rng.normal(0, 0.1, (30, 4)), rng.normal(5, 0.1, (10, 4))])
+    counts = np.concatenate([np.full(30, 10), np.full(10, 10)])
+    owner = balance_cells(centroids, counts, 2, random_state=0)
+    load = np.bincount(owner, weights=counts)
+    assert load.max() <= np.ceil(counts.sum() / 2 * 1.02)
+    # the far group of cells stays on one block
+    assert len(set(owner[30:])) == 1
+
+
+@pytest.mark.parametrize("n_blocks", [1, 3])
+def test_row_blocks_match_gft_grouper(mixture, reference, n_blocks):
+    X, _ = mixture
+    r = _fit_local(X, n_blocks)
+    assert r["n_components"] == reference.n_graph_components_ == 1
+    np.testing.assert_allclose(r["eigenvalues"], reference.eigenvalues_, atol=1e-8)
+    assert r["captured_energy"] == pytest.approx(reference.captured_energy_, rel=1e-6)
+    assert adjusted_rand_score(reference.labels_, r["labels"]) >= 0.99
+    assert r["knn_recall"] == 1.0  # exact search at this size
+    assert sum(r["block_rows"]) == X.shape[0]
+    if n_blocks > 1:
+        assert 0.0 < r["cut_edge_share"] < 0.5
+        assert min(r["block_rows"]) > 0.9 * X.shape[0] / n_blocks
+
+
+def test_row_blocks_disconnected_graph():
+    # separated clusters: one component each, as GFTGrouper warns and keeps the contrasts
+    X, y = make_unit_mixture(1200, 32, 4, noise=0.05, random_state=5)
+    kw = dict(n_classes=4, n_groups=6, n_neighbors=8, n_patterns=10)
+    with pytest.warns(ConvergenceWarning, match="graph is not connected: 4 components"):
+        ref = GFTGrouper(affinity="knn", gamma="auto", **kw).fit(X)
+    with pytest.warns(ConvergenceWarning, match="graph is not connected: 4 components"):
+        r = _fit_local(X, 2, **kw)
+    assert r["n_components"] == ref.n_graph_components_ == 4
+    np.testing.assert_allclose(r["eigenvalues"][:3], 0.0, atol=1e-12)
+    np.testing.assert_allclose(r["eigenvalues"], ref.eigenvalues_, atol=1e-8)
+    assert adjusted_rand_score(ref.labels_, r["labels"]) == 1.0
+    assert adjusted_rand_score(y, r["labels"]) == 1.0
+
+
+def test_row_blocks_ivf(mixture, reference):
+    # IVF cells shared by the blocks; queries go to the blocks owning the probed cells
+    # (a hard mixture: GFTGrouper's own IVF and exact graphs give labels at ARI 0.98)
+    X, _ = mixture
+    r = _fit_local(X, 2, index="ivf")
+    assert r["knn_method"] == "ivf" and r["knn_recall"] > 0.75
+    assert adjusted_rand_score(reference.labels_, r["labels"]) >= 0.95
+
+
+def test_row_blocks_parameter_errors(mixture):
+    X, _ = mixture
+    with pytest.raises(InputError, match="n_neighbors=20 must be smaller"):
+        _fit_local(X[:20], 1, n_shards=1, n_neighbors=20, n_classes=2, n_groups=2,
+                   n_patterns=5)
+    with pytest.raises(InputError, match="fewer than n_classes=6"):
+        _fit_local(X[:5], 1, n_shards=1)
+
+
+# --------------------------------------------------------------------------------- on Ray
+def _dist(**over):
+    from logosp.distributed import DistributedGFTGrouper
+
+    return DistributedGFTGrouper(**{**KW, "tol": 1e-6, "num_workers": 2, **over})
+
+
+@pytest.mark.ray
+def test_distributed_matches_single_and_one_worker(ray_local, mixture, reference, tmp_path):
+    X, _ = mixture
+    paths = []
+    for i, part in enumerate(np.array_split(X, 4)):
+        paths.append(str(tmp_path / f"s{i}.npy"))
+        np.save(paths[-1], part)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        two = _dist().fit(paths)                               # .npy paths, memory-mapped
+        one = _dist(num_workers=1).fit(np.array_split(X, 3))   # arrays via the object store
+    assert adjusted_rand_score(reference.labels_, two.labels_) >= 0.99
+    np.testing.assert_array_equal(one.labels_, two.labels_)
+    np.testing.assert_allclose(two.eigenvalues_, reference.eigenvalues_, atol=1e-8)
+    np.testing.assert_allclose(one.cluster_centers_, two.cluster_centers_, atol=1e-5)
+    np.testing.assert_array_equal(two.predict(X), two.labels_)
+    assert two.cut_edge_share_ > 0 and one.cut_edge_share_ == 0
+    stats = two.worker_stats_
+    assert len(stats) == 2 and len({s["pid"] for s in stats}) == 2
+    assert all(0 < s["peak_rss_gib"] < 3 for s in stats)
+    assert stats[0]["sent_bytes"]["eigensolver"] > 0
+    assert sum(s["rows"] for s in stats) == X.shape[0]
+    assert two.driver_peak_rss_gib_ > 0 and two.fit_attempts_ == 1
+
+
+@pytest.mark.ray
+@pytest.mark.parametrize("case", ["empty", "width", "nan", "missing", "corrupt"])
+def test_distributed_bad_shards(ray_local, mixture, tmp_path, case):
+    X, _ = mixture
+    a, b = X[:700].copy(), X[700:].copy()
+    single_X = None
+    if case == "empty":
+        shards, exc, msg = [a, b[:0]], InputError, r"shards\[1\]: has 0 sample\(s\)"
+        single_X = b[:0]
+    elif case == "width":
+        shards, exc, msg = [a, b[:, :20]], InputError, r"shards\[1\] has 20 features, but "
+    elif case == "nan":
+        b[17, 3] = np.nan
+        shards, exc, msg = [a, b], InputError, r"shards\[1\]: contains NaN or infinity " \
+                                               r"\(first in row 17\)"
+        single_X = b
+    elif case == "missing":
+        shards, exc, msg = [a, str(tmp_path / "nope.npy")], InputError, \
+            r"shards\[1\]: no such file"
+    else:
+        bad = tmp_path / "bad.npy"
+        bad.write_bytes(b"not an npy file")
+        shards, exc, msg = [a, str(bad)], CorruptFileError, r"shards\[1\]: .* not a readable"
+    with pytest.raises(exc, match=msg) as got:
+        _dist().fit(shards)
+    if single_X is not None:  # GFTGrouper's own message, the shard named instead of X
+        with pytest.raises(InputError) as ref:
+            GFTGrouper(affinity="knn", **KW).fit(single_X)
+        expected = str(ref.value).replace("X:", "shards[1]:", 1).split(";")[0]
+        assert str(got.value).split(";")[0] == expected
+
+
+@pytest.mark.ray
+def test_distributed_worker_killed_during_eigensolver(ray_local, mixture):
+    from logosp.distributed import WorkerLostError
+
+    X, _ = mixture
+    shards = np.array_split(X, 2)
+    killed = []
+
+    def kill_once(stage, info):
+        if stage == "eigensolver_iteration" and info["iteration"] == 1 and not killed:
+            killed.append(info["worker_pids"][1])
+            os.kill(info["worker_pids"][1], signal.SIGKILL)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        ref = _dist().fit(shards)
+        with pytest.warns(RuntimeWarning, match="retrying with fresh workers"):
+            g = _dist(callback=kill_once).fit(shards)
+    assert killed and g.fit_attempts_ == 2
+    np.testing.assert_array_equal(g.labels_, ref.labels_)
+    killed.clear()
+    with pytest.raises(WorkerLostError, match="worker died during the fit"):
+        _dist(callback=kill_once, max_retries=0).fit(shards)
+    assert killed
