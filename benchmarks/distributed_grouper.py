@@ -1,0 +1,195 @@
+"""DistributedGFTGrouper (rows on Ray workers) vs the single-process sparse GFTGrouper; prints
+JSON lines (each run in its own child process, so peak RSS is its own; the parent holds no
+features).
+
+Workload: ``make_unit_mixture(n, 384, 20, noise=0.15)`` as ``benchmarks/grouper.py``, written
+once as 16 ``.npy`` shards that the workers read memory-mapped (the single-process run loads
+them into one array). Both paths: the ``"sparse"`` preset's parameters (10-NN, IVF on PCA-32
+beyond 50,000 rows, 50 patterns, amplitude weighting, tol 1e-4, n_init 10).
+
+Cases (``--case``):
+
+``compare``  (default ``--n 1000000 --workers 2``)
+    single-process vs distributed in the same run: seconds (total and per stage), time ratio,
+    driver peak RSS, every worker's peak RSS, ARI of each against the mixture and between them,
+    recall@10 of the distributed kNN on a sample, cut-edge share, bytes sent per stage.
+``distributed``  (``--n 500000,1000000 --workers 1,2``)
+    the distributed grouper alone, one line per (n, workers): the scaling table and 1 vs 2
+    workers.
+
+Usage (runs above ~3 GiB under the machine's lock)::
+
+    flock /work/bigmem.lock nice python benchmarks/distributed_grouper.py --case compare --n 1000000
+    flock /work/bigmem.lock nice python benchmarks/distributed_grouper.py --case distributed \\
+        --n 500000,2000000 --workers 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+SHARDS = 16
+
+
+def _peak_gib() -> float:
+    from logosp.grouping.row_block import peak_rss_gib
+
+    return round(peak_rss_gib(), 3)
+
+
+def _make_data(n: int, seed: int, root: str) -> None:
+    from logosp.grouping import make_unit_mixture
+
+    X, y = make_unit_mixture(n, 384, 20, noise=0.15, random_state=seed)
+    d = Path(root)
+    d.mkdir(parents=True, exist_ok=True)
+    for i, part in enumerate(np.array_split(np.arange(n), SHARDS)):
+        tmp = d / f".s{i:02d}.npy"
+        np.save(tmp, X[part[0]:part[-1] + 1])
+        os.replace(tmp, d / f"s{i:02d}.npy")
+    np.save(d / "y.npy", y)
+
+
+def _paths(root: str) -> list[str]:
+    return [str(Path(root) / f"s{i:02d}.npy") for i in range(SHARDS)]
+
+
+def _single(root: str, threads: int) -> dict:
+    import torch
+    from sklearn.metrics import adjusted_rand_score
+
+    from logosp.grouping import GFTGrouper
+
+    torch.set_num_threads(threads)
+    y = np.load(Path(root) / "y.npy")
+    t0 = time.perf_counter()
+    X = np.concatenate([np.load(p, mmap_mode="r") for p in _paths(root)])
+    load_s = time.perf_counter() - t0
+    est = GFTGrouper.from_preset("sparse", n_classes=20, n_groups=50, n_jobs=threads,
+                                 keep_eigenvectors=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        est.fit(X)
+    secs = time.perf_counter() - t0
+    np.save(Path(root) / "labels_single.npy", est.labels_)
+    return {"method": "single_process_sparse", "threads": threads, "seconds": round(secs, 1),
+            "load_s": round(load_s, 1), "peak_rss_gib": _peak_gib(),
+            "ari": round(float(adjusted_rand_score(y, est.labels_)), 4),
+            "n_components": est.n_graph_components_, "solver": est.solver_,
+            "stages_s": {k: round(v, 1) for k, v in est.timings_.items()}}
+
+
+def _distributed(root: str, workers: int, recall_sample: int) -> dict:
+    import ray
+    from sklearn.metrics import adjusted_rand_score
+
+    from logosp.distributed import DistributedGFTGrouper, init_ray
+
+    os.environ.setdefault("RAY_TMPDIR", "/tmp/ray-distgft")
+    os.environ.pop("RAY_ADDRESS", None)
+    for attempt in range(3):  # a local Ray node can time out starting on a busy machine
+        try:
+            init_ray(num_cpus=max(2, workers))
+            break
+        except Exception:
+            if attempt == 2:
+                raise
+            ray.shutdown()
+            time.sleep(10)
+    y = np.load(Path(root) / "y.npy")
+    t0 = time.perf_counter()
+    est = DistributedGFTGrouper(n_classes=20, n_groups=50, gamma="auto", tol=1e-4,
+                                num_workers=workers, recall_sample=recall_sample,
+                                keep_workers=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        est.fit(_paths(root))
+    secs = time.perf_counter() - t0
+    np.save(Path(root) / f"labels_dist{workers}.npy", est.labels_)
+    out = {"method": "distributed", "workers": workers, "seconds": round(secs, 1),
+           "seconds_without_recall_check": round(secs - est.timings_.get("knn_recall", 0.0), 1),
+           "driver_peak_rss_gib": _peak_gib(),
+           "worker_peak_rss_gib": [round(s["peak_rss_gib"], 3) for s in est.worker_stats_],
+           "worker_rows": [s["rows"] for s in est.worker_stats_],
+           "ari": round(float(adjusted_rand_score(y, est.labels_)), 4),
+           "knn_method": est.knn_method_, "knn_recall_at_10_sample": est.knn_recall_,
+           "cut_edge_share": round(est.cut_edge_share_, 4), "graph_nnz": est.graph_nnz_,
+           "halo_rows": est.halo_rows_, "knn_rows_asked_elsewhere":
+           est.knn_stats_["rows_asked_elsewhere"], "n_components": est.n_graph_components_,
+           "eigensolver": est.eigensolver_, "lloyd_iterations": est.lloyd_iterations_,
+           "sent_mib_per_stage": {k: round(sum(s["sent_bytes"].get(k, 0)
+                                               for s in est.worker_stats_) / 2**20, 1)
+                                  for k in est.worker_stats_[0]["sent_bytes"]},
+           "stages_s": {k: round(v, 1) for k, v in est.timings_.items()}}
+    ray.shutdown()
+    return out
+
+
+def _child(fn, *args):
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(1) as pool:
+        out = pool.apply(fn, args)
+    print(json.dumps({"part": fn.__name__.strip("_"), **out}), file=sys.stderr, flush=True)
+    return out
+
+
+def _data_dir(base: str, n: int, seed: int) -> str:
+    root = str(Path(base) / f"mixture_{n}_{seed}")
+    if not (Path(root) / "y.npy").exists():
+        _child(_make_data_report, n, seed, root)
+    return root
+
+
+def _make_data_report(n, seed, root):
+    t = time.perf_counter()
+    _make_data(n, seed, root)
+    return {"n": n, "seconds": round(time.perf_counter() - t, 1), "peak_rss_gib": _peak_gib()}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--case", default="compare", choices=["compare", "distributed"])
+    p.add_argument("--n", default="1000000", help="rows; a comma list for --case distributed")
+    p.add_argument("--workers", default="2", help="Ray workers; a comma list for distributed")
+    p.add_argument("--threads", type=int, default=2, help="single-process threads")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--recall-sample", type=int, default=1000)
+    p.add_argument("--data", default=str(Path(tempfile.gettempdir()) / "distgft-bench"),
+                   help="where the shards are written (kept for reruns)")
+    a = p.parse_args(argv)
+    ns = [int(x) for x in a.n.split(",")]
+    ws = [int(x) for x in a.workers.split(",")]
+    from sklearn.metrics import adjusted_rand_score
+
+    for n in ns:
+        root = _data_dir(a.data, n, a.seed)
+        if a.case == "compare":
+            base = _child(_single, root, a.threads)
+            cand = _child(_distributed, root, ws[0], a.recall_sample)
+            ls = np.load(Path(root) / "labels_single.npy")
+            ld = np.load(Path(root) / f"labels_dist{ws[0]}.npy")
+            print(json.dumps({
+                "case": "compare", "n": n, "baseline": base, "candidate": cand,
+                "time_ratio": round(cand["seconds"] / base["seconds"], 3),
+                "time_ratio_without_recall_check": round(
+                    cand["seconds_without_recall_check"] / base["seconds"], 3),
+                "ari_between": round(float(adjusted_rand_score(ls, ld)), 4)}), flush=True)
+        else:
+            for w in ws:
+                out = _child(_distributed, root, w, a.recall_sample)
+                print(json.dumps({"case": "distributed", "n": n, **out}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
