@@ -23,8 +23,7 @@ from sklearn.utils._param_validation import Interval, InvalidParameterError, Str
 from sklearn.utils.validation import check_is_fitted
 
 from logosp.exceptions import ConfigError, InputError, LogospError
-from logosp.grouping._validation import check_features, check_sample_weight
-from logosp.grouping.gft import GrouperParameterError
+from logosp.grouping import GrouperParameterError
 from logosp.grouping.row_block import peak_rss_gib
 from logosp.utils import check_random_state
 
@@ -524,7 +523,9 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         if sample_weight is not None:
             import ray
 
-            weights = [ray.put(check_sample_weight(w, sizes[i], name=f"sample_weight[{i}]"))
+            from logosp.grouping.block_gft import check_shard_weight
+
+            weights = [ray.put(check_shard_weight(w, sizes[i], f"sample_weight[{i}]"))
                        for i, w in enumerate(sample_weight)]
         sources = [[(i, int(offsets[i]), refs[i], weights[i]) for i in part]
                    for part in _assign(sizes, W)]
@@ -553,11 +554,6 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         return self.fit(shards, sample_weight=sample_weight).labels_
 
     # ---------------------------------------------------------------------------- inference
-    def _check_X(self, X):
-        check_is_fitted(self)
-        return check_features(X, name="X", dtype=np.float32, n_features=self.n_features_in_,
-                              owner=type(self).__name__)
-
     def predict(self, X):
         """Class of each row of an in-memory ``X``: cosine argmax to ``cluster_centers_``.
 
@@ -565,16 +561,18 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         -------
         labels : ndarray of shape (n_samples,), int64
         """
-        F = self._check_X(X)
-        out = np.empty(F.shape[0], dtype=np.int64)
-        for s in range(0, F.shape[0], 65536):
-            out[s:s + 65536] = (F[s:s + 65536] @ self.cluster_centers_.T).argmax(axis=1)
-        return out
+        from logosp.grouping.block_gft import cosine_predict
+
+        check_is_fitted(self)
+        return cosine_predict(X, self.cluster_centers_, self.n_features_in_, type(self).__name__)
 
     def transform(self, X):
         """Cosine similarity of each row to each class centroid, float32 (n_samples, n_classes)."""
-        F = self._check_X(X)
-        return (F @ self.cluster_centers_.T).astype(np.float32)
+        from logosp.grouping.block_gft import cosine_predict
+
+        check_is_fitted(self)
+        return cosine_predict(X, self.cluster_centers_, self.n_features_in_, type(self).__name__,
+                              similarities=True)
 
     def __sklearn_tags__(self):
         tags = super().__sklearn_tags__()

@@ -48,7 +48,7 @@ from logosp.grouping.block_eigen import block_canonical_sign, chebyshev_eigenpai
 from logosp.grouping.kmeans import kmeans
 from logosp.utils import derive_seed
 
-__all__ = ["balance_cells", "fit_blocks"]
+__all__ = ["balance_cells", "check_shard_weight", "cosine_predict", "fit_blocks"]
 
 log = logging.getLogger(__name__)
 
@@ -107,6 +107,29 @@ def balance_cells(centroids: np.ndarray, counts: np.ndarray, n_blocks: int, *,
         load[over] -= counts[c]
         load[g] += counts[c]
     return owner.astype(np.int64)
+
+
+def cosine_predict(X, centers: np.ndarray, n_features: int, owner: str,
+                   similarities: bool = False) -> np.ndarray:
+    """Labels (int64, cosine argmax) or cosine similarities (float32) of the rows of an
+    in-memory ``X`` to unit ``centers``, ``X`` checked as GFTGrouper checks it."""
+    from logosp.grouping._validation import check_features
+
+    F = check_features(X, name="X", dtype=np.float32, n_features=n_features, owner=owner)
+    C = np.asarray(centers, dtype=np.float32)
+    if similarities:
+        return (F @ C.T).astype(np.float32)
+    out = np.empty(F.shape[0], dtype=np.int64)
+    for s in range(0, F.shape[0], 65536):
+        out[s:s + 65536] = (F[s:s + 65536] @ C.T).argmax(axis=1)
+    return out
+
+
+def check_shard_weight(weight, n_rows: int, name: str) -> np.ndarray:
+    """One shard's sample weights checked as GFTGrouper checks ``sample_weight``."""
+    from logosp.grouping._validation import check_sample_weight
+
+    return check_sample_weight(weight, n_rows, name=name)
 
 
 def _pca(n, s, c, r):
