@@ -14,6 +14,14 @@ Cases (``--case``):
 ``knn``  (default ``--n 100000``)
     exact (torch matmul) vs the automatic approximate search (IVF on PCA-32, re-ranked):
     seconds, recall@10, and ARI of the grouper run on each graph.
+``compare``  (default ``--n 10000``)
+    the ``"sparse"`` preset with the ``--base`` overrides (baseline) vs with the ``--set``
+    overrides (candidate), e.g. ``--base pattern_weighting=mean --set
+    pattern_weighting=amplitude``: seconds, per-stage seconds, ARI, ratio.
+``knn_backends``  (default ``--n 50000``)
+    exact searches (torch matmul + topk vs faiss ``IndexFlatL2``) and IVF on PCA-32 vs PCA-64
+    copies (re-ranked in full dimension): seconds, recall@10 against the exact lists, and the
+    share of neighbours in the row's own mixture component.
 ``scale``  (default ``--n 1000000``)
     the ``"sparse"`` preset: seconds per stage, peak RSS, ARI, recall@10 of its kNN on 2,000
     sampled rows against exact search.
@@ -128,6 +136,28 @@ def _knn_case(n, seed, threads):
     return res
 
 
+def _knn_backends(n, seed, threads):
+    import torch
+
+    from logosp.grouping import knn_recall, knn_search
+
+    torch.set_num_threads(threads)
+    X, y = _data(n, seed)
+    res, lists = {}, {}
+    for name, kw in (("exact_torch", dict(index="exact", reduce_dim=None)),
+                     ("exact_faiss_flat", dict(index="flat", reduce_dim=None)),
+                     ("ivf_pca32", dict(index="ivf", reduce_dim=32)),
+                     ("ivf_pca64", dict(index="ivf", reduce_dim=64))):
+        t0 = time.perf_counter()
+        lists[name] = knn_search(X, 10, **kw)[0]
+        res[f"{name}_s"] = round(time.perf_counter() - t0, 2)
+        res[f"{name}_same_cluster"] = round(float((y[lists[name]] == y[:, None]).mean()), 5)
+        res[f"{name}_recall_at_10"] = round(knn_recall(lists[name], lists["exact_torch"]), 4)
+    res["ratio_flat_over_torch"] = round(res["exact_faiss_flat_s"] / res["exact_torch_s"], 2)
+    res["ratio_pca64_over_pca32"] = round(res["ivf_pca64_s"] / res["ivf_pca32_s"], 2)
+    return res
+
+
 def _scale(n, seed, threads, overrides):
     import torch
 
@@ -173,10 +203,19 @@ def _child(fn, *args):
     return out
 
 
+def _parse_sets(pairs):
+    out = {}
+    for kv in pairs:
+        k, v = kv.split("=", 1)
+        out[k] = json.loads(v) if v[:1] in "0123456789[{-tfn\"" else v
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--case", default="dense_vs_sparse",
-                   choices=["dense_vs_sparse", "vs_sklearn", "knn", "scale"])
+                   choices=["dense_vs_sparse", "vs_sklearn", "compare", "knn", "knn_backends",
+                            "scale"])
     p.add_argument("--n", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
@@ -184,13 +223,12 @@ def main(argv=None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a 'sparse' preset parameter, e.g. --set n_patterns=100; "
                         "--set verbose=true logs each stage to stderr as it ends")
+    p.add_argument("--base", action="append", default=[], metavar="KEY=VALUE",
+                   help="--case compare: the baseline's 'sparse' preset overrides")
     a = p.parse_args(argv)
-    overrides = {}
-    for kv in a.set:
-        k, v = kv.split("=", 1)
-        overrides[k] = json.loads(v) if v[:1] in "0123456789[{-tfn\"" else v
-    defaults = {"dense_vs_sparse": 10_000, "vs_sklearn": 100_000, "knn": 100_000,
-                "scale": 1_000_000}
+    overrides, base_overrides = _parse_sets(a.set), _parse_sets(a.base)
+    defaults = {"dense_vs_sparse": 10_000, "vs_sklearn": 100_000, "compare": 10_000,
+                "knn": 100_000, "knn_backends": 50_000, "scale": 1_000_000}
     n = a.n or defaults[a.case]
     line = {"case": a.case, "n": n, "threads": a.threads}
     if a.case == "dense_vs_sparse":
@@ -206,8 +244,16 @@ def main(argv=None) -> int:
         line.update(baseline=base, candidate=cand, baseline_s=base["seconds"],
                     candidate_s=cand["seconds"],
                     ratio=round(base["seconds"] / max(cand["seconds"], 1e-9), 2))
+    elif a.case == "compare":
+        base = _child(_grouper, "sparse", n, a.seed, a.threads, base_overrides)
+        cand = _child(_grouper, "sparse", n, a.seed, a.threads, overrides)
+        line.update(base_set=base_overrides, candidate_set=overrides, baseline=base,
+                    candidate=cand, baseline_s=base["seconds"], candidate_s=cand["seconds"],
+                    ratio=round(base["seconds"] / max(cand["seconds"], 1e-9), 2))
     elif a.case == "knn":
         line.update(_child(_knn_case, n, a.seed, a.threads))
+    elif a.case == "knn_backends":
+        line.update(_child(_knn_backends, n, a.seed, a.threads))
     else:
         line.update(candidate=_child(_scale, n, a.seed, a.threads, overrides))
     print(json.dumps(line), flush=True)

@@ -4,6 +4,8 @@ Every error a user can trigger with bad input derives from :class:`LogospError`,
 command line can print one clear line instead of a traceback.
 """
 
+from sklearn.exceptions import ConvergenceWarning as _SklearnConvergenceWarning
+
 __all__ = [
     "LogospError",
     "InputError",
@@ -46,5 +48,9 @@ class WriteError(LogospError, OSError):
     (or of the scene) is left as it was, and the message says so."""
 
 
-class ConvergenceWarning(UserWarning):
-    """An iterative solver stopped before reaching its tolerance."""
+class ConvergenceWarning(_SklearnConvergenceWarning):
+    """An iterative solver stopped before reaching its tolerance.
+
+    A subclass of scikit-learn's ``ConvergenceWarning`` (itself a ``UserWarning``), so filters
+    written for scikit-learn estimators also catch the grouper's warnings.
+    """

@@ -119,9 +119,10 @@ def test_unfitted_predict_raises():
     (lambda X: np.where(np.arange(X.size).reshape(X.shape) == 5, np.inf, X), "NaN or infinity"),
     (lambda X: np.vstack([X[:3], np.zeros((1, X.shape[1])), X[3:]]), r"zero norm \(first: row 3\)"),
     (lambda X: X[:, 0], "2-D array.*reshape"),
-    (lambda X: (X * 100).astype(np.int64), "floating-point.*astype"),
+    (lambda X: X.astype(np.complex64), "Complex data not supported"),
     (lambda X: X[:3], "fewer than n_classes=4"),
-    (lambda X: X.astype(object), "dtype object"),
+    (lambda X: np.where(np.arange(X.size).reshape(X.shape) == 5, "a", X.astype(object)),
+     "dtype object holding values that are not numbers"),
 ])
 def test_bad_input_errors(mix, bad, match):
     X, _ = mix
@@ -149,6 +150,22 @@ def test_bad_parameters_name_the_fix(mix):
         GFTGrouper(n_classes=0).fit(X)
 
 
+@pytest.mark.parametrize("params, match", [
+    (dict(n_classes=2.5), r"'n_classes' parameter of GFTGrouper must be an int in the range "
+                          r"\[1, inf\). Got 2.5 instead"),
+    (dict(gamma=0), r"'gamma' parameter .* must be a float in the range \(0.0, inf\) or a str "
+                    r"among \{'auto'\}. Got 0 instead"),
+    (dict(random_state="x"), r"'random_state' parameter .* None, an int .* or an instance of "
+                             r"'numpy.random._generator.Generator'"),
+    (dict(keep_eigenvectors=1), "'keep_eigenvectors' parameter .* 'bool'"),
+    (dict(n_jobs=True), "'n_jobs' parameter"),
+])
+def test_parameter_messages(mix, params, match):
+    with pytest.raises(GrouperParameterError, match=match) as err:
+        GFTGrouper(**params).fit(mix[0])
+    assert isinstance(err.value, (ValueError, TypeError))
+
+
 def test_predict_checks_features(mix):
     X, _ = mix
     g = fit_quiet(GFTGrouper(**SMALL), X)
@@ -157,6 +174,66 @@ def test_predict_checks_features(mix):
 
 
 # ------------------------------------------------------------------------- input kinds
+def test_integer_list_and_object_input_read_as_floats():
+    rng = np.random.default_rng(3)
+    centres = rng.integers(0, 40, size=(4, 12))
+    Xi = np.repeat(centres, 30, axis=0) + rng.integers(0, 3, size=(120, 12))
+    y = np.repeat(np.arange(4), 30)
+    ref = fit_quiet(GFTGrouper(**SMALL), Xi.astype(np.float64)).labels_
+    assert adjusted_rand_score(y, ref) > 0.99
+    for X in (Xi, Xi.astype(np.int8), Xi.tolist(), Xi.astype(object)):
+        np.testing.assert_array_equal(fit_quiet(GFTGrouper(**SMALL), X).labels_, ref)
+    with pytest.raises(TypeError, match="argument must be a string or a real number"):
+        bad = Xi.astype(object)
+        bad[0, 0] = {"a": 1}
+        GFTGrouper(**SMALL).fit(bad)
+
+
+def test_sample_weight_array_likes(mix):
+    X, _ = mix
+    w = np.random.default_rng(1).integers(1, 9, X.shape[0])
+    ref = fit_quiet(GFTGrouper(**SMALL), X, sample_weight=w.astype(np.float64))
+    for sw in (w, w.tolist(), w.astype(np.int32)):
+        g = fit_quiet(GFTGrouper(**SMALL), X, sample_weight=sw)
+        np.testing.assert_array_equal(g.labels_, ref.labels_)
+    with pytest.raises(InputError, match=r"expected shape \(240,\)"):
+        GFTGrouper(**SMALL).fit(X, sample_weight=np.ones((X.shape[0], 2)))
+
+
+def test_convergence_warning_is_sklearns():
+    from sklearn.exceptions import ConvergenceWarning as SkConvergenceWarning
+
+    assert issubclass(ConvergenceWarning, SkConvergenceWarning)
+    X, _ = make_unit_mixture(400, 32, 4, noise=0.02, random_state=5)
+    with pytest.warns(SkConvergenceWarning, match="not connected"):
+        GFTGrouper(n_classes=4, n_groups=6, affinity="knn", n_neighbors=5, n_patterns=12,
+                   gamma="auto").fit(X)
+
+
+def test_n_jobs_limits_pools_during_fit_only(mix, monkeypatch):
+    torch = pytest.importorskip("torch")
+    from threadpoolctl import threadpool_info
+
+    import logosp.grouping.gft as gft
+
+    X, _ = mix
+    before_torch = torch.get_num_threads()
+    before_pools = [p["num_threads"] for p in threadpool_info()]
+    seen = {}
+    real = gft.dense_affinity
+
+    def spy(*a, **k):
+        seen["torch"] = torch.get_num_threads()
+        seen["pools"] = {p["num_threads"] for p in threadpool_info()}
+        return real(*a, **k)
+
+    monkeypatch.setattr(gft, "dense_affinity", spy)
+    fit_quiet(GFTGrouper(**SMALL, n_jobs=1), X)
+    assert seen == {"torch": 1, "pools": {1}}
+    assert torch.get_num_threads() == before_torch
+    assert [p["num_threads"] for p in threadpool_info()] == before_pools
+
+
 def test_numpy_torch_memmap_dtypes_agree(mix, tmp_path):
     torch = pytest.importorskip("torch")
     X, _ = mix
@@ -314,16 +391,20 @@ def test_dense_path_equals_straight_reimplementation_small():
 
 
 # ------------------------------------------------------------- scikit-learn's own checks
+# The two checks GFTGrouper cannot pass by design (every other check of scikit-learn's suite
+# runs and passes, integer, list, object and pandas inputs included):
 _EXPECTED_FAILURES = {
-    "check_estimators_dtypes": "integer X is rejected on purpose (features must be float)",
-    "check_dtype_object": "object X is rejected on purpose (features must be float)",
-    "check_sample_weights_not_an_array": "its X is integer, rejected on purpose",
-    "check_sample_weights_shape": "its X is integer, rejected on purpose",
-    "check_sample_weights_pandas_series": "its X is integer, rejected on purpose",
+    # Its integer copy of the data, 3 * uniform(20, 5) truncated, has an all-zero row (row 15).
+    # The grouper works on cosine geometry: a row of zero norm has no direction, so it is
+    # rejected with an error naming the row rather than given an arbitrary class (as
+    # test_bad_input_errors pins). Float inputs of the same check pass.
+    "check_estimators_dtypes": "a zero row cannot be L2-normalised (rejected on purpose)",
+    # A weight of 2 is not a duplicated row for a graph method: a duplicate is a new graph node
+    # at distance 0 from the original (an edge of affinity 1, a kNN neighbour) and adds a
+    # pattern antisymmetric in the pair to the spectrum; weights (superpoint sizes) weigh the centroids and the
+    # K-means of the embedding instead. scikit-learn's own SpectralClustering takes none.
     "check_sample_weight_equivalence_on_dense_data":
-        "weights (superpoint sizes) weigh centroids and K-means, not graph nodes, so a weight "
-        "of 2 is not a duplicated node",
-    "check_transformer_n_iter": "n_iter_ is not reported (several solvers, several K-means)",
+        "a weight of 2 is not a duplicated graph node",
 }
 
 

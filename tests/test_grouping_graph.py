@@ -83,8 +83,10 @@ def test_knn_bad_input():
         knn_search(X, 10)
     with pytest.raises(InputError, match="index"):
         knn_search(X, 2, index="annoy")
-    with pytest.raises(InputError, match="floating"):
-        knn_search(np.zeros((10, 3), np.int64), 2)
+    with pytest.raises(InputError, match="expected a numeric array"):
+        knn_search(np.full((10, 3), "a"), 2)
+    Xi = np.random.default_rng(0).integers(0, 50, size=(30, 4))
+    np.testing.assert_array_equal(knn_search(Xi, 3)[0], knn_search(Xi.astype(np.float32), 3)[0])
 
 
 def test_knn_graph_symmetric_union():

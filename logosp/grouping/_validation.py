@@ -55,13 +55,32 @@ def _to_numpy_block(block, name: str) -> np.ndarray:
         raise InputError(f"{name}: cannot be read as an array ({type(block).__name__}): {exc}") from exc
 
 
+class _NonNumericInputError(InputError, TypeError):
+    """Values that are not numbers (also a TypeError, as numpy's and scikit-learn's)."""
+
+
+def _numeric_block(arr: np.ndarray, name: str) -> np.ndarray:
+    """``arr`` with an object dtype read as float64 (as scikit-learn's ``check_array``)."""
+    if arr.dtype != object:
+        return arr
+    try:
+        return arr.astype(np.float64)
+    except (TypeError, ValueError) as exc:
+        raise _NonNumericInputError(
+            f"{name}: dtype object holding values that are not numbers ({exc}); pass numbers, "
+            "e.g. np.asarray(X, dtype=np.float32)") from exc
+
+
 def _check_block_dtype(arr: np.ndarray, name: str) -> None:
     if arr.dtype.kind == "c":
         raise InputError(f"{name}: Complex data not supported (dtype {arr.dtype}); pass the "
                          "real part or the magnitudes as float32")
+    # Integers and booleans are read as floats, as scikit-learn estimators do.
+    if arr.dtype.kind in "biu":
+        return
     if arr.dtype.kind != "f" or arr.dtype.name not in _FLOAT_KINDS:
         raise InputError(
-            f"{name}: expected a floating-point array (float16, float32 or float64), got dtype "
+            f"{name}: expected a numeric array (float16/32/64, integer or bool), got dtype "
             f"{arr.dtype}; convert it first, e.g. X.astype(np.float32)"
         )
 
@@ -175,8 +194,9 @@ def check_features(X, *, name: str = "X", dtype=np.float32, normalize: bool = Tr
     Parameters
     ----------
     X : array-like, torch.Tensor, dask array, iterator or callable
-        Of shape (n_samples, n_features), dtype float16, float32 or float64. An iterator (or a
-        callable returning an iterable) yields 2-D row blocks that are stacked in order.
+        Of shape (n_samples, n_features), dtype float16, float32 or float64 (integers, bools
+        and object arrays of numbers are read as floats). An iterator (or a callable returning
+        an iterable) yields 2-D row blocks that are stacked in order.
     name : str, default="X"
         Name used in error messages.
     dtype : {np.float32, np.float64}, default=np.float32
@@ -199,7 +219,7 @@ def check_features(X, *, name: str = "X", dtype=np.float32, normalize: bool = Tr
     Raises
     ------
     InputError
-        Non-floating dtype, not 2-D, NaN/inf, zero rows, too few rows, wrong column count.
+        Non-numeric dtype (object arrays of non-numbers: also a TypeError), not 2-D, NaN/inf, zero rows, too few rows, wrong column count.
     """
     dtype = np.dtype(dtype)
     if _is_lazy(X):
@@ -208,7 +228,7 @@ def check_features(X, *, name: str = "X", dtype=np.float32, normalize: bool = Tr
             out = np.empty((n_rows, n_cols), dtype=dtype)
             start = 0
             for block in blocks:
-                arr = _to_numpy_block(block, name)
+                arr = _numeric_block(_to_numpy_block(block, name), name)
                 _check_block_dtype(arr, name)
                 _check_block_shape(arr, name, n_cols)
                 _normalise_into(out, arr, start, name, normalize)
@@ -219,7 +239,7 @@ def check_features(X, *, name: str = "X", dtype=np.float32, normalize: bool = Tr
             parts: list[np.ndarray] = []
             start = 0
             for block in blocks:
-                arr = _to_numpy_block(block, name)
+                arr = _numeric_block(_to_numpy_block(block, name), name)
                 _check_block_dtype(arr, name)
                 _check_block_shape(arr, name, n_cols)
                 n_cols = arr.shape[1]
@@ -232,12 +252,7 @@ def check_features(X, *, name: str = "X", dtype=np.float32, normalize: bool = Tr
             out = parts[0] if len(parts) == 1 else np.concatenate(parts, axis=0)
             del parts
     else:
-        arr = _to_numpy_block(X, name)
-        if arr.dtype == object:
-            raise InputError(
-                f"{name}: expected a numeric floating-point array, got dtype object (ragged or "
-                "mixed-type input); build it with np.asarray(X, dtype=np.float32)"
-            )
+        arr = _numeric_block(_to_numpy_block(X, name), name)
         _check_block_dtype(arr, name)
         _check_block_shape(arr, name, n_features, owner)
         if _already_valid(arr, dtype, normalize):

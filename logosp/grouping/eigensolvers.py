@@ -117,10 +117,13 @@ class EigenResult:
         ``||L u - lambda u||`` per pair.
     null_space : ndarray of shape (n_nodes, n_components), float64
         The removed constant patterns (``d^{1/2}`` per component, unit norm).
+    n_iter : int
+        Iterations: operator applications (Lanczos steps) for ARPACK, block iterations for
+        LOBPCG, 1 for ``eigh``; summed over a fallback's attempts.
     """
 
     def __init__(self, eigenvalues, eigenvectors, n_components, component_labels, solver,
-                 residuals, null_space):
+                 residuals, null_space, n_iter=1):
         self.eigenvalues = eigenvalues
         self.eigenvectors = eigenvectors
         self.n_components = n_components
@@ -128,6 +131,7 @@ class EigenResult:
         self.solver = solver
         self.residuals = residuals
         self.null_space = null_space
+        self.n_iter = n_iter
 
 
 def _residuals(M, U, mu) -> np.ndarray:
@@ -150,8 +154,11 @@ def _arpack(M, Y, n, tol, max_iter, rng, dtype):
     N = M.shape[0]
     Yd = Y.astype(dtype)
 
+    count = [0]
+
     def matvec(x):
         x = np.asarray(x).reshape(N, -1)
+        count[0] += x.shape[1]
         return M @ x - 2.0 * (Yd @ (Yd.T @ x))
 
     op = LinearOperator((N, N), matvec=matvec, matmat=matvec, dtype=dtype)
@@ -161,7 +168,7 @@ def _arpack(M, Y, n, tol, max_iter, rng, dtype):
     mu, U = eigsh(op, k=n, which="LA", v0=v0.astype(dtype), tol=tol, ncv=ncv,
                   maxiter=max_iter)
     order = np.argsort(-mu, kind="stable")
-    return mu[order].astype(np.float64), np.ascontiguousarray(U[:, order])
+    return mu[order].astype(np.float64), np.ascontiguousarray(U[:, order]), count[0]
 
 
 def _amg_preconditioner(L):
@@ -183,10 +190,11 @@ def _lobpcg(L, Y, n, tol, max_iter, rng, preconditioner, dtype):
     Mp = _amg_preconditioner(L) if preconditioner == "amg" else None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # we judge convergence ourselves
-        lam, U = lobpcg(L, X0, Y=Y.astype(dtype), M=Mp, tol=tol, maxiter=max_iter,
-                        largest=False)
+        lam, U, history = lobpcg(L, X0, Y=Y.astype(dtype), M=Mp, tol=tol, maxiter=max_iter,
+                                 largest=False, retLambdaHistory=True)
     order = np.argsort(lam, kind="stable")
-    return 1.0 - lam[order].astype(np.float64), np.ascontiguousarray(U[:, order])
+    return (1.0 - lam[order].astype(np.float64), np.ascontiguousarray(U[:, order]),
+            max(1, len(history) - 1))
 
 
 def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6,
@@ -265,22 +273,24 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
             f"small problem ({N} nodes for {n} eigenpairs): solved with dense eigh instead "
             f"of {solver}", ConvergenceWarning, stacklevel=2)
         used = "eigh"
+    n_iter = 1
     if used == "eigh":
         mu, U = _dense_nontrivial(M, Y, n, dtype)
     elif used == "arpack":
-        mu, U = _arpack(M, Y, n, tol, max_iter, rng, dtype)
+        mu, U, n_iter = _arpack(M, Y, n, tol, max_iter, rng, dtype)
     else:
         L = normalized_laplacian(A, dtype=dtype) if sp.issparse(A) else sp.csr_matrix(
             normalized_laplacian(A, dtype=dtype))
-        mu, U = _lobpcg(L, Y, n, tol, 200 if max_iter is None else max_iter, rng,
-                        preconditioner, dtype)
+        mu, U, n_iter = _lobpcg(L, Y, n, tol, 200 if max_iter is None else max_iter, rng,
+                                preconditioner, dtype)
         res = _residuals(M, U, mu)
         if not np.all(res <= max(tol, 1e-8) * 10):
             warnings.warn(
                 f"lobpcg did not reach tol={tol:g} (largest residual {res.max():.2e}, "
                 f"{int((res > tol * 10).sum())} of {n} pairs); falling back to ARPACK",
                 ConvergenceWarning, stacklevel=2)
-            mu, U = _arpack(M, Y, n, tol, max_iter, rng, dtype)
+            mu, U, more = _arpack(M, Y, n, tol, max_iter, rng, dtype)
+            n_iter += more
             used = "arpack"
     U = np.asarray(U)
     canonical_sign(U)
@@ -291,4 +301,4 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
             f"{solver}: {int((res > limit).sum())} of {n} eigenpairs have residual "
             f"||Lu - lambda u|| above {limit:g} (max {res.max():.2e}); results may be inexact",
             ConvergenceWarning, stacklevel=2)
-    return EigenResult(1.0 - mu, U, n_comp, comp, used, res, Y)
+    return EigenResult(1.0 - mu, U, n_comp, comp, used, res, Y, n_iter)

@@ -22,8 +22,7 @@ Two paths:
   ``captured_energy_``; and it scales each pattern by its amplitude ``||u_i^T F||`` when
   averaging a group (``pattern_weighting="amplitude"``), because among a kNN graph's lowest
   patterns many are within-class oscillations carrying almost no feature energy, which the
-  plain average lets into the embedding (measured: 20-class mixture, S = 3,000, 50 patterns:
-  ARI 0.845 plain, 0.999 weighted).
+  plain average lets into the embedding (benchmarks/README.md, "pattern weighting").
 
 Disconnected graphs: the global constant pattern ``d^{1/2}`` is removed as on a connected
 graph, and the other ``n_components - 1`` null-space patterns (constant per component,
@@ -33,17 +32,19 @@ lowest, frequency 0; a :class:`~logosp.exceptions.ConvergenceWarning` reports th
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import numbers
 import time
 import warnings
+from typing import NamedTuple
 
 import numpy as np
 from sklearn.base import BaseEstimator, ClusterMixin, TransformerMixin
-from sklearn.utils._param_validation import Interval, InvalidParameterError, StrOptions
 from sklearn.utils.validation import check_is_fitted
 
 from logosp.exceptions import ConfigError, ConvergenceWarning, InputError
+from logosp.grouping._params import Interval, Options, validate_parameters
 from logosp.grouping._validation import check_features, check_sample_weight
 from logosp.grouping.eigensolvers import (
     canonical_sign,
@@ -67,8 +68,12 @@ __all__ = ["GROUPER_PRESETS", "GFTGrouper", "GrouperParameterError"]
 log = logging.getLogger(__name__)
 
 
-class GrouperParameterError(ConfigError, InvalidParameterError):
-    """A :class:`GFTGrouper` parameter is invalid (also a scikit-learn InvalidParameterError)."""
+class GrouperParameterError(ConfigError, TypeError):
+    """A :class:`GFTGrouper` parameter is invalid.
+
+    A ``ValueError`` (through :class:`~logosp.exceptions.ConfigError`) and a ``TypeError``, as
+    scikit-learn's own ``InvalidParameterError``, so either ``except`` catches it.
+    """
 
 
 #: Named parameter sets for :meth:`GFTGrouper.from_preset`.
@@ -110,11 +115,47 @@ def auto_n_patterns(n_groups: int, n_samples: int) -> int:
     return int(max(n_groups, min(max(100, 2 * n_groups), n_samples // 2)))
 
 
-def _stage(timings: dict, name: str, t0: float) -> float:
-    t = time.perf_counter()
-    timings[name] = timings.get(name, 0.0) + (t - t0)
-    log.info("GFTGrouper: %s %.2fs", name, t - t0)
-    return t
+# Frames between a warning raised directly in ``GFTGrouper._fit`` and the user's call
+# (``_fit`` <- ``fit``/``fit_predict``/``fit_transform`` <- user); helpers add their depth.
+_USER_LEVEL = 3
+
+
+class _Clock:
+    """Seconds per named stage of a fit (``timings``), each logged as it ends."""
+
+    def __init__(self):
+        self.timings: dict[str, float] = {}
+        self._t = time.perf_counter()
+
+    def stage(self, name: str) -> None:
+        t = time.perf_counter()
+        self.timings[name] = self.timings.get(name, 0.0) + (t - self._t)
+        log.info("GFTGrouper: %s %.2fs", name, t - self._t)
+        self._t = t
+
+
+class _Seeds(NamedTuple):
+    subsample: np.random.Generator
+    eigensolver: np.random.Generator
+    kmeans: int
+
+
+class _Spectrum(NamedTuple):
+    eigenvectors: np.ndarray   # (n_graph, n) nontrivial patterns, ascending frequency
+    eigenvalues: np.ndarray    # (n,) float64
+    n_components: int
+    solver: str
+    trivial_energy: float      # ||g^T F||^2 of the removed global constant pattern g
+    n_iter: int
+
+
+def _trivial_energy(Fg: np.ndarray, sqrt_d: np.ndarray) -> float:
+    """Energy of the removed trivial pattern ``d^{1/2} / ||d^{1/2}||`` (eigh: column 0 when
+    connected)."""
+    nd = np.linalg.norm(sqrt_d)
+    g = sqrt_d / nd if nd > 0 else np.full(Fg.shape[0], 1.0 / np.sqrt(Fg.shape[0]))
+    gF = _project(g[:, None], Fg)[0]
+    return float(gF @ gF)
 
 
 def _between_component_patterns(Y: np.ndarray, sqrt_d: np.ndarray) -> np.ndarray:
@@ -238,7 +279,8 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         Seeds the subsample, eigensolver start and both K-means (an int is handed to
         K-means as is: 0 reproduces the authors' ``KMeans(random_state=0)``).
     n_jobs : int or None, default=None
-        Threads for torch and faiss during ``fit`` (default: leave as is).
+        Threads of the BLAS and OpenMP pools (numpy/scipy, torch, faiss) during ``fit``, set
+        with threadpoolctl and restored afterwards (default: leave them as they are).
     verbose : bool, default=False
         Log stage timings (logger ``logosp.grouping.gft``) and show kNN progress.
 
@@ -266,6 +308,9 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         Connected components of the graph (each one's constant pattern removed).
     solver_ : str
         Eigensolver used after any fallback.
+    n_iter_ : int
+        Eigensolver iterations: 1 for the direct ``eigh``, operator applications (Lanczos
+        steps) for ARPACK, block iterations for LOBPCG.
     timings_ : dict of str to float
         Seconds per stage.
     n_features_in_ : int
@@ -301,27 +346,28 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
     _parameter_constraints: dict = {
         "n_classes": [Interval(numbers.Integral, 1, None, closed="left")],
         "n_groups": [Interval(numbers.Integral, 1, None, closed="left")],
-        "affinity": [StrOptions({"dense", "knn"})],
+        "affinity": [Options({"dense", "knn"})],
         "n_neighbors": [Interval(numbers.Integral, 1, None, closed="left")],
-        "gamma": [Interval(numbers.Real, 0, None, closed="neither"), StrOptions({"auto"})],
-        "solver": [StrOptions({"auto", "eigh", "arpack", "lobpcg"})],
+        "gamma": [Interval(numbers.Real, 0, None, closed="neither"), Options({"auto"})],
+        "solver": [Options({"auto", "eigh", "arpack", "lobpcg"})],
         "n_patterns": [Interval(numbers.Integral, 1, None, closed="left"),
-                       StrOptions({"auto", "energy"})],
+                       Options({"auto", "energy"})],
         "energy": [Interval(numbers.Real, 0, 1, closed="right")],
-        "pattern_weighting": [StrOptions({"auto", "mean", "amplitude"})],
-        "preconditioner": [None, StrOptions({"amg"})],
-        "index": [StrOptions({"auto", "exact", "flat", "ivf", "hnsw"})],
+        "pattern_weighting": [Options({"auto", "mean", "amplitude"})],
+        "preconditioner": [None, Options({"amg"})],
+        "index": [Options({"auto", "exact", "flat", "ivf", "hnsw"})],
         "reduce_dim": [None, Interval(numbers.Integral, 1, None, closed="left"),
-                       StrOptions({"auto"})],
-        "dtype": [StrOptions({"float64", "float32"})],
+                       Options({"auto"})],
+        "dtype": [Options({"float64", "float32"})],
         "max_graph_size": [None, Interval(numbers.Integral, 2, None, closed="left")],
         "n_init": [Interval(numbers.Integral, 1, None, closed="left")],
-        "kmeans_backend": [StrOptions({"auto", "sklearn", "faiss"})],
+        "kmeans_backend": [Options({"auto", "sklearn", "faiss"})],
         "tol": [Interval(numbers.Real, 0, None, closed="left")],
         "max_iter": [None, Interval(numbers.Integral, 1, None, closed="left")],
         "keep_eigenvectors": ["boolean"],
         "knn_search": [None, callable],
-        "random_state": ["random_state", np.random.Generator],
+        "random_state": [None, Interval(numbers.Integral, 0, 2**32 - 1, closed="both"),
+                         np.random.Generator],
         "n_jobs": [None, Interval(numbers.Integral, 1, None, closed="left")],
         "verbose": ["verbose"],
     }
@@ -378,10 +424,8 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             raise ConfigError(f"preset {name!r}: {exc}") from exc
 
     def _validate(self):
-        try:
-            self._validate_params()
-        except InvalidParameterError as exc:
-            raise GrouperParameterError(str(exc)) from exc
+        validate_parameters(self._parameter_constraints, self.get_params(deep=False),
+                            type(self).__name__, GrouperParameterError)
         solver = self.solver
         if solver == "auto":
             solver = "eigh" if self.affinity == "dense" else "arpack"
@@ -434,116 +478,38 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         return self._similarities(F)
 
     def _fit(self, X, sample_weight):
-        import torch
-
+        """The fit, as named steps; returns ``(labels, F)`` (F: the validated features)."""
         solver, n_patterns = self._validate()
-        timings: dict[str, float] = {}
-        t = time.perf_counter()
-        dense = self.affinity == "dense"
-        wdtype = np.dtype(self.dtype)
-        fdtype = wdtype if dense else np.dtype(np.float32)
-        F = check_features(X, name="X", dtype=fdtype)
-        S, d = F.shape
-        if S < self.n_classes:
-            raise InputError(
-                f"X: has {S} samples, fewer than n_classes={self.n_classes}; give at least "
-                "n_classes superpoints or lower n_classes")
-        w = check_sample_weight(sample_weight, S)
-        gamma = 1.0 / d if self.gamma == "auto" else float(self.gamma)
-
-        if isinstance(self.random_state, numbers.Integral):
-            base = int(self.random_state)
-            km_seed = base
-            sub_rng = np.random.default_rng(derive_seed(base, "subsample"))
-            eig_rng = np.random.default_rng(derive_seed(base, "eigensolver"))
-        else:
-            rng = check_random_state(self.random_state)
-            km_seed = int(rng.integers(2**31 - 1))
-            sub_rng, eig_rng = rng, rng
-
-        old_threads = torch.get_num_threads()
-        if self.n_jobs is not None:
-            torch.set_num_threads(int(self.n_jobs))
-        try:
-            t = _stage(timings, "validate", t)
-            if self.max_graph_size is not None and S > self.max_graph_size:
-                # As the authors' np.random.choice(S, 30000, replace=False): random order kept.
-                gidx = sub_rng.choice(S, self.max_graph_size, replace=False).astype(np.int64)
-                Fg = F[gidx]
-                wg = None if w is None else w[gidx]
-            else:
-                gidx = np.arange(S, dtype=np.int64)
-                Fg, wg = F, w
-            n_graph = Fg.shape[0]
-            if n_graph < self.n_classes:
-                raise InputError(
-                    f"max_graph_size: {n_graph} graph rows are fewer than "
-                    f"n_classes={self.n_classes}")
+        clock = _Clock()
+        F, w = self._check_fit_input(X, sample_weight)
+        gamma = 1.0 / F.shape[1] if self.gamma == "auto" else float(self.gamma)
+        seeds = self._seeds()
+        with self._thread_limit():
+            clock.stage("validate")
+            gidx, Fg, wg = self._graph_rows(F, w, seeds.subsample)
             if n_patterns == "auto":
-                n_patterns = auto_n_patterns(self.n_groups, n_graph)
-            t = _stage(timings, "subsample", t)
+                n_patterns = auto_n_patterns(self.n_groups, Fg.shape[0])
             if solver == "eigh":  # the S x S matrix, then eigh's S x S vectors and workspace
+                n_graph, wdtype = Fg.shape[0], np.dtype(self.dtype)
                 check_memory(3.0 * n_graph ** 2 * wdtype.itemsize,
                              what=f"the dense {n_graph} x {n_graph} {wdtype} graph and its eigh",
                              fix="set max_graph_size (logosp config: --set "
                                  "grouper.max_graph_size=30000) or use affinity='knn' (the "
                                  "sparse grouper: --grouper sparse)")
-            U, lam, n_comp, used_solver, trivial_energy, t = self._spectrum(
-                Fg, gamma, solver, n_patterns, eig_rng, timings, t)
-            # Frequency features: one row per pattern (authors: eigvectors.T @ feats).
-            P = _project(U, Fg)
-            e = np.einsum("ij,ij->i", P, P, dtype=np.float64)
-            if n_patterns == "energy":
-                total = e.sum()
-                order = np.argsort(-e, kind="stable")
-                acc = np.cumsum(e[order])
-                # Authors' loop: append, then stop once acc > ratio * total.
-                over = np.flatnonzero(acc > total * self.energy)
-                i = int(over[0]) if over.size else len(order) - 1
-                if i < self.n_groups:
-                    sel = np.arange(U.shape[1])  # authors: too few -> keep every pattern
-                else:
-                    sel = order[:i + 1]
-                captured = float(e[sel].sum() / total) if total > 0 else 1.0
-            else:
-                sel = np.arange(U.shape[1])
-                # Nontrivial energy = ||F||^2 - energy of the constant patterns (Parseval).
-                total = float(np.einsum("ij,ij->", Fg, Fg, dtype=np.float64)) - trivial_energy
-                captured = float(e.sum() / total) if total > 0 else 1.0
-            if sel.size < self.n_groups:
-                raise InputError(
-                    f"n_groups={self.n_groups} is larger than the {sel.size} patterns available "
-                    f"({n_graph} graph rows, {n_comp} components); lower n_groups")
-            U = U[:, sel]
-            P = P[sel]
-            lam = lam[sel]
-            t = _stage(timings, "patterns", t)
-            groups = _contiguous(kmeans(
-                P.astype(np.float32), self.n_groups, n_init=self.n_init,
-                backend=self.kmeans_backend, random_state=km_seed)[0])
-            t = _stage(timings, "kmeans_patterns", t)
-            # Average the eigenvectors of each group (authors: scatter_mean over columns).
-            weighting = self.pattern_weighting
-            if weighting == "auto":
-                weighting = "mean" if n_patterns == "energy" else "amplitude"
-            amp = np.sqrt(e[sel]).astype(U.dtype) if weighting == "amplitude" else None
-            counts = np.bincount(groups, minlength=self.n_groups).astype(U.dtype)
-            V = np.zeros((n_graph, counts.size), dtype=U.dtype)
-            for g in range(counts.size):
-                cols = np.flatnonzero(groups == g)
-                block = U[:, cols] if amp is None else U[:, cols] * amp[cols]
-                V[:, g] = block.sum(axis=1) / counts[g]
-            classes = _contiguous(kmeans(
-                V.astype(np.float32), self.n_classes, n_init=self.n_init,
-                backend=self.kmeans_backend, sample_weight=wg, random_state=km_seed)[0])
+            clock.stage("subsample")
+            spec = self._spectrum(Fg, gamma, solver, n_patterns, seeds.eigensolver, clock)
+            sel, P, energies, captured = self._select_patterns(spec, Fg, n_patterns)
+            U, lam = spec.eigenvectors[:, sel], spec.eigenvalues[sel]
+            clock.stage("patterns")
+            groups = self._group_patterns(P, seeds.kmeans)
+            clock.stage("kmeans_patterns")
+            V = self._embedding(U, groups, energies[sel], n_patterns)
+            classes = self._classify_embedding(V, wg, seeds.kmeans)
             del V
-            t = _stage(timings, "kmeans_embedding", t)
+            clock.stage("kmeans_embedding")
             centers = self._centroids(Fg, classes, wg)
             labels = self._argmax(F, centers)
-            t = _stage(timings, "label", t)
-        finally:
-            if self.n_jobs is not None:
-                torch.set_num_threads(old_threads)
+            clock.stage("label")
 
         self.labels_ = labels
         self.cluster_centers_ = centers
@@ -554,89 +520,197 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         self.captured_energy_ = captured
         self.graph_indices_ = gidx
         self.graph_labels_ = classes
-        self.n_graph_components_ = int(n_comp)
-        self.solver_ = used_solver
-        self.timings_ = timings
-        self.n_features_in_ = int(d)
+        self.n_graph_components_ = int(spec.n_components)
+        self.solver_ = spec.solver
+        self.n_iter_ = int(spec.n_iter)
+        self.timings_ = clock.timings
+        self.n_features_in_ = int(F.shape[1])
         return labels, F
 
-    def _spectrum(self, Fg, gamma, solver, n_patterns, rng, timings, t):
+    # -- steps of _fit ------------------------------------------------------------------------
+    def _check_fit_input(self, X, sample_weight):
+        """Features (unit rows, in the path's precision) and weights, validated once."""
+        dtype = np.dtype(self.dtype) if self.affinity == "dense" else np.dtype(np.float32)
+        F = check_features(X, name="X", dtype=dtype)
+        if F.shape[0] < self.n_classes:
+            raise InputError(
+                f"X: has {F.shape[0]} samples, fewer than n_classes={self.n_classes}; give at "
+                "least n_classes superpoints or lower n_classes")
+        return F, check_sample_weight(sample_weight, F.shape[0])
+
+    def _seeds(self) -> _Seeds:
+        """One stream per random step; an int ``random_state`` goes to K-means as is."""
+        if isinstance(self.random_state, numbers.Integral):
+            base = int(self.random_state)
+            return _Seeds(np.random.default_rng(derive_seed(base, "subsample")),
+                          np.random.default_rng(derive_seed(base, "eigensolver")), base)
+        rng = check_random_state(self.random_state)
+        return _Seeds(rng, rng, int(rng.integers(2**31 - 1)))
+
+    def _thread_limit(self):
+        """BLAS and OpenMP pools (numpy/scipy, torch, faiss) capped at ``n_jobs`` for the fit,
+        restored afterwards; ``None`` leaves them alone."""
+        if self.n_jobs is None:
+            return contextlib.nullcontext()
+        from threadpoolctl import threadpool_limits
+
+        return threadpool_limits(limits=int(self.n_jobs))
+
+    def _graph_rows(self, F, w, rng):
+        """Rows that form the graph: all, or a random ``max_graph_size`` of them."""
+        S = F.shape[0]
+        if self.max_graph_size is not None and S > self.max_graph_size:
+            # As the authors' np.random.choice(S, 30000, replace=False): random order kept.
+            gidx = rng.choice(S, self.max_graph_size, replace=False).astype(np.int64)
+            Fg, wg = F[gidx], (None if w is None else w[gidx])
+        else:
+            gidx, Fg, wg = np.arange(S, dtype=np.int64), F, w
+        if Fg.shape[0] < self.n_classes:
+            raise InputError(
+                f"max_graph_size: {Fg.shape[0]} graph rows are fewer than "
+                f"n_classes={self.n_classes}")
+        return gidx, Fg, wg
+
+    def _select_patterns(self, spec, Fg, n_patterns):
+        """Selected pattern columns, their frequency features, energies and captured share.
+
+        Returns ``(sel, P, energies, captured)``: ``P = U[:, sel]^T Fg`` (one row per selected
+        pattern) and ``energies`` (per computed pattern) ``||u_i^T Fg||^2``.
+        """
+        U = spec.eigenvectors
+        P = _project(U, Fg)  # authors: eigvectors.T @ feats
+        e = np.einsum("ij,ij->i", P, P, dtype=np.float64)
+        if n_patterns == "energy":
+            total = e.sum()
+            order = np.argsort(-e, kind="stable")
+            acc = np.cumsum(e[order])
+            # Authors' loop: append, then stop once acc > ratio * total.
+            over = np.flatnonzero(acc > total * self.energy)
+            i = int(over[0]) if over.size else len(order) - 1
+            sel = np.arange(U.shape[1]) if i < self.n_groups else order[:i + 1]  # too few: all
+            captured = float(e[sel].sum() / total) if total > 0 else 1.0
+        else:
+            sel = np.arange(U.shape[1])
+            # Nontrivial energy = ||F||^2 - energy of the constant patterns (Parseval).
+            total = float(np.einsum("ij,ij->", Fg, Fg, dtype=np.float64)) - spec.trivial_energy
+            captured = float(e.sum() / total) if total > 0 else 1.0
+        if sel.size < self.n_groups:
+            raise InputError(
+                f"n_groups={self.n_groups} is larger than the {sel.size} patterns available "
+                f"({Fg.shape[0]} graph rows, {spec.n_components} components); lower n_groups")
+        return sel, P[sel], e, captured
+
+    def _group_patterns(self, P, seed):
+        """K-means of the pattern rows into ``n_groups`` groups (numbered 0..n_groups-1)."""
+        return _contiguous(kmeans(P.astype(np.float32), self.n_groups, n_init=self.n_init,
+                                  backend=self.kmeans_backend, random_state=seed)[0])
+
+    def _embedding(self, U, groups, energies, n_patterns):
+        """``V`` (n_graph x n_groups): each group's eigenvectors averaged (authors:
+        scatter_mean over columns), amplitude-weighted when ``pattern_weighting`` says so."""
+        weighting = self.pattern_weighting
+        if weighting == "auto":
+            weighting = "mean" if n_patterns == "energy" else "amplitude"
+        amp = np.sqrt(energies).astype(U.dtype) if weighting == "amplitude" else None
+        counts = np.bincount(groups, minlength=self.n_groups).astype(U.dtype)
+        V = np.zeros((U.shape[0], counts.size), dtype=U.dtype)
+        for g in range(counts.size):
+            cols = np.flatnonzero(groups == g)
+            block = U[:, cols] if amp is None else U[:, cols] * amp[cols]
+            V[:, g] = block.sum(axis=1) / counts[g]
+        return V
+
+    def _classify_embedding(self, V, wg, seed):
+        """K-means of the rows of ``V`` into ``n_classes`` classes (weighted by ``wg``)."""
+        return _contiguous(kmeans(V.astype(np.float32), self.n_classes, n_init=self.n_init,
+                                  backend=self.kmeans_backend, sample_weight=wg,
+                                  random_state=seed)[0])
+
+    # -- the spectrum ---------------------------------------------------------------------
+    def _spectrum(self, Fg, gamma, solver, n_patterns, rng, clock) -> _Spectrum:
         """Nontrivial patterns (ascending frequency) of the graph on ``Fg``."""
-        n_graph = Fg.shape[0]
-        wdtype = np.dtype(self.dtype)
+        A = self._affinity(Fg, gamma, rng, clock)
+        clock.stage("affinity")
+        n_comp, comp = self._components(A)
+        sqrt_d = np.sqrt(np.maximum(_degrees(A), 0.0))
+        n_solve = self._n_solve(n_patterns, Fg.shape[0], n_comp)
+        U, lam, used, n_iter = self._solve(A, n_solve, solver, n_comp, comp, sqrt_d, rng, clock)
+        if n_comp > 1:
+            C = _between_component_patterns(trivial_eigenvectors(sqrt_d, comp), sqrt_d)
+            if n_solve is not None and n_solve < 0:
+                C = C[:, :n_patterns]
+            U = np.concatenate([C.astype(U.dtype), U], axis=1)
+            lam = np.concatenate([np.zeros(C.shape[1]), lam])
+        trivial_energy = _trivial_energy(Fg, sqrt_d)
+        clock.stage("eigensolver")
+        return _Spectrum(U, lam, n_comp, used, trivial_energy, n_iter)
+
+    def _affinity(self, Fg, gamma, rng, clock):
+        """Dense S x S affinity, or the symmetrised kNN graph (CSR)."""
         if self.affinity == "dense":
-            A = dense_affinity(Fg, gamma, dtype=wdtype)
-        else:
-            if self.n_neighbors >= n_graph:
-                raise InputError(
-                    f"n_neighbors={self.n_neighbors} must be smaller than the number of graph "
-                    f"rows ({n_graph})")
-            search = self.knn_search if self.knn_search is not None else knn_search
-            ind, dist = search(Fg, self.n_neighbors, index=self.index,
-                               reduce_dim=self.reduce_dim, random_state=derive_seed(
-                                   int(rng.integers(2**31 - 1)), "knn"),
-                               n_jobs=self.n_jobs, verbose=bool(self.verbose))
-            t = _stage(timings, "knn", t)
-            A = knn_graph(ind, dist, gamma=gamma, dtype=wdtype)
-        t = _stage(timings, "affinity", t)
+            return dense_affinity(Fg, gamma, dtype=np.dtype(self.dtype))
+        n_graph = Fg.shape[0]
+        if self.n_neighbors >= n_graph:
+            raise InputError(
+                f"n_neighbors={self.n_neighbors} must be smaller than the number of graph "
+                f"rows ({n_graph})")
+        search = self.knn_search if self.knn_search is not None else knn_search
+        ind, dist = search(Fg, self.n_neighbors, index=self.index, reduce_dim=self.reduce_dim,
+                           random_state=derive_seed(int(rng.integers(2**31 - 1)), "knn"),
+                           n_jobs=self.n_jobs, verbose=bool(self.verbose))
+        clock.stage("knn")
+        return knn_graph(ind, dist, gamma=gamma, dtype=np.dtype(self.dtype))
+
+    def _components(self, A):
+        """``(n_components, labels)``; warns when the graph is not connected."""
         if self.affinity == "dense" and _all_off_diagonal_positive(A):
-            n_comp, comp = 1, np.zeros(n_graph, dtype=np.int64)  # every edge present
-        else:
-            n_comp, comp = graph_components(A)
+            return 1, np.zeros(A.shape[0], dtype=np.int64)  # every edge present
+        n_comp, comp = graph_components(A)
         if n_comp > 1:
             warnings.warn(
                 f"graph is not connected: {n_comp} components; the global constant pattern is "
                 f"removed and the {n_comp - 1} between-component patterns (frequency 0) are "
                 "kept as the lowest patterns (raise n_neighbors for a connected kNN graph)",
-                ConvergenceWarning, stacklevel=4)
-        sqrt_d = np.sqrt(np.maximum(_degrees(A), 0.0))
-        n_contrast = n_comp - 1
-        if isinstance(n_patterns, numbers.Integral):
-            if n_patterns > n_graph - 1:
-                raise InputError(
-                    f"n_patterns={n_patterns} exceeds the {n_graph - 1} nontrivial patterns "
-                    f"of a {n_graph}-node graph; lower n_patterns")
-            n_solve = n_patterns - n_contrast
-        else:
-            n_solve = None
+                ConvergenceWarning, stacklevel=_USER_LEVEL + 2)
+        return n_comp, comp
+
+    @staticmethod
+    def _n_solve(n_patterns, n_graph, n_comp):
+        """Nontrivial pairs the solver must find beyond the between-component patterns
+        (``None``: all of them, for the energy rule)."""
+        if not isinstance(n_patterns, numbers.Integral):
+            return None
+        if n_patterns > n_graph - 1:
+            raise InputError(
+                f"n_patterns={n_patterns} exceeds the {n_graph - 1} nontrivial patterns "
+                f"of a {n_graph}-node graph; lower n_patterns")
+        return n_patterns - (n_comp - 1)
+
+    def _solve(self, A, n_solve, solver, n_comp, comp, sqrt_d, rng, clock):
+        """``(U, eigenvalues, solver used, iterations)`` of the nontrivial pairs."""
+        wdtype = np.dtype(self.dtype)
         if solver == "eigh":
             if self.affinity == "dense":
                 L = _dense_laplacian_inplace(A, sqrt_d)  # A's memory becomes L's
             else:
                 L = normalized_laplacian(A.toarray(), dtype=wdtype)
             del A
-            t = _stage(timings, "laplacian", t)
+            clock.stage("laplacian")
             w, U = dense_eigh(L, dtype=wdtype)
             del L
             self._precision_guard(w[n_comp:], wdtype)
             # The null space (eigenvalue 0, one vector per component) comes first; the
             # authors drop column 0 of their connected dense graph.
-            U = U[:, n_comp:]
-            lam = w[n_comp:].astype(np.float64)
+            U, lam = U[:, n_comp:], w[n_comp:].astype(np.float64)
             if n_solve is not None:
                 U, lam = U[:, :max(n_solve, 0)], lam[:max(n_solve, 0)]
-            used = "eigh"
-        elif n_solve is not None and n_solve <= 0:
-            U, lam, used = np.zeros((n_graph, 0), dtype=wdtype), np.zeros(0), solver
-        else:
-            res = laplacian_eigenpairs(A, n_solve, solver=solver, tol=self.tol,
-                                       max_iter=self.max_iter, preconditioner=self.preconditioner,
-                                       random_state=rng, dtype=wdtype, components=(n_comp, comp))
-            U, lam, used = res.eigenvectors, res.eigenvalues, res.solver
-        if n_comp > 1:
-            Y = trivial_eigenvectors(sqrt_d, comp)
-            C = _between_component_patterns(Y, sqrt_d)
-            if n_solve is not None and n_solve < 0:
-                C = C[:, :n_patterns]
-            U = np.concatenate([C.astype(U.dtype), U], axis=1)
-            lam = np.concatenate([np.zeros(C.shape[1]), lam])
-        # The removed trivial pattern: d^{1/2} / ||d^{1/2}|| (eigh: column 0 when connected).
-        nd = np.linalg.norm(sqrt_d)
-        g = sqrt_d / nd if nd > 0 else np.full(n_graph, 1.0 / np.sqrt(n_graph))
-        gF = _project(g[:, None], Fg)[0]
-        trivial_energy = float(gF @ gF)
-        t = _stage(timings, "eigensolver", t)
-        return U, lam, n_comp, used, trivial_energy, t
+            return U, lam, "eigh", 1
+        if n_solve is not None and n_solve <= 0:
+            return np.zeros((A.shape[0], 0), dtype=wdtype), np.zeros(0), solver, 1
+        res = laplacian_eigenpairs(A, n_solve, solver=solver, tol=self.tol,
+                                   max_iter=self.max_iter, preconditioner=self.preconditioner,
+                                   random_state=rng, dtype=wdtype, components=(n_comp, comp))
+        return res.eigenvectors, res.eigenvalues, res.solver, res.n_iter
 
     @staticmethod
     def _precision_guard(w: np.ndarray, dtype: np.dtype) -> None:
@@ -649,7 +723,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                 f"dtype={dtype.name}: the nontrivial eigenvalues span only "
                 f"{float(w[-1] - w[0]):.2e} (mean spacing {spacing:.1e}, resolution "
                 f"{resolution:.1e}), so eigenvectors are poorly determined; use dtype='float64'",
-                ConvergenceWarning, stacklevel=5)
+                ConvergenceWarning, stacklevel=_USER_LEVEL + 3)
 
     def _centroids(self, Fg, classes, wg):
         import scipy.sparse as sp
@@ -657,8 +731,8 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         n, d = Fg.shape
         sums = np.zeros((self.n_classes, d), dtype=np.float64)
         wt = np.ones(n) if wg is None else np.asarray(wg, dtype=np.float64)
-        # By blocks of rows: a float64 copy of all of Fg would take 8 * S * d bytes (3 GB at
-        # 1,000,000 x 384, the peak of the whole fit before this was blocked).
+        # By blocks of rows: a float64 copy of all of Fg (8 * S * d bytes) would be the peak
+        # of the whole fit at a million superpoints.
         block = 65536
         for s in range(0, n, block):
             e = min(s + block, n)
@@ -671,7 +745,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             warnings.warn(
                 f"{int(empty.sum())} of {self.n_classes} classes are empty after K-means; their "
                 "centroids are zero and never win the cosine argmax", ConvergenceWarning,
-                stacklevel=4)
+                stacklevel=_USER_LEVEL + 1)
         norms = np.linalg.norm(sums, axis=1, keepdims=True)
         centers = np.where(norms > 0, sums / np.where(norms > 0, norms, 1.0), 0.0)
         return centers.astype(np.float32)

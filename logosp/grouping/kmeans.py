@@ -7,8 +7,9 @@ Above ``max_fit_samples`` rows the scikit-learn backend fits on a seeded random 
 that many rows and assigns every row to its nearest centroid (what ``"auto"`` does at scale).
 ``backend="faiss"`` runs ``faiss.Kmeans`` (``nredo=n_init`` restarts from random
 initialisations, trained on at most 256 points per centroid, faiss's default) and assigns every
-row: fast, but measured poor on the grouper's spectral embedding at S = 200,000 (ARI 0.52 where
-the subsampled scikit-learn fit gives ~1.0), so it is never chosen automatically.
+row: fast, but much poorer than the subsampled scikit-learn fit on the grouper's spectral
+embedding at scale (its few restarts from random points settle in poor minima of the
+tightly packed class clusters; benchmarks/README.md), so it is never chosen automatically.
 """
 
 from __future__ import annotations

@@ -3,8 +3,8 @@
 Search backends (``index=``):
 
 - ``"exact"``: torch blocked matrix products plus ``topk``; exact, quadratic in the number of
-  rows, the fastest exact search measured on 2 cores (faiss's flat index runs a generic BLAS
-  kernel in the wheel and was 5x slower).
+  rows, and faster than faiss's flat index, whose wheel runs a generic BLAS kernel
+  (benchmarks/README.md, "kNN backends").
 - ``"flat"``: faiss ``IndexFlatL2`` (exact).
 - ``"ivf"``: faiss ``IndexIVFFlat`` (approximate; ``nlist`` cells, ``nprobe`` visited).
 - ``"hnsw"``: faiss ``IndexHNSWFlat`` (approximate; ``hnsw_m`` links, ``ef_search``).
@@ -20,6 +20,7 @@ so their results are identical.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import numbers
 
@@ -222,8 +223,8 @@ def build_knn_index(X, n_neighbors: int = 10, *, index: str = "auto", reduce_dim
     reduce_dim : int, None or "auto", default="auto"
         Search in a PCA-reduced space of this dimension and re-rank ``n_candidates`` candidates
         in the full one. ``"auto"``: none for ``"exact"``/``"flat"``; 32 for ``"ivf"``/``"hnsw"``
-        when ``n_features > 64`` (measured on the 384-d mixture at 200,000 rows: neighbours in
-        the same component 99.996 % with 32, 99.989 % with 64, the search 1.4x faster).
+        when ``n_features > 64`` (as accurate as 64 on 384-d features and faster:
+        benchmarks/README.md, "kNN backends").
     n_candidates : int, optional
         Candidates per row re-ranked in full dimension when reducing; default
         ``3 * n_neighbors``.
@@ -241,7 +242,8 @@ def build_knn_index(X, n_neighbors: int = 10, *, index: str = "auto", reduce_dim
     random_state : int, Generator or None, default=0
         Seeds the IVF training sample and k-means.
     n_jobs : int, optional
-        faiss threads (default: faiss's own choice).
+        Threads of the BLAS and OpenMP pools (faiss, torch) while the index is built, set
+        with threadpoolctl and restored afterwards (default: leave them as they are).
 
     Returns
     -------
@@ -283,11 +285,30 @@ def build_knn_index(X, n_neighbors: int = 10, *, index: str = "auto", reduce_dim
         else:
             block_size = 16384
     block_size = _check_int(block_size, "block_size", 1)
+    with _thread_limit(n_jobs):
+        faiss_index = _build_faiss_index(Z, method, nlist, hnsw_m, rng)
+    idx = KnnIndex(X, Z, n_neighbors, method, reduce_dim, n_candidates, block_size,
+                   faiss_index=faiss_index, nprobe=nprobe, ef_search=ef_search)
+    if faiss_index is not None:
+        idx._apply_search_params()
+    return idx
+
+
+def _thread_limit(n_jobs):
+    """threadpoolctl's cap on the BLAS/OpenMP pools, or nothing when ``n_jobs`` is None."""
+    if n_jobs is None:
+        return contextlib.nullcontext()
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=_check_int(n_jobs, "n_jobs", 1))
+
+
+def _build_faiss_index(Z, method, nlist, hnsw_m, rng):
+    """The trained, filled faiss index over ``Z`` (None for the torch exact search)."""
     faiss_index = None
+    n, zd = Z.shape
     if method != "exact":
         faiss = _faiss()
-        if n_jobs is not None:
-            faiss.omp_set_num_threads(int(n_jobs))
         if method == "flat":
             faiss_index = faiss.IndexFlatL2(zd)
         elif method == "hnsw":
@@ -305,11 +326,7 @@ def build_knn_index(X, n_neighbors: int = 10, *, index: str = "auto", reduce_dim
             train = Z if n_train == n else Z[np.sort(rng.choice(n, n_train, replace=False))]
             faiss_index.train(np.ascontiguousarray(train))
         faiss_index.add(Z)
-    idx = KnnIndex(X, Z, n_neighbors, method, reduce_dim, n_candidates, block_size,
-                   faiss_index=faiss_index, nprobe=nprobe, ef_search=ef_search)
-    if faiss_index is not None:
-        idx._apply_search_params()
-    return idx
+    return faiss_index
 
 
 def knn_search(X, n_neighbors: int = 10, *, verbose: bool = False,
@@ -343,12 +360,13 @@ def knn_search(X, n_neighbors: int = 10, *, verbose: bool = False,
     """
     from logosp.utils import progress
 
-    idx = X if isinstance(X, KnnIndex) else build_knn_index(X, n_neighbors, **index_params)
-    blocks = idx.blocks()
-    ind = np.empty((idx.n_samples, idx.n_neighbors), dtype=np.int64)
-    dist = np.empty((idx.n_samples, idx.n_neighbors), dtype=np.float32)
-    for start, stop in progress(blocks, desc="knn", disable=None if verbose else True):
-        ind[start:stop], dist[start:stop] = idx.search(start, stop)
+    with _thread_limit(index_params.get("n_jobs")):
+        idx = X if isinstance(X, KnnIndex) else build_knn_index(X, n_neighbors, **index_params)
+        blocks = idx.blocks()
+        ind = np.empty((idx.n_samples, idx.n_neighbors), dtype=np.int64)
+        dist = np.empty((idx.n_samples, idx.n_neighbors), dtype=np.float32)
+        for start, stop in progress(blocks, desc="knn", disable=None if verbose else True):
+            ind[start:stop], dist[start:stop] = idx.search(start, stop)
     return ind, dist
 
 
