@@ -22,6 +22,18 @@ Cases (``--case``):
     exact searches (torch matmul + topk vs faiss ``IndexFlatL2``) and IVF on PCA-32 vs PCA-64
     copies (re-ranked in full dimension): seconds, recall@10 against the exact lists, and the
     share of neighbours in the row's own mixture component.
+``accuracy``  (default ``--n 10000``)
+    the accuracy contract of a candidate (the ``"sparse"`` preset with the ``--set``
+    overrides: by default float32 ARPACK products + float64 Rayleigh-Ritz) against the
+    current path (the preset with float64 products, ARPACK tol 1e-4) and against float64
+    ARPACK at tol 1e-6: largest principal angle between the pattern subspaces (all patterns, and the
+    between-class ones: the first ``n_classes - 1``), ARI of the labels against the current
+    path's, relative change of ``captured_energy_``, seconds of each.
+``warm_start``  (default ``--n 20000``, ``--rounds 4``)
+    successive rounds' features (the mixture drifting: each round adds Gaussian noise of
+    ``--drift`` per dimension and renormalises): each round fitted cold and warm-started
+    from the previous round's ``eigenvectors_`` (the ``--set`` solver, default
+    block_lanczos); eigensolver iterations and seconds per round, ARI cold vs warm.
 ``scale``  (default ``--n 1000000``)
     the ``"sparse"`` preset: seconds per stage, peak RSS, ARI, recall@10 of its kNN on 2,000
     sampled rows against exact search.
@@ -64,10 +76,12 @@ def _grouper(method, n, seed, threads, overrides):
     torch.set_num_threads(threads)
     X, y = _data(n, seed)
     t0 = time.perf_counter()
+    overrides = {"n_jobs": threads, **overrides}
     if method == "dense":
-        est = GFTGrouper(n_classes=20, n_groups=50, gamma="auto", dtype="float64")
+        est = GFTGrouper(n_classes=20, n_groups=50, gamma="auto", dtype="float64",
+                         n_jobs=threads)
     elif method == "dense_authors_code":
-        est = GFTGrouper.from_preset("authors_code", n_classes=20, n_groups=50)
+        est = GFTGrouper.from_preset("authors_code", n_classes=20, n_groups=50, n_jobs=threads)
     else:
         if overrides.get("verbose"):
             import logging
@@ -83,7 +97,8 @@ def _grouper(method, n, seed, threads, overrides):
     out = {"method": method, "seconds": round(secs, 2), "peak_rss_gib": round(_rss_gib(), 3),
            "ari": round(float(adjusted_rand_score(y, est.labels_)), 4),
            "n_patterns": est.n_patterns_, "captured_energy": round(est.captured_energy_, 4),
-           "solver": est.solver_, "stages_s": {k: round(v, 2) for k, v in est.timings_.items()}}
+           "solver": est.solver_, "n_iter": int(est.n_iter_),
+           "stages_s": {k: round(v, 2) for k, v in est.timings_.items()}}
     return out
 
 
@@ -91,11 +106,12 @@ def _sklearn_spectral(n, seed, threads, solver):
     import torch
     from sklearn.cluster import SpectralClustering
     from sklearn.metrics import adjusted_rand_score
+    from threadpoolctl import threadpool_limits
 
     torch.set_num_threads(threads)
     X, y = _data(n, seed)
     t0 = time.perf_counter()
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), threadpool_limits(threads):
         warnings.simplefilter("ignore")
         lab = SpectralClustering(n_clusters=20, affinity="nearest_neighbors", n_neighbors=10,
                                  eigen_solver=solver, random_state=0, n_jobs=threads,
@@ -158,6 +174,91 @@ def _knn_backends(n, seed, threads):
     return res
 
 
+def _angle_deg(U, W) -> float:
+    """Largest principal angle (degrees) between the column spans of U and W."""
+    s = np.linalg.svd(U.T.astype(np.float64) @ W.astype(np.float64), compute_uv=False)
+    return float(np.degrees(np.arccos(np.clip(s.min(), -1.0, 1.0))))
+
+
+def _accuracy(n, seed, threads, overrides):
+    import torch
+    from sklearn.metrics import adjusted_rand_score
+
+    from logosp.grouping import GFTGrouper
+
+    torch.set_num_threads(threads)
+    X, y = _data(n, seed)
+    fits, secs = {}, {}
+    # "current": the preset as it was before float32 products (matvec_dtype="float64").
+    for name, kw in (("reference_arpack_tol1e-6", dict(tol=1e-6, matvec_dtype="float64")),
+                     ("current", dict(matvec_dtype="float64")), ("candidate", overrides)):
+        est = GFTGrouper.from_preset("sparse", n_classes=20, n_groups=50, n_jobs=threads, **kw)
+        t0 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            fits[name] = est.fit(X)
+        secs[name] = round(time.perf_counter() - t0, 2)
+    ref, cur, cand = fits["reference_arpack_tol1e-6"], fits["current"], fits["candidate"]
+    k = 19  # between-class patterns of the 20-class mixture
+    out = {"seconds": secs, "candidate_set": overrides, "solver": cand.solver_,
+           "eigensolver_s": {k_: round(f.timings_["eigensolver"], 2) for k_, f in fits.items()},
+           "n_iter": {k_: int(f.n_iter_) for k_, f in fits.items()}}
+    for name, f in (("current", cur), ("candidate", cand)):
+        out[f"{name}_angle_deg_all"] = round(_angle_deg(ref.eigenvectors_, f.eigenvectors_), 4)
+        out[f"{name}_angle_deg_first{k}"] = round(
+            _angle_deg(ref.eigenvectors_[:, :k], f.eigenvectors_[:, :k]), 6)
+        out[f"{name}_max_eigenvalue_diff"] = float(
+            np.abs(ref.eigenvalues_ - f.eigenvalues_).max())
+        out[f"{name}_ari_truth"] = round(float(adjusted_rand_score(y, f.labels_)), 4)
+    out["ari_candidate_vs_current"] = round(float(adjusted_rand_score(cur.labels_, cand.labels_)), 4)
+    out["captured_energy"] = {k_: round(f.captured_energy_, 5) for k_, f in fits.items()}
+    out["captured_energy_rel_change"] = round(
+        abs(cand.captured_energy_ - cur.captured_energy_) / cur.captured_energy_, 5)
+    return out
+
+
+def _warm_start(n, seed, threads, overrides, rounds, drift):
+    import torch
+    from sklearn.metrics import adjusted_rand_score
+
+    from logosp.grouping import GFTGrouper
+
+    torch.set_num_threads(threads)
+    X, y = _data(n, seed)
+    rng = np.random.default_rng(seed + 1)
+    kw = {"solver": "block_lanczos", "n_jobs": threads, **overrides}
+    prev, per_round = None, []
+    for r in range(rounds):
+        if r:
+            X = X + drift * rng.standard_normal(X.shape).astype(X.dtype)
+            X /= np.linalg.norm(X, axis=1, keepdims=True)
+        row = {"round": r}
+        for mode in ("cold", "warm"):
+            est = GFTGrouper.from_preset("sparse", n_classes=20, n_groups=50, **kw)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                est.fit(X, init_eigenvectors=prev if mode == "warm" else None)
+            row[f"{mode}_n_iter"] = int(est.n_iter_)
+            row[f"{mode}_eigensolver_s"] = round(est.timings_["eigensolver"], 2)
+            row[f"{mode}_ari_truth"] = round(float(adjusted_rand_score(y, est.labels_)), 4)
+            row[f"{mode}_solver"] = est.solver_
+            if mode == "cold":
+                cold = est
+            else:
+                row["ari_cold_vs_warm"] = round(float(adjusted_rand_score(cold.labels_,
+                                                                          est.labels_)), 4)
+                row["captured_energy_rel_change"] = round(
+                    abs(est.captured_energy_ - cold.captured_energy_) / cold.captured_energy_, 5)
+                prev = est.eigenvectors_
+        per_round.append(row)
+    warm = [r_ for r_ in per_round[1:]]
+    return {"rounds": per_round, "drift": drift, "set": kw,
+            "mean_iter_cold": round(float(np.mean([r_["cold_n_iter"] for r_ in warm])), 2),
+            "mean_iter_warm": round(float(np.mean([r_["warm_n_iter"] for r_ in warm])), 2),
+            "eigensolver_s_cold": round(sum(r_["cold_eigensolver_s"] for r_ in warm), 2),
+            "eigensolver_s_warm": round(sum(r_["warm_eigensolver_s"] for r_ in warm), 2)}
+
+
 def _scale(n, seed, threads, overrides):
     import torch
 
@@ -214,12 +315,18 @@ def _parse_sets(pairs):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--case", default="dense_vs_sparse",
-                   choices=["dense_vs_sparse", "vs_sklearn", "compare", "knn", "knn_backends",
-                            "scale"])
+                   choices=["dense_vs_sparse", "vs_sklearn", "compare", "accuracy", "warm_start",
+                            "knn", "knn_backends", "scale"])
+    p.add_argument("--rounds", type=int, default=4, help="--case warm_start: rounds")
+    p.add_argument("--drift", type=float, default=0.002,
+                   help="--case warm_start: noise per dimension added each round")
     p.add_argument("--n", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--sklearn-solver", default="amg", choices=["amg", "arpack"])
+    p.add_argument("--dense", default="dense", choices=["dense", "dense_authors_code"],
+                   help="--case dense_vs_sparse: float64 exact eigh, or the authors' code "
+                        "(float32 eigh, 30,000-row subsample)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a 'sparse' preset parameter, e.g. --set n_patterns=100; "
                         "--set verbose=true logs each stage to stderr as it ends")
@@ -228,11 +335,12 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     overrides, base_overrides = _parse_sets(a.set), _parse_sets(a.base)
     defaults = {"dense_vs_sparse": 10_000, "vs_sklearn": 100_000, "compare": 10_000,
+                "accuracy": 10_000, "warm_start": 20_000,
                 "knn": 100_000, "knn_backends": 50_000, "scale": 1_000_000}
     n = a.n or defaults[a.case]
     line = {"case": a.case, "n": n, "threads": a.threads}
     if a.case == "dense_vs_sparse":
-        base = _child(_grouper, "dense", n, a.seed, a.threads, {})
+        base = _child(_grouper, a.dense, n, a.seed, a.threads, {})
         cand = _child(_grouper, "sparse", n, a.seed, a.threads, overrides)
         line.update(baseline=base, candidate=cand, baseline_s=base["seconds"],
                     candidate_s=cand["seconds"],
@@ -250,6 +358,10 @@ def main(argv=None) -> int:
         line.update(base_set=base_overrides, candidate_set=overrides, baseline=base,
                     candidate=cand, baseline_s=base["seconds"], candidate_s=cand["seconds"],
                     ratio=round(base["seconds"] / max(cand["seconds"], 1e-9), 2))
+    elif a.case == "accuracy":
+        line.update(_child(_accuracy, n, a.seed, a.threads, overrides))
+    elif a.case == "warm_start":
+        line.update(_child(_warm_start, n, a.seed, a.threads, overrides, a.rounds, a.drift))
     elif a.case == "knn":
         line.update(_child(_knn_case, n, a.seed, a.threads))
     elif a.case == "knn_backends":

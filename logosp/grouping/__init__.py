@@ -31,6 +31,7 @@ from logosp.grouping.superpoint_table import (
     pool_superpoint_features,
 )
 from logosp.grouping.synthetic import make_unit_mixture
+from logosp.grouping.warm_start import transfer_eigenvectors
 
 __all__ = [
     "GROUPING_METHODS",
@@ -60,4 +61,5 @@ __all__ = [
     "make_unit_mixture",
     "normalized_adjacency",
     "normalized_laplacian",
+    "transfer_eigenvectors",
 ]

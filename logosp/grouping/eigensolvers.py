@@ -17,6 +17,11 @@
       preconditioned by a pyamg smoothed-aggregation hierarchy (``preconditioner="amg"``).
       Fallback: if the residuals stay above ``tol`` after ``max_iter`` iterations, a
       :class:`~logosp.exceptions.ConvergenceWarning` is issued and ARPACK is run instead.
+  ``"block_lanczos"``
+      thick-restarted block Lanczos on ``M`` with ``Y`` projected out: float32 sparse products
+      and Krylov basis, float64 Rayleigh-Ritz; takes a whole block as a warm start (a previous
+      round's eigenvectors). Fallback: ARPACK (from the block's Ritz vectors) when the
+      residuals stay above ``tol``, with a :class:`~logosp.exceptions.ConvergenceWarning`.
   ``"eigh"``
       dense ``eigh``; also the documented fallback of the other two when the problem is small
       (``n_nodes < 5 * (n + n_components)``), which warns.
@@ -43,7 +48,7 @@ from logosp.utils import check_random_state
 
 __all__ = ["EigenResult", "canonical_sign", "dense_eigh", "laplacian_eigenpairs"]
 
-_SOLVERS = ("arpack", "lobpcg", "eigh")
+_SOLVERS = ("arpack", "lobpcg", "block_lanczos", "eigh")
 
 
 def canonical_sign(U: np.ndarray, *, rtol: float = 1e-6) -> np.ndarray:
@@ -148,7 +153,7 @@ def _dense_nontrivial(M, Y, n, dtype):
     return mu.astype(np.float64), np.ascontiguousarray(U)
 
 
-def _arpack(M, Y, n, tol, max_iter, rng, dtype):
+def _arpack(M, Y, n, tol, max_iter, rng, dtype, X0=None):
     from scipy.sparse.linalg import LinearOperator, eigsh
 
     N = M.shape[0]
@@ -163,6 +168,9 @@ def _arpack(M, Y, n, tol, max_iter, rng, dtype):
 
     op = LinearOperator((N, N), matvec=matvec, matmat=matvec, dtype=dtype)
     v0 = rng.uniform(-1.0, 1.0, N)
+    if X0 is not None:  # one vector rich in every wanted direction, with a little noise
+        x = X0.sum(axis=1)
+        v0 = x / np.linalg.norm(x) + 1e-3 * v0 / np.linalg.norm(v0)
     v0 -= Y @ (Y.T @ v0)
     ncv = min(N, max(2 * n + 1, n + 32))
     mu, U = eigsh(op, k=n, which="LA", v0=v0.astype(dtype), tol=tol, ncv=ncv,
@@ -182,11 +190,14 @@ def _amg_preconditioner(L):
     return smoothed_aggregation_solver(shifted).aspreconditioner()
 
 
-def _lobpcg(L, Y, n, tol, max_iter, rng, preconditioner, dtype):
+def _lobpcg(L, Y, n, tol, max_iter, rng, preconditioner, dtype, init=None):
     from scipy.sparse.linalg import lobpcg
 
     N = L.shape[0]
     X0 = rng.standard_normal((N, n)).astype(dtype)
+    if init is not None:
+        k = min(n, init.shape[1])
+        X0[:, :k] = init[:, :k]
     Mp = _amg_preconditioner(L) if preconditioner == "amg" else None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # we judge convergence ourselves
@@ -197,10 +208,188 @@ def _lobpcg(L, Y, n, tol, max_iter, rng, preconditioner, dtype):
             max(1, len(history) - 1))
 
 
+# ------------------------------------------------------------------ thick-restart block Lanczos
+_ROWS = 65536  # row block of the float64 Gram products: a few tens of MB of temporaries
+
+
+def _torch_csr(M, dtype):
+    """``M`` as a torch CSR tensor of ``dtype`` (int32 indices when they fit)."""
+    import torch
+
+    M = sp.csr_matrix(M)
+    itype = np.int32 if M.nnz < 2**31 else np.int64
+    return torch.sparse_csr_tensor(
+        torch.from_numpy(M.indptr.astype(itype)), torch.from_numpy(M.indices.astype(itype)),
+        torch.from_numpy(M.data.astype(dtype)), size=M.shape)
+
+
+def _gram(A, B):
+    """``A^T B`` accumulated in float64 over row blocks (A, B: torch, same rows)."""
+    import torch
+
+    out = torch.zeros((A.shape[1], B.shape[1]), dtype=torch.float64)
+    for s in range(0, A.shape[0], _ROWS):
+        out += A[s:s + _ROWS].double().T @ B[s:s + _ROWS].double()
+    return out
+
+
+def _col_norms(A):
+    import torch
+
+    out = torch.zeros(A.shape[1], dtype=torch.float64)
+    for s in range(0, A.shape[0], _ROWS):
+        b = A[s:s + _ROWS].double()
+        out += (b * b).sum(0)
+    return out.sqrt()
+
+
+def _project_out(W, bases):
+    """``W`` minus its components in the (orthonormal) ``bases``, twice (CGS2), in place."""
+    # In W's precision: the second pass removes what round-off the first leaves.
+    for _ in range(2):
+        for Q in bases:
+            if Q.shape[1]:
+                W -= Q @ (Q.T @ W)
+    return W
+
+
+def _compress(W, max_cols, floor):
+    """An orthonormal basis of the dominant ``<= max_cols`` directions of ``W`` whose norms
+    exceed ``floor`` (SVQB: eigen-decomposition of the float64 Gram matrix, twice)."""
+    import torch
+
+    G = _gram(W, W)
+    s, V = torch.linalg.eigh(G)
+    s, V = s.flip(0), V.flip(1)
+    keep = int((s > floor ** 2).sum().clamp(max=max_cols))
+    if keep == 0:
+        return W[:, :0]
+    B = W @ (V[:, :keep] / s[:keep].sqrt()).to(W.dtype)
+    s2, V2 = torch.linalg.eigh(_gram(B, B))  # second pass: orthonormal to float32 round-off
+    return B @ (V2 / s2.clamp(min=1e-30).sqrt()).to(W.dtype)
+
+
+def _block_lanczos(M, Y, n, tol, max_iter, rng, dtype, X0=None, block_size=None, ncv=None):
+    """The ``n`` largest eigenpairs of ``M`` on the orthogonal complement of ``Y``.
+
+    Thick-restarted block Lanczos (a block Krylov-Schur method): a Krylov basis ``Q`` is grown
+    by blocks of ``block_size`` columns, with products ``M Q`` computed once each in
+    ``dtype`` (float32 halves the memory traffic of the sparse products, which dominate) and
+    kept, so that the Rayleigh-Ritz step (float64 Gram matrices, generalised symmetric
+    eigenproblem so that float32 round-off in ``Q`` costs no accuracy in the Ritz values) and
+    every restart need no further products. A restart keeps the best ``n + (ncv - n) // 2``
+    Ritz vectors and continues from their residuals. ``X0`` (n_nodes x k) seeds the first
+    basis (a warm start, as ``block_size`` random combinations of its columns).
+
+    Returns ``(mu, U, n_restarts, n_matvec, residuals)``.
+    """
+    import torch
+    from scipy.linalg import eigh as dense_generalized_eigh
+
+    N = M.shape[0]
+    tdtype = torch.float32 if np.dtype(dtype) == np.float32 else torch.float64
+    n_free = N - Y.shape[1]
+    p = int(block_size or max(4, min(16, n // 3)))
+    ncv = int(ncv or min(n_free, max(2 * n, n + 32)))
+    ncv = max(ncv, n + 2 * p) if n + 2 * p <= n_free else n_free
+    k_keep = n + (ncv - n) // 2
+    Mt = _torch_csr(M, np.dtype(dtype))
+    Yt = torch.from_numpy(np.ascontiguousarray(Y, dtype=np.float64)).to(tdtype)
+    Q = torch.empty((N, ncv + p), dtype=tdtype)
+    MQ = torch.empty((N, ncv + p), dtype=tdtype)
+    # First block: p random columns, or (warm start) p random combinations of X0's columns
+    # plus a little noise. A block of p columns keeps the Krylov-Schur relation that the
+    # restarts rely on; a start block rich in every wanted direction is what shortens them.
+    W = torch.from_numpy(rng.standard_normal((N, p))).to(tdtype)
+    W /= _col_norms(W).clamp(min=1e-30).to(tdtype)
+    if X0 is not None:
+        X0n = X0 / np.linalg.norm(X0, axis=0, keepdims=True)
+        mix = torch.from_numpy(X0n @ rng.standard_normal((X0n.shape[1], p))).to(tdtype)
+        mix /= _col_norms(mix).clamp(min=1e-30).to(tdtype)
+        W = mix + 1e-2 * W
+    floor = 1e-3 if tdtype == torch.float32 else 1e-6  # relative: W's columns are ~unit here
+    B = _compress(_project_out(W, [Yt]), p, floor)
+    m = 0          # columns of Q in use
+    n_matvec = 0
+    restarts = 0
+    limit = 1000 if max_iter is None else int(max_iter)
+    while True:
+        # -- expand the basis block by block up to ncv columns
+        while B.shape[1] and m + B.shape[1] <= ncv + p:
+            b = B.shape[1]
+            Q[:, m:m + b] = B
+            MQ[:, m:m + b] = Mt @ B
+            n_matvec += b
+            m += b
+            if m >= ncv:
+                break
+            W = MQ[:, m - b:m].clone()
+            W_norm = _col_norms(W).max()
+            B = _compress(_project_out(W, [Yt, Q[:, :m]]), p, float(floor * W_norm))
+        # -- Rayleigh-Ritz in float64 (generalised: Q is orthonormal to float32 only)
+        H = _gram(Q[:, :m], MQ[:, :m]).numpy()
+        G = _gram(Q[:, :m], Q[:, :m]).numpy()
+        theta, V = dense_generalized_eigh((H + H.T) / 2, (G + G.T) / 2)
+        theta, V = theta[::-1].copy(), np.ascontiguousarray(V[:, ::-1])
+        k = min(k_keep, m - 1) if m > n else m
+        Vk = torch.from_numpy(V[:, :k]).to(tdtype)
+        Z = Q[:, :m] @ Vk
+        MZ = MQ[:, :m] @ Vk
+        R = MZ - Z * torch.from_numpy(theta[:k]).to(tdtype)
+        res = _col_norms(R[:, :n]).numpy()
+        restarts += 1
+        if (res <= tol).all() or restarts >= limit or m < n:
+            break
+        # -- thick restart: keep the k best Ritz pairs, continue from their residuals
+        Q[:, :k] = Z
+        MQ[:, :k] = MZ
+        m = k
+        del Z, MZ
+        R_norm = _col_norms(R).max()
+        B = _compress(_project_out(R, [Yt, Q[:, :m]]), p, float(floor * R_norm))
+        if B.shape[1] == 0:
+            break
+    U = Z[:, :n].numpy().astype(dtype, copy=False)
+    return theta[:n].astype(np.float64), np.ascontiguousarray(U), restarts, n_matvec, res
+
+
+def _rayleigh_ritz(M, Y, U):
+    """Float64 Rayleigh-Ritz of ``M`` on span(U) (Y projected out): ``(mu desc, U)``.
+
+    After float32 Lanczos the span is right to float32 accuracy but the vectors of tightly
+    clustered eigenvalues are mixed at that level; one float64 product block and a small
+    generalised eigenproblem sort them out."""
+    from scipy.linalg import eigh as dense_generalized_eigh
+
+    Q = np.asarray(U, dtype=np.float64)
+    Q = Q - Y @ (Y.T @ Q)
+    MQ = M @ Q
+    H, G = Q.T @ MQ, Q.T @ Q
+    mu, V = dense_generalized_eigh((H + H.T) / 2, (G + G.T) / 2)
+    mu, V = mu[::-1].copy(), np.ascontiguousarray(V[:, ::-1])
+    return mu, np.ascontiguousarray(Q @ V)
+
+
+def _init_block(init, N, Y):
+    """Warm-start columns as float64, the null space removed (None when nothing is left)."""
+    if init is None:
+        return None
+    X0 = np.asarray(init, dtype=np.float64)
+    if X0.ndim != 2 or X0.shape[0] != N:
+        raise InputError(f"init: expected shape ({N}, k), got {X0.shape}")
+    if not np.isfinite(X0).all():
+        raise InputError("init: contains NaN or infinity")
+    X0 = X0 - Y @ (Y.T @ X0)
+    norms = np.linalg.norm(X0, axis=0)
+    X0 = X0[:, norms > 1e-8 * max(1.0, float(norms.max(initial=0.0)))]
+    return X0 if X0.shape[1] else None
+
+
 def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6,
                          max_iter: int | None = None, preconditioner: str | None = None,
                          random_state=0, dtype=np.float64,
-                         components: tuple[int, np.ndarray] | None = None) -> EigenResult:
+                         components: tuple[int, np.ndarray] | None = None,
+                         init=None, matvec_dtype=None) -> EigenResult:
     """The ``n`` lowest nontrivial eigenpairs of the normalised Laplacian of ``A``.
 
     Parameters
@@ -209,9 +398,10 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
         Symmetric non-negative affinity (diagonal ignored).
     n : int
         Number of nontrivial pairs wanted (the null space is always removed).
-    solver : {"arpack", "lobpcg", "eigh"}, default="arpack"
+    solver : {"arpack", "lobpcg", "block_lanczos", "eigh"}, default="arpack"
     tol : float, default=1e-6
-        Solver tolerance (ARPACK: relative accuracy of Ritz values; LOBPCG: residual norm).
+        Solver tolerance (ARPACK: relative accuracy of Ritz values; LOBPCG and block Lanczos:
+        residual norm ``||M u - mu u||`` of each unit eigenvector).
     max_iter : int, optional
         Iteration cap (ARPACK restarts / LOBPCG iterations); solver default when ``None``
         (LOBPCG: 200).
@@ -223,6 +413,15 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
     components : (int, ndarray of shape (n_nodes,)), optional
         ``graph_components(A)`` when the caller has it already (it is not recomputed and no
         disconnection warning is issued here).
+    init : array-like of shape (n_nodes, k), optional
+        Warm start: approximate eigenvectors (e.g. a previous round's, carried over to these
+        nodes with :func:`logosp.grouping.transfer_eigenvectors`). Block Lanczos starts from
+        random combinations of them (one per block column), LOBPCG from their first
+        ``min(k, n)`` columns, ARPACK (a single-vector method) from their sum. Components in the null space are dropped.
+    matvec_dtype : {None, np.float32, np.float64}, default=None
+        Precision of the sparse products and the Krylov basis of ARPACK and block Lanczos
+        (``None``: ``dtype`` for ARPACK, float32 for block Lanczos). With float32 and
+        ``dtype=float64`` a float64 Rayleigh-Ritz step on the result follows.
 
     Returns
     -------
@@ -236,6 +435,9 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
 
     Notes
     -----
+    Block Lanczos (thick-restarted, Krylov-Schur style, :func:`_block_lanczos`) needs about
+    as many operator applications as ARPACK but does its orthogonalisation with matrix-matrix
+    products in float32, and it takes a whole block as a warm start.
     Single-vector Lanczos (ARPACK) can miss copies of an *exactly* repeated eigenvalue (e.g.
     two identical components, or the rings of symmetric graphs); LOBPCG and ``eigh`` are block
     methods and do not. kNN graphs of real features have no exact repeats.
@@ -274,22 +476,41 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
             f"of {solver}", ConvergenceWarning, stacklevel=2)
         used = "eigh"
     n_iter = 1
+    X0 = _init_block(init, N, Y)
     if used == "eigh":
         mu, U = _dense_nontrivial(M, Y, n, dtype)
     elif used == "arpack":
-        mu, U, n_iter = _arpack(M, Y, n, tol, max_iter, rng, dtype)
+        mdtype = dtype if matvec_dtype is None else np.dtype(matvec_dtype)
+        if mdtype == np.float32 and dtype == np.float64:
+            mu, U, n_iter = _arpack(M.astype(np.float32), Y, n, tol, max_iter, rng,
+                                    np.float32, X0)
+            mu, U = _rayleigh_ritz(M, Y, U)
+        else:
+            mu, U, n_iter = _arpack(M, Y, n, tol, max_iter, rng, dtype, X0)
+    elif used == "block_lanczos":
+        mdtype = np.float32 if matvec_dtype is None else np.dtype(matvec_dtype)
+        mu, U, n_iter, _, res = _block_lanczos(M, Y, n, tol, max_iter, rng, mdtype, X0=X0)
+        U = U.astype(dtype, copy=False)
+        if not np.all(res <= tol):
+            warnings.warn(
+                f"block_lanczos did not reach tol={tol:g} in {n_iter} restarts (largest "
+                f"residual {res.max():.2e}, {int((res > tol).sum())} of {n} pairs); falling "
+                "back to ARPACK", ConvergenceWarning, stacklevel=2)
+            mu, U, more = _arpack(M, Y, n, tol, max_iter, rng, dtype, U)
+            n_iter += more
+            used = "arpack"
     else:
         L = normalized_laplacian(A, dtype=dtype) if sp.issparse(A) else sp.csr_matrix(
             normalized_laplacian(A, dtype=dtype))
         mu, U, n_iter = _lobpcg(L, Y, n, tol, 200 if max_iter is None else max_iter, rng,
-                                preconditioner, dtype)
+                                preconditioner, dtype, X0)
         res = _residuals(M, U, mu)
         if not np.all(res <= max(tol, 1e-8) * 10):
             warnings.warn(
                 f"lobpcg did not reach tol={tol:g} (largest residual {res.max():.2e}, "
                 f"{int((res > tol * 10).sum())} of {n} pairs); falling back to ARPACK",
                 ConvergenceWarning, stacklevel=2)
-            mu, U, more = _arpack(M, Y, n, tol, max_iter, rng, dtype)
+            mu, U, more = _arpack(M, Y, n, tol, max_iter, rng, dtype, X0)
             n_iter += more
             used = "arpack"
     U = np.asarray(U)

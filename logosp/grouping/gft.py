@@ -89,8 +89,9 @@ class GrouperParameterError(ConfigError, TypeError):
 #: ``"sparse"``
 #:     Dataset scale without subsampling: 10-NN graph (exact search up to 50,000 rows, IVF on a
 #:     PCA-32 copy with full-dimension re-ranking beyond), gamma = 1 / n_features, ARPACK
-#:     (tol 1e-4) for the :func:`auto_n_patterns` lowest-frequency patterns (100 for
-#:     ScanNet's 50 groups), amplitude-weighted group averages.
+#:     (tol 1e-4, so float32 products and a float64 Rayleigh-Ritz step by
+#:     ``matvec_dtype="auto"``) for the :func:`auto_n_patterns` lowest-frequency patterns
+#:     (100 for ScanNet's 50 groups), amplitude-weighted group averages.
 GROUPER_PRESETS: dict[str, dict] = {
     "paper": dict(affinity="dense", solver="eigh", gamma=1.0, dtype="float64",
                   n_patterns="energy", energy=0.99, max_graph_size=None, n_init=10),
@@ -228,9 +229,11 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
     gamma : float or "auto", default=1/384
         Edge weight ``exp(-gamma * ||f_i - f_j||_2)``. The paper writes gamma = 1; the authors'
         code uses ``1 / n_features`` (``"auto"``), i.e. 1/384 for DINOv2 ViT-S features.
-    solver : {"auto", "eigh", "arpack", "lobpcg"}, default="auto"
-        ``"auto"``: ``"eigh"`` for dense affinities, ``"arpack"`` for kNN ones. See
-        :mod:`logosp.grouping.eigensolvers` for the fallbacks.
+    solver : {"auto", "eigh", "arpack", "lobpcg", "block_lanczos"}, default="auto"
+        ``"auto"``: ``"eigh"`` for dense affinities, ``"arpack"`` for kNN ones.
+        ``"block_lanczos"``: thick-restarted block Lanczos (float32 products, float64
+        Rayleigh-Ritz), the solver that makes use of ``fit(..., init_eigenvectors=...)``.
+        See :mod:`logosp.grouping.eigensolvers` for the fallbacks.
     n_patterns : int, "energy" or "auto", default="auto"
         Pattern selection. ``"energy"``: the authors' rule (needs every eigenpair, so
         ``solver="eigh"``): patterns by descending energy until ``energy`` of the nontrivial
@@ -258,6 +261,12 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         eigenvalue of the dense Laplacian lies within ~2e-5 of 1, which float32 resolves to a
         few digits only: a :class:`~logosp.exceptions.ConvergenceWarning` says so when the
         mean eigenvalue spacing falls below 10x the dtype's resolution. The authors used float32.
+    matvec_dtype : {"auto", "float64", "float32"}, default="auto"
+        Precision of the partial eigensolver's sparse products and Krylov basis (kNN path;
+        ARPACK and block Lanczos). ``"float32"`` halves their memory traffic; the patterns
+        then get a float64 Rayleigh-Ritz step. ``"auto"``: float32 when ``tol >= 1e-5``
+        (looser than what float32 resolves; agreement with float64 ARPACK is measured by
+        ``benchmarks/grouper.py --case accuracy``), else ``dtype``.
     max_graph_size : int or None, default=None
         Build the graph on a random subsample of this many rows when S is larger (the authors'
         code: 30,000); every row is still labelled.
@@ -310,7 +319,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         Eigensolver used after any fallback.
     n_iter_ : int
         Eigensolver iterations: 1 for the direct ``eigh``, operator applications (Lanczos
-        steps) for ARPACK, block iterations for LOBPCG.
+        steps) for ARPACK, block iterations for LOBPCG, restart cycles for block Lanczos.
     timings_ : dict of str to float
         Seconds per stage.
     n_features_in_ : int
@@ -349,7 +358,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         "affinity": [Options({"dense", "knn"})],
         "n_neighbors": [Interval(numbers.Integral, 1, None, closed="left")],
         "gamma": [Interval(numbers.Real, 0, None, closed="neither"), Options({"auto"})],
-        "solver": [Options({"auto", "eigh", "arpack", "lobpcg"})],
+        "solver": [Options({"auto", "eigh", "arpack", "lobpcg", "block_lanczos"})],
         "n_patterns": [Interval(numbers.Integral, 1, None, closed="left"),
                        Options({"auto", "energy"})],
         "energy": [Interval(numbers.Real, 0, 1, closed="right")],
@@ -359,6 +368,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         "reduce_dim": [None, Interval(numbers.Integral, 1, None, closed="left"),
                        Options({"auto"})],
         "dtype": [Options({"float64", "float32"})],
+        "matvec_dtype": [Options({"auto", "float64", "float32"})],
         "max_graph_size": [None, Interval(numbers.Integral, 2, None, closed="left")],
         "n_init": [Interval(numbers.Integral, 1, None, closed="left")],
         "kmeans_backend": [Options({"auto", "sklearn", "faiss"})],
@@ -374,8 +384,8 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
 
     def __init__(self, n_classes=20, n_groups=50, *, affinity="dense", n_neighbors=10,
                  gamma=1 / 384, solver="auto", n_patterns="auto", energy=0.99,
-                 pattern_weighting="auto", preconditioner=None, index="auto", reduce_dim="auto", dtype="float64",
-                 max_graph_size=None, n_init=10, kmeans_backend="auto", tol=1e-6,
+                 pattern_weighting="auto", preconditioner=None, index="auto", reduce_dim="auto",
+                 dtype="float64", matvec_dtype="auto", max_graph_size=None, n_init=10, kmeans_backend="auto", tol=1e-6,
                  max_iter=None, keep_eigenvectors=True, knn_search=None, random_state=0,
                  n_jobs=None, verbose=False):
         self.n_classes = n_classes
@@ -391,6 +401,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         self.index = index
         self.reduce_dim = reduce_dim
         self.dtype = dtype
+        self.matvec_dtype = matvec_dtype
         self.max_graph_size = max_graph_size
         self.n_init = n_init
         self.kmeans_backend = kmeans_backend
@@ -448,7 +459,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         return solver, n_patterns
 
     # ------------------------------------------------------------------------------ fitting
-    def fit(self, X, y=None, sample_weight=None):
+    def fit(self, X, y=None, sample_weight=None, init_eigenvectors=None):
         """Group the rows of ``X``.
 
         Parameters
@@ -460,24 +471,32 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         sample_weight : array-like of shape (n_samples,), optional
             Superpoint sizes: weight the class centroids and the K-means of the spectral
             embedding. (The authors weight nothing.)
+        init_eigenvectors : array-like of shape (n_samples, k), optional
+            Warm start of the partial eigensolver (kNN path): approximate patterns of these
+            rows, typically the previous round's ``eigenvectors_`` carried over to this
+            round's superpoints with :func:`~logosp.grouping.transfer_eigenvectors` (rows
+            with nothing to carry over may be zero). Only the graph rows
+            (``graph_indices_``) are used. ``solver="block_lanczos"`` starts from the whole
+            block, LOBPCG from its first columns, ARPACK from their sum; the dense ``eigh``
+            ignores it. The result does not depend on it beyond the solver's tolerance.
 
         Returns
         -------
         self : GFTGrouper
         """
-        self._fit(X, sample_weight)
+        self._fit(X, sample_weight, init_eigenvectors)
         return self
 
-    def fit_predict(self, X, y=None, sample_weight=None):
+    def fit_predict(self, X, y=None, sample_weight=None, init_eigenvectors=None):
         """Fit and return ``labels_`` (the input is read once)."""
-        return self._fit(X, sample_weight)[0]
+        return self._fit(X, sample_weight, init_eigenvectors)[0]
 
-    def fit_transform(self, X, y=None, sample_weight=None):
+    def fit_transform(self, X, y=None, sample_weight=None, init_eigenvectors=None):
         """Fit and return the cosine similarities of ``X`` to the centroids (input read once)."""
-        F = self._fit(X, sample_weight)[1]
+        F = self._fit(X, sample_weight, init_eigenvectors)[1]
         return self._similarities(F)
 
-    def _fit(self, X, sample_weight):
+    def _fit(self, X, sample_weight, init_eigenvectors=None):
         """The fit, as named steps; returns ``(labels, F)`` (F: the validated features)."""
         solver, n_patterns = self._validate()
         clock = _Clock()
@@ -496,8 +515,9 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                              fix="set max_graph_size (logosp config: --set "
                                  "grouper.max_graph_size=30000) or use affinity='knn' (the "
                                  "sparse grouper: --grouper sparse)")
+            init = self._check_init(init_eigenvectors, F.shape[0], gidx)
             clock.stage("subsample")
-            spec = self._spectrum(Fg, gamma, solver, n_patterns, seeds.eigensolver, clock)
+            spec = self._spectrum(Fg, gamma, solver, n_patterns, seeds.eigensolver, clock, init)
             sel, P, energies, captured = self._select_patterns(spec, Fg, n_patterns)
             U, lam = spec.eigenvectors[:, sel], spec.eigenvalues[sel]
             clock.stage("patterns")
@@ -571,6 +591,21 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                 f"n_classes={self.n_classes}")
         return gidx, Fg, wg
 
+    @staticmethod
+    def _check_init(init, n_samples, gidx):
+        """The warm-start block restricted to the graph rows (float64), or None."""
+        if init is None:
+            return None
+        init = np.asarray(init, dtype=np.float64)
+        if init.ndim != 2 or init.shape[0] != n_samples:
+            raise InputError(
+                f"init_eigenvectors: expected shape ({n_samples}, k) (one row per row of X), "
+                f"got {init.shape}; carry the previous round's eigenvectors over with "
+                "logosp.grouping.transfer_eigenvectors")
+        if not np.isfinite(init).all():
+            raise InputError("init_eigenvectors: contains NaN or infinity")
+        return init if gidx.size == n_samples else init[gidx]
+
     def _select_patterns(self, spec, Fg, n_patterns):
         """Selected pattern columns, their frequency features, energies and captured share.
 
@@ -627,14 +662,15 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                                   random_state=seed)[0])
 
     # -- the spectrum ---------------------------------------------------------------------
-    def _spectrum(self, Fg, gamma, solver, n_patterns, rng, clock) -> _Spectrum:
+    def _spectrum(self, Fg, gamma, solver, n_patterns, rng, clock, init=None) -> _Spectrum:
         """Nontrivial patterns (ascending frequency) of the graph on ``Fg``."""
         A = self._affinity(Fg, gamma, rng, clock)
         clock.stage("affinity")
         n_comp, comp = self._components(A)
         sqrt_d = np.sqrt(np.maximum(_degrees(A), 0.0))
         n_solve = self._n_solve(n_patterns, Fg.shape[0], n_comp)
-        U, lam, used, n_iter = self._solve(A, n_solve, solver, n_comp, comp, sqrt_d, rng, clock)
+        U, lam, used, n_iter = self._solve(A, n_solve, solver, n_comp, comp, sqrt_d, rng, clock,
+                                           init)
         if n_comp > 1:
             C = _between_component_patterns(trivial_eigenvectors(sqrt_d, comp), sqrt_d)
             if n_solve is not None and n_solve < 0:
@@ -686,7 +722,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                 f"of a {n_graph}-node graph; lower n_patterns")
         return n_patterns - (n_comp - 1)
 
-    def _solve(self, A, n_solve, solver, n_comp, comp, sqrt_d, rng, clock):
+    def _solve(self, A, n_solve, solver, n_comp, comp, sqrt_d, rng, clock, init=None):
         """``(U, eigenvalues, solver used, iterations)`` of the nontrivial pairs."""
         wdtype = np.dtype(self.dtype)
         if solver == "eigh":
@@ -707,9 +743,13 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             return U, lam, "eigh", 1
         if n_solve is not None and n_solve <= 0:
             return np.zeros((A.shape[0], 0), dtype=wdtype), np.zeros(0), solver, 1
+        mdtype = self.matvec_dtype
+        if mdtype == "auto":
+            mdtype = "float32" if self.tol >= 1e-5 else self.dtype
         res = laplacian_eigenpairs(A, n_solve, solver=solver, tol=self.tol,
                                    max_iter=self.max_iter, preconditioner=self.preconditioner,
-                                   random_state=rng, dtype=wdtype, components=(n_comp, comp))
+                                   random_state=rng, dtype=wdtype, components=(n_comp, comp),
+                                   init=init, matvec_dtype=np.dtype(mdtype))
         return res.eigenvectors, res.eigenvalues, res.solver, res.n_iter
 
     @staticmethod
