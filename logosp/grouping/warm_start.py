@@ -46,8 +46,8 @@ def transfer_eigenvectors(eigenvectors, previous_rows, current_rows, n_current: 
     >>> U = np.array([[1.0], [3.0], [5.0]])
     >>> prev = np.array([0, 0, 1, 2, 2, -1])   # six points, three previous superpoints
     >>> cur = np.array([0, 0, 0, 1, 1, 2])     # merged: rows 0+1 -> 0, 2 -> 1, new row 2
-    >>> transfer_eigenvectors(U, prev, cur, 3).ravel().tolist()
-    [1.6666666666666667, 5.0, 0.0]
+    >>> transfer_eigenvectors(U, prev, cur, 3).ravel().round(4).tolist()
+    [1.6667, 5.0, 0.0]
     """
     U = np.asarray(eigenvectors, dtype=np.float64)
     prev = np.asarray(previous_rows).reshape(-1)
