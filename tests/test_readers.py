@@ -47,6 +47,7 @@ def test_errors_name_the_problem(tmp_path):
     with pytest.raises(InputError, match="no scannet data found"):
         detect_format("scannet", tmp_path)
     (tmp_path / "sequences").mkdir()
-    with pytest.raises(ConfigError, match=r"\['frame_stride'\] do not apply .* accepts \['max_distance'\]"):
+    with pytest.raises(ConfigError, match=r"\['frame_stride'\] do not apply .* accepts "
+                                          r"\['max_distance', 'load_frames', 'image_size'\]"):
         get_reader("semantickitti", tmp_path, "raw", frame_stride=3)
     assert "frame_stride" in reader_options("scannet", "raw")
