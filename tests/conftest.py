@@ -41,3 +41,20 @@ def ray_local():
     yield ray
     if started_here:
         ray.shutdown()
+
+
+@pytest.fixture(scope="session")
+def ray_dashboard() -> str:
+    """The Ray head's dashboard that ``ray job submit`` talks to (CI starts
+    ``ray start --head``); tests using it skip when none is up."""
+    import urllib.error
+    import urllib.request
+
+    url = "http://127.0.0.1:8265"
+    try:
+        urllib.request.urlopen(url + "/api/version", timeout=2)
+    except urllib.error.HTTPError:
+        pass  # up, and asking for Ray's auth token (which `ray job submit` sends)
+    except OSError:
+        pytest.skip("no Ray dashboard at 127.0.0.1:8265 (CI starts `ray start --head`)")
+    return url

@@ -8,8 +8,6 @@ import signal
 import subprocess
 import sys
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 import pytest
@@ -116,21 +114,10 @@ def test_kill_and_resume_gives_the_same_metrics(tmp_path):
         assert got["pseudo_labels"][key] == pytest.approx(want["pseudo_labels"][key], abs=1e-9)
 
 
-def _dashboard() -> str:
-    url = "http://127.0.0.1:8265"
-    try:
-        urllib.request.urlopen(url + "/api/version", timeout=2)
-    except urllib.error.HTTPError:
-        pass  # up, and asking for Ray's auth token (which `ray job submit` sends)
-    except OSError:
-        pytest.skip("no Ray dashboard at 127.0.0.1:8265 (CI starts `ray start --head`)")
-    return url
-
-
 @pytest.mark.ray
 @pytest.mark.slow
-def test_ray_job_submit_runs_the_demo_on_ray_train(tmp_path):
-    url = _dashboard()
+def test_ray_job_submit_runs_the_demo_on_ray_train(tmp_path, ray_dashboard):
+    url = ray_dashboard
     out = tmp_path / "job"
     ray_bin = Path(sys.executable).with_name("ray")
     cmd = [str(ray_bin), "job", "submit", "--address", url, "--working-dir", str(REPO),

@@ -250,25 +250,11 @@ def test_parsers_of_every_job_take_the_shared_options():
     assert reader_options("nuscenes", args) == {"version": "v1.0-mini"}
 
 
-def _dashboard() -> str:
-    import urllib.error
-    import urllib.request
-
-    url = "http://127.0.0.1:8265"
-    try:
-        urllib.request.urlopen(url + "/api/version", timeout=2)
-    except urllib.error.HTTPError:
-        pass  # up, and asking for Ray's auth token (which `ray job submit` sends)
-    except OSError:
-        pytest.skip("no Ray dashboard at 127.0.0.1:8265 (CI starts `ray start --head`)")
-    return url
-
-
 @pytest.mark.ray
 @pytest.mark.slow
-def test_nuscenes_through_ray_job_submit(data, weights, tmp_path):
+def test_nuscenes_through_ray_job_submit(data, weights, tmp_path, ray_dashboard):
     """v1.0-mini as it ships (no split files): Ray tasks per scene, Ray Train for training."""
-    url = _dashboard()
+    url = ray_dashboard
     out = tmp_path / "job"
     ray_bin = Path(sys.executable).with_name("ray")
     cmd = [str(ray_bin), "job", "submit", "--address", url, "--working-dir", str(REPO),

@@ -27,6 +27,7 @@ import numpy as np
 from logosp.exceptions import CorruptFileError, InputError
 
 __all__ = [
+    "check_image_size",
     "require_file",
     "read_ply",
     "read_ply_vertices",
@@ -477,3 +478,17 @@ def _natural_key(path: os.PathLike):
     """Sort key ordering ``2.jpg`` before ``10.jpg`` (numeric stems), then by name."""
     stem = Path(path).stem
     return (0, int(stem), "") if stem.isdigit() else (1, 0, stem)
+
+
+def check_image_size(image_size) -> Optional[tuple]:
+    """A reader's ``image_size`` option: ``None`` (frames at their stored size) or a positive
+    ``(width, height)`` pair, returned as a tuple of two ints."""
+    if image_size is None:
+        return None
+    try:
+        w, h = (int(v) for v in image_size)
+    except (TypeError, ValueError):
+        raise InputError(f"image_size: expected (width, height), got {image_size!r}") from None
+    if w < 1 or h < 1:
+        raise InputError(f"image_size: expected positive (width, height), got {image_size!r}")
+    return (w, h)

@@ -31,6 +31,7 @@ from typing import Optional
 import numpy as np
 
 from logosp.data.io import (
+    check_image_size,
     check_finite,
     read_binary,
     read_image,
@@ -210,18 +211,6 @@ def _check_distance(max_distance):
     return None if max_distance is None else float(max_distance)
 
 
-def _check_size(image_size):
-    if image_size is None:
-        return None
-    try:
-        w, h = (int(v) for v in image_size)
-    except (TypeError, ValueError):
-        raise InputError(f"image_size: expected (width, height), got {image_size!r}") from None
-    if w < 1 or h < 1:
-        raise InputError(f"image_size: expected positive (width, height), got {image_size!r}")
-    return (w, h)
-
-
 def _frame(path: Path, k, cam_to_world, image_size, name, source=None) -> Frame:
     """One camera frame; a calibration that is not a valid camera raises naming ``source``
     (the file it came from)."""
@@ -292,7 +281,7 @@ class NuScenesReader:
         self.version = version
         self.max_distance = _check_distance(max_distance)
         self.load_frames = bool(load_frames)
-        self.image_size = _check_size(image_size)
+        self.image_size = check_image_size(image_size)
         self._index = None
 
     def options(self) -> dict:
@@ -453,7 +442,7 @@ class NuScenesInfoReader:
             raise InputError(f"root: {self.root} is not a directory")
         self.max_distance = _check_distance(max_distance)
         self.load_frames = bool(load_frames)
-        self.image_size = _check_size(image_size)
+        self.image_size = check_image_size(image_size)
         self._entries = {}
 
     splits = ("all", "train", "val", "test")

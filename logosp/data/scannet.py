@@ -37,6 +37,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from logosp.data.io import (
+    check_image_size,
     _natural_key,
     read_image,
     read_json,
@@ -165,18 +166,6 @@ def _check_stride(frame_stride) -> int:
     return int(frame_stride)
 
 
-def _check_size(image_size):
-    if image_size is None:
-        return None
-    try:
-        w, h = (int(v) for v in image_size)
-    except (TypeError, ValueError):
-        raise InputError(f"image_size: expected (width, height), got {image_size!r}") from None
-    if w < 1 or h < 1:
-        raise InputError(f"image_size: expected positive (width, height), got {image_size!r}")
-    return (w, h)
-
-
 def _valid_pose(path, pose) -> bool:
     """False (with a log line) for ScanNet's invalid poses: any non-finite entry."""
     if not np.all(np.isfinite(pose)):
@@ -239,7 +228,7 @@ class ScanNetRawReader:
         if camera not in ("depth", "color"):
             raise InputError(f"camera: expected 'depth' or 'color', got {camera!r}")
         self.camera = camera
-        self.image_size = _check_size(image_size)
+        self.image_size = check_image_size(image_size)
         self.align_axes = bool(align_axes)
         self.label_map_file = Path(label_map_file) if label_map_file else self.root / LABEL_MAP_FILE
         self.frames_root = Path(frames_root) if frames_root else None
@@ -457,7 +446,7 @@ class ScanNetToolkitReader:
         self.aligned = bool(aligned)
         self.frame_stride = _check_stride(frame_stride)
         self.load_frames = bool(load_frames)
-        self.image_size = _check_size(image_size)
+        self.image_size = check_image_size(image_size)
         self._infos = None
 
     def options(self) -> dict:

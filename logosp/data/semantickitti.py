@@ -37,7 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from logosp.data.io import check_finite, read_binary, read_image, read_npy, require_file
+from logosp.data.io import (check_finite, check_image_size, read_binary, read_image, read_npy,
+                             require_file)
 from logosp.data.classes import SEMANTICKITTI_CLASSES
 from logosp.data.scene import Frame, Scene
 from logosp.exceptions import CorruptFileError, InputError
@@ -202,18 +203,6 @@ def _colour_from(frame, xyz: np.ndarray, rgb: np.ndarray) -> np.ndarray:
     return out
 
 
-def _check_size(image_size):
-    if image_size is None:
-        return None
-    try:
-        w, h = (int(v) for v in image_size)
-    except (TypeError, ValueError):
-        raise InputError(f"image_size: expected (width, height), got {image_size!r}") from None
-    if w < 1 or h < 1:
-        raise InputError(f"image_size: expected positive (width, height), got {image_size!r}")
-    return (w, h)
-
-
 class _CameraMixin:
     """The optional image_2 camera shared by both layouts."""
 
@@ -267,7 +256,7 @@ class SemanticKITTIReader(_CameraMixin):
             raise InputError(f"max_distance: expected a positive number or None, got {max_distance!r}")
         self.max_distance = max_distance
         self.load_frames = bool(load_frames)
-        self.image_size = _check_size(image_size)
+        self.image_size = check_image_size(image_size)
 
     def options(self) -> dict:
         return {"max_distance": self.max_distance, "load_frames": self.load_frames,
@@ -326,7 +315,7 @@ class SemanticKITTINpyReader(_CameraMixin):
             raise InputError(f"max_distance: expected a positive number or None, got {max_distance!r}")
         self.max_distance = max_distance
         self.load_frames = bool(load_frames)
-        self.image_size = _check_size(image_size)
+        self.image_size = check_image_size(image_size)
 
     def options(self) -> dict:
         return {"max_distance": self.max_distance, "load_frames": self.load_frames,
