@@ -44,6 +44,21 @@ def test_check_memory_message(monkeypatch):
     assert format_bytes(1536) == "1.5 KiB"
 
 
+def test_superpoint_table_refuses_before_stacking(monkeypatch):
+    from logosp.grouping import build_superpoint_table
+
+    rng = np.random.default_rng(0)
+    per_scene = [(rng.standard_normal((500, 384)).astype(np.float32), np.ones(500, np.int64),
+                  np.full(500, 10, np.int64)) for _ in range(4)]
+    # 2000 x 384 float32 = 2.9 MiB to stack; pretend 2 MiB are free.
+    monkeypatch.setenv("LOGOSP_MEMORY_LIMIT", "2M")
+    with pytest.raises(MemoryLimitError, match=r"2000 x 384 float32 superpoint feature table.*"
+                                               r"DistributedGFTGrouper"):
+        build_superpoint_table(per_scene, [f"s{i}" for i in range(4)])
+    monkeypatch.setenv("LOGOSP_MEMORY_LIMIT", "64M")
+    assert len(build_superpoint_table(per_scene, [f"s{i}" for i in range(4)])) == 2000
+
+
 def test_dense_grouper_refuses_before_allocating(monkeypatch):
     rng = np.random.default_rng(0)
     X = rng.standard_normal((1200, 16))

@@ -16,6 +16,7 @@ import numpy as np
 
 from logosp.exceptions import InputError
 from logosp.grouping.gft import GFTGrouper
+from logosp.utils.memory import check_memory
 
 __all__ = [
     "SuperpointTable",
@@ -124,6 +125,11 @@ def build_superpoint_table(per_scene: Sequence[tuple], names: Sequence[str]) -> 
     if not feats or sum(f.shape[0] for f in feats) == 0:
         raise InputError("no superpoint has a feature: check that the features stage ran and "
                          "that frames see the points")
+    n_rows, width = sum(f.shape[0] for f in feats), feats[0].shape[1]
+    check_memory(n_rows * width * feats[0].dtype.itemsize,
+                 what=f"the {n_rows} x {width} {feats[0].dtype} superpoint feature table",
+                 fix="use fewer superpoints per scene (growing.m_first, superpoints.n_superpoints) "
+                     "or group on Ray workers with logosp.distributed.DistributedGFTGrouper")
     return SuperpointTable(np.concatenate(feats), np.concatenate(scene), np.concatenate(local),
                            np.concatenate(sizes), list(names))
 
