@@ -38,6 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--frame-stride", type=int, default=1, help="use every Nth frame")
     ap.add_argument("--max-failed", type=int, default=0,
                     help="scans allowed to fail before the exit status is 1 (default 0)")
+    ap.add_argument("--views", type=int, default=10, metavar="N",
+                    help="write OUT/views/<scan>.html (logosp view pages) for the first N "
+                         "segmented scans (default 10; 0: none)")
     ap.add_argument("--set", dest="overrides", action="append", default=[],
                     metavar="KEY=VALUE", help="config override, e.g. segment.epochs=100")
     return ap
@@ -52,7 +55,8 @@ def main(argv=None) -> int:
                                preset=args.preset, overrides=args.overrides,
                                device=args.device, workers=args.workers,
                                train_workers=args.train_workers, use_gpu=args.gpu,
-                               grouper=args.grouper, frame_stride=args.frame_stride)
+                               grouper=args.grouper, frame_stride=args.frame_stride,
+                               n_views=args.views)
     except LogospError as exc:
         print(f"scans: error: {exc}", file=sys.stderr)
         return 2

@@ -295,8 +295,12 @@ def test_job_segments_every_good_scan(job_run):
     assert sorted(m["scans"]["finished"]) == ["office_las", "office_pcd", "room"]
     assert m["distillation"]["used"] and m["distillation"]["scans_with_frames"] == ["room"]
     assert sorted(m["distillation"]["scans_without_frames"]) == ["office_las", "office_pcd"]
-    for stage in ("prepare", "features", "superpoints", "training", "predict"):
+    for stage in ("prepare", "features", "superpoints", "training", "predict", "views"):
         assert stage in m["stages"], stage
+    # One logosp view page per segmented scan, with the run's predictions in it.
+    pages = sorted(p.name for p in (out / "views").glob("*.html"))
+    assert pages == ["office_las.html", "office_pcd.html", "room.html"]
+    assert "plotly" in (out / "views" / "room.html").read_text()[:2_000_000]
     # Labels were given for office_las only: metrics over it.
     assert m["metrics"]["n_scans"] == 1 and 0 <= m["metrics"]["mIoU"] <= 1
     from plyfile import PlyData

@@ -122,7 +122,8 @@ def predict_scan(scan: str, *, store_path: str, reader, checkpoint: str, digest:
 def run_scans_job(root, out, *, classes: int, weights=None, preset: str = "scans-paper",
                   overrides: Sequence[str] = (), device: Optional[str] = None,
                   workers: int = 2, train_workers: int = 1, use_gpu: bool = False,
-                  grouper: str = "sparse", frame_stride: int = 1, log: Callable = print) -> dict:
+                  grouper: str = "sparse", frame_stride: int = 1, n_views: int = 10,
+                  log: Callable = print) -> dict:
     """Segment a folder of your own scans into ``classes`` classes (module docstring).
 
     Parameters
@@ -148,6 +149,9 @@ def run_scans_job(root, out, *, classes: int, weights=None, preset: str = "scans
     grouper : {"sparse", "dense", "kmeans"}
     frame_stride : int, default=1
         Keep every n-th frame of each scan.
+    n_views : int, default=10
+        Write ``OUT/views/<scan>.html`` (:mod:`logosp.viewer` pages of the predictions) for
+        the first ``n_views`` segmented scans; 0 writes none.
     log : callable
 
     Returns
@@ -363,6 +367,20 @@ def run_scans_job(root, out, *, classes: int, weights=None, preset: str = "scans
                          "computed": sum(r.ok and r.value["status"] == "computed" for r in presults),
                          "n_points": int(sum(r.value["n_points"] for r in presults if r.ok))}
     log(f"predict: {len(predicted)} scans -> {pred_dir} ({timings['predict']} s)")
+    if n_views > 0 and predicted:
+        from logosp.evaluation import load_trained
+        from logosp.viewer.sources import write_run_pages
+
+        t = time.time()
+        shown = predicted[:n_views]
+        model, cent, _, _ = load_trained(ck)
+        pages = {s: out / "views" / f"{s}.html" for s in shown}
+        write_run_pages(store, pages, train_names=names, cfg=cfg, model=model, centroids=cent,
+                        grouper=grouper,
+                        predictions={s: store.load_array(s, _PRED_KEY) for s in shown})
+        timings["views"] = round(time.time() - t, 2)
+        stages["views"] = {"out": str(out / "views"), "pages": len(pages)}
+        log(f"views: {len(pages)} page(s) in {out / 'views'} ({timings['views']} s)")
 
     # 6. metrics where labels were given
     labelled, preds, gts, per_scan = [], [], [], {}
