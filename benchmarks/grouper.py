@@ -24,9 +24,8 @@ Cases (``--case``):
     share of neighbours in the row's own mixture component.
 ``accuracy``  (default ``--n 10000``)
     the accuracy contract of a candidate (the ``"sparse"`` preset with the ``--set``
-    overrides: by default float32 ARPACK products + float64 Rayleigh-Ritz) against the
-    current path (the preset with float64 products, ARPACK tol 1e-4) and against float64
-    ARPACK at tol 1e-6: largest principal angle between the pattern subspaces (all patterns, and the
+    overrides: by default the preset itself, the Chebyshev-filtered solver) against the
+    path before issue 19 (float64 ARPACK, tol 1e-4) and against float64 ARPACK at tol 1e-6: largest principal angle between the pattern subspaces (all patterns, and the
     between-class ones: the first ``n_classes - 1``), ARI of the labels against the current
     path's, relative change of ``captured_energy_``, seconds of each.
 ``warm_start``  (default ``--n 20000``, ``--rounds 4``)
@@ -98,6 +97,7 @@ def _grouper(method, n, seed, threads, overrides):
            "ari": round(float(adjusted_rand_score(y, est.labels_)), 4),
            "n_patterns": est.n_patterns_, "captured_energy": round(est.captured_energy_, 4),
            "solver": est.solver_, "n_iter": int(est.n_iter_),
+           "solver_info": est.solver_info_,
            "stages_s": {k: round(v, 2) for k, v in est.timings_.items()}}
     return out
 
@@ -189,9 +189,12 @@ def _accuracy(n, seed, threads, overrides):
     torch.set_num_threads(threads)
     X, y = _data(n, seed)
     fits, secs = {}, {}
-    # "current": the preset as it was before float32 products (matvec_dtype="float64").
-    for name, kw in (("reference_arpack_tol1e-6", dict(tol=1e-6, matvec_dtype="float64")),
-                     ("current", dict(matvec_dtype="float64")), ("candidate", overrides)):
+    # "current": the preset as it was before issue 19 (float64 ARPACK, tol 1e-4);
+    # "candidate": the preset as it is (the Chebyshev filter) with the --set overrides.
+    for name, kw in (("reference_arpack_tol1e-6",
+                      dict(solver="arpack", tol=1e-6, matvec_dtype="float64")),
+                     ("current", dict(solver="arpack", matvec_dtype="float64")),
+                     ("candidate", overrides)):
         est = GFTGrouper.from_preset("sparse", n_classes=20, n_groups=50, n_jobs=threads, **kw)
         t0 = time.perf_counter()
         with warnings.catch_warnings():
@@ -201,6 +204,7 @@ def _accuracy(n, seed, threads, overrides):
     ref, cur, cand = fits["reference_arpack_tol1e-6"], fits["current"], fits["candidate"]
     k = 19  # between-class patterns of the 20-class mixture
     out = {"seconds": secs, "candidate_set": overrides, "solver": cand.solver_,
+           "solver_info": cand.solver_info_,
            "eigensolver_s": {k_: round(f.timings_["eigensolver"], 2) for k_, f in fits.items()},
            "n_iter": {k_: int(f.n_iter_) for k_, f in fits.items()}}
     for name, f in (("current", cur), ("candidate", cand)):

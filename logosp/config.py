@@ -30,6 +30,9 @@ import yaml
 from logosp.data.classes import USER_CLASS_DATASETS, class_names
 from logosp.exceptions import ConfigError
 
+#: Eigensolvers of the sparse grouper (``grouper.solver``).
+_SPARSE_SOLVERS = ("chebyshev", "arpack", "lobpcg", "block_lanczos", "eigh")
+
 __all__ = [
     "ProjectionConfig",
     "SuperpointConfig",
@@ -169,9 +172,10 @@ class GrouperConfig:
 
     n_classes: int = 20
     n_groups: int = 50
-    #: Eigensolver of the sparse path: "arpack", "lobpcg" or "eigh" (dense solve of the kNN
-    #: Laplacian); the dense path always solves exactly.
-    solver: str = "arpack"
+    #: Eigensolver of the sparse path: "chebyshev" (ARPACK on a Chebyshev filter, the
+    #: fastest measured), "arpack", "lobpcg", "block_lanczos" or "eigh" (dense solve of the
+    #: kNN Laplacian); the dense path always solves exactly.
+    solver: str = "chebyshev"
     gamma: float = 1.0
     #: kNN graph neighbours (sparse path).
     n_neighbors: int = 10
@@ -281,9 +285,10 @@ class Config:
         if self.segment.schedule not in ("constant", "poly"):
             raise ConfigError(f"{self.preset}: segment.schedule must be 'constant' or 'poly', "
                               f"got {self.segment.schedule!r}")
-        if self.grouper.solver not in ("arpack", "lobpcg", "eigh"):
+        if self.grouper.solver not in _SPARSE_SOLVERS:
             raise ConfigError(f"{self.preset}: grouper.solver (the sparse path's eigensolver) "
-                              f"must be one of arpack, lobpcg, eigh; got {self.grouper.solver!r}")
+                              f"must be one of {', '.join(_SPARSE_SOLVERS)}; got "
+                              f"{self.grouper.solver!r}")
         if self.network.input not in ("rgb", "xyz"):
             raise ConfigError(f"{self.preset}: network.input must be 'rgb' or 'xyz', got "
                               f"{self.network.input!r}")

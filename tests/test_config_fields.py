@@ -162,7 +162,9 @@ def test_moved_fields_keep_their_old_keys():
     old["grouper"].update(affinity="dense", solver="eigh")
     old["segment"]["max_range"] = None
     old["projection"]["frame_stride"] = 20
-    assert config_from_dict(old) == BASE
+    # What the sparse path ran then: ARPACK (the default has since become the filter).
+    ran = dataclasses.replace(BASE, grouper=dataclasses.replace(BASE.grouper, solver="arpack"))
+    assert config_from_dict(old) == ran
     assert set(RENAMED_FIELDS) >= {"distill.voxel_size", "grouper.max_nodes"}
     with pytest.raises(ConfigError, match="grouper.affinity was removed"):
         apply_overrides(BASE, ["grouper.affinity=knn"])

@@ -12,6 +12,17 @@
       largest ``mu`` of ``M`` are the lowest frequencies ``lambda = 1 - mu``; the deflation sends
       the component vectors to ``-1``, below anything wanted. No shift-invert (a sparse LU of a
       kNN Laplacian was measured far too slow here).
+  ``"chebyshev"``
+      ARPACK on a Chebyshev polynomial ``T_m`` of the deflated ``M`` that maps the unwanted
+      part of the spectrum ``[-1, a]`` into [-1, 1] and spreads the wanted end ``(a, 1]``
+      (growing up to ~1,000): on a kNN Laplacian, whose wanted end runs into a dense bulk of
+      within-class oscillations, Lanczos then converges in little more than one basis of
+      ``2 n`` vectors, and its orthogonalisation, which dominates ARPACK's time, is done about
+      5x less often, for ``m`` (7-10) cheap sparse products per step. The cutoff ``a`` is
+      estimated by stochastic Lanczos quadrature (:func:`spectrum_top_count`, ~2 n eigenvalues
+      above it) or taken from a warm start's Ritz values; the result is checked (every pair
+      must lie above ``a``) and the solve repeated with a lower cutoff when it was too high.
+      float32 products, float64 Rayleigh-Ritz. Fallback: ARPACK.
   ``"lobpcg"``
       ``scipy.sparse.linalg.lobpcg`` on ``L`` with ``Y`` as constraints, optionally
       preconditioned by a pyamg smoothed-aggregation hierarchy (``preconditioner="amg"``).
@@ -46,9 +57,10 @@ from logosp.grouping.laplacian import (
 )
 from logosp.utils import check_random_state
 
-__all__ = ["EigenResult", "canonical_sign", "dense_eigh", "laplacian_eigenpairs"]
+__all__ = ["EigenResult", "canonical_sign", "dense_eigh", "laplacian_eigenpairs",
+           "spectrum_top_count"]
 
-_SOLVERS = ("arpack", "lobpcg", "block_lanczos", "eigh")
+_SOLVERS = ("arpack", "chebyshev", "lobpcg", "block_lanczos", "eigh")
 
 
 def canonical_sign(U: np.ndarray, *, rtol: float = 1e-6) -> np.ndarray:
@@ -125,10 +137,14 @@ class EigenResult:
     n_iter : int
         Iterations: operator applications (Lanczos steps) for ARPACK, block iterations for
         LOBPCG, 1 for ``eigh``; summed over a fallback's attempts.
+    filter : dict or None
+        ``solver="chebyshev"``: the filter used, ``{"cutoff": a, "degree": m, "attempts": k,
+        "lanczos_steps": s}`` (``a``: eigenvalue of ``M = I - L`` below which the spectrum was
+        damped); None otherwise.
     """
 
     def __init__(self, eigenvalues, eigenvectors, n_components, component_labels, solver,
-                 residuals, null_space, n_iter=1):
+                 residuals, null_space, n_iter=1, filter=None):
         self.eigenvalues = eigenvalues
         self.eigenvectors = eigenvectors
         self.n_components = n_components
@@ -137,6 +153,7 @@ class EigenResult:
         self.residuals = residuals
         self.null_space = null_space
         self.n_iter = n_iter
+        self.filter = filter
 
 
 def _residuals(M, U, mu) -> np.ndarray:
@@ -353,6 +370,228 @@ def _block_lanczos(M, Y, n, tol, max_iter, rng, dtype, X0=None, block_size=None,
     return theta[:n].astype(np.float64), np.ascontiguousarray(U), restarts, n_matvec, res
 
 
+
+# ------------------------------------------------- Chebyshev-filtered Lanczos (ARPACK on p(M))
+#: Growth of the filter at the top of the spectrum, ``T_m((1 - c) / e)``: large enough to
+#: spread the wanted end over many times the width the bulk keeps, small enough that float32
+#: products keep the bulk's part of a vector to a few digits (benchmarks/README.md,
+#: "Eigensolver throughput").
+_FILTER_GROWTH = 1e3
+_FILTER_MAX_DEGREE = 30
+_FILTER_NCV = 2.0
+_FILTER_MAX_RESTARTS = 12
+
+
+def _filter_operators(M, Y, dtype):
+    """``(apply, project, counter)`` for the filter: ``apply(x) = M x`` (scipy CSR products
+    in ``dtype``), ``project(x)`` = ``x`` with its components along ``Y`` removed, and
+    ``counter[0]`` counting the products.
+
+    ``Y`` spans an exact invariant subspace of ``M`` (eigenvalue 1), so a filter built from
+    plain products keeps an input orthogonal to ``Y`` orthogonal up to round-off, which the
+    filter amplifies at most by its growth; one projection per filter application removes it,
+    instead of a deflation ``- 2 Y Y^T`` in every product (measured: the small dense products
+    of that deflation, not the sparse ones, were half of the solver's time). scipy's products,
+    not torch's: between ARPACK's BLAS calls a torch thread pool contends with OpenBLAS's.
+    """
+    Ms = sp.csr_matrix(M, dtype=dtype)
+    # The null-space vectors have disjoint supports (one component each): as a sparse
+    # matrix the projection is O(n_nodes), where dense products with a few columns were
+    # 2x a sparse product each (BLAS threading overhead on tiny matrices).
+    Ys = sp.csc_matrix(np.asarray(Y, dtype=dtype))
+    YsT = Ys.T.tocsr()
+    count = [0]
+
+    def apply(x):
+        count[0] += 1 if x.ndim == 1 else x.shape[1]
+        return Ms @ x
+
+    def project(x):
+        if Ys.shape[1]:
+            x = x - Ys @ (YsT @ x)
+        return x
+
+    return apply, project, count
+
+
+def spectrum_top_count(apply, N: int, n_free: int, rng, *, steps: int = 64,
+                       n_vectors: int = 2, dtype=np.float32, project=None):
+    """Estimated number of eigenvalues of a symmetric operator at or above each of a few
+    levels, by stochastic Lanczos quadrature.
+
+    Each random start vector ``v`` gives a ``steps``-point Gauss quadrature of the spectral
+    measure ``sum_i (u_i^T v)^2 delta(x - mu_i)``: nodes (Ritz values) and weights (the
+    squared first components of the Ritz vectors). ``n_free`` times the weight at or above a
+    node estimates how many eigenvalues lie there; averaging ``n_vectors`` starts lowers the
+    variance (about ``sqrt(2 / (count * n_vectors))`` relative). No reorthogonalisation: the
+    quadrature is robust to the loss of orthogonality, and it keeps memory at a few vectors.
+
+    Parameters
+    ----------
+    apply : callable
+        ``x -> A x`` on vectors of ``dtype`` (length ``N``), eigenvalues in [-1, 1].
+    N, n_free : int
+        Operator size; dimension of the space the start vectors are drawn in (``N`` minus
+        the directions ``project`` removes).
+    project : callable, optional
+        ``x ->`` ``x`` without the components the count leaves out (an invariant subspace
+        of ``A``, e.g. a Laplacian's null space), applied to the start vector and after
+        every product.
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    levels : ndarray of shape (k,), float64, descending
+    counts : ndarray of shape (k,), float64
+        Estimated eigenvalues ``>= levels[j]`` (non-decreasing).
+    """
+    steps = int(max(2, min(steps, n_free)))
+    nodes, weights = [], []
+    for _ in range(n_vectors):
+        v = rng.standard_normal(N).astype(dtype)
+        if project is not None:
+            v = project(v)
+        v /= np.linalg.norm(v)
+        v_prev = np.zeros_like(v)
+        alpha, beta = [], []
+        b = 0.0
+        for j in range(steps):
+            w = apply(v) if project is None else project(apply(v))
+            a = float(np.dot(w.astype(np.float64), v.astype(np.float64)))
+            w = w - a * v - b * v_prev
+            alpha.append(a)
+            b = float(np.linalg.norm(w))
+            if j == steps - 1 or b < 1e-10:
+                break
+            beta.append(b)
+            v_prev, v = v, w / b
+        T = np.diag(alpha) + np.diag(beta[:len(alpha) - 1], 1) + np.diag(beta[:len(alpha) - 1], -1)
+        theta, S = np.linalg.eigh(T)
+        nodes.append(theta)
+        weights.append(S[0] ** 2 / n_vectors)
+    nodes, weights = np.concatenate(nodes), np.concatenate(weights)
+    order = np.argsort(-nodes, kind="stable")
+    return nodes[order], n_free * np.cumsum(weights[order])
+
+
+def _filter_degree(cutoff: float) -> int:
+    """Degree of the Chebyshev filter damping [-1, cutoff] whose growth at 1 is about
+    ``_FILTER_GROWTH``."""
+    x_top = (3.0 - cutoff) / (1.0 + cutoff)  # 1 in the filter's variable
+    if x_top <= 1.0 + 1e-12:
+        return 1
+    return int(np.clip(np.ceil(np.arccosh(_FILTER_GROWTH) / np.arccosh(x_top)), 1,
+                       _FILTER_MAX_DEGREE))
+
+
+def _chebyshev_arpack(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, dtype=np.float32):
+    """The ``n`` largest eigenpairs of ``M`` (``Y`` deflated) by ARPACK on a Chebyshev filter.
+
+    ``p(M) = T_m((M - c) / e)`` with ``[c - e, c + e] = [-1, a]``: the unwanted part of the
+    spectrum ``[-1, a]`` maps into [-1, 1] and the wanted end ``(a, 1]`` grows monotonically
+    up to ~``_FILTER_GROWTH``, so Lanczos (whose cost here is its own basis
+    orthogonalisation, not the sparse products) needs far fewer steps; each step costs ``m``
+    cheap sparse products instead of one. The largest eigenvalues of ``p(M)`` are those of
+    ``M`` above ``a``, as long as at least ``n`` eigenvalues lie above ``a``: the cutoff comes
+    from :func:`spectrum_top_count` (about ``2 n`` estimated eigenvalues above it), and the
+    result is checked (every returned eigenvalue of ``M`` must lie above ``a``); a cutoff
+    found too high is lowered and the solve repeated.
+
+    Returns ``(U, n_matvec, cutoff, degree, lanczos_steps)``: ``U`` float32 Ritz vectors of
+    ``p(M)`` (the caller follows with a float64 Rayleigh-Ritz step on ``M``), or None when
+    ARPACK ran out of restarts (a sign of a cutoff too high); ``n_matvec`` the sparse products
+    (the estimate's included).
+    """
+    from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigsh
+
+    N = M.shape[0]
+    n_free = N - Y.shape[1]
+    dtype = np.dtype(dtype)
+    apply, project, count = _filter_operators(M, Y, dtype)
+    if cutoff is None:
+        levels, counts = spectrum_top_count(apply, N, n_free, rng, dtype=dtype,
+                                            project=project)
+        target = max(2 * n, n + 32)
+        j = int(np.searchsorted(counts, target))
+        cutoff = float(levels[min(j, levels.size - 1)])
+    cutoff = float(np.clip(cutoff, -0.9, 1.0 - 1e-6))
+    degree = _filter_degree(cutoff)
+    e, c = (cutoff + 1.0) / 2.0, (cutoff - 1.0) / 2.0
+
+    def poly(x):
+        x = np.asarray(x, dtype=dtype).reshape(N)
+        t_prev, t = x, (apply(x) - c * x) * (1.0 / e)
+        for _ in range(degree - 1):
+            t_new = apply(t)
+            t_new -= c * t
+            t_new *= 2.0 / e
+            t_new -= t_prev
+            t_prev, t = t, t_new
+        return project(t)
+
+    op = LinearOperator((N, N), matvec=poly, dtype=dtype)
+    v0 = rng.uniform(-1.0, 1.0, N)
+    if X0 is not None:
+        x = X0.sum(axis=1)
+        v0 = x / np.linalg.norm(x) + 1e-3 * v0 / np.linalg.norm(v0)
+    v0 -= Y @ (Y.T @ v0)
+    ncv = min(N, max(int(_FILTER_NCV * n) + 1, n + 32))
+    before = count[0]
+    # A sound cutoff converges in 2-3 restarts (benchmarks/README.md); one that left too few
+    # eigenvalues above it makes the filter flat over the bulk and Lanczos crawl, so the
+    # restarts are capped and running out of them counts as a failed cutoff.
+    try:
+        _, U = eigsh(op, k=n, which="LA", v0=v0.astype(dtype), tol=tol, ncv=ncv,
+                     maxiter=_FILTER_MAX_RESTARTS if max_iter is None else max_iter)
+    except ArpackNoConvergence:
+        U = None
+    steps = (count[0] - before) // degree
+    U = None if U is None else np.ascontiguousarray(U)
+    return U, count[0], cutoff, degree, steps
+
+
+def _warm_cutoff(M, Y, n, X0, margin=0.05):
+    """A filter cutoff from a warm-start block: its ``n``-th Ritz value of ``M``, lowered by
+    ``margin`` of the window above it; None when the block spans fewer than ``n`` directions.
+
+    The ``j``-th largest Ritz value of any subspace is at most the ``j``-th largest eigenvalue
+    (Cauchy interlacing), so ``n`` good columns give a cutoff with at least ``n`` eigenvalues
+    above it; the margin leaves room for the wanted end to spread."""
+    Q, R = np.linalg.qr(np.asarray(X0, dtype=np.float64))
+    d = np.abs(np.diag(R))
+    Q = Q[:, d > 1e-6 * max(float(d.max(initial=0.0)), 1e-300)]
+    if Q.shape[1] < n:
+        return None
+    mu, _ = _rayleigh_ritz(M, Y, Q)
+    return float(mu[n - 1] - margin * (1.0 - mu[n - 1]))
+
+
+def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=3,
+                    dtype=np.float32):
+    """:func:`_chebyshev_arpack`, checked and, when its cutoff proved too high, repeated with
+    the wanted window ``(a, 1]`` twice as wide; a float64 Rayleigh-Ritz step on ``M`` ends it.
+
+    Returns ``(mu, U, n_matvec, info)``; all but ``n_matvec`` None when every attempt
+    failed."""
+    total = 0
+    if cutoff is None and X0 is not None:
+        cutoff = _warm_cutoff(M, Y, n, X0)
+    for attempt in range(1, attempts + 1):
+        U, used, a, degree, steps = _chebyshev_arpack(M, Y, n, tol, max_iter, rng, X0=X0,
+                                                      cutoff=cutoff, dtype=dtype)
+        total += used
+        if U is not None:
+            mu, U = _rayleigh_ritz(M, Y, U)
+            # Every pair found must lie above the cutoff: then the filter kept the order of
+            # the wanted end and these are the n largest eigenvalues of M. Below it, p(M) may
+            # have mixed in bulk eigenvalues whose filtered value is near 1.
+            if mu[n - 1] >= a - 1e-8:
+                return mu, U, total, {"cutoff": a, "degree": degree, "attempts": attempt,
+                                      "lanczos_steps": int(steps)}
+        cutoff = max(-0.9, a - (1.0 - a))
+    return None, None, total, None
+
+
 def _rayleigh_ritz(M, Y, U):
     """Float64 Rayleigh-Ritz of ``M`` on span(U) (Y projected out): ``(mu desc, U)``.
 
@@ -389,7 +628,7 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
                          max_iter: int | None = None, preconditioner: str | None = None,
                          random_state=0, dtype=np.float64,
                          components: tuple[int, np.ndarray] | None = None,
-                         init=None, matvec_dtype=None) -> EigenResult:
+                         init=None, matvec_dtype=None, cutoff=None) -> EigenResult:
     """The ``n`` lowest nontrivial eigenpairs of the normalised Laplacian of ``A``.
 
     Parameters
@@ -398,7 +637,7 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
         Symmetric non-negative affinity (diagonal ignored).
     n : int
         Number of nontrivial pairs wanted (the null space is always removed).
-    solver : {"arpack", "lobpcg", "block_lanczos", "eigh"}, default="arpack"
+    solver : {"arpack", "chebyshev", "lobpcg", "block_lanczos", "eigh"}, default="arpack"
     tol : float, default=1e-6
         Solver tolerance (ARPACK: relative accuracy of Ritz values; LOBPCG and block Lanczos:
         residual norm ``||M u - mu u||`` of each unit eigenvector).
@@ -417,11 +656,20 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
         Warm start: approximate eigenvectors (e.g. a previous round's, carried over to these
         nodes with :func:`logosp.grouping.transfer_eigenvectors`). Block Lanczos starts from
         random combinations of them (one per block column), LOBPCG from their first
-        ``min(k, n)`` columns, ARPACK (a single-vector method) from their sum. Components in the null space are dropped.
+        ``min(k, n)`` columns, ARPACK (a single-vector method) from their sum; the Chebyshev
+        filter takes its cutoff from their Ritz values (when they span ``n`` directions) and
+        ARPACK's start from their sum. Components in the null space are dropped.
     matvec_dtype : {None, np.float32, np.float64}, default=None
-        Precision of the sparse products and the Krylov basis of ARPACK and block Lanczos
-        (``None``: ``dtype`` for ARPACK, float32 for block Lanczos). With float32 and
-        ``dtype=float64`` a float64 Rayleigh-Ritz step on the result follows.
+        Precision of the sparse products and the Krylov basis of ARPACK, the Chebyshev filter
+        and block Lanczos (``None``: ``dtype`` for ARPACK, float32 for the other two). With
+        float32 and ``dtype=float64`` a float64 Rayleigh-Ritz step on the result follows
+        (always after the filter).
+    cutoff : float, optional
+        ``solver="chebyshev"``: eigenvalue of ``M = I - L`` below which the filter damps the
+        spectrum (it must leave at least ``n`` eigenvalues above it; one too high is found
+        out and lowered). Default: estimated by :func:`spectrum_top_count` so that about
+        ``2 n`` eigenvalues lie above it. A previous round's ``1 - eigenvalues[-1]``, lowered
+        a little, is a good value.
 
     Returns
     -------
@@ -476,6 +724,7 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
             f"of {solver}", ConvergenceWarning, stacklevel=2)
         used = "eigh"
     n_iter = 1
+    filter_info = None
     X0 = _init_block(init, N, Y)
     if used == "eigh":
         mu, U = _dense_nontrivial(M, Y, n, dtype)
@@ -487,6 +736,19 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
             mu, U = _rayleigh_ritz(M, Y, U)
         else:
             mu, U, n_iter = _arpack(M, Y, n, tol, max_iter, rng, dtype, X0)
+    elif used == "chebyshev":
+        mdtype = np.float32 if matvec_dtype is None else np.dtype(matvec_dtype)
+        mu, U, n_iter, info = _filtered_solve(M, Y, n, tol, max_iter, rng, X0, cutoff,
+                                              dtype=mdtype)
+        if info is None:
+            warnings.warn(
+                f"chebyshev: every cutoff tried left fewer than {n} eigenvalues above it; "
+                "solved with ARPACK instead", ConvergenceWarning, stacklevel=2)
+            mu, U, more = _arpack(M, Y, n, tol, max_iter, rng, dtype, X0)
+            n_iter += more
+            used = "arpack"
+        else:
+            U, filter_info = U.astype(dtype, copy=False), info
     elif used == "block_lanczos":
         mdtype = np.float32 if matvec_dtype is None else np.dtype(matvec_dtype)
         mu, U, n_iter, _, res = _block_lanczos(M, Y, n, tol, max_iter, rng, mdtype, X0=X0)
@@ -522,4 +784,4 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
             f"{solver}: {int((res > limit).sum())} of {n} eigenpairs have residual "
             f"||Lu - lambda u|| above {limit:g} (max {res.max():.2e}); results may be inexact",
             ConvergenceWarning, stacklevel=2)
-    return EigenResult(1.0 - mu, U, n_comp, comp, used, res, Y, n_iter)
+    return EigenResult(1.0 - mu, U, n_comp, comp, used, res, Y, n_iter, filter_info)

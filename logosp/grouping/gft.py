@@ -88,9 +88,9 @@ class GrouperParameterError(ConfigError, TypeError):
 #:     when fewer than ``n_groups`` reach it), every superpoint labelled by cosine argmax.
 #: ``"sparse"``
 #:     Dataset scale without subsampling: 10-NN graph (exact search up to 50,000 rows, IVF on a
-#:     PCA-32 copy with full-dimension re-ranking beyond), gamma = 1 / n_features, ARPACK
-#:     (tol 1e-4, so float32 products and a float64 Rayleigh-Ritz step by
-#:     ``matvec_dtype="auto"``) for the :func:`auto_n_patterns` lowest-frequency patterns
+#:     PCA-32 copy with full-dimension re-ranking beyond), gamma = 1 / n_features, the
+#:     Chebyshev-filtered Lanczos solver (``solver="chebyshev"``: float32 products, float64
+#:     Rayleigh-Ritz; tol 1e-4) for the :func:`auto_n_patterns` lowest-frequency patterns
 #:     (100 for ScanNet's 50 groups), amplitude-weighted group averages.
 GROUPER_PRESETS: dict[str, dict] = {
     "paper": dict(affinity="dense", solver="eigh", gamma=1.0, dtype="float64",
@@ -98,7 +98,7 @@ GROUPER_PRESETS: dict[str, dict] = {
     "authors_code": dict(affinity="dense", solver="eigh", gamma="auto", dtype="float32",
                          n_patterns="energy", energy=0.99, max_graph_size=30_000, n_init=10,
                          kmeans_backend="sklearn", random_state=0),
-    "sparse": dict(affinity="knn", n_neighbors=10, solver="arpack", gamma="auto",
+    "sparse": dict(affinity="knn", n_neighbors=10, solver="chebyshev", gamma="auto",
                    dtype="float64", n_patterns="auto", pattern_weighting="amplitude",
                    index="auto", max_graph_size=None, n_init=10, tol=1e-4),
 }
@@ -229,8 +229,11 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
     gamma : float or "auto", default=1/384
         Edge weight ``exp(-gamma * ||f_i - f_j||_2)``. The paper writes gamma = 1; the authors'
         code uses ``1 / n_features`` (``"auto"``), i.e. 1/384 for DINOv2 ViT-S features.
-    solver : {"auto", "eigh", "arpack", "lobpcg", "block_lanczos"}, default="auto"
-        ``"auto"``: ``"eigh"`` for dense affinities, ``"arpack"`` for kNN ones.
+    solver : {"auto", "eigh", "arpack", "chebyshev", "lobpcg", "block_lanczos"}, default="auto"
+        ``"auto"``: ``"eigh"`` for dense affinities, ``"chebyshev"`` for kNN ones.
+        ``"chebyshev"``: ARPACK on a Chebyshev filter of the graph that damps the unwanted
+        frequencies (float32 products, float64 Rayleigh-Ritz; 2.5x faster than plain ARPACK
+        at 100,000 rows and closer to its tol-1e-6 patterns, benchmarks/README.md).
         ``"block_lanczos"``: thick-restarted block Lanczos (float32 products, float64
         Rayleigh-Ritz), the solver that makes use of ``fit(..., init_eigenvectors=...)``.
         See :mod:`logosp.grouping.eigensolvers` for the fallbacks.
@@ -263,10 +266,12 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         mean eigenvalue spacing falls below 10x the dtype's resolution. The authors used float32.
     matvec_dtype : {"auto", "float64", "float32"}, default="auto"
         Precision of the partial eigensolver's sparse products and Krylov basis (kNN path;
-        ARPACK and block Lanczos). ``"float32"`` halves their memory traffic; the patterns
+        ARPACK, the Chebyshev filter and block Lanczos). ``"float32"`` halves their memory traffic; the patterns
         then get a float64 Rayleigh-Ritz step. ``"auto"``: float32 when ``tol >= 1e-5``
         (looser than what float32 resolves; agreement with float64 ARPACK is measured by
-        ``benchmarks/grouper.py --case accuracy``), else ``dtype``.
+        ``benchmarks/grouper.py --case accuracy``) or with ``solver="chebyshev"`` (whose
+        float64 Rayleigh-Ritz step gives residuals ~1e-5 whatever the tolerance), else
+        ``dtype``.
     max_graph_size : int or None, default=None
         Build the graph on a random subsample of this many rows when S is larger (the authors'
         code: 30,000); every row is still labelled.
@@ -319,7 +324,12 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         Eigensolver used after any fallback.
     n_iter_ : int
         Eigensolver iterations: 1 for the direct ``eigh``, operator applications (Lanczos
-        steps) for ARPACK, block iterations for LOBPCG, restart cycles for block Lanczos.
+        steps) for ARPACK, sparse products for the Chebyshev filter, block iterations for
+        LOBPCG, restart cycles for block Lanczos.
+    solver_info_ : dict or None
+        ``solver="chebyshev"``: the filter, ``{"cutoff", "degree", "attempts",
+        "lanczos_steps"}`` (cutoff: the eigenvalue of ``I - L`` below which frequencies were
+        damped); None for the other solvers.
     timings_ : dict of str to float
         Seconds per stage.
     n_features_in_ : int
@@ -358,7 +368,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         "affinity": [Options({"dense", "knn"})],
         "n_neighbors": [Interval(numbers.Integral, 1, None, closed="left")],
         "gamma": [Interval(numbers.Real, 0, None, closed="neither"), Options({"auto"})],
-        "solver": [Options({"auto", "eigh", "arpack", "lobpcg", "block_lanczos"})],
+        "solver": [Options({"auto", "eigh", "arpack", "chebyshev", "lobpcg", "block_lanczos"})],
         "n_patterns": [Interval(numbers.Integral, 1, None, closed="left"),
                        Options({"auto", "energy"})],
         "energy": [Interval(numbers.Real, 0, 1, closed="right")],
@@ -439,7 +449,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                             type(self).__name__, GrouperParameterError)
         solver = self.solver
         if solver == "auto":
-            solver = "eigh" if self.affinity == "dense" else "arpack"
+            solver = "eigh" if self.affinity == "dense" else "chebyshev"
         n_patterns = self.n_patterns
         if n_patterns == "auto" and solver == "eigh":
             n_patterns = "energy"  # with another solver, auto_n_patterns once S is known
@@ -499,6 +509,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
     def _fit(self, X, sample_weight, init_eigenvectors=None):
         """The fit, as named steps; returns ``(labels, F)`` (F: the validated features)."""
         solver, n_patterns = self._validate()
+        self._solver_info = None
         clock = _Clock()
         F, w = self._check_fit_input(X, sample_weight)
         gamma = 1.0 / F.shape[1] if self.gamma == "auto" else float(self.gamma)
@@ -543,6 +554,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         self.n_graph_components_ = int(spec.n_components)
         self.solver_ = spec.solver
         self.n_iter_ = int(spec.n_iter)
+        self.solver_info_ = self.__dict__.pop("_solver_info", None)
         self.timings_ = clock.timings
         self.n_features_in_ = int(F.shape[1])
         return labels, F
@@ -745,11 +757,14 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             return np.zeros((A.shape[0], 0), dtype=wdtype), np.zeros(0), solver, 1
         mdtype = self.matvec_dtype
         if mdtype == "auto":
-            mdtype = "float32" if self.tol >= 1e-5 else self.dtype
+            # The filter's accuracy comes from its float64 Rayleigh-Ritz step, whatever tol.
+            mdtype = ("float32" if self.tol >= 1e-5 or solver == "chebyshev"
+                      else self.dtype)
         res = laplacian_eigenpairs(A, n_solve, solver=solver, tol=self.tol,
                                    max_iter=self.max_iter, preconditioner=self.preconditioner,
                                    random_state=rng, dtype=wdtype, components=(n_comp, comp),
                                    init=init, matvec_dtype=np.dtype(mdtype))
+        self._solver_info = res.filter
         return res.eigenvectors, res.eigenvalues, res.solver, res.n_iter
 
     @staticmethod

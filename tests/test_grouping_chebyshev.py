@@ -1,0 +1,136 @@
+"""Chebyshev-filtered Lanczos (``solver="chebyshev"``): agreement, cutoffs, warm starts."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from sklearn.metrics import adjusted_rand_score
+
+from logosp.exceptions import ConvergenceWarning
+from logosp.grouping import (
+    GFTGrouper,
+    knn_graph,
+    knn_search,
+    laplacian_eigenpairs,
+    make_unit_mixture,
+)
+from logosp.grouping.eigensolvers import _filter_operators, spectrum_top_count
+from logosp.grouping.laplacian import graph_components, normalized_adjacency, trivial_eigenvectors
+
+
+@pytest.fixture(scope="module")
+def graph():
+    X, y = make_unit_mixture(3000, 32, 8, noise=0.1, random_state=7)
+    ind, dist = knn_search(X, 10)
+    return X, y, knn_graph(ind, dist, gamma=1 / 32)
+
+
+@pytest.fixture(scope="module")
+def reference(graph):
+    return laplacian_eigenpairs(graph[2], 40, solver="arpack", tol=1e-10)
+
+
+def _angle_deg(U, W):
+    s = np.linalg.svd(U.T @ W, compute_uv=False)
+    return float(np.degrees(np.arccos(np.clip(s.min(), -1.0, 1.0))))
+
+
+def test_chebyshev_agrees_with_tight_arpack(graph, reference):
+    got = laplacian_eigenpairs(graph[2], 40, solver="chebyshev", tol=1e-4)
+    assert got.solver == "chebyshev"
+    np.testing.assert_allclose(got.eigenvalues, reference.eigenvalues, atol=1e-7)
+    assert _angle_deg(reference.eigenvectors, got.eigenvectors) < 0.05
+    assert got.residuals.max() < 1e-4
+    np.testing.assert_allclose(got.eigenvectors.T @ got.eigenvectors, np.eye(40), atol=1e-8)
+    # the filter actually ran: a cutoff below the 40th eigenvalue of M = I - L
+    f = got.filter
+    assert f["attempts"] == 1 and 2 <= f["degree"] <= 30
+    assert f["cutoff"] < 1.0 - reference.eigenvalues[-1]
+    # and took fewer Lanczos steps than plain ARPACK took operator applications
+    plain = laplacian_eigenpairs(graph[2], 40, solver="arpack", tol=1e-4)
+    assert f["lanczos_steps"] < plain.n_iter
+
+
+def test_cutoff_too_high_is_found_out_and_lowered(graph, reference):
+    mu_40 = 1.0 - reference.eigenvalues[-1]
+    # Only ~10 eigenvalues above this cutoff: the first attempt must fail its check.
+    too_high = 1.0 - reference.eigenvalues[9]
+    assert too_high > mu_40
+    got = laplacian_eigenpairs(graph[2], 40, solver="chebyshev", tol=1e-4, cutoff=too_high)
+    assert got.filter["attempts"] > 1 and got.filter["cutoff"] < mu_40
+    np.testing.assert_allclose(got.eigenvalues, reference.eigenvalues, atol=1e-7)
+
+
+def test_cutoff_that_never_works_falls_back_to_arpack(graph, reference):
+    with pytest.warns(ConvergenceWarning, match="solved with ARPACK instead"):
+        got = laplacian_eigenpairs(graph[2], 40, solver="chebyshev", tol=1e-6,
+                                   cutoff=1.0 - 1e-7)
+    assert got.solver == "arpack" and got.filter is None
+    np.testing.assert_allclose(got.eigenvalues, reference.eigenvalues, atol=1e-6)
+
+
+def test_warm_start_takes_its_cutoff_from_the_block(graph, reference):
+    X, _, A = graph
+    # the next round: the same graph with edge weights perturbed by 3 %
+    rng = np.random.default_rng(1)
+    B = sp.triu(A, 1).tocoo()
+    B.data *= 1.0 + 0.03 * rng.uniform(-1, 1, B.data.size)
+    B = (B + B.T).tocsr()
+    cold = laplacian_eigenpairs(B, 40, solver="chebyshev", tol=1e-4)
+    warm = laplacian_eigenpairs(B, 40, solver="chebyshev", tol=1e-4,
+                                init=reference.eigenvectors)
+    np.testing.assert_allclose(warm.eigenvalues, cold.eigenvalues, atol=1e-7)
+    assert warm.filter["attempts"] == 1
+    # the block's 40th Ritz value bounds the 40th eigenvalue from below (interlacing)
+    assert warm.filter["cutoff"] <= 1.0 - warm.eigenvalues[-1]
+    assert _angle_deg(cold.eigenvectors, warm.eigenvectors) < 0.05
+
+
+def test_disconnected_graph_deflates_each_component():
+    # two copies of a mixture graph side by side: two null vectors, deflated
+    X, _ = make_unit_mixture(800, 16, 4, noise=0.1, random_state=2)
+    ind, dist = knn_search(X, 8)
+    A1 = knn_graph(ind, dist, gamma=1 / 16)
+    n1 = graph_components(A1)[0]
+    A = sp.block_diag([A1, A1 * 1.01], format="csr")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        ref = laplacian_eigenpairs(A, 20, solver="arpack", tol=1e-10)
+        got = laplacian_eigenpairs(A, 20, solver="chebyshev", tol=1e-4)
+    assert got.n_components == 2 * n1 and got.solver == "chebyshev"
+    np.testing.assert_allclose(got.eigenvalues, ref.eigenvalues, atol=1e-7)
+    assert np.abs(got.null_space.T @ got.eigenvectors).max() < 1e-6
+
+
+def test_spectrum_top_count_brackets_the_true_count(graph):
+    A = graph[2]
+    M, sqrt_d = normalized_adjacency(A, dtype=np.float64)
+    _, comp = graph_components(A)
+    Y = trivial_eigenvectors(sqrt_d, comp)
+    mu = np.sort(np.linalg.eigvalsh(M.toarray() - 2 * Y @ Y.T))[::-1]  # null space -> -1
+    apply, project, counter = _filter_operators(M, Y, np.float64)
+    levels, counts = spectrum_top_count(apply, A.shape[0], A.shape[0] - Y.shape[1],
+                                        np.random.default_rng(0), steps=64, n_vectors=4,
+                                        project=project)
+    assert counter[0] <= 4 * 64
+    assert np.all(np.diff(levels) <= 0) and np.all(np.diff(counts) >= 0)
+    # where the estimate says ~80 eigenvalues, the truth is within a factor 2 of it
+    j = int(np.searchsorted(counts, 80))
+    true = int((mu >= levels[j]).sum())
+    assert 40 <= true <= 160, (true, counts[j])
+
+
+def test_grouper_default_kNN_solver_is_the_filter(graph):
+    X, y, _ = graph
+    est = GFTGrouper(n_classes=8, n_groups=12, affinity="knn", gamma=1 / 32, n_patterns=30)
+    est.fit(X)
+    assert est.solver_ == "chebyshev" and est.solver_info_["degree"] >= 2
+    plain = GFTGrouper(n_classes=8, n_groups=12, affinity="knn", gamma=1 / 32, n_patterns=30,
+                       solver="arpack", tol=1e-10).fit(X)
+    assert plain.solver_info_ is None
+    assert adjusted_rand_score(plain.labels_, est.labels_) > 0.99
+    assert abs(est.captured_energy_ - plain.captured_energy_) < 1e-3 * plain.captured_energy_
+    assert adjusted_rand_score(y, est.labels_) > 0.95
