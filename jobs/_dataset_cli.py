@@ -73,7 +73,15 @@ def build_parser(dataset: str, doc: str = "") -> argparse.ArgumentParser:
     ap.add_argument("--train-workers", type=int, default=1,
                     help="Ray Train workers (0: train in this process)")
     ap.add_argument("--gpu", action="store_true", help="Ray Train workers on GPUs (nccl)")
-    ap.add_argument("--grouper", choices=GROUPERS, default="sparse")
+    ap.add_argument("--grouper", choices=GROUPERS, default="sparse",
+                    help="grouping of the segmentation rounds: sparse (kNN graph, in "
+                         "process), dense (the authors' exact path), kmeans (GrowSP-style "
+                         "baseline) or distributed (the sparse path with its rows on Ray "
+                         "workers: each scene's superpoint features go to Ray's object store "
+                         "as they are pooled; uses Ray even with --workers 0)")
+    ap.add_argument("--grouper-workers", type=int, default=2, metavar="N",
+                    help="Ray actors holding the superpoint rows with --grouper distributed "
+                         "(default 2)")
     ap.add_argument("--views", type=int, default=10, metavar="N",
                     help="write OUT/views/<scene>.html for the first N evaluated scenes "
                          "(logosp view pages; 0: none)")
@@ -113,7 +121,8 @@ def main(dataset: str, doc: str, argv=None) -> int:
             train_workers=args.train_workers, use_gpu=args.gpu, grouper=args.grouper,
             splits=(args.train_split, args.eval_split),
             reader_options=reader_options(dataset, args), max_failed=args.max_failed,
-            check=args.check, n_views=args.views, log=_log)
+            check=args.check, n_views=args.views, grouper_workers=args.grouper_workers,
+            log=_log)
     except LogospError as exc:
         print(f"{dataset}: error: {' '.join(str(exc).split())}", file=sys.stderr, flush=True)
         return 2

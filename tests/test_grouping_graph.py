@@ -203,7 +203,8 @@ def test_docstring_examples_run():
     import importlib
 
     attempted = 0
-    for name in ("knn_graph", "laplacian", "eigensolvers", "gft", "synthetic"):
+    for name in ("knn_graph", "laplacian", "eigensolvers", "gft", "synthetic",
+                 "superpoint_table"):
         mod = importlib.import_module(f"logosp.grouping.{name}")
         res = doctest.testmod(mod, optionflags=doctest.NORMALIZE_WHITESPACE)
         assert res.failed == 0, name

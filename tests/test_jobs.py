@@ -108,6 +108,27 @@ def test_semantickitti_without_images_trains_without_distillation(data, tmp_path
     assert 0 <= m["mIoU"] <= 1
 
 
+@pytest.mark.ray
+def test_grouper_distributed_groups_the_rounds_on_ray_workers(data, tmp_path):
+    """``--grouper distributed`` with ``--workers 0 --train-workers 0``: the only Ray in the
+    job is the grouping's (a local instance it starts), each scene's superpoint features put
+    in the object store and grouped by two actors."""
+    from logosp.training.pseudo_labels import load_pseudo_labels
+
+    out = tmp_path / "out"
+    res = _job("semantickitti", data["kitti_noimg"], out, None, "--grouper", "distributed",
+               sets=OUTDOOR)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    _readable(res.stdout + res.stderr)
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["grouper"] == "distributed" and 0 <= m["mIoU"] <= 1
+    assert "superpoints grouped (distributed)" in res.stdout
+    info = load_pseudo_labels(out / m["run"], 0)[2]
+    g = info["grouping"]
+    assert g["method"] == "distributed" and g["num_workers"] == 2
+    assert sum(g["worker_rows"]) == info["n_superpoints"] > 0
+
+
 def test_nuscenes_rerun_reuses_stages_and_trains_a_new_run_folder(data, weights, tmp_path):
     out = tmp_path / "out"
     first = _job("nuscenes", data["nuscenes_raw"], out, weights, sets=OUTDOOR)

@@ -9,10 +9,17 @@ its ``preset``) plus a ``run`` section saying what to train on::
       store: /data/store/scannet        # prepared, with features and superpoints
       out: /data/runs/scannet           # checkpoint.pt, pseudo_r*.npz, history.csv
       split: /data/scannet/train.txt    # scene names, one a line (or a list; default all)
-      grouper: sparse                   # sparse | dense | kmeans
+      grouper: sparse                   # sparse | dense | kmeans | distributed
+      grouper_workers: 2                # Ray actors of the distributed grouper
       workers: 2                        # Ray Train workers (0: in this process)
       use_gpu: false
       model_planes: [32, 64, 128, 256]
+
+``grouper: distributed`` is the sparse grouper with its rows on Ray workers
+(:class:`logosp.distributed.DistributedGFTGrouper`): each scene's pooled superpoint features
+go to Ray's object store as they are computed, never stacked in one process, and are grouped
+by ``grouper_workers`` Ray actors (default 2; Ray is used even with ``workers: 0``;
+``grouper.max_graph_size`` must be null).
 
 Every problem with the configuration or the inputs (an unknown preset, a class count that
 does not match the store, a scene without features, an empty split, a checkpoint of another
@@ -30,14 +37,15 @@ from logosp.exceptions import ConfigError
 
 __all__ = ["register", "run", "load_train_file"]
 
-_RUN_KEYS = {"store", "out", "split", "grouper", "workers", "use_gpu", "model_planes",
-             "distill"}
+_RUN_KEYS = {"store", "out", "split", "grouper", "grouper_workers", "workers", "use_gpu",
+             "model_planes", "distill"}
 
 
 def load_train_file(path):
     """Read a train CONFIG file into ``(TrainSpec, run options dict)``."""
     from logosp.config import config_from_dict
     from logosp.data.store import SceneStore
+    from logosp.pipeline.train import GROUPERS, with_grouping
     from logosp.training.spec import TrainSpec
 
     path = Path(path)
@@ -58,6 +66,10 @@ def load_train_file(path):
     for key in ("store", "out"):
         if not runopt.get(key):
             raise ConfigError(f"{path}: run.{key} is required")
+    grouper = runopt.get("grouper", "sparse")
+    if grouper not in GROUPERS:
+        raise ConfigError(f"{path}: run.grouper must be one of {', '.join(GROUPERS)}, got "
+                          f"{grouper!r}")
     try:
         cfg = config_from_dict(data)
     except ConfigError as exc:
@@ -73,15 +85,19 @@ def load_train_file(path):
         if not split_path.is_file():
             raise ConfigError(f"{path}: run.split: file {split_path} not found")
         names = [ln.strip() for ln in split_path.read_text().splitlines() if ln.strip()]
-    grouper = runopt.get("grouper", "sparse")
-    if grouper not in ("sparse", "dense", "kmeans"):
-        raise ConfigError(f"{path}: run.grouper must be sparse, dense or kmeans, got {grouper!r}")
     planes = tuple(int(p) for p in runopt.get("model_planes", (32, 64, 128, 256)))
     if len(planes) != 4:
         raise ConfigError(f"{path}: run.model_planes needs 4 widths, got {list(planes)}")
-    spec = TrainSpec(cfg=cfg, store=str(store.path), names=tuple(names),
-                     run_dir=str(runopt["out"]), grouper=grouper,
-                     distill=bool(runopt.get("distill", True)), model_planes=planes)
+    grouper_workers = runopt.get("grouper_workers", 2)
+    if isinstance(grouper_workers, bool) or not isinstance(grouper_workers, int) \
+            or grouper_workers < 1:
+        raise ConfigError(f"{path}: run.grouper_workers must be an int >= 1, got "
+                          f"{grouper_workers!r}")
+    spec = with_grouping(TrainSpec(cfg=cfg, store=str(store.path), names=tuple(names),
+                                   run_dir=str(runopt["out"]), grouper=grouper,
+                                   distill=bool(runopt.get("distill", True)),
+                                   model_planes=planes),
+                         grouper_workers=grouper_workers)
     return spec, {"workers": int(runopt.get("workers", 0)),
                   "use_gpu": bool(runopt.get("use_gpu", False))}
 

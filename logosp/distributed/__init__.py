@@ -3,8 +3,10 @@ on Ray workers. Algorithms live elsewhere and run without a cluster; this packag
 distributes them."""
 
 from logosp.distributed.gft import DistributedGFTGrouper, WorkerLostError
+from logosp.distributed.grouping import DistributedSuperpointGrouping, make_distributed_grouper
 from logosp.distributed.knn import sharded_knn_search
 from logosp.distributed.scenes import TaskResult, init_ray, map_scenes
 
-__all__ = ["DistributedGFTGrouper", "TaskResult", "WorkerLostError", "init_ray", "map_scenes",
+__all__ = ["DistributedGFTGrouper", "DistributedSuperpointGrouping", "TaskResult",
+           "WorkerLostError", "init_ray", "make_distributed_grouper", "map_scenes",
            "sharded_knn_search"]

@@ -21,7 +21,7 @@ from logosp.training.pseudo_labels import make_pseudo_labels
 from logosp.training.schedule import phase_epochs
 from logosp.training.spec import TrainSpec, check_spec
 
-__all__ = ["fit", "train_loop_per_worker"]
+__all__ = ["fit", "make_pseudo_labels_on_ray", "train_loop_per_worker"]
 
 
 def train_loop_per_worker(config: dict) -> None:
@@ -78,6 +78,24 @@ def _run_ray_phase(spec: TrainSpec, phase: str, r: int, num_workers: int, use_gp
                           f"workers: {type(cause).__name__}: {cause}") from exc
 
 
+def make_pseudo_labels_on_ray(spec: TrainSpec, r: int, *, max_retries: int = 3) -> dict:
+    """:func:`~logosp.training.pseudo_labels.make_pseudo_labels` of round ``r`` as one Ray task
+    (one CPU, retried ``max_retries`` times); returns its info.
+
+    With ``spec.grouping`` set to :class:`~logosp.distributed.DistributedSuperpointGrouping`
+    (``grouper="distributed"``) the task puts each scene's superpoint features in the object
+    store and starts the grouping actors itself; Ray lends the task's CPU back while it
+    waits on them.
+    """
+    import ray
+
+    from logosp.distributed.scenes import init_ray
+
+    init_ray()
+    task = ray.remote(num_cpus=1, max_retries=max_retries)(make_pseudo_labels)
+    return ray.get(task.remote(spec, r))
+
+
 def fit(spec: TrainSpec, *, num_workers: int = 0, resume: bool = False, use_gpu: bool = False,
         log: Callable = print, show_progress: bool = True, max_failures: int = 3,
         log_epochs: bool = False) -> dict:
@@ -112,14 +130,11 @@ def fit(spec: TrainSpec, *, num_workers: int = 0, resume: bool = False, use_gpu:
         return driver.fit(spec, resume=resume, log=log, show_progress=show_progress,
                           log_epochs=log_epochs)
     check_spec(spec)
-    import ray
-
     from logosp.distributed.scenes import init_ray
 
     init_ray()
-    pseudo_task = ray.remote(num_cpus=1, max_retries=max_failures)(make_pseudo_labels)
     return driver.run_plan(
         spec, resume=resume, log=log,
-        make_labels=lambda s, r: ray.get(pseudo_task.remote(s, r)),
+        make_labels=lambda s, r: make_pseudo_labels_on_ray(s, r, max_retries=max_failures),
         run=lambda s, phase, r: _run_ray_phase(s, phase, r, num_workers, use_gpu, show_progress,
                                                max_failures, log_epochs))

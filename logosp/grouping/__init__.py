@@ -4,7 +4,8 @@ The estimator is :class:`GFTGrouper` (scikit-learn contract); the building block
 functions on arrays: kNN search and graphs (:mod:`~logosp.grouping.knn_graph`), Laplacians
 (:mod:`~logosp.grouping.laplacian`), eigensolvers (:mod:`~logosp.grouping.eigensolvers`) and
 seeded K-means (:mod:`~logosp.grouping.kmeans`); :mod:`~logosp.grouping.superpoint_table`
-pools per-scene superpoints into one table and groups it (the pipeline's step 5).
+pools per-scene superpoints into one table and groups it (the pipeline's step 5);
+:class:`SuperpointGrouping` is the hook the pseudo-label step hands its per-scene blocks to.
 """
 
 from logosp.grouping.eigensolvers import canonical_sign, dense_eigh, laplacian_eigenpairs
@@ -21,6 +22,7 @@ from logosp.grouping.knn_graph import (
 from logosp.grouping.laplacian import dense_affinity, normalized_adjacency, normalized_laplacian
 from logosp.grouping.superpoint_table import (
     GROUPING_METHODS,
+    SuperpointGrouping,
     SuperpointTable,
     assign_points,
     build_superpoint_table,
@@ -29,12 +31,14 @@ from logosp.grouping.superpoint_table import (
     make_grouper,
     normalize_rows,
     pool_superpoint_features,
+    stack_superpoint_features,
 )
 from logosp.grouping.synthetic import make_unit_mixture
 from logosp.grouping.warm_start import transfer_eigenvectors
 
 __all__ = [
     "GROUPING_METHODS",
+    "SuperpointGrouping",
     "SuperpointTable",
     "assign_points",
     "auto_n_patterns",
@@ -44,6 +48,7 @@ __all__ = [
     "make_grouper",
     "normalize_rows",
     "pool_superpoint_features",
+    "stack_superpoint_features",
     "GROUPER_PRESETS",
     "GFTGrouper",
     "GrouperParameterError",

@@ -5,6 +5,15 @@ grouper that sees every superpoint of the split at once (method step 5): pool po
 features per superpoint, group the superpoint features (GFT dense / sparse, or plain
 K-means as GrowSP-style baseline), then label every point from its superpoint, and every
 point without a superpoint by cosine argmax to the class centroids.
+
+The pseudo-label step hands the pooled features to a *superpoint grouping*, scene by scene, as
+they are computed: an object with ``add(features)`` per scene and ``group()`` once, returning
+``(labels, centroids, info)`` for the rows in the order they were added.
+:class:`SuperpointGrouping` is the in-process one (it stacks the blocks and calls
+:func:`group_superpoints`); :class:`logosp.distributed.DistributedSuperpointGrouping` puts
+each block in Ray's object store instead and groups them on Ray workers
+(``--grouper distributed``), so the training layer passes blocks on without knowing where
+they go.
 """
 
 from __future__ import annotations
@@ -14,7 +23,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from logosp.exceptions import InputError
+from logosp.exceptions import ConfigError, InputError
 from logosp.grouping.gft import GFTGrouper
 from logosp.utils.memory import check_memory
 
@@ -28,6 +37,8 @@ __all__ = [
     "GROUPING_METHODS",
     "make_grouper",
     "group_superpoints",
+    "SuperpointGrouping",
+    "stack_superpoint_features",
 ]
 
 
@@ -125,13 +136,40 @@ def build_superpoint_table(per_scene: Sequence[tuple], names: Sequence[str]) -> 
     if not feats or sum(f.shape[0] for f in feats) == 0:
         raise InputError("no superpoint has a feature: check that the features stage ran and "
                          "that frames see the points")
-    n_rows, width = sum(f.shape[0] for f in feats), feats[0].shape[1]
-    check_memory(n_rows * width * feats[0].dtype.itemsize,
-                 what=f"the {n_rows} x {width} {feats[0].dtype} superpoint feature table",
+    return SuperpointTable(stack_superpoint_features(feats), np.concatenate(scene),
+                           np.concatenate(local), np.concatenate(sizes), list(names))
+
+
+def stack_superpoint_features(blocks: Sequence[np.ndarray]) -> np.ndarray:
+    """The (S, D) table of per-scene superpoint feature blocks, checked against available
+    memory before it is allocated.
+
+    Parameters
+    ----------
+    blocks : sequence of ndarray of shape (m_i, D)
+        At least one row in all.
+
+    Returns
+    -------
+    features : ndarray of shape (sum m_i, D)
+
+    Raises
+    ------
+    InputError
+        No block has a row.
+    MemoryLimitError
+        The table does not fit (the message names the settings to change).
+    """
+    if not blocks or sum(f.shape[0] for f in blocks) == 0:
+        raise InputError("no superpoint has a feature: check that the features stage ran and "
+                         "that frames see the points")
+    n_rows, width = sum(f.shape[0] for f in blocks), blocks[0].shape[1]
+    check_memory(n_rows * width * blocks[0].dtype.itemsize,
+                 what=f"the {n_rows} x {width} {blocks[0].dtype} superpoint feature table",
                  fix="use fewer superpoints per scene (growing.m_first, superpoints.n_superpoints) "
-                     "or group on Ray workers with logosp.distributed.DistributedGFTGrouper")
-    return SuperpointTable(np.concatenate(feats), np.concatenate(scene), np.concatenate(local),
-                           np.concatenate(sizes), list(names))
+                     "or group on Ray workers (--grouper distributed, "
+                     "logosp.distributed.DistributedGFTGrouper)")
+    return np.concatenate(blocks)
 
 
 def kmeans_centroids(features: np.ndarray, n_clusters: int, random_state: int = 0,
@@ -248,3 +286,82 @@ def group_superpoints(method: str, features: np.ndarray, g, sample_weight=None):
             "captured_energy": float(est.captured_energy_),
             "timings": {k: round(float(v), 3) for k, v in est.timings_.items()}}
     return labels, np.asarray(est.cluster_centers_, np.float32), info
+
+
+class SuperpointGrouping:
+    """The in-process superpoint grouping: per-scene blocks in, classes of every row out.
+
+    The pseudo-label step calls :meth:`add` once per scene with its pooled superpoint
+    features as they are computed, then :meth:`group` once. This implementation keeps the
+    blocks, stacks them (:func:`stack_superpoint_features`, memory checked) and groups the
+    table with :func:`group_superpoints`. Another grouping (for example
+    :class:`logosp.distributed.DistributedSuperpointGrouping`, which sends each block to Ray
+    workers) is handed to training as ``TrainSpec(grouping=...)``: a callable
+    ``grouping(method, g)`` returning an object with these two methods, which raises
+    :class:`~logosp.exceptions.ConfigError` on settings it cannot run and does no work
+    before :meth:`add` (training constructs one to check a spec before any work).
+
+    Parameters
+    ----------
+    method : {"sparse", "dense", "kmeans"}
+        As :func:`group_superpoints`.
+    g : GrouperConfig
+        The grouper settings (:class:`~logosp.config.GrouperConfig`).
+
+    Attributes
+    ----------
+    n_rows : int
+        Rows added so far.
+
+    Examples
+    --------
+    >>> from logosp.config import GrouperConfig
+    >>> from logosp.grouping import make_unit_mixture
+    >>> X, _ = make_unit_mixture(300, 16, 3, noise=0.2, random_state=0)
+    >>> grouping = SuperpointGrouping("kmeans", GrouperConfig(n_classes=3, n_init=2))
+    >>> for block in np.array_split(X, 4):  # one block per scene
+    ...     grouping.add(block)
+    >>> labels, centroids, info = grouping.group()
+    >>> labels.shape, centroids.shape, info["method"]
+    ((300,), (3, 16), 'kmeans')
+    """
+
+    def __init__(self, method: str, g):
+        if method not in GROUPING_METHODS:
+            raise ConfigError(
+                f"grouper: expected one of {GROUPING_METHODS} for the in-process grouping, got "
+                f"{method!r}; another method needs its own grouping (TrainSpec.grouping; "
+                "logosp.pipeline.train.fit supplies the one of 'distributed')")
+        self.method = method
+        self.g = g
+        self.n_rows = 0
+        self._blocks: list = []
+
+    def add(self, features: np.ndarray) -> None:
+        """Append one scene's superpoint features.
+
+        Parameters
+        ----------
+        features : ndarray of shape (m, D), float32, unit rows
+            May have no rows (a scene whose superpoints have no feature).
+        """
+        features = np.asarray(features, dtype=np.float32)
+        if features.ndim != 2:
+            raise InputError(f"features: expected a 2-D (m, D) block, got shape "
+                             f"{features.shape}")
+        self._blocks.append(features)
+        self.n_rows += int(features.shape[0])
+
+    def group(self):
+        """Group every row added, in order.
+
+        Returns
+        -------
+        labels : ndarray of shape (n_rows,), int64
+        centroids : ndarray of shape (n_classes, D), float32, unit rows
+        info : dict
+            As :func:`group_superpoints`.
+        """
+        features = stack_superpoint_features(self._blocks)
+        self._blocks = []
+        return group_superpoints(self.method, features, self.g)

@@ -36,6 +36,7 @@ from logosp.config import apply_overrides, config_to_dict, get_preset
 from logosp.data.store import SceneStore
 from logosp.exceptions import ConfigError, InputError, LogospError
 from logosp.pipeline._failures import FailureLog
+from logosp.pipeline.train import GROUPERS, with_grouping
 from logosp.utils.atomic import atomic_write_text
 from logosp.utils.threads import limit_torch_threads
 
@@ -45,7 +46,6 @@ __all__ = ["run_dataset_job", "plan_dataset_job", "JobPlan", "JobResult", "DEFAU
 #: (train split, evaluation split) of each dataset's reader.
 DEFAULT_SPLITS = {"scannet": ("train", "val"), "s3dis": ("train", "val"),
                   "nuscenes": ("train", "val"), "semantickitti": ("train", "val")}
-GROUPERS = ("sparse", "dense", "kmeans")
 
 NO_IMAGES_NOTE = ("no camera images in the dataset: no 2D features were projected and the "
                   "network trains without distillation (round 0's pseudo-labels group the "
@@ -82,6 +82,7 @@ class JobPlan:
     use_gpu: bool
     max_failed: int
     n_views: int = 10
+    grouper_workers: int = 2
     notes: list = field(default_factory=list)
 
     def describe(self) -> list:
@@ -101,7 +102,9 @@ class JobPlan:
                              f"{tuple(cfg.projection.input_size)}, device {self.device or 'cpu'}"
                              if self.has_frames else "none (no camera images)"),
             f"workers   {self.workers} per-scene task(s) in flight, "
-            f"{self.train_workers} Ray Train worker(s){' on GPUs' if self.use_gpu else ''}",
+            f"{self.train_workers} Ray Train worker(s){' on GPUs' if self.use_gpu else ''}"
+            + (f", grouping on {self.grouper_workers} Ray worker(s)"
+               if self.grouper == "distributed" else ""),
             f"output    {self.out} (store/, runs/<config-hash>/, metrics.json, failures.json)",
             f"failures  scenes that fail are skipped; exit 1 when more than {self.max_failed} fail",
         ]
@@ -131,7 +134,8 @@ def plan_dataset_job(dataset: str, root, out, *, preset: Optional[str] = None,
                      device: Optional[str] = None, workers: int = 2, train_workers: int = 1,
                      use_gpu: bool = False, grouper: str = "sparse",
                      splits: Optional[tuple] = None, reader_options: Optional[dict] = None,
-                     max_failed: int = 0, n_views: int = 10) -> JobPlan:
+                     max_failed: int = 0, n_views: int = 10,
+                     grouper_workers: int = 2) -> JobPlan:
     """Check every input of a dataset job and return its plan; does no work.
 
     Raises
@@ -148,7 +152,7 @@ def plan_dataset_job(dataset: str, root, out, *, preset: Optional[str] = None,
     if grouper not in GROUPERS:
         raise ConfigError(f"grouper: expected one of {GROUPERS}, got {grouper!r}")
     for name, v, lo in (("workers", workers, 0), ("train_workers", train_workers, 0),
-                        ("max_failed", max_failed, 0)):
+                        ("max_failed", max_failed, 0), ("grouper_workers", grouper_workers, 1)):
         if isinstance(v, bool) or not isinstance(v, int) or v < lo:
             raise ConfigError(f"{name}: expected an int >= {lo}, got {v!r}")
     cfg = apply_overrides(get_preset(preset or f"{dataset}-paper"), overrides)
@@ -186,7 +190,7 @@ def plan_dataset_job(dataset: str, root, out, *, preset: Optional[str] = None,
                    eval_ids=ids["eval"], weights=None if weights is None else str(weights),
                    has_frames=has_frames, grouper=grouper, device=device, workers=workers,
                    train_workers=train_workers, use_gpu=use_gpu, max_failed=max_failed,
-                   n_views=n_views, notes=notes)
+                   n_views=n_views, grouper_workers=grouper_workers, notes=notes)
 
 
 class _Stages:
@@ -268,7 +272,8 @@ def _train_spec(plan: JobPlan, store: SceneStore, names: list):
                      grouper=plan.grouper, distill=plan.has_frames,
                      init_features="projected" if plan.has_frames else "network")
     run_dir = plan.out / "runs" / training_hash(spec)
-    spec = dataclasses.replace(spec, run_dir=str(run_dir))
+    spec = with_grouping(dataclasses.replace(spec, run_dir=str(run_dir)),
+                         grouper_workers=plan.grouper_workers)
     check_spec(spec)
     return spec
 
@@ -279,7 +284,7 @@ def run_dataset_job(dataset: str, root, out, *, preset: Optional[str] = None,
                     train_workers: int = 1, use_gpu: bool = False, grouper: str = "sparse",
                     splits: Optional[tuple] = None, reader_options: Optional[dict] = None,
                     max_failed: int = 0, check: bool = False, n_views: int = 10,
-                    log: Callable = print) -> JobResult | JobPlan:
+                    grouper_workers: int = 2, log: Callable = print) -> JobResult | JobPlan:
     """Run the whole method on a dataset in its published layout.
 
     Parameters
@@ -306,7 +311,12 @@ def run_dataset_job(dataset: str, root, out, *, preset: Optional[str] = None,
         Ray Train workers (0 trains in this process).
     use_gpu : bool, default=False
         Ray Train workers on GPUs (nccl).
-    grouper : {"sparse", "dense", "kmeans"}
+    grouper : {"sparse", "dense", "kmeans", "distributed"}, default="sparse"
+        Grouping of the segmentation rounds (:data:`GROUPERS`): ``distributed`` is the
+        sparse path on Ray workers (:class:`~logosp.distributed.DistributedGFTGrouper`),
+        each scene's pooled superpoint features put in Ray's object store as they are
+        computed; it needs Ray even with ``workers=0`` and ``train_workers=0`` (a local
+        instance is started when none is running).
     splits : (str, str), optional
         Reader split names for training and evaluation (default :data:`DEFAULT_SPLITS`).
     reader_options : dict, optional
@@ -318,6 +328,8 @@ def run_dataset_job(dataset: str, root, out, *, preset: Optional[str] = None,
     n_views : int, default=10
         Write ``OUT/views/<scene>.html`` (:mod:`logosp.viewer` pages) for the first
         ``n_views`` evaluated scenes; 0 writes none.
+    grouper_workers : int, default=2
+        Ray actors of the ``distributed`` grouper (ignored by the other groupers).
     log : callable, default=print
 
     Returns
@@ -329,7 +341,8 @@ def run_dataset_job(dataset: str, root, out, *, preset: Optional[str] = None,
                             weights=weights, device=device, workers=workers,
                             train_workers=train_workers, use_gpu=use_gpu, grouper=grouper,
                             splits=splits, reader_options=reader_options,
-                            max_failed=max_failed, n_views=n_views)
+                            max_failed=max_failed, n_views=n_views,
+                            grouper_workers=grouper_workers)
     for line in plan.describe():
         log(line)
     if check:

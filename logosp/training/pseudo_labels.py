@@ -3,6 +3,12 @@
 Before round ``r`` trains, its pseudo-labels are made from the latest network: per-scene
 superpoints grown to ``M_r`` on the network's features, all superpoints of the training split
 grouped in the graph-frequency domain, points labelled from their superpoint.
+
+Each scene's pooled superpoint features go to the round's superpoint grouping
+(:func:`~logosp.training.spec.superpoint_grouping`) as soon as they are computed; this module
+keeps only, per scene, the ids of the superpoints with a feature and the points' superpoint
+ids, so that where the features are grouped (this process, or Ray workers with
+``grouper="distributed"``) is the grouping's business.
 """
 
 from __future__ import annotations
@@ -15,13 +21,12 @@ import numpy as np
 from logosp.data.store import SceneStore
 from logosp.evaluation import segmentation_metrics
 from logosp.exceptions import InputError
-from logosp.grouping.superpoint_table import (build_superpoint_table, group_superpoints,
-                                              pool_superpoint_features)
+from logosp.grouping.superpoint_table import pool_superpoint_features
 from logosp.models.checkpoint import latest_checkpoint, load_checkpoint
 from logosp.models.network import point_features
 from logosp.superpoints import grow_superpoints
 from logosp.training.schedule import round_schedule
-from logosp.training.spec import TrainSpec, build_model, training_hash
+from logosp.training.spec import TrainSpec, build_model, superpoint_grouping, training_hash
 from logosp.utils.atomic import atomic_path
 from logosp.utils.random import derive_seed
 
@@ -46,7 +51,7 @@ def load_pseudo_labels(run_dir, r: int) -> tuple:
 
 def pseudo_label_settings(cfg, r: int) -> dict:
     """Everything round ``r``'s pseudo-labels read from the config (besides ``cfg.grouper``,
-    which goes to :func:`~logosp.grouping.group_superpoints` as it is): ``n_superpoints``
+    which goes to the round's superpoint grouping as it is): ``n_superpoints``
     per scene, ``grow``, the network's ``voxel_size`` and ``input_mode``, ``n_classes``."""
     return {"n_superpoints": round_schedule(cfg)[r][0], "grow": bool(cfg.growing.grow),
             "voxel_size": cfg.network.voxel_size, "input_mode": cfg.network.input,
@@ -70,9 +75,21 @@ def _latest_network(spec: TrainSpec, r: int):
     return None
 
 
-def _grown_superpoints(spec: TrainSpec, store: SceneStore, model, r: int, st: dict) -> tuple:
-    """Per scene: the pooled superpoint features and the point ids of the grown superpoints."""
-    per_scene, point_ids = [], []
+def _grown_superpoints(spec: TrainSpec, store: SceneStore, model, r: int, st: dict,
+                       grouping) -> tuple:
+    """Grow, pool and hand each scene's superpoint features to ``grouping`` (``add``), one
+    scene at a time; keeps no features.
+
+    Returns
+    -------
+    kept : list of ndarray, int64
+        Per scene, the ids of its superpoints with a feature: the rows it added, in order.
+    n_superpoints : list of int
+        Per scene, its superpoint count.
+    point_ids : list of ndarray, int64
+        Per scene, each point's superpoint id (``-1`` for none).
+    """
+    kept, n_superpoints, point_ids = [], [], []
     for n in spec.names:
         s = store.load(n, frames=False)
         if model is not None:
@@ -86,19 +103,22 @@ def _grown_superpoints(spec: TrainSpec, store: SceneStore, model, r: int, st: di
         ids = (grow_superpoints(ids0, feats * mask[:, None], st["n_superpoints"],
                                 random_state=derive_seed(st["seed"], "grow", r, n))
                if st["grow"] else ids0)
-        per_scene.append(pool_superpoint_features(ids, feats, mask))
+        pooled, counts, _ = pool_superpoint_features(ids, feats, mask)
+        keep = np.flatnonzero(counts > 0).astype(np.int64)
+        grouping.add(pooled[keep])
+        kept.append(keep)
+        n_superpoints.append(int(pooled.shape[0]))
         point_ids.append(ids)
-    return per_scene, point_ids
+    return kept, n_superpoints, point_ids
 
 
-def _point_labels(table, sp_labels, per_scene, point_ids) -> tuple:
+def _point_labels(sp_labels, kept, n_superpoints, point_ids) -> tuple:
     """Every point's class from its superpoint's (``-1`` without one); and the offsets."""
-    labels, offsets = [], [0]
-    for i in range(len(per_scene)):
-        rows = table.rows_of(i)
-        lab = np.full(per_scene[i][0].shape[0], -1, np.int64)
-        lab[table.local_id[rows]] = sp_labels[rows]
-        ids = point_ids[i]
+    labels, offsets, row = [], [0], 0
+    for keep, m, ids in zip(kept, n_superpoints, point_ids):
+        lab = np.full(m, -1, np.int64)
+        lab[keep] = sp_labels[row:row + keep.size]
+        row += keep.size
         pl = np.where(ids >= 0, lab[np.maximum(ids, 0)], -1)
         labels.append(pl)
         offsets.append(offsets[-1] + pl.shape[0])
@@ -121,6 +141,10 @@ def make_pseudo_labels(spec: TrainSpec, r: int, *, evaluate: bool = True) -> dic
     """Pseudo-labels of round ``r`` from the latest checkpoint (or, without distillation and
     before any training, from the projected 2D features); written to ``pseudo_r{r}.npz``.
 
+    The superpoints are grouped by ``spec.grouping`` (see
+    :class:`~logosp.training.spec.TrainSpec`), which receives each scene's pooled features as
+    they are computed.
+
     Returns
     -------
     info : dict
@@ -129,13 +153,13 @@ def make_pseudo_labels(spec: TrainSpec, r: int, *, evaluate: bool = True) -> dic
     """
     store = SceneStore(spec.store, create=False)
     st = pseudo_label_settings(spec.cfg, r)
+    grouping = superpoint_grouping(spec)
     model = _latest_network(spec, r)
-    per_scene, point_ids = _grown_superpoints(spec, store, model, r, st)
-    table = build_superpoint_table(per_scene, spec.names)
-    sp_labels, centroids, ginfo = group_superpoints(spec.grouper, table.features, spec.cfg.grouper)
-    labels, offsets = _point_labels(table, sp_labels, per_scene, point_ids)
-    info = {"round": r, "n_superpoints_per_scene": st["n_superpoints"], "n_superpoints": len(table),
-            "grouping": ginfo}
+    kept, n_superpoints, point_ids = _grown_superpoints(spec, store, model, r, st, grouping)
+    sp_labels, centroids, ginfo = grouping.group()
+    labels, offsets = _point_labels(sp_labels, kept, n_superpoints, point_ids)
+    info = {"round": r, "n_superpoints_per_scene": st["n_superpoints"],
+            "n_superpoints": int(sum(k.size for k in kept)), "grouping": ginfo}
     if evaluate:
         info.update(_label_metrics(spec, store, labels, st["n_classes"]))
     with atomic_path(pseudo_label_path(spec.run_dir, r)) as tmp:

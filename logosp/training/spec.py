@@ -3,17 +3,18 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Callable, Optional
 
 import torch
 
 from logosp.config import Config, config_to_dict
 from logosp.data.store import SceneStore
 from logosp.exceptions import ConfigError, InputError
+from logosp.grouping.superpoint_table import SuperpointGrouping
 from logosp.models.checkpoint import config_hash, latest_checkpoint, load_checkpoint
 from logosp.models.network import make_network
 
-__all__ = ["TrainSpec", "training_hash", "build_model", "check_spec"]
+__all__ = ["TrainSpec", "training_hash", "build_model", "check_spec", "superpoint_grouping"]
 
 
 @dataclass(frozen=True)
@@ -29,8 +30,10 @@ class TrainSpec:
         Training scenes.
     run_dir : str
         Checkpoints, pseudo-labels and logs.
-    grouper : {"sparse", "dense", "kmeans"}
-        ``kmeans`` is the GrowSP-style ablation (no frequency-domain grouping).
+    grouper : {"sparse", "dense", "kmeans", "distributed"}
+        ``kmeans`` is the GrowSP-style ablation (no frequency-domain grouping);
+        ``distributed`` the sparse path on Ray workers, which needs its ``grouping``
+        (:func:`logosp.pipeline.train.fit` supplies it).
     distill : bool
         False is the "no distillation" ablation: the network is trained from scratch on
         pseudo-labels made from the projected 2D features.
@@ -50,6 +53,13 @@ class TrainSpec:
     distill: bool = True
     model_planes: tuple = (32, 64, 128, 256)
     init_features: str = "projected"
+    grouping: Optional[Callable] = None
+
+
+def superpoint_grouping(spec: TrainSpec):
+    """The superpoint grouping of one round: ``spec.grouping`` (default
+    :class:`~logosp.grouping.SuperpointGrouping`) for ``spec.grouper``."""
+    return (spec.grouping or SuperpointGrouping)(spec.grouper, spec.cfg.grouper)
 
 
 def training_hash(spec: TrainSpec) -> str:
@@ -76,6 +86,7 @@ def check_spec(spec: TrainSpec) -> None:
     if spec.distill and spec.init_features != "projected":
         raise ConfigError("init_features='network' is for training without distillation "
                           "(distill=False)")
+    superpoint_grouping(spec)  # a grouper it cannot run fails here, before any work
     if not spec.names:
         raise ConfigError("training split: empty; nothing to train on")
     store = SceneStore(spec.store, create=False)

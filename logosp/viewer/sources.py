@@ -531,9 +531,10 @@ def write_run_pages(store: SceneStore, pages: dict, *, train_names: Sequence[str
     model : torch.nn.Module, optional
         The trained network; None shows the store's arrays (and ``predictions``).
     centroids : ndarray of shape (n_classes, n_features), optional
-    grouper : {"sparse", "dense", "kmeans"}, default="sparse"
-        The run's grouping; its GFT path makes the pattern graph (K-means runs, which have no
-        patterns, get the viewer's default GFT grouper).
+    grouper : {"sparse", "dense", "kmeans", "distributed"}, default="sparse"
+        The run's grouping; its GFT path makes the pattern graph (``distributed`` runs the
+        sparse path's, in process; K-means runs, which have no patterns, get the viewer's
+        default GFT grouper).
     predictions : dict of str to ndarray, optional
     **kwargs
         Passed to :func:`write_scene_pages`.
@@ -548,7 +549,10 @@ def write_run_pages(store: SceneStore, pages: dict, *, train_names: Sequence[str
 
         features_fn = partial(point_features, model, voxel_size=cfg.network.voxel_size,
                               input_mode=cfg.network.input)
-    make = (lambda n: make_grouper(grouper, cfg.grouper)) if grouper in ("sparse", "dense") \
+    # "distributed" is the sparse path on Ray workers: the page's (smaller) pattern graph is
+    # fitted in process with the same settings.
+    method = "sparse" if grouper == "distributed" else grouper
+    make = (lambda n: make_grouper(method, cfg.grouper)) if method in ("sparse", "dense") \
         else None
     return write_scene_pages(store, pages, train_names=train_names, cfg=cfg,
                              features_fn=features_fn, centroids=centroids, make_grouper=make,
