@@ -58,3 +58,16 @@ def ray_dashboard() -> str:
     except OSError:
         pytest.skip("no Ray dashboard at 127.0.0.1:8265 (CI starts `ray start --head`)")
     return url
+
+
+@pytest.fixture(scope="session")
+def tiny_demo_store(tmp_path_factory) -> Path:
+    """A demo store of three small rooms (5,000 points, 4 frames of 60 x 80; about 100
+    superpoints with a feature), nothing trained: for the pseudo-label step's tests.
+    Read it only (tests write their runs elsewhere)."""
+    from logosp.pipeline.demo import run_demo
+
+    out = tmp_path_factory.mktemp("tiny")
+    run_demo(out, train=False, n_scenes=3, n_val=1, n_points=5000, n_frames=4,
+             image_size=(60, 80), verbose=False)
+    return out / "store"

@@ -205,3 +205,29 @@ def test_distributed_worker_killed_during_eigensolver(ray_local, mixture):
     with pytest.raises(WorkerLostError, match="worker died during the fit"):
         _dist(callback=kill_once, max_retries=0).fit(shards)
     assert killed
+
+
+def test_placement_keeps_its_own_rows_and_moves_the_rest():
+    """Placement sends only the rows that change block (the block's own stay in process,
+    never through the object store) and every row lands exactly once, in input order."""
+    X, _ = make_unit_mixture(300, 8, 3, noise=0.2, random_state=0)
+    w = np.linspace(1.0, 2.0, 300)
+    blocks = [RowBlock(i, 2) for i in range(2)]
+    for b, rows in zip(blocks, (np.arange(0, 120), np.arange(120, 300))):
+        b.load([(0, int(rows[0]), X[rows[:50]], w[rows[:50]]),
+                (1, int(rows[0]) + 50, X[rows[50:]], w[rows[50:]])], 8)
+        b._parts[0]["cell"] = np.arange(50) % 2          # cell c belongs to block c
+        b._parts[1]["cell"] = np.arange(rows.size - 50) % 2
+    sent = [b.place_send(np.array([0, 1])) for b in blocks]
+    assert sent[0][0] is None and sent[1][1] is None  # own rows are not sent
+    assert all(isinstance(sent[i][1 - i], list) for i in range(2))
+    # bytes accounted: only the moved rows (features, ids, weights)
+    moved = [sum(q["F"].nbytes + q["orig"].nbytes + q["w"].nbytes for q in sent[i][1 - i])
+             for i in range(2)]
+    assert [b.sent_bytes["placement"] for b in blocks] == moved
+    n = [b.place_recv([sent[0][j], sent[1][j]]) for j, b in enumerate(blocks)]
+    assert sum(n) == 300
+    for b in blocks:
+        assert np.all(np.diff(b.orig) > 0)               # input order
+        np.testing.assert_array_equal(b.F, X[b.orig])
+        np.testing.assert_array_equal(b.weight, w[b.orig])

@@ -26,13 +26,8 @@ NAMES = ("room_0000", "room_0001", "room_0002")
 
 
 @pytest.fixture(scope="module")
-def tiny_store(tmp_path_factory):
-    from logosp.pipeline.demo import run_demo
-
-    out = tmp_path_factory.mktemp("tiny")
-    run_demo(out, train=False, n_scenes=3, n_val=1, n_points=5000, n_frames=4,
-             image_size=(60, 80), verbose=False)
-    return out / "store"
+def tiny_store(tiny_demo_store):
+    return tiny_demo_store
 
 
 def _spec(store, run_dir, grouper, **over):

@@ -19,7 +19,7 @@
       within-class oscillations, Lanczos then converges in little more than one basis of
       ``2 n`` vectors, and its orthogonalisation, which dominates ARPACK's time, is done about
       5x less often, for ``m`` (7-10) cheap sparse products per step. The cutoff ``a`` is
-      estimated by stochastic Lanczos quadrature (:func:`spectrum_top_count`, ~2 n eigenvalues
+      estimated by stochastic Lanczos quadrature (:func:`spectrum_top_count`, ~4 n eigenvalues
       above it) or taken from a warm start's Ritz values; the result is checked (every pair
       must lie above ``a``) and the solve repeated with a lower cutoff when it was too high.
       float32 products, float64 Rayleigh-Ritz. Fallback: ARPACK.
@@ -43,6 +43,7 @@ positive (the first such entry on ties), :func:`canonical_sign`; the grouping de
 
 from __future__ import annotations
 
+import os
 import warnings
 
 import numpy as np
@@ -156,9 +157,35 @@ class EigenResult:
         self.filter = filter
 
 
-def _residuals(M, U, mu) -> np.ndarray:
-    R = M @ U - U * mu[None, :]
-    return np.linalg.norm(R, axis=0)
+def _residuals(M, U, mu, cols: int = 16) -> np.ndarray:
+    """``||M u_i - mu_i u_i||`` per column, ``cols`` columns at a time (the whole residual
+    block in float64 would be the solve's peak at a million rows)."""
+    out = np.empty(U.shape[1])
+    for j in range(0, U.shape[1], cols):
+        R = M @ U[:, j:j + cols]
+        R -= U[:, j:j + cols] * mu[None, j:j + cols]
+        out[j:j + cols] = np.linalg.norm(R, axis=0)
+    return out
+
+
+#: Graphs at least this large are renumbered for the filter's products (the vector no
+#: longer fits the caches; benchmarks/README.md, "Eigensolver throughput").
+_REORDER_MIN_NODES = 50_000
+
+
+def _locality_order(M):
+    """A node order that keeps each row's neighbours close in memory (reverse Cuthill-McKee),
+    or None for a graph small enough that order does not matter.
+
+    A kNN graph's neighbours are scattered over the vector in input order; at a million nodes
+    every product then misses the caches on nearly each entry (measured 82 ms per product in
+    input order, 25 ms renumbered, for 0.6 s of ordering)."""
+    if M.shape[0] < _REORDER_MIN_NODES:
+        return None
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    return np.asarray(reverse_cuthill_mckee(sp.csr_matrix(M), symmetric_mode=True),
+                      dtype=np.int64)
 
 
 def _dense_nontrivial(M, Y, n, dtype):
@@ -174,14 +201,17 @@ def _arpack(M, Y, n, tol, max_iter, rng, dtype, X0=None):
     from scipy.sparse.linalg import LinearOperator, eigsh
 
     N = M.shape[0]
-    Yd = Y.astype(dtype)
+    # Null-space vectors have disjoint supports: sparse, so the deflation costs O(N) (dense
+    # products with a few columns were slower than the sparse product itself).
+    Ys = sp.csc_matrix(Y.astype(dtype))
+    YsT = Ys.T.tocsr()
 
     count = [0]
 
     def matvec(x):
         x = np.asarray(x).reshape(N, -1)
         count[0] += x.shape[1]
-        return M @ x - 2.0 * (Yd @ (Yd.T @ x))
+        return M @ x - 2.0 * (Ys @ (YsT @ x))
 
     op = LinearOperator((N, N), matvec=matvec, matmat=matvec, dtype=dtype)
     v0 = rng.uniform(-1.0, 1.0, N)
@@ -380,6 +410,25 @@ _FILTER_GROWTH = 1e3
 _FILTER_MAX_DEGREE = 30
 _FILTER_NCV = 2.0
 _FILTER_MAX_RESTARTS = 12
+#: Eigenvalues (times the pairs wanted) the estimated cutoff leaves above it.
+_FILTER_TARGET = 4
+
+
+def _product_threads() -> int:
+    """Threads for the filter's sparse products: the BLAS pool's current size (so
+    ``GFTGrouper(n_jobs=...)`` and threadpoolctl limits apply), at most the CPUs."""
+    try:
+        from threadpoolctl import threadpool_info
+
+        sizes = [int(i.get("num_threads") or 1) for i in threadpool_info()
+                 if i.get("user_api") == "blas"]
+    except Exception:  # pragma: no cover - threadpoolctl is a dependency of scikit-learn
+        sizes = []
+    return max(1, min(max(sizes, default=1), os.cpu_count() or 1))
+
+
+def _product_into(B, x, out):
+    out[...] = B @ x
 
 
 def _filter_operators(M, Y, dtype):
@@ -401,10 +450,28 @@ def _filter_operators(M, Y, dtype):
     Ys = sp.csc_matrix(np.asarray(Y, dtype=dtype))
     YsT = Ys.T.tocsr()
     count = [0]
+    threads = _product_threads() if Ms.shape[0] >= _REORDER_MIN_NODES else 1
+    if threads > 1:
+        # scipy's CSR product releases the GIL: row blocks on threads (1.9x on 2 cores at
+        # a million rows), between ARPACK's own BLAS calls, never during them.
+        from concurrent.futures import ThreadPoolExecutor
 
-    def apply(x):
-        count[0] += 1 if x.ndim == 1 else x.shape[1]
-        return Ms @ x
+        bounds = np.linspace(0, Ms.shape[0], threads + 1).astype(int)
+        blocks = [Ms[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+        pool = ThreadPoolExecutor(threads)
+
+        def apply(x):
+            count[0] += 1 if x.ndim == 1 else x.shape[1]
+            out = np.empty((Ms.shape[0],) + x.shape[1:], dtype=np.result_type(Ms, x))
+            futures = [pool.submit(_product_into, B, x, out[a:b])
+                       for B, a, b in zip(blocks, bounds[:-1], bounds[1:])]
+            for f in futures:
+                f.result()
+            return out
+    else:
+        def apply(x):
+            count[0] += 1 if x.ndim == 1 else x.shape[1]
+            return Ms @ x
 
     def project(x):
         if Ys.shape[1]:
@@ -484,7 +551,7 @@ def _filter_degree(cutoff: float) -> int:
                        _FILTER_MAX_DEGREE))
 
 
-def _chebyshev_arpack(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, dtype=np.float32):
+def _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, cutoff, X0=None, dtype=np.float32):
     """The ``n`` largest eigenpairs of ``M`` (``Y`` deflated) by ARPACK on a Chebyshev filter.
 
     ``p(M) = T_m((M - c) / e)`` with ``[c - e, c + e] = [-1, a]``: the unwanted part of the
@@ -492,28 +559,19 @@ def _chebyshev_arpack(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, dtype=n
     up to ~``_FILTER_GROWTH``, so Lanczos (whose cost here is its own basis
     orthogonalisation, not the sparse products) needs far fewer steps; each step costs ``m``
     cheap sparse products instead of one. The largest eigenvalues of ``p(M)`` are those of
-    ``M`` above ``a``, as long as at least ``n`` eigenvalues lie above ``a``: the cutoff comes
-    from :func:`spectrum_top_count` (about ``2 n`` estimated eigenvalues above it), and the
-    result is checked (every returned eigenvalue of ``M`` must lie above ``a``); a cutoff
-    found too high is lowered and the solve repeated.
+    ``M`` above ``a``, as long as at least ``n`` eigenvalues lie above ``a``
+    (:func:`_filtered_solve` picks ``a`` and checks the result).
 
-    Returns ``(U, n_matvec, cutoff, degree, lanczos_steps)``: ``U`` float32 Ritz vectors of
-    ``p(M)`` (the caller follows with a float64 Rayleigh-Ritz step on ``M``), or None when
-    ARPACK ran out of restarts (a sign of a cutoff too high); ``n_matvec`` the sparse products
-    (the estimate's included).
+    ``ops``: ``(apply, project, counter)`` of :func:`_filter_operators`.
+
+    Returns ``(U, cutoff, degree, lanczos_steps)``: ``U`` Ritz vectors of ``p(M)`` in
+    ``dtype`` (the caller follows with a float64 Rayleigh-Ritz step on ``M``), or None when
+    ARPACK ran out of restarts (a sign of a cutoff too high).
     """
     from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigsh
 
-    N = M.shape[0]
-    n_free = N - Y.shape[1]
+    apply, project, count = ops
     dtype = np.dtype(dtype)
-    apply, project, count = _filter_operators(M, Y, dtype)
-    if cutoff is None:
-        levels, counts = spectrum_top_count(apply, N, n_free, rng, dtype=dtype,
-                                            project=project)
-        target = max(2 * n, n + 32)
-        j = int(np.searchsorted(counts, target))
-        cutoff = float(levels[min(j, levels.size - 1)])
     cutoff = float(np.clip(cutoff, -0.9, 1.0 - 1e-6))
     degree = _filter_degree(cutoff)
     e, c = (cutoff + 1.0) / 2.0, (cutoff - 1.0) / 2.0
@@ -547,7 +605,7 @@ def _chebyshev_arpack(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, dtype=n
         U = None
     steps = (count[0] - before) // degree
     U = None if U is None else np.ascontiguousarray(U)
-    return U, count[0], cutoff, degree, steps
+    return U, cutoff, degree, steps
 
 
 def _warm_cutoff(M, Y, n, X0, margin=0.05):
@@ -568,45 +626,86 @@ def _warm_cutoff(M, Y, n, X0, margin=0.05):
 
 def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=3,
                     dtype=np.float32):
-    """:func:`_chebyshev_arpack`, checked and, when its cutoff proved too high, repeated with
-    the wanted window ``(a, 1]`` twice as wide; a float64 Rayleigh-Ritz step on ``M`` ends it.
+    """:func:`_chebyshev_arpack` with a chosen cutoff, checked, and repeated with a lower
+    cutoff when the check fails; a float64 Rayleigh-Ritz step on ``M`` ends each attempt.
+
+    The cutoff: ``cutoff`` if given, else the warm start's (:func:`_warm_cutoff`), else the
+    level above which :func:`spectrum_top_count` estimates ``_FILTER_TARGET * n``
+    eigenvalues. The kNN Laplacian's wanted end runs into a dense bulk, so a cutoff a few
+    times ``n`` eigenvalues deep widens the window ``(a, 1]`` by only a few percent (the
+    degree hardly changes) while keeping the bulk's damped part well below the wanted
+    pairs; a cutoff just under the ``n``-th eigenvalue was measured to let ARPACK return a
+    damped-bulk vector at a million rows. Check: every pair found must lie above the cutoff
+    (then the filter kept their order and they are the ``n`` largest of ``M``). A failed
+    attempt takes the level with twice the count (or widens the window by half).
 
     Returns ``(mu, U, n_matvec, info)``; all but ``n_matvec`` None when every attempt
     failed."""
-    total = 0
+    N = M.shape[0]
+    ops = _filter_operators(M, Y, dtype)
+    apply, project, count = ops
+    levels = counts = None
+    target = max(_FILTER_TARGET * n, n + 64)
     if cutoff is None and X0 is not None:
         cutoff = _warm_cutoff(M, Y, n, X0)
+    if cutoff is None:
+        levels, counts = spectrum_top_count(apply, N, N - Y.shape[1], rng, dtype=dtype,
+                                            project=project)
     for attempt in range(1, attempts + 1):
-        U, used, a, degree, steps = _chebyshev_arpack(M, Y, n, tol, max_iter, rng, X0=X0,
-                                                      cutoff=cutoff, dtype=dtype)
-        total += used
+        if levels is not None:
+            j = int(np.searchsorted(counts, target * 2 ** (attempt - 1)))
+            a = float(levels[min(j, levels.size - 1)])
+        else:
+            a = cutoff
+        U, a, degree, steps = _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, a, X0=X0,
+                                                dtype=dtype)
         if U is not None:
             mu, U = _rayleigh_ritz(M, Y, U)
-            # Every pair found must lie above the cutoff: then the filter kept the order of
-            # the wanted end and these are the n largest eigenvalues of M. Below it, p(M) may
-            # have mixed in bulk eigenvalues whose filtered value is near 1.
             if mu[n - 1] >= a - 1e-8:
-                return mu, U, total, {"cutoff": a, "degree": degree, "attempts": attempt,
-                                      "lanczos_steps": int(steps)}
-        cutoff = max(-0.9, a - (1.0 - a))
-    return None, None, total, None
+                return mu, U, count[0], {"cutoff": a, "degree": degree, "attempts": attempt,
+                                         "lanczos_steps": int(steps)}
+        cutoff = max(-0.9, a - 0.5 * (1.0 - a))
+    return None, None, count[0], None
 
 
-def _rayleigh_ritz(M, Y, U):
+def _rayleigh_ritz(M, Y, U, *, cols: int = 16):
     """Float64 Rayleigh-Ritz of ``M`` on span(U) (Y projected out): ``(mu desc, U)``.
 
     After float32 Lanczos the span is right to float32 accuracy but the vectors of tightly
     clustered eigenvalues are mixed at that level; one float64 product block and a small
-    generalised eigenproblem sort them out."""
+    generalised eigenproblem sort them out. Done by blocks (``cols`` columns of the products,
+    ``_ROWS`` rows of the Gram sums) so that besides ``U`` and the float64 result only a few
+    columns exist in float64 at a time: at a million rows and 100 patterns the whole-matrix
+    version held four 800 MB copies. ``M Y = Y`` (the null space is invariant), so the
+    projected block's product is ``M U - Y C`` with ``C = Y^T U``."""
     from scipy.linalg import eigh as dense_generalized_eigh
 
-    Q = np.asarray(U, dtype=np.float64)
-    Q = Q - Y @ (Y.T @ Q)
-    MQ = M @ Q
-    H, G = Q.T @ MQ, Q.T @ Q
+    N, k = U.shape
+    Y = np.asarray(Y, dtype=np.float64)
+
+    def rows(a, b):
+        return U[a:b].astype(np.float64) - Y[a:b] @ C
+
+    C = np.zeros((Y.shape[1], k))
+    for a in range(0, N, _ROWS):
+        C += Y[a:a + _ROWS].T @ U[a:a + _ROWS].astype(np.float64)
+    H, G = np.zeros((k, k)), np.zeros((k, k))
+    for a in range(0, N, _ROWS):
+        Qa = rows(a, a + _ROWS)
+        G += Qa.T @ Qa
+    for j in range(0, k, cols):
+        Qj = U[:, j:j + cols].astype(np.float64) - Y @ C[:, j:j + cols]
+        MQj = M @ Qj
+        del Qj
+        for a in range(0, N, _ROWS):
+            H[:, j:j + cols] += rows(a, a + _ROWS).T @ MQj[a:a + _ROWS]
+        del MQj
     mu, V = dense_generalized_eigh((H + H.T) / 2, (G + G.T) / 2)
     mu, V = mu[::-1].copy(), np.ascontiguousarray(V[:, ::-1])
-    return mu, np.ascontiguousarray(Q @ V)
+    out = np.empty((N, k), dtype=np.float64)
+    for a in range(0, N, _ROWS):
+        out[a:a + _ROWS] = rows(a, a + _ROWS) @ V
+    return mu, out
 
 
 def _init_block(init, N, Y):
@@ -668,7 +767,7 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
         ``solver="chebyshev"``: eigenvalue of ``M = I - L`` below which the filter damps the
         spectrum (it must leave at least ``n`` eigenvalues above it; one too high is found
         out and lowered). Default: estimated by :func:`spectrum_top_count` so that about
-        ``2 n`` eigenvalues lie above it. A previous round's ``1 - eigenvalues[-1]``, lowered
+        ``4 n`` eigenvalues lie above it. A previous round's ``1 - eigenvalues[-1]``, lowered
         a little, is a good value.
 
     Returns
@@ -724,7 +823,7 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
             f"of {solver}", ConvergenceWarning, stacklevel=2)
         used = "eigh"
     n_iter = 1
-    filter_info = None
+    filter_info = res_done = None  # res_done: residuals a branch computed already
     X0 = _init_block(init, N, Y)
     if used == "eigh":
         mu, U = _dense_nontrivial(M, Y, n, dtype)
@@ -738,8 +837,21 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
             mu, U, n_iter = _arpack(M, Y, n, tol, max_iter, rng, dtype, X0)
     elif used == "chebyshev":
         mdtype = np.float32 if matvec_dtype is None else np.dtype(matvec_dtype)
-        mu, U, n_iter, info = _filtered_solve(M, Y, n, tol, max_iter, rng, X0, cutoff,
-                                              dtype=mdtype)
+        order = _locality_order(M)
+        if order is None:
+            mu, U, n_iter, info = _filtered_solve(M, Y, n, tol, max_iter, rng, X0, cutoff,
+                                                  dtype=mdtype)
+        else:  # solved in the renumbered graph, results put back in node order
+            Mo = sp.csr_matrix(M)[order][:, order].tocsr()
+            mu, U, n_iter, info = _filtered_solve(
+                Mo, Y[order], n, tol, max_iter, rng, None if X0 is None else X0[order],
+                cutoff, dtype=mdtype)
+            if info is not None:
+                res_done = _residuals(Mo, U, mu)
+                inverse = np.empty_like(order)
+                inverse[order] = np.arange(order.size)
+                U = U[inverse]
+            del Mo
         if info is None:
             warnings.warn(
                 f"chebyshev: every cutoff tried left fewer than {n} eigenvalues above it; "
@@ -776,8 +888,8 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
             n_iter += more
             used = "arpack"
     U = np.asarray(U)
-    canonical_sign(U)
-    res = _residuals(M, U, mu)
+    canonical_sign(U)  # in node order: ties go to the first node
+    res = _residuals(M, U, mu) if res_done is None else res_done
     limit = max(1e-3, 100 * float(tol))
     if (res > limit).any():
         warnings.warn(

@@ -151,6 +151,7 @@ class RowBlock:
         self.n_blocks = int(n_blocks)
         self.dtype = np.dtype(dtype)
         self._parts: list[dict] = []  # loaded shards, before placement
+        self._kept: list[dict] = []   # placement pieces this block keeps (not sent)
         self.F = None        # (n, d) float32 unit rows, owned after placement
         self.orig = None     # (n,) int64 input row numbers
         self.weight = None   # (n,) float64 or None
@@ -169,8 +170,10 @@ class RowBlock:
         for j, p in enumerate(payloads):
             if p is None or j == self.index:
                 continue
-            items = p.values() if isinstance(p, dict) else (p if isinstance(p, tuple) else (p,))
-            total += sum(int(getattr(a, "nbytes", 0)) for a in items)
+            for piece in (p if isinstance(p, list) else [p]):
+                items = (piece.values() if isinstance(piece, dict)
+                         else (piece if isinstance(piece, tuple) else (piece,)))
+                total += sum(int(getattr(a, "nbytes", 0)) for a in items)
         self.sent_bytes[stage] = self.sent_bytes.get(stage, 0) + total
         return payloads
 
@@ -293,42 +296,58 @@ class RowBlock:
         return counts
 
     def place_send(self, cell_owner: np.ndarray) -> list:
-        """Rows addressed to the block owning their cell (features, orig, weight)."""
+        """Rows addressed to the block owning their cell, as lists of per-shard pieces
+        ``{"F", "orig", "w"}`` (None for a block that gets nothing).
+
+        Memory: each loaded shard is split and freed before the next is touched (no second
+        full copy of the block's rows), and the pieces addressed to this block stay here
+        (``None`` in their place): only the rows that move go through the object store.
+        """
         parts = self._parts
         self._parts = []
-        out = [None] * self.n_blocks
-        for j in range(self.n_blocks):
-            sel = [(p, cell_owner[p["cell"]] == j) for p in parts]
-            if not any(m.any() for _, m in sel):
-                continue
-            out[j] = {"F": np.concatenate([p["F"][m] for p, m in sel]),
-                      "orig": np.concatenate([p["orig"][m] for p, m in sel]),
-                      "w": None if parts[0]["w"] is None
-                      else np.concatenate([p["w"][m] for p, m in sel])}
+        out: list = [[] for _ in range(self.n_blocks)]
+        while parts:
+            p = parts.pop(0)
+            dest = cell_owner[p["cell"]]
+            for j in np.unique(dest):
+                m = dest == j
+                out[int(j)].append({"F": p["F"][m], "orig": p["orig"][m],
+                                    "w": None if p["w"] is None else p["w"][m]})
+            del p, dest
+        self._kept = out[self.index]
+        out = [(o or None) for o in out]
+        out[self.index] = None
         return self._account("placement", out)
 
     def place_recv(self, payloads: list) -> int:
-        got = [p for p in payloads if p is not None]
-        if not got:
+        pieces = [q for p in payloads if p is not None for q in p]
+        pieces += self._kept
+        self._kept = []
+        if not pieces:
             d = self._d
             self.F, self.orig = np.zeros((0, d), np.float32), np.zeros(0, np.int64)
             self.weight = None
             return 0
-        orig = np.concatenate([p["orig"] for p in got])
+        orig = np.concatenate([q["orig"] for q in pieces])
         order = np.argsort(orig, kind="stable")
         self.orig = orig[order]
-        F = np.empty((orig.size, got[0]["F"].shape[1]), dtype=np.float32)
-        start = 0
-        # scatter each payload into place: no second full-size copy of the features
+        F = np.empty((orig.size, pieces[0]["F"].shape[1]), dtype=np.float32)
+        weighted = pieces[0]["w"] is not None
+        w = np.empty(orig.size, np.float64) if weighted else None
+        # scatter each piece into place and let it go: no second full-size copy
         inv = np.empty_like(order)
         inv[order] = np.arange(order.size)
-        for p in got:
-            k = p["orig"].size
-            F[inv[start:start + k]] = p["F"]
+        start = 0
+        while pieces:
+            q = pieces.pop(0)
+            k = q["orig"].size
+            F[inv[start:start + k]] = q["F"]
+            if weighted:
+                w[inv[start:start + k]] = q["w"]
             start += k
+            del q
         self.F = F
-        self.weight = (None if got[0]["w"] is None
-                       else np.concatenate([p["w"] for p in got])[order])
+        self.weight = w
         return int(orig.size)
 
     def set_offsets(self, offsets) -> None:

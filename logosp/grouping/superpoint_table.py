@@ -276,16 +276,28 @@ def group_superpoints(method: str, features: np.ndarray, g, sample_weight=None):
     info : dict
         ``method`` and, for the GFT paths, ``n_patterns``, ``captured_energy``, ``timings``.
     """
+    return _fit_grouping(method, features, g, sample_weight)[:3]
+
+
+def _fit_grouping(method, features, g, sample_weight=None, init_eigenvectors=None):
+    """:func:`group_superpoints`, plus the fitted estimator (None for K-means)."""
     if method == "kmeans":
         labels, cent = kmeans_centroids(features, g.n_classes, random_state=g.random_state,
                                         n_init=g.n_init, sample_weight=sample_weight)
-        return labels, cent, {"method": "kmeans"}
+        return labels, cent, {"method": "kmeans"}, None
     est = make_grouper(method, g)
-    labels = np.asarray(est.fit_predict(features), np.int64)
+    labels = np.asarray(est.fit_predict(features, init_eigenvectors=init_eigenvectors),
+                        np.int64)
     info = {"method": method, "n_patterns": int(est.n_patterns_),
             "captured_energy": float(est.captured_energy_),
-            "timings": {k: round(float(v), 3) for k, v in est.timings_.items()}}
-    return labels, np.asarray(est.cluster_centers_, np.float32), info
+            "timings": {k: round(float(v), 3) for k, v in est.timings_.items()},
+            "solver": est.solver_, "n_iter": int(est.n_iter_)}
+    if est.solver_info_ is not None:
+        info["solver_info"] = {k: (round(v, 6) if isinstance(v, float) else v)
+                               for k, v in est.solver_info_.items()}
+    if init_eigenvectors is not None:
+        info["warm_start"] = True
+    return labels, np.asarray(est.cluster_centers_, np.float32), info, est
 
 
 class SuperpointGrouping:
@@ -312,6 +324,8 @@ class SuperpointGrouping:
     ----------
     n_rows : int
         Rows added so far.
+    eigenvectors : ndarray of shape (n_rows, k), float32, or None
+        After :meth:`group` on the sparse path: its patterns (the next round's warm start).
 
     Examples
     --------
@@ -335,6 +349,7 @@ class SuperpointGrouping:
         self.method = method
         self.g = g
         self.n_rows = 0
+        self.eigenvectors = None
         self._blocks: list = []
 
     def add(self, features: np.ndarray) -> None:
@@ -352,16 +367,42 @@ class SuperpointGrouping:
         self._blocks.append(features)
         self.n_rows += int(features.shape[0])
 
-    def group(self):
+    @property
+    def supports_warm_start(self) -> bool:
+        """Whether :meth:`group` takes ``init_eigenvectors`` and sets :attr:`eigenvectors`
+        (the sparse path)."""
+        return self.method == "sparse"
+
+    def group(self, init_eigenvectors=None):
         """Group every row added, in order.
+
+        Parameters
+        ----------
+        init_eigenvectors : ndarray of shape (n_rows, k), optional
+            Warm start of the sparse path's eigensolver (``GFTGrouper.fit``'s argument):
+            the previous round's patterns carried over to these rows.
 
         Returns
         -------
         labels : ndarray of shape (n_rows,), int64
         centroids : ndarray of shape (n_classes, D), float32, unit rows
         info : dict
-            As :func:`group_superpoints`.
+            As :func:`group_superpoints`, with the eigensolver's ``solver``, ``n_iter`` and
+            ``solver_info`` on the GFT paths.
+
+        After a sparse fit, :attr:`eigenvectors` holds its patterns on all ``n_rows`` rows
+        (float32; zero on rows outside a subsampled graph), for the next round's warm start.
         """
+        if init_eigenvectors is not None and not self.supports_warm_start:
+            raise ConfigError(f"grouper {self.method!r}: init_eigenvectors is only used by the "
+                              "sparse path")
         features = stack_superpoint_features(self._blocks)
         self._blocks = []
-        return group_superpoints(self.method, features, self.g)
+        labels, centroids, info, est = _fit_grouping(self.method, features, self.g,
+                                                     init_eigenvectors=init_eigenvectors)
+        self.eigenvectors = None
+        if self.method == "sparse" and est.eigenvectors_ is not None:
+            U = np.zeros((features.shape[0], est.eigenvectors_.shape[1]), np.float32)
+            U[est.graph_indices_] = est.eigenvectors_
+            self.eigenvectors = U
+        return labels, centroids, info

@@ -14,6 +14,7 @@ ids, so that where the features are grouped (this process, or Ray workers with
 from __future__ import annotations
 
 import json
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +23,7 @@ from logosp.data.store import SceneStore
 from logosp.evaluation import segmentation_metrics
 from logosp.exceptions import InputError
 from logosp.grouping.superpoint_table import pool_superpoint_features
+from logosp.grouping.warm_start import transfer_eigenvectors
 from logosp.models.checkpoint import latest_checkpoint, load_checkpoint
 from logosp.models.network import point_features
 from logosp.superpoints import grow_superpoints
@@ -88,8 +90,11 @@ def _grown_superpoints(spec: TrainSpec, store: SceneStore, model, r: int, st: di
         Per scene, its superpoint count.
     point_ids : list of ndarray, int64
         Per scene, each point's superpoint id (``-1`` for none).
+    rows0 : list of ndarray, int64
+        Per scene, the grouping row of each initial superpoint (:func:`_initial_rows`).
     """
-    kept, n_superpoints, point_ids = [], [], []
+    kept, n_superpoints, point_ids, rows0 = [], [], [], []
+    row = 0
     for n in spec.names:
         s = store.load(n, frames=False)
         if model is not None:
@@ -106,10 +111,26 @@ def _grown_superpoints(spec: TrainSpec, store: SceneStore, model, r: int, st: di
         pooled, counts, _ = pool_superpoint_features(ids, feats, mask)
         keep = np.flatnonzero(counts > 0).astype(np.int64)
         grouping.add(pooled[keep])
+        rows0.append(_initial_rows(ids0, ids, keep, row))
+        row += keep.size
         kept.append(keep)
         n_superpoints.append(int(pooled.shape[0]))
         point_ids.append(ids)
-    return kept, n_superpoints, point_ids
+    return kept, n_superpoints, point_ids, rows0
+
+
+def _initial_rows(ids0, ids, keep, offset) -> np.ndarray:
+    """Per initial superpoint of a scene, the grouping row of the grown superpoint holding it
+    (``-1``: none, or no feature). Grown superpoints are unions of initial ones, so this maps
+    one round's rows to the next's through the initial superpoints, which every round shares
+    (the warm start's :func:`~logosp.grouping.transfer_eigenvectors`)."""
+    n0 = int(ids0.max()) + 1 if ids0.size and ids0.max() >= 0 else 0
+    row_of = np.full(int(ids.max()) + 1 if ids.size and ids.max() >= 0 else 0, -1, np.int64)
+    row_of[keep] = offset + np.arange(keep.size)
+    out = np.full(n0, -1, np.int64)
+    both = (ids0 >= 0) & (ids >= 0)
+    out[ids0[both]] = row_of[ids[both]]
+    return out
 
 
 def _point_labels(sp_labels, kept, n_superpoints, point_ids) -> tuple:
@@ -137,6 +158,43 @@ def _label_metrics(spec: TrainSpec, store: SceneStore, labels: list, n_classes: 
             "labelled_share": float((pred >= 0).mean())}
 
 
+def patterns_path(run_dir, r: int) -> Path:
+    """``run_dir/patterns_r{r}.npz``: round ``r``'s grouping patterns, for round ``r + 1``'s
+    warm start."""
+    return Path(run_dir) / f"patterns_r{r}.npz"
+
+
+def _save_patterns(spec: TrainSpec, r: int, rows0: list, eigenvectors: np.ndarray) -> None:
+    """Round ``r``'s patterns (S x k float32) and each initial superpoint's row, atomically."""
+    with atomic_path(patterns_path(spec.run_dir, r)) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, names=np.array(list(spec.names)),
+                     counts=np.array([x.size for x in rows0], np.int64),
+                     rows=np.concatenate(rows0).astype(np.int64),
+                     eigenvectors=np.asarray(eigenvectors, np.float32))
+
+
+def _carried_patterns(spec: TrainSpec, r: int, rows0: list, n_rows: int):
+    """The previous round's patterns on this round's rows (None: round 0, no file, or a file
+    of other scenes or superpoints, e.g. from a run before warm starts)."""
+    path = patterns_path(spec.run_dir, r - 1)
+    if r == 0 or not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            names, counts = [str(x) for x in z["names"]], z["counts"]
+            prev_rows, U = z["rows"], z["eigenvectors"]
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
+        raise InputError(f"{path}: unreadable warm-start patterns ({exc}); delete the file "
+                         f"to start round {r}'s eigensolver cold") from exc
+    cur = np.concatenate(rows0).astype(np.int64)
+    if names != list(spec.names) or list(counts) != [x.size for x in rows0] \
+            or prev_rows.shape != cur.shape or U.ndim != 2 \
+            or (prev_rows.size and prev_rows.max() >= U.shape[0]):
+        return None
+    return transfer_eigenvectors(U, prev_rows, cur, n_rows)
+
+
 def make_pseudo_labels(spec: TrainSpec, r: int, *, evaluate: bool = True) -> dict:
     """Pseudo-labels of round ``r`` from the latest checkpoint (or, without distillation and
     before any training, from the projected 2D features); written to ``pseudo_r{r}.npz``.
@@ -155,8 +213,15 @@ def make_pseudo_labels(spec: TrainSpec, r: int, *, evaluate: bool = True) -> dic
     st = pseudo_label_settings(spec.cfg, r)
     grouping = superpoint_grouping(spec)
     model = _latest_network(spec, r)
-    kept, n_superpoints, point_ids = _grown_superpoints(spec, store, model, r, st, grouping)
-    sp_labels, centroids, ginfo = grouping.group()
+    kept, n_superpoints, point_ids, rows0 = _grown_superpoints(spec, store, model, r, st,
+                                                               grouping)
+    warm = bool(spec.cfg.grouper.warm_start) and getattr(grouping, "supports_warm_start",
+                                                          False)
+    init = _carried_patterns(spec, r, rows0, grouping.n_rows) if warm else None
+    sp_labels, centroids, ginfo = (grouping.group() if init is None else
+                                   grouping.group(init_eigenvectors=init))
+    if warm and getattr(grouping, "eigenvectors", None) is not None:
+        _save_patterns(spec, r, rows0, grouping.eigenvectors)
     labels, offsets = _point_labels(sp_labels, kept, n_superpoints, point_ids)
     info = {"round": r, "n_superpoints_per_scene": st["n_superpoints"],
             "n_superpoints": int(sum(k.size for k in kept)), "grouping": ginfo}

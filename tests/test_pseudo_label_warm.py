@@ -1,0 +1,78 @@
+"""Warm starts across segmentation rounds: round r's patterns, carried over to round r + 1's
+grown superpoints, start its eigensolver (``grouper.warm_start``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from sklearn.metrics import adjusted_rand_score
+
+from logosp.config import apply_overrides, get_preset
+from logosp.exceptions import InputError
+from logosp.training.pseudo_labels import (
+    load_pseudo_labels,
+    make_pseudo_labels,
+    patterns_path,
+)
+from logosp.training.spec import TrainSpec
+
+NAMES = ("room_0000", "room_0001", "room_0002")
+
+pytestmark = pytest.mark.filterwarnings("ignore::logosp.exceptions.ConvergenceWarning")
+
+
+def _spec(store, run_dir, *over):
+    # ~100 superpoints grown to fewer in round 1; few patterns so that the partial
+    # eigensolver (not the small-problem dense solve) runs on graphs this small
+    cfg = apply_overrides(get_preset("demo"), ["grouper.n_groups=6", "grouper.n_patterns=8",
+                                               *over])
+    return TrainSpec(cfg=cfg, store=str(store), names=NAMES, run_dir=str(run_dir),
+                     grouper="sparse", distill=False)
+
+
+def test_round_two_starts_from_round_one_patterns(tiny_demo_store, tmp_path):
+    warm = _spec(tiny_demo_store, tmp_path / "warm")
+    first = make_pseudo_labels(warm, 0, evaluate=False)
+    assert "warm_start" not in first["grouping"]  # nothing to start from
+    with np.load(patterns_path(warm.run_dir, 0)) as z:
+        assert z["eigenvectors"].shape == (first["n_superpoints"], 8)
+        assert z["eigenvectors"].dtype == np.float32
+        assert z["rows"].max() == first["n_superpoints"] - 1
+    second = make_pseudo_labels(warm, 1, evaluate=False)
+    assert second["grouping"]["warm_start"] is True
+    assert second["grouping"]["solver"] == "chebyshev"
+    # the filter took its cutoff from the carried patterns: the first attempt held
+    assert second["grouping"]["solver_info"]["attempts"] == 1
+    assert second["n_superpoints"] < first["n_superpoints"]  # the superpoints grew
+
+    cold = _spec(tiny_demo_store, tmp_path / "cold", "grouper.warm_start=false")
+    make_pseudo_labels(cold, 0, evaluate=False)
+    assert not patterns_path(cold.run_dir, 0).exists()
+    again = make_pseudo_labels(cold, 1, evaluate=False)
+    assert "warm_start" not in again["grouping"]
+    got = np.concatenate([load_pseudo_labels(warm.run_dir, 1)[0][n] for n in NAMES])
+    ref = np.concatenate([load_pseudo_labels(cold.run_dir, 1)[0][n] for n in NAMES])
+    keep = ref >= 0
+    assert keep.mean() > 0.5
+    assert adjusted_rand_score(ref[keep], got[keep]) >= 0.99
+
+
+def test_unreadable_patterns_file_is_named(tiny_demo_store, tmp_path):
+    spec = _spec(tiny_demo_store, tmp_path / "run")
+    make_pseudo_labels(spec, 0, evaluate=False)
+    path = patterns_path(spec.run_dir, 0)
+    path.write_bytes(path.read_bytes()[:100])  # cut short
+    with pytest.raises(InputError, match="patterns_r0.npz"):
+        make_pseudo_labels(spec, 1, evaluate=False)
+
+
+def test_patterns_of_other_scenes_are_not_used(tiny_demo_store, tmp_path):
+    spec = _spec(tiny_demo_store, tmp_path / "run")
+    make_pseudo_labels(spec, 0, evaluate=False)
+    with np.load(patterns_path(spec.run_dir, 0)) as z:
+        data = dict(z)
+    data["names"] = np.array(["elsewhere"] * len(NAMES))
+    with open(patterns_path(spec.run_dir, 0), "wb") as fh:
+        np.savez(fh, **data)
+    info = make_pseudo_labels(spec, 1, evaluate=False)
+    assert "warm_start" not in info["grouping"]
