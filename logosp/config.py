@@ -196,8 +196,11 @@ class GrouperConfig:
     #: Segmentation rounds after the first start the sparse path's eigensolver from the
     #: previous round's patterns, carried over to the grown superpoints
     #: (:func:`~logosp.grouping.transfer_eigenvectors`; the filter's cutoff then comes from
-    #: them). The labels agree with a cold start to the solver's tolerance.
-    warm_start: bool = True
+    #: them; each round's patterns are kept as ``patterns_r{r}.npz`` in the run folder). The
+    #: labels agree with a cold start to the solver's tolerance. Off by default: measured no
+    #: faster than a cold start, on the demo's rounds or on a drifting 100,000-row mixture
+    #: (benchmarks/README.md, "Warm starts across rounds").
+    warm_start: bool = False
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ def _spec(store, run_dir, *over):
 
 
 def test_round_two_starts_from_round_one_patterns(tiny_demo_store, tmp_path):
-    warm = _spec(tiny_demo_store, tmp_path / "warm")
+    warm = _spec(tiny_demo_store, tmp_path / "warm", "grouper.warm_start=true")
     first = make_pseudo_labels(warm, 0, evaluate=False)
     assert "warm_start" not in first["grouping"]  # nothing to start from
     with np.load(patterns_path(warm.run_dir, 0)) as z:
@@ -45,7 +45,7 @@ def test_round_two_starts_from_round_one_patterns(tiny_demo_store, tmp_path):
     assert second["grouping"]["solver_info"]["attempts"] == 1
     assert second["n_superpoints"] < first["n_superpoints"]  # the superpoints grew
 
-    cold = _spec(tiny_demo_store, tmp_path / "cold", "grouper.warm_start=false")
+    cold = _spec(tiny_demo_store, tmp_path / "cold")  # the default: cold starts
     make_pseudo_labels(cold, 0, evaluate=False)
     assert not patterns_path(cold.run_dir, 0).exists()
     again = make_pseudo_labels(cold, 1, evaluate=False)
@@ -58,7 +58,7 @@ def test_round_two_starts_from_round_one_patterns(tiny_demo_store, tmp_path):
 
 
 def test_unreadable_patterns_file_is_named(tiny_demo_store, tmp_path):
-    spec = _spec(tiny_demo_store, tmp_path / "run")
+    spec = _spec(tiny_demo_store, tmp_path / "run", "grouper.warm_start=true")
     make_pseudo_labels(spec, 0, evaluate=False)
     path = patterns_path(spec.run_dir, 0)
     path.write_bytes(path.read_bytes()[:100])  # cut short
@@ -67,7 +67,7 @@ def test_unreadable_patterns_file_is_named(tiny_demo_store, tmp_path):
 
 
 def test_patterns_of_other_scenes_are_not_used(tiny_demo_store, tmp_path):
-    spec = _spec(tiny_demo_store, tmp_path / "run")
+    spec = _spec(tiny_demo_store, tmp_path / "run", "grouper.warm_start=true")
     make_pseudo_labels(spec, 0, evaluate=False)
     with np.load(patterns_path(spec.run_dir, 0)) as z:
         data = dict(z)
