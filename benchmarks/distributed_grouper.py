@@ -5,7 +5,10 @@ features).
 Workload: ``make_unit_mixture(n, 384, 20, noise=0.15)`` as ``benchmarks/grouper.py``, written
 once as 16 ``.npy`` shards that the workers read memory-mapped (the single-process run loads
 them into one array). Both paths: the ``"sparse"`` preset's parameters (10-NN, IVF on PCA-32
-beyond 50,000 rows, 50 patterns, amplitude weighting, tol 1e-4, n_init 10).
+beyond 50,000 rows, ``n_patterns="auto"``: 100 patterns for 50 groups, amplitude weighting,
+tol 1e-4, n_init 10). (Until 2026-12-18 the distributed grouper's own ``"auto"`` was 50
+patterns, so the runs recorded before that compared 100 patterns in one process with 50 on
+the workers.)
 
 Cases (``--case``):
 

@@ -265,7 +265,8 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
     dtype, n_init, tol, max_iter, random_state, verbose
         As :class:`~logosp.grouping.GFTGrouper` with ``affinity="knn"``. ``index``: ``"auto"``
         (exact up to ``exact_max`` rows, IVF beyond), ``"exact"``, ``"flat"`` (exact) or
-        ``"ivf"``. ``n_patterns``: an int or ``"auto"`` (``max(n_groups, 2 n_classes)``).
+        ``"ivf"``. ``n_patterns``: an int or ``"auto"`` (:func:`~logosp.grouping.auto_n_patterns` of
+        the rows, as ``GFTGrouper``).
         ``tol``: residual norm of every wanted eigenpair; ``max_iter``: outer eigensolver
         iterations (default 100).
     num_workers : int, default=2
@@ -395,16 +396,14 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             self._validate_params()
         except InvalidParameterError as exc:
             raise GrouperParameterError(str(exc)) from exc
-        n_patterns = self.n_patterns
-        if n_patterns == "auto":
-            n_patterns = max(self.n_groups, 2 * self.n_classes)
-        if self.n_groups > n_patterns:
+        n_patterns = self.n_patterns  # "auto": resolved once the workers know S
+        if n_patterns != "auto" and self.n_groups > n_patterns:
             raise GrouperParameterError(
                 f"n_groups={self.n_groups} is larger than n_patterns={n_patterns}: K-means "
                 "cannot make more groups than there are patterns; lower n_groups or raise "
                 "n_patterns")
         weighting = "amplitude" if self.pattern_weighting == "auto" else self.pattern_weighting
-        return int(n_patterns), weighting
+        return (n_patterns if n_patterns == "auto" else int(n_patterns)), weighting
 
     # ------------------------------------------------------------------------------ fitting
     def fit(self, shards, y=None, sample_weight=None):

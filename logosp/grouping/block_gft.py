@@ -45,6 +45,7 @@ import numpy as np
 
 from logosp.exceptions import ConvergenceWarning, InputError
 from logosp.grouping.block_eigen import block_canonical_sign, chebyshev_eigenpairs
+from logosp.grouping.gft import auto_n_patterns
 from logosp.grouping.kmeans import kmeans
 from logosp.utils import derive_seed
 
@@ -151,7 +152,7 @@ def _contiguous_map(mass: np.ndarray) -> np.ndarray:
 
 
 def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: int,
-               n_neighbors: int, gamma: float, n_patterns: int, pattern_weighting: str,
+               n_neighbors: int, gamma: float, n_patterns, pattern_weighting: str,
                index: str = "auto", reduce_dim="auto", n_candidates: int | None = None,
                nprobe: int = 8, exact_max: int = 50_000, n_init: int = 10, tol: float = 1e-6,
                max_iter: int | None = None, random_state: int = 0,
@@ -170,7 +171,8 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
         Width of every shard.
     n_classes, n_groups, n_neighbors, gamma, pattern_weighting, index, reduce_dim, n_init,
     tol, max_iter
-        As :class:`~logosp.grouping.GFTGrouper` (``gamma`` a number, ``n_patterns`` an int,
+        As :class:`~logosp.grouping.GFTGrouper` (``gamma`` a number, ``n_patterns`` an int
+        or ``"auto"`` (:func:`~logosp.grouping.auto_n_patterns` of the rows),
         ``pattern_weighting`` ``"mean"`` or ``"amplitude"``, ``index`` ``"auto"``, ``"exact"``,
         ``"flat"`` (= exact) or ``"ivf"``).
     n_candidates, nprobe, exact_max
@@ -220,6 +222,8 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
     if n_neighbors >= S:
         raise InputError(
             f"n_neighbors={n_neighbors} must be smaller than the number of graph rows ({S})")
+    if n_patterns == "auto":  # GFTGrouper's rule, now that S is known
+        n_patterns = auto_n_patterns(n_groups, S)
     if n_patterns > S - 1:
         raise InputError(
             f"n_patterns={n_patterns} exceeds the {S - 1} nontrivial patterns of a {S}-node "

@@ -431,6 +431,17 @@ def _product_into(B, x, out):
     out[...] = B @ x
 
 
+_POOLS: dict = {}  # threads -> the executor of the filter's products, made once
+
+
+def _product_pool(threads: int):
+    from concurrent.futures import ThreadPoolExecutor
+
+    if threads not in _POOLS:
+        _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="logosp-spmv")
+    return _POOLS[threads]
+
+
 def _filter_operators(M, Y, dtype):
     """``(apply, project, counter)`` for the filter: ``apply(x) = M x`` (scipy CSR products
     in ``dtype``), ``project(x)`` = ``x`` with its components along ``Y`` removed, and
@@ -454,15 +465,15 @@ def _filter_operators(M, Y, dtype):
     if threads > 1:
         # scipy's CSR product releases the GIL: row blocks on threads (1.9x on 2 cores at
         # a million rows), between ARPACK's own BLAS calls, never during them.
-        from concurrent.futures import ThreadPoolExecutor
-
-        bounds = np.linspace(0, Ms.shape[0], threads + 1).astype(int)
+        n_rows = Ms.shape[0]
+        bounds = np.linspace(0, n_rows, threads + 1).astype(int)
         blocks = [Ms[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
-        pool = ThreadPoolExecutor(threads)
+        del Ms  # the row blocks are copies: keep one
+        pool = _product_pool(threads)
 
         def apply(x):
             count[0] += 1 if x.ndim == 1 else x.shape[1]
-            out = np.empty((Ms.shape[0],) + x.shape[1:], dtype=np.result_type(Ms, x))
+            out = np.empty((n_rows,) + x.shape[1:], dtype=np.result_type(blocks[0], x))
             futures = [pool.submit(_product_into, B, x, out[a:b])
                        for B, a, b in zip(blocks, bounds[:-1], bounds[1:])]
             for f in futures:
