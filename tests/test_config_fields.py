@@ -69,7 +69,7 @@ PROBES = {
                 "n_neighbors": (7, _grouping), "energy": (0.9, _grouping),
                 "n_patterns": (60, _grouping), "dtype": ("float32", _grouping),
                 "max_graph_size": (1000, _grouping), "n_init": (3, _grouping),
-                "random_state": (5, _grouping)},
+                "random_state": (5, _grouping), "warm_start": (True, _training)},
     "network": {"voxel_size": (0.1, _training), "input": ("xyz", _training),
                 "poly_power": (0.5, _training)},
     "distill": {"epochs": (5, _training), "batch_size": (2, _training), "lr": (1e-2, _training)},

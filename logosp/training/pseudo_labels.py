@@ -54,10 +54,12 @@ def load_pseudo_labels(run_dir, r: int) -> tuple:
 def pseudo_label_settings(cfg, r: int) -> dict:
     """Everything round ``r``'s pseudo-labels read from the config (besides ``cfg.grouper``,
     which goes to the round's superpoint grouping as it is): ``n_superpoints``
-    per scene, ``grow``, the network's ``voxel_size`` and ``input_mode``, ``n_classes``."""
+    per scene, ``grow``, the network's ``voxel_size`` and ``input_mode``, ``n_classes``,
+    ``warm_start`` (the eigensolver starts from round ``r - 1``'s patterns)."""
     return {"n_superpoints": round_schedule(cfg)[r][0], "grow": bool(cfg.growing.grow),
             "voxel_size": cfg.network.voxel_size, "input_mode": cfg.network.input,
-            "n_classes": cfg.grouper.n_classes, "seed": cfg.seed}
+            "n_classes": cfg.grouper.n_classes, "seed": cfg.seed,
+            "warm_start": bool(cfg.grouper.warm_start)}
 
 
 def _latest_network(spec: TrainSpec, r: int):
@@ -215,8 +217,7 @@ def make_pseudo_labels(spec: TrainSpec, r: int, *, evaluate: bool = True) -> dic
     model = _latest_network(spec, r)
     kept, n_superpoints, point_ids, rows0 = _grown_superpoints(spec, store, model, r, st,
                                                                grouping)
-    warm = bool(spec.cfg.grouper.warm_start) and getattr(grouping, "supports_warm_start",
-                                                          False)
+    warm = st["warm_start"] and getattr(grouping, "supports_warm_start", False)
     init = _carried_patterns(spec, r, rows0, grouping.n_rows) if warm else None
     sp_labels, centroids, ginfo = (grouping.group() if init is None else
                                    grouping.group(init_eigenvectors=init))
