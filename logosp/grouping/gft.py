@@ -232,8 +232,8 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
     solver : {"auto", "eigh", "arpack", "chebyshev", "lobpcg", "block_lanczos"}, default="auto"
         ``"auto"``: ``"eigh"`` for dense affinities, ``"chebyshev"`` for kNN ones.
         ``"chebyshev"``: ARPACK on a Chebyshev filter of the graph that damps the unwanted
-        frequencies (float32 products, float64 Rayleigh-Ritz; 2.5x faster than plain ARPACK
-        at 100,000 rows and closer to its tol-1e-6 patterns, benchmarks/README.md).
+        frequencies (float32 products, float64 Rayleigh-Ritz; at 100,000 rows 3.7x faster
+        than plain ARPACK and closer to its tol-1e-6 patterns, benchmarks/README.md).
         ``"block_lanczos"``: thick-restarted block Lanczos (float32 products, float64
         Rayleigh-Ritz), the solver that makes use of ``fit(..., init_eigenvectors=...)``.
         See :mod:`logosp.grouping.eigensolvers` for the fallbacks.

@@ -127,7 +127,8 @@ def _initial_rows(ids0, ids, keep, offset) -> np.ndarray:
     one round's rows to the next's through the initial superpoints, which every round shares
     (the warm start's :func:`~logosp.grouping.transfer_eigenvectors`)."""
     n0 = int(ids0.max()) + 1 if ids0.size and ids0.max() >= 0 else 0
-    row_of = np.full(int(ids.max()) + 1 if ids.size and ids.max() >= 0 else 0, -1, np.int64)
+    size = max(int(ids.max()) + 1 if ids.size else 0, int(keep.max()) + 1 if keep.size else 0)
+    row_of = np.full(size, -1, np.int64)
     row_of[keep] = offset + np.arange(keep.size)
     out = np.full(n0, -1, np.int64)
     both = (ids0 >= 0) & (ids >= 0)
