@@ -76,3 +76,23 @@ def test_patterns_of_other_scenes_are_not_used(tiny_demo_store, tmp_path):
         np.savez(fh, **data)
     info = make_pseudo_labels(spec, 1, evaluate=False)
     assert "warm_start" not in info["grouping"]
+
+
+def test_cold_runs_keep_the_hash_of_runs_made_before_warm_starts(tiny_demo_store, tmp_path):
+    """A run made before ``grouper.warm_start`` existed resumes (same training hash) when the
+    option is left off; turning it on is a different training."""
+    import dataclasses
+
+    from logosp.config import config_to_dict
+    from logosp.models.checkpoint import config_hash
+    from logosp.training.spec import training_hash
+
+    spec = _spec(tiny_demo_store, tmp_path / "run")
+    old_cfg = config_to_dict(spec.cfg)
+    del old_cfg["grouper"]["warm_start"]
+    old = config_hash({"cfg": old_cfg, "names": list(spec.names), "grouper": spec.grouper,
+                       "distill": spec.distill, "planes": list(spec.model_planes)})
+    assert training_hash(spec) == old
+    warm = dataclasses.replace(spec, cfg=_spec(tiny_demo_store, tmp_path / "w",
+                                               "grouper.warm_start=true").cfg)
+    assert training_hash(warm) != old

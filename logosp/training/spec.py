@@ -65,7 +65,10 @@ def superpoint_grouping(spec: TrainSpec):
 def training_hash(spec: TrainSpec) -> str:
     """Hash of everything that changes what training computes (a checkpoint from another
     spec is refused)."""
-    key = {"cfg": config_to_dict(spec.cfg), "names": list(spec.names),
+    cfg = config_to_dict(spec.cfg)
+    if not cfg["grouper"].get("warm_start", False):  # keeps the hashes of earlier runs
+        cfg["grouper"].pop("warm_start", None)
+    key = {"cfg": cfg, "names": list(spec.names),
            "grouper": spec.grouper, "distill": spec.distill, "planes": list(spec.model_planes)}
     if spec.init_features != "projected":  # keeps the hashes of earlier runs
         key["init_features"] = spec.init_features
