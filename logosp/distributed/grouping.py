@@ -18,6 +18,7 @@ import numpy as np
 from logosp.distributed.gft import DistributedGFTGrouper
 from logosp.exceptions import ConfigError, InputError
 from logosp.grouping import auto_n_patterns
+from logosp.grouping.superpoint_table import check_superpoint_block
 
 __all__ = ["DistributedSuperpointGrouping", "make_distributed_grouper"]
 
@@ -143,10 +144,7 @@ class DistributedSuperpointGrouping:
         features : ndarray of shape (m, D), float32, unit rows
             May have no rows (a scene whose superpoints have no feature).
         """
-        features = np.asarray(features, dtype=np.float32)
-        if features.ndim != 2:
-            raise InputError(f"features: expected a 2-D (m, D) block, got shape "
-                             f"{features.shape}")
+        features = check_superpoint_block(features)
         if features.shape[0] == 0:
             return
         if self._width is None:

@@ -226,6 +226,13 @@ def _arpack(M, Y, n, tol, max_iter, rng, dtype, X0=None):
     return mu[order].astype(np.float64), np.ascontiguousarray(U[:, order]), count[0]
 
 
+def _arpack_fallback(message, M, Y, n, tol, max_iter, rng, dtype, X0):
+    """A solver's ConvergenceWarning (at the caller of :func:`laplacian_eigenpairs`), then
+    ARPACK from ``X0``: ``(mu, U, operator applications)``."""
+    warnings.warn(message, ConvergenceWarning, stacklevel=3)
+    return _arpack(M, Y, n, tol, max_iter, rng, dtype, X0)
+
+
 def _amg_preconditioner(L):
     try:
         from pyamg import smoothed_aggregation_solver
@@ -864,10 +871,9 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
                 U = U[inverse]
             del Mo
         if info is None:
-            warnings.warn(
+            mu, U, more = _arpack_fallback(
                 f"chebyshev: every cutoff tried left fewer than {n} eigenvalues above it; "
-                "solved with ARPACK instead", ConvergenceWarning, stacklevel=2)
-            mu, U, more = _arpack(M, Y, n, tol, max_iter, rng, dtype, X0)
+                "solved with ARPACK instead", M, Y, n, tol, max_iter, rng, dtype, X0)
             n_iter += more
             used = "arpack"
         else:
@@ -877,11 +883,10 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
         mu, U, n_iter, _, res = _block_lanczos(M, Y, n, tol, max_iter, rng, mdtype, X0=X0)
         U = U.astype(dtype, copy=False)
         if not np.all(res <= tol):
-            warnings.warn(
+            mu, U, more = _arpack_fallback(
                 f"block_lanczos did not reach tol={tol:g} in {n_iter} restarts (largest "
                 f"residual {res.max():.2e}, {int((res > tol).sum())} of {n} pairs); falling "
-                "back to ARPACK", ConvergenceWarning, stacklevel=2)
-            mu, U, more = _arpack(M, Y, n, tol, max_iter, rng, dtype, U)
+                "back to ARPACK", M, Y, n, tol, max_iter, rng, dtype, U)
             n_iter += more
             used = "arpack"
     else:
@@ -891,11 +896,10 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
                                 preconditioner, dtype, X0)
         res = _residuals(M, U, mu)
         if not np.all(res <= max(tol, 1e-8) * 10):
-            warnings.warn(
+            mu, U, more = _arpack_fallback(
                 f"lobpcg did not reach tol={tol:g} (largest residual {res.max():.2e}, "
                 f"{int((res > tol * 10).sum())} of {n} pairs); falling back to ARPACK",
-                ConvergenceWarning, stacklevel=2)
-            mu, U, more = _arpack(M, Y, n, tol, max_iter, rng, dtype, X0)
+                M, Y, n, tol, max_iter, rng, dtype, X0)
             n_iter += more
             used = "arpack"
     U = np.asarray(U)

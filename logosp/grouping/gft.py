@@ -37,7 +37,7 @@ import logging
 import numbers
 import time
 import warnings
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import numpy as np
 from sklearn.base import BaseEstimator, ClusterMixin, TransformerMixin
@@ -148,6 +148,7 @@ class _Spectrum(NamedTuple):
     solver: str
     trivial_energy: float      # ||g^T F||^2 of the removed global constant pattern g
     n_iter: int
+    solver_info: Optional[dict]  # the Chebyshev filter's (EigenResult.filter), else None
 
 
 def _trivial_energy(Fg: np.ndarray, sqrt_d: np.ndarray) -> float:
@@ -509,7 +510,6 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
     def _fit(self, X, sample_weight, init_eigenvectors=None):
         """The fit, as named steps; returns ``(labels, F)`` (F: the validated features)."""
         solver, n_patterns = self._validate()
-        self._solver_info = None
         clock = _Clock()
         F, w = self._check_fit_input(X, sample_weight)
         gamma = 1.0 / F.shape[1] if self.gamma == "auto" else float(self.gamma)
@@ -554,7 +554,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         self.n_graph_components_ = int(spec.n_components)
         self.solver_ = spec.solver
         self.n_iter_ = int(spec.n_iter)
-        self.solver_info_ = self.__dict__.pop("_solver_info", None)
+        self.solver_info_ = spec.solver_info
         self.timings_ = clock.timings
         self.n_features_in_ = int(F.shape[1])
         return labels, F
@@ -681,8 +681,8 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         n_comp, comp = self._components(A)
         sqrt_d = np.sqrt(np.maximum(_degrees(A), 0.0))
         n_solve = self._n_solve(n_patterns, Fg.shape[0], n_comp)
-        U, lam, used, n_iter = self._solve(A, n_solve, solver, n_comp, comp, sqrt_d, rng, clock,
-                                           init)
+        U, lam, used, n_iter, info = self._solve(A, n_solve, solver, n_comp, comp, sqrt_d, rng,
+                                                 clock, init)
         if n_comp > 1:
             C = _between_component_patterns(trivial_eigenvectors(sqrt_d, comp), sqrt_d)
             if n_solve is not None and n_solve < 0:
@@ -691,7 +691,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             lam = np.concatenate([np.zeros(C.shape[1]), lam])
         trivial_energy = _trivial_energy(Fg, sqrt_d)
         clock.stage("eigensolver")
-        return _Spectrum(U, lam, n_comp, used, trivial_energy, n_iter)
+        return _Spectrum(U, lam, n_comp, used, trivial_energy, n_iter, info)
 
     def _affinity(self, Fg, gamma, rng, clock):
         """Dense S x S affinity, or the symmetrised kNN graph (CSR)."""
@@ -735,7 +735,8 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         return n_patterns - (n_comp - 1)
 
     def _solve(self, A, n_solve, solver, n_comp, comp, sqrt_d, rng, clock, init=None):
-        """``(U, eigenvalues, solver used, iterations)`` of the nontrivial pairs."""
+        """``(U, eigenvalues, solver used, iterations, filter info or None)`` of the
+        nontrivial pairs."""
         wdtype = np.dtype(self.dtype)
         if solver == "eigh":
             if self.affinity == "dense":
@@ -752,9 +753,9 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             U, lam = U[:, n_comp:], w[n_comp:].astype(np.float64)
             if n_solve is not None:
                 U, lam = U[:, :max(n_solve, 0)], lam[:max(n_solve, 0)]
-            return U, lam, "eigh", 1
+            return U, lam, "eigh", 1, None
         if n_solve is not None and n_solve <= 0:
-            return np.zeros((A.shape[0], 0), dtype=wdtype), np.zeros(0), solver, 1
+            return np.zeros((A.shape[0], 0), dtype=wdtype), np.zeros(0), solver, 1, None
         mdtype = self.matvec_dtype
         if mdtype == "auto":
             # The filter's accuracy comes from its float64 Rayleigh-Ritz step, whatever tol.
@@ -764,8 +765,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                                    max_iter=self.max_iter, preconditioner=self.preconditioner,
                                    random_state=rng, dtype=wdtype, components=(n_comp, comp),
                                    init=init, matvec_dtype=np.dtype(mdtype))
-        self._solver_info = res.filter
-        return res.eigenvectors, res.eigenvalues, res.solver, res.n_iter
+        return res.eigenvectors, res.eigenvalues, res.solver, res.n_iter, res.filter
 
     @staticmethod
     def _precision_guard(w: np.ndarray, dtype: np.dtype) -> None:

@@ -38,6 +38,7 @@ __all__ = [
     "make_grouper",
     "group_superpoints",
     "SuperpointGrouping",
+    "check_superpoint_block",
     "stack_superpoint_features",
 ]
 
@@ -300,6 +301,16 @@ def _fit_grouping(method, features, g, sample_weight=None, init_eigenvectors=Non
     return labels, np.asarray(est.cluster_centers_, np.float32), info, est
 
 
+def check_superpoint_block(features) -> np.ndarray:
+    """One scene's superpoint features as a float32 (m, D) array, as a superpoint grouping's
+    ``add`` takes them; InputError when not 2-D."""
+    features = np.asarray(features, dtype=np.float32)
+    if features.ndim != 2:
+        raise InputError(f"features: expected a 2-D (m, D) block, got shape "
+                         f"{features.shape}")
+    return features
+
+
 class SuperpointGrouping:
     """The in-process superpoint grouping: per-scene blocks in, classes of every row out.
 
@@ -360,10 +371,7 @@ class SuperpointGrouping:
         features : ndarray of shape (m, D), float32, unit rows
             May have no rows (a scene whose superpoints have no feature).
         """
-        features = np.asarray(features, dtype=np.float32)
-        if features.ndim != 2:
-            raise InputError(f"features: expected a 2-D (m, D) block, got shape "
-                             f"{features.shape}")
+        features = check_superpoint_block(features)
         self._blocks.append(features)
         self.n_rows += int(features.shape[0])
 
