@@ -77,6 +77,44 @@ def test_knn_index_pickles_and_blocks_cover_rows():
     np.testing.assert_array_equal(a[1], b[1])
 
 
+def test_knn_query_order_covers_rows_and_answers_do_not_depend_on_it():
+    # The IVF search runs cell by cell (query_order); every row's answer is its own, so the
+    # cell-ordered blocks of knn_search give the lists of a row-by-row search.
+    X, _ = make_unit_mixture(3000, 48, 6, noise=0.1, random_state=3)
+    idx = build_knn_index(X, 6, index="ivf", reduce_dim=12, nlist=24, nprobe=4, block_size=700)
+    order = idx.query_order()
+    assert order.dtype == np.int64 and np.array_equal(np.sort(order), np.arange(3000))
+    assert not np.array_equal(order, np.arange(3000))  # really reordered
+    blocks = idx.query_blocks()
+    assert [b.size for b in blocks] == [700] * 4 + [200]
+    ind, dist = knn_search(idx)
+    rows = np.array([5, 2999, 17, 1024, 0])
+    for r, (i, d) in zip(rows, zip(*idx.search_rows(rows))):
+        np.testing.assert_array_equal(i, ind[r])
+        np.testing.assert_array_equal(d, dist[r])
+    a = idx.search(100, 300)  # a contiguous range, as search_rows
+    np.testing.assert_array_equal(a[0], ind[100:300])
+    with pytest.raises(InputError, match="rows"):
+        idx.search_rows([3000])
+    exact = build_knn_index(X, 6, index="exact")
+    np.testing.assert_array_equal(exact.query_order(), np.arange(3000))
+
+
+def test_full_distances_match_numpy_and_mark_invalid():
+    from logosp.grouping.knn_graph import full_distances
+
+    rng = np.random.default_rng(4)
+    F = rng.normal(size=(400, 33)).astype(np.float32)
+    F.setflags(write=False)  # read-only input (a memory-mapped shard) is fine
+    q = rng.normal(size=(50, 33)).astype(np.float32)
+    rows = rng.integers(0, 400, size=(50, 9))
+    valid = rng.random((50, 9)) > 0.2
+    d2 = full_distances(F, (F * F).sum(1), np.where(valid, rows, -1), q, valid)
+    ref = ((F[rows] - q[:, None, :]) ** 2).sum(-1)
+    np.testing.assert_allclose(d2[valid], ref[valid], rtol=1e-4, atol=1e-4)
+    assert np.isinf(d2[~valid]).all() and d2.dtype == np.float32
+
+
 def test_knn_bad_input():
     X = np.zeros((10, 3), np.float32)
     with pytest.raises(InputError, match="n_neighbors"):

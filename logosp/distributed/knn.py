@@ -3,9 +3,10 @@ run as tasks.
 
 :func:`sharded_knn_search` builds the same :class:`~logosp.grouping.knn_graph.KnnIndex` as the
 in-process :func:`~logosp.grouping.knn_graph.knn_search`, ``ray.put``\\ s it once, and answers
-the same ``(start, stop)`` row blocks with the same ``KnnIndex.search`` in tasks (at most
-``num_workers`` in flight), so the neighbour lists are those of the single-process search. It has
-``knn_search``'s signature and can be handed to ``GFTGrouper(knn_search=...)``.
+the same row blocks (``KnnIndex.query_blocks``) with the same ``KnnIndex.search_rows`` in
+tasks (at most ``num_workers`` in flight), so the neighbour lists are those of the
+single-process search. It has ``knn_search``'s signature and can be handed to
+``GFTGrouper(knn_search=...)``.
 """
 
 from __future__ import annotations
@@ -17,8 +18,8 @@ from logosp.utils.progress import progress
 __all__ = ["sharded_knn_search"]
 
 
-def _search_block(index, start: int, stop: int):
-    return start, index.search(start, stop)
+def _search_block(index, rows):
+    return rows, index.search_rows(rows)
 
 
 def sharded_knn_search(X, n_neighbors: int = 10, *, num_workers: int | None = None,
@@ -63,7 +64,7 @@ def sharded_knn_search(X, n_neighbors: int = 10, *, num_workers: int | None = No
         if block_size is not None:
             index_params["block_size"] = block_size
         idx = build_knn_index(X, n_neighbors, **index_params)
-    blocks = idx.blocks(block_size)
+    blocks = idx.query_blocks(block_size)
     if num_workers is None:
         num_workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
     ref = ray.put(idx)  # once; every task reads the same object
@@ -75,16 +76,16 @@ def sharded_knn_search(X, n_neighbors: int = 10, *, num_workers: int | None = No
     todo = iter(blocks)
 
     def collect(done):
-        for start, (i, d) in ray.get(done):
-            ind[start:start + i.shape[0]] = i
-            dist[start:start + i.shape[0]] = d
+        for rows, (i, d) in ray.get(done):
+            ind[rows] = i
+            dist[rows] = d
             bar.update(1)
 
-    for start, stop in todo:
+    for rows in todo:
         if len(pending) >= num_workers:
             done, pending = ray.wait(pending, num_returns=1)
             collect(done)
-        pending.append(remote.remote(ref, start, stop))
+        pending.append(remote.remote(ref, rows))
     if pending:
         collect(pending)
     bar.close()

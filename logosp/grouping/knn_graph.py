@@ -6,13 +6,14 @@ Search backends (``index=``):
   rows, and faster than faiss's flat index, whose wheel runs a generic BLAS kernel
   (benchmarks/README.md, "kNN backends").
 - ``"flat"``: faiss ``IndexFlatL2`` (exact).
-- ``"ivf"``: faiss ``IndexIVFFlat`` (approximate; ``nlist`` cells, ``nprobe`` visited).
+- ``"ivf"``: faiss IVF (approximate; ``nlist`` cells, ``nprobe`` visited; rows stored in
+  float16, :func:`ivf_index`).
 - ``"hnsw"``: faiss ``IndexHNSWFlat`` (approximate; ``hnsw_m`` links, ``ef_search``).
 - ``"auto"``: ``"exact"`` up to ``exact_max`` rows, ``"ivf"`` beyond.
 
 Approximate backends search a PCA-reduced copy of the rows (``reduce_dim``) for
 ``n_candidates`` candidates per row, which are then re-ranked by their exact distance in the
-full dimension. The search is organised as a :class:`KnnIndex` whose ``search(start, stop)``
+full dimension. The search is organised as a :class:`KnnIndex` whose ``search_rows(rows)``
 answers one block of rows; the in-process :func:`knn_search` and the Ray-sharded
 :func:`logosp.distributed.knn.sharded_knn_search` run the same blocks through the same code,
 so their results are identical.
@@ -51,9 +52,22 @@ def _faiss():
     return faiss
 
 
-def _pca(X: np.ndarray, n_components: int, block: int = 65536) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and top principal directions (d, r) of X, accumulated in float64 by blocks."""
+#: Rows the PCA of the reduced search space is estimated from (a sorted random sample beyond).
+_PCA_ROWS = 100_000
+
+
+def _pca(X: np.ndarray, n_components: int, rng=None, max_rows: int = _PCA_ROWS,
+         block: int = 65536) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and top principal directions (d, r) of X, accumulated in float64 by blocks.
+
+    Beyond ``max_rows`` rows the covariance is estimated on a sorted random sample of that
+    many rows drawn with ``rng``: the search space only needs the leading directions, which a
+    100,000-row sample finds as well as the whole matrix (at a million 384-d rows the full
+    float64 accumulation was 6.7 s of a 77 s search)."""
     d = X.shape[1]
+    if X.shape[0] > max_rows:
+        rng = check_random_state(rng)
+        X = X[np.sort(rng.choice(X.shape[0], max_rows, replace=False))]
     mean = np.zeros(d)
     cov = np.zeros((d, d))
     for s in range(0, X.shape[0], block):
@@ -68,6 +82,63 @@ def _pca(X: np.ndarray, n_components: int, block: int = 65536) -> tuple[np.ndarr
     # Deterministic orientation so that the reduced copy does not depend on LAPACK's signs.
     v *= np.sign(v[np.abs(v).argmax(0), np.arange(v.shape[1])])
     return mean.astype(np.float32), np.ascontiguousarray(v, dtype=np.float32)
+
+
+def full_distances(F: np.ndarray, f_norm: np.ndarray, rows: np.ndarray, Xq: np.ndarray,
+                   valid: np.ndarray | None = None) -> np.ndarray:
+    """Squared Euclidean distances from each query to its candidate rows of ``F``.
+
+    The re-ranking step of the reduced-space search, shared by :class:`KnnIndex` and the
+    row blocks of the distributed grouper: torch gathers the candidate rows and takes the
+    dot products as one batched product (5x numpy's gather-and-einsum at 384 dimensions,
+    benchmarks/README.md).
+
+    Parameters
+    ----------
+    F : ndarray of shape (n_rows, d), dtype float32
+        Candidate rows (never written; a read-only array is fine).
+    f_norm : ndarray of shape (n_rows,), dtype float32
+        ``(F * F).sum(1)``.
+    rows : ndarray of shape (n_queries, c), dtype int64
+        Candidate row numbers in ``F`` (any value where ``valid`` is False).
+    Xq : ndarray of shape (n_queries, d), dtype float32
+        The queries in full dimension.
+    valid : ndarray of shape (n_queries, c), dtype bool, optional
+        Entries that are real candidates; the others get ``inf``.
+
+    Returns
+    -------
+    ndarray of shape (n_queries, c), dtype float32
+        ``||Xq[i] - F[rows[i, j]]||^2`` (clipped at 0), ``inf`` where not ``valid``.
+    """
+    import warnings
+
+    import torch
+
+    nq, c = rows.shape
+    out = np.empty((nq, c), dtype=np.float32)
+    if nq == 0 or c == 0:
+        return out
+    rows = np.where(valid, rows, 0) if valid is not None else rows
+    with warnings.catch_warnings():  # read-only inputs: torch warns, nothing writes to them
+        warnings.simplefilter("ignore", UserWarning)
+        Ft = torch.from_numpy(np.ascontiguousarray(F, dtype=np.float32))
+        Xt = torch.from_numpy(np.ascontiguousarray(Xq, dtype=np.float32))
+    rt = torch.from_numpy(np.ascontiguousarray(rows, dtype=np.int64))
+    qn = (Xt * Xt).sum(1)
+    fn = torch.from_numpy(np.ascontiguousarray(f_norm, dtype=np.float32))
+    step = max(1, (1 << 24) // max(1, c * F.shape[1]))  # ~64 MiB of gathered rows at a time
+    ot = torch.from_numpy(out)
+    with torch.no_grad():
+        for s in range(0, nq, step):
+            r = rt[s:s + step]
+            G = Ft.index_select(0, r.reshape(-1)).view(r.shape[0], c, F.shape[1])
+            dots = torch.bmm(G, Xt[s:s + step].unsqueeze(2)).squeeze(2)
+            ot[s:s + step] = qn[s:s + step, None] + fn[r] - 2.0 * dots
+    np.maximum(out, 0.0, out=out)
+    if valid is not None:
+        out[~valid] = np.inf
+    return out
 
 
 class KnnIndex:
@@ -138,6 +209,34 @@ class KnnIndex:
         b = int(block_size or self.block_size)
         return [(s, min(s + b, self.n_samples)) for s in range(0, self.n_samples, b)]
 
+    def query_order(self) -> np.ndarray:
+        """Every row once, in the order that searches fastest: IVF cell by cell for ``"ivf"``
+        (the cells a block of neighbouring queries probes stay in the caches: 0.30 s instead
+        of 0.50 s per 16,384 queries at a million rows), row order otherwise.
+
+        Returns
+        -------
+        ndarray of shape (n_samples,), dtype int64
+        """
+        if self.method != "ivf":
+            return np.arange(self.n_samples, dtype=np.int64)
+        faiss = _faiss()
+        ivf = faiss.extract_index_ivf(self._index)
+        lists = ivf.invlists
+        order = [faiss.rev_swig_ptr(lists.get_ids(i), lists.list_size(i)).copy()
+                 for i in range(ivf.nlist) if lists.list_size(i)]
+        order = np.concatenate(order).astype(np.int64) if order else np.zeros(0, np.int64)
+        if order.size != self.n_samples:  # pragma: no cover - every added row is in one list
+            raise RuntimeError(f"IVF lists hold {order.size} rows, the index {self.n_samples}")
+        return order
+
+    def query_blocks(self, block_size: int | None = None) -> list[np.ndarray]:
+        """Blocks of row numbers, in :meth:`query_order`, that together cover every row once;
+        answer each with :meth:`search_rows`."""
+        b = int(block_size or self.block_size)
+        order = self.query_order()
+        return [order[s:s + b] for s in range(0, self.n_samples, b)]
+
     def search(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
         """Neighbours of rows ``start:stop`` among all indexed rows (each row itself excluded).
 
@@ -149,11 +248,35 @@ class KnnIndex:
         distances : ndarray of shape (stop - start, n_neighbors), dtype float32
             Euclidean distances in the full dimension; ``inf`` where ``indices`` is ``-1``.
         """
+        return self.search_rows(np.arange(start, stop, dtype=np.int64))
+
+    def search_rows(self, rows) -> tuple[np.ndarray, np.ndarray]:
+        """Neighbours of the given rows among all indexed rows (each row itself excluded).
+
+        Each row's answer depends on that row only, not on the others asked with it.
+
+        Parameters
+        ----------
+        rows : array-like of shape (m,), dtype int
+            Row numbers in ``[0, n_samples)``.
+
+        Returns
+        -------
+        indices : ndarray of shape (m, n_neighbors), dtype int64
+        distances : ndarray of shape (m, n_neighbors), dtype float32
+            As :meth:`search`.
+        """
         import torch
 
+        rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+        if rows.size and (rows.min() < 0 or rows.max() >= self.n_samples):
+            raise InputError(f"rows: expected row numbers in [0, {self.n_samples})")
         k = self.n_neighbors
         c = self.n_candidates + 1  # one more: the row itself is usually among them
-        q = self._Z[start:stop]
+        contiguous = rows.size > 0 and rows[-1] - rows[0] == rows.size - 1 and bool(
+            (np.diff(rows) == 1).all())
+        sel = slice(int(rows[0]), int(rows[-1]) + 1) if contiguous else rows
+        q = np.ascontiguousarray(self._Z[sel])
         if self.method == "exact":
             with torch.no_grad():
                 qt = torch.from_numpy(q)
@@ -167,25 +290,14 @@ class KnnIndex:
         else:
             d2, cand = self._index.search(np.ascontiguousarray(q), min(c, self.n_samples))
             cand = cand.astype(np.int64)
-        rows = np.arange(start, stop)[:, None]
         if self.reduce_dim is not None:
             # Re-rank the candidates by their exact distance in the full dimension.
             valid = cand >= 0
-            safe = np.where(valid, cand, 0)
-            xq = self._X[start:stop]
-            qn = np.einsum("ij,ij->i", xq, xq)
-            d2 = np.empty(cand.shape, dtype=np.float32)
-            step = max(1, (1 << 24) // max(1, cand.shape[1] * self._X.shape[1]))
-            for s in range(0, cand.shape[0], step):
-                # one gather pass: ||q - x||^2 = ||q||^2 + ||x||^2 - 2 q.x
-                dots = np.einsum("ijk,ik->ij", self._X[safe[s:s + step]], xq[s:s + step])
-                d2[s:s + step] = qn[s:s + step, None] + self._xnorm[safe[s:s + step]] - 2 * dots
-            np.maximum(d2, 0.0, out=d2)
-            d2[~valid] = np.inf
+            d2 = full_distances(self._X, self._xnorm, cand, self._X[sel], valid)
         else:
             d2 = d2.astype(np.float32, copy=False)
             d2[cand < 0] = np.inf
-        d2 = np.where(cand == rows, np.inf, d2)  # exclude the row itself
+        d2 = np.where(cand == rows[:, None], np.inf, d2)  # exclude the row itself
         order = np.argsort(d2, axis=1, kind="stable")[:, :k]
         ind = np.take_along_axis(cand, order, axis=1)
         dist2 = np.take_along_axis(d2, order, axis=1)
@@ -272,7 +384,7 @@ def build_knn_index(X, n_neighbors: int = 10, *, index: str = "auto", reduce_dim
         n_candidates = n_neighbors
     rng = check_random_state(random_state)
     if reduce_dim is not None:
-        mean, comps = _pca(X, reduce_dim)
+        mean, comps = _pca(X, reduce_dim, rng)
         Z = np.empty((n, reduce_dim), dtype=np.float32)
         for s in range(0, n, 65536):
             Z[s:s + 65536] = (X[s:s + 65536] - mean) @ comps
@@ -318,8 +430,7 @@ def _build_faiss_index(Z, method, nlist, hnsw_m, rng):
             if nlist is None:
                 nlist = int(np.clip(round(2 * math.sqrt(n)), 16, 4096))
             nlist = min(_check_int(nlist, "nlist", 1), n)
-            quantizer = faiss.IndexFlatL2(zd)
-            faiss_index = faiss.IndexIVFFlat(quantizer, zd, nlist, faiss.METRIC_L2)
+            faiss_index = ivf_index(faiss.IndexFlatL2(zd), zd, nlist)
             faiss_index.cp.seed = int(rng.integers(2**31 - 1))
             # faiss wants >= 39 training points per cell; 50 is enough and keeps training cheap.
             n_train = min(n, 50 * nlist)
@@ -327,6 +438,19 @@ def _build_faiss_index(Z, method, nlist, hnsw_m, rng):
             faiss_index.train(np.ascontiguousarray(train))
         faiss_index.add(Z)
     return faiss_index
+
+
+def ivf_index(quantizer, d: int, nlist: int):
+    """The IVF index of the approximate search: cells from ``quantizer``, the rows stored in
+    float16 (faiss ``IndexIVFScalarQuantizer``, ``QT_fp16``).
+
+    Float16 codes halve the index and its scan (0.46 s instead of 0.80 s per 16,384 queries
+    at a million 32-d rows, nprobe 8) and leave the candidate lists as they were: 99.97 % of
+    the 31 candidates per row the same as a float32 ``IndexIVFFlat``'s, and the candidates are
+    re-ranked in full dimension anyway (benchmarks/README.md, "kNN backends")."""
+    faiss = _faiss()
+    return faiss.IndexIVFScalarQuantizer(quantizer, int(d), int(nlist),
+                                         faiss.ScalarQuantizer.QT_fp16, faiss.METRIC_L2)
 
 
 def knn_search(X, n_neighbors: int = 10, *, verbose: bool = False,
@@ -362,11 +486,11 @@ def knn_search(X, n_neighbors: int = 10, *, verbose: bool = False,
 
     with _thread_limit(index_params.get("n_jobs")):
         idx = X if isinstance(X, KnnIndex) else build_knn_index(X, n_neighbors, **index_params)
-        blocks = idx.blocks()
+        blocks = idx.query_blocks()
         ind = np.empty((idx.n_samples, idx.n_neighbors), dtype=np.int64)
         dist = np.empty((idx.n_samples, idx.n_neighbors), dtype=np.float32)
-        for start, stop in progress(blocks, desc="knn", disable=None if verbose else True):
-            ind[start:stop], dist[start:stop] = idx.search(start, stop)
+        for rows in progress(blocks, desc="knn", disable=None if verbose else True):
+            ind[rows], dist[rows] = idx.search_rows(rows)
     return ind, dist
 
 

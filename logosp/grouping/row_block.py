@@ -32,6 +32,7 @@ import scipy.sparse as sp
 
 from logosp.exceptions import CorruptFileError, InputError
 from logosp.grouping._validation import check_features
+from logosp.grouping.knn_graph import full_distances, ivf_index
 
 __all__ = ["RowBlock", "hash_uniform", "open_shard", "peak_rss_gib", "reset_peak_rss"]
 
@@ -374,8 +375,9 @@ class RowBlock:
 
             self._quant = faiss.IndexFlatL2(centroids.shape[1])
             self._quant.add(np.ascontiguousarray(centroids, dtype=np.float32))
-            self._ivf = faiss.IndexIVFFlat(self._quant, centroids.shape[1],
-                                           centroids.shape[0], faiss.METRIC_L2)
+            self._ivf = ivf_index(self._quant, centroids.shape[1], centroids.shape[0])
+            # the cells come trained; the float16 codes need no training beyond a call
+            self._ivf.train(np.ascontiguousarray(centroids, dtype=np.float32))
             if self.n:
                 self._ivf.add_with_ids(np.ascontiguousarray(self.Z),
                                        np.arange(self.off, self.off + self.n, dtype=np.int64))
@@ -414,22 +416,18 @@ class RowBlock:
                 cand = np.pad(cand, ((0, 0), (0, c - ce)), constant_values=-1)
                 sd2 = np.pad(sd2, ((0, 0), (0, c - ce)), constant_values=np.inf)
         else:
-            sd2, cand = self._ivf.search(np.ascontiguousarray(Zq), c)
-            cand = cand.astype(np.int64)
+            Zq = np.ascontiguousarray(Zq)
+            # Queries cell by cell: the lists a run of them probes stay in the caches (the
+            # answers do not depend on the order; see KnnIndex.query_order).
+            perm = np.argsort(self._quant.search(Zq, 1)[1][:, 0], kind="stable")
+            sd2, cand = np.empty((nq, c), np.float32), np.empty((nq, c), np.int64)
+            sd2[perm], cand[perm] = self._ivf.search(np.ascontiguousarray(Zq[perm]), c)
             sd2 = np.where(cand >= 0, sd2, np.inf).astype(np.float32)
         if exact_full or not self._reduce:
             return cand, sd2, np.maximum(sd2, 0.0)
         # re-rank in full dimension with this block's rows
         valid = cand >= 0
-        loc = np.where(valid, cand - self.off, 0)
-        qn = np.einsum("ij,ij->i", Xq, Xq)
-        fd2 = np.empty(cand.shape, np.float32)
-        step = max(1, (1 << 24) // max(1, c * self.F.shape[1]))
-        for a in range(0, nq, step):
-            dots = np.einsum("ijk,ik->ij", self.F[loc[a:a + step]], Xq[a:a + step])
-            fd2[a:a + step] = qn[a:a + step, None] + self._xnorm[loc[a:a + step]] - 2 * dots
-        np.maximum(fd2, 0.0, out=fd2)
-        fd2[~valid] = np.inf
+        fd2 = full_distances(self.F, self._xnorm, cand - self.off, Xq, valid)
         return cand, sd2, fd2
 
     def knn_send(self, exact_full: bool = False, rows=None) -> list:
