@@ -134,3 +134,22 @@ def test_grouper_default_kNN_solver_is_the_filter(graph):
     assert adjusted_rand_score(plain.labels_, est.labels_) > 0.99
     assert abs(est.captured_energy_ - plain.captured_energy_) < 1e-3 * plain.captured_energy_
     assert adjusted_rand_score(y, est.labels_) > 0.95
+
+
+def test_renumbered_graph_gives_the_same_pairs_in_node_order(graph, reference, monkeypatch):
+    # Large graphs are solved in a reverse Cuthill-McKee numbering (fast products) and the
+    # vectors are written back in node order by the Rayleigh-Ritz step: forcing that path on
+    # the small graph must give the reference pairs, row for row.
+    import logosp.grouping.eigensolvers as eig
+
+    monkeypatch.setattr(eig, "_REORDER_MIN_NODES", 100)
+    assert eig._locality_order(normalized_adjacency(graph[2])[0]) is not None
+    got = laplacian_eigenpairs(graph[2], 40, solver="chebyshev", tol=1e-4)
+    np.testing.assert_allclose(got.eigenvalues, reference.eigenvalues, atol=1e-7)
+    assert _angle_deg(reference.eigenvectors, got.eigenvectors) < 0.05
+    # residuals computed on the renumbered graph are those of the node-order vectors
+    L = sp.identity(graph[2].shape[0]) - normalized_adjacency(graph[2])[0]
+    direct = np.linalg.norm(L @ got.eigenvectors - got.eigenvectors * got.eigenvalues, axis=0)
+    np.testing.assert_allclose(got.residuals, direct, rtol=1e-6, atol=1e-12)
+    # a well-separated pattern matches the reference entry for entry (canonical signs)
+    np.testing.assert_allclose(got.eigenvectors[:, 0], reference.eigenvectors[:, 0], atol=1e-6)

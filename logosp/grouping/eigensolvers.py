@@ -157,13 +157,16 @@ class EigenResult:
         self.filter = filter
 
 
-def _residuals(M, U, mu, cols: int = 16) -> np.ndarray:
+def _residuals(M, U, mu, cols: int = 16, rows=None) -> np.ndarray:
     """``||M u_i - mu_i u_i||`` per column, ``cols`` columns at a time (the whole residual
-    block in float64 would be the solve's peak at a million rows)."""
+    block in float64 would be the solve's peak at a million rows). ``rows``: ``M`` is the
+    graph renumbered so that its node ``i`` is ``U``'s row ``rows[i]`` (its products are
+    the fast ones)."""
     out = np.empty(U.shape[1])
     for j in range(0, U.shape[1], cols):
-        R = M @ U[:, j:j + cols]
-        R -= U[:, j:j + cols] * mu[None, j:j + cols]
+        Uj = U[:, j:j + cols] if rows is None else U[rows, j:j + cols]
+        R = M @ Uj
+        R -= Uj * mu[None, j:j + cols]
         out[j:j + cols] = np.linalg.norm(R, axis=0)
     return out
 
@@ -415,7 +418,9 @@ def _block_lanczos(M, Y, n, tol, max_iter, rng, dtype, X0=None, block_size=None,
 #: "Eigensolver throughput").
 _FILTER_GROWTH = 1e3
 _FILTER_MAX_DEGREE = 30
-_FILTER_NCV = 2.0
+#: Lanczos basis (times the pairs wanted) behind the filter: 1.5 n converged in 334 steps at a
+#: million rows (2 n: 355) with a quarter less basis memory and orthogonalisation.
+_FILTER_NCV = 1.5
 _FILTER_MAX_RESTARTS = 12
 #: Eigenvalues (times the pairs wanted) the estimated cutoff leaves above it.
 _FILTER_TARGET = 4
@@ -643,7 +648,7 @@ def _warm_cutoff(M, Y, n, X0, margin=0.05):
 
 
 def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=3,
-                    dtype=np.float32):
+                    dtype=np.float32, out_order=None):
     """:func:`_chebyshev_arpack` with a chosen cutoff, checked, and repeated with a lower
     cutoff when the check fails; a float64 Rayleigh-Ritz step on ``M`` ends each attempt.
 
@@ -656,6 +661,8 @@ def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=
     damped-bulk vector at a million rows. Check: every pair found must lie above the cutoff
     (then the filter kept their order and they are the ``n`` largest of ``M``). A failed
     attempt takes the level with twice the count (or widens the window by half).
+
+    ``out_order``: passed to :func:`_rayleigh_ritz` (``U`` in the rows it says).
 
     Returns ``(mu, U, n_matvec, info)``; all but ``n_matvec`` None when every attempt
     failed."""
@@ -678,7 +685,7 @@ def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=
         U, a, degree, steps = _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, a, X0=X0,
                                                 dtype=dtype)
         if U is not None:
-            mu, U = _rayleigh_ritz(M, Y, U)
+            mu, U = _rayleigh_ritz(M, Y, U, out_order=out_order)
             if mu[n - 1] >= a - 1e-8:
                 return mu, U, count[0], {"cutoff": a, "degree": degree, "attempts": attempt,
                                          "lanczos_steps": int(steps)}
@@ -686,7 +693,7 @@ def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=
     return None, None, count[0], None
 
 
-def _rayleigh_ritz(M, Y, U, *, cols: int = 16):
+def _rayleigh_ritz(M, Y, U, *, cols: int = 16, out_order=None):
     """Float64 Rayleigh-Ritz of ``M`` on span(U) (Y projected out): ``(mu desc, U)``.
 
     After float32 Lanczos the span is right to float32 accuracy but the vectors of tightly
@@ -695,7 +702,9 @@ def _rayleigh_ritz(M, Y, U, *, cols: int = 16):
     ``_ROWS`` rows of the Gram sums) so that besides ``U`` and the float64 result only a few
     columns exist in float64 at a time: at a million rows and 100 patterns the whole-matrix
     version held four 800 MB copies. ``M Y = Y`` (the null space is invariant), so the
-    projected block's product is ``M U - Y C`` with ``C = Y^T U``."""
+    projected block's product is ``M U - Y C`` with ``C = Y^T U``. ``out_order``: row ``i``
+    of the result goes to row ``out_order[i]`` (a renumbered graph's vectors come back in
+    node order without another copy of them)."""
     from scipy.linalg import eigh as dense_generalized_eigh
 
     N, k = U.shape
@@ -722,7 +731,10 @@ def _rayleigh_ritz(M, Y, U, *, cols: int = 16):
     mu, V = mu[::-1].copy(), np.ascontiguousarray(V[:, ::-1])
     out = np.empty((N, k), dtype=np.float64)
     for a in range(0, N, _ROWS):
-        out[a:a + _ROWS] = rows(a, a + _ROWS) @ V
+        if out_order is None:
+            out[a:a + _ROWS] = rows(a, a + _ROWS) @ V
+        else:
+            out[out_order[a:a + _ROWS]] = rows(a, a + _ROWS) @ V
     return mu, out
 
 
@@ -863,12 +875,9 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
             Mo = sp.csr_matrix(M)[order][:, order].tocsr()
             mu, U, n_iter, info = _filtered_solve(
                 Mo, Y[order], n, tol, max_iter, rng, None if X0 is None else X0[order],
-                cutoff, dtype=mdtype)
+                cutoff, dtype=mdtype, out_order=order)
             if info is not None:
-                res_done = _residuals(Mo, U, mu)
-                inverse = np.empty_like(order)
-                inverse[order] = np.arange(order.size)
-                U = U[inverse]
+                res_done = _residuals(Mo, U, mu, rows=order)
             del Mo
         if info is None:
             mu, U, more = _arpack_fallback(
