@@ -667,30 +667,36 @@ def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=
     Returns ``(mu, U, n_matvec, info)``; all but ``n_matvec`` None when every attempt
     failed."""
     N = M.shape[0]
+    n_products = 0
     ops = _filter_operators(M, Y, dtype)
-    apply, project, count = ops
     levels = counts = None
     target = max(_FILTER_TARGET * n, n + 64)
     if cutoff is None and X0 is not None:
         cutoff = _warm_cutoff(M, Y, n, X0)
     if cutoff is None:
-        levels, counts = spectrum_top_count(apply, N, N - Y.shape[1], rng, dtype=dtype,
-                                            project=project)
+        levels, counts = spectrum_top_count(ops[0], N, N - Y.shape[1], rng, dtype=dtype,
+                                            project=ops[1])
     for attempt in range(1, attempts + 1):
         if levels is not None:
             j = int(np.searchsorted(counts, target * 2 ** (attempt - 1)))
             a = float(levels[min(j, levels.size - 1)])
         else:
             a = cutoff
+        if ops is None:
+            ops = _filter_operators(M, Y, dtype)
         U, a, degree, steps = _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, a, X0=X0,
                                                 dtype=dtype)
+        n_products += ops[2][0]
+        # The products' float32 copy of the graph goes before Rayleigh-Ritz, the solve's
+        # memory peak (the float32 and float64 vectors together); remade if needed again.
+        ops = None
         if U is not None:
             mu, U = _rayleigh_ritz(M, Y, U, out_order=out_order)
             if mu[n - 1] >= a - 1e-8:
-                return mu, U, count[0], {"cutoff": a, "degree": degree, "attempts": attempt,
-                                         "lanczos_steps": int(steps)}
+                return mu, U, n_products, {"cutoff": a, "degree": degree,
+                                           "attempts": attempt, "lanczos_steps": int(steps)}
         cutoff = max(-0.9, a - 0.5 * (1.0 - a))
-    return None, None, count[0], None
+    return None, None, n_products, None
 
 
 def _rayleigh_ritz(M, Y, U, *, cols: int = 16, out_order=None):
@@ -873,6 +879,7 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
                                                   dtype=mdtype)
         else:  # solved in the renumbered graph, results put back in node order
             Mo = sp.csr_matrix(M)[order][:, order].tocsr()
+            M = None  # the node-order copy is remade only if the filter fails (memory peak)
             mu, U, n_iter, info = _filtered_solve(
                 Mo, Y[order], n, tol, max_iter, rng, None if X0 is None else X0[order],
                 cutoff, dtype=mdtype, out_order=order)
@@ -880,6 +887,8 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
                 res_done = _residuals(Mo, U, mu, rows=order)
             del Mo
         if info is None:
+            if M is None:
+                M, _ = normalized_adjacency(A, dtype=dtype)
             mu, U, more = _arpack_fallback(
                 f"chebyshev: every cutoff tried left fewer than {n} eigenvalues above it; "
                 "solved with ARPACK instead", M, Y, n, tol, max_iter, rng, dtype, X0)

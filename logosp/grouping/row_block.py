@@ -407,7 +407,7 @@ class RowBlock:
                 znt = torch.from_numpy(np.ascontiguousarray(zn, dtype=np.float32))
                 for a in range(0, nq, step):
                     qt = torch.from_numpy(np.ascontiguousarray(Zq[a:a + step]))
-                    score = znt[None, :] - 2.0 * (qt @ zt.T)
+                    score = torch.addmm(znt[None, :], qt, zt.T, beta=1.0, alpha=-2.0)
                     val, ix = torch.topk(score, ce, dim=1, largest=False, sorted=True)
                     cand[a:a + step] = ix.numpy()
                     sd2[a:a + step] = (val + (qt * qt).sum(1, keepdim=True)).numpy()
