@@ -268,22 +268,23 @@ def _scale(n, seed, threads, overrides):
 
     from logosp.grouping import build_knn_index, knn_recall, knn_search
 
+    rows = np.sort(np.random.default_rng(0).choice(n, 2000, replace=False))
     seen = {}
 
     def recording_search(F, k, **kw):
-        # the preset's own search, keeping its index to measure recall afterwards
+        # the preset's own search; keeps the sample rows' lists (not the index, which the fit
+        # itself does not keep) to measure recall afterwards
         kw.pop("verbose", None)
         idx = build_knn_index(F, k, **kw)
-        seen["index"], seen["F"] = idx, F
-        return knn_search(idx, verbose=bool(overrides.get("verbose")))
+        ind, dist = knn_search(idx, verbose=bool(overrides.get("verbose")))
+        seen["approx"], seen["F"] = ind[rows], F
+        seen["method"], seen["reduce_dim"] = idx.method, idx.reduce_dim
+        return ind, dist
 
     out = _grouper("sparse", n, seed, threads, {**overrides, "knn_search": recording_search})
-    # Peak RSS of data + fit (the index kept for the recall check below included), apart
-    # from the recall check's own exact scores.
+    # Peak RSS of data + fit, apart from the recall check's own exact scores.
     out["fit_peak_rss_gib"] = out.pop("peak_rss_gib")
-    idx, F = seen["index"], seen["F"]
-    rows = np.sort(np.random.default_rng(0).choice(n, 2000, replace=False))
-    approx = np.concatenate([idx.search(int(r), int(r) + 1)[0] for r in rows])
+    F, approx = seen["F"], seen["approx"]
     exact = []
     with torch.no_grad():
         Ft = torch.from_numpy(F)
@@ -293,8 +294,8 @@ def _scale(n, seed, threads, overrides):
             sims[torch.arange(r.numel()), r] = -np.inf
             exact.append(torch.topk(sims, 10, dim=1).indices.numpy())
     out["recall_at_10_sample"] = round(knn_recall(approx, np.concatenate(exact)), 4)
-    out["knn_method"] = idx.method
-    out["reduce_dim"] = idx.reduce_dim
+    out["knn_method"] = seen["method"]
+    out["reduce_dim"] = seen["reduce_dim"]
     out["process_peak_rss_gib"] = round(_rss_gib(), 3)
     return out
 

@@ -155,6 +155,33 @@ def test_laplacian_matches_scipy_csgraph():
     np.testing.assert_allclose(np.diag(L), 1.0)
 
 
+def test_normalized_adjacency_drops_diagonal_zeros_and_sums_duplicates():
+    from logosp.grouping.laplacian import normalized_adjacency
+
+    rng = np.random.default_rng(5)
+    B = sp.random(40, 40, density=0.15, random_state=5, format="coo")
+    B = (B + B.T).tocoo()
+    # a diagonal entry, an explicit zero and a duplicate (summed, as CSR does)
+    r = np.concatenate([B.row, [3, 5, 8, 8]])
+    c = np.concatenate([B.col, [3, 6, 9, 9]])
+    v = np.concatenate([B.data, [0.7, 0.0, 0.2, 0.3]])
+    r, c, v = np.concatenate([r, c]), np.concatenate([c, r]), np.concatenate([v, v])
+    A = sp.coo_matrix((v, (r, c)), shape=(40, 40)).tocsr()
+    A.sort_indices()
+    A.data[rng.random(A.nnz) < 0.05] = 0.0  # explicit zeros kept in the structure
+    for dtype in (None, np.float32):
+        M, sqrt_d = normalized_adjacency(A, dtype=dtype)
+        dense = A.toarray()
+        np.testing.assert_allclose(sqrt_d, np.sqrt(dense.sum(1) - np.diag(dense)))
+        inv = np.where(sqrt_d > 0, 1 / np.where(sqrt_d > 0, sqrt_d, 1), 0)
+        ref = dense * inv[:, None] * inv[None, :]
+        np.fill_diagonal(ref, 0.0)
+        assert M.dtype == (np.float32 if dtype else A.dtype) and M.has_sorted_indices
+        np.testing.assert_allclose(M.toarray(), ref, rtol=1e-6)
+        assert (M.diagonal() == 0).all() and (M.data != 0).all()  # none stored
+        M.check_format(full_check=True)
+
+
 def test_isolated_node_has_zero_row():
     A = np.zeros((3, 3))
     A[0, 1] = A[1, 0] = 1.0

@@ -627,7 +627,7 @@ def _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, cutoff, X0=None, dtype=n
     except ArpackNoConvergence:
         U = None
     steps = (count[0] - before) // degree
-    U = None if U is None else np.ascontiguousarray(U)
+    # U stays in ARPACK's column-major order: a row-major copy was the solve's memory peak
     return U, cutoff, degree, steps
 
 

@@ -530,7 +530,11 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             clock.stage("subsample")
             spec = self._spectrum(Fg, gamma, solver, n_patterns, seeds.eigensolver, clock, init)
             sel, P, energies, captured = self._select_patterns(spec, Fg, n_patterns)
-            U, lam = spec.eigenvectors[:, sel], spec.eigenvalues[sel]
+            U, lam = spec.eigenvectors, spec.eigenvalues[sel]
+            if not (sel.size == U.shape[1] and np.array_equal(sel, np.arange(sel.size))):
+                U = U[:, sel]
+            # only U holds the patterns from here (a second copy was the fit's memory peak)
+            spec = spec._replace(eigenvectors=None)
             clock.stage("patterns")
             groups = self._group_patterns(P, seeds.kmeans)
             clock.stage("kmeans_patterns")
@@ -653,14 +657,15 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                                   backend=self.kmeans_backend, random_state=seed)[0])
 
     def _embedding(self, U, groups, energies, n_patterns):
-        """``V`` (n_graph x n_groups): each group's eigenvectors averaged (authors:
+        """``V`` (n_graph x n_groups, float32): each group's eigenvectors averaged (authors:
         scatter_mean over columns), amplitude-weighted when ``pattern_weighting`` says so."""
         weighting = self.pattern_weighting
         if weighting == "auto":
             weighting = "mean" if n_patterns == "energy" else "amplitude"
         amp = np.sqrt(energies).astype(U.dtype) if weighting == "amplitude" else None
         counts = np.bincount(groups, minlength=self.n_groups).astype(U.dtype)
-        V = np.zeros((U.shape[0], counts.size), dtype=U.dtype)
+        # float32: all K-means reads (the sums stay in U's precision, only the result is cast)
+        V = np.zeros((U.shape[0], counts.size), dtype=np.float32)
         for g in range(counts.size):
             cols = np.flatnonzero(groups == g)
             block = U[:, cols] if amp is None else U[:, cols] * amp[cols]
@@ -669,7 +674,8 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
 
     def _classify_embedding(self, V, wg, seed):
         """K-means of the rows of ``V`` into ``n_classes`` classes (weighted by ``wg``)."""
-        return _contiguous(kmeans(V.astype(np.float32), self.n_classes, n_init=self.n_init,
+        return _contiguous(kmeans(V.astype(np.float32, copy=False), self.n_classes,
+                                  n_init=self.n_init,
                                   backend=self.kmeans_backend, sample_weight=wg,
                                   random_state=seed)[0])
 
