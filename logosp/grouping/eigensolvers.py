@@ -699,7 +699,7 @@ def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=
     return None, None, n_products, None
 
 
-def _rayleigh_ritz(M, Y, U, *, cols: int = 16, out_order=None):
+def _rayleigh_ritz(M, Y, U, *, cols: int = 32, out_order=None):
     """Float64 Rayleigh-Ritz of ``M`` on span(U) (Y projected out): ``(mu desc, U)``.
 
     After float32 Lanczos the span is right to float32 accuracy but the vectors of tightly
@@ -707,7 +707,8 @@ def _rayleigh_ritz(M, Y, U, *, cols: int = 16, out_order=None):
     generalised eigenproblem sort them out. Done by blocks (``cols`` columns of the products,
     ``_ROWS`` rows of the Gram sums) so that besides ``U`` and the float64 result only a few
     columns exist in float64 at a time: at a million rows and 100 patterns the whole-matrix
-    version held four 800 MB copies. ``M Y = Y`` (the null space is invariant), so the
+    version held four 800 MB copies (32 columns: their two blocks stay below the float64
+    result that follows them, and each column block re-reads all of ``U``). ``M Y = Y`` (the null space is invariant), so the
     projected block's product is ``M U - Y C`` with ``C = Y^T U``. ``out_order``: row ``i``
     of the result goes to row ``out_order[i]`` (a renumbered graph's vectors come back in
     node order without another copy of them)."""
