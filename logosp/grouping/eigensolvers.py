@@ -708,10 +708,10 @@ def _rayleigh_ritz(M, Y, U, *, cols: int = 32, out_order=None):
     ``_ROWS`` rows of the Gram sums) so that besides ``U`` and the float64 result only a few
     columns exist in float64 at a time: at a million rows and 100 patterns the whole-matrix
     version held four 800 MB copies (32 columns: their two blocks stay below the float64
-    result that follows them, and each column block re-reads all of ``U``). ``M Y = Y`` (the null space is invariant), so the
-    projected block's product is ``M U - Y C`` with ``C = Y^T U``. ``out_order``: row ``i``
-    of the result goes to row ``out_order[i]`` (a renumbered graph's vectors come back in
-    node order without another copy of them)."""
+    result that follows them, and each column block re-reads all of ``U``). ``M Y = Y``
+    (the null space is invariant), so the projected block's product is ``M U - Y C`` with
+    ``C = Y^T U``. ``out_order``: row ``i`` of the result goes to row ``out_order[i]`` (a
+    renumbered graph's vectors come back in node order without another copy of them)."""
     from scipy.linalg import eigh as dense_generalized_eigh
 
     N, k = U.shape
