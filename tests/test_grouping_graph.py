@@ -100,6 +100,19 @@ def test_knn_query_order_covers_rows_and_answers_do_not_depend_on_it():
     np.testing.assert_array_equal(exact.query_order(), np.arange(3000))
 
 
+@pytest.mark.parametrize("index", ["exact", "ivf"])
+def test_knn_search_of_read_only_rows_warns_nothing(index):
+    # memory-mapped shards are read-only; torch's "not writable" warning must not reach users
+    X = np.random.default_rng(6).normal(size=(400, 16)).astype(np.float32)
+    X.setflags(write=False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ind, _ = knn_search(X, 5, index=index, reduce_dim=8 if index == "ivf" else None,
+                            nlist=8)
+    assert ind.shape == (400, 5)
+    assert not [w for w in caught if "not writable" in str(w.message)]
+
+
 def test_full_distances_match_numpy_and_mark_invalid():
     from logosp.grouping.knn_graph import full_distances
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import math
 import numbers
+import warnings
 
 import numpy as np
 import scipy.sparse as sp
@@ -117,8 +118,6 @@ def full_distances(F: np.ndarray, f_norm: np.ndarray, rows: np.ndarray, Xq: np.n
     ndarray of shape (n_queries, c), dtype float32
         ``||Xq[i] - F[rows[i, j]]||^2`` (clipped at 0), ``inf`` where not ``valid``.
     """
-    import warnings
-
     import torch
 
     nq, c = rows.shape
@@ -284,7 +283,9 @@ class KnnIndex:
         sel = slice(int(rows[0]), int(rows[-1]) + 1) if contiguous else rows
         q = np.ascontiguousarray(self._Z[sel])
         if self.method == "exact":
-            with torch.no_grad():
+            with torch.no_grad(), warnings.catch_warnings():
+                # read-only rows (a memory-mapped input): torch warns, nothing writes to them
+                warnings.simplefilter("ignore", UserWarning)
                 qt = torch.from_numpy(q)
                 zt = torch.from_numpy(self._Z)
                 # ||q - z||^2 up to the per-query constant ||q||^2, which does not change ranks
