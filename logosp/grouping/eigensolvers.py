@@ -418,8 +418,8 @@ def _block_lanczos(M, Y, n, tol, max_iter, rng, dtype, X0=None, block_size=None,
 #: "Eigensolver throughput").
 _FILTER_GROWTH = 1e3
 _FILTER_MAX_DEGREE = 30
-#: Lanczos basis (times the pairs wanted) behind the filter: 1.5 n converged in 334 steps at a
-#: million rows (2 n: 355) with a quarter less basis memory and orthogonalisation.
+#: Lanczos basis (times the pairs wanted) behind the filter: 1.5 n needs about the steps of
+#: 2 n with a quarter less basis memory (benchmarks/README.md, the million-row changes).
 _FILTER_NCV = 1.5
 _FILTER_MAX_RESTARTS = 12
 #: Eigenvalues (times the pairs wanted) the estimated cutoff leaves above it.

@@ -63,8 +63,8 @@ def _pca(X: np.ndarray, n_components: int, rng=None, max_rows: int = _PCA_ROWS,
 
     Beyond ``max_rows`` rows the covariance is estimated on a sorted random sample of that
     many rows drawn with ``rng``: the search space only needs the leading directions, which a
-    100,000-row sample finds as well as the whole matrix (at a million 384-d rows the full
-    float64 accumulation was 6.7 s of a 77 s search)."""
+    100,000-row sample finds as well as the whole matrix, in a fraction of the time
+    (benchmarks/README.md, "kNN backends")."""
     d = X.shape[1]
     if X.shape[0] > max_rows:
         rng = check_random_state(rng)
@@ -86,8 +86,7 @@ def _pca(X: np.ndarray, n_components: int, rng=None, max_rows: int = _PCA_ROWS,
 
 
 #: Bytes of candidate rows gathered at a time by :func:`full_distances`: small enough to stay
-#: in the caches between the gather and the product (8 MiB: 0.13 s per 16,384 cell-ordered
-#: queries of a million 384-d rows; 64 MiB: 0.32 s).
+#: in the caches between the gather and the product (benchmarks/README.md, "kNN backends").
 _RERANK_BYTES = 1 << 23
 
 
@@ -97,8 +96,8 @@ def full_distances(F: np.ndarray, f_norm: np.ndarray, rows: np.ndarray, Xq: np.n
 
     The re-ranking step of the reduced-space search, shared by :class:`KnnIndex` and the
     row blocks of the distributed grouper: torch gathers the candidate rows, a few MiB at a
-    time, and takes the dot products as one batched product (0.15 s against numpy's
-    gather-and-einsum 0.35-0.48 s per 16,384 cell-ordered queries of a million 384-d rows).
+    time, and takes the dot products as one batched product (faster than numpy's
+    gather-and-einsum: benchmarks/README.md, "kNN backends").
 
     Parameters
     ----------
@@ -216,8 +215,8 @@ class KnnIndex:
 
     def query_order(self) -> np.ndarray:
         """Every row once, in the order that searches fastest: IVF cell by cell for ``"ivf"``
-        (the cells a block of neighbouring queries probes stay in the caches: 0.30 s instead
-        of 0.50 s per 16,384 queries at a million rows), row order otherwise.
+        (the cells a block of neighbouring queries probes stay in the caches;
+        benchmarks/README.md, "kNN backends"), row order otherwise.
 
         Returns
         -------
@@ -289,8 +288,7 @@ class KnnIndex:
                 qt = torch.from_numpy(q)
                 zt = torch.from_numpy(self._Z)
                 # ||q - z||^2 up to the per-query constant ||q||^2, which does not change ranks
-                # (one fused product: the two extra passes over the score block were a third
-                # of the search at 10,000 rows)
+                # (one fused product, without two extra passes over the score block)
                 score = torch.addmm(torch.from_numpy(self._znorm)[None, :], qt, zt.T,
                                     beta=1.0, alpha=-2.0)
                 c_eff = min(c, self.n_samples)
@@ -454,10 +452,9 @@ def ivf_index(quantizer, d: int, nlist: int):
     """The IVF index of the approximate search: cells from ``quantizer``, the rows stored in
     float16 (faiss ``IndexIVFScalarQuantizer``, ``QT_fp16``).
 
-    Float16 codes halve the index and its scan (0.46 s instead of 0.80 s per 16,384 queries
-    at a million 32-d rows, nprobe 8) and leave the candidate lists as they were: 99.97 % of
-    the 31 candidates per row the same as a float32 ``IndexIVFFlat``'s, and the candidates are
-    re-ranked in full dimension anyway (benchmarks/README.md, "kNN backends")."""
+    Float16 codes halve the index and speed up its scan while leaving the candidate lists
+    nearly as a float32 ``IndexIVFFlat``'s, and the candidates are re-ranked in full
+    dimension anyway (benchmarks/README.md, "kNN backends")."""
     faiss = _faiss()
     return faiss.IndexIVFScalarQuantizer(quantizer, int(d), int(nlist),
                                          faiss.ScalarQuantizer.QT_fp16, faiss.METRIC_L2)

@@ -94,7 +94,7 @@ def normalized_adjacency(A, *, dtype=None):
     if sp.issparse(A):
         # Entry by entry (a_ij inv_i) inv_j on the CSR arrays, diagonal and explicit zeros
         # dropped: the same values as D^-1/2 A D^-1/2 by sparse products, without their
-        # copies and index rebuilds (3.4 s -> 1.3 s at a million nodes).
+        # copies and index rebuilds (benchmarks/README.md, the million-row changes).
         A = sp.csr_matrix(A)
         if not A.has_canonical_format:
             A = A.copy()
