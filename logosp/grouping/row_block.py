@@ -386,8 +386,11 @@ class RowBlock:
         else:
             self._znorm = np.einsum("ij,ij->i", self.Z, self.Z).astype(np.float32)
 
-    def _search_part(self, Zq, Xq, c, exact_full=False):
-        """Top ``c`` candidates among this block's rows: (placed ids, search d2, full d2)."""
+    def _search_part(self, Zq, Xq, c, exact_full=False, cells=None):
+        """Top ``c`` candidates among this block's rows: (placed ids, search d2, full d2).
+
+        ``cells``: each query's nearest IVF cell when the caller has it (the search runs cell
+        by cell; found with the quantizer otherwise)."""
         import torch
 
         nq = Zq.shape[0]
@@ -419,7 +422,9 @@ class RowBlock:
             Zq = np.ascontiguousarray(Zq)
             # Queries cell by cell: the lists a run of them probes stay in the caches (the
             # answers do not depend on the order; see KnnIndex.query_order).
-            perm = np.argsort(self._quant.search(Zq, 1)[1][:, 0], kind="stable")
+            if cells is None:
+                cells = self._quant.search(Zq, 1)[1][:, 0]
+            perm = np.argsort(cells, kind="stable")
             sd2, cand = np.empty((nq, c), np.float32), np.empty((nq, c), np.int64)
             sd2[perm], cand[perm] = self._ivf.search(np.ascontiguousarray(Zq[perm]), c)
             sd2 = np.where(cand >= 0, sd2, np.inf).astype(np.float32)
@@ -441,15 +446,17 @@ class RowBlock:
         X = self.F[rows]
         Zq = X if exact_full else self.Z[rows]
         self._q = {"rows": rows, "c": c, "exact_full": exact_full}
-        self._q["cand"], self._q["sd2"], self._q["fd2"] = self._search_part(
-            Zq, X, c, exact_full=exact_full)
-        out = [None] * self.n_blocks
-        self._q["sent"] = {}
-        route = None
+        route = cells = None
         if not (exact_full or self._method == "exact") and self.n_blocks > 1 and rows.size:
-            # the cells an IVF search of each row visits: only their owners are asked
+            # the cells an IVF search of each row visits: only their owners are asked (the
+            # nearest one also orders the own search)
             probes = self._quant.search(np.ascontiguousarray(Zq), self._nprobe)[1]
             route = self._cell_owner[np.maximum(probes, 0)]
+            cells = probes[:, 0]
+        self._q["cand"], self._q["sd2"], self._q["fd2"] = self._search_part(
+            Zq, X, c, exact_full=exact_full, cells=cells)
+        out = [None] * self.n_blocks
+        self._q["sent"] = {}
         for j in range(self.n_blocks):
             if j == self.index or self.offsets[j + 1] == self.offsets[j]:
                 continue
