@@ -674,8 +674,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
 
     def _classify_embedding(self, V, wg, seed):
         """K-means of the rows of ``V`` into ``n_classes`` classes (weighted by ``wg``)."""
-        return _contiguous(kmeans(V.astype(np.float32, copy=False), self.n_classes,
-                                  n_init=self.n_init,
+        return _contiguous(kmeans(V, self.n_classes, n_init=self.n_init,
                                   backend=self.kmeans_backend, sample_weight=wg,
                                   random_state=seed)[0])
 
