@@ -157,14 +157,14 @@ class EigenResult:
         self.filter = filter
 
 
-def _residuals(M, U, mu, cols: int = 16, rows=None) -> np.ndarray:
+def _residuals(M, U, mu, cols: int = 16, out_order=None) -> np.ndarray:
     """``||M u_i - mu_i u_i||`` per column, ``cols`` columns at a time (the whole residual
-    block in float64 would be the solve's peak at a million rows). ``rows``: ``M`` is the
-    graph renumbered so that its node ``i`` is ``U``'s row ``rows[i]`` (its products are
-    the fast ones)."""
+    block in float64 would be the solve's peak at a million rows). ``out_order``: as in
+    :func:`_rayleigh_ritz`, ``M`` is the renumbered graph whose node ``i`` is ``U``'s row
+    ``out_order[i]`` (its products are the fast ones)."""
     out = np.empty(U.shape[1])
     for j in range(0, U.shape[1], cols):
-        Uj = U[:, j:j + cols] if rows is None else U[rows, j:j + cols]
+        Uj = U[:, j:j + cols] if out_order is None else U[out_order, j:j + cols]
         R = M @ Uj
         R -= Uj * mu[None, j:j + cols]
         out[j:j + cols] = np.linalg.norm(R, axis=0)
@@ -885,7 +885,7 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
                 Mo, Y[order], n, tol, max_iter, rng, None if X0 is None else X0[order],
                 cutoff, dtype=mdtype, out_order=order)
             if info is not None:
-                res_done = _residuals(Mo, U, mu, rows=order)
+                res_done = _residuals(Mo, U, mu, out_order=order)
             del Mo
         if info is None:
             if M is None:
