@@ -69,10 +69,12 @@ def test_balance_cells_balances_and_keeps_groups():
     assert len(set(owner[30:])) == 1
 
 
-@pytest.mark.parametrize("n_blocks", [1, 3])
-def test_row_blocks_match_gft_grouper(mixture, reference, n_blocks):
+@pytest.mark.parametrize("n_blocks,solver", [(1, "chebyshev"), (3, "chebyshev"),
+                                             (2, "subspace")])
+def test_row_blocks_match_gft_grouper(mixture, reference, n_blocks, solver):
     X, _ = mixture
-    r = _fit_local(X, n_blocks)
+    r = _fit_local(X, n_blocks, solver=solver)
+    assert r["eigensolver"]["solver"] == solver
     assert r["n_components"] == reference.n_graph_components_ == 1
     np.testing.assert_allclose(r["eigenvalues"], reference.eigenvalues_, atol=1e-8)
     assert r["captured_energy"] == pytest.approx(reference.captured_energy_, rel=1e-6)
@@ -82,6 +84,94 @@ def test_row_blocks_match_gft_grouper(mixture, reference, n_blocks):
     if n_blocks > 1:
         assert 0.0 < r["cut_edge_share"] < 0.5
         assert min(r["block_rows"]) > 0.9 * X.shape[0] / n_blocks
+
+
+class _Stop(Exception):
+    pass
+
+
+def _blocks_with_graph(X, n_blocks, n_neighbors=8):
+    """Row blocks holding the normalised adjacency of X's kNN graph (the fit stopped after
+    the affinity stage)."""
+    ex = LocalExecutor([RowBlock(i, n_blocks) for i in range(n_blocks)])
+
+    def stop(stage, info):
+        if stage == "affinity":
+            raise _Stop
+
+    with pytest.raises(_Stop):
+        fit_blocks(ex, _sources(np.array_split(X, 4), n_blocks), n_features=X.shape[1],
+                   n_classes=6, n_groups=10, n_neighbors=n_neighbors, n_patterns=16,
+                   pattern_weighting="amplitude", gamma=1.0 / X.shape[1], callback=stop)
+    return ex
+
+
+def _dense_adjacency(X, n_neighbors=8):
+    from logosp.grouping import build_knn_graph
+    from logosp.grouping.laplacian import normalized_adjacency
+
+    A = build_knn_graph(X, n_neighbors, gamma=1.0 / X.shape[1], index="exact")
+    return normalized_adjacency(A)[0].toarray()
+
+
+def test_block_spectrum_count_tracks_the_spectrum_and_not_the_blocking(mixture):
+    from logosp.grouping.block_eigen import block_spectrum_top_count
+
+    X, _ = mixture
+    mu = np.sort(np.linalg.eigvalsh(_dense_adjacency(X)))[::-1][1:]  # null space left out
+    for nb in (1, 3):
+        # (the same start vectors with any blocking, but without reorthogonalisation the
+        # nodes depend on round-off: the estimates agree with the spectrum, not bitwise)
+        levels, counts, products = block_spectrum_top_count(_blocks_with_graph(X, nb),
+                                                            X.shape[0] - 1, seed=3)
+        assert products == 2 * 64
+        assert np.all(np.diff(levels) <= 0) and np.all(np.diff(counts) >= 0)
+        # stochastic quadrature: ~sqrt(2 / (count * 2)) relative error where count is large
+        checked = np.flatnonzero((counts >= 100) & (counts <= 1000))
+        assert checked.size >= 5
+        for j in checked:
+            exact = int((mu >= levels[j]).sum())
+            assert abs(counts[j] - exact) <= 0.35 * exact + 10, (levels[j], counts[j], exact)
+
+
+def test_filtered_lanczos_on_blocks_finds_the_top_pairs_with_any_blocking(mixture):
+    from logosp.grouping.block_eigen import filtered_lanczos_eigenpairs
+
+    X, _ = mixture
+    mu = np.sort(np.linalg.eigvalsh(_dense_adjacency(X)))[::-1][1:21]
+    got = []
+    for nb in (1, 2):
+        ex = _blocks_with_graph(X, nb)
+        m, info = filtered_lanczos_eigenpairs(ex, 20, n_avail=X.shape[0] - 1, tol=1e-6,
+                                              seed=5)
+        assert info["converged"] and info["attempts"] >= 1
+        assert info["lanczos_steps"] >= 20 and info["products"] > info["lanczos_steps"]
+        assert m[-1] >= info["cutoff"]
+        assert np.max(info["residuals"]) < 1e-5
+        np.testing.assert_allclose(m, mu, atol=1e-9)
+        U = np.concatenate([b.basis["U"] for b in ex.blocks])
+        orig = np.concatenate([b.orig for b in ex.blocks])
+        got.append(U[np.argsort(orig)])
+        np.testing.assert_allclose(U.T @ U, np.eye(20), atol=1e-8)
+    # canonical signs: the same vectors whichever blocks hold the rows
+    np.testing.assert_allclose(got[0], got[1], atol=1e-5)
+
+
+def test_filtered_lanczos_out_of_restarts_fails_and_the_fit_falls_back(mixture, reference,
+                                                                       monkeypatch):
+    from logosp.grouping import block_eigen, block_gft
+
+    X, _ = mixture
+    ex = _blocks_with_graph(X, 2)
+    m, info = block_eigen.filtered_lanczos_eigenpairs(ex, 20, n_avail=X.shape[0] - 1,
+                                                      tol=1e-15, max_iter=1, seed=5)
+    assert m is None and not info["converged"] and info["attempts"] == 3
+    monkeypatch.setattr(block_gft, "filtered_lanczos_eigenpairs",
+                        lambda *a, **k: (None, {"attempts": 3}))
+    with pytest.warns(ConvergenceWarning, match="falling back to the Chebyshev subspace"):
+        r = _fit_local(X, 2)
+    assert r["eigensolver"]["solver"] == "subspace"
+    np.testing.assert_allclose(r["eigenvalues"], reference.eigenvalues_, atol=1e-8)
 
 
 def test_row_blocks_disconnected_graph():

@@ -267,8 +267,16 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         (exact up to ``exact_max`` rows, IVF beyond), ``"exact"``, ``"flat"`` (exact) or
         ``"ivf"``. ``n_patterns``: an int or ``"auto"`` (:func:`~logosp.grouping.auto_n_patterns` of
         the rows, as ``GFTGrouper``).
-        ``tol``: residual norm of every wanted eigenpair; ``max_iter``: outer eigensolver
-        iterations (default 100).
+        ``tol`` and ``max_iter``: see ``solver``.
+    solver : {"chebyshev", "subspace"}, default="chebyshev"
+        ``"chebyshev"``: Lanczos behind a Chebyshev filter, the method of
+        ``GFTGrouper(solver="chebyshev")``, its basis in the workers' row blocks
+        (:func:`~logosp.grouping.block_eigen.filtered_lanczos_eigenpairs`); ``tol`` is its
+        relative tolerance (as ``GFTGrouper``'s), ``max_iter`` its restarts per cutoff.
+        ``"subspace"``: Chebyshev-filtered subspace iteration
+        (:func:`~logosp.grouping.block_eigen.chebyshev_eigenpairs`), every basis column moved
+        at every product; ``tol`` the residual norm of each wanted pair, ``max_iter`` its
+        outer iterations (default 100).
     num_workers : int, default=2
         Ray actors (row blocks).
     num_cpus_per_worker : float, default=1
@@ -305,7 +313,8 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         K-means classes before the cosine relabelling.
     n_graph_components_ : int
     solver_ : str
-        ``"chebyshev"``.
+        ``"chebyshev"`` or ``"subspace"``: the solver that produced the patterns (the
+        subspace iteration also when the filtered Lanczos found no working cutoff).
     knn_method_ : str
     knn_recall_ : float or None
         recall@n_neighbors of the kNN lists against exact search on a sample.
@@ -341,6 +350,7 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         "dtype": [StrOptions({"float64", "float32"})],
         "n_init": [Interval(numbers.Integral, 1, None, closed="left")],
         "tol": [Interval(numbers.Real, 0, None, closed="left")],
+        "solver": [StrOptions({"chebyshev", "subspace"})],
         "max_iter": [None, Interval(numbers.Integral, 1, None, closed="left")],
         "random_state": ["random_state", np.random.Generator],
         "verbose": ["verbose"],
@@ -360,7 +370,8 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
 
     def __init__(self, n_classes=20, n_groups=50, *, n_neighbors=10, gamma=1 / 384,
                  n_patterns="auto", pattern_weighting="auto", index="auto", reduce_dim="auto",
-                 dtype="float64", n_init=10, tol=1e-6, max_iter=None, random_state=0,
+                 dtype="float64", n_init=10, tol=1e-6, solver="chebyshev", max_iter=None,
+                 random_state=0,
                  verbose=False, num_workers=2, num_cpus_per_worker=1, memory_per_worker=None,
                  address=None, nprobe=8, n_candidates=None, exact_max=50_000,
                  kmeans_sample=100_000, recall_sample=2000, max_retries=1, keep_workers=True, callback=None):
@@ -375,6 +386,7 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         self.dtype = dtype
         self.n_init = n_init
         self.tol = tol
+        self.solver = solver
         self.max_iter = max_iter
         self.random_state = random_state
         self.verbose = verbose
@@ -475,7 +487,7 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         self.n_patterns_ = res["n_patterns"]
         self.captured_energy_ = res["captured_energy"]
         self.n_graph_components_ = res["n_components"]
-        self.solver_ = "chebyshev"
+        self.solver_ = res["eigensolver"]["solver"]
         self.knn_method_ = res["knn_method"]
         self.knn_recall_ = res["knn_recall"]
         self.cut_edge_share_ = res["cut_edge_share"]
@@ -542,7 +554,8 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             n_neighbors=self.n_neighbors, gamma=gamma, n_patterns=n_patterns,
             pattern_weighting=weighting, index=self.index, reduce_dim=self.reduce_dim,
             n_candidates=self.n_candidates, nprobe=self.nprobe, exact_max=self.exact_max,
-            n_init=self.n_init, tol=self.tol, max_iter=self.max_iter, random_state=seed,
+            n_init=self.n_init, tol=self.tol, solver=self.solver, max_iter=self.max_iter,
+            random_state=seed,
             kmeans_sample=self.kmeans_sample, recall_sample=self.recall_sample, callback=cb)
         res["validate_s"] = validate_s
         res["n_features"] = d

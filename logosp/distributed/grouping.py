@@ -36,7 +36,8 @@ def make_distributed_grouper(g, n_samples: int, **workers) -> DistributedGFTGrou
     ----------
     g : GrouperConfig
         ``g.solver`` is the in-process sparse path's eigensolver and is not read (the
-        workers run their block Chebyshev solver); ``g.max_graph_size`` must be None.
+        workers run the same Chebyshev-filtered Lanczos on their row blocks,
+        ``DistributedGFTGrouper(solver="chebyshev")``); ``g.max_graph_size`` must be None.
     n_samples : int
         Superpoints to group.
     **workers

@@ -35,7 +35,8 @@ import numpy as np
 
 from logosp.exceptions import ConvergenceWarning
 
-__all__ = ["LocalExecutor", "block_canonical_sign", "chebyshev_eigenpairs", "orthonormalize"]
+__all__ = ["LocalExecutor", "block_canonical_sign", "block_spectrum_top_count",
+           "chebyshev_eigenpairs", "filtered_lanczos_eigenpairs", "orthonormalize"]
 
 
 class LocalExecutor:
@@ -234,3 +235,212 @@ def block_canonical_sign(ex, name: str, rtol: float = 1e-6) -> np.ndarray:
     s = signs[np.argmin(first, axis=0), np.arange(first.shape[1])]
     ex.call("scale_columns", name, s)
     return s
+
+
+def block_spectrum_top_count(ex, n_free: int, seed: int, *, steps: int = 64,
+                             n_vectors: int = 2):
+    """:func:`~logosp.grouping.eigensolvers.spectrum_top_count` of ``M`` (null space left
+    out) on row blocks: the ``n_vectors`` start vectors run their three-term Lanczos side by
+    side as one block, so each step is one block product and two reductions.
+
+    Returns ``(levels, counts, products)``: as that function, and the one-column products
+    it took."""
+    from logosp.grouping.eigensolvers import quadrature_counts
+
+    steps = int(max(2, min(steps, n_free)))
+    ex.call("random_block", "sq_v", n_vectors, int(seed))
+    _project_null(ex, "sq_v")
+    ex.call("scale_columns", "sq_v", 1.0 / np.sqrt(_sum(ex.call("col_sq", "sq_v"))))
+    alpha, beta = [], []
+    b = np.zeros(n_vectors)
+    for j in range(steps):
+        _halo_product(ex, "sq_v", "sq_w")
+        r = _sum(ex.call("sq_coeffs", "sq_w", "sq_v"))
+        a = r[-1]
+        alpha.append(a)
+        b = np.sqrt(np.maximum(_sum(ex.call("sq_update", "sq_w", "sq_v", "sq_vp", r[:-1],
+                                            a, b)), 0.0))
+        if j == steps - 1 or b.min() < 1e-10:
+            break
+        beta.append(b)
+        ex.call("sq_shift", "sq_w", "sq_v", "sq_vp", b)
+    ex.call("drop", "sq_v", "sq_vp", "sq_w")
+    alpha, beta = np.array(alpha), np.array(beta).reshape(-1, n_vectors)
+    levels, counts = quadrature_counts([(alpha[:, i], beta[:, i]) for i in range(n_vectors)],
+                                       n_free)
+    return levels, counts, n_vectors * len(alpha)
+
+
+def _block_filter(ex, V: str, j: int, degree: int, e: float, c: float) -> np.ndarray:
+    """Blocks' ``lz_w = T_degree((M - c) / e) lz_t1`` (``lz_t1`` is ``V[:, j]``; the filter
+    of :func:`~logosp.grouping.eigensolvers._chebyshev_arpack`), one halo product per degree;
+    returns the summed first Gram-Schmidt pass of ``lz_w`` against ``V[:, :j + 1]``
+    (:meth:`RowBlock.lanczos_coeffs`), which the last product computes on the way."""
+    for i in range(degree):
+        coefs = (1.0 / e, -c / e, 0.0) if i == 0 else (2.0 / e, -2.0 * c / e, -1.0)
+        out = ex.route("halo_send", ("@lz_t1",), "filter_recv",
+                       (coefs, (V, j + 1) if i == degree - 1 else None))
+    return _sum(out)
+
+
+def _lanczos_extend(ex, V: str, j: int, T: np.ndarray, degree: int, e: float,
+                    c: float) -> float:
+    """Step ``j`` of the Lanczos process: ``w`` = the filter of ``v_j`` (in ``lz_t1``),
+    orthogonalised against the null space and ``v_0..v_j`` (a second classical Gram-Schmidt
+    pass when the first lost more than half of the norm), stored as ``v_{j+1}`` (and as
+    ``lz_t1``, the next step's input); column ``j`` of ``T`` filled. Returns
+    ``beta_j = ||w||`` (``v_{j+1}`` is ``w / beta_j``)."""
+    r = _block_filter(ex, V, j, degree, e, c)
+    nY = r.size - (j + 1) - 1
+    h, nn = r[:-1], float(r[-1])
+    beta2 = nn - float(h @ h)
+    sub = h
+    if beta2 < 0.5 * nn:
+        r2 = _sum(ex.call("lanczos_coeffs", "lz_w", V, j + 1, h))
+        sub = r2[:-1]
+        h = h + sub
+        beta2 = float(r2[-1]) - float(sub @ sub)
+    beta = math.sqrt(max(beta2, 0.0))
+    hv = h[nY:]
+    T[:j + 1, j] = hv
+    T[j, :j + 1] = hv
+    if beta <= 1e-12 * max(1.0, float(np.abs(hv).max(initial=0.0))):
+        # an invariant subspace was found: go on from a fresh random direction
+        ex.call("random_block", "lz_w", 1, int(1_000_003 * (j + 1)))
+        sub = None
+        for _ in range(2):
+            r = _sum(ex.call("lanczos_coeffs", "lz_w", V, j + 1, sub))
+            sub = r[:-1]
+        beta2 = float(r[-1]) - float(sub @ sub)
+        ex.call("lanczos_store", "lz_w", V, j + 1, sub, 1.0 / math.sqrt(max(beta2, 1e-300)),
+                "lz_t1")
+        return 0.0
+    ex.call("lanczos_store", "lz_w", V, j + 1, sub, 1.0 / beta, "lz_t1")
+    return beta
+
+
+def filtered_lanczos_eigenpairs(ex, n: int, *, n_avail: int, tol: float = 1e-6,
+                                max_iter: int | None = None, seed: int = 0,
+                                cutoff: float | None = None, attempts: int = 3,
+                                out: str = "U", callback=None):
+    """The ``n`` largest eigenpairs of ``M`` orthogonal to its null space, by thick-restart
+    Lanczos on a Chebyshev filter of ``M``, its basis in the row blocks.
+
+    The single-process solver of ``GFTGrouper(solver="chebyshev")`` (ARPACK on
+    ``T_m((M - c) / e)``, :func:`~logosp.grouping.eigensolvers._filtered_solve`) with the
+    ARPACK part written out over row blocks: the float32 Lanczos basis (``1.5 n`` columns)
+    lives in the blocks, each step is ``m`` halo products of one vector plus one or two
+    Gram-Schmidt reductions, and the driver holds only the small projected matrix ``T``
+    (thick restarts, Wu & Simon 2000: the kept Ritz vectors and the last residual vector
+    start the next cycle). The cutoff ``a``, degree ``m`` and check are the single process's:
+    ``a`` from :func:`block_spectrum_top_count` (``_FILTER_TARGET * n`` eigenvalues above it),
+    then a float64 Rayleigh-Ritz step on ``M``; an attempt whose ``n``-th Ritz value falls
+    below ``a`` is repeated with a lower cutoff.
+
+    Parameters
+    ----------
+    ex : executor
+        As :func:`chebyshev_eigenpairs`.
+    n, n_avail : int
+        Pairs wanted; dimension of the complement of the null space.
+    tol : float, default=1e-6
+        ARPACK's convergence test on the filtered operator: residual of each wanted Ritz pair
+        at most ``tol`` times its Ritz value (as ``GFTGrouper(solver="chebyshev", tol=...)``).
+    max_iter : int, optional
+        Restarts per attempt (default ``_FILTER_MAX_RESTARTS``, as the single process);
+        running out of them counts as a failed cutoff.
+    seed : int
+        Start vectors (functions of each row's input number: the same with any blocking).
+    cutoff : float, optional
+        Eigenvalue of ``M`` below which the filter damps (default: estimated).
+    attempts : int, default=3
+    out : str, default="U"
+        Name of the blocks' result (S x n, canonical signs).
+    callback : callable, optional
+        ``callback(restart, residuals)`` after each restart (residuals of the filtered
+        operator's wanted Ritz pairs).
+
+    Returns
+    -------
+    mu : ndarray of shape (n,), float64, descending
+    info : dict
+        ``iterations`` (restarts), ``products`` (one-column and block products, counted in
+        columns), ``lanczos_steps``, ``cutoff``, ``degree``, ``attempts``, ``residuals``
+        (``||M x - mu x||`` after Rayleigh-Ritz), ``converged``; None when every attempt
+        failed (then the caller falls back to :func:`chebyshev_eigenpairs`).
+    """
+    from logosp.grouping.eigensolvers import (_FILTER_MAX_RESTARTS, _FILTER_NCV,
+                                              _filter_degree, filter_cutoff)
+
+    max_restarts = _FILTER_MAX_RESTARTS if max_iter is None else int(max_iter)
+    m = int(min(n_avail, max(int(_FILTER_NCV * n) + 1, n + 32)))
+    levels = counts = None
+    products = 0
+    if cutoff is None:
+        levels, counts, products = block_spectrum_top_count(ex, n_avail, seed + 1)
+    steps_all = restarts_all = 0
+    for attempt in range(1, attempts + 1):
+        a = filter_cutoff(levels, counts, n, attempt) if levels is not None else cutoff
+        a = float(np.clip(a, -0.9, 1.0 - 1e-6))
+        degree = _filter_degree(a)
+        e, c = (a + 1.0) / 2.0, (a - 1.0) / 2.0
+        V = "lz_V"
+        ex.call("lanczos_init", V, m + 1)
+        ex.call("random_block", "lz_w", 1, int(seed))
+        r = _sum(ex.call("lanczos_coeffs", "lz_w", V, 0, None))
+        ex.call("lanczos_store", "lz_w", V, 0, r[:-1],
+                1.0 / math.sqrt(max(float(r[-1]) - float(r[:-1] @ r[:-1]), 1e-300)), "lz_t1")
+        T = np.zeros((m, m))
+        k, beta, restarts, steps = 0, 0.0, 0, 0
+        converged = False
+        while True:
+            for j in range(k, m):
+                beta = _lanczos_extend(ex, V, j, T, degree, e, c)
+                steps += 1
+                if j + 1 < m:
+                    T[j + 1, j] = T[j, j + 1] = beta
+            theta, S = np.linalg.eigh(0.5 * (T + T.T))
+            order = np.argsort(-theta, kind="stable")
+            theta, S = theta[order], S[:, order]
+            res = np.abs(beta * S[m - 1])
+            ok = res[:n] <= tol * np.maximum(np.abs(theta[:n]), np.finfo(np.float32).eps)
+            if callback is not None:
+                callback(restarts, res[:n])
+            if ok.all():
+                converged = True
+                break
+            if restarts >= max_restarts:
+                break
+            restarts += 1
+            # keep the wanted pairs plus half the converged ones (ARPACK's rule against
+            # stagnation), at most m - 2 so that every cycle adds vectors
+            k = int(min(m - 2, n + min(int(ok.sum()), (m - n) // 2)))
+            ex.call("lanczos_restart", V, S[:, :k], k, "lz_t1")
+            T = np.zeros((m, m))
+            T[np.arange(k), np.arange(k)] = theta[:k]
+            T[k, :k] = T[:k, k] = beta * S[m - 1, :k]
+        products += steps * degree
+        steps_all += steps
+        restarts_all += restarts
+        if not converged:  # out of restarts: a sign of a cutoff too high
+            ex.call("drop", V, "lz_t1")
+            cutoff = max(-0.9, a - 0.5 * (1.0 - a))
+            continue
+        ex.call("drop", "lz_t1")
+        ex.call("lanczos_vectors", V, S[:, :n], "X")
+        orthonormalize(ex, "X")
+        mu = _rayleigh_ritz(ex, "X", "MX")
+        products += n
+        if mu[n - 1] >= a - 1e-8:
+            res = np.sqrt(np.maximum(_sum(ex.call("residual_sq", "X", "MX", mu)), 0.0))
+            ex.call("rename", "X", out)
+            ex.call("drop", "MX")
+            block_canonical_sign(ex, out)
+            return mu.astype(np.float64), {
+                "iterations": restarts_all, "products": products, "lanczos_steps": steps_all,
+                "cutoff": a, "degree": degree, "attempts": attempt, "residuals": res,
+                "converged": True}
+        ex.call("drop", "X", "MX")
+        cutoff = max(-0.9, a - 0.5 * (1.0 - a))
+    return None, {"iterations": restarts_all, "products": products,
+                  "lanczos_steps": steps_all, "attempts": attempts, "converged": False}

@@ -44,7 +44,8 @@ import warnings
 import numpy as np
 
 from logosp.exceptions import ConvergenceWarning, InputError
-from logosp.grouping.block_eigen import block_canonical_sign, chebyshev_eigenpairs
+from logosp.grouping.block_eigen import (block_canonical_sign, chebyshev_eigenpairs,
+                                         filtered_lanczos_eigenpairs)
 from logosp.grouping.gft import auto_n_patterns
 from logosp.grouping.kmeans import kmeans
 from logosp.utils import derive_seed
@@ -157,7 +158,7 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
                nprobe: int = 8, exact_max: int = 50_000, n_init: int = 10, tol: float = 1e-6,
                max_iter: int | None = None, random_state: int = 0,
                kmeans_sample: int = 100_000, kmeans_max_iter: int = 100,
-               recall_sample: int = 2000, callback=None) -> dict:
+               recall_sample: int = 2000, solver: str = "chebyshev", callback=None) -> dict:
     """Fit the sparse GFT grouper on row blocks.
 
     Parameters
@@ -185,6 +186,13 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
         Lloyd iterations over all rows after the seeding.
     recall_sample : int, default=2000
         Rows (about) of the recall@k check (0: none).
+    solver : {"chebyshev", "subspace"}, default="chebyshev"
+        ``"chebyshev"``: Lanczos behind a Chebyshev filter
+        (:func:`~logosp.grouping.block_eigen.filtered_lanczos_eigenpairs`, the method of
+        ``GFTGrouper(solver="chebyshev")``; ``tol`` is its relative tolerance), falling back
+        to the subspace iteration if no cutoff works. ``"subspace"``: Chebyshev-filtered
+        subspace iteration (:func:`~logosp.grouping.block_eigen.chebyshev_eigenpairs`;
+        ``tol`` the residual norm), which moves every basis column at every product.
     callback : callable, optional
         ``callback(stage, info)`` after each stage (``stage="eigensolver_iteration"`` after
         each outer eigensolver iteration).
@@ -334,17 +342,35 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
         raise InputError(
             f"n: asked for {n_solve} nontrivial eigenpairs, the graph has {n_avail} "
             f"({S} nodes, {n_comp} components)")
+    if solver not in ("chebyshev", "subspace"):
+        raise InputError(f"solver: expected 'chebyshev' or 'subspace', got {solver!r}")
     if n_solve > 0:
-        mu, einfo = chebyshev_eigenpairs(
-            ex, n_solve, n_avail=n_avail, tol=tol, max_iter=max_iter,
-            seed=derive_seed(random_state, "eigensolver"),
-            callback=None if callback is None else
-            (lambda it, res: callback("eigensolver_iteration", {"iteration": it,
-                                                                "residual": float(res.max())})))
+        seed = derive_seed(random_state, "eigensolver")
+        progress = None if callback is None else (
+            lambda it, res: callback("eigensolver_iteration", {"iteration": it,
+                                                               "residual": float(res.max())}))
+        mu = None
+        if solver == "chebyshev":
+            mu, einfo = filtered_lanczos_eigenpairs(ex, n_solve, n_avail=n_avail, tol=tol,
+                                                    max_iter=max_iter, seed=seed,
+                                                    callback=progress)
+            if mu is None:
+                warnings.warn(
+                    f"filtered Lanczos found no working cutoff in {einfo['attempts']} "
+                    "attempts; falling back to the Chebyshev subspace iteration",
+                    ConvergenceWarning, stacklevel=3)
+        if mu is None:
+            mu, einfo = chebyshev_eigenpairs(
+                ex, n_solve, n_avail=n_avail, tol=tol, max_iter=None if solver ==
+                "chebyshev" else max_iter, seed=seed, callback=progress)
+            einfo["solver"] = "subspace"
+        else:
+            einfo["solver"] = "chebyshev"
         lam = 1.0 - mu
     else:
         ex.call("random_block", "U", 0, 0)
-        lam, einfo = np.zeros(0), {"iterations": 0, "products": 0, "residuals": np.zeros(0)}
+        lam, einfo = np.zeros(0), {"iterations": 0, "products": 0, "residuals": np.zeros(0),
+                                   "solver": solver}
     if n_comp > 1:
         a = np.sqrt(np.maximum(sums[1], 0.0))
         if np.linalg.norm(a) == 0:

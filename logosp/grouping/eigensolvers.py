@@ -536,7 +536,7 @@ def spectrum_top_count(apply, N: int, n_free: int, rng, *, steps: int = 64,
         Estimated eigenvalues ``>= levels[j]`` (non-decreasing).
     """
     steps = int(max(2, min(steps, n_free)))
-    nodes, weights = [], []
+    recurrences = []
     for _ in range(n_vectors):
         v = rng.standard_normal(N).astype(dtype)
         if project is not None:
@@ -555,13 +555,37 @@ def spectrum_top_count(apply, N: int, n_free: int, rng, *, steps: int = 64,
                 break
             beta.append(b)
             v_prev, v = v, w / b
-        T = np.diag(alpha) + np.diag(beta[:len(alpha) - 1], 1) + np.diag(beta[:len(alpha) - 1], -1)
+        recurrences.append((alpha, beta))
+    return quadrature_counts(recurrences, n_free)
+
+
+def quadrature_counts(recurrences, n_free: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`spectrum_top_count`'s levels and counts from the Lanczos recurrences of its
+    start vectors (also run on row blocks, :func:`~logosp.grouping.block_eigen.
+    block_spectrum_top_count`).
+
+    ``recurrences``: one ``(alpha, beta)`` per start vector, ``alpha`` the diagonal of its
+    tridiagonal matrix (length s) and ``beta`` the off-diagonal (at least s - 1 entries)."""
+    nodes, weights = [], []
+    for alpha, beta in recurrences:
+        s = len(alpha)
+        off = np.asarray(beta[:s - 1], dtype=np.float64)
+        T = np.diag(np.asarray(alpha, dtype=np.float64)) + np.diag(off, 1) + np.diag(off, -1)
         theta, S = np.linalg.eigh(T)
         nodes.append(theta)
-        weights.append(S[0] ** 2 / n_vectors)
+        weights.append(S[0] ** 2 / len(recurrences))
     nodes, weights = np.concatenate(nodes), np.concatenate(weights)
     order = np.argsort(-nodes, kind="stable")
     return nodes[order], n_free * np.cumsum(weights[order])
+
+
+def filter_cutoff(levels, counts, n: int, attempt: int) -> float:
+    """The filter cutoff of attempt ``attempt`` (1, 2, ...) of :func:`_filtered_solve`: the
+    level above which ``_FILTER_TARGET * n`` eigenvalues are estimated, twice that count
+    for each failed attempt."""
+    target = max(_FILTER_TARGET * n, n + 64)
+    j = int(np.searchsorted(counts, target * 2 ** (attempt - 1)))
+    return float(levels[min(j, levels.size - 1)])
 
 
 def _filter_degree(cutoff: float) -> int:
@@ -670,7 +694,6 @@ def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=
     n_products = 0
     ops = _filter_operators(M, Y, dtype)
     levels = counts = None
-    target = max(_FILTER_TARGET * n, n + 64)
     if cutoff is None and X0 is not None:
         cutoff = _warm_cutoff(M, Y, n, X0)
     if cutoff is None:
@@ -678,8 +701,7 @@ def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=
                                             project=ops[1])
     for attempt in range(1, attempts + 1):
         if levels is not None:
-            j = int(np.searchsorted(counts, target * 2 ** (attempt - 1)))
-            a = float(levels[min(j, levels.size - 1)])
+            a = filter_cutoff(levels, counts, n, attempt)
         else:
             a = cutoff
         if ops is None:

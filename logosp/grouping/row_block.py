@@ -122,6 +122,10 @@ def _torch_csr(M: sp.csr_matrix):
             size=M.shape)
 
 
+#: Widest block whose products go through scipy rather than torch (block_eigen's vectors).
+_SCIPY_MAX_COLS = 2
+
+
 def _chunks(n: int, step: int = 65536):
     for s in range(0, n, step):
         yield s, min(s + step, n)
@@ -629,9 +633,12 @@ class RowBlock:
         M = M.tocsr().astype(self.dtype)
         M.sort_indices()
         n = self.n
-        self._Mloc = _torch_csr(M[:, :n].tocsr())
-        self._Mhalo = _torch_csr(M[:, n:].tocsr())
-        self._Mloc_sp = M[:, :n].tocsr()  # scipy copy for the component search
+        Ml, Mh = M[:, :n].tocsr(), M[:, n:].tocsr()
+        self._Mloc, self._Mhalo = _torch_csr(Ml), _torch_csr(Mh)
+        # scipy's view of the same values (its int32 indices are the only extra memory):
+        # the component search, and the one-vector products of the filtered Lanczos, where
+        # torch's CSR product has a large fixed cost per call
+        self._Mloc_sp, self._Mhalo_sp = Ml, Mh
         self.graph_nnz = int(M.nnz)
 
     def _Mhalo_coo(self):
@@ -646,7 +653,6 @@ class RowBlock:
 
         nc, lab = connected_components(self._Mloc_sp, directed=False)
         self.local_comp = lab.astype(np.int64)
-        self._Mloc_sp = None
         return int(nc)
 
     def components_recv(self, payloads: list):
@@ -726,10 +732,15 @@ class RowBlock:
         a1, a0, ap, prev = coefs
         X = self.basis[src]
         H = self._halo(payloads, X)
-        with torch.no_grad():
-            Z = (self._Mloc @ torch.from_numpy(X)).numpy()
+        if X.shape[1] <= _SCIPY_MAX_COLS:
+            Z = self._Mloc_sp @ X
             if H.shape[0]:
-                Z += (self._Mhalo @ torch.from_numpy(np.array(H))).numpy()
+                Z += self._Mhalo_sp @ H
+        else:
+            with torch.no_grad():
+                Z = (self._Mloc @ torch.from_numpy(X)).numpy()
+                if H.shape[0]:
+                    Z += (self._Mhalo @ torch.from_numpy(np.array(H))).numpy()
         if a1 != 1.0:
             Z *= a1
         if a0 != 0.0:
@@ -772,6 +783,124 @@ class RowBlock:
 
     def scale_columns(self, name: str, s: np.ndarray) -> None:
         self.basis[name] *= np.asarray(s, dtype=self.dtype)[None, :]
+
+    def col_sq(self, name: str) -> np.ndarray:
+        """Partial squared norms of the columns of ``name`` (float64)."""
+        X = self.basis[name]
+        return np.einsum("ij,ij->j", X, X, dtype=np.float64)
+
+    # ------------------------------------------- Lanczos behind a filter (block_eigen.py)
+    def _null_part(self, x: np.ndarray) -> np.ndarray:
+        """``Y^T x`` partial (n_comp,) of one vector."""
+        if self.n_comp == 1:
+            return np.array([float(self.ynull @ x)])
+        return np.bincount(self.comp, weights=self.ynull * x, minlength=self.n_comp)
+
+    def lanczos_init(self, V: str, n_cols: int) -> None:
+        """A zero float32 Lanczos basis of ``n_cols`` columns, column-major (a column is one
+        contiguous vector)."""
+        self.basis[V] = np.zeros((self.n, int(n_cols)), dtype=np.float32, order="F")
+
+    def _lanczos_subtract(self, x, V, j, sub):
+        if sub is None:
+            return
+        sub = np.asarray(sub, dtype=np.float64)
+        nY = self.n_comp
+        x -= self.ynull * sub[:nY][self.comp]
+        if j:
+            x -= self.basis[V][:, :j] @ sub[nY:nY + j].astype(np.float32)
+
+    def lanczos_coeffs(self, w: str, V: str, j: int, sub=None) -> np.ndarray:
+        """One Gram-Schmidt pass of the one-column block ``w`` against the null space ``Y``
+        and the first ``j`` basis columns.
+
+        When ``sub`` is given, ``w -= Y sub[:n_comp] + V[:, :j] sub[n_comp:]`` first. Returns
+        the partial ``[Y^T w, V[:, :j]^T w, w^T w]`` (float64, n_comp + j + 1) of the result.
+        """
+        x = self.basis[w].reshape(-1)
+        self._lanczos_subtract(x, V, j, sub)
+        cV = self.basis[V][:, :j].T @ x.astype(np.float32) if j else np.zeros(0)
+        return np.concatenate([self._null_part(x), cV.astype(np.float64),
+                               [float(x @ x)]])
+
+    def lanczos_store(self, w: str, V: str, j: int, sub, scale: float,
+                      next_input: str | None = None) -> None:
+        """``V[:, j] = scale * (w - Y sub[:n_comp] - V[:, :j] sub[n_comp:])``; ``w`` dropped.
+
+        ``next_input``: also keep the new column as that one-column block (the blocks'
+        dtype), the input of the next filter application."""
+        x = self.basis.pop(w).reshape(-1)
+        self._lanczos_subtract(x, V, j, sub)
+        self.basis[V][:, j] = x * scale
+        if next_input is not None:
+            self.basis[next_input] = self.basis[V][:, j:j + 1].astype(self.dtype)
+
+    def filter_recv(self, coefs, finish, payloads: list):
+        """One step of a three-term recurrence on ``lz_t0``, ``lz_t1``:
+        ``lz_t0, lz_t1 = lz_t1, a1 M lz_t1 + a0 lz_t1 + ap lz_t0`` (``coefs = (a1, a0, ap)``;
+        ``lz_t0`` may be absent when ``ap`` is 0), with the halo rows of ``lz_t1``.
+
+        ``finish``: None, or ``(V, j)`` when this is the filter's last step: the result
+        becomes ``lz_w`` and the first Gram-Schmidt pass of :meth:`lanczos_coeffs` against
+        ``V[:, :j]`` is returned."""
+        a1, a0, ap = coefs
+        self.product_recv("lz_t1", "lz_t2", (a1, a0, ap, "lz_t0" if ap else None), payloads)
+        self.basis["lz_t0"] = self.basis.pop("lz_t1")
+        self.basis["lz_t1"] = self.basis.pop("lz_t2")
+        if finish is None:
+            return None
+        self.basis.pop("lz_t0")
+        self.basis["lz_w"] = self.basis.pop("lz_t1")
+        V, j = finish
+        return self.lanczos_coeffs("lz_w", V, j, None)
+
+    def lanczos_restart(self, V: str, S: np.ndarray, k: int,
+                        next_input: str | None = None) -> None:
+        """Thick restart: ``V[:, :k] = V[:, :m] S`` (S: m x k), ``V[:, k] = V[:, m]``
+        (also kept as the one-column block ``next_input`` when given)."""
+        Vb = self.basis[V]
+        S = np.asarray(S, dtype=np.float32)
+        m = S.shape[0]
+        last = Vb[:, m].copy()
+        for a, b in _chunks(self.n):  # row chunks: no second basis-sized array
+            Vb[a:b, :k] = Vb[a:b, :m] @ S
+        Vb[:, k] = last
+        Vb[:, k + 1:] = 0.0
+        if next_input is not None:
+            self.basis[next_input] = last[:, None].astype(self.dtype)
+
+    def lanczos_vectors(self, V: str, S: np.ndarray, out: str) -> None:
+        """``out = V[:, :m] S`` in the blocks' dtype (the Ritz vectors); ``V`` dropped."""
+        Vb = self.basis.pop(V)
+        S = np.asarray(S, dtype=np.float32)
+        m = S.shape[0]
+        X = np.empty((self.n, S.shape[1]), dtype=self.dtype)
+        for a, b in _chunks(self.n):
+            X[a:b] = Vb[a:b, :m] @ S
+        self.basis[out] = X
+
+    def sq_coeffs(self, w: str, v: str) -> np.ndarray:
+        """Partial ``[Y^T w (n_comp x c); (v_j^T w_j)_j (1 x c)]`` of two c-column blocks
+        (the three-term Lanczos of the spectrum count)."""
+        W, Vv = self.basis[w], self.basis[v]
+        a = np.einsum("ij,ij->j", Vv, W, dtype=np.float64)[None, :]
+        return np.concatenate([self.null_coeffs(w), a])
+
+    def sq_update(self, w: str, v: str, vprev: str, C, a, b) -> np.ndarray:
+        """``w -= Y C + v diag(a) + vprev diag(b)``; partial squared column norms of ``w``."""
+        self.null_subtract(w, C)
+        W = self.basis[w]
+        W -= self.basis[v] * np.asarray(a, dtype=W.dtype)[None, :]
+        if vprev in self.basis:
+            W -= self.basis[vprev] * np.asarray(b, dtype=W.dtype)[None, :]
+        return np.einsum("ij,ij->j", W, W, dtype=np.float64)
+
+    def sq_shift(self, w: str, v: str, vprev: str, beta) -> None:
+        """``vprev = v``; ``v = w diag(1 / beta)``; ``w`` dropped."""
+        self.basis[vprev] = self.basis.pop(v)
+        W = self.basis.pop(w)
+        W *= (1.0 / np.asarray(beta, dtype=np.float64)).astype(W.dtype)[None, :]
+        self.basis[v] = W
 
     def between_components(self, name: str, Q: np.ndarray) -> None:
         """Basis block of the between-component patterns ``Y Q`` (``Y`` the null space
