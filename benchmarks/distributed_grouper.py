@@ -92,7 +92,7 @@ def _single(root: str, threads: int) -> dict:
             "stages_s": {k: round(v, 1) for k, v in est.timings_.items()}}
 
 
-def _distributed(root: str, workers: int, recall_sample: int) -> dict:
+def _distributed(root: str, workers: int, recall_sample: int, solver: str = "chebyshev") -> dict:
     import ray
     from sklearn.metrics import adjusted_rand_score
 
@@ -112,14 +112,15 @@ def _distributed(root: str, workers: int, recall_sample: int) -> dict:
     y = np.load(Path(root) / "y.npy")
     t0 = time.perf_counter()
     est = DistributedGFTGrouper(n_classes=20, n_groups=50, gamma="auto", tol=1e-4,
-                                num_workers=workers, recall_sample=recall_sample,
+                                solver=solver, num_workers=workers, recall_sample=recall_sample,
                                 keep_workers=False)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         est.fit(_paths(root))
     secs = time.perf_counter() - t0
     np.save(Path(root) / f"labels_dist{workers}.npy", est.labels_)
-    out = {"method": "distributed", "workers": workers, "seconds": round(secs, 1),
+    out = {"method": "distributed", "workers": workers, "solver": est.solver_,
+           "seconds": round(secs, 1),
            "seconds_without_recall_check": round(secs - est.timings_.get("knn_recall", 0.0), 1),
            "driver_peak_rss_gib": _peak_gib(),
            "worker_peak_rss_gib": [round(s["peak_rss_gib"], 3) for s in est.worker_stats_],
@@ -167,6 +168,8 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=2, help="single-process threads")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--recall-sample", type=int, default=1000)
+    p.add_argument("--solver", default="chebyshev", choices=["chebyshev", "subspace"],
+                   help="the distributed grouper's eigensolver")
     p.add_argument("--data", default=str(Path(tempfile.gettempdir()) / "distgft-bench"),
                    help="where the shards are written (kept for reruns)")
     a = p.parse_args(argv)
@@ -178,7 +181,7 @@ def main(argv=None) -> int:
         root = _data_dir(a.data, n, a.seed)
         if a.case == "compare":
             base = _child(_single, root, a.threads)
-            cand = _child(_distributed, root, ws[0], a.recall_sample)
+            cand = _child(_distributed, root, ws[0], a.recall_sample, a.solver)
             ls = np.load(Path(root) / "labels_single.npy")
             ld = np.load(Path(root) / f"labels_dist{ws[0]}.npy")
             print(json.dumps({
@@ -189,7 +192,7 @@ def main(argv=None) -> int:
                 "ari_between": round(float(adjusted_rand_score(ls, ld)), 4)}), flush=True)
         else:
             for w in ws:
-                out = _child(_distributed, root, w, a.recall_sample)
+                out = _child(_distributed, root, w, a.recall_sample, a.solver)
                 print(json.dumps({"case": "distributed", "n": n, **out}), flush=True)
     return 0
 

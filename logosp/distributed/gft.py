@@ -44,6 +44,12 @@ class _BlockActor:
         # actor that only checks shards never loads torch)
         for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             os.environ[var] = str(threads)
+        # A Ray worker has imported numpy (and with it OpenBLAS, sized to the machine)
+        # before this runs, so the variables above come too late for it: two workers of
+        # one CPU each ran two BLAS threads each on two cores (benchmarks/README.md).
+        from threadpoolctl import threadpool_limits
+
+        self._limits = threadpool_limits(limits=threads)
         self.block = None
 
     def reset(self, index, n_blocks, dtype):
@@ -81,6 +87,11 @@ class _BlockActor:
 
     def recv(self, method, args, *payloads):
         return getattr(self.block, method)(*args, list(payloads))
+
+    def recv_send(self, method, args, send, send_args, *payloads):
+        getattr(self.block, method)(*args, list(payloads))
+        out = getattr(self.block, send)(*send_args)
+        return out[0] if len(out) == 1 else tuple(out)
 
 
 def _unwrap(exc):
@@ -140,6 +151,7 @@ class RayExecutor:
         cls = ray.remote(**opts)(_BlockActor)
         threads = max(1, int(num_cpus))
         self.actors = take + [cls.remote(threads) for _ in range(n_blocks - len(take))]
+        self._pending: list = []
         try:
             self.pids = ray.get([a.reset.remote(i, n_blocks, dtype)
                                  for i, a in enumerate(self.actors)], timeout=start_timeout)
@@ -169,13 +181,25 @@ class RayExecutor:
         except Exception as exc:  # re-raised as the user-facing error
             raise _unwrap(exc) from None
 
-    def call(self, method: str, *args) -> list:
+    def call(self, method: str, *args, wait: bool = True) -> list:
         import ray
 
         # one store object per large argument, not one per actor
         args = tuple(ray.put(a) if isinstance(a, np.ndarray) and a.nbytes > 1 << 16 else a
                      for a in args)
-        return self._get([a.call.remote(method, *args) for a in self.actors])
+        refs = [a.call.remote(method, *args) for a in self.actors]
+        if not wait:
+            self._pending.extend(refs)
+            return refs
+        return self._get(self._flush(refs))
+
+    def _flush(self, refs: list) -> list:
+        """``refs`` after the calls submitted with ``wait=False`` (each actor runs its calls
+        in submission order, so these finished before ``refs``; their errors surface here)."""
+        pending, self._pending = self._pending, []
+        if pending:
+            self._get(pending)
+        return refs
 
     def call_each(self, method: str, args_list) -> list:
         if method in ("describe", "load"):
@@ -185,7 +209,7 @@ class RayExecutor:
                           for a, args in zip(self.actors, args_list)])
 
     def route(self, send: str, send_args: tuple, recv: str, recv_args: tuple,
-              send_each=None) -> list:
+              send_each=None, wait: bool = True) -> list:
         W = self.n_blocks
         out = []
         for i, a in enumerate(self.actors):
@@ -193,8 +217,34 @@ class RayExecutor:
                 send, *send_args, *(send_each[i] if send_each else ()))
             out.append([refs] if W == 1 else refs)
         # each receiver gets the objects addressed to it straight from the senders' stores
-        return self._get([a.recv.remote(recv, recv_args, *[out[i][j] for i in range(W)])
-                          for j, a in enumerate(self.actors)])
+        refs = [a.recv.remote(recv, recv_args, *[out[i][j] for i in range(W)])
+                for j, a in enumerate(self.actors)]
+        if not wait:
+            # the driver does not wait between chained exchanges (a filter's products):
+            # the actors run them back to back as the halo objects arrive
+            self._pending.extend(refs)
+            return refs
+        return self._get(self._flush(refs))
+
+    def route_chain(self, send: str, send_args: tuple, steps: list) -> list:
+        W = self.n_blocks
+
+        def split(refs):
+            return [refs] if W == 1 else refs
+
+        out = [split(a.send.options(num_returns=W).remote(send, *send_args))
+               for a in self.actors]
+        for s, (recv, recv_args) in enumerate(steps):
+            ins = [[out[i][j] for i in range(W)] for j in range(W)]
+            if s == len(steps) - 1:
+                out = [a.recv.remote(recv, recv_args, *ins[j])
+                       for j, a in enumerate(self.actors)]
+            else:
+                # one task per actor and step: the exchange's receive and the next send
+                out = [split(a.recv_send.options(num_returns=W).remote(
+                    recv, recv_args, send, send_args, *ins[j]))
+                    for j, a in enumerate(self.actors)]
+        return self._get(self._flush(out))
 
     def release(self) -> None:
         """Empty the actors and keep them for the next executor (``reuse``), else end them."""

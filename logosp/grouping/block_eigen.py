@@ -46,14 +46,22 @@ class LocalExecutor:
 
     ``n_blocks``
         Number of blocks.
-    ``call(method, *args)``
+    ``call(method, *args, wait=True)``
         ``method(*args)`` on every block; list of the results in block order.
     ``call_each(method, args_list)``
         ``method(*args_list[i])`` on block ``i``.
-    ``route(send, send_args, recv, recv_args, send_each=None)``
+    ``route(send, send_args, recv, recv_args, send_each=None, wait=True)``
         ``send`` on every block returns one payload per block; block ``j`` then runs
         ``recv(*recv_args, [payload of block i for j, for every i])``; list of the ``recv``
         results. ``send_each[i]`` (a tuple) is appended to block i's ``send_args``.
+
+    ``route_chain(send, send_args, steps)``
+        ``route`` once per ``(recv, recv_args)`` of ``steps``, the same ``send`` before each
+        (each block runs it right after its previous ``recv``); the last ``recv``'s results.
+
+    ``wait=False``: the caller does not need the results (an executor may then return
+    before the blocks have run the method, as long as every block runs its methods in the
+    order they were asked for; errors surface at the next waiting call).
     """
 
     def __init__(self, blocks):
@@ -63,19 +71,25 @@ class LocalExecutor:
     def n_blocks(self) -> int:
         return len(self.blocks)
 
-    def call(self, method: str, *args) -> list:
+    def call(self, method: str, *args, wait: bool = True) -> list:
         return [getattr(b, method)(*args) for b in self.blocks]
 
     def call_each(self, method: str, args_list) -> list:
         return [getattr(b, method)(*a) for b, a in zip(self.blocks, args_list)]
 
     def route(self, send: str, send_args: tuple, recv: str, recv_args: tuple,
-              send_each=None) -> list:
+              send_each=None, wait: bool = True) -> list:
         W = self.n_blocks
         out = [getattr(b, send)(*send_args, *(send_each[i] if send_each else ()))
                for i, b in enumerate(self.blocks)]
         return [getattr(b, recv)(*recv_args, [out[i][j] for i in range(W)])
                 for j, b in enumerate(self.blocks)]
+
+    def route_chain(self, send: str, send_args: tuple, steps: list) -> list:
+        res = None
+        for recv, recv_args in steps:
+            res = self.route(send, send_args, recv, recv_args)
+        return res
 
 
 def _sum(parts):
@@ -263,7 +277,7 @@ def block_spectrum_top_count(ex, n_free: int, seed: int, *, steps: int = 64,
         if j == steps - 1 or b.min() < 1e-10:
             break
         beta.append(b)
-        ex.call("sq_shift", "sq_w", "sq_v", "sq_vp", b)
+        ex.call("sq_shift", "sq_w", "sq_v", "sq_vp", b, wait=False)
     ex.call("drop", "sq_v", "sq_vp", "sq_w")
     alpha, beta = np.array(alpha), np.array(beta).reshape(-1, n_vectors)
     levels, counts = quadrature_counts([(alpha[:, i], beta[:, i]) for i in range(n_vectors)],
@@ -276,11 +290,10 @@ def _block_filter(ex, V: str, j: int, degree: int, e: float, c: float) -> np.nda
     of :func:`~logosp.grouping.eigensolvers._chebyshev_arpack`), one halo product per degree;
     returns the summed first Gram-Schmidt pass of ``lz_w`` against ``V[:, :j + 1]``
     (:meth:`RowBlock.lanczos_coeffs`), which the last product computes on the way."""
-    for i in range(degree):
-        coefs = (1.0 / e, -c / e, 0.0) if i == 0 else (2.0 / e, -2.0 * c / e, -1.0)
-        out = ex.route("halo_send", ("@lz_t1",), "filter_recv",
-                       (coefs, (V, j + 1) if i == degree - 1 else None))
-    return _sum(out)
+    steps = [("filter_recv",
+              ((1.0 / e, -c / e, 0.0) if i == 0 else (2.0 / e, -2.0 * c / e, -1.0),
+               (V, j + 1) if i == degree - 1 else None)) for i in range(degree)]
+    return _sum(ex.route_chain("halo_send", ("@lz_t1",), steps))
 
 
 def _lanczos_extend(ex, V: str, j: int, T: np.ndarray, degree: int, e: float,
@@ -313,9 +326,9 @@ def _lanczos_extend(ex, V: str, j: int, T: np.ndarray, degree: int, e: float,
             sub = r[:-1]
         beta2 = float(r[-1]) - float(sub @ sub)
         ex.call("lanczos_store", "lz_w", V, j + 1, sub, 1.0 / math.sqrt(max(beta2, 1e-300)),
-                "lz_t1")
+                "lz_t1", wait=False)
         return 0.0
-    ex.call("lanczos_store", "lz_w", V, j + 1, sub, 1.0 / beta, "lz_t1")
+    ex.call("lanczos_store", "lz_w", V, j + 1, sub, 1.0 / beta, "lz_t1", wait=False)
     return beta
 
 

@@ -639,6 +639,11 @@ class RowBlock:
         # the component search, and the one-vector products of the filtered Lanczos, where
         # torch's CSR product has a large fixed cost per call
         self._Mloc_sp, self._Mhalo_sp = Ml, Mh
+        # float32 values on the same index arrays: the filtered Lanczos's one-vector
+        # products run in float32, as the single process's filter
+        self._Mloc_32, self._Mhalo_32 = (
+            sp.csr_matrix((B.data.astype(np.float32), B.indices, B.indptr), shape=B.shape)
+            for B in (Ml, Mh))
         self.graph_nnz = int(M.nnz)
 
     def _Mhalo_coo(self):
@@ -733,9 +738,10 @@ class RowBlock:
         X = self.basis[src]
         H = self._halo(payloads, X)
         if X.shape[1] <= _SCIPY_MAX_COLS:
-            Z = self._Mloc_sp @ X
+            f32 = X.dtype == np.float32
+            Z = (self._Mloc_32 if f32 else self._Mloc_sp) @ X
             if H.shape[0]:
-                Z += self._Mhalo_sp @ H
+                Z += (self._Mhalo_32 if f32 else self._Mhalo_sp) @ H
         else:
             with torch.no_grad():
                 Z = (self._Mloc @ torch.from_numpy(X)).numpy()
@@ -827,13 +833,13 @@ class RowBlock:
                       next_input: str | None = None) -> None:
         """``V[:, j] = scale * (w - Y sub[:n_comp] - V[:, :j] sub[n_comp:])``; ``w`` dropped.
 
-        ``next_input``: also keep the new column as that one-column block (the blocks'
-        dtype), the input of the next filter application."""
+        ``next_input``: also keep the new column as that one-column float32 block, the
+        input of the next filter application (whose products are float32)."""
         x = self.basis.pop(w).reshape(-1)
         self._lanczos_subtract(x, V, j, sub)
         self.basis[V][:, j] = x * scale
         if next_input is not None:
-            self.basis[next_input] = self.basis[V][:, j:j + 1].astype(self.dtype)
+            self.basis[next_input] = self.basis[V][:, j:j + 1].copy()
 
     def filter_recv(self, coefs, finish, payloads: list):
         """One step of a three-term recurrence on ``lz_t0``, ``lz_t1``:
@@ -867,7 +873,7 @@ class RowBlock:
         Vb[:, k] = last
         Vb[:, k + 1:] = 0.0
         if next_input is not None:
-            self.basis[next_input] = last[:, None].astype(self.dtype)
+            self.basis[next_input] = last[:, None].copy()
 
     def lanczos_vectors(self, V: str, S: np.ndarray, out: str) -> None:
         """``out = V[:, :m] S`` in the blocks' dtype (the Ritz vectors); ``V`` dropped."""
