@@ -189,6 +189,21 @@ def test_row_blocks_disconnected_graph():
     assert adjusted_rand_score(y, r["labels"]) == 1.0
 
 
+@pytest.mark.parametrize("index", ["exact", "ivf"])
+def test_knn_in_runs_of_rows_gives_the_same_graph(mixture, monkeypatch, index):
+    from logosp.grouping import block_gft
+
+    X, _ = mixture
+    whole = _fit_local(X, 2, index=index)
+    monkeypatch.setattr(block_gft, "_KNN_RUN_ROWS", 160)  # ~750 rows per block: 5 runs
+    runs = _fit_local(X, 2, index=index)
+    assert whole["knn_runs"] == 1 and runs["knn_runs"] == 5
+    assert runs["graph_nnz"] == whole["graph_nnz"]
+    assert runs["knn_rows_asked_elsewhere"] == whole["knn_rows_asked_elsewhere"]
+    np.testing.assert_allclose(runs["eigenvalues"], whole["eigenvalues"], atol=1e-10)
+    np.testing.assert_array_equal(runs["labels"], whole["labels"])
+
+
 def test_row_blocks_ivf(mixture, reference):
     # IVF cells shared by the blocks; queries go to the blocks owning the probed cells
     # (a hard mixture: GFTGrouper's own IVF and exact graphs give labels at ARI 0.98)

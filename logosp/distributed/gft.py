@@ -371,7 +371,11 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
     cut_edge_share_ : float
         Share of graph entries whose column lives on another worker.
     eigensolver_ : dict
-        Outer iterations, block products, block width, largest residual.
+        ``solver``, ``iterations`` (restarts, or outer iterations of the subspace
+        iteration), ``products`` (in vectors for the filtered Lanczos, in blocks for the
+        subspace iteration), ``max_residual`` (``||M u - mu u||``); the filtered Lanczos
+        adds ``lanczos_steps``, ``cutoff``, ``degree`` and ``attempts``, the subspace
+        iteration ``block``.
     worker_stats_ : list of dict
         Per worker: pid, rows, peak RSS (GiB), bytes sent per stage.
     driver_peak_rss_gib_ : float

@@ -1,4 +1,17 @@
-"""A block eigensolver whose basis lives in row blocks, and the executor it runs on.
+"""Eigensolvers whose basis lives in row blocks, and the executor they run on.
+
+Two methods, both for the largest eigenvalues of ``M = D^{-1/2} A D^{-1/2}`` off its null
+space:
+
+- :func:`filtered_lanczos_eigenpairs` (the default of the distributed grouper): the single
+  process's Chebyshev-filtered Lanczos (``GFTGrouper(solver="chebyshev")``), its float32
+  Lanczos basis split over the blocks; each step is one filter application (``m`` halo
+  exchanges of one vector, chained without the caller waiting in between) and one or two
+  Gram-Schmidt reductions, and the caller holds only the projected matrix and the restarts'
+  small rotations.
+- :func:`chebyshev_eigenpairs`: Chebyshev-filtered subspace iteration on a block of
+  ``b ~ 1.1 n`` columns, described below; every product moves all ``b`` columns' halo rows,
+  which is why it lost to the Lanczos method (benchmarks/README.md). Kept as the fallback.
 
 The basis ``X`` (S x b) of the solver is split by rows over :class:`~logosp.grouping.
 row_block.RowBlock` objects; the solver itself (the caller's side) only ever holds b x b
@@ -135,6 +148,40 @@ def _rayleigh_ritz(ex, x: str, mx: str):
     ex.call("transform", x, Q)
     ex.call("transform", mx, Q)
     return w[order]
+
+
+#: Columns per halo exchange of the filtered Lanczos's Rayleigh-Ritz step: its products run
+#: a column block at a time, so ``M X`` (and its halo) never exists for all of ``X``.
+_RR_COLS = 32
+
+
+def _column_rayleigh_ritz(ex, x: str, cols: int = _RR_COLS) -> np.ndarray:
+    """Float64 Rayleigh-Ritz of ``M`` on the span of basis block ``x`` (rotated in place;
+    returns the Ritz values, descending). The generalised problem ``H q = mu G q`` with the
+    Gram matrix ``G`` takes care of the float32 Lanczos vectors' slight non-orthogonality, as
+    the single process's :func:`~logosp.grouping.eigensolvers._rayleigh_ritz`."""
+    from scipy.linalg import eigh as generalized_eigh
+
+    G = _sum(ex.call("gram", x, x))
+    k = G.shape[0]
+    H = np.zeros((k, k))
+    for a in range(0, k, cols):
+        b = min(a + cols, k)
+        H[:, a:b] = _sum(ex.route("halo_cols_send", (x, a, b), "rr_recv", (x, a, b)))
+    mu, Q = generalized_eigh(0.5 * (H + H.T), 0.5 * (G + G.T))
+    order = np.argsort(-mu, kind="stable")
+    ex.call("transform", x, Q[:, order])
+    return mu[order]
+
+
+def _column_residuals(ex, x: str, mu: np.ndarray, cols: int = _RR_COLS) -> np.ndarray:
+    """``||M x_j - mu_j x_j||`` for every column of basis block ``x`` (column blocks)."""
+    out = np.zeros(mu.size)
+    for a in range(0, mu.size, cols):
+        b = min(a + cols, mu.size)
+        out[a:b] = _sum(ex.route("halo_cols_send", (x, a, b), "residual_cols_recv",
+                                 (x, a, b, mu[a:b])))
+    return np.sqrt(np.maximum(out, 0.0))
 
 
 def _degree(t: float, max_degree: int) -> int:
@@ -441,19 +488,18 @@ def filtered_lanczos_eigenpairs(ex, n: int, *, n_avail: int, tol: float = 1e-6,
             continue
         ex.call("drop", "lz_t1")
         ex.call("lanczos_vectors", V, S[:, :n], "X")
-        orthonormalize(ex, "X")
-        mu = _rayleigh_ritz(ex, "X", "MX")
+        mu = _column_rayleigh_ritz(ex, "X")
         products += n
         if mu[n - 1] >= a - 1e-8:
-            res = np.sqrt(np.maximum(_sum(ex.call("residual_sq", "X", "MX", mu)), 0.0))
+            res = _column_residuals(ex, "X", mu)
+            products += n
             ex.call("rename", "X", out)
-            ex.call("drop", "MX")
             block_canonical_sign(ex, out)
             return mu.astype(np.float64), {
                 "iterations": restarts_all, "products": products, "lanczos_steps": steps_all,
                 "cutoff": a, "degree": degree, "attempts": attempt, "residuals": res,
                 "converged": True}
-        ex.call("drop", "X", "MX")
+        ex.call("drop", "X")
         cutoff = max(-0.9, a - 0.5 * (1.0 - a))
     return None, {"iterations": restarts_all, "products": products,
                   "lanczos_steps": steps_all, "attempts": attempts, "converged": False}

@@ -6,8 +6,8 @@
 :mod:`logosp.distributed.gft`). The caller holds only what does not grow with S beyond the
 final labels: PCA statistics (d x d), a bounded sample for the quantizer (<= 55 rows per cell)
 and for the K-means seeding (<= ``kmeans_sample`` rows of the n_groups-wide embedding), the
-cell centroids, b x b reductions of the eigensolver, the n_patterns x d frequency features and
-the centroids.
+cell centroids, the eigensolver's small projected matrices and reductions (at most
+1.5 n_patterns square), the n_patterns x d frequency features and the centroids.
 
 Stages:
 
@@ -25,7 +25,10 @@ Stages:
 4. **affinity** -- ``max(W, W^T)`` with reversed edges sent to the owner of their row; halo
    lists; degrees; ``M = D^{-1/2} W D^{-1/2}``; connected components (local components joined
    through cut edges by a union-find over the components only).
-5. **eigensolver** -- :func:`~logosp.grouping.block_eigen.chebyshev_eigenpairs`.
+5. **eigensolver** -- :func:`~logosp.grouping.block_eigen.filtered_lanczos_eigenpairs`
+   (``solver="chebyshev"``, falling back to the subspace iteration when no filter cutoff
+   works) or :func:`~logosp.grouping.block_eigen.chebyshev_eigenpairs`
+   (``solver="subspace"``).
 6. **patterns** -- frequency features ``U^T F`` as per-block partial sums; the pattern
    K-means (n_patterns rows) as in GFTGrouper; group embedding ``V`` per block.
 7. **kmeans_embedding** -- scikit-learn K-means (k-means++, ``n_init`` restarts) on a
@@ -150,6 +153,10 @@ def _contiguous_map(mass: np.ndarray) -> np.ndarray:
     mapping = np.full(mass.size, -1, dtype=np.int64)
     mapping[present] = np.arange(int(present.sum()))
     return mapping
+
+
+#: Own rows per block and kNN exchange (the query runs of stage 3).
+_KNN_RUN_ROWS = 131072
 
 
 def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: int,
@@ -296,10 +303,17 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
 
     # 3. kNN ----------------------------------------------------------------------------
     ex.call("knn_build", centroids, method, n_neighbors, n_candidates, nprobe, cell_owner)
-    asked = ex.route("knn_send", (False,), "knn_answer", (False,))
-    remote_rows = ex.route("knn_reply", (), "knn_merge", ())
-    info["knn_remote_queries"] = int(sum(asked))
-    info["knn_rows_asked_elsewhere"] = int(sum(remote_rows))
+    # queries in runs of at most _KNN_RUN_ROWS rows per block: the full-dimension query rows
+    # sent for re-ranking, and the answers, stay bounded (all at once, the payloads were a
+    # quarter of a worker's peak memory at a million rows; benchmarks/README.md)
+    n_runs = max(1, math.ceil(max(sizes) / _KNN_RUN_ROWS)) if len(sizes) else 1
+    asked = remote_rows = 0
+    for b in range(n_runs):
+        asked += sum(ex.route("knn_send", (False, None, (b, n_runs)), "knn_answer", (False,)))
+        remote_rows += sum(ex.route("knn_reply", (), "knn_merge", ()))
+    info["knn_remote_queries"] = int(asked)
+    info["knn_rows_asked_elsewhere"] = int(remote_rows)
+    info["knn_runs"] = int(n_runs)
     stage("knn")
     recall = None
     if recall_sample:

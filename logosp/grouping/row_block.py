@@ -370,6 +370,7 @@ class RowBlock:
         """This block's part of the kNN index: its own rows (IVF cells or exact)."""
         self._k = int(n_neighbors)
         self._method = method
+        self.knn_ind = self.knn_dist = None
         self._reduce = self._comps is not None
         self._c = (int(n_candidates) if self._reduce else int(n_neighbors)) + 1
         self._cell_owner = None if cell_owner is None else np.asarray(cell_owner)
@@ -439,16 +440,25 @@ class RowBlock:
         fd2 = full_distances(self.F, self._xnorm, cand - self.off, Xq, valid)
         return cand, sd2, fd2
 
-    def knn_send(self, exact_full: bool = False, rows=None) -> list:
+    def knn_send(self, exact_full: bool = False, rows=None, part=None) -> list:
         """Search own rows in own part; queries for the blocks owning other probed cells.
 
         ``exact_full``: exact search in full dimension sent to every block (the recall
-        check); ``rows``: only these local rows (default all).
+        check); ``rows``: only these local rows; ``part``: ``(b, n_parts)``, only the b-th
+        of ``n_parts`` contiguous runs of own rows (default all rows).
         """
-        rows = np.arange(self.n) if rows is None else np.asarray(rows, dtype=np.int64)
+        sl = None
+        if part is not None:
+            b, n_parts = part
+            sl = slice(self.n * b // n_parts, self.n * (b + 1) // n_parts)
+        elif rows is None:
+            sl = slice(0, self.n)
+        rows = (np.arange(sl.start, sl.stop) if sl is not None
+                else np.asarray(rows, dtype=np.int64))
         c = self._k + 1 if exact_full else self._c
-        X = self.F[rows]
-        Zq = X if exact_full else self.Z[rows]
+        # a run of rows: views, not copies (a copy of F was the kNN stage's memory peak)
+        X = self.F[sl] if sl is not None else self.F[rows]
+        Zq = X if exact_full else (self.Z[sl] if sl is not None else self.Z[rows])
         self._q = {"rows": rows, "c": c, "exact_full": exact_full}
         route = cells = None
         if not (exact_full or self._method == "exact") and self.n_blocks > 1 and rows.size:
@@ -523,8 +533,11 @@ class RowBlock:
             approx = self.knn_ind[q["rows"]]
             hits = sum(np.intersect1d(a[a >= 0], b[b >= 0]).size for a, b in zip(approx, ind))
             return hits, int(ind.shape[0] * self._k)
-        self.knn_ind = ind
-        self.knn_dist = np.sqrt(np.maximum(d2, 0.0)).astype(np.float32)
+        if self.knn_ind is None:  # the first run of rows of this search
+            self.knn_ind = np.full((self.n, self._k), -1, dtype=np.int64)
+            self.knn_dist = np.full((self.n, self._k), np.inf, dtype=np.float32)
+        self.knn_ind[q["rows"]] = ind
+        self.knn_dist[q["rows"]] = np.sqrt(np.maximum(d2, 0.0))
         return n_remote
 
     def recall_rows(self, fraction: float, seed: int) -> np.ndarray:
@@ -718,7 +731,13 @@ class RowBlock:
 
     def transform(self, name: str, Q: np.ndarray, out: str | None = None) -> None:
         """``out = name @ Q`` (in place of ``name`` when ``out`` is None)."""
-        self.basis[out or name] = self.basis[name] @ np.asarray(Q, dtype=self.dtype)
+        X = self.basis[name]
+        Q = np.asarray(Q, dtype=self.dtype)
+        if out is None and Q.shape[0] == Q.shape[1] and X.flags.c_contiguous:
+            for a, b in _chunks(self.n):  # by rows: no second copy of the block
+                X[a:b] = X[a:b] @ Q
+            return
+        self.basis[out or name] = X @ Q
 
     def drop(self, *names: str) -> None:
         for nm in names:
@@ -727,26 +746,52 @@ class RowBlock:
     def rename(self, src: str, dst: str) -> None:
         self.basis[dst] = self.basis.pop(src)
 
-    def product_recv(self, src: str, dst: str, coefs, payloads: list) -> None:
-        """``dst = a1 * (M src) + a0 * src + ap * prev`` with the halo rows of ``src``.
-
-        ``coefs``: (a1, a0, ap, prev name or None). ``(1, 0, 0, None)`` is ``M src``.
-        """
+    def _product(self, X: np.ndarray, H: np.ndarray) -> np.ndarray:
+        """``M X`` on own rows, ``H`` the halo rows of ``X``."""
         import torch
 
-        a1, a0, ap, prev = coefs
-        X = self.basis[src]
-        H = self._halo(payloads, X)
         if X.shape[1] <= _SCIPY_MAX_COLS:
             f32 = X.dtype == np.float32
             Z = (self._Mloc_32 if f32 else self._Mloc_sp) @ X
             if H.shape[0]:
                 Z += (self._Mhalo_32 if f32 else self._Mhalo_sp) @ H
-        else:
-            with torch.no_grad():
-                Z = (self._Mloc @ torch.from_numpy(X)).numpy()
-                if H.shape[0]:
-                    Z += (self._Mhalo @ torch.from_numpy(np.array(H))).numpy()
+            return Z
+        with torch.no_grad():
+            Z = (self._Mloc @ torch.from_numpy(np.ascontiguousarray(X))).numpy()
+            if H.shape[0]:
+                Z += (self._Mhalo @ torch.from_numpy(np.array(H))).numpy()
+        return Z
+
+    def halo_cols_send(self, name: str, a: int, b: int, stage: str = "eigensolver") -> list:
+        """:meth:`halo_send` of columns ``a:b`` of basis block ``name``."""
+        X = self.basis[name]
+        out = [None] * self.n_blocks
+        for i, idx in self._send_idx.items():
+            out[i] = np.ascontiguousarray(X[idx, a:b])
+        return self._account(stage, out)
+
+    def rr_recv(self, name: str, a: int, b: int, payloads: list) -> np.ndarray:
+        """Partial ``X^T (M X[:, a:b])`` (float64, k x (b - a)) with the halo rows of those
+        columns: one column block of a Rayleigh quotient, without keeping ``M X``."""
+        X = self.basis[name]
+        Z = self._product(X[:, a:b], self._halo(payloads, X[:0, a:b]))
+        return (X.T @ Z).astype(np.float64)
+
+    def residual_cols_recv(self, name: str, a: int, b: int, mu, payloads: list) -> np.ndarray:
+        """Partial ``||M x_j - mu_j x_j||^2`` for the columns ``a:b`` of ``name``."""
+        X = self.basis[name]
+        Z = self._product(X[:, a:b], self._halo(payloads, X[:0, a:b]))
+        Z -= X[:, a:b] * np.asarray(mu, dtype=Z.dtype)[None, :]
+        return np.einsum("ij,ij->j", Z, Z, dtype=np.float64)
+
+    def product_recv(self, src: str, dst: str, coefs, payloads: list) -> None:
+        """``dst = a1 * (M src) + a0 * src + ap * prev`` with the halo rows of ``src``.
+
+        ``coefs``: (a1, a0, ap, prev name or None). ``(1, 0, 0, None)`` is ``M src``.
+        """
+        a1, a0, ap, prev = coefs
+        X = self.basis[src]
+        Z = self._product(X, self._halo(payloads, X))
         if a1 != 1.0:
             Z *= a1
         if a0 != 0.0:
