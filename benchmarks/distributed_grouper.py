@@ -19,6 +19,10 @@ Cases (``--case``):
 ``distributed``  (``--n 500000,1000000 --workers 1,2``)
     the distributed grouper alone, one line per (n, workers): the scaling table and 1 vs 2
     workers.
+``latency``
+    Ray's cost per exchange: 200 dependent calls alternating between two one-CPU actors
+    (each returns a float32 payload the next one takes), per payload size; milliseconds per
+    hop (what a filter product of the distributed eigensolver pays on top of its compute).
 
 Usage (runs above ~3 GiB under the machine's lock)::
 
@@ -160,9 +164,38 @@ def _make_data_report(n, seed, root):
     return {"n": n, "seconds": round(time.perf_counter() - t, 1), "peak_rss_gib": _peak_gib()}
 
 
+def _latency() -> dict:
+    import ray
+
+    from logosp.distributed import init_ray
+
+    os.environ.setdefault("RAY_TMPDIR", "/tmp/ray-distgft")
+    os.environ.pop("RAY_ADDRESS", None)
+    init_ray(num_cpus=2)
+
+    @ray.remote(num_cpus=1)
+    class Hop:
+        def f(self, x, size):
+            return np.zeros(size, dtype=np.float32)
+
+    a, b = Hop.remote(), Hop.remote()
+    ray.get([a.f.remote(None, 1), b.f.remote(None, 1)])
+    out = {}
+    for size in (1_000, 20_000, 50_000, 250_000):
+        t = time.perf_counter()
+        x = None
+        for i in range(200):
+            x = (a if i % 2 else b).f.remote(x, size)
+        ray.get(x)
+        out[f"{size * 4 // 1024}_kib_ms_per_hop"] = round(
+            (time.perf_counter() - t) / 200 * 1e3, 2)
+    ray.shutdown()
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--case", default="compare", choices=["compare", "distributed"])
+    p.add_argument("--case", default="compare", choices=["compare", "distributed", "latency"])
     p.add_argument("--n", default="1000000", help="rows; a comma list for --case distributed")
     p.add_argument("--workers", default="2", help="Ray workers; a comma list for distributed")
     p.add_argument("--threads", type=int, default=2, help="single-process threads")
@@ -173,6 +206,9 @@ def main(argv=None) -> int:
     p.add_argument("--data", default=str(Path(tempfile.gettempdir()) / "distgft-bench"),
                    help="where the shards are written (kept for reruns)")
     a = p.parse_args(argv)
+    if a.case == "latency":
+        print(json.dumps({"case": "latency", **_child(_latency)}), flush=True)
+        return 0
     ns = [int(x) for x in a.n.split(",")]
     ws = [int(x) for x in a.workers.split(",")]
     from sklearn.metrics import adjusted_rand_score

@@ -598,7 +598,8 @@ def _filter_degree(cutoff: float) -> int:
                        _FILTER_MAX_DEGREE))
 
 
-def _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, cutoff, X0=None, dtype=np.float32):
+def _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, cutoff, X0=None, dtype=np.float32,
+                      product_dtype=None):
     """The ``n`` largest eigenpairs of ``M`` (``Y`` deflated) by ARPACK on a Chebyshev filter.
 
     ``p(M) = T_m((M - c) / e)`` with ``[c - e, c + e] = [-1, a]``: the unwanted part of the
@@ -609,7 +610,9 @@ def _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, cutoff, X0=None, dtype=n
     ``M`` above ``a``, as long as at least ``n`` eigenvalues lie above ``a``
     (:func:`_filtered_solve` picks ``a`` and checks the result).
 
-    ``ops``: ``(apply, project, counter)`` of :func:`_filter_operators`.
+    ``ops``: ``(apply, project, counter)`` of :func:`_filter_operators`. ``dtype``: ARPACK's
+    basis; ``product_dtype`` (default ``dtype``): the recurrence's vectors (the products'
+    precision is ``ops``').
 
     Returns ``(U, cutoff, degree, lanczos_steps)``: ``U`` Ritz vectors of ``p(M)`` in
     ``dtype`` (the caller follows with a float64 Rayleigh-Ritz step on ``M``), or None when
@@ -623,8 +626,10 @@ def _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, cutoff, X0=None, dtype=n
     degree = _filter_degree(cutoff)
     e, c = (cutoff + 1.0) / 2.0, (cutoff - 1.0) / 2.0
 
+    pdtype = dtype if product_dtype is None else np.dtype(product_dtype)
+
     def poly(x):
-        x = np.asarray(x, dtype=dtype).reshape(N)
+        x = np.asarray(x, dtype=pdtype).reshape(N)
         t_prev, t = x, (apply(x) - c * x) * (1.0 / e)
         for _ in range(degree - 1):
             t_new = apply(t)
@@ -632,7 +637,7 @@ def _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, cutoff, X0=None, dtype=n
             t_new *= 2.0 / e
             t_new -= t_prev
             t_prev, t = t, t_new
-        return project(t)
+        return project(t).astype(dtype, copy=False)
 
     op = LinearOperator((N, N), matvec=poly, dtype=dtype)
     v0 = rng.uniform(-1.0, 1.0, N)
@@ -672,7 +677,7 @@ def _warm_cutoff(M, Y, n, X0, margin=0.05):
 
 
 def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=3,
-                    dtype=np.float32, out_order=None):
+                    dtype=np.float32, out_order=None, product_dtype=None):
     """:func:`_chebyshev_arpack` with a chosen cutoff, checked, and repeated with a lower
     cutoff when the check fails; a float64 Rayleigh-Ritz step on ``M`` ends each attempt.
 
@@ -687,12 +692,15 @@ def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=
     attempt takes the level with twice the count (or widens the window by half).
 
     ``out_order``: passed to :func:`_rayleigh_ritz` (``U`` in the rows it says).
+    ``dtype``: ARPACK's basis; ``product_dtype`` (default ``dtype``): the filter's products
+    and recurrence.
 
     Returns ``(mu, U, n_matvec, info)``; all but ``n_matvec`` None when every attempt
     failed."""
     N = M.shape[0]
     n_products = 0
-    ops = _filter_operators(M, Y, dtype)
+    pdtype = dtype if product_dtype is None else np.dtype(product_dtype)
+    ops = _filter_operators(M, Y, pdtype)
     levels = counts = None
     if cutoff is None and X0 is not None:
         cutoff = _warm_cutoff(M, Y, n, X0)
@@ -705,9 +713,9 @@ def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=
         else:
             a = cutoff
         if ops is None:
-            ops = _filter_operators(M, Y, dtype)
+            ops = _filter_operators(M, Y, pdtype)
         U, a, degree, steps = _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, a, X0=X0,
-                                                dtype=dtype)
+                                                dtype=dtype, product_dtype=pdtype)
         n_products += ops[2][0]
         # The products' float32 copy of the graph goes before Rayleigh-Ritz, the solve's
         # memory peak (the float32 and float64 vectors together); remade if needed again.
@@ -819,9 +827,11 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
         ARPACK's start from their sum. Components in the null space are dropped.
     matvec_dtype : {None, np.float32, np.float64}, default=None
         Precision of the sparse products and the Krylov basis of ARPACK, the Chebyshev filter
-        and block Lanczos (``None``: ``dtype`` for ARPACK, float32 for the other two). With
-        float32 and ``dtype=float64`` a float64 Rayleigh-Ritz step on the result follows
-        (always after the filter).
+        and block Lanczos (``None``: ``dtype`` for ARPACK; for the filter a float32 basis with
+        its products and recurrence in ``dtype``, which float32 products cannot replace at
+        scale: they left the dense bulk's vectors with M-residuals ~1e-2 at a million rows;
+        float32 for block Lanczos). With float32 and ``dtype=float64`` a float64
+        Rayleigh-Ritz step on the result follows (always after the filter).
     cutoff : float, optional
         ``solver="chebyshev"``: eigenvalue of ``M = I - L`` below which the filter damps the
         spectrum (it must leave at least ``n`` eigenvalues above it; one too high is found
@@ -896,16 +906,20 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
             mu, U, n_iter = _arpack(M, Y, n, tol, max_iter, rng, dtype, X0)
     elif used == "chebyshev":
         mdtype = np.float32 if matvec_dtype is None else np.dtype(matvec_dtype)
+        # The products in the graph's precision even under a float32 basis: float32
+        # products leave the dense bulk's vectors with M-residuals ~1e-2 at a million rows,
+        # whatever ARPACK's tol (benchmarks/README.md)
+        pdtype = dtype if matvec_dtype is None else mdtype
         order = _locality_order(M)
         if order is None:
             mu, U, n_iter, info = _filtered_solve(M, Y, n, tol, max_iter, rng, X0, cutoff,
-                                                  dtype=mdtype)
+                                                  dtype=mdtype, product_dtype=pdtype)
         else:  # solved in the renumbered graph, results put back in node order
             Mo = sp.csr_matrix(M)[order][:, order].tocsr()
             M = None  # the node-order copy is remade only if the filter fails (memory peak)
             mu, U, n_iter, info = _filtered_solve(
                 Mo, Y[order], n, tol, max_iter, rng, None if X0 is None else X0[order],
-                cutoff, dtype=mdtype, out_order=order)
+                cutoff, dtype=mdtype, out_order=order, product_dtype=pdtype)
             if info is not None:
                 res_done = _residuals(Mo, U, mu, out_order=order)
             del Mo

@@ -267,12 +267,13 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         mean eigenvalue spacing falls below 10x the dtype's resolution. The authors used float32.
     matvec_dtype : {"auto", "float64", "float32"}, default="auto"
         Precision of the partial eigensolver's sparse products and Krylov basis (kNN path;
-        ARPACK, the Chebyshev filter and block Lanczos). ``"float32"`` halves their memory traffic; the patterns
-        then get a float64 Rayleigh-Ritz step. ``"auto"``: float32 when ``tol >= 1e-5``
-        (looser than what float32 resolves; agreement with float64 ARPACK is measured by
-        ``benchmarks/grouper.py --case accuracy``) or with ``solver="chebyshev"`` (whose
-        float64 Rayleigh-Ritz step gives residuals ~1e-5 whatever the tolerance), else
-        ``dtype``.
+        ARPACK, the Chebyshev filter and block Lanczos). ``"float32"`` halves their memory
+        traffic; the patterns then get a float64 Rayleigh-Ritz step. ``"auto"``: with
+        ``solver="chebyshev"`` a float32 Lanczos basis with the filter's products in
+        ``dtype`` (float32 products left the dense bulk's patterns with residuals ~1e-2 at a
+        million rows; benchmarks/README.md); otherwise float32 when ``tol >= 1e-5`` (looser
+        than what float32 resolves; agreement with float64 ARPACK is measured by
+        ``benchmarks/grouper.py --case accuracy``), else ``dtype``.
     max_graph_size : int or None, default=None
         Build the graph on a random subsample of this many rows when S is larger (the authors'
         code: 30,000); every row is still labelled.
@@ -763,13 +764,14 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             return np.zeros((A.shape[0], 0), dtype=wdtype), np.zeros(0), solver, 1, None
         mdtype = self.matvec_dtype
         if mdtype == "auto":
-            # The filter's accuracy comes from its float64 Rayleigh-Ritz step, whatever tol.
-            mdtype = ("float32" if self.tol >= 1e-5 or solver == "chebyshev"
-                      else self.dtype)
+            # the filter: its own default (float32 basis, products in dtype)
+            mdtype = (None if solver == "chebyshev"
+                      else "float32" if self.tol >= 1e-5 else self.dtype)
         res = laplacian_eigenpairs(A, n_solve, solver=solver, tol=self.tol,
                                    max_iter=self.max_iter, preconditioner=self.preconditioner,
                                    random_state=rng, dtype=wdtype, components=(n_comp, comp),
-                                   init=init, matvec_dtype=np.dtype(mdtype))
+                                   init=init,
+                                   matvec_dtype=None if mdtype is None else np.dtype(mdtype))
         return res.eigenvectors, res.eigenvalues, res.solver, res.n_iter, res.filter
 
     @staticmethod

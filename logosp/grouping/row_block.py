@@ -557,6 +557,8 @@ class RowBlock:
         rows, cols = rows[keep], cols[keep]
         del self.knn_dist
         self.knn_ind = None
+        # the search structures are done with (the recall check ran before)
+        self.Z = self._ivf = self._quant = self._znorm = self._xnorm = None
         self._edges = (rows, cols, w)
         owner = self._owner(cols)
         out = [None] * self.n_blocks
@@ -647,11 +649,11 @@ class RowBlock:
         M.sort_indices()
         n = self.n
         Ml, Mh = M[:, :n].tocsr(), M[:, n:].tocsr()
-        self._Mloc, self._Mhalo = _torch_csr(Ml), _torch_csr(Mh)
-        # scipy's view of the same values (its int32 indices are the only extra memory):
-        # the component search, and the one-vector products of the filtered Lanczos, where
-        # torch's CSR product has a large fixed cost per call
+        # scipy matrices for the component search and the filtered Lanczos (torch's CSR
+        # product has a large fixed cost per one-vector call); torch's copies (int64
+        # indices) only once a wide block product asks for them (the subspace iteration)
         self._Mloc_sp, self._Mhalo_sp = Ml, Mh
+        self._Mloc = self._Mhalo = None
         # float32 values on the same index arrays: the filtered Lanczos's one-vector
         # products run in float32, as the single process's filter
         self._Mloc_32, self._Mhalo_32 = (
@@ -660,10 +662,7 @@ class RowBlock:
         self.graph_nnz = int(M.nnz)
 
     def _Mhalo_coo(self):
-        M = self._Mhalo
-        rows = np.repeat(np.arange(self.n), np.diff(M.crow_indices().numpy()))
-        return sp.coo_matrix((M.values().numpy(), (rows, M.col_indices().numpy())),
-                             shape=tuple(M.shape))
+        return self._Mhalo_sp.tocoo()
 
     def components_local(self) -> int:
         """Connected components of the local subgraph; number of them."""
@@ -746,16 +745,19 @@ class RowBlock:
     def rename(self, src: str, dst: str) -> None:
         self.basis[dst] = self.basis.pop(src)
 
-    def _product(self, X: np.ndarray, H: np.ndarray) -> np.ndarray:
-        """``M X`` on own rows, ``H`` the halo rows of ``X``."""
+    def _product(self, X: np.ndarray, H: np.ndarray, wide_torch: bool = True) -> np.ndarray:
+        """``M X`` on own rows, ``H`` the halo rows of ``X``; blocks wider than
+        ``_SCIPY_MAX_COLS`` through torch unless ``wide_torch`` is False."""
         import torch
 
-        if X.shape[1] <= _SCIPY_MAX_COLS:
+        if X.shape[1] <= _SCIPY_MAX_COLS or not wide_torch:
             f32 = X.dtype == np.float32
             Z = (self._Mloc_32 if f32 else self._Mloc_sp) @ X
             if H.shape[0]:
                 Z += (self._Mhalo_32 if f32 else self._Mhalo_sp) @ H
             return Z
+        if self._Mloc is None:
+            self._Mloc, self._Mhalo = _torch_csr(self._Mloc_sp), _torch_csr(self._Mhalo_sp)
         with torch.no_grad():
             Z = (self._Mloc @ torch.from_numpy(np.ascontiguousarray(X))).numpy()
             if H.shape[0]:
@@ -774,13 +776,14 @@ class RowBlock:
         """Partial ``X^T (M X[:, a:b])`` (float64, k x (b - a)) with the halo rows of those
         columns: one column block of a Rayleigh quotient, without keeping ``M X``."""
         X = self.basis[name]
-        Z = self._product(X[:, a:b], self._halo(payloads, X[:0, a:b]))
+        # scipy: a few such products per fit do not pay for torch's int64 copy of the graph
+        Z = self._product(X[:, a:b], self._halo(payloads, X[:0, a:b]), wide_torch=False)
         return (X.T @ Z).astype(np.float64)
 
     def residual_cols_recv(self, name: str, a: int, b: int, mu, payloads: list) -> np.ndarray:
         """Partial ``||M x_j - mu_j x_j||^2`` for the columns ``a:b`` of ``name``."""
         X = self.basis[name]
-        Z = self._product(X[:, a:b], self._halo(payloads, X[:0, a:b]))
+        Z = self._product(X[:, a:b], self._halo(payloads, X[:0, a:b]), wide_torch=False)
         Z -= X[:, a:b] * np.asarray(mu, dtype=Z.dtype)[None, :]
         return np.einsum("ij,ij->j", Z, Z, dtype=np.float64)
 
@@ -985,7 +988,8 @@ class RowBlock:
         V = U @ np.asarray(G, dtype=U.dtype)
         self.V = V.astype(np.float32)
         self.basis.clear()
-        self._Mloc = self._Mhalo = None
+        self._Mloc = self._Mhalo = self._Mloc_sp = self._Mhalo_sp = None
+        self._Mloc_32 = self._Mhalo_32 = None
 
     def sample_embedding(self, fraction: float, seed: int):
         """(orig, V rows, weights) of the rows whose hash falls below ``fraction``."""
