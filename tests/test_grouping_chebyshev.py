@@ -153,3 +153,16 @@ def test_renumbered_graph_gives_the_same_pairs_in_node_order(graph, reference, m
     np.testing.assert_allclose(got.residuals, direct, rtol=1e-6, atol=1e-12)
     # a well-separated pattern matches the reference entry for entry (canonical signs)
     np.testing.assert_allclose(got.eigenvectors[:, 0], reference.eigenvectors[:, 0], atol=1e-6)
+
+
+def test_filter_row_blocks_are_views_of_the_graph():
+    from logosp.grouping.eigensolvers import _row_block_view
+
+    M = sp.random(300, 300, density=0.05, format="csr", random_state=0)
+    X = np.random.default_rng(0).random((300, 3))
+    parts = [(0, 120), (120, 120), (120, 300)]
+    views = [_row_block_view(M, a, b) for a, b in parts]
+    np.testing.assert_array_equal(np.concatenate([v @ X for v in views]), M @ X)
+    assert all(np.shares_memory(v.data, M.data) for v in views if v.nnz)
+    assert all(np.shares_memory(v.indices, M.indices) for v in views if v.nnz)
+    assert [v.shape for v in views] == [(120, 300), (0, 300), (180, 300)]

@@ -5,7 +5,8 @@ space:
 
 - :func:`filtered_lanczos_eigenpairs` (the default of the distributed grouper): the single
   process's Chebyshev-filtered Lanczos (``GFTGrouper(solver="chebyshev")``), its float32
-  Lanczos basis split over the blocks; each step is one filter application (``m`` halo
+  Lanczos basis split over the blocks (the filter's products in the blocks' dtype, as the
+  single process's); each step is one filter application (``m`` halo
   exchanges of one vector, chained without the caller waiting in between) and one or two
   Gram-Schmidt reductions, and the caller holds only the projected matrix and the restarts'
   small rotations.

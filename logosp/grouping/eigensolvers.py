@@ -454,6 +454,16 @@ def _product_pool(threads: int):
     return _POOLS[threads]
 
 
+def _row_block_view(M: sp.csr_matrix, a: int, b: int) -> sp.csr_matrix:
+    """Rows ``a:b`` of CSR ``M`` sharing its data and index arrays (slicing copies them)."""
+    s, e = int(M.indptr[a]), int(M.indptr[b])
+    B = sp.csr_matrix((b - a, M.shape[1]), dtype=M.dtype)
+    # assigned, not passed to the constructor, which copies them
+    B.data, B.indices, B.indptr = M.data[s:e], M.indices[s:e], (M.indptr[a:b + 1] - s).astype(
+        M.indices.dtype, copy=False)
+    return B
+
+
 def _filter_operators(M, Y, dtype):
     """``(apply, project, counter)`` for the filter: ``apply(x) = M x`` (scipy CSR products
     in ``dtype``), ``project(x)`` = ``x`` with its components along ``Y`` removed, and
@@ -466,7 +476,11 @@ def _filter_operators(M, Y, dtype):
     of that deflation, not the sparse ones, were half of the solver's time). scipy's products,
     not torch's: between ARPACK's BLAS calls a torch thread pool contends with OpenBLAS's.
     """
-    Ms = sp.csr_matrix(M, dtype=dtype)
+    dtype = np.dtype(dtype)
+    # in the graph's own precision the row blocks below are views of its arrays (at a
+    # million rows a copy of the graph was the fit's memory peak)
+    Ms = M if sp.issparse(M) and M.format == "csr" and M.dtype == dtype else sp.csr_matrix(
+        M, dtype=dtype)
     # The null-space vectors have disjoint supports (one component each): as a sparse
     # matrix the projection is O(n_nodes), where dense products with a few columns were
     # 2x a sparse product each (BLAS threading overhead on tiny matrices).
@@ -479,8 +493,7 @@ def _filter_operators(M, Y, dtype):
         # a million rows), between ARPACK's own BLAS calls, never during them.
         n_rows = Ms.shape[0]
         bounds = np.linspace(0, n_rows, threads + 1).astype(int)
-        blocks = [Ms[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
-        del Ms  # the row blocks are copies: keep one
+        blocks = [_row_block_view(Ms, a, b) for a, b in zip(bounds[:-1], bounds[1:])]
         pool = _product_pool(threads)
 
         def apply(x):

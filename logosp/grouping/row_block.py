@@ -654,11 +654,6 @@ class RowBlock:
         # indices) only once a wide block product asks for them (the subspace iteration)
         self._Mloc_sp, self._Mhalo_sp = Ml, Mh
         self._Mloc = self._Mhalo = None
-        # float32 values on the same index arrays: the filtered Lanczos's one-vector
-        # products run in float32, as the single process's filter
-        self._Mloc_32, self._Mhalo_32 = (
-            sp.csr_matrix((B.data.astype(np.float32), B.indices, B.indptr), shape=B.shape)
-            for B in (Ml, Mh))
         self.graph_nnz = int(M.nnz)
 
     def _Mhalo_coo(self):
@@ -751,10 +746,9 @@ class RowBlock:
         import torch
 
         if X.shape[1] <= _SCIPY_MAX_COLS or not wide_torch:
-            f32 = X.dtype == np.float32
-            Z = (self._Mloc_32 if f32 else self._Mloc_sp) @ X
+            Z = self._Mloc_sp @ X
             if H.shape[0]:
-                Z += (self._Mhalo_32 if f32 else self._Mhalo_sp) @ H
+                Z += self._Mhalo_sp @ H
             return Z
         if self._Mloc is None:
             self._Mloc, self._Mhalo = _torch_csr(self._Mloc_sp), _torch_csr(self._Mhalo_sp)
@@ -881,13 +875,14 @@ class RowBlock:
                       next_input: str | None = None) -> None:
         """``V[:, j] = scale * (w - Y sub[:n_comp] - V[:, :j] sub[n_comp:])``; ``w`` dropped.
 
-        ``next_input``: also keep the new column as that one-column float32 block, the
-        input of the next filter application (whose products are float32)."""
+        ``next_input``: also keep the new column as that one-column block (the blocks'
+        dtype: the filter's products run in the graph's precision, as the single
+        process's), the input of the next filter application."""
         x = self.basis.pop(w).reshape(-1)
         self._lanczos_subtract(x, V, j, sub)
         self.basis[V][:, j] = x * scale
         if next_input is not None:
-            self.basis[next_input] = self.basis[V][:, j:j + 1].copy()
+            self.basis[next_input] = self.basis[V][:, j:j + 1].astype(self.dtype)
 
     def filter_recv(self, coefs, finish, payloads: list):
         """One step of a three-term recurrence on ``lz_t0``, ``lz_t1``:
@@ -921,7 +916,7 @@ class RowBlock:
         Vb[:, k] = last
         Vb[:, k + 1:] = 0.0
         if next_input is not None:
-            self.basis[next_input] = last[:, None].copy()
+            self.basis[next_input] = last[:, None].astype(self.dtype)
 
     def lanczos_vectors(self, V: str, S: np.ndarray, out: str) -> None:
         """``out = V[:, :m] S`` in the blocks' dtype (the Ritz vectors); ``V`` dropped."""
@@ -989,7 +984,6 @@ class RowBlock:
         self.V = V.astype(np.float32)
         self.basis.clear()
         self._Mloc = self._Mhalo = self._Mloc_sp = self._Mhalo_sp = None
-        self._Mloc_32 = self._Mhalo_32 = None
 
     def sample_embedding(self, fraction: float, seed: int):
         """(orig, V rows, weights) of the rows whose hash falls below ``fraction``."""
