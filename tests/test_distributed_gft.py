@@ -166,6 +166,8 @@ def test_filtered_lanczos_out_of_restarts_fails_and_the_fit_falls_back(mixture, 
     m, info = block_eigen.filtered_lanczos_eigenpairs(ex, 20, n_avail=X.shape[0] - 1,
                                                       tol=1e-15, max_iter=1, seed=5)
     assert m is None and not info["converged"] and info["attempts"] == 3
+    with pytest.raises(ValueError, match="no room for a Lanczos basis"):
+        block_eigen.filtered_lanczos_eigenpairs(ex, 20, n_avail=21)
     monkeypatch.setattr(block_gft, "filtered_lanczos_eigenpairs",
                         lambda *a, **k: (None, {"attempts": 3}))
     with pytest.warns(ConvergenceWarning, match="falling back to the Chebyshev subspace"):

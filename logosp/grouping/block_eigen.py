@@ -423,16 +423,27 @@ def filtered_lanczos_eigenpairs(ex, n: int, *, n_avail: int, tol: float = 1e-6,
 
     Returns
     -------
-    mu : ndarray of shape (n,), float64, descending
+    mu : ndarray of shape (n,), float64, descending, or None
+        None when every attempt failed (the caller then falls back to
+        :func:`chebyshev_eigenpairs`).
     info : dict
         ``iterations`` (restarts), ``products`` (one-column and block products, counted in
-        columns), ``lanczos_steps``, ``cutoff``, ``degree``, ``attempts``, ``residuals``
-        (``||M x - mu x||`` after Rayleigh-Ritz), ``converged``; None when every attempt
-        failed (then the caller falls back to :func:`chebyshev_eigenpairs`).
+        columns), ``lanczos_steps``, ``attempts``, ``converged``; when ``mu`` is not None
+        also ``cutoff``, ``degree`` and ``residuals`` (``||M x - mu x||`` after
+        Rayleigh-Ritz).
+
+    Raises
+    ------
+    ValueError
+        ``n + 2 > n_avail``: no room for a Lanczos basis beyond the wanted pairs (the
+        subspace iteration solves such small problems whole).
     """
     from logosp.grouping.eigensolvers import (_FILTER_MAX_RESTARTS, _FILTER_NCV,
                                               _filter_degree, filter_cutoff)
 
+    if n + 2 > n_avail:
+        raise ValueError(f"n={n} pairs leave no room for a Lanczos basis in {n_avail} "
+                         "dimensions")
     max_restarts = _FILTER_MAX_RESTARTS if max_iter is None else int(max_iter)
     m = int(min(n_avail, max(int(_FILTER_NCV * n) + 1, n + 32)))
     levels = counts = None

@@ -364,7 +364,8 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
             lambda it, res: callback("eigensolver_iteration", {"iteration": it,
                                                                "residual": float(res.max())}))
         mu = None
-        if solver == "chebyshev":
+        # (a graph of barely more rows than pairs is solved whole by the subspace iteration)
+        if solver == "chebyshev" and n_solve + 2 <= n_avail:
             mu, einfo = filtered_lanczos_eigenpairs(ex, n_solve, n_avail=n_avail, tol=tol,
                                                     max_iter=max_iter, seed=seed,
                                                     callback=progress)
@@ -374,6 +375,8 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
                     "attempts; falling back to the Chebyshev subspace iteration",
                     ConvergenceWarning, stacklevel=3)
         if mu is None:
+            # (the Lanczos method's tol is relative, the subspace iteration's a residual
+            # norm: the fallback keeps its own default iterations)
             mu, einfo = chebyshev_eigenpairs(
                 ex, n_solve, n_avail=n_avail, tol=tol, max_iter=None if solver ==
                 "chebyshev" else max_iter, seed=seed, callback=progress)
