@@ -226,6 +226,9 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
         if callback is not None:
             callback(name, extra)
 
+    if solver not in ("chebyshev", "subspace"):  # before any stage's work
+        raise InputError(f"solver: expected 'chebyshev' or 'subspace', got {solver!r}")
+
     # 1. load ---------------------------------------------------------------------------
     loaded = ex.call_each("load", [(s, n_features) for s in sources])
     S = int(sum(r for r, _ in loaded))
@@ -306,7 +309,7 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
     # queries in runs of at most _KNN_RUN_ROWS rows per block: the full-dimension query rows
     # sent for re-ranking, and the answers, stay bounded (all at once, the payloads were a
     # quarter of a worker's peak memory at a million rows; benchmarks/README.md)
-    n_runs = max(1, math.ceil(max(sizes) / _KNN_RUN_ROWS)) if len(sizes) else 1
+    n_runs = max(1, math.ceil(max(sizes) / _KNN_RUN_ROWS))
     asked = remote_rows = 0
     for b in range(n_runs):
         asked += sum(ex.route("knn_send", (False, None, (b, n_runs)), "knn_answer", (False,)))
@@ -356,8 +359,6 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
         raise InputError(
             f"n: asked for {n_solve} nontrivial eigenpairs, the graph has {n_avail} "
             f"({S} nodes, {n_comp} components)")
-    if solver not in ("chebyshev", "subspace"):
-        raise InputError(f"solver: expected 'chebyshev' or 'subspace', got {solver!r}")
     if n_solve > 0:
         seed = derive_seed(random_state, "eigensolver")
         progress = None if callback is None else (
