@@ -206,6 +206,25 @@ def test_knn_in_runs_of_rows_gives_the_same_graph(mixture, monkeypatch, index):
     np.testing.assert_array_equal(runs["labels"], whole["labels"])
 
 
+def test_placement_in_runs_gives_the_same_blocks(mixture, monkeypatch):
+    from logosp.grouping import block_gft
+
+    X, _ = mixture
+    whole = _fit_local(X, 2, index="ivf")
+    monkeypatch.setattr(block_gft, "_PLACE_RUN_ROWS", 230)  # ~750 loaded rows per block
+    runs = _fit_local(X, 2, index="ivf")
+    assert whole["placement_runs"] == 1 and runs["placement_runs"] == 4
+    assert runs["block_rows"] == whole["block_rows"]
+    assert runs["graph_nnz"] == whole["graph_nnz"]
+    np.testing.assert_allclose(runs["eigenvalues"], whole["eigenvalues"], atol=1e-10)
+    np.testing.assert_array_equal(runs["labels"], whole["labels"])
+    # a block that loaded no shard receives its rows over the runs too
+    spare = _fit_local(X, 3, n_shards=2, index="ivf")
+    assert spare["placement_runs"] == 4 and sum(spare["block_rows"]) == X.shape[0]
+    assert all(r > 0 for r in spare["block_rows"])
+    assert adjusted_rand_score(whole["labels"], spare["labels"]) >= 0.99
+
+
 def test_row_blocks_ivf(mixture, reference):
     # IVF cells shared by the blocks; queries go to the blocks owning the probed cells
     # (a hard mixture: GFTGrouper's own IVF and exact graphs give labels at ARI 0.98)
@@ -314,9 +333,11 @@ def test_distributed_worker_killed_during_eigensolver(ray_local, mixture):
     assert killed
 
 
-def test_placement_keeps_its_own_rows_and_moves_the_rest():
+@pytest.mark.parametrize("n_parts", [1, 3])
+def test_placement_keeps_its_own_rows_and_moves_the_rest(n_parts):
     """Placement sends only the rows that change block (the block's own stay in process,
-    never through the object store) and every row lands exactly once, in input order."""
+    never through the object store) and every row lands exactly once, in input order, when
+    sent all at once or in runs."""
     X, _ = make_unit_mixture(300, 8, 3, noise=0.2, random_state=0)
     w = np.linspace(1.0, 2.0, 300)
     blocks = [RowBlock(i, 2) for i in range(2)]
@@ -325,15 +346,25 @@ def test_placement_keeps_its_own_rows_and_moves_the_rest():
                 (1, int(rows[0]) + 50, X[rows[50:]], w[rows[50:]])], 8)
         b._parts[0]["cell"] = np.arange(50) % 2          # cell c belongs to block c
         b._parts[1]["cell"] = np.arange(rows.size - 50) % 2
-    sent = [b.place_send(np.array([0, 1])) for b in blocks]
-    assert sent[0][0] is None and sent[1][1] is None  # own rows are not sent
-    assert all(isinstance(sent[i][1 - i], list) for i in range(2))
+    ids = [b.place_ids_send(np.array([0, 1])) for b in blocks]
+    assert ids[0][0] is None and ids[1][1] is None
+    assert [b.place_ids_recv([ids[0][j], ids[1][j]]) for j, b in enumerate(blocks)] == [150, 150]
+    moved = [ids[i][1 - i].nbytes for i in range(2)]
+    for r in range(n_parts):
+        sent = [b.place_send(np.array([0, 1]), (r, n_parts)) for b in blocks]
+        assert sent[0][0] is None and sent[1][1] is None  # own rows are not sent
+        assert all(isinstance(sent[i][1 - i], list) for i in range(2))
+        for i in range(2):
+            moved[i] += sum(q["F"].nbytes + q["orig"].nbytes + q["w"].nbytes
+                            for q in sent[i][1 - i])
+            for q in sent[i][1 - i]:  # as read from the object store
+                for v in q.values():
+                    v.flags.writeable = False
+        n = [b.place_recv([sent[0][j], sent[1][j]]) for j, b in enumerate(blocks)]
+        assert all(b._parts for b in blocks) == (r < n_parts - 1)
     # bytes accounted: only the moved rows (features, ids, weights)
-    moved = [sum(q["F"].nbytes + q["orig"].nbytes + q["w"].nbytes for q in sent[i][1 - i])
-             for i in range(2)]
     assert [b.sent_bytes["placement"] for b in blocks] == moved
-    n = [b.place_recv([sent[0][j], sent[1][j]]) for j, b in enumerate(blocks)]
-    assert sum(n) == 300
+    assert n == [150, 150]
     for b in blocks:
         assert np.all(np.diff(b.orig) > 0)               # input order
         np.testing.assert_array_equal(b.F, X[b.orig])

@@ -157,6 +157,8 @@ def _contiguous_map(mass: np.ndarray) -> np.ndarray:
 
 #: Own rows per block and kNN exchange (the query runs of stage 3).
 _KNN_RUN_ROWS = 131072
+#: Loaded rows per block and placement exchange (stage 2).
+_PLACE_RUN_ROWS = 131072
 
 
 def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: int,
@@ -298,7 +300,13 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
         ex.call("cell_counts", np.zeros((1, d if comps is None else comps.shape[1]),
                                         np.float32))
         cell_owner = np.zeros(1, dtype=np.int64)
-    sizes = ex.route("place_send", (cell_owner,), "place_recv", ())
+    # the row numbers first (each block allocates its rows once), then the rows in runs of
+    # at most _PLACE_RUN_ROWS loaded rows per block (see RowBlock.place_send)
+    sizes = ex.route("place_ids_send", (cell_owner,), "place_ids_recv", ())
+    n_runs = max(1, math.ceil(max(r for r, _ in loaded) / _PLACE_RUN_ROWS))
+    for b in range(n_runs):
+        ex.route("place_send", (cell_owner, (b, n_runs)), "place_recv", ())
+    info["placement_runs"] = int(n_runs)
     offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
     ex.call("set_offsets", offsets)
     info["block_rows"] = [int(s) for s in sizes]

@@ -156,7 +156,9 @@ class RowBlock:
         self.n_blocks = int(n_blocks)
         self.dtype = np.dtype(dtype)
         self._parts: list[dict] = []  # loaded shards, before placement
-        self._kept: list[dict] = []   # placement pieces this block keeps (not sent)
+        self._own_ids = None  # placement: input row numbers this block keeps
+        self._placed = self._sent_rows = 0
+        self._placing_last = False
         self.F = None        # (n, d) float32 unit rows, owned after placement
         self.orig = None     # (n,) int64 input row numbers
         self.weight = None   # (n,) float64 or None
@@ -300,60 +302,102 @@ class RowBlock:
             counts += np.bincount(cell, minlength=centroids.shape[0])
         return counts
 
-    def place_send(self, cell_owner: np.ndarray) -> list:
-        """Rows addressed to the block owning their cell, as lists of per-shard pieces
-        ``{"F", "orig", "w"}`` (None for a block that gets nothing).
-
-        Memory: each loaded shard is split and freed before the next is touched (no second
-        full copy of the block's rows), and the pieces addressed to this block stay here
-        (``None`` in their place): only the rows that move go through the object store.
-        """
-        parts = self._parts
-        self._parts = []
+    def place_ids_send(self, cell_owner: np.ndarray) -> list:
+        """The input row numbers addressed to each block, int64 (None for a block that gets
+        none, and for this block: its own stay here)."""
         out: list = [[] for _ in range(self.n_blocks)]
-        while parts:
-            p = parts.pop(0)
+        for p in self._parts:
             dest = cell_owner[p["cell"]]
             for j in np.unique(dest):
+                out[int(j)].append(p["orig"][dest == j])
+        out = [np.concatenate(o) if o else None for o in out]
+        self._own_ids, out[self.index] = out[self.index], None
+        return self._account("placement", out)
+
+    def place_ids_recv(self, payloads: list) -> int:
+        """Learn this block's rows (in input order) and allocate them; returns their count."""
+        ids = [q for q in payloads if q is not None]
+        if self._own_ids is not None:
+            ids.append(self._own_ids)
+        self._own_ids = None
+        self.orig = (np.sort(np.concatenate(ids)) if ids else np.zeros(0, np.int64))
+        self.F = np.empty((self.orig.size, self._d), dtype=np.float32)
+        self.weight = None
+        self._placed = self._sent_rows = 0
+        self._placing_last = False
+        return int(self.orig.size)
+
+    def _place(self, piece: dict) -> None:
+        pos = np.searchsorted(self.orig, piece["orig"])
+        self.F[pos] = piece["F"]
+        if piece["w"] is not None:
+            if self.weight is None:
+                self.weight = np.empty(self.orig.size, np.float64)
+            self.weight[pos] = piece["w"]
+        self._placed += pos.size
+
+    def place_send(self, cell_owner: np.ndarray, part=None) -> list:
+        """Rows addressed to the block owning their cell, as lists of per-shard pieces
+        ``{"F", "orig", "w"}`` (None for a block that gets nothing); after
+        :meth:`place_ids_send` / :meth:`place_ids_recv`.
+
+        ``part``: ``(r, n_parts)``, only the r-th of ``n_parts`` contiguous runs of every
+        loaded shard's rows (default all); the runs are sent in order ``r = 0, 1, ...`` and
+        the loaded shards are let go after the last one.
+
+        Memory: the rows addressed to this block are written into place here (``None`` in
+        their place), and every piece received goes straight into place too: a block holds
+        its rows once, plus one run's pieces. Only the rows that move go through the object
+        store, a run at a time: the store's pages that a worker maps to write or read a
+        payload stay counted in its resident memory after the object is freed (placing all
+        rows at once left a full block's features mapped that way: 0.72 GiB per worker at a
+        million rows; benchmarks/README.md).
+        """
+        r, n_parts = (0, 1) if part is None else (int(part[0]), int(part[1]))
+        out: list = [[] for _ in range(self.n_blocks)]
+        # run r: the r-th of n_parts contiguous ranges of the loaded rows, shard after shard,
+        # each shard let go once its last row is sent (a memory-mapped shard's pages count as
+        # resident once read)
+        total = sum(p["F"].shape[0] for p in self._parts) + self._sent_rows
+        a, b = total * r // n_parts, total * (r + 1) // n_parts
+        start = self._sent_rows
+        while self._parts and start < b:
+            p = self._parts[0]
+            m0 = p["F"].shape[0]
+            sl = slice(max(a - start, 0), min(b - start, m0))
+            dest = cell_owner[p["cell"][sl]]
+            F, orig = p["F"][sl], p["orig"][sl]
+            w = None if p["w"] is None else p["w"][sl]
+            for j in np.unique(dest):
                 m = dest == j
-                out[int(j)].append({"F": p["F"][m], "orig": p["orig"][m],
-                                    "w": None if p["w"] is None else p["w"][m]})
-            del p, dest
-        self._kept = out[self.index]
+                piece = {"F": F[m], "orig": orig[m], "w": None if w is None else w[m]}
+                if j == self.index:
+                    self._place(piece)
+                else:
+                    out[int(j)].append(piece)
+            del dest, F, orig, w
+            if sl.stop < m0:
+                break
+            start += m0
+            self._sent_rows += m0
+            del p
+            self._parts.pop(0)
+        self._placing_last = r == n_parts - 1
+        if self._placing_last:
+            self._parts = []
         out = [(o or None) for o in out]
-        out[self.index] = None
         return self._account("placement", out)
 
     def place_recv(self, payloads: list) -> int:
-        pieces = [q for p in payloads if p is not None for q in p]
-        pieces += self._kept
-        self._kept = []
-        if not pieces:
-            d = self._d
-            self.F, self.orig = np.zeros((0, d), np.float32), np.zeros(0, np.int64)
-            self.weight = None
-            return 0
-        orig = np.concatenate([q["orig"] for q in pieces])
-        order = np.argsort(orig, kind="stable")
-        self.orig = orig[order]
-        F = np.empty((orig.size, pieces[0]["F"].shape[1]), dtype=np.float32)
-        weighted = pieces[0]["w"] is not None
-        w = np.empty(orig.size, np.float64) if weighted else None
-        # scatter each piece into place and let it go: no second full-size copy
-        inv = np.empty_like(order)
-        inv[order] = np.arange(order.size)
-        start = 0
-        while pieces:
-            q = pieces.pop(0)
-            k = q["orig"].size
-            F[inv[start:start + k]] = q["F"]
-            if weighted:
-                w[inv[start:start + k]] = q["w"]
-            start += k
-            del q
-        self.F = F
-        self.weight = w
-        return int(orig.size)
+        """Write the pieces addressed to this block into place; returns the rows placed so far
+        (all of the block's rows after the last run)."""
+        for p in payloads:
+            for q in (p or ()):
+                self._place(q)
+        if self._placing_last and self._placed != self.orig.size:  # cannot happen: a bug
+            raise RuntimeError(f"placement: block {self.index} got {self._placed} rows, "
+                               f"expected {self.orig.size}")
+        return int(self._placed)
 
     def set_offsets(self, offsets) -> None:
         """Placed-id ranges of every block; computes this block's search-space rows."""
