@@ -19,6 +19,11 @@ Cases (``--case``):
 ``distributed``  (``--n 500000,1000000 --workers 1,2``)
     the distributed grouper alone, one line per (n, workers): the scaling table and 1 vs 2
     workers.
+
+Every distributed run also reports each worker's peak RSS per stage (``VmHWM`` read from
+``/proc`` by a driver callback after each stage, then reset; the workers run on this machine)
+and the object-store pages it has mapped at each stage's end (``RssShmem``: counted in its
+RSS, they stay mapped after the objects are freed).
 ``latency``
     Ray's cost per exchange: 200 dependent calls alternating between two one-CPU actors
     (each returns a float32 payload the next one takes), per payload size; milliseconds per
@@ -114,10 +119,30 @@ def _distributed(root: str, workers: int, recall_sample: int, solver: str = "che
             ray.shutdown()
             time.sleep(10)
     y = np.load(Path(root) / "y.npy")
+    per_stage: dict = {}
+
+    def memory(stage, info):
+        # the workers run on this machine: each stage's peak RSS from /proc (VmHWM, then
+        # reset), and the object-store pages mapped at its end (RssShmem, counted in RSS)
+        if stage == "eigensolver_iteration":
+            return
+        row = []
+        for pid in info.get("worker_pids", ()):
+            try:
+                st = {ln.split(":")[0]: int(ln.split()[1]) / 2**20
+                      for ln in open(f"/proc/{pid}/status") if ln.startswith(("VmHWM",
+                                                                              "RssShmem"))}
+                with open(f"/proc/{pid}/clear_refs", "w") as f:
+                    f.write("5")
+            except OSError:
+                return
+            row.append([round(st.get("VmHWM", 0.0), 3), round(st.get("RssShmem", 0.0), 3)])
+        per_stage[stage] = row
+
     t0 = time.perf_counter()
     est = DistributedGFTGrouper(n_classes=20, n_groups=50, gamma="auto", tol=1e-4,
                                 solver=solver, num_workers=workers, recall_sample=recall_sample,
-                                keep_workers=False)
+                                keep_workers=False, callback=memory)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         est.fit(_paths(root))
@@ -127,7 +152,13 @@ def _distributed(root: str, workers: int, recall_sample: int, solver: str = "che
            "seconds": round(secs, 1),
            "seconds_without_recall_check": round(secs - est.timings_.get("knn_recall", 0.0), 1),
            "driver_peak_rss_gib": _peak_gib(),
-           "worker_peak_rss_gib": [round(s["peak_rss_gib"], 3) for s in est.worker_stats_],
+           # the per-stage resets leave each worker's own VmHWM at its last stage's peak
+           "worker_peak_rss_gib": ([max(r[i][0] for r in per_stage.values())
+                                    for i in range(workers)] if per_stage else
+                                   [round(s["peak_rss_gib"], 3) for s in est.worker_stats_]),
+           "worker_peak_rss_gib_per_stage": {k: [r[0] for r in v] for k, v in per_stage.items()},
+           "worker_store_pages_gib_per_stage": {k: [r[1] for r in v]
+                                                for k, v in per_stage.items()},
            "worker_rows": [s["rows"] for s in est.worker_stats_],
            "ari": round(float(adjusted_rand_score(y, est.labels_)), 4),
            "knn_method": est.knn_method_, "knn_recall_at_10_sample": est.knn_recall_,

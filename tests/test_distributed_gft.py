@@ -152,7 +152,10 @@ def test_filtered_lanczos_on_blocks_finds_the_top_pairs_with_any_blocking(mixtur
         U = np.concatenate([b.basis["U"] for b in ex.blocks])
         orig = np.concatenate([b.orig for b in ex.blocks])
         got.append(U[np.argsort(orig)])
-        np.testing.assert_allclose(U.T @ U, np.eye(20), atol=1e-8)
+        # stored in float32 (the basis' precision), orthonormal to that precision
+        assert U.dtype == np.float32
+        U = U.astype(np.float64)
+        np.testing.assert_allclose(U.T @ U, np.eye(20), atol=1e-6)
     # canonical signs: the same vectors whichever blocks hold the rows
     np.testing.assert_allclose(got[0], got[1], atol=1e-5)
 

@@ -763,9 +763,18 @@ class RowBlock:
             X[a:b] -= self.ynull[a:b, None].astype(X.dtype) * C[self.comp[a:b]]
 
     def gram(self, a: str, b: str) -> np.ndarray:
-        """``A^T B`` partial (float64)."""
+        """``A^T B`` partial (float64; float32 blocks summed in float64 by row chunks)."""
         A, B = self.basis[a], self.basis[b]
-        return (A.T @ B).astype(np.float64)
+        if A.dtype == np.float64 and B.dtype == np.float64:
+            return A.T @ B
+        return self._t_product(A, B)
+
+    def _t_product(self, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+        """``A^T B`` in float64 by row chunks (a float32 ``A`` is never cast whole)."""
+        out = np.zeros((A.shape[1], B.shape[1]))
+        for a, b in _chunks(self.n):
+            out += A[a:b].T.astype(np.float64) @ B[a:b].astype(np.float64, copy=False)
+        return out
 
     def transform(self, name: str, Q: np.ndarray, out: str | None = None) -> None:
         """``out = name @ Q`` (in place of ``name`` when ``out`` is None)."""
@@ -815,8 +824,11 @@ class RowBlock:
         columns: one column block of a Rayleigh quotient, without keeping ``M X``."""
         X = self.basis[name]
         # scipy: a few such products per fit do not pay for torch's int64 copy of the graph
+        # (and gives the graph's float64 products for a float32 X)
         Z = self._product(X[:, a:b], self._halo(payloads, X[:0, a:b]), wide_torch=False)
-        return (X.T @ Z).astype(np.float64)
+        if X.dtype == np.float64:
+            return X.T @ Z
+        return self._t_product(X, Z)
 
     def residual_cols_recv(self, name: str, a: int, b: int, mu, payloads: list) -> np.ndarray:
         """Partial ``||M x_j - mu_j x_j||^2`` for the columns ``a:b`` of ``name``."""
@@ -963,11 +975,18 @@ class RowBlock:
             self.basis[next_input] = last[:, None].astype(self.dtype)
 
     def lanczos_vectors(self, V: str, S: np.ndarray, out: str) -> None:
-        """``out = V[:, :m] S`` in the blocks' dtype (the Ritz vectors); ``V`` dropped."""
+        """``out = V[:, :m] S`` (the Ritz vectors); ``V`` dropped.
+
+        Stored in float32, the basis' precision: the Rayleigh-Ritz step that follows takes
+        its products in the graph's dtype and its sums in float64 by column and row blocks
+        (:meth:`gram`, :meth:`rr_recv`, :meth:`transform`), so only the stored vectors are
+        rounded. The float64 copy was the workers' memory peak (the basis and it side by
+        side: 1,400 bytes per row at 100 patterns; benchmarks/README.md).
+        """
         Vb = self.basis.pop(V)
         S = np.asarray(S, dtype=np.float32)
         m = S.shape[0]
-        X = np.empty((self.n, S.shape[1]), dtype=self.dtype)
+        X = np.empty((self.n, S.shape[1]), dtype=np.float32)
         for a, b in _chunks(self.n):
             X[a:b] = Vb[a:b, :m] @ S
         self.basis[out] = X
@@ -1077,7 +1096,8 @@ class RowBlock:
         self.km_labels = np.asarray(mapping, dtype=np.int64)[self.km_labels]
 
     def hstack(self, dst: str, a: str, b: str) -> None:
-        self.basis[dst] = np.concatenate([self.basis.pop(a), self.basis.pop(b)], axis=1)
+        A, B = self.basis.pop(a), self.basis.pop(b)
+        self.basis[dst] = np.concatenate([A, B.astype(A.dtype, copy=False)], axis=1)
 
     def assign(self, centers: np.ndarray) -> None:
         """Labels of own rows: cosine argmax to the class centroids (worker-local)."""
