@@ -33,7 +33,9 @@ Usage (runs above ~3 GiB under the machine's lock)::
 
     flock /work/bigmem.lock nice python benchmarks/distributed_grouper.py --case compare --n 1000000
     flock /work/bigmem.lock nice python benchmarks/distributed_grouper.py --case distributed \\
-        --n 500000,2000000 --workers 2
+        --n 4000000,2000000,1000000,500000 --workers 2
+    flock /work/bigmem.lock nice python benchmarks/distributed_grouper.py --case distributed \\
+        --n 1000000 --workers 1
 """
 
 from __future__ import annotations
