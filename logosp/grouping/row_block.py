@@ -341,9 +341,9 @@ class RowBlock:
         ``{"F", "orig", "w"}`` (None for a block that gets nothing); after
         :meth:`place_ids_send` / :meth:`place_ids_recv`.
 
-        ``part``: ``(r, n_parts)``, only the r-th of ``n_parts`` contiguous runs of every
-        loaded shard's rows (default all); the runs are sent in order ``r = 0, 1, ...`` and
-        the loaded shards are let go after the last one.
+        ``part``: ``(r, n_parts)``, only the r-th of ``n_parts`` contiguous ranges of the
+        block's loaded rows, shard after shard (default all); the runs are sent in order
+        ``r = 0, 1, ...``, and each loaded shard is let go once its last row is sent.
 
         Memory: the rows addressed to this block are written into place here (``None`` in
         their place), and every piece received goes straight into place too: a block holds
