@@ -354,7 +354,7 @@ def test_placement_keeps_its_own_rows_and_moves_the_rest(n_parts):
     assert [b.place_ids_recv([ids[0][j], ids[1][j]]) for j, b in enumerate(blocks)] == [150, 150]
     moved = [ids[i][1 - i].nbytes for i in range(2)]
     for r in range(n_parts):
-        sent = [b.place_send(np.array([0, 1]), (r, n_parts)) for b in blocks]
+        sent = [b.place_send((r, n_parts)) for b in blocks]
         assert sent[0][0] is None and sent[1][1] is None  # own rows are not sent
         assert all(isinstance(sent[i][1 - i], list) for i in range(2))
         for i in range(2):

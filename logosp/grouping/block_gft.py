@@ -305,7 +305,7 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
     sizes = ex.route("place_ids_send", (cell_owner,), "place_ids_recv", ())
     n_runs = max(1, math.ceil(max(r for r, _ in loaded) / _PLACE_RUN_ROWS))
     for b in range(n_runs):
-        ex.route("place_send", (cell_owner, (b, n_runs)), "place_recv", ())
+        ex.route("place_send", ((b, n_runs),), "place_recv", ())
     info["placement_runs"] = int(n_runs)
     offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
     ex.call("set_offsets", offsets)

@@ -730,8 +730,9 @@ def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=
         U, a, degree, steps = _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, a, X0=X0,
                                                 dtype=dtype, product_dtype=pdtype)
         n_products += ops[2][0]
-        # The products' float32 copy of the graph goes before Rayleigh-Ritz, the solve's
-        # memory peak (the float32 and float64 vectors together); remade if needed again.
+        # The products' copy of the graph (one in another precision than the graph's; in
+        # its own they are views of it) goes before Rayleigh-Ritz, the solve's memory peak
+        # (the float32 and float64 vectors together); remade if needed again.
         ops = None
         if U is not None:
             mu, U = _rayleigh_ritz(M, Y, U, out_order=out_order)

@@ -307,7 +307,8 @@ class RowBlock:
         none, and for this block: its own stay here)."""
         out: list = [[] for _ in range(self.n_blocks)]
         for p in self._parts:
-            dest = cell_owner[p["cell"]]
+            # each row's block, kept for place_send's runs (its cell is not needed again)
+            dest = p["dest"] = cell_owner[p.pop("cell")]
             for j in np.unique(dest):
                 out[int(j)].append(p["orig"][dest == j])
         out = [np.concatenate(o) if o else None for o in out]
@@ -336,10 +337,10 @@ class RowBlock:
             self.weight[pos] = piece["w"]
         self._placed += pos.size
 
-    def place_send(self, cell_owner: np.ndarray, part=None) -> list:
+    def place_send(self, part=None) -> list:
         """Rows addressed to the block owning their cell, as lists of per-shard pieces
         ``{"F", "orig", "w"}`` (None for a block that gets nothing); after
-        :meth:`place_ids_send` / :meth:`place_ids_recv`.
+        :meth:`place_ids_send` (which gave every row its block) / :meth:`place_ids_recv`.
 
         ``part``: ``(r, n_parts)``, only the r-th of ``n_parts`` contiguous ranges of the
         block's loaded rows, shard after shard (default all); the runs are sent in order
@@ -365,7 +366,7 @@ class RowBlock:
             p = self._parts[0]
             m0 = p["F"].shape[0]
             sl = slice(max(a - start, 0), min(b - start, m0))
-            dest = cell_owner[p["cell"][sl]]
+            dest = p["dest"][sl]
             F, orig = p["F"][sl], p["orig"][sl]
             w = None if p["w"] is None else p["w"][sl]
             for j in np.unique(dest):
@@ -764,13 +765,13 @@ class RowBlock:
 
     def gram(self, a: str, b: str) -> np.ndarray:
         """``A^T B`` partial (float64; float32 blocks summed in float64 by row chunks)."""
-        A, B = self.basis[a], self.basis[b]
+        return self._tdot(self.basis[a], self.basis[b])
+
+    def _tdot(self, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+        """``A^T B`` (float64) of two blocks of own rows; unless both are float64, summed in
+        float64 by row chunks (a float32 block is never cast whole)."""
         if A.dtype == np.float64 and B.dtype == np.float64:
             return A.T @ B
-        return self._t_product(A, B)
-
-    def _t_product(self, A: np.ndarray, B: np.ndarray) -> np.ndarray:
-        """``A^T B`` in float64 by row chunks (a float32 ``A`` is never cast whole)."""
         out = np.zeros((A.shape[1], B.shape[1]))
         for a, b in _chunks(self.n):
             out += A[a:b].T.astype(np.float64) @ B[a:b].astype(np.float64, copy=False)
@@ -826,9 +827,7 @@ class RowBlock:
         # scipy: a few such products per fit do not pay for torch's int64 copy of the graph
         # (and gives the graph's float64 products for a float32 X)
         Z = self._product(X[:, a:b], self._halo(payloads, X[:0, a:b]), wide_torch=False)
-        if X.dtype == np.float64:
-            return X.T @ Z
-        return self._t_product(X, Z)
+        return self._tdot(X, Z)
 
     def residual_cols_recv(self, name: str, a: int, b: int, mu, payloads: list) -> np.ndarray:
         """Partial ``||M x_j - mu_j x_j||^2`` for the columns ``a:b`` of ``name``."""
@@ -1022,11 +1021,7 @@ class RowBlock:
     # ----------------------------------------------------------------- features and K-means
     def project_features(self, name: str) -> np.ndarray:
         """``U^T F`` partial (b, d), float64, by row chunks."""
-        U = self.basis[name]
-        out = np.zeros((U.shape[1], self.F.shape[1]))
-        for a, b in _chunks(self.n):
-            out += U[a:b].T.astype(np.float64) @ self.F[a:b].astype(np.float64)
-        return out
+        return self._tdot(self.basis[name], self.F)
 
     def trivial_stats(self) -> tuple[np.ndarray, np.ndarray, float]:
         """(``(d^{1/2})^T F`` partial (d,), column sums of F (d,), ``sum ||f||^2``)."""
