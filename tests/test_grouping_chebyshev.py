@@ -111,16 +111,43 @@ def test_spectrum_top_count_brackets_the_true_count(graph):
     _, comp = graph_components(A)
     Y = trivial_eigenvectors(sqrt_d, comp)
     mu = np.sort(np.linalg.eigvalsh(M.toarray() - 2 * Y @ Y.T))[::-1]  # null space -> -1
-    apply, project, counter = _filter_operators(M, Y, np.float64)
-    levels, counts = spectrum_top_count(apply, A.shape[0], A.shape[0] - Y.shape[1],
+    ops = _filter_operators(M, Y, np.float64)
+    levels, counts = spectrum_top_count(ops.apply, A.shape[0], A.shape[0] - Y.shape[1],
                                         np.random.default_rng(0), steps=64, n_vectors=4,
-                                        project=project)
-    assert counter[0] <= 4 * 64
+                                        project=ops.project)
+    assert ops.count[0] <= 4 * 64
     assert np.all(np.diff(levels) <= 0) and np.all(np.diff(counts) >= 0)
     # where the estimate says ~80 eigenvalues, the truth is within a factor 2 of it
     j = int(np.searchsorted(counts, 80))
     true = int((mu >= levels[j]).sum())
     assert 40 <= true <= 160, (true, counts[j])
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_filter_step_is_the_recurrence_term(graph, monkeypatch, threads, dtype):
+    # out <- M u + alpha u + beta out in place, on row blocks in threads or in one piece
+    from logosp.grouping import eigensolvers
+
+    monkeypatch.setattr(eigensolvers, "_REORDER_MIN_NODES", 1)
+    monkeypatch.setattr(eigensolvers, "_product_threads", lambda: threads)
+    A = graph[2]
+    M, sqrt_d = normalized_adjacency(A, dtype=np.float64)
+    _, comp = graph_components(A)
+    ops = _filter_operators(M, trivial_eigenvectors(sqrt_d, comp), dtype)
+    assert len(ops._blocks) == threads
+    rng = np.random.default_rng(1)
+    u, prev = (rng.standard_normal(A.shape[0]).astype(dtype) for _ in range(2))
+    Md = M.astype(np.float64)
+    tol = dict(rtol=1e-12, atol=1e-12) if dtype == np.float64 else dict(rtol=1e-5, atol=1e-5)
+    want = Md @ u + 0.3 * u - 0.7 * prev
+    out = prev.copy()
+    assert ops.step(u, out, 0.3, -0.7) is out
+    np.testing.assert_allclose(out, want, **tol)
+    fresh = ops.step(u, np.full_like(u, np.nan), -0.2, 0.0)  # beta 0: out is not read
+    np.testing.assert_allclose(fresh, Md @ u - 0.2 * u, **tol)
+    np.testing.assert_allclose(ops.apply(u), Md @ u, **tol)
+    assert ops.count[0] == 3
 
 
 def test_grouper_default_kNN_solver_is_the_filter(graph):

@@ -464,10 +464,90 @@ def _row_block_view(M: sp.csr_matrix, a: int, b: int) -> sp.csr_matrix:
     return B
 
 
-def _filter_operators(M, Y, dtype):
-    """``(apply, project, counter)`` for the filter: ``apply(x) = M x`` (scipy CSR products
-    in ``dtype``), ``project(x)`` = ``x`` with its components along ``Y`` removed, and
-    ``counter[0]`` counting the products.
+def _sparse_kernel():
+    """scipy's CSR kernel ``y += A x`` (the one behind ``A @ x``), or None if this scipy
+    lacks it: it accumulates into a given vector, so a Chebyshev step needs neither the
+    product's temporary nor the passes that combine it with the previous vectors."""
+    try:
+        from scipy.sparse import _sparsetools
+
+        return _sparsetools.csr_matvec
+    except (ImportError, AttributeError):  # pragma: no cover - present since scipy 0.x
+        return None
+
+
+_CSR_MATVEC = _sparse_kernel()
+
+
+def _product_add(B, x, out):
+    """``out += B @ x`` for CSR ``B`` (in place; ``out`` a contiguous vector)."""
+    if _CSR_MATVEC is None or not (B.dtype == x.dtype == out.dtype and x.ndim == 1
+                                   and out.flags.c_contiguous and x.flags.c_contiguous):
+        out += B @ x
+        return
+    _CSR_MATVEC(B.shape[0], B.shape[1], B.indptr, B.indices, B.data, x, out)
+
+
+def _step_rows(B, a, b, u, out, alpha, beta, tmp):
+    """Rows ``a:b`` of ``out <- B u + alpha u + beta out`` (``B`` the CSR rows ``a:b``)."""
+    o = out[a:b]
+    if beta == 0.0:
+        np.multiply(u[a:b], alpha, out=o)
+    else:
+        o *= beta
+        t = tmp[a:b]
+        np.multiply(u[a:b], alpha, out=t)
+        o += t
+    _product_add(B, u, o)
+
+
+class _FilterOps:
+    """The filter's operators on the graph ``M`` (see :func:`_filter_operators`).
+
+    ``apply(x)``: ``M x`` (a new vector). ``step(u, out, alpha, beta)``: ``out <- M u +
+    alpha u + beta out`` in place (one pass per vector besides the product: the three-term
+    Chebyshev recurrence without temporaries). ``project(x)``: ``x`` without its components
+    along ``Y``. ``count[0]``: products so far."""
+
+    def __init__(self, blocks, bounds, dtype, Ys, pool):
+        self._blocks, self._bounds, self._pool = blocks, bounds, pool
+        self.dtype = dtype
+        self.n = int(bounds[-1])
+        self._Ys, self._YsT = Ys, Ys.T.tocsr()
+        self._tmp = None
+        self.count = [0]
+
+    def _run(self, fn, *args):
+        spans = list(zip(self._blocks, self._bounds[:-1], self._bounds[1:]))
+        if self._pool is None:
+            for B, a, b in spans:
+                fn(B, a, b, *args)
+            return
+        for f in [self._pool.submit(fn, B, a, b, *args) for B, a, b in spans]:
+            f.result()
+
+    def apply(self, x):
+        self.count[0] += 1 if x.ndim == 1 else x.shape[1]
+        out = np.empty((self.n,) + x.shape[1:], dtype=np.result_type(self._blocks[0], x))
+        self._run(lambda B, a, b: _product_into(B, x, out[a:b]))
+        return out
+
+    def step(self, u, out, alpha: float, beta: float):
+        self.count[0] += 1
+        if beta != 0.0 and self._tmp is None:
+            self._tmp = np.empty(self.n, dtype=self.dtype)
+        self._run(_step_rows, u, out, float(alpha), float(beta), self._tmp)
+        return out
+
+    def project(self, x):
+        if self._Ys.shape[1]:
+            x = x - self._Ys @ (self._YsT @ x)
+        return x
+
+
+def _filter_operators(M, Y, dtype) -> _FilterOps:
+    """The filter's :class:`_FilterOps` on ``M`` (scipy CSR products in ``dtype``), with the
+    components along ``Y`` removed by ``project``.
 
     ``Y`` spans an exact invariant subspace of ``M`` (eigenvalue 1), so a filter built from
     plain products keeps an input orthogonal to ``Y`` orthogonal up to round-off, which the
@@ -485,36 +565,15 @@ def _filter_operators(M, Y, dtype):
     # matrix the projection is O(n_nodes), where dense products with a few columns were
     # 2x a sparse product each (BLAS threading overhead on tiny matrices).
     Ys = sp.csc_matrix(np.asarray(Y, dtype=dtype))
-    YsT = Ys.T.tocsr()
-    count = [0]
     threads = _product_threads() if Ms.shape[0] >= _REORDER_MIN_NODES else 1
+    n_rows = Ms.shape[0]
     if threads > 1:
         # scipy's CSR product releases the GIL: row blocks on threads (1.9x on 2 cores at
         # a million rows), between ARPACK's own BLAS calls, never during them.
-        n_rows = Ms.shape[0]
         bounds = np.linspace(0, n_rows, threads + 1).astype(int)
         blocks = [_row_block_view(Ms, a, b) for a, b in zip(bounds[:-1], bounds[1:])]
-        pool = _product_pool(threads)
-
-        def apply(x):
-            count[0] += 1 if x.ndim == 1 else x.shape[1]
-            out = np.empty((n_rows,) + x.shape[1:], dtype=np.result_type(blocks[0], x))
-            futures = [pool.submit(_product_into, B, x, out[a:b])
-                       for B, a, b in zip(blocks, bounds[:-1], bounds[1:])]
-            for f in futures:
-                f.result()
-            return out
-    else:
-        def apply(x):
-            count[0] += 1 if x.ndim == 1 else x.shape[1]
-            return Ms @ x
-
-    def project(x):
-        if Ys.shape[1]:
-            x = x - Ys @ (YsT @ x)
-        return x
-
-    return apply, project, count
+        return _FilterOps(blocks, bounds, dtype, Ys, _product_pool(threads))
+    return _FilterOps([Ms], np.array([0, n_rows]), dtype, Ys, None)
 
 
 def spectrum_top_count(apply, N: int, n_free: int, rng, *, steps: int = 64,
@@ -623,7 +682,7 @@ def _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, cutoff, X0=None, dtype=n
     ``M`` above ``a``, as long as at least ``n`` eigenvalues lie above ``a``
     (:func:`_filtered_solve` picks ``a`` and checks the result).
 
-    ``ops``: ``(apply, project, counter)`` of :func:`_filter_operators`. ``dtype``: ARPACK's
+    ``ops``: the :class:`_FilterOps` of :func:`_filter_operators`. ``dtype``: ARPACK's
     basis; ``product_dtype`` (default ``dtype``): the recurrence's vectors (the products'
     precision is ``ops``').
 
@@ -633,7 +692,7 @@ def _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, cutoff, X0=None, dtype=n
     """
     from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigsh
 
-    apply, project, count = ops
+    count = ops.count
     dtype = np.dtype(dtype)
     cutoff = float(np.clip(cutoff, -0.9, 1.0 - 1e-6))
     degree = _filter_degree(cutoff)
@@ -641,16 +700,18 @@ def _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, cutoff, X0=None, dtype=n
 
     pdtype = dtype if product_dtype is None else np.dtype(product_dtype)
 
+    # The recurrence on u_k = 2 (e/2)^k T_k(y) x (u_0 = 2 x, u_1 = (M - c) x), which needs no
+    # scaling pass: u_{k+1} = (M - c) u_k - (e/2)^2 u_{k-1}. The filter is p(M) up to a
+    # positive constant, which changes neither ARPACK's vectors nor its relative tolerance.
+    q = e * e / 4.0
+
     def poly(x):
-        x = np.asarray(x, dtype=pdtype).reshape(N)
-        t_prev, t = x, (apply(x) - c * x) * (1.0 / e)
-        for _ in range(degree - 1):
-            t_new = apply(t)
-            t_new -= c * t
-            t_new *= 2.0 / e
-            t_new -= t_prev
-            t_prev, t = t, t_new
-        return project(t).astype(dtype, copy=False)
+        u_prev = np.array(x, dtype=pdtype).reshape(N)  # a copy: it is overwritten below
+        u = ops.step(u_prev, np.empty(N, dtype=pdtype), -c, 0.0)
+        for k in range(degree - 1):
+            ops.step(u, u_prev, -c, -2.0 * q if k == 0 else -q)
+            u_prev, u = u, u_prev
+        return ops.project(u).astype(dtype, copy=False)
 
     op = LinearOperator((N, N), matvec=poly, dtype=dtype)
     v0 = rng.uniform(-1.0, 1.0, N)
@@ -718,8 +779,8 @@ def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=
     if cutoff is None and X0 is not None:
         cutoff = _warm_cutoff(M, Y, n, X0)
     if cutoff is None:
-        levels, counts = spectrum_top_count(ops[0], N, N - Y.shape[1], rng, dtype=dtype,
-                                            project=ops[1])
+        levels, counts = spectrum_top_count(ops.apply, N, N - Y.shape[1], rng, dtype=dtype,
+                                            project=ops.project)
     for attempt in range(1, attempts + 1):
         if levels is not None:
             a = filter_cutoff(levels, counts, n, attempt)
@@ -729,7 +790,7 @@ def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=
             ops = _filter_operators(M, Y, pdtype)
         U, a, degree, steps = _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, a, X0=X0,
                                                 dtype=dtype, product_dtype=pdtype)
-        n_products += ops[2][0]
+        n_products += ops.count[0]
         # The products' copy of the graph (one in another precision than the graph's; in
         # its own they are views of it) goes before Rayleigh-Ritz, the solve's memory peak
         # (the float32 and float64 vectors together); remade if needed again.
