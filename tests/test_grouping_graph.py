@@ -56,6 +56,40 @@ def test_knn_matches_brute_force(index):
     assert (ind != np.arange(300)[:, None]).all()  # never itself
 
 
+def test_exact_search_in_tiles_matches_brute_force_in_any_tile_order():
+    # 261 rows in blocks of 64: five tiles a side, the last block (5 rows) narrower than the
+    # 8 candidates a tile gives each row
+    from logosp.grouping.knn_graph import ExactMerge
+
+    X = np.random.default_rng(4).normal(size=(261, 10)).astype(np.float32)
+    idx = build_knn_index(X, 7, index="exact", block_size=64)
+    ind, dist = knn_search(idx)
+    ref_i, ref_d = brute_knn(X.astype(np.float64), 7)
+    np.testing.assert_array_equal(ind, ref_i)
+    np.testing.assert_allclose(dist, ref_d, rtol=1e-4, atol=1e-5)
+    # the row-by-row search agrees
+    rows = np.array([0, 63, 64, 200, 260])
+    np.testing.assert_array_equal(idx.search_rows(rows)[0], ind[rows])
+    # tiles computed in another order (as Ray tasks finish) give the same lists
+    merge, got = ExactMerge(idx), np.full_like(ind, -2)
+    blocks = []
+    for i in reversed(range(len(merge.bounds))):
+        pieces = idx.exact_tiles(i)
+        assert {(t, s) for t, s, *_ in pieces} == (
+            {(i, j) for j in range(i, 5)} | {(j, i) for j in range(i + 1, 5)})
+        for r, i_, _ in merge.add(pieces[::-1]):
+            got[r] = i_
+            blocks.append(int(r[0]) // 64)
+    assert sorted(blocks) == [0, 1, 2, 3, 4]  # each block once
+    np.testing.assert_array_equal(got, ind)
+    # in order, block i is answered with task i (the pieces of later blocks wait)
+    merge = ExactMerge(idx)
+    assert [int(r[0]) for r, *_ in merge.add(idx.exact_tiles(0))] == [0]
+    assert [int(r[0]) for r, *_ in merge.add(idx.exact_tiles(1))] == [64]
+    with pytest.raises(InputError, match="exact"):
+        build_knn_index(X, 7, index="flat").exact_tiles(0)
+
+
 def test_knn_reduced_search_reranks_in_full_dimension():
     X, y = make_unit_mixture(2000, 64, 5, noise=0.05, random_state=1)
     ind, dist = knn_search(X, 10, index="ivf", reduce_dim=16, nprobe=8)

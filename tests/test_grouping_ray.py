@@ -24,7 +24,7 @@ def test_sharded_knn_equals_in_process(ray_local, params):
     np.testing.assert_array_equal(ind, ref_i)
     np.testing.assert_allclose(dist, ref_d, rtol=1e-5, atol=1e-6)
     # a prebuilt index is put in the object store as is
-    idx = build_knn_index(X, 8, block_size=300, **params)
+    idx = build_knn_index(X, 8, block_size=256, **params)
     ind2, _ = sharded_knn_search(idx, num_workers=2)
     np.testing.assert_array_equal(ind2, ref_i)
 

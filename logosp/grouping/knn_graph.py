@@ -4,7 +4,8 @@ Search backends (``index=``):
 
 - ``"exact"``: torch blocked matrix products plus ``topk``; exact, quadratic in the number of
   rows, and faster than faiss's flat index, whose wheel runs a generic BLAS kernel
-  (benchmarks/README.md, "kNN backends").
+  (benchmarks/README.md, "kNN backends"). Searching every row, it computes each pair's
+  distance once (tiles of the symmetric distance matrix, :meth:`KnnIndex.exact_tiles`).
 - ``"flat"``: faiss ``IndexFlatL2`` (exact).
 - ``"ivf"``: faiss IVF (approximate; ``nlist`` cells, ``nprobe`` visited; rows stored in
   float16, :func:`ivf_index`).
@@ -14,7 +15,8 @@ Search backends (``index=``):
 Approximate backends search a PCA-reduced copy of the rows (``reduce_dim``) for
 ``n_candidates`` candidates per row, which are then re-ranked by their exact distance in the
 full dimension. The search is organised as a :class:`KnnIndex` whose ``search_rows(rows)``
-answers one block of rows; the in-process :func:`knn_search` and the Ray-sharded
+answers one block of rows (the exact backend: ``exact_tiles(i)`` one row of tiles, combined
+by :class:`ExactMerge`); the in-process :func:`knn_search` and the Ray-sharded
 :func:`logosp.distributed.knn.sharded_knn_search` run the same blocks through the same code,
 so their results are identical.
 """
@@ -34,6 +36,7 @@ from logosp.grouping._validation import read_rows
 from logosp.utils import check_random_state
 
 __all__ = [
+    "ExactMerge",
     "KnnIndex",
     "build_knn_graph",
     "build_knn_index",
@@ -52,6 +55,9 @@ def _faiss():
         raise ImportError("index='flat'|'ivf'|'hnsw' needs faiss: pip install faiss-cpu") from exc
     return faiss
 
+
+#: Rows per block of the exact search's tiles.
+_EXACT_TILE = 2048
 
 #: Rows the PCA of the reduced search space is estimated from (a sorted random sample beyond).
 _PCA_ROWS = 100_000
@@ -275,7 +281,6 @@ class KnnIndex:
         rows = np.asarray(rows, dtype=np.int64).reshape(-1)
         if rows.size and (rows.min() < 0 or rows.max() >= self.n_samples):
             raise InputError(f"rows: expected row numbers in [0, {self.n_samples})")
-        k = self.n_neighbors
         c = self.n_candidates + 1  # one more: the row itself is usually among them
         contiguous = rows.size > 0 and rows[-1] - rows[0] == rows.size - 1 and bool(
             (np.diff(rows) == 1).all())
@@ -305,6 +310,12 @@ class KnnIndex:
         else:
             d2 = d2.astype(np.float32, copy=False)
             d2[cand < 0] = np.inf
+        return self._finish(rows, cand, d2)
+
+    def _finish(self, rows, cand, d2):
+        """The ``n_neighbors`` nearest of each row's candidates ``cand`` (m, c) at squared
+        distances ``d2`` (m, c), the row itself excluded, ties in candidate order."""
+        k = self.n_neighbors
         d2 = np.where(cand == rows[:, None], np.inf, d2)  # exclude the row itself
         order = np.argsort(d2, axis=1, kind="stable")[:, :k]
         ind = np.take_along_axis(cand, order, axis=1)
@@ -316,6 +327,85 @@ class KnnIndex:
         ind = np.where(np.isfinite(dist2), ind, -1)
         dist = np.sqrt(np.maximum(dist2, 0.0)).astype(np.float32)
         return ind, dist
+
+    # -- the exact search of every row: each pair's distance computed once --------------------
+    def exact_tiles(self, i: int, block_size: int | None = None) -> list[tuple]:
+        """Candidates from the tiles ``(i, j)``, ``j >= i``, of the exact all-rows search.
+
+        The rows are cut into :meth:`blocks`; tile ``(i, j)`` holds the squared distances
+        between blocks ``i`` and ``j``, computed once for both (the distance matrix is
+        symmetric: half the products of a row-by-row search). Each tile gives each row of
+        both blocks its ``n_neighbors + 1`` nearest in the other block. Combine the pieces of
+        all tiles with :class:`ExactMerge`.
+
+        Returns
+        -------
+        list of (target, source, candidates, d2)
+            ``candidates`` (rows of block ``target``, c), int64 row numbers in block
+            ``source``; ``d2`` their squared distances, float32.
+        """
+        import torch
+
+        if self.method != "exact":
+            raise InputError(f"exact_tiles: the index is {self.method!r}, not 'exact'")
+        bounds = self.blocks(block_size)
+        a0, a1 = bounds[i]
+        c = self.n_candidates + 1
+        out = []
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # read-only rows: nothing writes
+            zt = torch.from_numpy(self._Z)
+            zn = torch.from_numpy(self._znorm)
+            zi = zt[a0:a1]
+            for j in range(i, len(bounds)):
+                b0, b1 = bounds[j]
+                # ||z_a||^2 + ||z_b||^2 - 2 z_a . z_b in one fused product and one pass
+                D = torch.addmm(zn[b0:b1][None, :], zi, zt[b0:b1].T, beta=1.0, alpha=-2.0)
+                D += zn[a0:a1, None]
+                val, cand = torch.topk(D, min(c, b1 - b0), dim=1, largest=False, sorted=True)
+                out.append((i, j, cand.numpy().astype(np.int64) + b0, val.numpy()))
+                if j != i:
+                    val, cand = torch.topk(D.T.contiguous(), min(c, a1 - a0), dim=1,
+                                           largest=False, sorted=True)
+                    out.append((j, i, cand.numpy().astype(np.int64) + a0, val.numpy()))
+        return out
+
+
+class ExactMerge:
+    """Collects the pieces of :meth:`KnnIndex.exact_tiles` (in any order) and answers each
+    block once all of its pieces are in, merging them in block order, so the lists do not
+    depend on the order the tiles were computed in (in one process or in Ray tasks).
+
+    Parameters
+    ----------
+    index : KnnIndex
+        An ``"exact"`` index.
+    block_size : int, optional
+        The tiles' block size (default: the index's).
+    """
+
+    def __init__(self, index: KnnIndex, block_size: int | None = None):
+        self.index = index
+        self.bounds = index.blocks(block_size)
+        self._pieces = [dict() for _ in self.bounds]
+
+    def add(self, pieces) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Take tile pieces; returns ``(rows, indices, distances)`` of every block they
+        completed (as :meth:`KnnIndex.search_rows` answers)."""
+        nb = len(self.bounds)
+        done = []
+        for target, source, cand, d2 in pieces:
+            got = self._pieces[target]
+            got[source] = (cand, d2)
+            if len(got) == nb:
+                order = range(nb)
+                cand = np.concatenate([got[j][0] for j in order], axis=1)
+                d2 = np.concatenate([got[j][1] for j in order], axis=1)
+                self._pieces[target] = None
+                a, b = self.bounds[target]
+                rows = np.arange(a, b, dtype=np.int64)
+                done.append((rows, *self.index._finish(rows, cand, d2)))
+        return done
 
 
 def _check_int(value, name, low):
@@ -358,7 +448,9 @@ def build_knn_index(X, n_neighbors: int = 10, *, index: str = "auto", reduce_dim
     exact_max : int, default=50000
         Largest ``n_samples`` that ``"auto"`` sends to the exact search.
     block_size : int, optional
-        Rows per query block; default keeps one block's score matrix near 64 MiB.
+        Rows per block: the exact search of every row computes tiles of ``block_size`` x
+        ``block_size`` distances (default 2,048: 16 MiB); the other backends answer query
+        blocks of this many rows (default 16,384).
     random_state : int, Generator or None, default=0
         Seeds the IVF training sample and k-means.
     n_jobs : int, optional
@@ -401,7 +493,9 @@ def build_knn_index(X, n_neighbors: int = 10, *, index: str = "auto", reduce_dim
     zd = Z.shape[1]
     if block_size is None:
         if method == "exact":
-            block_size = int(np.clip((1 << 24) // n, 16, 4096))
+            # tiles of 2,048 x 2,048 distances (16 MiB; 1,024 and 2,048 alike, larger slower:
+            # benchmarks/README.md, "kNN backends")
+            block_size = _EXACT_TILE
         else:
             block_size = 16384
     block_size = _check_int(block_size, "block_size", 1)
@@ -493,10 +587,16 @@ def knn_search(X, n_neighbors: int = 10, *, verbose: bool = False,
 
     with _thread_limit(index_params.get("n_jobs")):
         idx = X if isinstance(X, KnnIndex) else build_knn_index(X, n_neighbors, **index_params)
-        blocks = idx.query_blocks()
         ind = np.empty((idx.n_samples, idx.n_neighbors), dtype=np.int64)
         dist = np.empty((idx.n_samples, idx.n_neighbors), dtype=np.float32)
-        for rows in progress(blocks, desc="knn", disable=None if verbose else True):
+        if idx.method == "exact":  # tiles of the symmetric distance matrix, each pair once
+            merge = ExactMerge(idx)
+            for i in progress(range(len(merge.bounds)), desc="knn",
+                              disable=None if verbose else True):
+                for rows, i_, d_ in merge.add(idx.exact_tiles(i)):
+                    ind[rows], dist[rows] = i_, d_
+            return ind, dist
+        for rows in progress(idx.query_blocks(), desc="knn", disable=None if verbose else True):
             ind[rows], dist[rows] = idx.search_rows(rows)
     return ind, dist
 
