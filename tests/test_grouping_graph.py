@@ -156,10 +156,14 @@ def test_full_distances_match_numpy_and_mark_invalid():
     q = rng.normal(size=(50, 33)).astype(np.float32)
     rows = rng.integers(0, 400, size=(50, 9))
     valid = rng.random((50, 9)) > 0.2
-    d2 = full_distances(F, (F * F).sum(1), np.where(valid, rows, -1), q, valid)
-    ref = ((F[rows] - q[:, None, :]) ** 2).sum(-1)
-    np.testing.assert_allclose(d2[valid], ref[valid], rtol=1e-4, atol=1e-4)
+    d2 = full_distances(F, np.where(valid, rows, 10**6), q, valid)  # invalid: any value
+    ref = ((F[rows].astype(np.float64) - q[:, None, :]) ** 2).sum(-1)
+    np.testing.assert_allclose(d2[valid], ref[valid], rtol=1e-5, atol=1e-5)
     assert np.isinf(d2[~valid]).all() and d2.dtype == np.float32
+    np.testing.assert_allclose(full_distances(F, rows, q), ref, rtol=1e-5, atol=1e-5)
+    with pytest.raises(InputError, match="not a row of F"):
+        full_distances(F, np.full((50, 9), 400), q)
+    assert full_distances(F, rows[:0], q[:0]).shape == (0, 9)
 
 
 def test_knn_bad_input():

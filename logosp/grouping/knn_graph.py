@@ -91,26 +91,20 @@ def _pca(X: np.ndarray, n_components: int, rng=None, max_rows: int = _PCA_ROWS,
     return mean.astype(np.float32), np.ascontiguousarray(v, dtype=np.float32)
 
 
-#: Bytes of candidate rows gathered at a time by :func:`full_distances`: small enough to stay
-#: in the caches between the gather and the product (benchmarks/README.md, "kNN backends").
-_RERANK_BYTES = 1 << 23
-
-
-def full_distances(F: np.ndarray, f_norm: np.ndarray, rows: np.ndarray, Xq: np.ndarray,
+def full_distances(F: np.ndarray, rows: np.ndarray, Xq: np.ndarray,
                    valid: np.ndarray | None = None) -> np.ndarray:
     """Squared Euclidean distances from each query to its candidate rows of ``F``.
 
     The re-ranking step of the reduced-space search, shared by :class:`KnnIndex` and the
-    row blocks of the distributed grouper: torch gathers the candidate rows, a few MiB at a
-    time, and takes the dot products as one batched product (faster than numpy's
-    gather-and-einsum: benchmarks/README.md, "kNN backends").
+    row blocks of the distributed grouper: faiss's ``fvec_L2sqr_by_idx`` reads each
+    candidate row where it lies and takes the difference's square sum (OpenMP threads), 3x
+    faster than gathering the rows and taking batched dot products, which wrote and reread
+    every candidate (benchmarks/README.md, "kNN backends").
 
     Parameters
     ----------
     F : ndarray of shape (n_rows, d), dtype float32
         Candidate rows (never written; a read-only array is fine).
-    f_norm : ndarray of shape (n_rows,), dtype float32
-        ``(F * F).sum(1)``.
     rows : ndarray of shape (n_queries, c), dtype int64
         Candidate row numbers in ``F`` (any value where ``valid`` is False).
     Xq : ndarray of shape (n_queries, d), dtype float32
@@ -121,33 +115,23 @@ def full_distances(F: np.ndarray, f_norm: np.ndarray, rows: np.ndarray, Xq: np.n
     Returns
     -------
     ndarray of shape (n_queries, c), dtype float32
-        ``||Xq[i] - F[rows[i, j]]||^2`` (clipped at 0), ``inf`` where not ``valid``.
+        ``||Xq[i] - F[rows[i, j]]||^2``, ``inf`` where not ``valid``.
     """
-    import torch
-
     nq, c = rows.shape
     out = np.empty((nq, c), dtype=np.float32)
     if nq == 0 or c == 0:
         return out
-    rows = np.where(valid, rows, 0) if valid is not None else rows
-    with warnings.catch_warnings():  # read-only inputs: torch warns, nothing writes to them
-        warnings.simplefilter("ignore", UserWarning)
-        Ft = torch.from_numpy(np.ascontiguousarray(F, dtype=np.float32))
-        Xt = torch.from_numpy(np.ascontiguousarray(Xq, dtype=np.float32))
-    rt = torch.from_numpy(np.ascontiguousarray(rows, dtype=np.int64))
-    qn = (Xt * Xt).sum(1)
-    fn = torch.from_numpy(np.ascontiguousarray(f_norm, dtype=np.float32))
-    step = max(1, _RERANK_BYTES // max(1, 4 * c * F.shape[1]))
-    ot = torch.from_numpy(out)
-    with torch.no_grad():
-        for s in range(0, nq, step):
-            r = rt[s:s + step]
-            G = Ft.index_select(0, r.reshape(-1)).view(r.shape[0], c, F.shape[1])
-            dots = torch.bmm(G, Xt[s:s + step].unsqueeze(2)).squeeze(2)
-            ot[s:s + step] = qn[s:s + step, None] + fn[r] - 2.0 * dots
-    np.maximum(out, 0.0, out=out)
-    if valid is not None:
-        out[~valid] = np.inf
+    faiss = _faiss()
+    F = np.ascontiguousarray(F, dtype=np.float32)
+    Xq = np.ascontiguousarray(Xq, dtype=np.float32)
+    if Xq.shape != (nq, F.shape[1]):
+        raise InputError(f"Xq: expected shape ({nq}, {F.shape[1]}), got {Xq.shape}")
+    # a negative id gives inf; every other id must be a row of F
+    ids = np.array(rows if valid is None else np.where(valid, rows, -1), dtype=np.int64)
+    if ids.size and ids.max() >= F.shape[0]:
+        raise InputError(f"rows: candidate {int(ids.max())} is not a row of F ({F.shape[0]})")
+    faiss.fvec_L2sqr_by_idx(faiss.swig_ptr(out), faiss.swig_ptr(Xq), faiss.swig_ptr(F),
+                            faiss.swig_ptr(ids), F.shape[1], nq, c)
     return out
 
 
@@ -187,9 +171,6 @@ class KnnIndex:
         self._nprobe = nprobe
         self._ef_search = ef_search
         self._znorm = None
-        self._xnorm = None
-        if reduce_dim is not None:  # squared norms for the full-dimension re-ranking
-            self._xnorm = np.einsum("ij,ij->i", X, X)
         if method == "exact":
             self._znorm = np.einsum("ij,ij->i", Z, Z).astype(np.float32)
 
@@ -306,7 +287,7 @@ class KnnIndex:
         if self.reduce_dim is not None:
             # Re-rank the candidates by their exact distance in the full dimension.
             valid = cand >= 0
-            d2 = full_distances(self._X, self._xnorm, cand, self._X[sel], valid)
+            d2 = full_distances(self._X, cand, self._X[sel], valid)
         else:
             d2 = d2.astype(np.float32, copy=False)
             d2[cand < 0] = np.inf

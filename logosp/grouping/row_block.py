@@ -482,7 +482,7 @@ class RowBlock:
             return cand, sd2, np.maximum(sd2, 0.0)
         # re-rank in full dimension with this block's rows
         valid = cand >= 0
-        fd2 = full_distances(self.F, self._xnorm, cand - self.off, Xq, valid)
+        fd2 = full_distances(self.F, cand - self.off, Xq, valid)
         return cand, sd2, fd2
 
     def knn_send(self, exact_full: bool = False, rows=None, part=None) -> list:
