@@ -22,7 +22,8 @@
       estimated by stochastic Lanczos quadrature (:func:`spectrum_top_count`, ~4 n eigenvalues
       above it) or taken from a warm start's Ritz values; the result is checked (every pair
       must lie above ``a``) and the solve repeated with a lower cutoff when it was too high.
-      float32 products, float64 Rayleigh-Ritz. Fallback: ARPACK.
+      Products in the graph's precision on a float32 basis, float64 Rayleigh-Ritz. Fallback:
+      ARPACK.
   ``"lobpcg"``
       ``scipy.sparse.linalg.lobpcg`` on ``L`` with ``Y`` as constraints, optionally
       preconditioned by a pyamg smoothed-aggregation hierarchy (``preconditioner="amg"``).
