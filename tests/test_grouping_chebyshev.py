@@ -150,6 +150,26 @@ def test_filter_step_is_the_recurrence_term(graph, monkeypatch, threads, dtype):
     assert ops.count[0] == 3
 
 
+@pytest.mark.parametrize("threads", [1, 3])
+def test_graph_product_by_row_blocks_is_the_product(graph, monkeypatch, threads):
+    # Rayleigh-Ritz and the residual check multiply the graph by blocks of columns on the
+    # filter's threads: each thread's rows are one scipy product, so the result is M @ X
+    # bit for bit, whatever the number of threads
+    from logosp.grouping import eigensolvers
+
+    monkeypatch.setattr(eigensolvers, "_REORDER_MIN_NODES", 1)
+    monkeypatch.setattr(eigensolvers, "_product_threads", lambda: threads)
+    M, _ = normalized_adjacency(graph[2], dtype=np.float64)
+    X = np.random.default_rng(2).standard_normal((M.shape[0], 5))
+    got = eigensolvers._graph_product(M, X)
+    np.testing.assert_array_equal(got, M @ X)
+    assert got.dtype == np.float64 and got.shape == X.shape
+    X32 = X[:, :2].astype(np.float32)
+    np.testing.assert_array_equal(eigensolvers._graph_product(M, X32), M @ X32)
+    dense = M.toarray()  # not CSR: the plain product
+    np.testing.assert_allclose(eigensolvers._graph_product(dense, X), dense @ X)
+
+
 def test_grouper_default_kNN_solver_is_the_filter(graph):
     X, y, _ = graph
     est = GFTGrouper(n_classes=8, n_groups=12, affinity="knn", gamma=1 / 32, n_patterns=30)

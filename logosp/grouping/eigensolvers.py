@@ -19,7 +19,7 @@
       within-class oscillations, Lanczos then converges in little more than one basis of
       ``2 n`` vectors, and its orthogonalisation, which dominates ARPACK's time, is done about
       5x less often, for ``m`` (7-10) cheap sparse products per step. The cutoff ``a`` is
-      estimated by stochastic Lanczos quadrature (:func:`spectrum_top_count`, ~4 n eigenvalues
+      estimated by stochastic Lanczos quadrature (:func:`spectrum_top_count`, ~3 n eigenvalues
       above it) or taken from a warm start's Ritz values; the result is checked (every pair
       must lie above ``a``) and the solve repeated with a lower cutoff when it was too high.
       Products in the graph's precision on a float32 basis, float64 Rayleigh-Ritz. Fallback:
@@ -166,7 +166,7 @@ def _residuals(M, U, mu, cols: int = 16, out_order=None) -> np.ndarray:
     out = np.empty(U.shape[1])
     for j in range(0, U.shape[1], cols):
         Uj = U[:, j:j + cols] if out_order is None else U[out_order, j:j + cols]
-        R = M @ Uj
+        R = _graph_product(M, Uj)
         R -= Uj * mu[None, j:j + cols]
         out[j:j + cols] = np.linalg.norm(R, axis=0)
     return out
@@ -423,8 +423,10 @@ _FILTER_MAX_DEGREE = 30
 #: 2 n with a quarter less basis memory (benchmarks/README.md, the million-row changes).
 _FILTER_NCV = 1.5
 _FILTER_MAX_RESTARTS = 12
-#: Eigenvalues (times the pairs wanted) the estimated cutoff leaves above it.
-_FILTER_TARGET = 4
+#: Eigenvalues (times the pairs wanted) the estimated cutoff leaves above it: 3 n needs
+#: 7-8 % fewer Lanczos steps than 4 n at 100,000 and a million rows, with the same
+#: eigenvalues; 2-2.5 n saved no more (benchmarks/README.md, "2026-12-23").
+_FILTER_TARGET = 3
 
 
 def _product_threads() -> int:
@@ -444,7 +446,36 @@ def _product_into(B, x, out):
     out[...] = B @ x
 
 
+def _block_product_into(B, X, out):
+    """``out[...] = B @ X`` for CSR ``B`` and a block of columns ``X``, written in place by
+    scipy's kernel when the dtypes and layouts allow (no temporary of the result's size)."""
+    if _CSR_MATVECS is None or not (B.dtype == X.dtype == out.dtype and X.ndim == 2
+                                    and X.flags.c_contiguous and out.flags.c_contiguous):
+        out[...] = B @ X
+        return
+    out[...] = 0.0
+    _CSR_MATVECS(B.shape[0], B.shape[1], X.shape[1], B.indptr, B.indices, B.data,
+                 X.ravel(), out.ravel())
+
+
 _POOLS: dict = {}  # threads -> the executor of the filter's products, made once
+
+
+def _graph_product(M, X):
+    """``M @ X`` (``X`` of shape (n_nodes, k)), by row blocks on the filter's threads when
+    ``M`` is a large CSR graph: scipy's product of a sparse matrix and a block of columns
+    runs on one thread, and Rayleigh-Ritz and the residual check are such products."""
+    threads = _product_threads() if M.shape[0] >= _REORDER_MIN_NODES else 1
+    if threads == 1 or not (sp.issparse(M) and M.format == "csr"):
+        return M @ X
+    bounds = np.linspace(0, M.shape[0], threads + 1).astype(int)
+    out = np.empty((M.shape[0],) + X.shape[1:], dtype=np.result_type(M.dtype, X.dtype))
+    pool = _product_pool(threads)
+    jobs = [pool.submit(_block_product_into, _row_block_view(M, a, b), X, out[a:b])
+            for a, b in zip(bounds[:-1], bounds[1:])]
+    for f in jobs:
+        f.result()
+    return out
 
 
 def _product_pool(threads: int):
@@ -466,18 +497,19 @@ def _row_block_view(M: sp.csr_matrix, a: int, b: int) -> sp.csr_matrix:
 
 
 def _sparse_kernel():
-    """scipy's CSR kernel ``y += A x`` (the one behind ``A @ x``), or None if this scipy
-    lacks it: it accumulates into a given vector, so a Chebyshev step needs neither the
-    product's temporary nor the passes that combine it with the previous vectors."""
+    """scipy's CSR kernels ``y += A x`` and ``Y += A X`` (those behind ``A @ x`` and
+    ``A @ X``), or None for each if this scipy lacks them: they accumulate into a given
+    array, so a Chebyshev step needs neither the product's temporary nor the passes that
+    combine it with the previous vectors."""
     try:
         from scipy.sparse import _sparsetools
 
-        return _sparsetools.csr_matvec
+        return _sparsetools.csr_matvec, _sparsetools.csr_matvecs
     except (ImportError, AttributeError):  # pragma: no cover - present since scipy 0.x
-        return None
+        return None, None
 
 
-_CSR_MATVEC = _sparse_kernel()
+_CSR_MATVEC, _CSR_MATVECS = _sparse_kernel()
 
 
 def _product_add(B, x, out):
@@ -835,7 +867,7 @@ def _rayleigh_ritz(M, Y, U, *, cols: int = 32, out_order=None):
         G += Qa.T @ Qa
     for j in range(0, k, cols):
         Qj = U[:, j:j + cols].astype(np.float64) - Y @ C[:, j:j + cols]
-        MQj = M @ Qj
+        MQj = _graph_product(M, Qj)
         del Qj
         for a in range(0, N, _ROWS):
             H[:, j:j + cols] += rows(a, a + _ROWS).T @ MQj[a:a + _ROWS]
@@ -912,7 +944,7 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
         ``solver="chebyshev"``: eigenvalue of ``M = I - L`` below which the filter damps the
         spectrum (it must leave at least ``n`` eigenvalues above it; one too high is found
         out and lowered). Default: estimated by :func:`spectrum_top_count` so that about
-        ``4 n`` eigenvalues lie above it. A previous round's ``1 - eigenvalues[-1]``, lowered
+        ``3 n`` eigenvalues lie above it. A previous round's ``1 - eigenvalues[-1]``, lowered
         a little, is a good value.
 
     Returns
