@@ -461,20 +461,45 @@ def _block_product_into(B, X, out):
 _POOLS: dict = {}  # threads -> the executor of the filter's products, made once
 
 
+def _row_split(M):
+    """``(blocks, bounds, pool)``: CSR ``M`` cut into one row block per thread of the filter's
+    products (views of its arrays, :func:`_row_block_view`) and their executor, or ``M``
+    whole and no executor for a graph too small for threads to pay.
+
+    scipy's CSR products release the GIL: row blocks on threads (1.9x on 2 cores at a
+    million rows), between ARPACK's own BLAS calls, never during them."""
+    n_rows = M.shape[0]
+    threads = _product_threads() if n_rows >= _REORDER_MIN_NODES else 1
+    if threads == 1:
+        return [M], np.array([0, n_rows]), None
+    bounds = np.linspace(0, n_rows, threads + 1).astype(int)
+    blocks = [_row_block_view(M, a, b) for a, b in zip(bounds[:-1], bounds[1:])]
+    return blocks, bounds, _product_pool(threads)
+
+
+def _on_row_blocks(blocks, bounds, pool, fn, *args):
+    """``fn(B, a, b, *args)`` for each row block ``B`` (rows ``a:b``) of :func:`_row_split`,
+    on ``pool``'s threads when there is one."""
+    spans = list(zip(blocks, bounds[:-1], bounds[1:]))
+    if pool is None:
+        for B, a, b in spans:
+            fn(B, a, b, *args)
+        return
+    for f in [pool.submit(fn, B, a, b, *args) for B, a, b in spans]:
+        f.result()
+
+
 def _graph_product(M, X):
     """``M @ X`` (``X`` of shape (n_nodes, k)), by row blocks on the filter's threads when
     ``M`` is a large CSR graph: scipy's product of a sparse matrix and a block of columns
     runs on one thread, and Rayleigh-Ritz and the residual check are such products."""
-    threads = _product_threads() if M.shape[0] >= _REORDER_MIN_NODES else 1
-    if threads == 1 or not (sp.issparse(M) and M.format == "csr"):
+    if not (sp.issparse(M) and M.format == "csr"):
         return M @ X
-    bounds = np.linspace(0, M.shape[0], threads + 1).astype(int)
+    blocks, bounds, pool = _row_split(M)
+    if pool is None:
+        return M @ X
     out = np.empty((M.shape[0],) + X.shape[1:], dtype=np.result_type(M.dtype, X.dtype))
-    pool = _product_pool(threads)
-    jobs = [pool.submit(_block_product_into, _row_block_view(M, a, b), X, out[a:b])
-            for a, b in zip(bounds[:-1], bounds[1:])]
-    for f in jobs:
-        f.result()
+    _on_row_blocks(blocks, bounds, pool, lambda B, a, b: _block_product_into(B, X, out[a:b]))
     return out
 
 
@@ -551,13 +576,7 @@ class _FilterOps:
         self.count = [0]
 
     def _run(self, fn, *args):
-        spans = list(zip(self._blocks, self._bounds[:-1], self._bounds[1:]))
-        if self._pool is None:
-            for B, a, b in spans:
-                fn(B, a, b, *args)
-            return
-        for f in [self._pool.submit(fn, B, a, b, *args) for B, a, b in spans]:
-            f.result()
+        _on_row_blocks(self._blocks, self._bounds, self._pool, fn, *args)
 
     def apply(self, x):
         self.count[0] += 1 if x.ndim == 1 else x.shape[1]
@@ -598,15 +617,8 @@ def _filter_operators(M, Y, dtype) -> _FilterOps:
     # matrix the projection is O(n_nodes), where dense products with a few columns were
     # 2x a sparse product each (BLAS threading overhead on tiny matrices).
     Ys = sp.csc_matrix(np.asarray(Y, dtype=dtype))
-    threads = _product_threads() if Ms.shape[0] >= _REORDER_MIN_NODES else 1
-    n_rows = Ms.shape[0]
-    if threads > 1:
-        # scipy's CSR product releases the GIL: row blocks on threads (1.9x on 2 cores at
-        # a million rows), between ARPACK's own BLAS calls, never during them.
-        bounds = np.linspace(0, n_rows, threads + 1).astype(int)
-        blocks = [_row_block_view(Ms, a, b) for a, b in zip(bounds[:-1], bounds[1:])]
-        return _FilterOps(blocks, bounds, dtype, Ys, _product_pool(threads))
-    return _FilterOps([Ms], np.array([0, n_rows]), dtype, Ys, None)
+    blocks, bounds, pool = _row_split(Ms)
+    return _FilterOps(blocks, bounds, dtype, Ys, pool)
 
 
 def spectrum_top_count(apply, N: int, n_free: int, rng, *, steps: int = 64,
