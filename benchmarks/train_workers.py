@@ -45,13 +45,13 @@ def main(argv=None) -> int:
         print(json.dumps({"case": f"ray_train_{workers}_workers", "workers": workers,
                           "mIoU": round(m["mIoU"], 4), "OA": round(m["OA"], 4),
                           "pseudo_mIoU": round(m["pseudo_labels"]["mIoU"], 4),
-                          "training_s": m["timings_s"]["training"]}), flush=True)
+                          "training_s": m["stages"]["train"]["seconds"]}), flush=True)
     print(json.dumps({"case": "summary",
                       "mIoU_diff": round(rows[2]["mIoU"] - rows[1]["mIoU"], 4),
                       "pseudo_mIoU_diff": round(rows[2]["pseudo_labels"]["mIoU"]
                                                 - rows[1]["pseudo_labels"]["mIoU"], 4),
                       "training_time_ratio_1_over_2": round(
-                          rows[1]["timings_s"]["training"] / rows[2]["timings_s"]["training"], 3)}))
+                          rows[1]["stages"]["train"]["seconds"] / rows[2]["stages"]["train"]["seconds"], 3)}))
     return 0
 
 

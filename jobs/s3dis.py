@@ -13,11 +13,10 @@ another training setting (``--set``) trains in a new ``OUT/runs/<config-hash>/``
 """
 
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _bootstrap  # noqa: F401  (logosp importable from a checkout)
 
-from _dataset_cli import main  # noqa: E402
+from logosp.cli.run import job_main
 
 if __name__ == "__main__":
-    sys.exit(main("s3dis", __doc__))
+    sys.exit(job_main("s3dis", doc=__doc__, prog="jobs/s3dis.py"))

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import numbers
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +28,7 @@ from typing import Optional, Tuple
 
 import yaml
 
-from logosp.data.classes import USER_CLASS_DATASETS, class_names
+from logosp.data.registry import get_dataset
 from logosp.exceptions import ConfigError
 
 #: Eigensolvers of the sparse grouper (``grouper.solver``).
@@ -73,11 +74,21 @@ class ProjectionConfig:
 @dataclass(frozen=True)
 class SuperpointConfig:
     """Initial superpoints (method step 3). Indoor lengths are in voxel units at
-    ``voxel_size`` (as the authors' scripts), outdoor ones in metres. Field names are the
-    parameters of :func:`logosp.superpoints.compute`; :meth:`params` selects those the
-    ``method`` takes. The defaults are :data:`logosp.superpoints.DEFAULT_PARAMS` (a finer cut
-    merged back to 1000 per scene; the refined outdoor ground and clusters); the
-    ``*-authors_code`` presets pin :data:`logosp.superpoints.AUTHORS_PARAMS`."""
+    ``voxel_size`` (as the authors' scripts), outdoor ones in metres. The defaults are
+    :data:`logosp.superpoints.DEFAULT_PARAMS` (a finer cut merged back to 1000 per scene;
+    the refined outdoor ground and clusters); the ``*-authors_code`` presets pin
+    :data:`logosp.superpoints.AUTHORS_PARAMS`.
+
+    Field names are the parameters of :func:`logosp.superpoints.compute`; :meth:`params`
+    selects those the ``method`` takes. A parameter that is one method's own is the field
+    ``<method>_<name>``, which :meth:`params` passes as ``<name>`` to that method only (over
+    a shared field of that name). These are Felzenszwalb's: their bare names are another
+    method's with another default (``n_neighbors``: region growing's 15, Felzenszwalb's 10)
+    or read like other methods' fields (``threshold``, ``min_size``, ``color_weight`` next
+    to ``color_threshold``, ``min_points``, ``merge_color_weight``); so the config field
+    ``felzenszwalb_n_neighbors`` is :func:`~logosp.superpoints.felzenszwalb`'s
+    ``n_neighbors``. Felzenszwalb shares ``normal_radius`` (the normals' PCA radius) with
+    VCCS + region growing."""
 
     method: str = "vccs_region_growing"
     voxel_size: float = 0.05
@@ -115,6 +126,14 @@ class SuperpointConfig:
     absorb_radius: Optional[float] = 0.5
     #: Superpoints with fewer points are dropped (-1).
     min_points: int = 10
+    #: Felzenszwalb's kNN graph: neighbours per voxel.
+    felzenszwalb_n_neighbors: int = 10
+    #: Felzenszwalb's scale ``k`` (ScanNet's segmentator: ``kThresh = 0.01``).
+    felzenszwalb_threshold: float = 0.01
+    #: Felzenszwalb's smallest segment, in voxels (ScanNet: ``segMinVerts = 20``).
+    felzenszwalb_min_size: int = 20
+    #: Felzenszwalb's colour term in the edge weight; 0 = normals only.
+    felzenszwalb_color_weight: float = 0.0
 
     def params(self) -> dict:
         """Keyword arguments of :func:`logosp.superpoints.compute` for ``method``."""
@@ -124,6 +143,9 @@ class SuperpointConfig:
             raise ConfigError(f"superpoints.method: expected one of {sorted(DEFAULT_PARAMS)}, "
                               f"got {self.method!r}")
         values = dataclasses.asdict(self)
+        # A method's own field (``<method>_<name>``) wins over a shared one of that name.
+        own = f"{self.method}_"
+        values.update({k[len(own):]: v for k, v in values.items() if k.startswith(own)})
         # None is a value here (a step switched off), not "use compute's default".
         out = {k: values[k] for k in DEFAULT_PARAMS[self.method] if k in values}
         return {"method": self.method, "voxel_size": self.voxel_size,
@@ -264,14 +286,10 @@ class Config:
     distill: DistillConfig = field(default_factory=DistillConfig)
     segment: SegmentConfig = field(default_factory=SegmentConfig)
 
-    @property
-    def num_classes(self) -> int:
-        return self.grouper.n_classes
-
     def validate(self) -> "Config":
         """Cross-field checks; raises :class:`ConfigError` naming preset and field."""
-        n = (self.grouper.n_classes if self.dataset in USER_CLASS_DATASETS
-             else len(class_names(self.dataset)))
+        classes = get_dataset(self.dataset).classes  # None: the user's class count
+        n = self.grouper.n_classes if classes is None else len(classes)
         if self.grouper.n_classes != n or n < 1:
             raise ConfigError(f"{self.preset}: grouper.n_classes={self.grouper.n_classes} but "
                               f"dataset {self.dataset!r} has {n} evaluated classes")
@@ -308,57 +326,42 @@ class Config:
 
 R = dataclasses.replace
 
-_SCANNET = Config(
-    dataset="scannet", preset="scannet-paper",
-    projection=ProjectionConfig(input_size=(952, 1274), border=10, depth_ratio=0.25),
-    superpoints=SuperpointConfig(),
-    growing=GrowingConfig(m_first=80, m_last=40, rounds=5, epochs_per_round=10, regrow=True),
-    grouper=GrouperConfig(n_classes=20, n_groups=50, gamma=1.0),
-    network=NetworkConfig(voxel_size=0.05, input="rgb"),
-    distill=DistillConfig(epochs=200, batch_size=8, lr=1e-3),
-    segment=SegmentConfig(epochs=200, batch_size=8, lr=1e-4, logit_scale=5.0),
-)
-_S3DIS = Config(
-    dataset="s3dis", preset="s3dis-paper",
-    projection=ProjectionConfig(input_size=(1078, 1078), border=10, depth_ratio=0.25),
-    # The authors' S3DIS smoothness (3 degrees), on the finer cut + merge.
-    superpoints=SuperpointConfig(smoothness_threshold=3.0),
-    growing=GrowingConfig(m_first=80, m_last=40, rounds=5, epochs_per_round=10, regrow=True),
-    grouper=GrouperConfig(n_classes=12, n_groups=10, gamma=1.0),
-    network=NetworkConfig(voxel_size=0.05, input="rgb"),
-    segment=SegmentConfig(logit_scale=3.0),
-)
-_NUSCENES = Config(
-    dataset="nuscenes", preset="nuscenes-paper",
-    projection=ProjectionConfig(input_size=(448, 798), border=5, depth_ratio=None),
-    # Paper: points within 0.2 m of the plane are ground; the authors' script uses 0.1.
-    superpoints=SuperpointConfig(method="ransac_euclidean", voxel_size=0.15,
-                                 distance_threshold=0.2, cluster_radius=0.2),
-    growing=GrowingConfig(m_first=80, m_last=40, rounds=5, epochs_per_round=10, regrow=True),
-    grouper=GrouperConfig(n_classes=16, n_groups=50, gamma=1.0),
-    network=NetworkConfig(voxel_size=0.15, input="xyz"),
-    segment=SegmentConfig(logit_scale=3.0),
-)
-# Not in the paper (it has no SemanticKITTI experiment): its outdoor settings on the KITTI
-# odometry scans, superpoints from RANSAC ground and Euclidean clusters (0.2 m) at 5 cm
-# voxels (0.2 m links, the default refinements); DINOv2 on the colour camera (image_2,
-# 1241x376, fed at 1246x378) where present.
-_SEMANTICKITTI = R(
-    _NUSCENES, dataset="semantickitti", preset="semantickitti-paper",
-    projection=R(_NUSCENES.projection, input_size=(378, 1246)),
-    superpoints=SuperpointConfig(method="ransac_euclidean", voxel_size=0.05,
-                                 distance_threshold=0.2, cluster_radius=0.2),
-    grouper=R(_NUSCENES.grouper, n_classes=19),
-)
+
+def _paper(name: str, *, border: int = 10, depth_ratio: Optional[float] = 0.25,
+           **sections) -> Config:
+    """The ``<name>-paper`` preset: the image size and superpoints the dataset declares in the
+    registry (:mod:`logosp.data.registry`), the projection's border and depth test, and
+    ``sections`` (growing, grouper, network, distill, segment)."""
+    ds = get_dataset(name)
+    return Config(dataset=name, preset=f"{name}-paper",
+                  projection=ProjectionConfig(input_size=ds.image_size, border=border,
+                                              depth_ratio=depth_ratio),
+                  superpoints=SuperpointConfig(**ds.superpoints), **sections)
+
+
+_ROUNDS = GrowingConfig(m_first=80, m_last=40, rounds=5, epochs_per_round=10, regrow=True)
+# ScanNet's schedule; your own scans (``--classes N`` sets grouper.n_classes) take it too.
+_INDOOR = dict(growing=_ROUNDS, grouper=GrouperConfig(n_classes=20, n_groups=50, gamma=1.0),
+               network=NetworkConfig(voxel_size=0.05, input="rgb"),
+               distill=DistillConfig(epochs=200, batch_size=8, lr=1e-3),
+               segment=SegmentConfig(epochs=200, batch_size=8, lr=1e-4, logit_scale=5.0))
+_SCANNET = _paper("scannet", **_INDOOR)
+_SCANS = _paper("scans", **_INDOOR)
+_S3DIS = _paper("s3dis", growing=_ROUNDS,
+                grouper=GrouperConfig(n_classes=12, n_groups=10, gamma=1.0),
+                network=NetworkConfig(voxel_size=0.05, input="rgb"),
+                segment=SegmentConfig(logit_scale=3.0))
+_NUSCENES = _paper("nuscenes", border=5, depth_ratio=None, growing=_ROUNDS,
+                   grouper=GrouperConfig(n_classes=16, n_groups=50, gamma=1.0),
+                   network=NetworkConfig(voxel_size=0.15, input="xyz"),
+                   segment=SegmentConfig(logit_scale=3.0))
+# Not in the paper (it has no SemanticKITTI experiment): nuScenes' outdoor schedule.
+_SEMANTICKITTI = _paper("semantickitti", border=5, depth_ratio=None, growing=_ROUNDS,
+                        grouper=R(_NUSCENES.grouper, n_classes=19), network=_NUSCENES.network,
+                        segment=_NUSCENES.segment)
 # The embedded demo: small rooms, few epochs, the same method.
-_DEMO = Config(
-    dataset="demo", preset="demo-paper",
-    # DINOv2 (with --weights) reads the rendered frames at their own size.
-    projection=ProjectionConfig(input_size=None, border=4, depth_ratio=0.25),
-    # Purer superpoints on the small rendered rooms (benchmarks/README.md, "Demo preset").
-    superpoints=SuperpointConfig(seed_resolution=8.0, n_refine_iterations=2,
-                                 color_importance=3.0, color_threshold=20.0,
-                                 seed_components=True, n_superpoints=None),
+_DEMO = _paper(
+    "demo", border=4,
     # Three rounds, superpoints 40 -> 30 -> 20, of 10, 10 and 19 epochs: the last refresh's
     # labels are trained on longest; batch 2 gives more steps per CPU second than batch 8.
     growing=GrowingConfig(m_first=40, m_last=20, rounds=3, epochs_per_round=10, regrow=True,
@@ -381,21 +384,6 @@ def _authors_superpoints(sp: SuperpointConfig, **dataset) -> SuperpointConfig:
     names = {f.name for f in dataclasses.fields(SuperpointConfig)}
     authors = {k: v for k, v in AUTHORS_PARAMS[sp.method].items() if k in names}
     return R(sp, **{**authors, **dataset})
-
-
-# Your own scans (``jobs/scans.py``): ScanNet-like indoor settings; the class count is the
-# user's (``--classes N`` sets grouper.n_classes). Frames are fed at 476 x 644 (34 x 46
-# patches), the 4:3 aspect of RGB-D and phone cameras, at half ScanNet's cost per frame.
-_SCANS = Config(
-    dataset="scans", preset="scans-paper",
-    projection=ProjectionConfig(input_size=(476, 644), border=10, depth_ratio=0.25),
-    superpoints=SuperpointConfig(),
-    growing=GrowingConfig(m_first=80, m_last=40, rounds=5, epochs_per_round=10, regrow=True),
-    grouper=GrouperConfig(n_classes=20, n_groups=50, gamma=1.0),
-    network=NetworkConfig(voxel_size=0.05, input="rgb"),
-    distill=DistillConfig(epochs=200, batch_size=8, lr=1e-3),
-    segment=SegmentConfig(epochs=200, batch_size=8, lr=1e-4, logit_scale=5.0),
-)
 
 
 def _authors(cfg: Config, **growing) -> Config:
@@ -441,59 +429,33 @@ PRESETS = {
 }
 
 
+def _registered_preset(dataset: str, kind: str) -> Config:
+    """The presets of a dataset added to the registry outside logosp: ScanNet's indoor
+    schedule at the dataset's class count, image size and superpoints, then the dataset's
+    own ``preset`` overrides; ``authors_code`` as for the built-in datasets."""
+    ds = get_dataset(dataset)
+    base = _paper(ds.name, **_INDOOR)
+    base = R(base, grouper=R(base.grouper, n_classes=len(ds.classes) if ds.classes else 20))
+    base = apply_overrides(base, [f"{k}={json.dumps(v)}" for k, v in ds.preset.items()])
+    return base if kind == "paper" else _authors(base, regrow=False, m_first=40, m_last=40)
+
+
 def get_preset(name: str) -> Config:
     """The preset ``name`` (``<dataset>-paper`` or ``<dataset>-authors_code``; a bare dataset
-    name means its ``-paper`` preset)."""
+    name means its ``-paper`` preset). A dataset registered outside logosp
+    (:func:`logosp.data.registry.register`) has both, made from its declaration."""
     key = name if "-" in name else f"{name}-paper"
-    try:
+    if key in PRESETS:
         return PRESETS[key]
-    except KeyError:
-        raise ConfigError(f"preset: unknown preset {name!r}; known: {', '.join(sorted(PRESETS))}"
-                          ) from None
-
-
-#: Fields that moved: old ``section.field`` -> new. Configs saved before the move (e.g. in
-#: checkpoints) and overrides with the old key keep working.
-RENAMED_FIELDS = {
-    "distill.voxel_size": "network.voxel_size",
-    "distill.input": "network.input",
-    "distill.poly_power": "network.poly_power",
-    "grouper.max_nodes": "grouper.max_graph_size",
-    "grouper.kmeans_n_init": "grouper.n_init",
-}
-#: Fields that were removed because no stage read them, and why.
-REMOVED_FIELDS = {
-    "grouper.affinity": "the grouping method (--grouper sparse|dense|kmeans, TrainSpec.grouper) "
-                        "picks the affinity",
-    "segment.max_range": "no stage read it",
-}
-
-
-def _upgrade(data: dict) -> dict:
-    """A config dict written before fields moved, with the current names (a copy).
-
-    A stored ``grouper.solver="eigh"`` next to the removed ``grouper.affinity`` is what the
-    sparse path then ran as ARPACK; it becomes ``"arpack"`` so the run means the same.
-    """
-    data = {k: (dict(v) if isinstance(v, dict) else v) for k, v in data.items()}
-    grouper = data.get("grouper")
-    old_format = isinstance(grouper, dict) and "affinity" in grouper
-    if old_format and grouper.get("solver") in ("eigh", "auto"):
-        grouper["solver"] = "arpack"
-    for old, new in RENAMED_FIELDS.items():
-        (sec, key), (nsec, nkey) = old.split("."), new.split(".")
-        if isinstance(data.get(sec), dict) and key in data[sec]:
-            data.setdefault(nsec, {})
-            data[nsec].setdefault(nkey, data[sec].pop(key))
-    for old in REMOVED_FIELDS:
-        sec, key = old.split(".")
-        if isinstance(data.get(sec), dict):
-            data[sec].pop(key, None)
-    proj = data.get("projection")
-    if old_format and isinstance(proj, dict):
-        # Older configs' frame_stride was never read (the stage used every stored frame).
-        proj["frame_stride"] = 1
-    return data
+    dataset, _, kind = key.partition("-")
+    if kind in ("paper", "authors_code"):
+        try:
+            return _registered_preset(dataset, kind)
+        except ConfigError as exc:
+            if not str(exc).startswith("dataset: unknown dataset"):
+                raise
+    raise ConfigError(f"preset: unknown preset {name!r}; known: {', '.join(sorted(PRESETS))} "
+                      "and <dataset>-paper / -authors_code of a registered dataset")
 
 
 def config_to_dict(cfg) -> dict:
@@ -501,34 +463,103 @@ def config_to_dict(cfg) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
 
 
-def _coerce(tp, value, where: str):
-    origin = typing.get_origin(tp)
-    args = typing.get_args(tp)
-    if origin is typing.Union:  # Optional[X]
-        if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
-            return None
-        tp = next(a for a in args if a is not type(None))
-        return _coerce(tp, value, where)
-    if origin in (tuple, Tuple):
+#: Spellings of a bool field's values in overrides and config files (YAML reads most itself).
+_TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
+
+
+def _type_name(tp) -> str:
+    """A field type as error messages spell it: ``int``, ``float or None``, ``(int, int)``."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is typing.Union:
+        return " or ".join("None" if a is type(None) else _type_name(a) for a in args)
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"({_type_name(args[0])}, ...)"
+        return "(" + ", ".join(_type_name(a) for a in args) + ")"
+    return getattr(tp, "__name__", str(tp))
+
+
+class _Unreadable(ValueError):
+    """A value that is not of the field's type; the message says why (may be empty)."""
+
+
+def _read_scalar(tp, value):
+    """``value`` as ``tp`` (bool, int, float or str) without rounding or truthiness casts:
+    ``1.7`` or ``True`` is no int, ``5`` no bool, ``[1]`` no str."""
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, (str, numbers.Integral)):
+            text = str(value).strip().lower()
+            if text in _TRUE or text in _FALSE:
+                return text in _TRUE
+        raise _Unreadable("expected true/false, yes/no, on/off or 1/0")
+    if isinstance(value, bool) and tp in (int, float):
+        # bool is an int subclass: int(True) would silently give 1.
+        raise _Unreadable("a bool is not a number")
+    if tp is int:
+        if isinstance(value, numbers.Integral):
+            return int(value)
+        if isinstance(value, numbers.Real) and float(value).is_integer():
+            return int(value)
         if isinstance(value, str):
-            value = [v for v in value.replace("x", ",").split(",") if v]
-        return tuple(_coerce(args[0], v, where) for v in value)
+            try:
+                return int(value.strip())
+            except ValueError:
+                pass
+        raise _Unreadable("not a whole number" if isinstance(value, (numbers.Real, str)) else "")
+    if tp is float:
+        if isinstance(value, numbers.Real):
+            return float(value)
+        if isinstance(value, str):
+            text = value.strip()
+            try:
+                if text.count("/") == 1:  # a fraction, as the authors' gamma: 1/384
+                    num, den = text.split("/")
+                    return float(num) / float(den)
+                return float(text)
+            except ZeroDivisionError:
+                raise _Unreadable("division by zero") from None
+            except ValueError:
+                pass
+        raise _Unreadable("")
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise _Unreadable(f"a {type(value).__name__} is not a string")
+    raise TypeError(f"config field type {tp!r} has no reader")  # a new field type needs one
+
+
+def _read(tp, value):
+    """``value`` as the field type ``tp`` (scalars, ``Optional[X]``, fixed-length tuples)."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is typing.Union:  # Optional[X]
+        if value is None or (isinstance(value, str) and value.strip().lower() in ("none", "null")):
+            return None
+        return _read(next(a for a in args if a is not type(None)), value)
+    if origin is tuple:
+        if isinstance(value, str):  # "448x602" or "448,602"
+            value = [v for v in value.replace("x", ",").split(",") if v.strip()]
+        if not isinstance(value, (list, tuple)):
+            raise _Unreadable("expected a list")
+        if len(args) == 2 and args[1] is Ellipsis:
+            types = [args[0]] * len(value)
+        elif len(value) != len(args):
+            raise _Unreadable(f"expected {len(args)} values, got {len(value)}")
+        else:
+            types = args
+        return tuple(_read(t, v) for t, v in zip(types, value))
+    return _read_scalar(tp, value)
+
+
+def _coerce(tp, value, where: str):
+    """``value`` read as the type ``tp`` of the field ``where``, or :class:`ConfigError`
+    naming the field, its type and the value."""
     try:
-        if tp is bool:
-            if isinstance(value, str):
-                if value.lower() in ("1", "true", "yes", "on"):
-                    return True
-                if value.lower() in ("0", "false", "no", "off"):
-                    return False
-                raise ValueError(value)
-            return bool(value)
-        if tp is float and isinstance(value, str) and "/" in value:
-            num, den = value.split("/")
-            return float(num) / float(den)
-        return tp(value)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{where}: cannot read {value!r} as {getattr(tp, '__name__', tp)}"
-                          ) from None
+        return _read(tp, value)
+    except _Unreadable as exc:
+        why = f" ({exc})" if str(exc) else ""
+        raise ConfigError(f"{where}: cannot read {value!r} as {_type_name(tp)}{why}") from None
 
 
 def _from_dict(cls, data: dict, where: str):
@@ -554,7 +585,7 @@ def _from_dict(cls, data: dict, where: str):
 def config_from_dict(data: dict) -> Config:
     """Build a :class:`Config` from a dict. When ``preset`` is given, the dict's fields
     override that preset; unknown fields raise :class:`ConfigError`."""
-    data = _upgrade(dict(data))
+    data = dict(data)
     base = get_preset(data["preset"]) if "preset" in data else Config()
     merged = config_to_dict(base)
     for key, value in data.items():
@@ -572,18 +603,23 @@ def apply_overrides(cfg: Config, overrides) -> Config:
         if "=" not in item:
             raise ConfigError(f"override {item!r}: expected KEY=VALUE, e.g. grouper.gamma=1.0")
         key, value = item.split("=", 1)
-        key = RENAMED_FIELDS.get(key.strip(), key.strip())
-        if key in REMOVED_FIELDS:
-            raise ConfigError(f"override {item!r}: {key} was removed ({REMOVED_FIELDS[key]})")
+        key = key.strip()
         node = data
-        parts = key.strip().split(".")
+        parts = key.split(".")
         for p in parts[:-1]:
             if not isinstance(node.get(p), dict):
                 raise ConfigError(f"override {item!r}: no section {p!r}")
             node = node[p]
         if parts[-1] not in node:
-            raise ConfigError(f"override {item!r}: unknown field {key!r}")
-        node[parts[-1]] = yaml.safe_load(value) if value.strip() and "/" not in value else value
+            raise ConfigError(f"override {item!r}: unknown field {key!r}; known: "
+                              f"{', '.join(node)}")
+        # Every value is YAML (numbers, true/false, null, lists); a fraction such as 1/384
+        # stays the string YAML reads it as, and the field's reader divides it out.
+        try:
+            node[parts[-1]] = yaml.safe_load(value) if value.strip() else value
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"override {item!r}: cannot parse the value as YAML ({exc})"
+                              ) from None
     return _from_dict(Config, data, f"config ({cfg.preset})").validate()
 
 

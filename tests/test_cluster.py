@@ -6,16 +6,14 @@ from __future__ import annotations
 
 import re
 import shlex
-import sys
 from pathlib import Path
 
 import pytest
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "jobs"))
 
-from _dataset_cli import build_parser  # noqa: E402
+from logosp.cli.run import build_parser  # noqa: E402
 
 MANIFESTS = sorted((REPO / "cluster").rglob("*.yaml"))
 
@@ -138,3 +136,5 @@ def test_one_ray_version_everywhere():
         assert f"ARG RAY_VERSION={version}" in text, dockerfile.name
         assert '"ray[default,train]==${RAY_VERSION}"' in text, dockerfile.name
         assert "WORKDIR /opt/logosp" in text and "COPY jobs ./jobs" in text, dockerfile.name
+        # The images read your own scans in every format (laspy, lazrs, pypcd4).
+        assert '".[scans]"' in text, dockerfile.name

@@ -15,8 +15,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from logosp.config import Config, RENAMED_FIELDS, apply_overrides, config_from_dict, \
-    config_to_dict, get_preset
+from logosp.config import Config, apply_overrides, config_from_dict, config_to_dict, get_preset
 from logosp.exceptions import ConfigError
 from logosp.features.extract import projection_settings
 from logosp.grouping import group_superpoints, make_grouper
@@ -88,6 +87,8 @@ SUPERPOINT_VALUES = {
     "merge_color_weight": 2.0, "merge_normal_weight": 1.0, "merge_planarity_weight": 1.0,
     "merge_radius": 2.0, "distance_threshold": 0.3, "cluster_radius": 0.5, "min_points": 5,
     "ground_band": 0.3, "ground_slope": 30.0, "normal_angle": 30.0, "absorb_radius": 1.0,
+    "felzenszwalb_n_neighbors": 6, "felzenszwalb_threshold": 0.05, "felzenszwalb_min_size": 5,
+    "felzenszwalb_color_weight": 0.5,
 }
 
 
@@ -142,29 +143,58 @@ def test_top_level_fields():
         R(BASE, preset="mine", grouper=R(BASE.grouper, n_groups=0)).validate()
 
 
-def test_moved_fields_keep_their_old_keys():
-    """``distill.voxel_size`` and the old grouper names still work as overrides and in
-    configs saved before the move (checkpoints), with the same meaning."""
-    cfg = apply_overrides(BASE, ["distill.voxel_size=0.1", "distill.input=xyz",
-                                 "grouper.max_nodes=500", "grouper.kmeans_n_init=3",
-                                 "distill.epochs=7", "segment.epochs=9", "growing.rounds=2",
-                                 "growing.epochs_per_round=4"])
-    assert cfg.network.voxel_size == 0.1 and cfg.network.input == "xyz"
-    assert cfg.grouper.max_graph_size == 500 and cfg.grouper.n_init == 3
-    assert (cfg.distill.epochs, cfg.segment.epochs) == (7, 9)
-    assert (cfg.growing.rounds, cfg.growing.epochs_per_round) == (2, 4)
-    old = config_to_dict(BASE)
-    net = old.pop("network")
-    old["distill"].update(voxel_size=net["voxel_size"], input=net["input"],
-                          poly_power=net["poly_power"])
-    old["grouper"]["max_nodes"] = old["grouper"].pop("max_graph_size")
-    old["grouper"]["kmeans_n_init"] = old["grouper"].pop("n_init")
-    old["grouper"].update(affinity="dense", solver="eigh")
-    old["segment"]["max_range"] = None
-    old["projection"]["frame_stride"] = 20
-    # What the sparse path ran then: ARPACK (the default has since become the filter).
-    ran = dataclasses.replace(BASE, grouper=dataclasses.replace(BASE.grouper, solver="arpack"))
-    assert config_from_dict(old) == ran
-    assert set(RENAMED_FIELDS) >= {"distill.voxel_size", "grouper.max_nodes"}
-    with pytest.raises(ConfigError, match="grouper.affinity was removed"):
+def test_old_and_unknown_fields_are_refused():
+    """Fields that were renamed or removed are unknown now: an override or a stored config
+    that names one fails and says which fields the section has."""
+    with pytest.raises(ConfigError, match=r"unknown field 'distill.voxel_size'; known: "
+                                          r"epochs, batch_size, lr"):
+        apply_overrides(BASE, ["distill.voxel_size=0.1"])
+    with pytest.raises(ConfigError, match="unknown field 'grouper.affinity'"):
         apply_overrides(BASE, ["grouper.affinity=knn"])
+    old = config_to_dict(BASE)
+    old["grouper"]["max_nodes"] = old["grouper"].pop("max_graph_size")
+    with pytest.raises(ConfigError, match=r"config.grouper: unknown field\(s\) \['max_nodes'\]"):
+        config_from_dict(old)
+    with pytest.raises(ConfigError, match="no section 'distil'"):
+        apply_overrides(BASE, ["distil.epochs=3"])
+    assert not hasattr(BASE, "num_classes")  # grouper.n_classes is the one class count
+
+
+def test_felzenszwalb_fields_are_its_parameters():
+    """``method=felzenszwalb`` gets exactly Felzenszwalb's defaults (its own n_neighbors,
+    not region growing's), settable through its ``felzenszwalb_*`` fields; the other methods'
+    parameters (which key stored superpoints) do not see those fields."""
+    sp = BASE.superpoints
+    fz = R(sp, method="felzenszwalb").params()
+    assert fz == {"method": "felzenszwalb", "voxel_size": sp.voxel_size,
+                  "min_points": sp.min_points, **DEFAULT_PARAMS["felzenszwalb"]}
+    assert list(fz)[3:] == list(DEFAULT_PARAMS["felzenszwalb"])
+    assert fz["n_neighbors"] == 10 and sp.n_neighbors == 15
+    cfg = apply_overrides(BASE, ["superpoints.method=felzenszwalb",
+                                 "superpoints.felzenszwalb_n_neighbors=6",
+                                 "superpoints.felzenszwalb_threshold=0.05",
+                                 "superpoints.felzenszwalb_min_size=5",
+                                 "superpoints.felzenszwalb_color_weight=0.5",
+                                 "superpoints.normal_radius=2.0"])
+    p = cfg.superpoints.params()
+    assert {k: p[k] for k in DEFAULT_PARAMS["felzenszwalb"]} == {
+        "normal_radius": 2.0, "n_neighbors": 6, "threshold": 0.05, "min_size": 5,
+        "color_weight": 0.5}
+    for method in ("vccs_region_growing", "ransac_euclidean"):
+        other = R(cfg.superpoints, method=method).params()
+        assert other == R(BASE.superpoints, normal_radius=2.0, method=method).params()
+        assert not any(k.startswith("felzenszwalb") for k in other)
+    # What the other methods received before the felzenszwalb_* fields, to the key order
+    # (stored superpoints are keyed by it).
+    assert repr(R(sp, method="vccs_region_growing").params()) == (
+        "{'method': 'vccs_region_growing', 'voxel_size': 0.05, 'min_points': 10, "
+        "'voxel_resolution': 1.0, 'seed_resolution': 5.0, 'spatial_importance': 0.4, "
+        "'normal_importance': 1.0, 'color_importance': 0.2, 'normal_radius': 3.0, "
+        "'n_refine_iterations': 1, 'seed_components': False, 'n_neighbors': 15, "
+        "'smoothness_threshold': 5.0, 'curvature_threshold': 1.0, 'color_threshold': 15.0, "
+        "'n_superpoints': 1000, 'merge_color_weight': 1.0, 'merge_normal_weight': 0.5, "
+        "'merge_planarity_weight': 0.5, 'merge_radius': None}")
+    assert repr(R(sp, method="ransac_euclidean").params()) == (
+        "{'method': 'ransac_euclidean', 'voxel_size': 0.05, 'min_points': 10, "
+        "'distance_threshold': 0.2, 'cluster_radius': 0.2, 'ground_band': 0.15, "
+        "'ground_slope': 40.0, 'normal_angle': 20.0, 'absorb_radius': 0.5}")

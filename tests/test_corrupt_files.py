@@ -11,6 +11,7 @@ insert bytes, empty it, or replace it with random bytes) and reads every scene.
 
 from __future__ import annotations
 
+import collections
 import os
 import pickle
 import shutil
@@ -301,9 +302,39 @@ def _check_scene(scene, ref: Scene, fixed_n: bool, fmt: str):
         assert np.isfinite(f.cam_to_world).all() and np.isfinite(f.intrinsics).all()
 
 
-@FUZZ
-@given(data=st.data())
-def test_damaged_file_fails_clearly_or_reads_valid(dataset, tmp_path_factory, data):
+def _taken_branches(example_fn) -> collections.Counter:
+    """Run ``example_fn(data)`` over the fuzz examples; count the branch each one returned.
+
+    A fuzz test that only ever met errors would pass without checking a single scene that
+    was read back, and one that never met an error would not be testing damage at all: the
+    counts let the test assert that both branches were taken.
+    """
+    taken = collections.Counter()
+
+    @FUZZ
+    @given(data=st.data())
+    def run(data):
+        taken[example_fn(data)] += 1
+
+    run()
+    return taken
+
+
+def test_damaged_file_fails_clearly_or_reads_valid(dataset, tmp_path_factory):
+    taken = _taken_branches(lambda data: _damaged_dataset_example(dataset, tmp_path_factory,
+                                                                  data))
+    assert taken["error"] > 0 and taken["valid"] > 0, (dataset[0], dict(taken))
+
+
+def _damaged_dataset_example(dataset, tmp_path_factory, data) -> str:
+    """One example: damage one file of the dataset and read every scene.
+
+    Returns
+    -------
+    str
+        ``"error"`` when reading ended in a clear logosp error, ``"valid"`` when every scene
+        read back passed :func:`_check_scene`.
+    """
     fmt, root0, make, fixed_n, pristine, files = dataset
     rel = data.draw(st.sampled_from(files), label="file")
     mode = data.draw(st.sampled_from(["truncate", "overwrite", "insert", "empty", "garbage"]),
@@ -324,13 +355,14 @@ def test_damaged_file_fails_clearly_or_reads_valid(dataset, tmp_path_factory, da
         msg = str(exc)
         assert "\n" not in msg.strip(), f"{fmt} {rel} {mode}: error spans lines: {msg!r}"
         assert str(root) in msg, f"{fmt} {rel} {mode}: error names no file: {msg!r}"
-        return
+        return "error"
     finally:
         signal.alarm(0)
         signal.signal(signal.SIGALRM, old)
     for i, s in scenes.items():
         _check_scene(s, pristine.get(i, next(iter(pristine.values()))), fixed_n, fmt)
     shutil.rmtree(root, ignore_errors=True)
+    return "valid"
 
 
 # -------------------------------------------------------------- targeted bad-input classes
@@ -487,9 +519,19 @@ def clouds(shared_data, tmp_path_factory):
     return root, sorted(p.name for p in root.iterdir())
 
 
-@FUZZ
-@given(data=st.data())
-def test_damaged_point_cloud_fails_clearly_or_reads_valid(clouds, tmp_path_factory, data):
+def test_damaged_point_cloud_fails_clearly_or_reads_valid(clouds, tmp_path_factory):
+    taken = _taken_branches(lambda data: _damaged_cloud_example(clouds, tmp_path_factory, data))
+    assert taken["error"] > 0 and taken["valid"] > 0, dict(taken)
+
+
+def _damaged_cloud_example(clouds, tmp_path_factory, data) -> str:
+    """One example: damage one point-cloud file and read it.
+
+    Returns
+    -------
+    str
+        ``"error"`` for a clear logosp error, ``"valid"`` for a cloud of the declared shapes.
+    """
     from logosp.data.clouds import read_point_cloud
 
     root0, names = clouds
@@ -510,7 +552,7 @@ def test_damaged_point_cloud_fails_clearly_or_reads_valid(clouds, tmp_path_facto
         msg = str(exc)
         assert "\n" not in msg.strip(), f"{name} {mode}: error spans lines: {msg!r}"
         assert str(path) in msg, f"{name} {mode}: error names no file: {msg!r}"
-        return
+        return "error"
     finally:
         signal.alarm(0)
         signal.signal(signal.SIGALRM, old)
@@ -522,3 +564,4 @@ def test_damaged_point_cloud_fails_clearly_or_reads_valid(clouds, tmp_path_facto
         assert n == N_PTS, f"{name} {mode}: {n} points read, {N_PTS} written"
     if cloud.rgb is not None:
         assert cloud.rgb.shape == (n, 3) and cloud.rgb.dtype == np.uint8
+    return "valid"

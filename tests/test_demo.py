@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from logosp.data.classes import DEMO_CLASSES
-from logosp.exceptions import InputError
+from logosp.exceptions import ConfigError
 from logosp.pipeline.demo import run_demo
 
 REPO = Path(__file__).resolve().parents[1]
@@ -63,13 +63,15 @@ def test_grouping_only_beats_kmeans_xyzrgb(tmp_path):
     # A rerun resumes every finished stage and gives the same numbers.
     again = run_demo(tmp_path, n_scenes=6, n_points=12000, n_frames=6, image_size=(90, 120),
                      train=False, verbose=False)
-    assert again["mIoU"] == m["mIoU"] and again["timings_s"]["features"] < 30
+    assert again["mIoU"] == m["mIoU"]
+    for stage in ("prepare train", "features", "superpoints"):
+        assert again["stages"][stage]["done"] == 0 and again["stages"][stage]["skipped"] == 6
 
 
 def test_bad_arguments_fail_cleanly(tmp_path):
-    with pytest.raises(InputError, match="grouper"):
+    with pytest.raises(ConfigError, match="grouper"):
         run_demo(tmp_path, grouper="spectral")
-    with pytest.raises(InputError, match="demo-\\* preset"):
+    with pytest.raises(ConfigError, match="demo-\\* preset"):
         run_demo(tmp_path, preset="scannet-paper")
     res = _demo(tmp_path / "x", "--preset", "nope", check=False)
     assert res.returncode == 2 and "unknown preset" in res.stderr
@@ -93,8 +95,8 @@ def test_kill_and_resume_gives_the_same_metrics(tmp_path):
     # Reuse the rooms, features and superpoints: only training is interrupted.
     shutil.copytree(ref / "store", out / "store")
     proc = _demo(out, background=True)
-    ck = out / "train" / "checkpoint.pt"
-    hist = out / "train" / "history.csv"
+    run = out / want["run"]  # the same configuration trains in the same run folder
+    ck, hist = run / "checkpoint.pt", run / "history.csv"
     deadline = time.time() + 600
     while time.time() < deadline and proc.poll() is None:
         # The checkpoint is written just before the history: poll both (each is replaced
@@ -106,7 +108,7 @@ def test_kill_and_resume_gives_the_same_metrics(tmp_path):
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     assert not (out / "metrics.json").exists()
-    res = _demo(out, "--resume")
+    res = _demo(out)
     assert "resuming" in res.stdout
     got = json.loads((out / "metrics.json").read_text())
     for key in ("OA", "mAcc", "mIoU"):
@@ -121,13 +123,14 @@ def test_ray_job_submit_runs_the_demo_on_ray_train(tmp_path, ray_dashboard):
     out = tmp_path / "job"
     ray_bin = Path(sys.executable).with_name("ray")
     cmd = [str(ray_bin), "job", "submit", "--address", url, "--working-dir", str(REPO),
-           "--", sys.executable, "jobs/demo.py", "--out", str(out), *TINY, "--workers", "1"]
+           "--", sys.executable, "jobs/demo.py", "--out", str(out), *TINY, "--workers", "1",
+           "--train-workers", "1"]
     res = subprocess.run(cmd, env={**ENV, "RAY_ADDRESS": url}, capture_output=True, text=True,
                          timeout=1200)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     m = json.loads((out / "metrics.json").read_text())
     assert 0 < m["mIoU"] <= 1 and m["pseudo_labels"]["mIoU"] > 0
-    assert (out / "train" / "ray_train").is_dir()
+    assert (out / m["run"] / "ray_train").is_dir()
 
 
 def test_demo_uses_dinov2_when_weights_are_given(tmp_path):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import warnings
@@ -179,19 +180,34 @@ def test_filtered_lanczos_out_of_restarts_fails_and_the_fit_falls_back(mixture, 
     np.testing.assert_allclose(r["eigenvalues"], reference.eigenvalues_, atol=1e-8)
 
 
-def test_row_blocks_disconnected_graph():
-    # separated clusters: one component each, as GFTGrouper warns and keeps the contrasts
+def test_row_blocks_disconnected_graph(caplog):
+    # separated clusters: one component each, as GFTGrouper reports (an INFO line: one
+    # component per class is handled exactly) and keeps the contrasts
     X, y = make_unit_mixture(1200, 32, 4, noise=0.05, random_state=5)
     kw = dict(n_classes=4, n_groups=6, n_neighbors=8, n_patterns=10)
-    with pytest.warns(ConvergenceWarning, match="graph is not connected: 4 components"):
+    with warnings.catch_warnings(), caplog.at_level(logging.INFO, logger="logosp.grouping"):
+        warnings.simplefilter("error", ConvergenceWarning)
         ref = GFTGrouper(affinity="knn", gamma="auto", **kw).fit(X)
-    with pytest.warns(ConvergenceWarning, match="graph is not connected: 4 components"):
         r = _fit_local(X, 2, **kw)
+    notes = [rec for rec in caplog.records
+             if "graph is not connected: 4 components" in rec.message]
+    assert [(n.name, n.levelno) for n in notes] == [("logosp.grouping.gft", logging.INFO),
+                                                     ("logosp.grouping.block_gft", logging.INFO)]
     assert r["n_components"] == ref.n_graph_components_ == 4
     np.testing.assert_allclose(r["eigenvalues"][:3], 0.0, atol=1e-12)
     np.testing.assert_allclose(r["eigenvalues"], ref.eigenvalues_, atol=1e-8)
     assert adjusted_rand_score(ref.labels_, r["labels"]) == 1.0
     assert adjusted_rand_score(y, r["labels"]) == 1.0
+
+
+def test_row_blocks_graph_in_more_components_than_classes_warns():
+    # as GFTGrouper (describe_components): 4 components for 3 classes is worth acting on
+    X, _ = make_unit_mixture(1200, 32, 4, noise=0.05, random_state=5)
+    kw = dict(n_classes=3, n_groups=6, n_neighbors=8, n_patterns=10)
+    with pytest.warns(ConvergenceWarning, match="4 components.*more components than "
+                                                "n_classes=3.*raise n_neighbors"):
+        r = _fit_local(X, 2, **kw)
+    assert r["n_components"] == 4
 
 
 @pytest.mark.parametrize("index", ["exact", "ivf"])
@@ -244,6 +260,29 @@ def test_row_blocks_parameter_errors(mixture):
                    n_patterns=5)
     with pytest.raises(InputError, match="fewer than n_classes=6"):
         _fit_local(X[:5], 1, n_shards=1)
+
+
+@pytest.mark.parametrize("over, message", [
+    (dict(n_classes=0), r"The 'n_classes' parameter of DistributedGFTGrouper must be an int "
+                        r"in the range \[1, inf\)\. Got 0 instead\."),
+    (dict(solver="lanczos"), r"'solver' parameter .* must be a str among "
+                             r"\{'chebyshev', 'subspace'\}\. Got 'lanczos'"),
+    (dict(gamma=0.0), r"'gamma' parameter .* a float in the range \(0\.0, inf\) or a str"),
+    (dict(address=5), r"'address' parameter .* must be None or an instance of 'str'"),
+    (dict(random_state=-1), r"'random_state' parameter .* Got -1 instead"),
+    (dict(keep_workers="yes"), r"'keep_workers' parameter .* an instance of 'bool'"),
+    (dict(n_groups=20, n_patterns=16), r"n_groups=20 is larger than n_patterns=16"),
+])
+def test_distributed_parameter_errors(over, message):
+    # checked before any worker starts, with GFTGrouper's machinery (logosp.grouping._params)
+    # and its error type: a ValueError and a TypeError, as scikit-learn's own
+    from logosp.distributed import DistributedGFTGrouper
+    from logosp.grouping import GrouperParameterError
+
+    with pytest.raises(GrouperParameterError, match=message) as got:
+        DistributedGFTGrouper(**{**KW, **over})._validate()
+    assert isinstance(got.value, ValueError) and isinstance(got.value, TypeError)
+    assert DistributedGFTGrouper(**KW)._validate() == (16, "amplitude")
 
 
 # --------------------------------------------------------------------------------- on Ray

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -139,12 +138,10 @@ def test_in_process_grouping_of_blocks_is_the_grouping_of_the_table():
 
 
 def test_dataset_job_and_train_cli_take_grouper_distributed(tmp_path, capsys):
-    sys.path.insert(0, str(REPO / "jobs"))
-    from _dataset_cli import build_parser
-
+    from logosp.cli.run import build_parser
     from logosp.cli.train import load_train_file
     from logosp.data.store import SceneStore
-    from logosp.pipeline.dataset import plan_dataset_job
+    from logosp.pipeline.job import JobSpec, plan_job
 
     assert GROUPERS == ("sparse", "dense", "kmeans", "distributed")
     ap = build_parser("scannet")
@@ -157,15 +154,15 @@ def test_dataset_job_and_train_cli_take_grouper_distributed(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--grouper: invalid choice: 'spectral'" in err
     assert "'sparse', 'dense', 'kmeans', 'distributed'" in err
-    assert "distributed (the sparse path with its rows on Ray workers" in " ".join(
-        ap.format_help().split())
+    assert "distributed (the sparse path on Ray actors)" in " ".join(ap.format_help().split())
     with pytest.raises(ConfigError, match=r"grouper: expected one of \('sparse', 'dense', "
                                           r"'kmeans', 'distributed'\), got 'spectral'"):
-        plan_dataset_job("scannet", tmp_path, tmp_path / "out", grouper="spectral")
+        plan_job(JobSpec("scannet", str(tmp_path / "out"), root=str(tmp_path),
+                         grouper="spectral"))
 
     with pytest.raises(ConfigError, match="grouper_workers: expected an int >= 1, got 0"):
-        plan_dataset_job("scannet", tmp_path, tmp_path / "out", grouper="distributed",
-                         grouper_workers=0)
+        plan_job(JobSpec("scannet", str(tmp_path / "out"), root=str(tmp_path),
+                         grouper="distributed", grouper_workers=0))
 
     store = SceneStore(tmp_path / "store")
 

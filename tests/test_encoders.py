@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 import torch
@@ -147,23 +145,22 @@ def test_depth_geometry_normals_and_variation():
     torch.testing.assert_close(out[0, :, 6:, :], out_flat[0, :, 6:, :], atol=1e-3, rtol=1e-3)
 
 
-def test_fast_on_a_small_frame():
-    # One thread, as in a per-scene worker (Ray sets OMP_NUM_THREADS=1): on a loaded 2-core
-    # machine torch's intra-op threads spin against each other and run ~10x slower.
+def test_small_frame_on_one_thread_matches_the_default_threads():
+    # One thread, as in a per-scene worker (Ray sets OMP_NUM_THREADS=1): the same features
+    # as with torch's default threads. The time per frame is a budget, reported by
+    # benchmarks/budgets.py ("encoder_small_frame"), not asserted here.
     enc = HandcraftedEncoder()
     img, depth = _images(1, 180, 240), np.full((1, 180, 240), 2.0, np.float32)
+    want = enc.encode(img, depth)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        enc.encode(img, depth)     # warm-up
-        t0 = time.perf_counter()
-        for _ in range(5):
-            enc.encode(img, depth)
-        per_frame = (time.perf_counter() - t0) / 5
+        got = enc.encode(img, depth)
     finally:
         torch.set_num_threads(threads)
-    # ~15-35 ms on one core here; generous bound for a loaded CI machine
-    assert per_frame < 0.5, per_frame
+    assert got.shape == (1, enc.dim) + enc.output_size(180, 240)
+    assert torch.isfinite(got).all()
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
 
 
 def test_protocol_is_abstract_and_subclassable():

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,8 +26,8 @@ from logosp.evaluation import (
     superpoint_features,
 )
 from logosp.exceptions import CorruptFileError, InputError, LogospError
-from logosp.training.checkpoint import save_checkpoint
-from logosp.training.method import make_network
+from logosp.models.checkpoint import save_checkpoint
+from logosp.models.network import make_network
 from logosp.training.segment import point_features
 
 PLANES = (8, 16, 16, 16)
@@ -120,14 +124,70 @@ def test_evaluate_cli_subset_and_default_out(checkpoint, store, tmp_path):
     path, *_ = checkpoint
     split = tmp_path / "val.txt"
     split.write_text("# validation\nroom_1\n\n")
+    before = set(path.parent.glob("eval-*"))
     rc = main(["evaluate", str(path), "--store", str(store.path), "--split", str(split)])
     assert rc == 0
-    m = json.loads((path.parent / "metrics.json").read_text())  # default: beside the checkpoint
+    (new,) = set(path.parent.glob("eval-*")) - before  # default: a new folder beside it
+    m = json.loads((new / "metrics.json").read_text())
     assert m["n_scenes"] == 1 and list(m["per_scene"]) == ["room_1"]
-    assert (path.parent / "confusion.png").stat().st_size > 0
+    assert (new / "confusion.png").stat().st_size > 0
+    assert not (path.parent / "metrics.json").exists()
     rc = main(["evaluate", str(path), "--store", str(store.path), "--scenes", "room_0,nope",
                "--out", str(tmp_path / "x")])
     assert rc == 2
+    # One way to write a list: comma-separated, blanks and repeats dropped.
+    rc = main(["evaluate", str(path), "--store", str(store.path), "--scenes",
+               " room_1, room_1,", "--out", str(tmp_path / "y")])
+    assert rc == 0
+    assert list(json.loads((tmp_path / "y/metrics.json").read_text())["per_scene"]) == ["room_1"]
+    with pytest.raises(SystemExit) as e:  # no name at all: a usage error
+        main(["evaluate", str(path), "--store", str(store.path), "--scenes", ",", "--out",
+              str(tmp_path / "z")])
+    assert e.value.code == 2
+
+
+def _logosp(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "logosp", *map(str, args)],
+                          capture_output=True, text=True, check=False,
+                          cwd=cwd or Path(__file__).resolve().parents[1])
+
+
+def test_evaluate_without_out_never_overwrites(checkpoint, store, tmp_path):
+    """As a user runs it: twice without --out beside a run that has its own metrics.json."""
+    path, *_ = checkpoint
+    run = tmp_path / "run"
+    run.mkdir()
+    ck = Path(shutil.copy(path, run / "checkpoint.pt"))
+    (run / "metrics.json").write_text('{"the run": "its own metrics"}')
+    (run / "eval-taken").mkdir()
+    dirs = []
+    for _ in range(2):
+        r = _logosp("evaluate", ck, "--store", store.path, "--scenes", "room_0",
+                    "--device", "cpu")
+        assert r.returncode == 0, r.stderr
+        new = sorted(set(run.glob("eval-*")) - {run / "eval-taken"} - set(dirs))
+        assert len(new) == 1, new
+        dirs.append(new[0])
+        assert str(new[0] / "metrics.json") in r.stdout
+        assert json.loads((new[0] / "metrics.json").read_text())["n_scenes"] == 1
+        assert (new[0] / "confusion.png").stat().st_size > 0
+    assert dirs[0] != dirs[1]  # the same second gives eval-<time>-2, never the same folder
+    assert json.loads((run / "metrics.json").read_text()) == {"the run": "its own metrics"}
+    assert not any((run / "eval-taken").iterdir())
+    # A failed evaluation leaves no empty folder behind.
+    r = _logosp("evaluate", ck, "--store", store.path, "--scenes", "nope")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert len(list(run.glob("eval-*"))) == 3
+
+
+def test_new_eval_dir_counts_up_within_a_second(tmp_path):
+    from logosp.cli.evaluate import new_eval_dir
+
+    ck = tmp_path / "checkpoint.pt"
+    made = [new_eval_dir(ck, now=0.0) for _ in range(3)]
+    stamp = made[0].name[len("eval-"):]
+    assert [p.name for p in made] == [f"eval-{stamp}", f"eval-{stamp}-2", f"eval-{stamp}-3"]
+    assert all(p.is_dir() and p.parent == tmp_path for p in made)
 
 
 def test_predict_cli_labels_ply_and_store(checkpoint, store, tmp_path, capsys):

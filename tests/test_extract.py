@@ -15,7 +15,6 @@ from logosp.exceptions import InputError
 from logosp.features.dinov2 import DINOv2Encoder, DINOv2ViT, ViTConfig
 from logosp.features.encoders import PixelEncoder, to_image_tensor
 from logosp.features.extract import (
-    DATASET_SETTINGS,
     dataset_settings,
     extract_scene_features,
 )
@@ -124,7 +123,7 @@ def test_scannet_patch_grid_geometry(scannet_scene):
     from logosp.features.dinov2 import IMAGENET_MEAN, IMAGENET_STD
 
     enc = DINOv2Encoder(PatchColourViT(IMAGENET_MEAN, IMAGENET_STD),
-                        input_size=DATASET_SETTINGS["scannet"]["input_size"])
+                        input_size=dataset_settings("scannet")["input_size"])
     assert enc.output_size(968, 1296) == (68, 91)
     res = extract_scene_features(scannet_scene, enc, border=10, depth_ratio=0.25)
     err, base = _colour_error(res.features, res.mask, scannet_scene.rgb)

@@ -118,40 +118,123 @@ def test_two_prepare_processes_on_one_store(raw_root, reference, tmp_path):
 
 
 def test_interleaved_writers_in_threads_never_expose_a_mix(tmp_path):
-    """Many writers of one scene with different contents: every read sees one whole version."""
+    """Many writers of one scene with different contents: every read sees one whole version.
+
+    The writers keep replacing the scene until the reader has seen it change under it, so
+    every read counted here ran while a write was in progress somewhere.
+    """
     import threading
 
     from logosp.data import Scene
+    from logosp.exceptions import CorruptFileError
 
     store = SceneStore(tmp_path / "s")
-    versions = [Scene("s0", np.full((2000, 3), v, np.float32), np.full((2000, 3), v, np.uint8),
-                      labels=np.full(2000, v, np.int64)) for v in range(4)]
-    errors = []
+    # A different point count per version: a marker of one version read with the points of
+    # another fails the row-count check instead of passing as a whole scene. (The points
+    # shard only: a write landing between the points and the frames reads is the next test.)
+    sizes = [2000 + 10 * v for v in range(4)]
+    versions = [Scene("s0", np.full((n, 3), v, np.float32), np.full((n, 3), v, np.uint8),
+                      labels=np.full(n, v, np.int64)) for v, n in enumerate(sizes)]
+    errors, writes = [], [0] * 4
+    stop = threading.Event()
+    deadline = time.monotonic() + 120
 
     def writer(v):
         try:
-            for _ in range(5):
+            while not stop.is_set() and time.monotonic() < deadline:
                 store.write(versions[v])
-        except Exception as exc:  # noqa: BLE001 - collected and asserted empty
+                writes[v] += 1
+        except Exception as exc:  # noqa: BLE001 - collected and asserted empty below
             errors.append(exc)
 
     threads = [threading.Thread(target=writer, args=(v,)) for v in range(4)]
     for t in threads:
         t.start()
-    seen = set()
-    while any(t.is_alive() for t in threads):
-        if store.has("s0"):
+    seen, reads, raced = set(), 0, []
+    try:
+        while time.monotonic() < deadline and not (reads >= 30 and len(seen) >= 2):
+            if errors:
+                break
+            if not store.has("s0"):
+                continue
             try:
                 s = store.load("s0", frames=False)
-            except Exception:  # noqa: BLE001 - swapped away between has() and load()
+            except (CorruptFileError, FileNotFoundError) as exc:
+                # A writer swapped the folder between two of this read's file opens (the
+                # marker of one version and a shard of another, a shard gone, or Arrow
+                # reopening the path between footer and pages: ~2 % of reads here). Only
+                # these two types may end a read; any other exception fails the test.
+                raced.append(exc)
                 continue
             v = int(s.xyz[0, 0])
+            assert s.n_points == sizes[v], (v, s.n_points)
             assert (s.xyz == v).all() and (s.rgb == v).all() and (s.labels == v).all()
             seen.add(v)
-    for t in threads:
-        t.join()
+            reads += 1
+    finally:
+        stop.set()
+        for t in threads:
+            t.join()
     assert not errors, errors
+    # Reads happened while the scene was being replaced: at least two versions were seen.
+    assert reads >= 30 and len(seen) >= 2, (reads, seen, writes)
+    # The store's own error names the file it could not read; a bare FileNotFoundError comes
+    # from a marker or shard unlinked between its check and its read.
+    for exc in raced:
+        assert isinstance(exc, FileNotFoundError) or str(store.path) in str(exc), repr(exc)
     assert store.names() == ["s0"] and int(store.load("s0").xyz[0, 0]) in range(4)
+
+
+def test_write_between_the_shard_reads_never_exposes_a_mix(tmp_path, monkeypatch):
+    """A write that lands while ``load`` is between its size check and its read of the
+    frames shard: ``load`` must return one whole version or raise CorruptFileError.
+
+    The threaded test above meets this moment by chance (its interleaving once returned 2020
+    points of one version with the 4 frames of the next); here it is made to happen on every
+    run by writing the other version from inside the frames read.
+    """
+    import pyarrow.parquet as pq
+
+    from logosp.data import Frame, Scene
+    from logosp.data import store as store_mod
+    from logosp.exceptions import CorruptFileError
+
+    k = np.array([[8.0, 0, 8], [0, 8.0, 8], [0, 0, 1]])
+
+    def version(v):
+        frames = [Frame(np.full((16, 16, 3), v, np.uint8), k, np.eye(4), name=f"f{i}")
+                  for i in range(v + 1)]
+        return Scene("s0", np.full((100 + v, 3), v, np.float32), np.full((100 + v, 3), v,
+                                                                          np.uint8),
+                     frames=frames)
+
+    store = SceneStore(tmp_path / "s")
+    store.write(version(0))
+    real = pq.read_table
+    swapped = []
+
+    def read_table(source, *args, **kw):
+        # a path, or an open file (whose name is its path) should load come to pin its reads
+        if not swapped and str(getattr(source, "name", source)).endswith("frames.parquet"):
+            swapped.append(True)
+            store.write(version(1))   # the concurrent writer's swap, at the worst moment
+        return real(source, *args, **kw)
+
+    monkeypatch.setattr(store_mod.pq, "read_table", read_table)
+    try:
+        s = store.load("s0", frames=True)
+    except CorruptFileError:
+        return  # refused whole: a caller retries
+    finally:
+        monkeypatch.undo()
+    if not swapped:
+        # the hook missed: fail loudly rather than pass without testing the race
+        pytest.fail("the frames shard was not read through pyarrow.parquet.read_table; "
+                    "make the write land between load's shard reads another way")
+    v = int(s.xyz[0, 0])
+    assert len(s.frames) == v + 1 and all((f.image == v).all() for f in s.frames), (
+        f"points of version {v} with {len(s.frames)} frames of version "
+        f"{int(s.frames[0].image[0, 0, 0])}")
 
 
 # ----------------------------------------------------------------------- disk full
@@ -286,24 +369,25 @@ def _same_metrics(got: dict, want: dict) -> None:
         assert got["pseudo_labels"][key] == want["pseudo_labels"][key], key
 
 
-def _history_lines(out: Path) -> int:
-    hist = out / "train" / "history.csv"
+def _history_lines(run: Path) -> int:
+    hist = run / "history.csv"
     return hist.read_text().count("\n") if hist.is_file() else 0
 
 
 @pytest.mark.slow
 def test_driver_killed_during_pseudo_labels_resumes_to_the_same_metrics(demo_ref, tmp_path):
     """SIGKILL the whole run while it groups superpoints into the first pseudo-labels (after
-    the last distillation epoch, before ``pseudo_r0.npz``); ``--resume`` matches exactly."""
+    the last distillation epoch, before ``pseudo_r0.npz``); a rerun matches exactly."""
     ref, want = demo_ref
     out = tmp_path / "killed"
     shutil.copytree(ref / "store", out / "store")  # reuse rooms/features/superpoints
     proc = subprocess.Popen(_demo_cmd(out), env=_env(out), stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
-    pseudo = out / "train" / "pseudo_r0.npz"
+    run = out / want["run"]  # the same configuration trains in the same run folder
+    pseudo = run / "pseudo_r0.npz"
     deadline = time.time() + 600
     while time.time() < deadline and proc.poll() is None:
-        if _history_lines(out) >= 4:  # header + the 3 distillation epochs
+        if _history_lines(run) >= 4:  # header + the 3 distillation epochs
             break
         time.sleep(0.02)
     in_grouping = not pseudo.exists()
@@ -311,7 +395,7 @@ def test_driver_killed_during_pseudo_labels_resumes_to_the_same_metrics(demo_ref
     proc.wait()
     assert in_grouping, "pseudo-labels were already written when the run was killed"
     assert not (out / "metrics.json").exists()
-    res = subprocess.run(_demo_cmd(out, "--resume"), env=_env(out), capture_output=True,
+    res = subprocess.run(_demo_cmd(out), env=_env(out), capture_output=True,
                          text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "resuming" in res.stdout
@@ -326,11 +410,13 @@ def test_killed_ray_train_worker_is_restarted_to_the_same_metrics(demo_ref, tmp_
     ref, want = demo_ref
     out = tmp_path / "ray"
     shutil.copytree(ref / "store", out / "store")
-    proc = subprocess.Popen(_demo_cmd(out, "--workers", "1"), env=_env(out),
+    proc = subprocess.Popen(_demo_cmd(out, "--workers", "1", "--train-workers", "1"),
+                            env=_env(out),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.time() + 600
-        while time.time() < deadline and proc.poll() is None and _history_lines(out) < 2:
+        while (time.time() < deadline and proc.poll() is None
+               and _history_lines(out / want["run"]) < 2):
             time.sleep(0.05)  # one distillation epoch done: the kill lands mid-phase
         _kill_first(proc, "ray::RayTrainWorker", timeout=60)
         log, _ = proc.communicate(timeout=900)

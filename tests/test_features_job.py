@@ -75,8 +75,8 @@ def test_refuses_without_weights(demo_store, capsys):
 
 def test_handcrafted_in_process(demo_store, tmp_path, capsys):
     store = _copy(demo_store, tmp_path / "s")
-    assert _cli(store, "--no-ray", "--encoder", "handcrafted", "--scenes", "room_0",
-                "room_1", "--json", str(tmp_path / "summary.json")) == 0
+    assert _cli(store, "--no-ray", "--encoder", "handcrafted", "--scenes", "room_0,room_1",
+                "--json", str(tmp_path / "summary.json")) == 0
     out = capsys.readouterr().out
     assert "2 scenes done (2 computed, 0 already done), 0 failed" in out
     assert "with a view" in out and "without (no target)" in out

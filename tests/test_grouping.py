@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import pickle
 import warnings
 
@@ -205,8 +206,9 @@ def test_convergence_warning_is_sklearns():
 
     assert issubclass(ConvergenceWarning, SkConvergenceWarning)
     X, _ = make_unit_mixture(400, 32, 4, noise=0.02, random_state=5)
+    # 4 components for 3 classes: a warning (describe_components)
     with pytest.warns(SkConvergenceWarning, match="not connected"):
-        GFTGrouper(n_classes=4, n_groups=6, affinity="knn", n_neighbors=5, n_patterns=12,
+        GFTGrouper(n_classes=3, n_groups=6, affinity="knn", n_neighbors=5, n_patterns=12,
                    gamma="auto").fit(X)
 
 
@@ -332,13 +334,33 @@ def test_sparse_path_recovers_mixture(solver, pre):
     assert np.all(np.diff(g.eigenvalues_) >= -1e-8)  # lowest frequencies, ascending
 
 
-def test_sparse_disconnected_graph_warns_and_groups():
+def test_sparse_disconnected_graph_is_logged_and_groups(caplog):
+    # one component per class: handled exactly (the contrasts kept as the lowest patterns),
+    # so an INFO line and no warning
     X, y = make_unit_mixture(400, 32, 4, noise=0.02, random_state=5)
-    with pytest.warns(ConvergenceWarning, match="not connected"):
+    with warnings.catch_warnings(), caplog.at_level(logging.INFO, logger="logosp.grouping"):
+        warnings.simplefilter("error", ConvergenceWarning)
         g = GFTGrouper(n_classes=4, n_groups=6, affinity="knn", n_neighbors=5, n_patterns=12,
                        gamma="auto").fit(X)
-    assert g.n_graph_components_ >= 2
+    assert g.n_graph_components_ == 4
+    notes = [r for r in caplog.records if "graph is not connected: 4 components" in r.message]
+    assert len(notes) == 1
+    assert notes[0].levelno == logging.INFO and notes[0].name == "logosp.grouping.gft"
+    assert "raise n_neighbors" not in notes[0].message  # nothing to act on
     assert adjusted_rand_score(y, g.labels_) > 0.99
+
+
+@pytest.mark.parametrize("kw, why", [
+    (dict(n_classes=3, n_patterns=12), "more components than n_classes=3"),
+    (dict(n_classes=4, n_patterns=5, n_groups=4), "more than half of n_patterns=5"),
+])
+def test_sparse_graph_in_too_many_components_warns(kw, why):
+    # components that crowd out the classes or patterns asked for: worth acting on
+    X, _ = make_unit_mixture(400, 32, 4, noise=0.02, random_state=5)
+    params = dict(n_groups=6, affinity="knn", n_neighbors=5, gamma="auto")
+    params.update(kw)
+    with pytest.warns(ConvergenceWarning, match=rf"4 components.*{why}.*raise n_neighbors"):
+        GFTGrouper(**params).fit(X)
 
 
 # --------------------------------------------------------- exact reproduction of the authors
@@ -392,32 +414,53 @@ def test_dense_path_equals_straight_reimplementation_small():
 
 # ------------------------------------------------------------- scikit-learn's own checks
 # The two checks GFTGrouper cannot pass by design (every other check of scikit-learn's suite
-# runs and passes, integer, list, object and pandas inputs included):
+# runs and passes, integer, list, object and pandas inputs included), each with the exact
+# failure it must end in: a check that starts passing, or fails some other way, fails here
+# (scikit-learn's own expected_failed_checks would mark them non-strict xfails, which pass
+# on any failure and on none).
 _EXPECTED_FAILURES = {
     # Its integer copy of the data, 3 * uniform(20, 5) truncated, has an all-zero row (row 15).
     # The grouper works on cosine geometry: a row of zero norm has no direction, so it is
     # rejected with an error naming the row rather than given an arbitrary class (as
     # test_bad_input_errors pins). Float inputs of the same check pass.
-    "check_estimators_dtypes": "a zero row cannot be L2-normalised (rejected on purpose)",
+    "check_estimators_dtypes": (InputError, r"1 row\(s\) have zero norm \(first: row 15\)"),
     # A weight of 2 is not a duplicated row for a graph method: a duplicate is a new graph node
     # at distance 0 from the original (an edge of affinity 1, a kNN neighbour) and adds a
     # pattern antisymmetric in the pair to the spectrum; weights (superpoint sizes) weigh the centroids and the
     # K-means of the embedding instead. scikit-learn's own SpectralClustering takes none.
-    "check_sample_weight_equivalence_on_dense_data":
-        "a weight of 2 is not a duplicated graph node",
+    "check_sample_weight_equivalence_on_dense_data": (
+        AssertionError, r"fitting with `sample_weight` is not equivalent to fitting with "
+                        r"removed or repeated data points"),
 }
 
 
-def _expected_failed(est):
-    return _EXPECTED_FAILURES
+def _check_name(check) -> str:
+    """The name of a scikit-learn check (a function, possibly wrapped in partials)."""
+    while hasattr(check, "func"):
+        check = check.func
+    return check.__name__
 
 
 from sklearn.utils.estimator_checks import parametrize_with_checks
 
 
-@parametrize_with_checks([GFTGrouper(n_classes=2, n_groups=3, gamma=1.0)],
-                         expected_failed_checks=_expected_failed)
+@parametrize_with_checks([GFTGrouper(n_classes=2, n_groups=3, gamma=1.0)])
 def test_sklearn_estimator_checks(estimator, check):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
-        check(estimator)
+        expected = _EXPECTED_FAILURES.get(_check_name(check))
+        if expected is None:
+            check(estimator)
+        else:
+            with pytest.raises(expected[0], match=expected[1]):
+                check(estimator)
+
+
+def test_expected_failures_name_real_checks():
+    # A renamed check in a later scikit-learn would otherwise run unguarded and the entry
+    # above would silently guard nothing.
+    from sklearn.utils.estimator_checks import estimator_checks_generator
+
+    names = {_check_name(c) for _, c in
+             estimator_checks_generator(GFTGrouper(n_classes=2, n_groups=3, gamma=1.0))}
+    assert set(_EXPECTED_FAILURES) <= names, set(_EXPECTED_FAILURES) - names

@@ -170,6 +170,60 @@ def test_graph_product_by_row_blocks_is_the_product(graph, monkeypatch, threads)
     np.testing.assert_allclose(eigensolvers._graph_product(dense, X), dense @ X)
 
 
+@pytest.mark.parametrize("threads", [1, 3])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_public_product_fallback_matches_the_private_kernels(graph, monkeypatch, threads,
+                                                             dtype):
+    # scipy's private in-place CSR kernels (_sparsetools.csr_matvec / csr_matvecs) are kept
+    # for measured speed and memory; without them (None: a scipy that moved them) every
+    # product takes the public ``out += B @ x`` / ``out[...] = B @ X``, which must give
+    # the same filter steps and block products (up to the summation order's round-off)
+    from logosp.grouping import eigensolvers
+
+    if eigensolvers._CSR_MATVEC is None:  # pragma: no cover - present in every scipy
+        pytest.skip("this scipy has no private CSR kernels: the fallback is the default")
+    monkeypatch.setattr(eigensolvers, "_REORDER_MIN_NODES", 1)
+    monkeypatch.setattr(eigensolvers, "_product_threads", lambda: threads)
+    A = graph[2]
+    M, sqrt_d = normalized_adjacency(A, dtype=np.float64)
+    Y = trivial_eigenvectors(sqrt_d, graph_components(A)[1])
+    rng = np.random.default_rng(3)
+    u, prev = (rng.standard_normal(A.shape[0]).astype(dtype) for _ in range(2))
+    X = rng.standard_normal((A.shape[0], 6)).astype(dtype)
+    Md = M.astype(dtype)
+
+    def run():
+        ops = _filter_operators(M, Y, dtype)
+        steps = [ops.step(u, prev.copy(), 0.3, -0.7), ops.step(u, np.empty_like(u), -0.2, 0.0)]
+        return steps + [eigensolvers._graph_product(Md, X)]
+
+    kernel = run()
+    monkeypatch.setattr(eigensolvers, "_CSR_MATVEC", None)
+    monkeypatch.setattr(eigensolvers, "_CSR_MATVECS", None)
+    public = run()
+    tol = dict(rtol=1e-13, atol=1e-13) if dtype == np.float64 else dict(rtol=1e-6, atol=1e-6)
+    for k, p in zip(kernel, public):
+        assert p.dtype == k.dtype and p.shape == k.shape
+        np.testing.assert_allclose(p, k, **tol)
+    # the block product is one scipy product either way: bit for bit
+    np.testing.assert_array_equal(public[2], kernel[2])
+
+
+def test_chebyshev_solve_without_the_private_kernels(graph, monkeypatch):
+    # the whole filtered solve on the public products: the same pairs as with the kernels
+    from logosp.grouping import eigensolvers
+
+    kernel = laplacian_eigenpairs(graph[2], 40, solver="chebyshev", tol=1e-4)
+    monkeypatch.setattr(eigensolvers, "_CSR_MATVEC", None)
+    monkeypatch.setattr(eigensolvers, "_CSR_MATVECS", None)
+    public = laplacian_eigenpairs(graph[2], 40, solver="chebyshev", tol=1e-4)
+    assert public.solver == kernel.solver == "chebyshev"
+    assert public.filter == kernel.filter  # same cutoff, degree and Lanczos steps
+    np.testing.assert_allclose(public.eigenvalues, kernel.eigenvalues, rtol=0, atol=1e-10)
+    # vector for vector (canonical signs), not only the same subspace
+    np.testing.assert_allclose(public.eigenvectors, kernel.eigenvectors, rtol=0, atol=1e-6)
+
+
 def test_grouper_default_kNN_solver_is_the_filter(graph):
     X, y, _ = graph
     est = GFTGrouper(n_classes=8, n_groups=12, affinity="knn", gamma=1 / 32, n_patterns=30)

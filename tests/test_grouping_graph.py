@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import logging
 import pickle
+import sys
 import warnings
 
 import numpy as np
@@ -270,6 +272,22 @@ def test_path_eigenvectors_agree_with_dense_under_canonical_sign(solver):
     np.testing.assert_allclose(res.eigenvectors, dense.eigenvectors, atol=1e-4)  # same signs
 
 
+def test_amg_without_pyamg_names_the_extra(monkeypatch):
+    from logosp.grouping import GFTGrouper
+
+    monkeypatch.setitem(sys.modules, "pyamg", None)  # `import pyamg` raises ImportError
+    with pytest.raises(InputError, match=r'pip install "logosp\[amg\]"'):
+        laplacian_eigenpairs(path(50), 3, solver="lobpcg", preconditioner="amg")
+    # The grouper says so before it builds the kNN graph (its costly part).
+    X, _ = make_unit_mixture(60, 8, 3, random_state=0)
+    g = GFTGrouper(n_classes=3, n_groups=3, affinity="knn", n_neighbors=5, n_patterns=4,
+                   solver="lobpcg", preconditioner="amg")
+    with pytest.raises(InputError, match=r"logosp\[amg\]"):
+        g.fit(X)
+    # Only preconditioner="amg" needs it: the other solvers run as before.
+    assert laplacian_eigenpairs(path(50), 3, solver="lobpcg").eigenvalues.shape == (3,)
+
+
 def weighted_path(n, seed):
     i = np.arange(n - 1)
     w = np.random.default_rng(seed).uniform(0.5, 1.5, n - 1)
@@ -278,10 +296,14 @@ def weighted_path(n, seed):
 
 
 @pytest.mark.parametrize("solver", ["arpack", "lobpcg"])
-def test_disconnected_graph_removes_each_constant_vector(solver):
+def test_disconnected_graph_removes_each_constant_vector(solver, caplog):
     W = sp.block_diag([weighted_path(40, 1), weighted_path(70, 2)]).tocsr()
-    with pytest.warns(ConvergenceWarning, match="2 components"):
+    # 2 components for 3 pairs: removed exactly, reported as an INFO line, not a warning
+    with warnings.catch_warnings(), caplog.at_level(logging.INFO, logger="logosp.grouping"):
+        warnings.simplefilter("error", ConvergenceWarning)
         res = laplacian_eigenpairs(W, 3, solver=solver, tol=1e-10, max_iter=3000)
+    notes = [r for r in caplog.records if "graph is not connected: 2 components" in r.message]
+    assert len(notes) == 1 and notes[0].levelno == logging.INFO
     assert res.n_components == 2
     ref = np.linalg.eigvalsh(normalized_laplacian(W).toarray())
     assert np.abs(ref[:2]).max() < 1e-12  # two zero eigenvalues, one per component
@@ -289,10 +311,29 @@ def test_disconnected_graph_removes_each_constant_vector(solver):
     assert np.abs(res.null_space.T @ res.eigenvectors).max() < 1e-8
 
 
-def test_small_problem_goes_dense_with_warning():
-    with pytest.warns(ConvergenceWarning, match="dense eigh"):
+def test_disconnected_graph_with_more_components_than_pairs_warns():
+    W = sp.block_diag([weighted_path(30 + 10 * k, k) for k in range(3)]).tocsr()
+    with pytest.warns(ConvergenceWarning, match="3 components.*more components than the n=2"):
+        res = laplacian_eigenpairs(W, 2, solver="arpack", tol=1e-10)
+    assert res.n_components == 3
+    # given the components, the caller reports them: nothing here
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ConvergenceWarning)
+        laplacian_eigenpairs(W, 2, solver="arpack", tol=1e-10,
+                             components=(res.n_components, res.component_labels))
+
+
+def test_small_problem_goes_dense_with_an_info_line(caplog):
+    # the documented route for a small graph: one INFO line, no warning
+    with warnings.catch_warnings(), caplog.at_level(logging.INFO, logger="logosp.grouping"):
+        warnings.simplefilter("error", ConvergenceWarning)
         res = laplacian_eigenpairs(ring(12), 4, solver="arpack")
     assert res.solver == "eigh"
+    notes = [r for r in caplog.records if "dense eigh" in r.message]
+    assert len(notes) == 1
+    assert notes[0].levelno == logging.INFO and notes[0].name == "logosp.grouping.eigensolvers"
+    assert notes[0].message == ("small problem (12 nodes for 4 eigenpairs): solved with dense "
+                                "eigh instead of arpack")
 
 
 def test_eigenpairs_bad_input():

@@ -11,7 +11,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 import _layouts as layouts
@@ -103,8 +102,11 @@ def test_semantickitti_without_images_trains_without_distillation(data, tmp_path
     m = json.loads((out / "metrics.json").read_text())
     assert m["distillation"] is False and m["encoder"] is None
     assert any("without distillation" in n for n in m["notes"])
-    assert "trains without distillation" in res.stdout
-    assert "features" not in m["stages"] and "distill: epoch" not in res.stdout
+    assert "trains without distillation" in res.stdout and "distill: epoch" not in res.stdout
+    # The one rule for scenes without frames: their colour and normal descriptors.
+    feats = m["stages"]["features"]
+    assert feats["with_frames"] == [] and len(feats["without_frames"]) == m["n_train_scenes"]
+    assert "scene(s) without frames (points)" in res.stdout
     assert 0 <= m["mIoU"] <= 1
 
 
@@ -178,7 +180,7 @@ def test_feature_and_superpoint_failures_skip_the_scene(data, weights, tmp_path,
     """The same policy for the later stages (in process: a patched stage fails one scene)."""
     import logosp.distributed.features as features
     import logosp.superpoints as superpoints
-    from logosp.pipeline.dataset import run_dataset_job
+    from logosp.pipeline import JobSpec, run_job
 
     real_extract, real_compute = features.extract_scene_features, superpoints.compute
 
@@ -198,10 +200,9 @@ def test_feature_and_superpoint_failures_skip_the_scene(data, weights, tmp_path,
     monkeypatch.setattr(features, "extract_scene_features", extract)
     monkeypatch.setattr(superpoints, "compute", compute)
     lines = []
-    res = run_dataset_job("nuscenes", data["nuscenes_raw"], tmp_path / "out",
-                          weights=weights, workers=0, train_workers=0,
-                          overrides=COMMON + OUTDOOR,
-                          log=lines.append)
+    res = run_job(JobSpec("nuscenes", str(tmp_path / "out"), root=str(data["nuscenes_raw"]),
+                          weights=str(weights), workers=0, train_workers=0,
+                          overrides=tuple(COMMON + OUTDOOR)), log=lines.append)
     stages = [(f["scene"], f["stage"]) for f in res.failures]
     assert stages == [("tok0061", "features"), ("tok0553", "superpoints")], res.failures
     assert res.exit_code == 1 and res.metrics["n_train_scenes"] == 1
@@ -209,10 +210,9 @@ def test_feature_and_superpoint_failures_skip_the_scene(data, weights, tmp_path,
 
 
 def _main(dataset, argv, capsys):
-    sys.path.insert(0, str(REPO / "jobs"))
-    from _dataset_cli import main
+    from logosp.cli.run import job_main
 
-    code = main(dataset, "", [str(a) for a in argv])
+    code = job_main(dataset, [str(a) for a in argv])
     out, err = capsys.readouterr()
     return code, out, err
 
@@ -256,19 +256,26 @@ def test_mistyped_weights_fail_before_any_work(data, tmp_path):
 
 
 def test_parsers_of_every_job_take_the_shared_options():
-    sys.path.insert(0, str(REPO / "jobs"))
-    from _dataset_cli import build_parser, reader_options
+    from logosp.cli.run import build_parser, job_spec
 
-    for dataset in ("scannet", "s3dis", "nuscenes", "semantickitti"):
+    shared = ["--out", "o", "--train-split", "all", "--eval-split", "val", "--max-failed", "3",
+              "--check", "--views", "2", "--workers", "3", "--train-workers", "2", "--grouper",
+              "dense", "--preset", "p", "--set", "seed=1", "--device", "cpu", "--gpu"]
+    for dataset in ("scannet", "s3dis", "nuscenes", "semantickitti", "scans", "demo"):
         assert (REPO / "jobs" / f"{dataset}.py").is_file()
+        extra = {"scans": ["--root", "r", "--classes", "5"], "demo": []}.get(
+            dataset, ["--root", "r"])
         args = build_parser(dataset).parse_args(
-            ["--root", "r", "--out", "o", "--train-split", "all", "--eval-split", "val",
-             "--option", "image_size=[798, 448]", "--max-failed", "3", "--check"])
-        assert args.check and args.max_failed == 3 and args.train_split == "all"
-        assert reader_options(dataset, args) == {"image_size": [798, 448]}
+            [*shared, *extra, "--option", "image_size=[798, 448]"])
+        spec = job_spec(dataset, args)
+        assert spec.check and spec.max_failed == 3 and spec.splits == ("all", "val")
+        assert (spec.views, spec.workers, spec.train_workers, spec.grouper, spec.preset,
+                spec.overrides, spec.device, spec.use_gpu) == (
+            2, 3, 2, "dense", "p", ("seed=1",), "cpu", True)
+        assert spec.reader_options == {"image_size": [798, 448]}
     args = build_parser("nuscenes").parse_args(["--root", "r", "--out", "o", "--version",
                                                 "v1.0-mini", "--option", "version=x"])
-    assert reader_options("nuscenes", args) == {"version": "v1.0-mini"}
+    assert job_spec("nuscenes", args).reader_options == {"version": "v1.0-mini"}
 
 
 @pytest.mark.ray

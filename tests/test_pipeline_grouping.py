@@ -2,8 +2,9 @@ import numpy as np
 import pytest
 
 from logosp.exceptions import InputError
-from logosp.pipeline.grouping import (assign_points, build_superpoint_table, kmeans_centroids,
-                                      normalize_rows, pool_superpoint_features)
+from logosp.grouping.superpoint_table import (assign_points, build_superpoint_table,
+                                               kmeans_centroids, normalize_rows,
+                                               pool_superpoint_features)
 
 
 def test_pool_means_valid_points_only():

@@ -21,7 +21,7 @@ from logosp.data.readers import get_reader
 from logosp.data.scannet import ScanNetToolkitReader
 from logosp.data.store import SceneStore
 from logosp.distributed.prepare import prepare_dataset
-from logosp.exceptions import ConfigError
+from logosp.exceptions import ConfigError, InputError
 
 REPO = Path(__file__).resolve().parents[1]
 SCENES = [f"scene{i:04d}_00" for i in range(4)]
@@ -68,7 +68,7 @@ def test_summary_and_store_contents(reference, shared_data):
 def test_cli_prints_summary_and_resumes(raw_root, tmp_path, capsys):
     out = tmp_path / "store"
     argv = ["prepare", "scannet", "--root", str(raw_root), "--out", str(out), "--no-ray",
-            "--scenes", "scene0001_00", "scene0003_00", "--no-frames"]
+            "--scenes", "scene0001_00,scene0003_00", "--no-frames"]
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert "scenes: 2 (2 written, 0 already there, 0 failed)" in text
@@ -105,7 +105,7 @@ def test_bad_arguments(raw_root, tmp_path):
     reader = get_reader("scannet", raw_root, "raw")
     with pytest.raises(ConfigError, match="num_workers"):
         prepare_dataset(reader, tmp_path / "s", num_workers=0, use_ray=False)
-    with pytest.raises(Exception, match="not scenes of split"):
+    with pytest.raises(InputError, match="not scenes of split"):
         prepare_dataset(reader, tmp_path / "s", scene_ids=["scene9999_00"], use_ray=False)
 
 

@@ -461,4 +461,8 @@ def test_scannet_wrong_coordinates_break_the_colour_check(scannet_sample):
     aligned = (np.c_[xyz.astype(np.float64), np.ones(len(xyz))] @ align.T)[:, :3]
     res = project_colors(aligned.astype(np.float32), frames).numpy()
     m = res.mask
-    assert m.sum() == 0 or np.abs(res.features[m] - rgb[m]).mean() > 50
+    # The wrong frame still puts many points in view (29k of 81k measured), so the colour
+    # comparison below is made on real samples, not on an empty mask.
+    assert m.sum() > 1000, m.sum()
+    # 75 measured; right-frame errors are 25-45 and random pixels' above 55 (the test above).
+    assert np.abs(res.features[m] - rgb[m]).mean() > 50

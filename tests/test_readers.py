@@ -1,4 +1,4 @@
-"""The reader registry: lookup, format detection, option checks, picklability."""
+"""The dataset registry's readers: lookup, format detection, option checks, picklability."""
 
 from __future__ import annotations
 
@@ -7,18 +7,25 @@ import pickle
 import pytest
 
 from logosp.data import detect_format, get_reader
-from logosp.data.readers import READERS, reader_options
+from logosp.data.readers import reader_options
+from logosp.data.registry import Reader, dataset_names, get_dataset
 from logosp.exceptions import ConfigError, InputError
 
 
-def test_every_dataset_has_a_raw_reader_with_the_interface():
-    datasets = {d for d, _ in READERS}
-    assert datasets == {"scannet", "s3dis", "nuscenes", "semantickitti", "scans"}
-    for (d, f), cls in READERS.items():
-        assert cls.dataset == d and cls.format == f
-        for attr in ("scene_ids", "read", "options", "splits"):
-            assert hasattr(cls, attr), (cls, attr)
-    assert all((d, "raw") in READERS for d in datasets)
+def test_every_dataset_declares_readers_with_the_interface():
+    assert dataset_names() == ["demo", "nuscenes", "s3dis", "scannet", "scans",
+                               "semantickitti"]
+    for name in dataset_names():
+        ds = get_dataset(name)
+        assert ds.formats and ds.splits[0] in next(iter(ds.formats.values())).splits
+        for fmt, cls in ds.formats.items():
+            assert cls.dataset == name and cls.format == fmt
+            # The Protocol is structural: a class missing a method is not a Reader.
+            for attr in ("scene_ids", "read", "options", "has_frames", "splits"):
+                assert hasattr(cls, attr), (cls, attr)
+        assert (ds.classes is None) == (name == "scans")
+    assert isinstance(get_reader("demo", None, n_scenes=2), Reader)
+    assert not isinstance(object(), Reader)
 
 
 def test_detect_real_sample_formats(shared_data):

@@ -91,10 +91,18 @@ def test_toolkit_sample_frames_are_in_the_vertex_frame(toolkit_scene):
         assert n > 1000 and err < 45, (f.name, n, err)
 
 
-def test_toolkit_unaligned_poses_do_not_match(sample):
+def test_toolkit_unaligned_poses_do_not_match(sample, toolkit_scene):
     s = ScanNetToolkitReader(sample, aligned=False).read(SCENE)
     errs = [_projection_colour_error(s, f) for f in s.frames]
-    assert all(n < 1000 or e > 50 for n, e in errs), errs
+    right = [_projection_colour_error(toolkit_scene, f)[0] for f in toolkit_scene.frames]
+    # Measured: frames 00000 and 00011 see 27k and 17k points with colour errors of 80-82
+    # (33-39 aligned); 00102 sees none (18k aligned). Each frame must show the mismatch one
+    # way or the other, and the colour comparison must be made on at least two frames: a
+    # reader that ignored aligned=False gives the aligned counts and errors and fails both.
+    compared = [(n, e) for n, e in errs if n >= 1000]
+    assert len(compared) >= 2 and all(e > 50 for _, e in compared), errs
+    for (n, e), n_right in zip(errs, right):
+        assert (n >= 1000 and e > 50) or n < n_right / 10, (errs, right)
 
 
 def test_toolkit_split_listing_and_stride(sample):

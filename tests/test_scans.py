@@ -246,18 +246,17 @@ def _run_job(args, tmp: Path) -> subprocess.CompletedProcess:
 
 
 def _job_here(args) -> subprocess.CompletedProcess:
-    """``jobs/scans.py``'s own ``main`` in this process (what a rerun or a second run needs
-    to show, without another torch + Ray import); output captured like a subprocess's."""
+    """What ``jobs/scans.py`` runs (``logosp.cli.run.job_main("scans", ...)``) in this
+    process (what a rerun or a second run needs to show, without another torch + Ray
+    import); output captured like a subprocess's."""
     import contextlib
-    import importlib.util
     import io
 
-    spec = importlib.util.spec_from_file_location("scans_job", REPO / "jobs" / "scans.py")
-    job = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(job)
+    from logosp.cli.run import job_main
+
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = job.main([str(a) for a in args])
+        rc = job_main("scans", [str(a) for a in args])
     return subprocess.CompletedProcess(args, rc, out.getvalue(), err.getvalue())
 
 
@@ -292,17 +291,23 @@ def test_job_segments_every_good_scan(job_run):
     assert r.returncode == 0, r.stderr[-3000:] + r.stdout[-3000:]
     out, root = job_run["out"], job_run["root"]
     m = json.loads((out / "metrics.json").read_text())
-    assert sorted(m["scans"]["finished"]) == ["office_las", "office_pcd", "room"]
-    assert m["distillation"]["used"] and m["distillation"]["scans_with_frames"] == ["room"]
-    assert sorted(m["distillation"]["scans_without_frames"]) == ["office_las", "office_pcd"]
-    for stage in ("prepare", "features", "superpoints", "training", "predict", "views"):
+    assert sorted(p.stem for p in (out / "pred").glob("*.npy")) == ["office_las", "office_pcd",
+                                                                     "room"]
+    # (metrics.json is the rerun's: the fixture resumes the job once it finished)
+    pred = m["stages"]["predict"]
+    assert pred["done"] + pred["skipped"] == 3 and pred["failed"] == 0
+    assert m["n_train_scenes"] == 3
+    assert m["distillation"] is True and m["stages"]["features"]["with_frames"] == ["room"]
+    assert sorted(m["stages"]["features"]["without_frames"]) == ["office_las", "office_pcd"]
+    for stage in ("prepare all", "features", "superpoints", "train", "evaluate", "predict",
+                  "views"):
         assert stage in m["stages"], stage
     # One logosp view page per segmented scan, with the run's predictions in it.
     pages = sorted(p.name for p in (out / "views").glob("*.html"))
     assert pages == ["office_las.html", "office_pcd.html", "room.html"]
-    assert "plotly" in (out / "views" / "room.html").read_text()[:2_000_000]
+    assert "webgl2" in (out / "views" / "room.html").read_text()
     # Labels were given for office_las only: metrics over it.
-    assert m["metrics"]["n_scans"] == 1 and 0 <= m["metrics"]["mIoU"] <= 1
+    assert m["stages"]["evaluate"]["n_labelled"] == 1 and 0 <= m["mIoU"] <= 1
     from plyfile import PlyData
 
     for scan, src in (("room", "room.ply"), ("office_las", "office_las.las"),
@@ -315,7 +320,7 @@ def test_job_segments_every_good_scan(job_run):
         np.testing.assert_array_equal(v["label"], lab)
         np.testing.assert_allclose(np.c_[v["x"], v["y"], v["z"]], cloud.xyz, atol=1e-5)
         np.testing.assert_array_equal(np.c_[v["red"], v["green"], v["blue"]], cloud.rgb)
-    assert "distillation on the 1 scan(s) with frames" in r.stdout
+    assert "train: 3 scenes, with distillation" in r.stdout
 
 
 def test_each_bad_scan_is_skipped_with_a_one_line_reason(job_run):
@@ -330,13 +335,14 @@ def test_each_bad_scan_is_skipped_with_a_one_line_reason(job_run):
     assert fails["tiny"]["file"] == str(root / "tiny.npy")
     for f in fails.values():
         assert "\n" not in f["error"]
-        assert f"{f['scene']} skipped: " in job_run["first"].stdout
+        assert f"skipped scene {f['scene']}: " in job_run["first"].stdout
 
 
 def test_job_rerun_resumes_and_needs_weights_only_with_frames(job_run, scans_src, tmp_path):
     r = job_run["again"]
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "resuming at the end" in r.stdout and "0 read, 4 already there" in r.stdout
+    assert "resuming at the end" in r.stdout
+    assert "prepare all: 7 scenes: 0 done, 4 already done, 3 failed" in r.stdout
     # Frames but no --weights: refused before any work, naming the scan folder.
     r = _job_here(["--root", scans_src, "--out", tmp_path / "o", "--classes", 5])
     assert r.returncode == 2 and "--weights" in r.stderr and str(scans_src / "room") in r.stderr
@@ -352,12 +358,13 @@ def test_scans_without_frames_train_without_distillation(scans_src, tmp_path):
     r = _job_here(["--root", root, "--out", out, "--classes", 20, "--workers", 0,
                    "--train-workers", 0, *sum((["--set", o] for o in TINY), [])])
     assert r.returncode == 0, r.stderr[-3000:]
-    assert "no scan has frames: training without distillation" in r.stdout
+    assert "the network trains without distillation" in r.stdout
     m = json.loads((out / "metrics.json").read_text())
-    assert m["distillation"]["used"] is False and m["encoder"] is None
-    assert "without distillation" in m["distillation"]["note"]
-    assert [p["phase"] for p in _history(m["run"])] == ["segment"] * 2
-    assert m["metrics"]["n_scans"] == 1
+    assert m["distillation"] is False and m["encoder"] is None
+    assert any("without distillation" in n for n in m["notes"])
+    assert m["stages"]["features"]["without_frames"] == ["office_las", "office_pcd"]
+    assert [p["phase"] for p in _history(m["run_dir"])] == ["segment"] * 2
+    assert m["stages"]["evaluate"]["n_labelled"] == 1
     lab = np.load(out / "pred" / "office_pcd.npy")
     assert lab.shape == (read_point_cloud(root / "office_pcd.pcd").n_points,)
 

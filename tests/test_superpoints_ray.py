@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from logosp.cli import main
+from logosp.config import SuperpointConfig
 from logosp.data.store import SceneStore
 from logosp.data.synthetic import make_dataset
 from logosp.distributed.superpoints import build_superpoints, superpoint_meta
@@ -21,6 +22,9 @@ def store(tmp_path):
                              show_progress=False):
         s.write(room)
     return s
+
+
+OUTDOOR = SuperpointConfig(method="ransac_euclidean")
 
 
 def _ids(store):
@@ -39,21 +43,21 @@ def test_build_in_process_resume_and_meta(store):
     again = build_superpoints(store, use_ray=False)
     assert all(r.value["skipped"] for r in again)
     # Other settings are another result: recomputed, not skipped.
-    other = build_superpoints(store, use_ray=False, params={"seed_resolution": 8.0})
+    other = build_superpoints(store, SuperpointConfig(seed_resolution=8.0), use_ray=False)
     assert not any(r.value["skipped"] for r in other)
     with pytest.raises(InputError, match="unknown parameter"):
-        build_superpoints(store, use_ray=False, params={"seed": 1})
+        build_superpoints(store, {**SuperpointConfig().params(), "seed": 1}, use_ray=False)
     with pytest.raises(InputError, match="not in the store"):
         build_superpoints(store, use_ray=False, names=["nope"])
 
 
 @pytest.mark.ray
 def test_ray_workers_give_identical_ids_and_report_failures(store, ray_local, tmp_path):
-    build_superpoints(store, method="ransac_euclidean", use_ray=False)
+    build_superpoints(store, OUTDOOR, use_ray=False)
     serial = _ids(store)
-    res1 = build_superpoints(store, method="ransac_euclidean", num_workers=1, overwrite=True)
+    res1 = build_superpoints(store, OUTDOOR, num_workers=1, overwrite=True)
     one = _ids(store)
-    res2 = build_superpoints(store, method="ransac_euclidean", num_workers=2, overwrite=True)
+    res2 = build_superpoints(store, OUTDOOR, num_workers=2, overwrite=True)
     two = _ids(store)
     assert all(r.ok for r in res1 + res2)
     for n in serial:

@@ -1,13 +1,17 @@
 """Superpoints on the real samples in ../shared/data (skipped when absent).
 
-The bounds are the targets of issue 18, a little under the measured values in
-benchmarks/README.md ("Superpoints"): they fail on a real regression, not on noise.
+The defaults were chosen on these two labelled scans, so a bound set a little under the
+purity they reach here would only restate that choice. The tests compare instead, on the
+same points and at the same superpoint count (purity rises with the count), against
+partitions measured in the test itself: the authors' values, a voxel grid that ignores the
+scene's content, and outdoors a height cut as large as the ground superpoint. Each relation
+fails on the bug it names; the absolute values and the speed are reported by
+``benchmarks/superpoints.py --purity`` and ``benchmarks/budgets.py``, not asserted.
 """
 
 from __future__ import annotations
 
 import glob
-import time
 
 import numpy as np
 import pytest
@@ -45,43 +49,64 @@ def kitti(shared_data):
     return np.load(d / "000700_points.npy"), np.where(lab == 0, -1, lab)
 
 
-def _cpu(fn):
-    t0 = time.process_time()
-    out = fn()
-    return out, time.process_time() - t0
+def _grid_partition(xyz, n_cells):
+    """Cubes of one voxel grid, their side bisected until about ``n_cells`` are occupied:
+    a partition that sees only where the points are, not what they are."""
+    lo, hi = 1e-3, float(np.ptp(xyz, axis=0).max()) + 1.0
+    for _ in range(30):
+        side = (lo * hi) ** 0.5
+        _, cells = np.unique(np.floor(xyz / side).astype(np.int64), axis=0, return_inverse=True)
+        if cells.max() + 1 > n_cells:
+            lo = side
+        else:
+            hi = side
+    return cells.reshape(-1)
 
 
 @pytest.mark.slow
-def test_scannet_default_is_pure_and_at_most_twice_as_slow(scannet, scannet_instances):
+def test_scannet_default_is_purer_than_the_authors_values(scannet, scannet_instances):
     xyz, rgb, nyu = scannet
-    ids, cpu = _cpu(lambda: S.compute(xyz, rgb, method="vccs_region_growing", voxel_size=0.05))
+    ids = S.compute(xyz, rgb, method="vccs_region_growing", voxel_size=0.05)
     st = S.superpoint_stats(ids)
+    # The count range and full coverage are what the pipeline asks of every scan.
     assert 100 <= st["n_superpoints"] <= 1500 and st["coverage"] > 0.99
-    assert S.purity(ids, nyu) >= 0.90  # measured 0.907 at 1000
     bench20 = nyu40_to_scannet20(np.maximum(nyu, 0))  # -1 (unannotated) is NYU40 id 0
-    assert S.purity_miou(ids, bench20, n_classes=20) >= 0.80  # measured 0.836
-    assert S.purity(ids, scannet_instances) >= 0.88  # measured 0.902 (authors' values: 0.817)
     # The authors' values stay reachable by name and still give their superpoints.
-    authors, cpu_authors = _cpu(lambda: S.compute(xyz, rgb,
-                                                  **S.AUTHORS_PARAMS["vccs_region_growing"]))
+    authors = S.compute(xyz, rgb, **S.AUTHORS_PARAMS["vccs_region_growing"])
     st_a = S.superpoint_stats(authors)
     assert 330 <= st_a["n_superpoints"] <= 420  # measured 376
-    assert 0.80 <= S.purity(authors, nyu) <= S.purity(ids, nyu) - 0.05  # measured 0.830
-    # Measured 1.5x (benchmarks/superpoints.py --purity, "speed"); the bound leaves room
-    # for a loaded machine.
-    assert cpu < 2.5 * cpu_authors
+    # At the authors' count the default is purer on each labelling: the NYU40 classes, the
+    # paper's purity mIoU and the annotated instances (which were not used to choose the
+    # defaults). Measured 0.876 / 0.778 / 0.868 against 0.830 / 0.728 / 0.817.
+    same = S.compute(xyz, rgb, method="vccs_region_growing", voxel_size=0.05,
+                     n_superpoints=st_a["n_superpoints"])
+    # (no more superpoints than the authors': a larger count would favour the default)
+    assert S.superpoint_stats(same)["n_superpoints"] <= st_a["n_superpoints"]
+    assert S.purity(same, nyu) > S.purity(authors, nyu)
+    assert (S.purity_miou(same, bench20, n_classes=20)
+            > S.purity_miou(authors, bench20, n_classes=20))
+    assert S.purity(same, scannet_instances) > S.purity(authors, scannet_instances)
+    # Both follow the scene, not only where its points are: purer than grid cubes at the
+    # same count (measured 0.907 against 0.825 at 1000, 0.830 against 0.738 at 376).
+    for sp, n in ((ids, st["n_superpoints"]), (authors, st_a["n_superpoints"])):
+        grid = _grid_partition(xyz, n)
+        assert S.purity(sp, nyu) > S.purity(grid, nyu), n
+        assert S.purity(sp, scannet_instances) > S.purity(grid, scannet_instances), n
 
 
 @pytest.mark.slow
 def test_scannet_felzenszwalb(scannet):
     xyz, rgb, nyu = scannet
-    ids, cpu = _cpu(lambda: S.compute(xyz, rgb, method="felzenszwalb", voxel_size=0.02,
-                                      normal_radius=4.0, min_size=30))
+    ids = S.compute(xyz, rgb, method="felzenszwalb", voxel_size=0.02, normal_radius=4.0,
+                    min_size=30)
     st = S.superpoint_stats(ids)
     assert 300 <= st["n_superpoints"] <= 1000 and st["coverage"] > 0.99
-    assert S.purity(ids, nyu) >= 0.90
-    assert cpu < 30.0
-    assert S.boundary_recall(xyz, ids, nyu, radius=0.05) > 0.5
+    # Graph cuts on colour and normals must find boundaries that grid cubes of the same
+    # count cut only by chance (measured purity 0.909, boundary recall 0.84).
+    grid = _grid_partition(xyz, st["n_superpoints"])
+    assert S.purity(ids, nyu) > S.purity(grid, nyu)
+    assert (S.boundary_recall(xyz, ids, nyu, radius=0.05)
+            > S.boundary_recall(xyz, grid, nyu, radius=0.05))
 
 
 def _ground_split(ids, lab):
@@ -95,8 +120,18 @@ def test_semantickitti_default_separates_the_ground_and_objects(kitti, voxel_siz
     xyz, lab = kitti
     ids = S.compute(xyz, method="ransac_euclidean", voxel_size=voxel_size)
     share, non_ground = _ground_split(ids, lab)
-    assert share >= 0.90  # measured 0.977 (5 cm) / 0.950 (15 cm)
-    assert non_ground >= 0.90  # measured 0.962 / 0.952
+    in_g = ids == ids.max()
+    # The ground superpoint holds more road, sidewalk and terrain than the same number of
+    # lowest points (a height cut; measured 0.969 / 0.941 at 5 / 15 cm against 0.888 / 0.895).
+    low = np.zeros(len(xyz), bool)
+    low[np.argsort(xyz[:, 2], kind="stable")[:in_g.sum()]] = True
+    assert share > np.isin(lab[low & (lab >= 0)], KITTI_GROUND).mean()
+    # The other superpoints are purer than grid cubes of the same count on the same points
+    # (measured 0.966 / 0.955 against 0.884 / 0.866).
+    rest = np.flatnonzero(~in_g & (ids >= 0))  # the points the other superpoints cover
+    grid = np.full(len(xyz), -1)
+    grid[rest] = _grid_partition(xyz[rest], len(np.unique(ids[rest])))
+    assert non_ground > S.purity(grid, lab)
     st = S.superpoint_stats(ids)
     assert 150 <= st["n_superpoints"] <= 600 and st["coverage"] > 0.85
     if voxel_size == 0.05:
@@ -104,7 +139,9 @@ def test_semantickitti_default_separates_the_ground_and_objects(kitti, voxel_siz
         a_share, a_non_ground = _ground_split(
             S.compute(xyz, method="ransac_euclidean", voxel_size=voxel_size,
                       **S.AUTHORS_PARAMS["ransac_euclidean"]), lab)
-        assert a_share >= 0.95 and a_non_ground <= non_ground - 0.1  # measured 0.982, 0.811
+        # The trade the defaults make: a ground slightly less pure (0.969 against 0.982)
+        # for far purer objects (0.966 against 0.811).
+        assert a_share > share and a_non_ground < non_ground
 
 
 def test_nuscenes_sweep_finds_the_ground(shared_data):

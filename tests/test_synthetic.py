@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -222,15 +220,6 @@ def test_kmeans_on_xyz_rgb_is_weak(rooms):
     flip = rng.random(gt.size) < 0.1
     noisy[flip] = rng.integers(0, N_CLASSES, flip.sum())
     assert _hungarian_miou(noisy, gt, N_CLASSES) > 0.6
-
-
-def test_generation_is_fast():
-    make_room(0, n_points=1000, n_frames=1, image_size=(24, 32))   # warm up imports
-    t0 = time.perf_counter()
-    make_dataset(3, seed=9, show_progress=False)
-    per_scene = (time.perf_counter() - t0) / 3
-    # About 0.3-0.5 s per room on one quiet core; the bound leaves room for a busy machine.
-    assert per_scene < 5.0, f"{per_scene:.2f} s per room"
 
 
 @pytest.mark.parametrize("kwargs, match", [

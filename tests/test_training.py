@@ -9,8 +9,8 @@ from logosp.data.store import SceneStore
 from logosp.distributed.train import fit
 from logosp.exceptions import ConfigError, InputError
 from logosp.pipeline.demo import run_demo
-from logosp.training.checkpoint import load_checkpoint
-from logosp.training.method import TrainSpec, check_spec, load_pseudo_labels, plan
+from logosp.models.checkpoint import load_checkpoint
+from logosp.training import TrainSpec, check_spec, load_pseudo_labels, plan
 from logosp.training.phase import shard_names
 
 TINY = dict(n_scenes=3, n_val=1, n_points=5000, n_frames=4, image_size=(60, 80),
@@ -52,7 +52,7 @@ def test_segmentation_augmentation_follows_the_config(tmp_path):
 
 
 def test_round_schedule():
-    from logosp.training.method import round_schedule
+    from logosp.training.schedule import round_schedule
 
     paper = get_preset("scannet-paper")
     rs = round_schedule(paper)
@@ -81,6 +81,58 @@ def test_plan_and_shard():
     assert set(shards[0]) | set(shards[1]) == set("abcde")
 
 
+def _tensorboard_scalars(run_dir) -> dict:
+    """``{event file name: [(step, tag), ...]}`` of a run's TensorBoard folder (the files
+    are TFRecords of Event protos: length, its CRC, the proto, its CRC)."""
+    import struct
+
+    from tensorboardX.proto.event_pb2 import Event
+
+    out = {}
+    for path in sorted((run_dir / "tensorboard").glob("events.out.tfevents.*")):
+        data, i, rows = path.read_bytes(), 0, []
+        while i < len(data):
+            (n,) = struct.unpack("<Q", data[i:i + 8])
+            ev = Event.FromString(data[i + 12:i + 12 + n])
+            rows += [(ev.step, v.tag) for v in ev.summary.value]
+            i += 12 + n + 4
+        out[path.name] = rows
+    return out
+
+
+def test_tensorboard_log_one_writer_lazily(tmp_path):
+    from logosp.training.logs import TensorBoardLog
+
+    rec = {"phase": "segment", "round": 0, "loss": 1.0, "lr": 0.1, "seconds": 2.0}
+    with TensorBoardLog(tmp_path) as tb:
+        assert not (tmp_path / "tensorboard").exists()  # nothing logged: no file
+        for step in (1, 2, 3):
+            tb.add(rec, step)
+    tb.close()  # closing twice is harmless
+    (rows,) = _tensorboard_scalars(tmp_path).values()
+    assert sorted({s for s, _ in rows}) == [1, 2, 3]
+    assert {t for _, t in rows} == {"segment/loss", "segment/lr", "segment/epoch_seconds",
+                                    "segment/round"}
+    # Closed on an error too, with what was added before it on disk.
+    with pytest.raises(RuntimeError), TensorBoardLog(tmp_path / "e") as tb:
+        tb.add({**rec, "phase": "distill"}, 1)
+        raise RuntimeError
+    assert tb._writer is None
+    assert (1, "distill/loss") in next(iter(_tensorboard_scalars(tmp_path / "e").values()))
+
+
+def test_run_phase_alone_has_its_own_writer(tiny_store, tmp_path):
+    # As a Ray Train phase runs it (no run-wide writer passed): one file for the phase,
+    # closed when the phase ends.
+    from logosp.training.phase import run_phase
+
+    spec = _spec(tiny_store, tmp_path / "r")
+    (tmp_path / "r").mkdir()
+    run_phase(spec, "distill", -1, show_progress=False)
+    (rows,) = _tensorboard_scalars(tmp_path / "r").values()
+    assert sorted({s for s, t in rows if t == "distill/loss"}) == [1, 2]
+
+
 def test_fit_then_resume_is_identical(tiny_store, tmp_path):
     # The paper's fixed centroids here; the trained classifier has its own test below.
     fixed = ["segment.train_centroids=false"]
@@ -96,7 +148,9 @@ def test_fit_then_resume_is_identical(tiny_store, tmp_path):
     assert ref["centroid_weights"] is None
     hist = (tmp_path / "full/history.csv").read_text().splitlines()
     assert hist[0].startswith("phase,round,epoch,loss") and len(hist) == 1 + 4
-    assert list((tmp_path / "full/tensorboard").glob("events.out.tfevents.*"))
+    # One writer for the whole run (one event file), every epoch of every phase in it.
+    (rows,) = _tensorboard_scalars(tmp_path / "full").values()
+    assert sorted({s for s, t in rows if t.endswith("/loss")}) == [1, 2, 3, 4]
 
     # Interrupt the second run after its first distillation epoch, then resume.
     part = _spec(tiny_store, tmp_path / "part", overrides=fixed)
@@ -130,6 +184,10 @@ def test_fit_then_resume_is_identical(tiny_store, tmp_path):
     # A finished run resumes to nothing.
     again = fit(part, resume=True, log=lambda *a: None, show_progress=False)
     assert again["seconds"] == {}
+    # The interrupted run stopped in its first epoch's checkpoint, before logging it, and the
+    # finished one logs nothing: the resumed run's writer (epochs 2-4) made the only file.
+    (rows,) = _tensorboard_scalars(tmp_path / "part").values()
+    assert sorted({s for s, t in rows if t.endswith("/loss")}) == [2, 3, 4]
 
 
 def _stop_at(phase, r, epoch):

@@ -24,7 +24,7 @@ from logosp.data.io import SAFE_PICKLE_GLOBALS, read_pickle
 from logosp.data.nuscenes import NuScenesInfoReader
 from logosp.data.scannet import ScanNetToolkitReader
 from logosp.exceptions import CorruptFileError, LogospError
-from logosp.training.checkpoint import load_checkpoint, save_checkpoint
+from logosp.models.checkpoint import load_checkpoint, save_checkpoint
 
 SCENE = "scene0000_00"
 

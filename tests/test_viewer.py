@@ -162,20 +162,16 @@ def test_load_view_from_a_store_scene_and_a_prediction_file(view_store, tmp_path
 
 
 def test_page_is_self_contained(store_page):
-    path, view = store_page
+    path, _ = store_page
     html = path.read_text(encoding="utf-8")
-    # plotly.js is inlined whole; its bundle names map-tile servers and its own site for
-    # traces and buttons this page never uses (the browser test checks nothing is fetched).
-    # Everything else (markup, style, data, controller) has no URL at all.
-    start = html.index("window.PlotlyConfig")
-    end = html.index("</script>", html.index("<script>", start + 30) + 8)
-    outside = html[:start] + html[end:]
-    assert not re.search(r"https?://|//[a-z0-9.-]+\.[a-z]{2,}/", outside, re.I), \
-        re.findall(r"https?://\S{0,40}", outside)[:3]
-    assert not re.search(r"""<(script|link|img|iframe)[^>]+(src|href)\s*=""", outside, re.I)
-    assert "@import" not in outside and "url(" not in outside
-    assert html.count("<script") == 4      # data (JSON), plotly config, plotly.js, controller
-    assert len(html) > 4_000_000           # plotly.js is inlined, not linked
+    # The renderer is the page's own: no library, no URL anywhere, nothing linked.
+    assert not re.search(r"https?://|wss?://|//[a-z0-9.-]+\.[a-z]{2,}/", html, re.I), \
+        re.findall(r"https?://\S{0,40}", html)[:3]
+    assert not re.search(r"""<(script|link|img|iframe)[^>]+(src|href)\s*=""", html, re.I)
+    assert "@import" not in html and "url(" not in html and "fetch(" not in html
+    assert html.count("<script") == 2      # data (JSON) and the controller
+    assert "plotly" not in html.lower()
+    assert "webgl2" in html and "gl.POINTS" in html
 
 
 def test_page_budget_and_sample_are_stated():
@@ -196,11 +192,18 @@ def _plot_pixels(b):
     return b.element_screenshot("plot").astype(np.int16)
 
 
+def _changed(a, b):
+    """Share of pixels that differ clearly between two screenshots."""
+    return (np.abs(a - b).sum(axis=2) > 30).mean()
+
+
 def test_page_draws_and_each_colour_mode_changes_the_pixels(browser, store_page):
     path, view = store_page
     browser.requests()                             # drop the log of the start page
     browser.open(path)
     assert browser.js("return document.getElementById('loading').style.display") == "none"
+    # Every embedded point is drawn by default (the scene has fewer than a million).
+    assert browser.js("return window.logospViewer.frame.count") == view.n_points
     rgb = _plot_pixels(browser)
     bg = np.array([0x1b, 0x1d, 0x21])
     drawn = np.abs(rgb - bg).sum(axis=2) > 30
@@ -212,12 +215,11 @@ def test_page_draws_and_each_colour_mode_changes_the_pixels(browser, store_page)
         shots[mode] = _plot_pixels(browser)
     for a, b in [("rgb", "prediction"), ("prediction", "superpoints"),
                  ("superpoints", "patterns"), ("rgb", "ground_truth")]:
-        diff = np.abs(shots[a] - shots[b]).sum(axis=2) > 30
-        assert diff.mean() > 0.02, f"{a} -> {b}: only {diff.mean():.4f} of pixels changed"
+        diff = _changed(shots[a], shots[b])
+        assert diff > 0.02, f"{a} -> {b}: only {diff:.4f} of pixels changed"
     # Another pattern recolours the points too.
     browser.call("setPattern", 1)
-    diff = np.abs(_plot_pixels(browser) - shots["patterns"]).sum(axis=2) > 30
-    assert diff.mean() > 0.005
+    assert _changed(_plot_pixels(browser), shots["patterns"]) > 0.005
     # Ground truth and prediction legends list every class with its IoU.
     browser.call("setMode", "ground_truth")
     legend = browser.js("return document.getElementById('legend').innerText")
@@ -227,6 +229,41 @@ def test_page_draws_and_each_colour_mode_changes_the_pixels(browser, store_page)
     browser.call("setMode", "prediction")
     legend = browser.js("return document.getElementById('legend').innerText")
     assert all(name in legend for name in DEMO_CLASSES)
+    # A real click on a legend entry hides that class: fewer points drawn, pixels change.
+    before, n_before = _plot_pixels(browser), browser.js("return window.logospViewer.drawn")
+    k = int(np.bincount(view.prediction[view.prediction >= 0]).argmax())
+    browser.driver.find_element("css selector", f"#legend .entry[data-k='{k}']").click()
+    browser.call("setSize", 2)                     # waits for the frame after the click
+    n_after = browser.js("return window.logospViewer.drawn")
+    assert n_after == n_before - int((view.prediction == k).sum())
+    assert _changed(_plot_pixels(browser), before) > 0.01
+    assert "off" in browser.js(f"return document.querySelector(\"#legend .entry[data-k='{k}']\")"
+                               ".className")
+    # Views, projection, background, clip: each changes what is drawn.
+    shot = _plot_pixels(browser)
+    # (The axes are one-pixel lines: a small share of the pixels.)
+    for method, args, least in [("topView", [], .01), ("setOrtho", [True], .01),
+                                ("frontView", [], .01), ("setBackground", [False], .01),
+                                ("setAxes", [True], .001), ("resetView", [], .01)]:
+        browser.call(method, *args)
+        new = _plot_pixels(browser)
+        assert _changed(new, shot) > least, method
+        shot = new
+    assert "x " in browser.js("return document.getElementById('axis-labels').innerText")
+    n_all = browser.js("return window.logospViewer.drawn")
+    browser.call("setClip", 50)
+    assert 0 < browser.js("return window.logospViewer.drawn") < n_all
+    assert _changed(_plot_pixels(browser), shot) > 0.01
+    # PNG export: the drawn frame as a PNG image, not a blank one.
+    png = browser.js("return window.logospViewer.toPNG()")
+    assert png.startswith("data:image/png;base64,")
+    import base64
+    import io
+
+    from PIL import Image
+
+    img = np.asarray(Image.open(io.BytesIO(base64.b64decode(png.split(",", 1)[1]))).convert("RGB"))
+    assert img.shape[0] > 100 and img.reshape(-1, 3).std(axis=0).mean() > 10
     # It fetched nothing: the page's requests were the file itself (or in-memory data/blob
     # URLs), and nothing at all went to the network.
     reqs = browser.requests()
@@ -241,44 +278,107 @@ def test_clicking_a_point_shows_its_class_superpoint_and_coordinates(browser, st
     path, view = store_page
     browser.open(path)
     browser.call("setSize", 6)
-    plot = browser.driver.find_element("id", "plot")
-    w, h = plot.size["width"], plot.size["height"]
-    info = ""
-    # Click around the centre of the view until a point is under the cursor.
-    for dx, dy in [(0, 0), (0.1, 0.1), (-0.1, 0.1), (0.1, -0.1), (-0.1, -0.1), (0.2, 0),
-                   (-0.2, 0), (0, 0.2), (0, -0.2), (0.25, 0.25), (-0.25, 0.25)]:
-        x, y = int(w * (0.5 + dx)) - w // 2, int(h * (0.5 + dy)) - h // 2
-        ActionChains(browser.driver, duration=0).move_to_element_with_offset(plot, x, y) \
-            .pause(0.3).click().perform()
-        browser.wait("return true")
+    canvas = browser.driver.find_element("id", "gl")
+    w, h = canvas.size["width"], canvas.size["height"]
+    info, target = "", None
+    # Real mouse clicks at the projected pixel of embedded points near the view's centre.
+    for j in range(0, 2000, 97):
+        x, y, front = browser.js("return window.logospViewer.project(arguments[0])", j)
+        if not (front and 0.2 * w < x < 0.8 * w and 0.2 * h < y < 0.8 * h):
+            continue
+        ActionChains(browser.driver, duration=0).move_to_element_with_offset(
+            canvas, int(round(x)) - w // 2, int(round(y)) - h // 2).click().perform()
+        browser.wait("return window.logospViewer.selected >= 0", 10)
         info = browser.js("return document.getElementById('info').innerText")
-        if "superpoint" in info:
-            break
-    assert "superpoint" in info and "x, y, z" in info, info
-    sel = browser.js("return window.logospViewer.data && document.getElementById('plot')"
-                     ".data[1].x.length")
-    assert sel == 1                                 # the clicked point is marked
+        target = (x, y)
+        break
+    assert target is not None and "superpoint" in info and "x, y, z" in info, info
+    sel = browser.js("return window.logospViewer.selected")
+    # The point reported is one drawn under the cursor: its projection lies within the
+    # drawn square (6 px) of the click, Selenium's pixel rounding allowed for.
+    px, py, _ = browser.js("return window.logospViewer.project(arguments[0])", sel)
+    assert abs(px - target[0]) <= 5 and abs(py - target[1]) <= 5, (px, py, target)
     i = browser.js("return +document.getElementById('info').innerText"
                    ".match(/#([0-9,]+) of the scene/)[1].replace(/,/g, '')")
-    xyz = view.xyz[i]
     shown = re.search(r"x, y, z\s+([-0-9.]+), ([-0-9.]+), ([-0-9.]+) m", info)
-    assert np.allclose([float(g) for g in shown.groups()], xyz, atol=2e-3)
+    assert np.allclose([float(g) for g in shown.groups()], view.xyz[i], atol=2e-3)
     assert view.class_names[view.ground_truth[i]] in info if view.ground_truth[i] >= 0 else True
     assert f"superpoint\t{view.superpoints[i]}" in info or \
         f"superpoint {view.superpoints[i]}" in info
 
 
-def test_point_budget_draws_a_sample_and_the_slider_raises_it(browser, tmp_path):
+def test_point_budget_and_level_of_detail_change_the_drawn_count(browser, tmp_path):
+    from selenium.webdriver.common.action_chains import ActionChains
+
     rng = np.random.default_rng(0)
     n = 40000
     v = make_view("budget", rng.random((n, 3)) * [8, 6, 3], rng.integers(0, 255, (n, 3)))
     path = write_view(tmp_path / "b.html", v, budget=10000)
     browser.open(path)
-    assert browser.js("return document.getElementById('plot').data[0].x.length") == 10000
+    assert browser.js("return window.logospViewer.frame.count") == 10000
     assert "10,000 of 40,000" in browser.js("return document.getElementById('budget-note')"
                                             ".innerText")
+    shot = _plot_pixels(browser)
     browser.call("setShown", n)
-    assert browser.js("return document.getElementById('plot').data[0].x.length") == n
+    assert browser.js("return window.logospViewer.frame.count") == n
+    assert browser.js("return window.logospViewer.drawn") == n
+    assert _changed(_plot_pixels(browser), shot) > 0.01
+    # Level of detail: while a real mouse drag turns the view, 5,000 points are drawn; when
+    # the mouse is released every shown point again.
+    browser.driver.find_element("id", "lod").send_keys("25,000")   # the menu, as a user picks
+    assert browser.js("return document.getElementById('lod').value") == "25000"
+    browser.call("setLod", 5000)
+    canvas = browser.driver.find_element("id", "gl")
+    cam = browser.js("return window.logospViewer.camera()")
+    chain = ActionChains(browser.driver, duration=50).move_to_element(canvas).click_and_hold()
+    for _ in range(6):
+        chain = chain.move_by_offset(12, 4)
+    chain.perform()
+    # (The last frame drawn while moving, not the current one: the page draws every point
+    # again 160 ms after the last move, which a loaded machine's round trip can outlast.)
+    browser.wait("return window.logospViewer.lastMovingFrame !== null", 10)
+    assert browser.js("return window.logospViewer.lastMovingFrame.count") == 5000
+    ActionChains(browser.driver).release().perform()
+    browser.wait("return !window.logospViewer.frame.moving && "
+                 f"window.logospViewer.frame.count === {n}", 10)
+    assert browser.js("return window.logospViewer.camera()")["b"] != cam["b"]   # it turned
+    # The wheel zooms; with "pan" as the drag, a left drag moves the target, not the frame.
+    from selenium.webdriver.common.actions.wheel_input import ScrollOrigin
+
+    cam = browser.js("return window.logospViewer.camera()")
+    ActionChains(browser.driver).scroll_from_origin(ScrollOrigin.from_element(canvas), 0,
+                                                    300).perform()
+    browser.wait(f"return window.logospViewer.camera().dist > {cam['dist'] * 1.05}", 10)
+    browser.call("setDrag", "pan")
+    cam = browser.js("return window.logospViewer.camera()")
+    ActionChains(browser.driver, duration=50).move_to_element(canvas).click_and_hold() \
+        .move_by_offset(30, 0).move_by_offset(30, 10).release().perform()
+    moved = browser.js("return window.logospViewer.camera()")
+    assert moved["target"] != cam["target"] and moved["b"] == cam["b"]
+    # A page of a larger scene embeds a uniform sample and says so.
+    path = write_view(tmp_path / "c.html", v, max_points=30000)
+    browser.open(path)
+    note = browser.js("return document.getElementById('budget-note').innerText")
+    assert "30,000 of 30,000" in note and "40,000" in note and "sample" in note
+
+
+def test_a_million_point_page_draws_every_point(browser, tmp_path):
+    import time
+
+    rng = np.random.default_rng(0)
+    n = 1_000_000
+    v = make_view("million", (rng.random((n, 3)) * [20, 15, 4]).astype(np.float32),
+                  rng.integers(0, 255, (n, 3)).astype(np.uint8))
+    path = write_view(tmp_path / "m.html", v)
+    t = time.perf_counter()
+    browser.open(path, timeout=300)
+    wall = time.perf_counter() - t
+    assert browser.js("return window.logospViewer.frame.count") == n     # the default draws all
+    img = _plot_pixels(browser)
+    assert (np.abs(img - [0x1b, 0x1d, 0x21]).sum(axis=2) > 30).mean() > 0.1
+    # Reported, not asserted: the benchmark (benchmarks/viewer_load.py) measures speed.
+    print(f"\n1M-point page: first frame {wall:.1f} s after navigation "
+          f"({path.stat().st_size / 2 ** 20:.0f} MiB)")
 
 
 # ------------------------------------------------------------------------------- CLI
@@ -292,7 +392,10 @@ def test_cli_writes_pages_and_fails_in_one_line(view_store, tmp_path, capsys):
              "--budget", "2000")
     assert r.returncode == 0, r.stderr
     assert "modes rgb, prediction, ground_truth, superpoints, patterns" in r.stdout
-    assert (tmp_path / "a.html").stat().st_size > 4_000_000
+    # The page embeds the scene's 20,000 points (about 36 bytes each in base64) and no
+    # library: far below the 4 MB plotly.js alone used to weigh.
+    size = (tmp_path / "a.html").stat().st_size
+    assert 20000 * 20 < size < 3_000_000, size
     bad = _cli(tmp_path / "nothing", "--out", tmp_path / "b.html")
     assert bad.returncode == 2 and "no such file or folder" in bad.stderr
     assert bad.stderr.strip().count("\n") == 0, bad.stderr

@@ -8,10 +8,12 @@ Example::
 
 Every point takes the class of the nearest centroid in cosine (no superpoints at test time);
 clusters are matched to the true classes by the Hungarian method over the whole split.
-Prints a table and writes ``metrics.json`` and ``confusion.png`` into ``--out`` (default:
-the checkpoint's folder). ``--centroids-from`` is the paper's cross-dataset protocol: the
-model's superpoint features of another store (its training dataset) are clustered by K-means
-into as many centroids as the evaluated dataset has classes, and these classify the points.
+Prints a table and writes ``metrics.json`` and ``confusion.png`` into ``--out`` (default: a
+new folder ``eval-YYYYMMDD-HHMMSS`` beside the checkpoint, so no evaluation, and no run's own
+``metrics.json``, is ever overwritten). ``--centroids-from`` is the paper's cross-dataset
+protocol: the model's superpoint features of another store (its training dataset) are
+clustered by K-means into as many centroids as the evaluated dataset has classes, and these
+classify the points.
 ``--patterns`` also groups the split's superpoint features in the graph-frequency domain and
 draws ``patterns.png``: each global pattern's energy and each true class's frequency
 signature.
@@ -24,10 +26,12 @@ import sys
 import time
 from pathlib import Path
 
-from logosp.exceptions import ConfigError, InputError
+from logosp.cli._common import add_command, add_device_argument, comma_list
+from logosp.exceptions import ConfigError, InputError, WriteError
 
 __all__ = [
     "add_common_arguments",
+    "new_eval_dir",
     "read_names_file",
     "register",
     "resolve_centroids",
@@ -60,11 +64,31 @@ def selected_names(args):
     if getattr(args, "split", None):
         return read_names_file(args.split)
     if getattr(args, "scenes", None):
-        names = [n.strip() for n in args.scenes.split(",") if n.strip()]
-        if not names:
-            raise InputError(f"--scenes: no scene names in {args.scenes!r}")
-        return names
+        return list(args.scenes)  # parsed by comma_list: non-empty, no repeats
     return None
+
+
+def new_eval_dir(checkpoint, now=None) -> Path:
+    """Create and return a folder that did not exist, beside ``checkpoint``:
+    ``eval-YYYYMMDD-HHMMSS``, or ``eval-YYYYMMDD-HHMMSS-N`` (N = 2, 3, ...) when an
+    evaluation started in the same second.
+
+    ``mkdir`` without ``exist_ok`` claims the name, so two evaluations started at once never
+    share (and overwrite) a folder.
+    """
+    parent = Path(checkpoint).resolve().parent
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(now))
+    for n in range(1, 10_000):
+        path = parent / (f"eval-{stamp}" if n == 1 else f"eval-{stamp}-{n}")
+        try:
+            path.mkdir()
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise WriteError(f"{path}: cannot create the evaluation folder ({exc}); pass "
+                             "--out DIR") from None
+        return path
+    raise WriteError(f"{parent}: no free eval-{stamp}-N folder name; pass --out DIR")
 
 
 def _grow_to(text: str):
@@ -86,8 +110,8 @@ def add_common_arguments(p) -> None:
     which = p.add_mutually_exclusive_group()
     which.add_argument("--split", default=None, metavar="NAMES_FILE",
                        help="file of scene names, one per line (default: every scene)")
-    which.add_argument("--scenes", default=None, metavar="A,B,...",
-                       help="comma-separated scene names")
+    which.add_argument("--scenes", type=comma_list, default=None, metavar="A,B,...",
+                       help="only these scenes, comma-separated")
     p.add_argument("--centroids-from", default=None, metavar="OTHER_STORE",
                    help="cross-dataset: K-means centroids of the model's superpoint features "
                         "of this store instead of the checkpoint's centroids")
@@ -99,7 +123,7 @@ def add_common_arguments(p) -> None:
                    help="grow the stored superpoints (of OTHER_STORE, and of STORE for "
                         "--patterns) to M per scene before pooling ('auto': the config's "
                         "last round; 0: as stored)")
-    p.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
+    add_device_argument(p)
 
 
 def _class_names(store, fallback):
@@ -138,13 +162,12 @@ def resolve_centroids(args, model, centroids, cfg, n_classes):
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "evaluate", help="OA / mAcc / mIoU of a trained checkpoint on a store",
-        description=__doc__.split("\n\n")[0])
+    p = add_command(subparsers, "evaluate", __doc__,
+                    help="OA / mAcc / mIoU of a trained checkpoint on a store")
     add_common_arguments(p)
     p.add_argument("--out", default=None, metavar="DIR",
-                   help="folder for metrics.json and confusion.png (default: beside the "
-                        "checkpoint)")
+                   help="folder for metrics.json and confusion.png (default: a new folder "
+                        "eval-YYYYMMDD-HHMMSS beside the checkpoint)")
     p.add_argument("--patterns", action="store_true",
                    help="also group the split's superpoint features and plot the global "
                         "patterns (patterns.png): their energies and each class's "
@@ -165,21 +188,25 @@ def run(args) -> int:
     )
     from logosp.evaluation.plots import plot_confusion
     from logosp.utils.atomic import atomic_write_text
+    from logosp.utils.device import resolve_device
 
     t0 = time.perf_counter()
     model, centroids, cfg, ck_names, info = load_trained(
-        args.checkpoint, require_centroids=not args.centroids_from, device=args.device,
-        return_info=True)
+        args.checkpoint, require_centroids=not args.centroids_from,
+        device=resolve_device(args.device), return_info=True)
     store = SceneStore(args.store, create=False)
     names = selected_names(args)
     cross = bool(args.centroids_from)
     class_names = _class_names(store, None if cross else ck_names)
     n_classes = len(class_names) if class_names else None
-    out = Path(args.out) if args.out else Path(args.checkpoint).resolve().parent
-    if out.exists() and not out.is_dir():
+    out = Path(args.out) if args.out else None
+    if out is not None and out.exists() and not out.is_dir():
         raise InputError(f"--out: {out} exists and is not a directory")
     centroids, source = resolve_centroids(args, model, centroids, cfg, n_classes)
     m = evaluate_store(model, centroids, store, names, cfg=cfg, class_names=class_names)
+    if out is None:
+        # Made only now: a failed evaluation leaves no empty folder behind.
+        out = new_eval_dir(args.checkpoint)
     report = {
         "checkpoint": str(args.checkpoint), "checkpoint_sha256": checkpoint_digest(args.checkpoint),
         "phase": info["phase"], "round": info["round"], "epoch": info["epoch"],

@@ -4,13 +4,15 @@ Example::
 
     logosp features scannet --store stores/scannet --weights ~/dinov2_vits14_pretrain.pth \\
         --device cuda --workers 2
-    logosp features demo --store stores/demo --encoder handcrafted
+    logosp features demo --store stores/demo --encoder handcrafted --scenes room_0,room_1
 
 One Ray task per scene (``--workers`` at once) runs the frames through the encoder and
 projects the maps onto the points; features are stored as float16 with the settings that
 made them, so rerunning the same command resumes, and a run with other weights or settings
-recomputes. Without ``--weights`` the command refuses, unless the weight-free stand-in is
-asked for explicitly with ``--encoder handcrafted`` (it is not DINOv2).
+recomputes. ``--device auto`` (the default) is CUDA when the Ray cluster (with ``--no-ray``:
+this machine) has a GPU, else the CPU. Without ``--weights`` the command refuses, unless
+the weight-free stand-in is asked for explicitly with ``--encoder handcrafted`` (it is not
+DINOv2).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from __future__ import annotations
 import json
 import sys
 
+from logosp.cli._common import add_command, add_device_argument, comma_list
 from logosp.exceptions import ConfigError
 
 __all__ = ["register", "run"]
@@ -43,12 +46,12 @@ def _depth_ratio(text: str):
 
 
 def register(subparsers) -> None:
-    from logosp.features.extract import DATASET_SETTINGS, ENCODERS
+    from logosp.data.registry import dataset_names
+    from logosp.features.extract import ENCODERS
 
-    p = subparsers.add_parser(
-        "features", help="project DINOv2 features onto the scenes of a store (Ray, resumable)",
-        description=__doc__.split("\n\n")[0])
-    p.add_argument("dataset", choices=sorted(DATASET_SETTINGS),
+    p = add_command(subparsers, "features", __doc__,
+                    help="project DINOv2 features onto the scenes of a store (Ray, resumable)")
+    p.add_argument("dataset", choices=dataset_names(),
                    help="sets the network input size, border and depth test")
     p.add_argument("--store", required=True, help="scene store (from `logosp prepare`)")
     p.add_argument("--weights", default=None,
@@ -59,13 +62,14 @@ def register(subparsers) -> None:
     p.add_argument("--arch", default="vits14",
                    help="DINOv2 architecture (vits14, vitb14, vitl14, vitg14, *_reg4) or "
                         "'auto' to read it from the checkpoint")
-    p.add_argument("--device", default=None, help="e.g. cuda or cpu (default cpu)")
+    add_device_argument(p, "the encoder and the projection")
     p.add_argument("--half", action="store_true", help="float16 autocast on CUDA")
     p.add_argument("--workers", type=int, default=1, help="scenes at once (Ray tasks)")
     p.add_argument("--gpus-per-task", type=float, default=None,
                    help="Ray GPUs per task (default 1/workers with --device cuda)")
     p.add_argument("--no-ray", action="store_true", help="run in this process, no Ray")
-    p.add_argument("--scenes", nargs="+", default=None, help="only these scenes")
+    p.add_argument("--scenes", type=comma_list, default=None, metavar="A,B,...",
+                   help="only these scenes, comma-separated")
     p.add_argument("--overwrite", action="store_true", help="recompute finished scenes")
     g = p.add_argument_group("projection (defaults: the dataset's settings)")
     g.add_argument("--input-size", type=_size, default=None, metavar="WxH",
@@ -106,6 +110,14 @@ def _run_frameless(args) -> tuple:
     return framed, {r.item: r.error for r in res if not r.ok}
 
 
+def _device(args) -> str:
+    """``--device`` with ``auto`` resolved where the encoder will run (on the Ray cluster's
+    workers, or here with ``--no-ray``)."""
+    from logosp.distributed.scenes import task_device
+
+    return task_device(args.device, use_ray=not args.no_ray)
+
+
 def run(args) -> int:
     from logosp.distributed.features import extract_store_features
 
@@ -126,6 +138,7 @@ def run(args) -> int:
                           "handcrafted")
     if args.workers < 1:
         raise ConfigError(f"--workers: must be >= 1, got {args.workers}")
+    args.device = _device(args)  # after the checks: resolving may start Ray
     summary = extract_store_features(
         args.store, encoder=args.encoder, weights=args.weights,
         arch=None if args.arch == "auto" else args.arch, dataset=args.dataset,

@@ -17,15 +17,15 @@ from __future__ import annotations
 import sys
 import time
 
+from logosp.cli._common import add_command
 from logosp.cli.evaluate import add_common_arguments, resolve_centroids, selected_names
 
 __all__ = ["register", "run"]
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "predict", help="per-point labels and coloured PLYs of a trained checkpoint",
-        description=__doc__.split("\n\n")[0])
+    p = add_command(subparsers, "predict", __doc__,
+                    help="per-point labels and coloured PLYs of a trained checkpoint")
     add_common_arguments(p)
     p.add_argument("--out", required=True, metavar="DIR", help="folder for <scene>.npy/.ply")
     p.add_argument("--n-classes", type=int, default=None,
@@ -47,10 +47,12 @@ def run(args) -> int:
         predict_store,
     )
     from logosp.exceptions import ConfigError
+    from logosp.utils.device import resolve_device
 
     t0 = time.perf_counter()
     model, centroids, cfg, _ = load_trained(
-        args.checkpoint, require_centroids=not args.centroids_from, device=args.device)
+        args.checkpoint, require_centroids=not args.centroids_from,
+        device=resolve_device(args.device))
     store = SceneStore(args.store, create=False)
     names = selected_names(args)
     n_classes = args.n_classes

@@ -5,6 +5,7 @@ Example::
     logosp prepare scannet --root /data/scannet --out stores/scannet --split train --workers 8
     logosp prepare nuscenes --root /data/nuscenes --format raw --out stores/nuscenes
     logosp prepare scans --root my_scans --out stores/mine --classes 12
+    logosp prepare scannet --root /data/scannet --out stores/two --scenes scene0000_00,scene0001_00
 
 Scenes are read by Ray tasks (``--workers`` at once) and written atomically; rerunning the
 same command resumes, skipping the scenes already finished. The summary lists scenes,
@@ -16,12 +17,10 @@ from __future__ import annotations
 import json
 import sys
 
+from logosp.cli._common import add_command, comma_list
 from logosp.exceptions import ConfigError
 
 __all__ = ["register", "run"]
-
-_DATASETS = ("scannet", "s3dis", "nuscenes", "semantickitti", "scans")
-
 
 def _image_size(text: str):
     try:
@@ -32,13 +31,16 @@ def _image_size(text: str):
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "prepare", help="read a dataset into a scene store (Ray tasks, resumable)",
-        description=__doc__.split("\n\n")[0])
-    p.add_argument("dataset", choices=_DATASETS)
+    from logosp.data.registry import dataset_names, get_dataset
+
+    p = add_command(subparsers, "prepare", __doc__,
+                    help="read a dataset into a scene store (Ray tasks, resumable)")
+    names = dataset_names(with_root=True)
+    p.add_argument("dataset", choices=names)
     p.add_argument("--root", required=True, help="dataset folder as published")
     p.add_argument("--out", required=True, help="scene store folder (created if missing)")
-    p.add_argument("--format", choices=("raw", "toolkit", "npy", "info"), default=None,
+    formats = sorted({f for n in names for f in get_dataset(n).formats})
+    p.add_argument("--format", choices=formats, default=None,
                    help="input layout (default: detected from --root)")
     p.add_argument("--split", default="all",
                    help="split to read: all, train, val, test; S3DIS also area_N, "
@@ -50,7 +52,8 @@ def register(subparsers) -> None:
                    "or a local instance)")
     p.add_argument("--overwrite", action="store_true",
                    help="rewrite scenes already in the store")
-    p.add_argument("--scenes", nargs="+", default=None, help="only these scene ids")
+    p.add_argument("--scenes", type=comma_list, default=None, metavar="A,B,...",
+                   help="only these scene ids, comma-separated")
     g = p.add_argument_group("reader options (only those the reader takes may be given)")
     g.add_argument("--frame-stride", type=int, default=None,
                    help="keep every Nth frame (ScanNet raw: ids multiple of N, default 20; "

@@ -5,7 +5,7 @@ Example::
     logosp superpoints --store stores/scannet --dataset scannet --workers 8
     logosp superpoints --store stores/nuscenes --method ransac_euclidean --voxel-size 0.15
     logosp superpoints --store stores/demo --param seed_resolution=8 --param n_refine_iterations=2
-    logosp superpoints --store stores/scannet --dataset scannet --param seed_resolution=5 \
+    logosp superpoints --store stores/scannet --dataset scannet --param seed_resolution=5 \\
         --param n_refine_iterations=2 --param color_threshold=15 --param n_superpoints=600
 
 Ids go into each scene's ``superpoints`` array with the settings as meta; rerunning the same
@@ -19,26 +19,21 @@ import json
 import sys
 import time
 
+from logosp.cli._common import add_command, comma_list
 from logosp.exceptions import ConfigError
 
-__all__ = ["DATASET_PRESETS", "register", "run"]
+__all__ = ["register", "run"]
 
 def _preset_settings(dataset: str) -> tuple:
     """(method, voxel size in m, method parameters) of the dataset's ``-authors_code`` preset
-    (its ``-paper`` one where the authors published no script)."""
+    (its ``-paper`` one where the authors published no script): the config presets are the
+    one source."""
     from logosp.config import PRESETS, get_preset
 
     name = f"{dataset}-authors_code"
     sp = get_preset(name if name in PRESETS else f"{dataset}-paper").superpoints.params()
-    method, voxel = sp.pop("method"), sp.pop("voxel_size")
-    sp.pop("min_points")
-    return method, voxel, sp
-
-
-#: The authors' settings per dataset, read from the config presets (the one source):
-#: (method, voxel size in m, method parameters).
-DATASET_PRESETS = {ds: _preset_settings(ds) for ds in ("scannet", "s3dis", "nuscenes",
-                                                       "semantickitti")}
+    return sp.pop("method"), sp.pop("voxel_size"), {k: v for k, v in sp.items()
+                                                    if k != "min_points"}
 
 
 def _param(text: str):
@@ -53,11 +48,12 @@ def _param(text: str):
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "superpoints", help="initial superpoints of every scene of a store (Ray tasks)",
-        description=__doc__.split("\n\n")[0])
+    from logosp.data.registry import dataset_names
+
+    p = add_command(subparsers, "superpoints", __doc__,
+                    help="initial superpoints of every scene of a store (Ray tasks)")
     p.add_argument("--store", required=True, help="scene store folder")
-    p.add_argument("--dataset", choices=sorted(DATASET_PRESETS), default=None,
+    p.add_argument("--dataset", choices=dataset_names(with_classes=True), default=None,
                    help="start from the authors' settings for this dataset")
     p.add_argument("--method", default=None,
                    choices=("vccs_region_growing", "felzenszwalb", "ransac_euclidean"),
@@ -71,7 +67,8 @@ def register(subparsers) -> None:
     p.add_argument("--min-points", type=int, default=10,
                    help="drop superpoints with fewer points (default 10)")
     p.add_argument("--seed", type=int, default=0, help="dataset seed (RANSAC)")
-    p.add_argument("--scenes", nargs="+", default=None, help="only these scenes")
+    p.add_argument("--scenes", type=comma_list, default=None, metavar="A,B,...",
+                   help="only these scenes, comma-separated")
     p.add_argument("--workers", type=int, default=1, help="scenes processed at once")
     p.add_argument("--no-ray", action="store_true", help="run in this process, no Ray")
     p.add_argument("--address", default=None, help="Ray cluster address (default "
@@ -84,8 +81,7 @@ def register(subparsers) -> None:
 def _settings(args):
     method, voxel, params = "vccs_region_growing", 0.05, {}
     if args.dataset:
-        method, voxel, params = DATASET_PRESETS[args.dataset]
-        params = dict(params)
+        method, voxel, params = _preset_settings(args.dataset)
     if args.method and args.method != method:
         if args.dataset:
             params = {}  # the preset's parameters belong to its own method
@@ -151,8 +147,8 @@ def run(args) -> int:
 
         init_ray(address=args.address)
     t0 = time.perf_counter()
-    results = build_superpoints(store, method=method, voxel_size=voxel, params=params,
-                                min_points=args.min_points, seed=args.seed, names=args.scenes,
+    settings = {"method": method, "voxel_size": voxel, "min_points": args.min_points, **params}
+    results = build_superpoints(store, settings, seed=args.seed, names=args.scenes,
                                 num_workers=args.workers, use_ray=not args.no_ray,
                                 overwrite=args.overwrite)
     summary = summarize(results, method=method, voxel_size=voxel, params=params,

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import yaml
 
+from logosp.cli._common import add_command
 from logosp.exceptions import ConfigError
 
 __all__ = ["register", "run", "load_train_file"]
@@ -103,8 +104,8 @@ def load_train_file(path):
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("train", help="distillation and segmentation rounds (Ray Train)",
-                              description=__doc__.split("\n\n")[0])
+    p = add_command(subparsers, "train", __doc__,
+                    help="distillation and segmentation rounds (Ray Train)")
     p.add_argument("config", help="YAML/JSON file with the config and a 'run' section")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in run.out from its last checkpoint")

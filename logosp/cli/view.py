@@ -4,25 +4,27 @@ Examples::
 
     logosp view out/demo --out room.html                 # a run: its first held-out room
     logosp view out/demo --scene room_0003 --out r3.html # a training room of that run
-    logosp view stores/scannet --scene scene0011_00 --out s.html --checkpoint run/train/checkpoint.pt
+    logosp view stores/scannet --scene scene0011_00 --out s.html --checkpoint out/runs/HASH/checkpoint.pt
     logosp view stores/scannet/scenes/scene0011_00 --out s.html   # the store's own arrays
     logosp view pred/scene0011_00.npy --cloud stores/scannet --out s.html
     logosp view pred/scene0011_00.ply --out s.html       # a label PLY carries its points
 
-The page (plotly.js inlined; it loads nothing from the network) draws the points with WebGL
-and colours them by RGB, prediction, ground truth, superpoints or a global pattern (each
+The page (its own WebGL 2 point renderer inlined; it loads nothing from the network) draws
+the points as GL points and colours them by RGB, prediction, ground truth, superpoints or a global pattern (each
 superpoint's value in one eigenvector of the superpoint graph). Orbit, pan and zoom with the
 mouse; a legend with each class's IoU; clicking a point shows its class, superpoint and
-coordinates. ``--budget`` points are drawn at first (a slider changes it) out of at most
-``--max-points`` embedded.
+coordinates. ``--budget`` points are drawn (by default every embedded point; a slider
+changes it, and fewer are drawn while the view moves) out of at most ``--max-points``
+embedded (larger scenes: a uniform random sample, which the page states).
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
+
+from logosp.cli._common import add_command, add_device_argument
 
 __all__ = ["register", "run"]
 
@@ -30,10 +32,9 @@ __all__ = ["register", "run"]
 def register(subparsers) -> None:
     from logosp.viewer import DEFAULT_BUDGET, DEFAULT_MAX_POINTS
 
-    p = subparsers.add_parser(
-        "view", help="an interactive HTML page of a scene (prediction, superpoints, patterns)",
-        description=__doc__.split("\n\n")[0], epilog=__doc__.split("\n\n", 1)[1],
-        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = add_command(subparsers, "view", __doc__,
+                    help="an interactive HTML page of a scene (prediction, superpoints, "
+                         "patterns)")
     p.add_argument("source", metavar="SOURCE",
                    help="a run's output folder, a scene store (or STORE/scenes/NAME), or a "
                         "prediction .ply/.npy")
@@ -45,8 +46,8 @@ def register(subparsers) -> None:
                    help="the points of a prediction file (a store or a .ply)")
     p.add_argument("--checkpoint", default=None, metavar="CKPT",
                    help="a trained checkpoint: predict the scene, grow its superpoints and "
-                        "build the pattern graph with this network (default for a run: "
-                        "RUN/train/checkpoint.pt)")
+                        "build the pattern graph with this network (default for a job's "
+                        "output: the run its metrics.json names, OUT/runs/<hash>/)")
     p.add_argument("--no-network", action="store_true",
                    help="use only the arrays on disk, never a run's checkpoint")
     p.add_argument("--no-patterns", action="store_true",
@@ -64,12 +65,13 @@ def register(subparsers) -> None:
     p.add_argument("--point-size", type=float, default=2.0, metavar="PX",
                    help="initial point size in pixels (default 2)")
     p.add_argument("--seed", type=int, default=0, help="seeds the point order and sample")
-    p.add_argument("--device", default="cpu", help="device of the network (default cpu)")
+    add_device_argument(p)
     p.set_defaults(func=run)
 
 
-def network(checkpoint, device: str = "cpu"):
-    """``(features_fn, centroids, cfg, grouper_method)`` of a trained checkpoint."""
+def network(checkpoint, device: str = "auto"):
+    """``(features_fn, centroids, cfg, grouper_method)`` of a trained checkpoint on
+    ``device`` (``auto``: CUDA when available, else cpu)."""
     import torch
 
     from logosp.evaluation import load_trained
@@ -90,8 +92,9 @@ def network(checkpoint, device: str = "cpu"):
 def run(args) -> int:
     from logosp.exceptions import InputError
     from logosp.grouping import make_grouper
+    from logosp.utils.device import resolve_device
     from logosp.viewer import write_view
-    from logosp.viewer.sources import find_run, load_view
+    from logosp.viewer.sources import find_run, load_view, training_run
 
     t0 = time.perf_counter()
     for name in ("budget", "max_points", "patterns", "graph_scenes"):
@@ -101,13 +104,14 @@ def run(args) -> int:
     ck = args.checkpoint
     if ck is None and not args.no_network and not src.is_file():
         run_dir = find_run(src)
-        if run_dir is not None and (run_dir / "train" / "checkpoint.pt").is_file():
-            ck = run_dir / "train" / "checkpoint.pt"
+        folder = training_run(run_dir) if run_dir is not None else None
+        if folder is not None:
+            ck = folder / "checkpoint.pt"
     kw = {}
     if ck is not None and not args.no_network:
         if not Path(ck).is_file():
             raise InputError(f"--checkpoint {ck}: no such file")
-        features_fn, centroids, cfg, method = network(ck, args.device)
+        features_fn, centroids, cfg, method = network(ck, resolve_device(args.device))
         kw = dict(features_fn=features_fn, centroids=centroids, cfg=cfg)
         if method in ("sparse", "dense"):
             kw["make_grouper"] = lambda n: make_grouper(method, cfg.grouper)

@@ -6,7 +6,6 @@ Each table is a tuple of names; the index is the class id stored in ``Scene.labe
 
 from __future__ import annotations
 
-from logosp.exceptions import ConfigError
 
 __all__ = [
     "SCANNET_CLASSES",
@@ -15,7 +14,6 @@ __all__ = [
     "NUSCENES_CLASSES",
     "SEMANTICKITTI_CLASSES",
     "DEMO_CLASSES",
-    "USER_CLASS_DATASETS",
     "class_names",
 ]
 
@@ -54,24 +52,15 @@ DEMO_CLASSES = (
     "window", "bookshelf", "picture",
 )
 
-#: Datasets whose class count the user chooses (your own scans: ``--classes N``); they have
-#: no class table.
-USER_CLASS_DATASETS = ("scans",)
-
-_TABLES = {
-    "scannet": SCANNET_CLASSES,
-    "s3dis": S3DIS_CLASSES,
-    "nuscenes": NUSCENES_CLASSES,
-    "semantickitti": SEMANTICKITTI_CLASSES,
-    "demo": DEMO_CLASSES,
-}
-
 
 def class_names(dataset: str) -> tuple:
-    """The evaluated class names of ``dataset`` (one of scannet, s3dis, nuscenes,
-    semantickitti, demo)."""
-    try:
-        return _TABLES[dataset.lower()]
-    except KeyError:
-        raise ConfigError(f"dataset: unknown dataset {dataset!r}; expected one of "
-                          f"{sorted(_TABLES)}") from None
+    """The evaluated class names of a registered dataset (:mod:`logosp.data.registry`).
+
+    Raises
+    ------
+    ConfigError
+        Unknown dataset, or one whose class count is the user's (your own scans).
+    """
+    from logosp.data.registry import get_dataset
+
+    return get_dataset(dataset).class_names()

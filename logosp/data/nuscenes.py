@@ -284,6 +284,11 @@ class NuScenesReader:
         self.image_size = check_image_size(image_size)
         self._index = None
 
+    def has_frames(self, scene_ids) -> bool:
+        """True when frames are read (``options()["load_frames"]``: asked for, and the
+        layout holds posed images)."""
+        return bool(self.options()["load_frames"]) and bool(list(scene_ids))
+
     def options(self) -> dict:
         return {"version": self.version, "max_distance": self.max_distance,
                 "load_frames": self.load_frames, "image_size": self.image_size}
@@ -371,8 +376,8 @@ class NuScenesReader:
                 return set(listing.read_text().split())
             if self.version == "v1.0-mini":
                 if split == "test":
-                    raise InputError(f"split: v1.0-mini has no test scenes; use train, val "
-                                     f"(its official mini_train/mini_val) or all")
+                    raise InputError("split: v1.0-mini has no test scenes; use train, val "
+                                     "(its official mini_train/mini_val) or all")
                 return set(_MINI_SPLITS[f"mini_{split}"])
             return set(nuscenes_split_scenes(split))
         raise InputError(f"split: expected one of {self.splits} for nuScenes, got {split!r}")
@@ -446,6 +451,11 @@ class NuScenesInfoReader:
         self._entries = {}
 
     splits = ("all", "train", "val", "test")
+
+    def has_frames(self, scene_ids) -> bool:
+        """True when frames are read (``options()["load_frames"]``: asked for, and the
+        layout holds posed images)."""
+        return bool(self.options()["load_frames"]) and bool(list(scene_ids))
 
     def options(self) -> dict:
         return {"max_distance": self.max_distance, "load_frames": self.load_frames,
@@ -536,3 +546,20 @@ class NuScenesInfoReader:
                                      ch, source=ipath))
         return Scene(name=scene_id, xyz=pts[:, :3], rgb=_points_rgb(pts), labels=labels,
                      frames=frames, class_names=NUSCENES_CLASSES)
+
+
+# ------------------------------------------------------------------------- registry
+from logosp.data.registry import Dataset, Flag  # noqa: E402  (imported lazily by the registry)
+
+#: nuScenes in the registry (:mod:`logosp.data.registry`). Paper: points within 0.2 m of the
+#: plane are ground (the authors' script uses 0.1).
+DATASET = Dataset(
+    name="nuscenes", title="nuScenes-lidarseg",
+    formats={"raw": NuScenesReader, "info": NuScenesInfoReader},
+    layouts={"raw": ("v1.0-*/sample.json",), "info": ("*.pkl",)},
+    splits=("train", "val"), classes=NUSCENES_CLASSES, frames=True, labels=True,
+    intensity=True, image_size=(448, 798),
+    superpoints={"method": "ransac_euclidean", "voxel_size": 0.15,
+                 "distance_threshold": 0.2, "cluster_radius": 0.2},
+    flags=(Flag("--version", "version",
+                "v1.0-mini, v1.0-trainval or v1.0-test (default: the one under --root)"),))

@@ -156,6 +156,11 @@ class S3DISReader:
                 raise InputError(f"image_size: expected positive (width, height), got {image_size!r}")
         self.image_size = image_size
 
+    def has_frames(self, scene_ids) -> bool:
+        """True when frames are read (``options()["load_frames"]``: asked for, and the
+        layout holds posed images)."""
+        return bool(self.options()["load_frames"]) and bool(list(scene_ids))
+
     def options(self) -> dict:
         return {"aligned": self.aligned, "frame_stride": self.frame_stride,
                 "load_frames": self.load_frames and self.frames_root is not None,
@@ -278,7 +283,7 @@ class S3DISReader:
                 raise CorruptFileError(f"{ppath}: camera_k_matrix {k.shape} / camera_rt_matrix "
                                        f"{rt.shape}, expected (3, 3) / (3, 4)")
             if not np.all(np.isfinite(rt)):
-                log.info("%s: invalid pose (non-finite entries); frame skipped", ppath)
+                log.debug("%s: invalid pose (non-finite entries); frame skipped", ppath)
                 continue
             w2c = np.eye(4)
             w2c[:3, :] = rt[:3]
@@ -307,3 +312,13 @@ class S3DISReader:
             log.warning("%s: all %d poses of room %s are invalid (non-finite); the room is kept "
                         "without frames", files[0][2].parent, len(files), room)
         return frames
+
+
+from logosp.data.registry import Dataset  # noqa: E402  (registry imports this module lazily)
+
+#: S3DIS in the registry (:mod:`logosp.data.registry`): one layout, nothing to detect. The
+#: authors' S3DIS smoothness (3 degrees), on the finer cut + merge.
+DATASET = Dataset(
+    name="s3dis", title="S3DIS", formats={"raw": S3DISReader},
+    splits=("train", "val"), classes=S3DIS_CLASSES, frames=True, labels=True,
+    image_size=(1078, 1078), superpoints={"smoothness_threshold": 3.0})

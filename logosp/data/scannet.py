@@ -169,7 +169,7 @@ def _check_stride(frame_stride) -> int:
 def _valid_pose(path, pose) -> bool:
     """False (with a log line) for ScanNet's invalid poses: any non-finite entry."""
     if not np.all(np.isfinite(pose)):
-        log.info("%s: invalid pose (non-finite entries); frame skipped", path)
+        log.debug("%s: invalid pose (non-finite entries); frame skipped", path)
         return False
     return True
 
@@ -233,6 +233,11 @@ class ScanNetRawReader:
         self.label_map_file = Path(label_map_file) if label_map_file else self.root / LABEL_MAP_FILE
         self.frames_root = Path(frames_root) if frames_root else None
         self._label_map = None
+
+    def has_frames(self, scene_ids) -> bool:
+        """True when frames are read (``options()["load_frames"]``: asked for, and the
+        layout holds posed images)."""
+        return bool(self.options()["load_frames"]) and bool(list(scene_ids))
 
     def options(self) -> dict:
         """The settings that shape the scenes (for resume checks and summaries)."""
@@ -449,6 +454,11 @@ class ScanNetToolkitReader:
         self.image_size = check_image_size(image_size)
         self._infos = None
 
+    def has_frames(self, scene_ids) -> bool:
+        """True when frames are read (``options()["load_frames"]``: asked for, and the
+        layout holds posed images)."""
+        return bool(self.options()["load_frames"]) and bool(list(scene_ids))
+
     def options(self) -> dict:
         return {"aligned": self.aligned, "frame_stride": self.frame_stride,
                 "load_frames": self.load_frames, "image_size": self.image_size}
@@ -625,3 +635,16 @@ def _info_scene(info, path) -> str:
         return str(info["point_cloud"]["lidar_idx"])
     except (KeyError, TypeError):
         raise CorruptFileError(f"{path}: an info entry lacks point_cloud.lidar_idx") from None
+
+
+# ------------------------------------------------------------------------- registry
+from logosp.data.registry import Dataset  # noqa: E402  (registry imports this module lazily)
+
+#: ScanNet v2 in the registry (:mod:`logosp.data.registry`).
+DATASET = Dataset(
+    name="scannet", title="ScanNet v2",
+    formats={"raw": ScanNetRawReader, "toolkit": ScanNetToolkitReader},
+    layouts={"raw": ("scans", "*/*_vh_clean_2.ply"),
+             "toolkit": ("*/vert.npy", "*_vert.npy", "scannet_instance_data")},
+    splits=("train", "val"), classes=SCANNET_CLASSES, frames=True, labels=True,
+    image_size=(952, 1274))

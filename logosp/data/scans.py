@@ -37,7 +37,7 @@ from typing import Optional
 import numpy as np
 
 from logosp.data.io import read_image, read_json, read_png_uint16
-from logosp.data.clouds import CLOUD_SUFFIXES, PointCloud, intensity_to_rgb, read_point_cloud
+from logosp.data.clouds import CLOUD_SUFFIXES, intensity_to_rgb, read_point_cloud
 from logosp.data.scene import Frame, Scene, check_pose
 from logosp.exceptions import CorruptFileError, InputError
 
@@ -185,6 +185,11 @@ class ScansReader:
     def class_names(self) -> tuple:
         """``class_0 ... class_{N-1}`` (empty without ``num_classes``)."""
         return tuple(f"class_{i}" for i in range(self.num_classes or 0))
+
+    def has_frames(self, scene_ids) -> bool:
+        """True when some of ``scene_ids`` has a ``DIR/<scan>/`` frame folder (and frames
+        are loaded)."""
+        return any(self.frames_dir(s) is not None for s in scene_ids)
 
     def options(self) -> dict:
         return {"num_classes": self.num_classes, "load_frames": self.load_frames,
@@ -357,3 +362,16 @@ class ScansReader:
     def __repr__(self) -> str:
         return f"ScansReader({str(self.root)!r}, num_classes={self.num_classes})"
 
+
+from logosp.data.registry import Dataset, Flag  # noqa: E402  (imported lazily by the registry)
+
+#: Your own scans in the registry (:mod:`logosp.data.registry`): the class count is the
+#: user's (``--classes N``); frames are fed at 476 x 644 (34 x 46 patches), the 4:3 aspect of
+#: RGB-D and phone cameras, at half ScanNet's cost per frame.
+DATASET = Dataset(
+    name="scans", title="your own scans", formats={"raw": ScansReader},
+    looked_for=f"<scan>{'|'.join(CLOUD_SUFFIXES)} point clouds",
+    splits=("all", "all"), classes=None, frames=True, labels=True, intensity=True,
+    image_size=(476, 644), source_points=True,
+    flags=(Flag("--frame-stride", "frame_stride", "use every Nth frame of each scan",
+                type=int, metavar="N"),))

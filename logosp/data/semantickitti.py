@@ -203,49 +203,15 @@ def _colour_from(frame, xyz: np.ndarray, rgb: np.ndarray) -> np.ndarray:
     return out
 
 
-class _CameraMixin:
-    """The optional image_2 camera shared by both layouts."""
-
-    def has_frames(self, scene_ids) -> bool:
-        """True when some of ``scene_ids`` has an ``image_2`` image (and frames are loaded)."""
-        if not self.load_frames:
-            return False
-        for sid in scene_ids:
-            seq, frame = _parse_id(sid)
-            if (self.root / "sequences" / seq / "image_2" / f"{frame}.png").is_file():
-                return True
-        return False
-
-    def _with_camera(self, sdir: Path, frame: str, xyz, rgb):
-        cam = _camera(sdir, frame, self.image_size) if self.load_frames else None
-        if cam is None:
-            return rgb, []
-        return _colour_from(cam, xyz, rgb), [cam]
-
-
-class SemanticKITTIReader(_CameraMixin):
-    """Read SemanticKITTI scans from the official ``velodyne``/``labels`` layout.
-
-    Parameters
-    ----------
-    root : str or PathLike
-        Folder holding ``sequences/``.
-    max_distance : float, optional
-        Label points farther than this (metres, from the sensor) ``-1``; default keep all.
-    load_frames : bool, default=True
-        Attach the ``image_2`` colour image (where the sequence has one) and colour the
-        points it sees.
-    image_size : (width, height), optional
-        Resize the images, scaling the intrinsics.
-
-    Notes
-    -----
-    Test sequences (11-21) have no ``labels/``: their scenes get ``labels=None``.
-    """
+class _SemanticKITTIBase:
+    """What both layouts share: the options, the scan listing, the optional image_2 camera
+    and the scene. A layout names where its scans lie in a sequence's folder."""
 
     dataset = "semantickitti"
-    format = "raw"
     splits = ("train", "val", "test", "all")
+    #: A sequence's scans: ``<sequence>/<_scan_dir>/<frame><_scan_suffix>``.
+    _scan_dir: str
+    _scan_suffix: str
 
     def __init__(self, root, *, max_distance=None, load_frames: bool = True, image_size=None):
         self.root = Path(root)
@@ -265,10 +231,59 @@ class SemanticKITTIReader(_CameraMixin):
     def scene_ids(self, split: str = "all") -> list:
         ids = []
         for seq in _split_sequences(split):
-            vdir = self.root / "sequences" / seq / "velodyne"
-            if vdir.is_dir():
-                ids += [f"{seq}_{p.stem}" for p in sorted(vdir.glob("*.bin"))]
+            sdir = self.root / "sequences" / seq / self._scan_dir
+            if sdir.is_dir():
+                ids += [f"{seq}_{p.name[:-len(self._scan_suffix)]}"
+                        for p in sorted(sdir.glob(f"*{self._scan_suffix}"))]
         return ids
+
+    def has_frames(self, scene_ids) -> bool:
+        """True when some of ``scene_ids`` has an ``image_2`` image (and frames are loaded)."""
+        if not self.load_frames:
+            return False
+        for sid in scene_ids:
+            seq, frame = _parse_id(sid)
+            if (self.root / "sequences" / seq / "image_2" / f"{frame}.png").is_file():
+                return True
+        return False
+
+    def _scene(self, scene_id: str, sdir: Path, frame: str, pts, rgb, labels) -> Scene:
+        """The scan (``pts``: x y z [remission ...]) as a Scene: labels beyond
+        ``max_distance`` ignored, coloured by the camera (its one frame) where there is one."""
+        if labels is not None and self.max_distance is not None:
+            # The distance in the file's own dtype, before the float32 cast of xyz.
+            labels[np.linalg.norm(pts[:, :3], axis=1) > self.max_distance] = -1
+        xyz = pts[:, :3].astype(np.float32, copy=False)
+        cam = _camera(sdir, frame, self.image_size) if self.load_frames else None
+        frames = []
+        if cam is not None:
+            rgb, frames = _colour_from(cam, xyz, rgb), [cam]
+        return Scene(name=scene_id, xyz=xyz, rgb=rgb, labels=labels, frames=frames,
+                     class_names=SEMANTICKITTI_CLASSES)
+
+
+class SemanticKITTIReader(_SemanticKITTIBase):
+    """Read SemanticKITTI scans from the official ``velodyne``/``labels`` layout.
+
+    Parameters
+    ----------
+    root : str or PathLike
+        Folder holding ``sequences/``.
+    max_distance : float, optional
+        Label points farther than this (metres, from the sensor) ``-1``; default keep all.
+    load_frames : bool, default=True
+        Attach the ``image_2`` colour image (where the sequence has one) and colour the
+        points it sees.
+    image_size : (width, height), optional
+        Resize the images, scaling the intrinsics.
+
+    Notes
+    -----
+    Test sequences (11-21) have no ``labels/``: their scenes get ``labels=None``.
+    """
+
+    format = "raw"
+    _scan_dir, _scan_suffix = "velodyne", ".bin"
 
     def read(self, scene_id: str) -> Scene:
         seq, frame = _parse_id(scene_id)
@@ -284,14 +299,10 @@ class SemanticKITTIReader(_CameraMixin):
             raw = read_binary(lpath, np.uint32, 1, expected_rows=pts.shape[0],
                               what="SemanticKITTI labels (uint32 per point)")
             labels = semantickitti_labels(raw, source=str(lpath))
-            if self.max_distance is not None:
-                labels[np.linalg.norm(pts[:, :3], axis=1) > self.max_distance] = -1
-        rgb, frames = self._with_camera(sdir, frame, pts[:, :3], _grey(pts[:, 3]))
-        return Scene(name=scene_id, xyz=pts[:, :3], rgb=rgb, labels=labels, frames=frames,
-                     class_names=SEMANTICKITTI_CLASSES)
+        return self._scene(scene_id, sdir, frame, pts, _grey(pts[:, 3]), labels)
 
 
-class SemanticKITTINpyReader(_CameraMixin):
+class SemanticKITTINpyReader(_SemanticKITTIBase):
     """Read SemanticKITTI scans exported as ``<frame>_points.npy`` + ``<frame>_labels.npy``
     (learning ids 0..19; 0 → -1, ``k`` → ``k - 1``).
 
@@ -303,32 +314,8 @@ class SemanticKITTINpyReader(_CameraMixin):
         As in :class:`SemanticKITTIReader`.
     """
 
-    dataset = "semantickitti"
     format = "npy"
-    splits = ("train", "val", "test", "all")
-
-    def __init__(self, root, *, max_distance=None, load_frames: bool = True, image_size=None):
-        self.root = Path(root)
-        if not (self.root / "sequences").is_dir():
-            raise InputError(f"root: {self.root} has no sequences/ folder")
-        if max_distance is not None and not max_distance > 0:
-            raise InputError(f"max_distance: expected a positive number or None, got {max_distance!r}")
-        self.max_distance = max_distance
-        self.load_frames = bool(load_frames)
-        self.image_size = check_image_size(image_size)
-
-    def options(self) -> dict:
-        return {"max_distance": self.max_distance, "load_frames": self.load_frames,
-                "image_size": self.image_size}
-
-    def scene_ids(self, split: str = "all") -> list:
-        ids = []
-        for seq in _split_sequences(split):
-            sdir = self.root / "sequences" / seq
-            if sdir.is_dir():
-                ids += [f"{seq}_{p.name[:-len('_points.npy')]}"
-                        for p in sorted(sdir.glob("*_points.npy"))]
-        return ids
+    _scan_dir, _scan_suffix = "", "_points.npy"
 
     def read(self, scene_id: str) -> Scene:
         seq, frame = _parse_id(scene_id)
@@ -350,9 +337,21 @@ class SemanticKITTINpyReader(_CameraMixin):
                 raise CorruptFileError(f"{lpath}: learning ids must lie in 0..19, got range "
                                        f"[{learn.min()}, {learn.max()}]")
             labels = learn.astype(np.int64) - 1
-            if self.max_distance is not None:
-                labels[np.linalg.norm(pts[:, :3], axis=1) > self.max_distance] = -1
-        xyz = pts[:, :3].astype(np.float32)
-        rgb, frames = self._with_camera(sdir, frame, xyz, rgb)
-        return Scene(name=scene_id, xyz=xyz, rgb=rgb, labels=labels, frames=frames,
-                     class_names=SEMANTICKITTI_CLASSES)
+        return self._scene(scene_id, sdir, frame, pts, rgb, labels)
+
+
+# ------------------------------------------------------------------------- registry
+from logosp.data.registry import Dataset  # noqa: E402  (registry imports this module lazily)
+
+#: SemanticKITTI in the registry (:mod:`logosp.data.registry`). Not in the paper: outdoor
+#: settings, RANSAC ground and Euclidean clusters (0.2 m) at 5 cm voxels; DINOv2 on the
+#: colour camera (image_2, 1241x376, fed at 1246x378) where present.
+DATASET = Dataset(
+    name="semantickitti", title="SemanticKITTI",
+    formats={"raw": SemanticKITTIReader, "npy": SemanticKITTINpyReader},
+    layouts={"raw": ("sequences/*/velodyne",),
+             "npy": ("sequences/*/*_points.npy",)},
+    splits=("train", "val"), classes=SEMANTICKITTI_CLASSES, frames=True, labels=True,
+    intensity=True, image_size=(378, 1246),
+    superpoints={"method": "ransac_euclidean", "voxel_size": 0.05,
+                 "distance_threshold": 0.2, "cluster_radius": 0.2})

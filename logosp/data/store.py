@@ -26,6 +26,8 @@ import json
 import os
 import re
 import shutil
+import stat
+import time
 import uuid
 from pathlib import Path
 from typing import Iterable, Optional
@@ -37,6 +39,7 @@ import pyarrow.parquet as pq
 from logosp.data.scene import Frame, Scene
 from logosp.exceptions import CorruptFileError, InputError, LogospError, WriteError
 from logosp.utils.atomic import atomic_path, atomic_write_text
+from logosp.utils.hashing import file_sha256
 
 __all__ = ["SceneStore", "STORE_FORMAT_VERSION"]
 
@@ -44,14 +47,17 @@ STORE_FORMAT_VERSION = 1
 _MARKER = "scene.json"
 _RESERVED = {"points", "frames", "scene"}
 _COMPRESSION = "zstd"
+_LOAD_ATTEMPTS = 8   # reads of a scene that concurrent writers keep replacing
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+def _replaced(dir_fd: int, path: Path) -> bool:
+    """Whether the folder open as ``dir_fd`` is no longer the one at ``path``."""
+    try:
+        now = os.stat(path)
+    except OSError:
+        return True
+    was = os.fstat(dir_fd)
+    return (now.st_dev, now.st_ino) != (was.st_dev, was.st_ino)
 
 
 def _canonical(meta) -> str:
@@ -77,16 +83,39 @@ def _write_table(path: Path, table: pa.Table) -> None:
                        write_statistics=False, store_schema=True)
 
 
-def _read_table(path: Path, expected_size: Optional[int] = None) -> pa.Table:
-    if not path.is_file():
-        raise CorruptFileError(f"{path}: missing shard (the scene is incomplete; rewrite it)")
-    if expected_size is not None and path.stat().st_size != expected_size:
-        raise CorruptFileError(f"{path}: size {path.stat().st_size} bytes, expected "
-                               f"{expected_size} (truncated or modified shard)")
+def _read_table(path: Path, expected_size: Optional[int] = None, *,
+                dir_fd: Optional[int] = None, sha256: Optional[str] = None) -> pa.Table:
+    """Read the Parquet shard at ``path`` through one open file: its size (and checksum)
+    are checked on, and Arrow reads from, that file, so a rename or unlink of the path
+    meanwhile cannot mix two files. With ``dir_fd`` (an open scene folder), ``path.name``
+    is opened in that folder, whatever the folder is called by now."""
+    def opener(_path, flags):
+        return os.open(path.name if dir_fd is not None else path, flags, dir_fd=dir_fd)
+
+    missing = f"{path}: missing shard (the scene is incomplete; rewrite it)"
     try:
-        return pq.read_table(path)
-    except (pa.ArrowException, OSError, ValueError) as exc:
-        raise CorruptFileError(f"{path}: cannot read Parquet shard ({_one_line(exc)})") from None
+        fh = open(path, "rb", opener=opener)  # noqa: SIM115 - closed by the `with` below
+    except (FileNotFoundError, NotADirectoryError, IsADirectoryError):
+        raise CorruptFileError(missing) from None
+    with fh:
+        st = os.fstat(fh.fileno())
+        if not stat.S_ISREG(st.st_mode):
+            raise CorruptFileError(missing)
+        if sha256 is not None:
+            h = hashlib.sha256()
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+            if h.hexdigest() != sha256:
+                raise CorruptFileError(f"{path}: checksum mismatch (corrupt or modified shard)")
+            fh.seek(0)
+        if expected_size is not None and st.st_size != expected_size:
+            raise CorruptFileError(f"{path}: size {st.st_size} bytes, expected "
+                                   f"{expected_size} (truncated or modified shard)")
+        try:
+            return pq.read_table(fh)
+        except (pa.ArrowException, OSError, ValueError) as exc:
+            raise CorruptFileError(f"{path}: cannot read Parquet shard "
+                                   f"({_one_line(exc)})") from None
 
 
 def _one_line(exc) -> str:
@@ -308,7 +337,7 @@ class SceneStore:
         files = {}
         for shard in ("points.parquet", "frames.parquet"):
             p = d / shard
-            files[shard] = {"size": p.stat().st_size, "sha256": _sha256(p)}
+            files[shard] = {"size": p.stat().st_size, "sha256": file_sha256(p)}
         marker = {"name": name, "n_points": old.get("n_points"), "n_frames": old.get("n_frames"),
                   "files": files, "format_version": STORE_FORMAT_VERSION}
         marker.update(fields)
@@ -322,7 +351,7 @@ class SceneStore:
         path = self._dir(name) / shard
         entry = marker["files"].get(shard)
         if entry is not None and self.verify == "sha256" and path.is_file():
-            if _sha256(path) != entry["sha256"]:
+            if file_sha256(path) != entry["sha256"]:
                 raise CorruptFileError(f"{path}: checksum mismatch (corrupt or modified shard)")
         return path
 
@@ -334,11 +363,67 @@ class SceneStore:
         return marker
 
     def load(self, name: str, *, frames: bool = True) -> Scene:
-        """Read scene ``name`` back; ``frames=False`` skips the (large) frame shard."""
-        marker = self.info(name)
+        """Read scene ``name`` back; ``frames=False`` skips the (large) frame shard.
+
+        The scene folder is opened once and the marker and every shard are read through
+        that open folder, so a concurrent :meth:`write` (which swaps in a new folder) gives
+        either the whole old version or, read again, the whole new one: never a mix.
+        """
+        d = self._dir(name)
+        for attempt in range(_LOAD_ATTEMPTS):
+            try:
+                dir_fd = os.open(d, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+            except (FileNotFoundError, NotADirectoryError):
+                # Between a writer's two renames the scene is briefly absent: wait for it
+                # while a write of it is in progress (a hidden sibling folder exists).
+                if attempt == _LOAD_ATTEMPTS - 1 or not self._being_written(name):
+                    raise CorruptFileError(f"{d}: scene {name!r} is not in the store") from None
+                time.sleep(0.002 * (attempt + 1))
+                continue
+            try:
+                return self._load_from(name, d, dir_fd, frames)
+            except CorruptFileError:
+                # A writer swapped (or deleted) the folder while it was read, and its old
+                # copy was being removed: read the folder now at this name instead.
+                if attempt == _LOAD_ATTEMPTS - 1 or not _replaced(dir_fd, d):
+                    raise
+            finally:
+                os.close(dir_fd)
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def _being_written(self, name: str) -> bool:
+        """Whether a hidden folder of a write of ``name`` (or of a killed one) exists."""
+        prefix = f".{name}."
+        try:
+            with os.scandir(self.path / "scenes") as it:
+                return any(e.name.startswith(prefix) and e.name.endswith(".tmp") for e in it)
+        except OSError:
+            return False
+
+    def _load_from(self, name: str, d: Path, dir_fd: int, frames: bool) -> Scene:
+        """:meth:`load` from the open scene folder ``dir_fd`` (found at ``d``)."""
+        try:
+            mfd = os.open(_MARKER, os.O_RDONLY | os.O_CLOEXEC, dir_fd=dir_fd)
+        except (FileNotFoundError, NotADirectoryError, IsADirectoryError):
+            raise CorruptFileError(f"{d}: scene {name!r} is not in the store") from None
+        with open(mfd, "rb") as fh:
+            if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
+                raise CorruptFileError(f"{d}: scene {name!r} is not in the store")
+            raw = fh.read()
+        try:
+            marker = json.loads(raw.decode())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise CorruptFileError(f"{d / _MARKER}: corrupt scene marker ({exc}); delete the "
+                                   "scene folder and rewrite it") from None
         size = lambda s: marker["files"][s]["size"] if self.verify != "none" else None  # noqa: E731
-        path = self._check(name, "points.parquet")
-        table = _read_table(path, size("points.parquet"))
+
+        def checksum(shard):
+            entry = marker["files"].get(shard)
+            return entry["sha256"] if entry is not None and self.verify == "sha256" else None
+
+        path = d / "points.parquet"
+        table = _read_table(path, size("points.parquet"), dir_fd=dir_fd,
+                            sha256=checksum("points.parquet"))
         if table.num_rows != marker["n_points"]:
             raise CorruptFileError(f"{path}: {table.num_rows} rows, marker says "
                                    f"{marker['n_points']}")
@@ -353,8 +438,9 @@ class SceneStore:
                    if "nx" in cols else None)
         frame_list = []
         if frames:
-            fpath = self._check(name, "frames.parquet")
-            ft = _read_table(fpath, size("frames.parquet")).to_pydict()
+            fpath = d / "frames.parquet"
+            ft = _read_table(fpath, size("frames.parquet"), dir_fd=dir_fd,
+                             sha256=checksum("frames.parquet")).to_pydict()
             try:
                 for i in range(len(ft["name"])):
                     h, w = ft["height"][i], ft["width"][i]

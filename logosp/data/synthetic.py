@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Optional
 
 import numpy as np
@@ -47,7 +48,7 @@ from logosp.utils.progress import progress
 from logosp.utils.random import check_random_state, derive_seed
 from logosp.utils.validation import check_int as _check_int
 
-__all__ = ["make_room", "make_dataset", "SCANNET_DEPTH_FOCAL"]
+__all__ = ["make_room", "make_dataset", "SyntheticReader", "SCANNET_DEPTH_FOCAL"]
 
 #: Focal length in pixels of ScanNet's depth camera at 640x480; the frames use it rescaled.
 SCANNET_DEPTH_FOCAL = 577.870605
@@ -349,6 +350,17 @@ def _shell(b: _Builder, lay: _Layout):
     return wall_mat
 
 
+def _on_wall(b, lay, name: str, width, depth, z0, z1, **where):
+    """An object of class ``name`` in a free spot on a wall (:meth:`_Layout.place_on_wall`,
+    drawing from ``b.rng``): ``(object, (x, y, yaw, wall, s))``, or None when no wall has
+    room."""
+    spot = lay.place_on_wall(b.rng, width, depth, z0, z1, **where)
+    if spot is None:
+        return None
+    x, y, yaw, _, _ = spot
+    return _Object(b, _CLS[name], x, y, yaw), spot
+
+
 def _door(b, lay):
     rng = b.rng
     w, h = rng.uniform(0.78, 1.0), rng.uniform(1.95, 2.12)
@@ -380,11 +392,10 @@ def _window(b, lay):
     w = rng.uniform(0.6, 1.8)
     z0 = rng.uniform(0.7, 1.05)
     h = min(rng.uniform(0.9, 1.5), lay.Lz - 0.25 - z0)
-    spot = lay.place_on_wall(rng, w + 0.1, 0.0, z0 - 0.08, z0 + h + 0.05)
-    if spot is None:
+    placed = _on_wall(b, lay, "window", w + 0.1, 0.0, z0 - 0.08, z0 + h + 0.05)
+    if placed is None:
         return
-    x, y, yaw, _, _ = spot
-    o = _Object(b, _CLS["window"], x, y, yaw)
+    o, (x, y, yaw, _, _) = placed
     frame = b.surface("window_frame", 0.2)
     glass = b.material(_GLASS, b.colour("glass", 0.02), amp=rng.uniform(0.05, 0.15),
                        noise_freq=(0.5, 1.5))
@@ -406,11 +417,10 @@ def _picture(b, lay):
     rng = b.rng
     w, h = rng.uniform(0.3, 1.1), rng.uniform(0.3, 0.8)
     zc = rng.uniform(1.35, min(1.8, lay.Lz - 0.3 - h / 2))
-    spot = lay.place_on_wall(rng, w, 0.0, zc - h / 2, zc + h / 2)
-    if spot is None:
+    placed = _on_wall(b, lay, "picture", w, 0.0, zc - h / 2, zc + h / 2)
+    if placed is None:
         return
-    x, y, yaw, _, _ = spot
-    o = _Object(b, _CLS["picture"], x, y, yaw)
+    o, (x, y, yaw, _, _) = placed
     frame = b.surface("picture_frame", 0.4)
     colours = [np.clip(rng.uniform(0.05, 0.95, 3), 0, 1) for _ in range(3)]
     canvas = b.material(_CANVAS, colours[0], alt=colours[1], alt2=colours[2],
@@ -429,11 +439,10 @@ def _bed(b, lay):
     w = rng.uniform(0.9, 1.1) if rng.random() < 0.4 else rng.uniform(1.35, 1.85)   # single/double
     L = rng.uniform(1.95, 2.15)
     hb_h = rng.uniform(0.75, 1.25)
-    spot = lay.place_on_wall(rng, w + 0.06, L + 0.08, 0.0, hb_h, gap=0.02, front=0.4)
-    if spot is None:
+    placed = _on_wall(b, lay, "bed", w + 0.06, L + 0.08, 0.0, hb_h, gap=0.02, front=0.4)
+    if placed is None:
         return
-    x, y, yaw, _, _ = spot
-    o = _Object(b, _CLS["bed"], x, y, yaw)
+    o, (x, y, yaw, _, _) = placed
     frame = b.surface("bed_frame", 0.6)
     fh = rng.uniform(0.2, 0.35)
     y0 = -(L + 0.08) / 2                         # back of the bed, at the wall
@@ -462,11 +471,10 @@ def _sofa(b, lay):
     rng = b.rng
     w, d = rng.uniform(1.4, 2.4), rng.uniform(0.8, 1.0)
     bh = rng.uniform(0.72, 0.95)
-    spot = lay.place_on_wall(rng, w, d, 0.0, bh, gap=rng.uniform(0.03, 0.12), front=0.9)
-    if spot is None:
+    placed = _on_wall(b, lay, "sofa", w, d, 0.0, bh, gap=rng.uniform(0.03, 0.12), front=0.9)
+    if placed is None:
         return None
-    x, y, yaw, wall, s = spot
-    o = _Object(b, _CLS["sofa"], x, y, yaw)
+    o, (x, y, yaw, wall, s) = placed
     cover = b.fabric("sofa") if rng.random() < 0.8 else b.plain("sofa")
     cushion = cover if rng.random() < 0.6 else b.fabric("sofa")
     aw, ah = rng.uniform(0.1, 0.25), rng.uniform(0.55, 0.7)
@@ -501,11 +509,10 @@ def _cabinet(b, lay):
     h = {"low": rng.uniform(0.5, 0.9), "tall": rng.uniform(1.6, 2.1),
          "drawers": rng.uniform(0.7, 1.2)}[style]
     h = min(h, lay.Lz - 0.2)
-    spot = lay.place_on_wall(rng, w, d, 0.0, h, gap=rng.uniform(0.02, 0.06), front=0.5)
-    if spot is None:
+    placed = _on_wall(b, lay, "cabinet", w, d, 0.0, h, gap=rng.uniform(0.02, 0.06), front=0.5)
+    if placed is None:
         return None
-    x, y, yaw, _, _ = spot
-    o = _Object(b, _CLS["cabinet"], x, y, yaw)
+    o, (x, y, yaw, _, _) = placed
     body = b.surface("cabinet", 0.5)
     panel = body if rng.random() < 0.6 else b.surface("cabinet", 0.5)
     metal = b.plain("metal")
@@ -537,11 +544,10 @@ def _bookshelf(b, lay):
     rng = b.rng
     w, d = rng.uniform(0.6, 1.2), rng.uniform(0.25, 0.4)
     h = min(rng.uniform(1.0, 2.1), lay.Lz - 0.2)
-    spot = lay.place_on_wall(rng, w, d, 0.0, h, gap=rng.uniform(0.02, 0.05), front=0.5)
-    if spot is None:
+    placed = _on_wall(b, lay, "bookshelf", w, d, 0.0, h, gap=rng.uniform(0.02, 0.05), front=0.5)
+    if placed is None:
         return None
-    x, y, yaw, _, _ = spot
-    o = _Object(b, _CLS["bookshelf"], x, y, yaw)
+    o, (x, y, yaw, _, _) = placed
     wood = b.surface("bookshelf", 0.7)
     t = rng.uniform(0.018, 0.03)
     o.box(wood, (-(w - t) / 2, 0, h / 2), (t, d, h))
@@ -1413,3 +1419,108 @@ def make_dataset(n_scenes: int = 20, seed: int = 0, *, n_points: int = 30000,
     return [make_room(derive_seed(seed, i), n_points=n_points, n_frames=n_frames,
                       image_size=image_size, name=f"room_{i:04d}")
             for i in progress(range(n_scenes), desc="synthetic rooms", disable=disable)]
+
+
+# --------------------------------------------------------------------------------------
+# The demo as a dataset (registry)
+# --------------------------------------------------------------------------------------
+
+def _image_size(text) -> tuple:
+    """``"HxW"`` (e.g. ``120x160``) or a pair of ints -> ``(H, W)``."""
+    if isinstance(text, str):
+        try:
+            h, w = (int(v) for v in text.lower().split("x"))
+        except ValueError:
+            raise InputError(f"image_size: expected HxW such as 120x160, got {text!r}") from None
+        return h, w
+    try:
+        h, w = (int(v) for v in text)
+    except (TypeError, ValueError):
+        raise InputError(f"image_size: expected (H, W) such as [120, 160], got {text!r}") from None
+    return h, w
+
+
+class SyntheticReader:
+    """The embedded demo's rooms as a dataset: ``room_0000 ...`` generated on read.
+
+    Room ``i`` is ``make_room(derive_seed(seed, i), name=f"room_{i:04d}", ...)`` (as
+    :func:`make_dataset`), so any task can generate any room alone.
+
+    Parameters
+    ----------
+    root : ignored
+        The rooms are generated; there is no dataset folder.
+    n_scenes : int, default=20
+        Training rooms (split ``train``: rooms ``0 .. n_scenes - 1``).
+    n_val : int, optional
+        Held-out rooms (split ``val``, the next ones); default ``max(2, n_scenes // 4)``.
+    seed : int, default=0
+    n_points, n_frames, image_size
+        As :func:`make_room` (``image_size`` as ``(H, W)`` or ``"HxW"``).
+    """
+
+    dataset = "demo"
+    format = "generated"
+    splits = ("train", "val", "all")
+
+    def __init__(self, root=None, *, n_scenes: int = 20, n_val: Optional[int] = None,
+                 seed: int = 0, n_points: int = 20000, n_frames: int = 6,
+                 image_size: tuple = (120, 160)):
+        self.root = None if root is None else Path(root)
+        self.n_scenes = _check_int("scenes", n_scenes, minimum=2)
+        self.n_val = max(2, self.n_scenes // 4) if n_val is None else _check_int(
+            "n_val", n_val, minimum=1)
+        self.seed = _check_int("seed", seed, minimum=0)
+        self.n_points = _check_int("n_points", n_points, minimum=100)
+        self.n_frames = _check_int("n_frames", n_frames, minimum=1)
+        self.image_size = _image_size(image_size)
+
+    def options(self) -> dict:
+        """What shapes the rooms (the room counts only choose which rooms there are)."""
+        return {"seed": self.seed, "n_points": self.n_points, "n_frames": self.n_frames,
+                "image_size": list(self.image_size)}
+
+    def scene_ids(self, split: str = "all") -> list:
+        ranges = {"train": range(self.n_scenes),
+                  "val": range(self.n_scenes, self.n_scenes + self.n_val),
+                  "all": range(self.n_scenes + self.n_val)}
+        if split not in ranges:
+            raise InputError(f"split: expected one of {self.splits} for the demo, got {split!r}")
+        return [f"room_{i:04d}" for i in ranges[split]]
+
+    def has_frames(self, scene_ids) -> bool:
+        return self.n_frames > 0 and bool(list(scene_ids))
+
+    def read(self, scene_id: str) -> Scene:
+        try:
+            index = int(scene_id.rsplit("_", 1)[1])
+        except (IndexError, ValueError):
+            raise InputError(f"scene {scene_id!r}: demo rooms are named room_NNNN") from None
+        return make_room(derive_seed(self.seed, index), n_points=self.n_points,
+                         n_frames=self.n_frames, image_size=self.image_size, name=scene_id)
+
+    def __repr__(self) -> str:
+        return f"SyntheticReader(n_scenes={self.n_scenes}, n_val={self.n_val}, seed={self.seed})"
+
+
+from logosp.data.registry import Dataset, Flag  # noqa: E402  (imported lazily by the registry)
+
+#: The embedded demo in the registry (:mod:`logosp.data.registry`). Purer superpoints on the
+#: small rendered rooms (benchmarks/README.md, "Demo preset"); DINOv2 (with --weights) reads
+#: the rendered frames at their own size.
+DATASET = Dataset(
+    name="demo", title="the embedded demo (procedural rooms)",
+    formats={"generated": SyntheticReader}, splits=("train", "val"), classes=DEMO_CLASSES,
+    frames=True, labels=True, needs_root=False, image_size=None,
+    superpoints={"seed_resolution": 8.0, "n_refine_iterations": 2, "color_importance": 3.0,
+                 "color_threshold": 20.0, "seed_components": True, "n_superpoints": None},
+    flags=(Flag("--scenes", "n_scenes", "number of training rooms (default 20)", type=int,
+                metavar="N"),
+           Flag("--val-scenes", "n_val", "held-out rooms (default scenes // 4, at least 2)",
+                type=int, metavar="N"),
+           Flag("--points", "n_points", "points per room (default 20000)", type=int,
+                metavar="N"),
+           Flag("--frames", "n_frames", "RGB-D frames per room (default 6)", type=int,
+                metavar="N"),
+           Flag("--image-size", "image_size", "rendered frame size (default 120x160)",
+                type=_image_size, metavar="HxW")))

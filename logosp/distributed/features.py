@@ -177,7 +177,7 @@ def extract_store_features(store, *, encoder: str = "dinov2", weights=None,
     arch : str or None, default="vits14"
         DINOv2 architecture; None takes it from the checkpoint.
     dataset : {"scannet", "s3dis", "nuscenes", "demo"}, optional
-        Supplies ``input_size``, ``border`` and ``depth_ratio`` (:data:`DATASET_SETTINGS`)
+        Supplies ``input_size``, ``border`` and ``depth_ratio`` (:func:`~logosp.features.extract.dataset_settings`)
         where they are not given.
     input_size : tuple of int (height, width), optional
     border : int, optional

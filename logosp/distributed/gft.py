@@ -19,11 +19,15 @@ import warnings
 
 import numpy as np
 from sklearn.base import BaseEstimator, ClusterMixin, TransformerMixin
-from sklearn.utils._param_validation import Interval, InvalidParameterError, StrOptions
 from sklearn.utils.validation import check_is_fitted
 
 from logosp.exceptions import ConfigError, InputError, LogospError
-from logosp.grouping import GrouperParameterError
+from logosp.grouping.gft import (
+    GrouperParameterError,
+    Interval,
+    Options,
+    validate_parameters,
+)
 from logosp.grouping.row_block import peak_rss_gib
 from logosp.utils import check_random_state
 
@@ -394,19 +398,20 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         "n_classes": [Interval(numbers.Integral, 1, None, closed="left")],
         "n_groups": [Interval(numbers.Integral, 1, None, closed="left")],
         "n_neighbors": [Interval(numbers.Integral, 1, None, closed="left")],
-        "gamma": [Interval(numbers.Real, 0, None, closed="neither"), StrOptions({"auto"})],
+        "gamma": [Interval(numbers.Real, 0, None, closed="neither"), Options({"auto"})],
         "n_patterns": [Interval(numbers.Integral, 1, None, closed="left"),
-                       StrOptions({"auto"})],
-        "pattern_weighting": [StrOptions({"auto", "mean", "amplitude"})],
-        "index": [StrOptions({"auto", "exact", "flat", "ivf"})],
+                       Options({"auto"})],
+        "pattern_weighting": [Options({"auto", "mean", "amplitude"})],
+        "index": [Options({"auto", "exact", "flat", "ivf"})],
         "reduce_dim": [None, Interval(numbers.Integral, 1, None, closed="left"),
-                       StrOptions({"auto"})],
-        "dtype": [StrOptions({"float64", "float32"})],
+                       Options({"auto"})],
+        "dtype": [Options({"float64", "float32"})],
         "n_init": [Interval(numbers.Integral, 1, None, closed="left")],
         "tol": [Interval(numbers.Real, 0, None, closed="left")],
-        "solver": [StrOptions({"chebyshev", "subspace"})],
+        "solver": [Options({"chebyshev", "subspace"})],
         "max_iter": [None, Interval(numbers.Integral, 1, None, closed="left")],
-        "random_state": ["random_state", np.random.Generator],
+        "random_state": [None, Interval(numbers.Integral, 0, 2**32 - 1, closed="both"),
+                         np.random.Generator],
         "verbose": ["verbose"],
         "num_workers": [Interval(numbers.Integral, 1, None, closed="left")],
         "num_cpus_per_worker": [Interval(numbers.Real, 0, None, closed="neither")],
@@ -458,10 +463,10 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         self.callback = callback
 
     def _validate(self):
-        try:
-            self._validate_params()
-        except InvalidParameterError as exc:
-            raise GrouperParameterError(str(exc)) from exc
+        # GFTGrouper's own checks and error type: both groupers reject a bad parameter
+        # alike (scikit-learn's wording, a ValueError and a TypeError)
+        validate_parameters(self._parameter_constraints, self.get_params(deep=False),
+                            type(self).__name__, GrouperParameterError)
         n_patterns = self.n_patterns  # "auto": resolved once the workers know S
         if n_patterns != "auto" and self.n_groups > n_patterns:
             raise GrouperParameterError(

@@ -21,7 +21,7 @@ from logosp.data.store import SceneStore
 from logosp.distributed.scenes import init_ray, map_scenes
 from logosp.exceptions import ConfigError, InputError
 
-__all__ = ["prepare_dataset", "prepare_scene"]
+__all__ = ["store_conflict", "prepare_dataset", "prepare_scene"]
 
 
 def _stats(scene, n_classes: int, skipped: bool) -> dict:
@@ -72,6 +72,19 @@ def _class_names(reader) -> tuple:
     return tuple(own) if own is not None else class_names(reader.dataset)
 
 
+def store_conflict(reader, store_path) -> tuple:
+    """``(old, new)``: the reader settings a store at ``store_path`` was prepared with, where
+    they differ from ``reader``'s (``old`` is None when they agree or there is no store yet),
+    and ``reader``'s. Writes nothing."""
+    record = {"dataset": reader.dataset, "format": reader.format,
+              "reader_options": _jsonable(reader.options())}
+    if not (Path(store_path) / "store.json").is_file():
+        return None, record
+    attrs = SceneStore(store_path, create=False).attrs
+    old = {k: attrs.get(k) for k in record if k in attrs}
+    return (old if old and old != {k: record[k] for k in old} else None), record
+
+
 def prepare_dataset(reader, store_path, *, split: str = "all", num_workers: int = 1,
                     use_ray: bool = True, overwrite: bool = False,
                     scene_ids: Optional[list] = None, address: Optional[str] = None) -> dict:
@@ -118,14 +131,11 @@ def prepare_dataset(reader, store_path, *, split: str = "all", num_workers: int 
         raise InputError(f"{reader.root}: split {split!r} has no {reader.dataset} scenes in the "
                          f"{reader.format} layout")
     names = _class_names(reader)
+    old, record = store_conflict(reader, store_path)
+    if old and not overwrite:
+        raise ConfigError(f"{store_path}: the store was prepared with {old}, not {record}; "
+                          "use another store folder, or rewrite it (--overwrite)")
     store = SceneStore(store_path)
-    attrs = store.attrs
-    record = {"dataset": reader.dataset, "format": reader.format,
-              "reader_options": _jsonable(reader.options())}
-    old = {k: attrs.get(k) for k in record if k in attrs}
-    if old and old != {k: record[k] for k in old} and not overwrite:
-        raise ConfigError(f"{store.path}: the store was prepared with {old}, not {record}; use "
-                          "another --out folder or --overwrite")
     store.set_attrs(class_names=list(names), **record)
     if use_ray:
         init_ray(address)

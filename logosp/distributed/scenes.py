@@ -15,7 +15,7 @@ from typing import Any, Callable, Iterable, Optional
 
 from logosp.utils.progress import progress
 
-__all__ = ["TaskResult", "init_ray", "map_scenes"]
+__all__ = ["task_device", "TaskResult", "init_ray", "map_scenes"]
 
 
 @dataclass
@@ -49,6 +49,21 @@ def init_ray(address: Optional[str] = None, num_cpus: Optional[int] = None) -> N
         ray.init(address=address, **kwargs)
     else:
         ray.init(num_cpus=num_cpus, **kwargs)
+
+
+def task_device(device: Optional[str] = "auto", *, use_ray: bool = True) -> str:
+    """``device`` with ``auto`` resolved where per-scene tasks will run: on the Ray cluster's
+    workers when ``use_ray`` (the driver may be a head node without a GPU: the cluster's GPU
+    count decides), else in this process (:func:`logosp.utils.device.resolve_device`)."""
+    from logosp.utils.device import resolve_device
+
+    cuda = None
+    if use_ray and str(device).strip().lower() == "auto":
+        import ray
+
+        init_ray()  # map_scenes connects the same way: this only connects earlier
+        cuda = ray.cluster_resources().get("GPU", 0) > 0
+    return resolve_device(device, cuda_available=cuda)
 
 
 def _call(fn, item):

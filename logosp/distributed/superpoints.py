@@ -15,7 +15,8 @@ import time
 from logosp.exceptions import InputError
 from logosp.utils.random import derive_seed
 
-__all__ = ["SUPERPOINTS_KEY", "build_superpoints", "superpoint_meta", "superpoints_for_scene"]
+__all__ = ["SUPERPOINTS_KEY", "build_superpoints", "settings_meta", "superpoint_meta",
+           "superpoints_for_scene"]
 
 SUPERPOINTS_KEY = "superpoints"
 _META_VERSION = 1
@@ -68,17 +69,40 @@ def superpoints_for_scene(name: str, *, store_path: str, meta: dict, overwrite: 
     return out
 
 
-def build_superpoints(store, *, method: str = "vccs_region_growing", voxel_size: float = 0.05,
-                      params: dict | None = None, min_points: int = 10, seed: int = 0,
-                      names=None, num_workers: int = 1, use_ray: bool = True,
-                      overwrite: bool = False) -> list:
+def settings_meta(settings=None, seed: int = 0) -> dict:
+    """:func:`superpoint_meta` of a config's ``superpoints`` section.
+
+    Parameters
+    ----------
+    settings : SuperpointConfig or mapping, optional
+        The section (:class:`~logosp.config.SuperpointConfig`), or what its ``params()``
+        returns (``method``, ``voxel_size``, ``min_points`` and the method's parameters).
+        Default: ``SuperpointConfig()``.
+    seed : int, default=0
+    """
+    if settings is None:
+        from logosp.config import SuperpointConfig
+
+        settings = SuperpointConfig()
+    sp = dict(settings.params() if hasattr(settings, "params") else settings)
+    try:
+        method, voxel, min_points = sp.pop("method"), sp.pop("voxel_size"), sp.pop("min_points")
+    except KeyError as exc:
+        raise InputError(f"superpoint settings: {exc.args[0]!r} missing (expected method, "
+                         "voxel_size, min_points and the method's parameters)") from None
+    return superpoint_meta(method, voxel, sp, min_points, seed)
+
+
+def build_superpoints(store, settings=None, *, seed: int = 0, names=None, num_workers: int = 1,
+                      use_ray: bool = True, overwrite: bool = False) -> list:
     """Superpoints for the scenes of ``store``, as Ray tasks (``num_workers`` in flight).
 
     Parameters
     ----------
     store : SceneStore or path
-    method, voxel_size, params, min_points
-        As :func:`logosp.superpoints.compute` (``params`` are the method's keyword arguments).
+    settings : SuperpointConfig or mapping, optional
+        The config's ``superpoints`` section (:func:`settings_meta`); default
+        ``SuperpointConfig()``.
     seed : int, default=0
         Dataset seed; scene ``s`` uses ``derive_seed(seed, s)``.
     names : list of str, optional
@@ -100,7 +124,7 @@ def build_superpoints(store, *, method: str = "vccs_region_growing", voxel_size:
 
     if not isinstance(store, SceneStore):
         store = SceneStore(store, create=False)
-    meta = superpoint_meta(method, voxel_size, params, min_points, seed)
+    meta = settings_meta(settings, seed)
     names = store.names() if names is None else list(names)
     missing = [n for n in names if not store.has(n)]
     if missing:

@@ -103,17 +103,13 @@ def fit(spec: TrainSpec, *, num_workers: int = 0, resume: bool = False, use_gpu:
 
     Parameters
     ----------
-    spec : TrainSpec
+    spec, resume, log, show_progress
+        As :func:`logosp.training.driver.fit`.
     num_workers : int, default=0
         >= 1: each phase on a Ray Train worker group of this size, pseudo-labels as a Ray
         task. 0 runs in this process without Ray (:func:`logosp.training.driver.fit`; kept
         so that existing callers keep working).
-    resume : bool, default=False
-        Continue from ``run_dir``'s checkpoint. Without it an existing checkpoint is an error
-        (a run is never silently overwritten or mixed).
     use_gpu : bool, default=False
-    log : callable, default=print
-    show_progress : bool, default=True
     max_failures : int, default=3
         Ray Train restarts of a phase whose worker died (``FailureConfig``); each restart
         resumes from the last epoch checkpoint. The pseudo-label task is retried as often.
@@ -123,8 +119,7 @@ def fit(spec: TrainSpec, *, num_workers: int = 0, resume: bool = False, use_gpu:
     Returns
     -------
     dict
-        ``pseudo_labels``: the info of every round (grouping, metrics on the training split),
-        ``seconds`` per phase.
+        What :func:`logosp.training.driver.fit` returns.
     """
     if num_workers < 1:
         return driver.fit(spec, resume=resume, log=log, show_progress=show_progress,

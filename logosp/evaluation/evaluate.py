@@ -6,7 +6,7 @@ split at once (one matching for the split, as the paper evaluates).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -20,24 +20,28 @@ __all__ = ["evaluate_store"]
 
 def evaluate_store(model, centroids, store, names: Sequence[str] | None = None, *, cfg,
                    class_names: Sequence[str] | None = None, matching: dict | None = None,
-                   show_progress: bool = True) -> dict:
+                   show_progress: bool = True, allow_unlabelled: bool = False,
+                   predictions: Callable[[str], np.ndarray] | None = None) -> dict:
     """Hungarian-matched OA / mAcc / mIoU of ``model`` with ``centroids`` over a split.
 
     Parameters
     ----------
-    model : torch.nn.Module
+    model, store, names, cfg
+        As :func:`~logosp.evaluation.predict_store`: ``names`` are the scenes to evaluate.
     centroids : ndarray of shape (n_clusters, n_features)
-    store : SceneStore
-    names : sequence of str, optional
-        Scenes to evaluate (default: all of the store).
-    cfg : Config
-        Gives ``network.voxel_size`` and ``network.input``.
     class_names : sequence of str, optional
         The evaluated dataset's classes (their count is the number of evaluated classes).
         Default: ``n_clusters`` unnamed classes.
     matching : dict, optional
         A fixed ``{cluster: class}`` instead of matching on this split.
     show_progress : bool, default=True
+    predictions : callable, optional
+        ``predictions(name)`` -> the scene's cluster ids, shape (n_points,), int: labels
+        already predicted by ``model`` (e.g. the store's ``prediction`` arrays), used instead
+        of predicting again.
+    allow_unlabelled : bool, default=False
+        When no scene has labels, return ``{"n_scenes": 0, "n_skipped", "skipped"}`` with
+        every metric None instead of raising (a job on scans of your own without labels).
 
     Returns
     -------
@@ -61,11 +65,19 @@ def evaluate_store(model, centroids, store, names: Sequence[str] | None = None, 
         if gt.size and gt.max() >= n_classes:
             raise InputError(f"{store.path}: scene {n!r} has class id {int(gt.max())} but "
                              f"{n_classes} classes are evaluated; give the store's class_names")
-        pred = predict_labels(model, s.xyz, s.rgb, c, voxel_size=voxel, input_mode=mode)
+        pred = (predict_labels(model, s.xyz, s.rgb, c, voxel_size=voxel, input_mode=mode)
+                if predictions is None else np.asarray(predictions(n)))
+        if pred.shape != gt.shape:
+            raise InputError(f"{store.path}: scene {n!r} has {gt.shape[0]} points but its "
+                             f"prediction {pred.shape[0]} labels")
         # int32 halves the memory of a large split; ids are small.
         preds.append(pred.astype(np.int32))
         gts.append(gt.astype(np.int32))
         used.append(n)
+    if not used and allow_unlabelled:
+        return {"OA": None, "mAcc": None, "mIoU": None, "per_class_iou": None,
+                "per_class_acc": None, "matching": None, "n_scenes": 0,
+                "n_skipped": len(skipped), "skipped": skipped}
     if not used:
         raise InputError(f"{store.path}: none of the {len(names)} scenes has labels; nothing "
                          "to evaluate (use `logosp predict` for unlabelled scenes)")

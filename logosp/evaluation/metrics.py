@@ -15,6 +15,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from logosp.exceptions import InputError
+from logosp.utils.validation import integer_ids
 
 __all__ = ["confusion_matrix", "hungarian_match", "segmentation_metrics"]
 
@@ -25,12 +26,7 @@ def _check_labels(name: str, a) -> np.ndarray:
         arr = arr.reshape(-1) if arr.ndim == 2 and 1 in arr.shape else arr
     if arr.ndim != 1:
         raise InputError(f"{name}: expected a 1-D array of ids, got shape {np.shape(a)}")
-    if arr.dtype.kind not in "iu":
-        if arr.dtype.kind == "f" and np.all(np.isfinite(arr)) and np.all(arr == np.round(arr)):
-            arr = arr.astype(np.int64)
-        else:
-            raise InputError(f"{name}: expected integer ids, got dtype {arr.dtype}")
-    return arr.astype(np.int64, copy=False)
+    return integer_ids(name, arr)
 
 
 def confusion_matrix(pred, gt, n_pred: int, n_classes: int, ignore_index: int = -1) -> np.ndarray:

@@ -20,6 +20,7 @@ from logosp.exceptions import CorruptFileError, InputError, LogospError
 from logosp.models.checkpoint import load_checkpoint
 from logosp.models.network import make_network, point_features
 from logosp.utils.atomic import atomic_path
+from logosp.utils.hashing import file_sha256
 from logosp.utils.progress import progress
 
 __all__ = ["checkpoint_digest", "load_trained", "predict_labels", "predict_store"]
@@ -33,11 +34,7 @@ def checkpoint_digest(path) -> str:
     path = Path(path)
     if not path.is_file():
         raise CorruptFileError(f"{path}: checkpoint not found")
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:16]
+    return file_sha256(path)[:16]
 
 
 def _resolve_device(device) -> torch.device:
@@ -72,7 +69,7 @@ def load_trained(checkpoint_path, *, require_centroids: bool = True, device="cpu
     Parameters
     ----------
     checkpoint_path : str or PathLike
-        A ``checkpoint.pt`` written by :func:`logosp.training.checkpoint.save_checkpoint`.
+        A ``checkpoint.pt`` written by :func:`logosp.models.checkpoint.save_checkpoint`.
     require_centroids : bool, default=True
         Refuse a distillation-phase checkpoint (it has no class centroids). False returns
         ``centroids=None`` for it: the caller brings its own (e.g.

@@ -27,7 +27,6 @@ Each loader reproduces the code its checkpoint came with unless ``interpolation`
 
 from __future__ import annotations
 
-import hashlib
 import json
 import re
 from dataclasses import dataclass, replace
@@ -40,6 +39,7 @@ from torch import nn
 
 from logosp.exceptions import CorruptFileError, InputError, LogospError
 from logosp.features.encoders import PixelEncoder, to_image_tensor
+from logosp.utils.hashing import file_sha256
 
 __all__ = [
     "ARCHS",
@@ -486,14 +486,6 @@ def _hub_file(name: str) -> Path:
     return Path(torch.hub.get_dir()) / "checkpoints" / f"dinov2_{name}_pretrain.pth"
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 22), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _read_state_dict(path: Path) -> dict:
     try:
         if path.suffix == ".safetensors":
@@ -779,7 +771,7 @@ def load_dinov2(path=None, arch: str | ViTConfig | None = "vits14", *,
         cfg = replace(cfg, interpolation=interpolation)
     model = DINOv2ViT(cfg)
     _load_strict(model, sd, file)
-    model.source = {"path": str(file), "format": fmt, "sha256": _sha256(file),
+    model.source = {"path": str(file), "format": fmt, "sha256": file_sha256(file),
                     "arch": cfg.name, "interpolation": cfg.interpolation}
     model.eval().requires_grad_(False)
     if device is not None:

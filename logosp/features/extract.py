@@ -9,7 +9,7 @@ frames of 384 x 68 x 91 floats).
 
 Dataset settings (paper Sec. 4 and the authors' ``project_*.py``) are the ``projection``
 section of each dataset's ``-paper`` preset (:mod:`logosp.config`, the one source);
-:data:`DATASET_SETTINGS` is a view of them:
+:func:`dataset_settings` reads them:
 
 ========  ==================  ======  ==========  ==========================================
 dataset   network input       border  depth test  frames
@@ -43,20 +43,8 @@ from logosp.utils.validation import check_int
 
 _MODES = ("bilinear", "nearest", "bicubic")
 
-__all__ = ["DATASET_SETTINGS", "ENCODERS", "SceneFeatures", "check_settings", "dataset_settings",
+__all__ = ["ENCODERS", "SceneFeatures", "check_settings", "dataset_settings",
            "encoder_settings", "extract_scene_features", "make_encoder", "projection_settings"]
-
-
-def _preset_settings(name: str) -> dict:
-    p = get_preset(name).projection
-    return {"input_size": p.input_size, "border": p.border, "depth_ratio": p.depth_ratio}
-
-
-#: Per-dataset settings read from the ``<dataset>-paper`` presets: ``input_size`` (height,
-#: width) for the encoder (None: each frame's own size), the rest keyword arguments of
-#: :func:`extract_scene_features`.
-DATASET_SETTINGS = {ds: _preset_settings(f"{ds}-paper")
-                    for ds in ("scannet", "s3dis", "nuscenes", "demo", "scans")}
 
 
 def projection_settings(cfg) -> dict:
@@ -70,18 +58,24 @@ def projection_settings(cfg) -> dict:
 
 
 def dataset_settings(dataset: str) -> dict:
-    """A copy of :data:`DATASET_SETTINGS` ``[dataset]`` (the preset's projection settings).
+    """The projection settings of a registered dataset's ``<dataset>-paper`` preset:
+    ``input_size`` (height, width) for the encoder (None: each frame's own size; the image
+    size the dataset declares in :mod:`logosp.data.registry`), ``border`` and
+    ``depth_ratio`` (keyword arguments of :func:`extract_scene_features`).
 
     Raises
     ------
     InputError
         For an unknown dataset; the message lists the known ones.
     """
+    from logosp.data.registry import dataset_names
+
     key = str(dataset).lower()
-    if key not in DATASET_SETTINGS:
+    if key not in dataset_names():
         raise InputError(f"dataset: no feature settings for {dataset!r}; expected one of "
-                         f"{sorted(DATASET_SETTINGS)}")
-    return dict(DATASET_SETTINGS[key])
+                         f"{dataset_names()}")
+    p = get_preset(f"{key}-paper").projection
+    return {"input_size": p.input_size, "border": p.border, "depth_ratio": p.depth_ratio}
 
 
 @dataclass(eq=False)
@@ -248,7 +242,7 @@ def make_encoder(encoder: str = "dinov2", *, weights=None, arch="vits14", input_
     arch : str or None, default="vits14"
         DINOv2 architecture; None reads it from the checkpoint.
     input_size : tuple of int (height, width), optional
-        DINOv2 network input (:data:`DATASET_SETTINGS`).
+        DINOv2 network input (:func:`dataset_settings`).
     device : str or torch.device, optional
     half : bool, default=False
         DINOv2 in float16 autocast on CUDA.

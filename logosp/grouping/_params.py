@@ -96,7 +96,9 @@ def _describe(constraint) -> str:
     if constraint is callable:
         return "a callable"
     if isinstance(constraint, type):
-        return f"an instance of '{constraint.__module__}.{constraint.__qualname__}'"
+        # scikit-learn's naming: builtins bare ('str'), others qualified
+        module = "" if constraint.__module__ == "builtins" else f"{constraint.__module__}."
+        return f"an instance of '{module}{constraint.__qualname__}'"
     return str(constraint)
 
 

@@ -43,13 +43,14 @@ import logging
 import math
 import time
 import warnings
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from logosp.exceptions import ConvergenceWarning, InputError
 from logosp.grouping.block_eigen import (block_canonical_sign, chebyshev_eigenpairs,
                                          filtered_lanczos_eigenpairs)
-from logosp.grouping.gft import auto_n_patterns
+from logosp.grouping.gft import auto_n_patterns, describe_components, unit_centroids
 from logosp.grouping.kmeans import kmeans
 from logosp.utils import derive_seed
 
@@ -161,6 +162,46 @@ _KNN_RUN_ROWS = 131072
 _PLACE_RUN_ROWS = 131072
 
 
+#: The ``stacklevel`` of a warning raised in :func:`fit_blocks` itself: the line of
+#: ``DistributedGFTGrouper.fit`` that runs an attempt (``fit_blocks`` <- ``_fit_once`` <-
+#: ``fit``). Its stage functions, one frame deeper, add one to point at the same line.
+_CALLER_LEVEL = 3
+
+
+@dataclass
+class _Run:
+    """What the stages of one :func:`fit_blocks` call share.
+
+    Attributes
+    ----------
+    ex : executor
+        Over the row blocks.
+    callback : callable or None
+        ``callback(stage, info)`` of :func:`fit_blocks`.
+    timings : dict of str to float
+        Seconds per stage, summed over repeats.
+    info : dict
+        The result's entries the stages add (placement runs, block rows, kNN exchange
+        counts, graph statistics, eigensolver and Lloyd counts, per-block statistics),
+        in the order they are made.
+    """
+
+    ex: object
+    callback: object = None
+    timings: dict = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
+    _t: float = field(default_factory=time.perf_counter)
+
+    def stage(self, name: str, **extra) -> None:
+        """End stage ``name``: add its seconds to ``timings``, log them, call back."""
+        now = time.perf_counter()
+        self.timings[name] = self.timings.get(name, 0.0) + now - self._t
+        log.debug("DistributedGFT: %s %.2fs", name, now - self._t)
+        self._t = now
+        if self.callback is not None:
+            self.callback(name, extra)
+
+
 def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: int,
                n_neighbors: int, gamma: float, n_patterns, pattern_weighting: str,
                index: str = "auto", reduce_dim="auto", n_candidates: int | None = None,
@@ -215,26 +256,57 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
         products, residuals), ``blocks`` (per-block rows, peak RSS, bytes sent per stage),
         ``knn_method``.
     """
-    W = ex.n_blocks
-    timings: dict[str, float] = {}
-    t = [time.perf_counter()]
-    info: dict = {}
-
-    def stage(name, **extra):
-        now = time.perf_counter()
-        timings[name] = timings.get(name, 0.0) + now - t[0]
-        log.info("DistributedGFT: %s %.2fs", name, now - t[0])
-        t[0] = now
-        if callback is not None:
-            callback(name, extra)
-
+    run = _Run(ex, callback)
     if solver not in ("chebyshev", "subspace"):  # before any stage's work
         raise InputError(f"solver: expected 'chebyshev' or 'subspace', got {solver!r}")
-
-    # 1. load ---------------------------------------------------------------------------
-    loaded = ex.call_each("load", [(s, n_features) for s in sources])
-    S = int(sum(r for r, _ in loaded))
     d = int(n_features)
+    loaded, S, n_patterns = _load(run, sources, n_features, n_classes=n_classes,
+                                  n_neighbors=n_neighbors, n_groups=n_groups,
+                                  n_patterns=n_patterns)
+    method, reduce_dim, n_candidates = _knn_settings(
+        index, reduce_dim, n_candidates, S=S, d=d, n_neighbors=n_neighbors,
+        exact_max=exact_max)
+    centroids, cell_owner, sizes = _placement(run, loaded, S, d, method, reduce_dim,
+                                              random_state)
+    _knn(run, centroids, cell_owner, sizes, method=method, n_neighbors=n_neighbors,
+         n_candidates=n_candidates, nprobe=nprobe)
+    recall = _knn_recall(run, S, recall_sample, random_state) if recall_sample else None
+    n_comp, sums = _affinity(run, gamma, n_classes=n_classes, n_patterns=n_patterns)
+    n_solve, n_avail = _pair_counts(S, n_comp, n_patterns)
+    lam, einfo = _solve_pairs(run, n_solve, n_avail, solver=solver, tol=tol,
+                              max_iter=max_iter, random_state=random_state)
+    if n_comp > 1:
+        lam = _add_between_components(ex, lam, sums, n_comp, n_solve, n_patterns)
+    trivial_energy, fnorm2 = _trivial_stats(ex, sums, S)
+    _record_eigensolver(run, einfo)
+    P, e, captured = _pattern_features(run, fnorm2 - trivial_energy, n_groups=n_groups,
+                                       S=S, n_comp=n_comp)
+    groups = _group_patterns(run, P, e, n_groups=n_groups, n_init=n_init,
+                             random_state=random_state, pattern_weighting=pattern_weighting)
+    centers = _seed_centers(ex, S, n_classes=n_classes, n_init=n_init,
+                            random_state=random_state, kmeans_sample=kmeans_sample)
+    _lloyd(run, centers, S, kmeans_max_iter)
+    labels, graph_labels, centers_f = _label(run, n_classes, S)
+    return _result(run, labels=labels, graph_labels=graph_labels, centers=centers_f,
+                   eigenvalues=lam, groups=groups, n_patterns=int(e.size), captured=captured,
+                   n_comp=n_comp, recall=recall, method=method, S=S)
+
+
+def _load(run: _Run, sources: list, n_features: int, *, n_classes: int, n_neighbors: int,
+          n_groups: int, n_patterns) -> tuple[list, int, int]:
+    """Stage 1: every block reads its shards; the sizes checked against the parameters.
+
+    Returns
+    -------
+    loaded : list of (int, object)
+        Per block, the rows it read first (see :meth:`RowBlock.load`).
+    S : int
+        Rows in all.
+    n_patterns : int
+        ``"auto"`` resolved by :func:`~logosp.grouping.auto_n_patterns` now that S is known.
+    """
+    loaded = run.ex.call_each("load", [(s, n_features) for s in sources])
+    S = int(sum(r for r, _ in loaded))
     if S < n_classes:
         raise InputError(
             f"X: has {S} samples, fewer than n_classes={n_classes}; give at least "
@@ -248,9 +320,14 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
         raise InputError(
             f"n_patterns={n_patterns} exceeds the {S - 1} nontrivial patterns of a {S}-node "
             "graph; lower n_patterns")
-    stage("load")
+    run.stage("load")
+    return loaded, S, n_patterns
 
-    # 2. placement ----------------------------------------------------------------------
+
+def _knn_settings(index: str, reduce_dim, n_candidates, *, S: int, d: int,
+                  n_neighbors: int, exact_max: int) -> tuple[str, int | None, int]:
+    """The kNN search of :func:`~logosp.grouping.build_knn_index` for S rows of width d:
+    ``(method ("exact" or "ivf"), PCA width or None, candidates per row)``."""
     method = index
     if method == "auto":
         method = "exact" if S <= exact_max else "ivf"
@@ -262,57 +339,89 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
         reduce_dim = None
     if n_candidates is None:
         n_candidates = 3 * n_neighbors if reduce_dim is not None else n_neighbors
-    n_candidates = max(int(n_candidates), n_neighbors)
-    if reduce_dim is not None:
-        parts = ex.call("pca_stats")
-        mean, comps = _pca(sum(p[0] for p in parts), _sum([p[1] for p in parts]),
-                           _sum([p[2] for p in parts]), int(reduce_dim))
-        del parts
-    else:
-        mean = comps = None
-    ex.call("set_projection", mean, comps)
-    centroids = None
-    cell_owner = None
-    if method == "ivf" or W > 1:
-        import faiss
+    return method, reduce_dim, max(int(n_candidates), n_neighbors)
 
-        nlist = min(int(np.clip(round(2 * math.sqrt(S)), 16, 4096)), S)
-        if method != "ivf":  # cells only place rows: keep >= 40 training rows per cell
-            nlist = max(min(nlist, S // 40), min(W, S))
-        frac = min(1.0, 55.0 * nlist / S)
-        samp = ex.call("sample_search_rows", frac, derive_seed(random_state, "quantizer"))
-        ids = np.concatenate([s[0] for s in samp])
-        Zs = np.concatenate([s[1] for s in samp if s[1] is not None])
-        Zs = Zs[np.argsort(ids, kind="stable")]
-        del samp
-        if Zs.shape[0] < nlist:
-            nlist = max(1, Zs.shape[0])
-        quant = faiss.IndexFlatL2(Zs.shape[1])
-        ivf = faiss.IndexIVFFlat(quant, Zs.shape[1], nlist, faiss.METRIC_L2)
-        ivf.cp.seed = derive_seed(random_state, "cells") % (2**31 - 1)
-        ivf.train(np.ascontiguousarray(Zs))
-        centroids = quant.reconstruct_n(0, nlist)
-        del Zs, ivf, quant
+
+def _placement(run: _Run, loaded: list, S: int, d: int, method: str, reduce_dim,
+               random_state: int) -> tuple[np.ndarray | None, np.ndarray, list]:
+    """Stage 2: the search projection, the quantizer cells and every row moved to the block
+    owning its cell.
+
+    Returns
+    -------
+    centroids : ndarray of shape (n_cells, width), float32, or None
+        The cells (None: one block and exact search, no cells).
+    cell_owner : ndarray of shape (n_cells,) or (1,), int64
+        Block of each cell.
+    sizes : list of int
+        Rows per block after the move.
+    """
+    ex = run.ex
+    width = _set_projection(ex, d, reduce_dim)
+    if method == "ivf" or ex.n_blocks > 1:
+        centroids = _train_cells(ex, S, method, random_state)
         counts = _sum(ex.call("cell_counts", centroids))
-        cell_owner = balance_cells(centroids, counts, W,
+        cell_owner = balance_cells(centroids, counts, ex.n_blocks,
                                    random_state=derive_seed(random_state, "placement"))
     else:
-        ex.call("cell_counts", np.zeros((1, d if comps is None else comps.shape[1]),
-                                        np.float32))
-        cell_owner = np.zeros(1, dtype=np.int64)
+        ex.call("cell_counts", np.zeros((1, width), np.float32))
+        centroids, cell_owner = None, np.zeros(1, dtype=np.int64)
     # the row numbers first (each block allocates its rows once), then the rows in runs of
     # at most _PLACE_RUN_ROWS loaded rows per block (see RowBlock.place_send)
     sizes = ex.route("place_ids_send", (cell_owner,), "place_ids_recv", ())
     n_runs = max(1, math.ceil(max(r for r, _ in loaded) / _PLACE_RUN_ROWS))
     for b in range(n_runs):
         ex.route("place_send", ((b, n_runs),), "place_recv", ())
-    info["placement_runs"] = int(n_runs)
+    run.info["placement_runs"] = int(n_runs)
     offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
     ex.call("set_offsets", offsets)
-    info["block_rows"] = [int(s) for s in sizes]
-    stage("placement", block_rows=info["block_rows"])
+    run.info["block_rows"] = [int(s) for s in sizes]
+    run.stage("placement", block_rows=run.info["block_rows"])
+    return centroids, cell_owner, sizes
 
-    # 3. kNN ----------------------------------------------------------------------------
+
+def _set_projection(ex, d: int, reduce_dim) -> int:
+    """The blocks' search projection (PCA to ``reduce_dim`` from the summed d x d
+    statistics, or none); returns the searched width."""
+    if reduce_dim is None:
+        ex.call("set_projection", None, None)
+        return d
+    parts = ex.call("pca_stats")
+    mean, comps = _pca(sum(p[0] for p in parts), _sum([p[1] for p in parts]),
+                       _sum([p[2] for p in parts]), int(reduce_dim))
+    del parts
+    ex.call("set_projection", mean, comps)
+    return comps.shape[1]
+
+
+def _train_cells(ex, S: int, method: str, random_state: int) -> np.ndarray:
+    """The coarse quantizer's cells (``round(2 sqrt(S))``, clipped), trained by faiss on a
+    sample of the projected rows (<= 55 per cell); returns their centroids, float32."""
+    import faiss
+
+    nlist = min(int(np.clip(round(2 * math.sqrt(S)), 16, 4096)), S)
+    if method != "ivf":  # cells only place rows: keep >= 40 training rows per cell
+        nlist = max(min(nlist, S // 40), min(ex.n_blocks, S))
+    frac = min(1.0, 55.0 * nlist / S)
+    samp = ex.call("sample_search_rows", frac, derive_seed(random_state, "quantizer"))
+    ids = np.concatenate([s[0] for s in samp])
+    Zs = np.concatenate([s[1] for s in samp if s[1] is not None])
+    Zs = Zs[np.argsort(ids, kind="stable")]
+    del samp
+    if Zs.shape[0] < nlist:
+        nlist = max(1, Zs.shape[0])
+    quant = faiss.IndexFlatL2(Zs.shape[1])
+    ivf = faiss.IndexIVFFlat(quant, Zs.shape[1], nlist, faiss.METRIC_L2)
+    ivf.cp.seed = derive_seed(random_state, "cells") % (2**31 - 1)
+    ivf.train(np.ascontiguousarray(Zs))
+    return quant.reconstruct_n(0, nlist)
+
+
+def _knn(run: _Run, centroids, cell_owner: np.ndarray, sizes: list, *, method: str,
+         n_neighbors: int, n_candidates: int, nprobe: int) -> None:
+    """Stage 3: each block's index, then every row's search (in its own block and in those
+    owning the cells it probes), in runs of rows."""
+    ex = run.ex
     ex.call("knn_build", centroids, method, n_neighbors, n_candidates, nprobe, cell_owner)
     # queries in runs of at most _KNN_RUN_ROWS rows per block: the full-dimension query rows
     # sent for re-ranking, and the answers, stay bounded (all at once, the payloads were a
@@ -322,27 +431,46 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
     for b in range(n_runs):
         asked += sum(ex.route("knn_send", (False, None, (b, n_runs)), "knn_answer", (False,)))
         remote_rows += sum(ex.route("knn_reply", (), "knn_merge", ()))
-    info["knn_remote_queries"] = int(asked)
-    info["knn_rows_asked_elsewhere"] = int(remote_rows)
-    info["knn_runs"] = int(n_runs)
-    stage("knn")
-    recall = None
-    if recall_sample:
-        rows = ex.call("recall_rows", min(1.0, recall_sample / S),
-                       derive_seed(random_state, "recall"))
-        ex.route("knn_send", (True,), "knn_answer", (True,), send_each=[(r,) for r in rows])
-        hits = ex.route("knn_reply", (), "knn_merge", ())
-        total = sum(h[1] for h in hits)
-        recall = float(sum(h[0] for h in hits) / total) if total else 1.0
-        stage("knn_recall", recall=recall)
+    run.info["knn_remote_queries"] = int(asked)
+    run.info["knn_rows_asked_elsewhere"] = int(remote_rows)
+    run.info["knn_runs"] = int(n_runs)
+    run.stage("knn")
 
-    # 4. affinity and Laplacian -----------------------------------------------------------
+
+def _knn_recall(run: _Run, S: int, recall_sample: int, random_state: int) -> float:
+    """recall@k of the kNN lists against exact search over all blocks, on a hash-sampled
+    set of about ``recall_sample`` rows."""
+    ex = run.ex
+    rows = ex.call("recall_rows", min(1.0, recall_sample / S),
+                   derive_seed(random_state, "recall"))
+    ex.route("knn_send", (True,), "knn_answer", (True,), send_each=[(r,) for r in rows])
+    hits = ex.route("knn_reply", (), "knn_merge", ())
+    total = sum(h[1] for h in hits)
+    recall = float(sum(h[0] for h in hits) / total) if total else 1.0
+    run.stage("knn_recall", recall=recall)
+    return recall
+
+
+def _affinity(run: _Run, gamma: float, *, n_classes: int,
+              n_patterns: int) -> tuple[int, np.ndarray]:
+    """Stage 4: ``max(W, W^T)``, halos, degrees, ``M = D^{-1/2} W D^{-1/2}`` and the
+    connected components (reported as :func:`~logosp.grouping.gft.describe_components`
+    says: a warning only when they crowd out the classes or patterns asked for).
+
+    Returns
+    -------
+    n_components : int
+    sums : ndarray of shape (2, n_components), float64
+        Per component (:meth:`RowBlock.set_components`): row 0 the squared norm of its
+        null vector ``v = d^{1/2}`` (1 for isolated rows), row 1 its summed degrees.
+    """
+    ex = run.ex
     gstats = ex.route("graph_send", (float(gamma),), "graph_recv", ())
     nnz = sum(g["nnz"] for g in gstats)
     cut = sum(g["cut_nnz"] for g in gstats)
-    info["graph_nnz"] = int(nnz)
-    info["cut_edge_share"] = float(cut / nnz) if nnz else 0.0
-    info["halo_rows"] = [int(g["halo"]) for g in gstats]
+    run.info["graph_nnz"] = int(nnz)
+    run.info["cut_edge_share"] = float(cut / nnz) if nnz else 0.0
+    run.info["halo_rows"] = [int(g["halo"]) for g in gstats]
     ex.route("halo_request_send", (), "halo_request_recv", ())
     ex.call("degrees")
     ex.route("halo_send", ("inv_sqrt_d", "graph"), "normalize_recv", ())
@@ -352,96 +480,162 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
     sums = _sum(ex.call_each("set_components", [(m, n_comp) for m in mappings]))
     ex.call("set_null_space", np.sqrt(sums[0]))
     if n_comp > 1:
-        warnings.warn(
-            f"graph is not connected: {n_comp} components; the global constant pattern is "
-            f"removed and the {n_comp - 1} between-component patterns (frequency 0) are "
-            "kept as the lowest patterns (raise n_neighbors for a connected kNN graph)",
-            ConvergenceWarning, stacklevel=3)
-    stage("affinity", cut_edge_share=info["cut_edge_share"])
+        message, warn = describe_components(n_comp, n_classes, n_patterns)
+        if warn:
+            warnings.warn(message, ConvergenceWarning, stacklevel=_CALLER_LEVEL + 1)
+        else:
+            log.info("DistributedGFT: %s", message)
+    run.stage("affinity", cut_edge_share=run.info["cut_edge_share"])
+    return n_comp, sums
 
-    # 5. eigensolver --------------------------------------------------------------------
-    n_contrast = n_comp - 1
-    n_solve = n_patterns - n_contrast
+
+def _pair_counts(S: int, n_comp: int, n_patterns: int) -> tuple[int, int]:
+    """The spectrum's counts: ``(nontrivial pairs to solve for, nontrivial pairs the graph
+    has)``. The ``n_comp - 1`` between-component patterns count towards ``n_patterns``, so
+    the first may be <= 0 when they alone fill it."""
+    n_solve = n_patterns - (n_comp - 1)
     n_avail = S - n_comp
     if n_solve > n_avail:
         raise InputError(
             f"n: asked for {n_solve} nontrivial eigenpairs, the graph has {n_avail} "
             f"({S} nodes, {n_comp} components)")
-    if n_solve > 0:
-        seed = derive_seed(random_state, "eigensolver")
-        progress = None if callback is None else (
-            lambda it, res: callback("eigensolver_iteration", {"iteration": it,
-                                                               "residual": float(res.max())}))
-        mu = None
-        # (a graph of barely more rows than pairs is solved whole by the subspace iteration)
-        if solver == "chebyshev" and n_solve + 2 <= n_avail:
-            mu, einfo = filtered_lanczos_eigenpairs(ex, n_solve, n_avail=n_avail, tol=tol,
-                                                    max_iter=max_iter, seed=seed,
-                                                    callback=progress)
-            if mu is None:
-                warnings.warn(
-                    f"filtered Lanczos found no working cutoff in {einfo['attempts']} "
-                    "attempts; falling back to the Chebyshev subspace iteration",
-                    ConvergenceWarning, stacklevel=3)
-        if mu is None:
-            # (the Lanczos method's tol is relative, the subspace iteration's a residual
-            # norm: the fallback keeps its own default iterations)
-            mu, einfo = chebyshev_eigenpairs(
-                ex, n_solve, n_avail=n_avail, tol=tol, max_iter=None if solver ==
-                "chebyshev" else max_iter, seed=seed, callback=progress)
-            einfo["solver"] = "subspace"
-        else:
-            einfo["solver"] = "chebyshev"
-        lam = 1.0 - mu
-    else:
+    return n_solve, n_avail
+
+
+def _solve_pairs(run: _Run, n_solve: int, n_avail: int, *, solver: str, tol: float,
+                 max_iter: int | None, random_state: int) -> tuple[np.ndarray, dict]:
+    """Stage 5: the ``n_solve`` lowest nontrivial eigenpairs into the blocks' ``"U"``.
+
+    Returns
+    -------
+    eigenvalues : ndarray of shape (max(n_solve, 0),), float64
+        Laplacian eigenvalues ``1 - mu``, ascending.
+    info : dict
+        The eigensolver's iterations, products, residuals and ``solver`` (after any
+        fallback).
+    """
+    ex, callback = run.ex, run.callback
+    if n_solve <= 0:
         ex.call("random_block", "U", 0, 0)
-        lam, einfo = np.zeros(0), {"iterations": 0, "products": 0, "residuals": np.zeros(0),
-                                   "solver": solver}
-    if n_comp > 1:
-        a = np.sqrt(np.maximum(sums[1], 0.0))
-        if np.linalg.norm(a) == 0:
-            a = np.ones(n_comp)
-        a /= np.linalg.norm(a)
-        _, Q = np.linalg.eigh(np.eye(n_comp) - np.outer(a, a))
-        ex.call("between_components", "C", Q[:, 1:])
-        block_canonical_sign(ex, "C")
-        if n_solve < 0:
-            ex.call("transform", "C", np.eye(n_contrast)[:, :n_patterns])
-        ex.call("hstack", "U", "C", "U")
-        lam = np.concatenate([np.zeros(min(n_contrast, n_patterns)), lam])
+        return np.zeros(0), {"iterations": 0, "products": 0, "residuals": np.zeros(0),
+                             "solver": solver}
+    seed = derive_seed(random_state, "eigensolver")
+    progress = None if callback is None else (
+        lambda it, res: callback("eigensolver_iteration", {"iteration": it,
+                                                           "residual": float(res.max())}))
+    mu = None
+    # (a graph of barely more rows than pairs is solved whole by the subspace iteration)
+    if solver == "chebyshev" and n_solve + 2 <= n_avail:
+        mu, einfo = filtered_lanczos_eigenpairs(ex, n_solve, n_avail=n_avail, tol=tol,
+                                                max_iter=max_iter, seed=seed,
+                                                callback=progress)
+        if mu is None:
+            warnings.warn(
+                f"filtered Lanczos found no working cutoff in {einfo['attempts']} "
+                "attempts; falling back to the Chebyshev subspace iteration",
+                ConvergenceWarning, stacklevel=_CALLER_LEVEL + 1)
+    if mu is None:
+        # (the Lanczos method's tol is relative, the subspace iteration's a residual
+        # norm: the fallback keeps its own default iterations)
+        mu, einfo = chebyshev_eigenpairs(
+            ex, n_solve, n_avail=n_avail, tol=tol, max_iter=None if solver ==
+            "chebyshev" else max_iter, seed=seed, callback=progress)
+        einfo["solver"] = "subspace"
+    else:
+        einfo["solver"] = "chebyshev"
+    return 1.0 - mu, einfo
+
+
+def _add_between_components(ex, lam: np.ndarray, sums: np.ndarray, n_comp: int,
+                            n_solve: int, n_patterns: int) -> np.ndarray:
+    """The ``n_comp - 1`` between-component patterns (orthonormal combinations of the
+    component null vectors, orthogonal to the global constant one) put before ``"U"``
+    (as many as ``n_patterns`` leaves room for); returns the eigenvalues with their zeros
+    in front."""
+    n_contrast = n_comp - 1
+    a = np.sqrt(np.maximum(sums[1], 0.0))
+    if np.linalg.norm(a) == 0:
+        a = np.ones(n_comp)
+    a /= np.linalg.norm(a)
+    _, Q = np.linalg.eigh(np.eye(n_comp) - np.outer(a, a))
+    ex.call("between_components", "C", Q[:, 1:])
+    block_canonical_sign(ex, "C")
+    if n_solve < 0:
+        ex.call("transform", "C", np.eye(n_contrast)[:, :n_patterns])
+    ex.call("hstack", "U", "C", "U")
+    return np.concatenate([np.zeros(min(n_contrast, n_patterns)), lam])
+
+
+def _trivial_stats(ex, sums: np.ndarray, S: int) -> tuple[float, float]:
+    """``(energy ||g^T F||^2 of the removed global constant pattern g, ||F||_F^2)``."""
     g_parts = ex.call("trivial_stats")
     gF, colsum = _sum([g[0] for g in g_parts]), _sum([g[1] for g in g_parts])
     fnorm2 = float(sum(g[2] for g in g_parts))
     nd = math.sqrt(float(sums[1].sum()))
     gF = gF / nd if nd > 0 else colsum / math.sqrt(S)
-    trivial_energy = float(gF @ gF)
-    info["eigensolver"] = {k: (v.tolist() if isinstance(v, np.ndarray) else v)
-                           for k, v in einfo.items() if k != "residuals"}
-    info["eigensolver"]["max_residual"] = (float(np.max(einfo["residuals"]))
-                                           if len(einfo["residuals"]) else 0.0)
-    stage("eigensolver", **info["eigensolver"])
+    return float(gF @ gF), fnorm2
 
-    # 6. patterns -----------------------------------------------------------------------
-    P = _sum(ex.call("project_features", "U"))
+
+def _record_eigensolver(run: _Run, einfo: dict) -> None:
+    """The eigensolver's counts into ``info["eigensolver"]`` (residuals as their maximum),
+    and the end of stage 5."""
+    run.info["eigensolver"] = {k: (v.tolist() if isinstance(v, np.ndarray) else v)
+                               for k, v in einfo.items() if k != "residuals"}
+    run.info["eigensolver"]["max_residual"] = (float(np.max(einfo["residuals"]))
+                                               if len(einfo["residuals"]) else 0.0)
+    run.stage("eigensolver", **run.info["eigensolver"])
+
+
+def _pattern_features(run: _Run, total: float, *, n_groups: int, S: int,
+                      n_comp: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """Stage 6: the frequency features ``P = U^T F`` from the blocks' partial sums.
+
+    Parameters
+    ----------
+    total : float
+        Nontrivial energy ``||F||_F^2 - ||g^T F||^2``.
+
+    Returns
+    -------
+    P : ndarray of shape (n_patterns, n_features)
+    energies : ndarray of shape (n_patterns,), float64
+        ``||u_i^T F||^2`` per pattern.
+    captured : float
+        Share of ``total`` the patterns hold.
+    """
+    P = _sum(run.ex.call("project_features", "U"))
     e = np.einsum("ij,ij->i", P, P, dtype=np.float64)
-    total = fnorm2 - trivial_energy
     captured = float(e.sum() / total) if total > 0 else 1.0
     if e.size < n_groups:
         raise InputError(
             f"n_groups={n_groups} is larger than the {e.size} patterns available "
             f"({S} graph rows, {n_comp} components); lower n_groups")
-    stage("patterns")
+    run.stage("patterns")
+    return P, e, captured
+
+
+def _group_patterns(run: _Run, P: np.ndarray, e: np.ndarray, *, n_groups: int, n_init: int,
+                    random_state: int, pattern_weighting: str) -> np.ndarray:
+    """The pattern K-means (as GFTGrouper) and the group embedding ``V`` made in each
+    block (each group's patterns averaged, scaled by ``sqrt(e)`` for ``"amplitude"``);
+    returns the group of each pattern, int64 (n_patterns,)."""
     groups = np.unique(kmeans(P.astype(np.float32), n_groups, n_init=n_init,
                               random_state=random_state)[0], return_inverse=True)[1]
     groups = groups.astype(np.int64)
-    stage("kmeans_patterns")
+    run.stage("kmeans_patterns")
     counts = np.bincount(groups, minlength=n_groups).astype(np.float64)
     amp = np.sqrt(e) if pattern_weighting == "amplitude" else np.ones(e.size)
     G = np.zeros((e.size, counts.size))
     G[np.arange(e.size), groups] = amp / counts[groups]
-    ex.call("make_embedding", "U", G)
+    run.ex.call("make_embedding", "U", G)
+    return groups
 
-    # 7. K-means of the embedding rows ----------------------------------------------------
+
+def _seed_centers(ex, S: int, *, n_classes: int, n_init: int, random_state: int,
+                  kmeans_sample: int) -> np.ndarray:
+    """Stage 7a: scikit-learn K-means (k-means++, ``n_init`` restarts) on a hash-sampled
+    subset of about ``kmeans_sample`` embedding rows; returns the centres, float64
+    (n_classes, n_groups)."""
     samp = ex.call("sample_embedding", min(1.0, kmeans_sample / S),
                    derive_seed(random_state, "kmeans_sample"))
     ids = np.concatenate([s[0] for s in samp])
@@ -453,9 +647,15 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
         raise InputError(
             f"kmeans_sample={kmeans_sample}: the sample holds {Vs.shape[0]} rows, fewer than "
             f"n_classes={n_classes}; raise kmeans_sample")
-    centers = kmeans(Vs, n_classes, n_init=n_init, sample_weight=ws, random_state=random_state,
-                     max_fit_samples=None)[1].astype(np.float64)
-    del Vs, ws
+    return kmeans(Vs, n_classes, n_init=n_init, sample_weight=ws, random_state=random_state,
+                  max_fit_samples=None)[1].astype(np.float64)
+
+
+def _lloyd(run: _Run, centers: np.ndarray, S: int, kmeans_max_iter: int) -> None:
+    """Stage 7b: Lloyd iterations over all rows (per-block centroid partial sums) until no
+    label changes (after at least two) or ``kmeans_max_iter``; the blocks' K-means labels
+    then renumbered contiguously over the non-empty clusters."""
+    ex = run.ex
     lloyd = 0
     changed = S
     while lloyd < kmeans_max_iter:
@@ -471,36 +671,47 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
             break
     mapping = _contiguous_map(mass)
     ex.call("relabel", mapping)
-    info["lloyd_iterations"] = lloyd
-    info["lloyd_changed_last"] = int(changed)
-    stage("kmeans_embedding", lloyd_iterations=lloyd)
+    run.info["lloyd_iterations"] = lloyd
+    run.info["lloyd_changed_last"] = int(changed)
+    run.stage("kmeans_embedding", lloyd_iterations=lloyd)
 
-    # 8. labels -------------------------------------------------------------------------
+
+def _label(run: _Run, n_classes: int, S: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Stage 8: unit class centroids from per-block partial sums, then the cosine argmax in
+    each block.
+
+    Returns
+    -------
+    labels, graph_labels : ndarray of shape (S,), int64
+        Cosine-argmax classes, and the K-means classes they came from, in input row order.
+    centers : ndarray of shape (n_classes, n_features), float32
+        Unit centroids (zero for an empty class).
+    """
+    ex = run.ex
     parts = ex.call("class_sums", n_classes)
     csum = _sum([p[0] for p in parts])
     cmass = _sum([p[1] for p in parts])
-    empty = cmass <= 0
-    if empty.any():
-        warnings.warn(
-            f"{int(empty.sum())} of {n_classes} classes are empty after K-means; their "
-            "centroids are zero and never win the cosine argmax", ConvergenceWarning,
-            stacklevel=3)
-    norms = np.linalg.norm(csum, axis=1, keepdims=True)
-    centers_f = np.where(norms > 0, csum / np.where(norms > 0, norms, 1.0), 0.0).astype(
-        np.float32)
+    centers_f = unit_centroids(csum, cmass, stacklevel=_CALLER_LEVEL + 1)
     ex.call("assign", centers_f)
     labels = np.empty(S, dtype=np.int64)
     graph_labels = np.empty(S, dtype=np.int64)
     for orig, lab, km in ex.call("results"):
         labels[orig] = lab
         graph_labels[orig] = km
-    stage("label")
-    info["blocks"] = ex.call("stats")
-    return {"labels": labels, "graph_labels": graph_labels, "cluster_centers": centers_f,
-            "eigenvalues": np.asarray(lam, dtype=np.float64), "pattern_groups": groups,
-            "n_patterns": int(e.size), "captured_energy": captured,
-            "n_components": int(n_comp), "timings": timings, "knn_recall": recall,
-            "knn_method": method, "n_samples": S, **info}
+    run.stage("label")
+    return labels, graph_labels, centers_f
+
+
+def _result(run: _Run, *, labels, graph_labels, centers, eigenvalues, groups,
+            n_patterns: int, captured: float, n_comp: int, recall, method: str,
+            S: int) -> dict:
+    """The dict :func:`fit_blocks` returns, with the blocks' final statistics."""
+    run.info["blocks"] = run.ex.call("stats")
+    return {"labels": labels, "graph_labels": graph_labels, "cluster_centers": centers,
+            "eigenvalues": np.asarray(eigenvalues, dtype=np.float64), "pattern_groups": groups,
+            "n_patterns": n_patterns, "captured_energy": captured,
+            "n_components": int(n_comp), "timings": run.timings, "knn_recall": recall,
+            "knn_method": method, "n_samples": S, **run.info}
 
 
 def _join_components(n_local: list, pairs: list):

@@ -36,7 +36,8 @@
       residuals stay above ``tol``, with a :class:`~logosp.exceptions.ConvergenceWarning`.
   ``"eigh"``
       dense ``eigh``; also the documented fallback of the other two when the problem is small
-      (``n_nodes < 5 * (n + n_components)``), which warns.
+      (``n_nodes < 5 * (n + n_components)``), reported by one INFO log line (logger
+      ``logosp.grouping.eigensolvers``): an expected route, not a failure.
 
 Signs: every returned eigenvector is flipped so that its entry of largest absolute value is
 positive (the first such entry on ties), :func:`canonical_sign`; the grouping depends on signs.
@@ -44,8 +45,11 @@ positive (the first such entry on ties), :func:`canonical_sign`; the grouping de
 
 from __future__ import annotations
 
+import logging
 import os
 import warnings
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -60,9 +64,11 @@ from logosp.grouping.laplacian import (
 from logosp.utils import check_random_state
 
 __all__ = ["EigenResult", "canonical_sign", "dense_eigh", "laplacian_eigenpairs",
-           "spectrum_top_count"]
+           "require_pyamg", "spectrum_top_count"]
 
 _SOLVERS = ("arpack", "chebyshev", "lobpcg", "block_lanczos", "eigh")
+
+log = logging.getLogger(__name__)
 
 
 def canonical_sign(U: np.ndarray, *, rtol: float = 1e-6) -> np.ndarray:
@@ -233,15 +239,26 @@ def _arpack(M, Y, n, tol, max_iter, rng, dtype, X0=None):
 def _arpack_fallback(message, M, Y, n, tol, max_iter, rng, dtype, X0):
     """A solver's ConvergenceWarning (at the caller of :func:`laplacian_eigenpairs`), then
     ARPACK from ``X0``: ``(mu, U, operator applications)``."""
-    warnings.warn(message, ConvergenceWarning, stacklevel=3)
+    # (this <- a _solve_* branch <- laplacian_eigenpairs <- its caller)
+    warnings.warn(message, ConvergenceWarning, stacklevel=4)
     return _arpack(M, Y, n, tol, max_iter, rng, dtype, X0)
 
 
-def _amg_preconditioner(L):
+def require_pyamg():
+    """The ``pyamg`` module, or an :class:`~logosp.exceptions.InputError` saying how to get it.
+
+    pyamg is an optional extra (``logosp[amg]``): only ``preconditioner="amg"`` uses it.
+    """
     try:
-        from pyamg import smoothed_aggregation_solver
-    except ImportError as exc:  # pragma: no cover - pyamg is a declared dependency
-        raise ImportError("preconditioner='amg' needs pyamg: pip install pyamg") from exc
+        import pyamg
+    except ImportError:
+        raise InputError('preconditioner="amg" needs pyamg, an optional extra: '
+                         'pip install "logosp[amg]"') from None
+    return pyamg
+
+
+def _amg_preconditioner(L):
+    smoothed_aggregation_solver = require_pyamg().smoothed_aggregation_solver
     # As scikit-learn's spectral embedding: a tiny diagonal shift makes L positive definite
     # for the multigrid setup without changing the eigenvectors it helps to find.
     shifted = (L + 1e-5 * sp.eye(L.shape[0], format="csr")).tocsr()
@@ -526,6 +543,17 @@ def _sparse_kernel():
     ``A @ X``), or None for each if this scipy lacks them: they accumulate into a given
     array, so a Chebyshev step needs neither the product's temporary nor the passes that
     combine it with the previous vectors."""
+    # A private scipy module, kept for measured gains (benchmarks/README.md, issue 19):
+    # - csr_matvec, in the filter's in-place step ("2026-12-22: three memory-traffic cuts",
+    #   item 2, scratch timings on the stored 1M graph): a filter product went from 24.7 to
+    #   22.0 ms (median; the bare product is 18.6 ms) and the whole solve from 139.5 to
+    #   128.2 s (mean of four, ABBA order; an earlier pair gave 135.9 against 138.8 s),
+    #   against the step with temporaries it replaced;
+    # - csr_matvecs, in _graph_product's threaded block products ("2026-12-23", item 2):
+    #   writing in place removed the ~30 MB its temporaries added to the fit's peak.
+    # Both are guarded: with None (an absent kernel, or a scipy that moved it) every caller
+    # takes the public product (``out += B @ x``, ``out[...] = B @ X``), which
+    # tests/test_grouping_chebyshev.py checks gives the same results.
     try:
         from scipy.sparse import _sparsetools
 
@@ -936,8 +964,8 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
         Seeds the starting vectors.
     dtype : {np.float32, np.float64}, default=np.float64
     components : (int, ndarray of shape (n_nodes,)), optional
-        ``graph_components(A)`` when the caller has it already (it is not recomputed and no
-        disconnection warning is issued here).
+        ``graph_components(A)`` when the caller has it already (it is not recomputed and the
+        components are not reported here).
     init : array-like of shape (n_nodes, k), optional
         Warm start: approximate eigenvectors (e.g. a previous round's, carried over to these
         nodes with :func:`logosp.grouping.transfer_eigenvectors`). Block Lanczos starts from
@@ -966,8 +994,10 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
     Warns
     -----
     ConvergenceWarning
-        Graph not connected (components removed); small problem sent to dense ``eigh``;
-        LOBPCG short of ``tol`` (falls back to ARPACK); residuals large after solving.
+        Graph in more components than ``n`` (each constant vector is removed, but the
+        ``n`` pairs then describe at most ``n`` components; fewer components are an INFO
+        log line, as is a small problem sent to dense ``eigh``); LOBPCG, block Lanczos or
+        the filter short (falls back to ARPACK); residuals large after solving.
 
     Notes
     -----
@@ -985,105 +1015,200 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
         raise InputError(f"solver: expected one of {_SOLVERS}, got {solver!r}")
     if preconditioner not in (None, "amg"):
         raise InputError(f"preconditioner: expected None or 'amg', got {preconditioner!r}")
+    if preconditioner == "amg" and solver == "lobpcg":
+        require_pyamg()  # before the Laplacian is built, not after
     rng = check_random_state(random_state)
     dtype = np.dtype(dtype)
     N = A.shape[0]
-    if components is not None:
-        n_comp, comp = components
-    else:
-        n_comp, comp = graph_components(A)
-    if n_comp > 1 and components is None:
-        warnings.warn(
-            f"graph is not connected: {n_comp} components; their {n_comp} constant "
-            "eigenvectors are removed (raise n_neighbors for a connected kNN graph)",
-            ConvergenceWarning, stacklevel=2)
-    n_avail = N - n_comp
-    if n < 1 or n > n_avail:
-        raise InputError(
-            f"n: asked for {n} nontrivial eigenpairs, the graph has {n_avail} "
-            f"({N} nodes, {n_comp} components)"
-        )
+    n_comp, comp = _checked_components(A, n, components)
     M, sqrt_d = normalized_adjacency(A, dtype=dtype)
     Y = trivial_eigenvectors(sqrt_d, comp)
     used = solver
     if solver != "eigh" and (N < 5 * (n + n_comp) or n + n_comp >= N - 1):
-        warnings.warn(
-            f"small problem ({N} nodes for {n} eigenpairs): solved with dense eigh instead "
-            f"of {solver}", ConvergenceWarning, stacklevel=2)
+        # the documented route for a small graph, not a failure: nothing to act on
+        log.info("small problem (%d nodes for %d eigenpairs): solved with dense eigh "
+                 "instead of %s", N, n, solver)
         used = "eigh"
-    n_iter = 1
-    filter_info = res_done = None  # res_done: residuals a branch computed already
-    X0 = _init_block(init, N, Y)
+    # (the problem holds the only reference to M: the Chebyshev branch may drop it)
+    p = _Problem(A, M, Y, n, tol, max_iter, rng, dtype, _init_block(init, N, Y))
+    del M
     if used == "eigh":
-        mu, U = _dense_nontrivial(M, Y, n, dtype)
+        got = _Solved(*_dense_nontrivial(p.M, Y, n, dtype), 1, "eigh")
     elif used == "arpack":
-        mdtype = dtype if matvec_dtype is None else np.dtype(matvec_dtype)
-        if mdtype == np.float32 and dtype == np.float64:
-            mu, U, n_iter = _arpack(M.astype(np.float32), Y, n, tol, max_iter, rng,
-                                    np.float32, X0)
-            mu, U = _rayleigh_ritz(M, Y, U)
-        else:
-            mu, U, n_iter = _arpack(M, Y, n, tol, max_iter, rng, dtype, X0)
+        got = _solve_arpack(p, matvec_dtype)
     elif used == "chebyshev":
-        mdtype = np.float32 if matvec_dtype is None else np.dtype(matvec_dtype)
-        # The products in the graph's precision even under a float32 basis: float32
-        # products leave the dense bulk's vectors with M-residuals ~1e-2 at a million rows,
-        # whatever ARPACK's tol (benchmarks/README.md)
-        pdtype = dtype if matvec_dtype is None else mdtype
-        order = _locality_order(M)
-        if order is None:
-            mu, U, n_iter, info = _filtered_solve(M, Y, n, tol, max_iter, rng, X0, cutoff,
-                                                  dtype=mdtype, product_dtype=pdtype)
-        else:  # solved in the renumbered graph, results put back in node order
-            Mo = sp.csr_matrix(M)[order][:, order].tocsr()
-            M = None  # the node-order copy is remade only if the filter fails (memory peak)
-            mu, U, n_iter, info = _filtered_solve(
-                Mo, Y[order], n, tol, max_iter, rng, None if X0 is None else X0[order],
-                cutoff, dtype=mdtype, out_order=order, product_dtype=pdtype)
-            if info is not None:
-                res_done = _residuals(Mo, U, mu, out_order=order)
-            del Mo
-        if info is None:
-            if M is None:
-                M, _ = normalized_adjacency(A, dtype=dtype)
-            mu, U, more = _arpack_fallback(
-                f"chebyshev: every cutoff tried left fewer than {n} eigenvalues above it; "
-                "solved with ARPACK instead", M, Y, n, tol, max_iter, rng, dtype, X0)
-            n_iter += more
-            used = "arpack"
-        else:
-            U, filter_info = U.astype(dtype, copy=False), info
+        got = _solve_chebyshev(p, matvec_dtype, cutoff)
     elif used == "block_lanczos":
-        mdtype = np.float32 if matvec_dtype is None else np.dtype(matvec_dtype)
-        mu, U, n_iter, _, res = _block_lanczos(M, Y, n, tol, max_iter, rng, mdtype, X0=X0)
-        U = U.astype(dtype, copy=False)
-        if not np.all(res <= tol):
-            mu, U, more = _arpack_fallback(
-                f"block_lanczos did not reach tol={tol:g} in {n_iter} restarts (largest "
-                f"residual {res.max():.2e}, {int((res > tol).sum())} of {n} pairs); falling "
-                "back to ARPACK", M, Y, n, tol, max_iter, rng, dtype, U)
-            n_iter += more
-            used = "arpack"
+        got = _solve_block_lanczos(p, matvec_dtype)
     else:
-        L = normalized_laplacian(A, dtype=dtype) if sp.issparse(A) else sp.csr_matrix(
-            normalized_laplacian(A, dtype=dtype))
-        mu, U, n_iter = _lobpcg(L, Y, n, tol, 200 if max_iter is None else max_iter, rng,
-                                preconditioner, dtype, X0)
-        res = _residuals(M, U, mu)
-        if not np.all(res <= max(tol, 1e-8) * 10):
-            mu, U, more = _arpack_fallback(
-                f"lobpcg did not reach tol={tol:g} (largest residual {res.max():.2e}, "
-                f"{int((res > tol * 10).sum())} of {n} pairs); falling back to ARPACK",
-                M, Y, n, tol, max_iter, rng, dtype, X0)
-            n_iter += more
-            used = "arpack"
-    U = np.asarray(U)
+        got = _solve_lobpcg(p, preconditioner)
+    U = np.asarray(got.U)
     canonical_sign(U)  # in node order: ties go to the first node
-    res = _residuals(M, U, mu) if res_done is None else res_done
+    res = _residuals(p.M, U, got.mu) if got.residuals is None else got.residuals
     limit = max(1e-3, 100 * float(tol))
     if (res > limit).any():
         warnings.warn(
             f"{solver}: {int((res > limit).sum())} of {n} eigenpairs have residual "
             f"||Lu - lambda u|| above {limit:g} (max {res.max():.2e}); results may be inexact",
             ConvergenceWarning, stacklevel=2)
-    return EigenResult(1.0 - mu, U, n_comp, comp, used, res, Y, n_iter, filter_info)
+    return EigenResult(1.0 - got.mu, U, n_comp, comp, got.solver, res, Y, got.n_iter,
+                       got.filter)
+
+
+def _checked_components(A, n: int, components) -> tuple[int, np.ndarray]:
+    """``(n_components, labels)`` of ``A`` (``components`` when the caller has them),
+    checked to leave ``n`` nontrivial pairs.
+
+    Components found here are reported: an INFO line, or a
+    :class:`~logosp.exceptions.ConvergenceWarning` (at the caller of
+    :func:`laplacian_eigenpairs`) when they outnumber the ``n`` pairs asked for. Each
+    constant eigenvector is removed exactly whatever their number; but the eigenvectors of a
+    disconnected graph can each be taken inside one component, so ``n`` pairs then describe
+    at most ``n`` of them.
+    """
+    N = A.shape[0]
+    if components is not None:
+        n_comp, comp = components
+    else:
+        n_comp, comp = graph_components(A)
+        if n_comp > 1:
+            message = (f"graph is not connected: {n_comp} components; their {n_comp} "
+                       "constant eigenvectors are removed")
+            if n_comp > n:
+                warnings.warn(
+                    f"{message}; more components than the n={n} pairs asked for, which "
+                    "describe at most n of them (raise n_neighbors for a connected kNN "
+                    "graph)", ConvergenceWarning, stacklevel=3)
+            else:
+                log.info("%s", message)
+    n_avail = N - n_comp
+    if n < 1 or n > n_avail:
+        raise InputError(
+            f"n: asked for {n} nontrivial eigenpairs, the graph has {n_avail} "
+            f"({N} nodes, {n_comp} components)"
+        )
+    return n_comp, comp
+
+
+@dataclass
+class _Problem:
+    """The operands one :func:`laplacian_eigenpairs` call hands its solver branches.
+
+    Attributes
+    ----------
+    A : sparse matrix or ndarray of shape (N, N)
+        The affinity.
+    M : sparse matrix or ndarray of shape (N, N), or None
+        ``D^{-1/2} A D^{-1/2}`` in ``dtype``; None while the Chebyshev branch solves in a
+        renumbered copy (at a million rows a second graph was the solve's memory peak).
+    Y : ndarray of shape (N, n_components), float64
+        The null space.
+    n, tol, max_iter, rng, dtype
+        As :func:`laplacian_eigenpairs` (``rng`` a Generator, ``dtype`` a numpy dtype).
+    X0 : ndarray of shape (N, k), float64, or None
+        The warm start, null space removed (:func:`_init_block`).
+    """
+
+    A: object
+    M: object
+    Y: np.ndarray
+    n: int
+    tol: float
+    max_iter: int | None
+    rng: np.random.Generator
+    dtype: np.dtype
+    X0: np.ndarray | None
+
+
+class _Solved(NamedTuple):
+    """A solver branch's result: eigenvalues ``mu`` of ``M`` (descending, float64), their
+    vectors (N, n), iterations, the solver used after any fallback, the Chebyshev filter's
+    info and residuals the branch computed already (None: computed afterwards)."""
+
+    mu: np.ndarray
+    U: np.ndarray
+    n_iter: int
+    solver: str
+    filter: dict | None = None
+    residuals: np.ndarray | None = None
+
+
+def _solve_arpack(p: _Problem, matvec_dtype) -> _Solved:
+    """``solver="arpack"``: ARPACK in ``matvec_dtype`` (float32 products and basis under
+    ``dtype=float64`` are followed by a float64 Rayleigh-Ritz step)."""
+    mdtype = p.dtype if matvec_dtype is None else np.dtype(matvec_dtype)
+    if mdtype == np.float32 and p.dtype == np.float64:
+        mu, U, n_iter = _arpack(p.M.astype(np.float32), p.Y, p.n, p.tol, p.max_iter, p.rng,
+                                np.float32, p.X0)
+        mu, U = _rayleigh_ritz(p.M, p.Y, U)
+    else:
+        mu, U, n_iter = _arpack(p.M, p.Y, p.n, p.tol, p.max_iter, p.rng, p.dtype, p.X0)
+    return _Solved(mu, U, n_iter, "arpack")
+
+
+def _solve_chebyshev(p: _Problem, matvec_dtype, cutoff) -> _Solved:
+    """``solver="chebyshev"``: ARPACK behind the Chebyshev filter (:func:`_filtered_solve`),
+    on a renumbered copy of a large graph; ARPACK alone, with a warning, when every cutoff
+    tried fails."""
+    mdtype = np.float32 if matvec_dtype is None else np.dtype(matvec_dtype)
+    # The products in the graph's precision even under a float32 basis: float32
+    # products leave the dense bulk's vectors with M-residuals ~1e-2 at a million rows,
+    # whatever ARPACK's tol (benchmarks/README.md)
+    pdtype = p.dtype if matvec_dtype is None else mdtype
+    order = _locality_order(p.M)
+    res_done = None
+    if order is None:
+        mu, U, n_iter, info = _filtered_solve(p.M, p.Y, p.n, p.tol, p.max_iter, p.rng, p.X0,
+                                              cutoff, dtype=mdtype, product_dtype=pdtype)
+    else:  # solved in the renumbered graph, results put back in node order
+        Mo = sp.csr_matrix(p.M)[order][:, order].tocsr()
+        p.M = None  # the node-order copy is remade only if the filter fails (memory peak)
+        mu, U, n_iter, info = _filtered_solve(
+            Mo, p.Y[order], p.n, p.tol, p.max_iter, p.rng,
+            None if p.X0 is None else p.X0[order], cutoff, dtype=mdtype, out_order=order,
+            product_dtype=pdtype)
+        if info is not None:
+            res_done = _residuals(Mo, U, mu, out_order=order)
+        del Mo
+    if info is not None:
+        return _Solved(mu, U.astype(p.dtype, copy=False), n_iter, "chebyshev", info, res_done)
+    if p.M is None:
+        p.M, _ = normalized_adjacency(p.A, dtype=p.dtype)
+    mu, U, more = _arpack_fallback(
+        f"chebyshev: every cutoff tried left fewer than {p.n} eigenvalues above it; "
+        "solved with ARPACK instead", p.M, p.Y, p.n, p.tol, p.max_iter, p.rng, p.dtype, p.X0)
+    return _Solved(mu, U, n_iter + more, "arpack")
+
+
+def _solve_block_lanczos(p: _Problem, matvec_dtype) -> _Solved:
+    """``solver="block_lanczos"``: :func:`_block_lanczos` (float32 basis by default);
+    ARPACK from its Ritz vectors, with a warning, when residuals stay above ``tol``."""
+    mdtype = np.float32 if matvec_dtype is None else np.dtype(matvec_dtype)
+    mu, U, n_iter, _, res = _block_lanczos(p.M, p.Y, p.n, p.tol, p.max_iter, p.rng, mdtype,
+                                           X0=p.X0)
+    U = U.astype(p.dtype, copy=False)
+    if np.all(res <= p.tol):
+        return _Solved(mu, U, n_iter, "block_lanczos")
+    mu, U, more = _arpack_fallback(
+        f"block_lanczos did not reach tol={p.tol:g} in {n_iter} restarts (largest "
+        f"residual {res.max():.2e}, {int((res > p.tol).sum())} of {p.n} pairs); falling "
+        "back to ARPACK", p.M, p.Y, p.n, p.tol, p.max_iter, p.rng, p.dtype, U)
+    return _Solved(mu, U, n_iter + more, "arpack")
+
+
+def _solve_lobpcg(p: _Problem, preconditioner) -> _Solved:
+    """``solver="lobpcg"``: LOBPCG on ``L`` with the null space as constraints (200
+    iterations by default); ARPACK, with a warning, when residuals stay above ``10 tol``."""
+    A, dtype = p.A, p.dtype
+    L = normalized_laplacian(A, dtype=dtype) if sp.issparse(A) else sp.csr_matrix(
+        normalized_laplacian(A, dtype=dtype))
+    mu, U, n_iter = _lobpcg(L, p.Y, p.n, p.tol, 200 if p.max_iter is None else p.max_iter,
+                            p.rng, preconditioner, dtype, p.X0)
+    res = _residuals(p.M, U, mu)
+    if np.all(res <= max(p.tol, 1e-8) * 10):
+        return _Solved(mu, U, n_iter, "lobpcg")
+    mu, U, more = _arpack_fallback(
+        f"lobpcg did not reach tol={p.tol:g} (largest residual {res.max():.2e}, "
+        f"{int((res > p.tol * 10).sum())} of {p.n} pairs); falling back to ARPACK",
+        p.M, p.Y, p.n, p.tol, p.max_iter, p.rng, p.dtype, p.X0)
+    return _Solved(mu, U, n_iter + more, "arpack")

@@ -27,7 +27,9 @@ Two paths:
 Disconnected graphs: the global constant pattern ``d^{1/2}`` is removed as on a connected
 graph, and the other ``n_components - 1`` null-space patterns (constant per component,
 contrasting components: the most informative patterns such a graph has) are kept as the
-lowest, frequency 0; a :class:`~logosp.exceptions.ConvergenceWarning` reports the components.
+lowest, frequency 0. The components are an INFO log line (logger ``logosp.grouping.gft``), or
+a :class:`~logosp.exceptions.ConvergenceWarning` when they outnumber the classes or take more
+than half of the patterns (:func:`describe_components`).
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ from logosp.grouping.eigensolvers import (
     canonical_sign,
     dense_eigh,
     laplacian_eigenpairs,
+    require_pyamg,
 )
 from logosp.grouping.kmeans import kmeans
 from logosp.grouping.knn_graph import knn_graph, knn_search
@@ -116,6 +119,83 @@ def auto_n_patterns(n_groups: int, n_samples: int) -> int:
     return int(max(n_groups, min(max(100, 2 * n_groups), n_samples // 2)))
 
 
+def unit_centroids(sums: np.ndarray, mass: np.ndarray, *, stacklevel: int) -> np.ndarray:
+    """Class centroids for the cosine argmax: each class's feature sum scaled to unit length.
+
+    Parameters
+    ----------
+    sums : ndarray of shape (n_classes, n_features), dtype float64
+        Weighted feature sum of each class's members.
+    mass : ndarray of shape (n_classes,)
+        Each class's total weight; a class with none (empty after K-means) gets a zero
+        centroid, which never wins, and one warning names how many.
+    stacklevel : int
+        The ``stacklevel`` the caller would give ``warnings.warn`` itself (so that the
+        warning points at the user's call).
+
+    Returns
+    -------
+    ndarray of shape (n_classes, n_features), dtype float32
+    """
+    empty = mass <= 0
+    if empty.any():
+        warnings.warn(
+            f"{int(empty.sum())} of {len(mass)} classes are empty after K-means; their "
+            "centroids are zero and never win the cosine argmax", ConvergenceWarning,
+            stacklevel=stacklevel + 1)
+    norms = np.linalg.norm(sums, axis=1, keepdims=True)
+    return np.where(norms > 0, sums / np.where(norms > 0, norms, 1.0), 0.0).astype(np.float32)
+
+
+def describe_components(n_comp: int, n_classes: int, n_patterns=None) -> tuple[str, bool]:
+    """The report on a graph of ``n_comp > 1`` components, and whether it is a warning.
+
+    A graph of few superpoints often falls into a handful of components, and the fit
+    handles them exactly (the global constant pattern is removed, the ``n_comp - 1``
+    between-component patterns are kept as the lowest, frequency 0), so the report is an
+    INFO log line. It is a :class:`~logosp.exceptions.ConvergenceWarning`, advising a larger
+    ``n_neighbors``, only when the components crowd out what was asked for:
+
+    - more components than ``n_classes``: some classes must then join components that no
+      edge relates, which the graph cannot inform; or
+    - more between-component patterns than half of an integer ``n_patterns``: the frequency
+      features then say mostly which component a row lies in.
+
+    Parameters
+    ----------
+    n_comp : int
+        Connected components of the graph (> 1).
+    n_classes : int
+        Classes asked for.
+    n_patterns : int, str or None, default=None
+        Patterns kept; not an int (the energy rule, no fixed count): only the class rule.
+
+    Returns
+    -------
+    message : str
+    warn : bool
+
+    Examples
+    --------
+    >>> describe_components(3, n_classes=12, n_patterns=100)[1]
+    False
+    >>> describe_components(30, n_classes=12, n_patterns=100)[1]
+    True
+    """
+    message = (f"graph is not connected: {n_comp} components; the global constant pattern is "
+               f"removed and the {n_comp - 1} between-component patterns (frequency 0) are "
+               "kept as the lowest patterns")
+    crowded = []
+    if n_comp > n_classes:
+        crowded.append(f"more components than n_classes={n_classes}")
+    if isinstance(n_patterns, numbers.Integral) and 2 * (n_comp - 1) > n_patterns:
+        crowded.append(f"more than half of n_patterns={n_patterns}")
+    if not crowded:
+        return message, False
+    return (f"{message}: {' and '.join(crowded)} (raise n_neighbors for a connected kNN "
+            "graph)"), True
+
+
 # Frames between a warning raised directly in ``GFTGrouper._fit`` and the user's call
 # (``_fit`` <- ``fit``/``fit_predict``/``fit_transform`` <- user); helpers add their depth.
 _USER_LEVEL = 3
@@ -131,7 +211,7 @@ class _Clock:
     def stage(self, name: str) -> None:
         t = time.perf_counter()
         self.timings[name] = self.timings.get(name, 0.0) + (t - self._t)
-        log.info("GFTGrouper: %s %.2fs", name, t - self._t)
+        log.debug("GFTGrouper: %s %.2fs", name, t - self._t)
         self._t = t
 
 
@@ -339,8 +419,10 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
     Warns
     -----
     ConvergenceWarning
-        Disconnected graph; eigensolver short of tolerance or sent to dense; dtype too coarse
-        for the spectrum; empty classes.
+        Graph in more components than ``n_classes`` or than half of ``n_patterns``
+        (:func:`describe_components`; fewer are an INFO log line, as is a small problem sent
+        to the dense ``eigh``); eigensolver short of tolerance; dtype too coarse for the
+        spectrum; empty classes.
 
     See Also
     --------
@@ -468,6 +550,8 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             raise GrouperParameterError(
                 f"preconditioner={self.preconditioner!r} is only used by solver='lobpcg' "
                 f"(got solver={solver!r})")
+        if self.affinity == "knn" and self.preconditioner == "amg":
+            require_pyamg()  # an optional extra: say so before the kNN graph is built
         return solver, n_patterns
 
     # ------------------------------------------------------------------------------ fitting
@@ -684,7 +768,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         """Nontrivial patterns (ascending frequency) of the graph on ``Fg``."""
         A = self._affinity(Fg, gamma, rng, clock)
         clock.stage("affinity")
-        n_comp, comp = self._components(A)
+        n_comp, comp = self._components(A, n_patterns)
         sqrt_d = np.sqrt(np.maximum(_degrees(A), 0.0))
         n_solve = self._n_solve(n_patterns, Fg.shape[0], n_comp)
         U, lam, used, n_iter, info = self._solve(A, n_solve, solver, n_comp, comp, sqrt_d, rng,
@@ -715,17 +799,19 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         clock.stage("knn")
         return knn_graph(ind, dist, gamma=gamma, dtype=np.dtype(self.dtype))
 
-    def _components(self, A):
-        """``(n_components, labels)``; warns when the graph is not connected."""
+    def _components(self, A, n_patterns):
+        """``(n_components, labels)``; a disconnected graph reported as
+        :func:`describe_components` says (a warning only when the components crowd out the
+        classes or patterns asked for, else an INFO line)."""
         if self.affinity == "dense" and _all_off_diagonal_positive(A):
             return 1, np.zeros(A.shape[0], dtype=np.int64)  # every edge present
         n_comp, comp = graph_components(A)
         if n_comp > 1:
-            warnings.warn(
-                f"graph is not connected: {n_comp} components; the global constant pattern is "
-                f"removed and the {n_comp - 1} between-component patterns (frequency 0) are "
-                "kept as the lowest patterns (raise n_neighbors for a connected kNN graph)",
-                ConvergenceWarning, stacklevel=_USER_LEVEL + 2)
+            message, warn = describe_components(n_comp, self.n_classes, n_patterns)
+            if warn:
+                warnings.warn(message, ConvergenceWarning, stacklevel=_USER_LEVEL + 2)
+            else:
+                log.info("GFTGrouper: %s", message)
         return n_comp, comp
 
     @staticmethod
@@ -802,15 +888,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                                    shape=(self.n_classes, e - s))
             sums += member @ Fg[s:e].astype(np.float64)
         mass = np.bincount(classes, weights=wt, minlength=self.n_classes)
-        empty = mass <= 0
-        if empty.any():
-            warnings.warn(
-                f"{int(empty.sum())} of {self.n_classes} classes are empty after K-means; their "
-                "centroids are zero and never win the cosine argmax", ConvergenceWarning,
-                stacklevel=_USER_LEVEL + 1)
-        norms = np.linalg.norm(sums, axis=1, keepdims=True)
-        centers = np.where(norms > 0, sums / np.where(norms > 0, norms, 1.0), 0.0)
-        return centers.astype(np.float32)
+        return unit_centroids(sums, mass, stacklevel=_USER_LEVEL + 1)
 
     @staticmethod
     def _argmax(F, centers, block: int = 65536) -> np.ndarray:

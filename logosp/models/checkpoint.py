@@ -58,8 +58,12 @@ def load_checkpoint(path, *, expected_hash: Optional[str] = None) -> dict:
     # (centroids, metrics) and nothing else, so a file from elsewhere cannot run code.
     import numpy as np
 
-    multiarray = np._core.multiarray if hasattr(np, "_core") else np.core.multiarray
-    safe = [multiarray._reconstruct, multiarray.scalar, np.ndarray, np.dtype,
+    # The two callables a pickled array and a pickled scalar name, taken from the public
+    # pickle protocol (__reduce__) rather than from numpy's private module that holds them
+    # (numpy._core in numpy 2, numpy.core before)
+    reconstruct = np.zeros(0).__reduce__()[0]
+    scalar = np.float64(0.0).__reduce__()[0]
+    safe = [reconstruct, scalar, np.ndarray, np.dtype,
             *{type(np.dtype(t)) for t in ("f2", "f4", "f8", "i1", "i2", "i4", "i8", "u1", "u2",
                                           "u4", "u8", "?")}]
     try:

@@ -1,9 +1,6 @@
-"""The one way pipeline stages report scenes that failed.
-
-The demo stops at the first failing stage (:func:`raise_on_failures`); the dataset jobs
-skip a failing scene, record it (:class:`FailureLog`, written to ``OUT/failures.json``) and go
-on, so one unreadable scan never costs the rest of a dataset.
-"""
+"""The one way the job stages report scenes that failed: a failing scene is skipped and
+recorded (:class:`FailureLog`, written to ``OUT/failures.json``) and the job goes on, so one
+unreadable scan never costs the rest of a dataset."""
 
 from __future__ import annotations
 
@@ -12,27 +9,12 @@ import re
 from pathlib import Path
 from typing import Optional
 
-from logosp.exceptions import LogospError
 from logosp.utils.atomic import atomic_write_text
 
-__all__ = ["raise_on_failures", "FailureLog", "file_in_error"]
+__all__ = ["FailureLog", "file_in_error"]
 
 # A path as our errors start with it ("<path>: what is wrong"), after the exception type.
 _PATH = re.compile(r"(?:^|\s)((?:/|\.{1,2}/|[A-Za-z]:\\)[^\s:'\"]+)")
-
-
-def raise_on_failures(stage: str, failures) -> None:
-    """Raise one :class:`LogospError` naming up to five failed scenes of ``stage``.
-
-    Parameters
-    ----------
-    stage : str
-    failures : iterable of (scene name, one-line error)
-    """
-    failures = list(failures)
-    if failures:
-        lines = "; ".join(f"{name}: {err}" for name, err in failures[:5])
-        raise LogospError(f"{stage}: {len(failures)} scene(s) failed: {lines}")
 
 
 def file_in_error(error: str) -> Optional[str]:
@@ -65,23 +47,14 @@ class FailureLog:
     def __len__(self) -> int:
         return len(self.records)
 
-    def add(self, scene: str, stage: str, error: str) -> None:
+    def add(self, scene: str, stage: str, error: str, file: Optional[str] = None) -> None:
+        """Record a failure; ``file`` is the record's file when the error names none."""
         error = " ".join(str(error).split())  # one line, whatever the exception held
-        rec = {"scene": str(scene), "stage": stage, "file": file_in_error(error), "error": error}
+        rec = {"scene": str(scene), "stage": stage, "file": file_in_error(error) or file,
+               "error": error}
         self.records.append(rec)
         if self._log is not None:
             self._log(f"{stage}: skipped scene {scene}: {error}")
-
-    def add_results(self, stage: str, results) -> list:
-        """Record the failed :class:`~logosp.distributed.scenes.TaskResult` s of ``stage``;
-        returns the items that succeeded, in order."""
-        ok = []
-        for r in results:
-            if r.ok:
-                ok.append(r.item)
-            else:
-                self.add(r.item, stage, r.error)
-        return ok
 
     def scenes(self) -> set:
         return {r["scene"] for r in self.records}

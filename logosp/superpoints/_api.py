@@ -56,6 +56,9 @@ AUTHORS_PARAMS = {
 #: - ``vccs_region_growing``: cut finer (``seed_resolution=5``, ``n_refine_iterations=1``, a
 #:   region-growing colour test ``color_threshold=15``), then merge neighbours back to
 #:   ``n_superpoints=1000`` per scene (:func:`~logosp.superpoints.merge_adjacent`);
+#: - ``felzenszwalb`` (not the authors'): ScanNet's mesh segmentator's values
+#:   (``kThresh = 0.01``, ``segMinVerts = 20``) on a 10-neighbour voxel graph; the config
+#:   fields are ``superpoints.felzenszwalb_<name>`` (:class:`logosp.config.SuperpointConfig`);
 #: - ``ransac_euclidean``: the paper's 0.2 m ground threshold, the ground widened to the
 #:   local ground level (``ground_band=0.15``) and cleared of steep points
 #:   (``ground_slope=40``), clusters cut between surfaces more than ``normal_angle=20``

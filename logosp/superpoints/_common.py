@@ -17,6 +17,7 @@ __all__ = [
     "check_ids",
     "check_int",
     "check_normals",
+    "check_points_and_normals",
     "check_positive",
     "check_rgb",
     "check_xyz",
@@ -46,19 +47,25 @@ def check_xyz(xyz, name: str = "xyz", allow_empty: bool = True) -> np.ndarray:
     return arr
 
 
-def check_rgb(rgb, n_points: int, name: str = "rgb") -> np.ndarray | None:
-    """``rgb`` as float64 (N, 3) on the 0..255 scale, or None."""
-    if rgb is None:
-        return None
-    arr = np.asarray(rgb)
+def _point_vectors(values, n_points: int, name: str) -> np.ndarray:
+    """``values`` as a numeric (n_points, 3) array (one 3-vector per point), unconverted."""
+    arr = np.asarray(values)
     if arr.ndim != 2 or arr.shape != (n_points, 3):
         raise InputError(f"{name}: expected shape ({n_points}, 3) to match xyz, got {arr.shape}")
     if arr.dtype.kind not in "fiu":
         raise InputError(f"{name}: expected a numeric array, got dtype {arr.dtype}")
-    arr = arr.astype(np.float64, copy=False)
+    return arr
+
+
+def check_rgb(rgb, n_points: int, name: str = "rgb") -> np.ndarray | None:
+    """``rgb`` as float64 (N, 3) on the 0..255 scale, or None."""
+    if rgb is None:
+        return None
+    given = _point_vectors(rgb, n_points, name)
+    arr = given.astype(np.float64, copy=False)
     if not np.all(np.isfinite(arr)):
         raise InputError(f"{name}: has NaN/inf values")
-    if arr.size and arr.max() <= 1.0 and np.asarray(rgb).dtype.kind == "f":
+    if arr.size and arr.max() <= 1.0 and given.dtype.kind == "f":
         # Colours given in [0, 1] are rescaled so the colour distance keeps its meaning.
         arr = arr * 255.0
     return arr
@@ -72,12 +79,7 @@ def check_normals(normals, n_points: int, name: str = "normals") -> np.ndarray |
     """
     if normals is None:
         return None
-    arr = np.asarray(normals)
-    if arr.ndim != 2 or arr.shape != (n_points, 3):
-        raise InputError(f"{name}: expected shape ({n_points}, 3) to match xyz, got {arr.shape}")
-    if arr.dtype.kind not in "fiu":
-        raise InputError(f"{name}: expected a numeric array, got dtype {arr.dtype}")
-    arr = np.array(arr, dtype=np.float64)
+    arr = np.array(_point_vectors(normals, n_points, name), dtype=np.float64)
     bad = ~np.isfinite(arr).all(axis=1)
     arr[bad] = 0.0
     norm = np.linalg.norm(arr, axis=1)
@@ -85,6 +87,16 @@ def check_normals(normals, n_points: int, name: str = "normals") -> np.ndarray |
     arr[ok] /= norm[ok, None]
     arr[~ok] = 0.0
     return arr
+
+
+def check_points_and_normals(xyz, normals, method: str) -> tuple[np.ndarray, np.ndarray]:
+    """``xyz`` and the normals that ``method`` (its name, for the message) cannot do without,
+    checked as :func:`check_xyz` and :func:`check_normals`."""
+    xyz = check_xyz(xyz)
+    if normals is None:
+        raise InputError(f"normals: {method} needs normals; compute them with "
+                         "logosp.superpoints.estimate_normals(xyz, radius=...)")
+    return xyz, check_normals(normals, xyz.shape[0])
 
 
 def check_ids(ids, name: str = "ids", n_points: int | None = None) -> np.ndarray:

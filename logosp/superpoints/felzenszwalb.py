@@ -19,14 +19,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from logosp.exceptions import CorruptFileError, InputError
-from logosp.superpoints._common import (
-    check_int,
-    check_normals,
-    check_positive,
-    check_rgb,
-    check_xyz,
-    relabel,
-)
+from logosp.superpoints._common import (check_int, check_points_and_normals, check_positive,
+                                        check_rgb, relabel)
 
 __all__ = ["felzenszwalb", "felzenszwalb_graph", "read_segs_json"]
 
@@ -43,6 +37,38 @@ def _knn_edges(xyz: np.ndarray, n_neighbors: int):
     a, b = np.minimum(u, v), np.maximum(u, v)
     pairs = np.unique(np.stack([a, b], axis=1), axis=0)
     return pairs[:, 0], pairs[:, 1]
+
+
+def _merge_pass(us: list, vs: list, ws: list, parent: list, size: list, *,
+                internal: list | None = None, c: float = 0.0, min_size: int = 0) -> None:
+    """One pass over the weight-sorted edges, merging union-find components in place.
+
+    With ``internal`` (the segmentation pass), an edge merges the components it joins when
+    its weight is at most both ``internal`` values (``Int(C) + c / |C|``, updated on each
+    merge); without it (the clean-up pass), when either component is smaller than
+    ``min_size``. Plain lists and one loop: the pass is pure Python, once per edge.
+    """
+    segmenting = internal is not None
+    for a, b, wt in zip(us, vs, ws):
+        while parent[a] != a:  # find, with path halving
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        while parent[b] != b:
+            parent[b] = parent[parent[b]]
+            b = parent[b]
+        if a == b:
+            continue
+        if segmenting:
+            if wt > internal[a] or wt > internal[b]:
+                continue
+        elif size[a] >= min_size and size[b] >= min_size:
+            continue
+        if size[a] < size[b]:
+            a, b = b, a
+        parent[b] = a
+        size[a] += size[b]
+        if segmenting:
+            internal[a] = wt + c / size[a]
 
 
 def felzenszwalb_graph(n_nodes: int, u, v, weights, *, threshold: float = 0.01,
@@ -86,34 +112,9 @@ def felzenszwalb_graph(n_nodes: int, u, v, weights, *, threshold: float = 0.01,
     parent = list(range(n_nodes))
     size = [1] * n_nodes
     internal = [c] * n_nodes  # Int(C) + k / |C|, updated on every merge
-
-    for a, b, wt in zip(us, vs, ws):
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        while parent[b] != b:
-            parent[b] = parent[parent[b]]
-            b = parent[b]
-        if a == b or wt > internal[a] or wt > internal[b]:
-            continue
-        if size[a] < size[b]:
-            a, b = b, a
-        parent[b] = a
-        size[a] += size[b]
-        internal[a] = wt + c / size[a]
+    _merge_pass(us, vs, ws, parent, size, internal=internal, c=c)
     if min_size > 1:
-        for a, b in zip(us, vs):
-            while parent[a] != a:
-                parent[a] = parent[parent[a]]
-                a = parent[a]
-            while parent[b] != b:
-                parent[b] = parent[parent[b]]
-                b = parent[b]
-            if a != b and (size[a] < min_size or size[b] < min_size):
-                if size[a] < size[b]:
-                    a, b = b, a
-                parent[b] = a
-                size[a] += size[b]
+        _merge_pass(us, vs, ws, parent, size, min_size=min_size)
     roots = np.asarray(parent, dtype=np.int64)
     # Final path compression, vectorised.
     while True:
@@ -163,12 +164,8 @@ def felzenszwalb(xyz, normals, rgb=None, *, n_neighbors: int = 10, threshold: fl
     >>> int(ids.max()) + 1, bool((ids[:100] == 0).all())
     (2, True)
     """
-    xyz = check_xyz(xyz)
+    xyz, normals = check_points_and_normals(xyz, normals, "Felzenszwalb segmentation")
     n = xyz.shape[0]
-    if normals is None:
-        raise InputError("normals: Felzenszwalb segmentation needs normals; compute them "
-                         "with logosp.superpoints.estimate_normals(xyz, radius=...)")
-    normals = check_normals(normals, n)
     rgb = check_rgb(rgb, n)
     n_neighbors = check_int("n_neighbors", n_neighbors, minimum=1)
     color_weight = check_positive("color_weight", color_weight, allow_zero=True)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import heapq
 import math
 import warnings
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -136,6 +137,51 @@ def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None,
     >>> merge_adjacent(ids, [0, 1, 2], [1, 2, 3], f, n_segments=2).tolist()
     [0, 0, 1, 1]
     """
+    ids, feats, u, v, n_segments, w, min_weight, lam, pos = _check_merge_inputs(
+        segment_ids, u, v, features, n_segments, weights, positions, planarity_weight,
+        min_weight)
+    has = ids >= 0
+    if not has.any():
+        return ids.copy()
+    seg = _segment_moments(ids, has, feats, w, pos)
+    count = int(((seg.wsum > 0) & (seg.wsum >= min_weight)).sum())
+    if count <= n_segments:
+        return relabel(ids)
+    pairs, neighbours = _segment_adjacency(ids, u, v, seg.wsum.size)
+    parent, count = _ward_merges(seg, pairs, neighbours, lam, n_segments, count, min_weight)
+    if count > n_segments:
+        warnings.warn(f"merge_adjacent: the adjacency ran out with {count} segments left "
+                      f"(asked for {n_segments}): every connected piece is now one segment. "
+                      f"Link more elements (compute(..., merge_radius=3) for sparse clouds) "
+                      f"or ask for more segments.", UserWarning, stacklevel=2)
+    # Resolve chains of merges to their surviving root.
+    root = parent.copy()
+    while True:
+        nxt = root[root]
+        if np.array_equal(nxt, root):
+            break
+        root = nxt
+    out = np.where(has, root[np.maximum(ids, 0)], -1)
+    return relabel(out)
+
+
+def _check_merge_inputs(segment_ids, u, v, features, n_segments, weights, positions,
+                        planarity_weight, min_weight):
+    """:func:`merge_adjacent`'s arguments checked and converted.
+
+    Returns
+    -------
+    ids : ndarray of shape (n,), int64
+    feats : ndarray of shape (n, d), float64
+    u, v : ndarray of shape (n_edges,), int64
+    n_segments : int
+    w : ndarray of shape (n,), float64
+        Weights (1 each by default).
+    min_weight, lam : float
+        ``min_weight`` and ``planarity_weight``.
+    pos : ndarray of shape (n, 3), float64, or None
+        Positions (None unless ``lam > 0``: only the planarity term reads them).
+    """
     ids = np.asarray(segment_ids)
     if ids.ndim != 1 or ids.dtype.kind not in "iu":
         raise InputError(f"segment_ids: expected a 1-d integer array, got shape {ids.shape} "
@@ -164,6 +210,7 @@ def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None,
     lam = float(planarity_weight)
     if not np.isfinite(lam) or lam < 0:
         raise InputError(f"planarity_weight: must be a finite number >= 0, got {planarity_weight}")
+    pos = None
     if lam > 0:
         if positions is None:
             raise InputError("planarity_weight > 0 needs positions")
@@ -171,28 +218,58 @@ def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None,
         if pos.shape != (n, 3) or not np.all(np.isfinite(pos)):
             raise InputError(f"positions: expected finite values of shape ({n}, 3), got "
                              f"{pos.shape}")
+    return ids, feats, u, v, n_segments, w, min_weight, lam, pos
 
-    has = ids >= 0
-    if not has.any():
-        return ids.copy()
+
+@dataclass
+class _Segments:
+    """Running sums per segment id (``m = max id + 1`` rows), updated in place as segments
+    merge.
+
+    Attributes
+    ----------
+    wsum : ndarray of shape (m,), float64
+        Weight.
+    fsum : ndarray of shape (m, d), float64
+        Weighted feature sum.
+    psum, ppsum, sse : ndarray of shape (m, 3), (m, 3, 3), (m,), float64, or None
+        Plane-fit moments (weighted positions, centred on the cloud, and their outer
+        products) and each segment's weighted squared distance to its best plane; None
+        without the planarity term.
+    """
+
+    wsum: np.ndarray
+    fsum: np.ndarray
+    psum: np.ndarray | None = None
+    ppsum: np.ndarray | None = None
+    sse: np.ndarray | None = None
+
+
+def _segment_moments(ids, has, feats, w, pos) -> _Segments:
+    """Per-segment weights and feature sums of the elements ``has`` (and plane-fit moments
+    when ``pos`` is given)."""
     m = int(ids.max()) + 1
     wsum = np.bincount(ids[has], weights=w[has], minlength=m)
     fsum = np.stack([np.bincount(ids[has], weights=w[has] * feats[has, k], minlength=m)
                      for k in range(feats.shape[1])], axis=1)
-    if lam > 0:
-        # Plane-fit moments per segment, centred on the cloud to keep the sums well scaled.
-        pc = pos[has] - pos[has].mean(axis=0)
-        wh = w[has]
-        psum = np.stack([np.bincount(ids[has], weights=wh * pc[:, k], minlength=m)
-                         for k in range(3)], axis=1)
-        ppsum = np.stack([np.bincount(ids[has], weights=wh * pc[:, k] * pc[:, q], minlength=m)
-                          for k in range(3) for q in range(3)], axis=1).reshape(m, 3, 3)
-        sse = np.array([_plane_sse(wsum[x], psum[x], ppsum[x]) if wsum[x] > 0 else 0.0
-                        for x in range(m)])
-    count = int(((wsum > 0) & (wsum >= min_weight)).sum())
-    if count <= n_segments:
-        return relabel(ids)
+    if pos is None:
+        return _Segments(wsum, fsum)
+    # Plane-fit moments per segment, centred on the cloud to keep the sums well scaled.
+    pc = pos[has] - pos[has].mean(axis=0)
+    wh = w[has]
+    psum = np.stack([np.bincount(ids[has], weights=wh * pc[:, k], minlength=m)
+                     for k in range(3)], axis=1)
+    ppsum = np.stack([np.bincount(ids[has], weights=wh * pc[:, k] * pc[:, q], minlength=m)
+                      for k in range(3) for q in range(3)], axis=1).reshape(m, 3, 3)
+    sse = np.array([_plane_sse(wsum[x], psum[x], ppsum[x]) if wsum[x] > 0 else 0.0
+                    for x in range(m)])
+    return _Segments(wsum, fsum, psum, ppsum, sse)
 
+
+def _segment_adjacency(ids, u, v, m: int) -> tuple[np.ndarray, list]:
+    """Adjacent segment pairs: ``(pairs, neighbours)``, the distinct pairs ``x < y`` of
+    segments joined by an element edge, int64 (n_pairs, 2), and each of the ``m`` segment
+    ids' set of neighbours."""
     a, b = ids[u], ids[v]
     keep = (a >= 0) & (b >= 0) & (a != b)
     pairs = np.unique(np.sort(np.c_[a[keep], b[keep]], axis=1), axis=0)
@@ -200,6 +277,23 @@ def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None,
     for x, y in pairs.tolist():
         neighbours[x].add(y)
         neighbours[y].add(x)
+    return pairs, neighbours
+
+
+def _ward_merges(seg: _Segments, pairs, neighbours: list, lam: float, n_segments: int,
+                 count: int, min_weight: float) -> tuple[np.ndarray, int]:
+    """Merge the cheapest adjacent pair until ``count`` (segments of at least
+    ``min_weight``) reaches ``n_segments`` or no pair is left; ``seg`` and ``neighbours``
+    are updated in place.
+
+    Returns
+    -------
+    parent : ndarray of shape (m,), int64
+        Segment each id was merged into (itself if never).
+    count : int
+        Segments of at least ``min_weight`` left.
+    """
+    wsum, fsum, psum, ppsum, sse = seg.wsum, seg.fsum, seg.psum, seg.ppsum, seg.sse
 
     def cost(x, y):
         d = fsum[x] / wsum[x] - fsum[y] / wsum[y]
@@ -209,6 +303,7 @@ def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None,
             c += lam * (union - sse[x] - sse[y])
         return c
 
+    m = wsum.size
     version = [0] * m
     heap = [(cost(x, y), x, y, 0, 0) for x, y in pairs.tolist()]
     heapq.heapify(heap)
@@ -239,17 +334,4 @@ def merge_adjacent(segment_ids, u, v, features, n_segments: int, weights=None,
         for z in neighbours[x]:
             lo, hi = (x, z) if x < z else (z, x)
             heapq.heappush(heap, (cost(lo, hi), lo, hi, version[lo], version[hi]))
-    if count > n_segments:
-        warnings.warn(f"merge_adjacent: the adjacency ran out with {count} segments left "
-                      f"(asked for {n_segments}): every connected piece is now one segment. "
-                      f"Link more elements (compute(..., merge_radius=3) for sparse clouds) "
-                      f"or ask for more segments.", UserWarning, stacklevel=2)
-    # Resolve chains of merges to their surviving root.
-    root = parent.copy()
-    while True:
-        nxt = root[root]
-        if np.array_equal(nxt, root):
-            break
-        root = nxt
-    out = np.where(has, root[np.maximum(ids, 0)], -1)
-    return relabel(out)
+    return parent, count

@@ -27,15 +27,8 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from logosp.exceptions import InputError
-from logosp.superpoints._common import (
-    check_ids,
-    check_int,
-    check_normals,
-    check_positive,
-    check_rgb,
-    check_xyz,
-    relabel,
-)
+from logosp.superpoints._common import (check_ids, check_int, check_points_and_normals,
+                                        check_positive, check_rgb, relabel)
 
 __all__ = ["merge_supervoxels_regions", "region_growing"]
 
@@ -113,12 +106,8 @@ def _check_region_growing(xyz, normals, curvature, n_neighbors, smoothness_thres
                           curvature_threshold, min_cluster_size, max_cluster_size, rgb,
                           color_threshold):
     """Validate :func:`region_growing`'s inputs; returns the arrays and the options."""
-    xyz = check_xyz(xyz)
+    xyz, normals = check_points_and_normals(xyz, normals, "region growing")
     n = xyz.shape[0]
-    if normals is None:
-        raise InputError("normals: region growing needs normals; compute them with "
-                         "logosp.superpoints.estimate_normals(xyz, radius=...)")
-    normals = check_normals(normals, n)
     if curvature is not None:
         curvature = np.asarray(curvature, dtype=np.float64).reshape(-1)
         if curvature.shape[0] != n:

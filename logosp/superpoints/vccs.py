@@ -26,15 +26,8 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from logosp.exceptions import InputError
-from logosp.superpoints._common import (
-    check_int,
-    check_normals,
-    check_positive,
-    check_rgb,
-    check_xyz,
-    relabel,
-    voxelize,
-)
+from logosp.superpoints._common import (check_int, check_normals, check_positive, check_rgb,
+                                        check_xyz, relabel, voxelize)
 from logosp.superpoints.normals import estimate_normals
 
 __all__ = ["vccs", "voxel_adjacency"]

@@ -16,9 +16,11 @@ import numpy as np
 import torch
 
 from logosp.exceptions import InputError
+from logosp.models.network import INPUT_MODES
 from logosp.utils import derive_seed, int_seed, progress
 
-__all__ = ["base_seed", "check_training_args", "epoch_rng", "make_adam", "poly_lambda", "run_epochs"]
+__all__ = ["base_seed", "check_training_args", "epoch_rng", "make_adam", "poly_lambda",
+           "poly_scheduler", "run_epochs"]
 
 
 def make_adam(params, lr: float) -> torch.optim.Adam:
@@ -37,6 +39,14 @@ def poly_lambda(max_iter: int, power: float = 0.9) -> Callable[[int], float]:
     return lambda step: max(0.0, 1.0 - step / (max_iter + 1)) ** power
 
 
+def poly_scheduler(optimizer: torch.optim.Optimizer, *, epochs: int, n_scenes: int,
+                   batch_size: int, power: float = 0.9) -> torch.optim.lr_scheduler.LambdaLR:
+    """The authors' PolyLR over a whole phase: ``epochs`` of ``ceil(n_scenes / batch_size)``
+    steps (stepped per iteration, as :func:`run_epochs` does)."""
+    max_iter = epochs * -(-n_scenes // batch_size)
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, poly_lambda(max_iter, power))
+
+
 #: One int seed from ``random_state`` (int kept as is; a generator draws one).
 base_seed = int_seed
 
@@ -46,7 +56,10 @@ def epoch_rng(seed: int, tag: str, epoch: int) -> np.random.Generator:
     return np.random.default_rng(derive_seed(seed, tag, epoch))
 
 
-def check_training_args(scenes, *, epochs, batch_size, lr, start_epoch, end_epoch):
+def check_training_args(scenes, *, epochs, batch_size, lr, start_epoch, end_epoch, input_mode,
+                        augmentation) -> None:
+    """The checks every training function makes before its first step (distillation and
+    segmentation take the same loop arguments and network inputs)."""
     if not isinstance(scenes, Sequence) or isinstance(scenes, (str, bytes)):
         raise InputError(
             f"scenes: expected a sequence of items (len() and indexing; it may load lazily), got {type(scenes).__name__}"
@@ -62,6 +75,10 @@ def check_training_args(scenes, *, epochs, batch_size, lr, start_epoch, end_epoc
         raise InputError(f"end_epoch: expected None or an int in [start_epoch={start_epoch}, epochs={epochs}], got {end_epoch!r}")
     if not (isinstance(lr, (int, float)) and lr > 0):
         raise InputError(f"lr: expected a positive float, got {lr!r}")
+    if input_mode not in INPUT_MODES:
+        raise InputError(f"input_mode: expected one of {INPUT_MODES}, got {input_mode!r}")
+    if augmentation is not None:
+        augmentation.validate()
 
 
 def run_epochs(
@@ -76,12 +93,13 @@ def run_epochs(
     seed: int,
     tag: str,
     start_epoch: int,
-    end_epoch: int,
+    end_epoch: int | None,
     callback: Callable[[dict], None] | None,
     show_progress: bool,
     after_backward: Callable[[], None] | None = None,
 ) -> list[dict]:
-    """Run epochs ``start_epoch .. end_epoch-1``; ``step_fn(items, rng)`` returns the batch loss.
+    """Run epochs ``start_epoch .. end_epoch-1`` (``end_epoch=None``: to ``epochs``);
+    ``step_fn(items, rng)`` returns the batch loss.
 
     ``after_backward``, when given, runs between the backward pass and the optimiser step
     (e.g. to average across ranks the gradient of a parameter that DDP does not own).
@@ -89,7 +107,7 @@ def run_epochs(
     history = []
     n = len(scenes)
     n_batches = math.ceil(n / batch_size)
-    for epoch in range(start_epoch, end_epoch):
+    for epoch in range(start_epoch, epochs if end_epoch is None else end_epoch):
         rng = epoch_rng(seed, tag, epoch)
         order = rng.permutation(n)
         model.train()

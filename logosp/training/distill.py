@@ -22,14 +22,14 @@ import torch
 import torch.nn.functional as F
 
 from logosp.exceptions import InputError
-from logosp.models.network import INPUT_MODES, network_inputs
+from logosp.models.network import network_inputs
 from logosp.models.sparse import SparseTensor
 from logosp.models.voxelize import Voxelization, voxelize_scenes
 from logosp.training._loop import (
     base_seed,
     check_training_args,
     make_adam,
-    poly_lambda,
+    poly_scheduler,
     run_epochs,
 )
 from logosp.training.augment import DEFAULT_AUGMENTATION, Augmentation, augment_points
@@ -44,17 +44,19 @@ __all__ = [
 ]
 
 
-
-def check_item_points(who: str, xyz, rgb) -> int:
+def check_item_points(item) -> tuple[str, int]:
     """Check a training scene's ``xyz`` (non-empty float (n, 3)) and optional ``rgb``
-    ((n, 3)); returns ``n``. Shared by distillation and segmentation items."""
-    xyz = np.asarray(xyz)
+    ((n, 3)); returns how messages name the item and ``n``. Shared by distillation and
+    segmentation items."""
+    kind = type(item).__name__
+    who = f"{kind} {item.name!r}" if item.name else kind
+    xyz = np.asarray(item.xyz)
     if xyz.ndim != 2 or xyz.shape[1] != 3 or not np.issubdtype(xyz.dtype, np.floating) or len(xyz) == 0:
         raise InputError(f"{who}: xyz must be a non-empty float array of shape (n_points, 3), got {xyz.dtype} {xyz.shape}")
     n = len(xyz)
-    if rgb is not None and np.asarray(rgb).shape != (n, 3):
-        raise InputError(f"{who}: rgb must have shape ({n}, 3), got {np.asarray(rgb).shape}")
-    return n
+    if item.rgb is not None and np.asarray(item.rgb).shape != (n, 3):
+        raise InputError(f"{who}: rgb must have shape ({n}, 3), got {np.asarray(item.rgb).shape}")
+    return who, n
 
 
 @dataclass(frozen=True, eq=False)
@@ -82,8 +84,7 @@ class DistillItem:
     name: str = ""
 
     def __post_init__(self):
-        who = f"DistillItem {self.name!r}" if self.name else "DistillItem"
-        n = check_item_points(who, self.xyz, self.rgb)
+        who, n = check_item_points(self)
         t = np.asarray(self.target)
         if t.ndim != 2 or t.shape[0] != n or not np.issubdtype(t.dtype, np.floating):
             raise InputError(f"{who}: target must be a float array of shape ({n}, n_features), got {t.dtype} {t.shape}")
@@ -93,24 +94,44 @@ class DistillItem:
 
 
 @dataclass(frozen=True, eq=False)
-class DistillBatch:
-    """Voxelised, augmented scenes ready for one step.
+class VoxelBatch:
+    """Voxelised, augmented scenes: what :func:`augment_and_voxelize` makes of a step's
+    items, for distillation and segmentation alike.
 
     Attributes
     ----------
     voxels : Voxelization
     inputs : SparseTensor
         Stride-1 network input (per-voxel mean of the point inputs).
+    """
+
+    voxels: Voxelization
+    inputs: SparseTensor
+
+
+@dataclass(frozen=True, eq=False)
+class DistillBatch(VoxelBatch):
+    """A :class:`VoxelBatch` with the distillation targets, ready for one step.
+
+    Attributes
+    ----------
     target_sum : Tensor of shape (n_voxels, n_features), dtype float32
         Sum over each voxel's viewed points of the unit-normalised targets.
     n_viewed : int
         Number of points with a view (the loss's denominator).
     """
 
-    voxels: Voxelization
-    inputs: SparseTensor
     target_sum: torch.Tensor
     n_viewed: int
+
+
+def check_batch_items(items: Sequence, kind: type) -> None:
+    """A step's batch: at least one scene, each a ``kind`` (DistillItem or SegmentItem)."""
+    if len(items) == 0:
+        raise InputError("items: a batch needs at least one scene")
+    for it in items:
+        if not isinstance(it, kind):
+            raise InputError(f"items: expected {kind.__name__} entries, got {type(it).__name__}")
 
 
 def augment_and_voxelize(
@@ -170,11 +191,7 @@ def prepare_distill_batch(
     -------
     DistillBatch
     """
-    if len(items) == 0:
-        raise InputError("items: a batch needs at least one scene")
-    for it in items:
-        if not isinstance(it, DistillItem):
-            raise InputError(f"items: expected DistillItem entries, got {type(it).__name__}")
+    check_batch_items(items, DistillItem)
     dims = {np.asarray(it.target).shape[1] for it in items}
     if len(dims) != 1:
         raise InputError(f"items: all targets must have the same width, got {sorted(dims)}")
@@ -294,18 +311,14 @@ def distill(
     [1, 2]
     """
     check_training_args(scenes, epochs=epochs, batch_size=batch_size, lr=lr, start_epoch=start_epoch,
-                        end_epoch=end_epoch)
-    if input_mode not in INPUT_MODES:
-        raise InputError(f"input_mode: expected one of {INPUT_MODES}, got {input_mode!r}")
-    if augmentation is not None:
-        augmentation.validate()
+                        end_epoch=end_epoch, input_mode=input_mode, augmentation=augmentation)
     device = next(model.parameters()).device
     seed = base_seed(random_state)
     if optimizer is None:
         optimizer = make_adam(model.parameters(), lr)
     if scheduler is None:
-        max_iter = epochs * -(-len(scenes) // batch_size)
-        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, poly_lambda(max_iter, power))
+        scheduler = poly_scheduler(optimizer, epochs=epochs, n_scenes=len(scenes),
+                                   batch_size=batch_size, power=power)
 
     def step(items, rng):
         batch = prepare_distill_batch(
@@ -316,6 +329,5 @@ def distill(
 
     return run_epochs(
         model, scenes, step, optimizer, scheduler, epochs=epochs, batch_size=batch_size, seed=seed, tag="distill",
-        start_epoch=start_epoch, end_epoch=epochs if end_epoch is None else end_epoch, callback=callback,
-        show_progress=show_progress,
+        start_epoch=start_epoch, end_epoch=end_epoch, callback=callback, show_progress=show_progress,
     )

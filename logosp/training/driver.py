@@ -15,7 +15,7 @@ from typing import Callable
 
 from logosp.exceptions import ConfigError
 from logosp.models.checkpoint import latest_checkpoint, load_checkpoint
-from logosp.training.logs import epoch_line
+from logosp.training.logs import TensorBoardLog, epoch_line
 from logosp.training.phase import run_phase
 from logosp.training.pseudo_labels import (load_pseudo_labels, make_pseudo_labels,
                                            pseudo_label_path)
@@ -102,9 +102,12 @@ def fit(spec: TrainSpec, *, resume: bool = False, log: Callable = print,
         ``pseudo_labels``: the info of every round (grouping, metrics on the training split),
         ``seconds`` per phase.
     """
-    def run(s, phase, r):
-        epochs = phase_epochs(s, phase, r)
-        report = (lambda rec: log(epoch_line(rec, epochs))) if log_epochs else None
-        run_phase(s, phase, r, show_progress=show_progress, report=report)
+    # One writer (one event file) for every phase of the run, closed however the run ends.
+    with TensorBoardLog(spec.run_dir) as tensorboard:
+        def run(s, phase, r):
+            epochs = phase_epochs(s, phase, r)
+            report = (lambda rec: log(epoch_line(rec, epochs))) if log_epochs else None
+            run_phase(s, phase, r, show_progress=show_progress, report=report,
+                      tensorboard=tensorboard)
 
-    return run_plan(spec, resume=resume, log=log, make_labels=make_pseudo_labels, run=run)
+        return run_plan(spec, resume=resume, log=log, make_labels=make_pseudo_labels, run=run)

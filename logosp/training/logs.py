@@ -1,4 +1,9 @@
-"""Per-epoch training logs: ``history.csv`` and TensorBoard event files in the run folder."""
+"""Per-epoch training logs: ``history.csv`` and TensorBoard event files in the run folder.
+
+One :class:`TensorBoardLog` (one event file) serves a whole training run in one process:
+the in-process driver opens it for the run and closes it at the end or on an error; a Ray
+Train phase, which runs in its own worker processes, has its own on rank 0.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +13,7 @@ from pathlib import Path
 
 from logosp.utils.atomic import atomic_write_text
 
-__all__ = ["write_history", "write_tensorboard", "epoch_line"]
+__all__ = ["TensorBoardLog", "epoch_line", "write_history"]
 
 
 def epoch_line(rec: dict, epochs: int) -> str:
@@ -18,18 +23,50 @@ def epoch_line(rec: dict, epochs: int) -> str:
             f"({rec['seconds']:.1f} s)")
 
 
-def write_tensorboard(run_dir: Path, rec: dict, step: int) -> None:
-    """Append the epoch's scalars to TensorBoard event files in ``run_dir/tensorboard``
-    (``tensorboard --logdir RUN_DIR/tensorboard``); ``step`` counts epochs over all phases."""
-    from tensorboardX import SummaryWriter
+class TensorBoardLog:
+    """The epochs' scalars in TensorBoard event files under ``run_dir/tensorboard``
+    (``tensorboard --logdir RUN_DIR/tensorboard``), through one writer kept open.
 
-    with SummaryWriter(str(Path(run_dir) / "tensorboard"), flush_secs=1) as w:
+    The writer (and its event file) is made at the first :meth:`add`, so a process that
+    logs nothing (a rank other than 0, a resumed run already finished) leaves no empty
+    file. Use it as a context manager, or call :meth:`close`, so the last scalars are
+    flushed and the writer's thread ends.
+
+    Parameters
+    ----------
+    run_dir : str or PathLike
+    """
+
+    def __init__(self, run_dir):
+        self.path = Path(run_dir) / "tensorboard"
+        self._writer = None
+
+    def add(self, rec: dict, step: int) -> None:
+        """Append one epoch record's scalars; ``step`` counts epochs over all phases."""
+        if self._writer is None:
+            from tensorboardX import SummaryWriter
+
+            # flush_secs=1: a run is watched while it trains; an epoch takes longer.
+            self._writer = SummaryWriter(str(self.path), flush_secs=1)
+        w = self._writer
         tag = "distill" if rec["phase"] == "distill" else "segment"
         w.add_scalar(f"{tag}/loss", rec["loss"], step)
         w.add_scalar(f"{tag}/lr", rec["lr"], step)
         w.add_scalar(f"{tag}/epoch_seconds", rec["seconds"], step)
         if rec["phase"] == "segment":
             w.add_scalar("segment/round", rec["round"], step)
+
+    def close(self) -> None:
+        """Flush and close the writer (a no-op when nothing was added or already closed)."""
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def write_history(run_dir: Path, history: list) -> None:

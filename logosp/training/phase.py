@@ -21,10 +21,10 @@ import torch.nn.functional as F
 from logosp.config import Config, config_to_dict
 from logosp.data.store import SceneStore
 from logosp.models.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
-from logosp.training._loop import make_adam, poly_lambda
+from logosp.training._loop import make_adam, poly_scheduler
 from logosp.training.augment import ELASTIC_INDOOR, Augmentation
 from logosp.training.distill import DistillItem, distill
-from logosp.training.logs import write_history, write_tensorboard
+from logosp.training.logs import TensorBoardLog, write_history
 from logosp.training.pseudo_labels import load_pseudo_labels
 from logosp.training.schedule import round_schedule
 from logosp.training.segment import SegmentItem, balanced_class_weights, train_segmentation
@@ -171,8 +171,8 @@ def _optimiser(st: dict, net, clf, n_items: int, batch: int, state, same_phase: 
     opt = make_adam(list(net.parameters()) + ([clf.centroids] if trained else []), st["lr"])
     sched = None
     if st["schedule"] == "poly":
-        max_iter = st["epochs"] * -(-n_items // batch)
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, poly_lambda(max_iter, st["poly_power"]))
+        sched = poly_scheduler(opt, epochs=st["epochs"], n_scenes=n_items, batch_size=batch,
+                               power=st["poly_power"])
     start = 0
     if same_phase:
         start = int(state["epoch"])
@@ -183,7 +183,8 @@ def _optimiser(st: dict, net, clf, n_items: int, batch: int, state, same_phase: 
 
 
 def _epoch_recorder(spec: TrainSpec, phase: str, r: int, rank: int, model, opt, sched, clf,
-                    history: list, report: Optional[Callable]) -> Callable:
+                    history: list, report: Optional[Callable],
+                    tensorboard: TensorBoardLog) -> Callable:
     """The per-epoch callback: append to ``history``; rank 0 checkpoints and logs."""
     cfg, run_dir, h = spec.cfg, Path(spec.run_dir), training_hash(spec)
     trained = clf is not None and clf.trained
@@ -207,7 +208,7 @@ def _epoch_recorder(spec: TrainSpec, phase: str, r: int, rank: int, model, opt, 
                 "class_names": SceneStore(spec.store, create=False).attrs.get("class_names"),
             })
             write_history(run_dir, history)
-            write_tensorboard(run_dir, rec, len(history))
+            tensorboard.add(rec, len(history))
         if report is not None:
             report(rec)
 
@@ -216,7 +217,8 @@ def _epoch_recorder(spec: TrainSpec, phase: str, r: int, rank: int, model, opt, 
 
 def run_phase(spec: TrainSpec, phase: str, r: int, *, rank: int = 0, world: int = 1,
               wrap: Optional[Callable] = None, report: Optional[Callable] = None,
-              show_progress: bool = True) -> dict:
+              show_progress: bool = True,
+              tensorboard: Optional[TensorBoardLog] = None) -> dict:
     """Run (or resume) one phase on this worker's shard; rank 0 checkpoints every epoch.
 
     Parameters
@@ -232,11 +234,18 @@ def run_phase(spec: TrainSpec, phase: str, r: int, *, rank: int = 0, world: int 
     report : callable, optional
         Called with each epoch's metrics (e.g. ``ray.train.report``).
     show_progress : bool, default=True
+    tensorboard : TensorBoardLog, optional
+        The run's TensorBoard writer, left open for the next phase (the in-process driver
+        passes one for the whole run). Default: one for this phase, closed when it ends.
 
     Returns
     -------
     dict : the last epoch's record
     """
+    if tensorboard is None:
+        with TensorBoardLog(spec.run_dir) as tb:
+            return run_phase(spec, phase, r, rank=rank, world=world, wrap=wrap, report=report,
+                             show_progress=show_progress, tensorboard=tb)
     st = phase_settings(spec.cfg, phase, r)
     store = SceneStore(spec.store, create=False)
     state, model, same_phase = _restore(spec, phase, r)
@@ -249,7 +258,8 @@ def run_phase(spec: TrainSpec, phase: str, r: int, *, rank: int = 0, world: int 
     shard = shard_names(spec.names, rank, world)
     opt, sched, start = _optimiser(st, net, clf, len(shard), batch, state, same_phase)
     history = list(state.get("history", [])) if state else []
-    on_epoch = _epoch_recorder(spec, phase, r, rank, model, opt, sched, clf, history, report)
+    on_epoch = _epoch_recorder(spec, phase, r, rank, model, opt, sched, clf, history, report,
+                               tensorboard)
     if start >= epochs:
         return history[-1] if history else {}
     common = dict(epochs=epochs, batch_size=batch, lr=st["lr"], voxel_size=st["voxel_size"],

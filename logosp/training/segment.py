@@ -30,18 +30,17 @@ import torch.nn.functional as F
 
 from logosp.exceptions import InputError
 from logosp.models.res16fpn import Res16FPN18
-from logosp.models.sparse import SparseTensor
-from logosp.models.voxelize import Voxelization
 from logosp.training._loop import (
     base_seed,
     check_training_args,
     make_adam,
-    poly_lambda,
+    poly_scheduler,
     run_epochs,
 )
 from logosp.training.augment import DEFAULT_AUGMENTATION, Augmentation
-from logosp.models.network import INPUT_MODES, point_features
-from logosp.training.distill import augment_and_voxelize, check_item_points
+from logosp.models.network import point_features
+from logosp.training.distill import (VoxelBatch, augment_and_voxelize, check_batch_items,
+                                     check_item_points)
 
 __all__ = [
     "SegmentBatch",
@@ -80,8 +79,7 @@ class SegmentItem:
     name: str = ""
 
     def __post_init__(self):
-        who = f"SegmentItem {self.name!r}" if self.name else "SegmentItem"
-        n = check_item_points(who, self.xyz, self.rgb)
+        who, n = check_item_points(self)
         lab = np.asarray(self.labels)
         if lab.shape != (n,) or not np.issubdtype(lab.dtype, np.integer):
             raise InputError(f"{who}: labels must be an integer array of shape ({n},), got {lab.dtype} {lab.shape}")
@@ -90,20 +88,16 @@ class SegmentItem:
 
 
 @dataclass(frozen=True, eq=False)
-class SegmentBatch:
-    """Voxelised, augmented scenes with per-voxel label counts.
+class SegmentBatch(VoxelBatch):
+    """A :class:`~logosp.training.distill.VoxelBatch` with per-voxel label counts.
 
     Attributes
     ----------
-    voxels : Voxelization
-    inputs : SparseTensor
     label_counts : Tensor of shape (n_voxels, n_classes), dtype float32
         Number of points of each class in each voxel (ignored points not counted).
     n_labelled : int
     """
 
-    voxels: Voxelization
-    inputs: SparseTensor
     label_counts: torch.Tensor
     n_labelled: int
 
@@ -204,11 +198,8 @@ def prepare_segment_batch(
     -------
     SegmentBatch
     """
-    if len(items) == 0:
-        raise InputError("items: a batch needs at least one scene")
+    check_batch_items(items, SegmentItem)
     for it in items:
-        if not isinstance(it, SegmentItem):
-            raise InputError(f"items: expected SegmentItem entries, got {type(it).__name__}")
         lab = np.asarray(it.labels)
         if lab.size and lab.max() >= n_classes:
             raise InputError(
@@ -290,20 +281,14 @@ def logit_loss(logits: torch.Tensor, batch: SegmentBatch,
     return total / denom
 
 
-def _check_segment_args(scenes, *, epochs, batch_size, lr, start_epoch, end_epoch, tag,
-                        schedule, input_mode, scale, augmentation) -> None:
-    check_training_args(scenes, epochs=epochs, batch_size=batch_size, lr=lr, start_epoch=start_epoch,
-                        end_epoch=end_epoch)
+def _check_segment_args(tag, schedule, scale) -> None:
+    """Segmentation's own arguments (the loop's are :func:`check_training_args`')."""
     if not isinstance(tag, str) or not tag:
         raise InputError(f"tag: expected a non-empty str, got {tag!r}")
     if schedule not in _SCHEDULES:
         raise InputError(f"schedule: expected one of {_SCHEDULES}, got {schedule!r}")
-    if input_mode not in INPUT_MODES:
-        raise InputError(f"input_mode: expected one of {INPUT_MODES}, got {input_mode!r}")
     if not (isinstance(scale, (int, float)) and scale > 0):
         raise InputError(f"scale: expected a positive float, got {scale!r}")
-    if augmentation is not None:
-        augmentation.validate()
 
 
 def _classifier(centroids, train_centroids: bool, device) -> torch.Tensor:
@@ -417,10 +402,9 @@ def train_segmentation(
     SegmentResult
         ``history`` (one record per epoch) and ``centroids`` (normalised; trained if asked).
     """
-    _check_segment_args(scenes, epochs=epochs, batch_size=batch_size, lr=lr,
-                        start_epoch=start_epoch, end_epoch=end_epoch, tag=tag,
-                        schedule=schedule, input_mode=input_mode, scale=scale,
-                        augmentation=augmentation)
+    check_training_args(scenes, epochs=epochs, batch_size=batch_size, lr=lr, start_epoch=start_epoch,
+                        end_epoch=end_epoch, input_mode=input_mode, augmentation=augmentation)
+    _check_segment_args(tag, schedule, scale)
     device = next(model.parameters()).device
     c = _classifier(centroids, train_centroids, device)
     n_classes = c.shape[0]
@@ -430,8 +414,8 @@ def train_segmentation(
         params = list(model.parameters()) + ([c] if train_centroids else [])
         optimizer = make_adam(params, lr)
     if scheduler is None and schedule == "poly":
-        max_iter = epochs * -(-len(scenes) // batch_size)
-        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, poly_lambda(max_iter, power))
+        scheduler = poly_scheduler(optimizer, epochs=epochs, n_scenes=len(scenes),
+                                   batch_size=batch_size, power=power)
     # Res16FPN18 (also inside a DDP wrapper) computes the cosine logits in its hidden width:
     # the same values without the 384-d output, so a faster step (benchmarks/README.md).
     fused = isinstance(getattr(model, "module", model), Res16FPN18)
@@ -448,7 +432,7 @@ def train_segmentation(
 
     history = run_epochs(
         model, scenes, step, optimizer, scheduler, epochs=epochs, batch_size=batch_size, seed=seed, tag=tag,
-        start_epoch=start_epoch, end_epoch=epochs if end_epoch is None else end_epoch, callback=callback,
-        show_progress=show_progress, after_backward=sync,
+        start_epoch=start_epoch, end_epoch=end_epoch, callback=callback, show_progress=show_progress,
+        after_backward=sync,
     )
     return SegmentResult(history, F.normalize(c.detach(), dim=1))

@@ -68,6 +68,12 @@ def training_hash(spec: TrainSpec) -> str:
     cfg = config_to_dict(spec.cfg)
     if not cfg["grouper"].get("warm_start", False):  # keeps the hashes of earlier runs
         cfg["grouper"].pop("warm_start", None)
+    sp = cfg["superpoints"]
+    if sp["method"] != "felzenszwalb":
+        # Felzenszwalb's own fields came later and no other method reads them: runs of the
+        # other methods keep their hashes (and resume).
+        for name in [k for k in sp if k.startswith("felzenszwalb_")]:
+            del sp[name]
     key = {"cfg": cfg, "names": list(spec.names),
            "grouper": spec.grouper, "distill": spec.distill, "planes": list(spec.model_planes)}
     if spec.init_features != "projected":  # keeps the hashes of earlier runs

@@ -1,7 +1,7 @@
 """Interactive pages of scenes: predictions, ground truth, superpoints and global patterns.
 
 :func:`make_view` gathers one scene's arrays, :func:`write_view` writes its self-contained
-HTML page (plotly.js draws the points with WebGL; the file opens from disk with no network),
+HTML page (its own WebGL 2 point renderer; the file opens from disk with no network),
 :func:`superpoint_patterns` gives each superpoint's values in the graph's global patterns and
 :func:`load_view` builds a view from what a run, a store or a prediction file holds.
 """

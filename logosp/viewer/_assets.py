@@ -1,8 +1,17 @@
-"""The page's markup, style and controller script (our own code; plotly.js draws the points).
+"""The page's markup, style and controller script: a WebGL2 point renderer of our own.
 
-Kept as Python strings so that the package needs no data files. The controller decodes the
-embedded arrays, builds the colour array of each mode once (cached), and hands plotly a
-``scatter3d`` trace; it never touches WebGL itself.
+Kept as Python strings so that the package needs no data files and the page no library. The
+controller decodes the embedded arrays, uploads the positions to the GPU once, and keeps one
+RGBA colour buffer per colour mode (built on first use, then cached on the GPU), so that a
+mode switch binds another buffer instead of rebuilding geometry. Points are ``gl.POINTS``
+squares; hidden classes (alpha 0) and the height clip are dropped in the vertex shader.
+
+Level of detail: the points are stored in a seeded random order, so any prefix is a uniform
+sample. While the camera moves only an adaptive prefix is drawn (sized from the measured
+time of the last frame); when it stops, every point of the budget is drawn again. Picking
+projects the drawn points in JS and keeps the front-most whose drawn square covers the
+cursor, so the reported point is the one seen there (another GPU pass over a million points
+would take seconds with software WebGL).
 """
 
 PAGE_TEMPLATE = """<!DOCTYPE html>
@@ -16,7 +25,7 @@ PAGE_TEMPLATE = """<!DOCTYPE html>
 <body class="dark">
 <div id="app">
   <div id="plot-wrap">
-    <div id="plot"></div>
+    <div id="plot"><canvas id="gl"></canvas><div id="axis-labels"></div></div>
     <div id="loading">Loading points...</div>
   </div>
   <aside id="panel">
@@ -29,6 +38,10 @@ PAGE_TEMPLATE = """<!DOCTYPE html>
       <input id="size" type="range" min="1" max="12" step="0.5"><span id="size-val"></span></div>
     <div class="row"><label for="budget">Points shown</label>
       <input id="budget" type="range" min="0" step="1"><span id="budget-val"></span></div>
+    <div class="row"><label for="lod">While moving</label>
+      <select id="lod"><option value="auto">fewer points (LOD, auto)</option>
+      <option value="100000">100,000 points</option><option value="25000">25,000 points</option>
+      <option value="off">every point</option></select></div>
     <div class="row"><label for="clip">Clip above</label>
       <input id="clip" type="range" min="0" max="100" step="1" value="100"><span id="clip-val"></span></div>
     <p id="budget-note" class="note"></p>
@@ -39,6 +52,7 @@ PAGE_TEMPLATE = """<!DOCTYPE html>
       <button id="ortho" title="O">Orthographic</button>
       <button id="axes" title="A">Axes</button>
       <button id="background" title="B">Background</button>
+      <button id="png" title="P">Save PNG</button>
     </div>
     <div class="row"><label for="drag">Drag</label><select id="drag">
       <option value="turntable">turntable (z up)</option>
@@ -52,14 +66,12 @@ PAGE_TEMPLATE = """<!DOCTYPE html>
     <details id="help"><summary>Mouse and keys</summary>
       <p class="note">Left drag: rotate. Right drag or Shift+drag: pan. Wheel: zoom.
       Double click: reset. Keys: 1-6 colour modes, + / - point size, [ / ] previous / next
-      pattern, R reset view, T top, F front, O orthographic, A axes, B background.
+      pattern, R reset view, T top, F front, O orthographic, A axes, B background, P save PNG.
       Click a legend entry to hide or show that class; 'clip above' hides
       points above a height (the ceiling of a room).</p></details>
   </aside>
 </div>
 <script type="application/json" id="logosp-data">@@DATA@@</script>
-<script>window.PlotlyConfig = {MathJaxConfig: 'local'};</script>
-<script>@@PLOTLYJS@@</script>
 <script>@@APPJS@@</script>
 </body>
 </html>
@@ -72,7 +84,12 @@ body.dark { background: #1b1d21; color: #e6e6e6; }
 body.light { background: #ffffff; color: #1b1d21; }
 #app { display: flex; height: 100vh; }
 #plot-wrap { position: relative; flex: 1 1 auto; min-width: 0; }
-#plot { position: absolute; inset: 0; }
+#plot { position: absolute; inset: 0; overflow: hidden; }
+#gl { position: absolute; inset: 0; width: 100%; height: 100%; display: block;
+  touch-action: none; }
+#axis-labels { position: absolute; inset: 0; pointer-events: none; }
+#axis-labels span { position: absolute; font-size: 11px; transform: translate(4px, -50%);
+  white-space: nowrap; }
 #loading { position: absolute; left: 50%; top: 45%; transform: translate(-50%, -50%);
   font-size: 16px; opacity: 0.8; }
 #panel { flex: 0 0 300px; overflow-y: auto; padding: 10px 14px; box-sizing: border-box;
@@ -108,23 +125,42 @@ details { margin: 10px 0 0; } summary { cursor: pointer; opacity: .85; }
 PAGE_JS = r"""
 (function () {
 "use strict";
-var D = JSON.parse(document.getElementById("logosp-data").textContent);
 var T0 = performance.now();
-var viewer = window.logospViewer = {ready: false, timings: {}, error: null, data: D};
+var D = JSON.parse(document.getElementById("logosp-data").textContent);
+var viewer = window.logospViewer = {ready: false, timings: {}, error: null, data: D,
+                                    drawn: 0, selected: -1, frame: {count: 0, moving: false},
+                                    lastMovingFrame: null};
+function fail(err) {
+  viewer.error = String(err && err.message || err);
+  document.getElementById("loading").textContent = "Could not draw the points: " +
+    viewer.error + " (this page needs WebGL 2).";
+}
 
+// Base64 straight into typed arrays: one pass, no intermediate binary string (atob's copy
+// of a million points' arrays is tens of megabytes).
+var B64 = new Uint8Array(128);
+"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/".split("")
+  .forEach(function (c, k) { B64[c.charCodeAt(0)] = k; });
 function dec(s, T) {
-  var b = atob(s), u = new Uint8Array(b.length);
-  for (var i = 0; i < b.length; i++) u[i] = b.charCodeAt(i);
-  return new T(u.buffer);
+  var n = s.length, pad = n && s[n - 1] === "=" ? (s[n - 2] === "=" ? 2 : 1) : 0;
+  var m = n / 4 * 3 - pad, out = new Uint8Array(m), j = 0, i = 0;
+  for (; i + 4 <= n && j + 3 <= m; i += 4) {
+    var v = (B64[s.charCodeAt(i)] << 18) | (B64[s.charCodeAt(i + 1)] << 12) |
+      (B64[s.charCodeAt(i + 2)] << 6) | B64[s.charCodeAt(i + 3)];
+    out[j++] = v >> 16; out[j++] = (v >> 8) & 255; out[j++] = v & 255;
+  }
+  if (j < m) {
+    var w = (B64[s.charCodeAt(i)] << 18) | (B64[s.charCodeAt(i + 1)] << 12) |
+      (B64[s.charCodeAt(i + 2)] << 6) | B64[s.charCodeAt(i + 3)];
+    out[j++] = w >> 16; if (j < m) out[j++] = (w >> 8) & 255;
+  }
+  return new T(out.buffer);
 }
 function intArray(key) {
   return D[key] ? dec(D[key], D[key + "_dtype"] === "int32" ? Int32Array : Int16Array) : null;
 }
 var N = D.n_embedded;
-var xyz = dec(D.xyz, Float32Array);
-var X = new Float32Array(N), Y = new Float32Array(N), Z = new Float32Array(N);
-for (var i = 0; i < N; i++) { X[i] = xyz[3 * i]; Y[i] = xyz[3 * i + 1]; Z[i] = xyz[3 * i + 2]; }
-xyz = null;
+var XYZ = dec(D.xyz, Float32Array);
 var ORDER = dec(D.order, Int32Array);
 var RGB = D.rgb ? dec(D.rgb, Uint8Array) : null;
 var LAB = {prediction: intArray("prediction"), ground_truth: intArray("ground_truth")};
@@ -133,15 +169,15 @@ var SP_PAL = D.sp_palette ? dec(D.sp_palette, Uint8Array) : null;
 var PAT = D.patterns ? dec(D.patterns, Float32Array) : null;
 var NPAT = D.n_patterns || 0;
 var PAL = D.palette;
-var NONE = "rgb(110,110,110)";
+var NONE = [110, 110, 110];
+var ZLO = Infinity, ZHI = -Infinity;
+for (var zi = 2; zi < 3 * N; zi += 3) { var zv = XYZ[zi]; if (zv < ZLO) ZLO = zv; if (zv > ZHI) ZHI = zv; }
+if (!N) { ZLO = 0; ZHI = 0; }
 viewer.timings.decode_ms = performance.now() - T0;
 
-var gd = document.getElementById("plot");
 var state = {mode: D.modes[0][0], pattern: 0, size: D.point_size, shown: D.budget,
              hidden: {prediction: {}, ground_truth: {}}, dark: true, axes: false,
-             ortho: false, selected: -1, clip: 100};
-var shownIdx = null;   // null: the first state.shown points; else the drawn indices
-var colourCache = {};
+             ortho: false, selected: -1, clip: 100, lod: "auto", drag: "turntable"};
 
 function fmt(n) { return n.toLocaleString("en-US"); }
 function pct(v) { return v === null || v === undefined ? "-" : (100 * v).toFixed(1) + " %"; }
@@ -151,7 +187,8 @@ function esc(s) {
     return {"&": "&amp;", "<": "&lt;", ">": "&gt;", "\"": "&quot;"}[c]; });
 }
 function labelNames(mode) { return mode === "prediction" ? D.prediction_names : D.class_names; }
-function labelColour(k) { return k < 0 ? NONE : rgbStr(PAL[k % PAL.length]); }
+function labelRGB(k) { return k < 0 ? NONE : PAL[k % PAL.length]; }
+function labelColour(k) { return rgbStr(labelRGB(k)); }
 
 // Diverging blue - grey - red for pattern values (sign is arbitrary: an eigenvector's).
 function diverging(t) {  // t in [-1, 1]
@@ -173,133 +210,384 @@ function patternScale(k) {
   return m > 0 ? m : 1;
 }
 
-var ZLO = Infinity, ZHI = -Infinity;
-for (var zi = 0; zi < N; zi++) { if (Z[zi] < ZLO) ZLO = Z[zi]; if (Z[zi] > ZHI) ZHI = Z[zi]; }
-function colourFn(mode, k) {
-  // The colour string of point i in a mode (look-up tables built once per mode).
-  if (mode === "rgb") return function (i) {
-    return "rgb(" + RGB[3 * i] + "," + RGB[3 * i + 1] + "," + RGB[3 * i + 2] + ")"; };
-  if (mode === "prediction" || mode === "ground_truth") {
-    var lab = LAB[mode], lut = PAL.map(rgbStr);
-    return function (i) { var v = lab[i]; return v < 0 ? NONE : lut[v % lut.length]; };
+// RGBA colours of every embedded point in a mode; alpha 0 marks a class hidden in the legend.
+function colourArray(mode, k) {
+  var c = new Uint8Array(4 * N), i, v, e;
+  function byTable(ids, lut, n) {     // lut: n RGB triples; ids < 0 are grey
+    for (i = 0; i < N; i++) {
+      v = ids[i];
+      if (v < 0) { c[4 * i] = NONE[0]; c[4 * i + 1] = NONE[1]; c[4 * i + 2] = NONE[2]; }
+      else { e = 3 * (v % n); c[4 * i] = lut[e]; c[4 * i + 1] = lut[e + 1]; c[4 * i + 2] = lut[e + 2]; }
+      c[4 * i + 3] = 255;
+    }
   }
-  if (mode === "superpoints") {
-    var n = SP_PAL.length / 3, spl = new Array(n);
-    for (var j = 0; j < n; j++) spl[j] = "rgb(" + SP_PAL[3 * j] + "," + SP_PAL[3 * j + 1] + "," + SP_PAL[3 * j + 2] + ")";
-    return function (i) { var v = SP[i]; return v < 0 ? NONE : spl[v % n]; };
-  }
-  if (mode === "patterns") {
-    var scale = patternScale(k), cache = {};
-    return function (i) {
-      var v = SP[i];
-      if (v < 0) return NONE;
-      if (!(v in cache)) cache[v] = rgbStr(diverging(PAT[v * NPAT + k] / scale));
-      return cache[v];
-    };
-  }
-  var lut2 = [];
-  for (var q = 0; q < 64; q++) lut2.push(rgbStr(sequential(q / 63)));
-  return function (i) { return lut2[Math.round(63 * (Z[i] - ZLO) / Math.max(ZHI - ZLO, 1e-9))]; };
-}
-function colours(mode, k, upto) {
-  // Colours of the first `upto` points, extended on demand: only drawn points are coloured.
-  var key = mode === "patterns" ? mode + ":" + k : mode, e = colourCache[key];
-  if (!e) e = colourCache[key] = {c: [], n: 0, f: colourFn(mode, k)};
-  if (e.n < upto) {
-    var t = performance.now();
-    for (var i = e.n; i < upto; i++) e.c[i] = e.f(i);
-    e.n = upto;
-    viewer.timings["colours_" + key + "_ms"] = performance.now() - t;
-  }
-  return e.c;
-}
-
-function hiddenSet() {
-  var h = state.hidden[state.mode];
-  return h && Object.keys(h).length ? h : null;
-}
-function buildIndex() {
-  // Hidden classes (legend clicks) and the height clip (e.g. to look into a room from above).
-  var h = hiddenSet(), clip = state.clip < 100;
-  if (!h && !clip) return null;
-  var lab = LAB[state.mode], idx = new Int32Array(state.shown), m = 0;
-  var zmax = ZLO + (ZHI - ZLO) * state.clip / 100;
-  for (var i = 0; i < state.shown; i++) {
-    if (h && h[lab[i]]) continue;
-    if (clip && Z[i] > zmax) continue;
-    idx[m++] = i;
-  }
-  return idx.subarray(0, m);
-}
-
-function baseTrace() {
-  var c = colours(state.mode, state.pattern, state.shown), x, y, z, col;
-  shownIdx = buildIndex();
-  if (!shownIdx) {
-    x = X.subarray(0, state.shown); y = Y.subarray(0, state.shown); z = Z.subarray(0, state.shown);
-    col = c.slice(0, state.shown);
+  if (mode === "rgb") {
+    for (i = 0; i < N; i++) {
+      c[4 * i] = RGB[3 * i]; c[4 * i + 1] = RGB[3 * i + 1]; c[4 * i + 2] = RGB[3 * i + 2];
+      c[4 * i + 3] = 255;
+    }
+  } else if (mode === "prediction" || mode === "ground_truth") {
+    var flat = new Uint8Array(3 * PAL.length);
+    PAL.forEach(function (p, q) { flat[3 * q] = p[0]; flat[3 * q + 1] = p[1]; flat[3 * q + 2] = p[2]; });
+    var lab = LAB[mode], h = state.hidden[mode];
+    byTable(lab, flat, PAL.length);
+    if (Object.keys(h).length)
+      for (i = 0; i < N; i++) if (h[lab[i]]) c[4 * i + 3] = 0;
+  } else if (mode === "superpoints") {
+    byTable(SP, SP_PAL, SP_PAL.length / 3);
+  } else if (mode === "patterns") {
+    var scale = patternScale(k), nsp = PAT.length / NPAT, lutp = new Uint8Array(3 * nsp);
+    for (var s = 0; s < nsp; s++) {
+      var d = diverging(PAT[s * NPAT + k] / scale);
+      lutp[3 * s] = d[0]; lutp[3 * s + 1] = d[1]; lutp[3 * s + 2] = d[2];
+    }
+    byTable(SP, lutp, nsp);
   } else {
-    var m = shownIdx.length;
-    x = new Float32Array(m); y = new Float32Array(m); z = new Float32Array(m); col = new Array(m);
-    for (var j = 0; j < m; j++) { var i = shownIdx[j]; x[j] = X[i]; y[j] = Y[i]; z[j] = Z[i]; col[j] = c[i]; }
+    var luth = new Uint8Array(3 * 64), span = Math.max(ZHI - ZLO, 1e-9);
+    for (var q = 0; q < 64; q++) { var t = sequential(q / 63); luth.set(t, 3 * q); }
+    for (i = 0; i < N; i++) {
+      e = 3 * Math.round(63 * (XYZ[3 * i + 2] - ZLO) / span);
+      c[4 * i] = luth[e]; c[4 * i + 1] = luth[e + 1]; c[4 * i + 2] = luth[e + 2]; c[4 * i + 3] = 255;
+    }
   }
-  // "square" markers are two triangles each; plotly's default circle is many more.
-  return {type: "scatter3d", mode: "markers", x: x, y: y, z: z, hoverinfo: "none",
-          showlegend: false, marker: {size: state.size, color: col, symbol: "square",
-          line: {width: 0}, opacity: 1}};
-}
-function selTrace() {
-  var i = state.selected, on = i >= 0;
-  return {type: "scatter3d", mode: "markers", x: on ? [X[i]] : [], y: on ? [Y[i]] : [],
-          z: on ? [Z[i]] : [], hoverinfo: "none", showlegend: false,
-          marker: {size: Math.max(8, 3 * state.size), color: "rgba(0,0,0,0)", symbol: "circle-open",
-                   line: {width: 3, color: "#ff2bd6"}}};
+  return c;
 }
 
-var ext = D.extent, big = Math.max(ext[0], ext[1], ext[2], 1e-9);
-var HOME = {eye: {x: -1.15, y: -1.45, z: 1.05}, up: {x: 0, y: 0, z: 1},
-            center: {x: 0, y: 0, z: -0.1}, projection: {type: "perspective"}};
-function axis(visible) {
-  var col = state.dark ? "#6b7080" : "#b5b8bf";
-  return {visible: visible, showbackground: false, gridcolor: col, zerolinecolor: col,
-          color: state.dark ? "#c8c8c8" : "#333333", title: {text: ""}};
-}
-function layout() {
-  var bg = state.dark ? "#1b1d21" : "#ffffff";
-  return {paper_bgcolor: bg, plot_bgcolor: bg, margin: {l: 0, r: 0, t: 0, b: 0},
-          showlegend: false, uirevision: "keep", hovermode: "closest",
-          scene: {bgcolor: bg, aspectmode: "data", dragmode: document.getElementById("drag").value,
-                  uirevision: "keep", camera: JSON.parse(JSON.stringify(HOME)),
-                  xaxis: axis(state.axes), yaxis: axis(state.axes), zaxis: axis(state.axes)}};
-}
-var CONFIG = {displaylogo: false, responsive: true, scrollZoom: true,
-              modeBarButtonsToRemove: ["sendDataToCloud"],
-              toImageButtonOptions: {filename: D.name}};
+// ------------------------------------------------------------------------- WebGL
+var canvas = document.getElementById("gl");
+var gl = canvas.getContext("webgl2", {antialias: false, alpha: false, depth: true,
+                                      preserveDrawingBuffer: false});
+if (!gl) { fail("WebGL 2 is not available in this browser"); return; }
 
-var drawing = Promise.resolve();
-function draw() {
+function compile(vs, fs) {
+  function sh(type, src) {
+    var s = gl.createShader(type);
+    gl.shaderSource(s, src); gl.compileShader(s);
+    if (!gl.getShaderParameter(s, gl.COMPILE_STATUS)) throw new Error(gl.getShaderInfoLog(s));
+    return s;
+  }
+  var p = gl.createProgram();
+  gl.attachShader(p, sh(gl.VERTEX_SHADER, vs)); gl.attachShader(p, sh(gl.FRAGMENT_SHADER, fs));
+  gl.bindAttribLocation(p, 0, "a_pos"); gl.bindAttribLocation(p, 1, "a_col");
+  gl.linkProgram(p);
+  if (!gl.getProgramParameter(p, gl.LINK_STATUS)) throw new Error(gl.getProgramInfoLog(p));
+  var u = {}, n = gl.getProgramParameter(p, gl.ACTIVE_UNIFORMS);
+  for (var k = 0; k < n; k++) { var a = gl.getActiveUniform(p, k); u[a.name] = gl.getUniformLocation(p, a.name); }
+  return {p: p, u: u};
+}
+// Hidden (alpha 0) and clipped points leave the clip volume in the vertex shader, so that
+// no fragment work is spent on them and no geometry is rebuilt when a class is toggled.
+var POINT_VS = "#version 300 es\n" +
+  "layout(location=0) in vec3 a_pos; layout(location=1) in vec4 a_col;\n" +
+  "uniform mat4 u_mvp; uniform float u_size; uniform float u_zmax;\n" +
+  "out vec3 v_col;\n" +
+  "void main() {\n" +
+  "  if (a_col.a < 0.5 || a_pos.z > u_zmax) { gl_Position = vec4(2.0, 2.0, 2.0, 1.0); gl_PointSize = 1.0; return; }\n" +
+  "  gl_Position = u_mvp * vec4(a_pos, 1.0); gl_PointSize = u_size; v_col = a_col.rgb;\n" +
+  "}\n";
+var POINT_FS = "#version 300 es\nprecision mediump float;\nin vec3 v_col; out vec4 o;\n" +
+  "void main() { o = vec4(v_col, 1.0); }\n";
+var MARK_VS = "#version 300 es\nuniform mat4 u_mvp; uniform vec3 u_p; uniform float u_size;\n" +
+  "void main() { gl_Position = u_mvp * vec4(u_p, 1.0); gl_PointSize = u_size; }\n";
+var MARK_FS = "#version 300 es\nprecision mediump float;\nout vec4 o;\n" +
+  "void main() { float r = length(gl_PointCoord - 0.5) * 2.0;\n" +
+  "  if (r > 1.0 || r < 0.62) discard; o = vec4(1.0, 0.17, 0.84, 1.0); }\n";
+var LINE_VS = "#version 300 es\nlayout(location=0) in vec3 a_pos; layout(location=1) in vec4 a_col;\n" +
+  "uniform mat4 u_mvp; out vec3 v_col;\n" +
+  "void main() { gl_Position = u_mvp * vec4(a_pos, 1.0); v_col = a_col.rgb; }\n";
+var LINE_FS = "#version 300 es\nprecision mediump float;\nin vec3 v_col; out vec4 o;\n" +
+  "void main() { o = vec4(v_col, 1.0); }\n";
+var progPoint, progMark, progLine;
+try {
+  progPoint = compile(POINT_VS, POINT_FS);
+  progMark = compile(MARK_VS, MARK_FS); progLine = compile(LINE_VS, LINE_FS);
+} catch (err) { fail(err); return; }
+var SIZE_RANGE = gl.getParameter(gl.ALIASED_POINT_SIZE_RANGE);
+
+var vao = gl.createVertexArray();
+gl.bindVertexArray(vao);
+var posBuf = gl.createBuffer();
+gl.bindBuffer(gl.ARRAY_BUFFER, posBuf);
+gl.bufferData(gl.ARRAY_BUFFER, XYZ, gl.STATIC_DRAW);
+gl.enableVertexAttribArray(0);
+gl.vertexAttribPointer(0, 3, gl.FLOAT, false, 0, 0);
+gl.enableVertexAttribArray(1);
+
+// One GPU buffer per colour mode (and pattern), built on first use: switching binds it.
+var colourBufs = {};
+function modeKey(mode, k) { return mode === "patterns" ? "patterns:" + k : mode; }
+function colourBuffer(mode, k, rebuild) {
+  var key = modeKey(mode, k), b = colourBufs[key];
+  if (b && !rebuild) return b;
+  var t = performance.now(), c = colourArray(mode, k);
+  if (!b) b = colourBufs[key] = gl.createBuffer();
+  gl.bindBuffer(gl.ARRAY_BUFFER, b);
+  gl.bufferData(gl.ARRAY_BUFFER, c, gl.STATIC_DRAW);
+  viewer.timings["colours_" + key + "_ms"] = performance.now() - t;
+  return b;
+}
+function bindColours() {
+  gl.bindVertexArray(vao);
+  gl.bindBuffer(gl.ARRAY_BUFFER, colourBuffer(state.mode, state.pattern, false));
+  gl.vertexAttribPointer(1, 4, gl.UNSIGNED_BYTE, true, 0, 0);
+}
+
+// Axes: the scene's bounding box (grey) and x / y / z from its low corner (red/green/blue).
+var ext = D.extent, H = [ext[0] / 2, ext[1] / 2, ext[2] / 2];
+var lineVao = gl.createVertexArray(), lineCount = 0;
+(function () {
+  var v = [], c = [], k, g = [0.45, 0.47, 0.52];
+  var corner = function (m) { return [(m & 1 ? 1 : -1) * H[0], (m & 2 ? 1 : -1) * H[1], (m & 4 ? 1 : -1) * H[2]]; };
+  for (var a = 0; a < 8; a++) for (k = 0; k < 3; k++) {
+    var b = a | (1 << k);
+    if (b !== a) { v.push.apply(v, corner(a)); v.push.apply(v, corner(b)); c.push.apply(c, g); c.push.apply(c, g); }
+  }
+  var cols = [[0.9, 0.25, 0.25], [0.3, 0.85, 0.3], [0.35, 0.55, 1.0]];
+  for (k = 0; k < 3; k++) {
+    var e = [-H[0], -H[1], -H[2]];
+    v.push.apply(v, e); e[k] += 2 * H[k] * 1.15; v.push.apply(v, e);
+    c.push.apply(c, cols[k]); c.push.apply(c, cols[k]);
+  }
+  lineCount = v.length / 3;
+  gl.bindVertexArray(lineVao);
+  var pb = gl.createBuffer(); gl.bindBuffer(gl.ARRAY_BUFFER, pb);
+  gl.bufferData(gl.ARRAY_BUFFER, new Float32Array(v), gl.STATIC_DRAW);
+  gl.enableVertexAttribArray(0); gl.vertexAttribPointer(0, 3, gl.FLOAT, false, 0, 0);
+  var cb = gl.createBuffer(); gl.bindBuffer(gl.ARRAY_BUFFER, cb);
+  gl.bufferData(gl.ARRAY_BUFFER, new Float32Array(c.map(function (x) { return x; })), gl.STATIC_DRAW);
+  gl.enableVertexAttribArray(1); gl.vertexAttribPointer(1, 3, gl.FLOAT, false, 0, 0);
+  gl.bindVertexArray(null);
+})();
+var markVao = gl.createVertexArray();
+
+// ------------------------------------------------------------------------- camera
+// The camera is a target, a distance and an orthonormal frame (right, up, back: back points
+// from the target to the eye). Turntable turns the frame about world z and its own right
+// axis (so z stays up); orbit turns it about its own up and right axes (free).
+var FOVY = 45 * Math.PI / 180, TANH = Math.tan(FOVY / 2);
+var RADIUS = Math.max(0.5 * Math.hypot(ext[0], ext[1], ext[2]), 1e-6);
+function norm(v) { var l = Math.hypot(v[0], v[1], v[2]) || 1; return [v[0] / l, v[1] / l, v[2] / l]; }
+function cross(a, b) { return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]; }
+function dot(a, b) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; }
+function rot(v, ax, t) {   // Rodrigues: v turned by t radians about the unit axis ax
+  var c = Math.cos(t), s = Math.sin(t), k = cross(ax, v), d = dot(ax, v) * (1 - c);
+  return [v[0] * c + k[0] * s + ax[0] * d, v[1] * c + k[1] * s + ax[1] * d, v[2] * c + k[2] * s + ax[2] * d];
+}
+function frame(back, up) {
+  var b = norm(back), r = norm(cross(up, b));
+  return {r: r, u: cross(b, r), b: b};
+}
+var cam;
+function setView(back, up) {
+  var f = frame(back, up);
+  cam = {target: [0, 0, 0], dist: 1.1 * RADIUS / Math.sin(FOVY / 2), r: f.r, u: f.u, b: f.b};
+}
+function homeView() { setView([-1.15, -1.45, 1.05], [0, 0, 1]); }
+homeView();
+function matrices(w, h) {
+  var e = [cam.target[0] + cam.b[0] * cam.dist, cam.target[1] + cam.b[1] * cam.dist,
+           cam.target[2] + cam.b[2] * cam.dist];
+  var r = cam.r, u = cam.u, b = cam.b;
+  var V = [r[0], u[0], b[0], 0, r[1], u[1], b[1], 0, r[2], u[2], b[2], 0,
+           -dot(r, e), -dot(u, e), -dot(b, e), 1];
+  var aspect = w / Math.max(h, 1), far = cam.dist + 2 * RADIUS, P = new Array(16).fill(0);
+  if (state.ortho) {
+    var hh = cam.dist * TANH, near = cam.dist - 2 * RADIUS;
+    P[0] = 1 / (hh * aspect); P[5] = 1 / hh; P[10] = -2 / (far - near);
+    P[14] = -(far + near) / (far - near); P[15] = 1;
+  } else {
+    var n = Math.max(cam.dist - 2 * RADIUS, cam.dist * 1e-3), f = 1 / TANH;
+    P[0] = f / aspect; P[5] = f; P[10] = (far + n) / (n - far); P[11] = -1;
+    P[14] = 2 * far * n / (n - far);
+  }
+  var M = new Float32Array(16);
+  for (var c = 0; c < 4; c++) for (var q = 0; q < 4; q++) {
+    var s = 0;
+    for (var k = 0; k < 4; k++) s += P[k * 4 + q] * V[c * 4 + k];
+    M[c * 4 + q] = s;
+  }
+  return M;
+}
+function turn(dx, dy) {
+  var k = 0.008, t = -dx * k, p = -dy * k, z = [0, 0, 1];
+  var axis = state.drag === "orbit" ? cam.u : z;
+  cam.r = rot(cam.r, axis, t); cam.u = rot(cam.u, axis, t); cam.b = rot(cam.b, axis, t);
+  var b2 = rot(cam.b, cam.r, p);
+  if (state.drag === "orbit" || Math.abs(b2[2]) < 0.999) { cam.u = rot(cam.u, cam.r, p); cam.b = b2; }
+  // Re-orthonormalise: many small turns drift.
+  var f = frame(cam.b, cam.u); cam.r = f.r; cam.u = f.u; cam.b = f.b;
+}
+function pan(dx, dy) {
+  var s = 2 * cam.dist * TANH / Math.max(canvas.clientHeight, 1);
+  for (var j = 0; j < 3; j++) cam.target[j] += (-dx * cam.r[j] + dy * cam.u[j]) * s;
+}
+function zoom(f) { cam.dist = Math.max(RADIUS * 1e-3, Math.min(RADIUS * 100, cam.dist * f)); }
+
+// ------------------------------------------------------------------------- drawing
+var count = 0;          // points drawn at rest: the budget, in the stored (random) order
+var lodCount = Math.min(D.budget, 250000);
+var moving = false, movedAt = 0, frameQueued = false;
+function resize() {
+  var dpr = window.devicePixelRatio || 1;
+  var w = Math.max(1, Math.round(canvas.clientWidth * dpr)), h = Math.max(1, Math.round(canvas.clientHeight * dpr));
+  if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
+}
+function zmax() { return state.clip >= 100 ? Infinity : ZLO + (ZHI - ZLO) * state.clip / 100; }
+function pointSize() {
+  var dpr = window.devicePixelRatio || 1;
+  return Math.max(SIZE_RANGE[0], Math.min(SIZE_RANGE[1], state.size * dpr));
+}
+function render(n) {
+  resize();
+  var M = matrices(canvas.width, canvas.height);
+  gl.bindFramebuffer(gl.FRAMEBUFFER, null);
+  gl.viewport(0, 0, canvas.width, canvas.height);
+  var bg = state.dark ? [0x1b, 0x1d, 0x21] : [255, 255, 255];
+  gl.clearColor(bg[0] / 255, bg[1] / 255, bg[2] / 255, 1);
+  gl.enable(gl.DEPTH_TEST);
+  gl.clear(gl.COLOR_BUFFER_BIT | gl.DEPTH_BUFFER_BIT);
+  gl.useProgram(progPoint.p);
+  gl.uniformMatrix4fv(progPoint.u.u_mvp, false, M);
+  gl.uniform1f(progPoint.u.u_size, pointSize());
+  gl.uniform1f(progPoint.u.u_zmax, Math.min(zmax(), 3.4e38));
+  bindColours();
+  gl.drawArrays(gl.POINTS, 0, n);
+  if (state.axes) {
+    gl.useProgram(progLine.p);
+    gl.uniformMatrix4fv(progLine.u.u_mvp, false, M);
+    gl.bindVertexArray(lineVao);
+    gl.drawArrays(gl.LINES, 0, lineCount);
+  }
+  if (state.selected >= 0) {
+    var i = state.selected;
+    gl.disable(gl.DEPTH_TEST);
+    gl.useProgram(progMark.p);
+    gl.uniformMatrix4fv(progMark.u.u_mvp, false, M);
+    gl.uniform3f(progMark.u.u_p, XYZ[3 * i], XYZ[3 * i + 1], XYZ[3 * i + 2]);
+    gl.uniform1f(progMark.u.u_size, Math.min(SIZE_RANGE[1], Math.max(14, 3 * pointSize())));
+    gl.bindVertexArray(markVao);
+    gl.drawArrays(gl.POINTS, 0, 1);
+  }
+  gl.bindVertexArray(null);
+  viewer.frame = {count: n, moving: moving};
+  if (moving) viewer.lastMovingFrame = {count: n, at: performance.now()};
+  placeAxisLabels(M);
+}
+// SwiftShader (and GPUs) run the commands asynchronously: reading one pixel back waits for
+// the frame, so that the timings below include the drawing itself.
+var px = new Uint8Array(4);
+function finish() { gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, px); }
+
+function adapt(dt) {
+  // The next moving frame's prefix from the last one's interval dt (ms): about 25 frames a
+  // second, halving at most per frame, never below 10,000 points (a scene still reads).
+  if (dt > 2000) return;
+  if (dt > 50) lodCount = Math.max(10000, Math.round(lodCount * Math.max(0.5, 40 / dt)));
+  else if (dt < 30) lodCount = Math.round(lodCount * 1.2);
+}
+function frameNow() {
+  frameQueued = false;
+  var now = performance.now();
+  if (moving && now - movedAt > 160) moving = false;
+  if (moving && state.lod !== "off") {
+    // Aim at about 25 frames a second: the time the last moving frame took, to its last
+    // pixel (the intervals between frames also hold the waits for the mouse), says how many
+    // points the next can draw. A prefix of the random order is a uniform sample.
+    if (typeof state.lod === "number") lodCount = state.lod;
+    lodCount = Math.max(1, Math.min(lodCount, count));
+    render(Math.min(count, lodCount)); finish();
+    if (state.lod === "auto") adapt(performance.now() - now);
+  } else {
+    render(count);
+  }
+  if (moving) { setTimeout(request, 170); }
+}
+function request() { if (!frameQueued) { frameQueued = true; requestAnimationFrame(frameNow); } }
+function moved() { moving = true; movedAt = performance.now(); request(); }
+
+// A full-detail frame, finished: what the controls below return (as a promise).
+function redraw() {
   var t = performance.now();
-  drawing = drawing.then(function () {
-    var lay = layout();
-    // Keep the user's camera across redraws (uirevision keeps it; don't overwrite it).
-    if (gd._fullLayout && gd._fullLayout.scene) delete lay.scene.camera;
-    return Plotly.react(gd, [baseTrace(), selTrace()], lay, CONFIG);
-  }).then(function () {
-    viewer.timings.last_draw_ms = performance.now() - t;
-    updateBudgetText();
-  });
-  return drawing;
+  moving = false; render(count); finish();
+  viewer.timings.last_draw_ms = performance.now() - t;
+  return Promise.resolve();
 }
-function relayout(upd) { drawing = drawing.then(function () { return Plotly.relayout(gd, upd); }); return drawing; }
+function recount() {
+  // The points drawn at rest: the budget less hidden classes and the clip.
+  var h = LAB[state.mode] ? state.hidden[state.mode] : null, z = zmax(), n = 0, lab = LAB[state.mode];
+  if (h && !Object.keys(h).length) h = null;
+  if (!h && z === Infinity) n = count;
+  else for (var i = 0; i < count; i++) { if (h && h[lab[i]]) continue; if (XYZ[3 * i + 2] > z) continue; n++; }
+  viewer.drawn = n;
+  updateBudgetText();
+}
+
+// ------------------------------------------------------------------------- picking
+function pickAt(cx, cy) {
+  // The front-most drawn point under client pixel (cx, cy) of the canvas, else the drawn
+  // point nearest to it within 4 px, or -1. Every drawn point is projected here in JS (about
+  // 10 ms a million points): the hit test of the squares the GPU draws, depth included, at
+  // a fraction of the cost of another pass of the points through software WebGL.
+  resize();
+  var W = canvas.width, HH = canvas.height, dpr = W / Math.max(canvas.clientWidth, 1);
+  var M = matrices(W, HH), px = Math.floor(cx * dpr) + 0.5, py = Math.floor(cy * dpr) + 0.5;
+  var half = pointSize() / 2, lim = half + 4 * dpr, z = zmax(), lab = LAB[state.mode];
+  var h = lab ? state.hidden[state.mode] : null;
+  if (h && !Object.keys(h).length) h = null;
+  var m0 = M[0], m1 = M[1], m2 = M[2], m3 = M[3], m4 = M[4], m5 = M[5], m6 = M[6], m7 = M[7],
+      m8 = M[8], m9 = M[9], m10 = M[10], m11 = M[11], m12 = M[12], m13 = M[13], m14 = M[14],
+      m15 = M[15];
+  var best = -1, bestD = Infinity, bestZ = Infinity;
+  for (var i = 0; i < count; i++) {
+    var x = XYZ[3 * i], y = XYZ[3 * i + 1], q = XYZ[3 * i + 2];
+    if (q > z) continue;
+    var w = m3 * x + m7 * y + m11 * q + m15;
+    if (w <= 0) continue;                          // behind a perspective camera
+    var dx = Math.abs(((m0 * x + m4 * y + m8 * q + m12) / w + 1) * 0.5 * W - px);
+    if (dx > lim) continue;
+    var dy = Math.abs((1 - (m1 * x + m5 * y + m9 * q + m13) / w) * 0.5 * HH - py);
+    if (dy > lim) continue;
+    var nz = (m2 * x + m6 * y + m10 * q + m14) / w;
+    if (nz < -1 || nz > 1 || (h && h[lab[i]])) continue;
+    // Chebyshev distance from the cursor's pixel centre to the point's drawn square.
+    var d = Math.max(0, Math.max(dx, dy) - half);
+    if (d < bestD || (d === bestD && nz < bestZ)) { bestD = d; bestZ = nz; best = i; }
+  }
+  return best;
+}
+function project(i) {
+  // Client pixel (x, y) of embedded point i on the canvas, and whether it is in front.
+  var M = matrices(canvas.width, canvas.height), p = [XYZ[3 * i], XYZ[3 * i + 1], XYZ[3 * i + 2], 1], o = [0, 0, 0, 0];
+  for (var q = 0; q < 4; q++) for (var k = 0; k < 4; k++) o[q] += M[k * 4 + q] * p[k];
+  return [(o[0] / o[3] + 1) / 2 * canvas.clientWidth, (1 - o[1] / o[3]) / 2 * canvas.clientHeight,
+          o[3] > 0 && Math.abs(o[2] / o[3]) <= 1];
+}
+viewer.project = project; viewer.pickAt = pickAt;
+
+var labelsEl = document.getElementById("axis-labels");
+function placeAxisLabels(M) {
+  if (!state.axes) { if (labelsEl.innerHTML) labelsEl.innerHTML = ""; return; }
+  var names = ["x", "y", "z"], h = "", col = ["#e64040", "#4dd94d", "#598cff"];
+  for (var k = 0; k < 3; k++) {
+    var p = [-H[0], -H[1], -H[2], 1], o = [0, 0, 0, 0];
+    p[k] += 2 * H[k] * 1.15;
+    for (var q = 0; q < 4; q++) for (var j = 0; j < 4; j++) o[q] += M[j * 4 + q] * p[j];
+    if (o[3] <= 0) continue;
+    var x = (o[0] / o[3] + 1) / 2 * canvas.clientWidth, y = (1 - o[1] / o[3]) / 2 * canvas.clientHeight;
+    h += "<span style='left:" + x.toFixed(0) + "px;top:" + y.toFixed(0) + "px;color:" + col[k] +
+      "'>" + names[k] + " " + (2 * H[k]).toFixed(2) + " m</span>";
+  }
+  labelsEl.innerHTML = h;
+}
 
 // ------------------------------------------------------------------------- panel
 document.getElementById("title").textContent = D.name;
 document.getElementById("summary").textContent = fmt(D.n_points) + " points" +
   (D.metrics ? "; prediction on this scene: mIoU " + pct(D.metrics.mIoU) + ", OA " +
    pct(D.metrics.OA) + ", mAcc " + pct(D.metrics.mAcc) : "");
-var notes = document.getElementById("notes"), notesHtml = "";
+var notesHtml = "";
 D.notes.forEach(function (s) { notesHtml += "<p class='note'>" + esc(s) + "</p>"; });
-notes.innerHTML = notesHtml;
+document.getElementById("notes").innerHTML = notesHtml;
 
 var modeSel = document.getElementById("mode");
 D.modes.forEach(function (m, k) {
@@ -313,7 +601,7 @@ var patSel = document.getElementById("pattern");
 });
 
 var STEPS = [];
-[5000, 10000, 25000, 50000, 100000, 150000, 250000, 500000, 1000000, 2000000, 5000000]
+[5000, 10000, 25000, 50000, 100000, 250000, 500000, 1000000, 2000000, 5000000, 10000000]
   .forEach(function (s) { if (s < N) STEPS.push(s); });
 if (STEPS.indexOf(D.budget) < 0) STEPS.push(D.budget);
 STEPS.push(N);
@@ -324,17 +612,20 @@ var sizeIn = document.getElementById("size");
 sizeIn.value = state.size;
 
 function updateBudgetText() {
-  var drawn = shownIdx ? shownIdx.length : state.shown;
-  document.getElementById("budget-val").textContent = fmt(drawn);
+  var drawn = viewer.drawn;
+  document.getElementById("budget-val").textContent = fmt(count);
   document.getElementById("size-val").textContent = state.size + " px";
   document.getElementById("clip-val").textContent = state.clip + " %";
   document.getElementById("budget-note").textContent =
-    "Point budget: drawing " + fmt(drawn) + " of " + fmt(N) + " embedded points" +
-    (D.n_points > N ? " (" + fmt(D.n_points) + " in the scene; the file embeds a uniform " +
-      "sample of " + fmt(D.max_points) + ")" : "") +
+    "Drawing " + fmt(drawn) + " of " + fmt(N) + " embedded points" +
+    (drawn < count ? " (" + fmt(count) + " shown, less hidden classes and the clip)" : "") +
+    (D.n_points > N ? "; the scene has " + fmt(D.n_points) + ", and the file embeds a uniform " +
+      "sample of " + fmt(N) + " (--max-points)" : "") +
     ". Points are stored in a seeded random order (seed " + D.seed + "), so any count is a " +
-    "uniform sample; the page opens with " + fmt(D.budget) + " so that it stays responsive " +
-    "without a GPU. Raise 'points shown' for detail.";
+    "uniform sample" + (state.lod === "off" ? "." : "; while the view moves " +
+      (state.lod === "auto" ? "a smaller sample, sized to keep it fluid," : "a sample of " +
+       fmt(Math.min(state.lod, count))) + " is drawn (level of detail), and every shown " +
+      "point again when it stops.");
 }
 
 function legendEntry(k, name, value, mode, present) {
@@ -398,12 +689,18 @@ function renderLegend() {
   }
   el.innerHTML = h;
 }
+function toggleClass(k) {
+  var h = state.hidden[state.mode];
+  if (!h) return Promise.resolve();
+  if (h[k]) delete h[k]; else h[k] = true;
+  colourBuffer(state.mode, state.pattern, true);   // alpha of that class's points
+  renderLegend(); recount();
+  return redraw();
+}
+viewer.toggleClass = toggleClass;
 document.getElementById("legend").addEventListener("click", function (ev) {
   var e = ev.target.closest(".entry");
-  if (!e || !state.hidden[state.mode]) return;
-  var k = +e.getAttribute("data-k"), h = state.hidden[state.mode];
-  if (h[k]) delete h[k]; else h[k] = true;
-  renderLegend(); draw();
+  if (e) toggleClass(+e.getAttribute("data-k"));
 });
 
 function showInfo(i) {
@@ -411,7 +708,7 @@ function showInfo(i) {
   if (i < 0) { el.textContent = "Click a point to see its class, superpoint and coordinates."; return; }
   var c = D.centre, rows = [];
   rows.push(["point", "#" + fmt(ORDER[i]) + " of the scene"]);
-  rows.push(["x, y, z", [X[i] + c[0], Y[i] + c[1], Z[i] + c[2]].map(function (v) { return v.toFixed(3); }).join(", ") + " m"]);
+  rows.push(["x, y, z", [XYZ[3 * i] + c[0], XYZ[3 * i + 1] + c[1], XYZ[3 * i + 2] + c[2]].map(function (v) { return v.toFixed(3); }).join(", ") + " m"]);
   if (RGB) rows.push(["rgb", RGB[3 * i] + ", " + RGB[3 * i + 1] + ", " + RGB[3 * i + 2]]);
   ["prediction", "ground_truth"].forEach(function (m) {
     if (!LAB[m]) return;
@@ -431,64 +728,92 @@ function showInfo(i) {
     return "<tr><td>" + r[0] + "</td><td>" + r[1] + "</td></tr>"; }).join("") + "</table>";
 }
 function select(i) {
-  state.selected = i; showInfo(i);
-  drawing = drawing.then(function () {
-    var t = selTrace();
-    return Plotly.restyle(gd, {x: [t.x], y: [t.y], z: [t.z]}, [1]);
-  });
-  return drawing;
+  state.selected = viewer.selected = i; showInfo(i);
+  return redraw();
 }
 viewer.select = select;
 
+function toggle(id, on) { document.getElementById(id).classList.toggle("on", on); }
 function setMode(m) {
-  if (!D.modes.some(function (x) { return x[0] === m; })) return drawing;
-  state.mode = m; modeSel.value = m; renderLegend(); showInfo(state.selected);
-  return draw();
+  if (!D.modes.some(function (x) { return x[0] === m; })) return Promise.resolve();
+  state.mode = m; modeSel.value = m; renderLegend(); showInfo(state.selected); recount();
+  return redraw();
 }
 function setPattern(k) {
-  if (!NPAT) return drawing;
+  if (!NPAT) return Promise.resolve();
   state.pattern = (k + NPAT) % NPAT; patSel.value = state.pattern;
-  if (state.mode === "patterns") { renderLegend(); showInfo(state.selected); return draw(); }
-  return drawing;
+  if (state.mode !== "patterns") return Promise.resolve();
+  renderLegend(); showInfo(state.selected);
+  return redraw();
 }
-viewer.setMode = setMode; viewer.setPattern = setPattern;
-function setCamera(cam) {
-  cam.projection = {type: state.ortho ? "orthographic" : "perspective"};
-  return relayout({"scene.camera": cam});
-}
-function resetView() { return setCamera(JSON.parse(JSON.stringify(HOME))); }
-function topView() { return setCamera({eye: {x: 0, y: -0.001, z: 2.2}, up: {x: 0, y: 1, z: 0}, center: {x: 0, y: 0, z: 0}}); }
-function frontView() { return setCamera({eye: {x: 0, y: -2.2, z: 0.35}, up: {x: 0, y: 0, z: 1}, center: {x: 0, y: 0, z: 0}}); }
-viewer.resetView = resetView;
-function toggle(id, on) { document.getElementById(id).classList.toggle("on", on); }
+function setCameraView(back, up) { setView(back, up); return redraw(); }
+function resetView() { homeView(); return redraw(); }
+function topView() { return setCameraView([0, 0, 1], [0, 1, 0]); }
+function frontView() { return setCameraView([0, -2.2, 0.35], [0, 0, 1]); }
 function setBackground(dark) {
   state.dark = dark; document.body.className = dark ? "dark" : "light"; toggle("background", !dark);
-  var bg = dark ? "#1b1d21" : "#ffffff", a = axis(state.axes);
-  return relayout({paper_bgcolor: bg, plot_bgcolor: bg, "scene.bgcolor": bg,
-                   "scene.xaxis": a, "scene.yaxis": a, "scene.zaxis": a});
+  return redraw();
 }
-function setAxes(on) {
-  state.axes = on; toggle("axes", on);
-  var a = axis(on);
-  return relayout({"scene.xaxis": a, "scene.yaxis": a, "scene.zaxis": a});
-}
-function setOrtho(on) {
-  state.ortho = on; toggle("ortho", on);
-  return relayout({"scene.camera.projection.type": on ? "orthographic" : "perspective"});
-}
+function setAxes(on) { state.axes = on; toggle("axes", on); return redraw(); }
+function setOrtho(on) { state.ortho = on; toggle("ortho", on); return redraw(); }
 function setSize(s) {
   state.size = Math.max(1, Math.min(12, s)); sizeIn.value = state.size;
-  updateBudgetText();
-  drawing = drawing.then(function () {
-    return Plotly.restyle(gd, {"marker.size": [state.size, Math.max(8, 3 * state.size)]}, [0, 1]);
-  });
-  return drawing;
+  updateBudgetText(); return redraw();
 }
-viewer.setSize = setSize;
-function setShown(n) { state.shown = n; return draw(); }
-function setClip(c) { state.clip = Math.max(0, Math.min(100, c)); document.getElementById("clip").value = state.clip; return draw(); }
-viewer.setClip = setClip;
-viewer.setShown = setShown;
+function setShown(n) {
+  count = Math.max(0, Math.min(N, Math.round(n))); state.shown = count;
+  var k = STEPS.indexOf(count); if (k >= 0) budgetIn.value = k;
+  lodCount = Math.min(lodCount, count) || Math.min(count, 250000);
+  recount(); return redraw();
+}
+function setClip(c) {
+  state.clip = Math.max(0, Math.min(100, c)); document.getElementById("clip").value = state.clip;
+  recount(); return redraw();
+}
+function setLod(mode) {
+  // "auto" (adaptive), "off" (every shown point while moving) or a fixed count.
+  var n = parseInt(mode, 10);
+  state.lod = mode === "off" ? "off" : n > 0 ? n : "auto";
+  if (typeof state.lod === "number") lodCount = state.lod;
+  var sel = document.getElementById("lod"), v = String(state.lod);
+  if (![].some.call(sel.options, function (o) { return o.value === v; })) {
+    var o = document.createElement("option"); o.value = v; o.textContent = fmt(state.lod) + " points";
+    sel.appendChild(o);
+  }
+  sel.value = v; updateBudgetText(); return Promise.resolve();
+}
+function setDrag(mode) { state.drag = mode; document.getElementById("drag").value = mode; return Promise.resolve(); }
+function toPNG() { render(count); return canvas.toDataURL("image/png"); }
+function savePNG() {
+  var a = document.createElement("a");
+  a.download = D.name + ".png"; a.href = toPNG();
+  document.body.appendChild(a); a.click(); a.remove();
+}
+// Camera steps the benchmark and the tests drive, as the mouse does; `frames` finished
+// frames, drawn as a moving camera draws them (level of detail on) or at full detail.
+function orbit(dx, dy, frames, lod) {
+  // With lod, the prefix adapts between frames as a mouse drag's does; the time returned is
+  // that of the last frame (the size the drag settles on), else the mean over the frames.
+  var t0 = performance.now(), n = 0, last = 0;
+  for (var f = 0; f < (frames || 1); f++) {
+    var t = performance.now();
+    turn(dx, dy);
+    n = lod ? Math.min(count, typeof state.lod === "number" ? state.lod : lodCount) : count;
+    moving = !!lod; render(n); finish();
+    last = performance.now() - t;
+    if (lod && state.lod === "auto") adapt(last);
+  }
+  moving = false;
+  var ms = lod ? last : (performance.now() - t0) / (frames || 1);
+  viewer.timings.orbit_frame_ms = ms;
+  return {ms_per_frame: ms, points: n};
+}
+Object.assign(viewer, {setMode: setMode, setPattern: setPattern, setSize: setSize,
+  setShown: setShown, setClip: setClip, setLod: setLod, setDrag: setDrag, resetView: resetView,
+  topView: topView, frontView: frontView, setOrtho: setOrtho, setAxes: setAxes,
+  setBackground: setBackground, toPNG: toPNG, savePNG: savePNG, orbit: orbit,
+  camera: function () { return JSON.parse(JSON.stringify(cam)); },
+  lodCount: function () { return Math.min(count, lodCount); }});
 
 modeSel.addEventListener("change", function () { setMode(modeSel.value); });
 patSel.addEventListener("change", function () { setPattern(+patSel.value); });
@@ -496,6 +821,7 @@ sizeIn.addEventListener("change", function () { setSize(+sizeIn.value); });
 budgetIn.addEventListener("input", function () {
   document.getElementById("budget-val").textContent = fmt(STEPS[+budgetIn.value]); });
 budgetIn.addEventListener("change", function () { setShown(STEPS[+budgetIn.value]); });
+document.getElementById("lod").addEventListener("change", function (ev) { setLod(ev.target.value); });
 document.getElementById("clip").addEventListener("change", function (ev) { setClip(+ev.target.value); });
 document.getElementById("reset").addEventListener("click", resetView);
 document.getElementById("view-top").addEventListener("click", topView);
@@ -503,8 +829,8 @@ document.getElementById("view-front").addEventListener("click", frontView);
 document.getElementById("ortho").addEventListener("click", function () { setOrtho(!state.ortho); });
 document.getElementById("axes").addEventListener("click", function () { setAxes(!state.axes); });
 document.getElementById("background").addEventListener("click", function () { setBackground(!state.dark); });
-document.getElementById("drag").addEventListener("change", function (ev) {
-  relayout({"scene.dragmode": ev.target.value}); });
+document.getElementById("png").addEventListener("click", savePNG);
+document.getElementById("drag").addEventListener("change", function (ev) { setDrag(ev.target.value); });
 document.addEventListener("keydown", function (ev) {
   if (ev.target.tagName === "INPUT" || ev.target.tagName === "SELECT" || ev.ctrlKey || ev.metaKey) return;
   var k = ev.key;
@@ -519,45 +845,61 @@ document.addEventListener("keydown", function (ev) {
   else if (k === "o" || k === "O") setOrtho(!state.ortho);
   else if (k === "a" || k === "A") setAxes(!state.axes);
   else if (k === "b" || k === "B") setBackground(!state.dark);
+  else if (k === "p" || k === "P") savePNG();
   else return;
   ev.preventDefault();
 });
 
-renderLegend();
-draw().then(function () {
-  // plotly's 3D scene reports "click" on every frame drawn while a button is held over a
-  // point (and a selection redraws): so a point is selected once, on a button release that
-  // did not drag, from the last point reported under the cursor.
-  var press = null, under = -1;
-  function pointOf(ev) {
-    var p = (ev.points || []).filter(function (q) { return q.curveNumber === 0; })[0];
-    return p ? (shownIdx ? shownIdx[p.pointNumber] : p.pointNumber) : -1;
-  }
-  gd.on("plotly_hover", function (ev) { under = pointOf(ev); });
-  gd.on("plotly_unhover", function () { under = -1; });
-  gd.on("plotly_click", function (ev) { var i = pointOf(ev); if (i >= 0) under = i; });
-  gd.addEventListener("mousedown", function (ev) {
-    press = {x: ev.clientX, y: ev.clientY};
-  }, true);
-  window.addEventListener("mouseup", function (ev) {
-    if (!press) return;
-    var moved = Math.abs(ev.clientX - press.x) + Math.abs(ev.clientY - press.y);
-    press = null;
-    if (moved < 6 && under >= 0 && under !== state.selected) select(under);
-  }, true);
-  gd.on("plotly_doubleclick", function () { resetView(); return false; });
-  document.getElementById("loading").style.display = "none";
+// Mouse: left drag per the "drag" menu, right or Shift+drag pans, wheel zooms; a press and
+// release that did not move selects the point under the cursor.
+var press = null;
+canvas.addEventListener("contextmenu", function (ev) { ev.preventDefault(); });
+canvas.addEventListener("pointerdown", function (ev) {
+  press = {x: ev.clientX, y: ev.clientY, lx: ev.clientX, ly: ev.clientY, moved: 0,
+           how: ev.button === 2 || ev.shiftKey ? "pan" : ev.button === 1 ? "zoom" : state.drag};
+  if (canvas.setPointerCapture) { try { canvas.setPointerCapture(ev.pointerId); } catch (e) { /* synthetic */ } }
+});
+canvas.addEventListener("pointermove", function (ev) {
+  if (!press) return;
+  var dx = ev.clientX - press.lx, dy = ev.clientY - press.ly;
+  press.lx = ev.clientX; press.ly = ev.clientY;
+  press.moved += Math.abs(dx) + Math.abs(dy);
+  if (press.moved < 4) return;
+  if (press.how === "pan") pan(dx, dy);
+  else if (press.how === "zoom") zoom(Math.exp(dy * 0.01));
+  else turn(dx, dy);
+  moved();
+});
+window.addEventListener("pointerup", function (ev) {
+  if (!press) return;
+  var p = press; press = null;
+  if (p.moved < 4 && ev.target === canvas) {
+    var r = canvas.getBoundingClientRect(), i = pickAt(ev.clientX - r.left, ev.clientY - r.top);
+    if (i >= 0) select(i); else redraw();
+  } else if (p.moved >= 4) { moving = false; request(); }
+});
+canvas.addEventListener("wheel", function (ev) {
+  ev.preventDefault(); zoom(Math.exp(ev.deltaY * (ev.deltaMode === 1 ? 0.05 : 0.0015))); moved();
+}, {passive: false});
+canvas.addEventListener("dblclick", function () { resetView(); });
+window.addEventListener("resize", function () { request(); });
+
+try {
+  renderLegend();
+  var tDraw = performance.now();
+  count = Math.min(D.budget, N);
+  recount();
+  bindColours();
+  render(count); finish();
   viewer.timings.first_draw_ms = performance.now() - T0;
+  viewer.timings.first_render_ms = performance.now() - tDraw;
+  document.getElementById("loading").style.display = "none";
   requestAnimationFrame(function () { requestAnimationFrame(function () {
     viewer.timings.first_frame_ms = performance.now() - T0;
     viewer.timings.first_frame_since_navigation_ms = performance.now();
     viewer.ready = true;
     document.body.setAttribute("data-ready", "1");
   }); });
-}).catch(function (err) {
-  viewer.error = String(err && err.message || err);
-  document.getElementById("loading").textContent = "Could not draw the points: " + viewer.error +
-    " (this page needs WebGL).";
-});
+} catch (err) { fail(err); }
 })();
 """

@@ -13,6 +13,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from logosp.exceptions import InputError
+from logosp.utils.validation import integer_ids
 
 __all__ = ["ViewData", "make_view"]
 
@@ -94,12 +95,7 @@ def _ids(name: str, a, n: int) -> Optional[np.ndarray]:
         arr = arr[:, 0]
     if arr.shape != (n,):
         raise InputError(f"{name}: expected shape ({n},) (one id per point), got {arr.shape}")
-    if arr.dtype.kind not in "iu":
-        if arr.dtype.kind == "f" and np.all(np.isfinite(arr)) and np.all(arr == np.round(arr)):
-            arr = arr.astype(np.int64)
-        else:
-            raise InputError(f"{name}: expected integer ids, got dtype {arr.dtype}")
-    arr = arr.astype(np.int64, copy=False)
+    arr = integer_ids(name, arr)
     return np.where(arr < 0, -1, arr)
 
 

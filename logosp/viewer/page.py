@@ -1,14 +1,14 @@
-"""One self-contained HTML page per scene: the points drawn with WebGL by plotly.js.
+"""One self-contained HTML page per scene: the points drawn as WebGL 2 points.
 
-The page carries plotly.js (the copy inside the ``plotly`` wheel, inlined), the scene's
-arrays as base64 typed arrays in a ``<script type="application/json">`` block (parsed,
-never executed), and a small controller script (:mod:`logosp.viewer._assets`) that decodes
-them, builds the ``scatter3d`` trace, and recolours it when a colour mode is chosen. It opens
-from disk and fetches nothing.
+The page carries the scene's arrays as base64 typed arrays in a ``<script
+type="application/json">`` block (parsed, never executed) and its own point renderer
+(:mod:`logosp.viewer._assets`, no library): positions and one colour buffer per mode live on
+the GPU, so a mode switch binds another buffer. It opens from disk and fetches nothing.
 
 Level of detail: the embedded points are stored in a seeded random order, so the first ``n``
-of them are a uniform sample of the scene; the page draws ``budget`` of them at first and a
-slider raises or lowers that count. At most ``max_points`` are embedded.
+of them are a uniform sample of the scene; the page draws ``budget`` of them (by default
+every embedded point), a slider raises or lowers that count, and while the camera moves a
+smaller prefix is drawn. At most ``max_points`` are embedded.
 """
 
 from __future__ import annotations
@@ -28,11 +28,11 @@ from logosp.viewer.data import ViewData
 
 __all__ = ["render_view", "write_view", "DEFAULT_BUDGET", "DEFAULT_MAX_POINTS"]
 
-#: Points drawn when the page opens: plotly's scatter3d builds a quad per point on the CPU
-#: and redraws every drawn point on each camera move, so without a GPU (software WebGL) the
-#: first frame's time grows with this count (benchmarks/viewer_load.py).
-DEFAULT_BUDGET = 100_000
-#: Points embedded in the file (about 20 bytes each with every colouring).
+#: Points drawn when the page opens: every embedded point (the GPU holds them; the camera
+#: draws a sample only while it moves), measured in benchmarks/viewer_load.py.
+DEFAULT_BUDGET = 1_000_000
+#: Points embedded in the file (about 36 bytes each in base64 with every colouring); a larger
+#: scene is embedded as a uniform random sample of this many, and the page says so.
 DEFAULT_MAX_POINTS = 1_000_000
 
 _MODE_LABELS = {"rgb": "RGB", "prediction": "prediction", "ground_truth": "ground truth",
@@ -47,14 +47,6 @@ def _b64(a: np.ndarray) -> str:
 def _int_dtype(a: np.ndarray):
     hi = int(a.max(initial=0))
     return np.int16 if hi < 2 ** 15 else np.int32
-
-
-def _plotly_js() -> str:
-    try:
-        from plotly.offline import get_plotlyjs
-    except ImportError:  # pragma: no cover - plotly is a dependency
-        raise InputError("plotly: not installed; pip install plotly") from None
-    return get_plotlyjs()
 
 
 def _payload(view: ViewData, budget: int, max_points: int, seed: int,
@@ -133,19 +125,20 @@ def _check_counts(budget, max_points, point_size) -> None:
 def render_view(view: ViewData, *, budget: int = DEFAULT_BUDGET,
                 max_points: int = DEFAULT_MAX_POINTS, seed: int = 0,
                 point_size: float = 2.0) -> str:
-    """The page of ``view`` as one HTML string (plotly.js inlined; no external resource).
+    """The page of ``view`` as one HTML string (renderer inlined; no external resource).
 
     Parameters
     ----------
     view : ViewData
-    budget : int, default=100_000
-        Points drawn when the page opens (a slider on the page changes it).
+    budget : int, default=1_000_000
+        Points drawn when the page opens, at most the embedded count (a slider on the page
+        changes it).
     max_points : int, default=1_000_000
         Points embedded; larger scenes are embedded as a uniform random sample.
     seed : int, default=0
         Seeds the point order (and so the sample).
     point_size : float, default=2.0
-        Initial marker size in pixels.
+        Initial point size in pixels.
 
     Returns
     -------
@@ -157,9 +150,8 @@ def render_view(view: ViewData, *, budget: int = DEFAULT_BUDGET,
     _check_counts(budget, max_points, point_size)
     data = _payload(view, int(budget), int(max_points), int(seed), float(point_size))
     parts = {"TITLE": _escape(f"{view.name} - logosp view"), "CSS": PAGE_CSS,
-             "DATA": _json_for_html(data),
-             "PLOTLYJS": _plotly_js().replace("</script", "<\\/script"), "APPJS": PAGE_JS}
-    # One pass, so that text put in (a scene name, plotly.js) is never searched again.
+             "DATA": _json_for_html(data), "APPJS": PAGE_JS}
+    # One pass, so that text put in (a scene name, the data) is never searched again.
     return re.sub(r"@@([A-Z]+)@@", lambda m: parts[m.group(1)], PAGE_TEMPLATE)
 
 

@@ -2,8 +2,8 @@
 
 ``SOURCE`` kinds (:func:`load_view`):
 
-- a run's output folder (``store/`` beside ``train/checkpoint.pt``, as the demo and the
-  dataset jobs write): the scene is ``scene`` or the first held-out one (a store scene not in
+- a job's output folder (``store/`` beside ``runs/<config-hash>/checkpoint.pt``, as every
+  job writes; :func:`training_run`): the scene is ``scene`` or the first held-out one (a store scene not in
   the last pseudo-label round's training split);
 - a scene store (``store.json``), or one scene's folder ``STORE/scenes/NAME``;
 - a prediction file: ``.ply`` (``logosp predict`` and ``write_label_ply`` write x, y, z and a
@@ -49,9 +49,31 @@ def _pool(ids: np.ndarray, feats: np.ndarray, mask: Optional[np.ndarray] = None)
     return (sums / np.maximum(norm, 1e-12)).astype(np.float32)
 
 
+def training_run(out) -> Optional[Path]:
+    """The training run folder of a job's output ``out``: the one its ``metrics.json`` names
+    (``"run": "runs/<config-hash>"``), else the newest ``runs/*/`` with a checkpoint, else a
+    ``train/`` folder (runs written before the job runner); None when there is none."""
+    out = Path(out)
+    try:
+        named = json.loads((out / "metrics.json").read_text()).get("run")
+    except (OSError, ValueError, AttributeError):
+        named = None
+    if named and (out / named / "checkpoint.pt").is_file():
+        return out / named
+    runs = sorted((p.parent for p in out.glob("runs/*/checkpoint.pt")),
+                  key=lambda p: (p / "checkpoint.pt").stat().st_mtime)
+    if runs:
+        return runs[-1]
+    return out / "train" if (out / "train" / "checkpoint.pt").is_file() else None
+
+
 def _train_names(run: Path) -> list:
-    """The training split of a run: the scenes of its last pseudo-label round."""
-    rounds = sorted(run.glob("train/pseudo_r*.npz"),
+    """The training split of a job's output: the scenes of its run's last pseudo-label
+    round."""
+    folder = training_run(run)
+    if folder is None:
+        return []
+    rounds = sorted(folder.glob("pseudo_r*.npz"),
                     key=lambda p: int(p.stem[len("pseudo_r"):]) if p.stem[8:].isdigit() else -1)
     if not rounds:
         return []
@@ -87,12 +109,11 @@ def _scene_superpoints(store: SceneStore, name: str, feats: Optional[np.ndarray]
             from logosp.superpoints import compute
 
             s = store.load(name, frames=False)
-            sp = cfg.superpoints.params()
-            method, voxel, min_pts = sp.pop("method"), sp.pop("voxel_size"), sp.pop("min_points")
+            method = cfg.superpoints.method
             try:
-                ids = np.asarray(compute(s.xyz, s.rgb, s.normals, method=method,
-                                         voxel_size=voxel, min_points=min_pts,
-                                         random_state=derive_seed(seed, name), **sp), np.int64)
+                ids = np.asarray(compute(s.xyz, s.rgb, s.normals,
+                                         random_state=derive_seed(seed, name),
+                                         **cfg.superpoints.params()), np.int64)
             except LogospError as exc:
                 # A page without superpoints beats no page (e.g. a method that needs inputs
                 # the store lacks); the page says why.
@@ -454,7 +475,7 @@ def load_view(source, *, scene: Optional[str] = None, cloud=None, cfg=None,
         if mfile.is_file():
             try:
                 m = json.loads(mfile.read_text())
-                if "mIoU" in m:
+                if m.get("mIoU") is not None:
                     notes.append(f"The run's evaluation: mIoU {100 * m['mIoU']:.1f} %, OA "
                                  f"{100 * m.get('OA', float('nan')):.1f} %.")
             except (json.JSONDecodeError, UnicodeDecodeError):
