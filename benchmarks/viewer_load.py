@@ -4,7 +4,7 @@ For each size N (default 100,000 and 1,000,000) a generated room with every colo
 (prediction, ground truth, superpoints, 12 patterns) is written twice from the same payload:
 as ``logosp view`` writes it (:mod:`logosp.viewer.page`, its own WebGL 2 point renderer,
 every point drawn) and as the former plotly ``scatter3d`` page
-(:mod:`logosp.viewer._plotly_legacy`) drawing the same N points. Both are opened in one
+(:mod:`logosp.viewer.plotly_legacy`) drawing the same N points. Both are opened in one
 headless Chromium (Debian's, SwiftShader software WebGL: no GPU) through Selenium, one
 after the other in the same run, and timed the same way:
 
@@ -43,7 +43,7 @@ from logosp.data.classes import DEMO_CLASSES  # noqa: E402
 from logosp.data.synthetic import make_room  # noqa: E402
 from logosp.utils.atomic import atomic_write_text  # noqa: E402
 from logosp.viewer import make_view, write_view  # noqa: E402
-from logosp.viewer._plotly_legacy import render_plotly_view  # noqa: E402
+from logosp.viewer.plotly_legacy import render_plotly_view  # noqa: E402
 
 
 def _view(n: int, seed: int = 0):

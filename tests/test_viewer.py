@@ -302,7 +302,9 @@ def test_clicking_a_point_shows_its_class_superpoint_and_coordinates(browser, st
                    ".match(/#([0-9,]+) of the scene/)[1].replace(/,/g, '')")
     shown = re.search(r"x, y, z\s+([-0-9.]+), ([-0-9.]+), ([-0-9.]+) m", info)
     assert np.allclose([float(g) for g in shown.groups()], view.xyz[i], atol=2e-3)
-    assert view.class_names[view.ground_truth[i]] in info if view.ground_truth[i] >= 0 else True
+    g = int(view.ground_truth[i])
+    truth = re.search(r"true class\s+(.+)", info).group(1).strip()
+    assert truth == (view.class_names[g] if g >= 0 else "unlabelled"), (truth, g)
     assert f"superpoint\t{view.superpoints[i]}" in info or \
         f"superpoint {view.superpoints[i]}" in info
 
