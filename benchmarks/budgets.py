@@ -89,8 +89,10 @@ def synthetic_rooms(repeats: int) -> None:
             rooms=3)
 
 
-def _scannet():
+def _scannet(case: str):
+    """``(xyz, rgb)`` of the ScanNet sample, or None after printing ``case``'s skip line."""
     if not (SCANNET / "vert.npy").is_file():
+        print(json.dumps({"case": case, "skipped": "ScanNet sample not present"}), flush=True)
         return None
     vert = np.load(SCANNET / "vert.npy")
     return vert[:, :3], vert[:, 3:]
@@ -106,10 +108,8 @@ def superpoints_default_vs_authors(repeats: int) -> None:
     """CPU time of the default vccs_region_growing over the authors' values, interleaved."""
     import logosp.superpoints as S
 
-    scan = _scannet()
+    scan = _scannet("superpoints_default_vs_authors")
     if scan is None:
-        print(json.dumps({"case": "superpoints_default_vs_authors",
-                          "skipped": "ScanNet sample not present"}), flush=True)
         return
     xyz, rgb = scan
     default = lambda: S.compute(xyz, rgb, method="vccs_region_growing", voxel_size=0.05)  # noqa: E731
@@ -129,10 +129,8 @@ def superpoints_felzenszwalb_2cm(repeats: int) -> None:
     """CPU seconds of felzenszwalb at 2 cm voxels on the ScanNet sample."""
     import logosp.superpoints as S
 
-    scan = _scannet()
+    scan = _scannet("superpoints_felzenszwalb_2cm")
     if scan is None:
-        print(json.dumps({"case": "superpoints_felzenszwalb_2cm",
-                          "skipped": "ScanNet sample not present"}), flush=True)
         return
     xyz, rgb = scan
     run = lambda: S.compute(xyz, rgb, method="felzenszwalb", voxel_size=0.02,  # noqa: E731

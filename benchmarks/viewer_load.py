@@ -72,6 +72,21 @@ def _switch(b, mode: str) -> float:
     return round(time.perf_counter() - t, 3)
 
 
+def _record(case: str, n: int, drawn: int, page: Path, write_s: float, wall: float,
+            timings: dict, switches: tuple, orbit_ms: dict) -> dict:
+    """One page's JSON line: the same keys for the point renderer and the plotly page."""
+    size = page.stat().st_size / 2 ** 20
+    return {"case": case, "n_points": n, "drawn": drawn,
+            "write_s": round(write_s, 2), "size_mib": round(size, 1),
+            "mib_per_million_points": round(size * 1e6 / n, 1),
+            "first_frame_s": round(timings["first_frame_since_navigation_ms"] / 1000, 2),
+            "open_wall_s": round(wall, 2),
+            "mode_switch_s": {"rgb_to_prediction": switches[0],
+                              "prediction_to_rgb": switches[1]},
+            "orbit_frame_ms": orbit_ms, "load_average": _load(),
+            "page_timings_ms": {k: round(v) for k, v in timings.items()}}
+
+
 def _points_page(b, view, n: int, tmp: Path) -> dict:
     t = time.perf_counter()
     page = write_view(tmp / f"points_{n}.html", view, budget=n, max_points=n)
@@ -82,18 +97,9 @@ def _points_page(b, view, n: int, tmp: Path) -> dict:
     to_pred, back = _switch(b, "prediction"), _switch(b, "rgb")
     full = b.js("return window.logospViewer.orbit(4, 0, 3, false)")
     lod = b.js("return window.logospViewer.orbit(4, 0, 12, true)")
-    size = page.stat().st_size / 2 ** 20
-    return {"case": "viewer_points", "n_points": n, "drawn": drawn,
-            "write_s": round(write_s, 2), "size_mib": round(size, 1),
-            "mib_per_million_points": round(size * 1e6 / n, 1),
-            "first_frame_s": round(timings["first_frame_since_navigation_ms"] / 1000, 2),
-            "open_wall_s": round(wall, 2),
-            "mode_switch_s": {"rgb_to_prediction": to_pred, "prediction_to_rgb": back},
-            "orbit_frame_ms": {"full_detail": round(full["ms_per_frame"], 1),
-                               "lod": round(lod["ms_per_frame"], 1),
-                               "lod_points": lod["points"]},
-            "load_average": _load(),
-            "page_timings_ms": {k: round(v) for k, v in timings.items()}}
+    return _record("viewer_points", n, drawn, page, write_s, wall, timings, (to_pred, back),
+                   {"full_detail": round(full["ms_per_frame"], 1),
+                    "lod": round(lod["ms_per_frame"], 1), "lod_points": lod["points"]})
 
 
 # Started, then polled (a plotly step of a million points outlasts Selenium's HTTP timeout).
@@ -125,16 +131,8 @@ def _plotly_page(b, view, n: int, tmp: Path) -> dict:
     b.js(_PLOTLY_ORBIT, 3 if n <= 200_000 else 1)
     b.wait("return window.__orbit_ms !== null", timeout=900)
     orbit = b.js("return window.__orbit_ms")
-    size = page.stat().st_size / 2 ** 20
-    return {"case": "viewer_plotly", "n_points": n, "drawn": drawn,
-            "write_s": round(write_s, 2), "size_mib": round(size, 1),
-            "mib_per_million_points": round(size * 1e6 / n, 1),
-            "first_frame_s": round(timings["first_frame_since_navigation_ms"] / 1000, 2),
-            "open_wall_s": round(wall, 2),
-            "mode_switch_s": {"rgb_to_prediction": to_pred, "prediction_to_rgb": back},
-            "orbit_frame_ms": {"full_detail": round(orbit, 1)},
-            "load_average": _load(),
-            "page_timings_ms": {k: round(v) for k, v in timings.items()}}
+    return _record("viewer_plotly", n, drawn, page, write_s, wall, timings, (to_pred, back),
+                   {"full_detail": round(orbit, 1)})
 
 
 def main() -> None:
