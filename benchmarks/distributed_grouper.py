@@ -24,6 +24,13 @@ Every distributed run also reports each worker's peak RSS per stage (``VmHWM`` r
 ``/proc`` by a driver callback after each stage, then reset; the workers run on this machine)
 and the object-store pages it has mapped at each stage's end (``RssShmem``: counted in its
 RSS, they stay mapped after the objects are freed).
+``control``  (default here ``--n 200000 --workers 2,4,8``, 64-d rows)
+    the driver's control-plane cost per eigensolver product at each worker count, one run
+    each in one invocation: the driver's CPU seconds (``time.process_time`` over the
+    eigensolver stage) and the Ray objects it created (remote-call results and puts,
+    ``DistributedGFTGrouper.driver_objects_``) per product, and the stage's wall time. The
+    halo rows go actor to actor (``RayExecutor.route``), so both stay O(W) per exchange, and
+    a whole filter application is one call per actor. The fit stops after the eigensolver.
 ``latency``
     Ray's cost per exchange: 200 dependent calls alternating between two one-CPU actors
     (each returns a float32 payload the next one takes), per payload size; milliseconds per
@@ -176,6 +183,52 @@ def _distributed(root: str, workers: int, recall_sample: int, solver: str = "che
     return out
 
 
+class _Stop(Exception):
+    """Raised by the control case's callback once the eigensolver is done."""
+
+
+def _control(n: int, workers: int, seed: int) -> dict:
+    import ray
+
+    from logosp.distributed import DistributedGFTGrouper, init_ray
+    from logosp.grouping import make_unit_mixture
+
+    os.environ.setdefault("RAY_TMPDIR", "/tmp/ray-distgft")
+    os.environ.pop("RAY_ADDRESS", None)
+    init_ray(num_cpus=2)
+    X, _ = make_unit_mixture(n, 64, 20, noise=0.15, random_state=seed)
+    shards = [ray.put(p) for p in np.array_split(X, SHARDS)]
+    del X
+    marks: dict = {}
+
+    def clock(stage, info):
+        if stage in ("affinity", "eigensolver"):
+            marks[stage] = (time.process_time(), time.perf_counter())
+        if stage == "eigensolver":
+            marks["products"] = info["products"]
+            marks["objects"] = info["driver_objects"]
+            raise _Stop
+
+    # workers reserve no CPU: 8 of them share this machine's cores (oversubscribed)
+    est = DistributedGFTGrouper(n_classes=20, n_groups=50, gamma="auto", tol=1e-4,
+                                num_workers=workers, num_cpus_per_worker=0, recall_sample=0,
+                                keep_workers=False, callback=clock)
+    try:
+        est.fit(shards)
+    except _Stop:
+        pass
+    ex_objects = marks["objects"]
+    cpu = marks["eigensolver"][0] - marks["affinity"][0]
+    wall = marks["eigensolver"][1] - marks["affinity"][1]
+    products = int(marks["products"])
+    ray.shutdown()
+    return {"workers": workers, "products": products,
+            "driver_cpu_ms_per_product": round(cpu / products * 1e3, 3),
+            "driver_objects_per_product": round(ex_objects.get("eigensolver", 0) / products, 3),
+            "eigensolver_wall_s": round(wall, 1), "driver_cpu_s": round(cpu, 2),
+            "driver_objects_per_stage": ex_objects}
+
+
 def _child(fn, *args):
     ctx = mp.get_context("spawn")
     with ctx.Pool(1) as pool:
@@ -228,7 +281,8 @@ def _latency() -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--case", default="compare", choices=["compare", "distributed", "latency"])
+    p.add_argument("--case", default="compare",
+                   choices=["compare", "distributed", "control", "latency"])
     p.add_argument("--n", default="1000000", help="rows; a comma list for --case distributed")
     p.add_argument("--workers", default="2", help="Ray workers; a comma list for distributed")
     p.add_argument("--threads", type=int, default=2, help="single-process threads")
@@ -241,6 +295,17 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.case == "latency":
         print(json.dumps({"case": "latency", **_child(_latency)}), flush=True)
+        return 0
+    if a.case == "control":
+        n = 200_000 if a.n == p.get_default("n") else int(a.n)
+        ws = [2, 4, 8] if a.workers == p.get_default("workers") else [
+            int(x) for x in a.workers.split(",")]
+        rows = [_child(_control, n, w, a.seed) for w in ws]
+        base = rows[0]["driver_cpu_ms_per_product"]
+        print(json.dumps({"case": "control", "n": n, "d": 64, "runs": rows,
+                          "driver_cpu_per_product_ratio_to_first": [
+                              round(r["driver_cpu_ms_per_product"] / base, 3) for r in rows]}),
+              flush=True)
         return 0
     ns = [int(x) for x in a.n.split(",")]
     ws = [int(x) for x in a.workers.split(",")]

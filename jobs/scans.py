@@ -8,8 +8,16 @@ clouds out (``logosp run scans``).
 posed frames (``color/``, ``depth/``, ``trajectory.log``, ``intrinsic.json``, Open3D's
 conventions) and ``<scan>.labels.npy`` files (evaluation only). ``--weights`` is needed only
 when scans have frames. Writes ``OUT/pred/<scan>.ply`` and ``.npy``, ``OUT/metrics.json`` and
-``OUT/failures.json``; each stage skips what is done, so the same command resumes. Exit
-status 1 when more scans failed than ``--max-failed`` allows, 2 on a bad argument.
+``OUT/failures.json``; each stage skips what is done, so the same command resumes.
+
+With a trained network, a new folder is segmented without training (no ``--classes`` or
+``--weights`` needed; ``--matching`` writes class ids instead of cluster ids)::
+
+    ray job submit --working-dir . -- python jobs/scans.py --root /data/new_scans \
+        --out /data/runs/new --checkpoint /data/runs/my_scans/runs/<hash>/checkpoint.pt \
+        --matching /data/runs/my_scans/matching.json
+
+Exit status 1 when more scans failed than ``--max-failed`` allows, 2 on a bad argument.
 """
 
 import sys

@@ -7,6 +7,15 @@ embedded demo dataset), :mod:`logosp.features` (pixel encoders, 2D->3D projectio
 Ray glue lives in :mod:`logosp.distributed` and ``jobs/``.
 """
 
+import os as _os
+import sys as _sys
+
+# torch's OpenMP (libgomp) reads its wait policy once, when torch loads: threads that sleep
+# instead of spinning while they wait let logosp use every core it is given without the
+# collapse beside other busy processes (logosp.utils.threads).
+if "torch" not in _sys.modules:
+    _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 __version__ = "0.1.0"
 
 __all__ = ["__version__"]

@@ -40,6 +40,7 @@ __all__ = [
     "GrowingConfig",
     "GrouperConfig",
     "NetworkConfig",
+    "ModelsConfig",
     "DistillConfig",
     "SegmentConfig",
     "Config",
@@ -239,6 +240,17 @@ class NetworkConfig:
 
 
 @dataclass(frozen=True)
+class ModelsConfig:
+    """Which code runs the network (not what it computes: runs and checkpoints move between
+    backends, and the training hash leaves this section out)."""
+
+    #: Sparse convolutions: "torch" (pure torch, any device), "spconv" (spconv's kernels; the
+    #: ``spconv`` extra and a CUDA device for training) or "auto" (spconv where it imports and
+    #: the network runs on CUDA, torch otherwise). See :mod:`logosp.models.backend`.
+    backend: str = "auto"
+
+
+@dataclass(frozen=True)
 class DistillConfig:
     """Distillation of 2D features into the 3D network (method step 2)."""
 
@@ -283,6 +295,7 @@ class Config:
     growing: GrowingConfig = field(default_factory=GrowingConfig)
     grouper: GrouperConfig = field(default_factory=GrouperConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
+    models: ModelsConfig = field(default_factory=ModelsConfig)
     distill: DistillConfig = field(default_factory=DistillConfig)
     segment: SegmentConfig = field(default_factory=SegmentConfig)
 
@@ -321,6 +334,9 @@ class Config:
         if self.network.input not in ("rgb", "xyz"):
             raise ConfigError(f"{self.preset}: network.input must be 'rgb' or 'xyz', got "
                               f"{self.network.input!r}")
+        if self.models.backend not in ("torch", "spconv", "auto"):
+            raise ConfigError(f"{self.preset}: models.backend must be 'torch', 'spconv' or 'auto', "
+                              f"got {self.models.backend!r}")
         return self
 
 

@@ -13,6 +13,7 @@ __all__ = [
     "ConfigError",
     "MemoryLimitError",
     "WriteError",
+    "WorkerLostError",
     "ConvergenceWarning",
 ]
 
@@ -46,6 +47,32 @@ class MemoryLimitError(LogospError, MemoryError):
 class WriteError(LogospError, OSError):
     """Writing a file failed (disk full, permissions, ...); the previous version of the file
     (or of the scene) is left as it was, and the message says so."""
+
+
+class WorkerLostError(LogospError, RuntimeError):
+    """A worker process holding part of a computation died or stopped answering.
+
+    The message names the worker, the stage it was lost in and, for an out-of-memory death,
+    the setting to change.
+
+    Attributes
+    ----------
+    workers : tuple of int
+        Numbers of the workers lost (their row blocks).
+    stage : str
+        The stage that was running.
+    out_of_memory : bool
+        Whether the worker was killed for its memory use.
+    """
+
+    def __init__(self, message: str, workers=(), stage: str = "", out_of_memory: bool = False):
+        super().__init__(message)
+        self.workers = tuple(int(w) for w in workers)
+        self.stage = str(stage)
+        self.out_of_memory = bool(out_of_memory)
+
+    def __reduce__(self):  # picklable with its attributes (Ray ships errors between processes)
+        return (type(self), (str(self), self.workers, self.stage, self.out_of_memory))
 
 
 class ConvergenceWarning(_SklearnConvergenceWarning):

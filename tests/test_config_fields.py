@@ -71,6 +71,7 @@ PROBES = {
                 "random_state": (5, _grouping), "warm_start": (True, _training)},
     "network": {"voxel_size": (0.1, _training), "input": ("xyz", _training),
                 "poly_power": (0.5, _training)},
+    "models": {"backend": ("torch", _training)},
     "distill": {"epochs": (5, _training), "batch_size": (2, _training), "lr": (1e-2, _training)},
     "segment": {"epochs": (50, _training), "batch_size": (2, _training), "lr": (1e-3, _training),
                 "logit_scale": (3.0, _training), "schedule": ("poly", _training),

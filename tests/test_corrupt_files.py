@@ -20,8 +20,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import require_module
 
-hypothesis = pytest.importorskip("hypothesis")
+hypothesis = require_module("hypothesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
@@ -366,11 +367,13 @@ def _damaged_dataset_example(dataset, tmp_path_factory, data) -> str:
 
 
 # -------------------------------------------------------------- targeted bad-input classes
+# Every published layout; not the store, whose shards are written from validated scenes
+# (damage to them: the fuzz test above).
+@pytest.mark.parametrize("dataset", [f for f in sorted(FORMATS) if f != "store_parquet"],
+                         indirect=True)
 def test_nan_coordinates_name_the_file(dataset, tmp_path):
     """NaN/inf coordinates written into the points file are refused, naming it."""
     fmt, root0, make, *_ = dataset
-    if fmt == "store_parquet":
-        pytest.skip("store shards are written from validated scenes (damage: the fuzz test)")
     root = tmp_path / "d"
     shutil.copytree(root0, root)
     if fmt == "scannet_raw":
@@ -497,8 +500,8 @@ def test_wrong_shapes_and_dtypes(shared_data, tmp_path, name, array, match):
 @pytest.fixture(scope="module")
 def clouds(shared_data, tmp_path_factory):
     """One real ScanNet room cut to 2000 points, in every format ``read_point_cloud`` reads."""
-    laspy = pytest.importorskip("laspy")
-    pypcd4 = pytest.importorskip("pypcd4")
+    laspy = require_module("laspy")
+    pypcd4 = require_module("pypcd4")
     vert = np.load(shared_data / "scannet" / SCENE / "vert.npy")[:N_PTS]
     xyz, rgb = vert[:, :3].astype(np.float64), np.round(vert[:, 3:6]).astype(np.uint8)
     root = tmp_path_factory.mktemp("clouds")

@@ -7,14 +7,16 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+from conftest import wait_progress
 
 from logosp.data.classes import DEMO_CLASSES
 from logosp.exceptions import ConfigError
 from logosp.pipeline.demo import run_demo
+from logosp.training.logs import history_length
+from logosp.utils.progress import read_progress
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = ["--scenes", "3", "--val-scenes", "1", "--points", "5000", "--frames", "4",
@@ -96,20 +98,26 @@ def test_kill_and_resume_gives_the_same_metrics(tmp_path):
     shutil.copytree(ref / "store", out / "store")
     proc = _demo(out, background=True)
     run = out / want["run"]  # the same configuration trains in the same run folder
-    ck, hist = run / "checkpoint.pt", run / "history.csv"
-    deadline = time.time() + 600
-    while time.time() < deadline and proc.poll() is None:
-        # The checkpoint is written just before the history: poll both (each is replaced
-        # atomically, so a file that exists reads whole).
-        if ck.is_file() and hist.is_file() and hist.read_text().count("\n") >= 2:
-            break
-        time.sleep(0.2)
-    assert proc.poll() is None, "the run finished before it could be killed"
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    try:
+        # The run folder's marker after the first distillation epoch's checkpoint.
+        wait_progress(run, lambda m: m["stage"] == "distill" and m.get("epochs_done", 0) >= 1,
+                      proc)
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    at_kill = read_progress(run)
+    epochs = at_kill["epochs"]
+    assert at_kill["stage"] == "distill" and 1 <= at_kill["epoch"] < epochs == 3, at_kill
+    assert history_length(run) == at_kill["epochs_done"] == at_kill["epoch"]
     assert not (out / "metrics.json").exists()
     res = _demo(out)
-    assert "resuming" in res.stdout
+    # It resumes from the epoch the marker said was checkpointed, not from the start.
+    assert (f"resuming at ('distill', -1) (checkpoint: distill round -1 epoch "
+            f"{at_kill['epoch']})") in res.stdout, res.stdout[-2000:]
+    assert history_length(run) == history_length(ref / want["run"])
     got = json.loads((out / "metrics.json").read_text())
     for key in ("OA", "mAcc", "mIoU"):
         assert got[key] == pytest.approx(want[key], abs=1e-9), key

@@ -8,6 +8,7 @@ import re
 
 import numpy as np
 import pytest
+from conftest import require_module
 import torch
 import torch.nn.functional as F
 
@@ -23,7 +24,7 @@ from logosp.features.dinov2 import (
     preprocess,
 )
 
-transformers = pytest.importorskip("transformers")
+transformers = require_module("transformers")
 
 # Two sizes off the 4x4 training grid (56 px): both need interpolation, one is non-square.
 SIZES = [(42, 70), (84, 28)]

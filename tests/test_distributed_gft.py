@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -349,30 +350,103 @@ def test_distributed_bad_shards(ray_local, mixture, tmp_path, case):
         assert str(got.value).split(";")[0] == expected
 
 
-@pytest.mark.ray
-def test_distributed_worker_killed_during_eigensolver(ray_local, mixture):
-    from logosp.distributed import WorkerLostError
+#: Where a worker is killed (the callback of the stage before: a marker, not a sleep) and
+#: the last completed stage the fit then resumes after (None: from the start).
+_KILL_AT = {"placement": ("load", None), "knn": ("placement", "placement"),
+            "eigensolver": ("eigensolver_iteration", "affinity"),
+            "kmeans": ("kmeans_patterns", "eigensolver")}
 
-    X, _ = mixture
-    shards = np.array_split(X, 2)
-    killed = []
 
-    def kill_once(stage, info):
-        if stage == "eigensolver_iteration" and info["iteration"] == 1 and not killed:
-            killed.append(info["worker_pids"][1])
-            os.kill(info["worker_pids"][1], signal.SIGKILL)
+def _killer(at, sig=signal.SIGKILL):
+    """A callback sending ``sig`` to worker 1 the first time stage ``at`` ends (the
+    eigensolver's first iteration)."""
+    hit = []
 
+    def cb(stage, info):
+        if stage == at and not hit:
+            hit.append(info["worker_pids"][1])
+            os.kill(hit[-1], sig)
+
+    return cb, hit
+
+
+#: The fault tests' fits: small (each is killed, resumed and compared).
+_SMALL = {"n_classes": 4, "n_groups": 6, "n_patterns": 8, "num_cpus_per_worker": 0}
+
+
+@pytest.fixture(scope="module")
+def small():
+    return make_unit_mixture(600, 16, 4, noise=0.3, random_state=2)[0]
+
+
+@pytest.fixture(scope="module")
+def undisturbed(ray_local, small):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
-        ref = _dist().fit(shards)
-        with pytest.warns(RuntimeWarning, match="retrying with fresh workers"):
-            g = _dist(callback=kill_once).fit(shards)
-    assert killed and g.fit_attempts_ == 2
-    np.testing.assert_array_equal(g.labels_, ref.labels_)
-    killed.clear()
-    with pytest.raises(WorkerLostError, match="worker died during the fit"):
-        _dist(callback=kill_once, max_retries=0).fit(shards)
-    assert killed
+        return _dist(**_SMALL).fit(np.array_split(small, 2))
+
+
+@pytest.mark.ray
+@pytest.mark.filterwarnings("ignore::logosp.exceptions.ConvergenceWarning")
+@pytest.mark.parametrize("stage", list(_KILL_AT))
+def test_distributed_worker_killed_resumes_from_the_last_stage(small, undisturbed, stage):
+    """A worker killed in a stage is replaced and the fit resumes after the last completed
+    stage (its blocks restored from the object store), to the same labels."""
+    at, resumed = _KILL_AT[stage]
+    cb, killed = _killer(at)
+    with pytest.warns(RuntimeWarning, match=rf"grouping worker 1 \(pid \d+\) died .*during "
+                                            rf"stage '{stage}\w*'; replacing the lost worker\(s\) and resuming"):
+        g = _dist(callback=cb, **_SMALL).fit(np.array_split(small, 2))
+    assert killed and g.fit_attempts_ == 2 and g.resumed_from_ == [resumed]
+    np.testing.assert_array_equal(g.labels_, undisturbed.labels_)
+    np.testing.assert_allclose(g.eigenvalues_, undisturbed.eigenvalues_, atol=1e-10)
+    assert killed[0] not in [s["pid"] for s in g.worker_stats_]
+
+
+@pytest.mark.ray
+@pytest.mark.filterwarnings("ignore::logosp.exceptions.ConvergenceWarning")
+def test_distributed_worker_killed_without_retries_names_worker_and_stage(small):
+    from logosp.exceptions import WorkerLostError
+
+    cb, killed = _killer("eigensolver_iteration")
+    with pytest.raises(WorkerLostError, match=r"grouping worker 1 \(pid \d+\) died "
+                                              r"\(.*\) during stage 'eigensolver'; no labels "
+                                              r"were produced after 1 attempt\(s\) "
+                                              r"\(max_retries=0") as got:
+        _dist(callback=cb, max_retries=0, **_SMALL).fit(np.array_split(small, 2))
+    assert killed and got.value.workers == (1,) and got.value.stage == "eigensolver"
+    assert not got.value.out_of_memory
+
+
+@pytest.mark.ray
+@pytest.mark.filterwarnings("ignore::logosp.exceptions.ConvergenceWarning")
+def test_distributed_stopped_worker_times_out_and_is_replaced(small, undisturbed):
+    """A worker stopped by SIGSTOP (alive, never answering) is waited for at most the
+    timeout, then replaced; the fit resumes in the stage it was in (a loaded machine's
+    slow call may cost an extra attempt, never an unbounded wait)."""
+    cb, stopped = _killer("eigensolver_iteration", signal.SIGSTOP)
+    try:
+        with pytest.warns(RuntimeWarning, match=r"grouping worker 1 .* did not answer within "
+                                                r"\d+ s .*during stage 'eigensolver'"):
+            # a generous factor of a short floor: a loaded machine's slow call is no loss
+            g = _dist(callback=cb, timeout_floor=20, timeout_factor=10, max_retries=3,
+                      **_SMALL).fit(np.array_split(small, 2))
+    finally:
+        for pid in stopped:  # never leave a stopped process behind, whatever happened
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)
+    assert stopped and "affinity" in g.resumed_from_
+    np.testing.assert_array_equal(g.labels_, undisturbed.labels_)
+
+
+def test_worker_lost_error_keeps_its_attributes_through_pickle():
+    import pickle
+
+    from logosp.exceptions import LogospError, WorkerLostError
+
+    e = pickle.loads(pickle.dumps(WorkerLostError("lost", (2,), "knn", True)))
+    assert isinstance(e, LogospError) and isinstance(e, RuntimeError)
+    assert (str(e), e.workers, e.stage, e.out_of_memory) == ("lost", (2,), "knn", True)
 
 
 @pytest.mark.parametrize("n_parts", [1, 3])
@@ -411,3 +485,77 @@ def test_placement_keeps_its_own_rows_and_moves_the_rest(n_parts):
         assert np.all(np.diff(b.orig) > 0)               # input order
         np.testing.assert_array_equal(b.F, X[b.orig])
         np.testing.assert_array_equal(b.weight, w[b.orig])
+
+
+@pytest.fixture(scope="module")
+def ivf_mixture():
+    # 96-d rows: the IVF path with its PCA to 32 dimensions (the one whose sums an empty
+    # block broke), at a size where every worker count still gets rows after placement
+    return make_unit_mixture(1500, 96, 4, noise=0.3, random_state=2)[0]
+
+
+def test_row_blocks_empty_before_and_after_placement_same_labels(ivf_mixture, monkeypatch):
+    """A block that loads no shard (more blocks than shards) and one that gets no rows from
+    the placement are normal blocks: the labels do not change, weighted or not."""
+    from logosp.grouping import block_gft
+
+    X = ivf_mixture
+    w = np.random.default_rng(0).uniform(1.0, 5.0, X.shape[0])
+    shards, weights = np.array_split(X, 3), np.array_split(w, 3)
+
+    def fit(n_blocks, weighted):
+        offs = np.concatenate([[0], np.cumsum([len(s) for s in shards])])
+        sources = [[] for _ in range(n_blocks)]
+        for i, s in enumerate(shards):  # shard i on block i + 1: block 0 loads nothing
+            sources[(i + 1) % n_blocks].append(
+                (i, int(offs[i]), s, weights[i] if weighted else None))
+        ex = LocalExecutor([RowBlock(i, n_blocks) for i in range(n_blocks)])
+        return fit_blocks(ex, sources, n_features=X.shape[1], n_classes=4, n_groups=6,
+                          n_neighbors=8, n_patterns=8, pattern_weighting="amplitude",
+                          gamma=1.0 / X.shape[1], index="ivf", kmeans_sample=500)
+
+    one = {wt: fit(1, wt) for wt in (False, True)}
+    balance = block_gft.balance_cells
+    # every cell on blocks 1 and 3 of 4: blocks 0 and 2 end the placement empty
+    monkeypatch.setattr(block_gft, "balance_cells",
+                        lambda c, n, b, **k: 2 * balance(c, n, 2, **k) + 1)
+    for wt in (False, True):
+        four = fit(4, wt)
+        assert four["block_rows"][0] == four["block_rows"][2] == 0
+        np.testing.assert_allclose(four["eigenvalues"], one[wt]["eigenvalues"], atol=1e-10)
+        np.testing.assert_array_equal(four["labels"], one[wt]["labels"])
+    assert not np.array_equal(one[True]["labels"], one[False]["labels"])
+
+
+@pytest.mark.ray
+def test_distributed_any_worker_count_same_labels(ray_local, ivf_mixture):
+    """1, 2, 4 and 8 workers on 3 shards (5 of the 8 load nothing) give the same labels on
+    the IVF path (workers reserve no CPU: 8 of them share the 2-core test cluster)."""
+    X = ivf_mixture
+    shards = np.array_split(X, 3)
+    got = {}
+    for W in (1, 2, 4, 8):
+        g = _dist(num_workers=W, index="ivf", **_SMALL).fit(shards)
+        assert g.knn_method_ == "ivf" and len(g.worker_stats_) == W
+        assert sum(g.placement_) == X.shape[0]
+        got[W] = g
+    for W in (2, 4, 8):
+        np.testing.assert_allclose(got[W].eigenvalues_, got[1].eigenvalues_, atol=1e-10)
+        np.testing.assert_array_equal(got[W].labels_, got[1].labels_)
+
+
+@pytest.mark.ray
+@pytest.mark.filterwarnings("ignore::logosp.exceptions.ConvergenceWarning")
+def test_distributed_fit_takes_a_dask_array_its_chunks_the_shards(small, undisturbed):
+    """A dask array's row chunks (computed by Dask on Ray, never gathered on the driver)
+    are the shards: the labels of the same rows as arrays; empty chunks are left out."""
+    import dask.array as da  # a core dependency (pyproject.toml)
+
+    rows = np.array_split(small, 2)
+    X = da.concatenate([da.from_array(rows[0], chunks=(200, 8)), da.zeros((0, 16)),
+                        da.from_array(rows[1], chunks=(300, 16))])
+    assert X.numblocks[1] > 1  # column chunks too: joined into whole rows
+    g = _dist(**_SMALL).fit(X)
+    np.testing.assert_array_equal(g.labels_, undisturbed.labels_)
+    with pytest.raises(InputError, match="a dask array of 1 dimension"):
+        _dist(**_SMALL).fit(da.zeros(10))

@@ -7,6 +7,7 @@ import pickle
 
 import numpy as np
 import pytest
+from conftest import missing_infra, require_shared
 import torch
 import torch.nn.functional as F
 
@@ -28,10 +29,8 @@ LUMA = np.array([0.299, 0.587, 0.114])
 def scannet_scene(shared_data):
     from logosp.data.scannet import ScanNetToolkitReader
 
-    root = shared_data / "scannet"
-    if not (root / "scene0000_00").is_dir():
-        pytest.skip("ScanNet sample not present")
-    return ScanNetToolkitReader(root).read("scene0000_00")
+    require_shared("scannet", "scene0000_00")
+    return ScanNetToolkitReader(shared_data / "scannet").read("scene0000_00")
 
 
 @pytest.fixture(scope="module")
@@ -40,9 +39,10 @@ def nuscenes_scene(shared_data):
     intensity of each point."""
     from logosp.data.nuscenes import NuScenesInfoReader
 
-    folder = shared_data / "nuscenes_demo"
-    if not folder.is_dir() or not list(folder.glob("*.pkl")):
-        pytest.skip("nuScenes sample not present")
+    folder = require_shared("nuscenes_demo")
+    if not list(folder.glob("*.pkl")):
+        missing_infra(f"no nuScenes info pickle in {folder}",
+                      "restore the shared sample data (../shared/data/nuscenes_demo)")
     reader = NuScenesInfoReader(folder)
     scene = reader.read(reader.scene_ids()[0])
     info = pickle.loads(next(folder.glob("*.pkl")).read_bytes())["data_list"][0]

@@ -19,12 +19,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import wait_progress
 
 from logosp.data.readers import get_reader
 from logosp.data.store import SceneStore
 from logosp.distributed.prepare import prepare_dataset
 from logosp.exceptions import WriteError
 from logosp.testing.layouts import scannet_sample_to_raw
+from logosp.utils.progress import read_progress
 
 REPO = Path(__file__).resolve().parents[1]
 SCENES = [f"scene{i:04d}_00" for i in range(3)]
@@ -381,50 +383,104 @@ def test_driver_killed_during_pseudo_labels_resumes_to_the_same_metrics(demo_ref
     ref, want = demo_ref
     out = tmp_path / "killed"
     shutil.copytree(ref / "store", out / "store")  # reuse rooms/features/superpoints
-    proc = subprocess.Popen(_demo_cmd(out), env=_env(out), stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
     run = out / want["run"]  # the same configuration trains in the same run folder
-    pseudo = run / "pseudo_r0.npz"
-    deadline = time.time() + 600
-    while time.time() < deadline and proc.poll() is None:
-        if _history_lines(run) >= 4:  # header + the 3 distillation epochs
-            break
-        time.sleep(0.02)
-    in_grouping = not pseudo.exists()
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert in_grouping, "pseudo-labels were already written when the run was killed"
+    proc = subprocess.Popen(_demo_cmd(out), env={**_env(out), "PYTHONUNBUFFERED": "1"},
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                            start_new_session=True)
+    try:
+        # The driver logs this line right after writing the pseudo-label stage marker and
+        # before it starts the round's grouping: kill as soon as it arrives.
+        for line in proc.stdout:
+            if line.startswith("round 0: making pseudo-labels"):
+                os.killpg(proc.pid, signal.SIGKILL)
+                break
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    at_kill = read_progress(run)
+    assert at_kill is not None and at_kill["stage"] == "pseudo_labels", at_kill
+    # Round 0, after the 3 distillation epochs and before any segmentation epoch.
+    assert (at_kill["round"], at_kill["epochs_done"]) == (0, 3) == (0, _history_lines(run) - 1)
+    assert not (run / "pseudo_r0.npz").exists(), "pseudo-labels were written before the kill"
     assert not (out / "metrics.json").exists()
     res = subprocess.run(_demo_cmd(out), env=_env(out), capture_output=True,
                          text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
-    assert "resuming" in res.stdout
+    assert "resuming at ('segment', 0) (checkpoint: distill round -1 epoch 3)" in res.stdout
     _same_metrics(json.loads((out / "metrics.json").read_text()), want)
 
 
-@pytest.mark.slow
-def test_killed_ray_train_worker_is_restarted_to_the_same_metrics(demo_ref, tmp_path):
-    """SIGKILL the Ray Train worker in the middle of distillation: FailureConfig restarts the
-    worker group, which resumes from the epoch checkpoint; the run finishes by itself with
-    the metrics of the uninterrupted run."""
+def _ray_train_run(demo_ref, out: Path, *extra) -> tuple:
+    """The tiny demo on a Ray Train group of one worker, SIGKILLed once mid-distillation
+    (after the first epoch's checkpoint, per the run's stage marker); returns the marker at
+    the kill, the driver's exit code and its log."""
     ref, want = demo_ref
-    out = tmp_path / "ray"
     shutil.copytree(ref / "store", out / "store")
-    proc = subprocess.Popen(_demo_cmd(out, "--workers", "1", "--train-workers", "1"),
+    run = out / want["run"]
+    proc = subprocess.Popen(_demo_cmd(out, "--workers", "1", "--train-workers", "1", *extra),
                             env=_env(out),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        deadline = time.time() + 600
-        while (time.time() < deadline and proc.poll() is None
-               and _history_lines(out / want["run"]) < 2):
-            time.sleep(0.05)  # one distillation epoch done: the kill lands mid-phase
+        # Rank 0 writes the marker itself after each epoch's checkpoint (no log forwarding
+        # in between); the kill lands while the next epoch runs.
+        try:
+            wait_progress(run, lambda m: m["stage"] == "distill" and m.get("epochs_done", 0) >= 1,
+                          proc)
+        except AssertionError as exc:  # the job ended first: say why
+            raise AssertionError(f"{exc}\n{proc.communicate(timeout=60)[0][-3000:]}") from None
         _kill_first(proc, "ray::RayTrainWorker", timeout=60)
+        at_kill = read_progress(run)
         log, _ = proc.communicate(timeout=900)
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 0, log[-3000:]
+            proc.wait()
+    assert at_kill["stage"] == "distill" and 1 <= at_kill["epoch"] < at_kill["epochs"] == 3, \
+        at_kill
+    return at_kill, proc.returncode, log
+
+
+@pytest.fixture(scope="module")
+def ray_train_ref(demo_ref, tmp_path_factory):
+    """The same tiny demo on a Ray Train group of one worker, uninterrupted. (Not the
+    in-process run: DDP sums float32 in another order, and the demo's rounds carry the last
+    bits into the metrics; test_jobs.py measures the difference.)"""
+    ref, _ = demo_ref
+    out = tmp_path_factory.mktemp("ray_train_ref") / "run"
+    shutil.copytree(ref / "store", out / "store")
+    res = subprocess.run(_demo_cmd(out, "--workers", "1", "--train-workers", "1"),
+                         env=_env(out), capture_output=True, text=True, timeout=1200)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    return out, json.loads((out / "metrics.json").read_text())
+
+
+@pytest.mark.slow
+def test_killed_ray_train_worker_is_restarted_to_the_same_metrics(demo_ref, ray_train_ref,
+                                                                  tmp_path):
+    """SIGKILL the Ray Train worker in the middle of distillation: FailureConfig restarts the
+    worker group, which resumes from the epoch checkpoint; the run finishes by itself with
+    the metrics of the uninterrupted Ray Train run."""
+    ref, want = ray_train_ref
+    out = tmp_path / "ray"
+    at_kill, code, log = _ray_train_run(demo_ref, out)
+    assert code == 0, log[-3000:]
     _same_metrics(json.loads((out / "metrics.json").read_text()), want)
+    # The restarted group went on from the checkpoint: no epoch recorded twice.
+    assert _history_lines(out / want["run"]) == _history_lines(ref / want["run"])
+
+
+@pytest.mark.slow
+def test_killed_ray_train_worker_fails_the_run_without_failure_config(demo_ref, tmp_path):
+    """The control of the test above: the same kill with ``--train-restarts 0`` (no
+    ``FailureConfig`` restart) fails the run, naming the failed phase, so the restart above
+    is what saved it."""
+    out = tmp_path / "ray0"
+    at_kill, code, log = _ray_train_run(demo_ref, out, "--train-restarts", "0")
+    assert code != 0, log[-3000:]
+    assert "training phase distill (round -1) failed on the Ray Train workers" in log, log[-3000:]
+    assert not (out / "metrics.json").exists()
 
 
 # -------------------------------------------------------------------------- determinism

@@ -8,11 +8,11 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import require_module, wait_progress
 import torch
 
 from logosp.cli import main
@@ -21,6 +21,7 @@ from logosp.data.store import SceneStore
 from logosp.data.synthetic import make_room
 from logosp.distributed.features import FEATURE_KEYS, extract_store_features
 from logosp.exceptions import InputError
+from logosp.utils.progress import read_progress
 
 REPO = Path(__file__).resolve().parents[1]
 N_SCENES = 6
@@ -39,7 +40,7 @@ def demo_store(tmp_path_factory):
 @pytest.fixture(scope="module")
 def tiny_weights(tmp_path_factory):
     """A randomly initialised 2-layer DINOv2 saved as a Hugging Face folder."""
-    transformers = pytest.importorskip("transformers")
+    transformers = require_module("transformers")
     torch.manual_seed(0)
     cfg = transformers.Dinov2Config(hidden_size=32, num_hidden_layers=2, num_attention_heads=2,
                                     image_size=56, patch_size=14)
@@ -157,13 +158,22 @@ def test_resumes_after_kill(ray_local, demo_store, tiny_weights, tmp_path):
                LOGOSP_NO_PROGRESS="1", PYTHONPATH=str(REPO))
     cmd = [sys.executable, "-m", "logosp", "features", "demo", "--store", str(store), *args]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    deadline = time.time() + 120
-    while _done(store) < 1 and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.02)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    try:
+        wait_progress(store, lambda m: m["stage"] == "features" and m["scenes_done"] >= 1,
+                      proc, timeout=120)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    at_kill = read_progress(store)  # the driver's last marker: where the kill landed
+    assert at_kill["stage"] == "features" and at_kill["scenes"] == N_SCENES, at_kill
+    assert 1 <= at_kill["scenes_done"] < N_SCENES and at_kill["running"], at_kill
+    # Scenes in flight at the kill may still be written by their workers; no other.
     done = _done(store)
-    assert 1 <= done < N_SCENES, f"{done} scenes done when killed"
+    assert at_kill["scenes_done"] <= done <= at_kill["scenes_done"] + len(at_kill["running"])
+    assert done < N_SCENES, f"{done} scenes done when killed"
     assert _cli(store, *args) == 0
     assert _cli(ref_store, *args) == 0
     ref = _arrays(ref_store)

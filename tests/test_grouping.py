@@ -213,7 +213,7 @@ def test_convergence_warning_is_sklearns():
 
 
 def test_n_jobs_limits_pools_during_fit_only(mix, monkeypatch):
-    torch = pytest.importorskip("torch")
+    import torch
     from threadpoolctl import threadpool_info
 
     import logosp.grouping.gft as gft
@@ -237,7 +237,7 @@ def test_n_jobs_limits_pools_during_fit_only(mix, monkeypatch):
 
 
 def test_numpy_torch_memmap_dtypes_agree(mix, tmp_path):
-    torch = pytest.importorskip("torch")
+    import torch
     X, _ = mix
     ref = fit_quiet(GFTGrouper(**SMALL, dtype="float32"), X.astype(np.float32)).labels_
     np.testing.assert_array_equal(
@@ -255,8 +255,8 @@ def test_numpy_torch_memmap_dtypes_agree(mix, tmp_path):
 
 
 def test_lazy_inputs_give_identical_results(mix):
-    da = pytest.importorskip("dask.array")
     import dask
+    import dask.array as da
 
     X, _ = mix
     kw = dict(SMALL, affinity="knn", n_neighbors=8, n_patterns=20)
@@ -441,10 +441,26 @@ def _check_name(check) -> str:
     return check.__name__
 
 
-from sklearn.utils.estimator_checks import parametrize_with_checks
+from sklearn.utils.estimator_checks import estimator_checks_generator
+
+# check_array_api_input raises SkipTest unless SCIPY_ARRAY_API=1 was set before scipy was
+# imported, which would switch scipy's array API mode for the whole test process: it runs
+# in its own interpreter instead (test_sklearn_array_api_check_in_its_own_process).
+_ARRAY_API_CHECK = "check_array_api_input"
+_SKLEARN_CHECKS = [(e, c) for e, c in
+                   estimator_checks_generator(GFTGrouper(n_classes=2, n_groups=3, gamma=1.0))
+                   if _check_name(c) != _ARRAY_API_CHECK]
 
 
-@parametrize_with_checks([GFTGrouper(n_classes=2, n_groups=3, gamma=1.0)])
+def _check_id(check) -> str:
+    """``name(kwargs)`` of a check, as scikit-learn's own test ids."""
+    kw = getattr(check, "keywords", {}) or {}
+    return _check_name(check) + (f"({','.join(f'{k}={v}' for k, v in kw.items())})"
+                                 if kw else "")
+
+
+@pytest.mark.parametrize("estimator, check", _SKLEARN_CHECKS,
+                         ids=[_check_id(c) for _, c in _SKLEARN_CHECKS])
 def test_sklearn_estimator_checks(estimator, check):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
@@ -454,6 +470,30 @@ def test_sklearn_estimator_checks(estimator, check):
         else:
             with pytest.raises(expected[0], match=expected[1]):
                 check(estimator)
+
+
+def test_sklearn_array_api_check_in_its_own_process():
+    # The check left out above, with scipy's array API mode on from the start.
+    import os
+    import subprocess
+    import sys
+
+    code = ("from sklearn.utils.estimator_checks import estimator_checks_generator\n"
+            "from logosp.grouping import GFTGrouper\n"
+            "ran = 0\n"
+            "for e, c in estimator_checks_generator(GFTGrouper(n_classes=2, n_groups=3, "
+            "gamma=1.0)):\n"
+            "    f = c\n"
+            "    while hasattr(f, 'func'):\n"
+            "        f = f.func\n"
+            f"    if f.__name__ == {_ARRAY_API_CHECK!r}:\n"
+            "        c(e)\n"
+            "        ran += 1\n"
+            "print('ran', ran)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=300, env={**os.environ, "SCIPY_ARRAY_API": "1"})
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.split() == ["ran", "1"], r.stdout
 
 
 def test_expected_failures_name_real_checks():

@@ -6,6 +6,7 @@ import warnings
 
 import numpy as np
 import pytest
+from conftest import missing_infra
 import scipy.sparse as sp
 from sklearn.metrics import adjusted_rand_score
 
@@ -181,7 +182,10 @@ def test_public_product_fallback_matches_the_private_kernels(graph, monkeypatch,
     from logosp.grouping import eigensolvers
 
     if eigensolvers._CSR_MATVEC is None:  # pragma: no cover - present in every scipy
-        pytest.skip("this scipy has no private CSR kernels: the fallback is the default")
+        missing_infra("this scipy has no private CSR kernels (scipy.sparse._sparsetools."
+                      "csr_matvec): the fallback is the default and nothing to compare with",
+                      "install a scipy that has them (every release so far) or update "
+                      "logosp.grouping.eigensolvers to where they moved")
     monkeypatch.setattr(eigensolvers, "_REORDER_MIN_NODES", 1)
     monkeypatch.setattr(eigensolvers, "_product_threads", lambda: threads)
     A = graph[2]

@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import _layouts as layouts
@@ -77,14 +78,29 @@ CASES = {
 }
 
 
+@pytest.fixture(scope="session")
+def in_process(data, weights, tmp_path_factory):
+    """``case -> (out, completed process, metrics)`` of the case's job run in one process
+    (``--workers 0 --train-workers 0``), each run once per session."""
+    runs = {}
+
+    def run(case):
+        if case not in runs:
+            job, key, extra, sets = CASES[case]
+            out = tmp_path_factory.mktemp(case) / "out"
+            res = _job(job, data[key], out, weights, *extra, sets=sets)
+            assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+            runs[case] = (out, res, json.loads((out / "metrics.json").read_text()))
+        return runs[case]
+
+    return run
+
+
 @pytest.mark.parametrize("case", sorted(CASES))
-def test_job_end_to_end(case, data, weights, tmp_path):
-    job, key, extra, sets = CASES[case]
-    out = tmp_path / "out"
-    res = _job(job, data[key], out, weights, *extra, sets=sets)
-    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+def test_job_end_to_end(case, in_process):
+    job = CASES[case][0]
+    out, res, m = in_process(case)
     _readable(res.stdout + res.stderr)
-    m = json.loads((out / "metrics.json").read_text())
     assert m["dataset"] == job and m["distillation"] is True and m["encoder"] == "dinov2"
     assert 0 <= m["mIoU"] <= 1 and m["n_train_scenes"] >= 2 and m["n_eval_scenes"] >= 1
     assert (out / m["run"] / "checkpoint.pt").is_file() and m["run"].startswith("runs/")
@@ -278,23 +294,150 @@ def test_parsers_of_every_job_take_the_shared_options():
     assert job_spec("nuscenes", args).reader_options == {"version": "v1.0-mini"}
 
 
+#: One case per dataset job through ``ray job submit`` (the CI head), against its in-process
+#: run with the same seed.
+RAY_CASES = ("nuscenes-info", "s3dis", "scannet-raw", "semantickitti")
+#: Equal to the last bit between one process and Ray tasks + Ray Train: everything up to the
+#: pseudo-labels (the per-scene stages' arrays are compared too).
+SAME = ("pseudo_labels", "rounds", "n_train_scenes", "n_eval_scenes", "split", "run")
+
+
+def _history(run: Path) -> list:
+    import csv
+
+    with open(run / "history.csv") as fh:
+        return list(csv.DictReader(fh))
+
+
 @pytest.mark.ray
 @pytest.mark.slow
-def test_nuscenes_through_ray_job_submit(data, weights, tmp_path, ray_dashboard):
-    """v1.0-mini as it ships (no split files): Ray tasks per scene, Ray Train for training."""
+@pytest.mark.parametrize("case", RAY_CASES)
+def test_job_through_ray_job_submit_equals_the_in_process_run(case, data, weights, tmp_path,
+                                                               in_process, ray_dashboard):
+    """Per-scene stages as Ray tasks (2 in flight) and training on a Ray Train group, as
+    submitted to a cluster, against the same job in one process.
+
+    Equal to the last bit: every per-scene array in the store, the pseudo-labels and their
+    metrics. The epochs run under DDP on the Ray Train worker, whose float32 sums differ in
+    the last bits (measured: scannet-raw segmentation loss 2.967796 in process, 2.967791 on
+    Ray Train, 10 of 3,000 evaluated points predicted otherwise; semantickitti distillation
+    loss 1.04421413 and 1.04421425): the losses agree to 1e-5 and the predictions on 99% of
+    the points."""
+    from logosp.data.store import SceneStore
+    from logosp.distributed.features import FEATURE_KEYS
+
+    job, key, extra, sets = CASES[case]
     url = ray_dashboard
     out = tmp_path / "job"
     ray_bin = Path(sys.executable).with_name("ray")
     cmd = [str(ray_bin), "job", "submit", "--address", url, "--working-dir", str(REPO),
-           "--", sys.executable, "jobs/nuscenes.py", "--root", str(data["nuscenes_raw"]),
-           "--out", str(out), "--weights", str(weights), "--workers", "1",
-           "--train-workers", "1", *_sets(COMMON, OUTDOOR)]
+           "--", sys.executable, f"jobs/{job}.py", "--root", str(data[key]),
+           "--out", str(out), "--weights", str(weights), "--workers", "2",
+           "--train-workers", "1", *extra, *_sets(COMMON, sets)]
     res = subprocess.run(cmd, env={**ENV, "RAY_ADDRESS": url}, capture_output=True, text=True,
                          timeout=900)
     assert res.returncode == 0, res.stdout[-4000:] + res.stderr[-3000:]
     job_log = res.stdout.split("------", 1)[-1]
     _readable(job_log.split("Job 'raysubmit")[0])
     m = json.loads((out / "metrics.json").read_text())
-    assert m["split"] == {"train": "train", "eval": "val"} and m["n_train_scenes"] == 3
-    assert 0 <= m["mIoU"] <= 1 and (out / m["run"] / "ray_train").is_dir()
-    assert "distill: epoch 1/1" in res.stdout and "evaluate: 1 scenes: 1 done" in res.stdout
+    assert (out / m["run"] / "ray_train").is_dir(), "training did not run on Ray Train"
+    assert "workers   2 per-scene task(s) in flight, 1 Ray Train worker(s)" in job_log
+    ref, _, want = in_process(case)
+    for k in SAME:
+        assert m[k] == want[k], (k, m[k], want[k])
+    a, b = SceneStore(ref / "store", create=False), SceneStore(out / "store", create=False)
+    assert a.names() == b.names()
+    for name in a.names():
+        sa, sb = a.load(name, frames=False), b.load(name, frames=False)
+        np.testing.assert_array_equal(sa.xyz, sb.xyz, err_msg=name)
+        for k in ("superpoints", *(FEATURE_KEYS if m["distillation"] else ())):
+            # (an evaluation scene has no superpoints: only training scenes are grouped)
+            assert a.has_array(name, k) == b.has_array(name, k), (name, k)
+            if a.has_array(name, k):
+                np.testing.assert_array_equal(a.load_array(name, k), b.load_array(name, k),
+                                              err_msg=f"{name} {k}")
+    ha, hb = _history(ref / want["run"]), _history(out / m["run"])
+    assert [(h["phase"], h["round"], h["epoch"]) for h in ha] == \
+        [(h["phase"], h["round"], h["epoch"]) for h in hb]
+    for x, y in zip(ha, hb):
+        assert float(y["loss"]) == pytest.approx(float(x["loss"]), rel=1e-5), (x, y)
+    preds = sorted(p.name for p in (ref / "pred").glob("*.npy"))
+    assert preds and preds == sorted(p.name for p in (out / "pred").glob("*.npy"))
+    for p in preds:
+        pa, pb = np.load(ref / "pred" / p), np.load(out / "pred" / p)
+        assert pa.shape == pb.shape and (pa == pb).mean() >= 0.99, (p, (pa != pb).sum())
+    if case == "scannet-raw":
+        _open_job_page(out, m)
+
+
+def _open_job_page(out: Path, m: dict) -> None:
+    """One page the job wrote (``OUT/views/<scene>.html``) in headless Chromium: it draws
+    every point of the scene, and its prediction legend names the dataset's classes."""
+    import _browser
+    from conftest import missing_infra
+
+    why = _browser.missing()
+    if why:
+        missing_infra(why, "the job page check needs a headless Chromium")
+    pages = sorted((out / "views").glob("*.html"))
+    assert pages, "the job wrote no view page"
+    scene = pages[0].stem
+    n = int(np.load(out / "pred" / f"{scene}.npy").shape[0])
+    with _browser.Browser(width=900, height=600) as b:
+        b.open(pages[0])
+        assert b.js("return window.logospViewer.drawn") == n
+        b.call("setMode", "prediction")
+        legend = b.js("return document.getElementById('legend').innerText")
+        present = [c for c, iou in m["per_class_iou"].items() if iou is not None]
+        assert present and all(c in legend for c in present), (present, legend)
+        shot = b.screenshot()
+        assert shot.reshape(-1, 3).std(axis=0).mean() > 10, "the page drew nothing"
+
+
+@pytest.mark.ray
+def test_relative_out_under_ray_job_submit_is_refused_before_any_work(ray_dashboard):
+    """``ray job submit --working-dir .`` runs the job in Ray's temporary copy of the folder,
+    one per node: a relative ``--out`` there is a store nobody finds. Refused in one line
+    naming the option, exit 2, before the plan is printed or a stage starts."""
+    ray_bin = Path(sys.executable).with_name("ray")
+    cmd = [str(ray_bin), "job", "submit", "--address", ray_dashboard, "--working-dir",
+           str(REPO), "--", sys.executable, "jobs/demo.py", "--out", "runs/mine",
+           "--workers", "0", "--train-workers", "0"]
+    res = subprocess.run(cmd, env={**ENV, "RAY_ADDRESS": ray_dashboard}, capture_output=True,
+                         text=True, timeout=300)
+    text = res.stdout + res.stderr
+    assert res.returncode != 0 and "failed with exit code 2" in text, text[-3000:]
+    # The job's own log, up to Ray's verdict (which repeats the log's tail).
+    job_log = text.split("Running entrypoint for job", 1)[1].split("Job 'raysubmit", 1)[0]
+    errors = [ln for ln in job_log.splitlines() if ln.startswith("demo: error: ")]
+    assert len(errors) == 1, job_log[-3000:]
+    assert errors[0].startswith("demo: error: --out runs/mine: a relative path under "
+                                "`ray job submit` names a folder in Ray's temporary copy of "
+                                "the working directory (")
+    assert errors[0].endswith("pass an absolute path on a shared file system or a bucket "
+                              "URI (s3://..., gs://...)")
+    assert "dataset   demo" not in job_log and "prepare" not in job_log
+
+
+def test_local_paths_are_made_absolute_and_refused_relative_under_a_submitted_job(
+        data, weights, tmp_path, capsys, monkeypatch):
+    """The plan prints every local path absolute; in a job of ``ray job submit`` (Ray gives
+    its entrypoint ``RAY_JOB_CONFIG_JSON_ENV_VAR`` with the submission id) the same relative
+    ``--root`` is refused in one line, exit 2, naming the option."""
+    monkeypatch.chdir(tmp_path)
+    root = os.path.relpath(data["nuscenes_raw"], tmp_path)
+    argv = ["--root", root, "--out", "out", "--weights", os.path.relpath(weights, tmp_path),
+            "--check"]
+    code, text, err = _main("nuscenes", argv, capsys)
+    assert code == 0, err
+    assert f"dataset   nuscenes (raw layout) at {data['nuscenes_raw']}\n" in text
+    assert f"DINOv2 ViT-S/14 from {weights}," in text
+    assert f"output    {tmp_path / 'out'} (store/" in text
+    monkeypatch.setenv("RAY_JOB_CONFIG_JSON_ENV_VAR", json.dumps(
+        {"runtime_env": {}, "metadata": {"job_submission_id": "raysubmit_x"}}))
+    code, text, err = _main("nuscenes", argv, capsys)
+    assert code == 2 and err.count("\n") == 1 and "dataset   " not in text, err
+    assert err.startswith(f"nuscenes: error: --root {root}: a relative path under "
+                          "`ray job submit` names a folder in the working directory of job "
+                          f"raysubmit_x ({tmp_path}), which other nodes do not share; pass "
+                          "an absolute path on a shared file system or a bucket URI"), err

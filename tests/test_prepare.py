@@ -8,11 +8,11 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import wait_progress
 
 from logosp.cli import main
 from logosp.testing.layouts import scannet_sample_to_raw
@@ -22,6 +22,7 @@ from logosp.data.scannet import ScanNetToolkitReader
 from logosp.data.store import SceneStore
 from logosp.distributed.prepare import prepare_dataset
 from logosp.exceptions import ConfigError, InputError
+from logosp.utils.progress import read_progress
 
 REPO = Path(__file__).resolve().parents[1]
 SCENES = [f"scene{i:04d}_00" for i in range(4)]
@@ -110,6 +111,9 @@ def test_bad_arguments(raw_root, tmp_path):
 
 
 def test_resume_after_kill_loses_and_duplicates_nothing(raw_root, reference, tmp_path):
+    """SIGKILL ``logosp prepare`` once its marker says the second scene started: the store
+    holds exactly the scenes the marker counts done (or one more, committed in the instant
+    before the kill), and the rerun writes the rest, equal to an uninterrupted run."""
     out = tmp_path / "store"
     env = dict(os.environ, LOGOSP_NO_PROGRESS="1")
     cmd = [sys.executable, "-m", "logosp", "prepare", "scannet", "--root", str(raw_root),
@@ -117,26 +121,25 @@ def test_resume_after_kill_loses_and_duplicates_nothing(raw_root, reference, tmp
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)
     try:
-        deadline = time.monotonic() + 120
-        done = []
-        while time.monotonic() < deadline and proc.poll() is None:
-            done = [s for s in SCENES if (out / "scenes" / s / "scene.json").is_file()]
-            if done:
-                break
-            time.sleep(0.01)
-        assert proc.poll() is None, f"prepare ended before it could be killed: {proc.stderr.read()}"
+        wait_progress(out, lambda m: m["scenes_done"] >= 1, proc, timeout=120)
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+    at_kill = read_progress(out)
+    done = at_kill["scenes_done"]
+    assert at_kill["stage"] == "prepare scannet" and at_kill["scenes"] == len(SCENES)
+    assert 1 <= done < len(SCENES) and at_kill["running"] == [SCENES[done]], at_kill
     killed_with = SceneStore(out).names()
-    assert 1 <= len(killed_with) < len(SCENES)
+    assert killed_with in (SCENES[:done], SCENES[:done + 1]), (at_kill, killed_with)
     reader = get_reader("scannet", raw_root, "raw", frame_stride=1)
     s = prepare_dataset(reader, out, use_ray=False)
     assert s["n_skipped"] == len(killed_with) and s["n_written"] == len(SCENES) - len(killed_with)
     assert SceneStore(out).names() == SCENES
+    final = read_progress(out)
+    assert (final["scenes_done"], final["running"]) == (len(SCENES), []), final
     assert not list(out.rglob("*.tmp")), "temporary files left behind"
     assert _shard_bytes(out) == _shard_bytes(reference[0])
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import require_shared
 import torch
 import torch.nn.functional as F
 
@@ -425,7 +426,7 @@ def load_scannet_sample(folder: Path):
 @pytest.fixture(scope="module")
 def scannet_sample():
     if not SCANNET.is_dir():
-        pytest.skip("../shared/data not present")
+        require_shared("scannet", "scene0000_00")
     return load_scannet_sample(SCANNET)
 
 

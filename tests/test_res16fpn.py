@@ -4,6 +4,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import require_shared
 import torch
 
 from logosp.exceptions import InputError
@@ -181,7 +182,7 @@ def test_voxelize_validation():
 def test_voxelize_real_scannet_scan_at_5cm():
     path = DATA / "scannet" / "scene0000_00" / "vert.npy"
     if not path.exists():
-        pytest.skip("../shared/data not present")
+        require_shared("scannet", "scene0000_00", "vert.npy")
     vert = np.load(path)
     xyz = vert[:, :3] - vert[:, :3].mean(0)
     v = voxelize(xyz, 0.05)
@@ -194,3 +195,33 @@ def test_voxelize_real_scannet_scan_at_5cm():
     # Each stride-2 level has fewer sites than the one below it.
     sizes = [m.coords(s).shape[0] for s in (1, 2, 4, 8, 16)]
     assert sizes == sorted(sizes, reverse=True) and sizes[-1] > 0
+
+
+def test_fused_distillation_dots_equal_the_loss_on_the_384d_output():
+    # Res16FPN18(x, dot_with=T) gives (f . T) / |f| per voxel in the hidden width: the same
+    # distillation loss and gradients as the 384-d output through distillation_loss.
+    from logosp.training import DistillItem, cosine_loss, distillation_loss, prepare_distill_batch
+
+    rng = np.random.default_rng(3)
+    xyz = _blob(800, seed=3)
+    item = DistillItem(xyz=xyz, rgb=rng.integers(0, 255, (800, 3), dtype=np.uint8),
+                       target=rng.standard_normal((800, 384)).astype(np.float16), has_view=rng.random(800) > 0.3)
+    batch = prepare_distill_batch([item], random_state=0)
+    torch.manual_seed(0)
+    net = Res16FPN18(planes=(16, 32, 64, 128))
+    torch.nn.init.normal_(net.head.bias, std=0.3)  # a bias outside the head's column space matters
+    ref = distillation_loss(net(batch.inputs), batch)
+    ref.backward()
+    ref_grads = [p.grad.clone() for p in net.parameters()]
+    net.zero_grad()
+    dots = net(batch.inputs, dot_with=batch.target_sum)
+    assert dots.shape == (batch.voxels.n_voxels,)
+    loss = cosine_loss(dots, batch)
+    loss.backward()
+    torch.testing.assert_close(loss, ref, rtol=1e-5, atol=1e-6)
+    for p, g in zip(net.parameters(), ref_grads):
+        torch.testing.assert_close(p.grad, g, rtol=1e-3, atol=1e-6 * float(g.abs().max()) + 1e-9)
+    with pytest.raises(InputError, match="dot_with: expected shape"):
+        net(batch.inputs, dot_with=batch.target_sum[:-1])
+    with pytest.raises(InputError, match="give one of them, not both"):
+        net(batch.inputs, cosine_to=torch.randn(4, 384), dot_with=batch.target_sum)

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import require_module
 
 from logosp.data.clouds import read_point_cloud, write_labelled_ply
 from logosp.data.readers import get_reader
@@ -25,8 +26,8 @@ from logosp.exceptions import CorruptFileError, InputError
 
 REPO = Path(__file__).resolve().parents[1]
 
-laspy = pytest.importorskip("laspy")
-pypcd4 = pytest.importorskip("pypcd4")
+laspy = require_module("laspy")
+pypcd4 = require_module("pypcd4")
 
 #: Tiny schedule: 1 distillation epoch, 2 rounds of 1 epoch.
 TINY = ["distill.epochs=1", "segment.epochs=2", "growing.rounds=2", "growing.epochs_per_round=1",
@@ -282,8 +283,12 @@ def job_run(scans_src, tmp_path_factory):
     args = ["--root", root, "--out", out, "--classes", 20, "--weights", _weights(tmp),
             "--train-workers", 0, "--max-failed", 4, *sum((["--set", o] for o in TINY), [])]
     first = _run_job([*args, "--workers", 1], tmp)
-    again = _job_here([*args, "--workers", 0])
-    return {"root": root, "out": out, "first": first, "again": again}
+    first_metrics = (json.loads((out / "metrics.json").read_text())
+                     if first.returncode == 0 else None)
+    # The rerun as a user runs it too: the same command in a new process.
+    again = _run_job([*args, "--workers", 0], tmp)
+    return {"root": root, "out": out, "first": first, "again": again,
+            "first_metrics": first_metrics}
 
 
 def test_job_segments_every_good_scan(job_run):
@@ -343,6 +348,10 @@ def test_job_rerun_resumes_and_needs_weights_only_with_frames(job_run, scans_src
     assert r.returncode == 0, r.stderr[-3000:]
     assert "resuming at the end" in r.stdout
     assert "prepare all: 7 scenes: 0 done, 4 already done, 3 failed" in r.stdout
+    # Nothing retrained: the rerun's metrics are the first run's.
+    again = json.loads((job_run["out"] / "metrics.json").read_text())
+    for key in ("OA", "mAcc", "mIoU", "per_class_iou", "run"):
+        assert again[key] == job_run["first_metrics"][key], key
     # Frames but no --weights: refused before any work, naming the scan folder.
     r = _job_here(["--root", scans_src, "--out", tmp_path / "o", "--classes", 5])
     assert r.returncode == 2 and "--weights" in r.stderr and str(scans_src / "room") in r.stderr

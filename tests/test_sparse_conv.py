@@ -243,3 +243,54 @@ def test_validation_messages():
     x = SparseTensor(torch.ones(1, 2), torch.zeros(1, 4, dtype=torch.int64))
     with pytest.raises(InputError, match="expected 3 channels"):
         SparseConv3d(3, 1, 3)(x)
+
+
+@pytest.mark.parametrize("in_stride,out_stride,kernel_size,dilation",
+                         [(1, 1, 5, 1), (1, 1, 3, 2), (2, 2, 3, 1), (1, 2, 2, 1), (2, 4, 2, 1), (1, 1, 1, 1)])
+def test_tap_by_tap_kernel_maps_equal_the_table_path(in_stride, out_stride, kernel_size, dilation):
+    # The tap-by-tap build (mirrored taps of submanifold maps swapped, the identity tap not
+    # looked up) gives the pairs, their order and the identity tap of the (n_out, K) table.
+    from logosp.models.sparse import _KernelMap
+
+    coords, _ = _random_sites(seed=11, side=16, density=0.2)
+    m = SparseTensor(torch.zeros(len(coords), 1), coords).manager
+    km = m.kernel_map(in_stride, out_stride, kernel_size, dilation)
+    offsets = kernel_offsets(kernel_size, dilation) * in_stride
+    assert m.lookup(in_stride).fast_flat(m.coords(out_stride), offsets) is not None  # the tap path ran
+    ref = _KernelMap.from_table(m.lookup(in_stride).find_offsets(m.coords(out_stride), offsets), km.n_in, km.n_out)
+    assert torch.equal(km.pair_in, ref.pair_in) and torch.equal(km.pair_out, ref.pair_out)
+    assert km.pair_splits == ref.pair_splits and km.identity_tap == ref.identity_tap
+    assert (km.identity_tap >= 0) == (in_stride == out_stride)
+
+
+@pytest.mark.parametrize("transposed", [False, True])
+def test_batched_taps_in_small_runs_give_the_same_values_and_gradients(monkeypatch, transposed):
+    # Gathering all taps at once or in runs of a few rows (_BATCH_ELEMENTS) adds the same
+    # products in the same order: bit-identical outputs and gradients.
+    import logosp.models.conv as conv_mod
+
+    coords, _ = _random_sites(seed=12, side=12, density=0.3)
+    g = torch.Generator().manual_seed(0)
+    m = SparseTensor(torch.zeros(len(coords), 1), coords).manager
+    if transposed:
+        conv = SparseConv3d(5, 3, 2, stride=2, transposed=True)
+        base = torch.randn(m.coords(2).shape[0], 5, generator=g)
+        stride = 2
+    else:
+        conv = SparseConv3d(5, 3, 3)
+        base = torch.randn(len(coords), 5, generator=g)
+        stride = 1
+
+    def run():
+        f = base.clone().requires_grad_(True)
+        conv.zero_grad(set_to_none=True)
+        out = conv(SparseTensor(f, stride=stride, manager=m)).feats
+        (out * torch.arange(out.numel(), dtype=out.dtype).reshape(out.shape).sin()).sum().backward()
+        return out.detach(), f.grad, conv.weight.grad.clone()
+
+    whole = run()
+    monkeypatch.setattr(conv_mod, "_BATCH_ELEMENTS", 40)  # a few rows per run
+    assert len(conv_mod._tap_groups(m.kernel_map(1, stride, conv.kernel_size, 1).batched[2], 5)) > 3
+    pieces = run()
+    for a, b in zip(whole, pieces):
+        assert torch.equal(a, b)

@@ -15,6 +15,7 @@ import glob
 
 import numpy as np
 import pytest
+from conftest import missing_infra, require_shared
 
 import logosp.superpoints as S
 from logosp.data.scannet import nyu40_to_scannet20
@@ -26,9 +27,7 @@ KITTI_GROUND = (9, 10, 11, 12, 17)
 
 @pytest.fixture(scope="module")
 def scannet(shared_data):
-    d = shared_data / "scannet" / "scene0000_00"
-    if not (d / "vert.npy").is_file():
-        pytest.skip("ScanNet sample not present")
+    d = require_shared("scannet", "scene0000_00", "vert.npy").parent
     vert = np.load(d / "vert.npy")
     nyu = np.load(d / "sem_label_nyu40.npy").astype(np.int64)
     return vert[:, :3], vert[:, 3:], np.where(nyu == 0, -1, nyu)
@@ -42,9 +41,7 @@ def scannet_instances(shared_data, scannet):
 
 @pytest.fixture(scope="module")
 def kitti(shared_data):
-    d = shared_data / "semantickitti" / "sequences" / "08"
-    if not (d / "000700_points.npy").is_file():
-        pytest.skip("SemanticKITTI sample not present")
+    d = require_shared("semantickitti", "sequences", "08", "000700_points.npy").parent
     lab = np.load(d / "000700_labels.npy").reshape(-1).astype(np.int64)
     return np.load(d / "000700_points.npy"), np.where(lab == 0, -1, lab)
 
@@ -145,9 +142,10 @@ def test_semantickitti_default_separates_the_ground_and_objects(kitti, voxel_siz
 
 
 def test_nuscenes_sweep_finds_the_ground(shared_data):
-    files = glob.glob(str(shared_data / "nuscenes_demo" / "*LIDAR_TOP*.pcd.bin"))
+    files = glob.glob(str(require_shared("nuscenes_demo") / "*LIDAR_TOP*.pcd.bin"))
     if not files:
-        pytest.skip("nuScenes sample not present")
+        missing_infra("no nuScenes LIDAR_TOP sweep in ../shared/data/nuscenes_demo",
+                      "restore the shared sample data")
     xyz = np.fromfile(files[0], dtype=np.float32).reshape(-1, 5)[:, :3]
     ids, ground, plane = S.ground_and_clusters(
         xyz, **{k: v for k, v in S.DEFAULT_PARAMS["ransac_euclidean"].items()

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import missing_infra
 
 from logosp.data.store import SceneStore
 from logosp.data.classes import DEMO_CLASSES
@@ -74,7 +75,7 @@ def store_page(view_store, tmp_path_factory):
 def browser():
     why = _browser.missing()
     if why:
-        pytest.skip(why)
+        missing_infra(why, "the viewer's tests need a headless Chromium")
     with _browser.Browser(width=1100, height=700) as b:
         yield b
 

@@ -8,7 +8,10 @@ Example::
 
 Every point takes the class of the nearest centroid in cosine (no superpoints at test time);
 clusters are matched to the true classes by the Hungarian method over the whole split.
-Prints a table and writes ``metrics.json`` and ``confusion.png`` into ``--out`` (default: a
+Prints a table and writes ``metrics.json``, ``matching.json`` (each cluster's class, the
+split and scenes it was matched on, the checkpoint's digest: what ``logosp predict
+--matching`` and ``logosp export`` apply; not written for ``--centroids-from``, whose
+clusters are not the checkpoint's) and ``confusion.png`` into ``--out`` (default: a
 new folder ``eval-YYYYMMDD-HHMMSS`` beside the checkpoint, so no evaluation, and no run's own
 ``metrics.json``, is ever overwritten). ``--centroids-from`` is the paper's cross-dataset
 protocol: the model's superpoint features of another store (its training dataset) are
@@ -161,6 +164,24 @@ def resolve_centroids(args, model, centroids, cfg, n_classes):
                "grow_to": args.grow_to}
 
 
+def _write_matching(out: Path, m: dict, store, names, args, class_names) -> None:
+    """``out/matching.json``: the split's matching of the checkpoint's clusters, with what it
+    was computed on (:mod:`logosp.evaluation.matching`)."""
+    from logosp.evaluation import checkpoint_digest
+    from logosp.evaluation.matching import MATCHING_FILE, Matching
+
+    attrs = store.attrs
+    n_classes = len(m["cluster_confusion"][0])
+    source = {**{k: attrs.get(k) for k in ("dataset", "format", "reader_options")},
+              "root": None, "store": str(store.path)}
+    Matching.from_evaluation(
+        m, n_clusters=int(m["n_clusters"]),
+        class_names=class_names or [f"class {i}" for i in range(n_classes)],
+        split=args.split or ("scenes" if names else "all"),
+        scenes=[n for n in (names or store.names()) if n not in set(m["skipped"])],
+        checkpoint=checkpoint_digest(args.checkpoint), source=source).save(out / MATCHING_FILE)
+
+
 def register(subparsers) -> None:
     p = add_command(subparsers, "evaluate", __doc__,
                     help="OA / mAcc / mIoU of a trained checkpoint on a store")
@@ -220,6 +241,8 @@ def run(args) -> int:
         "seconds": time.perf_counter() - t0,
     }
     atomic_write_text(out / "metrics.json", json.dumps(report, indent=1))
+    if not cross:
+        _write_matching(out, m, store, names, args, class_names)
     title = f"{Path(args.checkpoint).name} on {store.path.name}"
     plot_confusion(m["confusion"], class_names, out / "confusion.png", title=title)
     if args.patterns:
@@ -237,5 +260,6 @@ def run(args) -> int:
     print(f"\n{m['n_scenes']} scenes, {m['n_points']} points evaluated"
           + (f"; {m['n_skipped']} scenes without labels skipped" if m["n_skipped"] else "")
           + f"; wrote {out / 'metrics.json'}, {out / 'confusion.png'}"
+          + ("" if cross else f", {out / 'matching.json'}")
           + (f" and {out / 'patterns.png'}" if args.patterns else ""), file=sys.stdout)
     return 0

@@ -43,6 +43,19 @@ def _option(text: str):
     return key.strip(), parsed
 
 
+def _workers(text: str):
+    """``auto`` or a count >= 0."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a count >= 0, got {text!r}")
+    return n
+
+
 def _job_defaults(dataset: str) -> dict:
     """The job's defaults where they differ from :class:`~logosp.pipeline.job.JobSpec`'s."""
     if dataset == "demo":
@@ -57,10 +70,13 @@ def _add_data(ap, ds, d: dict) -> None:
         ap.add_argument("--root", required=True, help=f"the {ds.title} folder, as published")
     ap.add_argument("--out", required=True,
                     help="output folder (store/, runs/<config-hash>/, pred/, views/, "
-                         "metrics.json, failures.json); a rerun resumes")
+                         "metrics.json, failures.json); a rerun resumes. On a cluster: an "
+                         "absolute path every node mounts, or a bucket URI (a relative one "
+                         "is refused under `ray job submit`)")
     if ds.classes is None:
-        ap.add_argument("--classes", type=int, required=True, metavar="N",
-                        help="number of classes to segment into")
+        ap.add_argument("--classes", type=int, default=None, metavar="N",
+                        help="number of classes to segment into (required, except with "
+                             "--checkpoint: the checkpoint's)")
     ap.add_argument("--format", default=None, help=f"reader layout ({', '.join(ds.formats)}; "
                                                    "detected by default)")
     ap.add_argument("--train-split", default=ds.splits[0],
@@ -82,6 +98,11 @@ def _add_method(ap, ds, d: dict) -> None:
                     help=f"{ds.name}-paper (default) or {ds.name}-authors_code")
     ap.add_argument("--set", dest="overrides", action="append", default=[],
                     metavar="KEY=VALUE", help="config override, e.g. segment.epochs=100")
+    ap.add_argument("--checkpoint", default=None, metavar="CKPT",
+                    help="segment with this trained network (checkpoint.pt), no training: "
+                         "prepare -> predict -> [evaluate] -> views")
+    ap.add_argument("--matching", default=None, metavar="MATCHING_JSON",
+                    help="with --checkpoint: its matching.json; OUT/pred/ holds class ids")
     ap.add_argument("--seed", type=int, default=d.get("seed"),
                     help="sets seed and grouper.random_state" + (
                         f" (default {d['seed']})" if "seed" in d else " (default: the preset's)"))
@@ -115,12 +136,18 @@ def _add_run(ap, ds, d: dict) -> None:
     from logosp.cli._common import add_device_argument
 
     add_device_argument(ap, "feature extraction and prediction")
-    ap.add_argument("--workers", type=int, default=d.get("workers", 2),
-                    help=f"per-scene Ray tasks in flight (0: no Ray, all in this process; "
-                         f"default {d.get('workers', 2)})")
+    ap.add_argument("--workers", type=_workers, default=d.get("workers", "auto"),
+                    metavar="N|auto",
+                    help="per-scene Ray tasks in flight (auto: sized from the cluster's "
+                         "CPUs, so an autoscaler sees the demand; 0: no Ray, every stage in "
+                         f"this process; default {d.get('workers', 'auto')})")
     ap.add_argument("--train-workers", type=int, default=d.get("train_workers", 1),
                     help=f"Ray Train workers (0: train in this process; default "
                          f"{d.get('train_workers', 1)})")
+    ap.add_argument("--train-restarts", type=int, default=3, metavar="N",
+                    help="Ray Train restarts of a phase whose worker died, each resuming "
+                         "from the last epoch checkpoint (0: a dead worker fails the run; "
+                         "default 3)")
     ap.add_argument("--gpu", action="store_true", help="Ray Train workers on GPUs (nccl)")
     ap.add_argument("--views", type=int, default=d.get("views", 10), metavar="N",
                     help="write OUT/views/<scene>.html for the first N evaluated scenes "
@@ -168,12 +195,14 @@ def job_spec(dataset: str, args: argparse.Namespace):
                    preset=args.preset, overrides=tuple(args.overrides), format=args.format,
                    reader_options=opts, splits=(args.train_split, args.eval_split),
                    weights=args.weights, encoder=encoder, device=args.device,
-                   workers=args.workers, train_workers=args.train_workers, use_gpu=args.gpu,
+                   workers=args.workers, train_workers=args.train_workers,
+                   train_restarts=args.train_restarts, use_gpu=args.gpu,
                    grouper=args.grouper, grouper_workers=args.grouper_workers,
                    classes=getattr(args, "classes", None), seed=args.seed,
                    max_failed=args.max_failed, views=args.views, train=args.train,
                    distill=args.distill, baselines=args.baselines, eval_train=args.eval_train,
-                   check=args.check, **keep)
+                   check=args.check, checkpoint=args.checkpoint, matching=args.matching,
+                   **keep)
 
 
 def _log(line: str) -> None:

@@ -38,9 +38,10 @@ from typing import Optional
 
 import numpy as np
 
-from logosp.data.io import read_ply, require_file
+from logosp.data.io import open_binary, read_ply, require_file
 from logosp.exceptions import CorruptFileError, InputError
 from logosp.utils.atomic import atomic_path
+from logosp.utils.fs import RemotePath
 
 __all__ = ["CLOUD_SUFFIXES", "PointCloud", "read_point_cloud", "intensity_to_rgb",
            "write_labelled_ply", "EXTRA_HINT"]
@@ -227,7 +228,7 @@ def _pcd_binary(path: Path, header: dict) -> dict:
     except ImportError:
         raise InputError(f"{path}: reading binary PCD needs pypcd4; {EXTRA_HINT}") from None
     try:
-        pc = PCD.from_path(path)
+        pc = PCD.from_fileobj(open_binary(path)) if isinstance(path, RemotePath) else PCD.from_path(path)
         data = pc.pc_data
     except Exception as exc:  # pypcd4 raises ValueError/RuntimeError/pydantic errors
         raise CorruptFileError(f"{path}: cannot read PCD ({type(exc).__name__}: "
@@ -284,7 +285,7 @@ def _read_las_cloud(path: Path) -> PointCloud:
         raise InputError(f"{path}: reading LAS/LAZ needs laspy (and lazrs for LAZ); "
                          f"{EXTRA_HINT}") from None
     try:
-        las = laspy.read(str(path))
+        las = laspy.read(open_binary(path) if isinstance(path, RemotePath) else str(path))
     except Exception as exc:  # laspy raises LaspyException and plain errors on bad files
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         if "backend" in msg.lower() or ("laz" in msg.lower() and "decompress" in msg.lower()):
@@ -307,7 +308,8 @@ def _read_las_cloud(path: Path) -> PointCloud:
 # ---------------------------------------------------------------------------------- npy
 def _read_npy_cloud(path: Path) -> PointCloud:
     try:
-        arr = np.load(path, allow_pickle=False)
+        arr = np.load(open_binary(path) if isinstance(path, RemotePath) else path,
+                      allow_pickle=False)
     except (ValueError, OSError, EOFError) as exc:
         raise CorruptFileError(f"{path}: cannot read .npy ({exc}); object arrays are never "
                                "unpickled") from None

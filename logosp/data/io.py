@@ -9,6 +9,10 @@ returns arrays of a documented shape and dtype or raises:
 - :class:`~logosp.exceptions.CorruptFileError` when a file exists but cannot be read as the
   format it should have (truncated binary, PLY without colours, malformed json, ...).
 
+Every reader takes local paths and object-store URIs (``s3://``, ``gs://``;
+:mod:`logosp.utils.fs`) alike: an object is read from the bucket into memory
+(:func:`open_binary`), never copied to a local file first.
+
 The writers tests and benchmarks use to produce the datasets' raw layouts are in
 :mod:`logosp.testing.layouts`.
 """
@@ -16,6 +20,7 @@ The writers tests and benchmarks use to produce the datasets' raw layouts are in
 from __future__ import annotations
 
 import _compat_pickle
+import io
 import json
 import os
 import pickle
@@ -25,9 +30,11 @@ from typing import Optional, Sequence
 import numpy as np
 
 from logosp.exceptions import CorruptFileError, InputError
+from logosp.utils.fs import RemotePath, as_path
 
 __all__ = [
     "check_image_size",
+    "open_binary",
     "require_file",
     "read_ply",
     "read_ply_vertices",
@@ -44,7 +51,8 @@ __all__ = [
 
 
 def require_file(path, what: str) -> Path:
-    """Return ``path`` as a Path, or raise InputError saying which file is missing.
+    """Return ``path`` as a Path (a :class:`~logosp.utils.fs.RemotePath` for a URI), or raise
+    InputError saying which file is missing.
 
     Parameters
     ----------
@@ -52,10 +60,25 @@ def require_file(path, what: str) -> Path:
     what : str
         What the file should hold, e.g. ``"ScanNet mesh (<scene>_vh_clean_2.ply)"``.
     """
-    path = Path(path)
+    path = as_path(path)
     if not path.is_file():
         raise InputError(f"{path}: missing {what}")
     return path
+
+
+def open_binary(path):
+    """``path`` open for binary reading: a local file, or an object's bytes read from the
+    bucket in one request into memory (seekable; no local copy)."""
+    path = as_path(path)
+    if isinstance(path, RemotePath):
+        return io.BytesIO(path.read_bytes())
+    return open(path, "rb")
+
+
+def _source(path):
+    """What a third-party reader opens: a local path as ``str`` (as before), an object as
+    an in-memory file."""
+    return open_binary(path) if isinstance(path, RemotePath) else str(path)
 
 
 # ----------------------------------------------------------------------------- PLY
@@ -84,7 +107,7 @@ def read_ply(path) -> dict:
 
     path = require_file(path, "PLY file")
     try:
-        ply = PlyData.read(str(path))
+        ply = PlyData.read(_source(path))
     except (PlyParseError, ValueError, EOFError, OSError, IndexError, KeyError,
             UnicodeDecodeError) as exc:
         raise CorruptFileError(f"{path}: cannot read PLY ({type(exc).__name__}: {exc})") from None
@@ -116,7 +139,7 @@ def _check_binary_ply_size(path: Path, ply) -> None:
     if ply.text or any(isinstance(p, PlyListProperty) for e in ply.elements
                        for p in e.properties):
         return
-    with open(path, "rb") as fh:
+    with open_binary(path) as fh:
         head = fh.read(1 << 16)
     end = head.find(b"end_header")
     if end < 0:
@@ -199,7 +222,7 @@ def read_image(path, *, size: Optional[Sequence[int]] = None) -> np.ndarray:
 
     path = require_file(path, "image")
     try:
-        with Image.open(path) as im:
+        with Image.open(_source(path)) as im:
             im = im.convert("RGB")
             if size is not None:
                 im = im.resize((int(size[0]), int(size[1])), Image.BILINEAR)
@@ -225,7 +248,7 @@ def read_png_uint16(path) -> np.ndarray:
 
     path = require_file(path, "16-bit depth PNG")
     try:
-        with Image.open(path) as im:
+        with Image.open(_source(path)) as im:
             mode = im.mode
             arr = np.asarray(im)
     except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
@@ -279,7 +302,10 @@ def read_binary(path, dtype, n_columns: int = 1, *, expected_rows: Optional[int]
     if expected_rows is not None and n != expected_rows:
         raise CorruptFileError(f"{path}: {what} has {n} rows, expected {expected_rows} "
                                "(one per point)")
-    arr = np.fromfile(path, dtype=dtype)
+    if isinstance(path, RemotePath):
+        arr = np.frombuffer(path.read_bytes(), dtype=dtype).copy()
+    else:
+        arr = np.fromfile(path, dtype=dtype)
     return arr if n_columns == 1 else arr.reshape(n, n_columns)
 
 
@@ -320,7 +346,7 @@ def read_npy(path, *, what: str = ".npy file", kinds: str = "biuf",
     fmt = np.lib.format
     try:
         size = path.stat().st_size
-        with open(path, "rb") as fh:
+        with open_binary(path) as fh:
             version = fmt.read_magic(fh)
             if version == (1, 0):
                 shape, fortran, dtype = fmt.read_array_header_1_0(fh)
@@ -339,7 +365,8 @@ def read_npy(path, *, what: str = ".npy file", kinds: str = "biuf",
                     f"{path}: {what} header declares {dtype.str} {tuple(shape)} ({need} bytes) "
                     f"but the file holds {have} bytes of data; the file is "
                     f"{'truncated' if have < need else 'padded or not this format'}")
-            arr = np.fromfile(fh, dtype=dtype, count=count)
+            arr = (np.frombuffer(fh.read(need), dtype=dtype, count=count).copy()
+                   if isinstance(fh, io.BytesIO) else np.fromfile(fh, dtype=dtype, count=count))
     except CorruptFileError:
         raise
     except (ValueError, OSError, EOFError, SyntaxError, TypeError, OverflowError,
@@ -374,7 +401,7 @@ def read_json(path, *, what: str = "json file"):
     """Parse a json file; errors name the file."""
     path = require_file(path, what)
     try:
-        with open(path, "rb") as fh:
+        with open_binary(path) as fh:
             return json.loads(fh.read())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise CorruptFileError(f"{path}: {what} is not valid JSON ({exc})") from None
@@ -464,7 +491,7 @@ def read_pickle(path, *, what: str = "pickle file"):
     """
     path = require_file(path, what)
     try:
-        with open(path, "rb") as fh:
+        with open_binary(path) as fh:
             return _RestrictedUnpickler(fh, path, what).load()
     except CorruptFileError:
         raise
@@ -476,7 +503,7 @@ def read_pickle(path, *, what: str = "pickle file"):
 
 def _natural_key(path: os.PathLike):
     """Sort key ordering ``2.jpg`` before ``10.jpg`` (numeric stems), then by name."""
-    stem = Path(path).stem
+    stem = as_path(path).stem
     return (0, int(stem), "") if stem.isdigit() else (1, 0, stem)
 
 

@@ -42,6 +42,7 @@ from logosp.data.io import (
 from logosp.data.classes import NUSCENES_CLASSES
 from logosp.data.scene import Frame, Scene
 from logosp.exceptions import CorruptFileError, InputError
+from logosp.utils.fs import as_path
 
 __all__ = [
     "NuScenesReader",
@@ -264,7 +265,7 @@ class NuScenesReader:
 
     def __init__(self, root, *, version: Optional[str] = None, max_distance=50.0,
                  load_frames: bool = True, image_size=None):
-        self.root = Path(root)
+        self.root = as_path(root)  # a folder or a bucket prefix (s3://, gs://)
         if not self.root.is_dir():
             raise InputError(f"root: {self.root} is not a directory")
         if version is None:
@@ -360,7 +361,8 @@ class NuScenesReader:
                             "cam_to_lidar": world_to_lidar @ e2g_c @ c2e}
             index[s["token"]] = {"scene": scenes.get(s["scene_token"], ""),
                                  "timestamp": s.get("timestamp", 0),
-                                 "lidar": lid["filename"], "cams": cams,
+                                 "lidar": lid["filename"], "lidar_token": lid["token"],
+                                 "cams": cams,
                                  "lidarseg": lidarseg.get(lid["token"]), "lut": lut}
         self._index = index
         return index
@@ -387,6 +389,14 @@ class NuScenesReader:
         idx = self.index()
         toks = [t for t, v in idx.items() if keep is None or v["scene"] in keep]
         return sorted(toks, key=lambda t: (idx[t]["scene"], idx[t]["timestamp"], t))
+
+    def lidar_token(self, scene_id: str) -> str:
+        """The token of the sample's LIDAR_TOP ``sample_data`` (what a lidarseg file is named
+        by)."""
+        entry = self.index().get(scene_id)
+        if entry is None:
+            raise InputError(f"{self.root / self.version}: no sample with token {scene_id!r}")
+        return entry["lidar_token"]
 
     def read(self, scene_id: str) -> Scene:
         entry = self.index().get(scene_id)
@@ -442,7 +452,7 @@ class NuScenesInfoReader:
     format = "info"
 
     def __init__(self, root, *, max_distance=50.0, load_frames: bool = True, image_size=None):
-        self.root = Path(root)
+        self.root = as_path(root)  # a folder or a bucket prefix (s3://, gs://)
         if not self.root.is_dir():
             raise InputError(f"root: {self.root} is not a directory")
         self.max_distance = _check_distance(max_distance)
@@ -496,6 +506,30 @@ class NuScenesInfoReader:
                 return c
         raise InputError(f"{self.root / rel}: missing {channel} file named in the infos (also "
                          f"looked in {self.root / 'samples' / channel})")
+
+    def lidar_token(self, scene_id: str) -> str:
+        """The LIDAR_TOP ``sample_data`` token of an entry: its ``lidar_points``'
+        ``sample_data_token``, else the name of its lidarseg mask (``<token>_lidarseg.bin``).
+
+        Raises
+        ------
+        InputError
+            An entry with neither (the infos of an unlabelled split).
+        """
+        if scene_id not in self._entries:
+            self.scene_ids("all")
+        if scene_id not in self._entries:
+            raise InputError(f"{self.root}: no info entry with token {scene_id!r}")
+        e, ipath = self._entries[scene_id]
+        lidar = e.get("lidar_points") if isinstance(e.get("lidar_points"), dict) else {}
+        if lidar.get("sample_data_token"):
+            return str(lidar["sample_data_token"])
+        mask = Path(str(e.get("pts_semantic_mask_path") or "")).name
+        if mask.endswith("_lidarseg.bin"):
+            return mask[:-len("_lidarseg.bin")]
+        raise InputError(f"{ipath}: entry {scene_id} names no LIDAR_TOP sample_data token "
+                         "(lidar_points.sample_data_token or a lidarseg mask); export from "
+                         "the v1.0 release layout instead")
 
     def read(self, scene_id: str) -> Scene:
         if scene_id not in self._entries:

@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Optional, Protocol, Sequence, runtime_checkable
 
 from logosp.exceptions import ConfigError, InputError
+from logosp.utils.fs import as_path
 
 __all__ = ["Dataset", "Flag", "Reader", "ReaderOption", "SourceReader", "dataset_names", "get_dataset",
            "register", "unregister"]
@@ -211,7 +212,7 @@ class Dataset:
         """
         if not self.needs_root:
             return self.formats_list()[0]
-        root = Path(root)
+        root = as_path(root)  # a folder, or a bucket prefix (s3://, gs://)
         if not root.is_dir():
             raise InputError(f"root: {root} is not a directory")
         if self.detect is not None:

@@ -36,10 +36,11 @@ from typing import Optional
 
 import numpy as np
 
-from logosp.data.io import read_image, read_json, read_png_uint16
+from logosp.data.io import open_binary, read_image, read_json, read_png_uint16
 from logosp.data.clouds import CLOUD_SUFFIXES, intensity_to_rgb, read_point_cloud
 from logosp.data.scene import Frame, Scene, check_pose
 from logosp.exceptions import CorruptFileError, InputError
+from logosp.utils.fs import as_path
 
 __all__ = ["ScansReader", "read_trajectory_log", "read_pinhole_intrinsic", "LABELS_SUFFIX"]
 
@@ -54,7 +55,7 @@ _DEPTH_SCALE = 1000.0  # Open3D's default depth_scale: uint16 millimetres
 
 def _natural_key(path) -> tuple:
     """Order ``2.jpg`` before ``10.jpg`` (numeric stems first), then by name."""
-    stem = Path(path).stem
+    stem = as_path(path).stem
     return (0, int(stem), "") if stem.isdigit() else (1, 0, stem)
 
 
@@ -73,7 +74,7 @@ def read_trajectory_log(path) -> np.ndarray:
     CorruptFileError
         Not that layout, or a pose that is not rigid; the message names the entry.
     """
-    path = Path(path)
+    path = as_path(path)
     if not path.is_file():
         raise InputError(f"{path}: missing trajectory.log (Open3D log: camera-to-world pose "
                          "per frame)")
@@ -115,7 +116,7 @@ def read_pinhole_intrinsic(path) -> tuple:
     CorruptFileError
         Any other content (a bare matrix, another JSON schema, ...).
     """
-    path = Path(path)
+    path = as_path(path)
     want = ('an Open3D PinholeCameraIntrinsic JSON ({"width": W, "height": H, '
             '"intrinsic_matrix": [9 numbers, column-major]})')
     if not path.is_file():
@@ -167,7 +168,7 @@ class ScansReader:
 
     def __init__(self, root, *, num_classes: Optional[int] = None, load_frames: bool = True,
                  frame_stride: int = 1):
-        self.root = Path(root)
+        self.root = as_path(root)  # a folder or an object-store prefix (s3://, gs://)
         if not self.root.is_dir():
             raise InputError(f"root: {self.root} is not a directory (expected a folder of "
                              f"{'/'.join(CLOUD_SUFFIXES)} point clouds)")
@@ -276,7 +277,8 @@ class ScansReader:
             raise InputError(f"{path}: labels need the number of classes they are ids of; give "
                              "num_classes (--classes N)")
         try:
-            lab = np.load(path, allow_pickle=False)
+            with open_binary(path) as fh:
+                lab = np.load(fh, allow_pickle=False)
         except (ValueError, OSError, EOFError) as exc:
             raise CorruptFileError(f"{path}: cannot read labels ({exc})") from None
         lab = np.asarray(lab)

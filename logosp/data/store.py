@@ -15,6 +15,11 @@ after the shards it describes, so a killed writer leaves either a finished scene
 that :meth:`SceneStore.has` reports as missing; a rerun rewrites it. Reading checks each
 shard against the marker and raises :class:`~logosp.exceptions.CorruptFileError` naming
 the file when it is truncated or unreadable.
+
+``SceneStore("s3://bucket/prefix")`` (or ``gs://``) is an :class:`ObjectSceneStore`: the
+same interface on an object store, where objects cannot be renamed or locked, so each
+scene's shards go under a version prefix and ``scene.json`` is the commit object (its
+docstring has the layout and the one-writer-per-scene rule).
 """
 
 from __future__ import annotations
@@ -39,9 +44,10 @@ import pyarrow.parquet as pq
 from logosp.data.scene import Frame, Scene
 from logosp.exceptions import CorruptFileError, InputError, LogospError, WriteError
 from logosp.utils.atomic import atomic_path, atomic_write_text
+from logosp.utils.fs import RemotePath, as_path, is_uri
 from logosp.utils.hashing import file_sha256
 
-__all__ = ["SceneStore", "STORE_FORMAT_VERSION"]
+__all__ = ["ObjectSceneStore", "SceneStore", "STORE_FORMAT_VERSION"]
 
 STORE_FORMAT_VERSION = 1
 _MARKER = "scene.json"
@@ -93,6 +99,8 @@ def _read_table(path: Path, expected_size: Optional[int] = None, *,
         return os.open(path.name if dir_fd is not None else path, flags, dir_fd=dir_fd)
 
     missing = f"{path}: missing shard (the scene is incomplete; rewrite it)"
+    if isinstance(path, RemotePath):
+        return _read_object_table(path, expected_size, sha256, missing)
     try:
         fh = open(path, "rb", opener=opener)  # noqa: SIM115 - closed by the `with` below
     except (FileNotFoundError, NotADirectoryError, IsADirectoryError):
@@ -118,6 +126,26 @@ def _read_table(path: Path, expected_size: Optional[int] = None, *,
                                    f"({_one_line(exc)})") from None
 
 
+def _read_object_table(path: RemotePath, expected_size: Optional[int], sha256: Optional[str],
+                       missing: str) -> pa.Table:
+    """:func:`_read_table` of an object: one GET, checked and parsed in memory (an object is
+    replaced whole, so the bytes read are one version of it)."""
+    try:
+        with path.open("rb") as fh:
+            data = fh.read()
+    except FileNotFoundError:
+        raise CorruptFileError(missing) from None
+    if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
+        raise CorruptFileError(f"{path}: checksum mismatch (corrupt or modified shard)")
+    if expected_size is not None and len(data) != expected_size:
+        raise CorruptFileError(f"{path}: size {len(data)} bytes, expected {expected_size} "
+                               "(truncated or modified shard)")
+    try:
+        return pq.read_table(pa.BufferReader(data))
+    except (pa.ArrowException, OSError, ValueError) as exc:
+        raise CorruptFileError(f"{path}: cannot read Parquet shard ({_one_line(exc)})") from None
+
+
 def _one_line(exc) -> str:
     """An exception's text on one line (Arrow's messages carry newlines)."""
     return " ".join(str(exc).split())
@@ -133,6 +161,88 @@ def _array_to_table(array: np.ndarray, meta: dict) -> pa.Table:
     info = {"dtype": array.dtype.str, "shape": list(array.shape), "meta": json.loads(_canonical(meta))}
     schema = pa.schema([pa.field("value", col.type)], metadata={"logosp": _canonical(info)})
     return pa.Table.from_arrays([col], schema=schema)
+
+
+def _points_table(scene: Scene) -> pa.Table:
+    """The ``points.parquet`` table of ``scene``: x y z r g b [label] [nx ny nz], with the
+    scene's name and classes in the schema metadata."""
+    cols = {"x": scene.xyz[:, 0], "y": scene.xyz[:, 1], "z": scene.xyz[:, 2],
+            "r": scene.rgb[:, 0], "g": scene.rgb[:, 1], "b": scene.rgb[:, 2]}
+    if scene.labels is not None:
+        cols["label"] = scene.labels
+    if scene.normals is not None:
+        cols.update(nx=scene.normals[:, 0], ny=scene.normals[:, 1], nz=scene.normals[:, 2])
+    info = {"name": scene.name, "num_classes": scene.num_classes,
+            "class_names": list(scene.class_names) if scene.class_names else None}
+    table = pa.table({k: pa.array(np.ascontiguousarray(v)) for k, v in cols.items()})
+    return table.replace_schema_metadata({"logosp": _canonical(info)})
+
+
+def _frames_table(frames) -> pa.Table:
+    """The ``frames.parquet`` table: one row per frame (image and depth as raw bytes)."""
+    return pa.table({
+        "name": pa.array([f.name for f in frames], pa.string()),
+        "height": pa.array([f.height for f in frames], pa.int32()),
+        "width": pa.array([f.width for f in frames], pa.int32()),
+        "image": pa.array([f.image.tobytes() for f in frames], pa.binary()),
+        "depth_height": pa.array([f.depth.shape[0] if f.depth is not None else None
+                                  for f in frames], pa.int32()),
+        "depth_width": pa.array([f.depth.shape[1] if f.depth is not None else None
+                                 for f in frames], pa.int32()),
+        "depth": pa.array([f.depth.tobytes() if f.depth is not None else None
+                           for f in frames], pa.binary()),
+        "intrinsics": pa.array([f.intrinsics.reshape(-1).tolist() for f in frames],
+                               pa.list_(pa.float64(), 9)),
+        "cam_to_world": pa.array([f.cam_to_world.reshape(-1).tolist() for f in frames],
+                                 pa.list_(pa.float64(), 16)),
+    })
+
+
+def _decode_scene(name: str, table: pa.Table, path, ft: Optional[dict], fpath) -> Scene:
+    """The :class:`Scene` of a points table (read from ``path``) and, unless None, the
+    frames table ``ft`` as a pydict (read from ``fpath``).
+
+    Raises
+    ------
+    CorruptFileError
+        A shard that does not hold what the store wrote, naming it.
+    """
+    cols = {c: table.column(c).to_numpy() for c in table.column_names}
+    try:
+        info = json.loads((table.schema.metadata or {}).get(b"logosp", b"{}"))
+        xyz = np.stack([cols["x"], cols["y"], cols["z"]], axis=1)
+        rgb = np.stack([cols["r"], cols["g"], cols["b"]], axis=1)
+    except (KeyError, json.JSONDecodeError) as exc:
+        raise CorruptFileError(f"{path}: not a logosp points shard ({exc})") from None
+    normals = (np.stack([cols["nx"], cols["ny"], cols["nz"]], axis=1)
+               if "nx" in cols else None)
+    frame_list = []
+    if ft is not None:
+        try:
+            for i in range(len(ft["name"])):
+                h, w = ft["height"][i], ft["width"][i]
+                image = np.frombuffer(ft["image"][i], np.uint8).reshape(h, w, 3)
+                depth = None
+                if ft["depth"][i] is not None:
+                    depth = np.frombuffer(ft["depth"][i], np.float32).reshape(
+                        ft["depth_height"][i], ft["depth_width"][i])
+                frame_list.append(Frame(
+                    image=image.copy(), depth=None if depth is None else depth.copy(),
+                    intrinsics=np.asarray(ft["intrinsics"][i]).reshape(3, 3),
+                    cam_to_world=np.asarray(ft["cam_to_world"][i]).reshape(4, 4),
+                    name=ft["name"][i]))
+        except (KeyError, ValueError, TypeError) as exc:
+            # InputError (a ValueError) too: a frame that fails validation was damaged
+            # after it was written from a validated scene.
+            raise CorruptFileError(f"{fpath}: malformed frame row ({_one_line(exc)})") from None
+    try:
+        return Scene(name=name, xyz=xyz, rgb=rgb, labels=cols.get("label"), normals=normals,
+                     frames=frame_list, num_classes=info.get("num_classes"),
+                     class_names=tuple(info["class_names"]) if info.get("class_names") else None)
+    except (InputError, TypeError) as exc:
+        # Shards are written from validated scenes: invalid values mean a damaged shard.
+        raise CorruptFileError(f"{path}: damaged points shard ({_one_line(exc)}); rewrite "
+                               "the scene") from None
 
 
 class SceneStore:
@@ -160,8 +270,14 @@ class SceneStore:
     (['s0'], 4)
     """
 
+    def __new__(cls, path=None, *args, **kwargs):
+        # An object-store URI gets the store without locks or renames (ObjectSceneStore).
+        if cls is SceneStore and is_uri(path):
+            cls = ObjectSceneStore
+        return super().__new__(cls)
+
     def __init__(self, path, *, create: bool = True, verify: str = "size"):
-        self.path = Path(path)
+        self.path = as_path(path)
         if verify not in ("size", "sha256", "none"):
             raise InputError(f"verify: expected 'size', 'sha256' or 'none', got {verify!r}")
         self.verify = verify
@@ -298,38 +414,9 @@ class SceneStore:
                                  f"({getattr(cause, 'strerror', None) or cause}); {kept}") from exc
 
     def _write_scene_files(self, scene: Scene, d: Path) -> None:
-
-        cols = {"x": scene.xyz[:, 0], "y": scene.xyz[:, 1], "z": scene.xyz[:, 2],
-                "r": scene.rgb[:, 0], "g": scene.rgb[:, 1], "b": scene.rgb[:, 2]}
-        if scene.labels is not None:
-            cols["label"] = scene.labels
-        if scene.normals is not None:
-            cols.update(nx=scene.normals[:, 0], ny=scene.normals[:, 1], nz=scene.normals[:, 2])
-        info = {"name": scene.name, "num_classes": scene.num_classes,
-                "class_names": list(scene.class_names) if scene.class_names else None}
-        table = pa.table({k: pa.array(np.ascontiguousarray(v)) for k, v in cols.items()})
-        table = table.replace_schema_metadata({"logosp": _canonical(info)})
-        _write_table(d / "points.parquet", table)
-
-        frames = scene.frames
-        ftable = pa.table({
-            "name": pa.array([f.name for f in frames], pa.string()),
-            "height": pa.array([f.height for f in frames], pa.int32()),
-            "width": pa.array([f.width for f in frames], pa.int32()),
-            "image": pa.array([f.image.tobytes() for f in frames], pa.binary()),
-            "depth_height": pa.array([f.depth.shape[0] if f.depth is not None else None
-                                      for f in frames], pa.int32()),
-            "depth_width": pa.array([f.depth.shape[1] if f.depth is not None else None
-                                     for f in frames], pa.int32()),
-            "depth": pa.array([f.depth.tobytes() if f.depth is not None else None
-                               for f in frames], pa.binary()),
-            "intrinsics": pa.array([f.intrinsics.reshape(-1).tolist() for f in frames],
-                                   pa.list_(pa.float64(), 9)),
-            "cam_to_world": pa.array([f.cam_to_world.reshape(-1).tolist() for f in frames],
-                                     pa.list_(pa.float64(), 16)),
-        })
-        _write_table(d / "frames.parquet", ftable)
-        self._write_marker(scene.name, d, n_points=scene.n_points, n_frames=len(frames))
+        _write_table(d / "points.parquet", _points_table(scene))
+        _write_table(d / "frames.parquet", _frames_table(scene.frames))
+        self._write_marker(scene.name, d, n_points=scene.n_points, n_frames=len(scene.frames))
 
     def _write_marker(self, name: str, d: Optional[Path] = None, **fields) -> None:
         d = self._dir(name) if d is None else d
@@ -427,45 +514,11 @@ class SceneStore:
         if table.num_rows != marker["n_points"]:
             raise CorruptFileError(f"{path}: {table.num_rows} rows, marker says "
                                    f"{marker['n_points']}")
-        cols = {c: table.column(c).to_numpy() for c in table.column_names}
-        try:
-            info = json.loads((table.schema.metadata or {}).get(b"logosp", b"{}"))
-            xyz = np.stack([cols["x"], cols["y"], cols["z"]], axis=1)
-            rgb = np.stack([cols["r"], cols["g"], cols["b"]], axis=1)
-        except (KeyError, json.JSONDecodeError) as exc:
-            raise CorruptFileError(f"{path}: not a logosp points shard ({exc})") from None
-        normals = (np.stack([cols["nx"], cols["ny"], cols["nz"]], axis=1)
-                   if "nx" in cols else None)
-        frame_list = []
+        ft, fpath = None, d / "frames.parquet"
         if frames:
-            fpath = d / "frames.parquet"
             ft = _read_table(fpath, size("frames.parquet"), dir_fd=dir_fd,
                              sha256=checksum("frames.parquet")).to_pydict()
-            try:
-                for i in range(len(ft["name"])):
-                    h, w = ft["height"][i], ft["width"][i]
-                    image = np.frombuffer(ft["image"][i], np.uint8).reshape(h, w, 3)
-                    depth = None
-                    if ft["depth"][i] is not None:
-                        depth = np.frombuffer(ft["depth"][i], np.float32).reshape(
-                            ft["depth_height"][i], ft["depth_width"][i])
-                    frame_list.append(Frame(
-                        image=image.copy(), depth=None if depth is None else depth.copy(),
-                        intrinsics=np.asarray(ft["intrinsics"][i]).reshape(3, 3),
-                        cam_to_world=np.asarray(ft["cam_to_world"][i]).reshape(4, 4),
-                        name=ft["name"][i]))
-            except (KeyError, ValueError, TypeError) as exc:
-                # InputError (a ValueError) too: a frame that fails validation was damaged
-                # after it was written from a validated scene.
-                raise CorruptFileError(f"{fpath}: malformed frame row ({_one_line(exc)})") from None
-        try:
-            return Scene(name=name, xyz=xyz, rgb=rgb, labels=cols.get("label"), normals=normals,
-                         frames=frame_list, num_classes=info.get("num_classes"),
-                         class_names=tuple(info["class_names"]) if info.get("class_names") else None)
-        except (InputError, TypeError) as exc:
-            # Shards are written from validated scenes: invalid values mean a damaged shard.
-            raise CorruptFileError(f"{path}: damaged points shard ({_one_line(exc)}); rewrite "
-                                   "the scene") from None
+        return _decode_scene(name, table, path, ft, fpath)
 
     def delete(self, name: str) -> None:
         """Remove scene ``name`` and all its arrays (no error when absent)."""
@@ -501,7 +554,11 @@ class SceneStore:
         if not path.is_file():
             raise CorruptFileError(f"{path}: no array {key!r} for scene {name!r}")
         try:
-            md = pq.read_schema(path).metadata or {}
+            if isinstance(path, RemotePath):
+                with path.open("rb") as fh:  # the footer only: a few range reads
+                    md = pq.read_schema(fh).metadata or {}
+            else:
+                md = pq.read_schema(path).metadata or {}
             return json.loads(md[b"logosp"])
         except (pa.ArrowException, OSError, KeyError, json.JSONDecodeError) as exc:
             raise CorruptFileError(f"{path}: cannot read array shard ({_one_line(exc)})") from None
@@ -573,12 +630,15 @@ class SceneStore:
         scenes = {}
         for n in self.names():
             m = self.info(n)
-            arrays = sorted(p.stem for p in self._dir(n).glob("*.parquet")
-                            if p.stem not in _RESERVED)
+            arrays = self._arrays(n, m)
             scenes[n] = {"n_points": m["n_points"], "n_frames": m["n_frames"], "arrays": arrays}
         return {"format": "logosp-store", "version": STORE_FORMAT_VERSION,
                 "attrs": self.attrs, "n_scenes": len(scenes),
                 "n_points": int(sum(s["n_points"] for s in scenes.values())), "scenes": scenes}
+
+    def _arrays(self, name: str, marker: dict) -> list:
+        """Sorted keys of the per-scene arrays of ``name``."""
+        return sorted(p.stem for p in self._dir(name).glob("*.parquet") if p.stem not in _RESERVED)
 
     def write_manifest(self) -> dict:
         """Write :meth:`manifest` to ``manifest.json`` atomically and return it."""
@@ -588,3 +648,141 @@ class SceneStore:
 
     def __repr__(self) -> str:
         return f"SceneStore({str(self.path)!r}, scenes={len(self)})"
+
+
+def _table_bytes(table: pa.Table) -> bytes:
+    """The Parquet file of ``table`` in memory, with the writer options of
+    :func:`_write_table` (byte-identical shards for identical input)."""
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink, compression=_COMPRESSION, use_dictionary=False,
+                   write_statistics=False, store_schema=True)
+    return sink.getvalue().to_pybytes()
+
+
+class ObjectSceneStore(SceneStore):
+    """:class:`SceneStore` on an object store (``s3://bucket/prefix``, ``gs://...``; what
+    ``SceneStore(uri)`` returns). Same interface and checks; another layout, since objects
+    cannot be renamed or locked::
+
+        STORE/store.json, STORE/manifest.json
+        STORE/scenes/<name>/scene.json                  # the commit object, written last
+        STORE/scenes/<name>/<version>/points.parquet    # shards of one write of the scene
+        STORE/scenes/<name>/<version>/frames.parquet
+        STORE/scenes/<name>/<version>/<key>.parquet     # per-scene arrays of that version
+
+    A write uploads the shards under a new ``<version>`` prefix, then ``scene.json`` naming
+    that version (one PUT, atomic), then removes the other versions. So a reader never sees
+    a partial scene (it reads the shards ``scene.json`` names, and a marker is only written
+    once they are all there), a killed upload leaves only objects no marker names (removed by
+    the next write of the scene), and :meth:`names` (the scenes with a ``scene.json``) is what
+    a rerun resumes from. A reader that read a marker just before a rewrite removed its
+    version reads the new marker and the new version: never a mix.
+
+    **One writer per scene, no locks.** Object stores have no ``flock`` and no rename: two
+    concurrent writers of *one* scene could each remove the other's version. The jobs never
+    do that: the scheduler (:func:`~logosp.distributed.scenes.map_scenes`) gives each scene
+    to one task, and a task is retried only after its previous attempt ended. Writers of
+    different scenes do not interact. ``store.json`` (:meth:`set_attrs`) is written by the
+    job's driver only, before the per-scene tasks start.
+    """
+
+    def set_attrs(self, **attrs) -> None:
+        """Merge ``attrs`` into ``store.json`` (one PUT; the driver is its one writer)."""
+        merged = self.attrs
+        merged.update(attrs)
+        atomic_write_text(self.path / "store.json", _canonical(
+            {"format": "logosp-store", "version": STORE_FORMAT_VERSION, "attrs": merged}))
+
+    def _versions(self, name: str) -> list:
+        """The version prefixes under scene ``name`` (the committed one and any left over)."""
+        return [p for p in self._dir(name).iterdir() if p.name != _MARKER]
+
+    def write(self, scene: Scene) -> None:
+        """Write ``scene`` as a new version and commit it with ``scene.json`` (class
+        docstring); per-scene arrays of a replaced version go with it.
+
+        Raises
+        ------
+        WriteError
+            An upload failed; the store keeps its previous version of the scene.
+        """
+        if not isinstance(scene, Scene):
+            raise InputError(f"scene: expected a logosp.data.Scene, got {type(scene).__name__}")
+        d = self._dir(scene.name)
+        version = uuid.uuid4().hex[:16]
+        files = {}
+        try:
+            for shard, table in (("points.parquet", _points_table(scene)),
+                                 ("frames.parquet", _frames_table(scene.frames))):
+                data = _table_bytes(table)
+                (d / version / shard).write_bytes(data)
+                files[shard] = {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+            marker = {"name": scene.name, "n_points": scene.n_points,
+                      "n_frames": len(scene.frames), "files": files,
+                      "format_version": STORE_FORMAT_VERSION, "version": version}
+            atomic_write_text(d / _MARKER, _canonical(marker))
+        except WriteError as exc:
+            kept = ("the store keeps its previous version of it" if self.has(scene.name)
+                    else "it is not in the store")
+            raise WriteError(f"{self.path}: cannot write scene {scene.name!r} ({exc}); "
+                             f"{kept}") from exc
+        # Committed: the replaced version and any a killed writer left are unreachable.
+        for old in self._versions(scene.name):
+            if old.name != version:
+                old.rmtree()
+
+    def _shard(self, name: str, marker: dict, shard: str) -> RemotePath:
+        version = marker.get("version")
+        if not version:
+            raise CorruptFileError(f"{self._dir(name) / _MARKER}: scene marker names no "
+                                   "version; delete the scene and rewrite it")
+        return self._dir(name) / version / shard
+
+    def load(self, name: str, *, frames: bool = True) -> Scene:
+        """Read scene ``name`` back: the version its ``scene.json`` names (class docstring;
+        re-read when a concurrent rewrite removed that version meanwhile)."""
+        for attempt in range(_LOAD_ATTEMPTS):
+            marker = self._marker(name)
+            if marker is None:
+                raise CorruptFileError(f"{self._dir(name)}: scene {name!r} is not in the store")
+            try:
+                return self._load_version(name, marker, frames)
+            except CorruptFileError:
+                again = self._marker(name)
+                if (attempt == _LOAD_ATTEMPTS - 1 or again is None
+                        or again.get("version") == marker.get("version")):
+                    raise
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def _load_version(self, name: str, marker: dict, frames: bool) -> Scene:
+        def read(shard):
+            entry = marker["files"][shard]
+            return _read_table(self._shard(name, marker, shard),
+                               entry["size"] if self.verify != "none" else None,
+                               sha256=entry["sha256"] if self.verify == "sha256" else None)
+
+        path = self._shard(name, marker, "points.parquet")
+        table = read("points.parquet")
+        if table.num_rows != marker["n_points"]:
+            raise CorruptFileError(f"{path}: {table.num_rows} rows, marker says "
+                                   f"{marker['n_points']}")
+        ft = read("frames.parquet").to_pydict() if frames else None
+        return _decode_scene(name, table, path, ft, self._shard(name, marker, "frames.parquet"))
+
+    def delete(self, name: str) -> None:
+        """Remove scene ``name`` (its marker first, so it is gone at once) and its arrays."""
+        (self._dir(name) / _MARKER).unlink(missing_ok=True)
+        self._dir(name).rmtree()
+
+    def _array_path(self, name: str, key: str) -> RemotePath:
+        if not key.isidentifier() or key in _RESERVED:
+            raise InputError(f"array key: {key!r} must be an identifier and not one of "
+                             f"{sorted(_RESERVED)}")
+        marker = self._marker(name)
+        if marker is None:  # no version yet: a path no object can have
+            return self._dir(name) / "_uncommitted" / f"{key}.parquet"
+        return self._shard(name, marker, f"{key}.parquet")
+
+    def _arrays(self, name: str, marker: dict) -> list:
+        base = self._shard(name, marker, "points.parquet").parent
+        return sorted(p.stem for p in base.glob("*.parquet") if p.stem not in _RESERVED)

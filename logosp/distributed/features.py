@@ -38,7 +38,8 @@ from logosp.features.extract import (
     make_encoder,
 )
 
-__all__ = ["FEATURE_KEYS", "FeatureJobSummary", "extract_store_features", "feature_meta"]
+__all__ = ["FEATURE_KEYS", "FeatureJobSummary", "extract_store_features", "feature_meta",
+           "task_memory"]
 
 #: The per-scene arrays written, in write order (the last one marks the scene done).
 FEATURE_KEYS = ("features", "feature_views", "feature_mask")
@@ -99,6 +100,24 @@ def feature_meta(encoder_info: dict, *, border: int, depth_ratio: float | None, 
             "projection": {"border": int(border),
                            "depth_ratio": None if depth_ratio is None else float(depth_ratio),
                            "mode": str(mode), "frame_stride": int(frame_stride)}}
+
+
+def task_memory(n_points: int, batch_tokens: int = 0) -> int:
+    """Ray memory request of one scene's task, in bytes.
+
+    Measured on CPU with a ViT-S/14 checkpoint: a process of about 560 MiB once the model
+    is loaded, and about 24 kB per token of a batch on top (8 ScanNet frames at 952 x 1274,
+    6188 tokens each: +915 MiB; 6 nuScenes cameras at 448 x 798: +270 MiB). Per point the
+    task holds float64 sums and float32/float16 copies of the 384-d feature: about 8.4 kB.
+
+    Parameters
+    ----------
+    n_points : int
+        The scene's points.
+    batch_tokens : int, default=0
+        ViT tokens of one batch of frames (0: the weight-free encoder).
+    """
+    return (768 << 20) + (24 << 10) * int(batch_tokens) + (9 << 10) * int(n_points)
 
 
 def _encoder(spec: dict):
@@ -194,14 +213,16 @@ def extract_store_features(store, *, encoder: str = "dinov2", weights=None,
         DINOv2 float16 autocast on CUDA.
     names : sequence of str, optional
         Scenes to process (default: all scenes of the store).
-    num_workers : int, default=1
-        Scenes processed at once (Ray tasks in flight).
+    num_workers : int or "auto", default=1
+        Scenes processed at once (Ray tasks in flight; :func:`~logosp.distributed.scenes.
+        map_scenes`); each task asks for one CPU and :func:`task_memory` of its scene.
     use_ray : bool, default=True
         False runs the scenes one after another in this process.
     overwrite : bool, default=False
         Recompute scenes that are already done.
     num_gpus_per_task : float, optional
-        Ray GPU request per task; default ``1 / num_workers`` when ``device`` is CUDA, else 0.
+        Ray GPU request per task; default ``1 / num_workers`` when ``device`` is CUDA (0.5
+        with ``"auto"``), else 0.
     max_retries : int, default=1
         Ray retries of a task whose worker died (writes are atomic, so a retry is safe).
 
@@ -249,12 +270,19 @@ def extract_store_features(store, *, encoder: str = "dinov2", weights=None,
     extract_kwargs = {"border": border, "depth_ratio": depth_ratio, "mode": mode,
                       "frame_stride": frame_stride, "batch_size": batch_size}
     if num_gpus_per_task is None:
-        num_gpus_per_task = (1.0 / num_workers if device is not None
+        # "auto": two tasks per GPU, as the predict stage.
+        share = num_workers if isinstance(num_workers, int) else 2
+        num_gpus_per_task = (1.0 / share if device is not None
                              and str(device).startswith("cuda") else 0.0)
     task = _SceneTask(str(store.path), spec, extract_kwargs, meta, overwrite)
+    tokens = 0
+    if encoder == "dinov2" and input_size is not None:
+        tokens = batch_size * (int(input_size[0]) // 14) * (int(input_size[1]) // 14)
+    points = {n: int(store.info(n)["n_points"]) for n in names} if use_ray else {}
     results = map_scenes(task, names, num_workers=num_workers, desc="features",
                          use_ray=use_ray, num_gpus_per_task=num_gpus_per_task,
-                         max_retries=max_retries)
+                         max_retries=max_retries, progress_dir=store.path,
+                         memory_per_task=lambda n: task_memory(points[n], tokens))
     if not use_ray:
         _ENCODERS.clear()  # do not keep a ViT alive in the caller's process
     summary = FeatureJobSummary(meta=meta)

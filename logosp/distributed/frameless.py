@@ -107,5 +107,10 @@ def store_frameless_features(store, names: Sequence[str], *, mode: str, dim: int
                              "2D features instead (extract_store_features)")
     fn = functools.partial(_frameless_one, store_path=str(store.path), meta=meta,
                            overwrite=overwrite)
+    from logosp.distributed.superpoints import TASK_MEMORY_BASE, TASK_MEMORY_PER_POINT
+
+    # The descriptors estimate normals on the voxels as the superpoints do: their request.
+    points = {n: int(store.info(n)["n_points"]) for n in names}
     return map_scenes(fn, names, num_workers=num_workers, desc=f"features ({mode})",
-                      use_ray=use_ray)
+                      use_ray=use_ray, memory_per_task=lambda n: (
+                          TASK_MEMORY_BASE + TASK_MEMORY_PER_POINT * points[n]))

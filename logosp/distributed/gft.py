@@ -2,18 +2,32 @@
 
 The algorithm is :func:`logosp.grouping.block_gft.fit_blocks` over
 :class:`~logosp.grouping.row_block.RowBlock` objects; this module only places one block in each
-of ``num_workers`` Ray actors and moves payloads between them through Ray's object store
-(:class:`RayExecutor`): a ``*_send`` call on every actor returns one object per actor
-(``num_returns``), and each receiving actor gets the objects addressed to it as arguments, so
-rows, queries, edges and halo rows go worker to worker without passing through the driver.
-The driver receives only the small reductions of ``fit_blocks`` and, at the end, the labels.
+of ``num_workers`` Ray actors (a placement group with the ``SPREAD`` strategy) and moves
+payloads between them (:class:`RayExecutor`).
+
+Control plane. Every actor holds the handles of all the others: an exchange (rows moved to
+their owner, kNN queries, reversed edges, the halo rows of a product) is one call per actor,
+which sends each payload straight to the actor that needs it and waits for its own; a whole
+filter application (its chained products) is one call per actor too. The driver issues O(W)
+calls per exchange and owns only their W small results (reductions, counts), never a
+per-pair object, and receives at the end the labels.
+
+Faults. Every wait has a timeout (:class:`WaitClock`: a multiple of the longest wait so far,
+with a floor); a worker that dies or does not answer becomes a
+:class:`~logosp.exceptions.WorkerLostError` naming it and the stage. The fit keeps the blocks'
+state after each completed stage in the object store (results owned by the driver, which
+outlive the actor that made them: :class:`~logosp.grouping.block_gft.Checkpoint`), so a
+lost worker is replaced and the fit resumes after the last completed stage.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import numbers
 import os
+import re
+import threading
 import time
 import warnings
 
@@ -21,7 +35,7 @@ import numpy as np
 from sklearn.base import BaseEstimator, ClusterMixin, TransformerMixin
 from sklearn.utils.validation import check_is_fitted
 
-from logosp.exceptions import ConfigError, InputError, LogospError
+from logosp.exceptions import ConfigError, InputError, LogospError, WorkerLostError
 from logosp.grouping.gft import (
     GrouperParameterError,
     Interval,
@@ -31,17 +45,22 @@ from logosp.grouping.gft import (
 from logosp.grouping.row_block import peak_rss_gib
 from logosp.utils import check_random_state
 
-__all__ = ["DistributedGFTGrouper", "RayExecutor", "WorkerLostError"]
+__all__ = ["DistributedGFTGrouper", "RayExecutor", "WaitClock", "WorkerLostError"]
 
 log = logging.getLogger(__name__)
 
 
-class WorkerLostError(LogospError, RuntimeError):
-    """A Ray worker holding row blocks died during a fit (nothing was labelled)."""
+#: The concurrency group of the actors' calls that must run while an exchange waits.
+_EXCHANGE = {"concurrency_group": "exchange"}
 
 
 class _BlockActor:
-    """A Ray actor holding one :class:`~logosp.grouping.row_block.RowBlock`."""
+    """A Ray actor holding one :class:`~logosp.grouping.row_block.RowBlock`, exchanging
+    payloads with its peers' actors directly (:meth:`exchange`).
+
+    Two threads (Ray concurrency groups): the block's calls run one at a time in the order
+    the driver sent them; the "exchange" group's thread takes the peers' payloads (and
+    pings) meanwhile."""
 
     def __init__(self, threads: int):
         # read by torch, faiss (OpenMP) and BLAS when they are first imported (lazily: an
@@ -54,7 +73,22 @@ class _BlockActor:
         from threadpoolctl import threadpool_limits
 
         self._limits = threadpool_limits(limits=threads)
+        # the kNN and product kernels' libraries now, within the start's timeout: imported
+        # by a stage's first call they took over 10 s on a loaded machine, a wait the
+        # stage timeouts (measured on the calls before) took for a stuck worker
+        import faiss  # noqa: F401
+        import torch  # noqa: F401
+
         self.block = None
+        self.peers: list = []
+        self._inbox: dict = {}  # exchange tag -> {sender: payload}
+        self._arrived = threading.Condition()
+        self._abort = False
+
+    def _clear_exchanges(self):
+        with self._arrived:
+            self._inbox.clear()
+            self._abort = False
 
     def reset(self, index, n_blocks, dtype):
         """A fresh, empty block (the previous fit's rows freed); peak RSS counted anew."""
@@ -62,11 +96,85 @@ class _BlockActor:
 
         from logosp.grouping.row_block import RowBlock, reset_peak_rss
 
+        self._clear_exchanges()
         self.block = None
         gc.collect()
         reset_peak_rss()
         if index is not None:
             self.block = RowBlock(index, n_blocks, dtype)
+        return os.getpid()
+
+    # ping, deliver and abort are called in the "exchange" concurrency group (_EXCHANGE),
+    # whose own thread serves them while the block's thread waits in an exchange
+    def ping(self):
+        return os.getpid()
+
+    def deliver(self, tag, sender, payload):
+        """A payload of exchange ``tag`` from block ``sender`` (a peer's call)."""
+        with self._arrived:
+            self._inbox.setdefault(tag, {})[sender] = payload
+            self._arrived.notify_all()
+
+    def abort(self):
+        """End the exchanges waiting or queued here (a peer was lost) until the next reset
+        or restore."""
+        with self._arrived:
+            self._abort = True
+            self._arrived.notify_all()
+
+    def set_peers(self, peers):
+        """The handles of every block's actor, in block order (this one included)."""
+        self.peers = list(peers)
+
+    def exchange(self, tag, timeout, send, send_args, recv, recv_args):
+        """``send`` here, each payload straight to its block's actor (``deliver``), then
+        ``recv`` with the payloads addressed here once all have arrived.
+
+        Waits at most ``timeout`` seconds for them; a peer that sent nothing by then is
+        named in a :class:`~logosp.exceptions.WorkerLostError` (the driver names the one
+        that stopped answering)."""
+        me = self.block.index
+        out = getattr(self.block, send)(*send_args)
+        for j, p in enumerate(out):
+            if j != me:
+                # None too: the receiver counts every peer's answer
+                self.peers[j].deliver.options(**_EXCHANGE).remote(tag, me, p)
+        W = len(self.peers)
+        with self._arrived:
+            done = self._arrived.wait_for(
+                lambda: self._abort or len(self._inbox.get(tag, ())) == W - 1, timeout)
+            got = self._inbox.pop(tag, {})
+            if self._abort or not done:
+                missing = sorted(set(range(W)) - set(got) - {me})
+                raise WorkerLostError(
+                    "exchange aborted" if self._abort else
+                    f"no payload from blocks {missing} within {timeout:.0f} s", missing)
+        payloads = [out[me] if i == me else got[i] for i in range(W)]
+        return getattr(self.block, recv)(*recv_args, payloads)
+
+    def chain(self, tag, timeout, send, send_args, steps):
+        """:meth:`exchange` once per ``(recv, recv_args)`` of ``steps`` (tags ``tag``,
+        ``tag + 1``, ...): a whole filter application in one call."""
+        res = None
+        for s, (recv, recv_args) in enumerate(steps):
+            res = self.exchange(tag + s, timeout, send, send_args, recv, recv_args)
+        return res
+
+    def snapshot(self, exclude):
+        """The block's state as this task's first result (an object the driver owns, in
+        this node's object store, which outlives this process) and True."""
+        return self.block.state(tuple(exclude)), True
+
+    def restore(self, rows, rest):
+        """The block from its checkpoint (:meth:`RowBlock.from_state`)."""
+        import gc
+
+        from logosp.grouping.row_block import RowBlock
+
+        self._clear_exchanges()
+        self.block = None
+        gc.collect()
+        self.block = RowBlock.from_state(rows, *([rest] if rest is not None else []))
         return os.getpid()
 
     @staticmethod
@@ -85,43 +193,59 @@ class _BlockActor:
     def call(self, method, *args):
         return getattr(self.block, method)(*args)
 
-    def send(self, method, *args):
-        out = getattr(self.block, method)(*args)
-        return out[0] if len(out) == 1 else tuple(out)
 
-    def recv(self, method, args, *payloads):
-        return getattr(self.block, method)(*args, list(payloads))
-
-    def recv_send(self, method, args, send, send_args, *payloads):
-        getattr(self.block, method)(*args, list(payloads))
-        out = getattr(self.block, send)(*send_args)
-        return out[0] if len(out) == 1 else tuple(out)
+#: Words of Ray's messages for a worker its memory monitor killed (a kernel OOM kill looks
+#: like any other SIGKILL to Ray: its message lists it among the possible causes, which must
+#: not count).
+_OOM = re.compile(r"NODE_OUT_OF_MEMORY|running low on memory|killed due to memory pressure")
 
 
-def _unwrap(exc):
-    """The user-facing error inside a Ray task error (our own errors re-raised as they are)."""
-    import ray
+class WaitClock:
+    """How long the driver waits for the workers: ``factor`` times the longest wait measured
+    so far in the fit (every attempt), and at least ``floor`` seconds.
 
-    if isinstance(exc, (ray.exceptions.RayActorError, ray.exceptions.ObjectLostError)):
-        return WorkerLostError(
-            f"a grouping worker died during the fit ({type(exc).__name__}); no labels were "
-            "produced: rerun the fit (max_retries restarts it automatically) or give the "
-            "workers more memory")
-    cause = getattr(exc, "cause", None)
-    if isinstance(exc, ray.exceptions.RayTaskError) and cause is not None:
-        if isinstance(cause, (ray.exceptions.RayActorError, ray.exceptions.ObjectLostError)):
-            return _unwrap(cause)
-        if isinstance(cause, (LogospError, ValueError, OSError, MemoryError)):
-            return cause
-    return exc
+    A stage's calls repeat (runs of rows, filter products, Lloyd steps), so a call that takes
+    ``factor`` times longer than anything the fit has waited for is stuck (a deadlock, a
+    stopped or swapping node), not slow. The first calls of a fit, with nothing measured yet,
+    get ``floor``.
+
+    Parameters
+    ----------
+    floor : float
+        Seconds, the shortest timeout.
+    factor : float
+        Multiple of the longest wait so far.
+    """
+
+    def __init__(self, floor: float, factor: float):
+        self.floor, self.factor = float(floor), float(factor)
+        self.longest = 0.0
+
+    def timeout(self) -> float:
+        return max(self.floor, self.factor * self.longest)
+
+    def observe(self, seconds: float) -> None:
+        self.longest = max(self.longest, float(seconds))
+
+    def describe(self, timeout: float) -> str:
+        return (f"did not answer within {timeout:.0f} s (timeout_factor={self.factor:g} x "
+                f"the longest wait so far, {self.longest:.1f} s, at least timeout_floor="
+                f"{self.floor:g} s)")
 
 
 _POOL: dict = {}  # (Ray job, num_cpus, memory) -> idle actors, reused by the next fit
+_PLACEMENT: dict = {}  # placement group id -> [group, its actors still running]
+_ACTOR_GROUP: dict = {}  # actor id -> its placement group's id
 
 
 class RayExecutor:
     """The executor interface of :class:`~logosp.grouping.block_eigen.LocalExecutor` over Ray
-    actors, one block each.
+    actors, one block each, with checkpoints (:meth:`snapshot`, :meth:`restore`) and lost
+    workers replaced (:meth:`replace`).
+
+    Every wait has a timeout (``clock``); a worker that dies or does not answer in time
+    becomes a :class:`~logosp.exceptions.WorkerLostError` naming it and the stage
+    (``stage``, set by the fit).
 
     Parameters
     ----------
@@ -130,7 +254,7 @@ class RayExecutor:
     dtype : str
         Precision of the blocks.
     num_cpus : float, default=1
-        CPUs reserved per actor (also its torch / faiss / BLAS threads, at least 1).
+        CPUs reserved per actor (its torch / faiss / BLAS threads: that, at least 1).
     memory : int, optional
         Bytes of memory reserved per actor (Ray's ``memory`` resource).
     start_timeout : float, default=120
@@ -139,52 +263,218 @@ class RayExecutor:
         Take idle actors left by an earlier executor of this driver (same resources) and leave
         them, emptied, for the next one (:meth:`release`): a segmentation round's fit then
         starts no processes.
+    clock : WaitClock, optional
+        The waits' timeouts (default: a floor of 300 s, 10 x the longest wait).
     """
 
     def __init__(self, n_blocks: int, dtype: str = "float64", *, num_cpus: float = 1.0,
-                 memory: int | None = None, start_timeout: float = 120.0, reuse: bool = True):
+                 memory: int | None = None, start_timeout: float = 120.0, reuse: bool = True,
+                 clock: WaitClock | None = None):
         import ray
 
-        opts = {"num_cpus": num_cpus, "max_restarts": 0, "max_task_retries": 0}
+        self._opts = {"num_cpus": num_cpus, "max_restarts": 0, "max_task_retries": 0}
         if memory:
-            opts["memory"] = int(memory)
+            self._opts["memory"] = int(memory)
+        self._threads = max(1, int(num_cpus))
+        self._n_wanted = int(n_blocks)
+        self._dtype = dtype
+        self._start_timeout = float(start_timeout)
+        self.clock = clock if clock is not None else WaitClock(300.0, 10.0)
+        self.stage = "start"
+        #: Per stage, the remote calls this driver made (one result object each) and the
+        #: objects it put: its control-plane work, O(W) per exchange.
+        self.driver_objects: dict[str, int] = {}
         self._key = (ray.get_runtime_context().get_job_id(), float(num_cpus), memory)
         self._reuse = reuse
         idle = _POOL.get(self._key, []) if reuse else []
         take, _POOL[self._key] = idle[:n_blocks], idle[n_blocks:]
-        cls = ray.remote(**opts)(_BlockActor)
-        threads = max(1, int(num_cpus))
-        self.actors = take + [cls.remote(threads) for _ in range(n_blocks - len(take))]
+        self.actors = take + self._new_actors(n_blocks - len(take))
         self._pending: list = []
+        self._tag = 0
         try:
             self.pids = ray.get([a.reset.remote(i, n_blocks, dtype)
                                  for i, a in enumerate(self.actors)], timeout=start_timeout)
+            ray.get([a.set_peers.remote(self.actors) for a in self.actors],
+                    timeout=start_timeout)
         except ray.exceptions.RayActorError:  # an idle actor died meanwhile: start afresh
             self.shutdown()
             self.__init__(n_blocks, dtype, num_cpus=num_cpus, memory=memory,
-                          start_timeout=start_timeout, reuse=False)
+                          start_timeout=start_timeout, reuse=False, clock=clock)
             return
         except ray.exceptions.GetTimeoutError:
             self.shutdown()
-            raise ConfigError(
-                f"num_workers={n_blocks}: could not start {n_blocks} workers of num_cpus="
-                f"{num_cpus} within {start_timeout:.0f} s (the cluster has "
-                f"{ray.cluster_resources().get('CPU', 0):g} CPUs, "
-                f"{ray.available_resources().get('CPU', 0):g} free); lower num_workers or "
-                "num_cpus_per_worker") from None
+            raise self._start_error(n_blocks) from None
+
+    def _new_actors(self, k: int) -> list:
+        """``k`` new actors, spread over the nodes: in a placement group of one bundle
+        each (its CPUs and memory, reserved together) with the ``SPREAD`` strategy; with
+        nothing to reserve (``num_cpus=0``, no memory: a bundle cannot be empty) by the
+        ``SPREAD`` scheduling strategy alone."""
+        import ray
+        from ray.util.placement_group import placement_group, remove_placement_group
+        from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
+
+        if k == 0:
+            return []
+        # in order on the block's thread (max_concurrency 1), the exchange group beside it
+        cls = ray.remote(**self._opts, concurrency_groups={"exchange": 1})(_BlockActor)
+        bundle = {key: v for key, v in (("CPU", self._opts["num_cpus"]),
+                                        ("memory", self._opts.get("memory", 0))) if v}
+        if not bundle:
+            return [cls.options(scheduling_strategy="SPREAD").remote(self._threads)
+                    for _ in range(k)]
+        pg = placement_group([bundle] * k, strategy="SPREAD")
+        try:
+            ray.get(pg.ready(), timeout=self._start_timeout)
+        except ray.exceptions.GetTimeoutError:
+            remove_placement_group(pg)
+            raise self._start_error(k) from None
+        actors = [cls.options(scheduling_strategy=PlacementGroupSchedulingStrategy(
+            pg, placement_group_bundle_index=i)).remote(self._threads) for i in range(k)]
+        _PLACEMENT[pg.id.hex()] = [pg, k]
+        for a in actors:
+            _ACTOR_GROUP[a._actor_id.hex()] = pg.id.hex()
+        return actors
+
+    @staticmethod
+    def _end(actor) -> None:
+        """Kill ``actor``; its placement group goes once none of its actors is left."""
+        import ray
+        from ray.util.placement_group import remove_placement_group
+
+        with contextlib.suppress(ray.exceptions.RayError):  # already gone
+            ray.kill(actor, no_restart=True)
+        key = _ACTOR_GROUP.pop(actor._actor_id.hex(), None)
+        if key is not None:
+            _PLACEMENT[key][1] -= 1
+            if _PLACEMENT[key][1] == 0:
+                remove_placement_group(_PLACEMENT.pop(key)[0])
+
+    def _start_error(self, n: int) -> ConfigError:
+        import ray
+
+        num_cpus = self._opts["num_cpus"]
+        return ConfigError(
+            f"num_workers={self._n_wanted}: could not start {n} workers of num_cpus="
+            f"{num_cpus} within {self._start_timeout:.0f} s (the cluster has "
+            f"{ray.cluster_resources().get('CPU', 0):g} CPUs, "
+            f"{ray.available_resources().get('CPU', 0):g} free); lower num_workers or "
+            "num_cpus_per_worker")
 
     @property
     def n_blocks(self) -> int:
         return len(self.actors)
 
-    def _get(self, refs):
+    # -------------------------------------------------------------------------- waiting
+    def _lost(self, workers, how: str, oom: bool = False) -> WorkerLostError:
+        names = ", ".join(f"{w} (pid {self.pids[w]})" for w in workers)
+        what = "worker" if len(workers) == 1 else "workers"
+        return WorkerLostError(f"grouping {what} {names} {how} during stage {self.stage!r}",
+                               workers, self.stage, oom)
+
+    def _wait(self, refs: list, results: list | None = None):
+        """Wait for ``refs`` (one per worker, in block order) and the pipelined calls
+        before them, at most ``clock.timeout()``; return the values of ``results``
+        (default ``refs``).
+
+        A failed call ends the wait at once: the other workers' exchanges are aborted (they
+        would wait for a dead peer's payload) and the error says which worker was lost
+        (dead, or not answering a ping) in which stage."""
         import ray
 
+        tagged = self._pending + list(enumerate(refs))
+        self._pending = []
+        worker = {r: w for w, r in tagged}
+        pending = [r for _, r in tagged]
+        timeout = self.clock.timeout()
+        t = time.perf_counter()
         try:
-            return ray.get(refs)
+            while pending:
+                left = timeout - (time.perf_counter() - t)
+                if left <= 0:
+                    late = sorted({worker[r] for r in pending})
+                    raise self._lost(*self._culprits(late, self.clock.describe(timeout)))
+                # all at once when nothing fails (one call per wait); a failure is looked
+                # for in what is ready every second
+                ready, pending = ray.wait(pending, num_returns=len(pending),
+                                          timeout=min(left, 1.0), fetch_local=False)
+                if pending and ready:
+                    ray.get(ready, timeout=left)  # raises a failed call's error
+            self.clock.observe(time.perf_counter() - t)
+            return ray.get(refs if results is None else results, timeout=timeout)
+        except WorkerLostError:
+            self._abort_all()
+            raise
         except Exception as exc:  # re-raised as the user-facing error
-            raise _unwrap(exc) from None
+            self._abort_all()
+            raise self._unwrap(exc) from None
 
+    def _abort_all(self) -> None:
+        for a in self.actors:
+            a.abort.options(**_EXCHANGE).remote()
+
+    def _culprits(self, suspects, how: str):
+        """``(workers, how)`` for a wait that failed on ``suspects``: the workers that are
+        dead or do not answer a ping (served by their exchange thread, so a live worker
+        waiting in an exchange answers), else the suspects."""
+        dead, silent = self.dead_workers()
+        if dead:
+            return dead, "died (ActorDiedError)"
+        return (silent, how) if silent else (list(suspects), how)
+
+    def _unwrap(self, exc):
+        """The user-facing error inside a Ray error: a lost worker as WorkerLostError, our
+        own errors (bad input on a worker) as they are."""
+        import ray
+
+        lost = (ray.exceptions.RayActorError, ray.exceptions.ObjectLostError,
+                ray.exceptions.OutOfMemoryError)
+        cause = getattr(exc, "cause", None)
+        if isinstance(exc, ray.exceptions.RayTaskError) and cause is not None:
+            if isinstance(cause, lost):
+                return self._unwrap(cause)
+            if isinstance(cause, WorkerLostError):  # a worker's exchange got no payload
+                return self._lost(*self._culprits(
+                    cause.workers, f"sent no payload to its peers in time ({cause})"))
+            if isinstance(cause, (LogospError, ValueError, OSError, MemoryError)):
+                return cause
+        if isinstance(exc, ray.exceptions.GetTimeoutError):
+            return self._lost(*self._culprits(range(self.n_blocks),
+                                              self.clock.describe(self.clock.timeout())))
+        if not isinstance(exc, lost):
+            return exc
+        oom = isinstance(exc, ray.exceptions.OutOfMemoryError) or bool(_OOM.search(str(exc)))
+        aid = getattr(exc, "actor_id", None)
+        workers = [i for i, a in enumerate(self.actors) if aid and a._actor_id.hex() == aid]
+        if not workers:
+            workers = self.dead_workers()[0] or list(range(self.n_blocks))
+        if oom:
+            return self._lost(workers, "was killed for its memory use (Ray's memory "
+                                       "monitor: its node ran low on memory)", oom=True)
+        return self._lost(workers, f"died ({type(exc).__name__})")
+
+    def dead_workers(self) -> tuple[list[int], list[int]]:
+        """``(dead, silent)``: the workers Ray reports dead, and those that do not answer
+        a ping (stopped, or their node swapping) within the wait timeout (5 to 30 s: a
+        live worker's exchange thread answers at once, even while it computes)."""
+        import ray
+
+        timeout = min(30.0, max(5.0, self.clock.timeout()))
+        refs = [a.ping.options(**_EXCHANGE).remote() for a in self.actors]
+        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=timeout)
+        ready = set(ready)
+        dead, silent = [], []
+        for i, r in enumerate(refs):
+            if r not in ready:
+                silent.append(i)
+                continue
+            try:
+                ray.get(r)
+            except ray.exceptions.RayActorError:
+                dead.append(i)
+        return dead, silent
+
+    # ---------------------------------------------------------------------------- calls
     def call(self, method: str, *args, wait: bool = True) -> list:
         import ray
 
@@ -192,63 +482,98 @@ class RayExecutor:
         args = tuple(ray.put(a) if isinstance(a, np.ndarray) and a.nbytes > 1 << 16 else a
                      for a in args)
         refs = [a.call.remote(method, *args) for a in self.actors]
+        self._count(len(refs) + sum(isinstance(a, ray.ObjectRef) for a in args))
         if not wait:
-            self._pending.extend(refs)
+            self._pending.extend(enumerate(refs))
             return refs
-        return self._get(self._flush(refs))
-
-    def _flush(self, refs: list) -> list:
-        """``refs`` after the calls submitted with ``wait=False`` (each actor runs its calls
-        in submission order, so these finished before ``refs``; their errors surface here)."""
-        pending, self._pending = self._pending, []
-        if pending:
-            self._get(pending)
-        return refs
+        return self._wait(refs)
 
     def call_each(self, method: str, args_list) -> list:
         if method in ("describe", "load"):
-            return self._get([getattr(a, method).remote(*args)
-                              for a, args in zip(self.actors, args_list)])
-        return self._get([a.call.remote(method, *args)
-                          for a, args in zip(self.actors, args_list)])
+            refs = [getattr(a, method).remote(*args) for a, args in zip(self.actors, args_list)]
+        else:
+            refs = [a.call.remote(method, *args) for a, args in zip(self.actors, args_list)]
+        self._count(len(refs))
+        return self._wait(refs)
+
+    def _count(self, n: int) -> None:
+        self.driver_objects[self.stage] = self.driver_objects.get(self.stage, 0) + n
+
+    def _tags(self, n: int) -> int:
+        """The first of ``n`` fresh exchange tags."""
+        tag = self._tag
+        self._tag += n
+        return tag
 
     def route(self, send: str, send_args: tuple, recv: str, recv_args: tuple,
               send_each=None, wait: bool = True) -> list:
-        W = self.n_blocks
-        out = []
-        for i, a in enumerate(self.actors):
-            refs = a.send.options(num_returns=W).remote(
-                send, *send_args, *(send_each[i] if send_each else ()))
-            out.append([refs] if W == 1 else refs)
-        # each receiver gets the objects addressed to it straight from the senders' stores
-        refs = [a.recv.remote(recv, recv_args, *[out[i][j] for i in range(W)])
-                for j, a in enumerate(self.actors)]
+        # one call per actor: the payloads go from actor to actor (RowBlock's *_send
+        # lists), never through the driver, which owns only these W results
+        tag, timeout = self._tags(1), self.clock.timeout()
+        refs = [a.exchange.remote(tag, timeout, send,
+                                  (*send_args, *(send_each[i] if send_each else ())),
+                                  recv, recv_args)
+                for i, a in enumerate(self.actors)]
+        self._count(len(refs))
         if not wait:
             # the driver does not wait between chained exchanges (a filter's products):
-            # the actors run them back to back as the halo objects arrive
-            self._pending.extend(refs)
+            # the actors run them back to back as the payloads arrive
+            self._pending.extend(enumerate(refs))
             return refs
-        return self._get(self._flush(refs))
+        return self._wait(refs)
 
     def route_chain(self, send: str, send_args: tuple, steps: list) -> list:
-        W = self.n_blocks
+        # a whole chain (a filter application: its m products) in one call per actor
+        tag, timeout = self._tags(len(steps)), self.clock.timeout()
+        self._count(self.n_blocks)
+        return self._wait([a.chain.remote(tag, timeout, send, send_args, steps)
+                           for a in self.actors])
 
-        def split(refs):
-            return [refs] if W == 1 else refs
+    # ------------------------------------------------------------- checkpoints, recovery
+    def snapshot(self, exclude: tuple = ()) -> list:
+        """Each block's state (:meth:`RowBlock.state`) as an object in its node's store,
+        owned by the driver; the refs, once every block has made its own."""
+        refs = [a.snapshot.options(num_returns=2).remote(tuple(exclude))
+                for a in self.actors]
+        done = [r[1] for r in refs]  # waited for and fetched instead of the states
+        self._wait(done)
+        return [r[0] for r in refs]
 
-        out = [split(a.send.options(num_returns=W).remote(send, *send_args))
-               for a in self.actors]
-        for s, (recv, recv_args) in enumerate(steps):
-            ins = [[out[i][j] for i in range(W)] for j in range(W)]
-            if s == len(steps) - 1:
-                out = [a.recv.remote(recv, recv_args, *ins[j])
-                       for j, a in enumerate(self.actors)]
-            else:
-                # one task per actor and step: the exchange's receive and the next send
-                out = [split(a.recv_send.options(num_returns=W).remote(
-                    recv, recv_args, send, send_args, *ins[j]))
-                    for j, a in enumerate(self.actors)]
-        return self._get(self._flush(out))
+    def restore(self, rows: list, rest: list | None) -> None:
+        """Every block from a :meth:`snapshot` (``rows``, updated by ``rest``)."""
+        refs = [a.restore.remote(rows[i], None if rest is None else rest[i])
+                for i, a in enumerate(self.actors)]
+        self.pids = self._wait(refs)
+
+    def reset_blocks(self) -> None:
+        """Every block fresh and empty (a fit restarted from its start)."""
+        refs = [a.reset.remote(i, self.n_blocks, self._dtype)
+                for i, a in enumerate(self.actors)]
+        self.pids = self._wait(refs)
+
+    def replace(self, workers) -> None:
+        """End ``workers`` (dead or stuck) and any other that no longer answers; start new
+        ones in their places (empty blocks: :meth:`restore` or :meth:`reset_blocks` next)."""
+        import ray
+
+        self._pending = []
+        for w in workers:  # first: the others' pings below need not wait for these
+            self._end(self.actors[w])
+        dead, silent = self.dead_workers()
+        gone = sorted(set(workers) | set(dead) | set(silent))
+        for w in sorted(set(gone) - set(workers)):
+            self._end(self.actors[w])
+        for w, a in zip(gone, self._new_actors(len(gone))):
+            self.actors[w] = a
+        try:
+            pids = ray.get([self.actors[w].reset.remote(w, self.n_blocks, self._dtype)
+                            for w in gone], timeout=self._start_timeout)
+        except ray.exceptions.GetTimeoutError:
+            raise self._start_error(len(gone)) from None
+        for w, pid in zip(gone, pids):
+            self.pids[w] = pid
+        # every actor learns the new peers (the others' exchanges were aborted)
+        self._wait([a.set_peers.remote(self.actors) for a in self.actors])
 
     def release(self) -> None:
         """Empty the actors and keep them for the next executor (``reuse``), else end them."""
@@ -264,20 +589,38 @@ class RayExecutor:
         self.actors = []
 
     def shutdown(self) -> None:
-        """End the actors."""
-        import ray
-
+        """End the actors (and their placement groups)."""
         for a in getattr(self, "actors", []):
-            try:
-                ray.kill(a, no_restart=True)
-            except Exception:  # already gone
-                pass
+            self._end(a)
         self.actors = []
+
+
+def _dask_shards(arr) -> list:
+    """The chunks of a 2-d dask array (rows), computed by Dask on Ray
+    (:func:`ray.util.dask.ray_dask_get`): each chunk is a Ray task's result, kept in the
+    object store of the node that computed it (read it, for a store's per-scene chunks),
+    never gathered on the driver. Chunks of no rows are left out."""
+    from ray.util.dask import ray_dask_get
+
+    if arr.ndim != 2:
+        raise InputError(f"shards: a dask array of {arr.ndim} dimension(s); give a 2-d "
+                         "(rows x features) array")
+    if arr.numblocks[1] > 1:  # a shard holds whole rows
+        arr = arr.rechunk({1: -1})
+    keys = [row[0] for row, n in zip(arr.__dask_keys__(), arr.chunks[0]) if n > 0]
+    if not keys:
+        raise InputError("shards: the dask array has no rows; give at least one row")
+    # the chunk tasks reserve no CPU: reading is I/O, and the grouping's actors, started
+    # before the workers fetch the chunks, may hold every CPU of the cluster
+    return list(ray_dask_get(arr.__dask_graph__(), keys, ray_persist=True,
+                             ray_remote_args={"num_cpus": 0}))
 
 
 def _shard_list(shards):
     import ray
 
+    if hasattr(shards, "__dask_graph__"):
+        return _dask_shards(shards)
     if isinstance(shards, (np.ndarray, str, os.PathLike, ray.ObjectRef)):
         shards = [shards]
     if not isinstance(shards, (list, tuple)):
@@ -334,7 +677,9 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
     num_workers : int, default=2
         Ray actors (row blocks).
     num_cpus_per_worker : float, default=1
-        CPUs reserved per actor (and its threads).
+        CPUs reserved per actor (and its threads, at least one). 0 reserves none: the
+        actors start whatever the cluster's free CPUs (more workers than cores on a test
+        machine), each running one thread.
     memory_per_worker : int, optional
         Bytes reserved per actor (Ray's ``memory`` resource; the scheduler's bound).
     address : str, optional
@@ -346,13 +691,25 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
     recall_sample : int, default=2000
         Rows (about) whose neighbour lists are checked against exact search (0: skip).
     max_retries : int, default=1
-        Fresh fits after a worker dies (with new workers); then :class:`WorkerLostError`.
+        Times a fit resumes after a worker dies or stops answering: the lost worker is
+        replaced and every block restored from the last completed stage (the placed rows,
+        kNN lists, graph, eigenvectors or K-means labels, kept in the object store;
+        :class:`~logosp.grouping.block_gft.Checkpoint`), then the fit goes on from there.
+        Then, or at once for a worker killed for its memory use (the same memory would fail
+        again), :class:`~logosp.exceptions.WorkerLostError` naming the worker and stage.
+    timeout_floor : float, default=300
+        Seconds, the shortest a wait for the workers may last before the workers that have
+        not answered count as lost.
+    timeout_factor : float, default=10
+        A wait's timeout is this multiple of the longest wait measured so far in the fit,
+        at least ``timeout_floor`` (:class:`WaitClock`).
     keep_workers : bool, default=True
         Leave the (emptied) actors running for the next fit in this driver instead of
         starting new ones each time.
     callback : callable, optional
         ``callback(stage, info)`` on the driver after each stage and each eigensolver
-        iteration; ``info["worker_pids"]`` lists the workers' process ids.
+        iteration; ``info["worker_pids"]`` lists the workers' process ids,
+        ``info["driver_objects"]`` the counts of ``driver_objects_`` so far.
 
     Attributes
     ----------
@@ -385,6 +742,13 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
     driver_peak_rss_gib_ : float
         Peak RSS of the driver process after the fit.
     fit_attempts_ : int
+        1, plus one per resume after a lost worker.
+    driver_objects_ : dict of str to int
+        Per stage, the Ray objects the driver created (one result per remote call, and the
+        arguments it put): the exchanges' payloads go actor to actor, so an eigensolver
+        product costs the driver O(num_workers) objects.
+    resumed_from_ : list of str or None
+        Per resume, the last stage completed before it (None: from the start).
     timings_ : dict of str to float
     n_features_in_ : int
 
@@ -414,7 +778,7 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                          np.random.Generator],
         "verbose": ["verbose"],
         "num_workers": [Interval(numbers.Integral, 1, None, closed="left")],
-        "num_cpus_per_worker": [Interval(numbers.Real, 0, None, closed="neither")],
+        "num_cpus_per_worker": [Interval(numbers.Real, 0, None, closed="left")],
         "memory_per_worker": [None, Interval(numbers.Integral, 1, None, closed="left")],
         "address": [None, str],
         "nprobe": [Interval(numbers.Integral, 1, None, closed="left")],
@@ -423,6 +787,8 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         "kmeans_sample": [Interval(numbers.Integral, 1, None, closed="left")],
         "recall_sample": [Interval(numbers.Integral, 0, None, closed="left")],
         "max_retries": [Interval(numbers.Integral, 0, None, closed="left")],
+        "timeout_floor": [Interval(numbers.Real, 0, None, closed="neither")],
+        "timeout_factor": [Interval(numbers.Real, 1, None, closed="left")],
         "keep_workers": ["boolean"],
         "callback": [None, callable],
     }
@@ -433,7 +799,8 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                  random_state=0,
                  verbose=False, num_workers=2, num_cpus_per_worker=1, memory_per_worker=None,
                  address=None, nprobe=8, n_candidates=None, exact_max=50_000,
-                 kmeans_sample=100_000, recall_sample=2000, max_retries=1, keep_workers=True, callback=None):
+                 kmeans_sample=100_000, recall_sample=2000, max_retries=1,
+                 timeout_floor=300.0, timeout_factor=10.0, keep_workers=True, callback=None):
         self.n_classes = n_classes
         self.n_groups = n_groups
         self.n_neighbors = n_neighbors
@@ -459,6 +826,8 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         self.kmeans_sample = kmeans_sample
         self.recall_sample = recall_sample
         self.max_retries = max_retries
+        self.timeout_floor = timeout_floor
+        self.timeout_factor = timeout_factor
         self.keep_workers = keep_workers
         self.callback = callback
 
@@ -482,11 +851,15 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
 
         Parameters
         ----------
-        shards : list of str, os.PathLike, ndarray or ray.ObjectRef
+        shards : list of str, os.PathLike, ndarray or ray.ObjectRef, or a dask array
             Feature blocks of shape (rows_i, n_features), float16/32/64: ``.npy`` paths (read
             memory-mapped by the workers; the path must be visible to them), arrays (put in the
             object store once) or ObjectRefs of arrays already there. A single array or path
-            is one shard. Rows are normalised on the workers.
+            is one shard. A 2-d dask array (``SceneStore.dask_array``: one chunk per scene)
+            is computed by Dask on Ray, each chunk on a Ray worker and kept in its node's
+            object store, and its row chunks are the shards (chunks without rows left out;
+            ``sample_weight`` then one array per remaining chunk). Rows are normalised on the
+            workers.
         y : ignored
         sample_weight : list of array-like, optional
             Per shard, one weight per row (superpoint sizes).
@@ -498,10 +871,12 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         import ray
 
         from logosp.distributed.scenes import init_ray
-        from logosp.grouping.block_gft import fit_blocks
+        from logosp.grouping.block_gft import Checkpoint, fit_blocks
 
         n_patterns, weighting = self._validate()
         t0 = time.perf_counter()
+        if hasattr(shards, "__dask_graph__"):  # its chunks are computed on the cluster
+            init_ray(self.address)
         shards = _shard_list(shards)
         if sample_weight is not None:
             if len(sample_weight) != len(shards):
@@ -515,26 +890,37 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         init_ray(self.address)
         refs = [ray.put(np.asarray(s)) if not isinstance(s, (str, os.PathLike, ray.ObjectRef))
                 else s for s in shards]
-        attempts = 0
+        clock = WaitClock(self.timeout_floor, self.timeout_factor)
+        ts = time.perf_counter()
+        ex = RayExecutor(self.num_workers, self.dtype, num_cpus=self.num_cpus_per_worker,
+                         memory=self.memory_per_worker, reuse=self.keep_workers, clock=clock)
+        start_s = time.perf_counter() - ts
+        ck = Checkpoint()
+        attempts, resumed, lost = 1, [], None
         while True:
-            attempts += 1
-            ts = time.perf_counter()
-            ex = RayExecutor(self.num_workers, self.dtype, num_cpus=self.num_cpus_per_worker,
-                             memory=self.memory_per_worker, reuse=self.keep_workers)
             try:
-                start_s = time.perf_counter() - ts
+                if lost is not None:  # the lost workers replaced, every block as it was
+                    ex.replace(lost.workers)
+                    if ck.rows is not None:
+                        ex.restore(ck.rows, ck.blocks)
+                    else:
+                        ex.reset_blocks()
+                    lost = None
                 res = self._fit_once(ex, refs, sample_weight, n_patterns, weighting, seed,
-                                     fit_blocks)
+                                     fit_blocks, ck)
                 ex.release()
                 break
             except WorkerLostError as exc:
-                ex.shutdown()
-                if attempts > self.max_retries:
-                    raise WorkerLostError(
-                        f"{exc} (after {attempts} attempt(s), max_retries={self.max_retries})"
-                    ) from None
-                warnings.warn(f"{exc}; retrying with fresh workers (attempt {attempts + 1})",
-                              RuntimeWarning, stacklevel=2)
+                if exc.out_of_memory or attempts > self.max_retries:
+                    ex.shutdown()
+                    raise WorkerLostError(f"{exc}; {self._lost_advice(exc, attempts)}",
+                                          exc.workers, exc.stage, exc.out_of_memory) from None
+                lost = exc
+                attempts += 1
+                resumed.append(ck.stage)
+                warnings.warn(f"{exc}; replacing the lost worker(s) and resuming "
+                              + (f"after stage {ck.stage!r}" if ck.stage else "from the start")
+                              + f" (attempt {attempts})", RuntimeWarning, stacklevel=2)
             except BaseException:
                 ex.release()  # bad input: the workers are fine, keep them
                 raise
@@ -560,6 +946,8 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         self.lloyd_iterations_ = res["lloyd_iterations"]
         self.worker_stats_ = res["blocks"]
         self.fit_attempts_ = attempts
+        self.driver_objects_ = dict(ex.driver_objects)
+        self.resumed_from_ = resumed or None
         self.timings_ = {"start_workers": start_s, "validate": res["validate_s"],
                          **res["timings"]}
         self.timings_["total"] = time.perf_counter() - t0
@@ -567,7 +955,19 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         self.driver_peak_rss_gib_ = peak_rss_gib()
         return self
 
-    def _fit_once(self, ex, refs, sample_weight, n_patterns, weighting, seed, fit_blocks):
+    def _lost_advice(self, exc: WorkerLostError, attempts: int) -> str:
+        """What to do about a lost worker the fit gives up on (no labels were made)."""
+        if exc.out_of_memory:
+            return ("no labels were produced: give each worker more memory (more workers: "
+                    f"num_workers={self.num_workers}, fewer rows each; memory_per_worker="
+                    f"{self.memory_per_worker} reserves memory so Ray places fewer workers "
+                    "per node) or lower n_patterns / kmeans_sample")
+        return (f"no labels were produced after {attempts} attempt(s) (max_retries="
+                f"{self.max_retries}: raise it to resume from the last completed stage; "
+                "a worker stuck rather than dead: raise timeout_floor / timeout_factor)")
+
+    def _fit_once(self, ex, refs, sample_weight, n_patterns, weighting, seed, fit_blocks,
+                  ck):
         t = time.perf_counter()
         W = ex.n_blocks
         # shapes first (headers only), to check the shards the way GFTGrouper checks X
@@ -600,11 +1000,11 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         sources = [[(i, int(offsets[i]), refs[i], weights[i]) for i in part]
                    for part in _assign(sizes, W)]
         gamma = 1.0 / d if self.gamma == "auto" else float(self.gamma)
-        pids = list(ex.pids)
         cb = None
         if self.callback is not None:
             def cb(stage, info):
-                self.callback(stage, {**info, "worker_pids": pids})
+                self.callback(stage, {**info, "worker_pids": list(ex.pids),
+                                      "driver_objects": dict(ex.driver_objects)})
         if self.verbose:
             logging.getLogger("logosp.grouping.block_gft").setLevel(logging.INFO)
         validate_s = time.perf_counter() - t
@@ -615,7 +1015,8 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             n_candidates=self.n_candidates, nprobe=self.nprobe, exact_max=self.exact_max,
             n_init=self.n_init, tol=self.tol, solver=self.solver, max_iter=self.max_iter,
             random_state=seed,
-            kmeans_sample=self.kmeans_sample, recall_sample=self.recall_sample, callback=cb)
+            kmeans_sample=self.kmeans_sample, recall_sample=self.recall_sample, callback=cb,
+            checkpoint=ck)
         res["validate_s"] = validate_s
         res["n_features"] = d
         return res

@@ -53,6 +53,9 @@ def worker_logging_setup() -> None:
 def ray_init_kwargs(address: str | None = None) -> dict:
     """Keyword arguments of ``ray.init`` that give the job's processes these levels.
 
+    The object-store variables of :data:`logosp.utils.fs.ENV_VARS` set here are passed to
+    the workers too (an ``s3://`` job started with ``python jobs/...`` on a running cluster).
+
     ``address`` (a ``host:port`` GCS address, as ``ray job submit`` gives its driver) is
     also passed to the job's workers as ``RAY_ADDRESS``: Ray Train's detached
     placement-group cleaner finds its cluster through that variable, and on a machine
@@ -62,12 +65,19 @@ def ray_init_kwargs(address: str | None = None) -> dict:
 
     import ray
 
+    from logosp.utils.fs import ENV_VARS
+
     env = {"worker_process_setup_hook": "logosp.distributed.logging.worker_logging_setup"}
+    job = json.loads(os.environ.get("RAY_JOB_CONFIG_JSON_ENV_VAR", "{}") or "{}")
+    job_env = (job.get("runtime_env") or {}).get("env_vars") or {}
     if address and re.fullmatch(r"[\w.\-]+:\d+", address):
-        job = json.loads(os.environ.get("RAY_JOB_CONFIG_JSON_ENV_VAR", "{}") or "{}")
-        job_env = (job.get("runtime_env") or {}).get("env_vars") or {}
         if "RAY_ADDRESS" not in job_env:  # the submitter's own setting wins
             env["env_vars"] = {"RAY_ADDRESS": address}
+    # The driver's object-store endpoint and credentials reach its workers, which on a
+    # running cluster do not inherit the driver's environment.
+    store_env = {k: os.environ[k] for k in ENV_VARS if k in os.environ and k not in job_env}
+    if store_env:
+        env["env_vars"] = {**env.get("env_vars", {}), **store_env}
     return {"logging_level": logging.WARNING,
             "logging_config": ray.LoggingConfig(encoding="TEXT", log_level="WARNING"),
             "runtime_env": env}

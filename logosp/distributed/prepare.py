@@ -20,8 +20,15 @@ import numpy as np
 from logosp.data.store import SceneStore
 from logosp.distributed.scenes import init_ray, map_scenes
 from logosp.exceptions import ConfigError, InputError
+from logosp.utils.fs import as_path
 
-__all__ = ["store_conflict", "prepare_dataset", "prepare_scene"]
+__all__ = ["TASK_MEMORY", "store_conflict", "prepare_dataset", "prepare_scene"]
+
+#: Ray memory request of one scene's task, in bytes. A scene's size is not known before it is
+#: read, so the request is flat: a process reading a 3,000-point ScanNet sample with three
+#: 1296 x 968 frames peaks at about 210 MiB, and published scans hold up to about 100 times
+#: the points.
+TASK_MEMORY = 1 << 30
 
 
 def _stats(scene, n_classes: int, skipped: bool) -> dict:
@@ -78,7 +85,7 @@ def store_conflict(reader, store_path) -> tuple:
     and ``reader``'s. Writes nothing."""
     record = {"dataset": reader.dataset, "format": reader.format,
               "reader_options": _jsonable(reader.options())}
-    if not (Path(store_path) / "store.json").is_file():
+    if not (as_path(store_path) / "store.json").is_file():
         return None, record
     attrs = SceneStore(store_path, create=False).attrs
     old = {k: attrs.get(k) for k in record if k in attrs}
@@ -99,8 +106,9 @@ def prepare_dataset(reader, store_path, *, split: str = "all", num_workers: int 
         options; a rerun with other options raises instead of mixing scenes.
     split : str, default="all"
         Passed to ``reader.scene_ids``.
-    num_workers : int, default=1
-        Scenes read concurrently (Ray tasks in flight).
+    num_workers : int or "auto", default=1
+        Scenes read concurrently (Ray tasks in flight; :func:`~logosp.distributed.scenes.
+        map_scenes`), each asking for one CPU and :data:`TASK_MEMORY`.
     use_ray : bool, default=True
         False reads the scenes one after another in this process.
     overwrite : bool, default=False
@@ -117,8 +125,10 @@ def prepare_dataset(reader, store_path, *, split: str = "all", num_workers: int 
         ``label_histogram`` ({class name: points, "ignore": points}), ``failed`` (list of
         ``{"scene", "error"}``), ``seconds``, plus the dataset, format, split and store.
     """
-    if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 1:
-        raise ConfigError(f"num_workers: expected a positive int, got {num_workers!r}")
+    if num_workers != "auto" and (isinstance(num_workers, bool)
+                                  or not isinstance(num_workers, int) or num_workers < 1):
+        raise ConfigError(f"num_workers: expected a positive int or 'auto', got "
+                          f"{num_workers!r}")
     t0 = time.perf_counter()
     ids = reader.scene_ids(split)
     if scene_ids is not None:
@@ -139,10 +149,11 @@ def prepare_dataset(reader, store_path, *, split: str = "all", num_workers: int 
     store.set_attrs(class_names=list(names), **record)
     if use_ray:
         init_ray(address)
-    fn = functools.partial(prepare_scene, reader=reader, store_path=str(Path(store_path)),
+    fn = functools.partial(prepare_scene, reader=reader, store_path=str(as_path(store_path)),
                            overwrite=overwrite)
     results = map_scenes(fn, ids, num_workers=num_workers, desc=f"prepare {reader.dataset}",
-                         use_ray=use_ray)
+                         use_ray=use_ray, progress_dir=store.path,
+                         memory_per_task=TASK_MEMORY)
     hist = np.zeros(len(names) + 1, dtype=np.int64)
     summary = {"dataset": reader.dataset, "format": reader.format, "split": split,
                "store": str(store.path), "n_scenes": len(ids), "n_written": 0, "n_skipped": 0,

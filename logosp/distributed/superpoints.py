@@ -21,6 +21,13 @@ __all__ = ["SUPERPOINTS_KEY", "build_superpoints", "settings_meta", "superpoint_
 SUPERPOINTS_KEY = "superpoints"
 _META_VERSION = 1
 
+#: Ray memory request of a scene's task: a base for the worker process and the loaded scene,
+#: plus bytes per point. Measured with the scannet-paper settings on 80k points of the real
+#: ScanNet scan and on the scan tiled to 320k points: 1.4 kB per point above a process of
+#: about 200 MiB, at both sizes; the request leaves about 40 % above that.
+TASK_MEMORY_BASE = 512 << 20
+TASK_MEMORY_PER_POINT = 2 << 10
+
 
 def superpoint_meta(method: str, voxel_size: float, params: dict | None, min_points: int,
                     seed: int) -> dict:
@@ -107,8 +114,10 @@ def build_superpoints(store, settings=None, *, seed: int = 0, names=None, num_wo
         Dataset seed; scene ``s`` uses ``derive_seed(seed, s)``.
     names : list of str, optional
         Scenes to process (default: all finished scenes of the store).
-    num_workers : int, default=1
-        Scenes processed at once.
+    num_workers : int or "auto", default=1
+        Scenes processed at once (:func:`~logosp.distributed.scenes.map_scenes`); each
+        task asks for one CPU and :data:`TASK_MEMORY_BASE` + :data:`TASK_MEMORY_PER_POINT`
+        bytes per point of its scene.
     use_ray : bool, default=True
         False runs in this process.
     overwrite : bool, default=False
@@ -132,4 +141,7 @@ def build_superpoints(store, settings=None, *, seed: int = 0, names=None, num_wo
                          f"{' ...' if len(missing) > 5 else ''}")
     fn = functools.partial(superpoints_for_scene, store_path=str(store.path), meta=meta,
                            overwrite=overwrite, verify=store.verify)
-    return map_scenes(fn, names, num_workers=num_workers, desc="superpoints", use_ray=use_ray)
+    sizes = {n: int(store.info(n)["n_points"]) for n in names} if use_ray else {}
+    return map_scenes(fn, names, num_workers=num_workers, desc="superpoints", use_ray=use_ray,
+                      progress_dir=store.path, memory_per_task=lambda n: (
+                          TASK_MEMORY_BASE + TASK_MEMORY_PER_POINT * sizes[n]))

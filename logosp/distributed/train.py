@@ -20,6 +20,7 @@ from logosp.training.logs import epoch_line
 from logosp.training.pseudo_labels import make_pseudo_labels
 from logosp.training.schedule import phase_epochs
 from logosp.training.spec import TrainSpec, check_spec
+from logosp.utils.fs import as_path, is_uri
 
 __all__ = ["fit", "make_pseudo_labels_on_ray", "train_loop_per_worker"]
 
@@ -44,6 +45,16 @@ def train_loop_per_worker(config: dict) -> None:
               report=report, show_progress=config.get("show_progress", True))
 
 
+def _storage(run_dir) -> dict:
+    """Ray Train's ``storage_path`` (and ``storage_filesystem``): ``run_dir/ray_train``, in the
+    run's bucket when ``run_dir`` is a URI, through the file system :mod:`logosp.utils.fs`
+    made from the standard variables (so a custom endpoint is used by Ray Train too)."""
+    if is_uri(run_dir):
+        p = as_path(run_dir) / "ray_train"
+        return {"storage_path": p.key, "storage_filesystem": p.fs}
+    return {"storage_path": str(Path(run_dir).resolve() / "ray_train")}
+
+
 def _run_ray_phase(spec: TrainSpec, phase: str, r: int, num_workers: int, use_gpu: bool,
                    show_progress: bool, max_failures: int = 3,
                    log_epochs: bool = False) -> None:
@@ -59,7 +70,7 @@ def _run_ray_phase(spec: TrainSpec, phase: str, r: int, num_workers: int, use_gp
         # A worker that dies (killed, node lost) restarts the group, which resumes from the
         # epoch checkpoint rank 0 writes in run_dir: the same result as an uninterrupted run.
         run_config=RunConfig(name=f"{phase}-r{r}-{int(time.time())}",
-                             storage_path=str(Path(spec.run_dir).resolve() / "ray_train"),
+                             **_storage(spec.run_dir),
                              failure_config=FailureConfig(max_failures=max_failures),
                              # Ray Train's own console lines (resource requests, worker
                              # group start, every report) at ERROR: the epoch lines say what

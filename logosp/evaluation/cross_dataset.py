@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from logosp.evaluation.predict import _eval_settings, _scene_names
+from logosp.evaluation.predict import _eval_settings, scene_names
 from logosp.exceptions import CorruptFileError, InputError
 from logosp.grouping.kmeans import kmeans
 from logosp.grouping.superpoint_table import normalize_rows, pool_superpoint_features
@@ -68,7 +68,7 @@ def superpoint_features(model, store, names: Sequence[str] | None = None, *, cfg
         raise InputError(f"points_per_scene: expected an int >= 1, got {points_per_scene!r}")
     if isinstance(random_state, bool) or not isinstance(random_state, numbers.Integral):
         raise InputError(f"random_state: expected an int seed, got {random_state!r}")
-    names = _scene_names(store, names)
+    names = scene_names(store, names)
     feats, labels, scene = [], [], []
     n_sp = n_pt = 0
     for i, n in enumerate(progress(names, desc="superpoint features",

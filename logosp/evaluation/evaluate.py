@@ -10,8 +10,8 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from logosp.evaluation.metrics import segmentation_metrics
-from logosp.evaluation.predict import _check_centroids, _eval_settings, _scene_names, predict_labels
+from logosp.evaluation.metrics import confusion_matrix, segmentation_metrics
+from logosp.evaluation.predict import _check_centroids, _eval_settings, scene_names, predict_labels
 from logosp.exceptions import InputError
 from logosp.utils.progress import progress
 
@@ -27,7 +27,8 @@ def evaluate_store(model, centroids, store, names: Sequence[str] | None = None, 
     Parameters
     ----------
     model, store, names, cfg
-        As :func:`~logosp.evaluation.predict_store`: ``names`` are the scenes to evaluate.
+        The network and its run's Config (:func:`~logosp.evaluation.load_trained`), a
+        :class:`~logosp.data.store.SceneStore` and the scenes to evaluate (default: all).
     centroids : ndarray of shape (n_clusters, n_features)
     class_names : sequence of str, optional
         The evaluated dataset's classes (their count is the number of evaluated classes).
@@ -49,11 +50,12 @@ def evaluate_store(model, centroids, store, names: Sequence[str] | None = None, 
         What :func:`~logosp.evaluation.segmentation_metrics` returns over all evaluated
         points together (one matching for the split), plus ``n_scenes`` (evaluated),
         ``n_skipped`` and ``skipped`` (scenes without labels), ``n_clusters`` and
-        ``per_scene`` (``{name: {"OA", "mIoU", "n_points"}}`` under the split's matching).
+        ``per_scene`` (``{name: {"OA", "mIoU", "n_points"}}`` under the split's matching) and
+        ``cluster_confusion`` (n_clusters x n_classes labelled points, nested lists).
     """
     voxel, mode = _eval_settings(cfg)
     c = _check_centroids(centroids, "centroids")
-    names = _scene_names(store, names)
+    names = scene_names(store, names)
     n_classes = len(class_names) if class_names is not None else c.shape[0]
     preds, gts, used, skipped = [], [], [], []
     for n in progress(names, desc="evaluate", disable=None if show_progress else True):
@@ -81,8 +83,13 @@ def evaluate_store(model, centroids, store, names: Sequence[str] | None = None, 
     if not used:
         raise InputError(f"{store.path}: none of the {len(names)} scenes has labels; nothing "
                          "to evaluate (use `logosp predict` for unlabelled scenes)")
-    m = segmentation_metrics(np.concatenate(preds), np.concatenate(gts), n_classes,
-                             class_names=class_names, matching=matching)
+    pred_all, gt_all = np.concatenate(preds), np.concatenate(gts)
+    m = segmentation_metrics(pred_all, gt_all, n_classes, class_names=class_names,
+                             matching=matching)
+    # Every cluster's labelled points per class: what completes the one-to-one matching
+    # to every cluster in matching.json (logosp.evaluation.matching).
+    m["cluster_confusion"] = confusion_matrix(pred_all, gt_all, int(c.shape[0]),
+                                              n_classes).tolist()
     per_scene = {}
     for n, p, g in zip(used, preds, gts):
         if np.all(g < 0):

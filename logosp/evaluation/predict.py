@@ -1,12 +1,16 @@
 """Inference with a trained network: rebuild it from a checkpoint, predict per-point labels.
 
 At test time there are no superpoints (DESIGN.md §2, step 7): every point takes the class
-of the centroid closest in cosine to its network feature.
+of the centroid closest in cosine to its network feature. :func:`predict_scene` does it for
+one scene of a store and writes the outputs (what ``logosp predict`` and every job's predict
+stage map over scenes, :mod:`logosp.distributed.predict`);  with an evaluation's
+matching (:mod:`logosp.evaluation.matching`) its outputs hold class ids.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import numbers
 from collections.abc import Sequence
 from pathlib import Path
@@ -15,15 +19,19 @@ import numpy as np
 import torch
 
 from logosp.config import config_from_dict
+from logosp.data.clouds import write_labelled_ply
+from logosp.data.store import SceneStore
 from logosp.evaluation.export import write_label_ply
 from logosp.exceptions import CorruptFileError, InputError, LogospError
 from logosp.models.checkpoint import load_checkpoint
 from logosp.models.network import make_network, point_features
-from logosp.utils.atomic import atomic_path
+from logosp.utils.atomic import atomic_path, atomic_write_text
+from logosp.utils.fs import as_path, is_uri
 from logosp.utils.hashing import file_sha256
-from logosp.utils.progress import progress
 
-__all__ = ["checkpoint_digest", "load_trained", "predict_labels", "predict_store"]
+__all__ = ["PREDICTION_KEY", "RECORD_NAME", "checkpoint_digest", "forget_models",
+           "load_trained", "matching_for", "matching_key", "open_prediction_dir", "predict_labels",
+           "predict_scene", "prediction_meta", "scene_names"]
 
 _REQUIRED_KEYS = ("model", "config", "model_planes")
 
@@ -31,7 +39,7 @@ _REQUIRED_KEYS = ("model", "config", "model_planes")
 def checkpoint_digest(path) -> str:
     """First 16 hex digits of the SHA-256 of a checkpoint file: names the weights that made
     a prediction (stored with it, so a rerun with other weights recomputes)."""
-    path = Path(path)
+    path = as_path(path)
     if not path.is_file():
         raise CorruptFileError(f"{path}: checkpoint not found")
     return file_sha256(path)[:16]
@@ -100,7 +108,7 @@ def load_trained(checkpoint_path, *, require_centroids: bool = True, device="cpu
     ConfigError
         The stored configuration is not valid for this logosp.
     """
-    path = Path(checkpoint_path)
+    path = as_path(checkpoint_path)
     state = load_checkpoint(path)
     missing = [k for k in _REQUIRED_KEYS if k not in state]
     if missing:
@@ -164,7 +172,14 @@ def predict_labels(model: torch.nn.Module, xyz, rgb, centroids, *, voxel_size: f
     return np.argmax(f @ c.T, axis=1).astype(np.int64)
 
 
-def _scene_names(store, names) -> list:
+def scene_names(store, names=None) -> list:
+    """``names`` (default: every scene of ``store``), checked to be scenes of the store.
+
+    Raises
+    ------
+    InputError
+        No scene to process, or scenes the store does not have (the message names them).
+    """
     all_names = store.names()
     if names is None:
         names = all_names
@@ -192,79 +207,214 @@ def _save_npy(path: Path, array: np.ndarray) -> None:
         np.save(fh, array)
 
 
-def predict_store(model, centroids, store, names: Sequence[str] | None = None, *, cfg,
-                  out_dir=None, checkpoint_hash: str = "", to_store: bool = True,
-                  write_ply: bool = True, overwrite: bool = False,
-                  show_progress: bool = True) -> dict:
-    """Predict per-point labels of every scene; write them to the store and ``out_dir``.
+# ------------------------------------------------------------------- one scene at a time
+#: The store array of a scene's predicted cluster ids (int64 (n_points,)).
+PREDICTION_KEY = "prediction"
+#: What a prediction folder was made with; a rerun resumes only a folder of the same.
+RECORD_NAME = "predict.json"
+
+_MODELS: dict = {}
+
+
+def _cached_model(checkpoint: str, digest: str, device):
+    """The checkpoint's model, loaded once per process (a Ray worker predicts many scenes)."""
+    key = (str(checkpoint), digest, str(device))
+    if key not in _MODELS:
+        _MODELS.clear()
+        # Centroids come with the task (the checkpoint's, or --centroids-from's).
+        _MODELS[key] = load_trained(checkpoint, require_centroids=False, device=device)
+    return _MODELS[key]
+
+
+def forget_models() -> None:
+    """Drop the models :func:`predict_scene` keeps loaded in this process."""
+    _MODELS.clear()
+
+
+def prediction_meta(digest: str, centroids) -> dict:
+    """What a scene's ``prediction`` array is keyed by: the weights and the centroids.
 
     Parameters
     ----------
-    model : torch.nn.Module
-    centroids : ndarray of shape (n_classes, n_features)
-    store : SceneStore
-    names : sequence of str, optional
-        Default: all scenes of the store.
-    cfg : Config
-        Gives ``network.voxel_size`` and ``network.input``.
-    out_dir : str or PathLike, optional
-        Writes ``<scene>.npy`` (int64 labels) and, with ``write_ply``, ``<scene>.ply``
-        (points coloured by label, :func:`~logosp.evaluation.write_label_ply`).
-    checkpoint_hash : str, default=""
-        Names the weights (:func:`checkpoint_digest`); stored in the array's meta.
-    to_store : bool, default=True
-        Also write the labels as the store array ``prediction`` (int64 (N,)).
-    write_ply : bool, default=True
-    overwrite : bool, default=False
-        Recompute scenes whose outputs already exist with the same meta (by default a rerun
-        skips them, so a killed run resumes).
-    show_progress : bool, default=True
+    digest : str
+        :func:`checkpoint_digest` of the checkpoint.
+    centroids : ndarray of shape (n_clusters, n_features)
+    """
+    c = _check_centroids(centroids, "centroids")
+    return {"checkpoint": str(digest), "n_clusters": int(c.shape[0]),
+            "centroids": hashlib.sha256(np.ascontiguousarray(c).tobytes()).hexdigest()[:16]}
+
+
+def matching_for(path, checkpoint, n_clusters: int):
+    """The ``matching.json`` at ``path`` for the clusters of ``checkpoint``.
+
+    Parameters
+    ----------
+    path : str or PathLike
+    checkpoint : str or PathLike
+    n_clusters : int
+        The checkpoint's class centroids.
 
     Returns
     -------
-    summary : dict
-        ``n_scenes``, ``n_computed``, ``n_skipped``, ``n_points``, ``meta`` (what the
-        ``prediction`` arrays carry), ``label_counts`` (points per class over computed
-        scenes).
+    Matching
+
+    Raises
+    ------
+    InputError
+        No such file, a matching of another cluster count, or of another checkpoint (its
+        cluster ids name other clusters).
+    CorruptFileError
+        Not a logosp matching file.
     """
-    voxel, mode = _eval_settings(cfg)
-    c = _check_centroids(centroids, "centroids")
-    names = _scene_names(store, names)
-    if out_dir is None and not to_store:
-        raise InputError("predict_store: nothing to write (no out_dir and to_store=False)")
-    out = Path(out_dir) if out_dir is not None else None
-    if out is not None:
-        if out.exists() and not out.is_dir():
-            raise InputError(f"{out}: exists and is not a directory")
-        out.mkdir(parents=True, exist_ok=True)
-    meta = {"checkpoint": str(checkpoint_hash), "voxel_size": voxel, "input": mode,
-            "n_classes": int(c.shape[0]),
-            "centroids": hashlib.sha256(np.ascontiguousarray(c).tobytes()).hexdigest()[:16]}
-    counts = np.zeros(c.shape[0], dtype=np.int64)
-    computed = skipped = n_points = 0
-    for n in progress(names, desc="predict", disable=None if show_progress else True):
-        targets = []
-        if out is not None:
-            targets.append(out / f"{n}.npy")
-            if write_ply:
-                targets.append(out / f"{n}.ply")
-        # Only the store's array carries the meta that says which weights and centroids
-        # made a prediction, so a scene is skipped only when that array matches.
-        done = (not overwrite and to_store and store.has_array(n, "prediction", meta)
-                and all(t.is_file() for t in targets))
-        if done:
-            skipped += 1
-            continue
-        s = store.load(n, frames=False)
-        labels = predict_labels(model, s.xyz, s.rgb, c, voxel_size=voxel, input_mode=mode)
-        if to_store:
-            store.write_array(n, "prediction", labels, meta=meta)
-        if out is not None:
-            _save_npy(out / f"{n}.npy", labels)
-            if write_ply:
-                write_label_ply(out / f"{n}.ply", s.xyz, labels, n_labels=c.shape[0])
-        counts += np.bincount(labels, minlength=c.shape[0])
-        computed += 1
-        n_points += labels.shape[0]
-    return {"n_scenes": len(names), "n_computed": computed, "n_skipped": skipped,
-            "n_points": n_points, "meta": meta, "label_counts": counts.tolist()}
+    from logosp.evaluation.matching import load_matching
+
+    m = load_matching(path)
+    m.check_checkpoint(n_clusters, where=str(checkpoint))
+    digest = checkpoint_digest(checkpoint)
+    if m.checkpoint and not (m.checkpoint.startswith(digest) or digest.startswith(m.checkpoint)):
+        raise InputError(f"{path}: the matching of checkpoint {m.checkpoint}, not of "
+                         f"{checkpoint} ({digest}): its cluster ids name other clusters; "
+                         "evaluate this checkpoint to get its matching.json")
+    return m
+
+
+def matching_key(matching) -> str | None:
+    """A short digest of a :class:`~logosp.evaluation.matching.Matching`'s classes (None for
+    none): what a prediction folder records of the matching it applied."""
+    if matching is None:
+        return None
+    text = json.dumps([list(matching.classes), list(matching.class_names)])
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def open_prediction_dir(out_dir, names: Sequence[str], record: dict, *,
+                        overwrite: bool = False, owned: bool = False) -> Path:
+    """Make ``out_dir`` ready for predictions made as ``record`` says.
+
+    A folder whose ``predict.json`` names other settings (another checkpoint, centroids,
+    matching or store), or any with ``overwrite``, first loses the outputs of ``names``
+    (``<scene>.npy``, ``<scene>.ply``), then gets the new record (atomic): a run killed in
+    between redoes the removal, so the files a rerun finds are always of ``record``.
+
+    Parameters
+    ----------
+    out_dir : str or PathLike
+    names : sequence of str
+        Every scene whose outputs the folder may hold (the store's scenes).
+    record : dict
+        JSON-serialisable settings of the predictions.
+    overwrite : bool, default=False
+    owned : bool, default=False
+        The folder is the caller's own (a job's ``OUT/pred``): outputs found without a record
+        are redone rather than refused.
+
+    Returns
+    -------
+    Path
+        ``out_dir``.
+
+    Raises
+    ------
+    InputError
+        ``out_dir`` is a file, or holds outputs of these scenes but no ``predict.json`` (files
+        that are not predictions, e.g. the source clouds: they are never replaced unless
+        ``overwrite``).
+    """
+    out = as_path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / RECORD_NAME
+    try:
+        old = json.loads(path.read_text()) if path.is_file() else None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        old = {}  # unreadable: a record of other settings
+    present = [out / f"{n}{suffix}" for n in names for suffix in (".npy", ".ply")
+               if (out / f"{n}{suffix}").exists()]
+    if old is None and present and not (overwrite or owned):
+        raise InputError(f"{out}: holds {present[0].name} (and {len(present) - 1} more outputs' "
+                         f"names) but no {RECORD_NAME}: not a prediction folder; choose an "
+                         "empty --out (or --overwrite to replace them)")
+    if old != record or overwrite:
+        for p in present:
+            p.unlink(missing_ok=True)
+        atomic_write_text(path, json.dumps(record, indent=1, sort_keys=True) + "\n")
+    return out
+
+
+def predict_scene(scene: str, *, store_path, checkpoint, meta: dict, out_dir, centroids,
+                  matching=None, reader=None,
+                  device="cpu", write_ply: bool = True, to_store: bool = True) -> dict:
+    """Predict one scene of a store and write its outputs; skipped when they exist.
+
+    Writes ``OUT_DIR/<scene>.npy`` (int64): the cluster id of every stored point, or with
+    ``matching`` its class id; with ``reader``, one label
+    per point of the scene's source file in file order (-1 for points the reader dropped).
+    With ``write_ply``, ``<scene>.ply``: the points coloured by label (with ``reader``, every
+    file point with its own colour and a ``label`` property). With ``to_store``, the cluster
+    ids as the store array ``prediction`` (meta: ``meta``), written last.
+
+    Parameters
+    ----------
+    scene : str
+    store_path : str or PathLike
+    checkpoint : str or PathLike
+    meta : dict
+        :func:`prediction_meta` of the checkpoint and ``centroids``.
+    out_dir : str or PathLike
+        Made ready by :func:`open_prediction_dir` (its files are of these settings).
+    centroids : ndarray of shape (n_clusters, n_features)
+        The classifier (the checkpoint's, from :func:`load_trained`, or others).
+    matching : Matching, optional
+        Cluster ids to class ids (:func:`~logosp.evaluation.matching.load_matching`).
+    reader : object with ``source_points(scene)``, optional
+        The dataset reader the store was prepared with (scans of your own).
+    device : str, default="cpu"
+    write_ply, to_store : bool, default=True
+
+    Returns
+    -------
+    dict
+        ``status`` ("computed" or "skipped"), ``n_points`` (labels written) and, when
+        computed, ``counts`` (points per cluster, a list of ``n_clusters`` ints).
+    """
+    store = SceneStore(store_path, create=False)
+    out = as_path(out_dir)
+    npy, ply = out / f"{scene}.npy", out / f"{scene}.ply"
+    if (npy.is_file() and (ply.is_file() or not write_ply)
+            and (not to_store or store.has_array(scene, PREDICTION_KEY, meta))):
+        if is_uri(npy):  # the header's shape, from the object's first bytes
+            with npy.open("rb") as fh:
+                shape = np.lib.format.read_array_header_1_0(fh)[0] if np.lib.format.read_magic(
+                    fh) == (1, 0) else np.load(npy.open("rb")).shape
+            return {"status": "skipped", "n_points": int(shape[0])}
+        return {"status": "skipped", "n_points": int(np.load(npy, mmap_mode="r").shape[0])}
+    model, _, cfg, _ = _cached_model(checkpoint, meta["checkpoint"], device)
+    c = np.asarray(centroids)
+    s = store.load(scene, frames=False)
+    clusters = predict_labels(model, s.xyz, s.rgb, c, voxel_size=cfg.network.voxel_size,
+                              input_mode=cfg.network.input)
+    labels = clusters if matching is None else matching.apply(clusters)
+    n_labels = int(c.shape[0]) if matching is None else len(matching.class_names)
+    if reader is not None:
+        cloud, rgb, kept = reader.source_points(scene)
+        if int(kept.sum()) != s.n_points:
+            raise InputError(f"{cloud.path}: the cloud has {int(kept.sum())} points now, the "
+                             f"stored scene {s.n_points}; the file changed since it was "
+                             "prepared (prepare it again into a new store)")
+        full = np.full(cloud.n_points, -1, np.int64)
+        full[kept] = labels
+        _save_npy(npy, full)
+        if write_ply:
+            write_labelled_ply(ply, cloud.xyz, rgb, full)
+        n = int(cloud.n_points)
+    else:
+        _save_npy(npy, labels)
+        if write_ply:
+            write_label_ply(ply, s.xyz, labels, n_labels=n_labels)
+        n = int(labels.shape[0])
+    if to_store:
+        store.write_array(scene, PREDICTION_KEY, clusters, meta=meta)
+    return {"status": "computed", "n_points": n,
+            "counts": np.bincount(clusters, minlength=c.shape[0]).tolist()}

@@ -39,6 +39,7 @@ from logosp.data.scene import Scene
 from logosp.exceptions import InputError
 from logosp.features.encoders import PixelEncoder
 from logosp.features.projection import project_features
+from logosp.utils.fs import is_uri, local_copy
 from logosp.utils.validation import check_int
 
 _MODES = ("bilinear", "nearest", "bicubic")
@@ -237,7 +238,8 @@ def make_encoder(encoder: str = "dinov2", *, weights=None, arch="vits14", input_
         ``"dinov2"`` needs ``weights`` (a file, a Hugging Face folder, or ``"hub"`` for the
         torch hub cache); ``"handcrafted"`` is the weight-free stand-in (not DINOv2).
     weights : str or PathLike, optional
-        DINOv2 checkpoint (see :func:`~logosp.features.dinov2.load_dinov2`). Required for
+        DINOv2 checkpoint (see :func:`~logosp.features.dinov2.load_dinov2`), or its
+        ``s3://``/``gs://`` URI (:func:`~logosp.utils.fs.local_copy`). Required for
         ``"dinov2"``: a run never silently falls back to other features.
     arch : str or None, default="vits14"
         DINOv2 architecture; None reads it from the checkpoint.
@@ -263,6 +265,8 @@ def make_encoder(encoder: str = "dinov2", *, weights=None, arch="vits14", input_
             raise InputError("weights: the DINOv2 encoder needs a checkpoint (a .pth file, a "
                              "Hugging Face folder, or 'hub' for the torch hub cache); for "
                              "the weight-free stand-in ask for encoder='handcrafted'")
+        if is_uri(weights):  # fetched once per node into its cache, then read locally
+            weights = local_copy(weights)
         return DINOv2Encoder.from_weights(None if str(weights) == "hub" else weights,
                                           arch=arch, input_size=input_size, device=device,
                                           half=half, interpolation=interpolation)

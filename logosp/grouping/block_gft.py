@@ -54,7 +54,7 @@ from logosp.grouping.gft import auto_n_patterns, describe_components, unit_centr
 from logosp.grouping.kmeans import kmeans
 from logosp.utils import derive_seed
 
-__all__ = ["balance_cells", "check_shard_weight", "cosine_predict", "fit_blocks"]
+__all__ = ["Checkpoint", "balance_cells", "check_shard_weight", "cosine_predict", "fit_blocks"]
 
 log = logging.getLogger(__name__)
 
@@ -168,6 +168,72 @@ _PLACE_RUN_ROWS = 131072
 _CALLER_LEVEL = 3
 
 
+#: Attributes of a block that its placement fixes: kept once, in the placement's checkpoint.
+_ROW_ATTRS = ("F", "orig", "weight")
+
+
+class Checkpoint:
+    """What a :func:`fit_blocks` call keeps after each completed stage of :data:`STAGES`,
+    to resume there after a lost worker instead of starting over.
+
+    Attributes
+    ----------
+    done : int
+        Index in :data:`STAGES` of the last stage completed (-1: none).
+    values : dict
+        The driver's results of the stages completed (row counts, cells, components, the
+        eigenvalues, pattern groups, ...).
+    rows : list or None
+        Per block, the executor's handle of its state after the placement (its rows:
+        ``ex.snapshot()``); None for an executor without snapshots (in-process blocks).
+    blocks : list or None
+        Per block, its state after the last stage completed, rows left out.
+    timings : dict of str to float
+        Seconds per stage over every attempt.
+    resumes : int
+        Times a fit resumed from this checkpoint.
+    """
+
+    #: The stages a fit resumes after, in order (``"knn"`` includes the recall check).
+    STAGES = ("placement", "knn", "affinity", "eigensolver", "kmeans_embedding")
+
+    def __init__(self):
+        self.done = -1
+        self.values: dict = {}
+        self.info: dict = {}
+        self.rows = self.blocks = None
+        self.timings: dict = {}
+        self.resumes = 0
+        self._pending = None
+
+    @property
+    def stage(self) -> str | None:
+        """The last stage completed, or None."""
+        return None if self.done < 0 else self.STAGES[self.done]
+
+    def level(self, stage: str) -> int:
+        return self.STAGES.index(stage)
+
+    def snap(self, ex) -> None:
+        """The blocks' state, taken at the end of a stage before its callback runs."""
+        snapshot = getattr(ex, "snapshot", None)
+        self._pending = None if snapshot is None else snapshot(
+            exclude=() if self.rows is None else _ROW_ATTRS)
+
+    def commit(self, run: _Run, stage: str, **values) -> None:
+        """``stage`` completed: the driver's ``values`` and the blocks' state taken by
+        :meth:`snap` become the point to resume from (the previous one is let go)."""
+        self.values.update(values)
+        self.info = dict(run.info)
+        if self._pending is not None:
+            if self.rows is None:
+                self.rows = self._pending
+            else:
+                self.blocks = self._pending
+        self._pending = None
+        self.done = self.level(stage)
+
+
 @dataclass
 class _Run:
     """What the stages of one :func:`fit_blocks` call share.
@@ -179,25 +245,44 @@ class _Run:
     callback : callable or None
         ``callback(stage, info)`` of :func:`fit_blocks`.
     timings : dict of str to float
-        Seconds per stage, summed over repeats.
+        Seconds per stage, summed over repeats (and over the attempts of a resumed fit).
     info : dict
         The result's entries the stages add (placement runs, block rows, kNN exchange
         counts, graph statistics, eigensolver and Lloyd counts, per-block statistics),
         in the order they are made.
+    ck : Checkpoint or None
+        Where the completed stages are kept.
     """
 
     ex: object
     callback: object = None
     timings: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
+    ck: Checkpoint | None = None
     _t: float = field(default_factory=time.perf_counter)
 
-    def stage(self, name: str, **extra) -> None:
-        """End stage ``name``: add its seconds to ``timings``, log them, call back."""
+    def resume(self, ck: Checkpoint) -> None:
+        """Share ``ck``'s timings; after a completed stage, start from its state."""
+        self.ck = ck
+        self.timings = ck.timings
+        if ck.done >= 0:
+            self.info = dict(ck.info)
+            ck.resumes += 1
+            log.info("DistributedGFT: resuming after stage %s", ck.stage)
+
+    def begin(self, name: str) -> None:
+        """Stage ``name`` starts (the executor names it in a lost worker's error)."""
+        self.ex.stage = name
+
+    def stage(self, name: str, snapshot: bool = False, **extra) -> None:
+        """End stage ``name``: add its seconds to ``timings``, log them, keep the blocks'
+        state (``snapshot``: a stage :meth:`Checkpoint.commit` follows), call back."""
         now = time.perf_counter()
         self.timings[name] = self.timings.get(name, 0.0) + now - self._t
         log.debug("DistributedGFT: %s %.2fs", name, now - self._t)
-        self._t = now
+        if snapshot and self.ck is not None:
+            self.ck.snap(self.ex)
+        self._t = time.perf_counter()
         if self.callback is not None:
             self.callback(name, extra)
 
@@ -208,7 +293,8 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
                nprobe: int = 8, exact_max: int = 50_000, n_init: int = 10, tol: float = 1e-6,
                max_iter: int | None = None, random_state: int = 0,
                kmeans_sample: int = 100_000, kmeans_max_iter: int = 100,
-               recall_sample: int = 2000, solver: str = "chebyshev", callback=None) -> dict:
+               recall_sample: int = 2000, solver: str = "chebyshev", callback=None,
+               checkpoint: Checkpoint | None = None) -> dict:
     """Fit the sparse GFT grouper on row blocks.
 
     Parameters
@@ -246,6 +332,11 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
     callback : callable, optional
         ``callback(stage, info)`` after each stage (``stage="eigensolver_iteration"`` after
         each outer eigensolver iteration).
+    checkpoint : Checkpoint, optional
+        Where the fit keeps its state after each completed stage of
+        :data:`Checkpoint.STAGES` (the blocks' part in the executor's object store, when it
+        has one: ``ex.snapshot()``). Given again after a lost worker, with the blocks
+        restored from it (``ex.restore``), the fit resumes after the last stage completed.
 
     Returns
     -------
@@ -259,37 +350,68 @@ def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: 
     run = _Run(ex, callback)
     if solver not in ("chebyshev", "subspace"):  # before any stage's work
         raise InputError(f"solver: expected 'chebyshev' or 'subspace', got {solver!r}")
+    ck = checkpoint if checkpoint is not None else Checkpoint()
+    run.resume(ck)
+    v = ck.values  # what the driver keeps between stages (restored with the blocks)
     d = int(n_features)
-    loaded, S, n_patterns = _load(run, sources, n_features, n_classes=n_classes,
-                                  n_neighbors=n_neighbors, n_groups=n_groups,
-                                  n_patterns=n_patterns)
-    method, reduce_dim, n_candidates = _knn_settings(
-        index, reduce_dim, n_candidates, S=S, d=d, n_neighbors=n_neighbors,
-        exact_max=exact_max)
-    centroids, cell_owner, sizes = _placement(run, loaded, S, d, method, reduce_dim,
-                                              random_state)
-    _knn(run, centroids, cell_owner, sizes, method=method, n_neighbors=n_neighbors,
-         n_candidates=n_candidates, nprobe=nprobe)
-    recall = _knn_recall(run, S, recall_sample, random_state) if recall_sample else None
-    n_comp, sums = _affinity(run, gamma, n_classes=n_classes, n_patterns=n_patterns)
-    n_solve, n_avail = _pair_counts(S, n_comp, n_patterns)
-    lam, einfo = _solve_pairs(run, n_solve, n_avail, solver=solver, tol=tol,
-                              max_iter=max_iter, random_state=random_state)
-    if n_comp > 1:
-        lam = _add_between_components(ex, lam, sums, n_comp, n_solve, n_patterns)
-    trivial_energy, fnorm2 = _trivial_stats(ex, sums, S)
-    _record_eigensolver(run, einfo)
-    P, e, captured = _pattern_features(run, fnorm2 - trivial_energy, n_groups=n_groups,
-                                       S=S, n_comp=n_comp)
-    groups = _group_patterns(run, P, e, n_groups=n_groups, n_init=n_init,
-                             random_state=random_state, pattern_weighting=pattern_weighting)
-    centers = _seed_centers(ex, S, n_classes=n_classes, n_init=n_init,
-                            random_state=random_state, kmeans_sample=kmeans_sample)
-    _lloyd(run, centers, S, kmeans_max_iter)
+    if ck.done < ck.level("placement"):
+        run.begin("load")
+        loaded, S, n_patterns = _load(run, sources, n_features, n_classes=n_classes,
+                                      n_neighbors=n_neighbors, n_groups=n_groups,
+                                      n_patterns=n_patterns)
+        method, reduce_dim, n_candidates = _knn_settings(
+            index, reduce_dim, n_candidates, S=S, d=d, n_neighbors=n_neighbors,
+            exact_max=exact_max)
+        run.begin("placement")
+        centroids, cell_owner, sizes = _placement(run, loaded, S, d, method, reduce_dim,
+                                                  random_state)
+        ck.commit(run, "placement", S=S, n_patterns=n_patterns, method=method,
+                  centroids=centroids, cell_owner=cell_owner, sizes=sizes,
+                  n_candidates=n_candidates)
+    S, n_patterns, method = v["S"], v["n_patterns"], v["method"]
+    if ck.done < ck.level("knn"):
+        run.begin("knn")
+        _knn(run, v["centroids"], v["cell_owner"], v["sizes"], method=method,
+             n_neighbors=n_neighbors, n_candidates=v["n_candidates"], nprobe=nprobe,
+             checkpoint=not recall_sample)
+        run.begin("knn_recall")
+        recall = _knn_recall(run, S, recall_sample, random_state) if recall_sample else None
+        ck.commit(run, "knn", recall=recall)
+    if ck.done < ck.level("affinity"):
+        run.begin("affinity")
+        n_comp, sums = _affinity(run, gamma, n_classes=n_classes, n_patterns=n_patterns)
+        ck.commit(run, "affinity", n_comp=n_comp, sums=sums)
+    n_comp, sums = v["n_comp"], v["sums"]
+    if ck.done < ck.level("eigensolver"):
+        run.begin("eigensolver")
+        n_solve, n_avail = _pair_counts(S, n_comp, n_patterns)
+        lam, einfo = _solve_pairs(run, n_solve, n_avail, solver=solver, tol=tol,
+                                  max_iter=max_iter, random_state=random_state)
+        if n_comp > 1:
+            lam = _add_between_components(ex, lam, sums, n_comp, n_solve, n_patterns)
+        trivial_energy, fnorm2 = _trivial_stats(ex, sums, S)
+        _record_eigensolver(run, einfo)
+        ck.commit(run, "eigensolver", lam=lam, total=fnorm2 - trivial_energy)
+    if ck.done < ck.level("kmeans_embedding"):
+        run.begin("patterns")
+        P, e, captured = _pattern_features(run, v["total"], n_groups=n_groups, S=S,
+                                           n_comp=n_comp)
+        run.begin("kmeans_patterns")
+        groups = _group_patterns(run, P, e, n_groups=n_groups, n_init=n_init,
+                                 random_state=random_state,
+                                 pattern_weighting=pattern_weighting)
+        run.begin("kmeans_embedding")
+        centers = _seed_centers(ex, S, n_classes=n_classes, n_init=n_init,
+                                random_state=random_state, kmeans_sample=kmeans_sample)
+        _lloyd(run, centers, S, kmeans_max_iter)
+        ck.commit(run, "kmeans_embedding", groups=groups, n_found=int(e.size),
+                  captured=captured)
+    run.begin("label")
     labels, graph_labels, centers_f = _label(run, n_classes, S)
     return _result(run, labels=labels, graph_labels=graph_labels, centers=centers_f,
-                   eigenvalues=lam, groups=groups, n_patterns=int(e.size), captured=captured,
-                   n_comp=n_comp, recall=recall, method=method, S=S)
+                   eigenvalues=v["lam"], groups=v["groups"], n_patterns=v["n_found"],
+                   captured=v["captured"], n_comp=n_comp, recall=v["recall"],
+                   method=method, S=S)
 
 
 def _load(run: _Run, sources: list, n_features: int, *, n_classes: int, n_neighbors: int,
@@ -376,7 +498,7 @@ def _placement(run: _Run, loaded: list, S: int, d: int, method: str, reduce_dim,
     offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
     ex.call("set_offsets", offsets)
     run.info["block_rows"] = [int(s) for s in sizes]
-    run.stage("placement", block_rows=run.info["block_rows"])
+    run.stage("placement", snapshot=True, block_rows=run.info["block_rows"])
     return centroids, cell_owner, sizes
 
 
@@ -418,9 +540,10 @@ def _train_cells(ex, S: int, method: str, random_state: int) -> np.ndarray:
 
 
 def _knn(run: _Run, centroids, cell_owner: np.ndarray, sizes: list, *, method: str,
-         n_neighbors: int, n_candidates: int, nprobe: int) -> None:
+         n_neighbors: int, n_candidates: int, nprobe: int, checkpoint: bool) -> None:
     """Stage 3: each block's index, then every row's search (in its own block and in those
-    owning the cells it probes), in runs of rows."""
+    owning the cells it probes), in runs of rows; ``checkpoint``: the blocks' state kept
+    at its end (no recall check follows, which needs the indexes)."""
     ex = run.ex
     ex.call("knn_build", centroids, method, n_neighbors, n_candidates, nprobe, cell_owner)
     # queries in runs of at most _KNN_RUN_ROWS rows per block: the full-dimension query rows
@@ -434,7 +557,7 @@ def _knn(run: _Run, centroids, cell_owner: np.ndarray, sizes: list, *, method: s
     run.info["knn_remote_queries"] = int(asked)
     run.info["knn_rows_asked_elsewhere"] = int(remote_rows)
     run.info["knn_runs"] = int(n_runs)
-    run.stage("knn")
+    run.stage("knn", snapshot=checkpoint)
 
 
 def _knn_recall(run: _Run, S: int, recall_sample: int, random_state: int) -> float:
@@ -447,7 +570,7 @@ def _knn_recall(run: _Run, S: int, recall_sample: int, random_state: int) -> flo
     hits = ex.route("knn_reply", (), "knn_merge", ())
     total = sum(h[1] for h in hits)
     recall = float(sum(h[0] for h in hits) / total) if total else 1.0
-    run.stage("knn_recall", recall=recall)
+    run.stage("knn_recall", snapshot=True, recall=recall)
     return recall
 
 
@@ -485,7 +608,7 @@ def _affinity(run: _Run, gamma: float, *, n_classes: int,
             warnings.warn(message, ConvergenceWarning, stacklevel=_CALLER_LEVEL + 1)
         else:
             log.info("DistributedGFT: %s", message)
-    run.stage("affinity", cut_edge_share=run.info["cut_edge_share"])
+    run.stage("affinity", snapshot=True, cut_edge_share=run.info["cut_edge_share"])
     return n_comp, sums
 
 
@@ -583,7 +706,7 @@ def _record_eigensolver(run: _Run, einfo: dict) -> None:
                                for k, v in einfo.items() if k != "residuals"}
     run.info["eigensolver"]["max_residual"] = (float(np.max(einfo["residuals"]))
                                                if len(einfo["residuals"]) else 0.0)
-    run.stage("eigensolver", **run.info["eigensolver"])
+    run.stage("eigensolver", snapshot=True, **run.info["eigensolver"])
 
 
 def _pattern_features(run: _Run, total: float, *, n_groups: int, S: int,
@@ -641,7 +764,10 @@ def _seed_centers(ex, S: int, *, n_classes: int, n_init: int, random_state: int,
     ids = np.concatenate([s[0] for s in samp])
     order = np.argsort(ids, kind="stable")
     Vs = np.concatenate([s[1] for s in samp])[order]
-    ws = None if samp[0][2] is None else np.concatenate([s[2] for s in samp])[order]
+    # a block that received no rows never saw the weights (None): it adds no rows either
+    ws = None
+    if any(s[2] is not None for s in samp):
+        ws = np.concatenate([s[2] if s[2] is not None else np.zeros(0) for s in samp])[order]
     del samp
     if Vs.shape[0] < n_classes:
         raise InputError(
@@ -673,7 +799,7 @@ def _lloyd(run: _Run, centers: np.ndarray, S: int, kmeans_max_iter: int) -> None
     ex.call("relabel", mapping)
     run.info["lloyd_iterations"] = lloyd
     run.info["lloyd_changed_last"] = int(changed)
-    run.stage("kmeans_embedding", lloyd_iterations=lloyd)
+    run.stage("kmeans_embedding", snapshot=True, lloyd_iterations=lloyd)
 
 
 def _label(run: _Run, n_classes: int, S: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

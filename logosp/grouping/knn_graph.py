@@ -471,7 +471,6 @@ def build_knn_index(X, n_neighbors: int = 10, *, index: str = "auto", reduce_dim
             Z[s:s + 65536] = (X[s:s + 65536] - mean) @ comps
     else:
         Z = X
-    zd = Z.shape[1]
     if block_size is None:
         if method == "exact":
             # tiles of 2,048 x 2,048 distances (16 MiB; 1,024 and 2,048 alike, larger slower:

@@ -122,6 +122,24 @@ def _torch_csr(M: sp.csr_matrix):
             size=M.shape)
 
 
+#: Attributes a checkpoint leaves out (:meth:`RowBlock.state`).
+_TRANSIENT = frozenset({"_quant", "_ivf", "_Mloc", "_Mhalo"})
+
+
+def _writable(x):
+    """``x`` with every read-only array in it (through dicts, lists, tuples and scipy
+    sparse matrices) replaced by a writable copy."""
+    if isinstance(x, np.ndarray):
+        return x if x.flags.writeable else x.copy()
+    if sp.issparse(x):
+        return x.copy()
+    if isinstance(x, dict):
+        return {k: _writable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return type(x)(_writable(v) for v in x)
+    return x
+
+
 #: Widest block whose products go through scipy rather than torch (block_eigen's vectors).
 _SCIPY_MAX_COLS = 2
 
@@ -193,6 +211,27 @@ class RowBlock:
     def ping(self) -> int:
         return os.getpid()
 
+    # -------------------------------------------------------------------------- checkpoints
+    def state(self, exclude: tuple = ()) -> dict:
+        """This block's attributes as a checkpoint (without those named in ``exclude``),
+        for :meth:`from_state`: taken between stages, when no exchange is half done.
+
+        The faiss indexes and torch copies of the graph are left out (``None``): they are
+        not picklable, and no stage after a checkpoint needs them (the indexes serve the
+        kNN search and recall check only; torch's CSR copies are remade on first use).
+        """
+        return {k: (None if k in _TRANSIENT else v) for k, v in self.__dict__.items()
+                if k not in exclude}
+
+    @classmethod
+    def from_state(cls, *states: dict) -> RowBlock:
+        """A block from :meth:`state` dicts (later ones update earlier ones); arrays are
+        copied when read-only (as read from an object store: later stages write in place)."""
+        block = cls.__new__(cls)
+        for st in states:
+            block.__dict__.update({k: _writable(v) for k, v in st.items()})
+        return block
+
     # ----------------------------------------------------------------------------- loading
     def describe(self, sources: list) -> list:
         """Shape and dtype of each shard (a path's header only), checked as
@@ -251,7 +290,9 @@ class RowBlock:
 
     def pca_stats(self) -> tuple[int, np.ndarray, np.ndarray]:
         """(rows, column sums (d,), X^T X (d, d)), float64, for a PCA of all blocks' rows."""
-        d = self._parts[0]["F"].shape[1] if self._parts else 0
+        # the width every block was told in load: a block that loaded no shard (more
+        # workers than shards) adds zeros of the right shape
+        d = self._d
         s, c, n = np.zeros(d), np.zeros((d, d)), 0
         for p in self._parts:
             for a, b in _chunks(p["F"].shape[0]):

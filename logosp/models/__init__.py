@@ -1,6 +1,8 @@
-"""Sparse 3D convolution in pure torch, voxelisation, the authors' Res16FPN18 network, its
-factory, per-point inference and checkpoint files."""
+"""Sparse 3D convolution (pure torch, or spconv's kernels: :mod:`logosp.models.backend`),
+voxelisation, the authors' Res16FPN18 network, its factory, per-point inference and
+checkpoint files."""
 
+from logosp.models.backend import BACKENDS, resolve_backend, set_backend
 from logosp.models.checkpoint import config_hash, latest_checkpoint, load_checkpoint, save_checkpoint
 from logosp.models.conv import SparseBatchNorm, SparseConv3d, SparseLinear, SparseReLU
 from logosp.models.network import INPUT_MODES, make_network, network_inputs, point_features
@@ -9,6 +11,7 @@ from logosp.models.sparse import SparseTensor
 from logosp.models.voxelize import Voxelization, voxelize, voxelize_scenes
 
 __all__ = [
+    "BACKENDS",
     "INPUT_MODES",
     "config_hash",
     "latest_checkpoint",
@@ -16,7 +19,9 @@ __all__ = [
     "make_network",
     "network_inputs",
     "point_features",
+    "resolve_backend",
     "save_checkpoint",
+    "set_backend",
     "Res16FPN18",
     "SparseBatchNorm",
     "SparseConv3d",

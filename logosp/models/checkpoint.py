@@ -20,6 +20,7 @@ import torch
 
 from logosp.exceptions import ConfigError, CorruptFileError
 from logosp.utils.atomic import atomic_write_bytes
+from logosp.utils.fs import as_path, is_uri
 
 __all__ = ["config_hash", "save_checkpoint", "load_checkpoint", "latest_checkpoint"]
 
@@ -38,20 +39,20 @@ def save_checkpoint(run_dir, state: dict) -> Path:
     """
     buf = io.BytesIO()
     torch.save(state, buf)
-    path = Path(run_dir) / _NAME
+    path = as_path(run_dir) / _NAME
     atomic_write_bytes(path, buf.getvalue())
     return path
 
 
 def latest_checkpoint(run_dir) -> Optional[Path]:
     """``run_dir/checkpoint.pt`` when it exists."""
-    path = Path(run_dir) / _NAME
+    path = as_path(run_dir) / _NAME
     return path if path.is_file() else None
 
 
 def load_checkpoint(path, *, expected_hash: Optional[str] = None) -> dict:
     """Read a checkpoint; with ``expected_hash``, refuse one written by another config."""
-    path = Path(path)
+    path = as_path(path)
     if not path.is_file():
         raise CorruptFileError(f"{path}: checkpoint not found")
     # weights_only: tensors, plain containers and the numpy arrays/scalars a checkpoint holds
@@ -68,7 +69,8 @@ def load_checkpoint(path, *, expected_hash: Optional[str] = None) -> dict:
                                           "u4", "u8", "?")}]
     try:
         with torch.serialization.safe_globals(safe):
-            state = torch.load(path, map_location="cpu", weights_only=True)
+            state = torch.load(io.BytesIO(path.read_bytes()) if is_uri(path) else path,
+                               map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         glob = re.search(r"GLOBAL ([\w.]+)", str(exc))
         if glob or "weights_only" in str(exc):

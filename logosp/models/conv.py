@@ -7,11 +7,12 @@ per (input stride, output stride, kernel size, dilation) and caches.
 Two algorithms compute the same result:
 
 ``"pairs"`` (default)
-    For each kernel tap, ``out[o] += x[i] @ W[k]`` over the existing pairs only
-    (``index_select``, one GEMM, ``index_add_``). Within a tap every index occurs once, so the
-    scatter never collides: deterministic on CPU and CUDA. The centre tap of a submanifold
-    kernel is a plain GEMM. Measured fastest for every layer of Res16FPN18 on a real ScanNet
-    scan (kernel maps there are 23-57 % full); see ``benchmarks/sparseconv.py``.
+    For each kernel tap, ``out[o] += x[i] @ W[k]`` over the existing pairs only: one
+    ``index_select`` of all taps' pairs, one GEMM per tap into one buffer, one ``index_add_``
+    (CPU adds serially, in tap order; on CUDA each tap is scattered on its own, whose indices
+    never collide: deterministic on both). The centre tap of a submanifold kernel is a plain
+    GEMM. Measured fastest for every layer of Res16FPN18 on a real ScanNet scan (kernel maps
+    there are 23-57 % full); see ``benchmarks/sparseconv.py`` and ``benchmarks/train_step.py``.
 ``"gather"``
     ``out = gather(x, out_in).reshape(n_out, K*C_in) @ W.reshape(K*C_in, C_out)``: one
     im2col-style gather over a dense (n_out, K) neighbour table (absent neighbours read a zero
@@ -28,11 +29,14 @@ import torch
 from torch import nn
 
 from logosp.exceptions import InputError
+from logosp.models.backend import spconv_conv
 from logosp.models.sparse import SparseTensor, _KernelMap
 
 __all__ = ["SparseBatchNorm", "SparseConv3d", "SparseLinear", "SparseReLU"]
 
 _ALGORITHMS = ("pairs", "gather")
+#: What runs a convolution (:mod:`logosp.models.backend`); ``auto`` is resolved before.
+_BACKENDS = ("torch", "spconv")
 
 
 class _GatherConv(torch.autograd.Function):
@@ -65,33 +69,70 @@ class _GatherConv(torch.autograd.Function):
         return grad_x, grad_w, None, None
 
 
+# Gathered rows (times the wider channel count) one batch of taps may hold: 32 MiB of
+# float32, so the stem of a large batch (about a million pairs) gathers in a few pieces.
+_BATCH_ELEMENTS = 1 << 23
+
+
+def _tap_groups(taps: list, width: int) -> list:
+    """Consecutive runs of ``(k, start, stop)`` taps of at most ``_BATCH_ELEMENTS / width``
+    rows (a tap larger than that is a run of its own)."""
+    groups, cur, rows = [], [], 0
+    for t in taps:
+        n = t[2] - t[1]
+        if cur and (rows + n) * width > _BATCH_ELEMENTS:
+            groups.append(cur)
+            cur, rows = [], 0
+        cur.append(t)
+        rows += n
+    if cur:
+        groups.append(cur)
+    return groups
+
+
+def _scatter(target: torch.Tensor, index: torch.Tensor, rows: torch.Tensor, group: list) -> None:
+    """``target[index[j]] += rows[j]`` in row order. On CPU one ``index_add_`` adds serially,
+    in the per-tap order; on CUDA colliding rows would add atomically in any order, so there
+    each tap (whose indices are distinct) is added on its own: deterministic on both."""
+    if not target.is_cuda:
+        target.index_add_(0, index, rows)
+        return
+    a = group[0][1]
+    for _, s, e in group:
+        target.index_add_(0, index[s - a:e - a], rows[s - a:e - a])
+
+
 class _PairsConv(torch.autograd.Function):
     """For each tap k: out[o_k] += x[i_k] @ W[k], over the existing pairs only.
 
-    Within one tap every output and every input index appears at most once, so each
-    ``index_add_`` writes distinct rows: deterministic on CPU and CUDA alike. A tap whose pairs
-    are the identity (the centre of a submanifold kernel) is a plain matrix product.
+    The pairs of all taps but the identity one are gathered with one ``index_select``
+    (in runs of at most ``_BATCH_ELEMENTS``), multiplied tap by tap into one buffer and
+    scattered with one ``index_add_`` (see :func:`_scatter`); a tap whose pairs are the
+    identity (the centre of a submanifold kernel) is a plain matrix product. Per tap the
+    values are those of a gather, a GEMM and a scatter of that tap alone, added in tap order.
     """
 
     @staticmethod
-    def forward(ctx, x, weight, pair_in, pair_out, splits, identity, n_out):
+    def forward(ctx, x, weight, pair_in, pair_out, taps, identity, n_out):
+        _, c_in, c_out = weight.shape
         # Start from the identity tap's product when there is one: saves a zero fill and a pass.
-        out = x @ weight[identity] if identity >= 0 else x.new_zeros(n_out, weight.shape[2])
-        ins = torch.split(pair_in, splits)
-        outs = torch.split(pair_out, splits)
-        for k, (i, o) in enumerate(zip(ins, outs)):
-            if k == identity:
-                continue
-            if i.numel():
-                out.index_add_(0, o, x.index_select(0, i) @ weight[k])
+        out = x @ weight[identity] if identity >= 0 else x.new_zeros(n_out, c_out)
+        for group in _tap_groups(taps, max(c_in, c_out)):
+            a, b = group[0][1], group[-1][2]
+            cols = x.index_select(0, pair_in[a:b])
+            prod = cols.new_empty(b - a, c_out)
+            for k, s, e in group:
+                torch.mm(cols[s - a:e - a], weight[k], out=prod[s - a:e - a])
+            _scatter(out, pair_out[a:b], prod, group)
         ctx.save_for_backward(x, weight, pair_in, pair_out)
-        ctx.splits = splits
+        ctx.taps = taps
         ctx.identity = identity
         return out
 
     @staticmethod
     def backward(ctx, grad_out):
         x, weight, pair_in, pair_out = ctx.saved_tensors
+        _, c_in, c_out = weight.shape
         grad_out = grad_out.contiguous()
         need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         identity = ctx.identity
@@ -102,17 +143,20 @@ class _PairsConv(torch.autograd.Function):
             grad_w = torch.zeros_like(weight)
             if identity >= 0:
                 grad_w[identity] = x.t() @ grad_out
-        ins = torch.split(pair_in, ctx.splits)
-        outs = torch.split(pair_out, ctx.splits)
-        for k, (i, o) in enumerate(zip(ins, outs)):
-            if k == identity:
-                continue
-            if i.numel():
-                g = grad_out.index_select(0, o)
-                if need_w:
-                    grad_w[k] = x.index_select(0, i).t() @ g
-                if need_x:
-                    grad_x.index_add_(0, i, g @ weight[k].t())
+        for group in _tap_groups(ctx.taps, max(c_in, c_out)):
+            a, b = group[0][1], group[-1][2]
+            g = grad_out.index_select(0, pair_out[a:b])
+            if need_w:
+                # Gathered again rather than saved from the forward: a gather is cheap,
+                # memory is not.
+                cols = x.index_select(0, pair_in[a:b])
+                for k, s, e in group:
+                    torch.mm(cols[s - a:e - a].t(), g[s - a:e - a], out=grad_w[k])
+            if need_x:
+                prod = g.new_empty(b - a, c_in)
+                for k, s, e in group:
+                    torch.mm(g[s - a:e - a], weight[k].t(), out=prod[s - a:e - a])
+                _scatter(grad_x, pair_in[a:b], prod, group)
         return grad_x, grad_w, None, None, None, None, None
 
 
@@ -122,9 +166,10 @@ def sparse_conv(x: torch.Tensor, weight: torch.Tensor, km: _KernelMap, *, transp
         if transposed:
             return _GatherConv.apply(x, weight, km.in_out, km.out_in)
         return _GatherConv.apply(x, weight, km.out_in, km.in_out)
+    pair_in, pair_out, taps = km.batched
     if transposed:
-        return _PairsConv.apply(x, weight, km.pair_out, km.pair_in, km.pair_splits, km.identity_tap, km.n_in)
-    return _PairsConv.apply(x, weight, km.pair_in, km.pair_out, km.pair_splits, km.identity_tap, km.n_out)
+        return _PairsConv.apply(x, weight, pair_out, pair_in, taps, km.identity_tap, km.n_in)
+    return _PairsConv.apply(x, weight, pair_in, pair_out, taps, km.identity_tap, km.n_out)
 
 
 class SparseConv3d(nn.Module):
@@ -156,6 +201,10 @@ class SparseConv3d(nn.Module):
         Transposed (upsampling) convolution; needs ``stride > 1``.
     algorithm : {"pairs", "gather"}, default="pairs"
         How the kernel map is applied (see the module notes); both give the same values.
+    backend : {"torch", "spconv"}, default="torch"
+        Who applies it: these torch algorithms, or spconv's kernels on the same kernel map
+        and weight (:mod:`logosp.models.backend`; 1x1x1 kernels stay a torch GEMM). An
+        attribute, so :func:`~logosp.models.backend.set_backend` can switch a built network.
 
     Attributes
     ----------
@@ -185,6 +234,7 @@ class SparseConv3d(nn.Module):
         bias: bool = False,
         transposed: bool = False,
         algorithm: str = "pairs",
+        backend: str = "torch",
     ):
         super().__init__()
         for name, v in (("in_channels", in_channels), ("out_channels", out_channels), ("kernel_size", kernel_size),
@@ -197,6 +247,8 @@ class SparseConv3d(nn.Module):
             raise InputError("transposed: a transposed SparseConv3d needs stride > 1 (stride=1 is submanifold)")
         if algorithm not in _ALGORITHMS:
             raise InputError(f"algorithm: expected one of {_ALGORITHMS} for SparseConv3d, got {algorithm!r}")
+        if backend not in _BACKENDS:
+            raise InputError(f"backend: expected one of {_BACKENDS} for SparseConv3d, got {backend!r}")
         self.in_channels = in_channels
         self.out_channels = out_channels
         self.kernel_size = kernel_size
@@ -204,6 +256,7 @@ class SparseConv3d(nn.Module):
         self.dilation = dilation
         self.transposed = transposed
         self.algorithm = algorithm
+        self.backend = backend
         K = kernel_size**3
         self.weight = nn.Parameter(torch.empty(K, in_channels, out_channels))
         self.bias = nn.Parameter(torch.empty(out_channels)) if bias else None
@@ -235,7 +288,10 @@ class SparseConv3d(nn.Module):
         else:
             out_stride = x.stride * self.stride
             km = m.kernel_map(x.stride, out_stride, self.kernel_size, self.dilation)
-        feats = sparse_conv(x.feats, self.weight, km, transposed=self.transposed, algorithm=self.algorithm)
+        if self.backend == "spconv" and self.kernel_size > 1:
+            feats = spconv_conv(x.feats, self.weight, km, kernel_size=self.kernel_size, transposed=self.transposed)
+        else:
+            feats = sparse_conv(x.feats, self.weight, km, transposed=self.transposed, algorithm=self.algorithm)
         if self.bias is not None:
             feats = feats + self.bias
         return SparseTensor(feats, stride=out_stride, manager=m)

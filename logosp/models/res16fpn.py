@@ -167,8 +167,10 @@ class Res16FPN18(nn.Module):
         S, S_coo = x.manager.upsampling_matrix(tuple(lv.stride for lv in levels))
         return _Upsample.apply(G, S, S_coo)
 
-    def forward(self, x: SparseTensor, cosine_to: torch.Tensor | None = None, scale: float = 1.0) -> torch.Tensor:
-        """Per-voxel output features, or their scaled cosines to a few unit vectors.
+    def forward(self, x: SparseTensor, cosine_to: torch.Tensor | None = None, scale: float = 1.0,
+                dot_with: torch.Tensor | None = None) -> torch.Tensor:
+        """Per-voxel output features, their scaled cosines to a few unit vectors, or their
+        normalised dot products with per-voxel targets.
 
         Parameters
         ----------
@@ -184,22 +186,34 @@ class Res16FPN18(nn.Module):
             ``forward`` keeps data-parallel wrappers (DDP) in the loop.
         scale : float, default=1.0
             Logit scale (with ``cosine_to``).
+        dot_with : Tensor of shape (n_voxels, out_channels), optional
+            Per-voxel targets ``t_v``: the output is ``(f_v . t_v) / |f_v|`` per voxel, by the
+            same factorisation (``f . t = u . Q^T t + b_perp . t``): the distillation loss
+            without the 384-d features, their products and norms, or their gradients.
 
         Returns
         -------
-        Tensor of shape (n_voxels, out_channels), or (n_voxels, n_classes) with ``cosine_to``;
-        one row per input voxel, in ``x.coords`` order
+        Tensor of shape (n_voxels, out_channels), (n_voxels, n_classes) with ``cosine_to`` or
+        (n_voxels,) with ``dot_with``; one row per input voxel, in ``x.coords`` order
         """
+        if cosine_to is not None and dot_with is not None:
+            raise InputError("cosine_to, dot_with: give one of them, not both")
         h = self.forward_hidden(x)
-        if cosine_to is None:
+        if cosine_to is None and dot_with is None:
             return self.head(h)
-        if cosine_to.ndim != 2 or cosine_to.shape[1] != self.out_channels:
+        if cosine_to is not None and (cosine_to.ndim != 2 or cosine_to.shape[1] != self.out_channels):
             raise InputError(f"cosine_to: expected shape (n_classes, {self.out_channels}), got {tuple(cosine_to.shape)}")
-        c = torch.nn.functional.normalize(cosine_to, dim=1)
+        if dot_with is not None and tuple(dot_with.shape) != (h.shape[0], self.out_channels):
+            raise InputError(f"dot_with: expected shape ({h.shape[0]}, {self.out_channels}) (voxels x output width), "
+                             f"got {tuple(dot_with.shape)}")
         W, b = self.head.weight, self.head.bias
         Q, R = torch.linalg.qr(W)  # W: (out, hidden) = Q (out, hidden) R (hidden, hidden)
         qb = Q.t() @ b
         b_perp = b - Q @ qb
         u = torch.addmm(qb, h, R.t())
         norm = torch.sqrt((u * u).sum(1, keepdim=True) + b_perp.dot(b_perp)).clamp_min(1e-12)
+        if dot_with is not None:
+            dot = (u * (dot_with @ Q)).sum(1) + dot_with @ b_perp
+            return dot / norm[:, 0]
+        c = torch.nn.functional.normalize(cosine_to, dim=1)
         return (scale * torch.addmm(c @ b_perp, u, (c @ Q).t())) / norm

@@ -156,6 +156,19 @@ class _Lookup:
         """Row index of each (n, 4) coordinate at this stride, -1 where absent or off-grid."""
         return self.find_offsets(coords, torch.zeros((1, 3), dtype=torch.int64, device=coords.device))[:, 0]
 
+    def fast_flat(self, base: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor | None:
+        """Flat grid index of each base row when every ``base + offsets[k]`` falls inside the
+        padded dense grid (then row ``table[flat + dflat[k]]`` needs no bounds check), else
+        None (sorted keys, or a large reach / off-grid base)."""
+        if not self.dense:
+            return None
+        reach = int(offsets.abs().max()) // self.stride if offsets.numel() else 0
+        g = base[:, 1:] // self.stride - self.lo
+        dims = torch.tensor(self.dims, dtype=torch.int64, device=base.device)
+        if reach > _PAD or not bool(((g >= reach) & (g < dims - reach)).all()):
+            return None
+        return base[:, 0] * self.mult[0] + (g * self.mult[1:]).sum(1)
+
     def find_offsets(self, base: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
         """Row index of ``base[i] + offsets[k]`` for all pairs, shape (n_base, n_offsets).
 
@@ -192,31 +205,111 @@ class _KernelMap:
     neighbour tables of the ``"gather"`` algorithm are built on first use: ``out_in[o, k]`` is
     the input row feeding output ``o`` through tap ``k`` (or ``n_in``, a zero row, when
     absent) and ``in_out[i, k]`` the output row that input ``i`` feeds (or ``n_out``).
+    ``identity_tap`` is the tap that maps every row to itself (the centre of a submanifold
+    kernel: a plain GEMM, no gather or scatter), or -1.
     """
 
-    def __init__(self, table: torch.Tensor, n_in: int, n_out: int):
+    def __init__(self, pair_in: torch.Tensor, pair_out: torch.Tensor, pair_splits: list, n_in: int, n_out: int,
+                 identity_tap: int = -1):
         self.n_in = n_in
         self.n_out = n_out
-        self._table = table
+        self.pair_in = pair_in
+        self.pair_out = pair_out
+        self.pair_splits = pair_splits
+        self.n_pairs = int(pair_in.numel())
+        self.identity_tap = identity_tap
+        self._out_in = self._in_out = None
+        self._batched = None
+        #: Tables other backends derive from this map (e.g. spconv's indice pairs), by name.
+        self.derived: dict = {}
+
+    @classmethod
+    def from_table(cls, table: torch.Tensor, n_in: int, n_out: int) -> _KernelMap:
+        """From a (n_out, K) table of input rows (-1 where absent)."""
         K = table.shape[1]
-        valid = table >= 0
         # Non-zeros of the transposed mask come tap-major with outputs ascending: the pair
         # lists need no sort.
-        k_idx, o_idx = valid.t().nonzero(as_tuple=True)
-        self.pair_out = o_idx
-        self.pair_in = table[o_idx, k_idx]
-        self.n_pairs = int(o_idx.numel())
-        self.pair_splits = torch.bincount(k_idx, minlength=K).tolist()
-        self._out_in = self._in_out = None
-        # A tap that maps every row to itself (the centre of a submanifold kernel) needs no
-        # gather or scatter.
-        self.identity_tap = -1
+        k_idx, o_idx = (table >= 0).t().nonzero(as_tuple=True)
+        splits = torch.bincount(k_idx, minlength=K).tolist()
+        identity = -1
         if n_in == n_out:
             ar = torch.arange(n_in, device=table.device)
             for k in range(K):
-                if self.pair_splits[k] == n_in and bool((table[:, k] == ar).all()):
-                    self.identity_tap = k
+                if splits[k] == n_in and bool((table[:, k] == ar).all()):
+                    identity = k
                     break
+        return cls(table[o_idx, k_idx], o_idx, splits, n_in, n_out, identity)
+
+    @classmethod
+    def from_taps(cls, lookup: _Lookup, flat: torch.Tensor, offsets: torch.Tensor, n_in: int, n_out: int,
+                  identity_tap: int) -> _KernelMap:
+        """Tap by tap on a dense lookup (``flat`` from :meth:`_Lookup.fast_flat`): one
+        gather of n_out int32 rows a tap instead of an (n_out, K) int64 table, the same
+        pairs in the same order. ``identity_tap`` is known from the strides (the zero offset
+        between equal strides) and is not looked up.
+
+        A submanifold map (identity tap at the centre of an odd kernel) looks up half the
+        taps: tap ``K-1-k`` is offset ``-d`` of tap ``k``, whose pairs are tap ``k``'s swapped;
+        and they are already sorted by output, since rows are sorted by key and
+        ``key(c + d) = key(c) + const`` is increasing in ``c``.
+        """
+        dflat = ((offsets // lookup.stride) * lookup.mult[1:]).sum(1).tolist()
+        K = len(dflat)
+        mirrored = identity_tap == K // 2 and K % 2 == 1 and n_in == n_out
+        ins, outs, splits = [], [], []
+        for k, d in enumerate(dflat):
+            if mirrored and k > identity_tap:
+                ins.append(outs[K - 1 - k])
+                outs.append(ins[K - 1 - k])
+                splits.append(splits[K - 1 - k])
+                continue
+            if k == identity_tap:
+                rows = torch.arange(n_out, device=flat.device)
+                ins.append(rows)
+                outs.append(rows)
+                splits.append(n_out)
+                continue
+            idx = lookup.table[flat + d]
+            o = torch.nonzero(idx >= 0).squeeze(1)
+            ins.append(idx[o].long())
+            outs.append(o)
+            splits.append(int(o.numel()))
+        return cls(torch.cat(ins), torch.cat(outs), splits, n_in, n_out, identity_tap)
+
+    @property
+    def _table(self) -> torch.Tensor:
+        """The (n_out, K) table of input rows, -1 where absent (rebuilt from the pairs)."""
+        K = len(self.pair_splits)
+        dev = self.pair_in.device
+        tap = torch.repeat_interleave(torch.arange(K, device=dev), torch.tensor(self.pair_splits, device=dev))
+        table = torch.full((self.n_out, K), -1, dtype=torch.int64, device=dev)
+        table[self.pair_out, tap] = self.pair_in
+        return table
+
+    @property
+    def batched(self) -> tuple[torch.Tensor, torch.Tensor, list[tuple[int, int, int]]]:
+        """The pairs of every tap but the identity one, for one gather and one scatter.
+
+        Returns ``(pair_in, pair_out, taps)``: the pair lists without the identity tap's
+        segment and, per non-empty tap, ``(k, start, stop)`` rows of them. Tap-major order is
+        kept, so one ``index_add_`` over all of them adds into each row in the order the
+        per-tap loop did.
+        """
+        if self._batched is None:
+            bounds = [0]
+            for c in self.pair_splits:
+                bounds.append(bounds[-1] + c)
+            pi, po = self.pair_in, self.pair_out
+            if self.identity_tap >= 0:
+                a, b = bounds[self.identity_tap], bounds[self.identity_tap + 1]
+                pi, po = torch.cat([pi[:a], pi[b:]]), torch.cat([po[:a], po[b:]])
+            taps, start = [], 0
+            for k, c in enumerate(self.pair_splits):
+                if k != self.identity_tap and c:
+                    taps.append((k, start, start + c))
+                    start += c
+            self._batched = (pi, po, taps)
+        return self._batched
 
     @property
     def out_in(self) -> torch.Tensor:
@@ -228,12 +321,10 @@ class _KernelMap:
     @property
     def in_out(self) -> torch.Tensor:
         if self._in_out is None:
-            K = self._table.shape[1]
-            in_out = torch.full((self.n_in, K), self.n_out, dtype=torch.int64, device=self._table.device)
-            k_idx = torch.repeat_interleave(
-                torch.arange(K, device=self._table.device),
-                torch.tensor(self.pair_splits, device=self._table.device),
-            )
+            K = len(self.pair_splits)
+            dev = self.pair_in.device
+            in_out = torch.full((self.n_in, K), self.n_out, dtype=torch.int64, device=dev)
+            k_idx = torch.repeat_interleave(torch.arange(K, device=dev), torch.tensor(self.pair_splits, device=dev))
             in_out[self.pair_in, k_idx] = self.pair_out
             self._in_out = in_out
         return self._in_out
@@ -277,8 +368,16 @@ class CoordinateManager:
         if km is None:
             out_coords = self.coords(out_stride)
             offsets = kernel_offsets(kernel_size, dilation).to(self.device) * in_stride
-            table = self.lookup(in_stride).find_offsets(out_coords, offsets)
-            km = _KernelMap(table, self.coords(in_stride).shape[0], out_coords.shape[0])
+            lookup = self.lookup(in_stride)
+            n_in, n_out = self.coords(in_stride).shape[0], out_coords.shape[0]
+            flat = lookup.fast_flat(out_coords, offsets)
+            if flat is None:
+                km = _KernelMap.from_table(lookup.find_offsets(out_coords, offsets), n_in, n_out)
+            else:
+                # Between equal strides the zero offset maps every site to itself.
+                zero = (offsets == 0).all(1).nonzero().flatten().tolist()
+                identity = zero[0] if in_stride == out_stride and zero else -1
+                km = _KernelMap.from_taps(lookup, flat, offsets, n_in, n_out, identity)
             self._kernel_maps[key] = km
         return km
 
@@ -304,7 +403,7 @@ class CoordinateManager:
             corners = torch.tensor(list(itertools.product((0, 1), repeat=3)), dtype=torch.int64, device=self.device)
             idx = self.lookup(s).find_offsets(base, corners * s)  # (n, 8)
             w = torch.where(corners[None].bool(), frac[:, None, :], 1.0 - frac[:, None, :]).prod(2)
-            w = torch.where(idx >= 0, w, torch.zeros_like(w))
+            w = w * (idx >= 0)  # w >= 0: the same zeros as a where(), one pass fewer
             w = w / w.sum(1, keepdim=True)
             self._interp[key] = (idx, w)
         return self._interp[key]
@@ -319,22 +418,24 @@ class CoordinateManager:
         """
         key = ("upsample", tuple(strides))
         if key not in self._interp:
-            idx_parts, w_parts = [], []
+            idx_parts, keep_parts, w_parts = [], [], []
             col0 = 0
             for st in strides:
                 idx, w = self.interpolation(st)
-                idx_parts.append(torch.where(idx >= 0, idx + col0, idx))
+                keep_parts.append(idx >= 0)
+                idx_parts.append(idx + col0)  # absent corners are dropped below
                 w_parts.append(w)
                 col0 += self.coords(st).shape[0]
             idx = torch.cat(idx_parts, 1)
-            w = torch.cat(w_parts, 1)
-            n = idx.shape[0]
-            keep = idx >= 0
+            keep = torch.cat(keep_parts, 1)
+            n, width = idx.shape
             # Corners come in lexicographic order and coarse voxels are sorted the same way, so
-            # each row's columns are strictly increasing: a valid coalesced layout as is.
-            rows = torch.arange(n, device=self.device)[:, None].expand_as(idx)[keep]
-            cols = idx[keep]
-            vals = w[keep]
+            # each row's columns are strictly increasing: a valid coalesced layout as is. One
+            # nonzero() for the three compactions (a boolean index runs one each).
+            pos = keep.view(-1).nonzero().squeeze(1)
+            rows = torch.div(pos, width, rounding_mode="floor")
+            cols = idx.view(-1)[pos]
+            vals = torch.cat(w_parts, 1).view(-1)[pos]
             crow = torch.zeros(n + 1, dtype=torch.int64, device=self.device)
             crow[1:] = keep.sum(1).cumsum(0)
             with warnings.catch_warnings():

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Optional
 
 from logosp.utils.atomic import atomic_write_text
+from logosp.utils.fs import as_path
 
 __all__ = ["FailureLog", "file_in_error"]
 
@@ -61,6 +62,6 @@ class FailureLog:
 
     def write(self, path) -> Path:
         """Write the records as a JSON list (atomically); an empty list when none failed."""
-        path = Path(path)
+        path = as_path(path)
         atomic_write_text(path, json.dumps(self.records, indent=2) + "\n")
         return path

@@ -5,7 +5,6 @@ files (``view.html`` and PLY files of the room it shows)."""
 
 from __future__ import annotations
 
-import shutil
 import time
 from functools import partial
 from pathlib import Path
@@ -149,7 +148,7 @@ def showcase(ctx, name: str, pred: np.ndarray, matching: dict, page) -> None:
         write_label_ply(out / f"{name}_superpoints.ply", room.xyz,
                         ctx.store.load_array(name, "superpoints_grown"))
     if page is not None:
-        from logosp.utils.atomic import atomic_path
+        from logosp.utils.atomic import atomic_write_bytes
+        from logosp.utils.fs import as_path
 
-        with atomic_path(out / "view.html") as tmp:
-            shutil.copyfile(page, tmp)
+        atomic_write_bytes(out / "view.html", as_path(page).read_bytes())  # local or bucket

@@ -4,16 +4,19 @@ the plan made from it once every input is checked (:func:`plan_job`), before any
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Optional
 
 from logosp.config import apply_overrides, get_preset
 from logosp.data.registry import Dataset, get_dataset
+from logosp.distributed.nodes import submitted_job
 from logosp.distributed.prepare import store_conflict
 from logosp.exceptions import ConfigError, InputError
 from logosp.pipeline.train import GROUPERS
 from logosp.utils.device import resolve_device
+from logosp.utils.fs import as_path, check_uri, is_uri
 
 __all__ = ["ENCODERS", "JobPlan", "JobSpec", "plan_job"]
 
@@ -35,6 +38,11 @@ class JobSpec:
     out : str
         Output folder: ``store/``, ``runs/<config-hash>/``, ``pred/``, ``views/``,
         ``metrics.json``, ``failures.json``. A rerun resumes.
+
+        Local paths (``root``, ``out``, ``weights``) are made absolute by :func:`plan_job`;
+        under ``ray job submit`` a relative one is refused (it would name Ray's temporary
+        copy of the working directory, one per node), and on a cluster of several nodes
+        every node must see them (:func:`logosp.distributed.nodes.check_nodes_see`).
     preset : str, optional
         Default ``<dataset>-paper``; ``overrides`` are ``section.field=value`` strings.
     format, reader_options
@@ -50,10 +58,15 @@ class JobSpec:
         ``"handcrafted"``).
     device : str, default="auto"
         Features and prediction: ``auto`` (CUDA when present), ``cpu``, ``cuda``.
-    workers : int, default=2
-        Per-scene Ray tasks in flight (0: every per-scene stage in this process).
+    workers : int or "auto", default="auto"
+        Per-scene Ray tasks in flight: ``"auto"`` sizes them from the cluster's CPUs
+        (:func:`logosp.distributed.scenes.map_scenes`), an int caps them, 0 runs every
+        per-scene stage, the evaluation and the view pages in this process.
     train_workers : int, default=1
         Ray Train workers (0: train in this process).
+    train_restarts : int, default=3
+        Ray Train restarts of a phase whose worker died (``FailureConfig(max_failures)``;
+        each resumes from the last epoch checkpoint); 0: a dead worker fails the run.
     use_gpu : bool, default=False
         Ray Train workers on GPUs.
     grouper : {"sparse", "dense", "kmeans", "distributed"}, default="sparse"
@@ -81,6 +94,12 @@ class JobSpec:
     model_planes : tuple of 4 ints, default=(32, 64, 128, 256)
     check : bool, default=False
         Check every input and print the plan; run nothing.
+    checkpoint : str, optional
+        A trained network (``checkpoint.pt``): segment the evaluation split with it, no
+        training (prepare -> predict -> [evaluate] -> views; no 2D features are needed).
+        The class count is the checkpoint's (``classes``, when given, must agree).
+    matching : str, optional
+        With ``checkpoint``: its ``matching.json``; ``pred/`` then holds class ids.
     """
 
     dataset: str
@@ -94,8 +113,9 @@ class JobSpec:
     weights: Optional[str] = None
     encoder: Optional[str] = None
     device: str = "auto"
-    workers: int = 2
+    workers: int | str = "auto"
     train_workers: int = 1
+    train_restarts: int = 3
     use_gpu: bool = False
     grouper: str = "sparse"
     grouper_workers: int = 2
@@ -110,6 +130,14 @@ class JobSpec:
     eval_train: bool = False
     model_planes: tuple = (32, 64, 128, 256)
     check: bool = False
+    checkpoint: Optional[str] = None
+    matching: Optional[str] = None
+
+    @property
+    def uses_cluster(self) -> bool:
+        """Some stage runs on Ray workers (per-scene tasks, Ray Train or the distributed
+        grouper), which may be on other nodes than this process."""
+        return self.workers != 0 or self.train_workers >= 1 or self.grouper == "distributed"
 
 
 @dataclass
@@ -126,10 +154,33 @@ class JobPlan:
     has_frames: bool
     encoder: Optional[str]
     notes: list
+    #: With ``spec.checkpoint``: its class centroids' count and the matching (or None).
+    n_clusters: Optional[int] = None
+    matching: object = None
 
     @property
     def out(self) -> Path:
-        return Path(self.spec.out)
+        """The output folder: a ``Path``, or a :class:`~logosp.utils.fs.RemotePath` for a
+        bucket URI (the same interface)."""
+        return as_path(self.spec.out)
+
+    def node_paths(self) -> Optional[dict]:
+        """What every Ray node must see besides ``out`` (:func:`~logosp.distributed.nodes.
+        check_nodes_see`): option name -> local path of the dataset and the checkpoint;
+        None when ``out`` is a bucket URI (the same objects from every node)."""
+        s = self.spec
+        if is_uri(s.out):
+            return None
+        read = {}
+        if self.dataset.needs_root and not is_uri(s.root):
+            read["--root"] = Path(s.root)
+        if self.encoder == "dinov2" and not is_uri(s.weights) and str(s.weights) != "hub":
+            read["--weights"] = Path(s.weights)
+        for name in ("checkpoint", "matching"):  # read by the predict tasks
+            value = getattr(s, name)
+            if value is not None and not is_uri(value):
+                read[f"--{name}"] = Path(value)
+        return read
 
     def describe(self) -> list:
         """The plan as lines a person reads (what ``--check`` prints)."""
@@ -148,7 +199,7 @@ class JobPlan:
             f"segment.epochs={cfg.segment.epochs}, growing.rounds={cfg.growing.rounds}, "
             f"growing.epochs_per_round={cfg.growing.epochs_per_round}, grouper={s.grouper}",
             f"features  {feats}",
-            f"workers   {s.workers} per-scene task(s) in flight, {s.train_workers} Ray Train "
+            f"workers   {_in_flight(s.workers)}, {s.train_workers} Ray Train "
             f"worker(s){' on GPUs' if s.use_gpu else ''}"
             + (f", grouping on {s.grouper_workers} Ray worker(s)"
                if s.grouper == "distributed" else ""),
@@ -159,8 +210,39 @@ class JobPlan:
         return lines + [f"note      {n}" for n in self.notes]
 
 
+def _in_flight(workers) -> str:
+    if workers == "auto":
+        return "per-scene tasks in flight sized from the cluster's CPUs (auto)"
+    if workers == 0:
+        return "per-scene stages in this process"
+    return f"{workers} per-scene task(s) in flight"
+
+
+def _absolute(spec: JobSpec) -> JobSpec:
+    """``spec`` with its local paths absolute; under ``ray job submit`` a relative one is
+    refused, as it names Ray's per-node temporary copy of the working directory."""
+    submitted = submitted_job()
+    paths = {}
+    for name in ("root", "out", "weights", "checkpoint", "matching"):
+        value = getattr(spec, name)
+        if value is None or is_uri(value) or (name == "weights" and str(value) == "hub"):
+            continue
+        value = os.path.expanduser(str(value))
+        if submitted and not os.path.isabs(value):
+            raise ConfigError(f"--{name} {value}: a relative path under `ray job submit` "
+                              f"names a folder in {submitted}, which other nodes do not "
+                              "share; pass an absolute path on a shared file system or a "
+                              "bucket URI (s3://..., gs://...)")
+        paths[name] = os.path.abspath(value)
+    return dataclasses.replace(spec, **paths)
+
+
 def _check_ints(spec: JobSpec) -> None:
-    for name, v, lo in (("workers", spec.workers, 0), ("train_workers", spec.train_workers, 0),
+    if spec.workers != "auto" and (isinstance(spec.workers, bool)
+                                   or not isinstance(spec.workers, int) or spec.workers < 0):
+        raise ConfigError(f"workers: expected an int >= 0 or 'auto', got {spec.workers!r}")
+    for name, v, lo in (("train_workers", spec.train_workers, 0),
+                        ("train_restarts", spec.train_restarts, 0),
                         ("max_failed", spec.max_failed, 0), ("views", spec.views, 0),
                         ("grouper_workers", spec.grouper_workers, 1)):
         if isinstance(v, bool) or not isinstance(v, int) or v < lo:
@@ -247,6 +329,25 @@ def _encoder(spec: JobSpec, cfg, has_frames: bool, example, notes: list) -> Opti
     return encoder
 
 
+def _trained_network(spec: JobSpec, ds: Dataset) -> tuple:
+    """``--checkpoint`` (and ``--matching``) checked before any work: the file loads (never
+    running code: :func:`~logosp.models.checkpoint.load_checkpoint`), has class centroids,
+    agrees with ``--classes`` and the matching. Returns ``(spec, n_clusters, matching)``,
+    the spec's ``classes`` set from the checkpoint for a dataset without a class table."""
+    from logosp.evaluation import load_trained, matching_for
+
+    centroids = load_trained(spec.checkpoint)[1]
+    n = int(centroids.shape[0])
+    if ds.classes is None:
+        if spec.classes is not None and spec.classes != n:
+            raise ConfigError(f"--classes {spec.classes}: the checkpoint {spec.checkpoint} "
+                              f"segments into {n} clusters; drop --classes or give {n}")
+        spec = dataclasses.replace(spec, classes=n)
+    matching = (matching_for(spec.matching, spec.checkpoint, n)
+                if spec.matching is not None else None)
+    return spec, n, matching
+
+
 def plan_job(spec: JobSpec) -> JobPlan:
     """Check every input of ``spec`` and return its plan; does no work, writes nothing.
 
@@ -255,12 +356,27 @@ def plan_job(spec: JobSpec) -> JobPlan:
     ConfigError, InputError
         One line naming the argument or file and the fix: unknown dataset or preset, a
         preset of another dataset, a bad override or reader option, a root without the
-        layout, an empty split, a missing or unreadable checkpoint.
+        layout, an empty split, a missing or unreadable checkpoint, a relative ``root``,
+        ``out`` or ``weights`` under ``ray job submit``.
     """
     _check_ints(spec)
+    spec = _absolute(spec)
+    for name in ("root", "out", "weights", "checkpoint", "matching"):
+        # A bucket that is missing, refused or unreachable: one line now, not mid-job.
+        check_uri(getattr(spec, name), f"--{name}", must_exist=name != "out")
     resolve_device(spec.device, cuda_available=False)  # a misspelt device fails here
     ds = get_dataset(spec.dataset)
+    n_clusters, matching = None, None
+    if spec.matching is not None and spec.checkpoint is None:
+        raise ConfigError("--matching: only with --checkpoint (a trained job writes its own "
+                          "matching)")
+    if spec.checkpoint is not None:
+        spec, n_clusters, matching = _trained_network(spec, ds)
     cfg = _config(spec, ds)
+    if spec.train and spec.checkpoint is None:  # models.backend=spconv it cannot run: now
+        from logosp.training.spec import check_backend
+
+        check_backend(cfg, resolve_device(spec.device))
     reader = _reader(spec, ds)
     splits = tuple(spec.splits or ds.splits)
     ids = _scene_ids(reader, ds, splits)
@@ -270,17 +386,24 @@ def plan_job(spec: JobSpec) -> JobPlan:
     if has_frames and spec.weights is None and spec.encoder is None:
         # Named in the error: the first training scene with frames.
         scene = next(s for s in ids["train"] if reader.has_frames([s]))
-        example = Path(reader.root) / scene if reader.root is not None else scene
-    encoder = _encoder(spec, cfg, has_frames, example, notes)
-    old, _ = store_conflict(reader, Path(spec.out) / "store")
+        example = as_path(reader.root) / scene if reader.root is not None else scene
+    if spec.checkpoint is not None:
+        # Inference reads only the points: no 2D features, so no encoder or weights.
+        encoder, has_frames = None, False
+        notes.append(f"segmenting with {spec.checkpoint} ({n_clusters} clusters"
+                     + (f", classes of {spec.matching}" if matching is not None else "")
+                     + "); no training")
+    else:
+        encoder = _encoder(spec, cfg, has_frames, example, notes)
+    old, _ = store_conflict(reader, as_path(spec.out) / "store")
     if old is not None:
         if ds.needs_root:
-            raise ConfigError(f"{Path(spec.out) / 'store'}: prepared with other reader "
+            raise ConfigError(f"{as_path(spec.out) / 'store'}: prepared with other reader "
                               f"settings ({old}); use another --out")
-        notes.append(f"the scenes in {Path(spec.out) / 'store'} were generated with other "
+        notes.append(f"the scenes in {as_path(spec.out) / 'store'} were generated with other "
                      f"settings ({old}): they are generated anew")
     if spec.weights is not None:
         spec = dataclasses.replace(spec, weights=str(spec.weights))
     return JobPlan(spec=spec, dataset=ds, cfg=cfg, reader=reader, splits=splits,
                    train_ids=ids["train"], eval_ids=ids["eval"], has_frames=has_frames,
-                   encoder=encoder, notes=notes)
+                   encoder=encoder, notes=notes, n_clusters=n_clusters, matching=matching)

@@ -1,7 +1,8 @@
 """The job runner: every job (the demo, the dataset jobs, your own scans) is one sequence of
 stages over a scene store.
 
-prepare -> features -> superpoints -> [baselines] -> train -> evaluate -> predict -> views
+prepare -> features -> superpoints -> [baselines] -> train -> predict -> evaluate ->
+submission -> views
 
 What a user can rely on, whatever the dataset:
 
@@ -27,7 +28,7 @@ import dataclasses
 import json
 import time
 from dataclasses import dataclass
-from pathlib import Path
+from functools import partial
 from typing import Callable
 
 from logosp.config import config_to_dict
@@ -38,7 +39,9 @@ from logosp.pipeline import stages
 from logosp.pipeline._failures import FailureLog
 from logosp.pipeline.baselines import NO_TRAIN_NAMES, baselines, showcase
 from logosp.pipeline.job import JobPlan, JobSpec, plan_job
+from logosp.pipeline.submission import submission
 from logosp.utils.atomic import atomic_write_text
+from logosp.utils.fs import as_path
 from logosp.utils.threads import limit_torch_threads
 
 __all__ = ["JobResult", "run_job"]
@@ -103,11 +106,26 @@ def _train(ctx, names: list, framed: list):
                       yaml.safe_dump(config_to_dict(ctx.cfg), sort_keys=False))
     t = time.time()
     summary = fit(spec, num_workers=s.train_workers, resume=True, use_gpu=s.use_gpu,
-                  log=ctx.log, log_epochs=True)
+                  log=ctx.log, log_epochs=True, max_failures=s.train_restarts)
     ctx.stages["train"] = {"scenes": len(names), "run": rel, "distillation": spec.distill,
                            "seconds": round(time.time() - t, 2), "phases_s": summary["seconds"]}
     ctx.log(f"train: done ({time.time() - t:.1f} s)")
     return summary, run_dir
+
+
+def _off_driver(ctx, fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` as a Ray task when the job runs on Ray (a submitted job's
+    driver is on the head, which has few CPUs or none), else in this process."""
+    if ctx.spec.workers == 0:
+        return fn(*args, **kwargs)
+    from logosp.distributed.offload import call_as_task
+
+    return call_as_task(fn, *args, **kwargs)
+
+
+def _stored_prediction(store, name: str):
+    """The predict stage's cluster ids of ``name`` (what evaluation reads)."""
+    return store.load_array(name, stages.PREDICTION_KEY)
 
 
 def _evaluate(ctx, names: list, model, cent, class_names) -> dict:
@@ -115,9 +133,9 @@ def _evaluate(ctx, names: list, model, cent, class_names) -> dict:
     from logosp.evaluation import evaluate_store
 
     t = time.time()
-    m = evaluate_store(model, cent, ctx.store, names, cfg=ctx.cfg, class_names=class_names,
-                       allow_unlabelled=True,
-                       predictions=lambda n: ctx.store.load_array(n, stages.PREDICTION_KEY))
+    m = _off_driver(ctx, evaluate_store, model, cent, ctx.store, names, cfg=ctx.cfg,
+                    class_names=class_names, allow_unlabelled=True,
+                    predictions=partial(_stored_prediction, ctx.store))
     unlabelled = f", {m['n_skipped']} without labels" if m.get("n_skipped") else ""
     extra = (f"; mIoU {100 * m['mIoU']:.1f}{unlabelled}" if m.get("mIoU") is not None
              else "; no labels to evaluate")
@@ -136,9 +154,9 @@ def _views(ctx, shown: list, train: list, model, cent, predictions: dict) -> dic
         return {}
     t = time.time()
     pages = {n: ctx.plan.out / "views" / f"{n}.html" for n in shown}
-    write_run_pages(ctx.store, pages, train_names=train, cfg=ctx.cfg, model=model,
-                    centroids=cent, grouper=ctx.spec.grouper,
-                    predictions={n: predictions[n] for n in shown})
+    _off_driver(ctx, write_run_pages, ctx.store, pages, train_names=train, cfg=ctx.cfg,
+                model=model, centroids=cent, grouper=ctx.spec.grouper,
+                predictions={n: predictions[n] for n in shown})
     ctx.stages["views"] = {"pages": len(pages), "out": "views",
                            "seconds": round(time.time() - t, 2)}
     ctx.log(f"views: {len(pages)} page(s) in {ctx.plan.out / 'views'} "
@@ -160,13 +178,14 @@ def _trained(ctx, train: list, evals: list, framed: list) -> dict:
     m = _evaluate(ctx, predicted, model, cent, class_names)
     rows = {f"logosp_{ctx.spec.grouper} ({ctx.plan.splits[1]})": m}
     res = {"method": f"logosp_{ctx.spec.grouper}", **_metrics_of(m),
-           "run": run_dir.relative_to(ctx.plan.out).as_posix(), "run_dir": str(run_dir)}
+           "run": run_dir.relative_to(ctx.plan.out).as_posix(), "run_dir": str(run_dir),
+           "benchmark": submission(ctx, predicted, m, run_dir, class_names)}
     if ctx.spec.eval_train:
         from logosp.evaluation import evaluate_store
 
-        mt = evaluate_store(model, cent, ctx.store, train, cfg=ctx.cfg,
-                            class_names=class_names, show_progress=False,
-                            allow_unlabelled=True)
+        mt = _off_driver(ctx, evaluate_store, model, cent, ctx.store, train, cfg=ctx.cfg,
+                         class_names=class_names, show_progress=False,
+                         allow_unlabelled=True)
         res["train_split"] = {k: mt.get(k) for k in _METRIC_KEYS[:4]}
         rows[f"logosp_{ctx.spec.grouper} ({ctx.plan.splits[0]})"] = mt
     pl = summary["pseudo_labels"]
@@ -195,7 +214,7 @@ def _write(ctx, metrics: dict) -> None:
                                                           sort_keys=False))
     text = json.dumps(metrics, indent=2)
     if metrics.get("run_dir"):
-        atomic_write_text(Path(metrics["run_dir"]) / "metrics.json", text)
+        atomic_write_text(as_path(metrics["run_dir"]) / "metrics.json", text)
     atomic_write_text(out / "metrics.json", text)
 
 
@@ -224,9 +243,38 @@ def _result(ctx, t0: float, body: dict) -> JobResult:
     return JobResult(metrics=metrics, failures=list(ctx.failures.records), exit_code=code)
 
 
+def _predicted(ctx, t0: float) -> JobResult:
+    """``--checkpoint``: prepare the evaluation split, predict it with the given network,
+    evaluate where scenes have labels, show; no features, superpoints or training."""
+    from logosp.evaluation import format_metrics_table, load_trained
+
+    plan = ctx.plan
+    _, evals = stages.prepare(ctx, train=False)
+    if not evals:
+        ctx.failures.write(plan.out / "failures.json")
+        raise LogospError(f"eval split {plan.splits[1]!r}: all {len(plan.eval_ids)} scenes "
+                          f"failed; see {plan.out / 'failures.json'}")
+    checkpoint = as_path(plan.spec.checkpoint)
+    model, cent, _, _ = load_trained(checkpoint)
+    predicted = stages.predict(ctx, evals, checkpoint, matching=plan.matching)
+    names = list(plan.dataset.classes) if plan.dataset.classes else None
+    m = _evaluate(ctx, predicted, model, cent, names) if predicted else {}
+    method = f"logosp ({checkpoint.name})"
+    if m.get("mIoU") is not None:
+        ctx.log(format_metrics_table({method: m}, names or ()))
+    shown = predicted[:ctx.spec.views]
+    preds = {n: ctx.store.load_array(n, stages.PREDICTION_KEY) for n in shown}
+    _views(ctx, shown, predicted, model, cent, preds)
+    return _result(ctx, t0, {"n_train": 0, "n_eval": len(predicted), "method": method,
+                             **_metrics_of(m), "checkpoint": str(checkpoint),
+                             "matching_file": plan.spec.matching, "predictions": "pred"})
+
+
 def _run(ctx, t0: float) -> JobResult:
     from logosp.evaluation import format_metrics_table
 
+    if ctx.spec.checkpoint is not None:
+        return _predicted(ctx, t0)
     train, evals = stages.prepare(ctx)
     train = stages.drop_too_small(ctx, train)
     train, framed = stages.features(ctx, train)
@@ -282,7 +330,8 @@ def run_job(spec: JobSpec, *, log: Callable = print) -> JobResult | JobPlan:
     Raises
     ------
     ConfigError, InputError
-        A bad input, before any work (nothing is written).
+        A bad input, before any work (nothing is written), or a Ray node that does not
+        see a local path of the job (:func:`~logosp.distributed.nodes.check_nodes_see`).
     LogospError
         A split lost all its scenes (``failures.json`` says why).
     """
@@ -295,7 +344,12 @@ def run_job(spec: JobSpec, *, log: Callable = print) -> JobResult | JobPlan:
         return plan
     limit_torch_threads()
     plan.out.mkdir(parents=True, exist_ok=True)
+    if plan.spec.uses_cluster and plan.node_paths() is not None:
+        # Before any work: a node without the driver's file system would split the store.
+        from logosp.distributed.nodes import check_nodes_see
+
+        check_nodes_see(plan.out, plan.node_paths())
     ctx = stages.Context(plan=plan, store=SceneStore(plan.out / "store"),
                          failures=FailureLog(log), log=log,
-                         device=task_device(spec.device, use_ray=spec.workers >= 1))
+                         device=task_device(spec.device, use_ray=spec.workers != 0))
     return _run(ctx, t0)

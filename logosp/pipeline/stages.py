@@ -11,20 +11,17 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from functools import partial
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
-
 from logosp.data.store import SceneStore
+from logosp.evaluation import PREDICTION_KEY  # noqa: F401  (the runner reads it here)
 from logosp.pipeline._failures import FailureLog
 from logosp.pipeline.job import JobPlan
+from logosp.utils.fs import as_path
 
-__all__ = ["Context", "Outcome", "drop_too_small", "features", "predict", "predict_scene",
+__all__ = ["Context", "Outcome", "drop_too_small", "features", "predict", "predict_store",
            "prepare", "superpoints"]
-
-PREDICTION_KEY = "prediction"
 
 
 @dataclass
@@ -72,7 +69,8 @@ class Context:
     @property
     def tasks(self) -> dict:
         """How per-scene stages map scenes: Ray tasks in flight, or in this process."""
-        return {"num_workers": max(self.spec.workers, 1), "use_ray": self.spec.workers >= 1}
+        w = self.spec.workers
+        return {"num_workers": 1 if w == 0 else w, "use_ray": w != 0}
 
     def source(self, scene: str) -> str:
         """The file a scene came from, where the reader knows it, else the scene's name."""
@@ -80,7 +78,7 @@ class Context:
             try:
                 return str(self.plan.reader.cloud_path(scene))
             except Exception:  # noqa: BLE001 - a scene whose file vanished: name it anyway
-                return str(Path(self.plan.reader.root) / scene)
+                return str(as_path(self.plan.reader.root) / scene)
         return f"scene {scene}"
 
     def record(self, stage: str, names: list, outcome: Outcome, seconds: float) -> list:
@@ -100,9 +98,9 @@ class Context:
 
 
 # ---------------------------------------------------------------------------- prepare
-def prepare(ctx: Context) -> tuple:
-    """Every scene of the training and evaluation splits into the store; returns the two
-    lists of scenes that were read."""
+def prepare(ctx: Context, *, train: bool = True) -> tuple:
+    """Every scene of the training (unless ``train=False``: a job that only predicts) and
+    evaluation splits into the store; returns the two lists of scenes that were read."""
     from logosp.distributed.prepare import prepare_dataset
 
     from logosp.distributed.prepare import store_conflict
@@ -116,7 +114,10 @@ def prepare(ctx: Context) -> tuple:
             ctx.store.delete(name)
     for what, split, ids in (("train", plan.splits[0], plan.train_ids),
                              ("eval", plan.splits[1], plan.eval_ids)):
-        if what == "eval" and split == plan.splits[0]:
+        if what == "train" and not train:
+            kept["train"] = []
+            continue
+        if what == "eval" and split == plan.splits[0] and train:
             kept["eval"] = list(kept["train"])
             continue
         t = time.time()
@@ -214,95 +215,69 @@ def superpoints(ctx: Context, names: list) -> list:
 
 
 # ---------------------------------------------------------------------------- predict
-_MODELS: dict = {}
-
-
-def _model(checkpoint: str, device):
+def predict(ctx: Context, names: list, checkpoint: Path, *, matching=None) -> list:
+    """``OUT/pred/<scene>.npy`` for ``names``, one Ray task per scene
+    (:func:`logosp.distributed.predict.predict_scenes`): cluster ids, or class ids with
+    ``matching``; for files of your own, one label per point of the file and a ``.ply`` of
+    them. The store's ``prediction`` arrays (cluster ids) are what the evaluate stage
+    reads."""
+    from logosp.distributed.predict import predict_scenes
     from logosp.evaluation import load_trained
 
-    if checkpoint not in _MODELS:  # one load per task process, not per scene
-        _MODELS.clear()
-        _MODELS[checkpoint] = load_trained(checkpoint, device=device)
-    return _MODELS[checkpoint]
+    t = time.time()
+    centroids = load_trained(checkpoint)[1]
+    run = predict_scenes(names, store_path=ctx.store.path, checkpoint=checkpoint,
+                         out_dir=ctx.plan.out / "pred", centroids=centroids, matching=matching,
+                         reader=ctx.plan.reader if ctx.plan.dataset.source_points else None,
+                         device=ctx.device, write_ply=ctx.plan.dataset.source_points,
+                         owned=True, **ctx.tasks)
+    out = Outcome(done=len(run.computed), skipped=len(run.skipped), failed=run.failed,
+                  info={"out": "pred", "n_points": run.n_points,
+                        "labels": "clusters" if matching is None else "classes"})
+    return ctx.record("predict", names, out, time.time() - t)
 
 
-def _write_file_points(scene: str, reader, labels: np.ndarray, npy: Path, ply: Path,
-                       n_stored: int) -> int:
-    """``labels`` of the stored points spread to every point of the scene's file (-1 for
-    points the reader dropped); returns the file's point count."""
-    from logosp.data.clouds import write_labelled_ply
-    from logosp.exceptions import InputError
+def predict_store(store: SceneStore, names: list, *, checkpoint, out, centroids,
+                  matching=None, workers: int = 2, device: str = "cpu",
+                  write_ply: bool = True, to_store: bool = True, overwrite: bool = False,
+                  log: Callable = print):
+    """``logosp predict``: the predict stage on a store of its own, outside a job.
 
-    cloud, rgb, kept = reader.source_points(scene)
-    if int(kept.sum()) != n_stored:
-        raise InputError(f"{cloud.path}: the cloud has {int(kept.sum())} points now, the stored "
-                         f"scene {n_stored}; the file changed since it was prepared (rerun "
-                         "into a new --out)")
-    full = np.full(cloud.n_points, -1, np.int64)
-    full[kept] = labels
-    _save_npy(npy, full)
-    write_labelled_ply(ply, cloud.xyz, rgb, full)
-    return int(cloud.n_points)
+    Scenes that fail are skipped, logged and recorded in ``OUT/failures.json`` (an empty list
+    when none failed), as in every job.
 
-
-def _save_npy(path: Path, array: np.ndarray) -> None:
-    from logosp.utils.atomic import atomic_path
-
-    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-        np.save(fh, array)
-
-
-def predict_scene(scene: str, *, store_path: str, reader, checkpoint: str, digest: str,
-                  out_dir: str, device="cpu", source_points: bool = False) -> dict:
-    """Predict one scene and write ``OUT_DIR/<scene>.npy`` (int64, one cluster id per stored
-    point; with ``source_points``, per point of the scene's file in file order, -1 for points
-    the reader dropped, and ``<scene>.ply`` with every file point, its colour and ``label``).
-
-    The store array ``prediction`` (with the checkpoint's digest as meta), written last,
-    marks the scene done; a rerun with the same checkpoint skips it.
+    Parameters
+    ----------
+    store : SceneStore
+    names : list of str
+        Scenes of the store (checked by the caller).
+    checkpoint : str or PathLike
+    out : str or PathLike
+        The prediction folder (``<scene>.npy``, ``<scene>.ply``, ``predict.json``,
+        ``failures.json``).
+    centroids : ndarray of shape (n_clusters, n_features)
+    matching : Matching, optional
+    workers : int or "auto", default=2
+        Ray tasks in flight; 0 predicts in this process.
+    device : str, default="cpu"
+        Resolved where the tasks run (:func:`~logosp.distributed.scenes.task_device`).
+    write_ply, to_store, overwrite : bool
+    log : callable, default=print
 
     Returns
     -------
-    dict
-        ``status`` ("computed" or "skipped"), ``n_points`` (written labels).
+    run : PredictRun
+    failures : FailureLog
     """
-    from logosp.evaluation import predict_labels
+    from logosp.distributed.predict import predict_scenes
 
-    store = SceneStore(store_path, create=False)
-    out = Path(out_dir)
-    npy, meta = out / f"{scene}.npy", {"checkpoint": digest}
-    ply = out / f"{scene}.ply"
-    if (store.has_array(scene, PREDICTION_KEY, meta) and npy.is_file()
-            and (ply.is_file() or not source_points)):
-        return {"status": "skipped", "n_points": int(np.load(npy, mmap_mode="r").shape[0])}
-    model, centroids, cfg, _ = _model(checkpoint, device)
-    s = store.load(scene, frames=False)
-    labels = predict_labels(model, s.xyz, s.rgb, centroids, voxel_size=cfg.network.voxel_size,
-                            input_mode=cfg.network.input)
-    out.mkdir(parents=True, exist_ok=True)
-    if source_points:
-        n = _write_file_points(scene, reader, labels, npy, ply, s.n_points)
-    else:
-        _save_npy(npy, labels)
-        n = int(labels.shape[0])
-    store.write_array(scene, PREDICTION_KEY, labels, meta=meta)
-    return {"status": "computed", "n_points": n}
-
-
-def predict(ctx: Context, names: list, checkpoint: Path) -> list:
-    """``OUT/pred/<scene>.npy`` (and ``.ply`` for files of your own) for ``names``."""
-    from logosp.distributed.scenes import map_scenes
-    from logosp.evaluation import checkpoint_digest
-
-    t = time.time()
-    fn = partial(predict_scene, store_path=str(ctx.store.path), reader=ctx.plan.reader,
-                 checkpoint=str(checkpoint), digest=checkpoint_digest(checkpoint),
-                 out_dir=str(ctx.plan.out / "pred"), device=ctx.device,
-                 source_points=ctx.plan.dataset.source_points)
-    gpus = (1.0 / ctx.tasks["num_workers"] if ctx.spec.workers >= 1
-            and str(ctx.device).startswith("cuda") else 0.0)
-    res = map_scenes(fn, names, desc="predict", num_gpus_per_task=gpus, **ctx.tasks)
-    _MODELS.clear()
-    out = Outcome.of_results(res)
-    out.info = {"out": "pred", "n_points": int(sum(r.value["n_points"] for r in res if r.ok))}
-    return ctx.record("predict", names, out, time.time() - t)
+    use_ray = workers == "auto" or workers >= 1
+    run = predict_scenes(names, store_path=store.path, checkpoint=checkpoint, out_dir=out,
+                         centroids=centroids, matching=matching, device=device,
+                         num_workers=workers if use_ray else 1, use_ray=use_ray,
+                         write_ply=write_ply, to_store=to_store, overwrite=overwrite)
+    failures = FailureLog(log)
+    for scene, error in run.failed:
+        failures.add(scene, "predict", error)
+    failures.write(as_path(out) / "failures.json")
+    return run, failures

@@ -46,15 +46,18 @@ def with_grouping(spec: TrainSpec, *, grouper_workers: int = 2) -> TrainSpec:
 
 
 def fit(spec: TrainSpec, *, num_workers: int = 0, resume: bool = False, use_gpu: bool = False,
-        log: Callable = print, show_progress: bool = True, log_epochs: bool = False) -> dict:
+        log: Callable = print, show_progress: bool = True, log_epochs: bool = False,
+        max_failures: int = 3) -> dict:
     """Run (or resume) the training plan: ``num_workers=0`` in this process
     (:func:`logosp.training.driver.fit`), ``>= 1`` on a Ray Train worker group of that size
-    (:func:`logosp.distributed.train.fit`). The segmentation rounds group with
-    :func:`with_grouping`'s grouping (``grouper="distributed"``: on Ray workers, whichever
-    driver trains). Returns what they return; ``log_epochs`` adds a log line per epoch."""
+    (:func:`logosp.distributed.train.fit`, restarting a phase whose worker died up to
+    ``max_failures`` times). The segmentation rounds group with :func:`with_grouping`'s
+    grouping (``grouper="distributed"``: on Ray workers, whichever driver trains). Returns
+    what they return; ``log_epochs`` adds a log line per epoch."""
     spec = with_grouping(spec)
     if num_workers >= 1:
         return ray_train.fit(spec, num_workers=num_workers, resume=resume, use_gpu=use_gpu,
-                             log=log, show_progress=show_progress, log_epochs=log_epochs)
+                             log=log, show_progress=show_progress, log_epochs=log_epochs,
+                             max_failures=max_failures)
     return driver.fit(spec, resume=resume, log=log, show_progress=show_progress,
                       log_epochs=log_epochs)

@@ -259,6 +259,10 @@ def _quat(r: np.ndarray) -> list:
 def write_nuscenes_raw(root, version: str, samples) -> None:
     """Write keyframes in the nuScenes v1.0 layout (json tables, sweeps, images, lidarseg).
 
+    Every table the devkit loads is written (``attribute``, ``visibility``, ``instance`` and
+    ``sample_annotation`` empty; one ``map`` with a blank mask), with each scene's samples
+    linked in timestamp order, so ``nuscenes.NuScenes`` opens the tree.
+
     Parameters
     ----------
     samples : iterable of dict
@@ -271,7 +275,8 @@ def write_nuscenes_raw(root, version: str, samples) -> None:
 
     root = Path(root)
     tables = {k: [] for k in ("sample", "sample_data", "calibrated_sensor", "sensor", "ego_pose",
-                              "scene", "lidarseg", "category", "log")}
+                              "scene", "lidarseg", "category", "log", "attribute", "visibility",
+                              "instance", "sample_annotation", "map")}
     sensors = {}
     scenes = {}
 
@@ -321,7 +326,8 @@ def write_nuscenes_raw(root, version: str, samples) -> None:
         if s.get("lidarseg") is not None:
             fname = f"lidarseg/{version}/{sd}_lidarseg.bin"
             atomic_write_bytes(root / fname, np.asarray(s["lidarseg"], np.uint8).tobytes())
-            tables["lidarseg"].append({"token": tok("ls", sd), "sample_data_token": sd,
+            # As published: a lidarseg record's token is its sample_data token.
+            tables["lidarseg"].append({"token": sd, "sample_data_token": sd,
                                        "filename": fname})
         for ch, cam in s["cams"].items():
             cname = f"samples/{ch}/{cam['name']}"
@@ -332,6 +338,19 @@ def write_nuscenes_raw(root, version: str, samples) -> None:
                           for i, n in enumerate(NUSCENES_CATEGORIES)]
     tables["log"] = [{"token": tok("log"), "logfile": "", "vehicle": "", "date_captured": "",
                       "location": ""}]
+    by_scene = {}
+    for rec in tables["sample"]:
+        by_scene.setdefault(rec["scene_token"], []).append(rec)
+    for sc in tables["scene"]:
+        recs = sorted(by_scene.get(sc["token"], []), key=lambda r: r["timestamp"])
+        for a, b in zip(recs, recs[1:]):
+            a["next"], b["prev"] = b["token"], a["token"]
+        sc.update(nbr_samples=len(recs), first_sample_token=recs[0]["token"] if recs else "",
+                  last_sample_token=recs[-1]["token"] if recs else "")
+    mask = "maps/blank.png"
+    _save_image(root / mask, np.zeros((8, 8, 3), np.uint8), "PNG")
+    tables["map"] = [{"token": tok("map"), "log_tokens": [tok("log")], "category": "semantic_prior",
+                      "filename": mask}]
     for name, rows in tables.items():
         atomic_write_text(root / version / f"{name}.json", json.dumps(rows))
 

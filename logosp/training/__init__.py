@@ -10,6 +10,7 @@ from logosp.training.augment import ELASTIC_INDOOR, Augmentation, augment_points
 from logosp.training.distill import (
     DistillBatch,
     DistillItem,
+    cosine_loss,
     distill,
     distillation_loss,
     prepare_distill_batch,
@@ -49,6 +50,7 @@ __all__ = [
     "DistillBatch",
     "network_inputs",
     "prepare_distill_batch",
+    "cosine_loss",
     "distillation_loss",
     "distill",
     "SegmentItem",

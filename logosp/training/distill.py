@@ -23,6 +23,7 @@ import torch.nn.functional as F
 
 from logosp.exceptions import InputError
 from logosp.models.network import network_inputs
+from logosp.models.res16fpn import Res16FPN18
 from logosp.models.sparse import SparseTensor
 from logosp.models.voxelize import Voxelization, voxelize_scenes
 from logosp.training._loop import (
@@ -37,6 +38,7 @@ from logosp.training.augment import DEFAULT_AUGMENTATION, Augmentation, augment_
 __all__ = [
     "DistillBatch",
     "DistillItem",
+    "cosine_loss",
     "distill",
     "distillation_loss",
     "network_inputs",
@@ -200,15 +202,36 @@ def prepare_distill_batch(
         random_state=random_state, device=device,
     )
     dev = vox.coords.device
-    # Concatenate in the stored dtype and widen in torch: numpy's float16 -> float32 cast has
-    # no SIMD path and took ~0.17 s of a 0.85 s step on 2 demo rooms; torch's takes ~0.03 s
-    # (bit-identical values).
-    t = torch.from_numpy(np.concatenate([np.asarray(it.target) for it in items])).to(device=dev, dtype=torch.float32)
     hv = torch.from_numpy(np.concatenate([np.asarray(it.has_view) for it in items])).to(dev)
     n_viewed = int(hv.sum())
-    t_unit = F.normalize(t, dim=1) * hv[:, None].to(t.dtype)
-    target_sum = t.new_zeros(vox.n_voxels, t.shape[1]).index_add_(0, vox.point_to_voxel, t_unit)
+    target_sum = torch.zeros(vox.n_voxels, dims.pop(), dtype=torch.float32, device=dev)
+    start = 0
+    for it in items:
+        t_item = torch.from_numpy(np.asarray(it.target))
+        _add_unit_targets(target_sum, t_item, hv[start:start + len(t_item)],
+                          vox.point_to_voxel[start:start + len(t_item)])
+        start += len(t_item)
     return DistillBatch(vox, inputs, target_sum, n_viewed)
+
+
+# Points per piece of :func:`_add_unit_targets`: 8192 x 384 float32 is 12 MiB.
+_TARGET_ROWS = 8192
+
+
+def _add_unit_targets(target_sum: torch.Tensor, t: torch.Tensor, has_view: torch.Tensor,
+                      point_to_voxel: torch.Tensor) -> None:
+    """``target_sum[v(p)] += t_p / |t_p|`` over the viewed points, in point order.
+
+    Widened to float32 in torch (numpy's float16 cast has no SIMD path) and in pieces of
+    ``_TARGET_ROWS`` points: whole-scene float32 copies (81k x 384, 125 MB each, three of
+    them) cost more in fresh pages than in arithmetic. Row-wise the same operations as on
+    the whole array, added in the same order: the same values.
+    """
+    dev = target_sum.device
+    for a in range(0, t.shape[0], _TARGET_ROWS):
+        piece = t[a:a + _TARGET_ROWS].to(device=dev, dtype=torch.float32)
+        unit = F.normalize(piece, dim=1).mul_(has_view[a:a + _TARGET_ROWS, None].to(piece.dtype))
+        target_sum.index_add_(0, point_to_voxel[a:a + _TARGET_ROWS], unit)
 
 
 def distillation_loss(voxel_feats: torch.Tensor, batch: DistillBatch) -> torch.Tensor:
@@ -235,6 +258,26 @@ def distillation_loss(voxel_feats: torch.Tensor, batch: DistillBatch) -> torch.T
     dot = (voxel_feats * batch.target_sum).sum(1)
     norm = torch.linalg.vector_norm(voxel_feats, dim=1).clamp_min(1e-12)
     return 1.0 - (dot / norm).sum() / batch.n_viewed
+
+
+def cosine_loss(dots: torch.Tensor, batch: DistillBatch) -> torch.Tensor:
+    """:func:`distillation_loss` from the per-voxel ``(f_v . T_v) / |f_v|`` that
+    ``Res16FPN18(inputs, dot_with=batch.target_sum)`` computes in its hidden width.
+
+    Parameters
+    ----------
+    dots : Tensor of shape (n_voxels,)
+    batch : DistillBatch
+
+    Returns
+    -------
+    Tensor, scalar; 0 when no point of the batch has a view.
+    """
+    if tuple(dots.shape) != (batch.target_sum.shape[0],):
+        raise InputError(f"dots: expected shape ({batch.target_sum.shape[0]},) (one per voxel), got {tuple(dots.shape)}")
+    if batch.n_viewed == 0:
+        return dots.sum() * 0.0
+    return 1.0 - dots.sum() / batch.n_viewed
 
 
 def distill(
@@ -320,11 +363,17 @@ def distill(
         scheduler = poly_scheduler(optimizer, epochs=epochs, n_scenes=len(scenes),
                                    batch_size=batch_size, power=power)
 
+    # Res16FPN18 (also inside a DDP wrapper) computes the loss's normalised dot products in
+    # its hidden width: the same loss without the 384-d output (benchmarks/README.md).
+    fused = isinstance(getattr(model, "module", model), Res16FPN18)
+
     def step(items, rng):
         batch = prepare_distill_batch(
             items, voxel_size=voxel_size, augmentation=augmentation, input_mode=input_mode, random_state=rng,
             device=device,
         )
+        if fused:
+            return cosine_loss(model(batch.inputs, dot_with=batch.target_sum), batch)
         return distillation_loss(model(batch.inputs), batch)
 
     return run_epochs(

@@ -4,23 +4,26 @@
 pseudo-labels before it trains and skipping what is already on disk, so a killed run resumes
 where it stopped. How a phase runs and how pseudo-labels are made are arguments: :func:`fit`
 runs both in this process (no Ray); :func:`logosp.distributed.train.fit` runs phases on a
-Ray Train worker group and pseudo-labels as a Ray task.
+Ray Train worker group and pseudo-labels as a Ray task. The run folder's ``progress.json``
+(:func:`~logosp.utils.progress.write_progress`) names the phase or round being worked on and
+the epochs done when it was entered, and is updated after each epoch's checkpoint.
 """
 
 from __future__ import annotations
 
 import time
-from pathlib import Path
 from typing import Callable
 
 from logosp.exceptions import ConfigError
 from logosp.models.checkpoint import latest_checkpoint, load_checkpoint
-from logosp.training.logs import TensorBoardLog, epoch_line
+from logosp.training.logs import TensorBoardLog, epoch_line, history_length
 from logosp.training.phase import run_phase
 from logosp.training.pseudo_labels import (load_pseudo_labels, make_pseudo_labels,
                                            pseudo_label_path)
 from logosp.training.schedule import phase_epochs, plan
 from logosp.training.spec import TrainSpec, check_spec, training_hash
+from logosp.utils.fs import as_path
+from logosp.utils.progress import write_progress
 
 __all__ = ["fit", "run_plan", "resume_position"]
 
@@ -42,6 +45,9 @@ def resume_position(spec: TrainSpec) -> tuple:
 
 def _round_labels(spec: TrainSpec, r: int, make_labels: Callable, log: Callable,
                   seconds: dict) -> dict:
+    done = history_length(spec.run_dir)
+    write_progress(spec.run_dir, "pseudo_labels", round=r, epochs_done=done)
+    log(f"round {r}: making pseudo-labels ({done} epochs trained)")
     t = time.time()
     info = make_labels(spec, r)
     seconds[f"pseudo_r{r}"] = round(time.time() - t, 2)
@@ -57,7 +63,7 @@ def run_plan(spec: TrainSpec, *, run: Callable, make_labels: Callable, resume: b
     """Run (or resume) the whole plan with ``run(spec, phase, r)`` per phase and
     ``make_labels(spec, r) -> info`` per round; returns what :func:`fit` returns."""
     check_spec(spec)
-    Path(spec.run_dir).mkdir(parents=True, exist_ok=True)
+    as_path(spec.run_dir).mkdir(parents=True, exist_ok=True)
     if latest_checkpoint(spec.run_dir) is not None and not resume:
         raise ConfigError(f"{spec.run_dir}: a training run is already there; pass --resume to "
                           "continue it or choose a new output folder")
@@ -75,9 +81,12 @@ def run_plan(spec: TrainSpec, *, run: Callable, make_labels: Callable, resume: b
                 infos[r] = _round_labels(spec, r, make_labels, log, seconds)
         if i < start:
             continue
+        write_progress(spec.run_dir, phase, round=r, epochs=phase_epochs(spec, phase, r),
+                       epochs_done=history_length(spec.run_dir))
         t = time.time()
         run(spec, phase, r)
         seconds[f"{phase}" + (f"_r{r}" if r >= 0 else "")] = round(time.time() - t, 2)
+    write_progress(spec.run_dir, "done", epochs_done=history_length(spec.run_dir))
     return {"pseudo_labels": [infos[r] for r in sorted(infos)], "seconds": seconds}
 
 

@@ -11,9 +11,10 @@ import csv
 import io
 from pathlib import Path
 
-from logosp.utils.atomic import atomic_write_text
+from logosp.utils.atomic import atomic_write_bytes, atomic_write_text
+from logosp.utils.fs import as_path, is_uri
 
-__all__ = ["TensorBoardLog", "epoch_line", "write_history"]
+__all__ = ["TensorBoardLog", "epoch_line", "history_length", "write_history"]
 
 
 def epoch_line(rec: dict, epochs: int) -> str:
@@ -38,8 +39,11 @@ class TensorBoardLog:
     """
 
     def __init__(self, run_dir):
-        self.path = Path(run_dir) / "tensorboard"
+        self.path = as_path(run_dir) / "tensorboard"
         self._writer = None
+        # TensorBoard writes event files by appending: for a bucket run folder they are
+        # written to a local folder and uploaded whole when the log closes.
+        self._local = None
 
     def add(self, rec: dict, step: int) -> None:
         """Append one epoch record's scalars; ``step`` counts epochs over all phases."""
@@ -47,7 +51,13 @@ class TensorBoardLog:
             from tensorboardX import SummaryWriter
 
             # flush_secs=1: a run is watched while it trains; an epoch takes longer.
-            self._writer = SummaryWriter(str(self.path), flush_secs=1)
+            where = self.path
+            if is_uri(self.path):
+                import tempfile
+
+                self._local = tempfile.TemporaryDirectory(prefix="logosp-tensorboard-")
+                where = self._local.name
+            self._writer = SummaryWriter(str(where), flush_secs=1)
         w = self._writer
         tag = "distill" if rec["phase"] == "distill" else "segment"
         w.add_scalar(f"{tag}/loss", rec["loss"], step)
@@ -61,6 +71,13 @@ class TensorBoardLog:
         if self._writer is not None:
             self._writer.close()
             self._writer = None
+        if self._local is not None:
+            for f in sorted(Path(self._local.name).rglob("*")):
+                if f.is_file():
+                    atomic_write_bytes(self.path.joinpath(*f.relative_to(self._local.name).parts),
+                                       f.read_bytes())
+            self._local.cleanup()
+            self._local = None
 
     def __enter__(self):
         return self
@@ -76,4 +93,13 @@ def write_history(run_dir: Path, history: list) -> None:
     w = csv.DictWriter(buf, fieldnames=keys, extrasaction="ignore")
     w.writeheader()
     w.writerows(history)
-    atomic_write_text(Path(run_dir) / "history.csv", buf.getvalue())
+    atomic_write_text(as_path(run_dir) / "history.csv", buf.getvalue())
+
+
+def history_length(run_dir) -> int:
+    """Epochs recorded in ``run_dir/history.csv`` so far (0 before the first)."""
+    try:
+        text = (as_path(run_dir) / "history.csv").read_text()
+    except FileNotFoundError:
+        return 0
+    return max(len(text.splitlines()) - 1, 0)

@@ -11,7 +11,6 @@ from the last finished epoch and computes what the uninterrupted run computes.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
@@ -20,6 +19,7 @@ import torch.nn.functional as F
 
 from logosp.config import Config, config_to_dict
 from logosp.data.store import SceneStore
+from logosp.models.backend import resolve_backend, set_backend
 from logosp.models.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from logosp.training._loop import make_adam, poly_scheduler
 from logosp.training.augment import ELASTIC_INDOOR, Augmentation
@@ -29,7 +29,9 @@ from logosp.training.pseudo_labels import load_pseudo_labels
 from logosp.training.schedule import round_schedule
 from logosp.training.segment import SegmentItem, balanced_class_weights, train_segmentation
 from logosp.training.spec import TrainSpec, build_model, training_hash
+from logosp.utils.fs import as_path
 from logosp.utils.memory import check_memory
+from logosp.utils.progress import write_progress
 from logosp.utils.random import derive_seed
 
 __all__ = ["run_phase", "phase_settings", "load_distill_items", "load_segment_items",
@@ -64,7 +66,7 @@ def phase_settings(cfg: Config, phase: str, r: int = -1) -> dict:
     dict
         ``epochs``, ``batch_size`` (global), ``lr``, ``voxel_size``, ``input_mode``,
         ``poly_power``, ``schedule`` ("poly" or "constant"), ``augmentation``,
-        ``random_state``; for segmentation also ``logit_scale``, ``train_centroids`` and
+        ``random_state``, ``backend`` (``models.backend``); for segmentation also ``logit_scale``, ``train_centroids`` and
         ``class_balance``.
     """
     net = cfg.network
@@ -74,7 +76,7 @@ def phase_settings(cfg: Config, phase: str, r: int = -1) -> dict:
            "input_mode": net.input, "poly_power": net.poly_power,
            "schedule": "poly" if phase == "distill" else cfg.segment.schedule,
            "augmentation": _augmentation(cfg, phase),
-           "random_state": derive_seed(cfg.seed, phase, r)}
+           "random_state": derive_seed(cfg.seed, phase, r), "backend": cfg.models.backend}
     if phase == "segment":
         seg = cfg.segment
         out.update(logit_scale=seg.logit_scale, train_centroids=bool(seg.train_centroids),
@@ -133,7 +135,7 @@ class _Classifier:
 def _restore(spec: TrainSpec, phase: str, r: int):
     """The latest checkpoint's state (or None), a fresh network with its weights, and whether
     the checkpoint is of this very phase (then its epoch and optimiser continue)."""
-    ck = latest_checkpoint(Path(spec.run_dir))
+    ck = latest_checkpoint(as_path(spec.run_dir))
     state = load_checkpoint(ck, expected_hash=training_hash(spec)) if ck else None
     model = build_model(spec)
     same_phase = state is not None and state["phase"] == phase and state["round"] == r
@@ -184,9 +186,10 @@ def _optimiser(st: dict, net, clf, n_items: int, batch: int, state, same_phase: 
 
 def _epoch_recorder(spec: TrainSpec, phase: str, r: int, rank: int, model, opt, sched, clf,
                     history: list, report: Optional[Callable],
-                    tensorboard: TensorBoardLog) -> Callable:
-    """The per-epoch callback: append to ``history``; rank 0 checkpoints and logs."""
-    cfg, run_dir, h = spec.cfg, Path(spec.run_dir), training_hash(spec)
+                    tensorboard: TensorBoardLog, epochs: int) -> Callable:
+    """The per-epoch callback: append to ``history``; rank 0 checkpoints, logs and updates
+    the run's ``progress.json`` (after the checkpoint: what it says is on disk)."""
+    cfg, run_dir, h = spec.cfg, as_path(spec.run_dir), training_hash(spec)
     trained = clf is not None and clf.trained
 
     def on_epoch(rec):
@@ -209,6 +212,8 @@ def _epoch_recorder(spec: TrainSpec, phase: str, r: int, rank: int, model, opt, 
             })
             write_history(run_dir, history)
             tensorboard.add(rec, len(history))
+            write_progress(run_dir, phase, round=r, epoch=rec["epoch"], epochs=epochs,
+                           epochs_done=len(history))
         if report is not None:
             report(rec)
 
@@ -251,6 +256,9 @@ def run_phase(spec: TrainSpec, phase: str, r: int, *, rank: int = 0, world: int 
     state, model, same_phase = _restore(spec, phase, r)
     epochs = st["epochs"]
     net = wrap(model) if wrap is not None else model
+    # On the device the wrapper chose (Ray Train moves the model to its GPU); a wrapper
+    # shares the modules, so the backend reaches them through ``model``.
+    set_backend(model, resolve_backend(st["backend"], next(model.parameters()).device))
     # Equal global batch: each rank takes its share of the configured batch size.
     batch = max(1, st["batch_size"] // world)
     clf = (_round_classifier(spec, r, st, model, state, same_phase) if phase == "segment"
@@ -259,7 +267,7 @@ def run_phase(spec: TrainSpec, phase: str, r: int, *, rank: int = 0, world: int 
     opt, sched, start = _optimiser(st, net, clf, len(shard), batch, state, same_phase)
     history = list(state.get("history", [])) if state else []
     on_epoch = _epoch_recorder(spec, phase, r, rank, model, opt, sched, clf, history, report,
-                               tensorboard)
+                               tensorboard, epochs)
     if start >= epochs:
         return history[-1] if history else {}
     common = dict(epochs=epochs, batch_size=batch, lr=st["lr"], voxel_size=st["voxel_size"],

@@ -13,6 +13,7 @@ ids, so that where the features are grouped (this process, or Ray workers with
 
 from __future__ import annotations
 
+import io
 import json
 import zipfile
 from pathlib import Path
@@ -30,6 +31,7 @@ from logosp.superpoints import grow_superpoints
 from logosp.training.schedule import round_schedule
 from logosp.training.spec import TrainSpec, build_model, superpoint_grouping, training_hash
 from logosp.utils.atomic import atomic_path
+from logosp.utils.fs import as_path, is_uri
 from logosp.utils.random import derive_seed
 
 __all__ = ["make_pseudo_labels", "pseudo_label_settings", "pseudo_label_path", "load_pseudo_labels"]
@@ -37,18 +39,23 @@ __all__ = ["make_pseudo_labels", "pseudo_label_settings", "pseudo_label_path", "
 
 def pseudo_label_path(run_dir, r: int) -> Path:
     """``run_dir/pseudo_r{r}.npz``."""
-    return Path(run_dir) / f"pseudo_r{r}.npz"
+    return as_path(run_dir) / f"pseudo_r{r}.npz"
 
 
 def load_pseudo_labels(run_dir, r: int) -> tuple:
     """``(labels by scene name, centroids (C, D), info dict)`` of round ``r``."""
     path = pseudo_label_path(run_dir, r)
-    with np.load(path, allow_pickle=False) as z:
+    with np.load(_readable(path), allow_pickle=False) as z:
         names = [str(x) for x in z["names"]]
         offsets = z["offsets"]
         flat = z["labels"]
         labels = {n: flat[offsets[i]:offsets[i + 1]] for i, n in enumerate(names)}
         return labels, z["centroids"], json.loads(str(z["info"]))
+
+
+def _readable(path):
+    """What ``np.load`` reads: a local path, or an object's bytes (``s3://`` run folders)."""
+    return io.BytesIO(path.read_bytes()) if is_uri(path) else path
 
 
 def pseudo_label_settings(cfg, r: int) -> dict:
@@ -64,7 +71,7 @@ def pseudo_label_settings(cfg, r: int) -> dict:
 
 def _latest_network(spec: TrainSpec, r: int):
     """The latest checkpoint's network, or None before any training without distillation."""
-    run_dir = Path(spec.run_dir)
+    run_dir = as_path(spec.run_dir)
     ck = latest_checkpoint(run_dir)
     if ck is not None:
         state = load_checkpoint(ck, expected_hash=training_hash(spec))
@@ -164,7 +171,7 @@ def _label_metrics(spec: TrainSpec, store: SceneStore, labels: list, n_classes: 
 def patterns_path(run_dir, r: int) -> Path:
     """``run_dir/patterns_r{r}.npz``: round ``r``'s grouping patterns, for round ``r + 1``'s
     warm start."""
-    return Path(run_dir) / f"patterns_r{r}.npz"
+    return as_path(run_dir) / f"patterns_r{r}.npz"
 
 
 def _save_patterns(spec: TrainSpec, r: int, rows0: list, eigenvectors: np.ndarray) -> None:
@@ -184,7 +191,7 @@ def _carried_patterns(spec: TrainSpec, r: int, rows0: list, n_rows: int):
     if r == 0 or not path.exists():
         return None
     try:
-        with np.load(path, allow_pickle=False) as z:
+        with np.load(_readable(path), allow_pickle=False) as z:
             names, counts = [str(x) for x in z["names"]], z["counts"]
             prev_rows, U = z["rows"], z["eigenvectors"]
     except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:

@@ -11,10 +11,11 @@ from logosp.config import Config, config_to_dict
 from logosp.data.store import SceneStore
 from logosp.exceptions import ConfigError, InputError
 from logosp.grouping.superpoint_table import SuperpointGrouping
+from logosp.models.backend import resolve_backend
 from logosp.models.checkpoint import config_hash, latest_checkpoint, load_checkpoint
 from logosp.models.network import make_network
 
-__all__ = ["TrainSpec", "training_hash", "build_model", "check_spec", "superpoint_grouping"]
+__all__ = ["TrainSpec", "training_hash", "build_model", "check_backend", "check_spec", "superpoint_grouping"]
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,8 @@ def training_hash(spec: TrainSpec) -> str:
     """Hash of everything that changes what training computes (a checkpoint from another
     spec is refused)."""
     cfg = config_to_dict(spec.cfg)
+    # Which code runs the network is not what it computes: a run moves between backends.
+    cfg.pop("models", None)
     if not cfg["grouper"].get("warm_start", False):  # keeps the hashes of earlier runs
         cfg["grouper"].pop("warm_start", None)
     sp = cfg["superpoints"]
@@ -86,9 +89,17 @@ def build_model(spec: TrainSpec, seed: Optional[int] = None) -> torch.nn.Module:
     return make_network(spec.model_planes, spec.cfg.seed if seed is None else seed)
 
 
+def check_backend(cfg: Config, device) -> str:
+    """The backend training on ``device`` runs (``models.backend`` resolved); raises
+    :class:`ConfigError` in one line for ``spconv`` without spconv (naming the extra) or
+    off CUDA (naming the device), before any work."""
+    return resolve_backend(cfg.models.backend, device)
+
+
 def check_spec(spec: TrainSpec) -> None:
     """Fail before any work on a bad configuration or missing inputs."""
     spec.cfg.validate()
+    check_backend(spec.cfg, "cuda" if torch.cuda.is_available() else "cpu")
     if spec.init_features not in ("projected", "network"):
         raise ConfigError(f"init_features: expected 'projected' or 'network', got "
                           f"{spec.init_features!r}")

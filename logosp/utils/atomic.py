@@ -1,7 +1,9 @@
 """Atomic file writes: write a temporary sibling, fsync, then ``os.replace``.
 
 A process killed mid-write leaves at most a ``*.tmp`` file behind, never a truncated
-file under the final name, so a rerun can trust every file it finds.
+file under the final name, so a rerun can trust every file it finds. On an object store
+(``s3://``, ``gs://``; :mod:`logosp.utils.fs`) the file is made in a local temporary folder
+and uploaded whole by one request, which is atomic there.
 """
 
 from __future__ import annotations
@@ -38,6 +40,12 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         An ``OSError`` while writing or renaming (e.g. ``ENOSPC``, disk full); ``path`` keeps
         its previous content.
     """
+    from logosp.utils import fs  # fs writes local files through this module
+
+    if fs.is_uri(path):
+        with _uploaded(fs.as_path(path)) as tmp:
+            yield tmp
+        return
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     # Unique suffix: two writers of the same file (e.g. a retried Ray task) never share
@@ -60,8 +68,25 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
             tmp.unlink()
 
 
+@contextlib.contextmanager
+def _uploaded(dest) -> Iterator[Path]:
+    """A local temporary file, uploaded to the object ``dest`` (a ``RemotePath``) in one
+    request when the block succeeds; nothing is uploaded when it raises."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="logosp-upload-") as d:
+        tmp = Path(d) / dest.name
+        yield tmp
+        dest.write_bytes(tmp.read_bytes())
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically."""
+    from logosp.utils import fs
+
+    if fs.is_uri(path):
+        fs.as_path(path).write_bytes(data)
+        return
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
             fh.write(data)

@@ -24,8 +24,10 @@ def file_sha256(path: str | os.PathLike) -> str:
     str
         64 hex digits.
     """
+    from logosp.utils.fs import as_path
+
     h = hashlib.sha256()
-    with open(path, "rb") as fh:
+    with as_path(path).open("rb") as fh:  # an object-store URI is read from the bucket
         for block in iter(lambda: fh.read(_BLOCK), b""):
             h.update(block)
     return h.hexdigest()

@@ -23,6 +23,7 @@ import numpy as np
 
 from logosp.exceptions import InputError
 from logosp.utils.atomic import atomic_write_text
+from logosp.utils.fs import as_path, is_uri
 from logosp.viewer._assets import PAGE_CSS, PAGE_JS, PAGE_TEMPLATE
 from logosp.viewer.data import ViewData
 
@@ -162,7 +163,7 @@ def write_view(path, view: ViewData, **kwargs) -> Path:
     -------
     path : Path
     """
-    path = Path(os.fspath(path))
+    path = as_path(path) if is_uri(path) else Path(os.fspath(path))
     if path.is_dir():
         raise InputError(f"{path}: is a directory; give the page's file name (e.g. view.html)")
     path.parent.mkdir(parents=True, exist_ok=True)

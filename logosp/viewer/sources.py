@@ -28,6 +28,7 @@ import numpy as np
 
 from logosp.data.store import SceneStore
 from logosp.exceptions import InputError, LogospError
+from logosp.utils.fs import as_path
 from logosp.utils.random import derive_seed
 from logosp.viewer.data import ViewData, make_view
 from logosp.viewer.patterns import superpoint_patterns
@@ -53,7 +54,7 @@ def training_run(out) -> Optional[Path]:
     """The training run folder of a job's output ``out``: the one its ``metrics.json`` names
     (``"run": "runs/<config-hash>"``), else the newest ``runs/*/`` with a checkpoint, else a
     ``train/`` folder (runs written before the job runner); None when there is none."""
-    out = Path(out)
+    out = as_path(out)
     try:
         named = json.loads((out / "metrics.json").read_text()).get("run")
     except (OSError, ValueError, AttributeError):
@@ -89,7 +90,7 @@ def held_out_names(store: SceneStore, train_names: Sequence[str]) -> list:
 
 def find_run(path) -> Optional[Path]:
     """``path`` when it is a run folder (``store/store.json`` inside), else None."""
-    p = Path(path)
+    p = as_path(path)
     return p if (p / "store" / "store.json").is_file() else None
 
 

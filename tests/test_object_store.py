@@ -1,0 +1,366 @@
+"""Object storage wherever a path is taken (issue 29): the URI layer, the scene store on S3
+and the jobs with ``--root``/``--out``/``--weights`` in a bucket, against an S3-compatible
+server on loopback (moto's server mode, the ``s3_server`` fixture), credentials checked."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from logosp.data.store import ObjectSceneStore, SceneStore
+from logosp.exceptions import CorruptFileError, InputError
+from logosp.utils import fs
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _scene(name="room", n=60, seed=0):
+    from logosp.data import Frame, Scene
+
+    rng = np.random.default_rng(seed)
+    fr = [Frame(rng.integers(0, 255, (6, 8, 3), dtype=np.uint8),
+                np.array([[5.0, 0, 4], [0, 5, 3], [0, 0, 1]]), np.eye(4),
+                depth=rng.random((6, 8)).astype(np.float32), name="f0")]
+    return Scene(name, rng.random((n, 3)), rng.integers(0, 255, (n, 3), dtype=np.uint8),
+                 labels=rng.integers(-1, 3, n), normals=rng.random((n, 3)), frames=fr,
+                 class_names=("a", "b", "c"))
+
+
+@pytest.fixture
+def prefix(s3_server) -> str:
+    """A fresh prefix in the test bucket."""
+    return f"s3://{s3_server['bucket']}/t-{uuid.uuid4().hex[:8]}"
+
+
+# ------------------------------------------------------------------------ URI layer
+def test_uri_paths_read_write_list(prefix):
+    p = fs.as_path(prefix) / "a" / "b.json"
+    assert isinstance(p, fs.RemotePath) and str(p) == f"{prefix}/a/b.json"
+    assert not p.exists()
+    fs.write_text(p, '{"x": 1}')
+    assert p.is_file() and json.loads(p.read_text()) == {"x": 1}
+    assert p.parent.is_dir() and [c.name for c in p.parent.iterdir()] == ["b.json"]
+    assert [q.name for q in fs.as_path(prefix).glob("*/*.json")] == ["b.json"]
+    # Local paths stay pathlib.Path, unchanged; a URI cannot become a local path.
+    assert fs.as_path("runs/x") == Path("runs/x") and not fs.is_uri("runs/s3:/x")
+    with pytest.raises(TypeError, match="not a local path"):
+        os.fspath(p)
+
+
+def test_atomic_path_uploads_only_on_success(prefix):
+    from logosp.utils.atomic import atomic_path
+
+    dest = fs.as_path(prefix) / "arr.npy"
+    with pytest.raises(RuntimeError, match="midway"):
+        with atomic_path(dest) as tmp:
+            np.save(tmp, np.arange(3))
+            raise RuntimeError("midway")
+    assert not dest.exists()
+    with atomic_path(dest) as tmp, open(tmp, "wb") as fh:
+        np.save(fh, np.arange(5))
+    with dest.open("rb") as fh:
+        np.testing.assert_array_equal(np.load(fh), np.arange(5))
+
+
+def test_weights_are_fetched_once_into_the_node_cache(prefix, tmp_path, monkeypatch):
+    monkeypatch.setenv("LOGOSP_CACHE", str(tmp_path / "cache"))
+    src = fs.as_path(prefix) / "w.pth"
+    fs.write_bytes(src, b"\x01" * 1000)
+    a = fs.local_copy(str(src))
+    assert a.read_bytes() == b"\x01" * 1000 and a.is_relative_to(tmp_path / "cache")
+    mtime = a.stat().st_mtime_ns
+    assert fs.local_copy(str(src)) == a and a.stat().st_mtime_ns == mtime  # not fetched again
+    with pytest.raises(InputError, match="no such object"):
+        fs.local_copy(f"{prefix}/missing.pth")
+
+
+@pytest.mark.parametrize("case", ["bucket", "credentials", "endpoint"])
+def test_check_uri_names_the_uri_and_the_cause(s3_server, monkeypatch, case):
+    uri = f"s3://{s3_server['bucket']}/runs"
+    want = {"bucket": r"bucket 'no-such-bucket' does not exist",
+            "credentials": r"refused the credentials",
+            "endpoint": r"cannot reach the endpoint http://127\.0\.0\.1:9"}[case]
+    if case == "bucket":
+        uri = "s3://no-such-bucket/runs"
+    elif case == "credentials":
+        monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "wrong")
+    else:
+        monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:9")
+    with pytest.raises(InputError, match=want) as e:
+        fs.check_uri(uri, "--out")
+    assert str(e.value).startswith("--out s3://") and "\n" not in str(e.value)
+
+
+# --------------------------------------------------------------------- store on S3
+def test_store_round_trip_arrays_and_manifest(prefix):
+    store = SceneStore(f"{prefix}/store")
+    assert isinstance(store, ObjectSceneStore) and store.names() == []
+    s = _scene()
+    store.write(s)
+    store.set_attrs(dataset="demo")
+    again = SceneStore(f"{prefix}/store", create=False, verify="sha256")
+    assert again.names() == ["room"] and again.attrs == {"dataset": "demo"}
+    back = again.load("room")
+    for attr in ("xyz", "rgb", "labels", "normals"):
+        np.testing.assert_array_equal(getattr(back, attr), getattr(s, attr))
+    np.testing.assert_array_equal(back.frames[0].depth, s.frames[0].depth)
+    again.write_array("room", "features", np.ones((60, 4), np.float16), meta={"k": 1})
+    assert again.has_array("room", "features", {"k": 1})
+    assert not again.has_array("room", "features", {"k": 2})
+    assert again.array_shape("room", "features") == ((60, 4), np.float16)
+    np.testing.assert_array_equal(again.load_array("room", "features"), np.ones((60, 4)))
+    assert again.write_manifest()["scenes"]["room"]["arrays"] == ["features"]
+    # A rewrite is a new version: the arrays of the old points are gone with it.
+    again.write(_scene(seed=1))
+    assert not again.has_array("room", "features")
+    assert len(list(fs.as_path(f"{prefix}/store/scenes/room").iterdir())) == 2  # marker + 1
+    with pytest.raises(CorruptFileError, match="not in the store"):
+        again.load("nope")
+
+
+_KILLED_WRITER = textwrap.dedent("""
+    import os, signal, sys
+    import numpy as np
+    sys.path.insert(0, {tests!r})
+    from test_object_store import _scene
+    import logosp.data.store as st
+
+    real = st.atomic_write_text
+    def commit(path, text):
+        if str(path).endswith("/scene.json"):  # every shard is uploaded: die before the commit
+            os.kill(os.getpid(), signal.SIGKILL)
+        real(path, text)
+    st.atomic_write_text = commit
+    st.SceneStore({store!r}).write(_scene("room", seed=int(sys.argv[1])))
+""")
+
+
+def test_an_upload_killed_before_the_commit_leaves_no_scene(prefix):
+    store_uri = f"{prefix}/store"
+    script = _KILLED_WRITER.format(tests=str(REPO / "tests"), store=store_uri)
+
+    def killed(seed):
+        r = subprocess.run([sys.executable, "-c", script, str(seed)], capture_output=True,
+                           text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(REPO)})
+        assert r.returncode == -signal.SIGKILL, r.stderr[-2000:]
+
+    killed(0)
+    store = SceneStore(store_uri)
+    shards = [p.name for p, _ in fs.as_path(f"{store_uri}/scenes").walk_files()]
+    assert sorted(shards) == ["frames.parquet", "points.parquet"]  # uploaded, not committed
+    assert store.names() == [] and not store.has("room")
+    with pytest.raises(CorruptFileError, match="not in the store"):
+        store.load("room")
+    # Resume: the scene is written (the killed writer's objects removed); a second killed
+    # rewrite leaves the committed version readable.
+    store.write(_scene("room", seed=0))
+    killed(1)
+    assert store.names() == ["room"]
+    np.testing.assert_array_equal(store.load("room").xyz, _scene(seed=0).xyz)
+    store.write(_scene("room", seed=2))
+    assert len(fs.as_path(f"{store_uri}/scenes").walk_files()) == 3  # marker + 2 shards
+
+
+def test_interleaved_writers_and_a_reader_during_a_rewrite(prefix, monkeypatch):
+    """No locks: writers of different scenes interleaved at the commit, and a reader whose
+    marker is replaced (and its version removed) between reading the marker and the
+    shards, reads the new version whole."""
+    import logosp.data.store as st
+
+    uri = f"{prefix}/store"
+    a, b = SceneStore(uri), SceneStore(uri)
+    real = st.atomic_write_text
+    done = []
+
+    def commit(path, text):
+        if str(path).endswith("/a/scene.json") and not done:
+            done.append(1)
+            b.write(_scene("b", seed=5))  # another task's whole write of another scene
+        real(path, text)
+
+    monkeypatch.setattr(st, "atomic_write_text", commit)
+    a.write(_scene("a", seed=4))
+    assert done and a.names() == ["a", "b"] == b.names()
+    np.testing.assert_array_equal(b.load("a").xyz, _scene(seed=4).xyz)
+
+    reader = SceneStore(uri)
+    real_load = ObjectSceneStore._load_version
+    calls = []
+
+    def load_version(self, name, marker, frames):
+        if not calls:  # the marker is read: now a writer replaces the scene
+            a.write(_scene("a", seed=6))
+        calls.append(marker["version"])
+        return real_load(self, name, marker, frames)
+
+    monkeypatch.setattr(ObjectSceneStore, "_load_version", load_version)
+    got = reader.load("a")
+    assert len(calls) == 2 and calls[0] != calls[1]
+    np.testing.assert_array_equal(got.xyz, _scene(seed=6).xyz)
+
+
+# ------------------------------------------------------------- readers from the bucket
+def test_nuscenes_and_scans_readers_read_the_bucket_as_the_disk(prefix, shared_data, tmp_path):
+    """The published layouts read in place from the bucket (tables, sweeps, lidarseg,
+    camera JPEGs; clouds with their posed frames) give the scenes the disk gives."""
+    import _layouts as layouts
+    from test_scans import _copy_frames
+
+    from logosp.data.readers import get_reader
+
+    nus = layouts.nuscenes_raw(shared_data, tmp_path / "nuscenes")
+    scans = tmp_path / "scans"
+    _copy_frames(shared_data / "redwood_rgbd", scans / "room")
+    vert = np.load(shared_data / "scannet" / "scene0000_00" / "vert.npy")[::40]
+    np.save(scans / "room.npy", vert[:, :6].astype(np.float32))
+    np.save(scans / "room.labels.npy", np.zeros(len(vert), np.int64))
+    _upload(nus, f"{prefix}/nuscenes")
+    _upload(scans, f"{prefix}/scans")
+    for dataset, local, opts in (("nuscenes", nus, {}), ("scans", scans, {"num_classes": 2})):
+        disk = get_reader(dataset, local, **opts)
+        bucket = get_reader(dataset, f"{prefix}/{dataset}", **opts)
+        assert bucket.format == disk.format and isinstance(bucket.root, fs.RemotePath)
+        ids = disk.scene_ids("all" if dataset == "scans" else "train")
+        assert ids and bucket.scene_ids("all" if dataset == "scans" else "train") == ids
+        for sid in ids[:2]:
+            a, b = disk.read(sid), bucket.read(sid)
+            np.testing.assert_array_equal(a.xyz, b.xyz)
+            np.testing.assert_array_equal(a.labels, b.labels)
+            assert len(a.frames) == len(b.frames) > 0
+            for fa, fb in zip(a.frames, b.frames):
+                np.testing.assert_array_equal(fa.image, fb.image)
+                np.testing.assert_array_equal(fa.cam_to_world, fb.cam_to_world)
+
+
+# ---------------------------------------------------------------------- the scans job
+def _upload(local: Path, uri: str) -> None:
+    for p in sorted(local.rglob("*")):
+        if p.is_file():
+            fs.write_bytes(f"{uri}/{p.relative_to(local).as_posix()}", p.read_bytes())
+
+
+def _job_here(args):
+    """``jobs/scans.py ARGS`` in this process: ``(exit status, stdout, stderr)``."""
+    import contextlib
+    import io
+
+    from logosp.cli.run import job_main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = job_main("scans", [str(a) for a in args])
+    return rc, out.getvalue(), err.getvalue()
+
+
+_COMPARED = ("OA", "mAcc", "mIoU", "per_class_iou", "per_class_acc", "n_train_scenes",
+             "n_eval_scenes", "distillation", "pseudo_labels", "rounds")
+
+
+@pytest.fixture(scope="module")
+def scans(s3_server, shared_data, tmp_path_factory):
+    """Two scans (a fused Redwood PLY with its posed frames; a ScanNet sample as .npy with
+    labels) and a random ViT-S/14 checkpoint, on local disk and in the bucket."""
+    from test_scans import TINY, _copy_frames, _fuse_redwood, _weights
+
+    from logosp.data.clouds import write_labelled_ply
+
+    tmp = tmp_path_factory.mktemp("scans_s3")
+    root = tmp / "scans"
+    root.mkdir()
+    xyz, rgb = _fuse_redwood(shared_data / "redwood_rgbd")
+    write_labelled_ply(root / "room.ply", xyz, rgb, np.zeros(len(xyz), np.int64))
+    _copy_frames(shared_data / "redwood_rgbd", root / "room")
+    vert = np.load(shared_data / "scannet" / "scene0000_00" / "vert.npy")[::12]
+    np.save(root / "office.npy", vert[:, :6].astype(np.float32))
+    np.save(root / "office.labels.npy", (np.arange(len(vert)) % 5).astype(np.int64))
+    weights = _weights(tmp)
+    base = f"s3://{s3_server['bucket']}/scans-{uuid.uuid4().hex[:8]}"
+    _upload(root, f"{base}/scans")
+    fs.write_bytes(f"{base}/w/{weights.name}", weights.read_bytes())
+    common = ["--classes", 5, "--seed", 0, "--train-workers", 0,
+              *sum((["--set", o] for o in TINY), [])]
+    return {"tmp": tmp, "root": root, "weights": weights, "base": base, "common": common,
+            "s3": ["--root", f"{base}/scans", "--out", f"{base}/out", "--weights",
+                   f"{base}/w/{weights.name}"]}
+
+
+@pytest.mark.ray
+@pytest.mark.slow
+def test_scans_job_on_s3_through_ray_job_submit_matches_local_and_resumes(
+        scans, s3_server, ray_dashboard, monkeypatch):
+    tmp = scans["tmp"]
+    # One torch thread in this process, the job's driver and its tasks alike: the same
+    # float sums, so the same metrics whatever ran where.
+    monkeypatch.setenv("LOGOSP_TORCH_THREADS", "1")
+    rc, out, err = _job_here(["--root", scans["root"], "--out", tmp / "local", "--weights",
+                              scans["weights"], "--workers", 0, *scans["common"]])
+    assert rc == 0, err[-3000:]
+    local = json.loads((tmp / "local" / "metrics.json").read_text())
+
+    ray_bin = Path(sys.executable).with_name("ray")
+    # The job gets the endpoint and credentials the standard way, in its runtime env.
+    renv = json.dumps({"env_vars": {**s3_server["env"], "LOGOSP_TORCH_THREADS": "1"},
+                       "excludes": ["/.venv*"]})
+    cmd = [str(ray_bin), "job", "submit", "--address", ray_dashboard, "--working-dir",
+           str(REPO), "--runtime-env-json", renv, "--", sys.executable, "jobs/scans.py",
+           *map(str, scans["s3"]), "--workers", "1", *map(str, scans["common"])]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("AWS_")}
+    r = subprocess.run(cmd, env={**env, "RAY_ADDRESS": ray_dashboard}, capture_output=True,
+                       text=True, timeout=900, cwd=tmp)
+    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
+    out_uri = fs.as_path(scans["base"]) / "out"
+    m = json.loads((out_uri / "metrics.json").read_text())
+    assert {k: m[k] for k in _COMPARED} == {k: local[k] for k in _COMPARED}
+    assert m["distillation"] is True and m["encoder"] == "dinov2"
+    have = {str(p.relative_to(out_uri)) for p, _ in out_uri.walk_files()}
+    for f in ("failures.json", "config.yaml", "pred/room.npy", "pred/office.ply",
+              "views/room.html", f"{m['run']}/checkpoint.pt", f"{m['run']}/history.csv",
+              "store/scenes/room/scene.json"):
+        assert f in have, (f, sorted(have))
+    with (out_uri / "pred" / "office.npy").open() as fh:
+        np.testing.assert_array_equal(np.load(fh), np.load(tmp / "local" / "pred" / "office.npy"))
+    # Nothing went to a local folder named after the URI, here or in Ray's working copy.
+    import glob
+
+    leaked = [p for p in [REPO / "s3:", tmp / "s3:", Path.cwd() / "s3:"] if p.exists()]
+    leaked += glob.glob("/tmp/ray/session_*/runtime_resources/working_dir_files/*/s3:")
+    assert not leaked, leaked
+
+    # The same command again (here, in this process) resumes: every scene is done.
+    rc, out, err = _job_here([*scans["s3"], "--workers", 0, *scans["common"]])
+    assert rc == 0, err[-3000:]
+    assert "prepare all: 2 scenes: 0 done, 2 already done" in out
+    assert "superpoints: 2 scenes: 0 done, 2 already done" in out
+    assert "resuming at the end" in out and "predict: 2 scenes: 0 done, 2 already done" in out
+    again = json.loads((out_uri / "metrics.json").read_text())
+    assert {k: again[k] for k in _COMPARED} == {k: local[k] for k in _COMPARED}
+
+
+@pytest.mark.parametrize("case", ["bucket", "credentials", "endpoint"])
+def test_bad_bucket_credentials_or_endpoint_exit_2_before_any_work(
+        scans, s3_server, monkeypatch, case):
+    args = list(scans["s3"])
+    args[3] = f"{scans['base']}/bad-{case}"
+    if case == "bucket":
+        args[3] = "s3://no-such-bucket/out"
+        want = "--out s3://no-such-bucket/out: bucket 'no-such-bucket' does not exist"
+    elif case == "credentials":
+        monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", "wrong")
+        want = f"--root {scans['base']}/scans: the server refused the credentials"
+    else:
+        monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:9")
+        want = f"--root {scans['base']}/scans: cannot reach the endpoint http://127.0.0.1:9"
+    rc, out, err = _job_here([*args, "--workers", 0, *scans["common"]])
+    assert rc == 2 and want in err and len(err.strip().splitlines()) == 1, err
+    assert "prepare" not in out  # refused before any stage
+    monkeypatch.undo()
+    assert not fs.as_path(args[3]).exists()  # nothing written
