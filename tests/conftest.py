@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib
 import json
 import os
+import sys
 from pathlib import Path
 from types import ModuleType
 from typing import NoReturn
@@ -128,6 +129,16 @@ def ray_local():
     yield ray
     if started_here:
         ray.shutdown()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _end_idle_grouping_workers():
+    """After each module, end the grouping actors kept for a next fit (``keep_workers``):
+    idle, they hold the CPUs of the 2-CPU head that later modules' Ray tasks and jobs need."""
+    yield
+    gft = sys.modules.get("logosp.distributed.gft")
+    if gft is not None and "ray" in sys.modules and sys.modules["ray"].is_initialized():
+        gft.release_idle_workers()
 
 
 @pytest.fixture(scope="session")

@@ -45,7 +45,8 @@ from logosp.grouping.gft import (
 from logosp.grouping.row_block import peak_rss_gib
 from logosp.utils import check_random_state
 
-__all__ = ["DistributedGFTGrouper", "RayExecutor", "WaitClock", "WorkerLostError"]
+__all__ = ["DistributedGFTGrouper", "RayExecutor", "WaitClock", "WorkerLostError",
+           "release_idle_workers"]
 
 log = logging.getLogger(__name__)
 
@@ -238,6 +239,22 @@ _PLACEMENT: dict = {}  # placement group id -> [group, its actors still running]
 _ACTOR_GROUP: dict = {}  # actor id -> its placement group's id
 
 
+def release_idle_workers(keep=None) -> int:
+    """End the idle grouping actors this process keeps for its next fit
+    (``keep_workers=True``), except those of pool key ``keep``; returns how many ended.
+
+    Idle actors hold the CPUs (and memory) of their placement groups: a fit that needs new
+    actors of another size, or Ray tasks started after the fit, would otherwise wait for
+    resources that nothing uses.
+    """
+    ended = 0
+    for key in [k for k in _POOL if k != keep]:
+        for actor in _POOL.pop(key):
+            RayExecutor._end(actor)
+            ended += 1
+    return ended
+
+
 class RayExecutor:
     """The executor interface of :class:`~logosp.grouping.block_eigen.LocalExecutor` over Ray
     actors, one block each, with checkpoints (:meth:`snapshot`, :meth:`restore`) and lost
@@ -286,8 +303,12 @@ class RayExecutor:
         self.driver_objects: dict[str, int] = {}
         self._key = (ray.get_runtime_context().get_job_id(), float(num_cpus), memory)
         self._reuse = reuse
-        idle = _POOL.get(self._key, []) if reuse else []
-        take, _POOL[self._key] = idle[:n_blocks], idle[n_blocks:]
+        take = []
+        if reuse:
+            idle = _POOL.get(self._key, [])
+            take, _POOL[self._key] = idle[:n_blocks], idle[n_blocks:]
+        if len(take) < n_blocks:  # new actors: idle ones of other sizes give way
+            release_idle_workers(keep=self._key if reuse else None)
         self.actors = take + self._new_actors(n_blocks - len(take))
         self._pending: list = []
         self._tag = 0
