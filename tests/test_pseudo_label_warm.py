@@ -92,6 +92,7 @@ def test_cold_runs_keep_the_hash_of_runs_made_before_warm_starts(tiny_demo_store
     del old_cfg["grouper"]["warm_start"]
     for name in [k for k in old_cfg["superpoints"] if k.startswith("felzenszwalb_")]:
         del old_cfg["superpoints"][name]  # later fields too, read by that method only
+    del old_cfg["models"]  # the backend section came later still (issue 33)
     old = config_hash({"cfg": old_cfg, "names": list(spec.names), "grouper": spec.grouper,
                        "distill": spec.distill, "planes": list(spec.model_planes)})
     assert training_hash(spec) == old
