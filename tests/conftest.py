@@ -3,9 +3,12 @@ infrastructure (``missing_infra``, ``require_module``)."""
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import json
 import os
+import signal
+import subprocess
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -81,6 +84,29 @@ def wait_progress(folder, until, proc, timeout: float = 600.0) -> dict:
         time.sleep(0.005)
     raise AssertionError(f"{folder}/progress.json never reached the stage to kill at "
                          f"(last marker {seen}, job exit {proc.poll()})")
+
+
+@contextlib.contextmanager
+def own_process_group(cmd, **popen_kw):
+    """Start ``cmd`` (``subprocess.Popen``) in a process group of its own and yield it; on the
+    way out, whatever happened in the test, SIGKILL the whole group and reap the leader, so a
+    killed or failed run leaves no child behind (its data loaders, its Ray driver threads).
+    Kill tests kill with :func:`kill_group` once their stage marker says where they are."""
+    proc = subprocess.Popen(cmd, start_new_session=True, **popen_kw)
+    try:
+        yield proc
+    finally:
+        kill_group(proc)
+
+
+def kill_group(proc) -> None:
+    """SIGKILL the process group of ``proc`` (started by :func:`own_process_group`) and wait
+    for the leader; a group already gone is fine."""
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    proc.wait()
 
 
 def pytest_terminal_summary(terminalreporter):

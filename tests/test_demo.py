@@ -4,13 +4,12 @@ import json
 import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-from conftest import wait_progress
+from conftest import kill_group, own_process_group, wait_progress
 
 from logosp.data.classes import DEMO_CLASSES
 from logosp.exceptions import ConfigError
@@ -29,13 +28,13 @@ TINY = ["--scenes", "3", "--val-scenes", "1", "--points", "5000", "--frames", "4
 ENV = {**os.environ, "LOGOSP_NO_PROGRESS": "1"}
 
 
-def _demo(out, *extra, check=True, background=False):
-    cmd = [sys.executable, str(REPO / "jobs/demo.py"), "--out", str(out), *TINY, *extra]
-    if background:
-        # Own process group, so the kill takes the whole run down at once.
-        return subprocess.Popen(cmd, env=ENV, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.DEVNULL, start_new_session=True)
-    return subprocess.run(cmd, env=ENV, capture_output=True, text=True, check=check)
+def _demo_cmd(out, *extra):
+    return [sys.executable, str(REPO / "jobs/demo.py"), "--out", str(out), *TINY, *extra]
+
+
+def _demo(out, *extra, check=True):
+    return subprocess.run(_demo_cmd(out, *extra), env=ENV, capture_output=True, text=True,
+                          check=check)
 
 
 def _page_data(path) -> dict:
@@ -96,18 +95,13 @@ def test_kill_and_resume_gives_the_same_metrics(tmp_path):
     out = tmp_path / "killed"
     # Reuse the rooms, features and superpoints: only training is interrupted.
     shutil.copytree(ref / "store", out / "store")
-    proc = _demo(out, background=True)
     run = out / want["run"]  # the same configuration trains in the same run folder
-    try:
+    with own_process_group(_demo_cmd(out), env=ENV, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL) as proc:
         # The run folder's marker after the first distillation epoch's checkpoint.
         wait_progress(run, lambda m: m["stage"] == "distill" and m.get("epochs_done", 0) >= 1,
                       proc)
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+        kill_group(proc)
     at_kill = read_progress(run)
     epochs = at_kill["epochs"]
     assert at_kill["stage"] == "distill" and 1 <= at_kill["epoch"] < epochs == 3, at_kill

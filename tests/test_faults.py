@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import wait_progress
+from conftest import kill_group, own_process_group, wait_progress
 
 from logosp.data.readers import get_reader
 from logosp.data.store import SceneStore
@@ -384,21 +384,15 @@ def test_driver_killed_during_pseudo_labels_resumes_to_the_same_metrics(demo_ref
     out = tmp_path / "killed"
     shutil.copytree(ref / "store", out / "store")  # reuse rooms/features/superpoints
     run = out / want["run"]  # the same configuration trains in the same run folder
-    proc = subprocess.Popen(_demo_cmd(out), env={**_env(out), "PYTHONUNBUFFERED": "1"},
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                            start_new_session=True)
-    try:
+    with own_process_group(_demo_cmd(out), env={**_env(out), "PYTHONUNBUFFERED": "1"},
+                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                           text=True) as proc:
         # The driver logs this line right after writing the pseudo-label stage marker and
         # before it starts the round's grouping: kill as soon as it arrives.
         for line in proc.stdout:
             if line.startswith("round 0: making pseudo-labels"):
-                os.killpg(proc.pid, signal.SIGKILL)
+                kill_group(proc)
                 break
-        proc.wait()
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
     at_kill = read_progress(run)
     assert at_kill is not None and at_kill["stage"] == "pseudo_labels", at_kill
     # Round 0, after the 3 distillation epochs and before any segmentation epoch.

@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import os
 import shutil
-import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import require_module, wait_progress
+from conftest import kill_group, own_process_group, require_module, wait_progress
 import torch
 
 from logosp.cli import main
@@ -157,16 +156,11 @@ def test_resumes_after_kill(ray_local, demo_store, tiny_weights, tmp_path):
     env = dict(os.environ, RAY_ADDRESS=ray_local.get_runtime_context().gcs_address,
                LOGOSP_NO_PROGRESS="1", PYTHONPATH=str(REPO))
     cmd = [sys.executable, "-m", "logosp", "features", "demo", "--store", str(store), *args]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    try:
+    with own_process_group(cmd, env=env, stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE) as proc:
         wait_progress(store, lambda m: m["stage"] == "features" and m["scenes_done"] >= 1,
                       proc, timeout=120)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        kill_group(proc)
     at_kill = read_progress(store)  # the driver's last marker: where the kill landed
     assert at_kill["stage"] == "features" and at_kill["scenes"] == N_SCENES, at_kill
     assert 1 <= at_kill["scenes_done"] < N_SCENES and at_kill["running"], at_kill

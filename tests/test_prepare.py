@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import os
 import shutil
-import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import wait_progress
+from conftest import kill_group, own_process_group, wait_progress
 
 from logosp.cli import main
 from logosp.testing.layouts import scannet_sample_to_raw
@@ -118,16 +117,10 @@ def test_resume_after_kill_loses_and_duplicates_nothing(raw_root, reference, tmp
     env = dict(os.environ, LOGOSP_NO_PROGRESS="1")
     cmd = [sys.executable, "-m", "logosp", "prepare", "scannet", "--root", str(raw_root),
            "--out", str(out), "--no-ray", "--frame-stride", "1"]
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
-    try:
+    with own_process_group(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE) as proc:
         wait_progress(out, lambda m: m["scenes_done"] >= 1, proc, timeout=120)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        kill_group(proc)
     at_kill = read_progress(out)
     done = at_kill["scenes_done"]
     assert at_kill["stage"] == "prepare scannet" and at_kill["scenes"] == len(SCENES)
