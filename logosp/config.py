@@ -188,12 +188,15 @@ class GrouperConfig:
     """Top-down grouping in the graph-frequency domain (method step 5).
 
     Field names are :class:`~logosp.grouping.GFTGrouper` parameters. The grouping method
-    (``--grouper sparse|dense|kmeans|distributed``, :class:`~logosp.training.TrainSpec`
+    (``--grouper auto|sparse|dense|kmeans|distributed``, :class:`~logosp.training.TrainSpec`
     ``grouper``) picks the affinity: ``dense`` is the authors' exact path (``eigh``, energy
     rule), ``sparse`` a kNN graph with a partial eigensolver
     (:func:`~logosp.grouping.make_grouper`), ``distributed`` the same kNN path on Ray workers
-    (:func:`~logosp.distributed.make_distributed_grouper`: ``solver`` is not read there and
-    ``max_graph_size`` must be None).
+    (:func:`~logosp.distributed.make_distributed_grouper`: ``solver`` is not read there;
+    ``max_graph_size`` subsamples as the single process does, the workers fit on the sample
+    and every row is labelled by the fit), ``auto`` (the jobs' default) ``distributed`` when
+    the job uses Ray and the graph is large, else ``sparse``
+    (:func:`~logosp.pipeline.train.choose_grouper`).
     """
 
     n_classes: int = 20

@@ -6,6 +6,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
+import subprocess
+import sys
 
 import pytest
 
@@ -100,9 +103,18 @@ def test_log_level_before_or_after_the_subcommand():
 def restore_logosp_logger():
     logger = logging.getLogger("logosp")
     handlers, level = list(logger.handlers), logger.level
+    # A Ray session started in this test process by an earlier test (``ray_local``) left
+    # Ray's stderr handler on the root logger; what the CLI's own handler prints is checked
+    # here, and the CLI's driver drops Ray's (test_ray_init_adds_no_second_line below).
+    root = logging.getLogger()
+    ray_handlers = [h for h in root.handlers if type(h) is logging.StreamHandler]
+    for h in ray_handlers:
+        root.removeHandler(h)
     yield logger
     logger.handlers[:] = handlers
     logger.setLevel(level)
+    for h in ray_handlers:
+        root.addHandler(h)
 
 
 def test_configure_logging_one_line_per_record(restore_logosp_logger, capsys):
@@ -135,3 +147,27 @@ def test_cli_log_level_configures_the_logosp_logger(restore_logosp_logger, tmp_p
     assert main(["train", str(tmp_path / "none.yaml"), "--log-level", "DEBUG"]) == 2
     assert restore_logosp_logger.level == logging.DEBUG
     assert "config file not found" in capsys.readouterr().err
+
+
+@pytest.mark.ray
+def test_ray_init_adds_no_second_line_to_the_cli_output(ray_local):
+    """Ray's logging config puts a stderr handler on the driver's root logger; under the
+    command line's own handler every logosp warning was printed twice (once in Ray's
+    format). One line each, in a fresh driver connected to the test cluster."""
+    code = ("import logging\n"
+            "from logosp.utils.log import configure_logging\n"
+            "from logosp.distributed import init_ray\n"
+            "configure_logging('INFO')\n"
+            "init_ray()\n"
+            "log = logging.getLogger('logosp.data')\n"
+            "log.warning('w-%d', 1)\n"
+            "log.info('i-%d', 2)\n"
+            "logging.getLogger('other').warning('o-%d', 3)\n")
+    env = {**os.environ, "RAY_ADDRESS": ray_local.get_runtime_context().gcs_address}
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    lines = r.stderr.splitlines()
+    assert sum("w-1" in ln for ln in lines) == 1 and sum("i-2" in ln for ln in lines) == 1
+    assert any(ln.endswith("WARNING logosp.data: w-1") for ln in lines), lines
+    assert sum("o-3" in ln for ln in lines) == 1, lines  # other libraries' warnings still show

@@ -162,6 +162,74 @@ def test_filtered_lanczos_on_blocks_finds_the_top_pairs_with_any_blocking(mixtur
     np.testing.assert_allclose(got[0], got[1], atol=1e-5)
 
 
+def _assembled_graph(ex):
+    """The blocks' normalised adjacency ``M`` as one CSR matrix and its null vector, both in
+    placed-row order (what the single process would hold)."""
+    import scipy.sparse as sp
+
+    S = int(ex.blocks[0].offsets[-1])
+    rows, cols, vals = [], [], []
+    for b in ex.blocks:
+        for part, to_global in ((b._Mloc_sp, lambda j, b=b: b.off + j),
+                                (b._Mhalo_sp, lambda j, b=b: b.halo[j])):
+            coo = part.tocoo()
+            rows.append(b.off + coo.row)
+            cols.append(to_global(coo.col))
+            vals.append(coo.data)
+    M = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(S, S))
+    return M, np.concatenate([b.ynull for b in ex.blocks])[:, None]
+
+
+def test_filtered_lanczos_single_process_and_blocks_same_eigenvalues(mixture):
+    # one method: GFTGrouper(solver="chebyshev")'s filtered Lanczos on the whole graph and
+    # the row blocks' on 1 and 2 blocks of the same graph agree to 1e-10
+    from logosp.grouping.block_eigen import filtered_lanczos_eigenpairs
+    from logosp.grouping.eigensolvers import _filtered_solve
+
+    X, _ = mixture
+    for nb in (1, 2):
+        ex = _blocks_with_graph(X, nb)
+        M, Y = _assembled_graph(ex)
+        single, _, _, info = _filtered_solve(M, Y, 20, 1e-6, None, np.random.default_rng(0),
+                                             dtype=np.float32, product_dtype=np.float64)
+        blocks, binfo = filtered_lanczos_eigenpairs(ex, 20, n_avail=X.shape[0] - 1,
+                                                    tol=1e-6, seed=5)
+        assert info is not None and binfo["converged"]
+        # the same filter: cutoff rule, degree and window
+        assert binfo["degree"] == info["degree"]
+        np.testing.assert_allclose(blocks, single, rtol=0, atol=1e-10)
+
+
+def test_shared_row_steps_give_the_same_rows_with_any_blocking():
+    # the steps both estimators run (logosp.grouping.steps) are row-wise or partial sums:
+    # blocks of rows give the rows (and sums) of the whole, bit for bit
+    from logosp.grouping.steps import class_sums, cosine_argmax, group_embedding
+
+    rng = np.random.default_rng(3)
+    U = rng.standard_normal((1000, 12))
+    groups, e = np.repeat(np.arange(4), 3), rng.uniform(0.1, 2.0, 12)
+    F = rng.standard_normal((1000, 8)).astype(np.float32)
+    F /= np.linalg.norm(F, axis=1, keepdims=True)
+    labels, w = rng.integers(0, 5, 1000), rng.uniform(0.5, 2.0, 1000)
+    for weighting in ("mean", "amplitude"):
+        whole = group_embedding(U, groups, e, 4, weighting)
+        parts = [group_embedding(U[a:b], groups, e, 4, weighting)
+                 for a, b in ((0, 300), (300, 301), (301, 1000))]
+        np.testing.assert_array_equal(np.concatenate(parts), whole)
+    amp = group_embedding(U, groups, e, 4, "amplitude")
+    assert not np.allclose(amp, group_embedding(U, groups, e, 4, "mean"))
+    sums, mass = class_sums(F, labels, w, 5)
+    halves = [class_sums(F[s], labels[s], w[s], 5) for s in (slice(0, 600), slice(600, None))]
+    np.testing.assert_allclose(halves[0][0] + halves[1][0], sums, rtol=1e-12)
+    np.testing.assert_allclose(halves[0][1] + halves[1][1], mass, rtol=1e-12)
+    C = sums / np.linalg.norm(sums, axis=1, keepdims=True)
+    lab = cosine_argmax(F, C)
+    np.testing.assert_array_equal(lab, (F @ C.astype(np.float32).T).argmax(1))
+    np.testing.assert_array_equal(np.concatenate([cosine_argmax(F[:10], C),
+                                                  cosine_argmax(F[10:], C)]), lab)
+
+
 def test_filtered_lanczos_out_of_restarts_fails_and_the_fit_falls_back(mixture, reference,
                                                                        monkeypatch):
     from logosp.grouping import block_eigen, block_gft

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -42,19 +43,51 @@ def _spec(store, run_dir, grouper, **over):
 def test_pseudo_labels_on_ray_workers_agree_with_the_sparse_path(ray_local, tiny_store,
                                                                   tmp_path, monkeypatch):
     import logosp.grouping.superpoint_table as table
+    from logosp.data.store import SceneStore
+    from logosp.distributed import DistributedGFTGrouper
 
-    sparse = _spec(tiny_store, tmp_path / "sparse", "sparse")
+    store = tmp_path / "store"  # the distributed path writes its rows to the store
+    shutil.copytree(tiny_store, store)
+    sparse = _spec(store, tmp_path / "sparse", "sparse")
     make_pseudo_labels(sparse, 0)
-    # Small objects (about 40 rows each) so that several go to the store and both workers
-    # hold rows; the S x D table must never be stacked in this process.
-    dist = _spec(tiny_store, tmp_path / "dist", "distributed",
-                 grouping=functools.partial(DistributedSuperpointGrouping, chunk_rows=40))
+    # Small chunks (about 40 rows each) so that several are grouped and both workers hold
+    # rows; the S x D table must never be stacked in this process, nor put in Ray's object
+    # store from it: the grouper gets the dask array of the store's shards.
+    wired = with_grouping(_spec(store, tmp_path / "dist", "distributed"))
+    # workers reserving no CPU: the 2-CPU head is shared with the other tests' tasks; kept
+    # for the next fit in this process (the conftest ends them after the module)
+    dist = dataclasses.replace(wired, grouping=functools.partial(
+        wired.grouping, chunk_rows=40, num_cpus_per_worker=0, keep_workers=True))
 
     def no_stacking(blocks):
         raise AssertionError("the distributed path stacked the superpoint feature table")
 
+    put, fitted_on, fit = [], [], DistributedGFTGrouper.fit
+
+    def recording_put(value, *args, **kwargs):
+        put.append(value)
+        return real_put(value, *args, **kwargs)
+
+    def recording_fit(self, shards, *args, **kwargs):
+        fitted_on.append(shards)
+        return fit(self, shards, *args, **kwargs)
+
+    real_put = ray_local.put
     monkeypatch.setattr(table, "stack_superpoint_features", no_stacking)
+    monkeypatch.setattr(ray_local, "put", recording_put)
+    monkeypatch.setattr(DistributedGFTGrouper, "fit", recording_fit)
     info = make_pseudo_labels(dist, 0)
+    monkeypatch.undo()
+    key = dist.grouping.keywords["key"]
+    rows = {r.tobytes() for n in NAMES for r in SceneStore(store).load_array(n, key)}
+    assert len(rows) == info["n_superpoints"]
+    (shards,) = fitted_on
+    assert hasattr(shards, "__dask_graph__")  # computed by Ray tasks reading the shards
+    assert shards.shape[0] == info["n_superpoints"]
+    assert shards.numblocks[0] == info["grouping"]["n_objects"]
+    assert not any(isinstance(v, np.ndarray) and v.ndim == 2 and v.dtype == np.float32
+                   and any(r.tobytes() in rows for r in v) for v in put), \
+        "a feature block was put in Ray's object store from this process"
     g = info["grouping"]
     assert g["method"] == "distributed" and g["n_objects"] >= 2
     assert len(g["worker_rows"]) == 2 and min(g["worker_rows"]) > 0
@@ -70,11 +103,21 @@ def test_pseudo_labels_on_ray_workers_agree_with_the_sparse_path(ray_local, tiny
     assert cent.shape == ref_cent.shape
     np.testing.assert_allclose(np.linalg.norm(cent, axis=1), 1, atol=1e-5)
 
+    # Without a store the blocks are put from this process, as before the store's shards:
+    # the same chunks, the same labels.
+    driver = _spec(store, tmp_path / "driver", "distributed",
+                   grouping=functools.partial(DistributedSuperpointGrouping, chunk_rows=40,
+                                              num_cpus_per_worker=0, keep_workers=True))
+    assert make_pseudo_labels(driver, 0)["grouping"]["n_objects"] == g["n_objects"]
+    driver_labels = load_pseudo_labels(driver.run_dir, 0)[0]
+    np.testing.assert_array_equal(np.concatenate([driver_labels[n] for n in NAMES]), b)
+
     # As `logosp train` with Ray Train workers makes them: one Ray task, which starts the
     # grouping actors itself (on this 2-CPU cluster: its CPU is lent back while it waits).
     from logosp.distributed.train import make_pseudo_labels_on_ray
 
-    in_task = dataclasses.replace(dist, run_dir=str(tmp_path / "task"))
+    in_task = dataclasses.replace(dist, run_dir=str(tmp_path / "task"),  # its process keeps
+                                  grouping=functools.partial(dist.grouping, keep_workers=False))
     Path(in_task.run_dir).mkdir()
     assert make_pseudo_labels_on_ray(in_task, 0)["grouping"]["method"] == "distributed"
     task_labels = load_pseudo_labels(in_task.run_dir, 0)[0]
@@ -95,16 +138,15 @@ def test_distributed_grouping_errors(ray_local):
 
 def test_distributed_settings_fail_before_any_work(tiny_store, tmp_path):
     # before Ray is involved: the grouping's settings, the spec's grouper
-    authors = GrouperConfig(max_graph_size=30000)
-    with pytest.raises(ConfigError, match=r"grouper.max_graph_size=30000: the distributed "
-                                          r"grouper groups every superpoint"):
-        DistributedSuperpointGrouping("distributed", authors)
+    DistributedSuperpointGrouping("distributed", GrouperConfig(max_graph_size=30000))
     with pytest.raises(ConfigError, match="n_groups=50 is larger than n_patterns=10"):
         DistributedSuperpointGrouping("distributed", GrouperConfig(n_patterns=10))
     with pytest.raises(ConfigError, match="chunk_rows: expected an int >= 1, got 0"):
         DistributedSuperpointGrouping("distributed", GrouperConfig(), chunk_rows=0)
     with pytest.raises(ConfigError, match="runs 'distributed', got 'sparse'"):
         DistributedSuperpointGrouping("sparse", GrouperConfig())
+    with pytest.raises(ConfigError, match="store, names: give both"):
+        DistributedSuperpointGrouping("distributed", GrouperConfig(), store=str(tiny_store))
     # training alone does not know 'distributed': the pipeline gives it the grouping
     bare = _spec(tiny_store, tmp_path / "r", "distributed")
     with pytest.raises(ConfigError, match=r"grouper: expected one of \('sparse', 'dense', "
@@ -112,12 +154,16 @@ def test_distributed_settings_fail_before_any_work(tiny_store, tmp_path):
                                           r"'distributed'.*logosp.pipeline.train.fit"):
         check_spec(bare)
     wired = with_grouping(bare)
-    assert wired.grouping is DistributedSuperpointGrouping
+    assert wired.grouping.func is DistributedSuperpointGrouping
+    kw = wired.grouping.keywords
+    assert (kw["num_workers"], kw["store"], kw["names"]) == (2, str(tiny_store), NAMES)
+    assert kw["key"].startswith("grouping_")  # one array per run folder
+    assert kw["key"] != with_grouping(_spec(tiny_store, tmp_path / "r2", "distributed")
+                                      ).grouping.keywords["key"]
     check_spec(wired)
     assert with_grouping(_spec(tiny_store, tmp_path / "r", "sparse")).grouping is None
-    with pytest.raises(ConfigError, match="grouper.max_graph_size=30000"):
-        check_spec(dataclasses.replace(wired, cfg=apply_overrides(
-            wired.cfg, ["grouper.max_graph_size=30000"])))
+    check_spec(dataclasses.replace(wired, cfg=apply_overrides(
+        wired.cfg, ["grouper.max_graph_size=30000"])))
     with pytest.raises(ConfigError, match=r"got 'bogus'"):
         check_spec(_spec(tiny_store, tmp_path / "r", "bogus"))
 
@@ -143,7 +189,7 @@ def test_dataset_job_and_train_cli_take_grouper_distributed(tmp_path, capsys):
     from logosp.data.store import SceneStore
     from logosp.pipeline.job import JobSpec, plan_job
 
-    assert GROUPERS == ("sparse", "dense", "kmeans", "distributed")
+    assert GROUPERS == ("sparse", "dense", "kmeans", "distributed", "auto")
     ap = build_parser("scannet")
     args = ap.parse_args(["--root", "r", "--out", "o", "--grouper", "distributed",
                           "--grouper-workers", "3"])
@@ -153,10 +199,11 @@ def test_dataset_job_and_train_cli_take_grouper_distributed(tmp_path, capsys):
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert "--grouper: invalid choice: 'spectral'" in err
-    assert "'sparse', 'dense', 'kmeans', 'distributed'" in err
+    assert "'sparse', 'dense', 'kmeans', 'distributed', 'auto'" in err
     assert "distributed (the sparse path on Ray actors)" in " ".join(ap.format_help().split())
     with pytest.raises(ConfigError, match=r"grouper: expected one of \('sparse', 'dense', "
-                                          r"'kmeans', 'distributed'\), got 'spectral'"):
+                                          r"'kmeans', 'distributed', 'auto'\), got "
+                                          r"'spectral'"):
         plan_job(JobSpec("scannet", str(tmp_path / "out"), root=str(tmp_path),
                          grouper="spectral"))
 
@@ -173,13 +220,20 @@ def test_dataset_job_and_train_cli_take_grouper_distributed(tmp_path, capsys):
         return cfg_file
 
     spec, _ = load_train_file(train_file(["grouper: distributed"]))
-    assert spec.grouper == "distributed" and spec.grouping is DistributedSuperpointGrouping
+    assert spec.grouper == "distributed"
+    assert spec.grouping.func is DistributedSuperpointGrouping
+    assert spec.grouping.keywords["num_workers"] == 2
+    assert spec.grouping.keywords["store"] == str(store.path)
     spec, _ = load_train_file(train_file(["grouper: distributed", "grouper_workers: 3"]))
     assert spec.grouping.func is DistributedSuperpointGrouping
-    assert spec.grouping.keywords == {"num_workers": 3}
+    assert spec.grouping.keywords["num_workers"] == 3
     assert load_train_file(train_file(["grouper: dense"]))[0].grouping is None
     with pytest.raises(ConfigError, match=r"run.grouper must be one of sparse, dense, "
-                                          r"kmeans, distributed, got 'spectral'"):
+                                          r"kmeans, distributed, auto, got 'spectral'"):
         load_train_file(train_file(["grouper: spectral"]))
+    # logosp train has no job plan to choose in: auto is refused, one line, before any work
+    with pytest.raises(ConfigError, match=r"grouper: 'auto' is chosen by the job before "
+                                          r"training"):
+        load_train_file(train_file(["grouper: auto"]))
     with pytest.raises(ConfigError, match=r"run.grouper_workers must be an int >= 1, got 0"):
         load_train_file(train_file(["grouper: distributed", "grouper_workers: 0"]))

@@ -360,7 +360,7 @@ def test_docstring_examples_run():
     import importlib
 
     attempted = 0
-    for name in ("knn_graph", "laplacian", "eigensolvers", "gft", "synthetic",
+    for name in ("knn_graph", "laplacian", "eigensolvers", "gft", "steps", "synthetic",
                  "superpoint_table"):
         mod = importlib.import_module(f"logosp.grouping.{name}")
         res = doctest.testmod(mod, optionflags=doctest.NORMALIZE_WHITESPACE)

@@ -129,8 +129,9 @@ def test_semantickitti_without_images_trains_without_distillation(data, tmp_path
 @pytest.mark.ray
 def test_grouper_distributed_groups_the_rounds_on_ray_workers(data, tmp_path):
     """``--grouper distributed`` with ``--workers 0 --train-workers 0``: the only Ray in the
-    job is the grouping's (a local instance it starts), each scene's superpoint features put
-    in the object store and grouped by two actors."""
+    job is the grouping's (a local instance it starts), each scene's superpoint features
+    written to the store, read by Ray tasks as the chunks of one dask array and grouped by
+    two actors."""
     from logosp.training.pseudo_labels import load_pseudo_labels
 
     out = tmp_path / "out"

@@ -241,6 +241,89 @@ def test_nuscenes_and_scans_readers_read_the_bucket_as_the_disk(prefix, shared_d
                 np.testing.assert_array_equal(fa.cam_to_world, fb.cam_to_world)
 
 
+def test_scannet_readers_read_meshes_labels_and_frames_from_the_bucket(
+        prefix, shared_data, tmp_path, monkeypatch):
+    """ScanNet's release layout (``<scene>_vh_clean_2.ply``, segments and aggregation
+    through the label map tsv, colour/depth/pose frames) and the toolkit's export read from
+    the bucket, object by object into memory: the scenes the disk gives, no local copy."""
+    import _layouts as layouts
+
+    from logosp.data.readers import get_reader
+
+    raw = layouts.scannet_raw(shared_data, tmp_path / "raw")
+    kit = layouts.scannet_toolkit(shared_data, tmp_path / "kit", scenes=("scene0000_00",))
+    _upload(raw, f"{prefix}/raw")
+    _upload(kit, f"{prefix}/kit")
+
+    def no_copy(path):
+        raise AssertionError(f"{path}: fetched to a local file")
+
+    monkeypatch.setattr(fs, "local_copy", no_copy)
+    for fmt, local, opts, split in (("raw", raw, {"frame_stride": 1}, "train"),
+                                    ("toolkit", kit, {}, "all")):
+        disk = get_reader("scannet", local, fmt, **opts)
+        bucket = get_reader("scannet", f"{prefix}/{local.name}", fmt, **opts)
+        assert isinstance(bucket.root, fs.RemotePath)
+        ids = disk.scene_ids(split)
+        assert ids and bucket.scene_ids(split) == ids
+        for sid in ids:
+            a, b = disk.read(sid), bucket.read(sid)
+            np.testing.assert_array_equal(a.xyz, b.xyz)
+            np.testing.assert_array_equal(a.rgb, b.rgb)
+            assert a.labels is not None and (a.labels >= 0).any()
+            np.testing.assert_array_equal(a.labels, b.labels)
+            assert len(a.frames) == len(b.frames) == 3
+            for fa, fb in zip(a.frames, b.frames):
+                np.testing.assert_array_equal(fa.image, fb.image)
+                np.testing.assert_array_equal(fa.intrinsics, fb.intrinsics)
+                np.testing.assert_array_equal(fa.cam_to_world, fb.cam_to_world)
+                if fmt == "raw":
+                    np.testing.assert_array_equal(fa.depth, fb.depth)
+    assert get_reader("scannet", f"{prefix}/raw", "raw").scene_ids("val") == ["scene0002_00"]
+
+
+# ----------------------------------------------------------------- the stage commands
+def _logosp(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "logosp", *map(str, args)], cwd=cwd,
+                          capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "PYTHONPATH": str(REPO)})
+
+
+def test_stage_commands_and_view_take_bucket_uris_and_absolute_local_paths(prefix, tmp_path):
+    """``logosp superpoints --store s3://...`` computes into the bucket's store and ``logosp
+    view s3://...`` draws its scene; a relative local ``--store`` is made absolute; a
+    missing bucket is one line, exit 2, before any work."""
+    uri = f"{prefix}/store"
+    SceneStore(uri).write(_scene("room", n=400))
+    r = _logosp("superpoints", "--store", uri, "--no-ray", "--voxel-size", "0.2",
+                "--min-points", 1, cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"-> {uri}" in r.stdout and "(1 computed, 0 already done, 0 failed)" in r.stdout
+    store = SceneStore(uri, create=False)
+    assert store.has_array("room", "superpoints")
+    assert not (tmp_path / "s3:").exists()
+
+    # The source and the page both in the bucket.
+    page = fs.as_path(f"{prefix}/views/room.html")
+    r = _logosp("view", uri, "--scene", "room", "--no-patterns", "--no-network", "--out",
+                page, cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"wrote {page} (room: 400 points" in r.stdout and "superpoints" in r.stdout
+    assert page.read_text().lower().startswith("<!doctype html>")
+
+    local = tmp_path / "stores" / "mine"
+    SceneStore(local).write(_scene("room", n=400))
+    r = _logosp("superpoints", "--store", "stores/mine", "--no-ray", "--voxel-size", "0.2",
+                "--min-points", 1, cwd=tmp_path)
+    assert r.returncode == 0 and f"-> {local}" in r.stdout, r.stdout + r.stderr
+
+    r = _logosp("superpoints", "--store", "s3://no-such-bucket/store", "--no-ray",
+                cwd=tmp_path)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert r.stderr.startswith("logosp superpoints: error: --store s3://no-such-bucket/store: "
+                               "bucket 'no-such-bucket' does not exist"), r.stderr
+
+
 # ---------------------------------------------------------------------- the scans job
 def _upload(local: Path, uri: str) -> None:
     for p in sorted(local.rglob("*")):
@@ -248,8 +331,8 @@ def _upload(local: Path, uri: str) -> None:
             fs.write_bytes(f"{uri}/{p.relative_to(local).as_posix()}", p.read_bytes())
 
 
-def _job_here(args):
-    """``jobs/scans.py ARGS`` in this process: ``(exit status, stdout, stderr)``."""
+def _job_here(args, job="scans"):
+    """``jobs/<job>.py ARGS`` in this process: ``(exit status, stdout, stderr)``."""
     import contextlib
     import io
 
@@ -257,8 +340,31 @@ def _job_here(args):
 
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        rc = job_main("scans", [str(a) for a in args])
+        rc = job_main(job, [str(a) for a in args])
     return rc, out.getvalue(), err.getvalue()
+
+
+def _submit(job, args, s3_server, dashboard, cwd) -> subprocess.CompletedProcess:
+    """``ray job submit ... -- python jobs/<job>.py ARGS`` from ``cwd``, the endpoint and
+    credentials given the standard way (the ``AWS_*`` variables of its runtime env, none in
+    the submitting process)."""
+    renv = json.dumps({"env_vars": {**s3_server["env"], "LOGOSP_TORCH_THREADS": "1"},
+                       "excludes": ["/.venv*"]})
+    cmd = [str(Path(sys.executable).with_name("ray")), "job", "submit", "--address",
+           dashboard, "--working-dir", str(REPO), "--runtime-env-json", renv, "--",
+           sys.executable, f"jobs/{job}.py", *map(str, args)]
+    env = {k: v for k, v in os.environ.items() if not k.startswith("AWS_")}
+    return subprocess.run(cmd, env={**env, "RAY_ADDRESS": dashboard}, capture_output=True,
+                          text=True, timeout=900, cwd=cwd)
+
+
+def _leaked(*folders) -> list:
+    """Local folders named after a URI (``s3:``) in ``folders``, here or in Ray's working
+    copies of the job's directory."""
+    import glob
+
+    leaked = [p / "s3:" for p in (REPO, Path.cwd(), *folders) if (p / "s3:").exists()]
+    return leaked + glob.glob("/tmp/ray/session_*/runtime_resources/working_dir_files/*/s3:")
 
 
 _COMPARED = ("OA", "mAcc", "mIoU", "per_class_iou", "per_class_acc", "n_train_scenes",
@@ -266,10 +372,22 @@ _COMPARED = ("OA", "mAcc", "mIoU", "per_class_iou", "per_class_acc", "n_train_sc
 
 
 @pytest.fixture(scope="module")
-def scans(s3_server, shared_data, tmp_path_factory):
+def vits14(s3_server, tmp_path_factory) -> dict:
+    """A random ViT-S/14 checkpoint on local disk (``local``) and in the bucket (``uri``),
+    made and uploaded once for the jobs of this module."""
+    from test_scans import _weights
+
+    weights = _weights(tmp_path_factory.mktemp("vits14"))
+    uri = f"s3://{s3_server['bucket']}/w-{uuid.uuid4().hex[:8]}/{weights.name}"
+    fs.write_bytes(uri, weights.read_bytes())
+    return {"local": weights, "uri": uri}
+
+
+@pytest.fixture(scope="module")
+def scans(s3_server, shared_data, tmp_path_factory, vits14):
     """Two scans (a fused Redwood PLY with its posed frames; a ScanNet sample as .npy with
     labels) and a random ViT-S/14 checkpoint, on local disk and in the bucket."""
-    from test_scans import TINY, _copy_frames, _fuse_redwood, _weights
+    from test_scans import TINY, _copy_frames, _fuse_redwood
 
     from logosp.data.clouds import write_labelled_ply
 
@@ -282,15 +400,14 @@ def scans(s3_server, shared_data, tmp_path_factory):
     vert = np.load(shared_data / "scannet" / "scene0000_00" / "vert.npy")[::12]
     np.save(root / "office.npy", vert[:, :6].astype(np.float32))
     np.save(root / "office.labels.npy", (np.arange(len(vert)) % 5).astype(np.int64))
-    weights = _weights(tmp)
     base = f"s3://{s3_server['bucket']}/scans-{uuid.uuid4().hex[:8]}"
     _upload(root, f"{base}/scans")
-    fs.write_bytes(f"{base}/w/{weights.name}", weights.read_bytes())
     common = ["--classes", 5, "--seed", 0, "--train-workers", 0,
               *sum((["--set", o] for o in TINY), [])]
-    return {"tmp": tmp, "root": root, "weights": weights, "base": base, "common": common,
+    return {"tmp": tmp, "root": root, "weights": vits14["local"], "base": base,
+            "common": common,
             "s3": ["--root", f"{base}/scans", "--out", f"{base}/out", "--weights",
-                   f"{base}/w/{weights.name}"]}
+                   vits14["uri"]]}
 
 
 @pytest.mark.ray
@@ -306,16 +423,8 @@ def test_scans_job_on_s3_through_ray_job_submit_matches_local_and_resumes(
     assert rc == 0, err[-3000:]
     local = json.loads((tmp / "local" / "metrics.json").read_text())
 
-    ray_bin = Path(sys.executable).with_name("ray")
-    # The job gets the endpoint and credentials the standard way, in its runtime env.
-    renv = json.dumps({"env_vars": {**s3_server["env"], "LOGOSP_TORCH_THREADS": "1"},
-                       "excludes": ["/.venv*"]})
-    cmd = [str(ray_bin), "job", "submit", "--address", ray_dashboard, "--working-dir",
-           str(REPO), "--runtime-env-json", renv, "--", sys.executable, "jobs/scans.py",
-           *map(str, scans["s3"]), "--workers", "1", *map(str, scans["common"])]
-    env = {k: v for k, v in os.environ.items() if not k.startswith("AWS_")}
-    r = subprocess.run(cmd, env={**env, "RAY_ADDRESS": ray_dashboard}, capture_output=True,
-                       text=True, timeout=900, cwd=tmp)
+    r = _submit("scans", [*scans["s3"], "--workers", "1", *scans["common"]], s3_server,
+                ray_dashboard, tmp)
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
     out_uri = fs.as_path(scans["base"]) / "out"
     m = json.loads((out_uri / "metrics.json").read_text())
@@ -329,11 +438,7 @@ def test_scans_job_on_s3_through_ray_job_submit_matches_local_and_resumes(
     with (out_uri / "pred" / "office.npy").open() as fh:
         np.testing.assert_array_equal(np.load(fh), np.load(tmp / "local" / "pred" / "office.npy"))
     # Nothing went to a local folder named after the URI, here or in Ray's working copy.
-    import glob
-
-    leaked = [p for p in [REPO / "s3:", tmp / "s3:", Path.cwd() / "s3:"] if p.exists()]
-    leaked += glob.glob("/tmp/ray/session_*/runtime_resources/working_dir_files/*/s3:")
-    assert not leaked, leaked
+    assert not _leaked(tmp)
 
     # The same command again (here, in this process) resumes: every scene is done.
     rc, out, err = _job_here([*scans["s3"], "--workers", 0, *scans["common"]])
@@ -341,6 +446,67 @@ def test_scans_job_on_s3_through_ray_job_submit_matches_local_and_resumes(
     assert "prepare all: 2 scenes: 0 done, 2 already done" in out
     assert "superpoints: 2 scenes: 0 done, 2 already done" in out
     assert "resuming at the end" in out and "predict: 2 scenes: 0 done, 2 already done" in out
+    again = json.loads((out_uri / "metrics.json").read_text())
+    assert {k: again[k] for k in _COMPARED} == {k: local[k] for k in _COMPARED}
+
+
+@pytest.fixture(scope="module")
+def nusc(s3_server, shared_data, tmp_path_factory, vits14):
+    """nuScenes v1.0-mini in its release layout (json tables, LiDAR sweeps, the six camera
+    JPEGs, lidarseg; four keyframes made from the real sample: three mini_train, one
+    mini_val) on local disk and in the bucket."""
+    import _layouts as layouts
+    from test_jobs import COMMON, OUTDOOR
+
+    tmp = tmp_path_factory.mktemp("nuscenes_s3")
+    root = layouts.nuscenes_raw(shared_data, tmp / "nuscenes")
+    base = f"s3://{s3_server['bucket']}/nusc-{uuid.uuid4().hex[:8]}"
+    _upload(root, f"{base}/nuscenes")
+    # The job tests' one epoch per phase, no view pages (the scans job's test has them).
+    common = ["--seed", 0, "--train-workers", 0, "--views", 0,
+              *[a for o in COMMON + OUTDOOR for a in ("--set", o)]]
+    return {"tmp": tmp, "root": root, "weights": vits14["local"], "base": base,
+            "common": common,
+            "s3": ["--root", f"{base}/nuscenes", "--out", f"{base}/out", "--weights",
+                   vits14["uri"]]}
+
+
+@pytest.mark.ray
+@pytest.mark.slow
+def test_nuscenes_mini_job_on_s3_through_ray_job_submit_matches_local_and_resumes(
+        nusc, s3_server, ray_dashboard, monkeypatch):
+    """The nuScenes job with its dataset, output and weights in the bucket, as a Ray job:
+    the tables, sweeps, lidarseg and camera images read from the bucket give the metrics of
+    the same job on local paths; its rerun finds every scene done."""
+    tmp = nusc["tmp"]
+    monkeypatch.setenv("LOGOSP_TORCH_THREADS", "1")  # as in the scans job's test
+    rc, out, err = _job_here(["--root", nusc["root"], "--out", tmp / "local", "--weights",
+                              nusc["weights"], "--workers", 0, *nusc["common"]], "nuscenes")
+    assert rc == 0, err[-3000:]
+    local = json.loads((tmp / "local" / "metrics.json").read_text())
+    assert local["n_train_scenes"] == 3 and local["n_eval_scenes"] == 1
+
+    r = _submit("nuscenes", [*nusc["s3"], "--workers", "1", *nusc["common"]], s3_server,
+                ray_dashboard, tmp)
+    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
+    out_uri = fs.as_path(nusc["base"]) / "out"
+    m = json.loads((out_uri / "metrics.json").read_text())
+    assert {k: m[k] for k in _COMPARED} == {k: local[k] for k in _COMPARED}
+    assert m["distillation"] is True and m["encoder"] == "dinov2"
+    assert json.loads((out_uri / "failures.json").read_text()) == []
+    have = {str(p.relative_to(out_uri)) for p, _ in out_uri.walk_files()}
+    for f in (f"{m['run']}/checkpoint.pt", "store/scenes/tok0103/scene.json",
+              "store/scenes/tok0061/scene.json"):
+        assert f in have, (f, sorted(have))
+    assert not _leaked(tmp)
+
+    rc, out, err = _job_here([*nusc["s3"], "--workers", 0, *nusc["common"]], "nuscenes")
+    assert rc == 0, err[-3000:]
+    for line in ("prepare train: 3 scenes: 0 done, 3 already done",
+                 "prepare val: 1 scenes: 0 done, 1 already done",
+                 "features: 3 scenes: 0 done, 3 already done",
+                 "superpoints: 3 scenes: 0 done, 3 already done", "resuming at the end"):
+        assert line in out, (line, out[-3000:])
     again = json.loads((out_uri / "metrics.json").read_text())
     assert {k: again[k] for k in _COMPARED} == {k: local[k] for k in _COMPARED}
 

@@ -206,3 +206,26 @@ def test_paths_every_node_sees_pass_and_auto_sizes_the_tasks_from_the_cluster(tw
     # No GPU in this cluster: GPU tasks fit nowhere, and the queue still asks for some.
     assert got == {"checked": 2, "in_flight": 4, "values": [1, 2, 3], "in_flight_gpu": 2}
     assert not (out / ".logosp-node-check").exists()
+
+
+def test_offloaded_tasks_declare_the_memory_of_their_largest_scene(ray_local, tmp_path):
+    """An evaluation or a view page run as a Ray task asks for what its largest scene needs
+    (with the network run on it, or from stored arrays only), as the per-scene tasks do."""
+    import numpy as np
+
+    from logosp.data import Scene
+    from logosp.data.store import SceneStore
+    from logosp.distributed.offload import READ_MEMORY_PER_POINT, call_as_task, split_memory
+    from logosp.distributed.predict import TASK_MEMORY_BASE, task_memory
+
+    store = SceneStore(tmp_path / "store")
+    rng = np.random.default_rng(0)
+    for name, n in (("small", 300), ("large", 5000)):
+        store.write(Scene(name, rng.random((n, 3)), rng.integers(0, 255, (n, 3), dtype=np.uint8)))
+    want = split_memory(store, ["small", "large"])
+    assert want == task_memory(5000) == TASK_MEMORY_BASE + 5000 * (6 << 10)
+    assert split_memory(store, ["small"], network=False) == (TASK_MEMORY_BASE
+                                                            + 300 * READ_MEMORY_PER_POINT)
+    # Defined here, so Ray's workers get it by value (no import of this test module).
+    assigned = lambda: __import__("ray").get_runtime_context().get_assigned_resources()  # noqa: E731
+    assert call_as_task(assigned, memory=want)["memory"] == want

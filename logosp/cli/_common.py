@@ -1,12 +1,15 @@
 """What every subcommand's parser shares: help built from its module docstring, the way a
-list is written on the command line, and ``--device``."""
+list is written on the command line, ``--device``, and the one rule for path arguments
+(:func:`locate`)."""
 
 from __future__ import annotations
 
 import argparse
+import os
 import re
 
-__all__ = ["add_command", "add_device_argument", "comma_list", "help_text"]
+__all__ = ["add_command", "add_device_argument", "comma_list", "help_text", "locate",
+           "location"]
 
 
 def help_text(text: str) -> str:
@@ -76,3 +79,59 @@ def add_device_argument(p, what: str = "the network") -> None:
     p.add_argument("--device", default="auto",
                    help=f"device of {what}: auto (CUDA when available, else cpu; the "
                         "default), cpu, cuda or cuda:N")
+
+
+def location(value, option: str, *, must_exist: bool = False):
+    """A path argument as the stages take it: a bucket URI (``s3://``, ``gs://``) checked
+    now, a local path made absolute (``~`` expanded) so that Ray tasks started elsewhere
+    read the same folder.
+
+    Parameters
+    ----------
+    value : str or None
+        What was given (None passes through).
+    option : str
+        The option, for messages (``"--store"``).
+    must_exist : bool, default=False
+        For a URI: something must be at or under it.
+
+    Returns
+    -------
+    str or None
+        The URI as given, or the absolute local path.
+
+    Raises
+    ------
+    InputError
+        A URI whose bucket is missing, whose credentials are refused or whose endpoint
+        cannot be reached (:func:`logosp.utils.fs.check_uri`; one line, before any work).
+    ConfigError
+        A relative local path under ``ray job submit``: it names Ray's temporary copy of
+        the working directory, which other nodes do not share.
+    """
+    from logosp.distributed.nodes import submitted_job
+    from logosp.exceptions import ConfigError
+    from logosp.utils.fs import check_uri, is_uri
+
+    if value is None:
+        return None
+    if is_uri(value):
+        check_uri(value, option, must_exist=must_exist)
+        return str(value)
+    path = os.path.expanduser(str(value))
+    submitted = submitted_job()
+    if submitted and not os.path.isabs(path):
+        raise ConfigError(f"{option} {value}: a relative path under `ray job submit` names a "
+                          f"folder in {submitted}, which other nodes do not share; pass an "
+                          "absolute path on a shared file system or a bucket URI "
+                          "(s3://..., gs://...)")
+    return os.path.abspath(path)
+
+
+def locate(args, *names: str, must_exist=()) -> None:
+    """Replace each ``args.<name>`` by its :func:`location` (the option ``--name`` with
+    ``_`` as ``-``); ``must_exist`` names those that must hold something."""
+    for name in names:
+        option = "--" + name.replace("_", "-")
+        setattr(args, name, location(getattr(args, name), option,
+                                     must_exist=name in must_exist))

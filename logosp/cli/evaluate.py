@@ -29,7 +29,7 @@ import sys
 import time
 from pathlib import Path
 
-from logosp.cli._common import add_command, add_device_argument, comma_list
+from logosp.cli._common import add_command, add_device_argument, comma_list, locate, location
 from logosp.exceptions import ConfigError, InputError, WriteError
 
 __all__ = [
@@ -106,10 +106,19 @@ def _grow_to(text: str):
     return None if value == 0 else value
 
 
+def locate_common(args) -> None:
+    """The path arguments of :func:`add_common_arguments` as :func:`locate` makes them:
+    bucket URIs checked, local paths absolute (the names files stay local files)."""
+    args.checkpoint = location(args.checkpoint, "checkpoint", must_exist=True)
+    locate(args, "store", "centroids_from", must_exist=("store", "centroids_from"))
+
+
 def add_common_arguments(p) -> None:
     """Arguments shared by ``evaluate`` and ``predict``."""
-    p.add_argument("checkpoint", help="checkpoint.pt of a training run")
-    p.add_argument("--store", required=True, help="scene store to process")
+    p.add_argument("checkpoint", help="checkpoint.pt of a training run (a file or an object "
+                   "in a bucket)")
+    p.add_argument("--store", required=True, help="scene store to process (a folder or a "
+                   "bucket prefix)")
     which = p.add_mutually_exclusive_group()
     which.add_argument("--split", default=None, metavar="NAMES_FILE",
                        help="file of scene names, one per line (default: every scene)")
@@ -210,8 +219,14 @@ def run(args) -> int:
     from logosp.evaluation.plots import plot_confusion
     from logosp.utils.atomic import atomic_write_text
     from logosp.utils.device import resolve_device
+    from logosp.utils.fs import as_path, is_uri
 
     t0 = time.perf_counter()
+    locate_common(args)
+    locate(args, "out")
+    if args.out is None and is_uri(args.checkpoint):
+        raise ConfigError(f"checkpoint {args.checkpoint}: in a bucket, so no eval folder can "
+                          "be made beside it; pass --out DIR (a folder or a bucket prefix)")
     model, centroids, cfg, ck_names, info = load_trained(
         args.checkpoint, require_centroids=not args.centroids_from,
         device=resolve_device(args.device), return_info=True)
@@ -220,7 +235,7 @@ def run(args) -> int:
     cross = bool(args.centroids_from)
     class_names = _class_names(store, None if cross else ck_names)
     n_classes = len(class_names) if class_names else None
-    out = Path(args.out) if args.out else None
+    out = as_path(args.out) if args.out else None
     if out is not None and out.exists() and not out.is_dir():
         raise InputError(f"--out: {out} exists and is not a directory")
     centroids, source = resolve_centroids(args, model, centroids, cfg, n_classes)
@@ -243,7 +258,7 @@ def run(args) -> int:
     atomic_write_text(out / "metrics.json", json.dumps(report, indent=1))
     if not cross:
         _write_matching(out, m, store, names, args, class_names)
-    title = f"{Path(args.checkpoint).name} on {store.path.name}"
+    title = f"{as_path(args.checkpoint).name} on {store.path.name}"
     plot_confusion(m["confusion"], class_names, out / "confusion.png", title=title)
     if args.patterns:
         from logosp.evaluation import plot_store_patterns
@@ -255,7 +270,7 @@ def run(args) -> int:
                                     grow_to=args.grow_to)
         report["patterns"] = {**pinfo, "grouper": method}
         atomic_write_text(out / "metrics.json", json.dumps(report, indent=1))
-    label = "logosp" if not cross else f"logosp ({Path(args.centroids_from).name} centroids)"
+    label = "logosp" if not cross else f"logosp ({as_path(args.centroids_from).name} centroids)"
     print(format_metrics_table({label: m}, class_names or ()), file=sys.stdout)
     print(f"\n{m['n_scenes']} scenes, {m['n_points']} points evaluated"
           + (f"; {m['n_skipped']} scenes without labels skipped" if m["n_skipped"] else "")

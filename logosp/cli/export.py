@@ -24,7 +24,7 @@ import json
 import sys
 from pathlib import Path
 
-from logosp.cli._common import add_command
+from logosp.cli._common import add_command, locate, location
 
 __all__ = ["register", "run"]
 
@@ -87,23 +87,27 @@ def run(args) -> int:
     )
     from logosp.exceptions import InputError
     from logosp.utils.atomic import atomic_write_text
+    from logosp.utils.fs import as_path
 
-    run_dir = Path(args.run)
+    args.run = location(args.run, "RUN", must_exist=True)
+    locate(args, "out", "store", "predictions", "matching", "root",
+           must_exist=("store", "predictions", "matching", "root"))
+    run_dir = as_path(args.run)
     if not run_dir.is_dir():
         raise InputError(f"RUN: {run_dir} is not a folder (a job's --out)")
     store = SceneStore(args.store or run_dir / "store", create=False)
-    pred_dir = Path(args.predictions or run_dir / "pred")
+    pred_dir = as_path(args.predictions or run_dir / "pred")
     if not pred_dir.is_dir():
         raise InputError(f"{pred_dir}: no predictions (the run predicted nothing); predict "
                          "the split with `logosp predict CKPT --store STORE --out DIR` and "
                          "pass --predictions DIR")
-    mpath = Path(args.matching) if args.matching else run_dir / MATCHING_FILE
+    mpath = as_path(args.matching) if args.matching else run_dir / MATCHING_FILE
     matching = load_matching(mpath) if (args.matching or mpath.is_file()) else None
     attrs = store.attrs
     source = dict(matching.source) if matching is not None else {
         k: attrs.get(k) for k in ("dataset", "format", "reader_options")}
     if args.root:
-        source["root"] = str(Path(args.root).resolve())
+        source["root"] = args.root  # absolute, or a URI (located above)
     reader = None
     if source.get("dataset"):
         from logosp.data.registry import get_dataset
@@ -127,8 +131,8 @@ def run(args) -> int:
                              "matching.json; pass --matching")
         matching = match_split(pred_dir, store, names, class_names=class_names, split=split,
                                reader=reader, source=source)
-        mpath = Path(args.out) / MATCHING_FILE
-        Path(args.out).mkdir(parents=True, exist_ok=True)
+        mpath = as_path(args.out) / MATCHING_FILE
+        as_path(args.out).mkdir(parents=True, exist_ok=True)
         matching.save(mpath)
     summary = export_split(pred_dir, matching, args.export_format, args.out, store=store,
                            names=names, split=Path(split).stem if Path(split).is_file()
@@ -138,7 +142,7 @@ def run(args) -> int:
         bench = benchmark_split(summary, reader_from_source(source, benchmark=True))
     if bench is not None:
         summary["benchmark"] = bench
-        atomic_write_text(Path(args.out) / EXPORT_FILE, json.dumps(summary, indent=1))
+        atomic_write_text(as_path(args.out) / EXPORT_FILE, json.dumps(summary, indent=1))
     print(f"logosp export: {summary['n_scenes']} scenes, {summary['n_points']} points "
           f"({summary['n_filled']} dropped by the reader, labelled from their neighbours) as "
           f"{args.export_format} in {args.out}; classes by {mpath} (split "

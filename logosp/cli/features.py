@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import sys
 
-from logosp.cli._common import add_command, add_device_argument, comma_list
+from logosp.cli._common import add_command, add_device_argument, comma_list, locate
 from logosp.exceptions import ConfigError
 
 __all__ = ["register", "run"]
@@ -53,7 +53,8 @@ def register(subparsers) -> None:
                     help="project DINOv2 features onto the scenes of a store (Ray, resumable)")
     p.add_argument("dataset", choices=dataset_names(),
                    help="sets the network input size, border and depth test")
-    p.add_argument("--store", required=True, help="scene store (from `logosp prepare`)")
+    p.add_argument("--store", required=True,
+                   help="scene store (from `logosp prepare`): a folder or bucket prefix")
     p.add_argument("--weights", default=None,
                    help="DINOv2 checkpoint: official .pth, Hugging Face folder/file, or 'hub' "
                         "for $TORCH_HOME/hub/checkpoints (never downloaded)")
@@ -121,6 +122,9 @@ def _device(args) -> str:
 def run(args) -> int:
     from logosp.distributed.features import extract_store_features
 
+    locate(args, "store", "json", must_exist=("store",))
+    if args.weights is not None and args.weights != "hub":
+        locate(args, "weights", must_exist=("weights",))
     bare_failed = {}
     if args.frameless:
         args.scenes, bare_failed = _run_frameless(args)

@@ -26,8 +26,9 @@ import os
 import sys
 import time
 
-from logosp.cli._common import add_command
-from logosp.cli.evaluate import add_common_arguments, resolve_centroids, selected_names
+from logosp.cli._common import add_command, locate
+from logosp.cli.evaluate import (add_common_arguments, locate_common, resolve_centroids,
+                                 selected_names)
 
 __all__ = ["register", "run"]
 
@@ -81,6 +82,8 @@ def run(args) -> int:
     from logosp.utils.device import resolve_device
 
     t0 = time.perf_counter()
+    locate_common(args)
+    locate(args, "out", "matching", must_exist=("matching",))
     if args.export_format and not args.matching:
         raise ConfigError("--format: the classes of the clusters come from --matching "
                           "MATCHING_JSON (an evaluation's matching.json)")
@@ -132,10 +135,11 @@ def run(args) -> int:
 
         from logosp.evaluation.matching import load_matching
         from logosp.evaluation.submission import export_split
+        from logosp.utils.fs import as_path
 
         done = [n for n in names if n not in {scene for scene, _ in run.failed}]
         sub = export_split(args.out, load_matching(args.matching), args.export_format,
-                           Path(args.out) / "submission", store=store, names=done,
+                           as_path(args.out) / "submission", store=store, names=done,
                            split=Path(args.split).stem if args.split else "all",
                            matching_path=args.matching)
         print(f"  {args.export_format}: {sub['n_points']} points of {sub['n_scenes']} scenes "

@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import sys
 
-from logosp.cli._common import add_command, comma_list
+from logosp.cli._common import add_command, comma_list, locate
 from logosp.exceptions import ConfigError
 
 __all__ = ["register", "run"]
@@ -37,8 +37,10 @@ def register(subparsers) -> None:
                     help="read a dataset into a scene store (Ray tasks, resumable)")
     names = dataset_names(with_root=True)
     p.add_argument("dataset", choices=names)
-    p.add_argument("--root", required=True, help="dataset folder as published")
-    p.add_argument("--out", required=True, help="scene store folder (created if missing)")
+    p.add_argument("--root", required=True,
+                   help="dataset folder as published, or a bucket prefix (s3://, gs://)")
+    p.add_argument("--out", required=True,
+                   help="scene store folder (created if missing) or bucket prefix")
     formats = sorted({f for n in names for f in get_dataset(n).formats})
     p.add_argument("--format", choices=formats, default=None,
                    help="input layout (default: detected from --root)")
@@ -124,6 +126,7 @@ def run(args) -> int:
     from logosp.data.readers import detect_format, get_reader, reader_options
     from logosp.distributed.prepare import prepare_dataset
 
+    locate(args, "root", "out", "frames_root", "json", must_exist=("root", "frames_root"))
     fmt = args.format or detect_format(args.dataset, args.root)
     opts = _options(args, reader_options(args.dataset, fmt))
     reader = get_reader(args.dataset, args.root, fmt, **opts)

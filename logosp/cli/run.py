@@ -29,6 +29,14 @@ from logosp.exceptions import ConfigError, LogospError
 __all__ = ["build_parser", "job_main", "job_spec", "register", "run"]
 
 
+class _JobParser(argparse.ArgumentParser):
+    """A job's parser: a bad argument is one line (the cause, and where the options are
+    listed), exit status 2, as every other bad input of a job."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}; see {self.prog} --help\n")
+
+
 def _option(text: str):
     """``KEY=VALUE`` with VALUE read as YAML (numbers, true/false, null, [a, b])."""
     import yaml
@@ -92,7 +100,7 @@ def _add_data(ap, ds, d: dict) -> None:
 
 def _add_method(ap, ds, d: dict) -> None:
     from logosp.pipeline.job import ENCODERS
-    from logosp.pipeline.train import GROUPERS
+    from logosp.pipeline.train import AUTO_DISTRIBUTED_ROWS, GROUPERS
 
     ap.add_argument("--preset", default=None,
                     help=f"{ds.name}-paper (default) or {ds.name}-authors_code")
@@ -113,10 +121,13 @@ def _add_method(ap, ds, d: dict) -> None:
                     help="dinov2 (with --weights) or handcrafted (the weight-free stand-in)"
                          + ("; default: handcrafted without --weights" if ds.name == "demo"
                             else ""))
-    ap.add_argument("--grouper", choices=GROUPERS, default="sparse",
+    ap.add_argument("--grouper", choices=GROUPERS, default="auto",
                     help="grouping of the segmentation rounds: sparse (kNN graph, in "
                          "process), dense (the authors' exact path), kmeans (GrowSP-style "
-                         "baseline) or distributed (the sparse path on Ray actors)")
+                         "baseline), distributed (the sparse path on Ray actors) or auto "
+                         "(default: distributed when the run uses Ray and groups at least "
+                         f"{AUTO_DISTRIBUTED_ROWS:,} superpoints, else sparse; the plan says "
+                         "which and why)")
     ap.add_argument("--grouper-workers", type=int, default=2, metavar="N",
                     help="Ray actors with --grouper distributed (default 2)")
     ap.add_argument("--no-train", dest="train", action="store_false",
@@ -169,12 +180,12 @@ def build_parser(dataset: str, doc: str = "", prog: Optional[str] = None
 
     ds, d = get_dataset(dataset), _job_defaults(dataset)
     head, _, rest = (doc or __doc__).strip().partition("\n\n")
-    ap = argparse.ArgumentParser(prog=prog or f"logosp run {ds.name}",
-                                 description=help_text(head) if doc else
-                                 f"LogoSP on {ds.title}: prepare -> features -> superpoints "
-                                 "-> train -> evaluate -> predict -> views.",
-                                 epilog=help_text(rest.strip()) or None,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = _JobParser(prog=prog or f"logosp run {ds.name}",
+                    description=help_text(head) if doc else
+                    f"LogoSP on {ds.title}: prepare -> features -> superpoints "
+                    "-> train -> evaluate -> predict -> views.",
+                    epilog=help_text(rest.strip()) or None,
+                    formatter_class=argparse.RawDescriptionHelpFormatter)
     for add in (_add_data, _add_method, _add_run):
         add(ap, ds, d)
     return ap

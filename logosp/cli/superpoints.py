@@ -19,7 +19,7 @@ import json
 import sys
 import time
 
-from logosp.cli._common import add_command, comma_list
+from logosp.cli._common import add_command, comma_list, locate
 from logosp.exceptions import ConfigError
 
 __all__ = ["register", "run"]
@@ -52,7 +52,7 @@ def register(subparsers) -> None:
 
     p = add_command(subparsers, "superpoints", __doc__,
                     help="initial superpoints of every scene of a store (Ray tasks)")
-    p.add_argument("--store", required=True, help="scene store folder")
+    p.add_argument("--store", required=True, help="scene store folder or bucket prefix")
     p.add_argument("--dataset", choices=dataset_names(with_classes=True), default=None,
                    help="start from the authors' settings for this dataset")
     p.add_argument("--method", default=None,
@@ -141,6 +141,7 @@ def run(args) -> int:
     from logosp.distributed.superpoints import build_superpoints
 
     method, voxel, params = _settings(args)
+    locate(args, "store", "json", must_exist=("store",))
     store = SceneStore(args.store, create=False)
     if not args.no_ray:
         from logosp.distributed.scenes import init_ray

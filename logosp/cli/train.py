@@ -8,6 +8,7 @@ its ``preset``) plus a ``run`` section saying what to train on::
     run:
       store: /data/store/scannet        # prepared, with features and superpoints
       out: /data/runs/scannet           # checkpoint.pt, pseudo_r*.npz, history.csv
+                                        # (either may be a bucket URI: s3://b/runs/scannet)
       split: /data/scannet/train.txt    # scene names, one a line (or a list; default all)
       grouper: sparse                   # sparse | dense | kmeans | distributed
       grouper_workers: 2                # Ray actors of the distributed grouper
@@ -33,7 +34,7 @@ from pathlib import Path
 
 import yaml
 
-from logosp.cli._common import add_command
+from logosp.cli._common import add_command, location
 from logosp.exceptions import ConfigError
 
 __all__ = ["register", "run", "load_train_file"]
@@ -67,6 +68,9 @@ def load_train_file(path):
     for key in ("store", "out"):
         if not runopt.get(key):
             raise ConfigError(f"{path}: run.{key} is required")
+        # A bucket URI checked now; a local path absolute (relative ones: to where the
+        # command runs, as before), so Ray Train's workers read the same folder.
+        runopt[key] = location(runopt[key], f"{path}: run.{key}", must_exist=key == "store")
     grouper = runopt.get("grouper", "sparse")
     if grouper not in GROUPERS:
         raise ConfigError(f"{path}: run.grouper must be one of {', '.join(GROUPERS)}, got "
@@ -127,5 +131,7 @@ def run(args) -> int:
         m = info.get("metrics")
         print(f"round {info['round']}: {info['n_superpoints']} superpoints"
               + (f", pseudo-label mIoU {100 * m['mIoU']:.1f}" if m else ""))
-    print(f"checkpoint: {Path(spec.run_dir) / 'checkpoint.pt'}")
+    from logosp.utils.fs import as_path
+
+    print(f"checkpoint: {as_path(spec.run_dir) / 'checkpoint.pt'}")
     return 0

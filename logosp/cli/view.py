@@ -8,6 +8,7 @@ Examples::
     logosp view stores/scannet/scenes/scene0011_00 --out s.html   # the store's own arrays
     logosp view pred/scene0011_00.npy --cloud stores/scannet --out s.html
     logosp view pred/scene0011_00.ply --out s.html       # a label PLY carries its points
+    logosp view s3://bucket/runs/demo --out room.html    # a run in a bucket (AWS_* variables)
 
 The page (its own WebGL 2 point renderer inlined; it loads nothing from the network) draws
 the points as GL points and colours them by RGB, prediction, ground truth, superpoints or a global pattern (each
@@ -22,9 +23,8 @@ from __future__ import annotations
 
 import sys
 import time
-from pathlib import Path
 
-from logosp.cli._common import add_command, add_device_argument
+from logosp.cli._common import add_command, add_device_argument, locate, location
 
 __all__ = ["register", "run"]
 
@@ -37,8 +37,9 @@ def register(subparsers) -> None:
                          "patterns)")
     p.add_argument("source", metavar="SOURCE",
                    help="a run's output folder, a scene store (or STORE/scenes/NAME), or a "
-                        "prediction .ply/.npy")
-    p.add_argument("--out", required=True, metavar="PAGE.html", help="the page to write")
+                        "prediction .ply/.npy; a local path or a bucket URI (s3://, gs://)")
+    p.add_argument("--out", required=True, metavar="PAGE.html",
+                   help="the page to write (a file or an object in a bucket)")
     p.add_argument("--scene", default=None,
                    help="scene name (default: a run's first held-out scene, a store's first "
                         "scene, a prediction file's stem)")
@@ -100,7 +101,11 @@ def run(args) -> int:
     for name in ("budget", "max_points", "patterns", "graph_scenes"):
         if getattr(args, name) < 1:
             raise InputError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
-    src = Path(args.source)
+    from logosp.utils.fs import as_path
+
+    args.source = location(args.source, "SOURCE", must_exist=True)
+    locate(args, "cloud", "checkpoint", "out", must_exist=("cloud", "checkpoint"))
+    src = as_path(args.source)
     ck = args.checkpoint
     if ck is None and not args.no_network and not src.is_file():
         run_dir = find_run(src)
@@ -109,7 +114,7 @@ def run(args) -> int:
             ck = folder / "checkpoint.pt"
     kw = {}
     if ck is not None and not args.no_network:
-        if not Path(ck).is_file():
+        if not as_path(ck).is_file():
             raise InputError(f"--checkpoint {ck}: no such file")
         features_fn, centroids, cfg, method = network(ck, resolve_device(args.device))
         kw = dict(features_fn=features_fn, centroids=centroids, cfg=cfg)

@@ -25,11 +25,16 @@ Toolkit layout (the real sample in ``../shared/data/scannet``)::
 
 or mmdetection3d's ``ROOT/scannet_instance_data/<scene>_{vert,sem_label}.npy`` with
 ``ROOT/scannet_infos_<split>.pkl`` and ``ROOT/posed_images/<scene>/``.
+
+``ROOT`` (and ``label_map_file``, ``frames_root``) may be a bucket prefix (``s3://``,
+``gs://``, :mod:`logosp.utils.fs`): every file is read from the bucket into memory, one
+object at a time, never copied to a local disk first.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import logging
 from pathlib import Path
 from typing import Optional, Sequence
@@ -51,6 +56,7 @@ from logosp.data.io import (
 from logosp.data.classes import SCANNET_CLASSES, SCANNET_NYU40_IDS
 from logosp.data.scene import Frame, Scene
 from logosp.exceptions import CorruptFileError, InputError, LogospError
+from logosp.utils.fs import as_path
 
 __all__ = [
     "ScanNetRawReader",
@@ -113,7 +119,9 @@ def read_scannet_label_map(path, *, label_from: str = "raw_category",
     """
     path = require_file(path, f"ScanNet label map ({LABEL_MAP_FILE})")
     try:
-        with open(path, newline="", encoding="utf-8") as fh:
+        # Read whole (a local file or an object, one request): csv wants untranslated
+        # newlines, as open(newline="") gives.
+        with io.StringIO(path.read_bytes().decode("utf-8"), newline="") as fh:
             reader = csv.DictReader(fh, delimiter="\t")
             cols = reader.fieldnames or []
             if label_from not in cols or label_to not in cols:
@@ -219,7 +227,7 @@ class ScanNetRawReader:
     def __init__(self, root, *, frame_stride: int = 20, load_frames: bool = True,
                  camera: str = "depth", image_size: Optional[Sequence[int]] = None,
                  align_axes: bool = False, label_map_file=None, frames_root=None):
-        self.root = Path(root)
+        self.root = as_path(root)  # a folder or a bucket prefix (s3://, gs://)
         if not self.root.is_dir():
             raise InputError(f"root: {self.root} is not a directory (expected the ScanNet "
                              "folder holding scans/)")
@@ -230,8 +238,9 @@ class ScanNetRawReader:
         self.camera = camera
         self.image_size = check_image_size(image_size)
         self.align_axes = bool(align_axes)
-        self.label_map_file = Path(label_map_file) if label_map_file else self.root / LABEL_MAP_FILE
-        self.frames_root = Path(frames_root) if frames_root else None
+        self.label_map_file = (as_path(label_map_file) if label_map_file
+                               else self.root / LABEL_MAP_FILE)
+        self.frames_root = as_path(frames_root) if frames_root else None
         self._label_map = None
 
     def has_frames(self, scene_ids) -> bool:
@@ -252,7 +261,9 @@ class ScanNetRawReader:
             if not parent.is_dir():
                 continue
             for d in sorted(parent.iterdir()):
-                if d.is_dir() and (d / f"{d.name}_vh_clean_2.ply").is_file():
+                # The mesh's own check only (no is_dir first): on a bucket each check is
+                # a request, and a file is never a folder holding a mesh.
+                if (d / f"{d.name}_vh_clean_2.ply").is_file():
                     found.setdefault(d.name, d)
         return found
 
@@ -445,7 +456,7 @@ class ScanNetToolkitReader:
 
     def __init__(self, root, *, aligned: bool = True, frame_stride: int = 1,
                  load_frames: bool = True, image_size: Optional[Sequence[int]] = None):
-        self.root = Path(root)
+        self.root = as_path(root)  # a folder or a bucket prefix (s3://, gs://)
         if not self.root.is_dir():
             raise InputError(f"root: {self.root} is not a directory")
         self.aligned = bool(aligned)
@@ -484,7 +495,7 @@ class ScanNetToolkitReader:
             raise InputError(f"split: expected one of {_SPLITS} for ScanNet, got {split!r}")
         found = set()
         for d in self.root.iterdir():
-            if d.is_dir() and (d / "vert.npy").is_file():
+            if (d / "vert.npy").is_file():  # one check per entry (a request on a bucket)
                 found.add(d.name)
         for base in (self.root / "scannet_instance_data", self.root):
             if base.is_dir():

@@ -605,6 +605,11 @@ class SceneStore:
         """A lazy ``dask.array`` concatenating array ``key`` over scenes (rows in the order of
         ``names``, default all scenes), one chunk per scene; nothing is read until computed.
 
+        The distributed grouping's S x D superpoint table is this array
+        (:class:`logosp.distributed.DistributedSuperpointGrouping`): computed with Dask on Ray,
+        each chunk is read by the Ray task that loads it (``self.load_array``, the store
+        pickled with the task), so the store must be where every node sees it.
+
         Returns
         -------
         array : dask.array.Array of shape (sum of rows, ...)
@@ -692,6 +697,19 @@ class ObjectSceneStore(SceneStore):
         merged.update(attrs)
         atomic_write_text(self.path / "store.json", _canonical(
             {"format": "logosp-store", "version": STORE_FORMAT_VERSION, "attrs": merged}))
+
+    def names(self) -> list:
+        """Sorted names of the committed scenes (those with a ``scene.json``).
+
+        One listing of ``STORE/scenes/`` (ListObjectsV2, 1,000 keys a page; nothing else of
+        the bucket), about one request per 150 scenes (a scene is about 6 objects). A
+        listing one level deep (``pyarrow.fs`` does one with the ``/`` delimiter) names
+        every scene prefix, committed or left by a killed writer, so telling them apart
+        would take a request per scene more.
+        """
+        root = self.path / "scenes"
+        return sorted(p.parent.name for p, _ in root.walk_files()
+                      if p.name == _MARKER and p.parent.parent == root)
 
     def _versions(self, name: str) -> list:
         """The version prefixes under scene ``name`` (the committed one and any left over)."""

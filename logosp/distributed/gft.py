@@ -36,13 +36,14 @@ from sklearn.base import BaseEstimator, ClusterMixin, TransformerMixin
 from sklearn.utils.validation import check_is_fitted
 
 from logosp.exceptions import ConfigError, InputError, LogospError, WorkerLostError
-from logosp.grouping.gft import (
+from logosp.grouping.gft import GFTGrouper, Interval, Options, validate_parameters
+from logosp.grouping.steps import (
     GrouperParameterError,
-    Interval,
-    Options,
-    validate_parameters,
+    check_groups_fit_patterns,
+    resolve_weighting,
 )
-from logosp.grouping.row_block import peak_rss_gib
+from logosp.grouping.block_eigen import BlockStep
+from logosp.grouping.row_block import RowBlock, peak_rss_gib
 from logosp.utils import check_random_state
 
 __all__ = ["DistributedGFTGrouper", "RayExecutor", "WaitClock", "WorkerLostError",
@@ -95,7 +96,7 @@ class _BlockActor:
         """A fresh, empty block (the previous fit's rows freed); peak RSS counted anew."""
         import gc
 
-        from logosp.grouping.row_block import RowBlock, reset_peak_rss
+        from logosp.grouping.row_block import reset_peak_rss
 
         self._clear_exchanges()
         self.block = None
@@ -135,7 +136,7 @@ class _BlockActor:
         named in a :class:`~logosp.exceptions.WorkerLostError` (the driver names the one
         that stopped answering)."""
         me = self.block.index
-        out = getattr(self.block, send)(*send_args)
+        out = send(self.block, *send_args)
         for j, p in enumerate(out):
             if j != me:
                 # None too: the receiver counts every peer's answer
@@ -151,7 +152,7 @@ class _BlockActor:
                     "exchange aborted" if self._abort else
                     f"no payload from blocks {missing} within {timeout:.0f} s", missing)
         payloads = [out[me] if i == me else got[i] for i in range(W)]
-        return getattr(self.block, recv)(*recv_args, payloads)
+        return recv(self.block, *recv_args, payloads)
 
     def chain(self, tag, timeout, send, send_args, steps):
         """:meth:`exchange` once per ``(recv, recv_args)`` of ``steps`` (tags ``tag``,
@@ -169,8 +170,6 @@ class _BlockActor:
     def restore(self, rows, rest):
         """The block from its checkpoint (:meth:`RowBlock.from_state`)."""
         import gc
-
-        from logosp.grouping.row_block import RowBlock
 
         self._clear_exchanges()
         self.block = None
@@ -191,8 +190,10 @@ class _BlockActor:
         return self.block.load([(i, o, self._resolve(d), self._resolve(w))
                                 for i, o, d, w in sources], n_features)
 
-    def call(self, method, *args):
-        return getattr(self.block, method)(*args)
+    def call(self, step, *args):
+        """``step(block, *args)``: a :class:`~logosp.grouping.row_block.RowBlock` method
+        (pickled by reference: its module and name)."""
+        return step(self.block, *args)
 
 
 #: Words of Ray's messages for a worker its memory monitor killed (a kernel OOM kill looks
@@ -256,8 +257,8 @@ def release_idle_workers(keep=None) -> int:
 
 
 class RayExecutor:
-    """The executor interface of :class:`~logosp.grouping.block_eigen.LocalExecutor` over Ray
-    actors, one block each, with checkpoints (:meth:`snapshot`, :meth:`restore`) and lost
+    """The :class:`~logosp.grouping.block_eigen.Executor` over Ray actors, one block each,
+    with checkpoints (:meth:`snapshot`, :meth:`restore`) and lost
     workers replaced (:meth:`replace`).
 
     Every wait has a timeout (``clock``); a worker that dies or does not answer in time
@@ -496,24 +497,27 @@ class RayExecutor:
         return dead, silent
 
     # ---------------------------------------------------------------------------- calls
-    def call(self, method: str, *args, wait: bool = True) -> list:
+    def call(self, step: BlockStep, *args, wait: bool = True) -> list:
         import ray
 
         # one store object per large argument, not one per actor
         args = tuple(ray.put(a) if isinstance(a, np.ndarray) and a.nbytes > 1 << 16 else a
                      for a in args)
-        refs = [a.call.remote(method, *args) for a in self.actors]
+        refs = [a.call.remote(step, *args) for a in self.actors]
         self._count(len(refs) + sum(isinstance(a, ray.ObjectRef) for a in args))
         if not wait:
             self._pending.extend(enumerate(refs))
             return refs
         return self._wait(refs)
 
-    def call_each(self, method: str, args_list) -> list:
-        if method in ("describe", "load"):
-            refs = [getattr(a, method).remote(*args) for a, args in zip(self.actors, args_list)]
+    def call_each(self, step: BlockStep, args_list) -> list:
+        # the shard readers get the shards' ObjectRefs, which the actor resolves itself
+        if step is RowBlock.describe:
+            refs = [a.describe.remote(*args) for a, args in zip(self.actors, args_list)]
+        elif step is RowBlock.load:
+            refs = [a.load.remote(*args) for a, args in zip(self.actors, args_list)]
         else:
-            refs = [a.call.remote(method, *args) for a, args in zip(self.actors, args_list)]
+            refs = [a.call.remote(step, *args) for a, args in zip(self.actors, args_list)]
         self._count(len(refs))
         return self._wait(refs)
 
@@ -526,7 +530,7 @@ class RayExecutor:
         self._tag += n
         return tag
 
-    def route(self, send: str, send_args: tuple, recv: str, recv_args: tuple,
+    def route(self, send: BlockStep, send_args: tuple, recv: BlockStep, recv_args: tuple,
               send_each=None, wait: bool = True) -> list:
         # one call per actor: the payloads go from actor to actor (RowBlock's *_send
         # lists), never through the driver, which owns only these W results
@@ -543,7 +547,8 @@ class RayExecutor:
             return refs
         return self._wait(refs)
 
-    def route_chain(self, send: str, send_args: tuple, steps: list) -> list:
+    def route_chain(self, send: BlockStep, send_args: tuple,
+                    steps: list[tuple[BlockStep, tuple]]) -> list:
         # a whole chain (a filter application: its m products) in one call per actor
         tag, timeout = self._tags(len(steps)), self.clock.timeout()
         self._count(self.n_blocks)
@@ -667,6 +672,20 @@ def _assign(sizes: list[int], n_workers: int) -> list[list[int]]:
     return [sorted(o) for o in out]
 
 
+#: Fitted attributes taken as they are from :func:`~logosp.grouping.block_gft.fit_blocks`'s
+#: result: attribute -> key.
+_RESULT_ATTRS = {
+    "labels_": "labels", "graph_labels_": "graph_labels", "cluster_centers_": "cluster_centers",
+    "eigenvalues_": "eigenvalues", "pattern_groups_": "pattern_groups",
+    "n_patterns_": "n_patterns", "captured_energy_": "captured_energy",
+    "n_graph_components_": "n_components", "knn_method_": "knn_method",
+    "knn_recall_": "knn_recall", "cut_edge_share_": "cut_edge_share",
+    "eigensolver_": "eigensolver", "placement_": "block_rows", "graph_nnz_": "graph_nnz",
+    "halo_rows_": "halo_rows", "lloyd_iterations_": "lloyd_iterations",
+    "worker_stats_": "blocks",
+}
+
+
 class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
     """The sparse GFT grouper (``GFTGrouper(affinity="knn")``) with its rows on Ray workers.
 
@@ -779,25 +798,21 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
     >>> g = DistributedGFTGrouper(n_classes=20, n_groups=50, num_workers=2).fit(paths)  # doctest: +SKIP
     """
 
+    #: GFTGrouper's constraint table for the parameters both have, narrowed where the row
+    #: blocks offer less (``n_patterns``: no energy rule, which needs every eigenpair;
+    #: ``index``: no HNSW; ``solver``: the two block solvers), then this grouper's own.
     _parameter_constraints: dict = {
-        "n_classes": [Interval(numbers.Integral, 1, None, closed="left")],
-        "n_groups": [Interval(numbers.Integral, 1, None, closed="left")],
-        "n_neighbors": [Interval(numbers.Integral, 1, None, closed="left")],
-        "gamma": [Interval(numbers.Real, 0, None, closed="neither"), Options({"auto"})],
+        **{k: GFTGrouper._parameter_constraints[k] for k in (
+            "n_classes", "n_groups", "n_neighbors", "gamma")},
         "n_patterns": [Interval(numbers.Integral, 1, None, closed="left"),
                        Options({"auto"})],
-        "pattern_weighting": [Options({"auto", "mean", "amplitude"})],
+        "pattern_weighting": GFTGrouper._parameter_constraints["pattern_weighting"],
         "index": [Options({"auto", "exact", "flat", "ivf"})],
-        "reduce_dim": [None, Interval(numbers.Integral, 1, None, closed="left"),
-                       Options({"auto"})],
-        "dtype": [Options({"float64", "float32"})],
-        "n_init": [Interval(numbers.Integral, 1, None, closed="left")],
-        "tol": [Interval(numbers.Real, 0, None, closed="left")],
+        **{k: GFTGrouper._parameter_constraints[k] for k in (
+            "reduce_dim", "dtype", "n_init", "tol")},
         "solver": [Options({"chebyshev", "subspace"})],
-        "max_iter": [None, Interval(numbers.Integral, 1, None, closed="left")],
-        "random_state": [None, Interval(numbers.Integral, 0, 2**32 - 1, closed="both"),
-                         np.random.Generator],
-        "verbose": ["verbose"],
+        **{k: GFTGrouper._parameter_constraints[k] for k in (
+            "max_iter", "random_state", "verbose")},
         "num_workers": [Interval(numbers.Integral, 1, None, closed="left")],
         "num_cpus_per_worker": [Interval(numbers.Real, 0, None, closed="left")],
         "memory_per_worker": [None, Interval(numbers.Integral, 1, None, closed="left")],
@@ -858,12 +873,8 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         validate_parameters(self._parameter_constraints, self.get_params(deep=False),
                             type(self).__name__, GrouperParameterError)
         n_patterns = self.n_patterns  # "auto": resolved once the workers know S
-        if n_patterns != "auto" and self.n_groups > n_patterns:
-            raise GrouperParameterError(
-                f"n_groups={self.n_groups} is larger than n_patterns={n_patterns}: K-means "
-                "cannot make more groups than there are patterns; lower n_groups or raise "
-                "n_patterns")
-        weighting = "amplitude" if self.pattern_weighting == "auto" else self.pattern_weighting
+        check_groups_fit_patterns(self.n_groups, n_patterns)
+        weighting = resolve_weighting(self.pattern_weighting, n_patterns)
         return (n_patterns if n_patterns == "auto" else int(n_patterns)), weighting
 
     # ------------------------------------------------------------------------------ fitting
@@ -945,27 +956,12 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             except BaseException:
                 ex.release()  # bad input: the workers are fine, keep them
                 raise
-        self.labels_ = res["labels"]
-        self.graph_labels_ = res["graph_labels"]
-        self.cluster_centers_ = res["cluster_centers"]
-        self.eigenvalues_ = res["eigenvalues"]
-        self.pattern_groups_ = res["pattern_groups"]
-        self.n_patterns_ = res["n_patterns"]
-        self.captured_energy_ = res["captured_energy"]
-        self.n_graph_components_ = res["n_components"]
+        for attr, key in _RESULT_ATTRS.items():
+            setattr(self, attr, res[key])
         self.solver_ = res["eigensolver"]["solver"]
-        self.knn_method_ = res["knn_method"]
-        self.knn_recall_ = res["knn_recall"]
-        self.cut_edge_share_ = res["cut_edge_share"]
-        self.eigensolver_ = res["eigensolver"]
         self.n_iter_ = res["eigensolver"]["iterations"]
-        self.placement_ = res["block_rows"]
         self.knn_stats_ = {"remote_queries": res["knn_remote_queries"],
                            "rows_asked_elsewhere": res["knn_rows_asked_elsewhere"]}
-        self.graph_nnz_ = res["graph_nnz"]
-        self.halo_rows_ = res["halo_rows"]
-        self.lloyd_iterations_ = res["lloyd_iterations"]
-        self.worker_stats_ = res["blocks"]
         self.fit_attempts_ = attempts
         self.driver_objects_ = dict(ex.driver_objects)
         self.resumed_from_ = resumed or None
@@ -994,7 +990,7 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         # shapes first (headers only), to check the shards the way GFTGrouper checks X
         spread = [[(i, refs[i]) for i in range(w, len(refs), W)] for w in range(W)]
         shapes = {}
-        for part in ex.call_each("describe", [(s,) for s in spread]):
+        for part in ex.call_each(RowBlock.describe, [(s,) for s in spread]):
             for i, shape, _ in part:
                 shapes[i] = shape
         d = shapes[0][1]

@@ -2,25 +2,63 @@
 
 :class:`DistributedSuperpointGrouping` has the interface of
 :class:`~logosp.grouping.SuperpointGrouping` (``add`` per scene, ``group`` once), so the
-training layer hands it its per-scene blocks without knowing of Ray: each block goes into
-Ray's object store as it is pooled (small scenes are put together, up to ``chunk_rows`` rows
-an object), and :class:`~logosp.distributed.DistributedGFTGrouper` groups the stored objects on
-its workers. The process making the pseudo-labels never holds the S x D table; it keeps the
-object references, at most one chunk being filled, and the S labels.
+training layer hands it its per-scene blocks without knowing of Ray. In the pipeline
+(:func:`logosp.pipeline.train.with_grouping` gives it the run's store and scenes) each block
+is written to the scene store as a per-scene array as it is pooled; :meth:`group` makes the
+S x D table a dask array over those shards (:meth:`~logosp.data.store.SceneStore.dask_array`)
+that :class:`~logosp.distributed.DistributedGFTGrouper` computes with Dask on Ray, so each
+chunk is read by a Ray task and kept in the object store of the node that ran it: this
+process never holds the table and puts no feature block in Ray's object store. Without a
+store, the blocks are put in the object store from this process.
+
+With ``grouper.max_graph_size`` the graph is built on the single process's subsample
+(:func:`graph_subsample`, the rows ``GFTGrouper`` draws): Ray tasks pick those rows out of the
+chunks and assemble them in the subsample's order, the workers fit on them, and every row is
+labelled by the cosine argmax to the class centroids, as ``GFTGrouper`` labels the rows
+outside its graph, by one Ray task per chunk.
 """
 
 from __future__ import annotations
 
 import numbers
+from typing import Optional, Sequence
 
 import numpy as np
 
 from logosp.distributed.gft import DistributedGFTGrouper
 from logosp.exceptions import ConfigError, InputError
 from logosp.grouping import auto_n_patterns
+from logosp.grouping.steps import subsample_rows
 from logosp.grouping.superpoint_table import check_superpoint_block
+from logosp.utils.random import derive_seed
 
-__all__ = ["DistributedSuperpointGrouping", "make_distributed_grouper"]
+__all__ = ["DistributedSuperpointGrouping", "graph_subsample", "make_distributed_grouper"]
+
+
+def graph_subsample(n_rows: int, max_graph_size: Optional[int], random_state: int) -> np.ndarray:
+    """The rows the single-process ``GFTGrouper(max_graph_size=..., random_state=...)`` builds
+    its graph on, in its order.
+
+    ``GFTGrouper`` draws :func:`~logosp.grouping.steps.subsample_rows` from the stream
+    ``np.random.default_rng(derive_seed(random_state, "subsample"))``; this is the same draw
+    from the same stream, so both groupers build their graph on the same rows
+    (``tests/test_grouper_auto.py`` compares it with ``GFTGrouper.graph_indices_``).
+
+    Parameters
+    ----------
+    n_rows : int
+        Rows of the table.
+    max_graph_size : int or None
+        ``grouper.max_graph_size``; None: every row.
+    random_state : int
+        ``grouper.random_state``.
+
+    Returns
+    -------
+    rows : ndarray of shape (min(n_rows, max_graph_size),), int64
+    """
+    rng = np.random.default_rng(derive_seed(int(random_state), "subsample"))
+    return subsample_rows(n_rows, max_graph_size, rng)
 
 
 def make_distributed_grouper(g, n_samples: int, **workers) -> DistributedGFTGrouper:
@@ -29,31 +67,23 @@ def make_distributed_grouper(g, n_samples: int, **workers) -> DistributedGFTGrou
     The same parameters as :func:`logosp.grouping.make_grouper` gives
     ``GFTGrouper(affinity="knn")`` for ``"sparse"``: ``g.n_classes``, ``n_groups``,
     ``n_neighbors``, ``gamma``, ``dtype``, ``n_init``, ``random_state``, and ``g.n_patterns``
-    patterns or, when None, :func:`~logosp.grouping.auto_n_patterns` of ``n_samples`` rows
-    (the sparse path's rule), amplitude-weighted (the sparse path's ``"auto"`` for an int).
+    patterns or, when None, :func:`~logosp.grouping.auto_n_patterns` of the ``n_samples``
+    graph rows (the sparse path's rule), amplitude-weighted (the sparse path's ``"auto"``
+    for an int).
 
     Parameters
     ----------
     g : GrouperConfig
         ``g.solver`` is the in-process sparse path's eigensolver and is not read (the
         workers run the same Chebyshev-filtered Lanczos on their row blocks,
-        ``DistributedGFTGrouper(solver="chebyshev")``); ``g.max_graph_size`` must be None.
+        ``DistributedGFTGrouper(solver="chebyshev")``); ``g.max_graph_size`` is applied by
+        :class:`DistributedSuperpointGrouping`, which fits this grouper on the subsample.
     n_samples : int
-        Superpoints to group.
+        Rows the graph is built on (the subsample's when ``g.max_graph_size`` is set).
     **workers
         Keyword arguments of :class:`DistributedGFTGrouper` (``num_workers``,
         ``num_cpus_per_worker``, ``memory_per_worker``, ``address``, ``keep_workers``...).
-
-    Raises
-    ------
-    ConfigError
-        ``g.max_graph_size`` is set: the distributed grouper groups every superpoint.
     """
-    if g.max_graph_size is not None:
-        raise ConfigError(
-            f"grouper.max_graph_size={g.max_graph_size}: the distributed grouper groups every "
-            "superpoint and has no graph subsample; set grouper.max_graph_size=null "
-            "(--set grouper.max_graph_size=null) or use --grouper sparse")
     n_patterns = g.n_patterns or auto_n_patterns(g.n_groups, int(n_samples))
     return DistributedGFTGrouper(
         n_classes=g.n_classes, n_groups=g.n_groups, n_neighbors=g.n_neighbors, gamma=g.gamma,
@@ -61,25 +91,43 @@ def make_distributed_grouper(g, n_samples: int, **workers) -> DistributedGFTGrou
         n_init=g.n_init, random_state=g.random_state, **workers)
 
 
+def _merged_chunks(sizes: Sequence[int], chunk_rows: int) -> tuple:
+    """Rows per chunk when consecutive blocks are gathered until a chunk has at least
+    ``chunk_rows`` rows (a block with more is a chunk of its own)."""
+    out, acc = [], 0
+    for n in sizes:
+        acc += int(n)
+        if acc >= chunk_rows:
+            out.append(acc)
+            acc = 0
+    if acc:
+        out.append(acc)
+    return tuple(out)
+
+
 class DistributedSuperpointGrouping:
-    """Superpoint blocks into Ray's object store as they come, grouped on Ray workers.
+    """Superpoint blocks to the scene store (or Ray's object store), grouped on Ray workers.
 
     The ``TrainSpec.grouping`` of ``grouper="distributed"``
-    (:func:`logosp.pipeline.train.fit` passes it): :meth:`add` puts each scene's pooled
-    superpoint features in Ray's object store at once (scenes with fewer than
-    ``chunk_rows`` rows are put together, so an object holds up to about ``chunk_rows``
-    rows); :meth:`group` fits a :class:`DistributedGFTGrouper` with the sparse path's
-    settings (:func:`make_distributed_grouper`) on the stored objects, which its workers
-    fetch from the store themselves. The labels agree with
+    (:func:`logosp.pipeline.train.with_grouping` passes it with the run's ``store``,
+    ``names`` and ``key``): :meth:`add` writes each scene's pooled superpoint features to
+    the store as array ``key`` of that scene; :meth:`group` fits a
+    :class:`DistributedGFTGrouper` with the sparse path's settings
+    (:func:`make_distributed_grouper`) on the dask array of those shards, consecutive scenes
+    gathered into chunks of about ``chunk_rows`` rows, every chunk computed by a Ray task.
+    Without ``store``, :meth:`add` puts the blocks (gathered to ``chunk_rows`` rows) in
+    Ray's object store from this process. The labels agree with
     ``GFTGrouper(affinity="knn")`` (``--grouper sparse``) up to the distributed grouper's
-    tolerance (ARI >= 0.95 on the pipeline's stores in the tests).
+    tolerance (ARI >= 0.95 on the pipeline's stores in the tests), and are the same with or
+    without a store.
 
     Parameters
     ----------
     method : {"distributed"}
         The ``TrainSpec.grouper`` it is made for.
     g : GrouperConfig
-        Grouper settings; ``max_graph_size`` must be None (checked here, before any work).
+        Grouper settings (checked here, before any work). ``g.max_graph_size``: the graph
+        is built on :func:`graph_subsample`'s rows, as ``--grouper sparse`` builds it.
     num_workers : int, default=2
         Ray actors holding row blocks (:class:`DistributedGFTGrouper` ``num_workers``).
     num_cpus_per_worker : float, default=1
@@ -89,27 +137,42 @@ class DistributedSuperpointGrouping:
         Ray cluster to join when not connected yet (default ``$RAY_ADDRESS``, else a local
         instance).
     chunk_rows : int, default=65536
-        Rows gathered before one ``ray.put`` (the most this process holds at once: 96 MiB
-        of 384-d float32); a scene with more is put on its own.
+        Rows gathered in one chunk (one object in Ray's object store, one shard of the
+        grouper; 96 MiB of 384-d float32); a scene with more is a chunk of its own.
+    store : str or SceneStore, optional
+        The scene store the blocks are written to (every Ray node must see it, as the
+        pipeline's stages do); None: blocks go to Ray's object store from this process.
+    names : sequence of str, optional
+        With ``store``: the scene of each :meth:`add` call, in order.
+    key : str, default="grouping_rows"
+        With ``store``: the per-scene array the blocks are written as (one per run: a new
+        fit of the same run overwrites it).
+    keep_workers : bool, default=False
+        Keep the actors for this process's next fit (:class:`DistributedGFTGrouper`
+        ``keep_workers``); False ends them after :meth:`group`, so that between segmentation
+        rounds their CPUs go back to training.
 
     Attributes
     ----------
     n_rows : int
         Rows added so far.
     n_objects : int
-        Objects put in the store so far.
+        Chunks the table was grouped from (after :meth:`group`; without a store, the
+        objects put so far).
     grouper_ : DistributedGFTGrouper
         The fitted grouper, after :meth:`group`.
+    supports_warm_start : bool
+        False: ``DistributedGFTGrouper`` takes no starting block for its eigensolver, so
+        ``grouper.warm_start`` rounds start cold on the workers.
 
-    Notes
-    -----
-    The workers are ended after each :meth:`group` (``keep_workers=False``): between
-    segmentation rounds their CPUs go back to training.
     """
+
+    supports_warm_start = False
 
     def __init__(self, method: str = "distributed", g=None, *, num_workers: int = 2,
                  num_cpus_per_worker: float = 1, memory_per_worker=None, address=None,
-                 chunk_rows: int = 65536):
+                 chunk_rows: int = 65536, store=None, names: Optional[Sequence[str]] = None,
+                 key: str = "grouping_rows", keep_workers: bool = False):
         if method != "distributed":
             raise ConfigError(f"grouper: DistributedSuperpointGrouping runs 'distributed', got "
                               f"{method!r}")
@@ -119,6 +182,11 @@ class DistributedSuperpointGrouping:
         if isinstance(chunk_rows, bool) or not isinstance(chunk_rows, numbers.Integral) \
                 or chunk_rows < 1:
             raise ConfigError(f"chunk_rows: expected an int >= 1, got {chunk_rows!r}")
+        if (store is None) != (names is None):
+            raise ConfigError("store, names: give both (the blocks are written to the store "
+                              "as each named scene's array) or neither")
+        if not isinstance(key, str) or not key.isidentifier():
+            raise ConfigError(f"key: expected an identifier (a store array name), got {key!r}")
         # every setting checked before any work (GrouperParameterError is a ConfigError)
         make_distributed_grouper(g, 1, num_workers=num_workers,
                                  num_cpus_per_worker=num_cpus_per_worker,
@@ -128,24 +196,42 @@ class DistributedSuperpointGrouping:
         self.chunk_rows = int(chunk_rows)
         self._workers = dict(num_workers=num_workers, num_cpus_per_worker=num_cpus_per_worker,
                              memory_per_worker=memory_per_worker, address=address,
-                             keep_workers=False)
+                             keep_workers=bool(keep_workers))
+        self._store_path = store
+        self._store_obj = None  # opened at the first add: no work before it
+        self._names = None if names is None else [str(n) for n in names]
+        self.key = key
         self.n_rows = 0
         self.n_objects = 0
+        self._added = 0
+        self._written: list = []  # (scene, rows) of the blocks in the store, in order
         self._refs: list = []
+        self._sizes: list = []
         self._pending: list = []
         self._pending_rows = 0
         self._width = None
 
     def add(self, features: np.ndarray) -> None:
-        """Put one scene's superpoint features in Ray's object store (with the blocks before
-        it while they have fewer than ``chunk_rows`` rows).
+        """Take one scene's superpoint features: written to the store as the scene's array
+        ``key`` (with a store), else put in Ray's object store with the blocks before it
+        while they have fewer than ``chunk_rows`` rows.
 
         Parameters
         ----------
         features : ndarray of shape (m, D), float32, unit rows
             May have no rows (a scene whose superpoints have no feature).
+
+        Raises
+        ------
+        InputError
+            A block of another width than the blocks before, or more blocks than ``names``.
         """
         features = check_superpoint_block(features)
+        if self._names is not None and self._added >= len(self._names):
+            raise InputError(f"add: {self._added + 1} blocks for the {len(self._names)} scenes "
+                             "named; add one block per scene of names, in order")
+        name = None if self._names is None else self._names[self._added]
+        self._added += 1
         if features.shape[0] == 0:
             return
         if self._width is None:
@@ -153,11 +239,24 @@ class DistributedSuperpointGrouping:
         elif features.shape[1] != self._width:
             raise InputError(f"features: {features.shape[1]} columns, but the blocks before "
                              f"have {self._width}; every scene's features must be as wide")
+        self.n_rows += int(features.shape[0])
+        if name is not None:
+            self._store().write_array(name, self.key, features,
+                                      meta={"rows": int(features.shape[0])})
+            self._written.append((name, int(features.shape[0])))
+            return
         self._pending.append(features)
         self._pending_rows += features.shape[0]
-        self.n_rows += int(features.shape[0])
         if self._pending_rows >= self.chunk_rows:
             self._flush()
+
+    def _store(self):
+        from logosp.data.store import SceneStore
+
+        if self._store_obj is None:
+            s = self._store_path
+            self._store_obj = s if isinstance(s, SceneStore) else SceneStore(s, create=False)
+        return self._store_obj
 
     def _flush(self) -> None:
         if not self._pending:
@@ -171,7 +270,21 @@ class DistributedSuperpointGrouping:
                  else np.concatenate(self._pending))
         self._pending, self._pending_rows = [], 0
         self._refs.append(ray.put(block))
+        self._sizes.append(int(block.shape[0]))
         self.n_objects += 1
+
+    def _table(self) -> tuple:
+        """The S x D table and the rows of each of its chunks: the dask array of the store's
+        shards (chunks of about ``chunk_rows`` rows), or the objects put from this process."""
+        if self._store_path is None:
+            self._flush()
+            # handed over: Ray frees the objects once the fit is done with them
+            refs, sizes, self._refs, self._sizes = self._refs, self._sizes, [], []
+            return refs, sizes
+        arr, _ = self._store().dask_array(self.key, [n for n, _ in self._written])
+        chunks = _merged_chunks([m for _, m in self._written], self.chunk_rows)
+        self.n_objects = len(chunks)
+        return arr.rechunk({0: chunks, 1: -1}), chunks
 
     def group(self):
         """Group every row added, in order, on Ray workers.
@@ -183,21 +296,29 @@ class DistributedSuperpointGrouping:
         info : dict
             ``method``, ``n_patterns``, ``captured_energy``, ``timings`` (as the in-process
             paths) and ``num_workers``, ``n_objects``, ``knn_recall``, ``worker_rows`` and
-            ``worker_peak_rss_gib`` (per worker), ``driver_peak_rss_gib``.
+            ``worker_peak_rss_gib`` (per worker), ``driver_peak_rss_gib``; with
+            ``max_graph_size``, ``n_graph_rows``.
 
         Raises
         ------
         InputError
-            No row was added.
+            No row was added, or fewer graph rows than classes.
         """
-        self._flush()
         if self.n_rows == 0:
             raise InputError("no superpoint has a feature: check that the features stage ran "
                              "and that frames see the points")
-        est = make_distributed_grouper(self.g, self.n_rows, **self._workers)
-        refs, self._refs = self._refs, []  # the store frees the objects once the fit is done
-        labels = np.asarray(est.fit_predict(refs), np.int64)
-        del refs
+        g = self.g
+        table, sizes = self._table()
+        gidx = graph_subsample(self.n_rows, g.max_graph_size, g.random_state)
+        if gidx.size < g.n_classes:
+            raise InputError(f"max_graph_size: {gidx.size} graph rows are fewer than "
+                             f"n_classes={g.n_classes}")
+        est = make_distributed_grouper(g, gidx.size, **self._workers)
+        if gidx.size == self.n_rows:
+            labels = np.asarray(est.fit_predict(table), np.int64)
+        else:
+            labels = _fit_subsample(est, table, sizes, gidx)
+        del table
         self.grouper_ = est
         recall = est.knn_recall_
         info = {"method": self.method, "n_patterns": int(est.n_patterns_),
@@ -209,4 +330,83 @@ class DistributedSuperpointGrouping:
                 "worker_peak_rss_gib": [round(float(s["peak_rss_gib"]), 3)
                                         for s in est.worker_stats_],
                 "driver_peak_rss_gib": round(float(est.driver_peak_rss_gib_), 3)}
+        if gidx.size < self.n_rows:
+            info["n_graph_rows"] = int(gidx.size)
         return labels, np.asarray(est.cluster_centers_, np.float32), info
+
+
+def _fit_subsample(est: DistributedGFTGrouper, table, sizes: Sequence[int],
+                   gidx: np.ndarray) -> np.ndarray:
+    """Fit ``est`` on rows ``gidx`` of ``table`` (in that order) and label every row by the
+    cosine argmax to its centroids, the rows staying on the cluster.
+
+    Ray tasks pick each chunk's graph rows (where the chunk is), then assemble them into
+    ``est.num_workers`` shards in ``gidx``'s order (only the subsample moves: at most
+    ``max_graph_size`` rows); after the fit one task per chunk labels its rows
+    (``est.predict``: ``GFTGrouper``'s labelling of every row, its graph's included). The
+    driver receives the labels alone.
+
+    Parameters
+    ----------
+    est : DistributedGFTGrouper
+        Not fitted yet.
+    table : dask array of shape (S, D), or list of ray.ObjectRef
+        The chunks, in row order.
+    sizes : sequence of int
+        Rows of each chunk (none empty).
+    gidx : ndarray of shape (m,), int64
+        :func:`graph_subsample`'s rows.
+
+    Returns
+    -------
+    labels : ndarray of shape (S,), int64
+    """
+    import ray
+
+    from logosp.distributed.gft import _dask_shards
+    from logosp.distributed.scenes import init_ray
+
+    init_ray(est.address)
+    chunks = _dask_shards(table) if hasattr(table, "__dask_graph__") else list(table)
+    # no CPU reserved: the pieces are small next to the fit, and the grouping's actors
+    # may hold every CPU of the cluster while these run
+    take, assemble, predict = (ray.remote(num_cpus=0)(f)
+                               for f in (_take_rows, _assemble_rows, _predict_rows))
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    owner = np.searchsorted(offsets, gidx, side="right") - 1  # the chunk of each graph row
+    # per chunk its graph rows, in gidx's order; each graph row's place in its chunk's pick
+    picks, place = {}, np.empty(gidx.size, np.int64)
+    for c in np.unique(owner):
+        at = np.flatnonzero(owner == c)
+        place[at] = np.arange(at.size)
+        picks[int(c)] = take.remote(chunks[c], gidx[at] - offsets[c])
+    shards = []
+    for part in np.array_split(np.arange(gidx.size), est.num_workers):
+        if part.size:
+            used = np.unique(owner[part])
+            shards.append(assemble.remote(np.searchsorted(used, owner[part]), place[part],
+                                          *[picks[int(c)] for c in used]))
+    del picks
+    est.fit(shards)
+    del shards
+    fitted = ray.put(est)  # the centroids, once for all the chunks' tasks
+    return np.concatenate(ray.get([predict.remote(fitted, c) for c in chunks]))
+
+
+def _take_rows(chunk: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Rows ``rows`` of one chunk (a Ray task, where the chunk is)."""
+    return np.ascontiguousarray(chunk[rows])
+
+
+def _assemble_rows(which: np.ndarray, place: np.ndarray, *picks: np.ndarray) -> np.ndarray:
+    """One shard of the subsample: row ``i`` is row ``place[i]`` of ``picks[which[i]]``."""
+    out = np.empty((which.size, picks[0].shape[1]), picks[0].dtype)
+    for i, p in enumerate(picks):
+        at = which == i
+        out[at] = p[place[at]]
+    return out
+
+
+def _predict_rows(est: DistributedGFTGrouper, chunk: np.ndarray) -> np.ndarray:
+    """The class of each row of one chunk (a Ray task, where the chunk is)."""
+    return np.asarray(est.predict(chunk), np.int64)

@@ -12,11 +12,13 @@ removes no text from the log: it configures what is logged.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import re
 
-__all__ = ["quiet_ray", "RAY_LOGGING_ENV", "worker_logging_setup", "ray_init_kwargs"]
+__all__ = ["quiet_ray", "RAY_LOGGING_ENV", "worker_logging_setup", "ray_init_kwargs",
+           "cli_output_kept"]
 
 #: Set in the driver before Ray starts (Ray Train passes its ``RAY_TRAIN_*`` settings on to
 #: its controller and workers).
@@ -88,3 +90,24 @@ def quiet_ray() -> None:
     for key, value in RAY_LOGGING_ENV.items():
         os.environ.setdefault(key, value)
     worker_logging_setup()
+
+
+@contextlib.contextmanager
+def cli_output_kept():
+    """Around the driver's ``ray.init``: where the command line prints logosp's records
+    (:func:`logosp.utils.log.configure_logging` installed its handler), take back the root
+    handler and root level that Ray's ``LoggingConfig`` sets in the driver. Left there, that
+    handler printed every logosp warning a second time, in Ray's format. Workers keep Ray's
+    setup (their records have no other handler); a library caller's root logger is left as
+    Ray makes it."""
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    try:
+        yield
+    finally:
+        cli = any(getattr(h, "_logosp_cli", False) for h in logging.getLogger("logosp").handlers)
+        if cli:
+            for h in list(root.handlers):
+                if h not in handlers:
+                    root.removeHandler(h)
+            root.setLevel(level)

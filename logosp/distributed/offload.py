@@ -5,15 +5,43 @@ CPUs and schedules no tasks (``num-cpus: 0``). Whatever the driver computes itse
 (evaluating a split, writing the view pages) waits for those CPUs while the workers idle.
 :func:`call_as_task` runs such a call as one task on a worker with the resources it
 declares, and gives back its value, or its error as the driver would have raised it.
+:func:`split_memory` is the memory such a task declares for a split of a store: what its
+largest scene needs, as the per-scene tasks declare theirs.
 """
 
 from __future__ import annotations
 
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Optional, Sequence
 
 from logosp.exceptions import LogospError
 
-__all__ = ["call_as_task"]
+__all__ = ["READ_MEMORY_PER_POINT", "call_as_task", "split_memory"]
+
+#: Bytes per point of a task that only reads a scene's arrays (evaluation from the predict
+#: stage's labels): the points (float64 and float32 copies), colours, labels and int64
+#: predictions, about 100 B, with room for the per-scene masks and sorts.
+READ_MEMORY_PER_POINT = 1 << 10
+
+
+def split_memory(store, names: Sequence[str], *, network: bool = True) -> int:
+    """Ray memory request, in bytes, of one task that goes through the scenes ``names`` of
+    ``store`` one at a time: what its largest scene needs.
+
+    Parameters
+    ----------
+    store : SceneStore
+    names : sequence of str
+    network : bool, default=True
+        The task runs the network on each scene (view pages, evaluation that predicts):
+        :func:`logosp.distributed.predict.task_memory`. False: it reads stored arrays only
+        (:data:`READ_MEMORY_PER_POINT` per point above the same process base).
+    """
+    from logosp.distributed.predict import TASK_MEMORY_BASE, task_memory
+
+    largest = max((int(store.info(n)["n_points"]) for n in names), default=0)
+    if network:
+        return task_memory(largest)
+    return TASK_MEMORY_BASE + READ_MEMORY_PER_POINT * largest
 
 
 def _run(fn: Callable, args: tuple, kwargs: dict) -> tuple:

@@ -25,7 +25,23 @@ from logosp.evaluation import (
 )
 from logosp.utils.fs import as_path
 
-__all__ = ["PredictRun", "predict_scenes"]
+__all__ = ["PredictRun", "TASK_MEMORY_BASE", "TASK_MEMORY_PER_POINT", "predict_scenes",
+           "task_memory"]
+
+#: Ray memory request of a task that runs the network on a scene: a base for the worker
+#: process with torch and the network loaded, plus bytes per point. Measured on CPU with
+#: Res16FPN18 at the default widths (32, 64, 128, 256; 384-d output) and 0.05 m voxels on
+#: the real ScanNet scan, tiled: peak RSS 426 MiB at 3,000 points, 850 MiB at 81k and
+#: 1882 MiB at 325k (4.3 kB per point above a process of about 400 MiB); the request leaves
+#: about 40 % above that.
+TASK_MEMORY_BASE = 640 << 20
+TASK_MEMORY_PER_POINT = 6 << 10
+
+
+def task_memory(n_points: int) -> int:
+    """Ray memory request, in bytes, of a task running the network on ``n_points`` points
+    (:data:`TASK_MEMORY_BASE` + :data:`TASK_MEMORY_PER_POINT` per point)."""
+    return TASK_MEMORY_BASE + TASK_MEMORY_PER_POINT * int(n_points)
 
 
 @dataclass
@@ -127,7 +143,10 @@ def predict_scenes(names: Sequence[str], *, store_path, checkpoint, out_dir, cen
     # On CUDA the tasks in flight share the GPUs: two per GPU with "auto".
     share = num_workers if isinstance(num_workers, int) else 2
     gpus = 1.0 / max(share, 1) if use_ray and str(device).startswith("cuda") else 0.0
+    store = SceneStore(store_path, create=False)
+    sizes = {n: int(store.info(n)["n_points"]) for n in names} if use_ray else {}
     results = map_scenes(fn, names, desc="predict", num_workers=num_workers, use_ray=use_ray,
-                         num_gpus_per_task=gpus)
+                         num_gpus_per_task=gpus,
+                         memory_per_task=lambda n: task_memory(sizes[n]))
     forget_models()
     return PredictRun(results=results, meta=meta, record=record)

@@ -50,7 +50,7 @@ def init_ray(address: Optional[str] = None, num_cpus: Optional[int] = None) -> N
     instance with ``num_cpus`` CPUs. A no-op when Ray is already initialised."""
     import ray
 
-    from logosp.distributed.logging import quiet_ray, ray_init_kwargs
+    from logosp.distributed.logging import cli_output_kept, quiet_ray, ray_init_kwargs
 
     if ray.is_initialized():
         return
@@ -60,10 +60,11 @@ def init_ray(address: Optional[str] = None, num_cpus: Optional[int] = None) -> N
     kwargs = {"ignore_reinit_error": True, "log_to_driver": True, **ray_init_kwargs(address)}
     if not address:
         kwargs["include_dashboard"] = False
-    if address:
-        ray.init(address=address, **kwargs)
-    else:
-        ray.init(num_cpus=num_cpus, **kwargs)
+    with cli_output_kept():
+        if address:
+            ray.init(address=address, **kwargs)
+        else:
+            ray.init(num_cpus=num_cpus, **kwargs)
 
 
 def task_device(device: Optional[str] = "auto", *, use_ray: bool = True) -> str:
@@ -184,8 +185,13 @@ def map_scenes(fn: Callable[[Any], Any], items: Iterable[Any], *, num_workers=1,
     import ray
 
     init_ray()
+    from logosp.utils.threads import worker_env
+
+    # torch in a task: the passive OpenMP wait and as many threads as its CPUs, set before
+    # its worker process starts (a reused worker may have loaded torch already).
     remote = ray.remote(num_cpus=num_cpus_per_task, num_gpus=num_gpus_per_task,
-                        max_retries=max_retries)(_call)
+                        max_retries=max_retries,
+                        runtime_env={"env_vars": worker_env(num_cpus_per_task)})(_call)
     memory = _memory_request(memory_per_task)
     fn_ref = ray.put(fn)
     pending = {}

@@ -573,12 +573,13 @@ def scannet_iou(conf) -> tuple:
 
 
 def _read_export(fmt: str, out: Path, rel: str) -> np.ndarray:
-    path = out / rel
+    # Read whole (a local file or an object in the bucket): np.fromfile needs a local path.
+    data = as_path(out).joinpath(rel).read_bytes()
     if fmt == "nuscenes":
-        return np.fromfile(path, dtype=np.uint8).astype(np.int64)
+        return np.frombuffer(data, dtype=np.uint8).astype(np.int64)
     if fmt == "semantickitti":
-        return _KITTI_LUT[np.fromfile(path, dtype=np.int32) & 0xFFFF]
-    return np.loadtxt(path, dtype=np.int64, ndmin=1)
+        return _KITTI_LUT[np.frombuffer(data, dtype=np.int32) & 0xFFFF]
+    return np.loadtxt(data.decode("ascii").splitlines(), dtype=np.int64, ndmin=1)
 
 
 def _benchmark_gt(fmt: str, labels: np.ndarray) -> np.ndarray:

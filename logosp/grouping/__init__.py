@@ -3,7 +3,9 @@
 The estimator is :class:`GFTGrouper` (scikit-learn contract); the building blocks are plain
 functions on arrays: kNN search and graphs (:mod:`~logosp.grouping.knn_graph`), Laplacians
 (:mod:`~logosp.grouping.laplacian`), eigensolvers (:mod:`~logosp.grouping.eigensolvers`) and
-seeded K-means (:mod:`~logosp.grouping.kmeans`); :mod:`~logosp.grouping.superpoint_table`
+seeded K-means (:mod:`~logosp.grouping.kmeans`), and the grouper's steps that do not depend on
+where the rows live (:mod:`~logosp.grouping.steps`, shared with the row-block path of
+:mod:`~logosp.grouping.block_gft`); :mod:`~logosp.grouping.superpoint_table`
 pools per-scene superpoints into one table and groups it (the pipeline's step 5);
 :class:`SuperpointGrouping` is the hook the pseudo-label step hands its per-scene blocks to.
 """

@@ -36,47 +36,66 @@ Per outer iteration of degree m the blocks exchange, each way, their halo rows o
 (the Chebyshev recurrence) plus once for the Rayleigh-Ritz product; the caller receives five
 b x b (or n_components x b) reductions per block.
 
-:class:`LocalExecutor` runs a list of blocks in this process (no cluster);
-:mod:`logosp.distributed.gft` supplies the same interface over Ray actors.
+The blocks run the steps they are given by an :class:`Executor` (the steps named in code:
+``RowBlock`` methods): :class:`LocalExecutor` in this process (no cluster);
+:class:`logosp.distributed.gft.RayExecutor` over Ray actors.
 """
 
 from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
+from typing import Any, Protocol
 
 import numpy as np
 
 from logosp.exceptions import ConvergenceWarning
+from logosp.grouping.row_block import Basis, RowBlock
 
-__all__ = ["LocalExecutor", "block_canonical_sign", "block_spectrum_top_count",
+__all__ = ["BlockStep", "Executor", "LocalExecutor", "block_canonical_sign",
+           "block_spectrum_top_count",
            "chebyshev_eigenpairs", "filtered_lanczos_eigenpairs", "orthonormalize"]
 
 
-class LocalExecutor:
-    """Runs methods of a list of row blocks in this process.
+#: A step of the per-block code: a :class:`~logosp.grouping.row_block.RowBlock` method, called
+#: as ``step(block, *args)`` (named in code, e.g. ``RowBlock.gram``; never by a string).
+BlockStep = Callable[..., Any]
 
-    The interface every executor provides:
 
-    ``n_blocks``
-        Number of blocks.
-    ``call(method, *args, wait=True)``
-        ``method(*args)`` on every block; list of the results in block order.
-    ``call_each(method, args_list)``
-        ``method(*args_list[i])`` on block ``i``.
-    ``route(send, send_args, recv, recv_args, send_each=None, wait=True)``
-        ``send`` on every block returns one payload per block; block ``j`` then runs
-        ``recv(*recv_args, [payload of block i for j, for every i])``; list of the ``recv``
-        results. ``send_each[i]`` (a tuple) is appended to block i's ``send_args``.
-
-    ``route_chain(send, send_args, steps)``
-        ``route`` once per ``(recv, recv_args)`` of ``steps``, the same ``send`` before each
-        (each block runs it right after its previous ``recv``); the last ``recv``'s results.
+class Executor(Protocol):
+    """Runs the steps of the per-block code on every row block, wherever the blocks live.
 
     ``wait=False``: the caller does not need the results (an executor may then return
-    before the blocks have run the method, as long as every block runs its methods in the
-    order they were asked for; errors surface at the next waiting call).
+    before the blocks have run the step, as long as every block runs its steps in the order
+    they were asked for; errors surface at the next waiting call).
     """
+
+    @property
+    def n_blocks(self) -> int:
+        """Number of blocks."""
+
+    def call(self, step: BlockStep, *args, wait: bool = True) -> list:
+        """``step(block, *args)`` on every block; the results in block order."""
+
+    def call_each(self, step: BlockStep, args_list) -> list:
+        """``step(block_i, *args_list[i])`` on every block ``i``."""
+
+    def route(self, send: BlockStep, send_args: tuple, recv: BlockStep, recv_args: tuple,
+              send_each=None, wait: bool = True) -> list:
+        """An exchange: ``send(block_i, *send_args, *send_each[i])`` returns one payload per
+        block; block ``j`` then runs ``recv(block_j, *recv_args, [payload of block i for j,
+        for every i])``; the ``recv`` results in block order."""
+
+    def route_chain(self, send: BlockStep, send_args: tuple,
+                    steps: list[tuple[BlockStep, tuple]]) -> list:
+        """:meth:`route` once per ``(recv, recv_args)`` of ``steps``, the same ``send``
+        before each (each block runs it right after its previous ``recv``); the last
+        ``recv``'s results."""
+
+
+class LocalExecutor:
+    """The :class:`Executor` of a list of row blocks in this process (no cluster)."""
 
     def __init__(self, blocks):
         self.blocks = list(blocks)
@@ -85,21 +104,22 @@ class LocalExecutor:
     def n_blocks(self) -> int:
         return len(self.blocks)
 
-    def call(self, method: str, *args, wait: bool = True) -> list:
-        return [getattr(b, method)(*args) for b in self.blocks]
+    def call(self, step: BlockStep, *args, wait: bool = True) -> list:
+        return [step(b, *args) for b in self.blocks]
 
-    def call_each(self, method: str, args_list) -> list:
-        return [getattr(b, method)(*a) for b, a in zip(self.blocks, args_list)]
+    def call_each(self, step: BlockStep, args_list) -> list:
+        return [step(b, *a) for b, a in zip(self.blocks, args_list)]
 
-    def route(self, send: str, send_args: tuple, recv: str, recv_args: tuple,
+    def route(self, send: BlockStep, send_args: tuple, recv: BlockStep, recv_args: tuple,
               send_each=None, wait: bool = True) -> list:
         W = self.n_blocks
-        out = [getattr(b, send)(*send_args, *(send_each[i] if send_each else ()))
+        out = [send(b, *send_args, *(send_each[i] if send_each else ()))
                for i, b in enumerate(self.blocks)]
-        return [getattr(b, recv)(*recv_args, [out[i][j] for i in range(W)])
+        return [recv(b, *recv_args, [out[i][j] for i in range(W)])
                 for j, b in enumerate(self.blocks)]
 
-    def route_chain(self, send: str, send_args: tuple, steps: list) -> list:
+    def route_chain(self, send: BlockStep, send_args: tuple,
+                    steps: list[tuple[BlockStep, tuple]]) -> list:
         res = None
         for recv, recv_args in steps:
             res = self.route(send, send_args, recv, recv_args)
@@ -107,47 +127,49 @@ class LocalExecutor:
 
 
 def _sum(parts):
+    """The sum of the blocks' partial results (in block order: the same rounding with the
+    same blocking)."""
     out = parts[0]
     for p in parts[1:]:
         out = out + p
     return out
 
 
-def _project_null(ex, name: str) -> None:
-    C = _sum(ex.call("null_coeffs", name))
-    ex.call("null_subtract", name, C)
+def _project_null(ex: Executor, name: Basis) -> None:
+    C = _sum(ex.call(RowBlock.null_coeffs, name))
+    ex.call(RowBlock.null_subtract, name, C)
 
 
-def orthonormalize(ex, name: str, passes: int = 2) -> np.ndarray:
+def orthonormalize(ex: Executor, name: Basis, passes: int = 2) -> np.ndarray:
     """Orthonormalise the columns of basis block ``name`` by SVQB (``passes`` times).
 
     Returns the singular values' squares of the last pass (its Gram eigenvalues), ascending.
     """
     s = None
     for _ in range(passes):
-        G = _sum(ex.call("gram", name, name))
+        G = _sum(ex.call(RowBlock.gram, name, name))
         G = 0.5 * (G + G.T)
         dn = np.sqrt(np.maximum(np.diag(G), 0.0))
         dn[dn == 0] = 1.0
         s, V = np.linalg.eigh(G / np.outer(dn, dn))
         s = np.maximum(s, s.max() * np.finfo(np.float64).eps * 10)
-        ex.call("transform", name, (V / np.sqrt(s)[None, :]) / dn[:, None])
+        ex.call(RowBlock.transform, name, (V / np.sqrt(s)[None, :]) / dn[:, None])
     return s
 
 
-def _halo_product(ex, src: str, dst: str, coefs=(1.0, 0.0, 0.0, None)) -> None:
-    ex.route("halo_send", ("@" + src,), "product_recv", (src, dst, coefs))
+def _halo_product(ex: Executor, src: Basis, dst: Basis, coefs=(1.0, 0.0, 0.0, None)) -> None:
+    ex.route(RowBlock.halo_send, (src,), RowBlock.product_recv, (src, dst, coefs))
 
 
-def _rayleigh_ritz(ex, x: str, mx: str):
+def _rayleigh_ritz(ex: Executor, x: Basis, mx: Basis):
     _halo_product(ex, x, mx)
-    H = _sum(ex.call("gram", x, mx))
+    H = _sum(ex.call(RowBlock.gram, x, mx))
     H = 0.5 * (H + H.T)
     w, Q = np.linalg.eigh(H)
     order = np.argsort(-w, kind="stable")
     Q = Q[:, order]
-    ex.call("transform", x, Q)
-    ex.call("transform", mx, Q)
+    ex.call(RowBlock.transform, x, Q)
+    ex.call(RowBlock.transform, mx, Q)
     return w[order]
 
 
@@ -156,31 +178,32 @@ def _rayleigh_ritz(ex, x: str, mx: str):
 _RR_COLS = 32
 
 
-def _column_rayleigh_ritz(ex, x: str, cols: int = _RR_COLS) -> np.ndarray:
+def _column_rayleigh_ritz(ex: Executor, x: Basis, cols: int = _RR_COLS) -> np.ndarray:
     """Float64 Rayleigh-Ritz of ``M`` on the span of basis block ``x`` (rotated in place;
     returns the Ritz values, descending). The generalised problem ``H q = mu G q`` with the
     Gram matrix ``G`` takes care of the float32 Lanczos vectors' slight non-orthogonality, as
     the single process's :func:`~logosp.grouping.eigensolvers._rayleigh_ritz`."""
     from scipy.linalg import eigh as generalized_eigh
 
-    G = _sum(ex.call("gram", x, x))
+    G = _sum(ex.call(RowBlock.gram, x, x))
     k = G.shape[0]
     H = np.zeros((k, k))
     for a in range(0, k, cols):
         b = min(a + cols, k)
-        H[:, a:b] = _sum(ex.route("halo_cols_send", (x, a, b), "rr_recv", (x, a, b)))
+        H[:, a:b] = _sum(ex.route(RowBlock.halo_cols_send, (x, a, b), RowBlock.rr_recv,
+                                  (x, a, b)))
     mu, Q = generalized_eigh(0.5 * (H + H.T), 0.5 * (G + G.T))
     order = np.argsort(-mu, kind="stable")
-    ex.call("transform", x, Q[:, order])
+    ex.call(RowBlock.transform, x, Q[:, order])
     return mu[order]
 
 
-def _column_residuals(ex, x: str, mu: np.ndarray, cols: int = _RR_COLS) -> np.ndarray:
+def _column_residuals(ex: Executor, x: Basis, mu: np.ndarray, cols: int = _RR_COLS) -> np.ndarray:
     """``||M x_j - mu_j x_j||`` for every column of basis block ``x`` (column blocks)."""
     out = np.zeros(mu.size)
     for a in range(0, mu.size, cols):
         b = min(a + cols, mu.size)
-        out[a:b] = _sum(ex.route("halo_cols_send", (x, a, b), "residual_cols_recv",
+        out[a:b] = _sum(ex.route(RowBlock.halo_cols_send, (x, a, b), RowBlock.residual_cols_recv,
                                  (x, a, b, mu[a:b])))
     return np.sqrt(np.maximum(out, 0.0))
 
@@ -191,9 +214,9 @@ def _degree(t: float, max_degree: int) -> int:
     return int(np.clip(math.floor(math.acosh(1e6) / math.acosh(t)), 2, max_degree))
 
 
-def chebyshev_eigenpairs(ex, n: int, *, n_avail: int, tol: float = 1e-6,
+def chebyshev_eigenpairs(ex: Executor, n: int, *, n_avail: int, tol: float = 1e-6,
                          max_iter: int | None = None, seed: int = 0, block: int | None = None,
-                         degree: int | None = None, max_degree: int = 20, out: str = "U",
+                         degree: int | None = None, max_degree: int = 20, out: Basis = Basis.U,
                          callback=None):
     """The ``n`` largest eigenpairs of ``M`` orthogonal to its null space (blocks' ``ynull``).
 
@@ -216,7 +239,7 @@ def chebyshev_eigenpairs(ex, n: int, *, n_avail: int, tol: float = 1e-6,
         Block width b (default ``n + max(8, n // 5)``, at most ``n_avail``).
     degree : int, optional
         Fixed Chebyshev degree (default: chosen per iteration, at most ``max_degree``).
-    out : str, default="U"
+    out : Basis, default=Basis.U
         Name of the blocks' result (S x n, canonical signs).
     callback : callable, optional
         ``callback(iteration, residuals)`` after each outer iteration.
@@ -232,15 +255,15 @@ def chebyshev_eigenpairs(ex, n: int, *, n_avail: int, tol: float = 1e-6,
     max_iter = 100 if max_iter is None else int(max_iter)
     b = block or n + max(8, n // 5)
     b = int(min(max(b, n), n_avail))
-    ex.call("random_block", "X", b, int(seed))
-    _project_null(ex, "X")
-    orthonormalize(ex, "X")
-    mu = _rayleigh_ritz(ex, "X", "MX")
+    ex.call(RowBlock.random_block, Basis.X, b, int(seed))
+    _project_null(ex, Basis.X)
+    orthonormalize(ex, Basis.X)
+    mu = _rayleigh_ritz(ex, Basis.X, Basis.MX)
     products = 1
     it = 0
     res = np.full(b, np.inf)
     while True:
-        res = np.sqrt(np.maximum(_sum(ex.call("residual_sq", "X", "MX", mu)), 0.0))
+        res = np.sqrt(np.maximum(_sum(ex.call(RowBlock.residual_sq, Basis.X, Basis.MX, mu)), 0.0))
         if callback is not None:
             callback(it, res[:n])
         if (res[:n] <= tol).all() or it >= max_iter or b >= n_avail:
@@ -252,24 +275,24 @@ def chebyshev_eigenpairs(ex, n: int, *, n_avail: int, tol: float = 1e-6,
         m = degree or _degree(t, max_degree)
         # T_1 from the Rayleigh-Ritz product already at hand: (M X - c X) / (e t)
         rho_prev, rho = 1.0, t
-        ex.call("axpby", "Y1", "MX", 1.0 / (e * t), "X", -c / (e * t))
-        ex.call("drop", "MX")
-        ex.call("rename", "X", "Y0")
+        ex.call(RowBlock.axpby, Basis.Y1, Basis.MX, 1.0 / (e * t), Basis.X, -c / (e * t))
+        ex.call(RowBlock.drop, Basis.MX)
+        ex.call(RowBlock.rename, Basis.X, Basis.Y0)
         for _ in range(1, m):
             rho_next = 2.0 * t * rho - rho_prev
             a1 = 2.0 * rho / (e * rho_next)
-            coefs = (a1, -c * a1, -rho_prev / rho_next, "Y0")
-            _halo_product(ex, "Y1", "Y2", coefs)
-            ex.call("drop", "Y0")
-            ex.call("rename", "Y1", "Y0")
-            ex.call("rename", "Y2", "Y1")
+            coefs = (a1, -c * a1, -rho_prev / rho_next, Basis.Y0)
+            _halo_product(ex, Basis.Y1, Basis.Y2, coefs)
+            ex.call(RowBlock.drop, Basis.Y0)
+            ex.call(RowBlock.rename, Basis.Y1, Basis.Y0)
+            ex.call(RowBlock.rename, Basis.Y2, Basis.Y1)
             rho_prev, rho = rho, rho_next
             products += 1
-        ex.call("drop", "Y0")
-        ex.call("rename", "Y1", "X")
-        _project_null(ex, "X")
-        orthonormalize(ex, "X")
-        mu = _rayleigh_ritz(ex, "X", "MX")
+        ex.call(RowBlock.drop, Basis.Y0)
+        ex.call(RowBlock.rename, Basis.Y1, Basis.X)
+        _project_null(ex, Basis.X)
+        orthonormalize(ex, Basis.X)
+        mu = _rayleigh_ritz(ex, Basis.X, Basis.MX)
         products += 1
     converged = bool((res[:n] <= tol).all()) or b >= n_avail
     if not converged:
@@ -278,28 +301,28 @@ def chebyshev_eigenpairs(ex, n: int, *, n_avail: int, tol: float = 1e-6,
             f"after {it} iterations (largest residual {res[:n].max():.2e}); raise max_iter",
             ConvergenceWarning, stacklevel=3)
     sel = np.eye(b)[:, :n]
-    ex.call("transform", "X", sel, out)
-    ex.call("drop", "X", "MX")
+    ex.call(RowBlock.transform, Basis.X, sel, out)
+    ex.call(RowBlock.drop, Basis.X, Basis.MX)
     block_canonical_sign(ex, out)
     return mu[:n].astype(np.float64), {"iterations": it, "products": products,
                                        "residuals": res[:n], "block": b,
                                        "converged": converged}
 
 
-def block_canonical_sign(ex, name: str, rtol: float = 1e-6) -> np.ndarray:
+def block_canonical_sign(ex: Executor, name: Basis, rtol: float = 1e-6) -> np.ndarray:
     """:func:`~logosp.grouping.eigensolvers.canonical_sign` of a basis block split over
     blocks: each column flipped so its largest-magnitude entry (the first in input order
     among those within ``rtol``) is positive. Returns the signs applied."""
-    top = np.max(np.stack(ex.call("col_absmax", name)), axis=0)
-    piv = ex.call("col_pivot", name, top, rtol)
+    top = np.max(np.stack(ex.call(RowBlock.col_absmax, name)), axis=0)
+    piv = ex.call(RowBlock.col_pivot, name, top, rtol)
     first = np.stack([p[0] for p in piv])
     signs = np.stack([p[1] for p in piv])
     s = signs[np.argmin(first, axis=0), np.arange(first.shape[1])]
-    ex.call("scale_columns", name, s)
+    ex.call(RowBlock.scale_columns, name, s)
     return s
 
 
-def block_spectrum_top_count(ex, n_free: int, seed: int, *, steps: int = 64,
+def block_spectrum_top_count(ex: Executor, n_free: int, seed: int, *, steps: int = 64,
                              n_vectors: int = 2):
     """:func:`~logosp.grouping.eigensolvers.spectrum_top_count` of ``M`` (null space left
     out) on row blocks: the ``n_vectors`` start vectors run their three-term Lanczos side by
@@ -310,41 +333,43 @@ def block_spectrum_top_count(ex, n_free: int, seed: int, *, steps: int = 64,
     from logosp.grouping.eigensolvers import quadrature_counts
 
     steps = int(max(2, min(steps, n_free)))
-    ex.call("random_block", "sq_v", n_vectors, int(seed))
-    _project_null(ex, "sq_v")
-    ex.call("scale_columns", "sq_v", 1.0 / np.sqrt(_sum(ex.call("col_sq", "sq_v"))))
+    ex.call(RowBlock.random_block, Basis.SQ_V, n_vectors, int(seed))
+    _project_null(ex, Basis.SQ_V)
+    norms = np.sqrt(_sum(ex.call(RowBlock.col_sq, Basis.SQ_V)))
+    ex.call(RowBlock.scale_columns, Basis.SQ_V, 1.0 / norms)
     alpha, beta = [], []
     b = np.zeros(n_vectors)
     for j in range(steps):
-        _halo_product(ex, "sq_v", "sq_w")
-        r = _sum(ex.call("sq_coeffs", "sq_w", "sq_v"))
+        _halo_product(ex, Basis.SQ_V, Basis.SQ_W)
+        r = _sum(ex.call(RowBlock.sq_coeffs, Basis.SQ_W, Basis.SQ_V))
         a = r[-1]
         alpha.append(a)
-        b = np.sqrt(np.maximum(_sum(ex.call("sq_update", "sq_w", "sq_v", "sq_vp", r[:-1],
+        b = np.sqrt(np.maximum(_sum(ex.call(RowBlock.sq_update, Basis.SQ_W, Basis.SQ_V,
+                                            Basis.SQ_VP, r[:-1],
                                             a, b)), 0.0))
         if j == steps - 1 or b.min() < 1e-10:
             break
         beta.append(b)
-        ex.call("sq_shift", "sq_w", "sq_v", "sq_vp", b, wait=False)
-    ex.call("drop", "sq_v", "sq_vp", "sq_w")
+        ex.call(RowBlock.sq_shift, Basis.SQ_W, Basis.SQ_V, Basis.SQ_VP, b, wait=False)
+    ex.call(RowBlock.drop, Basis.SQ_V, Basis.SQ_VP, Basis.SQ_W)
     alpha, beta = np.array(alpha), np.array(beta).reshape(-1, n_vectors)
     levels, counts = quadrature_counts([(alpha[:, i], beta[:, i]) for i in range(n_vectors)],
                                        n_free)
     return levels, counts, n_vectors * len(alpha)
 
 
-def _block_filter(ex, V: str, j: int, degree: int, e: float, c: float) -> np.ndarray:
+def _block_filter(ex: Executor, V: Basis, j: int, degree: int, e: float, c: float) -> np.ndarray:
     """Blocks' ``lz_w = T_degree((M - c) / e) lz_t1`` (``lz_t1`` is ``V[:, j]``; the filter
     of :func:`~logosp.grouping.eigensolvers._chebyshev_arpack`), one halo product per degree;
     returns the summed first Gram-Schmidt pass of ``lz_w`` against ``V[:, :j + 1]``
     (:meth:`RowBlock.lanczos_coeffs`), which the last product computes on the way."""
-    steps = [("filter_recv",
+    steps = [(RowBlock.filter_recv,
               ((1.0 / e, -c / e, 0.0) if i == 0 else (2.0 / e, -2.0 * c / e, -1.0),
                (V, j + 1) if i == degree - 1 else None)) for i in range(degree)]
-    return _sum(ex.route_chain("halo_send", ("@lz_t1",), steps))
+    return _sum(ex.route_chain(RowBlock.halo_send, (Basis.LZ_T1,), steps))
 
 
-def _lanczos_extend(ex, V: str, j: int, T: np.ndarray, degree: int, e: float,
+def _lanczos_extend(ex: Executor, V: Basis, j: int, T: np.ndarray, degree: int, e: float,
                     c: float) -> float:
     """Step ``j`` of the Lanczos process: ``w`` = the filter of ``v_j`` (in ``lz_t1``),
     orthogonalised against the null space and ``v_0..v_j`` (a second classical Gram-Schmidt
@@ -357,7 +382,7 @@ def _lanczos_extend(ex, V: str, j: int, T: np.ndarray, degree: int, e: float,
     beta2 = nn - float(h @ h)
     sub = h
     if beta2 < 0.5 * nn:
-        r2 = _sum(ex.call("lanczos_coeffs", "lz_w", V, j + 1, h))
+        r2 = _sum(ex.call(RowBlock.lanczos_coeffs, Basis.LZ_W, V, j + 1, h))
         sub = r2[:-1]
         h = h + sub
         beta2 = float(r2[-1]) - float(sub @ sub)
@@ -367,23 +392,24 @@ def _lanczos_extend(ex, V: str, j: int, T: np.ndarray, degree: int, e: float,
     T[j, :j + 1] = hv
     if beta <= 1e-12 * max(1.0, float(np.abs(hv).max(initial=0.0))):
         # an invariant subspace was found: go on from a fresh random direction
-        ex.call("random_block", "lz_w", 1, int(1_000_003 * (j + 1)))
+        ex.call(RowBlock.random_block, Basis.LZ_W, 1, int(1_000_003 * (j + 1)))
         sub = None
         for _ in range(2):
-            r = _sum(ex.call("lanczos_coeffs", "lz_w", V, j + 1, sub))
+            r = _sum(ex.call(RowBlock.lanczos_coeffs, Basis.LZ_W, V, j + 1, sub))
             sub = r[:-1]
         beta2 = float(r[-1]) - float(sub @ sub)
-        ex.call("lanczos_store", "lz_w", V, j + 1, sub, 1.0 / math.sqrt(max(beta2, 1e-300)),
-                "lz_t1", wait=False)
+        ex.call(RowBlock.lanczos_store, Basis.LZ_W, V, j + 1, sub,
+                1.0 / math.sqrt(max(beta2, 1e-300)),
+                Basis.LZ_T1, wait=False)
         return 0.0
-    ex.call("lanczos_store", "lz_w", V, j + 1, sub, 1.0 / beta, "lz_t1", wait=False)
+    ex.call(RowBlock.lanczos_store, Basis.LZ_W, V, j + 1, sub, 1.0 / beta, Basis.LZ_T1, wait=False)
     return beta
 
 
-def filtered_lanczos_eigenpairs(ex, n: int, *, n_avail: int, tol: float = 1e-6,
+def filtered_lanczos_eigenpairs(ex: Executor, n: int, *, n_avail: int, tol: float = 1e-6,
                                 max_iter: int | None = None, seed: int = 0,
                                 cutoff: float | None = None, attempts: int = 3,
-                                out: str = "U", callback=None):
+                                out: Basis = Basis.U, callback=None):
     """The ``n`` largest eigenpairs of ``M`` orthogonal to its null space, by thick-restart
     Lanczos on a Chebyshev filter of ``M``, its basis in the row blocks.
 
@@ -415,7 +441,7 @@ def filtered_lanczos_eigenpairs(ex, n: int, *, n_avail: int, tol: float = 1e-6,
     cutoff : float, optional
         Eigenvalue of ``M`` below which the filter damps (default: estimated).
     attempts : int, default=3
-    out : str, default="U"
+    out : Basis, default=Basis.U
         Name of the blocks' result (S x n, canonical signs).
     callback : callable, optional
         ``callback(restart, residuals)`` after each restart (residuals of the filtered
@@ -438,30 +464,29 @@ def filtered_lanczos_eigenpairs(ex, n: int, *, n_avail: int, tol: float = 1e-6,
         ``n + 2 > n_avail``: no room for a Lanczos basis beyond the wanted pairs (the
         subspace iteration solves such small problems whole).
     """
-    from logosp.grouping.eigensolvers import (_FILTER_MAX_RESTARTS, _FILTER_NCV,
-                                              _filter_degree, filter_cutoff)
+    from logosp.grouping.eigensolvers import (_FILTER_MAX_RESTARTS, filter_accepts,
+                                              filter_basis_size, filter_cutoff,
+                                              filter_window, lower_cutoff)
 
     if n + 2 > n_avail:
         raise ValueError(f"n={n} pairs leave no room for a Lanczos basis in {n_avail} "
                          "dimensions")
     max_restarts = _FILTER_MAX_RESTARTS if max_iter is None else int(max_iter)
-    m = int(min(n_avail, max(int(_FILTER_NCV * n) + 1, n + 32)))
+    m = filter_basis_size(n, n_avail)
     levels = counts = None
     products = 0
     if cutoff is None:
         levels, counts, products = block_spectrum_top_count(ex, n_avail, seed + 1)
     steps_all = restarts_all = 0
     for attempt in range(1, attempts + 1):
-        a = filter_cutoff(levels, counts, n, attempt) if levels is not None else cutoff
-        a = float(np.clip(a, -0.9, 1.0 - 1e-6))
-        degree = _filter_degree(a)
-        e, c = (a + 1.0) / 2.0, (a - 1.0) / 2.0
-        V = "lz_V"
-        ex.call("lanczos_init", V, m + 1)
-        ex.call("random_block", "lz_w", 1, int(seed))
-        r = _sum(ex.call("lanczos_coeffs", "lz_w", V, 0, None))
-        ex.call("lanczos_store", "lz_w", V, 0, r[:-1],
-                1.0 / math.sqrt(max(float(r[-1]) - float(r[:-1] @ r[:-1]), 1e-300)), "lz_t1")
+        a, degree, e, c = filter_window(
+            filter_cutoff(levels, counts, n, attempt) if levels is not None else cutoff)
+        V = Basis.LZ_V
+        ex.call(RowBlock.lanczos_init, V, m + 1)
+        ex.call(RowBlock.random_block, Basis.LZ_W, 1, int(seed))
+        r = _sum(ex.call(RowBlock.lanczos_coeffs, Basis.LZ_W, V, 0, None))
+        ex.call(RowBlock.lanczos_store, Basis.LZ_W, V, 0, r[:-1],
+                1.0 / math.sqrt(max(float(r[-1]) - float(r[:-1] @ r[:-1]), 1e-300)), Basis.LZ_T1)
         T = np.zeros((m, m))
         k, beta, restarts, steps = 0, 0.0, 0, 0
         converged = False
@@ -487,7 +512,7 @@ def filtered_lanczos_eigenpairs(ex, n: int, *, n_avail: int, tol: float = 1e-6,
             # keep the wanted pairs plus half the converged ones (ARPACK's rule against
             # stagnation), at most m - 2 so that every cycle adds vectors
             k = int(min(m - 2, n + min(int(ok.sum()), (m - n) // 2)))
-            ex.call("lanczos_restart", V, S[:, :k], k, "lz_t1")
+            ex.call(RowBlock.lanczos_restart, V, S[:, :k], k, Basis.LZ_T1)
             T = np.zeros((m, m))
             T[np.arange(k), np.arange(k)] = theta[:k]
             T[k, :k] = T[:k, k] = beta * S[m - 1, :k]
@@ -495,23 +520,23 @@ def filtered_lanczos_eigenpairs(ex, n: int, *, n_avail: int, tol: float = 1e-6,
         steps_all += steps
         restarts_all += restarts
         if not converged:  # out of restarts: a sign of a cutoff too high
-            ex.call("drop", V, "lz_t1")
-            cutoff = max(-0.9, a - 0.5 * (1.0 - a))
+            ex.call(RowBlock.drop, V, Basis.LZ_T1)
+            cutoff = lower_cutoff(a)
             continue
-        ex.call("drop", "lz_t1")
-        ex.call("lanczos_vectors", V, S[:, :n], "X")
-        mu = _column_rayleigh_ritz(ex, "X")
+        ex.call(RowBlock.drop, Basis.LZ_T1)
+        ex.call(RowBlock.lanczos_vectors, V, S[:, :n], Basis.X)
+        mu = _column_rayleigh_ritz(ex, Basis.X)
         products += n
-        if mu[n - 1] >= a - 1e-8:
-            res = _column_residuals(ex, "X", mu)
+        if filter_accepts(mu, n, a):
+            res = _column_residuals(ex, Basis.X, mu)
             products += n
-            ex.call("rename", "X", out)
+            ex.call(RowBlock.rename, Basis.X, out)
             block_canonical_sign(ex, out)
             return mu.astype(np.float64), {
                 "iterations": restarts_all, "products": products, "lanczos_steps": steps_all,
                 "cutoff": a, "degree": degree, "attempts": attempt, "residuals": res,
                 "converged": True}
-        ex.call("drop", "X")
-        cutoff = max(-0.9, a - 0.5 * (1.0 - a))
+        ex.call(RowBlock.drop, Basis.X)
+        cutoff = lower_cutoff(a)
     return None, {"iterations": restarts_all, "products": products,
                   "lanczos_steps": steps_all, "attempts": attempts, "converged": False}

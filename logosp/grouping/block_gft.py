@@ -48,22 +48,26 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from logosp.exceptions import ConvergenceWarning, InputError
-from logosp.grouping.block_eigen import (block_canonical_sign, chebyshev_eigenpairs,
-                                         filtered_lanczos_eigenpairs)
-from logosp.grouping.gft import auto_n_patterns, describe_components, unit_centroids
+from logosp.grouping.block_eigen import (Executor, _sum, block_canonical_sign,
+                                         chebyshev_eigenpairs, filtered_lanczos_eigenpairs)
 from logosp.grouping.kmeans import kmeans
+from logosp.grouping.knn_graph import knn_settings, pca_from_sums
+from logosp.grouping.row_block import Basis, RowBlock
+from logosp.grouping.steps import (
+    auto_n_patterns,
+    between_component_basis,
+    check_n_patterns,
+    cosine_argmax,
+    group_patterns,
+    report_components,
+    select_patterns,
+    unit_centroids,
+)
 from logosp.utils import derive_seed
 
 __all__ = ["Checkpoint", "balance_cells", "check_shard_weight", "cosine_predict", "fit_blocks"]
 
 log = logging.getLogger(__name__)
-
-
-def _sum(parts):
-    out = parts[0]
-    for p in parts[1:]:
-        out = out + p
-    return out
 
 
 def balance_cells(centroids: np.ndarray, counts: np.ndarray, n_blocks: int, *,
@@ -125,10 +129,7 @@ def cosine_predict(X, centers: np.ndarray, n_features: int, owner: str,
     C = np.asarray(centers, dtype=np.float32)
     if similarities:
         return (F @ C.T).astype(np.float32)
-    out = np.empty(F.shape[0], dtype=np.int64)
-    for s in range(0, F.shape[0], 65536):
-        out[s:s + 65536] = (F[s:s + 65536] @ C.T).argmax(axis=1)
-    return out
+    return cosine_argmax(F, C)
 
 
 def check_shard_weight(weight, n_rows: int, name: str) -> np.ndarray:
@@ -136,16 +137,6 @@ def check_shard_weight(weight, n_rows: int, name: str) -> np.ndarray:
     from logosp.grouping._validation import check_sample_weight
 
     return check_sample_weight(weight, n_rows, name=name)
-
-
-def _pca(n, s, c, r):
-    mean = s / n
-    cov = c / n - np.outer(mean, mean)
-    _, v = np.linalg.eigh(cov)
-    v = v[:, ::-1][:, :r]
-    # the orientation of logosp.grouping.knn_graph._pca: largest-magnitude entry positive
-    v *= np.sign(v[np.abs(v).argmax(0), np.arange(v.shape[1])])
-    return mean.astype(np.float32), np.ascontiguousarray(v, dtype=np.float32)
 
 
 def _contiguous_map(mass: np.ndarray) -> np.ndarray:
@@ -254,7 +245,7 @@ class _Run:
         Where the completed stages are kept.
     """
 
-    ex: object
+    ex: Executor
     callback: object = None
     timings: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
@@ -287,7 +278,7 @@ class _Run:
             self.callback(name, extra)
 
 
-def fit_blocks(ex, sources: list, *, n_features: int, n_classes: int, n_groups: int,
+def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, n_groups: int,
                n_neighbors: int, gamma: float, n_patterns, pattern_weighting: str,
                index: str = "auto", reduce_dim="auto", n_candidates: int | None = None,
                nprobe: int = 8, exact_max: int = 50_000, n_init: int = 10, tol: float = 1e-6,
@@ -427,7 +418,7 @@ def _load(run: _Run, sources: list, n_features: int, *, n_classes: int, n_neighb
     n_patterns : int
         ``"auto"`` resolved by :func:`~logosp.grouping.auto_n_patterns` now that S is known.
     """
-    loaded = run.ex.call_each("load", [(s, n_features) for s in sources])
+    loaded = run.ex.call_each(RowBlock.load, [(s, n_features) for s in sources])
     S = int(sum(r for r, _ in loaded))
     if S < n_classes:
         raise InputError(
@@ -438,30 +429,20 @@ def _load(run: _Run, sources: list, n_features: int, *, n_classes: int, n_neighb
             f"n_neighbors={n_neighbors} must be smaller than the number of graph rows ({S})")
     if n_patterns == "auto":  # GFTGrouper's rule, now that S is known
         n_patterns = auto_n_patterns(n_groups, S)
-    if n_patterns > S - 1:
-        raise InputError(
-            f"n_patterns={n_patterns} exceeds the {S - 1} nontrivial patterns of a {S}-node "
-            "graph; lower n_patterns")
+    check_n_patterns(n_patterns, S)
     run.stage("load")
     return loaded, S, n_patterns
 
 
 def _knn_settings(index: str, reduce_dim, n_candidates, *, S: int, d: int,
                   n_neighbors: int, exact_max: int) -> tuple[str, int | None, int]:
-    """The kNN search of :func:`~logosp.grouping.build_knn_index` for S rows of width d:
-    ``(method ("exact" or "ivf"), PCA width or None, candidates per row)``."""
-    method = index
-    if method == "auto":
-        method = "exact" if S <= exact_max else "ivf"
-    if method == "flat":
-        method = "exact"
-    if reduce_dim == "auto":
-        reduce_dim = 32 if (method == "ivf" and d > 64) else None
-    elif reduce_dim is not None and reduce_dim >= d:
-        reduce_dim = None
-    if n_candidates is None:
-        n_candidates = 3 * n_neighbors if reduce_dim is not None else n_neighbors
-    return method, reduce_dim, max(int(n_candidates), n_neighbors)
+    """The kNN search of :func:`~logosp.grouping.build_knn_index` for S rows of width d
+    (:func:`~logosp.grouping.knn_graph.knn_settings`): ``(method ("exact" or "ivf"), PCA
+    width or None, candidates per row)``; ``"flat"`` is the blocks' exact search."""
+    method, reduce_dim, n_candidates = knn_settings(
+        index, reduce_dim, n_candidates, n_rows=S, n_features=d, n_neighbors=n_neighbors,
+        exact_max=exact_max)
+    return ("exact" if method == "flat" else method), reduce_dim, n_candidates
 
 
 def _placement(run: _Run, loaded: list, S: int, d: int, method: str, reduce_dim,
@@ -482,41 +463,41 @@ def _placement(run: _Run, loaded: list, S: int, d: int, method: str, reduce_dim,
     width = _set_projection(ex, d, reduce_dim)
     if method == "ivf" or ex.n_blocks > 1:
         centroids = _train_cells(ex, S, method, random_state)
-        counts = _sum(ex.call("cell_counts", centroids))
+        counts = _sum(ex.call(RowBlock.cell_counts, centroids))
         cell_owner = balance_cells(centroids, counts, ex.n_blocks,
                                    random_state=derive_seed(random_state, "placement"))
     else:
-        ex.call("cell_counts", np.zeros((1, width), np.float32))
+        ex.call(RowBlock.cell_counts, np.zeros((1, width), np.float32))
         centroids, cell_owner = None, np.zeros(1, dtype=np.int64)
     # the row numbers first (each block allocates its rows once), then the rows in runs of
     # at most _PLACE_RUN_ROWS loaded rows per block (see RowBlock.place_send)
-    sizes = ex.route("place_ids_send", (cell_owner,), "place_ids_recv", ())
+    sizes = ex.route(RowBlock.place_ids_send, (cell_owner,), RowBlock.place_ids_recv, ())
     n_runs = max(1, math.ceil(max(r for r, _ in loaded) / _PLACE_RUN_ROWS))
     for b in range(n_runs):
-        ex.route("place_send", ((b, n_runs),), "place_recv", ())
+        ex.route(RowBlock.place_send, ((b, n_runs),), RowBlock.place_recv, ())
     run.info["placement_runs"] = int(n_runs)
     offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-    ex.call("set_offsets", offsets)
+    ex.call(RowBlock.set_offsets, offsets)
     run.info["block_rows"] = [int(s) for s in sizes]
     run.stage("placement", snapshot=True, block_rows=run.info["block_rows"])
     return centroids, cell_owner, sizes
 
 
-def _set_projection(ex, d: int, reduce_dim) -> int:
+def _set_projection(ex: Executor, d: int, reduce_dim) -> int:
     """The blocks' search projection (PCA to ``reduce_dim`` from the summed d x d
     statistics, or none); returns the searched width."""
     if reduce_dim is None:
-        ex.call("set_projection", None, None)
+        ex.call(RowBlock.set_projection, None, None)
         return d
-    parts = ex.call("pca_stats")
-    mean, comps = _pca(sum(p[0] for p in parts), _sum([p[1] for p in parts]),
-                       _sum([p[2] for p in parts]), int(reduce_dim))
+    parts = ex.call(RowBlock.pca_stats)
+    mean, comps = pca_from_sums(sum(p[0] for p in parts), _sum([p[1] for p in parts]),
+                                _sum([p[2] for p in parts]), int(reduce_dim))
     del parts
-    ex.call("set_projection", mean, comps)
+    ex.call(RowBlock.set_projection, mean, comps)
     return comps.shape[1]
 
 
-def _train_cells(ex, S: int, method: str, random_state: int) -> np.ndarray:
+def _train_cells(ex: Executor, S: int, method: str, random_state: int) -> np.ndarray:
     """The coarse quantizer's cells (``round(2 sqrt(S))``, clipped), trained by faiss on a
     sample of the projected rows (<= 55 per cell); returns their centroids, float32."""
     import faiss
@@ -525,7 +506,7 @@ def _train_cells(ex, S: int, method: str, random_state: int) -> np.ndarray:
     if method != "ivf":  # cells only place rows: keep >= 40 training rows per cell
         nlist = max(min(nlist, S // 40), min(ex.n_blocks, S))
     frac = min(1.0, 55.0 * nlist / S)
-    samp = ex.call("sample_search_rows", frac, derive_seed(random_state, "quantizer"))
+    samp = ex.call(RowBlock.sample_search_rows, frac, derive_seed(random_state, "quantizer"))
     ids = np.concatenate([s[0] for s in samp])
     Zs = np.concatenate([s[1] for s in samp if s[1] is not None])
     Zs = Zs[np.argsort(ids, kind="stable")]
@@ -545,15 +526,16 @@ def _knn(run: _Run, centroids, cell_owner: np.ndarray, sizes: list, *, method: s
     owning the cells it probes), in runs of rows; ``checkpoint``: the blocks' state kept
     at its end (no recall check follows, which needs the indexes)."""
     ex = run.ex
-    ex.call("knn_build", centroids, method, n_neighbors, n_candidates, nprobe, cell_owner)
+    ex.call(RowBlock.knn_build, centroids, method, n_neighbors, n_candidates, nprobe, cell_owner)
     # queries in runs of at most _KNN_RUN_ROWS rows per block: the full-dimension query rows
     # sent for re-ranking, and the answers, stay bounded (all at once, the payloads were a
     # quarter of a worker's peak memory at a million rows; benchmarks/README.md)
     n_runs = max(1, math.ceil(max(sizes) / _KNN_RUN_ROWS))
     asked = remote_rows = 0
     for b in range(n_runs):
-        asked += sum(ex.route("knn_send", (False, None, (b, n_runs)), "knn_answer", (False,)))
-        remote_rows += sum(ex.route("knn_reply", (), "knn_merge", ()))
+        asked += sum(ex.route(RowBlock.knn_send, (False, None, (b, n_runs)),
+                              RowBlock.knn_answer, (False,)))
+        remote_rows += sum(ex.route(RowBlock.knn_reply, (), RowBlock.knn_merge, ()))
     run.info["knn_remote_queries"] = int(asked)
     run.info["knn_rows_asked_elsewhere"] = int(remote_rows)
     run.info["knn_runs"] = int(n_runs)
@@ -564,10 +546,11 @@ def _knn_recall(run: _Run, S: int, recall_sample: int, random_state: int) -> flo
     """recall@k of the kNN lists against exact search over all blocks, on a hash-sampled
     set of about ``recall_sample`` rows."""
     ex = run.ex
-    rows = ex.call("recall_rows", min(1.0, recall_sample / S),
+    rows = ex.call(RowBlock.recall_rows, min(1.0, recall_sample / S),
                    derive_seed(random_state, "recall"))
-    ex.route("knn_send", (True,), "knn_answer", (True,), send_each=[(r,) for r in rows])
-    hits = ex.route("knn_reply", (), "knn_merge", ())
+    ex.route(RowBlock.knn_send, (True,), RowBlock.knn_answer, (True,),
+             send_each=[(r,) for r in rows])
+    hits = ex.route(RowBlock.knn_reply, (), RowBlock.knn_merge, ())
     total = sum(h[1] for h in hits)
     recall = float(sum(h[0] for h in hits) / total) if total else 1.0
     run.stage("knn_recall", snapshot=True, recall=recall)
@@ -577,7 +560,7 @@ def _knn_recall(run: _Run, S: int, recall_sample: int, random_state: int) -> flo
 def _affinity(run: _Run, gamma: float, *, n_classes: int,
               n_patterns: int) -> tuple[int, np.ndarray]:
     """Stage 4: ``max(W, W^T)``, halos, degrees, ``M = D^{-1/2} W D^{-1/2}`` and the
-    connected components (reported as :func:`~logosp.grouping.gft.describe_components`
+    connected components (reported as :func:`~logosp.grouping.steps.describe_components`
     says: a warning only when they crowd out the classes or patterns asked for).
 
     Returns
@@ -588,26 +571,22 @@ def _affinity(run: _Run, gamma: float, *, n_classes: int,
         null vector ``v = d^{1/2}`` (1 for isolated rows), row 1 its summed degrees.
     """
     ex = run.ex
-    gstats = ex.route("graph_send", (float(gamma),), "graph_recv", ())
+    gstats = ex.route(RowBlock.graph_send, (float(gamma),), RowBlock.graph_recv, ())
     nnz = sum(g["nnz"] for g in gstats)
     cut = sum(g["cut_nnz"] for g in gstats)
     run.info["graph_nnz"] = int(nnz)
     run.info["cut_edge_share"] = float(cut / nnz) if nnz else 0.0
     run.info["halo_rows"] = [int(g["halo"]) for g in gstats]
-    ex.route("halo_request_send", (), "halo_request_recv", ())
-    ex.call("degrees")
-    ex.route("halo_send", ("inv_sqrt_d", "graph"), "normalize_recv", ())
-    n_local = ex.call("components_local")
-    pairs = ex.route("halo_send", ("local_comp", "graph"), "components_recv", ())
+    ex.route(RowBlock.halo_request_send, (), RowBlock.halo_request_recv, ())
+    ex.call(RowBlock.degrees)
+    ex.route(RowBlock.degree_halo_send, (), RowBlock.normalize_recv, ())
+    n_local = ex.call(RowBlock.components_local)
+    pairs = ex.route(RowBlock.component_halo_send, (), RowBlock.components_recv, ())
     n_comp, mappings = _join_components(n_local, pairs)
-    sums = _sum(ex.call_each("set_components", [(m, n_comp) for m in mappings]))
-    ex.call("set_null_space", np.sqrt(sums[0]))
-    if n_comp > 1:
-        message, warn = describe_components(n_comp, n_classes, n_patterns)
-        if warn:
-            warnings.warn(message, ConvergenceWarning, stacklevel=_CALLER_LEVEL + 1)
-        else:
-            log.info("DistributedGFT: %s", message)
+    sums = _sum(ex.call_each(RowBlock.set_components, [(m, n_comp) for m in mappings]))
+    ex.call(RowBlock.set_null_space, np.sqrt(sums[0]))
+    report_components(n_comp, n_classes, n_patterns, logger=log, owner="DistributedGFT",
+                      stacklevel=_CALLER_LEVEL + 1)
     run.stage("affinity", snapshot=True, cut_edge_share=run.info["cut_edge_share"])
     return n_comp, sums
 
@@ -639,7 +618,7 @@ def _solve_pairs(run: _Run, n_solve: int, n_avail: int, *, solver: str, tol: flo
     """
     ex, callback = run.ex, run.callback
     if n_solve <= 0:
-        ex.call("random_block", "U", 0, 0)
+        ex.call(RowBlock.random_block, Basis.U, 0, 0)
         return np.zeros(0), {"iterations": 0, "products": 0, "residuals": np.zeros(0),
                              "solver": solver}
     seed = derive_seed(random_state, "eigensolver")
@@ -669,29 +648,26 @@ def _solve_pairs(run: _Run, n_solve: int, n_avail: int, *, solver: str, tol: flo
     return 1.0 - mu, einfo
 
 
-def _add_between_components(ex, lam: np.ndarray, sums: np.ndarray, n_comp: int,
+def _add_between_components(ex: Executor, lam: np.ndarray, sums: np.ndarray, n_comp: int,
                             n_solve: int, n_patterns: int) -> np.ndarray:
     """The ``n_comp - 1`` between-component patterns (orthonormal combinations of the
-    component null vectors, orthogonal to the global constant one) put before ``"U"``
+    component null vectors, orthogonal to the global constant one) put before ``Basis.U``
     (as many as ``n_patterns`` leaves room for); returns the eigenvalues with their zeros
     in front."""
     n_contrast = n_comp - 1
-    a = np.sqrt(np.maximum(sums[1], 0.0))
-    if np.linalg.norm(a) == 0:
-        a = np.ones(n_comp)
-    a /= np.linalg.norm(a)
-    _, Q = np.linalg.eigh(np.eye(n_comp) - np.outer(a, a))
-    ex.call("between_components", "C", Q[:, 1:])
-    block_canonical_sign(ex, "C")
+    # ||d_c^{1/2}|| per component: the square roots of its summed degrees
+    Q = between_component_basis(np.sqrt(np.maximum(sums[1], 0.0)))
+    ex.call(RowBlock.between_components, Basis.C, Q)
+    block_canonical_sign(ex, Basis.C)
     if n_solve < 0:
-        ex.call("transform", "C", np.eye(n_contrast)[:, :n_patterns])
-    ex.call("hstack", "U", "C", "U")
+        ex.call(RowBlock.transform, Basis.C, np.eye(n_contrast)[:, :n_patterns])
+    ex.call(RowBlock.hstack, Basis.U, Basis.C, Basis.U)
     return np.concatenate([np.zeros(min(n_contrast, n_patterns)), lam])
 
 
-def _trivial_stats(ex, sums: np.ndarray, S: int) -> tuple[float, float]:
+def _trivial_stats(ex: Executor, sums: np.ndarray, S: int) -> tuple[float, float]:
     """``(energy ||g^T F||^2 of the removed global constant pattern g, ||F||_F^2)``."""
-    g_parts = ex.call("trivial_stats")
+    g_parts = ex.call(RowBlock.trivial_stats)
     gF, colsum = _sum([g[0] for g in g_parts]), _sum([g[1] for g in g_parts])
     fnorm2 = float(sum(g[2] for g in g_parts))
     nd = math.sqrt(float(sums[1].sum()))
@@ -726,13 +702,10 @@ def _pattern_features(run: _Run, total: float, *, n_groups: int, S: int,
     captured : float
         Share of ``total`` the patterns hold.
     """
-    P = _sum(run.ex.call("project_features", "U"))
+    P = _sum(run.ex.call(RowBlock.project_features, Basis.U))
     e = np.einsum("ij,ij->i", P, P, dtype=np.float64)
-    captured = float(e.sum() / total) if total > 0 else 1.0
-    if e.size < n_groups:
-        raise InputError(
-            f"n_groups={n_groups} is larger than the {e.size} patterns available "
-            f"({S} graph rows, {n_comp} components); lower n_groups")
+    _, captured = select_patterns(e, n_groups=n_groups, n_rows=S, n_components=n_comp,
+                                  total=total)
     run.stage("patterns")
     return P, e, captured
 
@@ -742,24 +715,18 @@ def _group_patterns(run: _Run, P: np.ndarray, e: np.ndarray, *, n_groups: int, n
     """The pattern K-means (as GFTGrouper) and the group embedding ``V`` made in each
     block (each group's patterns averaged, scaled by ``sqrt(e)`` for ``"amplitude"``);
     returns the group of each pattern, int64 (n_patterns,)."""
-    groups = np.unique(kmeans(P.astype(np.float32), n_groups, n_init=n_init,
-                              random_state=random_state)[0], return_inverse=True)[1]
-    groups = groups.astype(np.int64)
+    groups = group_patterns(P, n_groups, n_init=n_init, random_state=random_state)
     run.stage("kmeans_patterns")
-    counts = np.bincount(groups, minlength=n_groups).astype(np.float64)
-    amp = np.sqrt(e) if pattern_weighting == "amplitude" else np.ones(e.size)
-    G = np.zeros((e.size, counts.size))
-    G[np.arange(e.size), groups] = amp / counts[groups]
-    run.ex.call("make_embedding", "U", G)
+    run.ex.call(RowBlock.make_embedding, Basis.U, groups, e, n_groups, pattern_weighting)
     return groups
 
 
-def _seed_centers(ex, S: int, *, n_classes: int, n_init: int, random_state: int,
+def _seed_centers(ex: Executor, S: int, *, n_classes: int, n_init: int, random_state: int,
                   kmeans_sample: int) -> np.ndarray:
     """Stage 7a: scikit-learn K-means (k-means++, ``n_init`` restarts) on a hash-sampled
     subset of about ``kmeans_sample`` embedding rows; returns the centres, float64
     (n_classes, n_groups)."""
-    samp = ex.call("sample_embedding", min(1.0, kmeans_sample / S),
+    samp = ex.call(RowBlock.sample_embedding, min(1.0, kmeans_sample / S),
                    derive_seed(random_state, "kmeans_sample"))
     ids = np.concatenate([s[0] for s in samp])
     order = np.argsort(ids, kind="stable")
@@ -785,7 +752,7 @@ def _lloyd(run: _Run, centers: np.ndarray, S: int, kmeans_max_iter: int) -> None
     lloyd = 0
     changed = S
     while lloyd < kmeans_max_iter:
-        parts = ex.call("lloyd", centers)
+        parts = ex.call(RowBlock.lloyd, centers)
         lloyd += 1
         sums_k = _sum([p[0] for p in parts])
         mass = _sum([p[1] for p in parts])
@@ -796,7 +763,7 @@ def _lloyd(run: _Run, centers: np.ndarray, S: int, kmeans_max_iter: int) -> None
         if changed == 0 and lloyd > 1:
             break
     mapping = _contiguous_map(mass)
-    ex.call("relabel", mapping)
+    ex.call(RowBlock.relabel, mapping)
     run.info["lloyd_iterations"] = lloyd
     run.info["lloyd_changed_last"] = int(changed)
     run.stage("kmeans_embedding", snapshot=True, lloyd_iterations=lloyd)
@@ -814,14 +781,14 @@ def _label(run: _Run, n_classes: int, S: int) -> tuple[np.ndarray, np.ndarray, n
         Unit centroids (zero for an empty class).
     """
     ex = run.ex
-    parts = ex.call("class_sums", n_classes)
+    parts = ex.call(RowBlock.class_sums, n_classes)
     csum = _sum([p[0] for p in parts])
     cmass = _sum([p[1] for p in parts])
     centers_f = unit_centroids(csum, cmass, stacklevel=_CALLER_LEVEL + 1)
-    ex.call("assign", centers_f)
+    ex.call(RowBlock.assign, centers_f)
     labels = np.empty(S, dtype=np.int64)
     graph_labels = np.empty(S, dtype=np.int64)
-    for orig, lab, km in ex.call("results"):
+    for orig, lab, km in ex.call(RowBlock.results):
         labels[orig] = lab
         graph_labels[orig] = km
     run.stage("label")
@@ -832,7 +799,7 @@ def _result(run: _Run, *, labels, graph_labels, centers, eigenvalues, groups,
             n_patterns: int, captured: float, n_comp: int, recall, method: str,
             S: int) -> dict:
     """The dict :func:`fit_blocks` returns, with the blocks' final statistics."""
-    run.info["blocks"] = run.ex.call("stats")
+    run.info["blocks"] = run.ex.call(RowBlock.stats)
     return {"labels": labels, "graph_labels": graph_labels, "cluster_centers": centers,
             "eigenvalues": np.asarray(eigenvalues, dtype=np.float64), "pattern_groups": groups,
             "n_patterns": n_patterns, "captured_energy": captured,

@@ -733,6 +733,35 @@ def filter_cutoff(levels, counts, n: int, attempt: int) -> float:
     return float(levels[min(j, levels.size - 1)])
 
 
+def filter_window(cutoff: float) -> tuple[float, int, float, float]:
+    """The Chebyshev filter of a cutoff, as both filtered Lanczos solvers build it (this
+    module's, and the row blocks' :func:`~logosp.grouping.block_eigen.
+    filtered_lanczos_eigenpairs`): ``(a, degree, e, c)``, the cutoff clipped to
+    ``[-0.9, 1 - 1e-6]``, the filter's degree (:func:`_filter_degree`) and the affine map
+    ``[c - e, c + e] = [-1, a]`` of the damped interval."""
+    a = float(np.clip(cutoff, -0.9, 1.0 - 1e-6))
+    return a, _filter_degree(a), (a + 1.0) / 2.0, (a - 1.0) / 2.0
+
+
+def filter_basis_size(n: int, n_avail: int) -> int:
+    """Lanczos basis behind the filter for ``n`` pairs: ``_FILTER_NCV * n`` columns, at least
+    ``n + 32``, at most the ``n_avail`` dimensions there are."""
+    return int(min(n_avail, max(int(_FILTER_NCV * n) + 1, n + 32)))
+
+
+def filter_accepts(mu: np.ndarray, n: int, cutoff: float) -> bool:
+    """The check of a filtered solve: its ``n``-th Ritz value of ``M`` (``mu`` descending)
+    lies above the cutoff, so the filter kept the pairs' order and they are the ``n``
+    largest."""
+    return bool(mu[n - 1] >= cutoff - 1e-8)
+
+
+def lower_cutoff(cutoff: float) -> float:
+    """The cutoff of the next attempt after a failed one: the window ``(a, 1]`` widened by
+    half (at least -0.9)."""
+    return max(-0.9, cutoff - 0.5 * (1.0 - cutoff))
+
+
 def _filter_degree(cutoff: float) -> int:
     """Degree of the Chebyshev filter damping [-1, cutoff] whose growth at 1 is about
     ``_FILTER_GROWTH``."""
@@ -767,9 +796,7 @@ def _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, cutoff, X0=None, dtype=n
 
     count = ops.count
     dtype = np.dtype(dtype)
-    cutoff = float(np.clip(cutoff, -0.9, 1.0 - 1e-6))
-    degree = _filter_degree(cutoff)
-    e, c = (cutoff + 1.0) / 2.0, (cutoff - 1.0) / 2.0
+    cutoff, degree, e, c = filter_window(cutoff)
 
     pdtype = dtype if product_dtype is None else np.dtype(product_dtype)
 
@@ -792,7 +819,7 @@ def _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, cutoff, X0=None, dtype=n
         x = X0.sum(axis=1)
         v0 = x / np.linalg.norm(x) + 1e-3 * v0 / np.linalg.norm(v0)
     v0 -= Y @ (Y.T @ v0)
-    ncv = min(N, max(int(_FILTER_NCV * n) + 1, n + 32))
+    ncv = filter_basis_size(n, N)
     before = count[0]
     # A sound cutoff converges in 2-3 restarts (benchmarks/README.md); one that left too few
     # eigenvalues above it makes the filter flat over the bulk and Lanczos crawl, so the
@@ -870,10 +897,10 @@ def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=
         ops = None
         if U is not None:
             mu, U = _rayleigh_ritz(M, Y, U, out_order=out_order)
-            if mu[n - 1] >= a - 1e-8:
+            if filter_accepts(mu, n, a):
                 return mu, U, n_products, {"cutoff": a, "degree": degree,
                                            "attempts": attempt, "lanczos_steps": int(steps)}
-        cutoff = max(-0.9, a - 0.5 * (1.0 - a))
+        cutoff = lower_cutoff(a)
     return None, None, n_products, None
 
 

@@ -63,20 +63,31 @@ from logosp.grouping.laplacian import (
     normalized_laplacian,
     trivial_eigenvectors,
 )
+from logosp.grouping.steps import (
+    GrouperParameterError,
+    subsample_rows,
+    auto_n_patterns,
+    between_component_basis,
+    check_groups_fit_patterns,
+    check_n_patterns,
+    class_sums,
+    contiguous,
+    cosine_argmax,
+    describe_components,
+    group_embedding,
+    group_patterns,
+    report_components,
+    resolve_weighting,
+    select_patterns,
+    unit_centroids,
+)
 from logosp.utils import check_random_state, derive_seed
 from logosp.utils.memory import check_memory
 
-__all__ = ["GROUPER_PRESETS", "GFTGrouper", "GrouperParameterError"]
+__all__ = ["GROUPER_PRESETS", "GFTGrouper", "GrouperParameterError", "auto_n_patterns",
+           "describe_components", "unit_centroids"]
 
 log = logging.getLogger(__name__)
-
-
-class GrouperParameterError(ConfigError, TypeError):
-    """A :class:`GFTGrouper` parameter is invalid.
-
-    A ``ValueError`` (through :class:`~logosp.exceptions.ConfigError`) and a ``TypeError``, as
-    scikit-learn's own ``InvalidParameterError``, so either ``except`` catches it.
-    """
 
 
 #: Named parameter sets for :meth:`GFTGrouper.from_preset`.
@@ -105,95 +116,6 @@ GROUPER_PRESETS: dict[str, dict] = {
                    dtype="float64", n_patterns="auto", pattern_weighting="amplitude",
                    index="auto", max_graph_size=None, n_init=10, tol=1e-4),
 }
-
-
-def auto_n_patterns(n_groups: int, n_samples: int) -> int:
-    """Patterns the sparse path keeps for ``n_patterns="auto"``.
-
-    ``max(100, 2 * n_groups)``, capped at half the graph rows so that a small graph keeps a
-    well-posed partial eigenproblem, and never fewer than ``n_groups``.
-
-    >>> auto_n_patterns(50, 100_000), auto_n_patterns(30, 76)
-    (100, 38)
-    """
-    return int(max(n_groups, min(max(100, 2 * n_groups), n_samples // 2)))
-
-
-def unit_centroids(sums: np.ndarray, mass: np.ndarray, *, stacklevel: int) -> np.ndarray:
-    """Class centroids for the cosine argmax: each class's feature sum scaled to unit length.
-
-    Parameters
-    ----------
-    sums : ndarray of shape (n_classes, n_features), dtype float64
-        Weighted feature sum of each class's members.
-    mass : ndarray of shape (n_classes,)
-        Each class's total weight; a class with none (empty after K-means) gets a zero
-        centroid, which never wins, and one warning names how many.
-    stacklevel : int
-        The ``stacklevel`` the caller would give ``warnings.warn`` itself (so that the
-        warning points at the user's call).
-
-    Returns
-    -------
-    ndarray of shape (n_classes, n_features), dtype float32
-    """
-    empty = mass <= 0
-    if empty.any():
-        warnings.warn(
-            f"{int(empty.sum())} of {len(mass)} classes are empty after K-means; their "
-            "centroids are zero and never win the cosine argmax", ConvergenceWarning,
-            stacklevel=stacklevel + 1)
-    norms = np.linalg.norm(sums, axis=1, keepdims=True)
-    return np.where(norms > 0, sums / np.where(norms > 0, norms, 1.0), 0.0).astype(np.float32)
-
-
-def describe_components(n_comp: int, n_classes: int, n_patterns=None) -> tuple[str, bool]:
-    """The report on a graph of ``n_comp > 1`` components, and whether it is a warning.
-
-    A graph of few superpoints often falls into a handful of components, and the fit
-    handles them exactly (the global constant pattern is removed, the ``n_comp - 1``
-    between-component patterns are kept as the lowest, frequency 0), so the report is an
-    INFO log line. It is a :class:`~logosp.exceptions.ConvergenceWarning`, advising a larger
-    ``n_neighbors``, only when the components crowd out what was asked for:
-
-    - more components than ``n_classes``: some classes must then join components that no
-      edge relates, which the graph cannot inform; or
-    - more between-component patterns than half of an integer ``n_patterns``: the frequency
-      features then say mostly which component a row lies in.
-
-    Parameters
-    ----------
-    n_comp : int
-        Connected components of the graph (> 1).
-    n_classes : int
-        Classes asked for.
-    n_patterns : int, str or None, default=None
-        Patterns kept; not an int (the energy rule, no fixed count): only the class rule.
-
-    Returns
-    -------
-    message : str
-    warn : bool
-
-    Examples
-    --------
-    >>> describe_components(3, n_classes=12, n_patterns=100)[1]
-    False
-    >>> describe_components(30, n_classes=12, n_patterns=100)[1]
-    True
-    """
-    message = (f"graph is not connected: {n_comp} components; the global constant pattern is "
-               f"removed and the {n_comp - 1} between-component patterns (frequency 0) are "
-               "kept as the lowest patterns")
-    crowded = []
-    if n_comp > n_classes:
-        crowded.append(f"more components than n_classes={n_classes}")
-    if isinstance(n_patterns, numbers.Integral) and 2 * (n_comp - 1) > n_patterns:
-        crowded.append(f"more than half of n_patterns={n_patterns}")
-    if not crowded:
-        return message, False
-    return (f"{message}: {' and '.join(crowded)} (raise n_neighbors for a connected kNN "
-            "graph)"), True
 
 
 # Frames between a warning raised directly in ``GFTGrouper._fit`` and the user's call
@@ -241,19 +163,10 @@ def _trivial_energy(Fg: np.ndarray, sqrt_d: np.ndarray) -> float:
 
 
 def _between_component_patterns(Y: np.ndarray, sqrt_d: np.ndarray) -> np.ndarray:
-    """Orthonormal basis of the null space of L orthogonal to the global trivial pattern.
-
-    ``Y`` (n x c) holds one unit vector per component; the global pattern ``d^{1/2}`` is
-    ``Y a`` with ``a_c = ||d_c^{1/2}|| / ||d^{1/2}||``. The c - 1 patterns returned span the
-    rest: frequency 0, constant on each component, contrasting components.
-    """
-    c = Y.shape[1]
-    a = np.array([np.linalg.norm(sqrt_d[Y[:, j] != 0]) for j in range(c)])
-    if np.linalg.norm(a) == 0:  # only isolated nodes: any orthonormal completion will do
-        a = np.ones(c)
-    a /= np.linalg.norm(a)
-    _, Q = np.linalg.eigh(np.eye(c) - np.outer(a, a))  # eigenvalue 0 (a) first, then 1s
-    return canonical_sign(Y @ Q[:, 1:])
+    """The ``c - 1`` between-component patterns of a graph in ``c`` components (``Y``: one
+    unit null vector per component), canonical signs (:func:`between_component_basis`)."""
+    norms = np.array([np.linalg.norm(sqrt_d[Y[:, j] != 0]) for j in range(Y.shape[1])])
+    return canonical_sign(Y @ between_component_basis(norms))
 
 
 def _project(U: np.ndarray, F: np.ndarray, block: int = 65536) -> np.ndarray:
@@ -287,11 +200,6 @@ def _dense_laplacian_inplace(A: np.ndarray, sqrt_d: np.ndarray) -> np.ndarray:
         np.negative(blk, out=blk)
     A[np.diag_indices_from(A)] = (sqrt_d > 0).astype(A.dtype)
     return A
-
-
-def _contiguous(labels: np.ndarray) -> np.ndarray:
-    # As the authors' LabelEncoder: sorted unique values -> 0..n-1.
-    return np.unique(labels, return_inverse=True)[1].astype(np.int64)
 
 
 class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
@@ -541,11 +449,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             raise GrouperParameterError(
                 f"n_patterns='energy' needs every eigenpair: use solver='eigh', or an int "
                 f"n_patterns with solver={solver!r} (got solver={self.solver!r})")
-        if isinstance(n_patterns, numbers.Integral) and self.n_groups > n_patterns:
-            raise GrouperParameterError(
-                f"n_groups={self.n_groups} is larger than n_patterns={n_patterns}: K-means "
-                "cannot make more groups than there are patterns; lower n_groups or raise "
-                "n_patterns")
+        check_groups_fit_patterns(self.n_groups, n_patterns)
         if self.affinity == "knn" and self.preconditioner is not None and solver != "lobpcg":
             raise GrouperParameterError(
                 f"preconditioner={self.preconditioner!r} is only used by solver='lobpcg' "
@@ -628,7 +532,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             del V
             clock.stage("kmeans_embedding")
             centers = self._centroids(Fg, classes, wg)
-            labels = self._argmax(F, centers)
+            labels = cosine_argmax(F, centers)
             clock.stage("label")
 
         self.labels_ = labels
@@ -679,13 +583,11 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
 
     def _graph_rows(self, F, w, rng):
         """Rows that form the graph: all, or a random ``max_graph_size`` of them."""
-        S = F.shape[0]
-        if self.max_graph_size is not None and S > self.max_graph_size:
-            # As the authors' np.random.choice(S, 30000, replace=False): random order kept.
-            gidx = rng.choice(S, self.max_graph_size, replace=False).astype(np.int64)
+        gidx = subsample_rows(F.shape[0], self.max_graph_size, rng)
+        if gidx.shape[0] < F.shape[0]:
             Fg, wg = F[gidx], (None if w is None else w[gidx])
         else:
-            gidx, Fg, wg = np.arange(S, dtype=np.int64), F, w
+            Fg, wg = F, w
         if Fg.shape[0] < self.n_classes:
             raise InputError(
                 f"max_graph_size: {Fg.shape[0]} graph rows are fewer than "
@@ -713,53 +615,32 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         Returns ``(sel, P, energies, captured)``: ``P = U[:, sel]^T Fg`` (one row per selected
         pattern) and ``energies`` (per computed pattern) ``||u_i^T Fg||^2``.
         """
-        U = spec.eigenvectors
-        P = _project(U, Fg)  # authors: eigvectors.T @ feats
+        P = _project(spec.eigenvectors, Fg)  # authors: eigvectors.T @ feats
         e = np.einsum("ij,ij->i", P, P, dtype=np.float64)
         if n_patterns == "energy":
-            total = e.sum()
-            order = np.argsort(-e, kind="stable")
-            acc = np.cumsum(e[order])
-            # Authors' loop: append, then stop once acc > ratio * total.
-            over = np.flatnonzero(acc > total * self.energy)
-            i = int(over[0]) if over.size else len(order) - 1
-            sel = np.arange(U.shape[1]) if i < self.n_groups else order[:i + 1]  # too few: all
-            captured = float(e[sel].sum() / total) if total > 0 else 1.0
+            sel, captured = select_patterns(e, n_groups=self.n_groups, n_rows=Fg.shape[0],
+                                            n_components=spec.n_components, energy=self.energy)
         else:
-            sel = np.arange(U.shape[1])
             # Nontrivial energy = ||F||^2 - energy of the constant patterns (Parseval).
             total = float(np.einsum("ij,ij->", Fg, Fg, dtype=np.float64)) - spec.trivial_energy
-            captured = float(e.sum() / total) if total > 0 else 1.0
-        if sel.size < self.n_groups:
-            raise InputError(
-                f"n_groups={self.n_groups} is larger than the {sel.size} patterns available "
-                f"({Fg.shape[0]} graph rows, {spec.n_components} components); lower n_groups")
+            sel, captured = select_patterns(e, n_groups=self.n_groups, n_rows=Fg.shape[0],
+                                            n_components=spec.n_components, total=total)
         return sel, P[sel], e, captured
 
     def _group_patterns(self, P, seed):
         """K-means of the pattern rows into ``n_groups`` groups (numbered 0..n_groups-1)."""
-        return _contiguous(kmeans(P.astype(np.float32), self.n_groups, n_init=self.n_init,
-                                  backend=self.kmeans_backend, random_state=seed)[0])
+        return group_patterns(P, self.n_groups, n_init=self.n_init, random_state=seed,
+                              backend=self.kmeans_backend)
 
     def _embedding(self, U, groups, energies, n_patterns):
         """``V`` (n_graph x n_groups, float32): each group's eigenvectors averaged (authors:
         scatter_mean over columns), amplitude-weighted when ``pattern_weighting`` says so."""
-        weighting = self.pattern_weighting
-        if weighting == "auto":
-            weighting = "mean" if n_patterns == "energy" else "amplitude"
-        amp = np.sqrt(energies).astype(U.dtype) if weighting == "amplitude" else None
-        counts = np.bincount(groups, minlength=self.n_groups).astype(U.dtype)
-        # float32: all K-means reads (the sums stay in U's precision, only the result is cast)
-        V = np.zeros((U.shape[0], counts.size), dtype=np.float32)
-        for g in range(counts.size):
-            cols = np.flatnonzero(groups == g)
-            block = U[:, cols] if amp is None else U[:, cols] * amp[cols]
-            V[:, g] = block.sum(axis=1) / counts[g]
-        return V
+        return group_embedding(U, groups, energies, self.n_groups,
+                               resolve_weighting(self.pattern_weighting, n_patterns))
 
     def _classify_embedding(self, V, wg, seed):
         """K-means of the rows of ``V`` into ``n_classes`` classes (weighted by ``wg``)."""
-        return _contiguous(kmeans(V, self.n_classes, n_init=self.n_init,
+        return contiguous(kmeans(V, self.n_classes, n_init=self.n_init,
                                   backend=self.kmeans_backend, sample_weight=wg,
                                   random_state=seed)[0])
 
@@ -806,12 +687,8 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         if self.affinity == "dense" and _all_off_diagonal_positive(A):
             return 1, np.zeros(A.shape[0], dtype=np.int64)  # every edge present
         n_comp, comp = graph_components(A)
-        if n_comp > 1:
-            message, warn = describe_components(n_comp, self.n_classes, n_patterns)
-            if warn:
-                warnings.warn(message, ConvergenceWarning, stacklevel=_USER_LEVEL + 2)
-            else:
-                log.info("GFTGrouper: %s", message)
+        report_components(n_comp, self.n_classes, n_patterns, logger=log, owner="GFTGrouper",
+                          stacklevel=_USER_LEVEL + 2)
         return n_comp, comp
 
     @staticmethod
@@ -820,10 +697,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         (``None``: all of them, for the energy rule)."""
         if not isinstance(n_patterns, numbers.Integral):
             return None
-        if n_patterns > n_graph - 1:
-            raise InputError(
-                f"n_patterns={n_patterns} exceeds the {n_graph - 1} nontrivial patterns "
-                f"of a {n_graph}-node graph; lower n_patterns")
+        check_n_patterns(n_patterns, n_graph)
         return n_patterns - (n_comp - 1)
 
     def _solve(self, A, n_solve, solver, n_comp, comp, sqrt_d, rng, clock, init=None):
@@ -874,29 +748,8 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                 ConvergenceWarning, stacklevel=_USER_LEVEL + 3)
 
     def _centroids(self, Fg, classes, wg):
-        import scipy.sparse as sp
-
-        n, d = Fg.shape
-        sums = np.zeros((self.n_classes, d), dtype=np.float64)
-        wt = np.ones(n) if wg is None else np.asarray(wg, dtype=np.float64)
-        # By blocks of rows: a float64 copy of all of Fg (8 * S * d bytes) would be the peak
-        # of the whole fit at a million superpoints.
-        block = 65536
-        for s in range(0, n, block):
-            e = min(s + block, n)
-            member = sp.csr_matrix((wt[s:e], (classes[s:e], np.arange(e - s))),
-                                   shape=(self.n_classes, e - s))
-            sums += member @ Fg[s:e].astype(np.float64)
-        mass = np.bincount(classes, weights=wt, minlength=self.n_classes)
+        sums, mass = class_sums(Fg, classes, wg, self.n_classes)
         return unit_centroids(sums, mass, stacklevel=_USER_LEVEL + 1)
-
-    @staticmethod
-    def _argmax(F, centers, block: int = 65536) -> np.ndarray:
-        out = np.empty(F.shape[0], dtype=np.int64)
-        C = centers.astype(F.dtype)
-        for s in range(0, F.shape[0], block):
-            out[s:s + block] = (F[s:s + block] @ C.T).argmax(axis=1)
-        return out
 
     def _similarities(self, F) -> np.ndarray:
         return (F @ self.cluster_centers_.astype(F.dtype).T).astype(np.float32)
@@ -920,7 +773,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         -------
         labels : ndarray of shape (n_samples,), int64
         """
-        return self._argmax(self._check_X(X), self.cluster_centers_)
+        return cosine_argmax(self._check_X(X), self.cluster_centers_)
 
     def transform(self, X):
         """Cosine similarity of each row to each class centroid.

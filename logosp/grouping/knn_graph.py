@@ -40,6 +40,8 @@ __all__ = [
     "KnnIndex",
     "build_knn_graph",
     "build_knn_index",
+    "knn_settings",
+    "pca_from_sums",
     "knn_graph",
     "knn_recall",
     "knn_search",
@@ -75,20 +77,63 @@ def _pca(X: np.ndarray, n_components: int, rng=None, max_rows: int = _PCA_ROWS,
     if X.shape[0] > max_rows:
         rng = check_random_state(rng)
         X = X[np.sort(rng.choice(X.shape[0], max_rows, replace=False))]
-    mean = np.zeros(d)
-    cov = np.zeros((d, d))
+    sums = np.zeros(d)
+    cross = np.zeros((d, d))
     for s in range(0, X.shape[0], block):
         b = X[s:s + block].astype(np.float64)
-        mean += b.sum(0)
-        cov += b.T @ b
-    n = X.shape[0]
-    mean /= n
-    cov = cov / n - np.outer(mean, mean)
+        sums += b.sum(0)
+        cross += b.T @ b
+    return pca_from_sums(X.shape[0], sums, cross, n_components)
+
+
+def pca_from_sums(n: int, sums: np.ndarray, cross: np.ndarray,
+                  n_components: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean (d,) and top principal directions (d, r), float32, from the row count, column
+    sums (d,) and ``X^T X`` (d, d) in float64 (sums of row blocks: the row blocks'
+    search projection is the single process's).
+
+    Each direction's largest-magnitude entry is made positive, so the reduced copy does not
+    depend on LAPACK's signs."""
+    mean = sums / n
+    cov = cross / n - np.outer(mean, mean)
     _, v = np.linalg.eigh(cov)
     v = v[:, ::-1][:, :n_components]
-    # Deterministic orientation so that the reduced copy does not depend on LAPACK's signs.
     v *= np.sign(v[np.abs(v).argmax(0), np.arange(v.shape[1])])
     return mean.astype(np.float32), np.ascontiguousarray(v, dtype=np.float32)
+
+
+def knn_settings(index: str, reduce_dim, n_candidates, *, n_rows: int, n_features: int,
+                 n_neighbors: int, exact_max: int) -> tuple[str, int | None, int]:
+    """The search :func:`build_knn_index` (and the row blocks' kNN) makes of its settings
+    for ``n_rows`` rows of width ``n_features``.
+
+    Returns
+    -------
+    method : str
+        ``index``, with ``"auto"`` made ``"exact"`` up to ``exact_max`` rows, ``"ivf"``
+        beyond.
+    reduce_dim : int or None
+        The PCA width searched in (``"auto"``: 32 for IVF / HNSW on more than 64 features;
+        None when not below ``n_features``).
+    n_candidates : int
+        Candidates per row re-ranked in full dimension: ``3 * n_neighbors`` by default with
+        a reduced search, at least ``n_neighbors``, ``n_neighbors`` without one.
+    """
+    method = index
+    if method == "auto":
+        method = "exact" if n_rows <= exact_max else "ivf"
+    if reduce_dim == "auto":
+        reduce_dim = 32 if (method in ("ivf", "hnsw") and n_features > 64) else None
+    elif reduce_dim is not None:
+        reduce_dim = _check_int(reduce_dim, "reduce_dim", 1)
+        if reduce_dim >= n_features:
+            reduce_dim = None
+    if n_candidates is None:
+        n_candidates = 3 * n_neighbors if reduce_dim is not None else n_neighbors
+    n_candidates = max(_check_int(n_candidates, "n_candidates", 1), n_neighbors)
+    if reduce_dim is None:
+        n_candidates = n_neighbors
+    return method, reduce_dim, n_candidates
 
 
 def full_distances(F: np.ndarray, rows: np.ndarray, Xq: np.ndarray,
@@ -449,20 +494,9 @@ def build_knn_index(X, n_neighbors: int = 10, *, index: str = "auto", reduce_dim
         raise InputError(f"n_neighbors: {n_neighbors} must be smaller than the number of rows ({n})")
     if index not in _METHODS:
         raise InputError(f"index: expected one of {_METHODS}, got {index!r}")
-    method = index
-    if method == "auto":
-        method = "exact" if n <= exact_max else "ivf"
-    if reduce_dim == "auto":
-        reduce_dim = 32 if (method in ("ivf", "hnsw") and d > 64) else None
-    elif reduce_dim is not None:
-        reduce_dim = _check_int(reduce_dim, "reduce_dim", 1)
-        if reduce_dim >= d:
-            reduce_dim = None
-    if n_candidates is None:
-        n_candidates = 3 * n_neighbors if reduce_dim is not None else n_neighbors
-    n_candidates = max(_check_int(n_candidates, "n_candidates", 1), n_neighbors)
-    if reduce_dim is None:
-        n_candidates = n_neighbors
+    method, reduce_dim, n_candidates = knn_settings(
+        index, reduce_dim, n_candidates, n_rows=n, n_features=d, n_neighbors=n_neighbors,
+        exact_max=exact_max)
     rng = check_random_state(random_state)
     if reduce_dim is not None:
         mean, comps = _pca(X, reduce_dim, rng)

@@ -14,7 +14,7 @@ from logosp.data.registry import Dataset, get_dataset
 from logosp.distributed.nodes import submitted_job
 from logosp.distributed.prepare import store_conflict
 from logosp.exceptions import ConfigError, InputError
-from logosp.pipeline.train import GROUPERS
+from logosp.pipeline.train import GROUPERS, choose_grouper, estimated_superpoints
 from logosp.utils.device import resolve_device
 from logosp.utils.fs import as_path, check_uri, is_uri
 
@@ -69,7 +69,12 @@ class JobSpec:
         each resumes from the last epoch checkpoint); 0: a dead worker fails the run.
     use_gpu : bool, default=False
         Ray Train workers on GPUs.
-    grouper : {"sparse", "dense", "kmeans", "distributed"}, default="sparse"
+    grouper : {"auto", "sparse", "dense", "kmeans", "distributed"}, default="auto"
+        ``auto``: ``distributed`` when the run uses Ray (:attr:`uses_cluster`) and its
+        largest round groups at least
+        :data:`~logosp.pipeline.train.AUTO_DISTRIBUTED_ROWS` graph rows, else ``sparse``
+        (:func:`~logosp.pipeline.train.choose_grouper`); :func:`plan_job` resolves it and
+        the plan says what it chose and why.
     grouper_workers : int, default=2
         Ray actors of the ``distributed`` grouper.
     classes : int, optional
@@ -117,7 +122,7 @@ class JobSpec:
     train_workers: int = 1
     train_restarts: int = 3
     use_gpu: bool = False
-    grouper: str = "sparse"
+    grouper: str = "auto"
     grouper_workers: int = 2
     classes: Optional[int] = None
     seed: Optional[int] = None
@@ -157,6 +162,9 @@ class JobPlan:
     #: With ``spec.checkpoint``: its class centroids' count and the matching (or None).
     n_clusters: Optional[int] = None
     matching: object = None
+    #: With ``--grouper auto``: why it chose ``spec.grouper`` (:func:`~logosp.pipeline.train.
+    #: choose_grouper`).
+    grouper_reason: Optional[str] = None
 
     @property
     def out(self) -> Path:
@@ -197,7 +205,8 @@ class JobPlan:
             f"eval={self.splits[1]} ({len(self.eval_ids)} scenes)",
             f"preset    {cfg.preset}; distill.epochs={cfg.distill.epochs}, "
             f"segment.epochs={cfg.segment.epochs}, growing.rounds={cfg.growing.rounds}, "
-            f"growing.epochs_per_round={cfg.growing.epochs_per_round}, grouper={s.grouper}",
+            f"growing.epochs_per_round={cfg.growing.epochs_per_round}, grouper={s.grouper}"
+            + (f" (auto: {self.grouper_reason})" if self.grouper_reason else ""),
             f"features  {feats}",
             f"workers   {_in_flight(s.workers)}, {s.train_workers} Ray Train "
             f"worker(s){' on GPUs' if s.use_gpu else ''}"
@@ -404,6 +413,12 @@ def plan_job(spec: JobSpec) -> JobPlan:
                      f"settings ({old}): they are generated anew")
     if spec.weights is not None:
         spec = dataclasses.replace(spec, weights=str(spec.weights))
+    grouper, reason = choose_grouper(
+        spec.grouper, uses_ray=spec.uses_cluster,
+        n_superpoints=estimated_superpoints(cfg, len(ids["train"])),
+        max_graph_size=cfg.grouper.max_graph_size)
+    spec = dataclasses.replace(spec, grouper=grouper)
     return JobPlan(spec=spec, dataset=ds, cfg=cfg, reader=reader, splits=splits,
                    train_ids=ids["train"], eval_ids=ids["eval"], has_frames=has_frames,
-                   encoder=encoder, notes=notes, n_clusters=n_clusters, matching=matching)
+                   encoder=encoder, notes=notes, n_clusters=n_clusters, matching=matching,
+                   grouper_reason=reason or None)

@@ -113,14 +113,17 @@ def _train(ctx, names: list, framed: list):
     return summary, run_dir
 
 
-def _off_driver(ctx, fn, *args, **kwargs):
+def _off_driver(ctx, fn, *args, scenes=(), network=True, **kwargs):
     """``fn(*args, **kwargs)`` as a Ray task when the job runs on Ray (a submitted job's
-    driver is on the head, which has few CPUs or none), else in this process."""
+    driver is on the head, which has few CPUs or none), else in this process. The task
+    declares the memory of the largest of the store's ``scenes`` it goes through, with the
+    network run on each or not (:func:`~logosp.distributed.offload.split_memory`)."""
     if ctx.spec.workers == 0:
         return fn(*args, **kwargs)
-    from logosp.distributed.offload import call_as_task
+    from logosp.distributed.offload import call_as_task, split_memory
 
-    return call_as_task(fn, *args, **kwargs)
+    return call_as_task(fn, *args, memory=split_memory(ctx.store, scenes, network=network),
+                        **kwargs)
 
 
 def _stored_prediction(store, name: str):
@@ -135,7 +138,8 @@ def _evaluate(ctx, names: list, model, cent, class_names) -> dict:
     t = time.time()
     m = _off_driver(ctx, evaluate_store, model, cent, ctx.store, names, cfg=ctx.cfg,
                     class_names=class_names, allow_unlabelled=True,
-                    predictions=partial(_stored_prediction, ctx.store))
+                    predictions=partial(_stored_prediction, ctx.store), scenes=names,
+                    network=False)
     unlabelled = f", {m['n_skipped']} without labels" if m.get("n_skipped") else ""
     extra = (f"; mIoU {100 * m['mIoU']:.1f}{unlabelled}" if m.get("mIoU") is not None
              else "; no labels to evaluate")
@@ -156,7 +160,7 @@ def _views(ctx, shown: list, train: list, model, cent, predictions: dict) -> dic
     pages = {n: ctx.plan.out / "views" / f"{n}.html" for n in shown}
     _off_driver(ctx, write_run_pages, ctx.store, pages, train_names=train, cfg=ctx.cfg,
                 model=model, centroids=cent, grouper=ctx.spec.grouper,
-                predictions={n: predictions[n] for n in shown})
+                predictions={n: predictions[n] for n in shown}, scenes=shown)
     ctx.stages["views"] = {"pages": len(pages), "out": "views",
                            "seconds": round(time.time() - t, 2)}
     ctx.log(f"views: {len(pages)} page(s) in {ctx.plan.out / 'views'} "
@@ -185,7 +189,7 @@ def _trained(ctx, train: list, evals: list, framed: list) -> dict:
 
         mt = _off_driver(ctx, evaluate_store, model, cent, ctx.store, train, cfg=ctx.cfg,
                          class_names=class_names, show_progress=False,
-                         allow_unlabelled=True)
+                         allow_unlabelled=True, scenes=train)
         res["train_split"] = {k: mt.get(k) for k in _METRIC_KEYS[:4]}
         rows[f"logosp_{ctx.spec.grouper} ({ctx.plan.splits[0]})"] = mt
     pl = summary["pseudo_labels"]

@@ -19,7 +19,6 @@ them the store's own arrays are used (``prediction``, ``superpoints_grown`` or
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional, Sequence
@@ -27,8 +26,9 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from logosp.data.store import SceneStore
+from logosp.data.io import open_binary
 from logosp.exceptions import InputError, LogospError
-from logosp.utils.fs import as_path
+from logosp.utils.fs import as_path, is_uri
 from logosp.utils.random import derive_seed
 from logosp.viewer.data import ViewData, make_view
 from logosp.viewer.patterns import superpoint_patterns
@@ -337,7 +337,7 @@ def _read_ply(path: Path) -> dict:
     from plyfile import PlyData
 
     try:
-        ply = PlyData.read(str(path))
+        ply = PlyData.read(open_binary(path) if is_uri(path) else str(path))
         v = ply["vertex"].data
     except Exception as exc:  # plyfile raises several types on bad input
         raise InputError(f"{path}: not a readable PLY point cloud ({exc})") from None
@@ -356,7 +356,7 @@ def _read_ply(path: Path) -> dict:
 
 def _read_npy(path: Path) -> np.ndarray:
     try:
-        a = np.load(path, allow_pickle=False)
+        a = np.load(open_binary(path) if is_uri(path) else path, allow_pickle=False)
     except (ValueError, OSError) as exc:
         raise InputError(f"{path}: not a readable .npy array ({exc})") from None
     if a.ndim == 2 and a.shape[1] == 1:
@@ -392,7 +392,7 @@ def _prediction_file_view(path: Path, cloud, scene: Optional[str]) -> ViewData:
         return make_view(scene or path.stem, pred_ply["xyz"], prediction=labels,
                          notes=[f"Prediction and points: {path.name} (no RGB or ground "
                                 "truth; pass --cloud STORE for them)."])
-    cloud = Path(os.fspath(cloud))
+    cloud = as_path(cloud)  # a local path or a bucket URI
     store, sc = _store_of(cloud)
     if store is not None:
         name = scene or sc or path.stem
@@ -444,7 +444,7 @@ def load_view(source, *, scene: Optional[str] = None, cloud=None, cfg=None,
     -------
     ViewData
     """
-    path = Path(os.fspath(source))
+    path = as_path(source)  # a local path or a bucket URI
     if not path.exists():
         raise InputError(f"{path}: no such file or folder (expected a run's output folder, a "
                          "scene store, or a prediction .ply/.npy)")

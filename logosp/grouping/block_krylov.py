@@ -1,0 +1,306 @@
+"""The eigensolvers' kernels on a row block's rows: block products with the halo rows,
+Gram and Rayleigh-Ritz reductions, null-space projections and the basis updates of the
+filtered Lanczos and the subspace iteration (:mod:`logosp.grouping.block_eigen`)."""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from logosp.grouping.block_base import Basis, BlockBase, chunks, hash_uniform
+
+__all__ = ["KrylovKernels"]
+
+
+def _torch_csr(M: sp.csr_matrix):
+    """A torch CSR tensor sharing ``M``'s arrays (torch's sparse x dense product was measured
+    ~2x faster than scipy's on one thread for kNN-sized rows and b ~ 50 columns)."""
+    import warnings
+
+    import torch
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # "sparse CSR support is in beta"
+        return torch.sparse_csr_tensor(
+            torch.from_numpy(M.indptr.astype(np.int64)),
+            torch.from_numpy(M.indices.astype(np.int64)), torch.from_numpy(M.data),
+            size=M.shape)
+
+
+#: Widest block whose products go through scipy rather than torch (block_eigen's vectors).
+_SCIPY_MAX_COLS = 2
+
+
+
+class KrylovKernels(BlockBase):
+    """Stage ``eigensolver`` of a row block: the kernels the solvers of
+    :mod:`logosp.grouping.block_eigen` call, each on own rows of named basis blocks
+    (:class:`~logosp.grouping.block_base.Basis`); reductions are partial sums over own
+    rows, ``*_recv`` kernels take the halo rows of a product."""
+
+    def random_block(self, name: Basis, b: int, seed: int) -> None:
+        self.basis[name] = (2.0 * hash_uniform(self.orig, b, seed) - 1.0).astype(self.dtype)
+
+    def null_coeffs(self, name: Basis) -> np.ndarray:
+        """``Y^T X`` partial (n_comp, b): coefficients of the null space in ``X``."""
+        X = self.basis[name]
+        if self.n_comp == 1:
+            return (self.ynull @ X)[None, :].astype(np.float64)
+        Yi = sp.csr_matrix((self.ynull, (self.comp, np.arange(self.n))),
+                           shape=(self.n_comp, self.n))
+        return np.asarray(Yi @ X, dtype=np.float64)
+
+    def null_subtract(self, name: Basis, C: np.ndarray) -> None:
+        X = self.basis[name]
+        C = np.asarray(C, dtype=X.dtype)
+        for a, b in chunks(self.n):
+            X[a:b] -= self.ynull[a:b, None].astype(X.dtype) * C[self.comp[a:b]]
+
+    def gram(self, a: Basis, b: Basis) -> np.ndarray:
+        """``A^T B`` partial (float64; float32 blocks summed in float64 by row chunks)."""
+        return self._tdot(self.basis[a], self.basis[b])
+
+    def transform(self, name: Basis, Q: np.ndarray, out: Basis | None = None) -> None:
+        """``out = name @ Q`` (in place of ``name`` when ``out`` is None)."""
+        X = self.basis[name]
+        Q = np.asarray(Q, dtype=self.dtype)
+        if out is None and Q.shape[0] == Q.shape[1] and X.flags.c_contiguous:
+            for a, b in chunks(self.n):  # by rows: no second copy of the block
+                X[a:b] = X[a:b] @ Q
+            return
+        self.basis[out or name] = X @ Q
+
+    def drop(self, *names: Basis) -> None:
+        for nm in names:
+            self.basis.pop(nm, None)
+
+    def rename(self, src: Basis, dst: Basis) -> None:
+        self.basis[dst] = self.basis.pop(src)
+
+    def hstack(self, dst: Basis, a: Basis, b: Basis) -> None:
+        A, B = self.basis.pop(a), self.basis.pop(b)
+        self.basis[dst] = np.concatenate([A, B.astype(A.dtype, copy=False)], axis=1)
+
+    def _product(self, X: np.ndarray, H: np.ndarray, wide_torch: bool = True) -> np.ndarray:
+        """``M X`` on own rows, ``H`` the halo rows of ``X``; blocks wider than
+        ``_SCIPY_MAX_COLS`` through torch unless ``wide_torch`` is False."""
+        import torch
+
+        if X.shape[1] <= _SCIPY_MAX_COLS or not wide_torch:
+            Z = self._Mloc_sp @ X
+            if H.shape[0]:
+                Z += self._Mhalo_sp @ H
+            return Z
+        if self._Mloc is None:
+            self._Mloc, self._Mhalo = _torch_csr(self._Mloc_sp), _torch_csr(self._Mhalo_sp)
+        with torch.no_grad():
+            Z = (self._Mloc @ torch.from_numpy(np.ascontiguousarray(X))).numpy()
+            if H.shape[0]:
+                Z += (self._Mhalo @ torch.from_numpy(np.array(H))).numpy()
+        return Z
+
+    def halo_cols_send(self, name: Basis, a: int, b: int, stage: str = "eigensolver") -> list:
+        """:meth:`halo_send` of columns ``a:b`` of basis block ``name``."""
+        X = self.basis[name]
+        out = [None] * self.n_blocks
+        for i, idx in self._send_idx.items():
+            out[i] = np.ascontiguousarray(X[idx, a:b])
+        return self._account(stage, out)
+
+    def rr_recv(self, name: Basis, a: int, b: int, payloads: list) -> np.ndarray:
+        """Partial ``X^T (M X[:, a:b])`` (float64, k x (b - a)) with the halo rows of those
+        columns: one column block of a Rayleigh quotient, without keeping ``M X``."""
+        X = self.basis[name]
+        # scipy: a few such products per fit do not pay for torch's int64 copy of the graph
+        # (and gives the graph's float64 products for a float32 X)
+        Z = self._product(X[:, a:b], self._halo(payloads, X[:0, a:b]), wide_torch=False)
+        return self._tdot(X, Z)
+
+    def residual_cols_recv(self, name: Basis, a: int, b: int, mu, payloads: list) -> np.ndarray:
+        """Partial ``||M x_j - mu_j x_j||^2`` for the columns ``a:b`` of ``name``."""
+        X = self.basis[name]
+        Z = self._product(X[:, a:b], self._halo(payloads, X[:0, a:b]), wide_torch=False)
+        Z -= X[:, a:b] * np.asarray(mu, dtype=Z.dtype)[None, :]
+        return np.einsum("ij,ij->j", Z, Z, dtype=np.float64)
+
+    def product_recv(self, src: Basis, dst: Basis, coefs, payloads: list) -> None:
+        """``dst = a1 * (M src) + a0 * src + ap * prev`` with the halo rows of ``src``.
+
+        ``coefs``: (a1, a0, ap, prev name or None). ``(1, 0, 0, None)`` is ``M src``.
+        """
+        a1, a0, ap, prev = coefs
+        X = self.basis[src]
+        Z = self._product(X, self._halo(payloads, X))
+        if a1 != 1.0:
+            Z *= a1
+        if a0 != 0.0:
+            Z += a0 * X
+        if prev is not None and ap != 0.0:
+            Z += ap * self.basis[prev]
+        self.basis[dst] = Z
+
+    def axpby(self, dst: Basis, a: Basis, alpha: float, b: Basis, beta: float) -> None:
+        """``dst = alpha * a + beta * b`` (local)."""
+        self.basis[dst] = alpha * self.basis[a] + beta * self.basis[b]
+
+    def residual_sq(self, x: Basis, mx: Basis, mu: np.ndarray) -> np.ndarray:
+        """Partial ``||M x_j - mu_j x_j||^2`` per column."""
+        R = self.basis[mx] - self.basis[x] * np.asarray(mu, dtype=self.dtype)[None, :]
+        return np.einsum("ij,ij->j", R, R, dtype=np.float64)
+
+    def col_absmax(self, name: Basis) -> np.ndarray:
+        X = self.basis[name]
+        if X.shape[0] == 0:
+            return np.zeros(X.shape[1])
+        return np.abs(X).max(axis=0).astype(np.float64)
+
+    def col_pivot(self, name: Basis, top: np.ndarray, rtol: float):
+        """Per column: smallest ``orig`` among rows within ``rtol`` of the global largest
+        magnitude ``top``, and the sign there (canonical_sign's pivot, in input order)."""
+        X = self.basis[name]
+        b = X.shape[1]
+        first = np.full(b, np.iinfo(np.int64).max, dtype=np.int64)
+        sign = np.ones(b)
+        if X.shape[0] == 0:
+            return first, sign
+        near = np.abs(X) >= (np.asarray(top) * (1.0 - rtol))[None, :]
+        for j in np.flatnonzero(near.any(0)):
+            rows = np.flatnonzero(near[:, j])
+            r = rows[np.argmin(self.orig[rows])]
+            first[j] = self.orig[r]
+            sign[j] = 1.0 if X[r, j] >= 0 else -1.0
+        return first, sign
+
+    def scale_columns(self, name: Basis, s: np.ndarray) -> None:
+        self.basis[name] *= np.asarray(s, dtype=self.dtype)[None, :]
+
+    def col_sq(self, name: Basis) -> np.ndarray:
+        """Partial squared norms of the columns of ``name`` (float64)."""
+        X = self.basis[name]
+        return np.einsum("ij,ij->j", X, X, dtype=np.float64)
+
+    def _null_part(self, x: np.ndarray) -> np.ndarray:
+        """``Y^T x`` partial (n_comp,) of one vector."""
+        if self.n_comp == 1:
+            return np.array([float(self.ynull @ x)])
+        return np.bincount(self.comp, weights=self.ynull * x, minlength=self.n_comp)
+
+    def lanczos_init(self, V: Basis, n_cols: int) -> None:
+        """A zero float32 Lanczos basis of ``n_cols`` columns, column-major (a column is one
+        contiguous vector)."""
+        self.basis[V] = np.zeros((self.n, int(n_cols)), dtype=np.float32, order="F")
+
+    def _lanczos_subtract(self, x, V, j, sub):
+        if sub is None:
+            return
+        sub = np.asarray(sub, dtype=np.float64)
+        nY = self.n_comp
+        x -= self.ynull * sub[:nY][self.comp]
+        if j:
+            x -= self.basis[V][:, :j] @ sub[nY:nY + j].astype(np.float32)
+
+    def lanczos_coeffs(self, w: Basis, V: Basis, j: int, sub=None) -> np.ndarray:
+        """One Gram-Schmidt pass of the one-column block ``w`` against the null space ``Y``
+        and the first ``j`` basis columns.
+
+        When ``sub`` is given, ``w -= Y sub[:n_comp] + V[:, :j] sub[n_comp:]`` first. Returns
+        the partial ``[Y^T w, V[:, :j]^T w, w^T w]`` (float64, n_comp + j + 1) of the result.
+        """
+        x = self.basis[w].reshape(-1)
+        self._lanczos_subtract(x, V, j, sub)
+        cV = self.basis[V][:, :j].T @ x.astype(np.float32) if j else np.zeros(0)
+        return np.concatenate([self._null_part(x), cV.astype(np.float64),
+                               [float(x @ x)]])
+
+    def lanczos_store(self, w: Basis, V: Basis, j: int, sub, scale: float,
+                      next_input: Basis | None = None) -> None:
+        """``V[:, j] = scale * (w - Y sub[:n_comp] - V[:, :j] sub[n_comp:])``; ``w`` dropped.
+
+        ``next_input``: also keep the new column as that one-column block (the blocks'
+        dtype: the filter's products run in the graph's precision, as the single
+        process's), the input of the next filter application."""
+        x = self.basis.pop(w).reshape(-1)
+        self._lanczos_subtract(x, V, j, sub)
+        self.basis[V][:, j] = x * scale
+        if next_input is not None:
+            self.basis[next_input] = self.basis[V][:, j:j + 1].astype(self.dtype)
+
+    def filter_recv(self, coefs, finish, payloads: list):
+        """One step of a three-term recurrence on ``lz_t0``, ``lz_t1``:
+        ``lz_t0, lz_t1 = lz_t1, a1 M lz_t1 + a0 lz_t1 + ap lz_t0`` (``coefs = (a1, a0, ap)``;
+        ``lz_t0`` may be absent when ``ap`` is 0), with the halo rows of ``lz_t1``.
+
+        ``finish``: None, or ``(V, j)`` when this is the filter's last step: the result
+        becomes ``lz_w`` and the first Gram-Schmidt pass of :meth:`lanczos_coeffs` against
+        ``V[:, :j]`` is returned."""
+        a1, a0, ap = coefs
+        self.product_recv(Basis.LZ_T1, Basis.LZ_T2, (a1, a0, ap, Basis.LZ_T0 if ap else None),
+                          payloads)
+        self.basis[Basis.LZ_T0] = self.basis.pop(Basis.LZ_T1)
+        self.basis[Basis.LZ_T1] = self.basis.pop(Basis.LZ_T2)
+        if finish is None:
+            return None
+        self.basis.pop(Basis.LZ_T0)
+        self.basis[Basis.LZ_W] = self.basis.pop(Basis.LZ_T1)
+        V, j = finish
+        return self.lanczos_coeffs(Basis.LZ_W, V, j, None)
+
+    def lanczos_restart(self, V: Basis, S: np.ndarray, k: int,
+                        next_input: Basis | None = None) -> None:
+        """Thick restart: ``V[:, :k] = V[:, :m] S`` (S: m x k), ``V[:, k] = V[:, m]``
+        (also kept as the one-column block ``next_input`` when given)."""
+        Vb = self.basis[V]
+        S = np.asarray(S, dtype=np.float32)
+        m = S.shape[0]
+        last = Vb[:, m].copy()
+        for a, b in chunks(self.n):  # row chunks: no second basis-sized array
+            Vb[a:b, :k] = Vb[a:b, :m] @ S
+        Vb[:, k] = last
+        Vb[:, k + 1:] = 0.0
+        if next_input is not None:
+            self.basis[next_input] = last[:, None].astype(self.dtype)
+
+    def lanczos_vectors(self, V: Basis, S: np.ndarray, out: Basis) -> None:
+        """``out = V[:, :m] S`` (the Ritz vectors); ``V`` dropped.
+
+        Stored in float32, the basis' precision: the Rayleigh-Ritz step that follows takes
+        its products in the graph's dtype and its sums in float64 by column and row blocks
+        (:meth:`gram`, :meth:`rr_recv`, :meth:`transform`), so only the stored vectors are
+        rounded. The float64 copy was the workers' memory peak (the basis and it side by
+        side: 1,400 bytes per row at 100 patterns; benchmarks/README.md).
+        """
+        Vb = self.basis.pop(V)
+        S = np.asarray(S, dtype=np.float32)
+        m = S.shape[0]
+        X = np.empty((self.n, S.shape[1]), dtype=np.float32)
+        for a, b in chunks(self.n):
+            X[a:b] = Vb[a:b, :m] @ S
+        self.basis[out] = X
+
+    def sq_coeffs(self, w: Basis, v: Basis) -> np.ndarray:
+        """Partial ``[Y^T w (n_comp x c); (v_j^T w_j)_j (1 x c)]`` of two c-column blocks
+        (the three-term Lanczos of the spectrum count)."""
+        W, Vv = self.basis[w], self.basis[v]
+        a = np.einsum("ij,ij->j", Vv, W, dtype=np.float64)[None, :]
+        return np.concatenate([self.null_coeffs(w), a])
+
+    def sq_update(self, w: Basis, v: Basis, vprev: Basis, C, a, b) -> np.ndarray:
+        """``w -= Y C + v diag(a) + vprev diag(b)``; partial squared column norms of ``w``."""
+        self.null_subtract(w, C)
+        W = self.basis[w]
+        W -= self.basis[v] * np.asarray(a, dtype=W.dtype)[None, :]
+        if vprev in self.basis:
+            W -= self.basis[vprev] * np.asarray(b, dtype=W.dtype)[None, :]
+        return np.einsum("ij,ij->j", W, W, dtype=np.float64)
+
+    def sq_shift(self, w: Basis, v: Basis, vprev: Basis, beta) -> None:
+        """``vprev = v``; ``v = w diag(1 / beta)``; ``w`` dropped."""
+        self.basis[vprev] = self.basis.pop(v)
+        W = self.basis.pop(w)
+        W *= (1.0 / np.asarray(beta, dtype=np.float64)).astype(W.dtype)[None, :]
+        self.basis[v] = W
+
+    def between_components(self, name: Basis, Q: np.ndarray) -> None:
+        """Basis block of the between-component patterns ``Y Q`` (``Y`` the null space
+        columns, one per component; ``Q`` (n_comp, n_comp - 1))."""
+        self.basis[name] = (self.ynull[:, None] * np.asarray(Q)[self.comp]).astype(self.dtype)
