@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +30,10 @@ import torch
 from logosp.models import Res16FPN18, SparseConv3d, SparseTensor, voxelize
 from logosp.training import DistillItem, distillation_loss, prepare_distill_batch
 from logosp.training import make_adam
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _timing import best  # this folder
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -62,17 +66,6 @@ def _scene(kind: str, n_points: int | None, seed: int = 0):
     return name, xyz - xyz.mean(0), rgb
 
 
-def _best(fn, reps):
-    fn()  # warm-up (kernel maps, allocator)
-    wall, cpu = [], []
-    for _ in range(reps):
-        w0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        wall.append(time.perf_counter() - w0)
-        cpu.append(time.process_time() - c0)
-    return min(wall), min(cpu)
-
-
 def _layer_cases(x1: SparseTensor, reps: int):
     m = x1.manager
     cases = [
@@ -97,7 +90,7 @@ def _layer_cases(x1: SparseTensor, reps: int):
                 conv.zero_grad(set_to_none=True)
                 conv(x).feats.sum().backward()
 
-            res[algo] = _best(run, reps)
+            res[algo] = best(run, reps)
         km = m.kernel_map(s, s * st, k, 1)
         yield {
             "case": f"layer/{name}", "n": int(feats.shape[0]), "fill": round(km.n_pairs / (km.n_out * k**3), 3),
@@ -130,7 +123,7 @@ def _network_case(xyz, rgb, reps: int):
             opt.step()
 
         n_vox = prepare_distill_batch([item], augmentation=None).voxels.n_voxels
-        res[algo] = _best(run, reps)
+        res[algo] = best(run, reps)
     return {
         "case": "network/res16fpn18_distill_step", "n": int(n_vox), "n_points": len(xyz),
         "baseline": "gather", "candidate": "pairs",
@@ -165,11 +158,11 @@ def _spconv_case(x1: SparseTensor, reps: int):
         ours(SparseTensor(f, stride=1, manager=m)).feats.sum().backward()
 
     try:
-        sp = _best(run_spconv, reps)
+        sp = best(run_spconv, reps)
     except Exception as e:  # noqa: BLE001
         return {"case": "backend/spconv_subm_k3_32", "available": False,
                 "error": f"forward+backward failed: {type(e).__name__}: {e}"[:300]}
-    me = _best(run_ours, reps)
+    me = best(run_ours, reps)
     return {"case": "backend/spconv_subm_k3_32", "available": True, "n": len(c), "baseline": "spconv",
             "candidate": "pairs", "baseline_s": sp[0], "candidate_s": me[0], "ratio": sp[0] / me[0]}
 

@@ -46,6 +46,10 @@ import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _timing import best  # this folder
+
 ROOT = Path(__file__).resolve().parents[1]
 SCANNET = ROOT.parent / "shared" / "data" / "scannet" / "scene0000_00"
 DEMO_PLANES = (16, 32, 64, 128)
@@ -65,17 +69,6 @@ def _scene():
     has_view = rng.random(len(xyz)) > 0.3
     pseudo = np.where(labels > 0, labels % 20, -1)
     return xyz, rgb, target, has_view, pseudo
-
-
-def _best(fn, reps: int) -> tuple[float, float]:
-    fn()  # warm-up (allocator, lazy tables)
-    wall, cpu = [], []
-    for _ in range(reps):
-        w0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        wall.append(time.perf_counter() - w0)
-        cpu.append(time.process_time() - c0)
-    return min(wall), min(cpu)
 
 
 class _Steps:
@@ -138,7 +131,7 @@ def _gemm_rate(reps: int) -> float:
     import torch
 
     a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
-    _, cpu = _best(lambda: a @ b, reps)
+    _, cpu = best(lambda: a @ b, reps)
     return 2 * 2048**3 / cpu / 1e9
 
 
@@ -170,7 +163,7 @@ def _profile(planes, reps: int, gemm: float) -> list[dict]:
         n_vox = batch.voxels.n_voxels
         rec = {"case": f"profile/{phase}", "planes": list(planes), "n_points": batch.voxels.n_points,
                "n_voxels": n_vox, "gemm_gflops": round(gemm, 1)}
-        rec["voxelisation_s"] = _best(prep, reps)[1]
+        rec["voxelisation_s"] = best(prep, reps)[1]
         layers = _layer_inputs(s.net, batch)
         coords = batch.inputs.manager.coords(1)
         keys = sorted({(x.stride, x.stride * m.stride, m.kernel_size, m.dilation)
@@ -182,7 +175,7 @@ def _profile(planes, reps: int, gemm: float) -> list[dict]:
                 m.kernel_map(*k)
             m.upsampling_matrix(tuple(s.net.STRIDES))
 
-        rec["kernel_maps_s"] = _best(maps, reps)[1]
+        rec["kernel_maps_s"] = best(maps, reps)[1]
         per_layer, conv_f, conv_b, conv_flop_f, conv_flop_b, bn_f, bn_b = [], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
         g = torch.Generator().manual_seed(3)
         for name, mod, x in layers:
@@ -190,7 +183,7 @@ def _profile(planes, reps: int, gemm: float) -> list[dict]:
                                manager=x.manager)
             out = mod(xin)
             grad = torch.randn(out.feats.shape, generator=g)
-            fwd = _best(lambda: mod(xin), reps)[1]
+            fwd = best(lambda: mod(xin), reps)[1]
 
             def fb():
                 mod.zero_grad(set_to_none=True)
@@ -198,7 +191,7 @@ def _profile(planes, reps: int, gemm: float) -> list[dict]:
                     xin.feats.grad = None
                 mod(xin).feats.backward(grad)
 
-            bwd = max(_best(fb, reps)[1] - fwd, 0.0)
+            bwd = max(best(fb, reps)[1] - fwd, 0.0)
             r = {"layer": name, "stride": x.stride, "n_in": int(x.feats.shape[0]), "fwd_s": round(fwd, 5),
                  "bwd_s": round(bwd, 5)}
             if isinstance(mod, SparseConv3d):
@@ -230,12 +223,12 @@ def _profile(planes, reps: int, gemm: float) -> list[dict]:
                 loss = logit_loss(_fused_logits(s.net, hidden, s.centroids), batch, s.class_weights)
             loss.backward()
 
-        rec["head_and_loss_s"] = _best(head_loss, reps)[1]
+        rec["head_and_loss_s"] = best(head_loss, reps)[1]
         loss = s.distill_loss(batch) if phase == "distill" else s.segment_loss(batch)
         s.opt.zero_grad(set_to_none=True)
         loss.backward()
-        rec["optimizer_s"] = _best(s.opt.step, reps)[1]
-        rec["step_wall_s"], rec["step_s"] = _best(lambda: s.step(phase), reps)
+        rec["optimizer_s"] = best(s.opt.step, reps)[1]
+        rec["step_wall_s"], rec["step_s"] = best(lambda: s.step(phase), reps)
         rec.update(conv_fwd_s=round(conv_f, 4), conv_bwd_s=round(conv_b, 4), batch_norm_fwd_s=round(bn_f, 4),
                    batch_norm_bwd_s=round(bn_b, 4),
                    conv_fwd_gflops=round(conv_flop_f / max(conv_f, 1e-9) / 1e9, 2),
@@ -282,7 +275,7 @@ def _worker(args) -> None:
     for planes in ((DEMO_PLANES, PAPER_PLANES) if args.planes == "both" else (DEMO_PLANES,)):
         s = _Steps(planes)
         for phase in args.phases.split(","):
-            wall, cpu = _best(lambda: s.step(phase), args.reps)
+            wall, cpu = best(lambda: s.step(phase), args.reps)
             out[f"{phase}_{planes[0]}"] = {"wall_s": wall, "cpu_s": cpu}
     print(json.dumps(out), flush=True)
 

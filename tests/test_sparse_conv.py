@@ -294,3 +294,36 @@ def test_batched_taps_in_small_runs_give_the_same_values_and_gradients(monkeypat
     pieces = run()
     for a, b in zip(whole, pieces):
         assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_narrow_rows_scatter_like_index_add(monkeypatch, threads):
+    # Rows under _PUT_BELOW channels are scattered by index_put_ (deterministic mode, serial
+    # in row order) instead of index_add_: the same sums bit for bit, on one thread or more,
+    # and torch's deterministic flag is left as it was.
+    import logosp.models.conv as conv_mod
+
+    coords, _ = _random_sites(seed=13, side=14, density=0.4)
+    g = torch.Generator().manual_seed(1)
+    conv = SparseConv3d(6, 4, 3)
+    base = torch.randn(len(coords), 6, generator=g) * torch.logspace(-3, 3, len(coords))[:, None]
+    m = SparseTensor(torch.zeros(len(coords), 1), coords).manager
+
+    def run():
+        f = base.clone().requires_grad_(True)
+        conv.zero_grad(set_to_none=True)
+        out = conv(SparseTensor(f, manager=m)).feats
+        (out * torch.arange(out.numel(), dtype=out.dtype).reshape(out.shape).cos()).sum().backward()
+        return out.detach(), f.grad, conv.weight.grad.clone()
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        put = run()
+        assert not torch.are_deterministic_algorithms_enabled()
+        monkeypatch.setattr(conv_mod, "_PUT_BELOW", 0)  # every row through index_add_
+        add = run()
+    finally:
+        torch.set_num_threads(before)
+    for a, b in zip(put, add):
+        assert torch.equal(a, b)

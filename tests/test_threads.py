@@ -70,3 +70,58 @@ def test_tests_run_on_one_thread():
     import torch
 
     assert torch.get_num_threads() == 1  # conftest's fixture
+
+
+def test_worker_env_carries_the_policy_and_the_cpus(monkeypatch):
+    from logosp.utils.threads import worker_env
+
+    monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
+    monkeypatch.delenv("LOGOSP_TORCH_THREADS", raising=False)
+    assert worker_env(2.5) == {"OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "2",
+                               "THP_MEM_ALLOC_ENABLE": os.environ.get("THP_MEM_ALLOC_ENABLE") or "1"}
+    assert worker_env(0.5)["OMP_NUM_THREADS"] == "1"
+    monkeypatch.setenv("LOGOSP_TORCH_THREADS", "3")
+    assert worker_env(1)["LOGOSP_TORCH_THREADS"] == "3"
+
+
+
+# A user's driver: its own ray.init (no logosp worker setup hook), probes defined in
+# __main__ (they travel by value). A Ray Train worker imports torch before it runs any of
+# them, so only the workers' runtime_env can give its OpenMP the passive wait.
+_DRIVER = """
+import json, os, sys
+import ray
+
+def seen(_item=None):
+    import torch
+    return {"policy": os.environ.get("OMP_WAIT_POLICY"), "omp": os.environ.get("OMP_NUM_THREADS"),
+            "threads": torch.get_num_threads()}
+
+def probe_loop(config):
+    from logosp.utils.threads import limit_torch_threads
+    limit_torch_threads()
+    with open(config["out"], "w") as f:
+        json.dump(seen(), f)
+
+ray.init(address=os.environ["RAY_ADDRESS"], log_to_driver=False)
+from logosp.distributed import map_scenes
+from logosp.distributed.train import _trainer
+
+out = os.path.join(sys.argv[1], "seen.json")
+_trainer(probe_loop, {"out": out}, "threads-probe", sys.argv[1], num_workers=1, use_gpu=False,
+         cpus_per_worker=1).fit()
+task = map_scenes(seen, ["a"], num_cpus_per_task=1)[0]
+assert task.ok, task.details
+print(json.dumps({"train": json.load(open(out)), "task": task.value}))
+"""
+
+
+def test_ray_train_workers_and_tasks_wait_passively_on_their_cpus(ray_local, tmp_path):
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "LOGOSP_TORCH_THREADS")}
+    env.setdefault("RAY_ADDRESS", ray_local.get_runtime_context().gcs_address)
+    res = subprocess.run([sys.executable, "-c", _DRIVER, str(tmp_path)], env=env, capture_output=True,
+                         text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    got = json.loads(res.stdout.strip().splitlines()[-1])
+    want = {"policy": "PASSIVE", "omp": "1", "threads": 1}
+    assert got == {"train": want, "task": want}

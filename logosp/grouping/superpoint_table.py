@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import Optional, Sequence
 
 import numpy as np
+import scipy.sparse as sp
 
 from logosp.exceptions import ConfigError, InputError
 from logosp.grouping.gft import GFTGrouper
@@ -81,8 +82,12 @@ def pool_superpoint_features(ids: np.ndarray, features: np.ndarray,
     sizes = np.bincount(ids[valid], minlength=m)
     use = valid if mask is None else valid & np.asarray(mask, dtype=bool)
     counts = np.bincount(ids[use], minlength=m)
-    sums = np.zeros((m, features.shape[1]), dtype=np.float64)
-    np.add.at(sums, ids[use], features[use])
+    rows = ids[use]
+    # A 0/1 matrix product sums each superpoint's points in point order, as np.add.at does
+    # (the same float64 sums, bit for bit), at a tenth of its time (benchmarks/README.md).
+    member = sp.csr_matrix((np.ones(rows.shape[0]), (rows, np.arange(rows.shape[0]))),
+                           shape=(m, rows.shape[0]))
+    sums = np.asarray(member @ features[use].astype(np.float64))
     return normalize_rows(sums), counts.astype(np.int64), sizes.astype(np.int64)
 
 

@@ -8,9 +8,9 @@ Two algorithms compute the same result:
 
 ``"pairs"`` (default)
     For each kernel tap, ``out[o] += x[i] @ W[k]`` over the existing pairs only: one
-    ``index_select`` of all taps' pairs, one GEMM per tap into one buffer, one ``index_add_``
-    (CPU adds serially, in tap order; on CUDA each tap is scattered on its own, whose indices
-    never collide: deterministic on both). The centre tap of a submanifold kernel is a plain
+    ``index_select`` of all taps' pairs, one GEMM per tap into one buffer, one accumulating
+    scatter (CPU adds serially, in tap order; on CUDA each tap is scattered on its own, whose
+    indices never collide: deterministic on both). The centre tap of a submanifold kernel is a plain
     GEMM. Measured fastest for every layer of Res16FPN18 on a real ScanNet scan (kernel maps
     there are 23-57 % full); see ``benchmarks/sparseconv.py`` and ``benchmarks/train_step.py``.
 ``"gather"``
@@ -90,12 +90,32 @@ def _tap_groups(taps: list, width: int) -> list:
     return groups
 
 
+#: Rows narrower than this many channels are scattered with ``index_put_`` (see :func:`_scatter`).
+_PUT_BELOW = 32
+
+
 def _scatter(target: torch.Tensor, index: torch.Tensor, rows: torch.Tensor, group: list) -> None:
-    """``target[index[j]] += rows[j]`` in row order. On CPU one ``index_add_`` adds serially,
-    in the per-tap order; on CUDA colliding rows would add atomically in any order, so there
-    each tap (whose indices are distinct) is added on its own: deterministic on both."""
+    """``target[index[j]] += rows[j]`` in row order, deterministic on every device.
+
+    On CPU both ``index_add_`` and an accumulating ``index_put_`` under torch's deterministic
+    mode add serially in row order, hence in the per-tap order: the same sums, bit for bit.
+    ``index_put_`` took 0.6-0.9x the time of ``index_add_`` for rows of 8-24 channels and
+    1.5-3x for 64-256 (250k rows, one thread, torch 2.13), so narrow rows take it. Without
+    the mode, on several threads, it would add atomically in any order. On CUDA colliding
+    rows would add atomically in any order, so there each tap (whose indices are distinct)
+    is added on its own.
+    """
     if not target.is_cuda:
-        target.index_add_(0, index, rows)
+        if rows.shape[1] >= _PUT_BELOW:
+            target.index_add_(0, index, rows)
+        elif torch.are_deterministic_algorithms_enabled():
+            target.index_put_((index,), rows, accumulate=True)
+        else:
+            torch.use_deterministic_algorithms(True)
+            try:
+                target.index_put_((index,), rows, accumulate=True)
+            finally:
+                torch.use_deterministic_algorithms(False)
         return
     a = group[0][1]
     for _, s, e in group:
@@ -107,7 +127,7 @@ class _PairsConv(torch.autograd.Function):
 
     The pairs of all taps but the identity one are gathered with one ``index_select``
     (in runs of at most ``_BATCH_ELEMENTS``), multiplied tap by tap into one buffer and
-    scattered with one ``index_add_`` (see :func:`_scatter`); a tap whose pairs are the
+    scattered at once (see :func:`_scatter`); a tap whose pairs are the
     identity (the centre of a submanifold kernel) is a plain matrix product. Per tap the
     values are those of a gather, a GEMM and a scatter of that tap alone, added in tap order.
     """

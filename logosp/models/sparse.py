@@ -183,7 +183,9 @@ class _Lookup:
             if reach <= _PAD and bool(inside.all()):
                 flat = base[:, 0] * self.mult[0] + (g * self.mult[1:]).sum(1)
                 dflat = ((offsets // self.stride) * self.mult[1:]).sum(1)
-                return self.table[flat[:, None] + dflat[None, :]].long()
+                q = flat[:, None] + dflat[None, :]
+                # index_select: the same gather as table[q], 2-3x faster on CPU here.
+                return self.table.index_select(0, q.view(-1)).view(q.shape).long()
             # Rare path: large reach or off-grid bases; check bounds per query.
             q = g[:, None, :] + (offsets // self.stride)[None, :, :]
             ok = ((q >= 0) & (q < dims)).all(2)
@@ -269,9 +271,10 @@ class _KernelMap:
                 outs.append(rows)
                 splits.append(n_out)
                 continue
-            idx = lookup.table[flat + d]
+            # index_select: the same gathers as table[flat + d] and idx[o], 2-3x faster on CPU.
+            idx = lookup.table.index_select(0, flat + d)
             o = torch.nonzero(idx >= 0).squeeze(1)
-            ins.append(idx[o].long())
+            ins.append(idx.index_select(0, o).long())
             outs.append(o)
             splits.append(int(o.numel()))
         return cls(torch.cat(ins), torch.cat(outs), splits, n_in, n_out, identity_tap)

@@ -14,6 +14,7 @@ seed 2022, no elastic distortion during distillation (see :mod:`logosp.training.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -207,7 +208,11 @@ def prepare_distill_batch(
     target_sum = torch.zeros(vox.n_voxels, dims.pop(), dtype=torch.float32, device=dev)
     start = 0
     for it in items:
-        t_item = torch.from_numpy(np.asarray(it.target))
+        with warnings.catch_warnings():
+            # Targets are often read-only memory maps of the store; they are only read here
+            # (copied to float32 piece by piece), never written.
+            warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+            t_item = torch.from_numpy(np.asarray(it.target))
         _add_unit_targets(target_sum, t_item, hv[start:start + len(t_item)],
                           vox.point_to_voxel[start:start + len(t_item)])
         start += len(t_item)

@@ -9,8 +9,13 @@ processes: 42 s wall and 10.5 CPU-s on 2 threads, 5.4 s on one). With a passive 
 when torch loads, so ``import logosp`` sets it (unless the environment does) when torch is not
 imported yet, and :func:`limit_torch_threads` then uses every CPU the process is given
 (:func:`available_cpus`); if torch was loaded first without the passive policy it keeps the
-one-thread rule. ``LOGOSP_TORCH_THREADS`` overrides either; Ray workers get
-``OMP_NUM_THREADS`` (their ``num_cpus``) from Ray, which :func:`available_cpus` honours.
+one-thread rule. ``LOGOSP_TORCH_THREADS`` overrides either.
+
+Ray's worker processes do not inherit the driver's environment, and a Ray Train worker
+imports torch (for its process group) before it runs any logosp code, so the Ray glue starts
+its tasks and Train workers with :func:`worker_env`: the passive wait and ``OMP_NUM_THREADS``
+= the worker's ``num_cpus`` set before the process starts (which :func:`available_cpus`
+honours and torch sizes its pool from).
 
 :func:`limit_torch_threads` also turns on torch's transparent-huge-page allocations
 (``THP_MEM_ALLOC_ENABLE``): a training step allocates many fresh buffers of tens of MB (the
@@ -25,7 +30,7 @@ import math
 import os
 from pathlib import Path
 
-__all__ = ["available_cpus", "limit_torch_threads", "passive_wait"]
+__all__ = ["available_cpus", "limit_torch_threads", "passive_wait", "worker_env"]
 
 
 def _cgroup_cpus() -> float | None:
@@ -89,3 +94,29 @@ def limit_torch_threads(default: int | None = None) -> int:
         raise ValueError(f"LOGOSP_TORCH_THREADS: expected 0 (all available CPUs) or a positive count, got {n}")
     torch.set_num_threads(n if n > 0 else available_cpus())
     return torch.get_num_threads()
+
+
+def worker_env(num_cpus: float) -> dict:
+    """Environment variables for a Ray task, actor or Ray Train worker of ``num_cpus`` CPUs
+    (its ``runtime_env`` ``env_vars``), so that torch in it waits passively and runs as many
+    threads as the CPUs it reserved.
+
+    Parameters
+    ----------
+    num_cpus : float
+        The CPUs the task reserves; its threads are ``floor(num_cpus)``, at least 1 (Ray's
+        own rule for ``OMP_NUM_THREADS``).
+
+    Returns
+    -------
+    dict of str to str
+        ``OMP_WAIT_POLICY`` (this process's value, else ``PASSIVE``), ``OMP_NUM_THREADS``,
+        ``THP_MEM_ALLOC_ENABLE`` (this process's, else ``1``), and ``LOGOSP_TORCH_THREADS``
+        where this process sets it (it still wins in the worker).
+    """
+    env = {"OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY") or "PASSIVE",
+           "OMP_NUM_THREADS": str(max(1, math.floor(num_cpus))),
+           "THP_MEM_ALLOC_ENABLE": os.environ.get("THP_MEM_ALLOC_ENABLE") or "1"}
+    if os.environ.get("LOGOSP_TORCH_THREADS") is not None:
+        env["LOGOSP_TORCH_THREADS"] = os.environ["LOGOSP_TORCH_THREADS"]
+    return env
