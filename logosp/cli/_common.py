@@ -5,7 +5,6 @@ list is written on the command line, ``--device``, and the one rule for path arg
 from __future__ import annotations
 
 import argparse
-import os
 import re
 
 __all__ = ["add_command", "add_device_argument", "comma_list", "help_text", "locate",
@@ -109,8 +108,7 @@ def location(value, option: str, *, must_exist: bool = False):
         A relative local path under ``ray job submit``: it names Ray's temporary copy of
         the working directory, which other nodes do not share.
     """
-    from logosp.distributed.nodes import submitted_job
-    from logosp.exceptions import ConfigError
+    from logosp.distributed.nodes import absolute_path
     from logosp.utils.fs import check_uri, is_uri
 
     if value is None:
@@ -118,14 +116,7 @@ def location(value, option: str, *, must_exist: bool = False):
     if is_uri(value):
         check_uri(value, option, must_exist=must_exist)
         return str(value)
-    path = os.path.expanduser(str(value))
-    submitted = submitted_job()
-    if submitted and not os.path.isabs(path):
-        raise ConfigError(f"{option} {value}: a relative path under `ray job submit` names a "
-                          f"folder in {submitted}, which other nodes do not share; pass an "
-                          "absolute path on a shared file system or a bucket URI "
-                          "(s3://..., gs://...)")
-    return os.path.abspath(path)
+    return absolute_path(value, option)
 
 
 def locate(args, *names: str, must_exist=()) -> None:

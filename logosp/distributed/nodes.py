@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 from typing import Mapping, Optional
 
-from logosp.exceptions import InputError
+from logosp.exceptions import ConfigError, InputError
 
 __all__ = ["NODE_CHECK_TIMEOUT_S", "check_nodes_see", "submitted_job"]
 
@@ -63,6 +63,33 @@ def submitted_job() -> Optional[str]:
     if meta.get("job_submission_id"):
         return f"the working directory of job {meta['job_submission_id']} ({cwd})"
     return None
+
+
+def absolute_path(value, option: str) -> str:
+    """A local path argument made absolute (``~`` expanded), so that Ray tasks started
+    elsewhere read the same folder.
+
+    Parameters
+    ----------
+    value : str or os.PathLike
+        The local path as given (not a URI).
+    option : str
+        The option, for the message (``"--out"``).
+
+    Raises
+    ------
+    ConfigError
+        A relative path under ``ray job submit`` (:func:`submitted_job`): it names Ray's
+        per-node copy of the working directory, which other nodes do not share.
+    """
+    path = os.path.expanduser(str(value))
+    submitted = submitted_job()
+    if submitted and not os.path.isabs(path):
+        raise ConfigError(f"{option} {path}: a relative path under `ray job submit` names a "
+                          f"folder in {submitted}, which other nodes do not share; pass an "
+                          "absolute path on a shared file system or a bucket URI "
+                          "(s3://..., gs://...)")
+    return os.path.abspath(path)
 
 
 def _probe_of(option: str, path: Path) -> tuple:

@@ -4,14 +4,13 @@ the plan made from it once every input is checked (:func:`plan_job`), before any
 from __future__ import annotations
 
 import dataclasses
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Optional
 
 from logosp.config import apply_overrides, get_preset
 from logosp.data.registry import Dataset, get_dataset
-from logosp.distributed.nodes import submitted_job
+from logosp.distributed.nodes import absolute_path
 from logosp.distributed.prepare import store_conflict
 from logosp.exceptions import ConfigError, InputError
 from logosp.pipeline.train import GROUPERS, choose_grouper, estimated_superpoints
@@ -230,19 +229,12 @@ def _in_flight(workers) -> str:
 def _absolute(spec: JobSpec) -> JobSpec:
     """``spec`` with its local paths absolute; under ``ray job submit`` a relative one is
     refused, as it names Ray's per-node temporary copy of the working directory."""
-    submitted = submitted_job()
     paths = {}
     for name in ("root", "out", "weights", "checkpoint", "matching"):
         value = getattr(spec, name)
         if value is None or is_uri(value) or (name == "weights" and str(value) == "hub"):
             continue
-        value = os.path.expanduser(str(value))
-        if submitted and not os.path.isabs(value):
-            raise ConfigError(f"--{name} {value}: a relative path under `ray job submit` "
-                              f"names a folder in {submitted}, which other nodes do not "
-                              "share; pass an absolute path on a shared file system or a "
-                              "bucket URI (s3://..., gs://...)")
-        paths[name] = os.path.abspath(value)
+        paths[name] = absolute_path(value, f"--{name}")
     return dataclasses.replace(spec, **paths)
 
 
