@@ -371,6 +371,40 @@ _COMPARED = ("OA", "mAcc", "mIoU", "per_class_iou", "per_class_acc", "n_train_sc
              "n_eval_scenes", "distillation", "pseudo_labels", "rounds")
 
 
+def _local_then_on_s3(job, data, s3_server, dashboard) -> tuple:
+    """``jobs/<job>.py`` on local paths in this process, then through ``ray job submit`` with
+    its root, output and weights in the bucket (one task in flight). Checks that both exit
+    0, that their metrics agree on :data:`_COMPARED`, that the run distilled DINOv2 features
+    and that no local ``s3:`` folder appeared; returns ``(local metrics, bucket metrics, the
+    bucket's output folder)``."""
+    tmp = data["tmp"]
+    rc, out, err = _job_here(["--root", data["root"], "--out", tmp / "local", "--weights",
+                              data["weights"], "--workers", 0, *data["common"]], job)
+    assert rc == 0, err[-3000:]
+    local = json.loads((tmp / "local" / "metrics.json").read_text())
+    r = _submit(job, [*data["s3"], "--workers", "1", *data["common"]], s3_server, dashboard,
+                tmp)
+    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
+    out_uri = fs.as_path(data["base"]) / "out"
+    m = json.loads((out_uri / "metrics.json").read_text())
+    assert {k: m[k] for k in _COMPARED} == {k: local[k] for k in _COMPARED}
+    assert m["distillation"] is True and m["encoder"] == "dinov2"
+    # Nothing went to a local folder named after the URI, here or in Ray's working copy.
+    assert not _leaked(tmp)
+    return local, m, out_uri
+
+
+def _rerun_resumes(job, data, local, lines) -> None:
+    """The bucket job's command again, in this process: every line of ``lines`` (each
+    stage's "0 done, N already done") is in its output and the metrics are the local run's."""
+    rc, out, err = _job_here([*data["s3"], "--workers", 0, *data["common"]], job)
+    assert rc == 0, err[-3000:]
+    for line in lines:
+        assert line in out, (line, out[-3000:])
+    again = json.loads((fs.as_path(data["base"]) / "out" / "metrics.json").read_text())
+    assert {k: again[k] for k in _COMPARED} == {k: local[k] for k in _COMPARED}
+
+
 @pytest.fixture(scope="module")
 def vits14(s3_server, tmp_path_factory) -> dict:
     """A random ViT-S/14 checkpoint on local disk (``local``) and in the bucket (``uri``),
@@ -418,18 +452,7 @@ def test_scans_job_on_s3_through_ray_job_submit_matches_local_and_resumes(
     # One torch thread in this process, the job's driver and its tasks alike: the same
     # float sums, so the same metrics whatever ran where.
     monkeypatch.setenv("LOGOSP_TORCH_THREADS", "1")
-    rc, out, err = _job_here(["--root", scans["root"], "--out", tmp / "local", "--weights",
-                              scans["weights"], "--workers", 0, *scans["common"]])
-    assert rc == 0, err[-3000:]
-    local = json.loads((tmp / "local" / "metrics.json").read_text())
-
-    r = _submit("scans", [*scans["s3"], "--workers", "1", *scans["common"]], s3_server,
-                ray_dashboard, tmp)
-    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
-    out_uri = fs.as_path(scans["base"]) / "out"
-    m = json.loads((out_uri / "metrics.json").read_text())
-    assert {k: m[k] for k in _COMPARED} == {k: local[k] for k in _COMPARED}
-    assert m["distillation"] is True and m["encoder"] == "dinov2"
+    local, m, out_uri = _local_then_on_s3("scans", scans, s3_server, ray_dashboard)
     have = {str(p.relative_to(out_uri)) for p, _ in out_uri.walk_files()}
     for f in ("failures.json", "config.yaml", "pred/room.npy", "pred/office.ply",
               "views/room.html", f"{m['run']}/checkpoint.pt", f"{m['run']}/history.csv",
@@ -437,17 +460,12 @@ def test_scans_job_on_s3_through_ray_job_submit_matches_local_and_resumes(
         assert f in have, (f, sorted(have))
     with (out_uri / "pred" / "office.npy").open() as fh:
         np.testing.assert_array_equal(np.load(fh), np.load(tmp / "local" / "pred" / "office.npy"))
-    # Nothing went to a local folder named after the URI, here or in Ray's working copy.
-    assert not _leaked(tmp)
 
     # The same command again (here, in this process) resumes: every scene is done.
-    rc, out, err = _job_here([*scans["s3"], "--workers", 0, *scans["common"]])
-    assert rc == 0, err[-3000:]
-    assert "prepare all: 2 scenes: 0 done, 2 already done" in out
-    assert "superpoints: 2 scenes: 0 done, 2 already done" in out
-    assert "resuming at the end" in out and "predict: 2 scenes: 0 done, 2 already done" in out
-    again = json.loads((out_uri / "metrics.json").read_text())
-    assert {k: again[k] for k in _COMPARED} == {k: local[k] for k in _COMPARED}
+    _rerun_resumes("scans", scans, local, ("prepare all: 2 scenes: 0 done, 2 already done",
+                                           "superpoints: 2 scenes: 0 done, 2 already done",
+                                           "resuming at the end",
+                                           "predict: 2 scenes: 0 done, 2 already done"))
 
 
 @pytest.fixture(scope="module")
@@ -478,37 +496,20 @@ def test_nuscenes_mini_job_on_s3_through_ray_job_submit_matches_local_and_resume
     """The nuScenes job with its dataset, output and weights in the bucket, as a Ray job:
     the tables, sweeps, lidarseg and camera images read from the bucket give the metrics of
     the same job on local paths; its rerun finds every scene done."""
-    tmp = nusc["tmp"]
     monkeypatch.setenv("LOGOSP_TORCH_THREADS", "1")  # as in the scans job's test
-    rc, out, err = _job_here(["--root", nusc["root"], "--out", tmp / "local", "--weights",
-                              nusc["weights"], "--workers", 0, *nusc["common"]], "nuscenes")
-    assert rc == 0, err[-3000:]
-    local = json.loads((tmp / "local" / "metrics.json").read_text())
+    local, m, out_uri = _local_then_on_s3("nuscenes", nusc, s3_server, ray_dashboard)
     assert local["n_train_scenes"] == 3 and local["n_eval_scenes"] == 1
-
-    r = _submit("nuscenes", [*nusc["s3"], "--workers", "1", *nusc["common"]], s3_server,
-                ray_dashboard, tmp)
-    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
-    out_uri = fs.as_path(nusc["base"]) / "out"
-    m = json.loads((out_uri / "metrics.json").read_text())
-    assert {k: m[k] for k in _COMPARED} == {k: local[k] for k in _COMPARED}
-    assert m["distillation"] is True and m["encoder"] == "dinov2"
     assert json.loads((out_uri / "failures.json").read_text()) == []
     have = {str(p.relative_to(out_uri)) for p, _ in out_uri.walk_files()}
     for f in (f"{m['run']}/checkpoint.pt", "store/scenes/tok0103/scene.json",
               "store/scenes/tok0061/scene.json"):
         assert f in have, (f, sorted(have))
-    assert not _leaked(tmp)
 
-    rc, out, err = _job_here([*nusc["s3"], "--workers", 0, *nusc["common"]], "nuscenes")
-    assert rc == 0, err[-3000:]
-    for line in ("prepare train: 3 scenes: 0 done, 3 already done",
-                 "prepare val: 1 scenes: 0 done, 1 already done",
-                 "features: 3 scenes: 0 done, 3 already done",
-                 "superpoints: 3 scenes: 0 done, 3 already done", "resuming at the end"):
-        assert line in out, (line, out[-3000:])
-    again = json.loads((out_uri / "metrics.json").read_text())
-    assert {k: again[k] for k in _COMPARED} == {k: local[k] for k in _COMPARED}
+    _rerun_resumes("nuscenes", nusc, local, ("prepare train: 3 scenes: 0 done, 3 already done",
+                                             "prepare val: 1 scenes: 0 done, 1 already done",
+                                             "features: 3 scenes: 0 done, 3 already done",
+                                             "superpoints: 3 scenes: 0 done, 3 already done",
+                                             "resuming at the end"))
 
 
 @pytest.mark.parametrize("case", ["bucket", "credentials", "endpoint"])
