@@ -219,8 +219,9 @@ class GrouperConfig:
     #: K-means restarts (pattern groups, and the K-means grouping).
     n_init: int = 10
     random_state: int = 0
-    #: Segmentation rounds after the first start the sparse path's eigensolver from the
-    #: previous round's patterns, carried over to the grown superpoints
+    #: Segmentation rounds after the first start the sparse path's eigensolver (and the
+    #: distributed one's, on its workers) from the previous round's patterns, carried over
+    #: to the grown superpoints
     #: (:func:`~logosp.grouping.transfer_eigenvectors`; the filter's cutoff then comes from
     #: them; each round's patterns are kept as ``patterns_r{r}.npz`` in the run folder). The
     #: labels agree with a cold start to the solver's tolerance. Off by default: measured no

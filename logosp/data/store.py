@@ -549,6 +549,22 @@ class SceneStore:
             raise InputError(f"write_array({name!r}, {key!r}): unsupported dtype {array.dtype}")
         _write_table(self._array_path(name, key), _array_to_table(array, meta or {}))
 
+    def delete_array(self, name: str, key: str) -> None:
+        """Remove array ``key`` of scene ``name``; no error when the scene or the array is
+        absent.
+
+        One unlink of the array's shard (on an object store, one DELETE of the committed
+        version's object): atomic, so a reader sees the whole array or none, and the scene
+        and its other arrays are untouched.
+
+        Raises
+        ------
+        InputError
+            ``key`` is not an identifier or names one of the scene's own shards (``points``,
+            ``frames``, ``scene``), or ``name`` is not a valid scene name.
+        """
+        self._array_path(name, key).unlink(missing_ok=True)
+
     def _array_info(self, name: str, key: str) -> dict:
         path = self._array_path(name, key)
         if not path.is_file():

@@ -40,6 +40,8 @@ from logosp.grouping.gft import GFTGrouper, Interval, Options, validate_paramete
 from logosp.grouping.steps import (
     GrouperParameterError,
     check_groups_fit_patterns,
+    check_init_finite,
+    check_init_shape,
     resolve_weighting,
 )
 from logosp.grouping.block_eigen import BlockStep
@@ -189,6 +191,11 @@ class _BlockActor:
     def load(self, sources, n_features):
         return self.block.load([(i, o, self._resolve(d), self._resolve(w))
                                 for i, o, d, w in sources], n_features)
+
+    def init_load(self, parts):
+        """:meth:`RowBlock.init_load` of this block's parts of a warm start, each read from
+        the object store here (the driver put each part once)."""
+        return self.block.init_load([(o, self._resolve(d)) for o, d in parts])
 
     def call(self, step, *args):
         """``step(block, *args)``: a :class:`~logosp.grouping.row_block.RowBlock` method
@@ -516,6 +523,8 @@ class RayExecutor:
             refs = [a.describe.remote(*args) for a, args in zip(self.actors, args_list)]
         elif step is RowBlock.load:
             refs = [a.load.remote(*args) for a, args in zip(self.actors, args_list)]
+        elif step is RowBlock.init_load:
+            refs = [a.init_load.remote(*args) for a, args in zip(self.actors, args_list)]
         else:
             refs = [a.call.remote(step, *args) for a, args in zip(self.actors, args_list)]
         self._count(len(refs))
@@ -672,6 +681,40 @@ def _assign(sizes: list[int], n_workers: int) -> list[list[int]]:
     return [sorted(o) for o in out]
 
 
+def _warm_parts(init, offsets: np.ndarray, assignment: list):
+    """A warm start checked as ``GFTGrouper.fit`` checks ``init_eigenvectors``, cut into the
+    shards' row ranges: each range as float64, put in the object store once and given to
+    the worker that reads that shard (:class:`~logosp.grouping.block_gft.WarmStart`). The
+    whole block is never copied here (a memory map is read a shard's rows at a time).
+
+    Parameters
+    ----------
+    init : array-like of shape (n_samples, k)
+    offsets : ndarray of shape (n_shards + 1,), int64
+        First row of each shard, and the rows in all.
+    assignment : list of lists of int
+        Per worker, the shards it reads.
+    """
+    import ray
+
+    from logosp.grouping.block_gft import WarmStart
+
+    if not hasattr(init, "shape") or not hasattr(init, "__getitem__"):
+        init = np.asarray(init, dtype=np.float64)
+    S = int(offsets[-1])
+    check_init_shape(init.shape, S)
+    refs = {}
+    for i in range(offsets.size - 1):
+        a, b = int(offsets[i]), int(offsets[i + 1])
+        rows = np.ascontiguousarray(np.asarray(init[a:b], dtype=np.float64))
+        check_init_finite(rows)
+        refs[i] = ray.put(rows)
+        del rows
+    parts = [[(int(offsets[i]), int(offsets[i + 1] - offsets[i]), refs[i]) for i in shards]
+             for shards in assignment]
+    return WarmStart(parts, int(init.shape[1]))
+
+
 #: Fitted attributes taken as they are from :func:`~logosp.grouping.block_gft.fit_blocks`'s
 #: result: attribute -> key.
 _RESULT_ATTRS = {
@@ -682,7 +725,7 @@ _RESULT_ATTRS = {
     "knn_recall_": "knn_recall", "cut_edge_share_": "cut_edge_share",
     "eigensolver_": "eigensolver", "placement_": "block_rows", "graph_nnz_": "graph_nnz",
     "halo_rows_": "halo_rows", "lloyd_iterations_": "lloyd_iterations",
-    "worker_stats_": "blocks",
+    "worker_stats_": "blocks", "eigenvectors_": "eigenvectors",
 }
 
 
@@ -699,12 +742,13 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
     Parameters
     ----------
     n_classes, n_groups, n_neighbors, gamma, n_patterns, pattern_weighting, index, reduce_dim,
-    dtype, n_init, tol, max_iter, random_state, verbose
+    dtype, n_init, tol, max_iter, keep_eigenvectors, random_state, verbose
         As :class:`~logosp.grouping.GFTGrouper` with ``affinity="knn"``. ``index``: ``"auto"``
         (exact up to ``exact_max`` rows, IVF beyond), ``"exact"``, ``"flat"`` (exact) or
         ``"ivf"``. ``n_patterns``: an int or ``"auto"`` (:func:`~logosp.grouping.auto_n_patterns` of
         the rows, as ``GFTGrouper``).
-        ``tol`` and ``max_iter``: see ``solver``.
+        ``tol`` and ``max_iter``: see ``solver``. ``keep_eigenvectors`` defaults to False
+        here: the patterns (S x n_patterns) are gathered on the driver only when asked for.
     solver : {"chebyshev", "subspace"}, default="chebyshev"
         ``"chebyshev"``: Lanczos behind a Chebyshev filter, the method of
         ``GFTGrouper(solver="chebyshev")``, its basis in the workers' row blocks
@@ -757,6 +801,9 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         In the order of the shards' rows.
     cluster_centers_ : ndarray of shape (n_classes, n_features), float32
     eigenvalues_ : ndarray of shape (n_patterns_,), float64
+    eigenvectors_ : ndarray of shape (n_samples, n_patterns_) or None
+        The patterns, in the order of the shards' rows, in ``dtype`` (None unless
+        ``keep_eigenvectors``): the next round's ``init_eigenvectors``.
     pattern_groups_ : ndarray of shape (n_patterns_,), int64
     n_patterns_ : int
     captured_energy_ : float
@@ -775,8 +822,8 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         ``solver``, ``iterations`` (restarts, or outer iterations of the subspace
         iteration), ``products`` (in vectors for the filtered Lanczos, in blocks for the
         subspace iteration), ``max_residual`` (``||M u - mu u||``); the filtered Lanczos
-        adds ``lanczos_steps``, ``cutoff``, ``degree`` and ``attempts``, the subspace
-        iteration ``block``.
+        adds ``lanczos_steps``, ``cutoff``, ``degree`` and ``attempts`` (warm-started, also
+        ``warm_columns`` and ``warm_cutoff``), the subspace iteration ``block``.
     worker_stats_ : list of dict
         Per worker: pid, rows, peak RSS (GiB), bytes sent per stage.
     driver_peak_rss_gib_ : float
@@ -812,7 +859,7 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             "reduce_dim", "dtype", "n_init", "tol")},
         "solver": [Options({"chebyshev", "subspace"})],
         **{k: GFTGrouper._parameter_constraints[k] for k in (
-            "max_iter", "random_state", "verbose")},
+            "max_iter", "keep_eigenvectors", "random_state", "verbose")},
         "num_workers": [Interval(numbers.Integral, 1, None, closed="left")],
         "num_cpus_per_worker": [Interval(numbers.Real, 0, None, closed="left")],
         "memory_per_worker": [None, Interval(numbers.Integral, 1, None, closed="left")],
@@ -832,7 +879,7 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
     def __init__(self, n_classes=20, n_groups=50, *, n_neighbors=10, gamma=1 / 384,
                  n_patterns="auto", pattern_weighting="auto", index="auto", reduce_dim="auto",
                  dtype="float64", n_init=10, tol=1e-6, solver="chebyshev", max_iter=None,
-                 random_state=0,
+                 keep_eigenvectors=False, random_state=0,
                  verbose=False, num_workers=2, num_cpus_per_worker=1, memory_per_worker=None,
                  address=None, nprobe=8, n_candidates=None, exact_max=50_000,
                  kmeans_sample=100_000, recall_sample=2000, max_retries=1,
@@ -850,6 +897,7 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         self.tol = tol
         self.solver = solver
         self.max_iter = max_iter
+        self.keep_eigenvectors = keep_eigenvectors
         self.random_state = random_state
         self.verbose = verbose
         self.num_workers = num_workers
@@ -878,7 +926,7 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         return (n_patterns if n_patterns == "auto" else int(n_patterns)), weighting
 
     # ------------------------------------------------------------------------------ fitting
-    def fit(self, shards, y=None, sample_weight=None):
+    def fit(self, shards, y=None, sample_weight=None, init_eigenvectors=None):
         """Group the rows of all shards.
 
         Parameters
@@ -895,6 +943,17 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         y : ignored
         sample_weight : list of array-like, optional
             Per shard, one weight per row (superpoint sizes).
+        init_eigenvectors : array-like of shape (n_samples, k), optional
+            Warm start of the eigensolver, as ``GFTGrouper.fit``'s (checked alike):
+            approximate patterns of the shards' rows (in their order), typically the previous
+            round's ``eigenvectors_`` carried over with
+            :func:`~logosp.grouping.transfer_eigenvectors` (rows with nothing to carry over
+            may be zero). It is cut into the shards' row ranges, each put in the object store
+            once and read by the worker that reads the shard, and every row then goes to the
+            worker that owns it; the filtered Lanczos (``solver="chebyshev"``) starts from
+            their sum and takes its cutoff from their Ritz values, as
+            ``GFTGrouper(solver="chebyshev")``; the subspace iteration ignores it. The result
+            does not depend on it beyond ``tol``.
 
         Returns
         -------
@@ -939,7 +998,7 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                         ex.reset_blocks()
                     lost = None
                 res = self._fit_once(ex, refs, sample_weight, n_patterns, weighting, seed,
-                                     fit_blocks, ck)
+                                     fit_blocks, ck, init_eigenvectors)
                 ex.release()
                 break
             except WorkerLostError as exc:
@@ -984,7 +1043,7 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                 "a worker stuck rather than dead: raise timeout_floor / timeout_factor)")
 
     def _fit_once(self, ex, refs, sample_weight, n_patterns, weighting, seed, fit_blocks,
-                  ck):
+                  ck, init_eigenvectors=None):
         t = time.perf_counter()
         W = ex.n_blocks
         # shapes first (headers only), to check the shards the way GFTGrouper checks X
@@ -1014,8 +1073,11 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
 
             weights = [ray.put(check_shard_weight(w, sizes[i], f"sample_weight[{i}]"))
                        for i, w in enumerate(sample_weight)]
+        assignment = _assign(sizes, W)
         sources = [[(i, int(offsets[i]), refs[i], weights[i]) for i in part]
-                   for part in _assign(sizes, W)]
+                   for part in assignment]
+        warm = (None if init_eigenvectors is None else
+                _warm_parts(init_eigenvectors, offsets, assignment))
         gamma = 1.0 / d if self.gamma == "auto" else float(self.gamma)
         cb = None
         if self.callback is not None:
@@ -1033,14 +1095,15 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             n_init=self.n_init, tol=self.tol, solver=self.solver, max_iter=self.max_iter,
             random_state=seed,
             kmeans_sample=self.kmeans_sample, recall_sample=self.recall_sample, callback=cb,
-            checkpoint=ck)
+            checkpoint=ck, warm_start=warm, keep_eigenvectors=bool(self.keep_eigenvectors))
         res["validate_s"] = validate_s
         res["n_features"] = d
         return res
 
-    def fit_predict(self, shards, y=None, sample_weight=None):
+    def fit_predict(self, shards, y=None, sample_weight=None, init_eigenvectors=None):
         """Fit and return ``labels_``."""
-        return self.fit(shards, sample_weight=sample_weight).labels_
+        return self.fit(shards, sample_weight=sample_weight,
+                        init_eigenvectors=init_eigenvectors).labels_
 
     # ---------------------------------------------------------------------------- inference
     def predict(self, X):

@@ -4,7 +4,9 @@
 :class:`~logosp.grouping.SuperpointGrouping` (``add`` per scene, ``group`` once), so the
 training layer hands it its per-scene blocks without knowing of Ray. In the pipeline
 (:func:`logosp.pipeline.train.with_grouping` gives it the run's store and scenes) each block
-is written to the scene store as a per-scene array as it is pooled; :meth:`group` makes the
+is written to the scene store as a per-scene array as it is pooled (by the scene's Ray task
+itself, :attr:`~DistributedSuperpointGrouping.block_store`, and deleted once the labels are
+in); :meth:`group` makes the
 S x D table a dask array over those shards (:meth:`~logosp.data.store.SceneStore.dask_array`)
 that :class:`~logosp.distributed.DistributedGFTGrouper` computes with Dask on Ray, so each
 chunk is read by a Ray task and kept in the object store of the node that ran it: this
@@ -28,7 +30,7 @@ import numpy as np
 from logosp.distributed.gft import DistributedGFTGrouper
 from logosp.exceptions import ConfigError, InputError
 from logosp.grouping import auto_n_patterns
-from logosp.grouping.steps import subsample_rows
+from logosp.grouping.steps import checked_init, subsample_rows
 from logosp.grouping.superpoint_table import check_superpoint_block
 from logosp.utils.random import derive_seed
 
@@ -146,7 +148,8 @@ class DistributedSuperpointGrouping:
         With ``store``: the scene of each :meth:`add` call, in order.
     key : str, default="grouping_rows"
         With ``store``: the per-scene array the blocks are written as (one per run: a new
-        fit of the same run overwrites it).
+        fit of the same run overwrites it); :meth:`group` deletes it from every scene of
+        ``names`` once it has the labels (a killed fit leaves it for the next to overwrite).
     keep_workers : bool, default=False
         Keep the actors for this process's next fit (:class:`DistributedGFTGrouper`
         ``keep_workers``); False ends them after :meth:`group`, so that between segmentation
@@ -161,13 +164,20 @@ class DistributedSuperpointGrouping:
         objects put so far).
     grouper_ : DistributedGFTGrouper
         The fitted grouper, after :meth:`group`.
+    block_store : (str, str) or None
+        Where per-scene tasks may write their blocks themselves (:meth:`add_written`).
     supports_warm_start : bool
-        False: ``DistributedGFTGrouper`` takes no starting block for its eigensolver, so
-        ``grouper.warm_start`` rounds start cold on the workers.
+        True: :meth:`group` takes ``init_eigenvectors`` (the workers' filtered Lanczos
+        starts from it, as ``--grouper sparse``'s does) and, with ``g.warm_start`` or an
+        ``init_eigenvectors``, sets :attr:`eigenvectors`.
+    eigenvectors : ndarray of shape (n_rows, k), float32, or None
+        After :meth:`group` with ``g.warm_start`` (or an ``init_eigenvectors``): the
+        patterns on all ``n_rows`` rows (zero on rows outside a subsampled graph), for the
+        next round's warm start; gathered from the workers only then.
 
     """
 
-    supports_warm_start = False
+    supports_warm_start = True
 
     def __init__(self, method: str = "distributed", g=None, *, num_workers: int = 2,
                  num_cpus_per_worker: float = 1, memory_per_worker=None, address=None,
@@ -203,6 +213,7 @@ class DistributedSuperpointGrouping:
         self.key = key
         self.n_rows = 0
         self.n_objects = 0
+        self.eigenvectors = None
         self._added = 0
         self._written: list = []  # (scene, rows) of the blocks in the store, in order
         self._refs: list = []
@@ -250,6 +261,64 @@ class DistributedSuperpointGrouping:
         if self._pending_rows >= self.chunk_rows:
             self._flush()
 
+    @property
+    def block_store(self) -> Optional[tuple]:
+        """``(store path, key)`` where the scenes' blocks go (None without a store): a
+        per-scene task may write its scene's block there itself, as :meth:`add` would
+        (``write_array(scene, key, block, meta={"rows": m})``), and report it with
+        :meth:`add_written`."""
+        if self._names is None:
+            return None
+        s = self._store_path
+        return (str(s.path) if hasattr(s, "path") else str(s)), self.key
+
+    def add_written(self, rows: int, width: int) -> None:
+        """Take the next scene's block, already written to :attr:`block_store` by a task
+        (none when ``rows`` is 0): as :meth:`add` of that block, its rows never passing
+        through this process.
+
+        Parameters
+        ----------
+        rows : int
+            The block's rows.
+        width : int
+            Its columns.
+
+        Raises
+        ------
+        InputError
+            No store, a block of another width than the blocks before, or more blocks than
+            ``names``.
+        """
+        if self._names is None:
+            raise InputError("add_written: this grouping has no store; give its blocks to add")
+        if self._added >= len(self._names):
+            raise InputError(f"add_written: {self._added + 1} blocks for the "
+                             f"{len(self._names)} scenes named; one block per scene of "
+                             "names, in order")
+        name = self._names[self._added]
+        self._added += 1
+        if rows == 0:
+            return
+        if self._width is None:
+            self._width = int(width)
+        elif int(width) != self._width:
+            raise InputError(f"features: {width} columns, but the blocks before have "
+                             f"{self._width}; every scene's features must be as wide")
+        self.n_rows += int(rows)
+        self._written.append((name, int(rows)))
+
+    def _delete_blocks(self) -> None:
+        """Remove the store arrays of the blocks (every scene of ``names``: also those a
+        killed fit of this key left for scenes without rows now), once the fit has its
+        labels, so that a finished run leaves none."""
+        if self._names is None:
+            return
+        store = self._store()
+        for name in self._names:
+            store.delete_array(name, self.key)
+        self._written = []
+
     def _store(self):
         from logosp.data.store import SceneStore
 
@@ -286,39 +355,59 @@ class DistributedSuperpointGrouping:
         self.n_objects = len(chunks)
         return arr.rechunk({0: chunks, 1: -1}), chunks
 
-    def group(self):
+    def group(self, init_eigenvectors=None):
         """Group every row added, in order, on Ray workers.
+
+        Parameters
+        ----------
+        init_eigenvectors : ndarray of shape (n_rows, k), optional
+            Warm start of the workers' eigensolver (``DistributedGFTGrouper.fit``'s
+            argument, checked as ``GFTGrouper.fit`` checks it): the previous round's
+            patterns carried over to these rows. With ``max_graph_size`` only the graph
+            rows are used, as ``GFTGrouper`` uses them.
 
         Returns
         -------
         labels : ndarray of shape (n_rows,), int64
         centroids : ndarray of shape (n_classes, D), float32, unit rows
         info : dict
-            ``method``, ``n_patterns``, ``captured_energy``, ``timings`` (as the in-process
-            paths) and ``num_workers``, ``n_objects``, ``knn_recall``, ``worker_rows`` and
-            ``worker_peak_rss_gib`` (per worker), ``driver_peak_rss_gib``; with
-            ``max_graph_size``, ``n_graph_rows``.
+            ``method``, ``n_patterns``, ``captured_energy``, ``timings``, the eigensolver's
+            ``solver``, ``n_iter`` and ``solver_info`` (as the in-process paths; with
+            ``init_eigenvectors``, ``warm_start``) and ``num_workers``, ``n_objects``,
+            ``knn_recall``, ``worker_rows`` and ``worker_peak_rss_gib`` (per worker),
+            ``driver_peak_rss_gib``; with ``max_graph_size``, ``n_graph_rows``.
 
         Raises
         ------
         InputError
-            No row was added, or fewer graph rows than classes.
+            No row was added, fewer graph rows than classes, or an ``init_eigenvectors``
+            of another shape than (n_rows, k) or not finite.
         """
         if self.n_rows == 0:
             raise InputError("no superpoint has a feature: check that the features stage ran "
                              "and that frames see the points")
         g = self.g
+        init = _check_init(init_eigenvectors, self.n_rows)
         table, sizes = self._table()
         gidx = graph_subsample(self.n_rows, g.max_graph_size, g.random_state)
         if gidx.size < g.n_classes:
             raise InputError(f"max_graph_size: {gidx.size} graph rows are fewer than "
                              f"n_classes={g.n_classes}")
         est = make_distributed_grouper(g, gidx.size, **self._workers)
+        # the patterns are gathered from the workers only for a next round's warm start
+        est.set_params(keep_eigenvectors=bool(g.warm_start) or init is not None)
         if gidx.size == self.n_rows:
-            labels = np.asarray(est.fit_predict(table), np.int64)
+            labels = np.asarray(est.fit_predict(table, init_eigenvectors=init), np.int64)
         else:
-            labels = _fit_subsample(est, table, sizes, gidx)
+            labels = _fit_subsample(est, table, sizes, gidx,
+                                    None if init is None else init[gidx])
+        self.eigenvectors = None
+        if est.eigenvectors_ is not None:
+            U = np.zeros((self.n_rows, est.eigenvectors_.shape[1]), np.float32)
+            U[gidx] = est.eigenvectors_
+            self.eigenvectors = U
         del table
+        self._delete_blocks()  # the labels are in: the per-run arrays are done with
         self.grouper_ = est
         recall = est.knn_recall_
         info = {"method": self.method, "n_patterns": int(est.n_patterns_),
@@ -329,14 +418,24 @@ class DistributedSuperpointGrouping:
                 "worker_rows": [int(s["rows"]) for s in est.worker_stats_],
                 "worker_peak_rss_gib": [round(float(s["peak_rss_gib"]), 3)
                                         for s in est.worker_stats_],
-                "driver_peak_rss_gib": round(float(est.driver_peak_rss_gib_), 3)}
+                "driver_peak_rss_gib": round(float(est.driver_peak_rss_gib_), 3),
+                "solver": est.solver_, "n_iter": int(est.n_iter_),
+                "solver_info": dict(est.eigensolver_)}
+        if init is not None:
+            info["warm_start"] = True
         if gidx.size < self.n_rows:
             info["n_graph_rows"] = int(gidx.size)
         return labels, np.asarray(est.cluster_centers_, np.float32), info
 
 
+def _check_init(init, n_rows: int):
+    """``group``'s ``init_eigenvectors`` as float64, checked as ``GFTGrouper.fit`` checks it
+    (on every row, before a subsampled graph's rows are taken), or None."""
+    return checked_init(init, n_rows)
+
+
 def _fit_subsample(est: DistributedGFTGrouper, table, sizes: Sequence[int],
-                   gidx: np.ndarray) -> np.ndarray:
+                   gidx: np.ndarray, init=None) -> np.ndarray:
     """Fit ``est`` on rows ``gidx`` of ``table`` (in that order) and label every row by the
     cosine argmax to its centroids, the rows staying on the cluster.
 
@@ -356,6 +455,8 @@ def _fit_subsample(est: DistributedGFTGrouper, table, sizes: Sequence[int],
         Rows of each chunk (none empty).
     gidx : ndarray of shape (m,), int64
         :func:`graph_subsample`'s rows.
+    init : ndarray of shape (m, k), optional
+        The warm start's rows of ``gidx`` (``est.fit``'s ``init_eigenvectors``).
 
     Returns
     -------
@@ -387,7 +488,7 @@ def _fit_subsample(est: DistributedGFTGrouper, table, sizes: Sequence[int],
             shards.append(assemble.remote(np.searchsorted(used, owner[part]), place[part],
                                           *[picks[int(c)] for c in used]))
     del picks
-    est.fit(shards)
+    est.fit(shards, init_eigenvectors=init)
     del shards
     fitted = ray.put(est)  # the centroids, once for all the chunks' tasks
     return np.concatenate(ray.get([predict.remote(fitted, c) for c in chunks]))

@@ -121,9 +121,10 @@ def make_pseudo_labels_on_ray(spec: TrainSpec, r: int, *, max_retries: int = 3,
     info.
 
     With ``spec.grouping`` set to :class:`~logosp.distributed.DistributedSuperpointGrouping`
-    (``grouper="distributed"``) the task puts each scene's superpoint features in the object
-    store and starts the grouping actors itself; Ray lends the task's CPU back while it
-    waits on them.
+    (``grouper="distributed"``) the task starts one Ray task per scene
+    (``spec.scene_map``, :func:`~logosp.distributed.pseudo_labels.map_scene_tasks`: network,
+    growing and pooling, each writing its scene's block to the store) and then the grouping
+    actors; Ray lends the task's CPU back while it waits on them.
     """
     import ray
 

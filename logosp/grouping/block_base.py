@@ -70,7 +70,9 @@ class Basis(enum.StrEnum):
     (``Y0``-``Y2``); the filtered Lanczos's basis (``LZ_V``), its filter's recurrence
     (``LZ_T0``-``LZ_T2``, ``LZ_T1`` the filter's input) and new direction (``LZ_W``); the
     spectrum count's three-term Lanczos (``SQ_V``, ``SQ_VP``, ``SQ_W``); the eigenvectors
-    (``U``) and between-component patterns (``C``).
+    (``U``) and between-component patterns (``C``); a warm start's block (``INIT``, the
+    caller's approximate eigenvectors on own rows) and the filtered Lanczos's start vector
+    made from it (``LZ_V0``).
     """
 
     X = "X"
@@ -88,6 +90,8 @@ class Basis(enum.StrEnum):
     SQ_W = "sq_w"
     U = "U"
     C = "C"
+    INIT = "init"
+    LZ_V0 = "lz_v0"
 
 
 class BlockBase:

@@ -406,10 +406,63 @@ def _lanczos_extend(ex: Executor, V: Basis, j: int, T: np.ndarray, degree: int, 
     return beta
 
 
+def _warm_start(ex: Executor, warm: Basis, n: int, seed: int,
+                want_cutoff: bool) -> tuple[float | None, int, int]:
+    """The filtered Lanczos's start from a warm block, by the single process's rules
+    (:func:`~logosp.grouping.eigensolvers._init_block`, ``_chebyshev_arpack``'s start vector
+    and ``_warm_cutoff``): the null space removed and the columns left (numerically) in it
+    dropped (:func:`~logosp.grouping.eigensolvers.warm_columns`); the start vector
+    ``x / ||x|| + WARM_NOISE r / ||r||`` (``x`` the columns' sum, ``r`` uniform random) into
+    ``Basis.LZ_V0``; with ``want_cutoff``, the filter cutoff from the block's Ritz values
+    (:func:`~logosp.grouping.eigensolvers.warm_cutoff`: after an orthonormalisation that
+    drops the dependent directions, ``WARM_RANK_RTOL`` of the largest singular value, and a
+    float64 Rayleigh-Ritz step). ``warm`` is dropped.
+
+    Returns
+    -------
+    (cutoff or None, products (one-column, the Rayleigh-Ritz step's), columns kept)
+    """
+    from logosp.grouping.eigensolvers import (WARM_NOISE, WARM_RANK_RTOL, warm_columns,
+                                              warm_cutoff)
+
+    _project_null(ex, warm)
+    norms = np.sqrt(np.maximum(_sum(ex.call(RowBlock.col_sq, warm)), 0.0))
+    keep = warm_columns(norms)
+    if not keep.all():
+        ex.call(RowBlock.transform, warm, np.eye(norms.size)[:, keep])
+    kept = int(keep.sum())
+    if kept == 0:
+        ex.call(RowBlock.drop, warm)
+        return None, 0, 0
+    ex.call(RowBlock.warm_start_columns, warm, Basis.LZ_V0, int(seed))
+    nx, nr = np.sqrt(np.maximum(_sum(ex.call(RowBlock.col_sq, Basis.LZ_V0)), 0.0))
+    ex.call(RowBlock.transform, Basis.LZ_V0,
+            np.array([[1.0 / nx if nx > 0 else 0.0], [WARM_NOISE / nr]]))
+    cutoff, products = None, 0
+    if want_cutoff and kept >= n:
+        G = _sum(ex.call(RowBlock.gram, warm, warm))
+        G = 0.5 * (G + G.T)
+        dn = np.sqrt(np.maximum(np.diag(G), 0.0))
+        dn[dn == 0] = 1.0
+        sv, V = np.linalg.eigh(G / np.outer(dn, dn))
+        # singular values above WARM_RANK_RTOL of the largest (Gram eigenvalues: squared)
+        rank = sv > WARM_RANK_RTOL ** 2 * max(float(sv.max(initial=0.0)), 1e-300)
+        if int(rank.sum()) >= n:
+            ex.call(RowBlock.transform, warm,
+                    (V[:, rank] / np.sqrt(sv[rank])[None, :]) / dn[:, None])
+            orthonormalize(ex, warm, passes=1)  # the float64 rounding of the first pass
+            mu = _column_rayleigh_ritz(ex, warm)
+            products = int(mu.size)
+            cutoff = warm_cutoff(mu, n)
+    ex.call(RowBlock.drop, warm)
+    return cutoff, products, kept
+
+
 def filtered_lanczos_eigenpairs(ex: Executor, n: int, *, n_avail: int, tol: float = 1e-6,
                                 max_iter: int | None = None, seed: int = 0,
                                 cutoff: float | None = None, attempts: int = 3,
-                                out: Basis = Basis.U, callback=None):
+                                out: Basis = Basis.U, callback=None,
+                                warm: Basis | None = None):
     """The ``n`` largest eigenpairs of ``M`` orthogonal to its null space, by thick-restart
     Lanczos on a Chebyshev filter of ``M``, its basis in the row blocks.
 
@@ -439,13 +492,22 @@ def filtered_lanczos_eigenpairs(ex: Executor, n: int, *, n_avail: int, tol: floa
     seed : int
         Start vectors (functions of each row's input number: the same with any blocking).
     cutoff : float, optional
-        Eigenvalue of ``M`` below which the filter damps (default: estimated).
+        Eigenvalue of ``M`` below which the filter damps (default: the warm block's, else
+        estimated).
     attempts : int, default=3
     out : Basis, default=Basis.U
         Name of the blocks' result (S x n, canonical signs).
     callback : callable, optional
         ``callback(restart, residuals)`` after each restart (residuals of the filtered
         operator's wanted Ritz pairs).
+    warm : Basis, optional
+        A warm start: the blocks' basis block of approximate eigenvectors (S x k, e.g. a
+        previous round's patterns), used as ``GFTGrouper(solver="chebyshev")`` uses
+        ``init_eigenvectors`` (:func:`_warm_start`): every attempt's Lanczos process starts
+        from the sum of its columns (plus a little noise), and, when it spans ``n``
+        directions and no ``cutoff`` is given, the cutoff is its ``n``-th Ritz value,
+        lowered by 5 % of the window above it, instead of the spectrum count's. Dropped
+        from the blocks. The result does not depend on it beyond ``tol``.
 
     Returns
     -------
@@ -456,7 +518,9 @@ def filtered_lanczos_eigenpairs(ex: Executor, n: int, *, n_avail: int, tol: floa
         ``iterations`` (restarts), ``products`` (one-column and block products, counted in
         columns), ``lanczos_steps``, ``attempts``, ``converged``; when ``mu`` is not None
         also ``cutoff``, ``degree`` and ``residuals`` (``||M x - mu x||`` after
-        Rayleigh-Ritz).
+        Rayleigh-Ritz); with ``warm``, ``warm_columns`` (the columns kept: 0 when none was
+        left off the null space, and the start was random) and ``warm_cutoff`` (whether the
+        cutoff came from the warm block).
 
     Raises
     ------
@@ -475,15 +539,28 @@ def filtered_lanczos_eigenpairs(ex: Executor, n: int, *, n_avail: int, tol: floa
     m = filter_basis_size(n, n_avail)
     levels = counts = None
     products = 0
+    extra = {}
+    start = False
+    if warm is not None:
+        given = cutoff is not None
+        wcut, products, kept = _warm_start(ex, warm, n, seed, want_cutoff=not given)
+        start = kept > 0
+        if not given:
+            cutoff = wcut
+        extra = {"warm_columns": kept, "warm_cutoff": wcut is not None and not given}
     if cutoff is None:
-        levels, counts, products = block_spectrum_top_count(ex, n_avail, seed + 1)
+        levels, counts, more = block_spectrum_top_count(ex, n_avail, seed + 1)
+        products += more
     steps_all = restarts_all = 0
     for attempt in range(1, attempts + 1):
         a, degree, e, c = filter_window(
             filter_cutoff(levels, counts, n, attempt) if levels is not None else cutoff)
         V = Basis.LZ_V
         ex.call(RowBlock.lanczos_init, V, m + 1)
-        ex.call(RowBlock.random_block, Basis.LZ_W, 1, int(seed))
+        if start:  # the warm start vector (a copy: every attempt starts from it)
+            ex.call(RowBlock.transform, Basis.LZ_V0, np.ones((1, 1)), Basis.LZ_W)
+        else:
+            ex.call(RowBlock.random_block, Basis.LZ_W, 1, int(seed))
         r = _sum(ex.call(RowBlock.lanczos_coeffs, Basis.LZ_W, V, 0, None))
         ex.call(RowBlock.lanczos_store, Basis.LZ_W, V, 0, r[:-1],
                 1.0 / math.sqrt(max(float(r[-1]) - float(r[:-1] @ r[:-1]), 1e-300)), Basis.LZ_T1)
@@ -531,12 +608,15 @@ def filtered_lanczos_eigenpairs(ex: Executor, n: int, *, n_avail: int, tol: floa
             res = _column_residuals(ex, Basis.X, mu)
             products += n
             ex.call(RowBlock.rename, Basis.X, out)
+            ex.call(RowBlock.drop, Basis.LZ_V0)
             block_canonical_sign(ex, out)
             return mu.astype(np.float64), {
                 "iterations": restarts_all, "products": products, "lanczos_steps": steps_all,
                 "cutoff": a, "degree": degree, "attempts": attempt, "residuals": res,
-                "converged": True}
+                "converged": True, **extra}
         ex.call(RowBlock.drop, Basis.X)
         cutoff = lower_cutoff(a)
+    ex.call(RowBlock.drop, Basis.LZ_V0)
     return None, {"iterations": restarts_all, "products": products,
-                  "lanczos_steps": steps_all, "attempts": attempts, "converged": False}
+                  "lanczos_steps": steps_all, "attempts": attempts, "converged": False,
+                  **extra}

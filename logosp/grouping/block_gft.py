@@ -27,7 +27,8 @@ Stages:
    through cut edges by a union-find over the components only).
 5. **eigensolver** -- :func:`~logosp.grouping.block_eigen.filtered_lanczos_eigenpairs`
    (``solver="chebyshev"``, falling back to the subspace iteration when no filter cutoff
-   works) or :func:`~logosp.grouping.block_eigen.chebyshev_eigenpairs`
+   works; from a warm start's rows, moved to their owners first, when given:
+   :class:`WarmStart`) or :func:`~logosp.grouping.block_eigen.chebyshev_eigenpairs`
    (``solver="subspace"``).
 6. **patterns** -- frequency features ``U^T F`` as per-block partial sums; the pattern
    K-means (n_patterns rows) as in GFTGrouper; group embedding ``V`` per block.
@@ -44,6 +45,7 @@ import math
 import time
 import warnings
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -65,7 +67,8 @@ from logosp.grouping.steps import (
 )
 from logosp.utils import derive_seed
 
-__all__ = ["Checkpoint", "balance_cells", "check_shard_weight", "cosine_predict", "fit_blocks"]
+__all__ = ["Checkpoint", "WarmStart", "balance_cells", "check_shard_weight", "cosine_predict",
+           "fit_blocks"]
 
 log = logging.getLogger(__name__)
 
@@ -145,6 +148,41 @@ def _contiguous_map(mass: np.ndarray) -> np.ndarray:
     mapping = np.full(mass.size, -1, dtype=np.int64)
     mapping[present] = np.arange(int(present.sum()))
     return mapping
+
+
+class WarmStart(NamedTuple):
+    """A warm start of :func:`fit_blocks`'s eigensolver: approximate eigenvectors of the
+    graph (S x ``n_columns``, e.g. the previous round's patterns carried over to these rows),
+    given to the blocks in parts of consecutive input rows; each block reads its parts (in
+    the process that holds it: the executor's ``call_each`` of
+    :meth:`RowBlock.init_load`) and the rows then go to the blocks that own them.
+
+    Attributes
+    ----------
+    parts : list of lists
+        Per block, ``(row_offset, rows, data)`` tuples: ``data`` holds input rows
+        ``row_offset:row_offset + rows``, float64 (an array, or what the executor resolves
+        to one: a Ray ObjectRef on :class:`~logosp.distributed.gft.RayExecutor`). Every
+        input row in exactly one part.
+    n_columns : int
+        Columns ``k`` of the block.
+    """
+
+    parts: list
+    n_columns: int
+
+    def ranges(self, S: int) -> np.ndarray:
+        """``(block, start, stop)`` of every part (int64, sorted by start), checked to
+        cover the ``S`` input rows once."""
+        r = sorted((int(o), int(o) + int(m), b) for b, ps in enumerate(self.parts)
+                   for o, m, _ in ps)
+        out = np.array([(b, a, z) for a, z, b in r], dtype=np.int64).reshape(-1, 3)
+        stops = np.concatenate([[0], out[:, 2]])
+        if out.shape[0] == 0 or (out[:, 1] != stops[:-1]).any() or stops[-1] != S:
+            raise InputError(
+                f"init_eigenvectors: the parts must cover the {S} input rows once, in "
+                "consecutive ranges; give one row per row of X")
+        return out
 
 
 #: Own rows per block and kNN exchange (the query runs of stage 3).
@@ -285,7 +323,8 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
                max_iter: int | None = None, random_state: int = 0,
                kmeans_sample: int = 100_000, kmeans_max_iter: int = 100,
                recall_sample: int = 2000, solver: str = "chebyshev", callback=None,
-               checkpoint: Checkpoint | None = None) -> dict:
+               checkpoint: Checkpoint | None = None, warm_start: WarmStart | None = None,
+               keep_eigenvectors: bool = False) -> dict:
     """Fit the sparse GFT grouper on row blocks.
 
     Parameters
@@ -328,6 +367,16 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
         :data:`Checkpoint.STAGES` (the blocks' part in the executor's object store, when it
         has one: ``ex.snapshot()``). Given again after a lost worker, with the blocks
         restored from it (``ex.restore``), the fit resumes after the last stage completed.
+    warm_start : WarmStart, optional
+        Approximate eigenvectors to start the filtered Lanczos from (``solver="chebyshev"``;
+        the subspace iteration, and the fallback to it, start from their random block), as
+        ``GFTGrouper(solver="chebyshev").fit(..., init_eigenvectors=...)`` starts its
+        filter: its rows go to the blocks that own them at the start of stage 5, and
+        :func:`~logosp.grouping.block_eigen.filtered_lanczos_eigenpairs` takes its start
+        vector and cutoff from them. The result does not depend on it beyond ``tol``.
+    keep_eigenvectors : bool, default=False
+        Gather the patterns (S x n_patterns) in input row order into the result's
+        ``eigenvectors`` (None otherwise): the next round's warm start.
 
     Returns
     -------
@@ -336,7 +385,7 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
         ``pattern_groups``, ``n_patterns``, ``captured_energy``, ``n_components``,
         ``timings``, ``knn_recall``, ``cut_edge_share``, ``eigensolver`` (iterations,
         products, residuals), ``blocks`` (per-block rows, peak RSS, bytes sent per stage),
-        ``knn_method``.
+        ``knn_method``, ``eigenvectors``.
     """
     run = _Run(ex, callback)
     if solver not in ("chebyshev", "subspace"):  # before any stage's work
@@ -377,7 +426,8 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
         run.begin("eigensolver")
         n_solve, n_avail = _pair_counts(S, n_comp, n_patterns)
         lam, einfo = _solve_pairs(run, n_solve, n_avail, solver=solver, tol=tol,
-                                  max_iter=max_iter, random_state=random_state)
+                                  max_iter=max_iter, random_state=random_state,
+                                  warm_start=warm_start, S=S)
         if n_comp > 1:
             lam = _add_between_components(ex, lam, sums, n_comp, n_solve, n_patterns)
         trivial_energy, fnorm2 = _trivial_stats(ex, sums, S)
@@ -385,6 +435,7 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
         ck.commit(run, "eigensolver", lam=lam, total=fnorm2 - trivial_energy)
     if ck.done < ck.level("kmeans_embedding"):
         run.begin("patterns")
+        U = _gather_rows(ex, Basis.U, S) if keep_eigenvectors else None
         P, e, captured = _pattern_features(run, v["total"], n_groups=n_groups, S=S,
                                            n_comp=n_comp)
         run.begin("kmeans_patterns")
@@ -396,13 +447,13 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
                                 random_state=random_state, kmeans_sample=kmeans_sample)
         _lloyd(run, centers, S, kmeans_max_iter)
         ck.commit(run, "kmeans_embedding", groups=groups, n_found=int(e.size),
-                  captured=captured)
+                  captured=captured, eigenvectors=U)
     run.begin("label")
     labels, graph_labels, centers_f = _label(run, n_classes, S)
     return _result(run, labels=labels, graph_labels=graph_labels, centers=centers_f,
                    eigenvalues=v["lam"], groups=v["groups"], n_patterns=v["n_found"],
                    captured=v["captured"], n_comp=n_comp, recall=v["recall"],
-                   method=method, S=S)
+                   method=method, S=S, eigenvectors=v["eigenvectors"])
 
 
 def _load(run: _Run, sources: list, n_features: int, *, n_classes: int, n_neighbors: int,
@@ -604,9 +655,32 @@ def _pair_counts(S: int, n_comp: int, n_patterns: int) -> tuple[int, int]:
     return n_solve, n_avail
 
 
+def _load_warm_start(ex: Executor, warm_start: WarmStart, S: int) -> None:
+    """The warm block's rows into the blocks that own them, as ``Basis.INIT``: each block
+    reads its parts, asks the readers of its rows for them and receives them (two
+    exchanges, each row moved once)."""
+    ranges = warm_start.ranges(S)
+    ex.call_each(RowBlock.init_load, [([(o, d) for o, _, d in ps],) for ps in warm_start.parts])
+    ex.route(RowBlock.init_request_send, (ranges,), RowBlock.init_request_recv, ())
+    ex.route(RowBlock.init_reply_send, (), RowBlock.init_reply_recv,
+             (Basis.INIT, int(warm_start.n_columns)))
+
+
+def _gather_rows(ex: Executor, name: Basis, S: int) -> np.ndarray:
+    """Basis block ``name`` of every block, in input row order (S x k, the blocks' dtype)."""
+    parts = ex.call(RowBlock.basis_rows, name)
+    k = parts[0][1].shape[1]
+    out = np.empty((S, k), dtype=parts[0][1].dtype)
+    for orig, rows in parts:
+        out[orig] = rows
+    return out
+
+
 def _solve_pairs(run: _Run, n_solve: int, n_avail: int, *, solver: str, tol: float,
-                 max_iter: int | None, random_state: int) -> tuple[np.ndarray, dict]:
-    """Stage 5: the ``n_solve`` lowest nontrivial eigenpairs into the blocks' ``"U"``.
+                 max_iter: int | None, random_state: int, warm_start: WarmStart | None = None,
+                 S: int = 0) -> tuple[np.ndarray, dict]:
+    """Stage 5: the ``n_solve`` lowest nontrivial eigenpairs into the blocks' ``"U"``
+    (the filtered Lanczos from ``warm_start`` when given).
 
     Returns
     -------
@@ -614,7 +688,8 @@ def _solve_pairs(run: _Run, n_solve: int, n_avail: int, *, solver: str, tol: flo
         Laplacian eigenvalues ``1 - mu``, ascending.
     info : dict
         The eigensolver's iterations, products, residuals and ``solver`` (after any
-        fallback).
+        fallback; after a fallback, ``lanczos_failed``: the failed filtered Lanczos's own
+        counts, warm-start keys included).
     """
     ex, callback = run.ex, run.callback
     if n_solve <= 0:
@@ -625,17 +700,22 @@ def _solve_pairs(run: _Run, n_solve: int, n_avail: int, *, solver: str, tol: flo
     progress = None if callback is None else (
         lambda it, res: callback("eigensolver_iteration", {"iteration": it,
                                                            "residual": float(res.max())}))
-    mu = None
+    mu, failed = None, None
     # (a graph of barely more rows than pairs is solved whole by the subspace iteration)
     if solver == "chebyshev" and n_solve + 2 <= n_avail:
+        warm = None
+        if warm_start is not None:
+            _load_warm_start(ex, warm_start, S)
+            warm = Basis.INIT
         mu, einfo = filtered_lanczos_eigenpairs(ex, n_solve, n_avail=n_avail, tol=tol,
                                                 max_iter=max_iter, seed=seed,
-                                                callback=progress)
+                                                callback=progress, warm=warm)
         if mu is None:
             warnings.warn(
                 f"filtered Lanczos found no working cutoff in {einfo['attempts']} "
                 "attempts; falling back to the Chebyshev subspace iteration",
                 ConvergenceWarning, stacklevel=_CALLER_LEVEL + 1)
+            failed = einfo
     if mu is None:
         # (the Lanczos method's tol is relative, the subspace iteration's a residual
         # norm: the fallback keeps its own default iterations)
@@ -643,6 +723,8 @@ def _solve_pairs(run: _Run, n_solve: int, n_avail: int, *, solver: str, tol: flo
             ex, n_solve, n_avail=n_avail, tol=tol, max_iter=None if solver ==
             "chebyshev" else max_iter, seed=seed, callback=progress)
         einfo["solver"] = "subspace"
+        if failed is not None:  # what the failed filtered Lanczos cost, kept apart
+            einfo["lanczos_failed"] = {k: v for k, v in failed.items() if k != "residuals"}
     else:
         einfo["solver"] = "chebyshev"
     return 1.0 - mu, einfo
@@ -797,14 +879,14 @@ def _label(run: _Run, n_classes: int, S: int) -> tuple[np.ndarray, np.ndarray, n
 
 def _result(run: _Run, *, labels, graph_labels, centers, eigenvalues, groups,
             n_patterns: int, captured: float, n_comp: int, recall, method: str,
-            S: int) -> dict:
+            S: int, eigenvectors=None) -> dict:
     """The dict :func:`fit_blocks` returns, with the blocks' final statistics."""
     run.info["blocks"] = run.ex.call(RowBlock.stats)
     return {"labels": labels, "graph_labels": graph_labels, "cluster_centers": centers,
             "eigenvalues": np.asarray(eigenvalues, dtype=np.float64), "pattern_groups": groups,
             "n_patterns": n_patterns, "captured_energy": captured,
             "n_components": int(n_comp), "timings": run.timings, "knn_recall": recall,
-            "knn_method": method, "n_samples": S, **run.info}
+            "knn_method": method, "n_samples": S, "eigenvectors": eigenvectors, **run.info}
 
 
 def _join_components(n_local: list, pairs: list):

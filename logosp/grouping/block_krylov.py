@@ -300,6 +300,89 @@ class KrylovKernels(BlockBase):
         W *= (1.0 / np.asarray(beta, dtype=np.float64)).astype(W.dtype)[None, :]
         self.basis[v] = W
 
+    # -- a warm start: the caller's block, read where its rows were given, moved to their
+    # owners (each row once), then turned into the filtered Lanczos's start -----------------
+    def init_load(self, parts: list) -> int:
+        """Keep this block's share of a warm-start block (the rows it was given to read,
+        before they go to the blocks that own them: :meth:`init_request_send`).
+
+        Parameters
+        ----------
+        parts : list of (row_offset, ndarray of shape (rows, k), float64)
+            Consecutive input rows ``row_offset:row_offset + rows`` each.
+
+        Returns
+        -------
+        int
+            Rows kept.
+        """
+        self._init_parts = [(int(o), np.asarray(a)) for o, a in parts]
+        return sum(a.shape[0] for _, a in self._init_parts)
+
+    def init_request_send(self, ranges: np.ndarray) -> list:
+        """Ask the blocks that read the warm block's rows for those of own rows.
+
+        ``ranges``: (n_parts, 3) int64 ``(block, start, stop)`` of every part given to
+        :meth:`init_load`, sorted by ``start`` and covering all input rows. Returns, per
+        block, the input row numbers of own rows it holds (sorted; None: none)."""
+        ranges = np.asarray(ranges, dtype=np.int64)
+        part = np.searchsorted(ranges[:, 1], self.orig, side="right") - 1
+        holder = ranges[part, 0]
+        self._init_holder = holder
+        out = [None] * self.n_blocks
+        for j in np.unique(holder):
+            out[int(j)] = self.orig[holder == j]
+        return self._account("eigensolver", out)
+
+    def init_request_recv(self, payloads: list) -> None:
+        """Keep the row numbers each block asked this one for (in sender order)."""
+        self._init_asked = payloads
+
+    def init_reply_send(self) -> list:
+        """The warm block's rows each block asked for, in the order asked; the parts read
+        are let go."""
+        out = [None] * self.n_blocks
+        parts = self._init_parts
+        starts = np.array([o for o, _ in parts], dtype=np.int64)
+        for j, ids in enumerate(self._init_asked):
+            if ids is None:
+                continue
+            k = parts[0][1].shape[1]
+            rows = np.empty((ids.size, k), dtype=np.float64)
+            which = np.searchsorted(starts, ids, side="right") - 1
+            for p in np.unique(which):
+                at = which == p
+                o, a = parts[int(p)]
+                rows[at] = a[ids[at] - o]
+            out[j] = rows
+        self._init_parts = self._init_asked = None
+        return self._account("eigensolver", out)
+
+    def init_reply_recv(self, name: Basis, k: int, payloads: list) -> int:
+        """Own rows of the warm block (``k`` columns), as basis block ``name`` (the blocks'
+        dtype); returns the rows."""
+        X = np.empty((self.n, int(k)), dtype=self.dtype)
+        for j, p in enumerate(payloads):
+            if p is not None:
+                X[self._init_holder == j] = p
+        self._init_holder = None
+        self.basis[name] = X
+        return self.n
+
+    def warm_start_columns(self, name: Basis, out: Basis, seed: int) -> None:
+        """``out`` (n x 2): the column sum of basis block ``name`` and a uniform random
+        column in [-1, 1) (the filtered Lanczos's start, mixed by the caller as the single
+        process mixes ARPACK's: :data:`~logosp.grouping.eigensolvers.WARM_NOISE`)."""
+        X = self.basis[name]
+        r = (2.0 * hash_uniform(self.orig, 1, seed) - 1.0).astype(self.dtype)
+        self.basis[out] = np.concatenate([X.sum(axis=1, keepdims=True).astype(self.dtype),
+                                          r], axis=1)
+
+    def basis_rows(self, name: Basis):
+        """(orig, own rows of basis block ``name`` in the blocks' dtype): a block gathered in
+        input order by the caller (the eigenvectors, when asked for)."""
+        return self.orig, self.basis[name].astype(self.dtype, copy=False)
+
     def between_components(self, name: Basis, Q: np.ndarray) -> None:
         """Basis block of the between-component patterns ``Y Q`` (``Y`` the null space
         columns, one per component; ``Q`` (n_comp, n_comp - 1))."""

@@ -227,7 +227,7 @@ def _arpack(M, Y, n, tol, max_iter, rng, dtype, X0=None):
     v0 = rng.uniform(-1.0, 1.0, N)
     if X0 is not None:  # one vector rich in every wanted direction, with a little noise
         x = X0.sum(axis=1)
-        v0 = x / np.linalg.norm(x) + 1e-3 * v0 / np.linalg.norm(v0)
+        v0 = x / np.linalg.norm(x) + WARM_NOISE * v0 / np.linalg.norm(v0)
     v0 -= Y @ (Y.T @ v0)
     ncv = min(N, max(2 * n + 1, n + 32))
     mu, U = eigsh(op, k=n, which="LA", v0=v0.astype(dtype), tol=tol, ncv=ncv,
@@ -444,6 +444,11 @@ _FILTER_MAX_RESTARTS = 12
 #: 7-8 % fewer Lanczos steps than 4 n at 100,000 and a million rows, with the same
 #: eigenvalues; 2-2.5 n saved no more (benchmarks/README.md, "2026-12-23").
 _FILTER_TARGET = 3
+#: A warm start: weight of the random part of the start vector (beside the warm block's
+#: normalised column sum, one vector rich in every wanted direction), and the relative size
+#: below which a direction of the block counts as dependent on the others (rank).
+WARM_NOISE = 1e-3
+WARM_RANK_RTOL = 1e-6
 
 
 def _product_threads() -> int:
@@ -815,9 +820,9 @@ def _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, cutoff, X0=None, dtype=n
 
     op = LinearOperator((N, N), matvec=poly, dtype=dtype)
     v0 = rng.uniform(-1.0, 1.0, N)
-    if X0 is not None:
+    if X0 is not None:  # the warm start's rule (WARM_NOISE)
         x = X0.sum(axis=1)
-        v0 = x / np.linalg.norm(x) + 1e-3 * v0 / np.linalg.norm(v0)
+        v0 = x / np.linalg.norm(x) + WARM_NOISE * v0 / np.linalg.norm(v0)
     v0 -= Y @ (Y.T @ v0)
     ncv = filter_basis_size(n, N)
     before = count[0]
@@ -843,11 +848,31 @@ def _warm_cutoff(M, Y, n, X0, margin=0.05):
     above it; the margin leaves room for the wanted end to spread."""
     Q, R = np.linalg.qr(np.asarray(X0, dtype=np.float64))
     d = np.abs(np.diag(R))
-    Q = Q[:, d > 1e-6 * max(float(d.max(initial=0.0)), 1e-300)]
+    Q = Q[:, d > WARM_RANK_RTOL * max(float(d.max(initial=0.0)), 1e-300)]
     if Q.shape[1] < n:
         return None
     mu, _ = _rayleigh_ritz(M, Y, Q)
+    return warm_cutoff(mu, n, margin)
+
+
+def warm_cutoff(mu: np.ndarray, n: int, margin: float = 0.05) -> float | None:
+    """The filter cutoff of a warm start, as both filtered Lanczos solvers take it (this
+    module's :func:`_warm_cutoff`, and the row blocks' :func:`~logosp.grouping.block_eigen.
+    filtered_lanczos_eigenpairs`): the ``n``-th of the warm block's Ritz values ``mu`` of
+    ``M`` (descending, one per independent column), lowered by ``margin`` of the window
+    above it; None when the block spans fewer than ``n`` directions."""
+    mu = np.asarray(mu, dtype=np.float64)
+    if mu.size < n:
+        return None
     return float(mu[n - 1] - margin * (1.0 - mu[n - 1]))
+
+
+def warm_columns(norms: np.ndarray) -> np.ndarray:
+    """Which columns of a warm-start block to keep, from their norms once the null space is
+    removed (:func:`_init_block`, and the row blocks' warm start): those above ``1e-8`` of
+    the largest (and of 1), i.e. not (numerically) in the null space."""
+    norms = np.asarray(norms, dtype=np.float64)
+    return norms > 1e-8 * max(1.0, float(norms.max(initial=0.0)))
 
 
 def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=3,
@@ -960,8 +985,7 @@ def _init_block(init, N, Y):
     if not np.isfinite(X0).all():
         raise InputError("init: contains NaN or infinity")
     X0 = X0 - Y @ (Y.T @ X0)
-    norms = np.linalg.norm(X0, axis=0)
-    X0 = X0[:, norms > 1e-8 * max(1.0, float(norms.max(initial=0.0)))]
+    X0 = X0[:, warm_columns(np.linalg.norm(X0, axis=0))]
     return X0 if X0.shape[1] else None
 
 

@@ -70,6 +70,7 @@ from logosp.grouping.steps import (
     between_component_basis,
     check_groups_fit_patterns,
     check_n_patterns,
+    checked_init,
     class_sums,
     contiguous,
     cosine_argmax,
@@ -597,16 +598,9 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
     @staticmethod
     def _check_init(init, n_samples, gidx):
         """The warm-start block restricted to the graph rows (float64), or None."""
+        init = checked_init(init, n_samples)
         if init is None:
             return None
-        init = np.asarray(init, dtype=np.float64)
-        if init.ndim != 2 or init.shape[0] != n_samples:
-            raise InputError(
-                f"init_eigenvectors: expected shape ({n_samples}, k) (one row per row of X), "
-                f"got {init.shape}; carry the previous round's eigenvectors over with "
-                "logosp.grouping.transfer_eigenvectors")
-        if not np.isfinite(init).all():
-            raise InputError("init_eigenvectors: contains NaN or infinity")
         return init if gidx.size == n_samples else init[gidx]
 
     def _select_patterns(self, spec, Fg, n_patterns):

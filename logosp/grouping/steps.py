@@ -30,6 +30,7 @@ from logosp.exceptions import ConfigError, ConvergenceWarning, InputError
 from logosp.grouping.kmeans import kmeans
 
 __all__ = ["GrouperParameterError", "auto_n_patterns", "between_component_basis",
+           "check_init_finite", "check_init_shape", "checked_init",
            "check_groups_fit_patterns", "check_n_patterns", "class_sums", "contiguous",
            "cosine_argmax", "describe_components", "group_embedding", "group_patterns",
            "report_components", "resolve_weighting", "select_patterns", "subsample_rows",
@@ -355,3 +356,30 @@ def subsample_rows(n_rows: int, max_graph_size, rng: np.random.Generator) -> np.
     if max_graph_size is None or n_rows <= max_graph_size:
         return np.arange(n_rows, dtype=np.int64)
     return rng.choice(n_rows, int(max_graph_size), replace=False).astype(np.int64)
+
+
+def check_init_shape(shape, n_rows: int) -> None:
+    """A warm-start block's shape, checked where every estimator takes
+    ``init_eigenvectors``: (``n_rows``, k), one row per row of X."""
+    if len(shape) != 2 or shape[0] != n_rows:
+        raise InputError(
+            f"init_eigenvectors: expected shape ({n_rows}, k) (one row per row of X), got "
+            f"{tuple(shape)}; carry the previous round's eigenvectors over with "
+            "logosp.grouping.transfer_eigenvectors")
+
+
+def check_init_finite(init: np.ndarray) -> None:
+    """A warm-start block (or a part of it) without NaN or infinity."""
+    if not np.isfinite(init).all():
+        raise InputError("init_eigenvectors: contains NaN or infinity")
+
+
+def checked_init(init, n_rows: int):
+    """``init_eigenvectors`` as a float64 (``n_rows``, k) array with finite values, or None
+    (:func:`check_init_shape`, :func:`check_init_finite`)."""
+    if init is None:
+        return None
+    init = np.asarray(init, dtype=np.float64)
+    check_init_shape(init.shape, n_rows)
+    check_init_finite(init)
+    return init

@@ -9,14 +9,23 @@ Each scene's pooled superpoint features go to the round's superpoint grouping
 keeps only, per scene, the ids of the superpoints with a feature and the points' superpoint
 ids, so that where the features are grouped (this process, or Ray workers with
 ``grouper="distributed"``) is the grouping's business.
+
+Where each scene's network, growing and pooling run is ``TrainSpec.scene_map``'s: without
+one, here, one scene after another; with one (Ray tasks, which the pipeline gives the
+distributed grouping) each scene is a :class:`SceneTask` that loads the network from the
+checkpoint's path itself and, for a grouping with a ``block_store``, writes its block to the
+scene store, so this process runs no network and holds no feature.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -32,9 +41,12 @@ from logosp.training.schedule import round_schedule
 from logosp.training.spec import TrainSpec, build_model, superpoint_grouping, training_hash
 from logosp.utils.atomic import atomic_path
 from logosp.utils.fs import as_path, is_uri
+from logosp.utils.hashing import file_sha256
 from logosp.utils.random import derive_seed
 
-__all__ = ["make_pseudo_labels", "pseudo_label_settings", "pseudo_label_path", "load_pseudo_labels"]
+__all__ = ["NetworkSource", "SceneSuperpoints", "SceneTask", "make_pseudo_labels",
+           "pseudo_label_settings", "pseudo_label_path", "load_pseudo_labels",
+           "scene_superpoints"]
 
 
 def pseudo_label_path(run_dir, r: int) -> Path:
@@ -69,27 +81,183 @@ def pseudo_label_settings(cfg, r: int) -> dict:
             "warm_start": bool(cfg.grouper.warm_start)}
 
 
-def _latest_network(spec: TrainSpec, r: int):
-    """The latest checkpoint's network, or None before any training without distillation."""
+@dataclass(frozen=True)
+class NetworkSource:
+    """Where a round's per-scene work gets the network it runs on each scene.
+
+    Parameters
+    ----------
+    kind : {"checkpoint", "init", "none"}
+        ``"checkpoint"``: the run's latest checkpoint, read from ``path`` (checked against
+        the run's hash); ``"init"``: the network as initialised (:func:`build_model`, from the
+        config's seed); ``"none"``: no network, the store's projected 2D features.
+    path : str, optional
+        The checkpoint (a local path or an object-store URI).
+    sha256 : str, optional
+        The checkpoint's digest: a worker process keeps the network it loaded for the next
+        scene only while the path and this digest are the same.
+    """
+
+    kind: str
+    path: Optional[str] = None
+    sha256: Optional[str] = None
+
+
+def _network_source(spec: TrainSpec, r: int) -> NetworkSource:
+    """The latest checkpoint, or the network as initialised, or none (the projected 2D
+    features) before any training without distillation; found, not loaded."""
     run_dir = as_path(spec.run_dir)
     ck = latest_checkpoint(run_dir)
     if ck is not None:
-        state = load_checkpoint(ck, expected_hash=training_hash(spec))
-        model = build_model(spec)
-        model.load_state_dict(state["model"])
-        return model
+        return NetworkSource("checkpoint", str(ck), file_sha256(ck))
     if spec.distill:
         raise InputError(f"{run_dir}: no checkpoint to make round {r}'s pseudo-labels from; "
                          "run distillation first")
     if spec.init_features == "network":  # no 2D features: the network as initialised
-        return build_model(spec)
-    return None
+        return NetworkSource("init")
+    return NetworkSource("none")
 
 
-def _grown_superpoints(spec: TrainSpec, store: SceneStore, model, r: int, st: dict,
-                       grouping) -> tuple:
-    """Grow, pool and hand each scene's superpoint features to ``grouping`` (``add``), one
-    scene at a time; keeps no features.
+def _load_network(spec: TrainSpec, source: NetworkSource):
+    """The network of ``source`` (None for ``"none"``)."""
+    if source.kind == "none":
+        return None
+    model = build_model(spec)
+    if source.kind == "checkpoint":
+        state = load_checkpoint(source.path, expected_hash=training_hash(spec))
+        model.load_state_dict(state["model"])
+    return model
+
+
+@dataclass(frozen=True)
+class SceneSuperpoints:
+    """One scene's share of a round's pseudo-labels (:func:`scene_superpoints`).
+
+    Attributes
+    ----------
+    keep : ndarray of shape (m,), int64
+        Ids of the scene's superpoints with a feature: the rows it adds to the grouping,
+        in order.
+    n_superpoints : int
+        The scene's superpoint count (grown).
+    point_ids : ndarray of shape (n_points,), int64
+        Each point's superpoint id (``-1``: none).
+    rows0 : ndarray of shape (n_initial,), int64
+        Per initial superpoint, the row among the scene's own ``m`` rows of the grown
+        superpoint holding it (``-1``: none, or no feature); :func:`_initial_rows` with
+        offset 0, the caller adds the scene's first row.
+    width : int
+        Feature width ``D``.
+    block : ndarray of shape (m, D), float32, or None
+        The pooled features of ``keep``; None when written to the store instead
+        (:class:`SceneTask` with ``block_store``).
+    """
+
+    keep: np.ndarray
+    n_superpoints: int
+    point_ids: np.ndarray
+    rows0: np.ndarray
+    width: int
+    block: Optional[np.ndarray]
+
+
+def scene_superpoints(store: SceneStore, name: str, model, r: int, st: dict) -> SceneSuperpoints:
+    """One scene's superpoints of round ``r``: the network's features (or the projected
+    ones when ``model`` is None), the initial superpoints grown to ``st["n_superpoints"]``
+    (seeded by round and scene), their pooled features.
+
+    Parameters
+    ----------
+    store : SceneStore
+    name : str
+    model : torch.nn.Module or None
+    r : int
+    st : dict
+        :func:`pseudo_label_settings` of the round.
+
+    Returns
+    -------
+    SceneSuperpoints
+        With ``block``.
+    """
+    s = store.load(name, frames=False)
+    if model is not None:
+        feats = point_features(model, s.xyz, s.rgb, voxel_size=st["voxel_size"],
+                               input_mode=st["input_mode"])
+        mask = np.ones(s.n_points, bool)
+    else:
+        feats = store.load_array(name, "features").astype(np.float32)
+        mask = store.load_array(name, "feature_mask").astype(bool)
+    ids0 = store.load_array(name, "superpoints")
+    ids = (grow_superpoints(ids0, feats * mask[:, None], st["n_superpoints"],
+                            random_state=derive_seed(st["seed"], "grow", r, name))
+           if st["grow"] else ids0)
+    pooled, counts, _ = pool_superpoint_features(ids, feats, mask)
+    keep = np.flatnonzero(counts > 0).astype(np.int64)
+    return SceneSuperpoints(keep=keep, n_superpoints=int(pooled.shape[0]), point_ids=ids,
+                            rows0=_initial_rows(ids0, ids, keep, 0),
+                            width=int(pooled.shape[1]), block=pooled[keep])
+
+
+#: One network per worker process, by (spec hash, source): the next scene's task in the
+#: same process reuses it instead of reading the checkpoint again.
+_NETWORKS: dict = {}
+
+
+class SceneTask:
+    """:func:`scene_superpoints` of one named scene, loading the store and the network
+    itself: the body of a per-scene task (``TrainSpec.scene_map``); picklable, it carries
+    the checkpoint's path, never a network.
+
+    Parameters
+    ----------
+    spec : TrainSpec
+    r : int
+    st : dict
+        :func:`pseudo_label_settings` of the round.
+    source : NetworkSource
+    block_store : (str, str), optional
+        ``(store path, array key)``: each scene's pooled features (when it has any) are
+        written there as that scene's array (atomically, as the store writes) instead of
+        returned, so that they never pass through the caller.
+    """
+
+    def __init__(self, spec: TrainSpec, r: int, st: dict, source: NetworkSource,
+                 block_store: Optional[tuple] = None):
+        self.spec, self.r, self.st, self.source = spec, r, st, source
+        self.block_store = block_store
+
+    def _network(self):
+        key = (training_hash(self.spec), self.source)
+        if key not in _NETWORKS:
+            _NETWORKS.clear()  # one at a time: the previous round's is done with
+            _NETWORKS[key] = _load_network(self.spec, self.source)
+        return _NETWORKS[key]
+
+    def __call__(self, name: str) -> SceneSuperpoints:
+        out = scene_superpoints(SceneStore(self.spec.store, create=False), name,
+                                self._network(), self.r, self.st)
+        if self.block_store is None:
+            return out
+        if out.keep.size:
+            path, key = self.block_store
+            SceneStore(path, create=False).write_array(name, key, out.block,
+                                                       meta={"rows": int(out.keep.size)})
+        return dataclasses.replace(out, block=None)
+
+
+def _grown_superpoints(spec: TrainSpec, store: SceneStore, source: NetworkSource, r: int,
+                       st: dict, grouping) -> tuple:
+    """Grow, pool and hand each scene's superpoint features to ``grouping``; keeps no
+    features.
+
+    Without ``spec.scene_map``, one scene after another in this process, each block handed
+    to ``grouping.add``. With it, the scenes go to ``spec.scene_map`` as :class:`SceneTask`
+    s; when ``grouping`` has a ``block_store`` (the distributed grouping writing to the
+    scene store) the tasks write their blocks there themselves and ``grouping.add_written``
+    counts them, else their blocks come back and go to ``grouping.add``. Either way the
+    rows are in ``spec.names`` order and the same bit for bit (the same function of each
+    scene, at the same torch thread count).
 
     Returns
     -------
@@ -102,29 +270,24 @@ def _grown_superpoints(spec: TrainSpec, store: SceneStore, model, r: int, st: di
     rows0 : list of ndarray, int64
         Per scene, the grouping row of each initial superpoint (:func:`_initial_rows`).
     """
+    if spec.scene_map is None:
+        model = _load_network(spec, source)
+        results = (scene_superpoints(store, n, model, r, st) for n in spec.names)
+    else:
+        task = SceneTask(spec, r, st, source, getattr(grouping, "block_store", None))
+        results = spec.scene_map(task, list(spec.names), desc=f"pseudo-labels r{r}")
     kept, n_superpoints, point_ids, rows0 = [], [], [], []
     row = 0
-    for n in spec.names:
-        s = store.load(n, frames=False)
-        if model is not None:
-            feats = point_features(model, s.xyz, s.rgb, voxel_size=st["voxel_size"],
-                                   input_mode=st["input_mode"])
-            mask = np.ones(s.n_points, bool)
+    for res in results:  # in spec.names order
+        if res.block is None:
+            grouping.add_written(int(res.keep.size), res.width)
         else:
-            feats = store.load_array(n, "features").astype(np.float32)
-            mask = store.load_array(n, "feature_mask").astype(bool)
-        ids0 = store.load_array(n, "superpoints")
-        ids = (grow_superpoints(ids0, feats * mask[:, None], st["n_superpoints"],
-                                random_state=derive_seed(st["seed"], "grow", r, n))
-               if st["grow"] else ids0)
-        pooled, counts, _ = pool_superpoint_features(ids, feats, mask)
-        keep = np.flatnonzero(counts > 0).astype(np.int64)
-        grouping.add(pooled[keep])
-        rows0.append(_initial_rows(ids0, ids, keep, row))
-        row += keep.size
-        kept.append(keep)
-        n_superpoints.append(int(pooled.shape[0]))
-        point_ids.append(ids)
+            grouping.add(res.block)
+        rows0.append(np.where(res.rows0 >= 0, res.rows0 + row, -1))
+        row += res.keep.size
+        kept.append(res.keep)
+        n_superpoints.append(res.n_superpoints)
+        point_ids.append(res.point_ids)
     return kept, n_superpoints, point_ids, rows0
 
 
@@ -211,7 +374,8 @@ def make_pseudo_labels(spec: TrainSpec, r: int, *, evaluate: bool = True) -> dic
 
     The superpoints are grouped by ``spec.grouping`` (see
     :class:`~logosp.training.spec.TrainSpec`), which receives each scene's pooled features as
-    they are computed.
+    they are computed; ``spec.scene_map`` decides where each scene's network, growing and
+    pooling run (:func:`_grown_superpoints`).
 
     Returns
     -------
@@ -222,8 +386,8 @@ def make_pseudo_labels(spec: TrainSpec, r: int, *, evaluate: bool = True) -> dic
     store = SceneStore(spec.store, create=False)
     st = pseudo_label_settings(spec.cfg, r)
     grouping = superpoint_grouping(spec)
-    model = _latest_network(spec, r)
-    kept, n_superpoints, point_ids, rows0 = _grown_superpoints(spec, store, model, r, st,
+    source = _network_source(spec, r)
+    kept, n_superpoints, point_ids, rows0 = _grown_superpoints(spec, store, source, r, st,
                                                                grouping)
     warm = st["warm_start"] and getattr(grouping, "supports_warm_start", False)
     init = _carried_patterns(spec, r, rows0, grouping.n_rows) if warm else None

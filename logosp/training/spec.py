@@ -44,6 +44,15 @@ class TrainSpec:
         What round 0's pseudo-labels group when there is no distillation: the projected 2D
         features of the store, or (a dataset without camera images) the randomly
         initialised network's features, GrowSP-style.
+    grouping : callable, optional
+        ``grouping(grouper, grouper_config)``: the round's superpoint grouping
+        (:func:`superpoint_grouping`); None: :class:`~logosp.grouping.SuperpointGrouping`.
+    scene_map : callable, optional
+        Where the pseudo-label step's per-scene work (network, growing, pooling) runs:
+        ``scene_map(fn, names, desc=...)`` returns ``[fn(n) for n in names]``, in that order,
+        computed wherever it likes (:func:`logosp.pipeline.train.with_grouping` gives Ray
+        tasks with the distributed grouping); ``fn`` is picklable and loads the store and
+        the network itself. None: one scene after another in the calling process.
     """
 
     cfg: Config
@@ -55,6 +64,7 @@ class TrainSpec:
     model_planes: tuple = (32, 64, 128, 256)
     init_features: str = "projected"
     grouping: Optional[Callable] = None
+    scene_map: Optional[Callable] = None
 
 
 def superpoint_grouping(spec: TrainSpec):
