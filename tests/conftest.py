@@ -225,6 +225,89 @@ def tiny_trained_run(tmp_path_factory) -> dict:
     return {"out": out, "store": out / "store", "checkpoint": Path(m["run_dir"]) / "checkpoint.pt"}
 
 
+#: The tiny demo that the kill-and-resume tests interrupt (tests/test_demo.py,
+#: tests/test_faults.py): three rooms and a held-out one, 3 distillation epochs, 2 rounds.
+TINY_DEMO = ["--scenes", "3", "--val-scenes", "1", "--points", "5000", "--frames", "4",
+             "--image-size", "60x80", "--set", "distill.epochs=3",
+             "--set", "growing.rounds=2", "--set", "growing.epochs_per_round=1",
+             "--set", "segment.epochs=2",
+             "--set", "growing.m_first=12", "--set", "growing.m_last=8",
+             "--set", "grouper.n_groups=12", "--set", "distill.batch_size=2",
+             "--set", "segment.batch_size=2"]
+
+
+def tiny_demo_cmd(out, *extra) -> list:
+    """``python jobs/demo.py --out OUT`` with :data:`TINY_DEMO` and ``extra``."""
+    return [sys.executable, str(REPO / "jobs" / "demo.py"), "--out", str(out), *TINY_DEMO,
+            *extra]
+
+
+@pytest.fixture(scope="session")
+def tiny_demo_ref(tmp_path_factory) -> tuple:
+    """``(out, metrics)`` of :func:`tiny_demo_cmd` run once, uninterrupted, in one process
+    (the demo's default: no Ray), as a user runs it: the run that the kill tests of
+    test_demo.py and test_faults.py resume to, each from a copy of its store. About 25 s.
+    Read it only."""
+    out = tmp_path_factory.mktemp("tiny_demo_ref") / "run"
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    # One torch thread (the float sums of the runs resumed to it: pass the same).
+    env.update(PYTHONPATH=str(REPO), LOGOSP_NO_PROGRESS="1", LOGOSP_TORCH_THREADS="1")
+    res = subprocess.run(tiny_demo_cmd(out), env=env, capture_output=True, text=True,
+                         timeout=900, check=False)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    return out, json.loads((out / "metrics.json").read_text())
+
+
+@pytest.fixture(scope="session")
+def tiny_demo_ray_train(ray_dashboard, tmp_path_factory) -> tuple:
+    """``(out, metrics)`` of :func:`tiny_demo_cmd` submitted with ``ray job submit`` to the
+    test cluster, ``--workers 1 --train-workers 1`` (per-scene Ray tasks, training on a Ray
+    Train group of one worker), one torch thread in its driver as in its tasks: the
+    submitted job test_demo.py checks, and the uninterrupted Ray Train run that
+    test_faults.py's killed Ray Train worker must resume to. Read it only."""
+    out = tmp_path_factory.mktemp("tiny_demo_ray_train") / "job"
+    cmd = [str(Path(sys.executable).with_name("ray")), "job", "submit", "--address",
+           ray_dashboard, "--working-dir", str(REPO), "--runtime-env-json",
+           json.dumps({"env_vars": {"LOGOSP_TORCH_THREADS": "1"}}), "--",
+           sys.executable, "jobs/demo.py", "--out", str(out), *TINY_DEMO, "--workers", "1",
+           "--train-workers", "1"]
+    res = subprocess.run(cmd, env={**os.environ, "LOGOSP_NO_PROGRESS": "1",
+                                   "RAY_ADDRESS": ray_dashboard},
+                         capture_output=True, text=True, timeout=1200, check=False)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    return out, json.loads((out / "metrics.json").read_text())
+
+
+@pytest.fixture(scope="session")
+def nuscenes_job(shared_data, tmp_path_factory) -> dict:
+    """``jobs/nuscenes.py`` as a user runs it, in one process (``--workers 0
+    --train-workers 0``, no view pages), on v1.0-mini in its release layout
+    (``_layouts.nuscenes_raw``: three mini_train keyframes, one mini_val) with a random
+    ViT-S/14 and test_jobs.py's one epoch per phase: ``{"root", "weights", "common"`` (the
+    arguments besides ``--root --out --weights --workers``), ``"out", "stdout",
+    "metrics"}``. test_jobs.py reruns it on a copy of ``out``; test_object_store.py runs
+    the same job on a bucket against its metrics. Read it only."""
+    import _layouts as layouts
+    from test_jobs import COMMON, ENV, OUTDOOR
+
+    base = tmp_path_factory.mktemp("nuscenes_job")
+    root = layouts.nuscenes_raw(shared_data, base / "nuscenes")
+    weights = layouts.random_vits14(base / "dinov2_vits14.pth")
+    common = ["--seed", "0", "--train-workers", "0", "--views", "0",
+              *[a for o in COMMON + OUTDOOR for a in ("--set", o)]]
+    out = base / "out"
+    res = subprocess.run([sys.executable, str(REPO / "jobs" / "nuscenes.py"), "--root",
+                          str(root), "--out", str(out), "--weights", str(weights),
+                          "--workers", "0", *common],
+                         # one torch thread, as the bucket job's driver and tasks: the same
+                         # float sums, so the same metrics whatever ran where
+                         env={**ENV, "LOGOSP_TORCH_THREADS": "1"}, capture_output=True,
+                         text=True, timeout=600, check=False)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    return {"root": root, "weights": weights, "common": common, "out": out,
+            "stdout": res.stdout, "metrics": json.loads((out / "metrics.json").read_text())}
+
+
 @pytest.fixture(scope="session")
 def s3_server(tmp_path_factory) -> dict:
     """An S3-compatible server on loopback (moto's server mode, ``moto[server]`` of the

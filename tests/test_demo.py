@@ -5,11 +5,10 @@ import os
 import re
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-from conftest import kill_group, own_process_group, wait_progress
+from conftest import kill_group, own_process_group, tiny_demo_cmd, wait_progress
 
 from logosp.data.classes import DEMO_CLASSES
 from logosp.exceptions import ConfigError
@@ -17,23 +16,13 @@ from logosp.pipeline.demo import run_demo
 from logosp.training.logs import history_length
 from logosp.utils.progress import read_progress
 
-REPO = Path(__file__).resolve().parents[1]
-TINY = ["--scenes", "3", "--val-scenes", "1", "--points", "5000", "--frames", "4",
-        "--image-size", "60x80", "--set", "distill.epochs=3",
-        "--set", "growing.rounds=2", "--set", "growing.epochs_per_round=1",
-        "--set", "segment.epochs=2",
-        "--set", "growing.m_first=12", "--set", "growing.m_last=8",
-        "--set", "grouper.n_groups=12", "--set", "distill.batch_size=2",
-        "--set", "segment.batch_size=2"]
-ENV = {**os.environ, "LOGOSP_NO_PROGRESS": "1"}
-
-
-def _demo_cmd(out, *extra):
-    return [sys.executable, str(REPO / "jobs/demo.py"), "--out", str(out), *TINY, *extra]
+# One torch thread, as conftest's tiny_demo_ref that the kill test resumes to: the same
+# float sums (this module's import comes before conftest's session fixture sets it).
+ENV = {**os.environ, "LOGOSP_NO_PROGRESS": "1", "LOGOSP_TORCH_THREADS": "1"}
 
 
 def _demo(out, *extra, check=True):
-    return subprocess.run(_demo_cmd(out, *extra), env=ENV, capture_output=True, text=True,
+    return subprocess.run(tiny_demo_cmd(out, *extra), env=ENV, capture_output=True, text=True,
                           check=check)
 
 
@@ -80,14 +69,12 @@ def test_bad_arguments_fail_cleanly(tmp_path):
 
 
 @pytest.mark.slow
-def test_kill_and_resume_gives_the_same_metrics(tmp_path):
-    ref = tmp_path / "ref"
-    _demo(ref)
+def test_kill_and_resume_gives_the_same_metrics(tiny_demo_ref, tmp_path):
+    ref, want = tiny_demo_ref  # the uninterrupted run (shared with test_faults.py's kills)
     # The held-out room's page, with the trained network's prediction and patterns.
     page = _page_data(ref / "view.html")
     assert page["name"] == "room_0003" and "prediction" in [m for m, _ in page["modes"]]
     assert page["metrics"]["mIoU"] > 0 and page["class_names"] == list(DEMO_CLASSES)
-    want = json.loads((ref / "metrics.json").read_text())
     for key in ("method", "OA", "mAcc", "mIoU", "per_class_iou", "pseudo_labels", "baselines",
                 "grouper", "encoder", "schedule", "seconds"):
         assert key in want
@@ -96,7 +83,7 @@ def test_kill_and_resume_gives_the_same_metrics(tmp_path):
     # Reuse the rooms, features and superpoints: only training is interrupted.
     shutil.copytree(ref / "store", out / "store")
     run = out / want["run"]  # the same configuration trains in the same run folder
-    with own_process_group(_demo_cmd(out), env=ENV, stdout=subprocess.DEVNULL,
+    with own_process_group(tiny_demo_cmd(out), env=ENV, stdout=subprocess.DEVNULL,
                            stderr=subprocess.DEVNULL) as proc:
         # The run folder's marker after the first distillation epoch's checkpoint.
         wait_progress(run, lambda m: m["stage"] == "distill" and m.get("epochs_done", 0) >= 1,
@@ -120,17 +107,9 @@ def test_kill_and_resume_gives_the_same_metrics(tmp_path):
 
 @pytest.mark.ray
 @pytest.mark.slow
-def test_ray_job_submit_runs_the_demo_on_ray_train(tmp_path, ray_dashboard):
-    url = ray_dashboard
-    out = tmp_path / "job"
-    ray_bin = Path(sys.executable).with_name("ray")
-    cmd = [str(ray_bin), "job", "submit", "--address", url, "--working-dir", str(REPO),
-           "--", sys.executable, "jobs/demo.py", "--out", str(out), *TINY, "--workers", "1",
-           "--train-workers", "1"]
-    res = subprocess.run(cmd, env={**ENV, "RAY_ADDRESS": url}, capture_output=True, text=True,
-                         timeout=1200)
-    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
-    m = json.loads((out / "metrics.json").read_text())
+def test_ray_job_submit_runs_the_demo_on_ray_train(tiny_demo_ray_train):
+    # conftest's submitted job (test_faults.py's killed Ray Train worker resumes to it too)
+    out, m = tiny_demo_ray_train
     assert 0 < m["mIoU"] <= 1 and m["pseudo_labels"]["mIoU"] > 0
     assert (out / m["run"] / "ray_train").is_dir()
 

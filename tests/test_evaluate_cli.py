@@ -195,7 +195,10 @@ def test_predict_cli_labels_ply_and_store(checkpoint, store, tmp_path, capsys):
 
     path, model, c, cfg = checkpoint
     out = tmp_path / "pred"
-    rc = main(["predict", str(path), "--store", str(store.path), "--out", str(out)])
+    # In this process whatever $RAY_ADDRESS says (the default follows it): the same command
+    # on Ray tasks, its PLYs included, is tests/test_predict.py's.
+    args = ["predict", str(path), "--store", str(store.path), "--out", str(out), "--workers", "0"]
+    rc = main(args)
     assert rc == 0
     assert "2 predicted" in capsys.readouterr().out
     for n in ("room_0", "room_1"):
@@ -211,7 +214,7 @@ def test_predict_cli_labels_ply_and_store(checkpoint, store, tmp_path, capsys):
         assert ply["vertex"].count == s.n_points
         np.testing.assert_array_equal(ply["vertex"]["label"], labels)
     # A rerun with the same checkpoint resumes: nothing recomputed.
-    rc = main(["predict", str(path), "--store", str(store.path), "--out", str(out)])
+    rc = main(args)
     assert rc == 0 and "0 predicted, 2 already done" in capsys.readouterr().out
 
 

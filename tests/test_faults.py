@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import kill_group, own_process_group, wait_progress
+from conftest import kill_group, own_process_group, tiny_demo_cmd, wait_progress
 
 from logosp.data.readers import get_reader
 from logosp.data.store import SceneStore
@@ -33,9 +33,10 @@ SCENES = [f"scene{i:04d}_00" for i in range(3)]
 
 
 def _env(tmp_path) -> dict:
-    """A driver that starts its own local Ray (never a shared cluster) with this checkout."""
+    """A driver that starts its own local Ray (never a shared cluster) with this checkout, on
+    one torch thread (as conftest's tiny demo runs that the kill tests resume to)."""
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
-    env.update(PYTHONPATH=str(REPO), LOGOSP_NO_PROGRESS="1",
+    env.update(PYTHONPATH=str(REPO), LOGOSP_NO_PROGRESS="1", LOGOSP_TORCH_THREADS="1",
                RAY_TMPDIR=os.environ.get("RAY_TMPDIR", "/tmp/ray-logosp-tests"))
     return env
 
@@ -341,28 +342,9 @@ def test_killed_ray_task_worker_during_superpoints_is_retried(reference, tmp_pat
 
 
 # ------------------------------------------------------------------------ training
-TINY = ["--scenes", "3", "--val-scenes", "1", "--points", "5000", "--frames", "4",
-        "--image-size", "60x80", "--set", "distill.epochs=3",
-        "--set", "growing.rounds=2", "--set", "growing.epochs_per_round=1",
-        "--set", "segment.epochs=2",
-        "--set", "growing.m_first=12", "--set", "growing.m_last=8",
-        "--set", "grouper.n_groups=12", "--set", "distill.batch_size=2",
-        "--set", "segment.batch_size=2"]
+# The uninterrupted tiny demo, trained in one process (no Ray), is conftest's tiny_demo_ref
+# (test_demo.py's kill test resumes to it too).
 METRIC_KEYS = ("OA", "mAcc", "mIoU", "per_class_iou")
-
-
-def _demo_cmd(out, *extra):
-    return [sys.executable, str(REPO / "jobs/demo.py"), "--out", str(out), *TINY, *extra]
-
-
-@pytest.fixture(scope="module")
-def demo_ref(tmp_path_factory):
-    """An uninterrupted tiny demo, trained in this process (no Ray)."""
-    out = tmp_path_factory.mktemp("demo_ref") / "run"
-    res = subprocess.run(_demo_cmd(out), env=_env(out), capture_output=True, text=True,
-                         timeout=900)
-    assert res.returncode == 0, res.stderr[-3000:]
-    return out, json.loads((out / "metrics.json").read_text())
 
 
 def _same_metrics(got: dict, want: dict) -> None:
@@ -377,14 +359,14 @@ def _history_lines(run: Path) -> int:
 
 
 @pytest.mark.slow
-def test_driver_killed_during_pseudo_labels_resumes_to_the_same_metrics(demo_ref, tmp_path):
+def test_driver_killed_during_pseudo_labels_resumes_to_the_same_metrics(tiny_demo_ref, tmp_path):
     """SIGKILL the whole run while it groups superpoints into the first pseudo-labels (after
     the last distillation epoch, before ``pseudo_r0.npz``); a rerun matches exactly."""
-    ref, want = demo_ref
+    ref, want = tiny_demo_ref
     out = tmp_path / "killed"
     shutil.copytree(ref / "store", out / "store")  # reuse rooms/features/superpoints
     run = out / want["run"]  # the same configuration trains in the same run folder
-    with own_process_group(_demo_cmd(out), env={**_env(out), "PYTHONUNBUFFERED": "1"},
+    with own_process_group(tiny_demo_cmd(out), env={**_env(out), "PYTHONUNBUFFERED": "1"},
                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                            text=True) as proc:
         # The driver logs this line right after writing the pseudo-label stage marker and
@@ -399,21 +381,21 @@ def test_driver_killed_during_pseudo_labels_resumes_to_the_same_metrics(demo_ref
     assert (at_kill["round"], at_kill["epochs_done"]) == (0, 3) == (0, _history_lines(run) - 1)
     assert not (run / "pseudo_r0.npz").exists(), "pseudo-labels were written before the kill"
     assert not (out / "metrics.json").exists()
-    res = subprocess.run(_demo_cmd(out), env=_env(out), capture_output=True,
+    res = subprocess.run(tiny_demo_cmd(out), env=_env(out), capture_output=True,
                          text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "resuming at ('segment', 0) (checkpoint: distill round -1 epoch 3)" in res.stdout
     _same_metrics(json.loads((out / "metrics.json").read_text()), want)
 
 
-def _ray_train_run(demo_ref, out: Path, *extra) -> tuple:
+def _ray_train_run(tiny_demo_ref, out: Path, *extra) -> tuple:
     """The tiny demo on a Ray Train group of one worker, SIGKILLed once mid-distillation
     (after the first epoch's checkpoint, per the run's stage marker); returns the marker at
     the kill, the driver's exit code and its log."""
-    ref, want = demo_ref
+    ref, want = tiny_demo_ref
     shutil.copytree(ref / "store", out / "store")
     run = out / want["run"]
-    proc = subprocess.Popen(_demo_cmd(out, "--workers", "1", "--train-workers", "1", *extra),
+    proc = subprocess.Popen(tiny_demo_cmd(out, "--workers", "1", "--train-workers", "1", *extra),
                             env=_env(out),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
@@ -436,29 +418,17 @@ def _ray_train_run(demo_ref, out: Path, *extra) -> tuple:
     return at_kill, proc.returncode, log
 
 
-@pytest.fixture(scope="module")
-def ray_train_ref(demo_ref, tmp_path_factory):
-    """The same tiny demo on a Ray Train group of one worker, uninterrupted. (Not the
-    in-process run: DDP sums float32 in another order, and the demo's rounds carry the last
-    bits into the metrics; test_jobs.py measures the difference.)"""
-    ref, _ = demo_ref
-    out = tmp_path_factory.mktemp("ray_train_ref") / "run"
-    shutil.copytree(ref / "store", out / "store")
-    res = subprocess.run(_demo_cmd(out, "--workers", "1", "--train-workers", "1"),
-                         env=_env(out), capture_output=True, text=True, timeout=1200)
-    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
-    return out, json.loads((out / "metrics.json").read_text())
-
-
 @pytest.mark.slow
-def test_killed_ray_train_worker_is_restarted_to_the_same_metrics(demo_ref, ray_train_ref,
-                                                                  tmp_path):
+def test_killed_ray_train_worker_is_restarted_to_the_same_metrics(tiny_demo_ref,
+                                                                  tiny_demo_ray_train, tmp_path):
     """SIGKILL the Ray Train worker in the middle of distillation: FailureConfig restarts the
     worker group, which resumes from the epoch checkpoint; the run finishes by itself with
-    the metrics of the uninterrupted Ray Train run."""
-    ref, want = ray_train_ref
+    the metrics of the uninterrupted Ray Train run (conftest's, the same command submitted
+    as a job; not the in-process run: DDP sums float32 in another order, and the demo's
+    rounds carry the last bits into the metrics; test_jobs.py measures the difference)."""
+    ref, want = tiny_demo_ray_train
     out = tmp_path / "ray"
-    at_kill, code, log = _ray_train_run(demo_ref, out)
+    at_kill, code, log = _ray_train_run(tiny_demo_ref, out)
     assert code == 0, log[-3000:]
     _same_metrics(json.loads((out / "metrics.json").read_text()), want)
     # The restarted group went on from the checkpoint: no epoch recorded twice.
@@ -466,12 +436,12 @@ def test_killed_ray_train_worker_is_restarted_to_the_same_metrics(demo_ref, ray_
 
 
 @pytest.mark.slow
-def test_killed_ray_train_worker_fails_the_run_without_failure_config(demo_ref, tmp_path):
+def test_killed_ray_train_worker_fails_the_run_without_failure_config(tiny_demo_ref, tmp_path):
     """The control of the test above: the same kill with ``--train-restarts 0`` (no
     ``FailureConfig`` restart) fails the run, naming the failed phase, so the restart above
     is what saved it."""
     out = tmp_path / "ray0"
-    at_kill, code, log = _ray_train_run(demo_ref, out, "--train-restarts", "0")
+    at_kill, code, log = _ray_train_run(tiny_demo_ref, out, "--train-restarts", "0")
     assert code != 0, log[-3000:]
     assert "training phase distill (round -1) failed on the Ray Train workers" in log, log[-3000:]
     assert not (out / "metrics.json").exists()
@@ -479,11 +449,11 @@ def test_killed_ray_train_worker_fails_the_run_without_failure_config(demo_ref, 
 
 # -------------------------------------------------------------------------- determinism
 @pytest.mark.slow
-def test_same_command_beside_a_busy_process_gives_the_same_metrics(demo_ref, tmp_path):
+def test_same_command_beside_a_busy_process_gives_the_same_metrics(tiny_demo_ref, tmp_path):
     """The whole tiny demo again (rooms, features, superpoints, training, grouping) while
     another process keeps a CPU and BLAS busy: every metric equal, to the last bit
     (timings excluded)."""
-    ref, want = demo_ref
+    ref, want = tiny_demo_ref
     burn = ("import numpy as np, time\n"
             "a = np.random.default_rng(0).random((400, 400))\n"
             "t = time.time()\n"
@@ -492,7 +462,7 @@ def test_same_command_beside_a_busy_process_gives_the_same_metrics(demo_ref, tmp
     busy = [subprocess.Popen([sys.executable, "-c", burn])]
     try:
         out = tmp_path / "busy"
-        res = subprocess.run(_demo_cmd(out), env=_env(out), capture_output=True, text=True,
+        res = subprocess.run(tiny_demo_cmd(out), env=_env(out), capture_output=True, text=True,
                              timeout=900)
     finally:
         for b in busy:

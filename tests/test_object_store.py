@@ -372,16 +372,19 @@ _COMPARED = ("OA", "mAcc", "mIoU", "per_class_iou", "per_class_acc", "n_train_sc
 
 
 def _local_then_on_s3(job, data, s3_server, dashboard) -> tuple:
-    """``jobs/<job>.py`` on local paths in this process, then through ``ray job submit`` with
-    its root, output and weights in the bucket (one task in flight). Checks that both exit
-    0, that their metrics agree on :data:`_COMPARED`, that the run distilled DINOv2 features
-    and that no local ``s3:`` folder appeared; returns ``(local metrics, bucket metrics, the
-    bucket's output folder)``."""
+    """``jobs/<job>.py`` on local paths (``data["local"]``, the metrics of a fixture's run of
+    it, else run here in this process into ``tmp/local``), then through ``ray job submit``
+    with its root, output and weights in the bucket (one task in flight). Checks that both
+    exit 0, that their metrics agree on :data:`_COMPARED`, that the run distilled DINOv2
+    features and that no local ``s3:`` folder appeared; returns ``(local metrics, bucket
+    metrics, the bucket's output folder)``."""
     tmp = data["tmp"]
-    rc, out, err = _job_here(["--root", data["root"], "--out", tmp / "local", "--weights",
-                              data["weights"], "--workers", 0, *data["common"]], job)
-    assert rc == 0, err[-3000:]
-    local = json.loads((tmp / "local" / "metrics.json").read_text())
+    local = data.get("local")
+    if local is None:
+        rc, out, err = _job_here(["--root", data["root"], "--out", tmp / "local", "--weights",
+                                  data["weights"], "--workers", 0, *data["common"]], job)
+        assert rc == 0, err[-3000:]
+        local = json.loads((tmp / "local" / "metrics.json").read_text())
     r = _submit(job, [*data["s3"], "--workers", "1", *data["common"]], s3_server, dashboard,
                 tmp)
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
@@ -469,22 +472,18 @@ def test_scans_job_on_s3_through_ray_job_submit_matches_local_and_resumes(
 
 
 @pytest.fixture(scope="module")
-def nusc(s3_server, shared_data, tmp_path_factory, vits14):
+def nusc(nuscenes_job, s3_server, tmp_path_factory, vits14):
     """nuScenes v1.0-mini in its release layout (json tables, LiDAR sweeps, the six camera
     JPEGs, lidarseg; four keyframes made from the real sample: three mini_train, one
-    mini_val) on local disk and in the bucket."""
-    import _layouts as layouts
-    from test_jobs import COMMON, OUTDOOR
-
+    mini_val) in the bucket, and ``local``: the metrics of the same job on its local copy
+    (conftest's nuscenes_job, run once for test_jobs.py too)."""
     tmp = tmp_path_factory.mktemp("nuscenes_s3")
-    root = layouts.nuscenes_raw(shared_data, tmp / "nuscenes")
     base = f"s3://{s3_server['bucket']}/nusc-{uuid.uuid4().hex[:8]}"
-    _upload(root, f"{base}/nuscenes")
-    # The job tests' one epoch per phase, no view pages (the scans job's test has them).
-    common = ["--seed", 0, "--train-workers", 0, "--views", 0,
-              *[a for o in COMMON + OUTDOOR for a in ("--set", o)]]
-    return {"tmp": tmp, "root": root, "weights": vits14["local"], "base": base,
-            "common": common,
+    _upload(nuscenes_job["root"], f"{base}/nuscenes")
+    # The local run's arguments (the job tests' one epoch per phase, no view pages: the scans
+    # job's test has them); its weights' twin (the same random ViT-S/14) in the bucket.
+    return {"tmp": tmp, "base": base, "common": nuscenes_job["common"],
+            "local": nuscenes_job["metrics"],
             "s3": ["--root", f"{base}/nuscenes", "--out", f"{base}/out", "--weights",
                    vits14["uri"]]}
 

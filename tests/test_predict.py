@@ -73,10 +73,16 @@ def test_predict_in_process_and_on_ray_workers_agree_and_resume(run, tmp_path, r
     assert r.returncode == 0, r.stderr[-2000:]
     a, b = _labels(here), _labels(on_ray)
     assert sorted(a) == sorted(b) == sorted(expected)
+    from plyfile import PlyData
+
     for n, lab in expected.items():
         np.testing.assert_array_equal(a[n], lab, err_msg=n)
         np.testing.assert_array_equal(b[n], lab, err_msg=n)
         np.testing.assert_array_equal(SceneStore(store).load_array(n, "prediction"), lab)
+        # The tasks' PLYs too (tests/test_evaluate_cli.py checks the in-process ones).
+        for folder in (here, on_ray):
+            ply = PlyData.read(str(folder / f"{n}.ply"))
+            np.testing.assert_array_equal(ply["vertex"]["label"], lab, err_msg=f"{folder}: {n}")
     assert json.loads((here / "failures.json").read_text()) == []
     rec = json.loads((here / "predict.json").read_text())
     assert rec["checkpoint"] == checkpoint_digest(ck) and rec["matching"] is None

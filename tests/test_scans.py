@@ -420,6 +420,7 @@ def test_cli_prepare_and_the_rest_on_your_scans(scans_src, tmp_path, capsys):
            "run": {"store": str(store), "out": str(run), "workers": 0, "distill": False}}
     (tmp_path / "train.yaml").write_text(yaml.safe_dump(cfg))
     cli_here("train", tmp_path / "train.yaml")
-    cli_here("predict", run / "checkpoint.pt", "--store", store, "--out", tmp_path / "pred")
+    cli_here("predict", run / "checkpoint.pt", "--store", store, "--out", tmp_path / "pred",
+             "--workers", 0)  # its default follows $RAY_ADDRESS
     lab = np.load(tmp_path / "pred" / "office_las.npy")
     assert lab.shape == (read_point_cloud(root / "office_las.las").n_points,)
