@@ -20,6 +20,11 @@ voxels, the authors' distillation augmentation), one JSON line per case:
     alternating subprocesses (``--rounds`` each), both through their own entry-point policy
     (``logosp.utils.threads.limit_torch_threads``), and the working tree on one thread:
     ratios of the best CPU seconds and of the best wall seconds.
+``--parts``
+    The two changes of the third pass, each in this process, alternating, at the entry
+    points' thread count: the 5x5x5 stem (its kernel map built, forward and backward) by the
+    pairs and by the gather algorithm (``"auto"``'s choice on CPU), and the pairs' sums of
+    the 3x3x3 stages by ``index_add_`` and by the 0/1 CSR product (with its one-off build).
 ``--threads``
     Demo-width distillation and segmentation steps at 1 thread and at all the cores this
     process may use (OpenMP threads waiting passively, logosp's policy, and spinning),
@@ -32,7 +37,7 @@ GFLOP/s and the GEMM rate are this process's CPU seconds on one thread (much les
 than wall time on a shared machine; ``step_wall_s`` is the wall time beside ``step_s``); the
 comparisons give both (CPU seconds sum the threads).
 
-Usage: python benchmarks/train_step.py [--profile] [--compare REF] [--threads] [--reps 3]
+Usage: python benchmarks/train_step.py [--profile] [--compare REF] [--threads] [--parts] [--reps 3]
 """
 
 from __future__ import annotations
@@ -355,11 +360,86 @@ def _threads(reps: int) -> None:
             print(json.dumps(rec), flush=True)
 
 
+def _parts(reps: int) -> None:
+    """The stem by pairs (with its kernel map) against the gather algorithm, and the pairs'
+    sums by ``index_add_`` against the 0/1 CSR product, in this process, alternating, at the
+    entry points' thread count: CPU and wall seconds of the best of ``reps``."""
+    import torch
+
+    from logosp.models.conv import SparseConv3d
+    from logosp.models.sparse import SparseTensor
+    from logosp.utils.threads import limit_torch_threads
+
+    limit_torch_threads()
+    steps = _Steps(DEMO_PLANES)
+    batch = steps.segment_batch()
+    feats, coords = batch.inputs.feats, batch.inputs.coords
+    stem = SparseConv3d(3, 32, 5)
+    grad = torch.randn(coords.shape[0], 32)
+
+    def stem_pass(algorithm):
+        stem.algorithm = algorithm
+        stem.zero_grad(set_to_none=True)
+        stem(SparseTensor(feats, coords)).feats.backward(grad)  # a fresh map each pass
+
+    times = {a: [] for a in ("pairs", "gather")}
+    for _ in range(reps + 1):
+        for a in times:
+            times[a].append(_timed(lambda: stem_pass(a)))
+    rec = {"case": "parts/stem_5x5x5_3to32", "threads": torch.get_num_threads(), "voxels": int(coords.shape[0])}
+    for a, t in times.items():
+        rec[f"{a}_cpu_s"], rec[f"{a}_wall_s"] = (round(min(x[i] for x in t[1:]), 4) for i in (0, 1))
+    rec["wall_ratio"] = round(rec["pairs_wall_s"] / rec["gather_wall_s"], 2)
+    print(json.dumps(rec), flush=True)
+
+    manager = SparseTensor(feats, coords).manager
+    for key, width in (((2, 2, 3, 1), 16), ((4, 4, 3, 1), 32), ((8, 8, 3, 1), 64)):
+        km = manager.kernel_map(*key)
+        _, pair_out, _ = km.batched
+        rows = torch.randn(pair_out.numel(), width)
+        target = torch.zeros(km.n_out, width)
+        build = _timed(lambda: _csr_of(pair_out, km.n_out))
+        A = _csr_of(pair_out, km.n_out)
+        t_add, t_csr = [], []
+        for _ in range(reps + 1):
+            t_add.append(_timed(lambda: target.clone().index_add_(0, pair_out, rows)))
+            t_csr.append(_timed(lambda: target.clone().addmm_(A, rows)))
+        add, csr = min(t_add[1:], key=lambda x: x[1]), min(t_csr[1:], key=lambda x: x[1])
+        print(json.dumps({"case": f"parts/scatter_stride{key[0]}_{width}ch", "threads": torch.get_num_threads(),
+                          "pairs": int(pair_out.numel()), "index_add_wall_s": round(add[1], 4),
+                          "csr_wall_s": round(csr[1], 4), "csr_build_wall_s": round(build[1], 4),
+                          "wall_ratio": round(add[1] / csr[1], 2)}), flush=True)
+
+
+def _csr_of(index, n: int):
+    """The (n, len(index)) 0/1 CSR matrix the convolutions sum their pairs with (as
+    ``logosp.models.conv`` builds it): row ``index[j]`` holds column ``j``, in ``j`` order."""
+    import warnings
+
+    import torch
+
+    crow = index.new_zeros(n + 1)
+    crow[1:] = torch.bincount(index, minlength=n).cumsum(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(crow, torch.argsort(index, stable=True),
+                                       torch.ones(index.numel()), (n, index.numel()))
+
+
+def _timed(fn) -> tuple:
+    """(CPU seconds, wall seconds) of one call."""
+    c, w = time.process_time(), time.perf_counter()
+    fn()
+    return time.process_time() - c, time.perf_counter() - w
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--profile", action="store_true", help="the per-part breakdown (default without --compare/--threads)")
     p.add_argument("--compare", metavar="REF", help="whole steps of git REF's package against the working tree")
     p.add_argument("--threads", action="store_true", help="1 thread against all, idle and beside a busy process")
+    p.add_argument("--parts", action="store_true",
+                   help="the stem by pairs vs gather, the pairs' sums by index_add_ vs a CSR product")
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--rounds", type=int, default=2, help="alternating subprocess pairs of --compare")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
@@ -376,7 +456,9 @@ def main(argv=None) -> None:
         _compare(args.compare, args.rounds, args.reps)
     if args.threads:
         _threads(args.reps)
-    if args.profile or not (args.compare or args.threads):
+    if args.parts:
+        _parts(args.reps)
+    if args.profile or not (args.compare or args.threads or args.parts):
         from logosp.utils.threads import limit_torch_threads
 
         limit_torch_threads(default=1)  # parts in CPU seconds: one thread

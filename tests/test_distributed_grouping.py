@@ -62,7 +62,8 @@ def test_pseudo_labels_on_ray_workers_agree_with_the_sparse_path(ray_local, tiny
     def no_stacking(blocks):
         raise AssertionError("the distributed path stacked the superpoint feature table")
 
-    put, fitted_on, fit = [], [], DistributedGFTGrouper.fit
+    put, fitted_on, fit, rows = [], [], DistributedGFTGrouper.fit, set()
+    key = dist.grouping.keywords["key"]
 
     def recording_put(value, *args, **kwargs):
         put.append(value)
@@ -70,6 +71,8 @@ def test_pseudo_labels_on_ray_workers_agree_with_the_sparse_path(ray_local, tiny
 
     def recording_fit(self, shards, *args, **kwargs):
         fitted_on.append(shards)
+        # the rows the scene tasks wrote, read before the grouping deletes them
+        rows.update(r.tobytes() for n in NAMES for r in SceneStore(store).load_array(n, key))
         return fit(self, shards, *args, **kwargs)
 
     real_put = ray_local.put
@@ -78,9 +81,8 @@ def test_pseudo_labels_on_ray_workers_agree_with_the_sparse_path(ray_local, tiny
     monkeypatch.setattr(DistributedGFTGrouper, "fit", recording_fit)
     info = make_pseudo_labels(dist, 0)
     monkeypatch.undo()
-    key = dist.grouping.keywords["key"]
-    rows = {r.tobytes() for n in NAMES for r in SceneStore(store).load_array(n, key)}
     assert len(rows) == info["n_superpoints"]
+    assert not any(SceneStore(store).has_array(n, key) for n in NAMES)  # deleted after group
     (shards,) = fitted_on
     assert hasattr(shards, "__dask_graph__")  # computed by Ray tasks reading the shards
     assert shards.shape[0] == info["n_superpoints"]
@@ -237,3 +239,7 @@ def test_dataset_job_and_train_cli_take_grouper_distributed(tmp_path, capsys):
         load_train_file(train_file(["grouper: auto"]))
     with pytest.raises(ConfigError, match=r"run.grouper_workers must be an int >= 1, got 0"):
         load_train_file(train_file(["grouper: distributed", "grouper_workers: 0"]))
+    assert load_train_file(train_file([]))[1]["cpus_per_worker"] == 1.0
+    assert load_train_file(train_file(["cpus_per_worker: 4"]))[1]["cpus_per_worker"] == 4.0
+    with pytest.raises(ConfigError, match=r"run.cpus_per_worker must be a number >= 1, got 0"):
+        load_train_file(train_file(["cpus_per_worker: 0"]))

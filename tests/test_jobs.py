@@ -148,15 +148,17 @@ def test_grouper_distributed_groups_the_rounds_on_ray_workers(data, tmp_path):
     assert sum(g["worker_rows"]) == info["n_superpoints"] > 0
 
 
-def test_nuscenes_rerun_reuses_stages_and_trains_a_new_run_folder(data, weights, tmp_path):
+def test_nuscenes_rerun_reuses_stages_and_trains_a_new_run_folder(nuscenes_job, tmp_path):
+    # The first run: conftest's (test_object_store.py's bucket job compares with it), copied.
     out = tmp_path / "out"
-    first = _job("nuscenes", data["nuscenes_raw"], out, weights, sets=OUTDOOR)
-    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    shutil.copytree(nuscenes_job["out"], out)
+    root, weights = nuscenes_job["root"], nuscenes_job["weights"]
     m1 = json.loads((out / "metrics.json").read_text())
     assert m1["split"] == {"train": "train", "eval": "val"} and m1["n_train_scenes"] == 3
+    for stage in ("prepare train", "features", "superpoints"):
+        assert f"{stage}: 3 scenes: 3 done, 0 already done" in nuscenes_job["stdout"], stage
     # Another training setting: the store, features and superpoints are reused.
-    second = _job("nuscenes", data["nuscenes_raw"], out, weights, sets=OUTDOOR + [
-        "segment.logit_scale=5.0"])
+    second = _job("nuscenes", root, out, weights, sets=OUTDOOR + ["segment.logit_scale=5.0"])
     assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-3000:]
     for line in ("prepare train: 3 scenes: 0 done, 3 already done",
                  "features: 3 scenes: 0 done, 3 already done",
@@ -166,8 +168,7 @@ def test_nuscenes_rerun_reuses_stages_and_trains_a_new_run_folder(data, weights,
     assert m2["run"] != m1["run"] and (out / m1["run"] / "metrics.json").is_file()
     assert json.loads((out / m2["run"] / "metrics.json").read_text())["run"] == m2["run"]
     # The same configuration again: nothing to train, same numbers.
-    third = _job("nuscenes", data["nuscenes_raw"], out, weights, sets=OUTDOOR + [
-        "segment.logit_scale=5.0"])
+    third = _job("nuscenes", root, out, weights, sets=OUTDOOR + ["segment.logit_scale=5.0"])
     assert third.returncode == 0 and ": epoch" not in third.stdout
     assert json.loads((out / "metrics.json").read_text())["mIoU"] == m2["mIoU"]
 
@@ -238,9 +239,11 @@ def test_check_prints_the_plan_and_does_no_work(data, weights, tmp_path, capsys)
     out = tmp_path / "out"
     code, text, err = _main("nuscenes", ["--root", data["nuscenes_raw"], "--out", out,
                                          "--weights", weights, "--check",
-                                         "--option", "max_distance=40"], capsys)
+                                         "--option", "max_distance=40",
+                                         "--train-workers", "2", "--train-cpus", "4"], capsys)
     assert code == 0, err
     assert "splits    train=train (3 scenes), eval=val (1 scenes)" in text
+    assert "2 Ray Train worker(s) of 4 CPUs" in text
     assert "max_distance=40" in text and "version=v1.0-mini" in text and "check: " in text
     assert not out.exists()
 
@@ -252,6 +255,7 @@ def test_check_prints_the_plan_and_does_no_work(data, weights, tmp_path, capsys)
     (["--version", "v1.0-trainval"], "v1.0-trainval"),
     (["--train-split", "test"], "v1.0-mini has no test scenes"),
     (["--eval-split", "mini_train", "--train-split", "bogus"], "split: expected one of"),
+    (["--train-cpus", "0.5"], "train_cpus: expected a number >= 1 (CPUs per Ray Train worker)"),
 ])
 def test_bad_inputs_fail_at_once_in_one_line(argv, message, data, weights, tmp_path, capsys):
     out = tmp_path / "out"

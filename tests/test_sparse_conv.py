@@ -136,19 +136,23 @@ def test_transposed_matches_dense_transposed_at_fine_sites(algorithm, kernel_siz
     torch.testing.assert_close(up.weight.grad, gw)
 
 
-def test_gradcheck_float64():
+@pytest.mark.parametrize("algorithm", ["gather", "pairs"])
+def test_gradcheck_float64(algorithm):
+    # "pairs" on a submanifold map takes its input gradient from the mirrored taps (the same
+    # product with flipped, transposed weights): checked against finite differences here.
     coords, _ = _random_sites(n_batch=1, density=0.2, seed=3, side=5)
     feats = torch.randn(len(coords), 2, dtype=torch.float64, requires_grad=True)
-    conv = SparseConv3d(2, 2, 3).double()
+    conv = SparseConv3d(2, 3, 3).double()
     x = SparseTensor(feats, coords)
-    assert torch.autograd.gradcheck(lambda f, w: _gather(f, w, x), (feats, conv.weight))
+    assert x.manager.kernel_map(1, 1, 3, 1).mirrored
+    assert torch.autograd.gradcheck(lambda f, w: _applied(f, w, x, algorithm), (feats, conv.weight))
 
 
-def _gather(f, w, x):
+def _applied(f, w, x, algorithm):
     from logosp.models.conv import sparse_conv
 
     km = x.manager.kernel_map(1, 1, 3, 1)
-    return sparse_conv(f, w, km, transposed=False, algorithm="gather")
+    return sparse_conv(f, w, km, transposed=False, algorithm=algorithm)
 
 
 def test_sorted_key_lookup_matches_dense_grid(monkeypatch):
@@ -263,10 +267,20 @@ def test_tap_by_tap_kernel_maps_equal_the_table_path(in_stride, out_stride, kern
     assert (km.identity_tap >= 0) == (in_stride == out_stride)
 
 
+def _outputs_and_grads(conv, base, manager, stride, wave):
+    """``conv``'s output on ``base`` and the gradients of ``sum(out * wave(0, 1, 2, ...))``
+    (input, weight): a loss whose every element weighs differently."""
+    f = base.clone().requires_grad_(True)
+    conv.zero_grad(set_to_none=True)
+    out = conv(SparseTensor(f, stride=stride, manager=manager)).feats
+    (out * wave(torch.arange(out.numel(), dtype=out.dtype).reshape(out.shape))).sum().backward()
+    return out.detach(), f.grad, conv.weight.grad.clone()
+
+
 @pytest.mark.parametrize("transposed", [False, True])
 def test_batched_taps_in_small_runs_give_the_same_values_and_gradients(monkeypatch, transposed):
     # Gathering all taps at once or in runs of a few rows (_BATCH_ELEMENTS) adds the same
-    # products in the same order: bit-identical outputs and gradients.
+    # products (each run's sum is added to the output as a whole: equal to float rounding).
     import logosp.models.conv as conv_mod
 
     coords, _ = _random_sites(seed=12, side=12, density=0.3)
@@ -282,48 +296,115 @@ def test_batched_taps_in_small_runs_give_the_same_values_and_gradients(monkeypat
         stride = 1
 
     def run():
-        f = base.clone().requires_grad_(True)
-        conv.zero_grad(set_to_none=True)
-        out = conv(SparseTensor(f, stride=stride, manager=m)).feats
-        (out * torch.arange(out.numel(), dtype=out.dtype).reshape(out.shape).sin()).sum().backward()
-        return out.detach(), f.grad, conv.weight.grad.clone()
+        return _outputs_and_grads(conv, base, m, stride, torch.sin)
 
     whole = run()
     monkeypatch.setattr(conv_mod, "_BATCH_ELEMENTS", 40)  # a few rows per run
     assert len(conv_mod._tap_groups(m.kernel_map(1, stride, conv.kernel_size, 1).batched[2], 5)) > 3
     pieces = run()
     for a, b in zip(whole, pieces):
-        assert torch.equal(a, b)
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert all(torch.equal(a, b) for a, b in zip(pieces, run()))  # and the same every time
 
 
-@pytest.mark.parametrize("threads", [1, 2])
-def test_narrow_rows_scatter_like_index_add(monkeypatch, threads):
-    # Rows under _PUT_BELOW channels are scattered by index_put_ (deterministic mode, serial
-    # in row order) instead of index_add_: the same sums bit for bit, on one thread or more,
-    # and torch's deterministic flag is left as it was.
-    import logosp.models.conv as conv_mod
-
+@pytest.mark.parametrize("transposed", [False, True])
+def test_cpu_scatter_equals_index_add_on_any_thread_count(transposed):
+    # On CPU the pairs are summed by a 0/1 CSR product (conv._scatter): each output row is one
+    # ordered sum, so 1 and 2 threads give the same bits, the values equal a serial
+    # index_add_ to float rounding, and torch's deterministic flag is left as it was.
     coords, _ = _random_sites(seed=13, side=14, density=0.4)
     g = torch.Generator().manual_seed(1)
-    conv = SparseConv3d(6, 4, 3)
-    base = torch.randn(len(coords), 6, generator=g) * torch.logspace(-3, 3, len(coords))[:, None]
     m = SparseTensor(torch.zeros(len(coords), 1), coords).manager
+    conv = (SparseConv3d(6, 4, 2, stride=2, transposed=True) if transposed
+            else SparseConv3d(6, 4, 3))
+    n = m.coords(2).shape[0] if transposed else len(coords)
+    base = torch.randn(n, 6, generator=g) * torch.logspace(-3, 3, n)[:, None]
 
     def run():
-        f = base.clone().requires_grad_(True)
-        conv.zero_grad(set_to_none=True)
-        out = conv(SparseTensor(f, manager=m)).feats
-        (out * torch.arange(out.numel(), dtype=out.dtype).reshape(out.shape).cos()).sum().backward()
-        return out.detach(), f.grad, conv.weight.grad.clone()
+        return _outputs_and_grads(conv, base, m, 2 if transposed else 1, torch.cos)
 
     before = torch.get_num_threads()
-    torch.set_num_threads(threads)
     try:
-        put = run()
-        assert not torch.are_deterministic_algorithms_enabled()
-        monkeypatch.setattr(conv_mod, "_PUT_BELOW", 0)  # every row through index_add_
-        add = run()
+        torch.set_num_threads(1)
+        one = run()
+        torch.set_num_threads(2)
+        two = run()
     finally:
         torch.set_num_threads(before)
-    for a, b in zip(put, add):
+    assert not torch.are_deterministic_algorithms_enabled()
+    for a, b in zip(one, two):
         assert torch.equal(a, b)
+    # The same layer, its pairs added by a serial index_add_ in float64.
+    km = m.kernel_map(1, 2, 2, 1) if transposed else m.kernel_map(1, 1, 3, 1)
+    pi, po, taps = km.batched
+    src, dst = (po, pi) if transposed else (pi, po)
+    x = base.double()
+    w = conv.weight.detach().double()
+    ref = (x @ w[km.identity_tap] if km.identity_tap >= 0
+           else x.new_zeros(km.n_in if transposed else km.n_out, 4))
+    for k, s_, e in taps:
+        ref.index_add_(0, dst[s_:e], x.index_select(0, src[s_:e]) @ w[k])
+    torch.testing.assert_close(one[0].double(), ref, rtol=1e-5, atol=1e-5)
+    assert any(key[0] == "sum" for key in km.derived)  # the CSR path ran
+
+
+@pytest.mark.parametrize("kernel_size,in_stride,out_stride", [(5, 1, 1), (3, 2, 2), (2, 1, 2)])
+def test_table_rows_from_the_lookup_equal_the_tables_of_the_pairs(kernel_size, in_stride, out_stride):
+    # rows()/reverse_rows() read blocks of out_in/in_out straight from the dense lookup (the
+    # gather algorithm's source, no pair lists); they must equal the tables built from the
+    # pairs, block by block, with n_in / n_out where a neighbour is absent.
+    coords, _ = _random_sites(seed=21, side=14, density=0.35)
+    km = SparseTensor(torch.zeros(len(coords), 1), coords).manager.kernel_map(
+        in_stride, out_stride, kernel_size, 1)
+    assert km._source is not None and km._pairs is None  # nothing built yet
+    rows = torch.cat([km.rows(a, min(km.n_out, a + 37)) for a in range(0, km.n_out, 37)])
+    back = torch.cat([km.reverse_rows(a, min(km.n_in, a + 37)) for a in range(0, km.n_in, 37)])
+    assert torch.equal(rows.long(), km.out_in) and torch.equal(back.long(), km.in_out)
+    assert int((rows == km.n_in).sum()) == km.n_out * kernel_size ** 3 - km.n_pairs
+
+
+@pytest.mark.parametrize("transposed", [False, True])
+def test_gather_in_small_blocks_equals_the_pairs(monkeypatch, transposed):
+    # The gather algorithm a few rows at a time (_GATHER_ELEMENTS): the same outputs and both
+    # gradients as the pairs, and the same bits every time.
+    import logosp.models.conv as conv_mod
+
+    coords, _ = _random_sites(seed=22, side=12, density=0.3)
+    g = torch.Generator().manual_seed(3)
+    m = SparseTensor(torch.zeros(len(coords), 1), coords).manager
+    if transposed:
+        conv, stride = SparseConv3d(3, 5, 2, stride=2, transposed=True), 2
+    else:
+        conv, stride = SparseConv3d(3, 5, 5), 1
+    base = torch.randn(m.coords(stride).shape[0], 3, generator=g)
+
+    def run(algorithm):
+        conv.algorithm = algorithm
+        return _outputs_and_grads(conv, base, m, stride, torch.sin)
+
+    pairs = run("pairs")
+    monkeypatch.setattr(conv_mod, "_GATHER_ELEMENTS", 200)  # blocks of a few rows
+    gathered = run("gather")
+    for a, b in zip(pairs, gathered):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    assert all(torch.equal(a, b) for a, b in zip(gathered, run("gather")))
+
+
+def test_auto_runs_the_stem_by_gather_without_pair_lists():
+    # "auto" (the default): a 3-channel layer on CPU is gathered from the lookup, so its
+    # kernel map never builds pair lists; a 16-channel layer runs the pairs.
+    from logosp.models.conv import resolve_algorithm
+
+    assert resolve_algorithm("auto", 3, 5, False, "cpu") == "gather"
+    assert resolve_algorithm("auto", 16, 3, False, "cpu") == "pairs"
+    assert resolve_algorithm("auto", 3, 5, False, "cuda") == "pairs"
+    assert resolve_algorithm("auto", 3, 2, True, "cpu") == "pairs"
+    assert resolve_algorithm("pairs", 3, 5, False, "cpu") == "pairs"
+    coords, _ = _random_sites(seed=23, side=12, density=0.3)
+    x = SparseTensor(torch.randn(len(coords), 3, requires_grad=True), coords)
+    stem = SparseConv3d(3, 16, 5)
+    assert stem.algorithm == "auto"
+    SparseConv3d(16, 4, 3)(stem(x)).feats.sum().backward()
+    assert x.manager.kernel_map(1, 1, 5, 1)._pairs is None
+    assert x.manager.kernel_map(1, 1, 3, 1)._pairs is not None
+    assert x.feats.grad is not None and stem.weight.grad.abs().sum() > 0

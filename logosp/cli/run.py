@@ -155,6 +155,9 @@ def _add_run(ap, ds, d: dict) -> None:
     ap.add_argument("--train-workers", type=int, default=d.get("train_workers", 1),
                     help=f"Ray Train workers (0: train in this process; default "
                          f"{d.get('train_workers', 1)})")
+    ap.add_argument("--train-cpus", type=float, default=1.0, metavar="N",
+                    help="CPUs each Ray Train worker reserves and runs torch threads on "
+                         "(default 1; training in this process uses LOGOSP_TORCH_THREADS)")
     ap.add_argument("--train-restarts", type=int, default=3, metavar="N",
                     help="Ray Train restarts of a phase whose worker died, each resuming "
                          "from the last epoch checkpoint (0: a dead worker fails the run; "
@@ -207,7 +210,7 @@ def job_spec(dataset: str, args: argparse.Namespace):
                    reader_options=opts, splits=(args.train_split, args.eval_split),
                    weights=args.weights, encoder=encoder, device=args.device,
                    workers=args.workers, train_workers=args.train_workers,
-                   train_restarts=args.train_restarts, use_gpu=args.gpu,
+                   train_cpus=args.train_cpus, train_restarts=args.train_restarts, use_gpu=args.gpu,
                    grouper=args.grouper, grouper_workers=args.grouper_workers,
                    classes=getattr(args, "classes", None), seed=args.seed,
                    max_failed=args.max_failed, views=args.views, train=args.train,

@@ -13,6 +13,7 @@ its ``preset``) plus a ``run`` section saying what to train on::
       grouper: sparse                   # sparse | dense | kmeans | distributed
       grouper_workers: 2                # Ray actors of the distributed grouper
       workers: 2                        # Ray Train workers (0: in this process)
+      cpus_per_worker: 1                # CPUs (torch threads) per Ray Train worker
       use_gpu: false
       model_planes: [32, 64, 128, 256]
 
@@ -40,7 +41,7 @@ from logosp.exceptions import ConfigError
 __all__ = ["register", "run", "load_train_file"]
 
 _RUN_KEYS = {"store", "out", "split", "grouper", "grouper_workers", "workers", "use_gpu",
-             "model_planes", "distill"}
+             "model_planes", "distill", "cpus_per_worker"}
 
 
 def load_train_file(path):
@@ -103,8 +104,11 @@ def load_train_file(path):
                                    distill=bool(runopt.get("distill", True)),
                                    model_planes=planes),
                          grouper_workers=grouper_workers)
+    cpus = runopt.get("cpus_per_worker", 1)
+    if isinstance(cpus, bool) or not isinstance(cpus, (int, float)) or not cpus >= 1:
+        raise ConfigError(f"{path}: run.cpus_per_worker must be a number >= 1, got {cpus!r}")
     return spec, {"workers": int(runopt.get("workers", 0)),
-                  "use_gpu": bool(runopt.get("use_gpu", False))}
+                  "use_gpu": bool(runopt.get("use_gpu", False)), "cpus_per_worker": float(cpus)}
 
 
 def register(subparsers) -> None:
@@ -126,7 +130,8 @@ def run(args) -> int:
     if workers < 0:
         raise ConfigError(f"--workers: must be >= 0, got {workers}")
     check_spec(spec)
-    summary = fit(spec, num_workers=workers, resume=args.resume, use_gpu=opts["use_gpu"])
+    summary = fit(spec, num_workers=workers, resume=args.resume, use_gpu=opts["use_gpu"],
+                  cpus_per_worker=opts["cpus_per_worker"])
     for info in summary["pseudo_labels"]:
         m = info.get("metrics")
         print(f"round {info['round']}: {info['n_superpoints']} superpoints"

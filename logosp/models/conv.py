@@ -4,26 +4,33 @@ Each convolution is a gather, one matrix product and (for the pair-wise algorith
 driven by a kernel map that the :class:`~logosp.models.sparse.CoordinateManager` computes once
 per (input stride, output stride, kernel size, dilation) and caches.
 
-Two algorithms compute the same result:
+Two algorithms compute the same result (up to float rounding):
 
-``"pairs"`` (default)
+``"pairs"``
     For each kernel tap, ``out[o] += x[i] @ W[k]`` over the existing pairs only: one
     ``index_select`` of all taps' pairs, one GEMM per tap into one buffer, one accumulating
     scatter (CPU adds serially, in tap order; on CUDA each tap is scattered on its own, whose
     indices never collide: deterministic on both). The centre tap of a submanifold kernel is a plain
-    GEMM. Measured fastest for every layer of Res16FPN18 on a real ScanNet scan (kernel maps
-    there are 23-57 % full); see ``benchmarks/sparseconv.py`` and ``benchmarks/train_step.py``.
+    GEMM. Measured fastest for every layer of Res16FPN18 but the stem on a real ScanNet scan
+    (kernel maps there are 23-57 % full); see ``benchmarks/sparseconv.py`` and
+    ``benchmarks/train_step.py``.
 ``"gather"``
-    ``out = gather(x, out_in).reshape(n_out, K*C_in) @ W.reshape(K*C_in, C_out)``: one
-    im2col-style gather over a dense (n_out, K) neighbour table (absent neighbours read a zero
-    row) and one large GEMM; the input gradient uses the reverse table the same way, so there
-    is no scatter at all. It multiplies the zero rows of absent neighbours too, which pays off
-    only for dense maps and wide channels.
+    ``out = gather(x, out_in).reshape(n_out, K*C_in) @ W.reshape(K*C_in, C_out)``: an
+    im2col-style gather over the dense (n_out, K) neighbour table (absent neighbours read a
+    zero row), a block of rows at a time, each block one GEMM; the input gradient uses the
+    reverse table the same way, so there is no scatter at all. It multiplies the zero rows of
+    absent neighbours too, which pays off for narrow inputs: the stem's 3 channels. On a dense
+    lookup the table's blocks are looked up as they are needed, and the pair lists are never
+    built.
+
+``"auto"`` (default) runs the gather algorithm for CPU layers of at most 4 input channels and
+the pairs for every other layer (:func:`resolve_algorithm`).
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 from torch import nn
@@ -34,39 +41,75 @@ from logosp.models.sparse import SparseTensor, _KernelMap
 
 __all__ = ["SparseBatchNorm", "SparseConv3d", "SparseLinear", "SparseReLU"]
 
-_ALGORITHMS = ("pairs", "gather")
+_ALGORITHMS = ("auto", "pairs", "gather")
 #: What runs a convolution (:mod:`logosp.models.backend`); ``auto`` is resolved before.
 _BACKENDS = ("torch", "spconv")
 
 
+#: Values one block of the gather algorithm's columns may hold: 16 MiB of float32, so the
+#: columns of a whole scan (the stem's 125 taps x 3 channels a voxel) are never one buffer.
+_GATHER_ELEMENTS = 1 << 22
+
+
+def _gathered_mm(x: torch.Tensor, rows, n: int, w: torch.Tensor) -> torch.Tensor:
+    """``out[r] = concat_k(x_z[rows(r)[k]]) @ w`` for ``r < n``, in blocks of rows.
+
+    ``rows(start, stop)`` gives the (stop - start, K) neighbour rows of a block (``x.shape[0]``
+    for an absent neighbour, which reads the zero row ``x_z`` appends); ``w`` is
+    (K * C_in, C_out).
+    """
+    c_in = x.shape[1]
+    K = w.shape[0] // c_in
+    xz = torch.cat([x, x.new_zeros(1, c_in)], 0)
+    out = x.new_empty(n, w.shape[1])
+    step = max(1, _GATHER_ELEMENTS // (K * c_in))
+    for a in range(0, n, step):
+        b = min(n, a + step)
+        cols = xz.index_select(0, rows(a, b).reshape(-1)).view(b - a, K * c_in)
+        torch.mm(cols, w, out=out[a:b])
+    return out
+
+
 class _GatherConv(torch.autograd.Function):
-    """out = gather(x, fwd).flatten @ W; grad_x = gather(grad_out, bwd).flatten @ W^T."""
+    """out = gather(x, fwd).flatten @ W; grad_x = gather(grad_out, bwd).flatten @ W^T.
+
+    ``fwd(start, stop)`` / ``bwd(start, stop)`` give blocks of the forward and reverse
+    neighbour tables (:meth:`~logosp.models.sparse._KernelMap.rows`,
+    :meth:`~logosp.models.sparse._KernelMap.reverse_rows`); the columns are gathered a block
+    at a time (``_GATHER_ELEMENTS``) and the weight gradient adds the blocks' products in
+    block order (deterministic).
+    """
 
     @staticmethod
-    def forward(ctx, x, weight, fwd, bwd):
+    def forward(ctx, x, weight, fwd, bwd, n_out):
         K, c_in, c_out = weight.shape
-        xz = torch.cat([x, x.new_zeros(1, c_in)], 0)
-        cols = xz[fwd].reshape(fwd.shape[0], K * c_in)
-        out = cols @ weight.reshape(K * c_in, c_out)
-        ctx.save_for_backward(x, weight, fwd, bwd)
+        out = _gathered_mm(x, fwd, n_out, weight.reshape(K * c_in, c_out))
+        ctx.save_for_backward(x, weight)
+        ctx.tables = (fwd, bwd)
         return out
 
     @staticmethod
     def backward(ctx, grad_out):
-        x, weight, fwd, bwd = ctx.saved_tensors
+        x, weight = ctx.saved_tensors
+        fwd, bwd = ctx.tables
         K, c_in, c_out = weight.shape
         grad_out = grad_out.contiguous()
         grad_x = grad_w = None
         if ctx.needs_input_grad[0]:
-            gz = torch.cat([grad_out, grad_out.new_zeros(1, c_out)], 0)
-            gcols = gz[bwd].reshape(bwd.shape[0], K * c_out)
-            grad_x = gcols @ weight.transpose(1, 2).reshape(K * c_out, c_in)
+            w_t = weight.transpose(1, 2).reshape(K * c_out, c_in)
+            grad_x = _gathered_mm(grad_out, bwd, x.shape[0], w_t)
         if ctx.needs_input_grad[1]:
-            # Recompute the columns instead of saving them: a gather is cheap, memory is not.
+            # The columns gathered again, block by block, rather than saved from the forward:
+            # a gather is cheap, K times the input's memory is not.
             xz = torch.cat([x, x.new_zeros(1, c_in)], 0)
-            cols = xz[fwd].reshape(fwd.shape[0], K * c_in)
-            grad_w = (cols.t() @ grad_out).reshape(K, c_in, c_out)
-        return grad_x, grad_w, None, None
+            grad_w = weight.new_zeros(K * c_in, c_out)
+            step = max(1, _GATHER_ELEMENTS // (K * c_in))
+            for a in range(0, grad_out.shape[0], step):
+                b = min(grad_out.shape[0], a + step)
+                cols = xz.index_select(0, fwd(a, b).reshape(-1)).view(b - a, K * c_in)
+                grad_w.addmm_(cols.t(), grad_out[a:b])
+            grad_w = grad_w.view(K, c_in, c_out)
+        return grad_x, grad_w, None, None, None
 
 
 # Gathered rows (times the wider channel count) one batch of taps may hold: 32 MiB of
@@ -90,36 +133,58 @@ def _tap_groups(taps: list, width: int) -> list:
     return groups
 
 
-#: Rows narrower than this many channels are scattered with ``index_put_`` (see :func:`_scatter`).
-_PUT_BELOW = 32
+def _sum_matrix(index: torch.Tensor, a: int, b: int, n: int, dtype, cache: dict) -> torch.Tensor:
+    """The (n, b - a) 0/1 CSR matrix ``A[index[a + j], j] = 1`` (cached in ``cache``): ``A @
+    rows`` adds each row ``j`` into row ``index[a + j]``. Each output row lists its columns in
+    ascending ``j``, so the product adds them in row order, as a serial scatter would."""
+    key = ("sum", index.data_ptr(), a, b, n, dtype)
+    A = cache.get(key)
+    if A is None:
+        idx = index[a:b]
+        crow = idx.new_zeros(n + 1)
+        crow[1:] = torch.bincount(idx, minlength=n).cumsum(0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "sparse CSR support is in beta"
+            A = torch.sparse_csr_tensor(crow, torch.argsort(idx, stable=True),
+                                        torch.ones(b - a, dtype=dtype, device=idx.device), (n, b - a),
+                                        check_invariants=False)
+        cache[key] = A
+    return A
 
 
-def _scatter(target: torch.Tensor, index: torch.Tensor, rows: torch.Tensor, group: list) -> None:
-    """``target[index[j]] += rows[j]`` in row order, deterministic on every device.
+def _scatter(target: torch.Tensor, index: torch.Tensor, a: int, rows: torch.Tensor, group: list,
+             cache: dict) -> None:
+    """``target[index[a + j]] += rows[j]``, deterministic on every device.
 
-    On CPU both ``index_add_`` and an accumulating ``index_put_`` under torch's deterministic
-    mode add serially in row order, hence in the per-tap order: the same sums, bit for bit.
-    ``index_put_`` took 0.6-0.9x the time of ``index_add_`` for rows of 8-24 channels and
-    1.5-3x for 64-256 (250k rows, one thread, torch 2.13), so narrow rows take it. Without
-    the mode, on several threads, it would add atomically in any order. On CUDA colliding
-    rows would add atomically in any order, so there each tap (whose indices are distinct)
-    is added on its own.
+    On CPU, one product with the 0/1 CSR matrix of the indices (:func:`_sum_matrix`, built
+    once per kernel map and tap run): every output row is one thread's ordered sum of its
+    pairs, so the result does not depend on the thread count, and the rows are summed in
+    parallel (an ``index_add_`` adds serially). 2-4x faster than ``index_add_`` on the 16- to
+    64-channel layers of Res16FPN18 on one thread (``benchmarks/train_step.py``). On CUDA
+    colliding rows would add atomically in any order, so each tap (whose indices are
+    distinct) is added on its own.
     """
     if not target.is_cuda:
-        if rows.shape[1] >= _PUT_BELOW:
-            target.index_add_(0, index, rows)
-        elif torch.are_deterministic_algorithms_enabled():
-            target.index_put_((index,), rows, accumulate=True)
-        else:
-            torch.use_deterministic_algorithms(True)
-            try:
-                target.index_put_((index,), rows, accumulate=True)
-            finally:
-                torch.use_deterministic_algorithms(False)
+        target.addmm_(_sum_matrix(index, a, a + rows.shape[0], target.shape[0], rows.dtype, cache), rows)
         return
-    a = group[0][1]
     for _, s, e in group:
-        target.index_add_(0, index[s - a:e - a], rows[s - a:e - a])
+        target.index_add_(0, index[s:e], rows[s - a:e - a])
+
+
+def _pairs_product(x, weight, pair_in, pair_out, taps, identity, n_out, cache):
+    """``out[o_k] += x[i_k] @ weight[k]`` over every tap's pairs (the forward of
+    :class:`_PairsConv`)."""
+    _, c_in, c_out = weight.shape
+    # Start from the identity tap's product when there is one: saves a zero fill and a pass.
+    out = x @ weight[identity] if identity >= 0 else x.new_zeros(n_out, c_out)
+    for group in _tap_groups(taps, max(c_in, c_out)):
+        a, b = group[0][1], group[-1][2]
+        cols = x.index_select(0, pair_in[a:b])
+        prod = cols.new_empty(b - a, c_out)
+        for k, s, e in group:
+            torch.mm(cols[s - a:e - a], weight[k], out=prod[s - a:e - a])
+        _scatter(out, pair_out, a, prod, group, cache)
+    return out
 
 
 class _PairsConv(torch.autograd.Function):
@@ -127,26 +192,24 @@ class _PairsConv(torch.autograd.Function):
 
     The pairs of all taps but the identity one are gathered with one ``index_select``
     (in runs of at most ``_BATCH_ELEMENTS``), multiplied tap by tap into one buffer and
-    scattered at once (see :func:`_scatter`); a tap whose pairs are the
-    identity (the centre of a submanifold kernel) is a plain matrix product. Per tap the
-    values are those of a gather, a GEMM and a scatter of that tap alone, added in tap order.
+    summed into the output at once (see :func:`_scatter`); a tap whose pairs are the
+    identity (the centre of a submanifold kernel) is a plain matrix product.
+
+    ``mirrored``: the map is a submanifold map of a centred odd kernel, whose tap ``K-1-k``
+    holds tap ``k``'s pairs swapped (:meth:`~logosp.models.sparse._KernelMap.from_taps`). Its
+    input gradient is then the same product with the flipped, transposed weights
+    (``grad_x = conv(grad_out, W'), W'_k = W_{K-1-k}^T``): the forward's gathers and sums,
+    and no second sum matrix to build.
     """
 
     @staticmethod
-    def forward(ctx, x, weight, pair_in, pair_out, taps, identity, n_out):
-        _, c_in, c_out = weight.shape
-        # Start from the identity tap's product when there is one: saves a zero fill and a pass.
-        out = x @ weight[identity] if identity >= 0 else x.new_zeros(n_out, c_out)
-        for group in _tap_groups(taps, max(c_in, c_out)):
-            a, b = group[0][1], group[-1][2]
-            cols = x.index_select(0, pair_in[a:b])
-            prod = cols.new_empty(b - a, c_out)
-            for k, s, e in group:
-                torch.mm(cols[s - a:e - a], weight[k], out=prod[s - a:e - a])
-            _scatter(out, pair_out[a:b], prod, group)
+    def forward(ctx, x, weight, pair_in, pair_out, taps, identity, n_out, cache, mirrored):
+        out = _pairs_product(x, weight, pair_in, pair_out, taps, identity, n_out, cache)
         ctx.save_for_backward(x, weight, pair_in, pair_out)
         ctx.taps = taps
         ctx.identity = identity
+        ctx.cache = cache
+        ctx.mirrored = mirrored
         return out
 
     @staticmethod
@@ -157,12 +220,18 @@ class _PairsConv(torch.autograd.Function):
         need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         identity = ctx.identity
         grad_x = grad_w = None
-        if need_x:
+        mirror_x = need_x and ctx.mirrored
+        if mirror_x:
+            grad_x = _pairs_product(grad_out, weight.flip(0).transpose(1, 2), pair_in, pair_out, ctx.taps,
+                                    identity, x.shape[0], ctx.cache)
+        elif need_x:
             grad_x = grad_out @ weight[identity].t() if identity >= 0 else torch.zeros_like(x)
         if need_w:
             grad_w = torch.zeros_like(weight)
             if identity >= 0:
                 grad_w[identity] = x.t() @ grad_out
+        if not (need_w or (need_x and not mirror_x)):
+            return grad_x, grad_w, None, None, None, None, None, None, None
         for group in _tap_groups(ctx.taps, max(c_in, c_out)):
             a, b = group[0][1], group[-1][2]
             g = grad_out.index_select(0, pair_out[a:b])
@@ -172,24 +241,49 @@ class _PairsConv(torch.autograd.Function):
                 cols = x.index_select(0, pair_in[a:b])
                 for k, s, e in group:
                     torch.mm(cols[s - a:e - a].t(), g[s - a:e - a], out=grad_w[k])
-            if need_x:
+            if need_x and not mirror_x:
                 prod = g.new_empty(b - a, c_in)
                 for k, s, e in group:
                     torch.mm(g[s - a:e - a], weight[k].t(), out=prod[s - a:e - a])
-                _scatter(grad_x, pair_in[a:b], prod, group)
-        return grad_x, grad_w, None, None, None, None, None
+                _scatter(grad_x, pair_in, a, prod, group, ctx.cache)
+        return grad_x, grad_w, None, None, None, None, None, None, None
+
+
+#: ``"auto"`` applies layers with at most this many input channels (the stem: RGB or xyz) by
+#: the gather algorithm on CPU (see :func:`resolve_algorithm`).
+_GATHER_MAX_CHANNELS = 4
+
+
+def resolve_algorithm(algorithm: str, c_in: int, kernel_size: int, transposed: bool, device) -> str:
+    """What ``"auto"`` runs for a layer: ``"gather"`` for a CPU layer of at most
+    ``_GATHER_MAX_CHANNELS`` input channels and a kernel wider than 1 that is not
+    transposed, else ``"pairs"``.
+
+    With 3 input channels the stem's 125 per-tap products are (pairs x 3) @ (3 x 32): too
+    narrow for a GEMM, and their (pairs x 32) products and scatter move 30 times the input.
+    One gathered (voxels x 375) block times a (375 x 32) weight is one efficient GEMM, and the
+    zero rows it multiplies for absent neighbours cost little at 3 channels
+    (``benchmarks/train_step.py``). On CUDA every layer keeps the pairs.
+    """
+    if algorithm != "auto":
+        return algorithm
+    if (c_in <= _GATHER_MAX_CHANNELS and kernel_size > 1 and not transposed
+            and torch.device(device).type == "cpu"):
+        return "gather"
+    return "pairs"
 
 
 def sparse_conv(x: torch.Tensor, weight: torch.Tensor, km: _KernelMap, *, transposed: bool, algorithm: str):
     """Apply a kernel map to raw features (no validation; used by :class:`SparseConv3d`)."""
     if algorithm == "gather":
         if transposed:
-            return _GatherConv.apply(x, weight, km.in_out, km.out_in)
-        return _GatherConv.apply(x, weight, km.out_in, km.in_out)
+            return _GatherConv.apply(x, weight, km.reverse_rows, km.rows, km.n_in)
+        return _GatherConv.apply(x, weight, km.rows, km.reverse_rows, km.n_out)
     pair_in, pair_out, taps = km.batched
     if transposed:
-        return _PairsConv.apply(x, weight, pair_out, pair_in, taps, km.identity_tap, km.n_in)
-    return _PairsConv.apply(x, weight, pair_in, pair_out, taps, km.identity_tap, km.n_out)
+        return _PairsConv.apply(x, weight, pair_out, pair_in, taps, km.identity_tap, km.n_in, km.derived, False)
+    return _PairsConv.apply(x, weight, pair_in, pair_out, taps, km.identity_tap, km.n_out, km.derived,
+                            km.mirrored)
 
 
 class SparseConv3d(nn.Module):
@@ -219,8 +313,10 @@ class SparseConv3d(nn.Module):
         Add a learned bias (MinkowskiEngine's convolutions in the authors' net have none).
     transposed : bool, default=False
         Transposed (upsampling) convolution; needs ``stride > 1``.
-    algorithm : {"pairs", "gather"}, default="pairs"
-        How the kernel map is applied (see the module notes); both give the same values.
+    algorithm : {"auto", "pairs", "gather"}, default="auto"
+        How the kernel map is applied (see the module notes); all give the same values up to
+        float rounding. ``"auto"``: the gather algorithm for a CPU layer of at most 4 input
+        channels (the stem), the pairs elsewhere (:func:`resolve_algorithm`).
     backend : {"torch", "spconv"}, default="torch"
         Who applies it: these torch algorithms, or spconv's kernels on the same kernel map
         and weight (:mod:`logosp.models.backend`; 1x1x1 kernels stay a torch GEMM). An
@@ -253,7 +349,7 @@ class SparseConv3d(nn.Module):
         dilation: int = 1,
         bias: bool = False,
         transposed: bool = False,
-        algorithm: str = "pairs",
+        algorithm: str = "auto",
         backend: str = "torch",
     ):
         super().__init__()
@@ -311,7 +407,9 @@ class SparseConv3d(nn.Module):
         if self.backend == "spconv" and self.kernel_size > 1:
             feats = spconv_conv(x.feats, self.weight, km, kernel_size=self.kernel_size, transposed=self.transposed)
         else:
-            feats = sparse_conv(x.feats, self.weight, km, transposed=self.transposed, algorithm=self.algorithm)
+            algorithm = resolve_algorithm(self.algorithm, self.in_channels, self.kernel_size, self.transposed,
+                                          x.feats.device)
+            feats = sparse_conv(x.feats, self.weight, km, transposed=self.transposed, algorithm=algorithm)
         if self.bias is not None:
             feats = feats + self.bias
         return SparseTensor(feats, stride=out_stride, manager=m)

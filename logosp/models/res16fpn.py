@@ -47,7 +47,7 @@ class BasicBlock(nn.Module):
     """Residual block of two 3x3x3 submanifold convolutions (MinkowskiEngine's BasicBlock)."""
 
     def __init__(self, inplanes: int, planes: int, *, bn_momentum: float = 0.1, shortcut_bn_momentum: float = 0.02,
-                 algorithm: str = "pairs"):
+                 algorithm: str = "auto"):
         super().__init__()
         self.conv1 = SparseConv3d(inplanes, planes, 3, algorithm=algorithm)
         self.norm1 = SparseBatchNorm(planes, momentum=bn_momentum)
@@ -90,8 +90,10 @@ class Res16FPN18(nn.Module):
     bn_momentum : float, default=0.02
         Momentum of the stem, stage-transition and shortcut batch norms (authors: 0.02; the
         norms inside the BasicBlocks keep MinkowskiEngine's default 0.1, as in their code).
-    algorithm : {"pairs", "gather"}, default="pairs"
-        Sparse convolution algorithm (:class:`~logosp.models.SparseConv3d`).
+    algorithm : {"auto", "pairs", "gather"}, default="auto"
+        Sparse convolution algorithm (:class:`~logosp.models.SparseConv3d`): ``"auto"`` runs
+        the stem (3 input channels) by the gather algorithm on CPU, every other layer by the
+        pairs.
 
     Examples
     --------
@@ -119,7 +121,7 @@ class Res16FPN18(nn.Module):
         init_dim: int = 32,
         fpn_channels: int = 128,
         bn_momentum: float = 0.02,
-        algorithm: str = "pairs",
+        algorithm: str = "auto",
     ):
         super().__init__()
         if len(planes) != 4 or len(blocks) != 4:

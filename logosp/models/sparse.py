@@ -203,27 +203,80 @@ class _KernelMap:
     """The pairs of one convolution between two strides.
 
     ``pair_in``/``pair_out`` list every (input row, output row) pair, grouped by kernel tap
-    (``pair_splits[k]`` pairs for tap ``k``, outputs ascending within a tap). The dense
-    neighbour tables of the ``"gather"`` algorithm are built on first use: ``out_in[o, k]`` is
-    the input row feeding output ``o`` through tap ``k`` (or ``n_in``, a zero row, when
-    absent) and ``in_out[i, k]`` the output row that input ``i`` feeds (or ``n_out``).
-    ``identity_tap`` is the tap that maps every row to itself (the centre of a submanifold
-    kernel: a plain GEMM, no gather or scatter), or -1.
+    (``pair_splits[k]`` pairs for tap ``k``, outputs ascending within a tap). A map built on a
+    dense lookup (:meth:`from_taps`) computes them on first use, so a layer that reads its
+    inputs through :meth:`rows` (the ``"gather"`` algorithm) never builds them. The dense
+    neighbour tables of the ``"gather"`` algorithm: ``out_in[o, k]`` is the input row feeding
+    output ``o`` through tap ``k`` (or ``n_in``, a zero row, when absent) and ``in_out[i, k]``
+    the output row that input ``i`` feeds (or ``n_out``); :meth:`rows` and
+    :meth:`reverse_rows` give blocks of them. ``identity_tap`` is the tap that maps every row
+    to itself (the centre of a submanifold kernel: a plain GEMM, no gather or scatter), or -1.
     """
 
-    def __init__(self, pair_in: torch.Tensor, pair_out: torch.Tensor, pair_splits: list, n_in: int, n_out: int,
-                 identity_tap: int = -1):
+    def __init__(self, pair_in: torch.Tensor | None, pair_out: torch.Tensor | None, pair_splits: list | None,
+                 n_in: int, n_out: int, identity_tap: int = -1):
         self.n_in = n_in
         self.n_out = n_out
-        self.pair_in = pair_in
-        self.pair_out = pair_out
-        self.pair_splits = pair_splits
-        self.n_pairs = int(pair_in.numel())
         self.identity_tap = identity_tap
+        self._pairs = None if pair_in is None else (pair_in, pair_out, list(pair_splits))
+        # (lookup table, flat index of each output, flat displacement of each tap, mirrored):
+        # what a dense-lookup map computes its pairs and table rows from.
+        self._source = None
+        self._filled = None
         self._out_in = self._in_out = None
         self._batched = None
         #: Tables other backends derive from this map (e.g. spconv's indice pairs), by name.
         self.derived: dict = {}
+
+    @property
+    def pair_in(self) -> torch.Tensor:
+        return self._pair_lists()[0]
+
+    @property
+    def pair_out(self) -> torch.Tensor:
+        return self._pair_lists()[1]
+
+    @property
+    def pair_splits(self) -> list:
+        return self._pair_lists()[2]
+
+    @property
+    def n_pairs(self) -> int:
+        return int(self.pair_in.numel())
+
+    def _pair_lists(self) -> tuple:
+        if self._pairs is None:
+            self._pairs = self._pairs_from_source()
+        return self._pairs
+
+    @property
+    def mirrored(self) -> bool:
+        """Whether tap ``K-1-k`` holds tap ``k``'s pairs swapped, in the same order (a
+        submanifold map of a centred odd kernel built by :meth:`from_taps`)."""
+        return self._source is not None and self._source[3]
+
+    def rows(self, start: int, stop: int) -> torch.Tensor:
+        """``out_in[start:stop]``: (stop - start, K) input rows of outputs ``start..stop-1``,
+        ``n_in`` where absent. From the dense lookup when the map has one (no pairs, no
+        whole table: one gather of the block's queries), else sliced from :attr:`out_in`."""
+        if self._source is None:
+            return self.out_in[start:stop]
+        table, flat, dflat, _ = self._source
+        if self._filled is None:
+            # The lookup grid with absent cells reading n_in, made once: cheaper than
+            # replacing the -1 of every K-times-larger block of rows.
+            self._filled = torch.where(table >= 0, table, torch.full_like(table, self.n_in))
+        q = flat[start:stop, None] + dflat[None, :]
+        return self._filled.index_select(0, q.view(-1)).view(q.shape)
+
+    def reverse_rows(self, start: int, stop: int) -> torch.Tensor:
+        """``in_out[start:stop]``: (stop - start, K) output rows fed by inputs
+        ``start..stop-1``, ``n_out`` where absent. A submanifold map with a centred odd kernel
+        is its own mirror (input ``i`` feeds output ``o`` through tap ``k`` exactly when ``o``
+        reads ``i`` through tap ``K - 1 - k``), so its rows are :meth:`rows` reversed."""
+        if self.mirrored:
+            return self.rows(start, stop).flip(1)
+        return self.in_out[start:stop]
 
     @classmethod
     def from_table(cls, table: torch.Tensor, n_in: int, n_out: int) -> _KernelMap:
@@ -245,19 +298,29 @@ class _KernelMap:
     @classmethod
     def from_taps(cls, lookup: _Lookup, flat: torch.Tensor, offsets: torch.Tensor, n_in: int, n_out: int,
                   identity_tap: int) -> _KernelMap:
-        """Tap by tap on a dense lookup (``flat`` from :meth:`_Lookup.fast_flat`): one
-        gather of n_out int32 rows a tap instead of an (n_out, K) int64 table, the same
-        pairs in the same order. ``identity_tap`` is known from the strides (the zero offset
-        between equal strides) and is not looked up.
+        """A map on a dense lookup (``flat`` from :meth:`_Lookup.fast_flat`), its pairs built
+        on first use tap by tap: one gather of n_out int32 rows a tap instead of an (n_out, K)
+        int64 table, the same pairs in the same order as :meth:`from_table`.
+        ``identity_tap`` is known from the strides (the zero offset between equal strides)
+        and is not looked up.
 
         A submanifold map (identity tap at the centre of an odd kernel) looks up half the
         taps: tap ``K-1-k`` is offset ``-d`` of tap ``k``, whose pairs are tap ``k``'s swapped;
         and they are already sorted by output, since rows are sorted by key and
         ``key(c + d) = key(c) + const`` is increasing in ``c``.
         """
-        dflat = ((offsets // lookup.stride) * lookup.mult[1:]).sum(1).tolist()
-        K = len(dflat)
+        dflat = ((offsets // lookup.stride) * lookup.mult[1:]).sum(1)
+        K = dflat.shape[0]
+        km = cls(None, None, None, n_in, n_out, identity_tap)
         mirrored = identity_tap == K // 2 and K % 2 == 1 and n_in == n_out
+        km._source = (lookup.table, flat, dflat, mirrored)
+        return km
+
+    def _pairs_from_source(self) -> tuple:
+        """The pair lists of a :meth:`from_taps` map."""
+        table, flat, dflat_t, mirrored = self._source
+        dflat = dflat_t.tolist()
+        K, n_out, identity_tap = len(dflat), self.n_out, self.identity_tap
         ins, outs, splits = [], [], []
         for k, d in enumerate(dflat):
             if mirrored and k > identity_tap:
@@ -272,12 +335,12 @@ class _KernelMap:
                 splits.append(n_out)
                 continue
             # index_select: the same gathers as table[flat + d] and idx[o], 2-3x faster on CPU.
-            idx = lookup.table.index_select(0, flat + d)
+            idx = table.index_select(0, flat + d)
             o = torch.nonzero(idx >= 0).squeeze(1)
             ins.append(idx.index_select(0, o).long())
             outs.append(o)
             splits.append(int(o.numel()))
-        return cls(torch.cat(ins), torch.cat(outs), splits, n_in, n_out, identity_tap)
+        return torch.cat(ins), torch.cat(outs), splits
 
     @property
     def _table(self) -> torch.Tensor:

@@ -63,6 +63,10 @@ class JobSpec:
         per-scene stage, the evaluation and the view pages in this process.
     train_workers : int, default=1
         Ray Train workers (0: train in this process).
+    train_cpus : float, default=1
+        CPUs each Ray Train worker reserves; it runs ``floor(train_cpus)`` torch threads,
+        waiting passively (:func:`logosp.utils.threads.worker_env`). Training in this process
+        uses ``LOGOSP_TORCH_THREADS`` instead.
     train_restarts : int, default=3
         Ray Train restarts of a phase whose worker died (``FailureConfig(max_failures)``;
         each resumes from the last epoch checkpoint); 0: a dead worker fails the run.
@@ -119,6 +123,7 @@ class JobSpec:
     device: str = "auto"
     workers: int | str = "auto"
     train_workers: int = 1
+    train_cpus: float = 1.0
     train_restarts: int = 3
     use_gpu: bool = False
     grouper: str = "auto"
@@ -209,6 +214,7 @@ class JobPlan:
             f"features  {feats}",
             f"workers   {_in_flight(s.workers)}, {s.train_workers} Ray Train "
             f"worker(s){' on GPUs' if s.use_gpu else ''}"
+            + (f" of {s.train_cpus:g} CPUs" if s.train_workers and s.train_cpus != 1 else "")
             + (f", grouping on {s.grouper_workers} Ray worker(s)"
                if s.grouper == "distributed" else ""),
             f"output    {self.out} (store/, runs/<config-hash>/, pred/, views/, metrics.json, "
@@ -252,6 +258,10 @@ def _check_ints(spec: JobSpec) -> None:
         raise ConfigError(f"grouper: expected one of {GROUPERS}, got {spec.grouper!r}")
     if spec.encoder is not None and spec.encoder not in ENCODERS:
         raise ConfigError(f"encoder: expected one of {ENCODERS}, got {spec.encoder!r}")
+    if isinstance(spec.train_cpus, bool) or not isinstance(spec.train_cpus, (int, float)) \
+            or not spec.train_cpus >= 1:
+        raise ConfigError(f"train_cpus: expected a number >= 1 (CPUs per Ray Train worker), "
+                          f"got {spec.train_cpus!r}")
     if spec.use_gpu and spec.train_workers < 1:
         raise ConfigError("gpu: Ray Train GPU workers need --train-workers >= 1")
 

@@ -106,7 +106,8 @@ def _train(ctx, names: list, framed: list):
                       yaml.safe_dump(config_to_dict(ctx.cfg), sort_keys=False))
     t = time.time()
     summary = fit(spec, num_workers=s.train_workers, resume=True, use_gpu=s.use_gpu,
-                  log=ctx.log, log_epochs=True, max_failures=s.train_restarts)
+                  log=ctx.log, log_epochs=True, max_failures=s.train_restarts,
+                  cpus_per_worker=s.train_cpus)
     ctx.stages["train"] = {"scenes": len(names), "run": rel, "distillation": spec.distill,
                            "seconds": round(time.time() - t, 2), "phases_s": summary["seconds"]}
     ctx.log(f"train: done ({time.time() - t:.1f} s)")

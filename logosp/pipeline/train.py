@@ -11,6 +11,7 @@ from typing import Callable, Optional
 
 from logosp.distributed import train as ray_train
 from logosp.distributed.grouping import DistributedSuperpointGrouping
+from logosp.distributed.pseudo_labels import map_scene_tasks
 from logosp.exceptions import ConfigError
 from logosp.grouping.superpoint_table import GROUPING_METHODS
 from logosp.training import driver
@@ -103,10 +104,14 @@ def with_grouping(spec: TrainSpec, *, grouper_workers: int = 2) -> TrainSpec:
 
     For ``"distributed"`` (and no ``spec.grouping`` given):
     :class:`~logosp.distributed.DistributedSuperpointGrouping` on ``grouper_workers`` Ray
-    actors, which writes each scene's pooled superpoint features to ``spec.store`` as they
-    are computed (array ``grouping_<hash of spec.run_dir>``, one per run) and groups the
-    dask array of those shards on the workers. Other methods are returned unchanged
-    (grouped in process).
+    actors, which groups on the workers the dask array of the scenes' pooled superpoint
+    features in ``spec.store`` (array ``grouping_<hash of spec.run_dir>``, one per run:
+    a rerun of a killed run overwrites it, the grouping deletes it once it has the labels);
+    and, unless ``spec.scene_map`` is given, each scene's network, growing and pooling as a
+    Ray task that writes its block there itself
+    (:func:`~logosp.distributed.pseudo_labels.map_scene_tasks`, tasks in flight sized by
+    the cluster). Other methods are returned unchanged (grouped in process, the scenes
+    one after another in process).
 
     Raises
     ------
@@ -125,23 +130,25 @@ def with_grouping(spec: TrainSpec, *, grouper_workers: int = 2) -> TrainSpec:
         key = "grouping_" + hashlib.sha256(str(spec.run_dir).encode()).hexdigest()[:12]
         grouping = functools.partial(DistributedSuperpointGrouping, num_workers=grouper_workers,
                                      store=str(spec.store), names=tuple(spec.names), key=key)
-        return dataclasses.replace(spec, grouping=grouping)
+        scene_map = spec.scene_map or functools.partial(map_scene_tasks, store=str(spec.store))
+        return dataclasses.replace(spec, grouping=grouping, scene_map=scene_map)
     return spec
 
 
 def fit(spec: TrainSpec, *, num_workers: int = 0, resume: bool = False, use_gpu: bool = False,
         log: Callable = print, show_progress: bool = True, log_epochs: bool = False,
-        max_failures: int = 3) -> dict:
+        max_failures: int = 3, cpus_per_worker: float = 1.0) -> dict:
     """Run (or resume) the training plan: ``num_workers=0`` in this process
     (:func:`logosp.training.driver.fit`), ``>= 1`` on a Ray Train worker group of that size
     (:func:`logosp.distributed.train.fit`, restarting a phase whose worker died up to
-    ``max_failures`` times). The segmentation rounds group with :func:`with_grouping`'s
+    ``max_failures`` times; each worker reserves ``cpus_per_worker`` CPUs and runs that many
+    torch threads). The segmentation rounds group with :func:`with_grouping`'s
     grouping (``grouper="distributed"``: on Ray workers, whichever driver trains). Returns
     what they return; ``log_epochs`` adds a log line per epoch."""
     spec = with_grouping(spec)
     if num_workers >= 1:
         return ray_train.fit(spec, num_workers=num_workers, resume=resume, use_gpu=use_gpu,
                              log=log, show_progress=show_progress, log_epochs=log_epochs,
-                             max_failures=max_failures)
+                             max_failures=max_failures, cpus_per_worker=cpus_per_worker)
     return driver.fit(spec, resume=resume, log=log, show_progress=show_progress,
                       log_epochs=log_epochs)

@@ -28,6 +28,7 @@ import numpy as np
 from logosp.data.store import SceneStore
 from logosp.data.io import open_binary
 from logosp.exceptions import InputError, LogospError
+from logosp.grouping.superpoint_table import pool_superpoint_features
 from logosp.utils.fs import as_path, is_uri
 from logosp.utils.random import derive_seed
 from logosp.viewer.data import ViewData, make_view
@@ -41,13 +42,9 @@ FeaturesFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 # ------------------------------------------------------------------------------ helpers
 def _pool(ids: np.ndarray, feats: np.ndarray, mask: Optional[np.ndarray] = None) -> np.ndarray:
-    """Unit mean feature of each superpoint id (row = id; zero rows for empty ids)."""
-    n = int(ids.max(initial=-1)) + 1
-    ok = ids >= 0 if mask is None else (ids >= 0) & mask
-    sums = np.zeros((max(n, 0), feats.shape[1]), np.float64)
-    np.add.at(sums, ids[ok], feats[ok])
-    norm = np.linalg.norm(sums, axis=1, keepdims=True)
-    return (sums / np.maximum(norm, 1e-12)).astype(np.float32)
+    """Unit mean feature of each superpoint id (row = id; zero rows for empty ids), pooled as
+    the pseudo-label step pools them (:func:`~logosp.grouping.superpoint_table.pool_superpoint_features`)."""
+    return pool_superpoint_features(ids, feats, mask)[0]
 
 
 def training_run(out) -> Optional[Path]:
