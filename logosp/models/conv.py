@@ -51,21 +51,27 @@ _BACKENDS = ("torch", "spconv")
 _GATHER_ELEMENTS = 1 << 22
 
 
-def _gathered_mm(x: torch.Tensor, rows, n: int, w: torch.Tensor) -> torch.Tensor:
-    """``out[r] = concat_k(x_z[rows(r)[k]]) @ w`` for ``r < n``, in blocks of rows.
+def _column_blocks(x: torch.Tensor, rows, n: int, K: int):
+    """``(start, stop, cols)`` for blocks of the ``n`` output rows: ``cols`` is the
+    (stop - start, K * C_in) im2col block ``concat_k(x_z[rows(r)[k]])``.
 
     ``rows(start, stop)`` gives the (stop - start, K) neighbour rows of a block (``x.shape[0]``
-    for an absent neighbour, which reads the zero row ``x_z`` appends); ``w`` is
-    (K * C_in, C_out).
+    for an absent neighbour, which reads the zero row ``x_z`` appends); a block holds at most
+    ``_GATHER_ELEMENTS`` values.
     """
     c_in = x.shape[1]
-    K = w.shape[0] // c_in
     xz = torch.cat([x, x.new_zeros(1, c_in)], 0)
-    out = x.new_empty(n, w.shape[1])
     step = max(1, _GATHER_ELEMENTS // (K * c_in))
     for a in range(0, n, step):
         b = min(n, a + step)
-        cols = xz.index_select(0, rows(a, b).reshape(-1)).view(b - a, K * c_in)
+        yield a, b, xz.index_select(0, rows(a, b).reshape(-1)).view(b - a, K * c_in)
+
+
+def _gathered_mm(x: torch.Tensor, rows, n: int, w: torch.Tensor) -> torch.Tensor:
+    """``out[r] = concat_k(x_z[rows(r)[k]]) @ w`` for ``r < n`` (:func:`_column_blocks`);
+    ``w`` is (K * C_in, C_out)."""
+    out = x.new_empty(n, w.shape[1])
+    for a, b, cols in _column_blocks(x, rows, n, w.shape[0] // x.shape[1]):
         torch.mm(cols, w, out=out[a:b])
     return out
 
@@ -101,12 +107,8 @@ class _GatherConv(torch.autograd.Function):
         if ctx.needs_input_grad[1]:
             # The columns gathered again, block by block, rather than saved from the forward:
             # a gather is cheap, K times the input's memory is not.
-            xz = torch.cat([x, x.new_zeros(1, c_in)], 0)
             grad_w = weight.new_zeros(K * c_in, c_out)
-            step = max(1, _GATHER_ELEMENTS // (K * c_in))
-            for a in range(0, grad_out.shape[0], step):
-                b = min(grad_out.shape[0], a + step)
-                cols = xz.index_select(0, fwd(a, b).reshape(-1)).view(b - a, K * c_in)
+            for a, b, cols in _column_blocks(x, fwd, grad_out.shape[0], K):
                 grad_w.addmm_(cols.t(), grad_out[a:b])
             grad_w = grad_w.view(K, c_in, c_out)
         return grad_x, grad_w, None, None, None
