@@ -1,5 +1,7 @@
 """Tiny datasets in their published layouts, built from the real samples in ../shared/data,
-for the job tests: a few scenes of a few thousand points each, frames downscaled.
+for the job tests: a few scenes of a few thousand points each, frames downscaled; and the
+settings the job tests run the jobs with on them (``JOB_ENV``, ``COMMON``, ``OUTDOOR``,
+``INDOOR``), shared by test_jobs.py and conftest.py's session fixtures.
 
 The only module of the job tests that imports the layout writers (so that their move to a
 testing module touches one import).
@@ -7,6 +9,7 @@ testing module touches one import).
 
 from __future__ import annotations
 
+import os
 import pickle
 import shutil
 from pathlib import Path
@@ -17,9 +20,21 @@ from logosp.testing import (render_depth, write_2d3ds_frame, write_nuscenes_raw,
                             write_s3dis_room, write_scannet_raw_scene)
 
 __all__ = ["scannet_raw", "scannet_toolkit", "s3dis", "nuscenes_raw", "nuscenes_info",
-           "semantickitti", "random_vits14"]
+           "semantickitti", "random_vits14", "JOB_ENV", "COMMON", "OUTDOOR", "INDOOR"]
 
 N_POINTS = 3000  # per scene: enough for superpoints, small enough for 1-CPU training
+
+#: The jobs' environment: no ``RAY_ADDRESS`` (``--workers 0`` runs in process) and no
+#: ``LOGOSP_NO_PROGRESS`` (the jobs must stay quiet on a pipe by themselves).
+JOB_ENV = {k: v for k, v in os.environ.items()
+           if k not in ("RAY_ADDRESS", "LOGOSP_NO_PROGRESS")}
+#: One epoch per phase, one growing round, small frames and few patterns.
+COMMON = ["distill.epochs=1", "segment.epochs=1", "growing.rounds=1",
+          "growing.epochs_per_round=1", "projection.input_size=[56,84]",
+          "growing.m_first=16", "growing.m_last=16", "grouper.n_groups=12"]
+#: Superpoints for the tiny outdoor scans and the tiny rooms.
+OUTDOOR = ["superpoints.cluster_radius=1.0", "superpoints.min_points=3"]
+INDOOR = ["superpoints.voxel_size=0.2"]
 
 
 def random_vits14(path: Path) -> Path:

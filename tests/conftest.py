@@ -283,12 +283,13 @@ def nuscenes_job(shared_data, tmp_path_factory) -> dict:
     """``jobs/nuscenes.py`` as a user runs it, in one process (``--workers 0
     --train-workers 0``, no view pages), on v1.0-mini in its release layout
     (``_layouts.nuscenes_raw``: three mini_train keyframes, one mini_val) with a random
-    ViT-S/14 and test_jobs.py's one epoch per phase: ``{"root", "weights", "common"`` (the
+    ViT-S/14 and _layouts.COMMON's one epoch per phase: ``{"root", "weights", "common"`` (the
     arguments besides ``--root --out --weights --workers``), ``"out", "stdout",
     "metrics"}``. test_jobs.py reruns it on a copy of ``out``; test_object_store.py runs
     the same job on a bucket against its metrics. Read it only."""
     import _layouts as layouts
-    from test_jobs import COMMON, ENV, OUTDOOR
+    from _layouts import COMMON, OUTDOOR
+    from _layouts import JOB_ENV as ENV
 
     base = tmp_path_factory.mktemp("nuscenes_job")
     root = layouts.nuscenes_raw(shared_data, base / "nuscenes")

@@ -17,6 +17,7 @@ from logosp.config import GrouperConfig, apply_overrides, get_preset
 from logosp.distributed import DistributedSuperpointGrouping
 from logosp.exceptions import ConfigError, InputError
 from logosp.grouping import SuperpointGrouping, group_superpoints, make_unit_mixture
+from logosp.distributed.pseudo_labels import map_scene_tasks
 from logosp.pipeline.train import GROUPERS, with_grouping
 from logosp.training.pseudo_labels import load_pseudo_labels, make_pseudo_labels
 from logosp.training.spec import TrainSpec, check_spec
@@ -163,6 +164,17 @@ def test_distributed_settings_fail_before_any_work(tiny_store, tmp_path):
     assert kw["key"] != with_grouping(_spec(tiny_store, tmp_path / "r2", "distributed")
                                       ).grouping.keywords["key"]
     check_spec(wired)
+    # the pseudo-label scenes: --workers' tasks in flight, or in this process for 0
+    assert wired.scene_map.func is map_scene_tasks
+    assert wired.scene_map.keywords == {"store": str(tiny_store), "num_workers": "auto"}
+    assert with_grouping(bare, scene_workers=3).scene_map.keywords["num_workers"] == 3
+    in_process = with_grouping(bare, scene_workers=0)
+    assert in_process.scene_map is None and in_process.grouping.func is \
+        DistributedSuperpointGrouping
+    for bad in (-1, "all", True, 1.5):
+        with pytest.raises(ConfigError, match=r"scene_workers: expected an int >= 0 or "
+                                              r"'auto', got"):
+            with_grouping(bare, scene_workers=bad)
     assert with_grouping(_spec(tiny_store, tmp_path / "r", "sparse")).grouping is None
     check_spec(dataclasses.replace(wired, cfg=apply_overrides(
         wired.cfg, ["grouper.max_graph_size=30000"])))

@@ -15,16 +15,10 @@ import numpy as np
 import pytest
 
 import _layouts as layouts
+from _layouts import COMMON, INDOOR, OUTDOOR
+from _layouts import JOB_ENV as ENV
 
 REPO = Path(__file__).resolve().parents[1]
-ENV = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
-ENV.pop("LOGOSP_NO_PROGRESS", None)  # the jobs must stay quiet on a pipe by themselves
-
-COMMON = ["distill.epochs=1", "segment.epochs=1", "growing.rounds=1",
-          "growing.epochs_per_round=1", "projection.input_size=[56,84]",
-          "growing.m_first=16", "growing.m_last=16", "grouper.n_groups=12"]
-OUTDOOR = ["superpoints.cluster_radius=1.0", "superpoints.min_points=3"]
-INDOOR = ["superpoints.voxel_size=0.2"]
 
 
 def _sets(*groups) -> list:

@@ -96,7 +96,7 @@ def _train(ctx, names: list, framed: list):
                      model_planes=tuple(s.model_planes))
     run_dir = ctx.plan.out / "runs" / training_hash(spec)
     spec = with_grouping(dataclasses.replace(spec, run_dir=str(run_dir)),
-                         grouper_workers=s.grouper_workers)
+                         grouper_workers=s.grouper_workers, scene_workers=s.workers)
     check_spec(spec)
     rel = run_dir.relative_to(ctx.plan.out).as_posix()
     ctx.log(f"train: {len(names)} scenes, " + ("with distillation" if spec.distill else

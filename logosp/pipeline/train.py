@@ -99,7 +99,8 @@ def choose_grouper(grouper: str, *, uses_ray: bool, n_superpoints: Optional[int]
                       "workers pay")
 
 
-def with_grouping(spec: TrainSpec, *, grouper_workers: int = 2) -> TrainSpec:
+def with_grouping(spec: TrainSpec, *, grouper_workers: int = 2,
+                  scene_workers: int | str = "auto") -> TrainSpec:
     """``spec`` with the superpoint grouping its ``grouper`` needs.
 
     For ``"distributed"`` (and no ``spec.grouping`` given):
@@ -107,21 +108,36 @@ def with_grouping(spec: TrainSpec, *, grouper_workers: int = 2) -> TrainSpec:
     actors, which groups on the workers the dask array of the scenes' pooled superpoint
     features in ``spec.store`` (array ``grouping_<hash of spec.run_dir>``, one per run:
     a rerun of a killed run overwrites it, the grouping deletes it once it has the labels);
-    and, unless ``spec.scene_map`` is given, each scene's network, growing and pooling as a
-    Ray task that writes its block there itself
-    (:func:`~logosp.distributed.pseudo_labels.map_scene_tasks`, tasks in flight sized by
-    the cluster). Other methods are returned unchanged (grouped in process, the scenes
-    one after another in process).
+    and, unless ``spec.scene_map`` is given or ``scene_workers`` is 0, each scene's
+    network, growing and pooling as a Ray task that writes its block there itself
+    (:func:`~logosp.distributed.pseudo_labels.map_scene_tasks`, ``scene_workers`` tasks in
+    flight). Other methods are returned unchanged (grouped in process, the scenes one after
+    another in process).
+
+    Parameters
+    ----------
+    spec : TrainSpec
+    grouper_workers : int, default=2
+        The distributed grouping's Ray actors.
+    scene_workers : int or "auto", default="auto"
+        The pseudo-label step's per-scene tasks in flight, as the job's ``--workers``: an
+        int >= 1, ``"auto"`` (sized by the cluster) or 0 (the scenes one after another in
+        this process, their blocks handed to the grouping from here).
 
     Raises
     ------
     ConfigError
-        ``grouper_workers`` is not an int >= 1, or ``spec.grouper`` is ``"auto"`` (the job
-        resolves it first: :func:`choose_grouper`).
+        ``grouper_workers`` is not an int >= 1, ``scene_workers`` not an int >= 0 or
+        ``"auto"``, or ``spec.grouper`` is ``"auto"`` (the job resolves it first:
+        :func:`choose_grouper`).
     """
     if isinstance(grouper_workers, bool) or not isinstance(grouper_workers, int) \
             or grouper_workers < 1:
         raise ConfigError(f"grouper_workers: expected an int >= 1, got {grouper_workers!r}")
+    if scene_workers != "auto" and (isinstance(scene_workers, bool)
+                                    or not isinstance(scene_workers, int) or scene_workers < 0):
+        raise ConfigError(f"scene_workers: expected an int >= 0 or 'auto', got "
+                          f"{scene_workers!r}")
     if spec.grouper == "auto":
         raise ConfigError("grouper: 'auto' is chosen by the job before training "
                           "(logosp.pipeline.train.choose_grouper); give sparse, dense, kmeans "
@@ -130,7 +146,10 @@ def with_grouping(spec: TrainSpec, *, grouper_workers: int = 2) -> TrainSpec:
         key = "grouping_" + hashlib.sha256(str(spec.run_dir).encode()).hexdigest()[:12]
         grouping = functools.partial(DistributedSuperpointGrouping, num_workers=grouper_workers,
                                      store=str(spec.store), names=tuple(spec.names), key=key)
-        scene_map = spec.scene_map or functools.partial(map_scene_tasks, store=str(spec.store))
+        scene_map = spec.scene_map
+        if scene_map is None and scene_workers != 0:
+            scene_map = functools.partial(map_scene_tasks, store=str(spec.store),
+                                          num_workers=scene_workers)
         return dataclasses.replace(spec, grouping=grouping, scene_map=scene_map)
     return spec
 
