@@ -30,9 +30,12 @@ Cases (``--case``):
     path's, relative change of ``captured_energy_``, seconds of each.
 ``warm_start``  (default ``--n 20000``, ``--rounds 4``)
     successive rounds' features (the mixture drifting: each round adds Gaussian noise of
-    ``--drift`` per dimension and renormalises): each round fitted cold and warm-started
-    from the previous round's ``eigenvectors_`` (the ``--set`` solver, default
-    block_lanczos); eigensolver iterations and seconds per round, ARI cold vs warm.
+    ``--drift`` per dimension and renormalises): round 0 fitted cold, every later round
+    cold and warm-started from the previous round's ``eigenvectors_`` (the preset's solver,
+    chebyshev, or the ``--set`` one, e.g. ``--set solver=block_lanczos``). Per round and
+    mode: fit and eigensolver seconds, solver, products (``n_iter_``), the filter's cutoff,
+    degree, attempts and Lanczos steps, ARI against the mixture; ARI cold vs warm; totals
+    over the warm rounds and ``warm_over_cold`` (eigensolver seconds, warm / cold).
 ``scale``  (default ``--n 1000000``)
     the ``"sparse"`` preset: seconds per stage, peak RSS, ARI, recall@10 of its kNN on 2,000
     sampled rows against exact search.
@@ -230,22 +233,28 @@ def _warm_start(n, seed, threads, overrides, rounds, drift):
     torch.set_num_threads(threads)
     X, y = _data(n, seed)
     rng = np.random.default_rng(seed + 1)
-    kw = {"solver": "block_lanczos", "n_jobs": threads, **overrides}
+    kw = {"n_jobs": threads, **overrides}
     prev, per_round = None, []
     for r in range(rounds):
         if r:
             X = X + drift * rng.standard_normal(X.shape).astype(X.dtype)
             X /= np.linalg.norm(X, axis=1, keepdims=True)
         row = {"round": r}
-        for mode in ("cold", "warm"):
+        for mode in ("cold", "warm") if r else ("cold",):
             est = GFTGrouper.from_preset("sparse", n_classes=20, n_groups=50, **kw)
+            t0 = time.perf_counter()
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 est.fit(X, init_eigenvectors=prev if mode == "warm" else None)
-            row[f"{mode}_n_iter"] = int(est.n_iter_)
+            row[f"{mode}_fit_s"] = round(time.perf_counter() - t0, 2)
             row[f"{mode}_eigensolver_s"] = round(est.timings_["eigensolver"], 2)
-            row[f"{mode}_ari_truth"] = round(float(adjusted_rand_score(y, est.labels_)), 4)
             row[f"{mode}_solver"] = est.solver_
+            row[f"{mode}_n_iter"] = int(est.n_iter_)
+            for key in ("cutoff", "degree", "attempts", "lanczos_steps"):
+                if est.solver_info_ and key in est.solver_info_:
+                    v = est.solver_info_[key]
+                    row[f"{mode}_{key}"] = round(float(v), 5) if key == "cutoff" else int(v)
+            row[f"{mode}_ari_truth"] = round(float(adjusted_rand_score(y, est.labels_)), 4)
             if mode == "cold":
                 cold = est
             else:
@@ -253,14 +262,22 @@ def _warm_start(n, seed, threads, overrides, rounds, drift):
                                                                           est.labels_)), 4)
                 row["captured_energy_rel_change"] = round(
                     abs(est.captured_energy_ - cold.captured_energy_) / cold.captured_energy_, 5)
-                prev = est.eigenvectors_
+        # the next round starts from this round's patterns (those of the cold fit in round
+        # 0, then the warm fit's, as grouper.warm_start carries them)
+        prev = est.eigenvectors_
         per_round.append(row)
-    warm = [r_ for r_ in per_round[1:]]
-    return {"rounds": per_round, "drift": drift, "set": kw,
-            "mean_iter_cold": round(float(np.mean([r_["cold_n_iter"] for r_ in warm])), 2),
-            "mean_iter_warm": round(float(np.mean([r_["warm_n_iter"] for r_ in warm])), 2),
-            "eigensolver_s_cold": round(sum(r_["cold_eigensolver_s"] for r_ in warm), 2),
-            "eigensolver_s_warm": round(sum(r_["warm_eigensolver_s"] for r_ in warm), 2)}
+    warm = per_round[1:]
+    out = {"rounds": per_round, "drift": drift, "set": kw}
+    for mode in ("cold", "warm"):
+        out[f"mean_iter_{mode}"] = round(float(np.mean([r_[f"{mode}_n_iter"] for r_ in warm])), 2)
+        out[f"eigensolver_s_{mode}"] = round(sum(r_[f"{mode}_eigensolver_s"] for r_ in warm), 2)
+        out[f"fit_s_{mode}"] = round(sum(r_[f"{mode}_fit_s"] for r_ in warm), 2)
+        if all(f"{mode}_lanczos_steps" in r_ for r_ in warm):
+            out[f"lanczos_steps_{mode}"] = sum(r_[f"{mode}_lanczos_steps"] for r_ in warm)
+    out["warm_over_cold"] = round(out["eigensolver_s_warm"]
+                                  / max(out["eigensolver_s_cold"], 1e-9), 3)
+    out["min_ari_cold_vs_warm"] = min(r_["ari_cold_vs_warm"] for r_ in warm)
+    return out
 
 
 def _scale(n, seed, threads, overrides):
@@ -338,6 +355,8 @@ def main(argv=None) -> int:
     p.add_argument("--base", action="append", default=[], metavar="KEY=VALUE",
                    help="--case compare: the baseline's 'sparse' preset overrides")
     a = p.parse_args(argv)
+    if a.case == "warm_start" and a.rounds < 2:
+        p.error("--rounds: at least 2 (round 0 is cold only)")
     overrides, base_overrides = _parse_sets(a.set), _parse_sets(a.base)
     defaults = {"dense_vs_sparse": 10_000, "vs_sklearn": 100_000, "compare": 10_000,
                 "accuracy": 10_000, "warm_start": 20_000,

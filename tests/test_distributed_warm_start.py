@@ -65,15 +65,18 @@ def _same_span(A, B) -> float:
 
 
 @pytest.mark.ray
-def test_warm_start_reaches_the_cold_labels_in_fewer_products(fits):
+def test_warm_start_reaches_the_cold_labels_in_no_more_steps(fits):
     cold, warm, single = fits
     assert adjusted_rand_score(cold.labels_, warm.labels_) >= 0.99
     np.testing.assert_allclose(warm.eigenvalues_, cold.eigenvalues_, atol=1e-8)
     info, ref = warm.eigensolver_, cold.eigensolver_
-    assert info["warm_columns"] == 16 and info["warm_cutoff"] is True
+    assert info["warm_columns"] == 16
     assert "warm_columns" not in ref
-    # no spectrum count (2 x 64 products) and a cutoff from the carried patterns
-    assert info["products"] < ref["products"], (info, ref)
+    # the carried patterns start the Lanczos process; the cutoff is the cold one (the
+    # spectrum count's), so the warm fit costs no more than the cold one
+    assert info["cutoff"] == ref["cutoff"] and info["degree"] == ref["degree"]
+    assert info["lanczos_steps"] <= ref["lanczos_steps"], (info, ref)
+    assert info["products"] <= ref["products"], (info, ref)
     assert info["attempts"] == 1
     # the patterns, gathered in the shards' row order only when asked for
     assert warm.eigenvectors_ is None
@@ -84,11 +87,10 @@ def test_warm_start_reaches_the_cold_labels_in_fewer_products(fits):
 @pytest.mark.ray
 def test_warm_start_equals_the_single_process_warm_start(fits):
     _, warm, single = fits
-    # the same rule (start vector, cutoff from the carried patterns' Ritz values): the
-    # eigenvalues to the 1e-8 the distributed grouper agrees with the single process to
+    # the same rule (start vector from the carried patterns, the cold cutoff rule; the
+    # spectrum counts' random vectors differ): the eigenvalues to the 1e-8 the distributed
+    # grouper agrees with the single process to, and the same filter degree
     np.testing.assert_allclose(warm.eigenvalues_, single.eigenvalues_, atol=1e-8)
-    assert warm.eigensolver_["cutoff"] == pytest.approx(single.solver_info_["cutoff"],
-                                                        abs=1e-8)
     assert warm.eigensolver_["degree"] == single.solver_info_["degree"]
     assert adjusted_rand_score(single.labels_, warm.labels_) >= 0.99
 
@@ -115,8 +117,12 @@ def test_warm_start_rows_reach_their_blocks_whatever_the_blocking(rounds):
     three = _local_warm(X, init, 3, 1)
     assert three["eigensolver"]["warm_columns"] == 16
     np.testing.assert_allclose(three["eigenvalues"], one["eigenvalues"], atol=1e-10)
+    # the cutoff is the spectrum count's (a warm start gives the start vector only): its
+    # random vectors are the same with any blocking, but its Lanczos quadrature sums in
+    # another order, so the level moves by round-off amplified (3.5e-4 measured here)
     assert three["eigensolver"]["cutoff"] == pytest.approx(one["eigensolver"]["cutoff"],
-                                                           abs=1e-10)
+                                                           abs=2e-3)
+    assert three["eigensolver"]["degree"] == one["eigensolver"]["degree"]
     np.testing.assert_array_equal(three["labels"], one["labels"])
     with pytest.raises(InputError, match="must cover the 3000 input rows once"):
         ex = LocalExecutor([RowBlock(0, 1)])
@@ -160,11 +166,9 @@ def test_max_graph_size_starts_from_the_graph_rows(ray_local, rounds):
     labels, _, info = dist.group(init_eigenvectors=init)
     ref, _, ref_info = single.group(init_eigenvectors=init)
     assert info["warm_start"] is True and info["n_graph_rows"] == 600
-    assert info["solver_info"]["warm_cutoff"] is True
-    # the single process's graph rows and their carried patterns: the same cutoff (its
-    # info rounded to 6 decimals)
-    assert info["solver_info"]["cutoff"] == pytest.approx(ref_info["solver_info"]["cutoff"],
-                                                          abs=1e-6)
+    # the single process's graph rows and their carried patterns: every column kept
+    assert info["solver_info"]["warm_columns"] == 16
+    assert info["solver_info"]["degree"] == ref_info["solver_info"]["degree"]
     assert adjusted_rand_score(ref, labels) >= 0.95
     # the next round's start, on every row: zero outside the graph
     U = dist.eigenvectors
@@ -213,7 +217,7 @@ def test_a_distributed_round_reads_and_writes_its_patterns(ray_local, tiny_demo_
     second = make_pseudo_labels(dist, 1, evaluate=False)
     g = second["grouping"]
     assert g["method"] == "distributed" and g["warm_start"] is True
-    assert g["solver_info"]["warm_columns"] > 0 and g["solver_info"]["warm_cutoff"] is True
+    assert g["solver_info"]["warm_columns"] > 0
     assert second["n_superpoints"] < first["n_superpoints"]  # the superpoints grew
     with np.load(patterns_path(dist.run_dir, 1)) as z:  # for round 2
         assert z["eigenvectors"].shape == (second["n_superpoints"], 8)

@@ -73,7 +73,7 @@ def test_cutoff_that_never_works_falls_back_to_arpack(graph, reference):
     np.testing.assert_allclose(got.eigenvalues, reference.eigenvalues, atol=1e-6)
 
 
-def test_warm_start_takes_its_cutoff_from_the_block(graph, reference):
+def test_warm_start_keeps_the_cold_cutoff(graph, reference):
     X, _, A = graph
     # the next round: the same graph with edge weights perturbed by 3 %
     rng = np.random.default_rng(1)
@@ -85,8 +85,10 @@ def test_warm_start_takes_its_cutoff_from_the_block(graph, reference):
                                 init=reference.eigenvectors)
     np.testing.assert_allclose(warm.eigenvalues, cold.eigenvalues, atol=1e-7)
     assert warm.filter["attempts"] == 1
-    # the block's 40th Ritz value bounds the 40th eigenvalue from below (interlacing)
-    assert warm.filter["cutoff"] <= 1.0 - warm.eigenvalues[-1]
+    # the block gives the start vector only: the cutoff is the spectrum count's (the same
+    # random stream), as tests/test_warm_start_cutoff.py checks where the block's Ritz
+    # values would have given a far lower one
+    assert warm.filter["cutoff"] == cold.filter["cutoff"]
     assert _angle_deg(cold.eigenvectors, warm.eigenvectors) < 0.05
 
 

@@ -41,7 +41,8 @@ def test_round_two_starts_from_round_one_patterns(tiny_demo_store, tmp_path):
     second = make_pseudo_labels(warm, 1, evaluate=False)
     assert second["grouping"]["warm_start"] is True
     assert second["grouping"]["solver"] == "chebyshev"
-    # the filter took its cutoff from the carried patterns: the first attempt held
+    # the carried patterns start the filtered Lanczos (the cutoff is the cold rule's): the
+    # first attempt held
     assert second["grouping"]["solver_info"]["attempts"] == 1
     assert second["n_superpoints"] < first["n_superpoints"]  # the superpoints grew
 

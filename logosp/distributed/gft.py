@@ -823,7 +823,7 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         iteration), ``products`` (in vectors for the filtered Lanczos, in blocks for the
         subspace iteration), ``max_residual`` (``||M u - mu u||``); the filtered Lanczos
         adds ``lanczos_steps``, ``cutoff``, ``degree`` and ``attempts`` (warm-started, also
-        ``warm_columns`` and ``warm_cutoff``), the subspace iteration ``block``.
+        ``warm_columns``), the subspace iteration ``block``.
     worker_stats_ : list of dict
         Per worker: pid, rows, peak RSS (GiB), bytes sent per stage.
     driver_peak_rss_gib_ : float
@@ -951,9 +951,8 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             may be zero). It is cut into the shards' row ranges, each put in the object store
             once and read by the worker that reads the shard, and every row then goes to the
             worker that owns it; the filtered Lanczos (``solver="chebyshev"``) starts from
-            their sum and takes its cutoff from their Ritz values, as
-            ``GFTGrouper(solver="chebyshev")``; the subspace iteration ignores it. The result
-            does not depend on it beyond ``tol``.
+            their sum, its cutoff the cold one, as ``GFTGrouper(solver="chebyshev")``; the
+            subspace iteration ignores it. The result does not depend on it beyond ``tol``.
 
         Returns
         -------

@@ -406,24 +406,21 @@ def _lanczos_extend(ex: Executor, V: Basis, j: int, T: np.ndarray, degree: int, 
     return beta
 
 
-def _warm_start(ex: Executor, warm: Basis, n: int, seed: int,
-                want_cutoff: bool) -> tuple[float | None, int, int]:
-    """The filtered Lanczos's start from a warm block, by the single process's rules
-    (:func:`~logosp.grouping.eigensolvers._init_block`, ``_chebyshev_arpack``'s start vector
-    and ``_warm_cutoff``): the null space removed and the columns left (numerically) in it
-    dropped (:func:`~logosp.grouping.eigensolvers.warm_columns`); the start vector
+def _warm_start(ex: Executor, warm: Basis, seed: int) -> int:
+    """The filtered Lanczos's start vector from a warm block, by the single process's rules
+    (:func:`~logosp.grouping.eigensolvers._init_block` and ``_chebyshev_arpack``'s start
+    vector): the null space removed and the columns left (numerically) in it dropped
+    (:func:`~logosp.grouping.eigensolvers.warm_columns`); the start vector
     ``x / ||x|| + WARM_NOISE r / ||r||`` (``x`` the columns' sum, ``r`` uniform random) into
-    ``Basis.LZ_V0``; with ``want_cutoff``, the filter cutoff from the block's Ritz values
-    (:func:`~logosp.grouping.eigensolvers.warm_cutoff`: after an orthonormalisation that
-    drops the dependent directions, ``WARM_RANK_RTOL`` of the largest singular value, and a
-    float64 Rayleigh-Ritz step). ``warm`` is dropped.
+    ``Basis.LZ_V0``. The cutoff stays the cold one (the single process's
+    :func:`~logosp.grouping.eigensolvers._filtered_solve` says why). ``warm`` is dropped.
 
     Returns
     -------
-    (cutoff or None, products (one-column, the Rayleigh-Ritz step's), columns kept)
+    int
+        Columns kept (0: none was left off the null space, and no start vector was made).
     """
-    from logosp.grouping.eigensolvers import (WARM_NOISE, WARM_RANK_RTOL, warm_columns,
-                                              warm_cutoff)
+    from logosp.grouping.eigensolvers import WARM_NOISE, warm_columns
 
     _project_null(ex, warm)
     norms = np.sqrt(np.maximum(_sum(ex.call(RowBlock.col_sq, warm)), 0.0))
@@ -433,29 +430,13 @@ def _warm_start(ex: Executor, warm: Basis, n: int, seed: int,
     kept = int(keep.sum())
     if kept == 0:
         ex.call(RowBlock.drop, warm)
-        return None, 0, 0
+        return 0
     ex.call(RowBlock.warm_start_columns, warm, Basis.LZ_V0, int(seed))
     nx, nr = np.sqrt(np.maximum(_sum(ex.call(RowBlock.col_sq, Basis.LZ_V0)), 0.0))
     ex.call(RowBlock.transform, Basis.LZ_V0,
             np.array([[1.0 / nx if nx > 0 else 0.0], [WARM_NOISE / nr]]))
-    cutoff, products = None, 0
-    if want_cutoff and kept >= n:
-        G = _sum(ex.call(RowBlock.gram, warm, warm))
-        G = 0.5 * (G + G.T)
-        dn = np.sqrt(np.maximum(np.diag(G), 0.0))
-        dn[dn == 0] = 1.0
-        sv, V = np.linalg.eigh(G / np.outer(dn, dn))
-        # singular values above WARM_RANK_RTOL of the largest (Gram eigenvalues: squared)
-        rank = sv > WARM_RANK_RTOL ** 2 * max(float(sv.max(initial=0.0)), 1e-300)
-        if int(rank.sum()) >= n:
-            ex.call(RowBlock.transform, warm,
-                    (V[:, rank] / np.sqrt(sv[rank])[None, :]) / dn[:, None])
-            orthonormalize(ex, warm, passes=1)  # the float64 rounding of the first pass
-            mu = _column_rayleigh_ritz(ex, warm)
-            products = int(mu.size)
-            cutoff = warm_cutoff(mu, n)
     ex.call(RowBlock.drop, warm)
-    return cutoff, products, kept
+    return kept
 
 
 def filtered_lanczos_eigenpairs(ex: Executor, n: int, *, n_avail: int, tol: float = 1e-6,
@@ -492,8 +473,8 @@ def filtered_lanczos_eigenpairs(ex: Executor, n: int, *, n_avail: int, tol: floa
     seed : int
         Start vectors (functions of each row's input number: the same with any blocking).
     cutoff : float, optional
-        Eigenvalue of ``M`` below which the filter damps (default: the warm block's, else
-        estimated).
+        Eigenvalue of ``M`` below which the filter damps (default: estimated, warm start or
+        not).
     attempts : int, default=3
     out : Basis, default=Basis.U
         Name of the blocks' result (S x n, canonical signs).
@@ -504,10 +485,8 @@ def filtered_lanczos_eigenpairs(ex: Executor, n: int, *, n_avail: int, tol: floa
         A warm start: the blocks' basis block of approximate eigenvectors (S x k, e.g. a
         previous round's patterns), used as ``GFTGrouper(solver="chebyshev")`` uses
         ``init_eigenvectors`` (:func:`_warm_start`): every attempt's Lanczos process starts
-        from the sum of its columns (plus a little noise), and, when it spans ``n``
-        directions and no ``cutoff`` is given, the cutoff is its ``n``-th Ritz value,
-        lowered by 5 % of the window above it, instead of the spectrum count's. Dropped
-        from the blocks. The result does not depend on it beyond ``tol``.
+        from the sum of its columns (plus a little noise); the cutoff is the cold one.
+        Dropped from the blocks. The result does not depend on it beyond ``tol``.
 
     Returns
     -------
@@ -519,8 +498,7 @@ def filtered_lanczos_eigenpairs(ex: Executor, n: int, *, n_avail: int, tol: floa
         columns), ``lanczos_steps``, ``attempts``, ``converged``; when ``mu`` is not None
         also ``cutoff``, ``degree`` and ``residuals`` (``||M x - mu x||`` after
         Rayleigh-Ritz); with ``warm``, ``warm_columns`` (the columns kept: 0 when none was
-        left off the null space, and the start was random) and ``warm_cutoff`` (whether the
-        cutoff came from the warm block).
+        left off the null space, and the start was random).
 
     Raises
     ------
@@ -542,12 +520,9 @@ def filtered_lanczos_eigenpairs(ex: Executor, n: int, *, n_avail: int, tol: floa
     extra = {}
     start = False
     if warm is not None:
-        given = cutoff is not None
-        wcut, products, kept = _warm_start(ex, warm, n, seed, want_cutoff=not given)
+        kept = _warm_start(ex, warm, seed)
         start = kept > 0
-        if not given:
-            cutoff = wcut
-        extra = {"warm_columns": kept, "warm_cutoff": wcut is not None and not given}
+        extra = {"warm_columns": kept}
     if cutoff is None:
         levels, counts, more = block_spectrum_top_count(ex, n_avail, seed + 1)
         products += more

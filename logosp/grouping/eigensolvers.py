@@ -20,8 +20,9 @@
       ``2 n`` vectors, and its orthogonalisation, which dominates ARPACK's time, is done about
       5x less often, for ``m`` (7-10) cheap sparse products per step. The cutoff ``a`` is
       estimated by stochastic Lanczos quadrature (:func:`spectrum_top_count`, ~3 n eigenvalues
-      above it) or taken from a warm start's Ritz values; the result is checked (every pair
-      must lie above ``a``) and the solve repeated with a lower cutoff when it was too high.
+      above it), warm-started or not (a warm start gives only the start vector); the result
+      is checked (every pair must lie above ``a``) and the solve repeated with a lower cutoff
+      when it was too high.
       Products in the graph's precision on a float32 basis, float64 Rayleigh-Ritz. Fallback:
       ARPACK.
   ``"lobpcg"``
@@ -445,10 +446,8 @@ _FILTER_MAX_RESTARTS = 12
 #: eigenvalues; 2-2.5 n saved no more (benchmarks/README.md, "2026-12-23").
 _FILTER_TARGET = 3
 #: A warm start: weight of the random part of the start vector (beside the warm block's
-#: normalised column sum, one vector rich in every wanted direction), and the relative size
-#: below which a direction of the block counts as dependent on the others (rank).
+#: normalised column sum, one vector rich in every wanted direction).
 WARM_NOISE = 1e-3
-WARM_RANK_RTOL = 1e-6
 
 
 def _product_threads() -> int:
@@ -839,34 +838,6 @@ def _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, cutoff, X0=None, dtype=n
     return U, cutoff, degree, steps
 
 
-def _warm_cutoff(M, Y, n, X0, margin=0.05):
-    """A filter cutoff from a warm-start block: its ``n``-th Ritz value of ``M``, lowered by
-    ``margin`` of the window above it; None when the block spans fewer than ``n`` directions.
-
-    The ``j``-th largest Ritz value of any subspace is at most the ``j``-th largest eigenvalue
-    (Cauchy interlacing), so ``n`` good columns give a cutoff with at least ``n`` eigenvalues
-    above it; the margin leaves room for the wanted end to spread."""
-    Q, R = np.linalg.qr(np.asarray(X0, dtype=np.float64))
-    d = np.abs(np.diag(R))
-    Q = Q[:, d > WARM_RANK_RTOL * max(float(d.max(initial=0.0)), 1e-300)]
-    if Q.shape[1] < n:
-        return None
-    mu, _ = _rayleigh_ritz(M, Y, Q)
-    return warm_cutoff(mu, n, margin)
-
-
-def warm_cutoff(mu: np.ndarray, n: int, margin: float = 0.05) -> float | None:
-    """The filter cutoff of a warm start, as both filtered Lanczos solvers take it (this
-    module's :func:`_warm_cutoff`, and the row blocks' :func:`~logosp.grouping.block_eigen.
-    filtered_lanczos_eigenpairs`): the ``n``-th of the warm block's Ritz values ``mu`` of
-    ``M`` (descending, one per independent column), lowered by ``margin`` of the window
-    above it; None when the block spans fewer than ``n`` directions."""
-    mu = np.asarray(mu, dtype=np.float64)
-    if mu.size < n:
-        return None
-    return float(mu[n - 1] - margin * (1.0 - mu[n - 1]))
-
-
 def warm_columns(norms: np.ndarray) -> np.ndarray:
     """Which columns of a warm-start block to keep, from their norms once the null space is
     removed (:func:`_init_block`, and the row blocks' warm start): those above ``1e-8`` of
@@ -880,9 +851,19 @@ def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=
     """:func:`_chebyshev_arpack` with a chosen cutoff, checked, and repeated with a lower
     cutoff when the check fails; a float64 Rayleigh-Ritz step on ``M`` ends each attempt.
 
-    The cutoff: ``cutoff`` if given, else the warm start's (:func:`_warm_cutoff`), else the
-    level above which :func:`spectrum_top_count` estimates ``_FILTER_TARGET * n``
-    eigenvalues. The kNN Laplacian's wanted end runs into a dense bulk, so a cutoff a few
+    The cutoff: ``cutoff`` if given, else the level above which :func:`spectrum_top_count`
+    estimates ``_FILTER_TARGET * n`` eigenvalues, with a warm start ``X0`` too (it only
+    gives the start vector, :func:`_chebyshev_arpack`). A cutoff from the warm block's own
+    Ritz values on this graph (the ``n``-th, lowered by 5 % of the window above it, the rule
+    before 2026-12-24) is safe by interlacing but only a lower bound: the carried vectors
+    are a worse basis of the new graph's wanted end the more the graph has moved, their
+    ``n``-th Ritz value sits below the ``n``-th eigenvalue by a stretch of the dense bulk
+    that grows with the graph (measured: 0.46 against 0.50 at 30,000 rows, a cutoff of 0.02
+    against the count's 0.46 at 3,000 rows after a larger drift), and the filter then
+    spreads too many eigenvalues for the basis (more Lanczos steps, restarts run out, and
+    the retry lowers it further; at 100,000 rows the fits fell back to ARPACK, 4.8x the cold
+    fit's time). The count costs ``2 x 64`` products, the QR and Rayleigh-Ritz of a
+    100-column warm block about as much. The kNN Laplacian's wanted end runs into a dense bulk, so a cutoff a few
     times ``n`` eigenvalues deep widens the window ``(a, 1]`` by only a few percent (the
     degree hardly changes) while keeping the bulk's damped part well below the wanted
     pairs; a cutoff just under the ``n``-th eigenvalue was measured to let ARPACK return a
@@ -901,8 +882,6 @@ def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=
     pdtype = dtype if product_dtype is None else np.dtype(product_dtype)
     ops = _filter_operators(M, Y, pdtype)
     levels = counts = None
-    if cutoff is None and X0 is not None:
-        cutoff = _warm_cutoff(M, Y, n, X0)
     if cutoff is None:
         levels, counts = spectrum_top_count(ops.apply, N, N - Y.shape[1], rng, dtype=dtype,
                                             project=ops.project)
@@ -1021,9 +1000,9 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
         Warm start: approximate eigenvectors (e.g. a previous round's, carried over to these
         nodes with :func:`logosp.grouping.transfer_eigenvectors`). Block Lanczos starts from
         random combinations of them (one per block column), LOBPCG from their first
-        ``min(k, n)`` columns, ARPACK (a single-vector method) from their sum; the Chebyshev
-        filter takes its cutoff from their Ritz values (when they span ``n`` directions) and
-        ARPACK's start from their sum. Components in the null space are dropped.
+        ``min(k, n)`` columns, ARPACK (a single-vector method) from their sum, and so does
+        ARPACK behind the Chebyshev filter (whose cutoff is the cold one, estimated or
+        ``cutoff``: see :func:`_filtered_solve`). Components in the null space are dropped.
     matvec_dtype : {None, np.float32, np.float64}, default=None
         Precision of the sparse products and the Krylov basis of ARPACK, the Chebyshev filter
         and block Lanczos (``None``: ``dtype`` for ARPACK; for the filter a float32 basis with
