@@ -24,13 +24,19 @@ Every distributed run also reports each worker's peak RSS per stage (``VmHWM`` r
 ``/proc`` by a driver callback after each stage, then reset; the workers run on this machine)
 and the object-store pages it has mapped at each stage's end (``RssShmem``: counted in its
 RSS, they stay mapped after the objects are freed).
-``control``  (default here ``--n 200000 --workers 2,4,8``, 64-d rows)
-    the driver's control-plane cost per eigensolver product at each worker count, one run
-    each in one invocation: the driver's CPU seconds (``time.process_time`` over the
-    eigensolver stage) and the Ray objects it created (remote-call results and puts,
-    ``DistributedGFTGrouper.driver_objects_``) per product, and the stage's wall time. The
-    halo rows go actor to actor (``RayExecutor.route``), so both stay O(W) per exchange, and
-    a whole filter application is one call per actor. The fit stops after the eigensolver.
+``control``  (default here ``--n 100000 --workers 2,4,8 --d 384``; ``--d``, ``--groups``)
+    the driver's control-plane cost per eigensolver product at each worker count, one whole
+    fit each, each in its own child process in one invocation: the driver's CPU seconds
+    (``time.process_time`` over the eigensolver stage) and the Ray objects it created
+    (remote-call results and puts, ``DistributedGFTGrouper.driver_objects_``) per product,
+    the bytes the workers sent in the eigensolver (per product, and per product and row),
+    the stage's and the fit's wall time, Lanczos steps and restarts, halo rows, peak RSS, ARI
+    to the mixture, and whether the labels equal the first worker count's (``labels_equal_to
+    _first``, ``ari_to_first``). The halo rows go actor to actor (``RayExecutor.route``), so
+    both driver counts stay O(W) per exchange, and a whole filter application is one call
+    per actor. Workers reserve no CPU: on a small machine they are oversubscribed, so wall
+    times grow with W there. ``--address`` joins a running cluster instead of a local
+    instance of ``max(2, W)`` CPUs.
 ``latency``
     Ray's cost per exchange: 200 dependent calls alternating between two one-CPU actors
     (each returns a float32 payload the next one takes), per payload size; milliseconds per
@@ -183,50 +189,60 @@ def _distributed(root: str, workers: int, recall_sample: int, solver: str = "che
     return out
 
 
-class _Stop(Exception):
-    """Raised by the control case's callback once the eigensolver is done."""
-
-
-def _control(n: int, workers: int, seed: int) -> dict:
+def _control(n: int, d: int, workers: int, seed: int, groups: int, address: str | None,
+             out: str) -> dict:
     import ray
+    from sklearn.metrics import adjusted_rand_score
 
     from logosp.distributed import DistributedGFTGrouper, init_ray
     from logosp.grouping import make_unit_mixture
 
     os.environ.setdefault("RAY_TMPDIR", "/tmp/ray-distgft")
     os.environ.pop("RAY_ADDRESS", None)
-    init_ray(num_cpus=2)
-    X, _ = make_unit_mixture(n, 64, 20, noise=0.15, random_state=seed)
+    init_ray(address, num_cpus=None if address else max(2, workers))
+    X, y = make_unit_mixture(n, d, 20, noise=0.15, random_state=seed)
     shards = [ray.put(p) for p in np.array_split(X, SHARDS)]
     del X
     marks: dict = {}
 
     def clock(stage, info):
+        # the eigensolver stage alone: from the end of the one before to its own end
         if stage in ("affinity", "eigensolver"):
             marks[stage] = (time.process_time(), time.perf_counter())
-        if stage == "eigensolver":
-            marks["products"] = info["products"]
-            marks["objects"] = info["driver_objects"]
-            raise _Stop
+            marks[f"{stage}_objects"] = dict(info["driver_objects"])
 
     # workers reserve no CPU: 8 of them share this machine's cores (oversubscribed)
-    est = DistributedGFTGrouper(n_classes=20, n_groups=50, gamma="auto", tol=1e-4,
+    est = DistributedGFTGrouper(n_classes=20, n_groups=groups, gamma="auto", tol=1e-4,
                                 num_workers=workers, num_cpus_per_worker=0, recall_sample=0,
                                 keep_workers=False, callback=clock)
-    try:
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
         est.fit(shards)
-    except _Stop:
-        pass
-    ex_objects = marks["objects"]
+    secs = time.perf_counter() - t0
+    np.save(Path(out) / f"labels_control{workers}.npy", est.labels_)
     cpu = marks["eigensolver"][0] - marks["affinity"][0]
     wall = marks["eigensolver"][1] - marks["affinity"][1]
-    products = int(marks["products"])
+    eig = est.eigensolver_
+    products = int(eig["products"])
+    objects = marks["eigensolver_objects"].get("eigensolver", 0)
+    sent = sum(s["sent_bytes"].get("eigensolver", 0) for s in est.worker_stats_)
     ray.shutdown()
     return {"workers": workers, "products": products,
+            "lanczos_steps": eig.get("lanczos_steps"), "restarts": eig["iterations"],
             "driver_cpu_ms_per_product": round(cpu / products * 1e3, 3),
-            "driver_objects_per_product": round(ex_objects.get("eigensolver", 0) / products, 3),
+            "driver_objects_per_product": round(objects / products, 3),
+            "eigensolver_kib_per_product": round(sent / products / 1024, 2),
+            "eigensolver_bytes_per_product_per_row": round(sent / products / n, 3),
             "eigensolver_wall_s": round(wall, 1), "driver_cpu_s": round(cpu, 2),
-            "driver_objects_per_stage": ex_objects}
+            "eigensolver_sent_mib": round(sent / 2**20, 1), "halo_rows": est.halo_rows_,
+            "fit_s": round(secs, 1),
+            "ari_to_mixture": round(float(adjusted_rand_score(y, est.labels_)), 4),
+            "worker_rows": [s["rows"] for s in est.worker_stats_],
+            "worker_peak_rss_gib": [round(s["peak_rss_gib"], 3) for s in est.worker_stats_],
+            "driver_peak_rss_gib": _peak_gib(),
+            "driver_objects_per_stage": dict(est.driver_objects_),
+            "stages_s": {k: round(v, 1) for k, v in est.timings_.items()}}
 
 
 def _child(fn, *args):
@@ -290,6 +306,12 @@ def main(argv=None) -> int:
     p.add_argument("--recall-sample", type=int, default=1000)
     p.add_argument("--solver", default="chebyshev", choices=["chebyshev", "subspace"],
                    help="the distributed grouper's eigensolver")
+    p.add_argument("--d", type=int, default=384, help="--case control: features per row")
+    p.add_argument("--groups", type=int, default=50,
+                   help="--case control: n_groups (2 patterns each), the same for every W")
+    p.add_argument("--address", default=None,
+                   help="--case control: a running Ray cluster to join (default: a local "
+                   "instance of max(2, W) CPUs per run)")
     p.add_argument("--data", default=str(Path(tempfile.gettempdir()) / "distgft-bench"),
                    help="where the shards are written (kept for reruns)")
     a = p.parse_args(argv)
@@ -297,14 +319,27 @@ def main(argv=None) -> int:
         print(json.dumps({"case": "latency", **_child(_latency)}), flush=True)
         return 0
     if a.case == "control":
-        n = 200_000 if a.n == p.get_default("n") else int(a.n)
+        from sklearn.metrics import adjusted_rand_score
+
+        n = 100_000 if a.n == p.get_default("n") else int(a.n)
         ws = [2, 4, 8] if a.workers == p.get_default("workers") else [
             int(x) for x in a.workers.split(",")]
-        rows = [_child(_control, n, w, a.seed) for w in ws]
-        base = rows[0]["driver_cpu_ms_per_product"]
-        print(json.dumps({"case": "control", "n": n, "d": 64, "runs": rows,
-                          "driver_cpu_per_product_ratio_to_first": [
-                              round(r["driver_cpu_ms_per_product"] / base, 3) for r in rows]}),
+        out = Path(a.data) / f"control_{n}_{a.d}_{a.seed}"
+        out.mkdir(parents=True, exist_ok=True)
+        rows = [_child(_control, n, a.d, w, a.seed, a.groups, a.address, str(out)) for w in ws]
+        base = rows[0]
+        first = np.load(out / f"labels_control{ws[0]}.npy")
+        for w, r in zip(ws, rows):
+            lab = np.load(out / f"labels_control{w}.npy")
+            r["ari_to_first"] = round(float(adjusted_rand_score(first, lab)), 6)
+            r["labels_equal_to_first"] = bool(np.array_equal(first, lab))
+        print(json.dumps({"case": "control", "n": n, "d": a.d, "n_groups": a.groups,
+                          "runs": rows, "driver_cpu_per_product_ratio_to_first": [
+                              round(r["driver_cpu_ms_per_product"]
+                                    / base["driver_cpu_ms_per_product"], 3) for r in rows],
+                          "driver_objects_per_product_ratio_to_first": [
+                              round(r["driver_objects_per_product"]
+                                    / base["driver_objects_per_product"], 3) for r in rows]}),
               flush=True)
         return 0
     ns = [int(x) for x in a.n.split(",")]

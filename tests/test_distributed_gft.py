@@ -15,7 +15,7 @@ from sklearn.metrics import adjusted_rand_score
 from logosp.exceptions import ConvergenceWarning, CorruptFileError, InputError
 from logosp.grouping import GFTGrouper, make_unit_mixture
 from logosp.grouping.block_eigen import LocalExecutor
-from logosp.grouping.block_gft import balance_cells, fit_blocks
+from logosp.grouping.block_gft import balance_cells, first_member_order, fit_blocks
 from logosp.grouping.row_block import RowBlock, hash_uniform
 
 KW = dict(n_classes=6, n_groups=10, n_neighbors=8, n_patterns=16, gamma="auto")
@@ -58,6 +58,20 @@ def test_hash_uniform_depends_on_ids_only():
     np.testing.assert_array_equal(a[[2, 0]], b)
     assert ((a >= 0) & (a < 1)).all()
     assert not np.array_equal(a, hash_uniform(np.array([5, 9, 2]), 4, seed=8))
+
+
+def test_first_member_order_numbers_the_same_partition_the_same_way():
+    rng = np.random.default_rng(0)
+    labels = rng.integers(0, 5, 200)
+    labels[labels == 3] = 1  # cluster 3 has no member
+    perm = np.array([4, 0, 3, 1, 2])  # the same partition, numbered otherwise
+    a, b = first_member_order(labels, 5), first_member_order(perm[labels], 5)
+    # renumbered by first member, both give one labelling
+    inv_a, inv_b = np.argsort(a), np.argsort(b)
+    np.testing.assert_array_equal(inv_a[labels], inv_b[perm[labels]])
+    assert inv_a[labels[0]] == 0  # the first row's cluster becomes cluster 0
+    assert a[-1] == 3 and b[-1] == perm[3]  # the empty cluster goes last
+    np.testing.assert_array_equal(first_member_order(np.zeros(0, int), 3), [0, 1, 2])
 
 
 def test_balance_cells_balances_and_keeps_groups():

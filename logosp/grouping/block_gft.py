@@ -822,8 +822,36 @@ def _seed_centers(ex: Executor, S: int, *, n_classes: int, n_init: int, random_s
         raise InputError(
             f"kmeans_sample={kmeans_sample}: the sample holds {Vs.shape[0]} rows, fewer than "
             f"n_classes={n_classes}; raise kmeans_sample")
-    return kmeans(Vs, n_classes, n_init=n_init, sample_weight=ws, random_state=random_state,
-                  max_fit_samples=None)[1].astype(np.float64)
+    lab, centers = kmeans(Vs, n_classes, n_init=n_init, sample_weight=ws,
+                          random_state=random_state, max_fit_samples=None)
+    return centers[first_member_order(lab, n_classes)].astype(np.float64)
+
+
+def first_member_order(labels: np.ndarray, n_clusters: int) -> np.ndarray:
+    """The clusters in the order of their first member (``labels`` in input row order),
+    those without a member last in their own order: an order of the classes that does not
+    depend on how the rows were blocked.
+
+    K-means restarts that reach the same partition number its clusters differently and tie
+    on inertia up to round-off; which of them wins then follows the last bits of the
+    blocks' sums (measured: the same partition, ARI 1.0, numbered differently on 2, 4 and
+    8 workers at 100,000 rows). Numbering by first member makes the labels the same too.
+
+    Parameters
+    ----------
+    labels : ndarray of shape (n,), int
+        Cluster of each row, in ``[0, n_clusters)``.
+    n_clusters : int
+
+    Returns
+    -------
+    ndarray of shape (n_clusters,), int64
+        ``order[j]``: the cluster that becomes cluster ``j``.
+    """
+    labels = np.asarray(labels, dtype=np.int64)
+    first = np.full(n_clusters, labels.size, dtype=np.int64)
+    np.minimum.at(first, labels, np.arange(labels.size, dtype=np.int64))
+    return np.argsort(first, kind="stable")
 
 
 def _lloyd(run: _Run, centers: np.ndarray, S: int, kmeans_max_iter: int) -> None:

@@ -31,16 +31,17 @@ __all__ = ["BasicBlock", "Res16FPN18"]
 
 
 class _Upsample(torch.autograd.Function):
-    """Sparse interpolation ``S @ G`` (CSR); the backward multiplies by the COO transpose."""
+    """Sparse interpolation ``S @ G`` (CSR); the backward multiplies by the CSR transpose,
+    built only when a backward pass runs (``transpose()``, cached by the coordinate manager)."""
 
     @staticmethod
-    def forward(ctx, G, S, S_coo):
-        ctx.S_coo = S_coo
+    def forward(ctx, G, S, transpose):
+        ctx.transpose = transpose
         return S @ G
 
     @staticmethod
     def backward(ctx, grad):
-        return torch.sparse.mm(ctx.S_coo.t(), grad.contiguous()), None, None
+        return ctx.transpose() @ grad.contiguous(), None, None
 
 
 class BasicBlock(nn.Module):
@@ -166,8 +167,9 @@ class Res16FPN18(nn.Module):
             out = stage(self.relu(norm(down(out))))
             levels.append(out)
         G = torch.cat([lat(lv.feats) for lat, lv in zip(self.lateral, levels)], 0)
-        S, S_coo = x.manager.upsampling_matrix(tuple(lv.stride for lv in levels))
-        return _Upsample.apply(G, S, S_coo)
+        strides = tuple(lv.stride for lv in levels)
+        S = x.manager.upsampling_matrix(strides)
+        return _Upsample.apply(G, S, lambda: x.manager.upsampling_transpose(strides))
 
     def forward(self, x: SparseTensor, cosine_to: torch.Tensor | None = None, scale: float = 1.0,
                 dot_with: torch.Tensor | None = None) -> torch.Tensor:
