@@ -21,10 +21,13 @@ voxels, the authors' distillation augmentation), one JSON line per case:
     (``logosp.utils.threads.limit_torch_threads``), and the working tree on one thread:
     ratios of the best CPU seconds and of the best wall seconds.
 ``--parts``
-    The two changes of the third pass, each in this process, alternating, at the entry
+    The changes of the third pass and after, each in this process, alternating, at the entry
     points' thread count: the 5x5x5 stem (its kernel map built, forward and backward) by the
-    pairs and by the gather algorithm (``"auto"``'s choice on CPU), and the pairs' sums of
-    the 3x3x3 stages by ``index_add_`` and by the 0/1 CSR product (with its one-off build).
+    pairs and by the gather algorithm (``"auto"``'s choice on CPU), the pairs' sums of the
+    3x3x3 stages by ``index_add_`` and by the 0/1 CSR product (with its one-off build), the
+    FPN upsampling's backward by the transposed COO product and by a CSR transpose (built
+    per batch; not taken), and the segmentation loss's forward and backward with the head's ``h R^T``
+    as its own product and folded into the laterals.
 ``--threads``
     Demo-width distillation and segmentation steps at 1 thread and at all the cores this
     process may use (OpenMP threads waiting passively, logosp's policy, and spinning),
@@ -409,6 +412,86 @@ def _parts(reps: int) -> None:
                           "pairs": int(pair_out.numel()), "index_add_wall_s": round(add[1], 4),
                           "csr_wall_s": round(csr[1], 4), "csr_build_wall_s": round(build[1], 4),
                           "wall_ratio": round(add[1] / csr[1], 2)}), flush=True)
+    _upsampling_parts(steps, batch, reps)
+
+
+def _upsampling_parts(steps, batch, reps: int) -> None:
+    """The FPN's upsampling backward by the transposed COO product (logosp's) and by a CSR
+    transpose (built once per batch, then its product: measured, not taken), and the
+    segmentation loss's forward
+    and backward with the head's ``h R^T`` as an n x hidden x hidden product (before) and
+    folded into the laterals (``Res16FPN18(x, cosine_to=...)``): best of ``reps``, this
+    process, alternating."""
+    import torch
+
+    from logosp.models.sparse import SparseTensor
+    from logosp.training import logit_loss
+
+    x = batch.inputs
+    manager = SparseTensor(x.feats, x.coords).manager
+    S, S_coo = manager.upsampling_matrix((2, 4, 8, 16))
+    grad = torch.randn(S.shape[0], 128)
+
+    def csr_pass():
+        # the transpose built as a CSR matrix (a stable sort of the entries by column, as a
+        # batch would build it once for its backward pass), then its row-parallel product
+        import warnings
+
+        crow, cols, vals = S.crow_indices(), S.col_indices(), S.values()
+        rows = torch.repeat_interleave(torch.arange(S.shape[0]), crow.diff())
+        order = torch.argsort(cols, stable=True)
+        crow_t = torch.zeros(S.shape[1] + 1, dtype=torch.int64)
+        crow_t[1:] = torch.bincount(cols, minlength=S.shape[1]).cumsum(0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            St = torch.sparse_csr_tensor(crow_t, rows[order], vals[order], (S.shape[1], S.shape[0]))
+        return St @ grad
+
+    t_coo, t_csr = [], []
+    for _ in range(reps + 1):
+        t_coo.append(_timed(lambda: torch.sparse.mm(S_coo.t(), grad)))
+        t_csr.append(_timed(csr_pass))
+    coo, csr = min(t_coo[1:], key=lambda v: v[1]), min(t_csr[1:], key=lambda v: v[1])
+    diff = float((torch.sparse.mm(S_coo.t(), grad) - csr_pass()).abs().max())
+    print(json.dumps({"case": "parts/upsampling_backward", "threads": torch.get_num_threads(),
+                      "voxels": int(S.shape[0]), "nonzeros": int(S.values().numel()),
+                      "coo_transpose_wall_s": round(coo[1], 4),
+                      "csr_transpose_build_and_product_wall_s": round(csr[1], 4),
+                      "wall_ratio": round(coo[1] / csr[1], 2), "max_abs_diff": diff}), flush=True)
+
+    net = steps.net
+
+    def unfolded():
+        h = net.forward_hidden(batch.inputs)
+        W, b = net.head.weight, net.head.bias
+        Q, R = torch.linalg.qr(W)
+        qb = Q.t() @ b
+        b_perp = b - Q @ qb
+        u = torch.addmm(qb, h, R.t())
+        norm = torch.sqrt((u * u).sum(1, keepdim=True) + b_perp.dot(b_perp)).clamp_min(1e-12)
+        c = torch.nn.functional.normalize(steps.centroids, dim=1)
+        return (5.0 * torch.addmm(c @ b_perp, u, (c @ Q).t())) / norm
+
+    def folded():
+        return net(batch.inputs, cosine_to=steps.centroids, scale=5.0)
+
+    def step(fn):
+        net.zero_grad(set_to_none=True)
+        logit_loss(fn(), batch, steps.class_weights).backward()
+
+    times = {"unfolded": [], "folded": []}
+    for _ in range(reps + 1):
+        for name, fn in (("unfolded", unfolded), ("folded", folded)):
+            times[name].append(_timed(lambda: step(fn)))
+    with torch.no_grad():
+        logit_diff = float((unfolded() - folded()).abs().max())
+    rec = {"case": "parts/segment_head_fold", "threads": torch.get_num_threads(), "voxels": int(S.shape[0])}
+    for name, tt in times.items():
+        best_ = min(tt[1:], key=lambda v: v[1])
+        rec[f"{name}_cpu_s"], rec[f"{name}_wall_s"] = round(best_[0], 4), round(best_[1], 4)
+    rec["wall_ratio"] = round(rec["unfolded_wall_s"] / rec["folded_wall_s"], 3)
+    rec["max_abs_logit_diff"] = logit_diff
+    print(json.dumps(rec), flush=True)
 
 
 def _csr_of(index, n: int):

@@ -117,13 +117,10 @@ def test_interpolation_reproduces_constant_and_linear_fields():
 def test_upsampling_matrix_matches_the_per_level_weights():
     v = voxelize(_blob(seed=7), 0.05)
     m = v.sparse_tensor(torch.zeros(v.n_voxels, 1)).manager
-    S = m.upsampling_matrix((2, 4))
+    S, S_coo = m.upsampling_matrix((2, 4))
     dense = S.to_dense()
-    # the backward pass's CSR transpose: the same matrix, each column's rows increasing
-    St = m.upsampling_transpose((2, 4))
-    assert St.layout == torch.sparse_csr and St.shape == (S.shape[1], S.shape[0])
-    torch.testing.assert_close(St.to_dense(), dense.t(), rtol=0, atol=0)
-    assert m.upsampling_transpose((2, 4)) is St  # cached
+    # the backward pass's COO form: the same matrix
+    torch.testing.assert_close(S_coo.to_dense(), dense, rtol=0, atol=0)
     n2 = m.coords(2).shape[0]
     for s, off in ((2, 0), (4, n2)):
         idx, w = m.interpolation(s)
@@ -237,10 +234,10 @@ def test_upsampling_gradient_is_the_transpose_product():
 
     v = voxelize(_blob(seed=3), 0.05)
     m = v.sparse_tensor(torch.zeros(v.n_voxels, 1)).manager
-    S = m.upsampling_matrix((2, 4, 8))
+    S, S_coo = m.upsampling_matrix((2, 4, 8))
     G = torch.randn(S.shape[1], 5, dtype=torch.float64, requires_grad=True)
     grad = torch.randn(S.shape[0], 5, dtype=torch.float64)
-    out = _Upsample.apply(G, S.to(torch.float64), lambda: m.upsampling_transpose((2, 4, 8)).to(torch.float64))
+    out = _Upsample.apply(G, S.to(torch.float64), S_coo.to(torch.float64))
     out.backward(grad)
     dense = S.to_dense().double()
     torch.testing.assert_close(out, dense @ G.detach())

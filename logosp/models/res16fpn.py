@@ -31,17 +31,16 @@ __all__ = ["BasicBlock", "Res16FPN18"]
 
 
 class _Upsample(torch.autograd.Function):
-    """Sparse interpolation ``S @ G`` (CSR); the backward multiplies by the CSR transpose,
-    built only when a backward pass runs (``transpose()``, cached by the coordinate manager)."""
+    """Sparse interpolation ``S @ G`` (CSR); the backward multiplies by the COO transpose."""
 
     @staticmethod
-    def forward(ctx, G, S, transpose):
-        ctx.transpose = transpose
+    def forward(ctx, G, S, S_coo):
+        ctx.S_coo = S_coo
         return S @ G
 
     @staticmethod
     def backward(ctx, grad):
-        return ctx.transpose() @ grad.contiguous(), None, None
+        return torch.sparse.mm(ctx.S_coo.t(), grad.contiguous()), None, None
 
 
 class BasicBlock(nn.Module):
@@ -155,6 +154,14 @@ class Res16FPN18(nn.Module):
 
     def forward_hidden(self, x: SparseTensor) -> torch.Tensor:
         """The summed 128-d FPN features at the stride-1 voxels, before the head."""
+        return self._upsampled(x, None)
+
+    def _upsampled(self, x: SparseTensor, R: torch.Tensor | None) -> torch.Tensor:
+        """``forward_hidden(x)``, or with ``R`` (hidden x hidden) ``forward_hidden(x) @ R.T``
+        computed as the upsampling of each level's ``F_s (R L_s)^T`` (``L_s`` the lateral
+        weights): the interpolation and the laterals are linear and the laterals have no
+        bias, so ``R`` folds into their weights (a hidden x C_s product) instead of an
+        n_voxels x hidden x hidden one, forward and backward."""
         if not isinstance(x, SparseTensor):
             raise InputError(f"x: Res16FPN18 expects a SparseTensor, got {type(x).__name__}")
         if x.stride != 1:
@@ -166,10 +173,13 @@ class Res16FPN18(nn.Module):
         for down, norm, stage in zip(self.downs, self.down_norms, self.stages):
             out = stage(self.relu(norm(down(out))))
             levels.append(out)
-        G = torch.cat([lat(lv.feats) for lat, lv in zip(self.lateral, levels)], 0)
-        strides = tuple(lv.stride for lv in levels)
-        S = x.manager.upsampling_matrix(strides)
-        return _Upsample.apply(G, S, lambda: x.manager.upsampling_transpose(strides))
+        if R is None:
+            G = torch.cat([lat(lv.feats) for lat, lv in zip(self.lateral, levels)], 0)
+        else:
+            G = torch.cat([lv.feats @ (R @ lat.weight).t()
+                           for lat, lv in zip(self.lateral, levels)], 0)
+        S, S_coo = x.manager.upsampling_matrix(tuple(lv.stride for lv in levels))
+        return _Upsample.apply(G, S, S_coo)
 
     def forward(self, x: SparseTensor, cosine_to: torch.Tensor | None = None, scale: float = 1.0,
                 dot_with: torch.Tensor | None = None) -> torch.Tensor:
@@ -202,19 +212,18 @@ class Res16FPN18(nn.Module):
         """
         if cosine_to is not None and dot_with is not None:
             raise InputError("cosine_to, dot_with: give one of them, not both")
-        h = self.forward_hidden(x)
         if cosine_to is None and dot_with is None:
-            return self.head(h)
+            return self.head(self.forward_hidden(x))
         if cosine_to is not None and (cosine_to.ndim != 2 or cosine_to.shape[1] != self.out_channels):
             raise InputError(f"cosine_to: expected shape (n_classes, {self.out_channels}), got {tuple(cosine_to.shape)}")
-        if dot_with is not None and tuple(dot_with.shape) != (h.shape[0], self.out_channels):
-            raise InputError(f"dot_with: expected shape ({h.shape[0]}, {self.out_channels}) (voxels x output width), "
-                             f"got {tuple(dot_with.shape)}")
         W, b = self.head.weight, self.head.bias
         Q, R = torch.linalg.qr(W)  # W: (out, hidden) = Q (out, hidden) R (hidden, hidden)
         qb = Q.t() @ b
         b_perp = b - Q @ qb
-        u = torch.addmm(qb, h, R.t())
+        u = self._upsampled(x, R) + qb  # h R^T + Q^T b, with R folded into the laterals
+        if dot_with is not None and tuple(dot_with.shape) != (u.shape[0], self.out_channels):
+            raise InputError(f"dot_with: expected shape ({u.shape[0]}, {self.out_channels}) (voxels x output width), "
+                             f"got {tuple(dot_with.shape)}")
         norm = torch.sqrt((u * u).sum(1, keepdim=True) + b_perp.dot(b_perp)).clamp_min(1e-12)
         if dot_with is not None:
             dot = (u * (dot_with @ Q)).sum(1) + dot_with @ b_perp

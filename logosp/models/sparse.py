@@ -408,7 +408,7 @@ class CoordinateManager:
         self._coords = {1: coords}
         self._lookups: dict[int, _Lookup] = {}
         self._kernel_maps: dict[tuple, _KernelMap] = {}
-        self._interp: dict[tuple, torch.Tensor | tuple[torch.Tensor, torch.Tensor]] = {}
+        self._interp: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
 
     def coords(self, stride: int) -> torch.Tensor:
         """Coordinates at ``stride`` (computed from the finest ones on first use)."""
@@ -474,12 +474,13 @@ class CoordinateManager:
             self._interp[key] = (idx, w)
         return self._interp[key]
 
-    def upsampling_matrix(self, strides: tuple[int, ...]) -> torch.Tensor:
-        """Sparse matrix that interpolates several strides at once onto the stride-1 voxels.
+    def upsampling_matrix(self, strides: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sparse matrices that interpolate several strides at once onto the stride-1 voxels.
 
         ``S`` (CSR, shape (n_1, sum of n_s)) holds each level's trilinear weights side by side,
-        so ``S @ cat(F_s)`` sums the interpolations of every level's features ``F_s``. Its
-        transpose, for the backward pass, is :meth:`upsampling_transpose`.
+        so ``S @ cat(F_s)`` sums the interpolations of every level's features ``F_s``. Returns
+        ``(S, S_coo)``: the same matrix in coalesced COO form, whose transpose product is the
+        backward pass without building a transposed copy.
         """
         key = ("upsample", tuple(strides))
         if key not in self._interp:
@@ -493,11 +494,12 @@ class CoordinateManager:
                 col0 += self.coords(st).shape[0]
             idx = torch.cat(idx_parts, 1)
             keep = torch.cat(keep_parts, 1)
-            n = idx.shape[0]
+            n, width = idx.shape
             # Corners come in lexicographic order and coarse voxels are sorted the same way, so
-            # each row's columns are strictly increasing: a valid CSR layout as is. One
-            # nonzero() for the two compactions (a boolean index runs one each).
+            # each row's columns are strictly increasing: a valid coalesced layout as is. One
+            # nonzero() for the three compactions (a boolean index runs one each).
             pos = keep.view(-1).nonzero().squeeze(1)
+            rows = torch.div(pos, width, rounding_mode="floor")
             cols = idx.view(-1)[pos]
             vals = torch.cat(w_parts, 1).view(-1)[pos]
             crow = torch.zeros(n + 1, dtype=torch.int64, device=self.device)
@@ -505,28 +507,10 @@ class CoordinateManager:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", UserWarning)  # "sparse CSR support is in beta"
                 S = torch.sparse_csr_tensor(crow, cols, vals, (n, col0), check_invariants=False)
-            self._interp[key] = S
-        return self._interp[key]
-
-    def upsampling_transpose(self, strides: tuple[int, ...]) -> torch.Tensor:
-        """``upsampling_matrix(strides).T`` as a CSR matrix (shape (sum of n_s, n_1)), built on
-        first use and cached: the backward pass's product ``S^T @ grad`` then runs row-parallel
-        like the forward one (a transposed COO product re-sorts the entries on every call and
-        sums serially)."""
-        key = ("upsample_t", tuple(strides))
-        if key not in self._interp:
-            S = self.upsampling_matrix(strides)
-            crow, cols, vals = S.crow_indices(), S.col_indices(), S.values()
-            n, n_cols = S.shape
-            rows = torch.repeat_interleave(torch.arange(n, device=self.device), crow.diff())
-            # A stable sort by column keeps each column's rows increasing: a valid CSR layout.
-            order = torch.argsort(cols, stable=True)
-            crow_t = torch.zeros(n_cols + 1, dtype=torch.int64, device=self.device)
-            crow_t[1:] = torch.bincount(cols, minlength=n_cols).cumsum(0)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", UserWarning)
-                self._interp[key] = torch.sparse_csr_tensor(
-                    crow_t, rows[order], vals[order], (n_cols, n), check_invariants=False)
+                S_coo = torch.sparse_coo_tensor(
+                    torch.stack([rows, cols]), vals, (n, col0), is_coalesced=True, check_invariants=False
+                )
+            self._interp[key] = (S, S_coo)
         return self._interp[key]
 
 
