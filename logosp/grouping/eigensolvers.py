@@ -854,16 +854,12 @@ def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=
     The cutoff: ``cutoff`` if given, else the level above which :func:`spectrum_top_count`
     estimates ``_FILTER_TARGET * n`` eigenvalues, with a warm start ``X0`` too (it only
     gives the start vector, :func:`_chebyshev_arpack`). A cutoff from the warm block's own
-    Ritz values on this graph (the ``n``-th, lowered by 5 % of the window above it, the rule
-    before 2026-12-24) is safe by interlacing but only a lower bound: the carried vectors
-    are a worse basis of the new graph's wanted end the more the graph has moved, their
-    ``n``-th Ritz value sits below the ``n``-th eigenvalue by a stretch of the dense bulk
-    that grows with the graph (measured: 0.46 against 0.50 at 30,000 rows, a cutoff of 0.02
-    against the count's 0.46 at 3,000 rows after a larger drift), and the filter then
-    spreads too many eigenvalues for the basis (more Lanczos steps, restarts run out, and
-    the retry lowers it further; at 100,000 rows the fits fell back to ARPACK, 4.8x the cold
-    fit's time). The count costs ``2 x 64`` products, the QR and Rayleigh-Ritz of a
-    100-column warm block about as much. The kNN Laplacian's wanted end runs into a dense bulk, so a cutoff a few
+    Ritz values on this graph (the rule before 2026-12-24) is safe by interlacing but only a
+    lower bound: the more the graph has moved, the worse a basis of its wanted end the
+    carried vectors are and the deeper in the dense bulk their ``n``-th Ritz value sits, and
+    the filter then spreads too many eigenvalues for its basis (more Lanczos steps, then
+    restarts that run out, then ARPACK; benchmarks/README.md, "a warm start never costs more
+    than a cold one"). The kNN Laplacian's wanted end runs into a dense bulk, so a cutoff a few
     times ``n`` eigenvalues deep widens the window ``(a, 1]`` by only a few percent (the
     degree hardly changes) while keeping the bulk's damped part well below the wanted
     pairs; a cutoff just under the ``n``-th eigenvalue was measured to let ARPACK return a
