@@ -173,11 +173,8 @@ class Res16FPN18(nn.Module):
         for down, norm, stage in zip(self.downs, self.down_norms, self.stages):
             out = stage(self.relu(norm(down(out))))
             levels.append(out)
-        if R is None:
-            G = torch.cat([lat(lv.feats) for lat, lv in zip(self.lateral, levels)], 0)
-        else:
-            G = torch.cat([lv.feats @ (R @ lat.weight).t()
-                           for lat, lv in zip(self.lateral, levels)], 0)
+        G = torch.cat([nn.functional.linear(lv.feats, lat.weight if R is None else R @ lat.weight)
+                       for lat, lv in zip(self.lateral, levels)], 0)
         S, S_coo = x.manager.upsampling_matrix(tuple(lv.stride for lv in levels))
         return _Upsample.apply(G, S, S_coo)
 
