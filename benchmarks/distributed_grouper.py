@@ -23,7 +23,9 @@ Cases (``--case``):
 Every distributed run also reports each worker's peak RSS per stage (``VmHWM`` read from
 ``/proc`` by a driver callback after each stage, then reset; the workers run on this machine)
 and the object-store pages it has mapped at each stage's end (``RssShmem``: counted in its
-RSS, they stay mapped after the objects are freed).
+RSS, they stay mapped after the objects are freed), and the eigensolver's largest wanted
+residual after each restart cycle and how many wanted pairs had converged
+(``eigensolver_residual_per_cycle``: ``[residual, converged]`` pairs).
 ``control``  (default here ``--n 100000 --workers 2,4,8 --d 384``; ``--d``, ``--groups``)
     the driver's control-plane cost per eigensolver product at each worker count, one whole
     fit each, each in its own child process in one invocation: the driver's CPU seconds
@@ -33,8 +35,9 @@ RSS, they stay mapped after the objects are freed).
     the stage's and the fit's wall time, Lanczos steps and restarts, halo rows, peak RSS, ARI
     to the mixture, and whether the labels equal the first worker count's (``labels_equal_to
     _first``, ``ari_to_first``). The halo rows go actor to actor (``RayExecutor.route``), so
-    both driver counts stay O(W) per exchange, and a whole filter application is one call
-    per actor. Workers reserve no CPU: on a small machine they are oversubscribed, so wall
+    both driver counts stay O(W) per exchange, and a whole Lanczos restart cycle (its
+    reductions an allreduce among the actors) is one call per actor (``RayExecutor.run``).
+    Workers reserve no CPU: on a small machine they are oversubscribed, so wall
     times grow with W there. ``--address`` joins a running cluster instead of a local
     instance of ``max(2, W)`` CPUs.
 ``latency``
@@ -135,11 +138,15 @@ def _distributed(root: str, workers: int, recall_sample: int, solver: str = "che
             time.sleep(10)
     y = np.load(Path(root) / "y.npy")
     per_stage: dict = {}
+    residuals: list = []
 
     def memory(stage, info):
         # the workers run on this machine: each stage's peak RSS from /proc (VmHWM, then
         # reset), and the object-store pages mapped at its end (RssShmem, counted in RSS)
         if stage == "eigensolver_iteration":
+            # the largest residual of the wanted Ritz pairs after each restart cycle (every
+            # attempt's, in order): how far the restart cap was from being needed
+            residuals.append([float(f"{info['residual']:.3g}"), info.get("converged")])
             return
         row = []
         for pid in info.get("worker_pids", ()):
@@ -180,7 +187,8 @@ def _distributed(root: str, workers: int, recall_sample: int, solver: str = "che
            "cut_edge_share": round(est.cut_edge_share_, 4), "graph_nnz": est.graph_nnz_,
            "halo_rows": est.halo_rows_, "knn_rows_asked_elsewhere":
            est.knn_stats_["rows_asked_elsewhere"], "n_components": est.n_graph_components_,
-           "eigensolver": est.eigensolver_, "lloyd_iterations": est.lloyd_iterations_,
+           "eigensolver": est.eigensolver_, "eigensolver_residual_per_cycle": residuals,
+           "lloyd_iterations": est.lloyd_iterations_,
            "sent_mib_per_stage": {k: round(sum(s["sent_bytes"].get(k, 0)
                                                for s in est.worker_stats_) / 2**20, 1)
                                   for k in est.worker_stats_[0]["sent_bytes"]},

@@ -176,6 +176,147 @@ def test_filtered_lanczos_on_blocks_finds_the_top_pairs_with_any_blocking(mixtur
     np.testing.assert_allclose(got[0], got[1], atol=1e-5)
 
 
+class _CountingExecutor(LocalExecutor):
+    """A LocalExecutor counting the caller's calls, and each program's exchanges against
+    the number the caller announced."""
+
+    def __init__(self, blocks):
+        super().__init__(blocks)
+        self.calls = {"call": 0, "call_each": 0, "route": 0, "run": 0}
+        self.exchanges = []  # (made, announced) per run
+
+    def call(self, step, *args, wait=True):
+        self.calls["call"] += 1
+        return super().call(step, *args, wait=wait)
+
+    def call_each(self, step, args_list):
+        self.calls["call_each"] += 1
+        return super().call_each(step, args_list)
+
+    def route(self, *args, **kw):
+        self.calls["route"] += 1
+        return super().route(*args, **kw)
+
+    def run(self, program, *args, exchanges=1):
+        self.calls["run"] += 1
+        made = []
+
+        def counted(block, n_blocks, *a):
+            gen, value, n = program(block, n_blocks, *a), None, 0
+            while True:
+                try:
+                    out = gen.send(value)
+                except StopIteration as stop:
+                    made.append(n)
+                    return stop.value
+                n += 1
+                value = yield out
+
+        res = super().run(counted, *args, exchanges=exchanges)
+        assert len(set(made)) == 1  # every block made the same exchanges
+        self.exchanges.append((made[0], exchanges))
+        return res
+
+
+def test_filtered_lanczos_caller_calls_do_not_grow_with_the_steps(mixture):
+    # a restart cycle is one program run per block (its reductions between the blocks), so
+    # the caller's calls grow with the restarts and attempts, not with the Lanczos steps
+    from logosp.grouping.block_eigen import filtered_lanczos_eigenpairs
+
+    X, _ = mixture
+    ex = _blocks_with_graph(X, 3)
+    ex.__class__ = _CountingExecutor
+    _CountingExecutor.__init__(ex, ex.blocks)
+    mu, info = filtered_lanczos_eigenpairs(ex, 20, n_avail=X.shape[0] - 1, tol=1e-6, seed=5)
+    assert info["converged"]
+    # one run for the spectrum count, one per restart cycle of every attempt
+    assert ex.calls["run"] == 1 + info["iterations"] + info["attempts"]
+    # per attempt: the start vector, Rayleigh-Ritz, residuals, signs
+    others = ex.calls["call"] + ex.calls["call_each"] + ex.calls["route"]
+    assert others <= 40 * info["attempts"], ex.calls
+    assert info["lanczos_steps"] > 2 * (others + ex.calls["run"]), (ex.calls, info)
+    # the announced exchanges (what a Ray executor's wait allows for) cover those made
+    assert all(0 < made <= announced for made, announced in ex.exchanges), ex.exchanges
+
+
+def _sum_program(block, n_blocks, x):
+    from logosp.grouping.block_eigen import _allreduce
+
+    total = yield from _allreduce(block, n_blocks,
+                                  np.asarray(x, dtype=np.float64) * (block.index + 1))
+    back = yield [(block.index, j) for j in range(n_blocks)]
+    return total, back
+
+
+def _uneven_program(block, n_blocks):
+    for _ in range(block.index + 1):
+        yield [None] * n_blocks
+    return block.index
+
+
+def _halo_program(block, n_blocks, sources):
+    from logosp.grouping.block_eigen import Halo
+
+    # block i sends to block i + 1 only
+    out = [None] * n_blocks
+    if block.index + 1 < n_blocks:
+        out[block.index + 1] = block.index
+    got = yield Halo(out, sources[block.index])
+    return got
+
+
+@pytest.mark.parametrize("n_blocks", [1, 2, 3, 5, 8])
+def test_block_programs_allreduce_in_block_order(n_blocks):
+    from logosp.grouping.block_eigen import _sum
+
+    ex = LocalExecutor([RowBlock(i, n_blocks) for i in range(n_blocks)])
+    x = np.array([0.1, 0.2, 0.3])
+    res = ex.run(_sum_program, x)
+    want = _sum([x * (i + 1) for i in range(n_blocks)])
+    for i, (total, back) in enumerate(res):
+        assert np.array_equal(total, want)  # the same bits on every block
+        assert back == [(j, i) for j in range(n_blocks)]  # block j's payload for block i
+
+
+def test_block_programs_must_agree():
+    ex = LocalExecutor([RowBlock(i, 3) for i in range(3)])
+    with pytest.raises(RuntimeError, match=r"_uneven_program: blocks \[0\] ended"):
+        ex.run(_uneven_program)
+    # a sparse exchange: None from the blocks that send nothing
+    assert ex.run(_halo_program, [(), (0,), (1,)]) == [
+        [None, None, None], [0, None, None], [None, 1, None]]
+    # a payload the receiver does not list among its sources is refused, never dropped
+    with pytest.raises(RuntimeError, match=r"blocks \[1\] sent block 2 a payload it does "
+                                           r"not expect"):
+        ex.run(_halo_program, [(), (0,), ()])
+
+
+def test_block_products_in_locality_order_same_eigenpairs_and_labels(mixture, monkeypatch):
+    # a large block's products run on its graph in reverse Cuthill-McKee order (the rows,
+    # basis and exchanges keep theirs): the same eigenpairs to round-off, the same labels
+    from logosp.grouping import block_krylov
+    from logosp.grouping.block_eigen import filtered_lanczos_eigenpairs
+
+    X, _ = mixture
+    got = {}
+    for name, threshold in (("rows", 10**9), ("rcm", 0)):
+        monkeypatch.setattr(block_krylov, "_REORDER_MIN_NODES", threshold)
+        ex = _blocks_with_graph(X, 2)
+        mu, info = filtered_lanczos_eigenpairs(ex, 20, n_avail=X.shape[0] - 1, tol=1e-6,
+                                               seed=5)
+        assert info["converged"]
+        orders = [b._graph_ordered[2] for b in ex.blocks]
+        U = np.concatenate([b.basis["U"] for b in ex.blocks])
+        orig = np.concatenate([b.orig for b in ex.blocks])
+        got[name] = (mu, U[np.argsort(orig)], orders, _fit_local(X, 2)["labels"])
+    assert all(o is None for o in got["rows"][2])
+    for o, b in zip(got["rcm"][2], ex.blocks):
+        assert np.array_equal(np.sort(o), np.arange(b.n)) and not np.array_equal(o, np.arange(b.n))
+    np.testing.assert_allclose(got["rcm"][0], got["rows"][0], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(got["rcm"][1], got["rows"][1], atol=1e-5)
+    np.testing.assert_array_equal(got["rcm"][3], got["rows"][3])
+
+
 def _assembled_graph(ex):
     """The blocks' normalised adjacency ``M`` as one CSR matrix and its null vector, both in
     placed-row order (what the single process would hold)."""
@@ -398,6 +539,12 @@ def test_distributed_matches_single_and_one_worker(ray_local, mixture, reference
     assert stats[0]["sent_bytes"]["eigensolver"] > 0
     assert sum(s["rows"] for s in stats) == X.shape[0]
     assert two.driver_peak_rss_gib_ > 0 and two.fit_attempts_ == 1
+    # the Lanczos cycles run on the workers: the driver's objects in the eigensolver are
+    # a few per restart cycle and worker, not two or three per step and worker
+    eig = two.eigensolver_
+    assert eig["solver"] == "chebyshev"
+    assert two.driver_objects_["eigensolver"] < eig["lanczos_steps"], (
+        two.driver_objects_, eig)
 
 
 @pytest.mark.ray

@@ -7,10 +7,14 @@ payloads between them (:class:`RayExecutor`).
 
 Control plane. Every actor holds the handles of all the others: an exchange (rows moved to
 their owner, kNN queries, reversed edges, the halo rows of a product) is one call per actor,
-which sends each payload straight to the actor that needs it and waits for its own; a whole
-filter application (its chained products) is one call per actor too. The driver issues O(W)
-calls per exchange and owns only their W small results (reductions, counts), never a
-per-pair object, and receives at the end the labels.
+which sends each payload straight to the actor that needs it and waits for its own. The
+eigensolver's loops run on the actors as block programs (:meth:`RayExecutor.run`): a whole
+restart cycle of the filtered Lanczos, its halo products (sent only to the actors that need
+the rows) and its Gram-Schmidt sums (an allreduce: the partials gathered in ``ceil(log2 W)``
+rounds of one message per actor, then summed in block order on every actor), is one call per
+actor. The driver issues O(W) calls per exchange, or per restart cycle, owns only
+their W small results (reductions, counts, the cycle's projected matrix), never a per-pair
+object, and receives at the end the labels.
 
 Faults. Every wait has a timeout (:class:`WaitClock`: a multiple of the longest wait so far,
 with a floor); a worker that dies or does not answer becomes a
@@ -44,7 +48,7 @@ from logosp.grouping.steps import (
     check_init_shape,
     resolve_weighting,
 )
-from logosp.grouping.block_eigen import BlockStep
+from logosp.grouping.block_eigen import BlockProgram, BlockStep, Halo
 from logosp.grouping.row_block import RowBlock, peak_rss_gib
 from logosp.utils import check_random_state
 
@@ -80,8 +84,10 @@ class _BlockActor:
         # the kNN and product kernels' libraries now, within the start's timeout: imported
         # by a stage's first call they took over 10 s on a loaded machine, a wait the
         # stage timeouts (measured on the calls before) took for a stuck worker
-        import faiss  # noqa: F401
-        import torch  # noqa: F401
+        import importlib
+
+        for lib in ("faiss", "torch"):
+            importlib.import_module(lib)
 
         self.block = None
         self.peers: list = []
@@ -130,39 +136,56 @@ class _BlockActor:
         """The handles of every block's actor, in block order (this one included)."""
         self.peers = list(peers)
 
-    def exchange(self, tag, timeout, send, send_args, recv, recv_args):
-        """``send`` here, each payload straight to its block's actor (``deliver``), then
-        ``recv`` with the payloads addressed here once all have arrived.
+    def _swap(self, tag, timeout, out, sources=None):
+        """Each payload of ``out`` (one per block) straight to its block's actor
+        (``deliver``); the payloads addressed here, in block order (this block's own
+        included), once all have arrived. ``sources``: a sparse exchange
+        (:class:`~logosp.grouping.block_eigen.Halo`): only the payloads that are not None
+        are sent, and only those of the blocks in ``sources`` awaited (None from the rest).
 
         Waits at most ``timeout`` seconds for them; a peer that sent nothing by then is
         named in a :class:`~logosp.exceptions.WorkerLostError` (the driver names the one
         that stopped answering)."""
         me = self.block.index
-        out = send(self.block, *send_args)
-        for j, p in enumerate(out):
-            if j != me:
-                # None too: the receiver counts every peer's answer
-                self.peers[j].deliver.options(**_EXCHANGE).remote(tag, me, p)
         W = len(self.peers)
+        for j, p in enumerate(out):
+            if j != me and (sources is None or p is not None):
+                # a plain exchange sends None too: the receiver counts every peer's answer
+                self.peers[j].deliver.options(**_EXCHANGE).remote(tag, me, p)
+        expect = set(range(W)) - {me} if sources is None else set(sources)
         with self._arrived:
             done = self._arrived.wait_for(
-                lambda: self._abort or len(self._inbox.get(tag, ())) == W - 1, timeout)
+                lambda: self._abort or expect <= self._inbox.get(tag, {}).keys(), timeout)
             got = self._inbox.pop(tag, {})
             if self._abort or not done:
-                missing = sorted(set(range(W)) - set(got) - {me})
+                missing = sorted(expect - set(got))
                 raise WorkerLostError(
                     "exchange aborted" if self._abort else
                     f"no payload from blocks {missing} within {timeout:.0f} s", missing)
-        payloads = [out[me] if i == me else got[i] for i in range(W)]
-        return recv(self.block, *recv_args, payloads)
+        return [out[me] if i == me else got.get(i) for i in range(W)]
 
-    def chain(self, tag, timeout, send, send_args, steps):
-        """:meth:`exchange` once per ``(recv, recv_args)`` of ``steps`` (tags ``tag``,
-        ``tag + 1``, ...): a whole filter application in one call."""
-        res = None
-        for s, (recv, recv_args) in enumerate(steps):
-            res = self.exchange(tag + s, timeout, send, send_args, recv, recv_args)
-        return res
+    def exchange(self, tag, timeout, send, send_args, recv, recv_args):
+        """``send`` here, its payloads to their blocks' actors, then ``recv`` with the
+        payloads addressed here (:meth:`_swap`)."""
+        out = send(self.block, *send_args)
+        return recv(self.block, *recv_args, self._swap(tag, timeout, out))
+
+    def run(self, tag, timeout, program, args):
+        """The block's :data:`~logosp.grouping.block_eigen.BlockProgram`: each exchange it
+        yields is a :meth:`_swap` with the peers (tags ``(tag, 0)``, ``(tag, 1)``, ...,
+        each wait at most ``timeout``); its return value."""
+        gen = program(self.block, len(self.peers), *(self._resolve(a) for a in args))
+        value, s = None, 0
+        while True:
+            try:
+                out = gen.send(value)
+            except StopIteration as stop:
+                return stop.value
+            if isinstance(out, Halo):
+                value = self._swap((tag, s), timeout, out.out, out.sources)
+            else:
+                value = self._swap((tag, s), timeout, out)
+            s += 1
 
     def snapshot(self, exclude):
         """The block's state as this task's first result (an object the driver owns, in
@@ -230,11 +253,13 @@ class WaitClock:
         self.floor, self.factor = float(floor), float(factor)
         self.longest = 0.0
 
-    def timeout(self) -> float:
-        return max(self.floor, self.factor * self.longest)
+    def timeout(self, units: int = 1) -> float:
+        """The timeout of a wait for ``units`` calls' worth of work (a block program's
+        exchanges)."""
+        return max(self.floor, self.factor * self.longest * units)
 
-    def observe(self, seconds: float) -> None:
-        self.longest = max(self.longest, float(seconds))
+    def observe(self, seconds: float, units: int = 1) -> None:
+        self.longest = max(self.longest, float(seconds) / units)
 
     def describe(self, timeout: float) -> str:
         return (f"did not answer within {timeout:.0f} s (timeout_factor={self.factor:g} x "
@@ -401,9 +426,9 @@ class RayExecutor:
         return WorkerLostError(f"grouping {what} {names} {how} during stage {self.stage!r}",
                                workers, self.stage, oom)
 
-    def _wait(self, refs: list, results: list | None = None):
+    def _wait(self, refs: list, results: list | None = None, units: int = 1):
         """Wait for ``refs`` (one per worker, in block order) and the pipelined calls
-        before them, at most ``clock.timeout()``; return the values of ``results``
+        before them, at most ``clock.timeout(units)``; return the values of ``results``
         (default ``refs``).
 
         A failed call ends the wait at once: the other workers' exchanges are aborted (they
@@ -415,7 +440,7 @@ class RayExecutor:
         self._pending = []
         worker = {r: w for w, r in tagged}
         pending = [r for _, r in tagged]
-        timeout = self.clock.timeout()
+        timeout = self.clock.timeout(units)
         t = time.perf_counter()
         try:
             while pending:
@@ -429,7 +454,7 @@ class RayExecutor:
                                           timeout=min(left, 1.0), fetch_local=False)
                 if pending and ready:
                     ray.get(ready, timeout=left)  # raises a failed call's error
-            self.clock.observe(time.perf_counter() - t)
+            self.clock.observe(time.perf_counter() - t, units)
             return ray.get(refs if results is None else results, timeout=timeout)
         except WorkerLostError:
             self._abort_all()
@@ -556,13 +581,18 @@ class RayExecutor:
             return refs
         return self._wait(refs)
 
-    def route_chain(self, send: BlockStep, send_args: tuple,
-                    steps: list[tuple[BlockStep, tuple]]) -> list:
-        # a whole chain (a filter application: its m products) in one call per actor
-        tag, timeout = self._tags(len(steps)), self.clock.timeout()
-        self._count(self.n_blocks)
-        return self._wait([a.chain.remote(tag, timeout, send, send_args, steps)
-                           for a in self.actors])
+    def run(self, program: BlockProgram, *args, exchanges: int = 1) -> list:
+        import ray
+
+        # one call per actor for the whole program: its exchanges go from actor to actor
+        # (each waits at most one call's timeout there), the driver waits for the results
+        # allowing for the number of exchanges
+        args = tuple(ray.put(a) if isinstance(a, np.ndarray) and a.nbytes > 1 << 16 else a
+                     for a in args)
+        tag, timeout = self._tags(1), self.clock.timeout()
+        refs = [a.run.remote(tag, timeout, program, args) for a in self.actors]
+        self._count(len(refs) + sum(isinstance(a, ray.ObjectRef) for a in args))
+        return self._wait(refs, units=max(1, int(exchanges)))
 
     # ------------------------------------------------------------- checkpoints, recovery
     def snapshot(self, exclude: tuple = ()) -> list:
@@ -832,8 +862,8 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         1, plus one per resume after a lost worker.
     driver_objects_ : dict of str to int
         Per stage, the Ray objects the driver created (one result per remote call, and the
-        arguments it put): the exchanges' payloads go actor to actor, so an eigensolver
-        product costs the driver O(num_workers) objects.
+        arguments it put): the exchanges' payloads go actor to actor, and a restart cycle of
+        the eigensolver (tens of Lanczos steps) costs the driver O(num_workers) objects.
     resumed_from_ : list of str or None
         Per resume, the last stage completed before it (None: from the start).
     timings_ : dict of str to float
@@ -1078,11 +1108,10 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         warm = (None if init_eigenvectors is None else
                 _warm_parts(init_eigenvectors, offsets, assignment))
         gamma = 1.0 / d if self.gamma == "auto" else float(self.gamma)
-        cb = None
-        if self.callback is not None:
-            def cb(stage, info):
-                self.callback(stage, {**info, "worker_pids": list(ex.pids),
-                                      "driver_objects": dict(ex.driver_objects)})
+
+        def cb(stage, info):
+            self.callback(stage, {**info, "worker_pids": list(ex.pids),
+                                  "driver_objects": dict(ex.driver_objects)})
         if self.verbose:
             logging.getLogger("logosp.grouping.block_gft").setLevel(logging.INFO)
         validate_s = time.perf_counter() - t
@@ -1093,7 +1122,8 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             n_candidates=self.n_candidates, nprobe=self.nprobe, exact_max=self.exact_max,
             n_init=self.n_init, tol=self.tol, solver=self.solver, max_iter=self.max_iter,
             random_state=seed,
-            kmeans_sample=self.kmeans_sample, recall_sample=self.recall_sample, callback=cb,
+            kmeans_sample=self.kmeans_sample, recall_sample=self.recall_sample,
+            callback=cb if self.callback is not None else None,
             checkpoint=ck, warm_start=warm, keep_eigenvectors=bool(self.keep_eigenvectors))
         res["validate_s"] = validate_s
         res["n_features"] = d

@@ -7,9 +7,9 @@ space:
   process's Chebyshev-filtered Lanczos (``GFTGrouper(solver="chebyshev")``), its float32
   Lanczos basis split over the blocks (the filter's products in the blocks' dtype, as the
   single process's); each step is one filter application (``m`` halo
-  exchanges of one vector, chained without the caller waiting in between) and one or two
-  Gram-Schmidt reductions, and the caller holds only the projected matrix and the restarts'
-  small rotations.
+  exchanges of one vector) and one or two Gram-Schmidt reductions, all between the blocks
+  (a :data:`BlockProgram`: one call per block for a whole restart cycle); the caller holds
+  only the projected matrix and the restarts' small rotations.
 - :func:`chebyshev_eigenpairs`: Chebyshev-filtered subspace iteration on a block of
   ``b ~ 1.1 n`` columns, described below; every product moves all ``b`` columns' halo rows,
   which is why it lost to the Lanczos method (benchmarks/README.md). Kept as the fallback.
@@ -37,8 +37,10 @@ Per outer iteration of degree m the blocks exchange, each way, their halo rows o
 b x b (or n_components x b) reductions per block.
 
 The blocks run the steps they are given by an :class:`Executor` (the steps named in code:
-``RowBlock`` methods): :class:`LocalExecutor` in this process (no cluster);
-:class:`logosp.distributed.gft.RayExecutor` over Ray actors.
+``RowBlock`` methods), or whole loops as :data:`BlockProgram` generators that exchange
+payloads among the blocks themselves: :class:`LocalExecutor` in this process (no cluster;
+the programs advanced in lockstep); :class:`logosp.distributed.gft.RayExecutor` over Ray
+actors (each actor runs its block's program, its exchanges sent actor to actor).
 """
 
 from __future__ import annotations
@@ -46,21 +48,43 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
 from logosp.exceptions import ConvergenceWarning
 from logosp.grouping.row_block import Basis, RowBlock
 
-__all__ = ["BlockStep", "Executor", "LocalExecutor", "block_canonical_sign",
-           "block_spectrum_top_count",
-           "chebyshev_eigenpairs", "filtered_lanczos_eigenpairs", "orthonormalize"]
+__all__ = ["BlockProgram", "BlockStep", "Executor", "Halo", "LocalExecutor",
+           "block_canonical_sign", "block_spectrum_top_count", "chebyshev_eigenpairs",
+           "filtered_lanczos_eigenpairs", "orthonormalize"]
 
 
 #: A step of the per-block code: a :class:`~logosp.grouping.row_block.RowBlock` method, called
 #: as ``step(block, *args)`` (named in code, e.g. ``RowBlock.gram``; never by a string).
 BlockStep = Callable[..., Any]
+
+#: A per-block program: a generator function called as ``program(block, n_blocks, *args)``
+#: on every block at once (:meth:`Executor.run`), for a loop whose reductions and halo
+#: exchanges go between the blocks without the caller (one call per block for a whole
+#: Lanczos cycle instead of two or three per step). Each ``payloads = yield out`` is an
+#: exchange: ``out`` holds one payload per block (in block order, this block's own
+#: included), ``payloads`` the ones the blocks addressed to this block (in block order).
+#: Every block must make the same exchanges: its branches may depend only on reduced
+#: (summed in block order, so equal on every block) values.
+BlockProgram = Callable[..., Any]
+
+
+class Halo(NamedTuple):
+    """A sparse exchange a :data:`BlockProgram` may yield instead of a plain payload list:
+    ``out`` as a plain exchange's, None where this block sends nothing; ``sources`` the
+    other blocks that send this one a payload (every other block's entry for it is None).
+    The program receives the payload list as for a plain exchange (None from non-sources);
+    an executor sends only the payloads that are not None (a halo exchange on many blocks
+    touches a few neighbours each)."""
+
+    out: list
+    sources: tuple
 
 
 class Executor(Protocol):
@@ -87,11 +111,11 @@ class Executor(Protocol):
         block; block ``j`` then runs ``recv(block_j, *recv_args, [payload of block i for j,
         for every i])``; the ``recv`` results in block order."""
 
-    def route_chain(self, send: BlockStep, send_args: tuple,
-                    steps: list[tuple[BlockStep, tuple]]) -> list:
-        """:meth:`route` once per ``(recv, recv_args)`` of ``steps``, the same ``send``
-        before each (each block runs it right after its previous ``recv``); the last
-        ``recv``'s results."""
+    def run(self, program: BlockProgram, *args, exchanges: int = 1) -> list:
+        """``program(block_i, n_blocks, *args)`` on every block ``i`` at once, its
+        exchanges (``yield``) answered by the other blocks' (see :data:`BlockProgram`); the
+        programs' return values in block order. ``exchanges``: about how many exchanges the
+        program makes (an executor that times its waits allows for that many)."""
 
 
 class LocalExecutor:
@@ -118,12 +142,43 @@ class LocalExecutor:
         return [recv(b, *recv_args, [out[i][j] for i in range(W)])
                 for j, b in enumerate(self.blocks)]
 
-    def route_chain(self, send: BlockStep, send_args: tuple,
-                    steps: list[tuple[BlockStep, tuple]]) -> list:
-        res = None
-        for recv, recv_args in steps:
-            res = self.route(send, send_args, recv, recv_args)
-        return res
+    def run(self, program: BlockProgram, *args, exchanges: int = 1) -> list:
+        W = self.n_blocks
+        gens = [program(b, W, *args) for b in self.blocks]
+        state = [_advance(g, None) for g in gens]
+        while True:
+            ended = [done for done, _ in state]
+            if all(ended):
+                return [value for _, value in state]
+            if any(ended):
+                raise RuntimeError(f"{program.__qualname__}: blocks "
+                                   f"{[i for i, e in enumerate(ended) if e]} ended while the "
+                                   "others wait in an exchange (a program must take the same "
+                                   "branches on every block)")
+            out = [value for _, value in state]
+            for j, (_, value) in enumerate(state):
+                if isinstance(value, Halo):
+                    extra = [i for i in range(W) if i != j and i not in value.sources
+                             and _payload(out[i], j) is not None]
+                    if extra:
+                        raise RuntimeError(f"{program.__qualname__}: blocks {extra} sent block "
+                                           f"{j} a payload it does not expect (its sources: "
+                                           f"{list(value.sources)})")
+            state = [_advance(g, [_payload(out[i], j) for i in range(W)])
+                     for j, g in enumerate(gens)]
+
+
+def _payload(out, j: int):
+    """Block ``j``'s payload of one block's exchange (a plain list or a :class:`Halo`)."""
+    return (out.out if isinstance(out, Halo) else out)[j]
+
+
+def _advance(gen, value):
+    """``(ended, value)``: the program's next exchange (its payloads), or its result."""
+    try:
+        return False, gen.send(value)
+    except StopIteration as stop:
+        return True, stop.value
 
 
 def _sum(parts):
@@ -322,88 +377,140 @@ def block_canonical_sign(ex: Executor, name: Basis, rtol: float = 1e-6) -> np.nd
     return s
 
 
+def _spectrum_lanczos(block: RowBlock, n_blocks: int, steps: int, n_vectors: int, seed: int):
+    """A :data:`BlockProgram`: the three-term Lanczos of :func:`block_spectrum_top_count`,
+    ``n_vectors`` random start vectors (null space removed) side by side, at most ``steps``
+    steps, one halo exchange and two reductions each. Returns ``(alpha, beta)``: lists of
+    per-vector arrays (the same on every block); the basis blocks are dropped."""
+    block.random_block(Basis.SQ_V, n_vectors, seed)
+    C = yield from _allreduce(block, n_blocks, block.null_coeffs(Basis.SQ_V))
+    block.null_subtract(Basis.SQ_V, C)
+    norms = np.sqrt((yield from _allreduce(block, n_blocks, block.col_sq(Basis.SQ_V))))
+    block.scale_columns(Basis.SQ_V, 1.0 / norms)
+    sources = block.halo_sources()
+    alpha, beta = [], []
+    b = np.zeros(n_vectors)
+    for j in range(steps):
+        payloads = yield Halo(block.halo_send(Basis.SQ_V), sources)
+        block.product_recv(Basis.SQ_V, Basis.SQ_W, (1.0, 0.0, 0.0, None), payloads)
+        r = yield from _allreduce(block, n_blocks, block.sq_coeffs(Basis.SQ_W, Basis.SQ_V))
+        a = r[-1]
+        alpha.append(a)
+        sq = yield from _allreduce(block, n_blocks, block.sq_update(
+            Basis.SQ_W, Basis.SQ_V, Basis.SQ_VP, r[:-1], a, b))
+        b = np.sqrt(np.maximum(sq, 0.0))
+        if j == steps - 1 or b.min() < 1e-10:
+            break
+        beta.append(b)
+        block.sq_shift(Basis.SQ_W, Basis.SQ_V, Basis.SQ_VP, b)
+    block.drop(Basis.SQ_V, Basis.SQ_VP, Basis.SQ_W)
+    return alpha, beta
+
+
 def block_spectrum_top_count(ex: Executor, n_free: int, seed: int, *, steps: int = 64,
                              n_vectors: int = 2):
     """:func:`~logosp.grouping.eigensolvers.spectrum_top_count` of ``M`` (null space left
     out) on row blocks: the ``n_vectors`` start vectors run their three-term Lanczos side by
-    side as one block, so each step is one block product and two reductions.
+    side as one block, so each step is one block product and two reductions
+    (:func:`_spectrum_lanczos`: one call per block for the whole run).
 
     Returns ``(levels, counts, products)``: as that function, and the one-column products
     it took."""
     from logosp.grouping.eigensolvers import quadrature_counts
 
     steps = int(max(2, min(steps, n_free)))
-    ex.call(RowBlock.random_block, Basis.SQ_V, n_vectors, int(seed))
-    _project_null(ex, Basis.SQ_V)
-    norms = np.sqrt(_sum(ex.call(RowBlock.col_sq, Basis.SQ_V)))
-    ex.call(RowBlock.scale_columns, Basis.SQ_V, 1.0 / norms)
-    alpha, beta = [], []
-    b = np.zeros(n_vectors)
-    for j in range(steps):
-        _halo_product(ex, Basis.SQ_V, Basis.SQ_W)
-        r = _sum(ex.call(RowBlock.sq_coeffs, Basis.SQ_W, Basis.SQ_V))
-        a = r[-1]
-        alpha.append(a)
-        b = np.sqrt(np.maximum(_sum(ex.call(RowBlock.sq_update, Basis.SQ_W, Basis.SQ_V,
-                                            Basis.SQ_VP, r[:-1],
-                                            a, b)), 0.0))
-        if j == steps - 1 or b.min() < 1e-10:
-            break
-        beta.append(b)
-        ex.call(RowBlock.sq_shift, Basis.SQ_W, Basis.SQ_V, Basis.SQ_VP, b, wait=False)
-    ex.call(RowBlock.drop, Basis.SQ_V, Basis.SQ_VP, Basis.SQ_W)
+    r = _allreduce_rounds(ex.n_blocks)
+    alpha, beta = ex.run(_spectrum_lanczos, steps, n_vectors, int(seed),
+                         exchanges=(1 + 2 * r) * steps + 2 * r)[0]
     alpha, beta = np.array(alpha), np.array(beta).reshape(-1, n_vectors)
     levels, counts = quadrature_counts([(alpha[:, i], beta[:, i]) for i in range(n_vectors)],
                                        n_free)
     return levels, counts, n_vectors * len(alpha)
 
 
-def _block_filter(ex: Executor, V: Basis, j: int, degree: int, e: float, c: float) -> np.ndarray:
-    """Blocks' ``lz_w = T_degree((M - c) / e) lz_t1`` (``lz_t1`` is ``V[:, j]``; the filter
-    of :func:`~logosp.grouping.eigensolvers._chebyshev_arpack`), one halo product per degree;
-    returns the summed first Gram-Schmidt pass of ``lz_w`` against ``V[:, :j + 1]``
-    (:meth:`RowBlock.lanczos_coeffs`), which the last product computes on the way."""
-    steps = [(RowBlock.filter_recv,
-              ((1.0 / e, -c / e, 0.0) if i == 0 else (2.0 / e, -2.0 * c / e, -1.0),
-               (V, j + 1) if i == degree - 1 else None)) for i in range(degree)]
-    return _sum(ex.route_chain(RowBlock.halo_send, (Basis.LZ_T1,), steps))
+def _allreduce_rounds(n_blocks: int) -> int:
+    """Exchanges per :func:`_allreduce`: ``ceil(log2 n_blocks)``."""
+    return (int(n_blocks) - 1).bit_length()
 
 
-def _lanczos_extend(ex: Executor, V: Basis, j: int, T: np.ndarray, degree: int, e: float,
-                    c: float) -> float:
-    """Step ``j`` of the Lanczos process: ``w`` = the filter of ``v_j`` (in ``lz_t1``),
-    orthogonalised against the null space and ``v_0..v_j`` (a second classical Gram-Schmidt
-    pass when the first lost more than half of the norm), stored as ``v_{j+1}`` (and as
-    ``lz_t1``, the next step's input); column ``j`` of ``T`` filled. Returns
-    ``beta_j = ||w||`` (``v_{j+1}`` is ``w / beta_j``)."""
-    r = _block_filter(ex, V, j, degree, e, c)
-    nY = r.size - (j + 1) - 1
-    h, nn = r[:-1], float(r[-1])
-    beta2 = nn - float(h @ h)
-    sub = h
-    if beta2 < 0.5 * nn:
-        r2 = _sum(ex.call(RowBlock.lanczos_coeffs, Basis.LZ_W, V, j + 1, h))
-        sub = r2[:-1]
-        h = h + sub
-        beta2 = float(r2[-1]) - float(sub @ sub)
-    beta = math.sqrt(max(beta2, 0.0))
-    hv = h[nY:]
-    T[:j + 1, j] = hv
-    T[j, :j + 1] = hv
-    if beta <= 1e-12 * max(1.0, float(np.abs(hv).max(initial=0.0))):
-        # an invariant subspace was found: go on from a fresh random direction
-        ex.call(RowBlock.random_block, Basis.LZ_W, 1, int(1_000_003 * (j + 1)))
-        sub = None
-        for _ in range(2):
-            r = _sum(ex.call(RowBlock.lanczos_coeffs, Basis.LZ_W, V, j + 1, sub))
-            sub = r[:-1]
-        beta2 = float(r[-1]) - float(sub @ sub)
-        ex.call(RowBlock.lanczos_store, Basis.LZ_W, V, j + 1, sub,
-                1.0 / math.sqrt(max(beta2, 1e-300)),
-                Basis.LZ_T1, wait=False)
-        return 0.0
-    ex.call(RowBlock.lanczos_store, Basis.LZ_W, V, j + 1, sub, 1.0 / beta, Basis.LZ_T1, wait=False)
-    return beta
+def _allreduce(block: RowBlock, n_blocks: int, x):
+    """In a :data:`BlockProgram`: the sum over the blocks of their ``x`` (``yield from``),
+    in block order on every block, so every block gets the same value to the last bit.
+
+    The partials are gathered by the dissemination (Bruck) pattern: in round ``r`` each
+    block sends all the partials it has to block ``index + 2^r`` and receives those of block
+    ``index - 2^r`` (mod ``n_blocks``), so after ``ceil(log2 n_blocks)`` rounds every block
+    holds all of them: ``n_blocks`` messages a round instead of ``n_blocks^2`` for sending
+    each partial to every block."""
+    me = block.index
+    known = {me: x}
+    step = 1
+    while step < n_blocks:
+        to, frm = (me + step) % n_blocks, (me - step) % n_blocks
+        out = [None] * n_blocks
+        out[to] = dict(known)
+        got = yield Halo(out, (frm,))
+        known.update(got[frm])
+        step *= 2
+    return _sum([known[i] for i in range(n_blocks)])
+
+
+def _lanczos_cycle(block: RowBlock, n_blocks: int, V: Basis, k: int, m: int, degree: int,
+                   e: float, c: float, S: np.ndarray | None):
+    """A :data:`BlockProgram`: steps ``k .. m - 1`` of the filtered Lanczos process, after
+    the thick restart ``V[:, :k] = V[:, :m] S`` when ``S`` is given.
+
+    Step ``j``: ``w`` = the filter ``T_degree((M - c) / e) v_j`` (``v_j`` in ``lz_t1``; the
+    filter of :func:`~logosp.grouping.eigensolvers._chebyshev_arpack`, one halo exchange
+    per degree), orthogonalised against the null space and ``v_0..v_j`` (a second classical
+    Gram-Schmidt pass when the first lost more than half of the norm), stored as ``v_{j+1}``
+    (and as ``lz_t1``, the next step's input).
+
+    Returns
+    -------
+    list of (ndarray of shape (j + 1,), float)
+        Per step, column ``j`` of the projected matrix ``T`` (its rows ``0..j``) and
+        ``beta_j = ||w||`` (``v_{j+1}`` is ``w / beta_j``); the same on every block.
+    """
+    if S is not None:
+        block.lanczos_restart(V, S, k, Basis.LZ_T1)
+    sources = block.halo_sources()
+    cols = []
+    for j in range(k, m):
+        r = None
+        for i in range(degree):
+            coefs = (1.0 / e, -c / e, 0.0) if i == 0 else (2.0 / e, -2.0 * c / e, -1.0)
+            payloads = yield Halo(block.halo_send(Basis.LZ_T1), sources)
+            r = block.filter_recv(coefs, (V, j + 1) if i == degree - 1 else None, payloads)
+        r = yield from _allreduce(block, n_blocks, r)
+        nY = r.size - (j + 1) - 1
+        h, nn = r[:-1], float(r[-1])
+        beta2 = nn - float(h @ h)
+        sub = h
+        if beta2 < 0.5 * nn:
+            r2 = yield from _allreduce(block, n_blocks,
+                                       block.lanczos_coeffs(Basis.LZ_W, V, j + 1, h))
+            sub = r2[:-1]
+            h = h + sub
+            beta2 = float(r2[-1]) - float(sub @ sub)
+        beta = math.sqrt(max(beta2, 0.0))
+        hv = h[nY:]
+        if beta <= 1e-12 * max(1.0, float(np.abs(hv).max(initial=0.0))):
+            # an invariant subspace was found: go on from a fresh random direction
+            block.random_block(Basis.LZ_W, 1, int(1_000_003 * (j + 1)))
+            sub = None
+            for _ in range(2):
+                r = yield from _allreduce(block, n_blocks,
+                                          block.lanczos_coeffs(Basis.LZ_W, V, j + 1, sub))
+                sub = r[:-1]
+            beta2 = float(r[-1]) - float(sub @ sub)
+            block.lanczos_store(Basis.LZ_W, V, j + 1, sub, 1.0 / math.sqrt(max(beta2, 1e-300)),
+                                Basis.LZ_T1)
+            beta = 0.0
+        else:
+            block.lanczos_store(Basis.LZ_W, V, j + 1, sub, 1.0 / beta, Basis.LZ_T1)
+        cols.append((hv, beta))
+    return cols
 
 
 def _warm_start(ex: Executor, warm: Basis, seed: int) -> int:
@@ -479,8 +586,8 @@ def filtered_lanczos_eigenpairs(ex: Executor, n: int, *, n_avail: int, tol: floa
     out : Basis, default=Basis.U
         Name of the blocks' result (S x n, canonical signs).
     callback : callable, optional
-        ``callback(restart, residuals)`` after each restart (residuals of the filtered
-        operator's wanted Ritz pairs).
+        ``callback(restart, residuals, n_converged)`` after each restart cycle (residuals of
+        the filtered operator's wanted Ritz pairs, and how many pass the test).
     warm : Basis, optional
         A warm start: the blocks' basis block of approximate eigenvectors (S x k, e.g. a
         previous round's patterns), used as ``GFTGrouper(solver="chebyshev")`` uses
@@ -541,20 +648,25 @@ def filtered_lanczos_eigenpairs(ex: Executor, n: int, *, n_avail: int, tol: floa
                 1.0 / math.sqrt(max(float(r[-1]) - float(r[:-1] @ r[:-1]), 1e-300)), Basis.LZ_T1)
         T = np.zeros((m, m))
         k, beta, restarts, steps = 0, 0.0, 0, 0
+        S_restart = None
         converged = False
         while True:
-            for j in range(k, m):
-                beta = _lanczos_extend(ex, V, j, T, degree, e, c)
-                steps += 1
+            # the whole cycle in one call per block: its reductions go between the blocks
+            cols = ex.run(_lanczos_cycle, V, k, m, degree, e, c, S_restart,
+                          exchanges=(m - k) * (degree + 2 * _allreduce_rounds(ex.n_blocks)))[0]
+            for j, (hv, beta) in enumerate(cols, start=k):
+                T[:j + 1, j] = hv
+                T[j, :j + 1] = hv
                 if j + 1 < m:
                     T[j + 1, j] = T[j, j + 1] = beta
+            steps += m - k
             theta, S = np.linalg.eigh(0.5 * (T + T.T))
             order = np.argsort(-theta, kind="stable")
             theta, S = theta[order], S[:, order]
             res = np.abs(beta * S[m - 1])
             ok = res[:n] <= tol * np.maximum(np.abs(theta[:n]), np.finfo(np.float32).eps)
             if callback is not None:
-                callback(restarts, res[:n])
+                callback(restarts, res[:n], int(ok.sum()))
             if ok.all():
                 converged = True
                 break
@@ -564,7 +676,7 @@ def filtered_lanczos_eigenpairs(ex: Executor, n: int, *, n_avail: int, tol: floa
             # keep the wanted pairs plus half the converged ones (ARPACK's rule against
             # stagnation), at most m - 2 so that every cycle adds vectors
             k = int(min(m - 2, n + min(int(ok.sum()), (m - n) // 2)))
-            ex.call(RowBlock.lanczos_restart, V, S[:, :k], k, Basis.LZ_T1)
+            S_restart = np.ascontiguousarray(S[:, :k])  # applied by the next cycle's call
             T = np.zeros((m, m))
             T[np.arange(k), np.arange(k)] = theta[:k]
             T[k, :k] = T[:k, k] = beta * S[m - 1, :k]

@@ -361,7 +361,9 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
         ``tol`` the residual norm), which moves every basis column at every product.
     callback : callable, optional
         ``callback(stage, info)`` after each stage (``stage="eigensolver_iteration"`` after
-        each outer eigensolver iteration).
+        each outer eigensolver iteration: ``info`` has ``iteration`` and ``residual``, the
+        largest of the wanted pairs; the filtered Lanczos adds ``converged``, how many of
+        them pass its test).
     checkpoint : Checkpoint, optional
         Where the fit keeps its state after each completed stage of
         :data:`Checkpoint.STAGES` (the blocks' part in the executor's object store, when it
@@ -698,8 +700,9 @@ def _solve_pairs(run: _Run, n_solve: int, n_avail: int, *, solver: str, tol: flo
                              "solver": solver}
     seed = derive_seed(random_state, "eigensolver")
     progress = None if callback is None else (
-        lambda it, res: callback("eigensolver_iteration", {"iteration": it,
-                                                           "residual": float(res.max())}))
+        lambda it, res, *conv: callback("eigensolver_iteration", {
+            "iteration": it, "residual": float(res.max()),
+            **({"converged": int(conv[0])} if conv else {})}))
     mu, failed = None, None
     # (a graph of barely more rows than pairs is solved whole by the subspace iteration)
     if solver == "chebyshev" and n_solve + 2 <= n_avail:

@@ -83,6 +83,11 @@ class GraphRows(BlockBase):
                     out[j] = self.halo[m]
         return self._account("graph", out)
 
+    def halo_sources(self) -> tuple[int, ...]:
+        """The other blocks owning rows of this block's halo: the blocks whose
+        :meth:`halo_send` has a payload for this one (every other block's is None)."""
+        return tuple(int(j) for j in np.unique(self._halo_owner) if j != self.index)
+
     def halo_request_recv(self, payloads: list) -> int:
         """Remember which own rows each other block needs in every block product."""
         self._send_idx = {i: p - self.off for i, p in enumerate(payloads) if p is not None}

@@ -8,6 +8,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from logosp.grouping.block_base import Basis, BlockBase, chunks, hash_uniform
+from logosp.grouping.eigensolvers import _REORDER_MIN_NODES
 
 __all__ = ["KrylovKernels"]
 
@@ -81,23 +82,64 @@ class KrylovKernels(BlockBase):
         A, B = self.basis.pop(a), self.basis.pop(b)
         self.basis[dst] = np.concatenate([A, B.astype(A.dtype, copy=False)], axis=1)
 
+    def _product_graph(self):
+        """``(Ml, Mh, order)``: the graph the block products use, its own rows (and local
+        columns) in ``order``, the reverse Cuthill-McKee order of the local graph (None:
+        row order, for a block under ``_REORDER_MIN_NODES`` rows).
+
+        A kNN graph's neighbours are scattered over a block's rows, so in row order nearly
+        every entry of a product misses the caches: at 2M rows per block the products were
+        three quarters of the eigensolver and cost twice as much per row as at 0.5M
+        (benchmarks/README.md). The single process renumbers its graph for the same reason
+        (:func:`~logosp.grouping.eigensolvers._locality_order`). Here only the products see
+        the order: a product gathers its input's rows into it and scatters the result back
+        (two passes over one vector instead of a cache miss per entry), so the rows, the
+        basis and the exchanges keep their numbering. Made at the first product, replacing
+        the row-order matrices (no second copy of the graph)."""
+        if self._Mloc_sp is not None:
+            Ml, Mh, order = self._Mloc_sp, self._Mhalo_sp, None
+            if self.n >= _REORDER_MIN_NODES:
+                from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+                order = np.asarray(reverse_cuthill_mckee(Ml, symmetric_mode=True),
+                                   dtype=np.int64)
+                inv = np.empty_like(order)
+                inv[order] = np.arange(order.size)
+                # rows gathered, then columns renamed in place (one copy of the graph, not
+                # the two of M[order][:, order])
+                Ml = Ml[order]
+                Ml.indices = inv[Ml.indices].astype(Ml.indices.dtype)
+                Ml.has_sorted_indices = False
+                Ml.sort_indices()
+                Mh = Mh[order]
+            self._Mloc_sp = self._Mhalo_sp = None
+            self._Mloc = self._Mhalo = None
+            self._graph_ordered = (Ml, Mh, order)
+        return self._graph_ordered
+
     def _product(self, X: np.ndarray, H: np.ndarray, wide_torch: bool = True) -> np.ndarray:
         """``M X`` on own rows, ``H`` the halo rows of ``X``; blocks wider than
         ``_SCIPY_MAX_COLS`` through torch unless ``wide_torch`` is False."""
         import torch
 
+        Ml, Mh, order = self._product_graph()
+        Xo = X if order is None else X[order]
         if X.shape[1] <= _SCIPY_MAX_COLS or not wide_torch:
-            Z = self._Mloc_sp @ X
+            Z = Ml @ Xo
             if H.shape[0]:
-                Z += self._Mhalo_sp @ H
+                Z += Mh @ H
+        else:
+            if self._Mloc is None:
+                self._Mloc, self._Mhalo = _torch_csr(Ml), _torch_csr(Mh)
+            with torch.no_grad():
+                Z = (self._Mloc @ torch.from_numpy(np.ascontiguousarray(Xo))).numpy()
+                if H.shape[0]:
+                    Z += (self._Mhalo @ torch.from_numpy(np.array(H))).numpy()
+        if order is None:
             return Z
-        if self._Mloc is None:
-            self._Mloc, self._Mhalo = _torch_csr(self._Mloc_sp), _torch_csr(self._Mhalo_sp)
-        with torch.no_grad():
-            Z = (self._Mloc @ torch.from_numpy(np.ascontiguousarray(X))).numpy()
-            if H.shape[0]:
-                Z += (self._Mhalo @ torch.from_numpy(np.array(H))).numpy()
-        return Z
+        out = np.empty_like(Z)
+        out[order] = Z
+        return out
 
     def halo_cols_send(self, name: Basis, a: int, b: int, stage: str = "eigensolver") -> list:
         """:meth:`halo_send` of columns ``a:b`` of basis block ``name``."""
