@@ -29,11 +29,12 @@ voxels, the authors' distillation augmentation), one JSON line per case:
     per batch; not taken), and the segmentation loss's forward and backward with the head's ``h R^T``
     as its own product and folded into the laterals.
 ``--threads``
-    Demo-width distillation and segmentation steps at 1 thread and at all the cores this
-    process may use (OpenMP threads waiting passively, logosp's policy, and spinning),
-    with the machine as it is ("idle") and beside a busy process (a 2-thread GEMM loop),
-    each in a fresh subprocess configured by ``LOGOSP_TORCH_THREADS`` and
-    ``OMP_WAIT_POLICY``: wall-time speedups over one thread.
+    Distillation and segmentation steps (demo and paper widths) at 1 thread and at all the cores this
+    process may use (OpenMP threads waiting passively, logosp's policy; spinning; and
+    spinning ``GOMP_SPINCOUNT=10000`` times, ~0.1 ms, before they sleep), with the machine
+    as it is ("idle") and beside a busy process (a 2-thread GEMM loop), each in a fresh
+    subprocess configured by ``LOGOSP_TORCH_THREADS``, ``OMP_WAIT_POLICY`` and
+    ``GOMP_SPINCOUNT``: wall-time speedups over one thread.
 
 Times are the best of ``--reps`` after one warm-up. The profile's parts (``*_s``), its
 GFLOP/s and the GEMM rate are this process's CPU seconds on one thread (much less inflated
@@ -343,18 +344,22 @@ def _threads(reps: int) -> None:
     n = available_cpus()
     configs = {"1_thread": {"LOGOSP_TORCH_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"},
                f"{n}_threads_passive": {"LOGOSP_TORCH_THREADS": str(n), "OMP_WAIT_POLICY": "PASSIVE"},
-               f"{n}_threads_spinning": {"LOGOSP_TORCH_THREADS": str(n), "OMP_WAIT_POLICY": "ACTIVE"}}
+               f"{n}_threads_spinning": {"LOGOSP_TORCH_THREADS": str(n), "OMP_WAIT_POLICY": "ACTIVE"},
+               # libgomp spins GOMP_SPINCOUNT times (~100 per microsecond) before it sleeps
+               f"{n}_threads_bounded_spin": {"LOGOSP_TORCH_THREADS": str(n), "OMP_WAIT_POLICY": "ACTIVE",
+                                             "GOMP_SPINCOUNT": "10000"}}
     for load in ("idle", "busy"):
         busy = _busy() if load == "busy" else None
         try:
             if busy is not None:
                 time.sleep(1.0)
-            res = {k: _run_worker(None, env, reps, "distill,segment", "demo") for k, env in configs.items()}
+            res = {k: _run_worker(None, env, reps, "distill,segment", "both") for k, env in configs.items()}
         finally:
             if busy is not None:
                 busy.kill()
                 busy.wait()
-        for phase in ("distill_16", "segment_16"):
+        for phase in (f"{ph}_{planes[0]}" for planes in (DEMO_PLANES, PAPER_PLANES)
+                      for ph in ("distill", "segment")):
             rec = {"case": f"threads/{load}/{phase}", "cpus": n}
             one = res["1_thread"][phase]["wall_s"]
             for k in configs:

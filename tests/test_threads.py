@@ -66,6 +66,30 @@ def test_logosp_torch_threads_overrides(monkeypatch):
         limit_torch_threads()
 
 
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs to tell 1 thread "
+                    "from all of them")
+def test_demo_runs_one_thread_and_dataset_jobs_all_cpus(tmp_path):
+    # the demo's registry entry asks for one thread (its documented metrics on any machine);
+    # LOGOSP_TORCH_THREADS still wins; metrics.json records what ran
+    from conftest import REPO, TINY_DEMO
+
+    base = {k: v for k, v in os.environ.items()
+            if k not in ("OMP_WAIT_POLICY", "LOGOSP_TORCH_THREADS", "OMP_NUM_THREADS",
+                         "RAY_ADDRESS")}
+    base.update(PYTHONPATH=str(REPO), LOGOSP_NO_PROGRESS="1")
+    for env, want in (({}, 1), ({"LOGOSP_TORCH_THREADS": "2"}, 2)):
+        out = tmp_path / f"demo{want}"
+        res = subprocess.run([sys.executable, str(REPO / "jobs" / "demo.py"), "--out", str(out),
+                              *TINY_DEMO, "--no-train"], env={**base, **env},
+                             capture_output=True, text=True, timeout=600)
+        assert res.returncode == 0, res.stderr[-3000:]
+        assert f"torch: {want} thread(s) in this process" in res.stdout + res.stderr
+        assert json.loads((out / "metrics.json").read_text())["torch_threads"] == want
+    from logosp.data.registry import dataset_names, get_dataset
+
+    assert [n for n in dataset_names() if get_dataset(n).torch_threads is not None] == ["demo"]
+
+
 def test_tests_run_on_one_thread():
     import torch
 

@@ -177,6 +177,12 @@ class Dataset:
     source_points : bool
         The reader maps scenes back to their files (:class:`SourceReader`): predictions are
         written for every point of the file, in file order, and errors name the file.
+    torch_threads : int, optional
+        Torch threads of the job's own process when ``LOGOSP_TORCH_THREADS`` is not set;
+        None: every CPU the process is given (:func:`logosp.utils.threads.
+        limit_torch_threads`). The demo's is 1: its small layers run no faster on more
+        threads here, and one thread gives its documented metrics on any machine
+        (benchmarks/README.md, "the demo's thread count").
     """
 
     name: str
@@ -196,6 +202,7 @@ class Dataset:
     flags: tuple = ()
     preset: Mapping[str, Any] = field(default_factory=dict)
     source_points: bool = False
+    torch_threads: Optional[int] = None
 
     # ----------------------------------------------------------------- layouts
     def formats_list(self) -> list:

@@ -1511,7 +1511,7 @@ from logosp.data.registry import Dataset, Flag  # noqa: E402  (imported lazily b
 DATASET = Dataset(
     name="demo", title="the embedded demo (procedural rooms)",
     formats={"generated": SyntheticReader}, splits=("train", "val"), classes=DEMO_CLASSES,
-    frames=True, labels=True, needs_root=False, image_size=None,
+    frames=True, labels=True, needs_root=False, image_size=None, torch_threads=1,
     superpoints={"seed_resolution": 8.0, "n_refine_iterations": 2, "color_importance": 3.0,
                  "color_threshold": 20.0, "seed_components": True, "n_superpoints": None},
     flags=(Flag("--scenes", "n_scenes", "number of training rooms (default 20)", type=int,

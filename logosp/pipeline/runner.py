@@ -223,11 +223,19 @@ def _write(ctx, metrics: dict) -> None:
     atomic_write_text(out / "metrics.json", text)
 
 
+def _torch_threads() -> int:
+    import torch
+
+    return torch.get_num_threads()
+
+
 def _result(ctx, t0: float, body: dict) -> JobResult:
     plan, n_failed = ctx.plan, len(ctx.failures.scenes())
     metrics = {"dataset": plan.dataset.name, "format": plan.reader.format,
                "preset": ctx.cfg.preset, "schedule": ctx.cfg.preset.partition("-")[2] or None,
                "seed": ctx.cfg.seed, "grouper": ctx.spec.grouper,
+               # the float sums, hence the metrics, depend on the thread count
+               "torch_threads": _torch_threads(),
                "encoder": ctx.stages.get("features", {}).get("encoder"),
                "distillation": ctx.stages.get("train", {}).get("distillation", False),
                "notes": plan.notes, "split": dict(zip(("train", "eval"), plan.splits)),
@@ -347,7 +355,8 @@ def run_job(spec: JobSpec, *, log: Callable = print) -> JobResult | JobPlan:
     if spec.check:
         log("check: all inputs are valid; nothing was run (drop --check to run the job)")
         return plan
-    limit_torch_threads()
+    threads = limit_torch_threads(default=plan.dataset.torch_threads)
+    log(f"torch: {threads} thread(s) in this process (LOGOSP_TORCH_THREADS sets it)")
     plan.out.mkdir(parents=True, exist_ok=True)
     if plan.spec.uses_cluster and plan.node_paths() is not None:
         # Before any work: a node without the driver's file system would split the store.
