@@ -97,23 +97,27 @@ class KrylovKernels(BlockBase):
         basis and the exchanges keep their numbering. Made at the first product, replacing
         the row-order matrices (no second copy of the graph)."""
         if self._Mloc_sp is not None:
+            # the block lets go of the row-order copies first: each is freed as soon as its
+            # reordered copy exists
             Ml, Mh, order = self._Mloc_sp, self._Mhalo_sp, None
+            self._Mloc_sp = self._Mhalo_sp = None
+            self._Mloc = self._Mhalo = None
             if self.n >= _REORDER_MIN_NODES:
                 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
                 order = np.asarray(reverse_cuthill_mckee(Ml, symmetric_mode=True),
                                    dtype=np.int64)
-                inv = np.empty_like(order)
-                inv[order] = np.arange(order.size)
-                # rows gathered, then columns renamed in place (one copy of the graph, not
-                # the two of M[order][:, order])
+                inv = np.empty(order.size, dtype=Ml.indices.dtype)
+                inv[order] = np.arange(order.size, dtype=inv.dtype)
+                # rows gathered, then the columns renamed in place by chunks (one copy of
+                # the graph at a time, not the two of M[order][:, order])
                 Ml = Ml[order]
-                Ml.indices = inv[Ml.indices].astype(Ml.indices.dtype)
+                idx = Ml.indices
+                for a, b in chunks(idx.size, 1 << 20):
+                    idx[a:b] = inv[idx[a:b]]
                 Ml.has_sorted_indices = False
                 Ml.sort_indices()
                 Mh = Mh[order]
-            self._Mloc_sp = self._Mhalo_sp = None
-            self._Mloc = self._Mhalo = None
             self._graph_ordered = (Ml, Mh, order)
         return self._graph_ordered
 
