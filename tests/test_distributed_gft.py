@@ -294,13 +294,13 @@ def test_block_programs_must_agree():
 def test_block_products_in_locality_order_same_eigenpairs_and_labels(mixture, monkeypatch):
     # a large block's products run on its graph in reverse Cuthill-McKee order (the rows,
     # basis and exchanges keep theirs): the same eigenpairs to round-off, the same labels
-    from logosp.grouping import block_krylov
+    from logosp.grouping import eigensolvers
     from logosp.grouping.block_eigen import filtered_lanczos_eigenpairs
 
     X, _ = mixture
     got = {}
     for name, threshold in (("rows", 10**9), ("rcm", 0)):
-        monkeypatch.setattr(block_krylov, "_REORDER_MIN_NODES", threshold)
+        monkeypatch.setattr(eigensolvers, "_REORDER_MIN_NODES", threshold)
         ex = _blocks_with_graph(X, 2)
         mu, info = filtered_lanczos_eigenpairs(ex, 20, n_avail=X.shape[0] - 1, tol=1e-6,
                                                seed=5)

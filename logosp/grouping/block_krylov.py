@@ -8,7 +8,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from logosp.grouping.block_base import Basis, BlockBase, chunks, hash_uniform
-from logosp.grouping.eigensolvers import _REORDER_MIN_NODES
+from logosp.grouping.eigensolvers import _locality_order
 
 __all__ = ["KrylovKernels"]
 
@@ -85,7 +85,7 @@ class KrylovKernels(BlockBase):
     def _product_graph(self):
         """``(Ml, Mh, order)``: the graph the block products use, its own rows (and local
         columns) in ``order``, the reverse Cuthill-McKee order of the local graph (None:
-        row order, for a block under ``_REORDER_MIN_NODES`` rows).
+        row order, for a block under the single process's ``_REORDER_MIN_NODES`` rows).
 
         A kNN graph's neighbours are scattered over a block's rows, so in row order nearly
         every entry of a product misses the caches: at 2M rows per block the products were
@@ -99,14 +99,11 @@ class KrylovKernels(BlockBase):
         if self._Mloc_sp is not None:
             # the block lets go of the row-order copies first: each is freed as soon as its
             # reordered copy exists
-            Ml, Mh, order = self._Mloc_sp, self._Mhalo_sp, None
+            Ml, Mh = self._Mloc_sp, self._Mhalo_sp
             self._Mloc_sp = self._Mhalo_sp = None
             self._Mloc = self._Mhalo = None
-            if self.n >= _REORDER_MIN_NODES:
-                from scipy.sparse.csgraph import reverse_cuthill_mckee
-
-                order = np.asarray(reverse_cuthill_mckee(Ml, symmetric_mode=True),
-                                   dtype=np.int64)
+            order = _locality_order(Ml)
+            if order is not None:
                 inv = np.empty(order.size, dtype=Ml.indices.dtype)
                 inv[order] = np.arange(order.size, dtype=inv.dtype)
                 # rows gathered, then the columns renamed in place by chunks (one copy of
