@@ -116,6 +116,8 @@ def _single(root: str, threads: int) -> dict:
             "load_s": round(load_s, 1), "peak_rss_gib": _peak_gib(),
             "ari": round(float(adjusted_rand_score(y, est.labels_)), 4),
             "n_components": est.n_graph_components_, "solver": est.solver_,
+            "solver_info": {k: v for k, v in (est.solver_info_ or {}).items()
+                            if isinstance(v, (int, float, str))},
             "stages_s": {k: round(v, 1) for k, v in est.timings_.items()}}
 
 

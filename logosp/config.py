@@ -201,9 +201,10 @@ class GrouperConfig:
 
     n_classes: int = 20
     n_groups: int = 50
-    #: Eigensolver of the sparse path: "chebyshev" (ARPACK on a Chebyshev filter, the
-    #: fastest measured), "arpack", "lobpcg", "block_lanczos" or "eigh" (dense solve of the
-    #: kNN Laplacian); the dense path always solves exactly.
+    #: Eigensolver of the sparse path: "chebyshev" (thick-restart Lanczos on a Chebyshev
+    #: filter, the fastest measured; the distributed grouper's method on one block),
+    #: "arpack", "lobpcg", "block_lanczos" or "eigh" (dense solve of the kNN Laplacian);
+    #: the dense path always solves exactly.
     solver: str = "chebyshev"
     gamma: float = 1.0
     #: kNN graph neighbours (sparse path).

@@ -337,23 +337,34 @@ def _assembled_graph(ex):
 
 
 def test_filtered_lanczos_single_process_and_blocks_same_eigenvalues(mixture):
-    # one method: GFTGrouper(solver="chebyshev")'s filtered Lanczos on the whole graph and
-    # the row blocks' on 1 and 2 blocks of the same graph agree to 1e-10
+    # one method: GFTGrouper(solver="chebyshev")'s filtered Lanczos (the one block of the
+    # whole graph) and the row blocks' on 2 and 3 blocks of the same graph agree to 1e-10
     from logosp.grouping.block_eigen import filtered_lanczos_eigenpairs
-    from logosp.grouping.eigensolvers import _filtered_solve
+    from logosp.grouping.eigensolvers import _filtered_on_one_block
 
     X, _ = mixture
-    for nb in (1, 2):
+    for nb in (2, 3):
         ex = _blocks_with_graph(X, nb)
-        M, Y = _assembled_graph(ex)
-        single, _, _, info = _filtered_solve(M, Y, 20, 1e-6, None, np.random.default_rng(0),
-                                             dtype=np.float32, product_dtype=np.float64)
+        M, Y = _assembled_graph(ex)  # in placed order: row i is input row orig[i]
+        orig = np.concatenate([b.orig for b in ex.blocks])
+        Y_in = np.empty_like(Y)
+        Y_in[orig] = Y
+        comp = np.zeros(M.shape[0], dtype=np.int64)
+        # (the same input row numbers: the same random start vectors as the blocks')
+        single, U, info = _filtered_on_one_block(M, Y_in, comp, 20, 1e-6, None, 5, None, None,
+                                                 orig)
         blocks, binfo = filtered_lanczos_eigenpairs(ex, 20, n_avail=X.shape[0] - 1,
                                                     tol=1e-6, seed=5)
-        assert info is not None and binfo["converged"]
-        # the same filter: cutoff rule, degree and window
-        assert binfo["degree"] == info["degree"]
+        assert info["converged"] and binfo["converged"]
+        # the same cutoff rule, up to the spectrum count's round-off (its Lanczos runs
+        # without reorthogonalisation: the quadrature nodes move with the summation order)
+        assert binfo["attempts"] == info["attempts"] == 1
+        assert abs(binfo["cutoff"] - info["cutoff"]) < 0.05
+        assert min(blocks[-1], single[-1]) > max(binfo["cutoff"], info["cutoff"])
         np.testing.assert_allclose(blocks, single, rtol=0, atol=1e-10)
+        # and the vectors (canonical signs in input order on both)
+        Ub = np.concatenate([b.basis["U"] for b in ex.blocks])
+        np.testing.assert_allclose(Ub, U[orig], atol=1e-5)
 
 
 def test_shared_row_steps_give_the_same_rows_with_any_blocking():

@@ -18,8 +18,14 @@ from logosp.grouping import (
     laplacian_eigenpairs,
     make_unit_mixture,
 )
-from logosp.grouping.eigensolvers import _filter_operators, spectrum_top_count
+from logosp.grouping.block_eigen import (
+    LocalExecutor,
+    block_spectrum_top_count,
+    filter_recurrence,
+    keep_restarting,
+)
 from logosp.grouping.laplacian import graph_components, normalized_adjacency, trivial_eigenvectors
+from logosp.grouping.row_block import Basis, RowBlock
 
 
 @pytest.fixture(scope="module")
@@ -32,6 +38,16 @@ def graph():
 @pytest.fixture(scope="module")
 def reference(graph):
     return laplacian_eigenpairs(graph[2], 40, solver="arpack", tol=1e-10)
+
+
+def _one_block(A, dtype=np.float64, threads=1):
+    """The single process's block: the whole normalised graph of ``A`` in one row block."""
+    M, sqrt_d = normalized_adjacency(A, dtype=dtype)
+    n_comp, comp = graph_components(A)
+    Y = trivial_eigenvectors(sqrt_d, comp)
+    block = RowBlock.of_graph(sp.csr_matrix(M), Y[np.arange(A.shape[0]), comp], comp, n_comp,
+                              threads=threads)
+    return block, M, Y
 
 
 def _angle_deg(U, W):
@@ -110,15 +126,11 @@ def test_disconnected_graph_deflates_each_component():
 
 def test_spectrum_top_count_brackets_the_true_count(graph):
     A = graph[2]
-    M, sqrt_d = normalized_adjacency(A, dtype=np.float64)
-    _, comp = graph_components(A)
-    Y = trivial_eigenvectors(sqrt_d, comp)
+    block, M, Y = _one_block(A)
     mu = np.sort(np.linalg.eigvalsh(M.toarray() - 2 * Y @ Y.T))[::-1]  # null space -> -1
-    ops = _filter_operators(M, Y, np.float64)
-    levels, counts = spectrum_top_count(ops.apply, A.shape[0], A.shape[0] - Y.shape[1],
-                                        np.random.default_rng(0), steps=64, n_vectors=4,
-                                        project=ops.project)
-    assert ops.count[0] <= 4 * 64
+    levels, counts, products = block_spectrum_top_count(
+        LocalExecutor([block]), A.shape[0] - Y.shape[1], seed=0, steps=64, n_vectors=4)
+    assert products <= 4 * 64
     assert np.all(np.diff(levels) <= 0) and np.all(np.diff(counts) >= 0)
     # where the estimate says ~80 eigenvalues, the truth is within a factor 2 of it
     j = int(np.searchsorted(counts, 80))
@@ -126,31 +138,96 @@ def test_spectrum_top_count_brackets_the_true_count(graph):
     assert 40 <= true <= 160, (true, counts[j])
 
 
+@pytest.mark.parametrize("degree", [1, 2, 7, 30])
+def test_filter_recurrence_is_the_scaled_chebyshev_polynomial(degree):
+    # the in-place recurrence's last vector is scale * T_degree((M - c) / e) x
+    rng = np.random.default_rng(degree)
+    Q = np.linalg.qr(rng.standard_normal((40, 40)))[0]
+    lam = np.linspace(-1.0, 1.0, 40)
+    M = (Q * lam) @ Q.T
+    a = 0.6
+    e, c = (a + 1.0) / 2.0, (a - 1.0) / 2.0
+    steps, scale = filter_recurrence(degree, e, c)
+    assert len(steps) == degree and steps[0][1] == 0.0
+    x = rng.standard_normal(40)
+    prev, u = None, x
+    for alpha, beta in steps:
+        new = M @ u + alpha * u + (beta * prev if beta else 0.0)
+        prev, u = u, new
+    T = np.polynomial.chebyshev.chebval((lam - c) / e, [0.0] * degree + [1.0])
+    np.testing.assert_allclose(u, scale * ((Q * T) @ (Q.T @ x)), rtol=1e-10,
+                               atol=1e-12 * scale)
+
+
 @pytest.mark.parametrize("threads", [1, 3])
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
-def test_filter_step_is_the_recurrence_term(graph, monkeypatch, threads, dtype):
-    # out <- M u + alpha u + beta out in place, on row blocks in threads or in one piece
-    from logosp.grouping import eigensolvers
-
-    monkeypatch.setattr(eigensolvers, "_REORDER_MIN_NODES", 1)
-    monkeypatch.setattr(eigensolvers, "_product_threads", lambda: threads)
-    A = graph[2]
-    M, sqrt_d = normalized_adjacency(A, dtype=np.float64)
-    _, comp = graph_components(A)
-    ops = _filter_operators(M, trivial_eigenvectors(sqrt_d, comp), dtype)
-    assert len(ops._blocks) == threads
+def test_filter_step_is_the_recurrence_term(graph, threads, dtype):
+    # lz_t1 <- M lz_t1 + alpha lz_t1 + beta lz_t0 in place, on row ranges in threads or in
+    # one piece (the single process's block; its products in the graph's dtype)
+    block, M, _ = _one_block(graph[2], dtype=dtype, threads=threads)
     rng = np.random.default_rng(1)
-    u, prev = (rng.standard_normal(A.shape[0]).astype(dtype) for _ in range(2))
+    u, prev = (rng.standard_normal(M.shape[0]).astype(dtype) for _ in range(2))
     Md = M.astype(np.float64)
     tol = dict(rtol=1e-12, atol=1e-12) if dtype == np.float64 else dict(rtol=1e-5, atol=1e-5)
-    want = Md @ u + 0.3 * u - 0.7 * prev
-    out = prev.copy()
-    assert ops.step(u, out, 0.3, -0.7) is out
-    np.testing.assert_allclose(out, want, **tol)
-    fresh = ops.step(u, np.full_like(u, np.nan), -0.2, 0.0)  # beta 0: out is not read
-    np.testing.assert_allclose(fresh, Md @ u - 0.2 * u, **tol)
-    np.testing.assert_allclose(ops.apply(u), Md @ u, **tol)
-    assert ops.count[0] == 3
+    block.basis[Basis.LZ_T1], block.basis[Basis.LZ_T0] = u.copy(), prev.copy()
+    assert block.filter_recv((0.3, -0.7), None, []) is None
+    assert len(block._split[0]) == threads
+    out = block.basis[Basis.LZ_T1]
+    assert out.dtype == dtype
+    np.testing.assert_allclose(out, Md @ u + 0.3 * u - 0.7 * prev, **tol)
+    np.testing.assert_array_equal(block.basis[Basis.LZ_T0], u)
+    # beta 0 (a filter's first step): the previous vector is not read
+    block.basis[Basis.LZ_T1], block.basis[Basis.LZ_T0] = u.copy(), np.full_like(u, np.nan)
+    block.filter_recv((-0.2, 0.0), None, [])
+    np.testing.assert_allclose(block.basis[Basis.LZ_T1], Md @ u - 0.2 * u, **tol)
+
+
+def test_one_block_with_threads_or_not_gives_the_same_pairs(graph, monkeypatch):
+    # the single process's block on 1 or 3 threads: each thread's rows are the same scipy
+    # products, so the solve is the same to round-off, cutoff, degree and steps included
+    import logosp.grouping.eigensolvers as eig
+
+    monkeypatch.setattr(eig, "_REORDER_MIN_NODES", 100)
+    got = {}
+    for threads in (1, 3):
+        monkeypatch.setattr(eig, "_product_threads", lambda t=threads: t)
+        got[threads] = laplacian_eigenpairs(graph[2], 40, solver="chebyshev", tol=1e-4)
+    assert got[1].filter == got[3].filter
+    np.testing.assert_allclose(got[3].eigenvalues, got[1].eigenvalues, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got[3].eigenvectors, got[1].eigenvectors, rtol=0, atol=1e-8)
+
+
+def test_restarts_go_on_past_the_cap_only_while_the_count_grows():
+    # the rule itself: up to the cap always; past it while one of the last three cycles
+    # set a new high of the converged count, up to 3x the cap; never past a cap the caller
+    # gave
+    assert keep_restarting(11, [5, 5, 5], 12, hard=False)
+    assert keep_restarting(12, [33, 41, 51, 69], 12, hard=False)
+    assert keep_restarting(12, [30, 38, 34, 36, 39], 12, hard=False)  # a noisy count
+    assert not keep_restarting(12, [33, 41, 51, 69], 12, hard=True)
+    assert not keep_restarting(12, [2, 50, 49, 50, 48], 12, hard=False)  # stalled
+    assert not keep_restarting(36, [90, 95, 99, 99.5], 12, hard=False)  # hard limit
+    assert not keep_restarting(12, [50, 60], 12, hard=False)  # too few cycles to tell
+
+
+def test_soft_restart_cap_is_extended_for_a_growing_count(graph, reference, monkeypatch):
+    # with the default cap lowered to three restarts, a solve that needs more (a tight tol)
+    # finishes on the growth rule; the same cap given as max_iter is hard: every attempt
+    # runs out of it
+    import logosp.grouping.eigensolvers as eig
+
+    monkeypatch.setattr(eig, "_FILTER_MAX_RESTARTS", 3)
+    got = laplacian_eigenpairs(graph[2], 40, solver="chebyshev", tol=1e-9)
+    assert got.solver == "chebyshev" and got.filter["iterations"] > 3
+    assert got.filter["attempts"] == 1
+    np.testing.assert_allclose(got.eigenvalues, reference.eigenvalues, atol=1e-9)
+    from logosp.grouping.block_eigen import filtered_lanczos_eigenpairs
+
+    block, _, Y = _one_block(graph[2])
+    mu, info = filtered_lanczos_eigenpairs(LocalExecutor([block]), 40,
+                                           n_avail=graph[2].shape[0] - Y.shape[1], tol=1e-9,
+                                           max_iter=3, seed=0)
+    assert mu is None and info["iterations"] == 3 * 3  # three attempts of three restarts
 
 
 @pytest.mark.parametrize("threads", [1, 3])
@@ -191,17 +268,19 @@ def test_public_product_fallback_matches_the_private_kernels(graph, monkeypatch,
     monkeypatch.setattr(eigensolvers, "_REORDER_MIN_NODES", 1)
     monkeypatch.setattr(eigensolvers, "_product_threads", lambda: threads)
     A = graph[2]
-    M, sqrt_d = normalized_adjacency(A, dtype=np.float64)
-    Y = trivial_eigenvectors(sqrt_d, graph_components(A)[1])
     rng = np.random.default_rng(3)
     u, prev = (rng.standard_normal(A.shape[0]).astype(dtype) for _ in range(2))
     X = rng.standard_normal((A.shape[0], 6)).astype(dtype)
-    Md = M.astype(dtype)
 
     def run():
-        ops = _filter_operators(M, Y, dtype)
-        steps = [ops.step(u, prev.copy(), 0.3, -0.7), ops.step(u, np.empty_like(u), -0.2, 0.0)]
-        return steps + [eigensolvers._graph_product(Md, X)]
+        block, M, _ = _one_block(A, dtype=dtype, threads=threads)
+        out = []
+        for coefs in ((0.3, -0.7), (-0.2, 0.0)):
+            block.basis[Basis.LZ_T1], block.basis[Basis.LZ_T0] = u.copy(), prev.copy()
+            block.filter_recv(coefs, None, [])
+            out.append(block.basis[Basis.LZ_T1])
+        return out + [eigensolvers._graph_product(sp.csr_matrix(M), X),
+                      block._product(X, X[:0], wide_torch=False)]
 
     kernel = run()
     monkeypatch.setattr(eigensolvers, "_CSR_MATVEC", None)
@@ -211,8 +290,9 @@ def test_public_product_fallback_matches_the_private_kernels(graph, monkeypatch,
     for k, p in zip(kernel, public):
         assert p.dtype == k.dtype and p.shape == k.shape
         np.testing.assert_allclose(p, k, **tol)
-    # the block product is one scipy product either way: bit for bit
+    # the block products are one scipy product either way: bit for bit
     np.testing.assert_array_equal(public[2], kernel[2])
+    np.testing.assert_array_equal(public[3], kernel[3])
 
 
 def test_chebyshev_solve_without_the_private_kernels(graph, monkeypatch):
@@ -273,3 +353,19 @@ def test_filter_row_blocks_are_views_of_the_graph():
     assert all(np.shares_memory(v.data, M.data) for v in views if v.nnz)
     assert all(np.shares_memory(v.indices, M.indices) for v in views if v.nnz)
     assert [v.shape for v in views] == [(120, 300), (0, 300), (180, 300)]
+
+
+def test_one_block_of_a_graph_refuses_mismatched_input(graph):
+    from logosp.exceptions import InputError
+
+    block, M, Y = _one_block(graph[2])
+    N = M.shape[0]
+    ynull, comp = block.ynull, block.comp
+    with pytest.raises(InputError, match="square sparse matrix"):
+        RowBlock.of_graph(sp.csr_matrix(M)[:, :-1], ynull, comp, 1)
+    with pytest.raises(InputError, match="square sparse matrix"):
+        RowBlock.of_graph(M.toarray(), ynull, comp, 1)
+    with pytest.raises(InputError, match=rf"ynull: expected shape \({N},\)"):
+        RowBlock.of_graph(sp.csr_matrix(M), ynull[:-1], comp, 1)
+    with pytest.raises(InputError, match=rf"orig: expected shape \({N},\)"):
+        RowBlock.of_graph(sp.csr_matrix(M), ynull, comp, 1, orig=np.arange(N + 1))

@@ -3,13 +3,13 @@
 Two methods, both for the largest eigenvalues of ``M = D^{-1/2} A D^{-1/2}`` off its null
 space:
 
-- :func:`filtered_lanczos_eigenpairs` (the default of the distributed grouper): the single
-  process's Chebyshev-filtered Lanczos (``GFTGrouper(solver="chebyshev")``), its float32
-  Lanczos basis split over the blocks (the filter's products in the blocks' dtype, as the
-  single process's); each step is one filter application (``m`` halo
-  exchanges of one vector) and one or two Gram-Schmidt reductions, all between the blocks
-  (a :data:`BlockProgram`: one call per block for a whole restart cycle); the caller holds
-  only the projected matrix and the restarts' small rotations.
+- :func:`filtered_lanczos_eigenpairs` (the default of the distributed grouper, and on one
+  block ``GFTGrouper(solver="chebyshev")``'s): Chebyshev-filtered thick-restart Lanczos,
+  its float32 Lanczos basis split over the blocks (the filter's products in the blocks'
+  dtype); each step is one filter application (``m`` halo exchanges of one vector) and
+  one or two Gram-Schmidt reductions, all between the blocks (a :data:`BlockProgram`: one
+  call per block for a whole restart cycle); the caller holds only the projected matrix
+  and the restarts' small rotations.
 - :func:`chebyshev_eigenpairs`: Chebyshev-filtered subspace iteration on a block of
   ``b ~ 1.1 n`` columns, described below; every product moves all ``b`` columns' halo rows,
   which is why it lost to the Lanczos method (benchmarks/README.md). Kept as the fallback.
@@ -57,7 +57,8 @@ from logosp.grouping.row_block import Basis, RowBlock
 
 __all__ = ["BlockProgram", "BlockStep", "Executor", "Halo", "LocalExecutor",
            "block_canonical_sign", "block_spectrum_top_count", "chebyshev_eigenpairs",
-           "filtered_lanczos_eigenpairs", "orthonormalize"]
+           "filter_recurrence", "filtered_lanczos_eigenpairs", "keep_restarting",
+           "orthonormalize"]
 
 
 #: A step of the per-block code: a :class:`~logosp.grouping.row_block.RowBlock` method, called
@@ -407,23 +408,54 @@ def _spectrum_lanczos(block: RowBlock, n_blocks: int, steps: int, n_vectors: int
     return alpha, beta
 
 
+def _quadrature_counts(recurrences, n_free: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`block_spectrum_top_count`'s levels and counts from the Lanczos recurrences
+    of its start vectors.
+
+    ``recurrences``: one ``(alpha, beta)`` per start vector, ``alpha`` the diagonal of its
+    tridiagonal matrix (length s) and ``beta`` the off-diagonal (at least s - 1 entries)."""
+    nodes, weights = [], []
+    for alpha, beta in recurrences:
+        s = len(alpha)
+        off = np.asarray(beta[:s - 1], dtype=np.float64)
+        T = np.diag(np.asarray(alpha, dtype=np.float64)) + np.diag(off, 1) + np.diag(off, -1)
+        theta, S = np.linalg.eigh(T)
+        nodes.append(theta)
+        weights.append(S[0] ** 2 / len(recurrences))
+    nodes, weights = np.concatenate(nodes), np.concatenate(weights)
+    order = np.argsort(-nodes, kind="stable")
+    return nodes[order], n_free * np.cumsum(weights[order])
+
+
 def block_spectrum_top_count(ex: Executor, n_free: int, seed: int, *, steps: int = 64,
                              n_vectors: int = 2):
-    """:func:`~logosp.grouping.eigensolvers.spectrum_top_count` of ``M`` (null space left
-    out) on row blocks: the ``n_vectors`` start vectors run their three-term Lanczos side by
-    side as one block, so each step is one block product and two reductions
+    """Estimated number of eigenvalues of ``M`` (null space left out) at or above each of
+    a few levels, by stochastic Lanczos quadrature, on row blocks.
+
+    Each random start vector ``v`` gives a ``steps``-point Gauss quadrature of the spectral
+    measure ``sum_i (u_i^T v)^2 delta(x - mu_i)``: nodes (Ritz values) and weights (the
+    squared first components of the Ritz vectors). ``n_free`` times the weight at or above a
+    node estimates how many eigenvalues lie there; averaging ``n_vectors`` starts lowers the
+    variance (about ``sqrt(2 / (count * n_vectors))`` relative). No reorthogonalisation: the
+    quadrature is robust to the loss of orthogonality, and it keeps memory at a few vectors
+    (and the nodes then depend on round-off: the estimates, not their bits, are the same
+    with any blocking). The ``n_vectors`` start vectors run their three-term Lanczos side
+    by side as one block, so each step is one block product and two reductions
     (:func:`_spectrum_lanczos`: one call per block for the whole run).
 
-    Returns ``(levels, counts, products)``: as that function, and the one-column products
-    it took."""
-    from logosp.grouping.eigensolvers import quadrature_counts
-
+    Returns
+    -------
+    levels : ndarray of shape (k,), float64, descending
+    counts : ndarray of shape (k,), float64
+        Estimated eigenvalues ``>= levels[j]`` (non-decreasing).
+    products : int
+        The one-column products it took."""
     steps = int(max(2, min(steps, n_free)))
     r = _allreduce_rounds(ex.n_blocks)
     alpha, beta = ex.run(_spectrum_lanczos, steps, n_vectors, int(seed),
                          exchanges=(1 + 2 * r) * steps + 2 * r)[0]
     alpha, beta = np.array(alpha), np.array(beta).reshape(-1, n_vectors)
-    levels, counts = quadrature_counts([(alpha[:, i], beta[:, i]) for i in range(n_vectors)],
+    levels, counts = _quadrature_counts([(alpha[:, i], beta[:, i]) for i in range(n_vectors)],
                                        n_free)
     return levels, counts, n_vectors * len(alpha)
 
@@ -455,16 +487,38 @@ def _allreduce(block: RowBlock, n_blocks: int, x):
     return _sum([known[i] for i in range(n_blocks)])
 
 
+def filter_recurrence(degree: int, e: float, c: float):
+    """The filter ``p(M) = T_degree((M - c) / e)`` as the in-place three-term recurrence
+    the filtered Lanczos runs on every block (:meth:`~logosp.grouping.row_block.RowBlock.
+    filter_recv`), as ARPACK's operator did in the single process before 2026-12-24:
+    ``u_{k+1} = (M - c) u_k - (e/2)^2 u_{k-1}`` on ``u_k = 2 (e/2)^k T_k(y) x``
+    (``u_0 = 2 x``, ``u_1 = (M - c) x``), which needs no scaling pass.
+
+    Returns
+    -------
+    steps : list of (float, float)
+        ``(alpha, beta)`` per product: ``u <- M u + alpha u + beta u_prev`` (``beta`` 0 for
+        the first, whose ``u_prev`` is not read; ``-2 (e/2)^2`` for the second, whose
+        ``u_prev`` is ``x = u_0 / 2``).
+    scale : float
+        ``u_degree = scale * p(M) x``: ``2 (e/2)^degree`` (``e`` for degree 1). The Lanczos
+        coefficients are divided by it, so the projected matrix is ``p(M)``'s and the
+        convergence and breakdown tests keep their scale (down to ~1e-9 at degree 30)."""
+    q = e * e / 4.0
+    steps = [(-c, 0.0)] + [(-c, -2.0 * q if k == 0 else -q) for k in range(degree - 1)]
+    return steps, (e if degree == 1 else 2.0 * (e / 2.0) ** degree)
+
+
 def _lanczos_cycle(block: RowBlock, n_blocks: int, V: Basis, k: int, m: int, degree: int,
                    e: float, c: float, S: np.ndarray | None):
     """A :data:`BlockProgram`: steps ``k .. m - 1`` of the filtered Lanczos process, after
     the thick restart ``V[:, :k] = V[:, :m] S`` when ``S`` is given.
 
-    Step ``j``: ``w`` = the filter ``T_degree((M - c) / e) v_j`` (``v_j`` in ``lz_t1``; the
-    filter of :func:`~logosp.grouping.eigensolvers._chebyshev_arpack`, one halo exchange
-    per degree), orthogonalised against the null space and ``v_0..v_j`` (a second classical
-    Gram-Schmidt pass when the first lost more than half of the norm), stored as ``v_{j+1}``
-    (and as ``lz_t1``, the next step's input).
+    Step ``j``: ``w`` = the filter ``T_degree((M - c) / e) v_j`` (``v_j`` in ``lz_t1``, in
+    the products' order; :func:`filter_recurrence`, one halo exchange per degree),
+    orthogonalised against the null space and ``v_0..v_j`` (a second classical Gram-Schmidt
+    pass when the first lost more than half of the norm), stored as ``v_{j+1}`` (and as
+    ``lz_t1``, the next step's input).
 
     Returns
     -------
@@ -475,24 +529,25 @@ def _lanczos_cycle(block: RowBlock, n_blocks: int, V: Basis, k: int, m: int, deg
     if S is not None:
         block.lanczos_restart(V, S, k, Basis.LZ_T1)
     sources = block.halo_sources()
+    recurrence, s = filter_recurrence(degree, e, c)
     cols = []
     for j in range(k, m):
         r = None
-        for i in range(degree):
-            coefs = (1.0 / e, -c / e, 0.0) if i == 0 else (2.0 / e, -2.0 * c / e, -1.0)
-            payloads = yield Halo(block.halo_send(Basis.LZ_T1), sources)
+        for i, coefs in enumerate(recurrence):
+            payloads = yield Halo(block.filter_halo_send(), sources)
             r = block.filter_recv(coefs, (V, j + 1) if i == degree - 1 else None, payloads)
         r = yield from _allreduce(block, n_blocks, r)
+        # in p(M)'s scale: the recurrence's w is s p(M) v_j
+        h, nn = r[:-1] / s, float(r[-1]) / (s * s)
         nY = r.size - (j + 1) - 1
-        h, nn = r[:-1], float(r[-1])
         beta2 = nn - float(h @ h)
         sub = h
         if beta2 < 0.5 * nn:
             r2 = yield from _allreduce(block, n_blocks,
-                                       block.lanczos_coeffs(Basis.LZ_W, V, j + 1, h))
-            sub = r2[:-1]
+                                       block.lanczos_coeffs(Basis.LZ_W, V, j + 1, h * s))
+            sub = r2[:-1] / s
             h = h + sub
-            beta2 = float(r2[-1]) - float(sub @ sub)
+            beta2 = float(r2[-1]) / (s * s) - float(sub @ sub)
         beta = math.sqrt(max(beta2, 0.0))
         hv = h[nY:]
         if beta <= 1e-12 * max(1.0, float(np.abs(hv).max(initial=0.0))):
@@ -508,19 +563,47 @@ def _lanczos_cycle(block: RowBlock, n_blocks: int, V: Basis, k: int, m: int, deg
                                 Basis.LZ_T1)
             beta = 0.0
         else:
-            block.lanczos_store(Basis.LZ_W, V, j + 1, sub, 1.0 / beta, Basis.LZ_T1)
+            block.lanczos_store(Basis.LZ_W, V, j + 1, sub * s, 1.0 / (beta * s), Basis.LZ_T1)
         cols.append((hv, beta))
     return cols
 
 
+#: Restarts past which the filtered Lanczos never goes (times the soft cap,
+#: ``_FILTER_MAX_RESTARTS``), and the cycles in which the converged count must reach a new
+#: high for it to go past the soft cap: :func:`keep_restarting`.
+_RESTART_HARD_FACTOR = 3
+_RESTART_WINDOW = 3
+
+
+def keep_restarting(restarts: int, converged: list, cap: int, *, hard: bool) -> bool:
+    """Whether a filtered Lanczos attempt goes on after its cycle number ``restarts``
+    (0, 1, ...); ``converged``: how many of its wanted pairs passed the test after each
+    cycle so far.
+
+    Up to ``cap`` restarts, always. Past them (unless ``hard``: a cap the caller gave is
+    one), only while the attempt is on its way: one of the last ``_RESTART_WINDOW`` cycles
+    set a new high of the converged count, and at most ``_RESTART_HARD_FACTOR * cap``
+    restarts. The count is noisy from one cycle to the next (a pair near the tolerance
+    goes in and out: 37, 38, 34, 36, 39, 40 at 3,000 rows and ``tol=1e-9``), hence the
+    window. A cutoff set too high leaves the pairs below it crawling and the count stalled,
+    and is lowered as before; a large graph whose count still rises is not thrown away one
+    cycle short (measured at 4M rows: 33, 34, 41, 45, 51, 69, 74, 79, 80, 85, then all 100
+    at the 11th cycle, with the cap at 12; benchmarks/README.md)."""
+    if restarts < cap:
+        return True
+    if hard or restarts >= _RESTART_HARD_FACTOR * cap or len(converged) <= _RESTART_WINDOW:
+        return False
+    return max(converged[-_RESTART_WINDOW:]) > max(converged[:-_RESTART_WINDOW])
+
+
 def _warm_start(ex: Executor, warm: Basis, seed: int) -> int:
-    """The filtered Lanczos's start vector from a warm block, by the single process's rules
-    (:func:`~logosp.grouping.eigensolvers._init_block` and ``_chebyshev_arpack``'s start
-    vector): the null space removed and the columns left (numerically) in it dropped
+    """The filtered Lanczos's start vector from a warm block, by the rules of ARPACK's
+    warm start (:func:`~logosp.grouping.eigensolvers._init_block`): the null space removed
+    and the columns left (numerically) in it dropped
     (:func:`~logosp.grouping.eigensolvers.warm_columns`); the start vector
     ``x / ||x|| + WARM_NOISE r / ||r||`` (``x`` the columns' sum, ``r`` uniform random) into
-    ``Basis.LZ_V0``. The cutoff stays the cold one (the single process's
-    :func:`~logosp.grouping.eigensolvers._filtered_solve` says why). ``warm`` is dropped.
+    ``Basis.LZ_V0``. The cutoff stays the cold one (:func:`filtered_lanczos_eigenpairs`
+    says why). ``warm`` is dropped.
 
     Returns
     -------
@@ -554,15 +637,31 @@ def filtered_lanczos_eigenpairs(ex: Executor, n: int, *, n_avail: int, tol: floa
     """The ``n`` largest eigenpairs of ``M`` orthogonal to its null space, by thick-restart
     Lanczos on a Chebyshev filter of ``M``, its basis in the row blocks.
 
-    The single-process solver of ``GFTGrouper(solver="chebyshev")`` (ARPACK on
-    ``T_m((M - c) / e)``, :func:`~logosp.grouping.eigensolvers._filtered_solve`) with the
-    ARPACK part written out over row blocks: the float32 Lanczos basis (``1.5 n`` columns)
-    lives in the blocks, each step is ``m`` halo products of one vector plus one or two
-    Gram-Schmidt reductions, and the driver holds only the small projected matrix ``T``
-    (thick restarts, Wu & Simon 2000: the kept Ritz vectors and the last residual vector
-    start the next cycle). The cutoff ``a``, degree ``m`` and check are the single process's:
-    ``a`` from :func:`block_spectrum_top_count` (``_FILTER_TARGET * n`` eigenvalues above it),
-    then a float64 Rayleigh-Ritz step on ``M``; an attempt whose ``n``-th Ritz value falls
+    The one method of both estimators: ``GFTGrouper(solver="chebyshev")`` runs it on one
+    block holding the whole graph (:meth:`~logosp.grouping.row_block.RowBlock.of_graph`),
+    the distributed grouper on many, with the same arithmetic. The float32 Lanczos basis
+    (``1.5 n`` columns) lives in the blocks, each step is ``m`` halo products of one vector
+    (:func:`filter_recurrence`) plus one or two Gram-Schmidt reductions, and the caller
+    holds only the small projected matrix ``T`` (thick restarts, Wu & Simon 2000: the kept
+    Ritz vectors and the last residual vector start the next cycle; ARPACK's rule of
+    keeping half the converged ones against stagnation). The cutoff ``a``:
+    :func:`block_spectrum_top_count` (``_FILTER_TARGET * n`` eigenvalues above it), then a
+    float64 Rayleigh-Ritz step on ``M``; an attempt whose ``n``-th Ritz value falls
+    below ``a`` (the check: then the filter kept the pairs' order and they are the ``n``
+    largest of ``M``) is repeated with the level of twice the count (or a window widened by
+    half).
+
+    Why a cutoff a few times ``n`` eigenvalues deep, warm-started or not: the kNN
+    Laplacian's wanted end runs into a dense bulk, so such a cutoff widens the window
+    ``(a, 1]`` by only a few percent (the degree hardly changes) while keeping the bulk's
+    damped part well below the wanted pairs; a cutoff just under the ``n``-th eigenvalue was
+    measured to let ARPACK behind the filter return a damped-bulk vector at a million rows.
+    A cutoff from a warm block's own Ritz values on this graph (the rule before 2026-12-24)
+    is safe by interlacing but only a lower bound: the more the graph has moved, the deeper
+    in the dense bulk their ``n``-th Ritz value sits, and the filter then spreads too many
+    eigenvalues for its basis (more Lanczos steps, then restarts that run out;
+    benchmarks/README.md, "a warm start never costs more than a cold one"). So a warm start
+    gives only the start vector.
     below ``a`` is repeated with a lower cutoff.
 
     Parameters
@@ -575,8 +674,9 @@ def filtered_lanczos_eigenpairs(ex: Executor, n: int, *, n_avail: int, tol: floa
         ARPACK's convergence test on the filtered operator: residual of each wanted Ritz pair
         at most ``tol`` times its Ritz value (as ``GFTGrouper(solver="chebyshev", tol=...)``).
     max_iter : int, optional
-        Restarts per attempt (default ``_FILTER_MAX_RESTARTS``, as the single process);
-        running out of them counts as a failed cutoff.
+        Restarts per attempt, a hard cap; running out of them counts as a failed cutoff.
+        Default: ``_FILTER_MAX_RESTARTS``, extended while the converged count still grows
+        (:func:`keep_restarting`).
     seed : int
         Start vectors (functions of each row's input number: the same with any blocking).
     cutoff : float, optional
@@ -648,6 +748,7 @@ def filtered_lanczos_eigenpairs(ex: Executor, n: int, *, n_avail: int, tol: floa
                 1.0 / math.sqrt(max(float(r[-1]) - float(r[:-1] @ r[:-1]), 1e-300)), Basis.LZ_T1)
         T = np.zeros((m, m))
         k, beta, restarts, steps = 0, 0.0, 0, 0
+        history = []  # converged pairs after each cycle
         S_restart = None
         converged = False
         while True:
@@ -670,7 +771,8 @@ def filtered_lanczos_eigenpairs(ex: Executor, n: int, *, n_avail: int, tol: floa
             if ok.all():
                 converged = True
                 break
-            if restarts >= max_restarts:
+            history.append(int(ok.sum()))
+            if not keep_restarting(restarts, history, max_restarts, hard=max_iter is not None):
                 break
             restarts += 1
             # keep the wanted pairs plus half the converged ones (ARPACK's rule against

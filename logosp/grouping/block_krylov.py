@@ -8,7 +8,15 @@ import numpy as np
 import scipy.sparse as sp
 
 from logosp.grouping.block_base import Basis, BlockBase, chunks, hash_uniform
-from logosp.grouping.eigensolvers import _locality_order
+from logosp.grouping.eigensolvers import (
+    _block_product_into,
+    _locality_order,
+    _on_row_blocks,
+    _product_add,
+    _product_pool,
+    _row_block_view,
+    _step_rows,
+)
 
 __all__ = ["KrylovKernels"]
 
@@ -85,24 +93,26 @@ class KrylovKernels(BlockBase):
     def _product_graph(self):
         """``(Ml, Mh, order)``: the graph the block products use, its own rows (and local
         columns) in ``order``, the reverse Cuthill-McKee order of the local graph (None:
-        row order, for a block under the single process's ``_REORDER_MIN_NODES`` rows).
+        row order, for a block under the single process's ``_REORDER_MIN_NODES`` rows, or
+        a graph given in its product order already, :meth:`~logosp.grouping.row_block.
+        RowBlock.of_graph`).
 
         A kNN graph's neighbours are scattered over a block's rows, so in row order nearly
         every entry of a product misses the caches: at 2M rows per block the products were
         three quarters of the eigensolver and cost twice as much per row as at 0.5M
-        (benchmarks/README.md). The single process renumbers its graph for the same reason
-        (:func:`~logosp.grouping.eigensolvers._locality_order`). Here only the products see
-        the order: a product gathers its input's rows into it and scatters the result back
-        (two passes over one vector instead of a cache miss per entry), so the rows, the
-        basis and the exchanges keep their numbering. Made at the first product, replacing
-        the row-order matrices (no second copy of the graph)."""
+        (benchmarks/README.md). Here only the products see the order: a block product
+        gathers its input's rows into it and scatters the result back, and the filter's
+        recurrence runs in it from one Lanczos vector to the next (:meth:`filter_recv`), so
+        the rows, the basis and the exchanges keep their numbering. Made at the first
+        product, replacing the row-order matrices (no second copy of the graph); with
+        ``threads`` > 1, also cut into one row range per thread (views)."""
         if self._Mloc_sp is not None:
             # the block lets go of the row-order copies first: each is freed as soon as its
             # reordered copy exists
             Ml, Mh = self._Mloc_sp, self._Mhalo_sp
             self._Mloc_sp = self._Mhalo_sp = None
             self._Mloc = self._Mhalo = None
-            order = _locality_order(Ml)
+            order = None if getattr(self, "_in_product_order", False) else _locality_order(Ml)
             if order is not None:
                 inv = np.empty(order.size, dtype=Ml.indices.dtype)
                 inv[order] = np.arange(order.size, dtype=inv.dtype)
@@ -115,20 +125,58 @@ class KrylovKernels(BlockBase):
                 Ml.has_sorted_indices = False
                 Ml.sort_indices()
                 Mh = Mh[order]
+                # the filter's halo rows are read from vectors in product order
+                self._send_idx_o = {i: inv[idx_] for i, idx_ in self._send_idx.items()}
+            else:
+                self._send_idx_o = self._send_idx
             self._graph_ordered = (Ml, Mh, order)
+            self._split = None
         return self._graph_ordered
+
+    def _row_ranges(self, Ml, Mh):
+        """``(parts, bounds, pool)``: ``Ml`` and ``Mh`` cut into ``threads`` row ranges
+        (views; ``parts[t] = (Ml rows, Mh rows)``) and the threads' executor, or one range
+        and no executor. scipy's CSR products release the GIL (the single process's
+        filter measured 1.9x on 2 cores at a million rows)."""
+        n = Ml.shape[0]
+        threads = max(1, min(int(getattr(self, "threads", 1)), n))
+        if threads == 1:
+            return [(Ml, Mh)], np.array([0, n]), None
+        bounds = np.linspace(0, n, threads + 1).astype(int)
+        parts = [(_row_block_view(Ml, a, b), _row_block_view(Mh, a, b))
+                 for a, b in zip(bounds[:-1], bounds[1:])]
+        return parts, bounds, _product_pool(threads)
+
+    def _on_ranges(self, fn, *args):
+        """``fn((Ml rows, Mh rows), a, b, *args)`` for each row range of
+        :meth:`_row_ranges`, on its threads when there are several (the ranges made at
+        the first call after the graph's; a checkpoint leaves them out)."""
+        if getattr(self, "_split", None) is None:
+            Ml, Mh, _ = self._product_graph()
+            self._split = self._row_ranges(Ml, Mh)
+        parts, bounds, pool = self._split
+        _on_row_blocks(parts, bounds, pool, fn, *args)
 
     def _product(self, X: np.ndarray, H: np.ndarray, wide_torch: bool = True) -> np.ndarray:
         """``M X`` on own rows, ``H`` the halo rows of ``X``; blocks wider than
-        ``_SCIPY_MAX_COLS`` through torch unless ``wide_torch`` is False."""
+        ``_SCIPY_MAX_COLS`` through torch unless ``wide_torch`` is False (then, as the
+        narrow ones, scipy's products on the block's row ranges)."""
         import torch
 
         Ml, Mh, order = self._product_graph()
         Xo = X if order is None else X[order]
         if X.shape[1] <= _SCIPY_MAX_COLS or not wide_torch:
-            Z = Ml @ Xo
-            if H.shape[0]:
-                Z += Mh @ H
+            Xo = np.ascontiguousarray(Xo)
+            H = np.ascontiguousarray(H)
+            Z = np.empty((Xo.shape[0], Xo.shape[1]),
+                         dtype=np.result_type(Ml.dtype, Xo.dtype, H.dtype))
+
+            def rows(part, a, b):
+                _block_product_into(part[0], Xo, Z[a:b])
+                if H.shape[0]:
+                    Z[a:b] += part[1] @ H
+
+            self._on_ranges(rows)
         else:
             if self._Mloc is None:
                 self._Mloc, self._Mhalo = _torch_csr(Ml), _torch_csr(Mh)
@@ -141,6 +189,21 @@ class KrylovKernels(BlockBase):
         out = np.empty_like(Z)
         out[order] = Z
         return out
+
+    def _to_product_order(self, x: np.ndarray) -> np.ndarray:
+        """A new vector: own rows of ``x`` (n,) in the products' order, the blocks' dtype."""
+        order = self._product_graph()[2]
+        return (x if order is None else x[order]).astype(self.dtype)
+
+    def filter_halo_send(self) -> list:
+        """:meth:`halo_send` of the filter's input ``lz_t1`` (a vector in the products'
+        order)."""
+        self._product_graph()
+        x = self.basis[Basis.LZ_T1]
+        out = [None] * self.n_blocks
+        for i, idx in self._send_idx_o.items():
+            out[i] = x[idx]
+        return self._account("eigensolver", out)
 
     def halo_cols_send(self, name: Basis, a: int, b: int, stage: str = "eigensolver") -> list:
         """:meth:`halo_send` of columns ``a:b`` of basis block ``name``."""
@@ -259,39 +322,65 @@ class KrylovKernels(BlockBase):
                       next_input: Basis | None = None) -> None:
         """``V[:, j] = scale * (w - Y sub[:n_comp] - V[:, :j] sub[n_comp:])``; ``w`` dropped.
 
-        ``next_input``: also keep the new column as that one-column block (the blocks'
-        dtype: the filter's products run in the graph's precision, as the single
-        process's), the input of the next filter application."""
+        ``next_input``: also keep the new column as that vector, in the products' order
+        and the blocks' dtype (the filter's products run in the graph's precision): the
+        input of the next filter application."""
         x = self.basis.pop(w).reshape(-1)
         self._lanczos_subtract(x, V, j, sub)
         self.basis[V][:, j] = x * scale
         if next_input is not None:
-            self.basis[next_input] = self.basis[V][:, j:j + 1].astype(self.dtype)
+            self.basis[next_input] = self._to_product_order(self.basis[V][:, j])
 
     def filter_recv(self, coefs, finish, payloads: list):
-        """One step of a three-term recurrence on ``lz_t0``, ``lz_t1``:
-        ``lz_t0, lz_t1 = lz_t1, a1 M lz_t1 + a0 lz_t1 + ap lz_t0`` (``coefs = (a1, a0, ap)``;
-        ``lz_t0`` may be absent when ``ap`` is 0), with the halo rows of ``lz_t1``.
+        """One step of the filter's recurrence, in place: ``lz_t0, lz_t1 = lz_t1,
+        M lz_t1 + alpha lz_t1 + beta lz_t0`` (``coefs = (alpha, beta)``; ``lz_t0`` is not
+        read when ``beta`` is 0, the first step), with the halo rows of ``lz_t1``
+        (:meth:`filter_halo_send`). Both vectors are in the products' order; the new one
+        overwrites ``lz_t0``'s array (the single process's step: one pass besides the
+        product, no temporaries).
 
-        ``finish``: None, or ``(V, j)`` when this is the filter's last step: the result
-        becomes ``lz_w`` and the first Gram-Schmidt pass of :meth:`lanczos_coeffs` against
-        ``V[:, :j]`` is returned."""
-        a1, a0, ap = coefs
-        self.product_recv(Basis.LZ_T1, Basis.LZ_T2, (a1, a0, ap, Basis.LZ_T0 if ap else None),
-                          payloads)
-        self.basis[Basis.LZ_T0] = self.basis.pop(Basis.LZ_T1)
-        self.basis[Basis.LZ_T1] = self.basis.pop(Basis.LZ_T2)
+        ``finish``: None, or ``(V, j)`` when this is the filter's last step: the result,
+        back in row order, becomes ``lz_w`` and the first Gram-Schmidt pass of
+        :meth:`lanczos_coeffs` against ``V[:, :j]`` is returned."""
+        alpha, beta = float(coefs[0]), float(coefs[1])
+        _, _, order = self._product_graph()
+        u = self.basis[Basis.LZ_T1]
+        out = self.basis.pop(Basis.LZ_T0, None) if beta != 0.0 else None
+        if out is None:
+            out, beta = np.empty_like(u), 0.0
+        H = self._halo(payloads, u)
+        tmp = None
+        if beta != 0.0:
+            tmp = getattr(self, "_filter_tmp", None)
+            if tmp is None or tmp.shape != u.shape or tmp.dtype != u.dtype:
+                tmp = self._filter_tmp = np.empty_like(u)
+        H = np.ascontiguousarray(H, dtype=u.dtype)
+
+        def rows(part, a, b):
+            _step_rows(part[0], a, b, u, out, alpha, beta, tmp)
+            if H.shape[0]:
+                _product_add(part[1], H, out[a:b])
+
+        self._on_ranges(rows)
+        self.basis[Basis.LZ_T0], self.basis[Basis.LZ_T1] = u, out
         if finish is None:
             return None
-        self.basis.pop(Basis.LZ_T0)
-        self.basis[Basis.LZ_W] = self.basis.pop(Basis.LZ_T1)
+        del self.basis[Basis.LZ_T0]
+        w = self.basis.pop(Basis.LZ_T1)
+        if order is not None:
+            back = np.empty_like(w)
+            back[order] = w
+            w = back
+        self._filter_tmp = None
+        self.basis[Basis.LZ_W] = w
         V, j = finish
         return self.lanczos_coeffs(Basis.LZ_W, V, j, None)
 
     def lanczos_restart(self, V: Basis, S: np.ndarray, k: int,
                         next_input: Basis | None = None) -> None:
         """Thick restart: ``V[:, :k] = V[:, :m] S`` (S: m x k), ``V[:, k] = V[:, m]``
-        (also kept as the one-column block ``next_input`` when given)."""
+        (also kept as the filter's input ``next_input`` when given, as
+        :meth:`lanczos_store` keeps it)."""
         Vb = self.basis[V]
         S = np.asarray(S, dtype=np.float32)
         m = S.shape[0]
@@ -301,21 +390,24 @@ class KrylovKernels(BlockBase):
         Vb[:, k] = last
         Vb[:, k + 1:] = 0.0
         if next_input is not None:
-            self.basis[next_input] = last[:, None].astype(self.dtype)
+            self.basis[next_input] = self._to_product_order(last)
 
     def lanczos_vectors(self, V: Basis, S: np.ndarray, out: Basis) -> None:
         """``out = V[:, :m] S`` (the Ritz vectors); ``V`` dropped.
 
-        Stored in float32, the basis' precision: the Rayleigh-Ritz step that follows takes
-        its products in the graph's dtype and its sums in float64 by column and row blocks
+        Stored in the block's ``ritz_dtype``: float32 (the basis' precision) on the
+        distributed grouper's blocks, where the Rayleigh-Ritz step that follows takes its
+        products in the graph's dtype and its sums in float64 by column and row blocks
         (:meth:`gram`, :meth:`rr_recv`, :meth:`transform`), so only the stored vectors are
-        rounded. The float64 copy was the workers' memory peak (the basis and it side by
-        side: 1,400 bytes per row at 100 patterns; benchmarks/README.md).
+        rounded; a float64 copy was the workers' memory peak (the basis and it side by side:
+        1,400 bytes per row at 100 patterns; benchmarks/README.md). The one block of
+        :meth:`~logosp.grouping.row_block.RowBlock.of_graph` stores them in the graph's
+        dtype, as the single process returns them.
         """
         Vb = self.basis.pop(V)
         S = np.asarray(S, dtype=np.float32)
         m = S.shape[0]
-        X = np.empty((self.n, S.shape[1]), dtype=np.float32)
+        X = np.empty((self.n, S.shape[1]), dtype=getattr(self, "ritz_dtype", np.float32))
         for a, b in chunks(self.n):
             X[a:b] = Vb[a:b, :m] @ S
         self.basis[out] = X

@@ -13,16 +13,18 @@
       the component vectors to ``-1``, below anything wanted. No shift-invert (a sparse LU of a
       kNN Laplacian was measured far too slow here).
   ``"chebyshev"``
-      ARPACK on a Chebyshev polynomial ``T_m`` of the deflated ``M`` that maps the unwanted
-      part of the spectrum ``[-1, a]`` into [-1, 1] and spreads the wanted end ``(a, 1]``
-      (growing up to ~1,000): on a kNN Laplacian, whose wanted end runs into a dense bulk of
-      within-class oscillations, Lanczos then converges in little more than one basis of
-      ``2 n`` vectors, and its orthogonalisation, which dominates ARPACK's time, is done about
-      5x less often, for ``m`` (7-10) cheap sparse products per step. The cutoff ``a`` is
-      estimated by stochastic Lanczos quadrature (:func:`spectrum_top_count`, ~3 n eigenvalues
+      thick-restart Lanczos on a Chebyshev polynomial ``T_m`` of ``M`` that maps the
+      unwanted part of the spectrum ``[-1, a]`` into [-1, 1] and spreads the wanted end
+      ``(a, 1]`` (growing up to ~1,000): on a kNN Laplacian, whose wanted end runs into a
+      dense bulk of within-class oscillations, Lanczos then converges in little more than one
+      basis of ``1.5 n`` vectors, and its orthogonalisation, which dominates an unfiltered
+      Lanczos's time, is done about 5x less often, for ``m`` (7-10) cheap sparse products per
+      step. The cutoff ``a`` is estimated by stochastic Lanczos quadrature (~3 n eigenvalues
       above it), warm-started or not (a warm start gives only the start vector); the result
       is checked (every pair must lie above ``a``) and the solve repeated with a lower cutoff
-      when it was too high.
+      when it was too high. The method is the row blocks'
+      (:func:`~logosp.grouping.block_eigen.filtered_lanczos_eigenpairs`) on one block
+      holding the whole graph: the distributed grouper runs the same arithmetic on many.
       Products in the graph's precision on a float32 basis, float64 Rayleigh-Ritz. Fallback:
       ARPACK.
   ``"lobpcg"``
@@ -65,7 +67,7 @@ from logosp.grouping.laplacian import (
 from logosp.utils import check_random_state
 
 __all__ = ["EigenResult", "canonical_sign", "dense_eigh", "laplacian_eigenpairs",
-           "require_pyamg", "spectrum_top_count"]
+           "require_pyamg"]
 
 _SOLVERS = ("arpack", "chebyshev", "lobpcg", "block_lanczos", "eigh")
 
@@ -463,10 +465,6 @@ def _product_threads() -> int:
     return max(1, min(max(sizes, default=1), os.cpu_count() or 1))
 
 
-def _product_into(B, x, out):
-    out[...] = B @ x
-
-
 def _block_product_into(B, X, out):
     """``out[...] = B @ X`` for CSR ``B`` and a block of columns ``X``, written in place by
     scipy's kernel when the dtypes and layouts allow (no temporary of the result's size)."""
@@ -591,145 +589,9 @@ def _step_rows(B, a, b, u, out, alpha, beta, tmp):
     _product_add(B, u, o)
 
 
-class _FilterOps:
-    """The filter's operators on the graph ``M`` (see :func:`_filter_operators`).
-
-    ``apply(x)``: ``M x`` (a new vector). ``step(u, out, alpha, beta)``: ``out <- M u +
-    alpha u + beta out`` in place (one pass per vector besides the product: the three-term
-    Chebyshev recurrence without temporaries). ``project(x)``: ``x`` without its components
-    along ``Y``. ``count[0]``: products so far."""
-
-    def __init__(self, blocks, bounds, dtype, Ys, pool):
-        self._blocks, self._bounds, self._pool = blocks, bounds, pool
-        self.dtype = dtype
-        self.n = int(bounds[-1])
-        self._Ys, self._YsT = Ys, Ys.T.tocsr()
-        self._tmp = None
-        self.count = [0]
-
-    def _run(self, fn, *args):
-        _on_row_blocks(self._blocks, self._bounds, self._pool, fn, *args)
-
-    def apply(self, x):
-        self.count[0] += 1 if x.ndim == 1 else x.shape[1]
-        out = np.empty((self.n,) + x.shape[1:], dtype=np.result_type(self._blocks[0], x))
-        self._run(lambda B, a, b: _product_into(B, x, out[a:b]))
-        return out
-
-    def step(self, u, out, alpha: float, beta: float):
-        self.count[0] += 1
-        if beta != 0.0 and self._tmp is None:
-            self._tmp = np.empty(self.n, dtype=self.dtype)
-        self._run(_step_rows, u, out, float(alpha), float(beta), self._tmp)
-        return out
-
-    def project(self, x):
-        if self._Ys.shape[1]:
-            x = x - self._Ys @ (self._YsT @ x)
-        return x
-
-
-def _filter_operators(M, Y, dtype) -> _FilterOps:
-    """The filter's :class:`_FilterOps` on ``M`` (scipy CSR products in ``dtype``), with the
-    components along ``Y`` removed by ``project``.
-
-    ``Y`` spans an exact invariant subspace of ``M`` (eigenvalue 1), so a filter built from
-    plain products keeps an input orthogonal to ``Y`` orthogonal up to round-off, which the
-    filter amplifies at most by its growth; one projection per filter application removes it,
-    instead of a deflation ``- 2 Y Y^T`` in every product (measured: the small dense products
-    of that deflation, not the sparse ones, were half of the solver's time). scipy's products,
-    not torch's: between ARPACK's BLAS calls a torch thread pool contends with OpenBLAS's.
-    """
-    dtype = np.dtype(dtype)
-    # in the graph's own precision the row blocks below are views of its arrays (at a
-    # million rows a copy of the graph was the fit's memory peak)
-    Ms = M if sp.issparse(M) and M.format == "csr" and M.dtype == dtype else sp.csr_matrix(
-        M, dtype=dtype)
-    # The null-space vectors have disjoint supports (one component each): as a sparse
-    # matrix the projection is O(n_nodes), where dense products with a few columns were
-    # 2x a sparse product each (BLAS threading overhead on tiny matrices).
-    Ys = sp.csc_matrix(np.asarray(Y, dtype=dtype))
-    blocks, bounds, pool = _row_split(Ms)
-    return _FilterOps(blocks, bounds, dtype, Ys, pool)
-
-
-def spectrum_top_count(apply, N: int, n_free: int, rng, *, steps: int = 64,
-                       n_vectors: int = 2, dtype=np.float32, project=None):
-    """Estimated number of eigenvalues of a symmetric operator at or above each of a few
-    levels, by stochastic Lanczos quadrature.
-
-    Each random start vector ``v`` gives a ``steps``-point Gauss quadrature of the spectral
-    measure ``sum_i (u_i^T v)^2 delta(x - mu_i)``: nodes (Ritz values) and weights (the
-    squared first components of the Ritz vectors). ``n_free`` times the weight at or above a
-    node estimates how many eigenvalues lie there; averaging ``n_vectors`` starts lowers the
-    variance (about ``sqrt(2 / (count * n_vectors))`` relative). No reorthogonalisation: the
-    quadrature is robust to the loss of orthogonality, and it keeps memory at a few vectors.
-
-    Parameters
-    ----------
-    apply : callable
-        ``x -> A x`` on vectors of ``dtype`` (length ``N``), eigenvalues in [-1, 1].
-    N, n_free : int
-        Operator size; dimension of the space the start vectors are drawn in (``N`` minus
-        the directions ``project`` removes).
-    project : callable, optional
-        ``x ->`` ``x`` without the components the count leaves out (an invariant subspace
-        of ``A``, e.g. a Laplacian's null space), applied to the start vector and after
-        every product.
-    rng : numpy.random.Generator
-
-    Returns
-    -------
-    levels : ndarray of shape (k,), float64, descending
-    counts : ndarray of shape (k,), float64
-        Estimated eigenvalues ``>= levels[j]`` (non-decreasing).
-    """
-    steps = int(max(2, min(steps, n_free)))
-    recurrences = []
-    for _ in range(n_vectors):
-        v = rng.standard_normal(N).astype(dtype)
-        if project is not None:
-            v = project(v)
-        v /= np.linalg.norm(v)
-        v_prev = np.zeros_like(v)
-        alpha, beta = [], []
-        b = 0.0
-        for j in range(steps):
-            w = apply(v) if project is None else project(apply(v))
-            a = float(np.dot(w.astype(np.float64), v.astype(np.float64)))
-            w = w - a * v - b * v_prev
-            alpha.append(a)
-            b = float(np.linalg.norm(w))
-            if j == steps - 1 or b < 1e-10:
-                break
-            beta.append(b)
-            v_prev, v = v, w / b
-        recurrences.append((alpha, beta))
-    return quadrature_counts(recurrences, n_free)
-
-
-def quadrature_counts(recurrences, n_free: int) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`spectrum_top_count`'s levels and counts from the Lanczos recurrences of its
-    start vectors (also run on row blocks, :func:`~logosp.grouping.block_eigen.
-    block_spectrum_top_count`).
-
-    ``recurrences``: one ``(alpha, beta)`` per start vector, ``alpha`` the diagonal of its
-    tridiagonal matrix (length s) and ``beta`` the off-diagonal (at least s - 1 entries)."""
-    nodes, weights = [], []
-    for alpha, beta in recurrences:
-        s = len(alpha)
-        off = np.asarray(beta[:s - 1], dtype=np.float64)
-        T = np.diag(np.asarray(alpha, dtype=np.float64)) + np.diag(off, 1) + np.diag(off, -1)
-        theta, S = np.linalg.eigh(T)
-        nodes.append(theta)
-        weights.append(S[0] ** 2 / len(recurrences))
-    nodes, weights = np.concatenate(nodes), np.concatenate(weights)
-    order = np.argsort(-nodes, kind="stable")
-    return nodes[order], n_free * np.cumsum(weights[order])
-
-
 def filter_cutoff(levels, counts, n: int, attempt: int) -> float:
-    """The filter cutoff of attempt ``attempt`` (1, 2, ...) of :func:`_filtered_solve`: the
+    """The filter cutoff of attempt ``attempt`` (1, 2, ...) of the filtered Lanczos
+    (:func:`~logosp.grouping.block_eigen.filtered_lanczos_eigenpairs`): the
     level above which ``_FILTER_TARGET * n`` eigenvalues are estimated, twice that count
     for each failed attempt."""
     target = max(_FILTER_TARGET * n, n + 64)
@@ -738,9 +600,9 @@ def filter_cutoff(levels, counts, n: int, attempt: int) -> float:
 
 
 def filter_window(cutoff: float) -> tuple[float, int, float, float]:
-    """The Chebyshev filter of a cutoff, as both filtered Lanczos solvers build it (this
-    module's, and the row blocks' :func:`~logosp.grouping.block_eigen.
-    filtered_lanczos_eigenpairs`): ``(a, degree, e, c)``, the cutoff clipped to
+    """The Chebyshev filter of a cutoff, as the filtered Lanczos builds it
+    (:func:`~logosp.grouping.block_eigen.filtered_lanczos_eigenpairs`, on one block or
+    many): ``(a, degree, e, c)``, the cutoff clipped to
     ``[-0.9, 1 - 1e-6]``, the filter's degree (:func:`_filter_degree`) and the affine map
     ``[c - e, c + e] = [-1, a]`` of the damped interval."""
     a = float(np.clip(cutoff, -0.9, 1.0 - 1e-6))
@@ -776,132 +638,12 @@ def _filter_degree(cutoff: float) -> int:
                        _FILTER_MAX_DEGREE))
 
 
-def _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, cutoff, X0=None, dtype=np.float32,
-                      product_dtype=None):
-    """The ``n`` largest eigenpairs of ``M`` (``Y`` deflated) by ARPACK on a Chebyshev filter.
-
-    ``p(M) = T_m((M - c) / e)`` with ``[c - e, c + e] = [-1, a]``: the unwanted part of the
-    spectrum ``[-1, a]`` maps into [-1, 1] and the wanted end ``(a, 1]`` grows monotonically
-    up to ~``_FILTER_GROWTH``, so Lanczos (whose cost here is its own basis
-    orthogonalisation, not the sparse products) needs far fewer steps; each step costs ``m``
-    cheap sparse products instead of one. The largest eigenvalues of ``p(M)`` are those of
-    ``M`` above ``a``, as long as at least ``n`` eigenvalues lie above ``a``
-    (:func:`_filtered_solve` picks ``a`` and checks the result).
-
-    ``ops``: the :class:`_FilterOps` of :func:`_filter_operators`. ``dtype``: ARPACK's
-    basis; ``product_dtype`` (default ``dtype``): the recurrence's vectors (the products'
-    precision is ``ops``').
-
-    Returns ``(U, cutoff, degree, lanczos_steps)``: ``U`` Ritz vectors of ``p(M)`` in
-    ``dtype`` (the caller follows with a float64 Rayleigh-Ritz step on ``M``), or None when
-    ARPACK ran out of restarts (a sign of a cutoff too high).
-    """
-    from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigsh
-
-    count = ops.count
-    dtype = np.dtype(dtype)
-    cutoff, degree, e, c = filter_window(cutoff)
-
-    pdtype = dtype if product_dtype is None else np.dtype(product_dtype)
-
-    # The recurrence on u_k = 2 (e/2)^k T_k(y) x (u_0 = 2 x, u_1 = (M - c) x), which needs no
-    # scaling pass: u_{k+1} = (M - c) u_k - (e/2)^2 u_{k-1}. The filter is p(M) up to a
-    # positive constant, which changes neither ARPACK's vectors nor its relative tolerance.
-    q = e * e / 4.0
-
-    def poly(x):
-        u_prev = np.array(x, dtype=pdtype).reshape(N)  # a copy: it is overwritten below
-        u = ops.step(u_prev, np.empty(N, dtype=pdtype), -c, 0.0)
-        for k in range(degree - 1):
-            ops.step(u, u_prev, -c, -2.0 * q if k == 0 else -q)
-            u_prev, u = u, u_prev
-        return ops.project(u).astype(dtype, copy=False)
-
-    op = LinearOperator((N, N), matvec=poly, dtype=dtype)
-    v0 = rng.uniform(-1.0, 1.0, N)
-    if X0 is not None:  # the warm start's rule (WARM_NOISE)
-        x = X0.sum(axis=1)
-        v0 = x / np.linalg.norm(x) + WARM_NOISE * v0 / np.linalg.norm(v0)
-    v0 -= Y @ (Y.T @ v0)
-    ncv = filter_basis_size(n, N)
-    before = count[0]
-    # A sound cutoff converges in 2-3 restarts (benchmarks/README.md); one that left too few
-    # eigenvalues above it makes the filter flat over the bulk and Lanczos crawl, so the
-    # restarts are capped and running out of them counts as a failed cutoff.
-    try:
-        _, U = eigsh(op, k=n, which="LA", v0=v0.astype(dtype), tol=tol, ncv=ncv,
-                     maxiter=_FILTER_MAX_RESTARTS if max_iter is None else max_iter)
-    except ArpackNoConvergence:
-        U = None
-    steps = (count[0] - before) // degree
-    # U stays in ARPACK's column-major order: a row-major copy was the solve's memory peak
-    return U, cutoff, degree, steps
-
-
 def warm_columns(norms: np.ndarray) -> np.ndarray:
     """Which columns of a warm-start block to keep, from their norms once the null space is
     removed (:func:`_init_block`, and the row blocks' warm start): those above ``1e-8`` of
     the largest (and of 1), i.e. not (numerically) in the null space."""
     norms = np.asarray(norms, dtype=np.float64)
     return norms > 1e-8 * max(1.0, float(norms.max(initial=0.0)))
-
-
-def _filtered_solve(M, Y, n, tol, max_iter, rng, X0=None, cutoff=None, attempts=3,
-                    dtype=np.float32, out_order=None, product_dtype=None):
-    """:func:`_chebyshev_arpack` with a chosen cutoff, checked, and repeated with a lower
-    cutoff when the check fails; a float64 Rayleigh-Ritz step on ``M`` ends each attempt.
-
-    The cutoff: ``cutoff`` if given, else the level above which :func:`spectrum_top_count`
-    estimates ``_FILTER_TARGET * n`` eigenvalues, with a warm start ``X0`` too (it only
-    gives the start vector, :func:`_chebyshev_arpack`). A cutoff from the warm block's own
-    Ritz values on this graph (the rule before 2026-12-24) is safe by interlacing but only a
-    lower bound: the more the graph has moved, the worse a basis of its wanted end the
-    carried vectors are and the deeper in the dense bulk their ``n``-th Ritz value sits, and
-    the filter then spreads too many eigenvalues for its basis (more Lanczos steps, then
-    restarts that run out, then ARPACK; benchmarks/README.md, "a warm start never costs more
-    than a cold one"). The kNN Laplacian's wanted end runs into a dense bulk, so a cutoff a few
-    times ``n`` eigenvalues deep widens the window ``(a, 1]`` by only a few percent (the
-    degree hardly changes) while keeping the bulk's damped part well below the wanted
-    pairs; a cutoff just under the ``n``-th eigenvalue was measured to let ARPACK return a
-    damped-bulk vector at a million rows. Check: every pair found must lie above the cutoff
-    (then the filter kept their order and they are the ``n`` largest of ``M``). A failed
-    attempt takes the level with twice the count (or widens the window by half).
-
-    ``out_order``: passed to :func:`_rayleigh_ritz` (``U`` in the rows it says).
-    ``dtype``: ARPACK's basis; ``product_dtype`` (default ``dtype``): the filter's products
-    and recurrence.
-
-    Returns ``(mu, U, n_matvec, info)``; all but ``n_matvec`` None when every attempt
-    failed."""
-    N = M.shape[0]
-    n_products = 0
-    pdtype = dtype if product_dtype is None else np.dtype(product_dtype)
-    ops = _filter_operators(M, Y, pdtype)
-    levels = counts = None
-    if cutoff is None:
-        levels, counts = spectrum_top_count(ops.apply, N, N - Y.shape[1], rng, dtype=dtype,
-                                            project=ops.project)
-    for attempt in range(1, attempts + 1):
-        if levels is not None:
-            a = filter_cutoff(levels, counts, n, attempt)
-        else:
-            a = cutoff
-        if ops is None:
-            ops = _filter_operators(M, Y, pdtype)
-        U, a, degree, steps = _chebyshev_arpack(ops, N, Y, n, tol, max_iter, rng, a, X0=X0,
-                                                dtype=dtype, product_dtype=pdtype)
-        n_products += ops.count[0]
-        # The products' copy of the graph (one in another precision than the graph's; in
-        # its own they are views of it) goes before Rayleigh-Ritz, the solve's memory peak
-        # (the float32 and float64 vectors together); remade if needed again.
-        ops = None
-        if U is not None:
-            mu, U = _rayleigh_ritz(M, Y, U, out_order=out_order)
-            if filter_accepts(mu, n, a):
-                return mu, U, n_products, {"cutoff": a, "degree": degree,
-                                           "attempts": attempt, "lanczos_steps": int(steps)}
-        cutoff = lower_cutoff(a)
-    return None, None, n_products, None
 
 
 def _rayleigh_ritz(M, Y, U, *, cols: int = 32, out_order=None):
@@ -997,19 +739,22 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
         nodes with :func:`logosp.grouping.transfer_eigenvectors`). Block Lanczos starts from
         random combinations of them (one per block column), LOBPCG from their first
         ``min(k, n)`` columns, ARPACK (a single-vector method) from their sum, and so does
-        ARPACK behind the Chebyshev filter (whose cutoff is the cold one, estimated or
-        ``cutoff``: see :func:`_filtered_solve`). Components in the null space are dropped.
+        the Chebyshev-filtered Lanczos (whose cutoff is the cold one, estimated or
+        ``cutoff``: :func:`~logosp.grouping.block_eigen.filtered_lanczos_eigenpairs` says
+        why). Components in the null space are dropped.
     matvec_dtype : {None, np.float32, np.float64}, default=None
-        Precision of the sparse products and the Krylov basis of ARPACK, the Chebyshev filter
-        and block Lanczos (``None``: ``dtype`` for ARPACK; for the filter a float32 basis with
-        its products and recurrence in ``dtype``, which float32 products cannot replace at
-        scale: they left the dense bulk's vectors with M-residuals ~1e-2 at a million rows;
-        float32 for block Lanczos). With float32 and ``dtype=float64`` a float64
-        Rayleigh-Ritz step on the result follows (always after the filter).
+        Precision of the sparse products and the Krylov basis of ARPACK and block Lanczos,
+        and of the Chebyshev filter's products and recurrence (``None``: ``dtype`` for
+        ARPACK and the filter, float32 for block Lanczos). The filter's Lanczos basis is
+        float32 whatever this; float32 products cannot replace ``dtype``'s there at scale:
+        they left the dense bulk's vectors with M-residuals ~1e-2 at a million rows. With
+        float32 and ``dtype=float64`` a float64 Rayleigh-Ritz step on the result follows
+        (always after the filter).
     cutoff : float, optional
         ``solver="chebyshev"``: eigenvalue of ``M = I - L`` below which the filter damps the
         spectrum (it must leave at least ``n`` eigenvalues above it; one too high is found
-        out and lowered). Default: estimated by :func:`spectrum_top_count` so that about
+        out and lowered). Default: estimated by stochastic Lanczos quadrature
+        (:func:`~logosp.grouping.block_eigen.block_spectrum_top_count`) so that about
         ``3 n`` eigenvalues lie above it. A previous round's ``1 - eigenvalues[-1]``, lowered
         a little, is a good value.
 
@@ -1056,7 +801,7 @@ def laplacian_eigenpairs(A, n: int, *, solver: str = "arpack", tol: float = 1e-6
                  "instead of %s", N, n, solver)
         used = "eigh"
     # (the problem holds the only reference to M: the Chebyshev branch may drop it)
-    p = _Problem(A, M, Y, n, tol, max_iter, rng, dtype, _init_block(init, N, Y))
+    p = _Problem(A, M, Y, n, tol, max_iter, rng, dtype, _init_block(init, N, Y), comp)
     del M
     if used == "eigh":
         got = _Solved(*_dense_nontrivial(p.M, Y, n, dtype), 1, "eigh")
@@ -1133,6 +878,8 @@ class _Problem:
         As :func:`laplacian_eigenpairs` (``rng`` a Generator, ``dtype`` a numpy dtype).
     X0 : ndarray of shape (N, k), float64, or None
         The warm start, null space removed (:func:`_init_block`).
+    comp : ndarray of shape (N,), int
+        Each node's connected component (the column of ``Y`` it is in).
     """
 
     A: object
@@ -1144,6 +891,7 @@ class _Problem:
     rng: np.random.Generator
     dtype: np.dtype
     X0: np.ndarray | None
+    comp: np.ndarray
 
 
 class _Solved(NamedTuple):
@@ -1172,38 +920,73 @@ def _solve_arpack(p: _Problem, matvec_dtype) -> _Solved:
     return _Solved(mu, U, n_iter, "arpack")
 
 
-def _solve_chebyshev(p: _Problem, matvec_dtype, cutoff) -> _Solved:
-    """``solver="chebyshev"``: ARPACK behind the Chebyshev filter (:func:`_filtered_solve`),
-    on a renumbered copy of a large graph; ARPACK alone, with a warning, when every cutoff
-    tried fails."""
-    mdtype = np.float32 if matvec_dtype is None else np.dtype(matvec_dtype)
-    # The products in the graph's precision even under a float32 basis: float32
-    # products leave the dense bulk's vectors with M-residuals ~1e-2 at a million rows,
-    # whatever ARPACK's tol (benchmarks/README.md)
-    pdtype = p.dtype if matvec_dtype is None else mdtype
-    order = _locality_order(p.M)
-    res_done = None
+def _filtered_on_one_block(M, Y, comp, n, tol, max_iter, seed, X0, cutoff, order):
+    """The filtered Lanczos of the row blocks (:func:`~logosp.grouping.block_eigen.
+    filtered_lanczos_eigenpairs`) on one block holding the whole graph: the single
+    process's ``solver="chebyshev"`` is its one-block case, with the same arithmetic as on
+    many blocks (the products on the filter's threads, :func:`_product_threads`).
+
+    ``M``: the graph in the order of ``order`` (None: node order), whose row ``i`` is node
+    ``order[i]``; ``Y``, ``comp`` and ``X0`` in node order. Returns ``(mu, U, info)``, ``U``
+    (N, n) in node order and ``M``'s dtype, or ``(None, None, info)`` when every cutoff
+    tried failed."""
+    from logosp.grouping.block_eigen import LocalExecutor, filtered_lanczos_eigenpairs
+    from logosp.grouping.row_block import Basis, RowBlock
+
+    N = M.shape[0]
+    n_comp = Y.shape[1]
+    rows = np.arange(N) if order is None else order
+    comp_r = np.asarray(comp, dtype=np.int64)[rows]
+    ynull = np.asarray(Y)[rows, comp_r]
+    block = RowBlock.of_graph(M, ynull, comp_r, n_comp, orig=rows,
+                              threads=_product_threads() if N >= _REORDER_MIN_NODES else 1)
+    warm = None
+    if X0 is not None:
+        block.basis[Basis.INIT] = np.asarray(X0[rows], dtype=block.dtype)
+        warm = Basis.INIT
+    mu, info = filtered_lanczos_eigenpairs(LocalExecutor([block]), n, n_avail=N - n_comp,
+                                           tol=tol, max_iter=max_iter, seed=seed,
+                                           cutoff=cutoff, warm=warm)
+    if mu is None:
+        return None, None, info
+    Ub = block.basis.pop(Basis.U)
     if order is None:
-        mu, U, n_iter, info = _filtered_solve(p.M, p.Y, p.n, p.tol, p.max_iter, p.rng, p.X0,
-                                              cutoff, dtype=mdtype, product_dtype=pdtype)
-    else:  # solved in the renumbered graph, results put back in node order
-        Mo = sp.csr_matrix(p.M)[order][:, order].tocsr()
+        return mu, Ub, info
+    U = np.empty_like(Ub)
+    U[order] = Ub
+    return mu, U, info
+
+
+def _solve_chebyshev(p: _Problem, matvec_dtype, cutoff) -> _Solved:
+    """``solver="chebyshev"``: the Chebyshev-filtered thick-restart Lanczos
+    (:func:`_filtered_on_one_block`), on a renumbered copy of a large graph; ARPACK alone,
+    with a warning, when every cutoff tried fails."""
+    # The products in the graph's precision under the float32 Lanczos basis: float32
+    # products leave the dense bulk's vectors with M-residuals ~1e-2 at a million rows,
+    # whatever the tolerance (benchmarks/README.md)
+    pdtype = p.dtype if matvec_dtype is None else np.dtype(matvec_dtype)
+    order = _locality_order(p.M)
+    M = sp.csr_matrix(p.M)
+    if order is not None:  # solved in the renumbered graph, results put back in node order
+        M = M[order][:, order].tocsr()
         p.M = None  # the node-order copy is remade only if the filter fails (memory peak)
-        mu, U, n_iter, info = _filtered_solve(
-            Mo, p.Y[order], p.n, p.tol, p.max_iter, p.rng,
-            None if p.X0 is None else p.X0[order], cutoff, dtype=mdtype, out_order=order,
-            product_dtype=pdtype)
-        if info is not None:
-            res_done = _residuals(Mo, U, mu, out_order=order)
-        del Mo
-    if info is not None:
-        return _Solved(mu, U.astype(p.dtype, copy=False), n_iter, "chebyshev", info, res_done)
+    if M.dtype != pdtype:
+        M = M.astype(pdtype)
+    seed = int(p.rng.integers(2**31 - 1))
+    mu, U, info = _filtered_on_one_block(M, p.Y, p.comp, p.n, p.tol, p.max_iter, seed, p.X0,
+                                         cutoff, order)
+    del M
+    if mu is not None:
+        filt = {key: info[key] for key in ("cutoff", "degree", "attempts", "lanczos_steps",
+                                           "iterations")}
+        return _Solved(mu, U.astype(p.dtype, copy=False), info["products"], "chebyshev",
+                       filt, info["residuals"])
     if p.M is None:
         p.M, _ = normalized_adjacency(p.A, dtype=p.dtype)
     mu, U, more = _arpack_fallback(
         f"chebyshev: every cutoff tried left fewer than {p.n} eigenvalues above it; "
         "solved with ARPACK instead", p.M, p.Y, p.n, p.tol, p.max_iter, p.rng, p.dtype, p.X0)
-    return _Solved(mu, U, n_iter + more, "arpack")
+    return _Solved(mu, U, info["products"] + more, "arpack")
 
 
 def _solve_block_lanczos(p: _Problem, matvec_dtype) -> _Solved:

@@ -221,9 +221,12 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         code uses ``1 / n_features`` (``"auto"``), i.e. 1/384 for DINOv2 ViT-S features.
     solver : {"auto", "eigh", "arpack", "chebyshev", "lobpcg", "block_lanczos"}, default="auto"
         ``"auto"``: ``"eigh"`` for dense affinities, ``"chebyshev"`` for kNN ones.
-        ``"chebyshev"``: ARPACK on a Chebyshev filter of the graph that damps the unwanted
-        frequencies (float32 products, float64 Rayleigh-Ritz; at 100,000 rows 3.7x faster
-        than plain ARPACK and closer to its tol-1e-6 patterns, benchmarks/README.md).
+        ``"chebyshev"``: thick-restart Lanczos on a Chebyshev filter of the graph that damps
+        the unwanted frequencies (products in the graph's precision on a float32 basis,
+        float64 Rayleigh-Ritz): the distributed grouper's eigensolver
+        (:func:`~logosp.grouping.block_eigen.filtered_lanczos_eigenpairs`) on one block
+        holding the whole graph; at 100,000 rows 3.0x faster than plain ARPACK at the same
+        tol and closer to its tol-1e-6 patterns (benchmarks/README.md).
         ``"block_lanczos"``: thick-restarted block Lanczos (float32 products, float64
         Rayleigh-Ritz), the solver that makes use of ``fit(..., init_eigenvectors=...)``.
         See :mod:`logosp.grouping.eigensolvers` for the fallbacks.

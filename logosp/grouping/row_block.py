@@ -81,7 +81,7 @@ def reset_peak_rss() -> bool:
 
 
 #: Attributes a checkpoint leaves out (:meth:`RowBlock.state`).
-_TRANSIENT = frozenset({"_quant", "_ivf", "_Mloc", "_Mhalo"})
+_TRANSIENT = frozenset({"_quant", "_ivf", "_Mloc", "_Mhalo", "_split"})
 
 
 def _writable(x):
@@ -133,6 +133,65 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
         self.offsets = None  # (n_blocks + 1,) placed-id ranges
         self.basis: dict[Basis, np.ndarray] = {}
         self.sent_bytes: dict[str, int] = {}
+        self.threads = 1     # threads of the block products (one per Ray actor's CPU)
+        self.ritz_dtype = np.dtype(np.float32)  # the Lanczos Ritz vectors' storage
+
+    @classmethod
+    def of_graph(cls, M, ynull: np.ndarray, comp: np.ndarray, n_comp: int, *,
+                 orig: np.ndarray | None = None, threads: int = 1) -> RowBlock:
+        """The one block of a whole graph, as the graph stage of
+        :func:`~logosp.grouping.block_gft.fit_blocks` leaves it, for the eigensolvers of
+        :mod:`~logosp.grouping.block_eigen` in one process (the single-process
+        ``solver="chebyshev"`` is their one-block case).
+
+        Parameters
+        ----------
+        M : scipy.sparse.csr_matrix of shape (N, N)
+            ``D^{-1/2} A D^{-1/2}``, in the order its products should run in (e.g.
+            renumbered for locality: the block does not reorder it again). Its dtype is the
+            block's (products and the filter's recurrence); the Ritz vectors are stored in
+            it too (float64 results, as the single process's).
+        ynull : ndarray of shape (N,), float64
+            Each node's entry of its component's null-space vector.
+        comp : ndarray of shape (N,), int
+            Each node's connected component, ``0..n_comp - 1``.
+        n_comp : int
+        orig : ndarray of shape (N,), int64, optional
+            Each row's node number (``arange(N)`` by default; a renumbered graph's order):
+            the random start vectors and the sign convention are functions of it, so the
+            results are the same in any order.
+        threads : int, default=1
+            Threads of the block products (row ranges of ``M``).
+        """
+        if not sp.issparse(M) or M.shape[0] != M.shape[1]:
+            raise InputError(f"M: expected a square sparse matrix, got "
+                             f"{type(M).__name__} of shape {getattr(M, 'shape', None)}")
+        M = M if M.format == "csr" else M.tocsr()
+        N = M.shape[0]
+        for name, a in (("ynull", ynull), ("comp", comp)) + ((("orig", orig),) if orig
+                                                             is not None else ()):
+            if np.shape(a) != (N,):
+                raise InputError(f"{name}: expected shape ({N},) for a graph of {N} rows, "
+                                 f"got {np.shape(a)}")
+        block = cls(0, 1, dtype=M.dtype.name)
+        block.F = np.empty((N, 0), dtype=np.float32)  # no features: only the graph's rows
+        block.orig = np.arange(N, dtype=np.int64) if orig is None else np.asarray(
+            orig, dtype=np.int64)
+        block.offsets = np.array([0, N], dtype=np.int64)
+        block.off = 0
+        block.halo = np.zeros(0, dtype=np.int64)
+        block._halo_owner = np.zeros(0, dtype=np.int64)
+        block._send_idx = {}
+        block._Mloc_sp = M
+        block._Mhalo_sp = sp.csr_matrix((N, 0), dtype=M.dtype)
+        block._Mloc = block._Mhalo = None
+        block._in_product_order = True
+        block.ynull = np.asarray(ynull, dtype=np.float64)
+        block.comp = np.asarray(comp, dtype=np.int64)
+        block.n_comp = int(n_comp)
+        block.threads = int(threads)
+        block.ritz_dtype = M.dtype
+        return block
 
     def stats(self) -> dict:
         """Peak RSS of this process (GiB, since :func:`reset_peak_rss`), pid, rows held,
@@ -147,9 +206,10 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
         """This block's attributes as a checkpoint (without those named in ``exclude``),
         for :meth:`from_state`: taken between stages, when no exchange is half done.
 
-        The faiss indexes and torch copies of the graph are left out (``None``): they are
-        not picklable, and no stage after a checkpoint needs them (the indexes serve the
-        kNN search and recall check only; torch's CSR copies are remade on first use).
+        The faiss indexes, torch copies of the graph and the products' row ranges (views
+        and a thread pool) are left out (``None``): they are not picklable, and no stage
+        after a checkpoint needs them (the indexes serve the kNN search and recall check
+        only; torch's CSR copies and the row ranges are remade on first use).
         """
         return {k: (None if k in _TRANSIENT else v) for k, v in self.__dict__.items()
                 if k not in exclude}
