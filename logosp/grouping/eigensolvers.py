@@ -432,7 +432,9 @@ def _block_lanczos(M, Y, n, tol, max_iter, rng, dtype, X0=None, block_size=None,
 
 
 
-# ------------------------------------------------- Chebyshev-filtered Lanczos (ARPACK on p(M))
+# ------------------------------------ Chebyshev-filtered Lanczos (block_eigen on one block)
+#: The filter's parameters, shared by the single process's one block and the distributed
+#: grouper's many (:func:`~logosp.grouping.block_eigen.filtered_lanczos_eigenpairs`).
 #: Growth of the filter at the top of the spectrum, ``T_m((1 - c) / e)``: large enough to
 #: spread the wanted end over many times the width the bulk keeps, small enough that float32
 #: products keep the bulk's part of a vector to a few digits (benchmarks/README.md,
@@ -442,6 +444,7 @@ _FILTER_MAX_DEGREE = 30
 #: Lanczos basis (times the pairs wanted) behind the filter: 1.5 n needs about the steps of
 #: 2 n with a quarter less basis memory (benchmarks/README.md, the million-row changes).
 _FILTER_NCV = 1.5
+#: Restarts per attempt, a soft cap (:func:`~logosp.grouping.block_eigen.keep_restarting`).
 _FILTER_MAX_RESTARTS = 12
 #: Eigenvalues (times the pairs wanted) the estimated cutoff leaves above it: 3 n needs
 #: 7-8 % fewer Lanczos steps than 4 n at 100,000 and a million rows, with the same
@@ -486,7 +489,7 @@ def _row_split(M):
     whole and no executor for a graph too small for threads to pay.
 
     scipy's CSR products release the GIL: row blocks on threads (1.9x on 2 cores at a
-    million rows), between ARPACK's own BLAS calls, never during them."""
+    million rows), between the solver's own BLAS calls, never during them."""
     n_rows = M.shape[0]
     threads = _product_threads() if n_rows >= _REORDER_MIN_NODES else 1
     if threads == 1:
