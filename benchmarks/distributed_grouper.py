@@ -16,6 +16,9 @@ Cases (``--case``):
     single-process vs distributed in the same run: seconds (total and per stage), time ratio,
     driver peak RSS, every worker's peak RSS, ARI of each against the mixture and between them,
     recall@10 of the distributed kNN on a sample, cut-edge share, bytes sent per stage.
+``single``  (``--n 1000000 --threads 2``)
+    the single-process grouper alone (``compare``'s baseline): seconds per stage, peak RSS,
+    the eigensolver's counts.
 ``distributed``  (``--n 500000,1000000 --workers 1,2``)
     the distributed grouper alone, one line per (n, workers): the scaling table and 1 vs 2
     workers.
@@ -308,7 +311,7 @@ def _latency() -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--case", default="compare",
-                   choices=["compare", "distributed", "control", "latency"])
+                   choices=["compare", "single", "distributed", "control", "latency"])
     p.add_argument("--n", default="1000000", help="rows; a comma list for --case distributed")
     p.add_argument("--workers", default="2", help="Ray workers; a comma list for distributed")
     p.add_argument("--threads", type=int, default=2, help="single-process threads")
@@ -369,6 +372,9 @@ def main(argv=None) -> int:
                 "time_ratio_without_recall_check": round(
                     cand["seconds_without_recall_check"] / base["seconds"], 3),
                 "ari_between": round(float(adjusted_rand_score(ls, ld)), 4)}), flush=True)
+        elif a.case == "single":
+            print(json.dumps({"case": "single", "n": n, **_child(_single, root, a.threads)}),
+                  flush=True)
         else:
             for w in ws:
                 out = _child(_distributed, root, w, a.recall_sample, a.solver)

@@ -629,9 +629,12 @@ def undisturbed(ray_local, small):
 @pytest.mark.ray
 @pytest.mark.filterwarnings("ignore::logosp.exceptions.ConvergenceWarning")
 @pytest.mark.parametrize("stage", list(_KILL_AT))
-def test_distributed_worker_killed_resumes_from_the_last_stage(small, undisturbed, stage):
+def test_distributed_worker_killed_resumes_from_the_last_stage(small, undisturbed, stage,
+                                                               caplog):
     """A worker killed in a stage is replaced and the fit resumes after the last completed
-    stage (its blocks restored from the object store), to the same labels."""
+    stage (its blocks restored from the object store; the new worker reads its rows again
+    from the shards, the survivor keeps its own), to the same labels."""
+    caplog.set_level(logging.INFO, logger="logosp.distributed.gft")
     at, resumed = _KILL_AT[stage]
     cb, killed = _killer(at)
     with pytest.warns(RuntimeWarning, match=rf"grouping worker 1 \(pid \d+\) died .*during "
@@ -641,6 +644,12 @@ def test_distributed_worker_killed_resumes_from_the_last_stage(small, undisturbe
     np.testing.assert_array_equal(g.labels_, undisturbed.labels_)
     np.testing.assert_allclose(g.eigenvalues_, undisturbed.eigenvalues_, atol=1e-10)
     assert killed[0] not in [s["pid"] for s in g.worker_stats_]
+    reloaded = [r.getMessage() for r in caplog.records if "read again" in r.getMessage()]
+    if resumed is None:  # lost in the placement: a restart from the shards, nothing restored
+        assert reloaded == []
+    else:
+        assert reloaded == ["DistributedGFT: rows kept by blocks [0], read again from the "
+                            "shards by blocks [1]"]
 
 
 @pytest.mark.ray
@@ -687,6 +696,90 @@ def test_worker_lost_error_keeps_its_attributes_through_pickle():
     e = pickle.loads(pickle.dumps(WorkerLostError("lost", (2,), "knn", True)))
     assert isinstance(e, LogospError) and isinstance(e, RuntimeError)
     assert (str(e), e.workers, e.stage, e.out_of_memory) == ("lost", (2,), "knn", True)
+
+
+def test_checkpoints_keep_no_features():
+    """The placement's checkpoint leaves the features and search rows out (a restored block
+    reads them again), every later one the row numbers and weights as well."""
+    from logosp.grouping.block_gft import Checkpoint, _Run
+    from logosp.grouping.row_block import PLACED, RELOADED
+
+    class Recording(LocalExecutor):
+        def snapshot(self, exclude=()):
+            seen.append(tuple(exclude))
+            return [f"state {len(seen)}"]
+
+    seen = []
+    ex = Recording([RowBlock(0, 1)])
+    ck, run = Checkpoint(), _Run(ex)
+    for stage in ("placement", "knn", "affinity"):
+        ck.snap(ex)
+        ck.commit(run, stage)
+    assert seen == [RELOADED, RELOADED + PLACED, RELOADED + PLACED]
+    assert set(RELOADED) == {"F", "Z"} and set(PLACED) == {"orig", "weight"}
+    assert ck.rows == ["state 1"] and ck.blocks == ["state 3"] and ck.stage == "affinity"
+
+
+def test_a_restored_block_reads_its_placed_rows_again_bit_for_bit(tmp_path):
+    """``restore_rows`` gives a block restored from a checkpoint without features the placed
+    rows and search rows bit for bit (each shard read and normalised as ``load`` does, from
+    arrays and .npy files), skips the shards it holds no row of, takes a survivor's own rows
+    instead of reading, leaves out the search rows a block had let go of (after its graph),
+    and names a shard that changed since the fit read it."""
+    from logosp.grouping.row_block import RELOADED
+
+    rng = np.random.default_rng(3)
+    X = make_unit_mixture(300, 8, 3, noise=0.2, random_state=1)[0]
+    X = (X * rng.uniform(0.5, 2.0, (300, 1))).astype(np.float32)  # normalising matters
+    bounds = [0, 50, 120, 200, 300]
+    data = []
+    for i in range(4):
+        part = X[bounds[i]:bounds[i + 1]]
+        if i % 2:
+            path = tmp_path / f"s{i}.npy"
+            np.save(path, part)
+            data.append(str(path))
+        else:
+            data.append(part)
+    w = np.linspace(1.0, 2.0, 300)
+    blocks = [RowBlock(i, 2) for i in range(2)]
+    mean = X.mean(0)
+    comps = rng.standard_normal((8, 3)).astype(np.float32)
+    for b, shards in zip(blocks, ((0, 1), (2, 3))):
+        b.load([(i, bounds[i], data[i], w[bounds[i]:bounds[i + 1]]) for i in shards], 8)
+        b.set_projection(mean, comps)
+        for p in b._parts:  # cell c belongs to block c; shards 2 and 3 all go to block 1
+            p["cell"] = (np.arange(p["F"].shape[0]) % 2 if p["orig"][0] < 120
+                         else np.ones(p["F"].shape[0], np.int64))
+    ids = [b.place_ids_send(np.array([0, 1])) for b in blocks]
+    sizes = [b.place_ids_recv([ids[0][j], ids[1][j]]) for j, b in enumerate(blocks)]
+    sent = [b.place_send() for b in blocks]
+    for j, b in enumerate(blocks):
+        b.place_recv([sent[0][j], sent[1][j]])
+        b.set_offsets(np.concatenate([[0], np.cumsum(sizes)]))
+    sources = [(i, bounds[i], bounds[i + 1] - bounds[i], data[i]) for i in range(4)]
+    for b in blocks:
+        state = b.state(exclude=RELOADED)
+        assert "F" not in state and "Z" not in state
+        r = RowBlock.from_state(state)
+        assert r.restore_rows(sources) is True and r.n == b.n > 0
+        np.testing.assert_array_equal(r.F, b.F)
+        np.testing.assert_array_equal(r.Z, b.Z)
+        np.testing.assert_array_equal(r.weight, b.weight)
+        own = RowBlock.from_state(state)  # a survivor: its own arrays, nothing read
+        assert own.restore_rows(None, (b.F, b.Z)) is False
+        assert own.F is b.F and own.Z is b.Z
+    assert blocks[0].orig.max() < 120  # block 0 holds no row of shards 2 and 3: not read
+    r = RowBlock.from_state(blocks[0].state(exclude=RELOADED))
+    r.restore_rows(sources[:2] + [(2, 120, 80, None), (3, 200, 100, "/no/such.npy")])
+    np.testing.assert_array_equal(r.F, blocks[0].F)
+    blocks[0].Z = None  # the graph built: the search rows let go of, and not made again
+    r = RowBlock.from_state(blocks[0].state(exclude=RELOADED))
+    assert r.restore_rows(sources) and r.Z is None and r.F.shape == blocks[0].F.shape
+    np.save(data[1], X[50:110])  # shard 1 rewritten since the fit read it
+    with pytest.raises(CorruptFileError, match=r"shards\[1\]: has shape \(60, 8\) now, "
+                                               r"\(70, 8\) when the fit read it"):
+        RowBlock.from_state(blocks[0].state(exclude=RELOADED)).restore_rows(sources)
 
 
 @pytest.mark.parametrize("n_parts", [1, 3])

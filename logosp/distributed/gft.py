@@ -192,15 +192,25 @@ class _BlockActor:
         this node's object store, which outlives this process) and True."""
         return self.block.state(tuple(exclude)), True
 
-    def restore(self, rows, rest):
-        """The block from its checkpoint (:meth:`RowBlock.from_state`)."""
+    def restore(self, rows, rest, sources):
+        """The block from its checkpoint (:meth:`RowBlock.from_state`): the features and
+        search rows this actor's block had (a survivor of the lost stage: placement fixed
+        them, no stage writes them), else read again from ``sources``
+        (:meth:`RowBlock.restore_rows`, each shard fetched here in turn)."""
         import gc
 
+        old = self.block
+        own = ((old.F, old.Z) if old is not None and old.F is not None
+               and np.array_equal(old.orig, rows["orig"]) else None)
         self._clear_exchanges()
-        self.block = None
+        self.block = old = None
         gc.collect()
-        self.block = RowBlock.from_state(rows, *([rest] if rest is not None else []))
-        return os.getpid()
+        block = RowBlock.from_state(rows, *([rest] if rest is not None else []))
+        read = block.restore_rows(
+            None if own is not None else
+            [(i, o, n, self._resolve(d)) for i, o, n, d in sources], own)
+        self.block = block
+        return os.getpid(), not read
 
     @staticmethod
     def _resolve(x):
@@ -604,11 +614,16 @@ class RayExecutor:
         self._wait(done)
         return [r[0] for r in refs]
 
-    def restore(self, rows: list, rest: list | None) -> None:
-        """Every block from a :meth:`snapshot` (``rows``, updated by ``rest``)."""
-        refs = [a.restore.remote(rows[i], None if rest is None else rest[i])
+    def restore(self, rows: list, rest: list | None, sources: list) -> list:
+        """Every block from a :meth:`snapshot` (``rows``, updated by ``rest``); the rows'
+        features kept by the actors that have them, read again from ``sources`` by the
+        others (new actors: :meth:`_BlockActor.restore`). Returns, per block, whether it
+        kept its features."""
+        refs = [a.restore.remote(rows[i], None if rest is None else rest[i], sources)
                 for i, a in enumerate(self.actors)]
-        self.pids = self._wait(refs)
+        got = self._wait(refs)
+        self.pids = [pid for pid, _ in got]
+        return [kept for _, kept in got]
 
     def reset_blocks(self) -> None:
         """Every block fresh and empty (a fit restarted from its start)."""
@@ -806,9 +821,10 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         Rows (about) whose neighbour lists are checked against exact search (0: skip).
     max_retries : int, default=1
         Times a fit resumes after a worker dies or stops answering: the lost worker is
-        replaced and every block restored from the last completed stage (the placed rows,
-        kNN lists, graph, eigenvectors or K-means labels, kept in the object store;
-        :class:`~logosp.grouping.block_gft.Checkpoint`), then the fit goes on from there.
+        replaced and every block restored from the last completed stage (the placed rows'
+        numbers, kNN lists, graph, eigenvectors or K-means labels, kept in the object store;
+        :class:`~logosp.grouping.block_gft.Checkpoint`; the new worker reads its rows'
+        features again from the shards), then the fit goes on from there.
         Then, or at once for a worker killed for its memory use (the same memory would fail
         again), :class:`~logosp.exceptions.WorkerLostError` naming the worker and stage.
     timeout_floor : float, default=300
@@ -1022,7 +1038,10 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                 if lost is not None:  # the lost workers replaced, every block as it was
                     ex.replace(lost.workers)
                     if ck.rows is not None:
-                        ex.restore(ck.rows, ck.blocks)
+                        kept = ex.restore(ck.rows, ck.blocks, ck.sources)
+                        log.info("DistributedGFT: rows kept by blocks %s, read again from "
+                                 "the shards by blocks %s", [w for w, k in enumerate(kept) if k],
+                                 [w for w, k in enumerate(kept) if not k])
                     else:
                         ex.reset_blocks()
                     lost = None
@@ -1105,6 +1124,8 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         assignment = _assign(sizes, W)
         sources = [[(i, int(offsets[i]), refs[i], weights[i]) for i in part]
                    for part in assignment]
+        # a restored block reads its rows again from these (the checkpoints hold no features)
+        ck.sources = [(i, int(offsets[i]), int(sizes[i]), refs[i]) for i in range(len(refs))]
         warm = (None if init_eigenvectors is None else
                 _warm_parts(init_eigenvectors, offsets, assignment))
         gamma = 1.0 / d if self.gamma == "auto" else float(self.gamma)

@@ -54,7 +54,7 @@ from logosp.grouping.block_eigen import (Executor, _sum, block_canonical_sign,
                                          chebyshev_eigenpairs, filtered_lanczos_eigenpairs)
 from logosp.grouping.kmeans import kmeans
 from logosp.grouping.knn_graph import knn_settings, pca_from_sums
-from logosp.grouping.row_block import Basis, RowBlock
+from logosp.grouping.row_block import PLACED, RELOADED, Basis, RowBlock
 from logosp.grouping.steps import (
     auto_n_patterns,
     between_component_basis,
@@ -197,10 +197,6 @@ _PLACE_RUN_ROWS = 131072
 _CALLER_LEVEL = 3
 
 
-#: Attributes of a block that its placement fixes: kept once, in the placement's checkpoint.
-_ROW_ATTRS = ("F", "orig", "weight")
-
-
 class Checkpoint:
     """What a :func:`fit_blocks` call keeps after each completed stage of :data:`STAGES`,
     to resume there after a lost worker instead of starting over.
@@ -213,10 +209,17 @@ class Checkpoint:
         The driver's results of the stages completed (row counts, cells, components, the
         eigenvalues, pattern groups, ...).
     rows : list or None
-        Per block, the executor's handle of its state after the placement (its rows:
-        ``ex.snapshot()``); None for an executor without snapshots (in-process blocks).
+        Per block, the executor's handle of its state after the placement
+        (``ex.snapshot()``): its rows' numbers and weights, not their features
+        (:data:`~logosp.grouping.row_block.RELOADED`: a restored block reads them again from
+        the shards, ``sources``); None for an executor without snapshots (in-process
+        blocks).
     blocks : list or None
         Per block, its state after the last stage completed, rows left out.
+    sources : list or None
+        Every shard as :meth:`~logosp.grouping.row_block.RowBlock.restore_rows` takes them
+        (number, first row, rows, data), for the executor's ``restore``: set by the caller
+        that restores (:class:`~logosp.distributed.gft.DistributedGFTGrouper`).
     timings : dict of str to float
         Seconds per stage over every attempt.
     resumes : int
@@ -230,7 +233,7 @@ class Checkpoint:
         self.done = -1
         self.values: dict = {}
         self.info: dict = {}
-        self.rows = self.blocks = None
+        self.rows = self.blocks = self.sources = None
         self.timings: dict = {}
         self.resumes = 0
         self._pending = None
@@ -247,7 +250,7 @@ class Checkpoint:
         """The blocks' state, taken at the end of a stage before its callback runs."""
         snapshot = getattr(ex, "snapshot", None)
         self._pending = None if snapshot is None else snapshot(
-            exclude=() if self.rows is None else _ROW_ATTRS)
+            exclude=RELOADED if self.rows is None else RELOADED + PLACED)
 
     def commit(self, run: _Run, stage: str, **values) -> None:
         """``stage`` completed: the driver's ``values`` and the blocks' state taken by

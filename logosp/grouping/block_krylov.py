@@ -13,8 +13,8 @@ from logosp.grouping.eigensolvers import (
     _locality_order,
     _on_row_blocks,
     _product_add,
-    _product_pool,
     _row_block_view,
+    _row_split,
     _step_rows,
 )
 
@@ -112,7 +112,7 @@ class KrylovKernels(BlockBase):
             Ml, Mh = self._Mloc_sp, self._Mhalo_sp
             self._Mloc_sp = self._Mhalo_sp = None
             self._Mloc = self._Mhalo = None
-            order = None if getattr(self, "_in_product_order", False) else _locality_order(Ml)
+            order = None if self._in_product_order else _locality_order(Ml)
             if order is not None:
                 inv = np.empty(order.size, dtype=Ml.indices.dtype)
                 inv[order] = np.arange(order.size, dtype=inv.dtype)
@@ -138,20 +138,18 @@ class KrylovKernels(BlockBase):
         (views; ``parts[t] = (Ml rows, Mh rows)``) and the threads' executor, or one range
         and no executor. scipy's CSR products release the GIL (the single process's
         filter measured 1.9x on 2 cores at a million rows)."""
-        n = Ml.shape[0]
-        threads = max(1, min(int(getattr(self, "threads", 1)), n))
-        if threads == 1:
-            return [(Ml, Mh)], np.array([0, n]), None
-        bounds = np.linspace(0, n, threads + 1).astype(int)
-        parts = [(_row_block_view(Ml, a, b), _row_block_view(Mh, a, b))
-                 for a, b in zip(bounds[:-1], bounds[1:])]
-        return parts, bounds, _product_pool(threads)
+        local, bounds, pool = _row_split(Ml, self.threads)
+        if pool is None:
+            return [(Ml, Mh)], bounds, None
+        return ([(B, _row_block_view(Mh, a, b)) for B, a, b in zip(local, bounds[:-1],
+                                                                    bounds[1:])],
+                bounds, pool)
 
     def _on_ranges(self, fn, *args):
         """``fn((Ml rows, Mh rows), a, b, *args)`` for each row range of
         :meth:`_row_ranges`, on its threads when there are several (the ranges made at
         the first call after the graph's; a checkpoint leaves them out)."""
-        if getattr(self, "_split", None) is None:
+        if self._split is None:
             Ml, Mh, _ = self._product_graph()
             self._split = self._row_ranges(Ml, Mh)
         parts, bounds, pool = self._split
@@ -407,7 +405,7 @@ class KrylovKernels(BlockBase):
         Vb = self.basis.pop(V)
         S = np.asarray(S, dtype=np.float32)
         m = S.shape[0]
-        X = np.empty((self.n, S.shape[1]), dtype=getattr(self, "ritz_dtype", np.float32))
+        X = np.empty((self.n, S.shape[1]), dtype=self.ritz_dtype)
         for a, b in chunks(self.n):
             X[a:b] = Vb[a:b, :m] @ S
         self.basis[out] = X

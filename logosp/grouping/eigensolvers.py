@@ -483,15 +483,21 @@ def _block_product_into(B, X, out):
 _POOLS: dict = {}  # threads -> the executor of the filter's products, made once
 
 
-def _row_split(M):
+def _row_split(M, threads: int | None = None):
     """``(blocks, bounds, pool)``: CSR ``M`` cut into one row block per thread of the filter's
     products (views of its arrays, :func:`_row_block_view`) and their executor, or ``M``
-    whole and no executor for a graph too small for threads to pay.
+    whole and no executor for one thread.
+
+    ``threads``: by default the filter's threads for a graph of at least
+    ``_REORDER_MIN_NODES`` rows and one below (too small for threads to pay); a row block's
+    own count otherwise (:class:`~logosp.grouping.block_krylov.KrylovKernels`).
 
     scipy's CSR products release the GIL: row blocks on threads (1.9x on 2 cores at a
     million rows), between the solver's own BLAS calls, never during them."""
     n_rows = M.shape[0]
-    threads = _product_threads() if n_rows >= _REORDER_MIN_NODES else 1
+    if threads is None:
+        threads = _product_threads() if n_rows >= _REORDER_MIN_NODES else 1
+    threads = max(1, min(int(threads), n_rows))
     if threads == 1:
         return [M], np.array([0, n_rows]), None
     bounds = np.linspace(0, n_rows, threads + 1).astype(int)

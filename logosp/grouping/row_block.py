@@ -39,7 +39,8 @@ from logosp.grouping.block_krylov import KrylovKernels
 from logosp.grouping.block_lloyd import EmbeddingKMeans
 from logosp.grouping.block_placement import Placement
 
-__all__ = ["Basis", "RowBlock", "hash_uniform", "open_shard", "peak_rss_gib", "reset_peak_rss"]
+__all__ = ["PLACED", "RELOADED", "Basis", "RowBlock", "hash_uniform", "open_shard", "peak_rss_gib",
+           "reset_peak_rss"]
 
 
 def open_shard(data, name: str):
@@ -82,6 +83,14 @@ def reset_peak_rss() -> bool:
 
 #: Attributes a checkpoint leaves out (:meth:`RowBlock.state`).
 _TRANSIENT = frozenset({"_quant", "_ivf", "_Mloc", "_Mhalo", "_split"})
+
+#: A placed block's features and search-space rows: no checkpoint holds them (they would be
+#: a second copy of every row in the object store); a restored block reads them again from
+#: the shards (:meth:`RowBlock.restore_rows`), or keeps its own if it survived.
+RELOADED = ("F", "Z")
+
+#: What else a block's placement fixes: kept once, in the placement's checkpoint.
+PLACED = ("orig", "weight")
 
 
 def _writable(x):
@@ -135,6 +144,8 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
         self.sent_bytes: dict[str, int] = {}
         self.threads = 1     # threads of the block products (one per Ray actor's CPU)
         self.ritz_dtype = np.dtype(np.float32)  # the Lanczos Ritz vectors' storage
+        self._in_product_order = False  # graph rows already in a locality order (of_graph)
+        self._split = None   # the products' row ranges, made at the first product
 
     @classmethod
     def of_graph(cls, M, ynull: np.ndarray, comp: np.ndarray, n_comp: int, *,
@@ -203,8 +214,9 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
         return os.getpid()
 
     def state(self, exclude: tuple = ()) -> dict:
-        """This block's attributes as a checkpoint (without those named in ``exclude``),
-        for :meth:`from_state`: taken between stages, when no exchange is half done.
+        """This block's attributes as a checkpoint (without those named in ``exclude``,
+        unless None: a state says which arrays the block had let go of), for
+        :meth:`from_state`: taken between stages, when no exchange is half done.
 
         The faiss indexes, torch copies of the graph and the products' row ranges (views
         and a thread pool) are left out (``None``): they are not picklable, and no stage
@@ -212,7 +224,7 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
         only; torch's CSR copies and the row ranges are remade on first use).
         """
         return {k: (None if k in _TRANSIENT else v) for k, v in self.__dict__.items()
-                if k not in exclude}
+                if k not in exclude or v is None}
 
     @classmethod
     def from_state(cls, *states: dict) -> RowBlock:
@@ -277,3 +289,61 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
                                                           dtype=np.int64), "w": w})
             nbytes += F.nbytes
         return sum(p["F"].shape[0] for p in self._parts), nbytes
+
+    def restore_rows(self, sources: list | None, own: tuple | None = None) -> bool:
+        """The :data:`RELOADED` arrays of a block made by :meth:`from_state` (whose
+        checkpoints keep ``orig`` but not the rows): the block's own from before the loss
+        (``own``, a surviving worker's: placement fixed them and no stage writes them), or
+        read again from the shards, each read and checked as :meth:`load` reads it, so the
+        rows are the placed ones bit for bit. The search-space rows only if the checkpoint's
+        stage still had them (before the graph), projected again if ``own`` has none.
+
+        Parameters
+        ----------
+        sources : list of (shard_number, row_offset, n_rows, data) or None
+            Every shard of the fit, as :meth:`load` takes them plus each one's row count
+            (a shard none of this block's rows come from is not read); None with ``own``.
+        own : (F, Z) or None
+            The block's own features (its ``orig`` the checkpoint's) and search rows (None
+            once the graph is built).
+
+        Returns
+        -------
+        bool
+            Whether the rows were read from the shards.
+
+        Raises
+        ------
+        CorruptFileError
+            A shard whose shape changed since the fit read it (a file rewritten meanwhile).
+        """
+        F, Z = own if own is not None else (self._read_rows(sources), None)
+        self.F = F
+        if "Z" not in self.__dict__:  # left out of the checkpoint: its stage searches
+            self.Z = Z if Z is not None else (
+                self._project(F) if self.n else np.zeros((0, 1), np.float32))
+        return own is None
+
+    def _read_rows(self, sources: list) -> np.ndarray:
+        """This block's rows (``orig``) read from ``sources`` (:meth:`restore_rows`)."""
+        F = np.empty((self.orig.size, self._d), dtype=np.float32)
+        got = 0
+        for shard, offset, n_rows, data in sources:
+            lo, hi = np.searchsorted(self.orig, [offset, offset + n_rows])
+            if lo == hi:
+                continue
+            name = f"shards[{shard}]"
+            arr = open_shard(data, name)
+            if np.shape(arr) != (n_rows, self._d):
+                raise CorruptFileError(
+                    f"{name}: has shape {np.shape(arr)} now, ({n_rows}, {self._d}) when the fit "
+                    "read it; a shard must not change while it is being grouped: fit again")
+            rows = check_features(arr, name=name, dtype=np.float32, n_features=self._d,
+                                  owner="shards[0]")
+            F[lo:hi] = rows[self.orig[lo:hi] - offset]
+            got += int(hi - lo)
+            del rows, arr
+        if got != self.orig.size:  # the shards do not cover the rows: not this fit's list
+            raise InputError(f"restore_rows: the shards hold {got} of block {self.index}'s "
+                             f"{self.orig.size} rows")
+        return F
