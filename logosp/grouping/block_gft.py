@@ -436,6 +436,9 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
         if n_comp > 1:
             lam = _add_between_components(ex, lam, sums, n_comp, n_solve, n_patterns)
         trivial_energy, fnorm2 = _trivial_stats(ex, sums, S)
+        # the graph is done with: out of the workers' memory for the K-means stages, and
+        # out of this stage's checkpoint (a resumed fit goes on after the eigensolver)
+        ex.call(RowBlock.drop_graph)
         _record_eigensolver(run, einfo)
         ck.commit(run, "eigensolver", lam=lam, total=fnorm2 - trivial_energy)
     if ck.done < ck.level("kmeans_embedding"):

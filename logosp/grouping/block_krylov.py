@@ -133,6 +133,12 @@ class KrylovKernels(BlockBase):
             self._split = None
         return self._graph_ordered
 
+    def drop_graph(self) -> None:
+        """Let go of the graph's rows (every copy and the products' row ranges): no stage
+        after the eigensolver multiplies by the graph."""
+        self._Mloc = self._Mhalo = self._Mloc_sp = self._Mhalo_sp = None
+        self._graph_ordered = self._split = None
+
     def _row_ranges(self, Ml, Mh):
         """``(parts, bounds, pool)``: ``Ml`` and ``Mh`` cut into ``threads`` row ranges
         (views; ``parts[t] = (Ml rows, Mh rows)``) and the threads' executor, or one range

@@ -41,8 +41,7 @@ class EmbeddingKMeans(BlockBase):
         graph."""
         self.V = group_embedding(self.basis[name], groups, energies, n_groups, weighting)
         self.basis.clear()
-        self._Mloc = self._Mhalo = self._Mloc_sp = self._Mhalo_sp = None
-        self._graph_ordered = self._split = None
+        self.drop_graph()
 
     def sample_embedding(self, fraction: float, seed: int):
         """(orig, V rows, weights) of the rows whose hash falls below ``fraction``."""
