@@ -698,6 +698,30 @@ def test_worker_lost_error_keeps_its_attributes_through_pickle():
     assert (str(e), e.workers, e.stage, e.out_of_memory) == ("lost", (2,), "knn", True)
 
 
+def test_blocks_let_go_of_the_graph_after_the_eigensolver(mixture):
+    """No stage after the eigensolver multiplies by the graph: every block holds it at the
+    end of the affinity stage, none at the end of the eigensolver (so neither the K-means
+    stages' memory nor the eigensolver's checkpoint holds it)."""
+    X, _ = mixture
+    blocks = [RowBlock(i, 2) for i in range(2)]
+    seen = {}
+
+    def holds_graph(b):
+        return b._Mloc_sp is not None or b._graph_ordered is not None
+
+    def cb(stage, info):
+        if stage in ("affinity", "eigensolver"):
+            seen[stage] = [holds_graph(b) for b in blocks]
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        fit_blocks(LocalExecutor(blocks), _sources(np.array_split(X, 4), 2),
+                   n_features=X.shape[1], n_classes=6, n_groups=10, n_neighbors=8,
+                   n_patterns=16, pattern_weighting="amplitude", gamma=1.0 / X.shape[1],
+                   tol=1e-6, callback=cb)
+    assert seen == {"affinity": [True, True], "eigensolver": [False, False]}
+
+
 def test_checkpoints_keep_no_features():
     """The placement's checkpoint leaves the features and search rows out (a restored block
     reads them again), every later one the row numbers and weights as well."""
