@@ -172,4 +172,8 @@ class Placement(BlockBase):
         """Placed-id ranges of every block; computes this block's search-space rows."""
         self.offsets = np.asarray(offsets, dtype=np.int64)
         self.off = int(self.offsets[self.index])
-        self.Z = self._project(self.F) if self.n else np.zeros((0, 1), np.float32)
+        self.Z = self._search_rows()
+
+    def _search_rows(self) -> np.ndarray:
+        """The search-space rows of the placed features (float32; (0, 1) for no rows)."""
+        return self._project(self.F) if self.n else np.zeros((0, 1), np.float32)

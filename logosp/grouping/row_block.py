@@ -281,14 +281,19 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
         self._d = int(n_features)
         for shard, offset, data, weight in sources:
             name = f"shards[{shard}]"
-            arr = open_shard(data, name)
-            F = check_features(arr, name=name, dtype=np.float32, n_features=self._d,
-                               owner="shards[0]")
+            F = self._checked_shard(open_shard(data, name), name)
             w = None if weight is None else np.asarray(weight, dtype=np.float64)
             self._parts.append({"F": F, "orig": np.arange(offset, offset + F.shape[0],
                                                           dtype=np.int64), "w": w})
             nbytes += F.nbytes
         return sum(p["F"].shape[0] for p in self._parts), nbytes
+
+    def _checked_shard(self, arr, name: str) -> np.ndarray:
+        """A shard's rows checked and normalised (float32, C-contiguous): the one reading of
+        :meth:`load` and :meth:`restore_rows`, so a restored block's rows are bit for bit
+        the placed ones."""
+        return check_features(arr, name=name, dtype=np.float32, n_features=self._d,
+                              owner="shards[0]")
 
     def restore_rows(self, sources: list | None, own: tuple | None = None) -> bool:
         """The :data:`RELOADED` arrays of a block made by :meth:`from_state` (whose
@@ -320,8 +325,7 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
         F, Z = own if own is not None else (self._read_rows(sources), None)
         self.F = F
         if "Z" not in self.__dict__:  # left out of the checkpoint: its stage searches
-            self.Z = Z if Z is not None else (
-                self._project(F) if self.n else np.zeros((0, 1), np.float32))
+            self.Z = Z if Z is not None else self._search_rows()
         return own is None
 
     def _read_rows(self, sources: list) -> np.ndarray:
@@ -338,8 +342,7 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
                 raise CorruptFileError(
                     f"{name}: has shape {np.shape(arr)} now, ({n_rows}, {self._d}) when the fit "
                     "read it; a shard must not change while it is being grouped: fit again")
-            rows = check_features(arr, name=name, dtype=np.float32, n_features=self._d,
-                                  owner="shards[0]")
+            rows = self._checked_shard(arr, name)
             F[lo:hi] = rows[self.orig[lo:hi] - offset]
             got += int(hi - lo)
             del rows, arr
