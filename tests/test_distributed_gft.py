@@ -633,7 +633,8 @@ def test_distributed_worker_killed_resumes_from_the_last_stage(small, undisturbe
                                                                caplog):
     """A worker killed in a stage is replaced and the fit resumes after the last completed
     stage (its blocks restored from the object store; the new worker reads its rows again
-    from the shards, the survivor keeps its own), to the same labels."""
+    from the shards, the survivor keeps its own unless it had let them go for the
+    eigensolver), to the same labels."""
     caplog.set_level(logging.INFO, logger="logosp.distributed.gft")
     at, resumed = _KILL_AT[stage]
     cb, killed = _killer(at)
@@ -647,6 +648,9 @@ def test_distributed_worker_killed_resumes_from_the_last_stage(small, undisturbe
     reloaded = [r.getMessage() for r in caplog.records if "read again" in r.getMessage()]
     if resumed is None:  # lost in the placement: a restart from the shards, nothing restored
         assert reloaded == []
+    elif stage == "eigensolver":  # the survivor had let its features go for the eigensolver
+        assert reloaded == ["DistributedGFT: rows kept by blocks [], read again from the "
+                            "shards by blocks [0, 1]"]
     else:
         assert reloaded == ["DistributedGFT: rows kept by blocks [0], read again from the "
                             "shards by blocks [1]"]
@@ -720,6 +724,65 @@ def test_blocks_let_go_of_the_graph_after_the_eigensolver(mixture):
                    n_patterns=16, pattern_weighting="amplitude", gamma=1.0 / X.shape[1],
                    tol=1e-6, callback=cb)
     assert seen == {"affinity": [True, True], "eigensolver": [False, False]}
+
+
+def test_blocks_read_their_features_again_after_the_eigensolver(mixture, tmp_path):
+    """With the fit's shards known (``Checkpoint.sources``, as DistributedGFTGrouper sets
+    them), no block holds its features during the eigensolver, each reads them again from
+    the shards after it bit for bit, and the labels, centroids and eigenvalues are those of
+    a fit that kept them; the Lloyd steps' end lets go of the embedding. Shards as arrays
+    and as .npy paths (the eigensolver's checkpoint is taken without them either way)."""
+    from logosp.grouping.block_gft import Checkpoint
+
+    X, _ = mixture
+    shards = np.array_split(X, 4)
+    paths = []
+    for i, sh in enumerate(shards):
+        paths.append(str(tmp_path / f"s{i}.npy"))
+        np.save(paths[-1], sh)
+    offs = np.concatenate([[0], np.cumsum([len(sh) for sh in shards])])
+
+    def fit(data, reread):
+        blocks = [RowBlock(i, 2) for i in range(2)]
+        seen = {}
+
+        def cb(stage, info):
+            if stage in ("affinity", "eigensolver_iteration", "eigensolver", "reread",
+                         "label"):
+                seen.setdefault(stage, [b.F is not None for b in blocks])
+            if stage == "kmeans_embedding":
+                seen[stage] = [getattr(b, "V", None) is not None for b in blocks]
+            if stage in ("eigensolver", "reread") and blocks[0].F is not None:
+                seen["F"] = [b.F.copy() for b in blocks]
+
+        ck = Checkpoint()
+        if reread:
+            ck.sources = [(i, int(offs[i]), len(sh), d) for i, (sh, d) in
+                          enumerate(zip(shards, data))]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            srcs = [[(i, int(offs[i]), data[i], None) for i in range(b, len(data), 2)]
+                    for b in range(2)]
+            res = fit_blocks(LocalExecutor(blocks), srcs, n_features=X.shape[1],
+                             n_classes=6, n_groups=10, n_neighbors=8, n_patterns=16,
+                             pattern_weighting="amplitude", gamma=1.0 / X.shape[1], tol=1e-6,
+                             callback=cb, checkpoint=ck)
+        return res, seen
+
+    kept, kept_seen = fit(shards, reread=False)
+    assert kept_seen["eigensolver_iteration"] == [True, True]
+    assert "reread" not in kept["timings"]
+    for data in (shards, paths):
+        res, seen = fit(data, reread=True)
+        assert seen["affinity"] == [True, True]
+        assert seen["eigensolver_iteration"] == seen["eigensolver"] == [False, False]
+        assert seen["reread"] == seen["label"] == [True, True]
+        assert seen["kmeans_embedding"] == [False, False]
+        for a, b in zip(seen["F"], kept_seen["F"]):
+            assert a.dtype == np.float32 and np.array_equal(a, b)
+        assert res["timings"]["reread"] >= 0
+        for key in ("labels", "graph_labels", "cluster_centers", "eigenvalues"):
+            assert np.array_equal(res[key], kept[key]), key
 
 
 def test_checkpoints_keep_no_features():

@@ -225,6 +225,11 @@ class _BlockActor:
         return self.block.load([(i, o, self._resolve(d), self._resolve(w))
                                 for i, o, d, w in sources], n_features)
 
+    def reload_features(self, sources):
+        """:meth:`RowBlock.reload_features`, the shards fetched here as it reads them."""
+        return self.block.reload_features([(i, o, n, self._resolve(d))
+                                           for i, o, n, d in sources])
+
     def init_load(self, parts):
         """:meth:`RowBlock.init_load` of this block's parts of a warm start, each read from
         the object store here (the driver put each part once)."""
@@ -560,6 +565,8 @@ class RayExecutor:
             refs = [a.load.remote(*args) for a, args in zip(self.actors, args_list)]
         elif step is RowBlock.init_load:
             refs = [a.init_load.remote(*args) for a, args in zip(self.actors, args_list)]
+        elif step is RowBlock.reload_features:
+            refs = [a.reload_features.remote(*args) for a, args in zip(self.actors, args_list)]
         else:
             refs = [a.call.remote(step, *args) for a, args in zip(self.actors, args_list)]
         self._count(len(refs))
@@ -985,7 +992,11 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             is computed by Dask on Ray, each chunk on a Ray worker and kept in its node's
             object store, and its row chunks are the shards (chunks without rows left out;
             ``sample_weight`` then one array per remaining chunk). Rows are normalised on the
-            workers.
+            workers. The shards must stay readable and unchanged until the fit returns: no
+            worker holds its rows' features during the eigensolver (the longest stage, which
+            never reads them); each reads them again from the shards after it, and a
+            replacement worker reads its rows from them (a shard of another shape raises
+            :class:`~logosp.exceptions.CorruptFileError`).
         y : ignored
         sample_weight : list of array-like, optional
             Per shard, one weight per row (superpoint sizes).

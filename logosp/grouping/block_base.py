@@ -117,6 +117,10 @@ class BlockBase:
 
     @property
     def n(self) -> int:
+        """Own rows: those of ``orig``, which placement sets with ``F`` (the features may be
+        let go of for a stage, :meth:`~logosp.grouping.row_block.RowBlock.drop_features`)."""
+        if self.orig is not None:
+            return int(self.orig.size)
         return 0 if self.F is None else int(self.F.shape[0])
 
     def _account(self, stage: str, payloads: list) -> list:

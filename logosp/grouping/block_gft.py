@@ -29,12 +29,16 @@ Stages:
    (``solver="chebyshev"``, falling back to the subspace iteration when no filter cutoff
    works; from a warm start's rows, moved to their owners first, when given:
    :class:`WarmStart`) or :func:`~logosp.grouping.block_eigen.chebyshev_eigenpairs`
-   (``solver="subspace"``).
+   (``solver="subspace"``). When the caller gives the fit's shards
+   (``Checkpoint.sources``, as :class:`~logosp.distributed.gft.DistributedGFTGrouper`
+   does), no block holds its features during it (they are the largest array and the
+   eigensolver never reads them) and each reads them again from the shards, bit for bit,
+   in stage **reread** after it; the graph is let go of at its end.
 6. **patterns** -- frequency features ``U^T F`` as per-block partial sums; the pattern
    K-means (n_patterns rows) as in GFTGrouper; group embedding ``V`` per block.
 7. **kmeans_embedding** -- scikit-learn K-means (k-means++, ``n_init`` restarts) on a
    hash-sampled subset of V's rows, then Lloyd iterations over all rows (per-block centroid
-   partial sums) until no label changes.
+   partial sums) until no label changes; the embedding then let go of.
 8. **label** -- class centroids from per-block partial sums; cosine argmax per block.
 """
 
@@ -429,19 +433,26 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
     n_comp, sums = v["n_comp"], v["sums"]
     if ck.done < ck.level("eigensolver"):
         run.begin("eigensolver")
+        trivial_energy, fnorm2 = _trivial_stats(ex, sums, S)
+        if ck.sources is not None:
+            # the features out of the workers' memory for the longest stage, which never
+            # reads them: read again from the shards after it (_reread_features)
+            ex.call(RowBlock.drop_features)
         n_solve, n_avail = _pair_counts(S, n_comp, n_patterns)
         lam, einfo = _solve_pairs(run, n_solve, n_avail, solver=solver, tol=tol,
                                   max_iter=max_iter, random_state=random_state,
                                   warm_start=warm_start, S=S)
         if n_comp > 1:
             lam = _add_between_components(ex, lam, sums, n_comp, n_solve, n_patterns)
-        trivial_energy, fnorm2 = _trivial_stats(ex, sums, S)
         # the graph is done with: out of the workers' memory for the K-means stages, and
         # out of this stage's checkpoint (a resumed fit goes on after the eigensolver)
         ex.call(RowBlock.drop_graph)
         _record_eigensolver(run, einfo)
         ck.commit(run, "eigensolver", lam=lam, total=fnorm2 - trivial_energy)
     if ck.done < ck.level("kmeans_embedding"):
+        if ck.sources is not None:
+            run.begin("reread")
+            _reread_features(run, ck.sources)
         run.begin("patterns")
         U = _gather_rows(ex, Basis.U, S) if keep_eigenvectors else None
         P, e, captured = _pattern_features(run, v["total"], n_groups=n_groups, S=S,
@@ -764,6 +775,14 @@ def _trivial_stats(ex: Executor, sums: np.ndarray, S: int) -> tuple[float, float
     nd = math.sqrt(float(sums[1].sum()))
     gF = gF / nd if nd > 0 else colsum / math.sqrt(S)
     return float(gF @ gF), fnorm2
+
+
+def _reread_features(run: _Run, sources: list) -> None:
+    """Stage ``reread``: every block's placed features read again from the fit's shards,
+    bit for bit (:meth:`RowBlock.reload_features`; a block that has them, as restored after
+    a lost worker, keeps them), after the eigensolver let them go."""
+    run.ex.call_each(RowBlock.reload_features, [(sources,)] * run.ex.n_blocks)
+    run.stage("reread")
 
 
 def _record_eigensolver(run: _Run, einfo: dict) -> None:

@@ -68,10 +68,9 @@ class EmbeddingKMeans(BlockBase):
             best = d2[np.arange(b - a), labels[a:b]] + np.einsum("ij,ij->i", blk, blk)
             w = 1.0 if self.weight is None else self.weight[a:b]
             inertia += float((np.maximum(best, 0.0) * w).sum())
-        w = np.ones(self.n) if self.weight is None else self.weight
-        sums = np.zeros((k, C.shape[1]))
-        np.add.at(sums, labels, self.V.astype(np.float64) * w[:, None])
-        mass = np.bincount(labels, weights=w, minlength=k)
+        # by row chunks (class_sums): a float64 copy of the whole embedding, weighted, was
+        # the K-means stage's memory peak at millions of rows per block
+        sums, mass = class_sums(self.V, labels, self.weight, k)
         prev = getattr(self, "km_labels", None)
         changed = self.n if prev is None else int((prev != labels).sum())
         self.km_labels = labels
@@ -83,7 +82,11 @@ class EmbeddingKMeans(BlockBase):
         return class_sums(self.F, self.km_labels, self.weight, n_classes)
 
     def relabel(self, mapping: np.ndarray) -> None:
+        """The K-means labels renumbered by ``mapping``, at the end of the Lloyd steps; lets
+        go of the embedding, which the labelling does not read (out of its memory and of the
+        K-means stage's checkpoint)."""
         self.km_labels = np.asarray(mapping, dtype=np.int64)[self.km_labels]
+        self.V = None
 
     def assign(self, centers: np.ndarray) -> None:
         """Labels of own rows: cosine argmax to the class centroids (worker-local)."""

@@ -328,6 +328,18 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
             self.Z = Z if Z is not None else self._search_rows()
         return own is None
 
+    def drop_features(self) -> None:
+        """Let go of the placed features: no step of the eigensolver reads them (they are
+        read again from the shards after it, :meth:`reload_features`)."""
+        self.F = None
+
+    def reload_features(self, sources: list) -> None:
+        """The placed features read again from the shards after :meth:`drop_features`, bit
+        for bit (:meth:`restore_rows`; ``sources`` as it takes them); kept if the block has
+        them (restored after a lost worker)."""
+        if self.F is None:
+            self.F = self._read_rows(sources)
+
     def _read_rows(self, sources: list) -> np.ndarray:
         """This block's rows (``orig``) read from ``sources`` (:meth:`restore_rows`)."""
         F = np.empty((self.orig.size, self._d), dtype=np.float32)
