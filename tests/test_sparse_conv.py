@@ -307,6 +307,58 @@ def test_batched_taps_in_small_runs_give_the_same_values_and_gradients(monkeypat
     assert all(torch.equal(a, b) for a, b in zip(pieces, run()))  # and the same every time
 
 
+@pytest.mark.parametrize("kind", ["submanifold", "strided", "transposed", "gather"])
+def test_kept_forward_rows_give_the_same_gradients_as_gathering_again(monkeypatch, kind):
+    # A training step's forward keeps its gathered rows for the weight gradient
+    # (conv._SAVED_ELEMENTS), and a submanifold map's backward gathers grad_out once for both
+    # gradients (conv._mirrored_backward): the same products in the same order as gathering
+    # each again, so the same bits, also in runs of a few rows (_BATCH_ELEMENTS,
+    # _GATHER_ELEMENTS). "gather": a 3-channel layer, the stem's im2col algorithm.
+    import logosp.models.conv as conv_mod
+
+    coords, _ = _random_sites(seed=14, side=12, density=0.3)
+    g = torch.Generator().manual_seed(2)
+    m = SparseTensor(torch.zeros(len(coords), 1), coords).manager
+    c_in = 3 if kind == "gather" else 5
+    conv, stride = {"submanifold": (SparseConv3d(5, 6, 3), 1),
+                    "strided": (SparseConv3d(5, 6, 2, stride=2), 1),
+                    "transposed": (SparseConv3d(5, 6, 2, stride=2, transposed=True), 2),
+                    "gather": (SparseConv3d(3, 6, 3), 1)}[kind]
+    base = torch.randn(m.coords(stride).shape[0], c_in, generator=g)
+    km = m.kernel_map(1, 1, 3, 1) if kind in ("submanifold", "gather") else m.kernel_map(1, 2, 2, 1)
+    assert km.mirrored == (kind in ("submanifold", "gather"))
+    slot, shape = ((2, (km.n_out, 27 * 3)) if kind == "gather"
+                   else (4, (km.batched[0].numel(), c_in)))
+
+    def run():
+        f = base.clone().requires_grad_(True)
+        out = conv(SparseTensor(f, stride=stride, manager=m)).feats
+        kept = out.grad_fn.saved_tensors[slot]
+        (out * torch.sin(torch.arange(out.numel(), dtype=out.dtype).reshape(out.shape))).sum().backward()
+        grads = (out.detach(), f.grad, conv.weight.grad.clone())
+        conv.zero_grad(set_to_none=True)
+        return grads, kept
+
+    kept_run, kept = run()
+    assert kept is not None and kept.shape == shape
+    with torch.no_grad():  # nothing kept outside a training step
+        assert conv(SparseTensor(base, stride=stride, manager=m)).feats.grad_fn is None
+    monkeypatch.setattr(conv_mod, "_SAVED_ELEMENTS", 0)
+    gathered, none = run()
+    assert none is None
+    for a, b in zip(kept_run, gathered):
+        assert torch.equal(a, b)
+    monkeypatch.setattr(conv_mod, "_BATCH_ELEMENTS", 40)
+    monkeypatch.setattr(conv_mod, "_GATHER_ELEMENTS", 200)
+    pieces, _ = run()
+    monkeypatch.setattr(conv_mod, "_SAVED_ELEMENTS", 1 << 24)
+    kept_pieces, _ = run()
+    for a, b in zip(pieces, kept_pieces):
+        assert torch.equal(a, b)
+    for a, b in zip(kept_run, pieces):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+
+
 @pytest.mark.parametrize("transposed", [False, True])
 def test_cpu_scatter_equals_index_add_on_any_thread_count(transposed):
     # On CPU the pairs are summed by a 0/1 CSR product (conv._scatter): each output row is one
@@ -315,6 +367,7 @@ def test_cpu_scatter_equals_index_add_on_any_thread_count(transposed):
     coords, _ = _random_sites(seed=13, side=14, density=0.4)
     g = torch.Generator().manual_seed(1)
     m = SparseTensor(torch.zeros(len(coords), 1), coords).manager
+    torch.manual_seed(5)  # the weights too: the same layer every run
     conv = (SparseConv3d(6, 4, 2, stride=2, transposed=True) if transposed
             else SparseConv3d(6, 4, 3))
     n = m.coords(2).shape[0] if transposed else len(coords)
@@ -342,9 +395,15 @@ def test_cpu_scatter_equals_index_add_on_any_thread_count(transposed):
     w = conv.weight.detach().double()
     ref = (x @ w[km.identity_tap] if km.identity_tap >= 0
            else x.new_zeros(km.n_in if transposed else km.n_out, 4))
+    # and the sums of the terms' magnitudes: float32 rounding is relative to those (the rows'
+    # scales span 1e-3..1e3, so an output can be small beside the terms that cancel in it)
+    size = (x.abs() @ w[km.identity_tap].abs() if km.identity_tap >= 0
+            else torch.zeros_like(ref))
     for k, s_, e in taps:
         ref.index_add_(0, dst[s_:e], x.index_select(0, src[s_:e]) @ w[k])
-    torch.testing.assert_close(one[0].double(), ref, rtol=1e-5, atol=1e-5)
+        size.index_add_(0, dst[s_:e], x.index_select(0, src[s_:e]).abs() @ w[k].abs())
+    err = (one[0].double() - ref).abs()
+    assert bool((err <= 1e-6 * size + 1e-12).all()), float((err / (size + 1e-30)).max())
     assert any(key[0] == "sum" for key in km.derived)  # the CSR path ran
 
 

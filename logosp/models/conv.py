@@ -25,6 +25,11 @@ Two algorithms compute the same result (up to float rounding):
 
 ``"auto"`` (default) runs the gather algorithm for CPU layers of at most 4 input channels and
 the pairs for every other layer (:func:`resolve_algorithm`).
+
+In a training step on CPU, either algorithm keeps its forward's gathered rows for the weight
+gradient when they are at most ``_SAVED_ELEMENTS`` values (128 MiB of float32 a layer: every
+layer of one ScanNet scan), so the backward does not gather them again; a larger batch's
+layers gather again. The gradients are the same bit for bit either way.
 """
 
 from __future__ import annotations
@@ -51,27 +56,34 @@ _BACKENDS = ("torch", "spconv")
 _GATHER_ELEMENTS = 1 << 22
 
 
-def _column_blocks(x: torch.Tensor, rows, n: int, K: int):
+def _column_blocks(x: torch.Tensor, rows, n: int, K: int, into: torch.Tensor | None = None):
     """``(start, stop, cols)`` for blocks of the ``n`` output rows: ``cols`` is the
     (stop - start, K * C_in) im2col block ``concat_k(x_z[rows(r)[k]])``.
 
     ``rows(start, stop)`` gives the (stop - start, K) neighbour rows of a block (``x.shape[0]``
     for an absent neighbour, which reads the zero row ``x_z`` appends); a block holds at most
-    ``_GATHER_ELEMENTS`` values.
+    ``_GATHER_ELEMENTS`` values. With ``into`` (n, K * C_in), each block is gathered into its
+    rows of it (and ``cols`` is that view).
     """
     c_in = x.shape[1]
     xz = torch.cat([x, x.new_zeros(1, c_in)], 0)
     step = max(1, _GATHER_ELEMENTS // (K * c_in))
     for a in range(0, n, step):
         b = min(n, a + step)
-        yield a, b, xz.index_select(0, rows(a, b).reshape(-1)).view(b - a, K * c_in)
+        idx = rows(a, b).reshape(-1)
+        if into is None:
+            yield a, b, xz.index_select(0, idx).view(b - a, K * c_in)
+        else:
+            cols = into[a:b]
+            torch.index_select(xz, 0, idx, out=cols.view(-1, c_in))
+            yield a, b, cols
 
 
-def _gathered_mm(x: torch.Tensor, rows, n: int, w: torch.Tensor) -> torch.Tensor:
+def _gathered_mm(x: torch.Tensor, rows, n: int, w: torch.Tensor, into=None) -> torch.Tensor:
     """``out[r] = concat_k(x_z[rows(r)[k]]) @ w`` for ``r < n`` (:func:`_column_blocks`);
-    ``w`` is (K * C_in, C_out)."""
+    ``w`` is (K * C_in, C_out); ``into``: where the columns are gathered (kept)."""
     out = x.new_empty(n, w.shape[1])
-    for a, b, cols in _column_blocks(x, rows, n, w.shape[0] // x.shape[1]):
+    for a, b, cols in _column_blocks(x, rows, n, w.shape[0] // x.shape[1], into):
         torch.mm(cols, w, out=out[a:b])
     return out
 
@@ -83,20 +95,23 @@ class _GatherConv(torch.autograd.Function):
     neighbour tables (:meth:`~logosp.models.sparse._KernelMap.rows`,
     :meth:`~logosp.models.sparse._KernelMap.reverse_rows`); the columns are gathered a block
     at a time (``_GATHER_ELEMENTS``) and the weight gradient adds the blocks' products in
-    block order (deterministic).
+    block order (deterministic). ``keep``: the forward gathers the columns into one
+    (n_out, K * C_in) tensor kept for the weight gradient (the caller decides: a training
+    step, at most ``_SAVED_ELEMENTS``), else the backward gathers them again, block by block.
     """
 
     @staticmethod
-    def forward(ctx, x, weight, fwd, bwd, n_out):
+    def forward(ctx, x, weight, fwd, bwd, n_out, keep):
         K, c_in, c_out = weight.shape
-        out = _gathered_mm(x, fwd, n_out, weight.reshape(K * c_in, c_out))
-        ctx.save_for_backward(x, weight)
+        kept = x.new_empty(n_out, K * c_in) if keep else None
+        out = _gathered_mm(x, fwd, n_out, weight.reshape(K * c_in, c_out), kept)
+        ctx.save_for_backward(x, weight, kept)
         ctx.tables = (fwd, bwd)
         return out
 
     @staticmethod
     def backward(ctx, grad_out):
-        x, weight = ctx.saved_tensors
+        x, weight, kept = ctx.saved_tensors
         fwd, bwd = ctx.tables
         K, c_in, c_out = weight.shape
         grad_out = grad_out.contiguous()
@@ -105,14 +120,24 @@ class _GatherConv(torch.autograd.Function):
             w_t = weight.transpose(1, 2).reshape(K * c_out, c_in)
             grad_x = _gathered_mm(grad_out, bwd, x.shape[0], w_t)
         if ctx.needs_input_grad[1]:
-            # The columns gathered again, block by block, rather than saved from the forward:
-            # a gather is cheap, K times the input's memory is not.
             grad_w = weight.new_zeros(K * c_in, c_out)
-            for a, b, cols in _column_blocks(x, fwd, grad_out.shape[0], K):
+            if kept is None:
+                blocks = _column_blocks(x, fwd, grad_out.shape[0], K)
+            else:  # the forward's blocks, summed in the same order
+                step = max(1, _GATHER_ELEMENTS // (K * c_in))
+                blocks = ((a, min(a + step, kept.shape[0]), kept[a:a + step])
+                          for a in range(0, kept.shape[0], step))
+            for a, b, cols in blocks:
                 grad_w.addmm_(cols.t(), grad_out[a:b])
             grad_w = grad_w.view(K, c_in, c_out)
-        return grad_x, grad_w, None, None, None
+        return grad_x, grad_w, None, None, None, None
 
+
+#: Gathered input rows (elements) a convolution's forward may keep for its weight gradient:
+#: 128 MiB of float32 a layer, so the layers of a ScanNet scan keep theirs (the stem's
+#: columns are 20M values at 53k voxels) and those of a large batch gather again in the
+#: backward.
+_SAVED_ELEMENTS = 1 << 25
 
 # Gathered rows (times the wider channel count) one batch of taps may hold: 32 MiB of
 # float32, so the stem of a large batch (about a million pairs) gathers in a few pieces.
@@ -173,20 +198,67 @@ def _scatter(target: torch.Tensor, index: torch.Tensor, a: int, rows: torch.Tens
         target.index_add_(0, index[s:e], rows[s - a:e - a])
 
 
-def _pairs_product(x, weight, pair_in, pair_out, taps, identity, n_out, cache):
+def _pairs_product(x, weight, pair_in, pair_out, taps, identity, n_out, cache, keep=False):
     """``out[o_k] += x[i_k] @ weight[k]`` over every tap's pairs (the forward of
-    :class:`_PairsConv`)."""
+    :class:`_PairsConv`); with ``keep``, also the gathered rows ``x[pair_in]`` of every tap,
+    one (pairs, C_in) tensor (else None)."""
     _, c_in, c_out = weight.shape
     # Start from the identity tap's product when there is one: saves a zero fill and a pass.
     out = x @ weight[identity] if identity >= 0 else x.new_zeros(n_out, c_out)
+    kept = x.new_empty(pair_in.shape[0], c_in) if keep else None
     for group in _tap_groups(taps, max(c_in, c_out)):
         a, b = group[0][1], group[-1][2]
-        cols = x.index_select(0, pair_in[a:b])
+        if kept is None:
+            cols = x.index_select(0, pair_in[a:b])
+        else:
+            cols = kept[a:b]
+            torch.index_select(x, 0, pair_in[a:b], out=cols)
         prod = cols.new_empty(b - a, c_out)
         for k, s, e in group:
             torch.mm(cols[s - a:e - a], weight[k], out=prod[s - a:e - a])
         _scatter(out, pair_out, a, prod, group, cache)
-    return out
+    return out, kept
+
+
+def _mirrored_backward(x, grad_out, weight, pair_in, pair_out, taps, identity, cache, kept,
+                       need_w):
+    """Both gradients of a mirrored (submanifold) map's convolution from one gather of
+    ``grad_out``.
+
+    ``grad_x`` is the forward product with ``W'_k = W_{K-1-k}^T`` (see :class:`_PairsConv`),
+    which gathers ``grad_out[pair_in_k]`` for every tap ``k``. Those are tap ``m = K-1-k``'s
+    ``grad_out[pair_out_m]`` in the same order, the rows its weight gradient
+    ``x[pair_in_m]^T grad_out[pair_out_m]`` needs: the gather serves both. ``x[pair_in_m]``
+    is the forward's ``kept`` rows, or (over the budget) one gather of ``x[pair_out_k]``.
+    The same products, in the same order, as gathering each gradient's rows on its own.
+    """
+    K = weight.shape[0]
+    c_in, c_out = weight.shape[1], weight.shape[2]
+    wt = weight.flip(0).transpose(1, 2)
+    grad_x = grad_out @ wt[identity]
+    grad_w = span = None
+    if need_w:
+        grad_w = torch.zeros_like(weight)
+        grad_w[identity] = x.t() @ grad_out
+        span = {k: (s, e) for k, s, e in taps}
+    for group in _tap_groups(taps, max(c_in, c_out)):
+        a, b = group[0][1], group[-1][2]
+        g = grad_out.index_select(0, pair_in[a:b])
+        if need_w:
+            xs = x.index_select(0, pair_out[a:b]) if kept is None else None
+            for k, s, e in group:
+                m = K - 1 - k
+                if kept is None:
+                    rows = xs[s - a:e - a]
+                else:
+                    rows = kept[span[m][0]:span[m][1]]
+                torch.mm(rows.t(), g[s - a:e - a], out=grad_w[m])
+            del xs
+        prod = g.new_empty(b - a, c_in)
+        for k, s, e in group:
+            torch.mm(g[s - a:e - a], wt[k], out=prod[s - a:e - a])
+        _scatter(grad_x, pair_out, a, prod, group, cache)
+    return grad_x, grad_w
 
 
 class _PairsConv(torch.autograd.Function):
@@ -201,13 +273,19 @@ class _PairsConv(torch.autograd.Function):
     holds tap ``k``'s pairs swapped (:meth:`~logosp.models.sparse._KernelMap.from_taps`). Its
     input gradient is then the same product with the flipped, transposed weights
     (``grad_x = conv(grad_out, W'), W'_k = W_{K-1-k}^T``): the forward's gathers and sums,
-    and no second sum matrix to build.
+    and no second sum matrix to build; its gather of ``grad_out`` also serves the weight
+    gradient (:func:`_mirrored_backward`).
+
+    ``keep``: the forward keeps its gathered rows ``x[pair_in]`` for the weight gradient
+    (the caller decides: a training step, and at most ``_SAVED_ELEMENTS`` of them), so the
+    backward does not gather them again.
     """
 
     @staticmethod
-    def forward(ctx, x, weight, pair_in, pair_out, taps, identity, n_out, cache, mirrored):
-        out = _pairs_product(x, weight, pair_in, pair_out, taps, identity, n_out, cache)
-        ctx.save_for_backward(x, weight, pair_in, pair_out)
+    def forward(ctx, x, weight, pair_in, pair_out, taps, identity, n_out, cache, mirrored, keep):
+        out, kept = _pairs_product(x, weight, pair_in, pair_out, taps, identity, n_out, cache,
+                                   keep)
+        ctx.save_for_backward(x, weight, pair_in, pair_out, kept)
         ctx.taps = taps
         ctx.identity = identity
         ctx.cache = cache
@@ -216,39 +294,37 @@ class _PairsConv(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_out):
-        x, weight, pair_in, pair_out = ctx.saved_tensors
+        x, weight, pair_in, pair_out, kept = ctx.saved_tensors
         _, c_in, c_out = weight.shape
         grad_out = grad_out.contiguous()
         need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         identity = ctx.identity
+        nones = (None,) * 8
+        if need_x and ctx.mirrored:
+            return _mirrored_backward(x, grad_out, weight, pair_in, pair_out, ctx.taps, identity,
+                                      ctx.cache, kept, need_w) + nones
         grad_x = grad_w = None
-        mirror_x = need_x and ctx.mirrored
-        if mirror_x:
-            grad_x = _pairs_product(grad_out, weight.flip(0).transpose(1, 2), pair_in, pair_out, ctx.taps,
-                                    identity, x.shape[0], ctx.cache)
-        elif need_x:
+        if need_x:
             grad_x = grad_out @ weight[identity].t() if identity >= 0 else torch.zeros_like(x)
         if need_w:
             grad_w = torch.zeros_like(weight)
             if identity >= 0:
                 grad_w[identity] = x.t() @ grad_out
-        if not (need_w or (need_x and not mirror_x)):
-            return grad_x, grad_w, None, None, None, None, None, None, None
+        if not (need_w or need_x):
+            return (grad_x, grad_w) + nones
         for group in _tap_groups(ctx.taps, max(c_in, c_out)):
             a, b = group[0][1], group[-1][2]
             g = grad_out.index_select(0, pair_out[a:b])
             if need_w:
-                # Gathered again rather than saved from the forward: a gather is cheap,
-                # memory is not.
-                cols = x.index_select(0, pair_in[a:b])
+                cols = kept[a:b] if kept is not None else x.index_select(0, pair_in[a:b])
                 for k, s, e in group:
                     torch.mm(cols[s - a:e - a].t(), g[s - a:e - a], out=grad_w[k])
-            if need_x and not mirror_x:
+            if need_x:
                 prod = g.new_empty(b - a, c_in)
                 for k, s, e in group:
                     torch.mm(g[s - a:e - a], weight[k].t(), out=prod[s - a:e - a])
                 _scatter(grad_x, pair_in, a, prod, group, ctx.cache)
-        return grad_x, grad_w, None, None, None, None, None, None, None
+        return (grad_x, grad_w) + nones
 
 
 #: ``"auto"`` applies layers with at most this many input channels (the stem: RGB or xyz) by
@@ -277,15 +353,23 @@ def resolve_algorithm(algorithm: str, c_in: int, kernel_size: int, transposed: b
 
 def sparse_conv(x: torch.Tensor, weight: torch.Tensor, km: _KernelMap, *, transposed: bool, algorithm: str):
     """Apply a kernel map to raw features (no validation; used by :class:`SparseConv3d`)."""
+    # The forward's gathered rows are kept for the weight gradient only in a training step
+    # on CPU (measured there; a GPU's memory is the scarcer), and only up to a budget: they
+    # are up to K times the input's memory.
+    train = torch.is_grad_enabled() and weight.requires_grad and not x.is_cuda
     if algorithm == "gather":
+        n_out = km.n_in if transposed else km.n_out
+        keep = train and n_out * weight.shape[0] * x.shape[1] <= _SAVED_ELEMENTS
         if transposed:
-            return _GatherConv.apply(x, weight, km.reverse_rows, km.rows, km.n_in)
-        return _GatherConv.apply(x, weight, km.rows, km.reverse_rows, km.n_out)
+            return _GatherConv.apply(x, weight, km.reverse_rows, km.rows, n_out, keep)
+        return _GatherConv.apply(x, weight, km.rows, km.reverse_rows, n_out, keep)
     pair_in, pair_out, taps = km.batched
+    keep = train and pair_in.numel() * x.shape[1] <= _SAVED_ELEMENTS
     if transposed:
-        return _PairsConv.apply(x, weight, pair_out, pair_in, taps, km.identity_tap, km.n_in, km.derived, False)
+        return _PairsConv.apply(x, weight, pair_out, pair_in, taps, km.identity_tap, km.n_in, km.derived,
+                                False, keep)
     return _PairsConv.apply(x, weight, pair_in, pair_out, taps, km.identity_tap, km.n_out, km.derived,
-                            km.mirrored)
+                            km.mirrored, keep)
 
 
 class SparseConv3d(nn.Module):
