@@ -313,7 +313,8 @@ def test_kept_forward_rows_give_the_same_gradients_as_gathering_again(monkeypatc
     # (conv._SAVED_ELEMENTS), and a submanifold map's backward gathers grad_out once for both
     # gradients (conv._mirrored_backward): the same products in the same order as gathering
     # each again, so the same bits, also in runs of a few rows (_BATCH_ELEMENTS,
-    # _GATHER_ELEMENTS). "gather": a 3-channel layer, the stem's im2col algorithm.
+    # _GATHER_ELEMENTS); a frozen layer keeps nothing. "gather": a 3-channel layer, the
+    # stem's im2col algorithm.
     import logosp.models.conv as conv_mod
 
     coords, _ = _random_sites(seed=14, side=12, density=0.3)
@@ -341,8 +342,10 @@ def test_kept_forward_rows_give_the_same_gradients_as_gathering_again(monkeypatc
 
     kept_run, kept = run()
     assert kept is not None and kept.shape == shape
-    with torch.no_grad():  # nothing kept outside a training step
-        assert conv(SparseTensor(base, stride=stride, manager=m)).feats.grad_fn is None
+    conv.weight.requires_grad_(False)  # a frozen layer needs no weight gradient: keeps nothing
+    f = base.clone().requires_grad_(True)
+    assert conv(SparseTensor(f, stride=stride, manager=m)).feats.grad_fn.saved_tensors[slot] is None
+    conv.weight.requires_grad_(True)
     monkeypatch.setattr(conv_mod, "_SAVED_ELEMENTS", 0)
     gathered, none = run()
     assert none is None
