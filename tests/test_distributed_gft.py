@@ -176,6 +176,88 @@ def test_filtered_lanczos_on_blocks_finds_the_top_pairs_with_any_blocking(mixtur
     np.testing.assert_allclose(got[0], got[1], atol=1e-5)
 
 
+def _without_meanwhile(program):
+    """``program`` with every :class:`Halo`'s ``meanwhile`` left out (its work then runs
+    after the exchange, as before the overlap)."""
+    from logosp.grouping.block_eigen import Halo
+
+    def plain(block, n_blocks, *args):
+        gen, value = program(block, n_blocks, *args), None
+        while True:
+            try:
+                out = gen.send(value)
+            except StopIteration as stop:
+                return stop.value
+            value = yield (out._replace(meanwhile=None) if isinstance(out, Halo) else out)
+
+    return plain
+
+
+def test_filter_rows_computed_while_the_halo_travels_bit_for_bit(mixture, monkeypatch):
+    # each filter step's own rows run while the halo rows travel (Halo.meanwhile, the
+    # product of the own columns): the same sums per row in the same order, so the same
+    # eigenpairs to the last bit as the step done after the exchange
+    from logosp.grouping import row_block
+    from logosp.grouping.block_eigen import filtered_lanczos_eigenpairs
+
+    class Plain(LocalExecutor):
+        def run(self, program, *args, exchanges=1):
+            return super().run(_without_meanwhile(program), *args, exchanges=exchanges)
+
+    early, steps = [], []
+    real, real_recv = row_block.RowBlock.filter_local, row_block.RowBlock.filter_recv
+
+    def counted(self, coefs):
+        early.append(self.index)
+        return real(self, coefs)
+
+    def counted_recv(self, coefs, finish, payloads):
+        steps.append((self.index, self._filter_pending is not None))
+        return real_recv(self, coefs, finish, payloads)
+
+    X, _ = mixture
+    got = {}
+    for name in ("overlap", "plain"):
+        ex = _blocks_with_graph(X, 3)
+        if name == "plain":
+            ex = Plain(ex.blocks)
+        early.clear()
+        steps.clear()
+        monkeypatch.setattr(row_block.RowBlock, "filter_local", counted)
+        monkeypatch.setattr(row_block.RowBlock, "filter_recv", counted_recv)
+        mu, info = filtered_lanczos_eigenpairs(ex, 20, n_avail=X.shape[0] - 1, tol=1e-6,
+                                               seed=5)
+        monkeypatch.setattr(row_block.RowBlock, "filter_local", real)
+        monkeypatch.setattr(row_block.RowBlock, "filter_recv", real_recv)
+        assert info["converged"]
+        # one own-rows part a filter step and block: before the exchange's wait with the
+        # overlap, else by filter_recv itself
+        assert len(steps) > 3 * info["lanczos_steps"]
+        assert sorted(early) == sorted(i for i, _ in steps)
+        assert {ahead for _, ahead in steps} == {name == "overlap"}
+        got[name] = (mu, [b.basis["U"].copy() for b in ex.blocks],
+                     [b._filter_pending for b in ex.blocks])
+    np.testing.assert_array_equal(got["overlap"][0], got["plain"][0])
+    for a, b in zip(got["overlap"][1], got["plain"][1]):
+        np.testing.assert_array_equal(a, b)
+    assert got["overlap"][2] == [None] * 3
+
+
+def test_filter_step_refuses_the_own_rows_of_another_step(mixture):
+    # an own-rows part left from an interrupted program (it overwrote lz_t0) is never
+    # added to another step's halo product
+    from logosp.grouping.row_block import Basis
+
+    ex = _blocks_with_graph(mixture[0], 2)
+    b = ex.blocks[0]
+    rng = np.random.default_rng(0)
+    b.basis[Basis.LZ_T1] = rng.standard_normal(b.n)
+    b.basis[Basis.LZ_T0] = rng.standard_normal(b.n)
+    b.filter_local((0.1, -0.2))
+    with pytest.raises(RuntimeError, match="another step"):
+        b.filter_recv((0.3, -0.2), None, [None, None])
+
+
 class _CountingExecutor(LocalExecutor):
     """A LocalExecutor counting the caller's calls, and each program's exchanges against
     the number the caller announced."""

@@ -136,12 +136,14 @@ class _BlockActor:
         """The handles of every block's actor, in block order (this one included)."""
         self.peers = list(peers)
 
-    def _swap(self, tag, timeout, out, sources=None):
+    def _swap(self, tag, timeout, out, sources=None, meanwhile=None):
         """Each payload of ``out`` (one per block) straight to its block's actor
         (``deliver``); the payloads addressed here, in block order (this block's own
         included), once all have arrived. ``sources``: a sparse exchange
         (:class:`~logosp.grouping.block_eigen.Halo`): only the payloads that are not None
-        are sent, and only those of the blocks in ``sources`` awaited (None from the rest).
+        are sent, and only those of the blocks in ``sources`` awaited (None from the rest);
+        ``meanwhile``, the Halo's work that needs no payload, runs after the sends (while
+        the peers' payloads travel; the "exchange" thread takes them meanwhile).
 
         Waits at most ``timeout`` seconds for them; a peer that sent nothing by then is
         named in a :class:`~logosp.exceptions.WorkerLostError` (the driver names the one
@@ -152,6 +154,8 @@ class _BlockActor:
             if j != me and (sources is None or p is not None):
                 # a plain exchange sends None too: the receiver counts every peer's answer
                 self.peers[j].deliver.options(**_EXCHANGE).remote(tag, me, p)
+        if meanwhile is not None:
+            meanwhile()
         expect = set(range(W)) - {me} if sources is None else set(sources)
         with self._arrived:
             done = self._arrived.wait_for(
@@ -182,7 +186,7 @@ class _BlockActor:
             except StopIteration as stop:
                 return stop.value
             if isinstance(out, Halo):
-                value = self._swap((tag, s), timeout, out.out, out.sources)
+                value = self._swap((tag, s), timeout, out.out, out.sources, out.meanwhile)
             else:
                 value = self._swap((tag, s), timeout, out)
             s += 1

@@ -48,6 +48,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable
+from functools import partial
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
@@ -82,10 +83,15 @@ class Halo(NamedTuple):
     other blocks that send this one a payload (every other block's entry for it is None).
     The program receives the payload list as for a plain exchange (None from non-sources);
     an executor sends only the payloads that are not None (a halo exchange on many blocks
-    touches a few neighbours each)."""
+    touches a few neighbours each).
+
+    ``meanwhile``: None, or work of this block's that needs none of the payloads (called
+    with no argument once this block's payloads are sent, before it waits for its own), so
+    that the messages travel while the block computes."""
 
     out: list
     sources: tuple
+    meanwhile: Callable[[], Any] | None = None
 
 
 class Executor(Protocol):
@@ -158,6 +164,8 @@ class LocalExecutor:
                                    "branches on every block)")
             out = [value for _, value in state]
             for j, (_, value) in enumerate(state):
+                if isinstance(value, Halo) and value.meanwhile is not None:
+                    value.meanwhile()
                 if isinstance(value, Halo):
                     extra = [i for i in range(W) if i != j and i not in value.sources
                              and _payload(out[i], j) is not None]
@@ -515,7 +523,8 @@ def _lanczos_cycle(block: RowBlock, n_blocks: int, V: Basis, k: int, m: int, deg
     the thick restart ``V[:, :k] = V[:, :m] S`` when ``S`` is given.
 
     Step ``j``: ``w`` = the filter ``T_degree((M - c) / e) v_j`` (``v_j`` in ``lz_t1``, in
-    the products' order; :func:`filter_recurrence`, one halo exchange per degree),
+    the products' order; :func:`filter_recurrence`, one halo exchange per degree, during
+    which the block computes its own columns' part of the product),
     orthogonalised against the null space and ``v_0..v_j`` (a second classical Gram-Schmidt
     pass when the first lost more than half of the norm), stored as ``v_{j+1}`` (and as
     ``lz_t1``, the next step's input).
@@ -534,7 +543,8 @@ def _lanczos_cycle(block: RowBlock, n_blocks: int, V: Basis, k: int, m: int, deg
     for j in range(k, m):
         r = None
         for i, coefs in enumerate(recurrence):
-            payloads = yield Halo(block.filter_halo_send(), sources)
+            payloads = yield Halo(block.filter_halo_send(), sources,
+                                  partial(block.filter_local, coefs))
             r = block.filter_recv(coefs, (V, j + 1) if i == degree - 1 else None, payloads)
         r = yield from _allreduce(block, n_blocks, r)
         # in p(M)'s scale: the recurrence's w is s p(M) v_j

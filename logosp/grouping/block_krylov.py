@@ -335,37 +335,54 @@ class KrylovKernels(BlockBase):
         if next_input is not None:
             self.basis[next_input] = self._to_product_order(self.basis[V][:, j])
 
+    def filter_local(self, coefs) -> None:
+        """The part of :meth:`filter_recv`'s step that needs no halo row: ``M_own lz_t1 +
+        alpha lz_t1 + beta lz_t0`` on this block's rows, written into ``lz_t0``'s array
+        (kept for :meth:`filter_recv`, which adds the halo rows' product). A program runs it
+        while the halo rows of ``lz_t1`` travel (:class:`~logosp.grouping.block_eigen.Halo`'s
+        ``meanwhile``), so a block does not wait idle for its neighbours; each row's sums are
+        those of :meth:`filter_recv` alone, in the same order."""
+        alpha, beta = float(coefs[0]), float(coefs[1])
+        self._product_graph()
+        u = self.basis[Basis.LZ_T1]
+        out = self.basis.pop(Basis.LZ_T0, None) if beta != 0.0 else None
+        if out is None:
+            out, beta = np.empty_like(u), 0.0
+        tmp = None
+        if beta != 0.0:
+            tmp = self._filter_tmp
+            if tmp is None or tmp.shape != u.shape or tmp.dtype != u.dtype:
+                tmp = self._filter_tmp = np.empty_like(u)
+        self._on_ranges(lambda part, a, b: _step_rows(part[0], a, b, u, out, alpha, beta, tmp))
+        self._filter_pending = ((float(coefs[0]), float(coefs[1])), u, out)
+
     def filter_recv(self, coefs, finish, payloads: list):
         """One step of the filter's recurrence, in place: ``lz_t0, lz_t1 = lz_t1,
         M lz_t1 + alpha lz_t1 + beta lz_t0`` (``coefs = (alpha, beta)``; ``lz_t0`` is not
         read when ``beta`` is 0, the first step), with the halo rows of ``lz_t1``
         (:meth:`filter_halo_send`). Both vectors are in the products' order; the new one
         overwrites ``lz_t0``'s array (the single process's step: one pass besides the
-        product, no temporaries).
+        product, no temporaries). The own rows' part is :meth:`filter_local`'s, unless that
+        ran already for this step.
 
         ``finish``: None, or ``(V, j)`` when this is the filter's last step: the result,
         back in row order, becomes ``lz_w`` and the first Gram-Schmidt pass of
         :meth:`lanczos_coeffs` against ``V[:, :j]`` is returned."""
-        alpha, beta = float(coefs[0]), float(coefs[1])
         _, _, order = self._product_graph()
         u = self.basis[Basis.LZ_T1]
-        out = self.basis.pop(Basis.LZ_T0, None) if beta != 0.0 else None
-        if out is None:
-            out, beta = np.empty_like(u), 0.0
-        H = self._halo(payloads, u)
-        tmp = None
-        if beta != 0.0:
-            tmp = getattr(self, "_filter_tmp", None)
-            if tmp is None or tmp.shape != u.shape or tmp.dtype != u.dtype:
-                tmp = self._filter_tmp = np.empty_like(u)
-        H = np.ascontiguousarray(H, dtype=u.dtype)
-
-        def rows(part, a, b):
-            _step_rows(part[0], a, b, u, out, alpha, beta, tmp)
-            if H.shape[0]:
-                _product_add(part[1], H, out[a:b])
-
-        self._on_ranges(rows)
+        pending = self._filter_pending
+        if pending is None:
+            self.filter_local(coefs)
+            pending = self._filter_pending
+        done, u_done, out = pending
+        self._filter_pending = None
+        if u_done is not u or done != (float(coefs[0]), float(coefs[1])):
+            # lz_t0 was overwritten by that step: it cannot be redone from here
+            raise RuntimeError(f"filter_recv{tuple(coefs)}: block {self.index} holds the own "
+                               f"rows of another step {done} (an interrupted program)")
+        H = np.ascontiguousarray(self._halo(payloads, u), dtype=u.dtype)
+        if H.shape[0]:
+            self._on_ranges(lambda part, a, b: _product_add(part[1], H, out[a:b]))
         self.basis[Basis.LZ_T0], self.basis[Basis.LZ_T1] = u, out
         if finish is None:
             return None

@@ -82,7 +82,8 @@ def reset_peak_rss() -> bool:
 
 
 #: Attributes a checkpoint leaves out (:meth:`RowBlock.state`).
-_TRANSIENT = frozenset({"_quant", "_ivf", "_Mloc", "_Mhalo", "_split"})
+_TRANSIENT = frozenset({"_quant", "_ivf", "_Mloc", "_Mhalo", "_split", "_filter_tmp",
+                        "_filter_pending"})
 
 #: A placed block's features and search-space rows: no checkpoint holds them (they would be
 #: a second copy of every row in the object store); a restored block reads them again from
@@ -146,6 +147,8 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
         self.ritz_dtype = np.dtype(np.float32)  # the Lanczos Ritz vectors' storage
         self._in_product_order = False  # graph rows already in a locality order (of_graph)
         self._split = None   # the products' row ranges, made at the first product
+        self._filter_tmp = None      # the filter recurrence's scratch vector
+        self._filter_pending = None  # a filter step's own rows, done before its halo came
 
     @classmethod
     def of_graph(cls, M, ynull: np.ndarray, comp: np.ndarray, n_comp: int, *,
