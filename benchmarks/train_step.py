@@ -28,6 +28,13 @@ voxels, the authors' distillation augmentation), one JSON line per case:
     FPN upsampling's backward by the transposed COO product and by a CSR transpose (built
     per batch; not taken), and the segmentation loss's forward and backward with the head's ``h R^T``
     as its own product and folded into the laterals.
+``--demo REF``
+    The default demo end to end (``python jobs/demo.py``, no ScanNet needed), git ``REF``'s
+    ``logosp`` and ``jobs`` against the working tree, alternating (``--rounds`` pairs, each
+    in a fresh output folder): the seconds of its distillation epochs and of its
+    segmentation epochs (the job's epoch lines), their sum, the whole run's wall time and
+    the held-out metrics, each on its own policy's thread count, and the ratios of the
+    sums: the issue's "distillation plus segmentation on the demo's schedule".
 ``--threads``
     Distillation and segmentation steps (demo and paper widths) at 1 thread and at all the cores this
     process may use (OpenMP threads waiting passively, logosp's policy; spinning; and
@@ -41,7 +48,7 @@ GFLOP/s and the GEMM rate are this process's CPU seconds on one thread (much les
 than wall time on a shared machine; ``step_wall_s`` is the wall time beside ``step_s``); the
 comparisons give both (CPU seconds sum the threads).
 
-Usage: python benchmarks/train_step.py [--profile] [--compare REF] [--threads] [--parts] [--reps 3]
+Usage: python benchmarks/train_step.py [--profile] [--compare REF] [--demo REF] [--threads] [--parts] [--reps 3]
 """
 
 from __future__ import annotations
@@ -49,6 +56,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -301,10 +309,16 @@ def _run_worker(python_path: str | None, extra_env: dict, reps: int, phases: str
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
+def _export(ref: str, into: str, *paths: str) -> None:
+    """``paths`` of git ``ref`` written under ``into`` (``git archive``; the checkout is not
+    touched)."""
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", ref, *paths], capture_output=True, check=True)
+    subprocess.run(["tar", "-x", "-C", into], input=archive.stdout, check=True)
+
+
 def _compare(ref: str, rounds: int, reps: int) -> None:
     with tempfile.TemporaryDirectory() as tmp:
-        archive = subprocess.run(["git", "-C", str(ROOT), "archive", ref, "logosp"], capture_output=True, check=True)
-        subprocess.run(["tar", "-x", "-C", tmp], input=archive.stdout, check=True)
+        _export(ref, tmp, "logosp")
         # The baseline and the working tree each through their own default policy, and the
         # working tree on one thread (the arithmetic alone; CPU seconds sum the threads).
         runs = (("baseline", tmp, {}), ("candidate", None, {}), ("candidate_1thread", None, {"LOGOSP_TORCH_THREADS": "1"}))
@@ -329,6 +343,52 @@ def _compare(ref: str, rounds: int, reps: int) -> None:
                             f"{who}_cpu_ratio": round(b["cpu_s"] / c["cpu_s"], 2),
                             f"{who}_wall_ratio": round(b["wall_s"] / c["wall_s"], 2)})
             print(json.dumps(rec), flush=True)
+
+
+_EPOCH = re.compile(r"^(distill|segment round \d+): epoch \d+/\d+ loss \S+ \(([\d.]+) s\)$", re.M)
+
+
+def _demo_run(code: str | None, out: str) -> dict:
+    """One default demo (``code``: an exported tree, None for the working tree) into
+    ``out``: its epochs' seconds from the log, the wall time and the held-out metrics."""
+    root = Path(code) if code else ROOT
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "LOGOSP_TORCH_THREADS")}
+    if code:
+        env["PYTHONPATH"] = code
+    t0 = time.perf_counter()
+    res = subprocess.run([sys.executable, str(root / "jobs" / "demo.py"), "--out", out], cwd=ROOT,
+                         env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if res.returncode != 0:
+        raise RuntimeError(f"demo failed ({code or 'working tree'}): {res.stderr[-2000:]}")
+    log = res.stdout + res.stderr
+    epochs = _EPOCH.findall(log)
+    if not epochs:
+        raise RuntimeError(f"no epoch lines in the demo's log ({code or 'working tree'})")
+    distill = sum(float(t) for phase, t in epochs if phase == "distill")
+    segment = sum(float(t) for phase, t in epochs if phase != "distill")
+    m = json.loads((Path(out) / "metrics.json").read_text())
+    return {"wall_s": round(wall, 1), "distill_epochs_s": round(distill, 1), "segment_epochs_s": round(segment, 1),
+            "training_epochs_s": round(distill + segment, 1), "epochs": len(epochs),
+            "torch_threads": m.get("torch_threads"),
+            **{k: round(100 * float(m[k]), 1) for k in ("OA", "mAcc", "mIoU")}}
+
+
+def _demo(ref: str, rounds: int) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        code = os.path.join(tmp, "code")
+        os.mkdir(code)
+        _export(ref, code, "logosp", "jobs")
+        for r in range(rounds):
+            pair = {}
+            for who, path in (("baseline", code), ("candidate", None)):
+                pair[who] = _demo_run(path, os.path.join(tmp, f"out-{who}-{r}"))
+            b, c = pair["baseline"], pair["candidate"]
+            print(json.dumps({"case": "demo", "round": r, "baseline": ref, **{f"baseline_{k}": v for k, v in b.items()},
+                              **{f"candidate_{k}": v for k, v in c.items()},
+                              **{f"{k}_ratio": round(b[k] / c[k], 2) for k in
+                                 ("distill_epochs_s", "segment_epochs_s", "training_epochs_s", "wall_s")}}),
+                  flush=True)
 
 
 def _busy() -> subprocess.Popen:
@@ -525,6 +585,8 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--profile", action="store_true", help="the per-part breakdown (default without --compare/--threads)")
     p.add_argument("--compare", metavar="REF", help="whole steps of git REF's package against the working tree")
+    p.add_argument("--demo", metavar="REF",
+                   help="the default demo end to end, git REF's code against the working tree")
     p.add_argument("--threads", action="store_true", help="1 thread against all, idle and beside a busy process")
     p.add_argument("--parts", action="store_true",
                    help="the stem by pairs vs gather, the pairs' sums by index_add_ vs a CSR product")
@@ -534,6 +596,10 @@ def main(argv=None) -> None:
     p.add_argument("--phases", default="distill,segment", help=argparse.SUPPRESS)
     p.add_argument("--planes", default="both", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    if args.demo:  # the demo's own rooms: no ScanNet needed
+        _demo(args.demo, args.rounds)
+        if not (args.compare or args.threads or args.parts or args.profile):
+            return
     if not (SCANNET / "vert.npy").is_file():
         print(json.dumps({"case": "train_step", "skipped": "ScanNet sample not present"}), flush=True)
         return
