@@ -35,6 +35,11 @@ voxels, the authors' distillation augmentation), one JSON line per case:
     segmentation epochs (the job's epoch lines), their sum, the whole run's wall time and
     the held-out metrics, each on its own policy's thread count, and the ratios of the
     sums: the issue's "distillation plus segmentation on the demo's schedule".
+``--ops``
+    torch's profiler over ``--reps`` whole steps of each phase at the demo's widths, on one
+    thread, on the ScanNet sample and on a demo batch (two generated 20,000-point rooms,
+    stand-in targets and pseudo-labels as for ScanNet; no ScanNet needed for it): each
+    phase's 12 operators by self CPU time, per step, with their calls per step.
 ``--threads``
     Distillation and segmentation steps (demo and paper widths) at 1 thread and at all the cores this
     process may use (OpenMP threads waiting passively, logosp's policy; spinning; and
@@ -48,7 +53,7 @@ GFLOP/s and the GEMM rate are this process's CPU seconds on one thread (much les
 than wall time on a shared machine; ``step_wall_s`` is the wall time beside ``step_s``); the
 comparisons give both (CPU seconds sum the threads).
 
-Usage: python benchmarks/train_step.py [--profile] [--compare REF] [--demo REF] [--threads] [--parts] [--reps 3]
+Usage: python benchmarks/train_step.py [--profile] [--compare REF] [--demo REF] [--ops] [--threads] [--parts] [--reps 3]
 """
 
 from __future__ import annotations
@@ -88,20 +93,42 @@ def _scene():
     return xyz, rgb, target, has_view, pseudo
 
 
-class _Steps:
-    """A distillation and a segmentation step of one network on the ScanNet sample, written
-    against the API that the baseline and today's package share."""
+def _demo_scenes():
+    """Two generated rooms of the demo's size (20,000 points each, the demo's batch of two),
+    with stand-in targets and pseudo-labels as :func:`_scene`'s."""
+    import numpy as np
 
-    def __init__(self, planes, seed: int = 0):
+    from logosp.data.synthetic import make_room
+
+    rng = np.random.default_rng(1)
+    out = []
+    for seed in (0, 1):
+        room = make_room(seed, n_points=20000, n_frames=0)
+        target = rng.standard_normal((len(room.xyz), 384)).astype(np.float16)
+        has_view = rng.random(len(room.xyz)) > 0.3
+        out.append((room.xyz, room.rgb, target, has_view, np.where(room.labels >= 0, room.labels % 20, -1),
+                    room.name))
+    return out
+
+
+class _Steps:
+    """A distillation and a segmentation step of one network on the ScanNet sample (or, with
+    ``demo``, on a batch of two generated demo rooms), written against the API that the
+    baseline and today's package share."""
+
+    def __init__(self, planes, seed: int = 0, demo: bool = False):
         import numpy as np
         import torch
 
         from logosp.models import Res16FPN18
         from logosp.training import (DistillItem, SegmentItem, balanced_class_weights, make_adam)
 
-        xyz, rgb, target, has_view, pseudo = _scene()
-        self.distill_item = DistillItem(xyz=xyz, rgb=rgb, target=target, has_view=has_view, name="scene0000_00")
-        self.segment_item = SegmentItem(xyz=xyz, rgb=rgb, labels=pseudo, name="scene0000_00")
+        scenes = _demo_scenes() if demo else [_scene() + ("scene0000_00",)]
+        self.distill_items = [DistillItem(xyz=xyz, rgb=rgb, target=t, has_view=v, name=name)
+                              for xyz, rgb, t, v, _, name in scenes]
+        self.segment_items = [SegmentItem(xyz=xyz, rgb=rgb, labels=y, name=name)
+                              for xyz, rgb, _, _, y, name in scenes]
+        pseudo = np.concatenate([sc[4] for sc in scenes])
         torch.manual_seed(seed)
         self.net = Res16FPN18(planes=tuple(planes))
         g = torch.Generator().manual_seed(2)
@@ -114,12 +141,12 @@ class _Steps:
     def distill_batch(self):
         from logosp.training import prepare_distill_batch
 
-        return prepare_distill_batch([self.distill_item], random_state=self.rng)
+        return prepare_distill_batch(self.distill_items, random_state=self.rng)
 
     def segment_batch(self):
         from logosp.training import prepare_segment_batch
 
-        return prepare_segment_batch([self.segment_item], 20, random_state=self.rng)
+        return prepare_segment_batch(self.segment_items, 20, random_state=self.rng)
 
     def distill_loss(self, batch):
         # The path distill() takes: the fused loss where the package has it.
@@ -343,6 +370,35 @@ def _compare(ref: str, rounds: int, reps: int) -> None:
                             f"{who}_cpu_ratio": round(b["cpu_s"] / c["cpu_s"], 2),
                             f"{who}_wall_ratio": round(b["wall_s"] / c["wall_s"], 2)})
             print(json.dumps(rec), flush=True)
+
+
+def _ops(steps: int, top: int) -> None:
+    """torch's profile of whole steps at the demo's widths, on the ScanNet sample and on a
+    demo batch: each phase's ``top`` operators by self CPU time, per step."""
+    import torch
+    from torch.profiler import ProfilerActivity, profile
+
+    for where in ("scannet", "demo"):
+        if where == "scannet" and not (SCANNET / "vert.npy").is_file():
+            continue
+        s = _Steps(DEMO_PLANES, demo=where == "demo")
+        for phase in ("distill", "segment"):
+            for _ in range(2):  # warm-up: allocator, lazy tables
+                s.step(phase)
+            t0 = time.perf_counter()
+            with profile(activities=[ProfilerActivity.CPU]) as prof:
+                for _ in range(steps):
+                    s.step(phase)
+            wall = (time.perf_counter() - t0) / steps
+            ev = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+            total = sum(e.self_cpu_time_total for e in ev)
+            voxels = (s.distill_batch() if phase == "distill" else s.segment_batch()).voxels.n_voxels
+            print(json.dumps({"case": f"ops/{where}/{phase}", "threads": torch.get_num_threads(), "voxels": voxels,
+                              "step_wall_s_profiled": round(wall, 3),
+                              "ops": [{"op": e.key, "self_cpu_s_per_step": round(e.self_cpu_time_total / 1e6 / steps, 4),
+                                       "share": round(e.self_cpu_time_total / total, 3),
+                                       "calls_per_step": round(e.count / steps, 1)} for e in ev[:top]]}),
+                  flush=True)
 
 
 _EPOCH = re.compile(r"^(distill|segment round \d+): epoch \d+/\d+ loss \S+ \(([\d.]+) s\)$", re.M)
@@ -587,6 +643,8 @@ def main(argv=None) -> None:
     p.add_argument("--compare", metavar="REF", help="whole steps of git REF's package against the working tree")
     p.add_argument("--demo", metavar="REF",
                    help="the default demo end to end, git REF's code against the working tree")
+    p.add_argument("--ops", action="store_true",
+                   help="torch's operator profile of whole steps, the ScanNet sample and a demo batch")
     p.add_argument("--threads", action="store_true", help="1 thread against all, idle and beside a busy process")
     p.add_argument("--parts", action="store_true",
                    help="the stem by pairs vs gather, the pairs' sums by index_add_ vs a CSR product")
@@ -598,8 +656,13 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     if args.demo:  # the demo's own rooms: no ScanNet needed
         _demo(args.demo, args.rounds)
-        if not (args.compare or args.threads or args.parts or args.profile):
-            return
+    if args.ops:
+        from logosp.utils.threads import limit_torch_threads
+
+        limit_torch_threads(default=1)
+        _ops(args.reps, 12)
+    if (args.demo or args.ops) and not (args.compare or args.threads or args.parts or args.profile):
+        return
     if not (SCANNET / "vert.npy").is_file():
         print(json.dumps({"case": "train_step", "skipped": "ScanNet sample not present"}), flush=True)
         return
