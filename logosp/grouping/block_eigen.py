@@ -164,9 +164,9 @@ class LocalExecutor:
                                    "branches on every block)")
             out = [value for _, value in state]
             for j, (_, value) in enumerate(state):
-                if isinstance(value, Halo) and value.meanwhile is not None:
-                    value.meanwhile()
                 if isinstance(value, Halo):
+                    if value.meanwhile is not None:
+                        value.meanwhile()
                     extra = [i for i in range(W) if i != j and i not in value.sources
                              and _payload(out[i], j) is not None]
                     if extra:

@@ -56,6 +56,12 @@ _BACKENDS = ("torch", "spconv")
 _GATHER_ELEMENTS = 1 << 22
 
 
+def _column_step(K: int, c_in: int) -> int:
+    """Output rows in one block of :func:`_column_blocks` (at most ``_GATHER_ELEMENTS``
+    gathered values)."""
+    return max(1, _GATHER_ELEMENTS // (K * c_in))
+
+
 def _column_blocks(x: torch.Tensor, rows, n: int, K: int, into: torch.Tensor | None = None):
     """``(start, stop, cols)`` for blocks of the ``n`` output rows: ``cols`` is the
     (stop - start, K * C_in) im2col block ``concat_k(x_z[rows(r)[k]])``.
@@ -67,7 +73,7 @@ def _column_blocks(x: torch.Tensor, rows, n: int, K: int, into: torch.Tensor | N
     """
     c_in = x.shape[1]
     xz = torch.cat([x, x.new_zeros(1, c_in)], 0)
-    step = max(1, _GATHER_ELEMENTS // (K * c_in))
+    step = _column_step(K, c_in)
     for a in range(0, n, step):
         b = min(n, a + step)
         idx = rows(a, b).reshape(-1)
@@ -124,7 +130,7 @@ class _GatherConv(torch.autograd.Function):
             if kept is None:
                 blocks = _column_blocks(x, fwd, grad_out.shape[0], K)
             else:  # the forward's blocks, summed in the same order
-                step = max(1, _GATHER_ELEMENTS // (K * c_in))
+                step = _column_step(K, c_in)
                 blocks = ((a, min(a + step, kept.shape[0]), kept[a:a + step])
                           for a in range(0, kept.shape[0], step))
             for a, b, cols in blocks:
