@@ -28,7 +28,13 @@ Every distributed run also reports each worker's peak RSS per stage (``VmHWM`` r
 and the object-store pages it has mapped at each stage's end (``RssShmem``: counted in its
 RSS, they stay mapped after the objects are freed), and the eigensolver's largest wanted
 residual after each restart cycle and how many wanted pairs had converged
-(``eigensolver_residual_per_cycle``: ``[residual, converged]`` pairs).
+(``eigensolver_residual_per_cycle``: ``[residual, converged]`` pairs). Each worker's heap
+(``RssAnon``: RSS less the store pages and mapped files, as Ray's memory documentation
+counts a worker) is sampled every 50 ms by a driver thread: its peak per stage
+(``worker_heap_peak_gib_per_stage``) and, as an upper bound, the stage's ``VmHWM`` less the
+store pages mapped when it began (``worker_heap_bound_gib_per_stage``).
+``read_mib_per_stage``: the shard bytes the workers read (the load, and the re-read after
+the eigensolver).
 ``control``  (default here ``--n 100000 --workers 2,4,8 --d 384``; ``--d``, ``--groups``)
     the driver's control-plane cost per eigensolver product at each worker count, one whole
     fit each, each in its own child process in one invocation: the driver's CPU seconds
@@ -124,6 +130,69 @@ def _single(root: str, threads: int) -> dict:
             "stages_s": {k: round(v, 1) for k, v in est.timings_.items()}}
 
 
+class _HeapSampler:
+    """Each worker's private memory (``RssAnon`` from ``/proc``: what Ray's memory
+    documentation calls the worker heap, RSS less the shared object-store pages and the
+    mapped files), sampled every 50 ms by a thread of the driver while a fit runs; its peak
+    per stage (:meth:`stage`, from the fit's callback at each stage's end), in GiB.
+
+    A sample misses allocations that live less than 50 ms; ``VmHWM`` less the store pages
+    mapped when the stage began bounds it from above (``worker_heap_bound_gib_per_stage``)."""
+
+    def __init__(self, every: float = 0.05):
+        import threading
+
+        self.every = every
+        self.peak: dict = {}
+        self.per_stage: dict = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+
+    @staticmethod
+    def _actors() -> list[int]:
+        # the block actors' processes by their Ray process title, so the sampling starts
+        # before the fit's first callback names them
+        pids = []
+        for d in os.listdir("/proc"):
+            if d.isdigit():
+                try:
+                    with open(f"/proc/{d}/cmdline", "rb") as f:
+                        if b"_BlockActor" in f.read(200):
+                            pids.append(int(d))
+                except OSError:
+                    continue
+        return pids
+
+    def _loop(self):
+        pids, last = [], 0.0
+        while not self._stop.wait(self.every):
+            if time.monotonic() - last > 1.0:
+                pids, last = self._actors(), time.monotonic()
+            for pid in pids:
+                try:
+                    with open(f"/proc/{pid}/status") as f:
+                        kib = next(int(ln.split()[1]) for ln in f if ln.startswith("RssAnon"))
+                except (OSError, StopIteration):
+                    continue
+                with self._lock:
+                    self.peak[pid] = max(self.peak.get(pid, 0), kib)
+
+    def stage(self, name: str, pids) -> None:
+        """The peaks since the last call, as stage ``name``'s, in the order of ``pids``."""
+        with self._lock:
+            self.per_stage[name] = [round(self.peak.get(p, 0) / 2**20, 3) for p in pids]
+            self.peak = {}
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+
 def _distributed(root: str, workers: int, recall_sample: int, solver: str = "chebyshev") -> dict:
     import ray
     from sklearn.metrics import adjusted_rand_score
@@ -144,6 +213,7 @@ def _distributed(root: str, workers: int, recall_sample: int, solver: str = "che
     y = np.load(Path(root) / "y.npy")
     per_stage: dict = {}
     residuals: list = []
+    heap = _HeapSampler()
 
     def memory(stage, info):
         # the workers run on this machine: each stage's peak RSS from /proc (VmHWM, then
@@ -153,6 +223,7 @@ def _distributed(root: str, workers: int, recall_sample: int, solver: str = "che
             # attempt's, in order): how far the restart cap was from being needed
             residuals.append([float(f"{info['residual']:.3g}"), info.get("converged")])
             return
+        heap.stage(stage, info.get("worker_pids", ()))
         row = []
         for pid in info.get("worker_pids", ()):
             try:
@@ -170,11 +241,16 @@ def _distributed(root: str, workers: int, recall_sample: int, solver: str = "che
     est = DistributedGFTGrouper(n_classes=20, n_groups=50, gamma="auto", tol=1e-4,
                                 solver=solver, num_workers=workers, recall_sample=recall_sample,
                                 keep_workers=False, callback=memory)
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), heap:
         warnings.simplefilter("ignore")
         est.fit(_paths(root))
     secs = time.perf_counter() - t0
     np.save(Path(root) / f"labels_dist{workers}.npy", est.labels_)
+    # a stage's heap is at most its peak RSS less the store pages mapped when it began
+    # (pages stay mapped once touched), the bound beside the sampled peak
+    starts = [[0.0] * workers] + [[r[1] for r in v] for v in per_stage.values()][:-1]
+    bound = {k: [round(r[0] - s0, 3) for r, s0 in zip(v, st)]
+             for (k, v), st in zip(per_stage.items(), starts) if len(v) == len(st)}
     out = {"method": "distributed", "workers": workers, "solver": est.solver_,
            "seconds": round(secs, 1),
            "seconds_without_recall_check": round(secs - est.timings_.get("knn_recall", 0.0), 1),
@@ -186,6 +262,11 @@ def _distributed(root: str, workers: int, recall_sample: int, solver: str = "che
            "worker_peak_rss_gib_per_stage": {k: [r[0] for r in v] for k, v in per_stage.items()},
            "worker_store_pages_gib_per_stage": {k: [r[1] for r in v]
                                                 for k, v in per_stage.items()},
+           "worker_heap_peak_gib": [max((r[i] for r in heap.per_stage.values()
+                                         if len(r) > i), default=0.0)
+                                    for i in range(workers)],
+           "worker_heap_peak_gib_per_stage": heap.per_stage,
+           "worker_heap_bound_gib_per_stage": bound,
            "worker_rows": [s["rows"] for s in est.worker_stats_],
            "ari": round(float(adjusted_rand_score(y, est.labels_)), 4),
            "knn_method": est.knn_method_, "knn_recall_at_10_sample": est.knn_recall_,
@@ -197,6 +278,11 @@ def _distributed(root: str, workers: int, recall_sample: int, solver: str = "che
            "sent_mib_per_stage": {k: round(sum(s["sent_bytes"].get(k, 0)
                                                for s in est.worker_stats_) / 2**20, 1)
                                   for k in est.worker_stats_[0]["sent_bytes"]},
+           # the shards' rows the workers read (checked float32), per stage: the load, and
+           # the re-read after the eigensolver
+           "read_mib_per_stage": {k: round(sum(s.get("read_bytes", {}).get(k, 0)
+                                               for s in est.worker_stats_) / 2**20, 1)
+                                  for k in est.worker_stats_[0].get("read_bytes", {})},
            "stages_s": {k: round(v, 1) for k, v in est.timings_.items()}}
     ray.shutdown()
     return out
@@ -316,7 +402,9 @@ def main(argv=None) -> int:
     p.add_argument("--workers", default="2", help="Ray workers; a comma list for distributed")
     p.add_argument("--threads", type=int, default=2, help="single-process threads")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--recall-sample", type=int, default=1000)
+    p.add_argument("--recall-sample", type=int, default=500,
+                   help="DistributedGFTGrouper's recall_sample (its default; 1000 before "
+                        "2026-12-25's tenth session)")
     p.add_argument("--solver", default="chebyshev", choices=["chebyshev", "subspace"],
                    help="the distributed grouper's eigensolver")
     p.add_argument("--d", type=int, default=384, help="--case control: features per row")

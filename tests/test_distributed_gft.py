@@ -810,10 +810,11 @@ def test_blocks_let_go_of_the_graph_after_the_eigensolver(mixture):
 
 def test_blocks_read_their_features_again_after_the_eigensolver(mixture, tmp_path):
     """With the fit's shards known (``Checkpoint.sources``, as DistributedGFTGrouper sets
-    them), no block holds its features during the eigensolver, each reads them again from
-    the shards after it bit for bit, and the labels, centroids and eigenvalues are those of
-    a fit that kept them; the Lloyd steps' end lets go of the embedding. Shards as arrays
-    and as .npy paths (the eigensolver's checkpoint is taken without them either way)."""
+    them), no block holds its features from the graph stage to the end of the eigensolver,
+    each reads them again from the shards after it bit for bit (each shard read once, by
+    the block that loaded it), and the labels, centroids and eigenvalues are those of a fit
+    that kept them; the Lloyd steps' end lets go of the embedding. Shards as arrays and as
+    .npy paths (the checkpoints are taken without them either way)."""
     from logosp.grouping.block_gft import Checkpoint
 
     X, _ = mixture
@@ -829,7 +830,7 @@ def test_blocks_read_their_features_again_after_the_eigensolver(mixture, tmp_pat
         seen = {}
 
         def cb(stage, info):
-            if stage in ("affinity", "eigensolver_iteration", "eigensolver", "reread",
+            if stage in ("knn", "affinity", "eigensolver_iteration", "eigensolver", "reread",
                          "label"):
                 seen.setdefault(stage, [b.F is not None for b in blocks])
             if stage == "kmeans_embedding":
@@ -856,8 +857,9 @@ def test_blocks_read_their_features_again_after_the_eigensolver(mixture, tmp_pat
     assert "reread" not in kept["timings"]
     for data in (shards, paths):
         res, seen = fit(data, reread=True)
-        assert seen["affinity"] == [True, True]
-        assert seen["eigensolver_iteration"] == seen["eigensolver"] == [False, False]
+        assert seen["knn"] == [True, True]
+        assert seen["affinity"] == seen["eigensolver_iteration"] == seen["eigensolver"] \
+            == [False, False]
         assert seen["reread"] == seen["label"] == [True, True]
         assert seen["kmeans_embedding"] == [False, False]
         for a, b in zip(seen["F"], kept_seen["F"]):
@@ -865,11 +867,17 @@ def test_blocks_read_their_features_again_after_the_eigensolver(mixture, tmp_pat
         assert res["timings"]["reread"] >= 0
         for key in ("labels", "graph_labels", "cluster_centers", "eigenvalues"):
             assert np.array_equal(res[key], kept[key]), key
+        # each shard read once again, by the block that loaded it (X is float32 here)
+        read = [blk["read_bytes"] for blk in res["blocks"]]
+        assert [r["reread"] for r in read] == [r["load"] for r in read]
+        assert sum(r["reread"] for r in read) == X.astype(np.float32).nbytes
+        assert res["reread_runs"] == 1
 
 
 def test_checkpoints_keep_no_features():
     """The placement's checkpoint leaves the features and search rows out (a restored block
-    reads them again), every later one the row numbers and weights as well."""
+    reads them again), every later one the row numbers, the weights and where each loaded
+    row went (the re-read's plan) as well."""
     from logosp.grouping.block_gft import Checkpoint, _Run
     from logosp.grouping.row_block import PLACED, RELOADED
 
@@ -885,7 +893,8 @@ def test_checkpoints_keep_no_features():
         ck.snap(ex)
         ck.commit(run, stage)
     assert seen == [RELOADED, RELOADED + PLACED, RELOADED + PLACED]
-    assert set(RELOADED) == {"F", "Z"} and set(PLACED) == {"orig", "weight"}
+    assert set(RELOADED) == {"F", "Z"}
+    assert set(PLACED) == {"orig", "weight", "_reread_plan"}
     assert ck.rows == ["state 1"] and ck.blocks == ["state 3"] and ck.stage == "affinity"
 
 
@@ -1044,6 +1053,55 @@ def test_distributed_any_worker_count_same_labels(ray_local, ivf_mixture):
     for W in (2, 4, 8):
         np.testing.assert_allclose(got[W].eigenvalues_, got[1].eigenvalues_, atol=1e-10)
         np.testing.assert_array_equal(got[W].labels_, got[1].labels_)
+
+
+def _npy_bytes(a) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, a)
+    return buf.getvalue()
+
+
+def test_open_shard_reads_an_object_store_header_alone(s3_server, small):
+    """An object-store shard's header gives its shape and dtype without its rows (a
+    stand-in of no data: zero strides); the whole read gives the rows bit for bit."""
+    from logosp.grouping.row_block import open_shard
+    from logosp.utils.fs import RemotePath, write_bytes
+
+    uri = f"s3://{s3_server['bucket']}/shards-{os.getpid()}/h.npy"
+    write_bytes(uri, _npy_bytes(small))
+    head = open_shard(uri, "shards[0]", header=True)
+    assert head.shape == small.shape and head.dtype == small.dtype
+    assert head.strides == (0, 0) and not head.flags.writeable
+    np.testing.assert_array_equal(open_shard(RemotePath(uri), "shards[0]"), small)
+
+
+@pytest.mark.ray
+@pytest.mark.filterwarnings("ignore::logosp.exceptions.ConvergenceWarning")
+def test_distributed_fit_reads_object_store_shards(s3_server, small, undisturbed):
+    """Shards given as s3:// URIs (a string, a RemotePath) are read by the workers from
+    the store (described from their headers, loaded, and read again after the eigensolver;
+    the driver's credentials reach them): the labels of the same rows as arrays. A missing
+    object and a truncated one are named (the truncated one from its header and size,
+    before any work)."""
+    from logosp.utils.fs import RemotePath, write_bytes
+
+    base = f"s3://{s3_server['bucket']}/shards-{os.getpid()}"
+    rows = np.array_split(small, 2)
+    uris = [f"{base}/s{i}.npy" for i in range(2)]
+    for uri, part in zip(uris, rows):
+        write_bytes(uri, _npy_bytes(part))
+    g = _dist(**_SMALL).fit([uris[0], RemotePath(uris[1])])
+    np.testing.assert_array_equal(g.labels_, undisturbed.labels_)
+    np.testing.assert_allclose(g.eigenvalues_, undisturbed.eigenvalues_, atol=1e-10)
+    with pytest.raises(InputError, match=r"shards\[1\]: no such object 's3://.*/nope\.npy'"):
+        _dist(**_SMALL).fit([uris[0], f"{base}/nope.npy"])
+    write_bytes(f"{base}/cut.npy", _npy_bytes(rows[1])[:-100])
+    with pytest.raises(CorruptFileError, match=r"shards\[1\]: 's3://.*/cut\.npy' is not a "
+                                               r"readable \.npy array \(\d+ bytes, its "
+                                               r"header says \d+\)"):
+        _dist(**_SMALL).fit([uris[0], f"{base}/cut.npy"])
 
 
 @pytest.mark.ray

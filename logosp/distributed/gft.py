@@ -234,6 +234,11 @@ class _BlockActor:
         return self.block.reload_features([(i, o, n, self._resolve(d))
                                            for i, o, n, d in sources])
 
+    def reread_open(self, sources):
+        """:meth:`RowBlock.reread_open` of the shards this block loaded, their ObjectRefs
+        resolved here (each pulled to this node once, as :meth:`load` pulled it)."""
+        return self.block.reread_open([(i, o, self._resolve(d)) for i, o, d in sources])
+
     def init_load(self, parts):
         """:meth:`RowBlock.init_load` of this block's parts of a warm start, each read from
         the object store here (the driver put each part once)."""
@@ -341,9 +346,17 @@ class RayExecutor:
                  clock: WaitClock | None = None):
         import ray
 
+        from logosp.utils.fs import ENV_VARS
+
         self._opts = {"num_cpus": num_cpus, "max_restarts": 0, "max_task_retries": 0}
         if memory:
             self._opts["memory"] = int(memory)
+        # this driver's object-store endpoint and credentials, for the actors that read
+        # s3:// or gs:// shards: a Ray session begun elsewhere (the user's own ray.init, or
+        # a test's) does not pass them to its workers (merged into its runtime env)
+        store_env = {k: os.environ[k] for k in ENV_VARS if k in os.environ}
+        if store_env:
+            self._opts["runtime_env"] = {"env_vars": store_env}
         self._threads = max(1, int(num_cpus))
         self._n_wanted = int(n_blocks)
         self._dtype = dtype
@@ -353,7 +366,8 @@ class RayExecutor:
         #: Per stage, the remote calls this driver made (one result object each) and the
         #: objects it put: its control-plane work, O(W) per exchange.
         self.driver_objects: dict[str, int] = {}
-        self._key = (ray.get_runtime_context().get_job_id(), float(num_cpus), memory)
+        self._key = (ray.get_runtime_context().get_job_id(), float(num_cpus), memory,
+                     tuple(sorted(store_env.items())))
         self._reuse = reuse
         take = []
         if reuse:
@@ -571,6 +585,8 @@ class RayExecutor:
             refs = [a.init_load.remote(*args) for a, args in zip(self.actors, args_list)]
         elif step is RowBlock.reload_features:
             refs = [a.reload_features.remote(*args) for a, args in zip(self.actors, args_list)]
+        elif step is RowBlock.reread_open:
+            refs = [a.reread_open.remote(*args) for a, args in zip(self.actors, args_list)]
         else:
             refs = [a.call.remote(step, *args) for a, args in zip(self.actors, args_list)]
         self._count(len(refs))
@@ -719,7 +735,7 @@ def _shard_list(shards):
             shards = list(shards)
         except TypeError:
             raise InputError(
-                f"shards: expected a list of .npy paths, arrays or Ray ObjectRefs, got "
+                f"shards: expected a list of .npy paths or URIs, arrays or Ray ObjectRefs, got "
                 f"{type(shards).__name__}") from None
     if len(shards) == 0:
         raise InputError("shards: the list is empty; give at least one shard of features")
@@ -828,8 +844,12 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         kNN search settings (:func:`~logosp.grouping.build_knn_index`).
     kmeans_sample : int, default=100000
         Embedding rows (about) the K-means seeding is fitted on, on the driver.
-    recall_sample : int, default=2000
-        Rows (about) whose neighbour lists are checked against exact search (0: skip).
+    recall_sample : int, default=500
+        Rows (about) whose neighbour lists are checked against exact search (0: skip);
+        ``knn_recall_`` is their mean recall@k, within about ``0.5 / sqrt(recall_sample)``
+        (one standard error) of the whole graph's. The check's exact search costs
+        ``recall_sample x n_samples x n_features`` multiply-adds over the workers (13 s of a
+        240 s fit for 1,000 rows at 1M x 384 on 2 workers, ``benchmarks/README.md``).
     max_retries : int, default=1
         Times a fit resumes after a worker dies or stops answering: the lost worker is
         replaced and every block restored from the last completed stage (the placed rows'
@@ -882,7 +902,9 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         adds ``lanczos_steps``, ``cutoff``, ``degree`` and ``attempts`` (warm-started, also
         ``warm_columns``), the subspace iteration ``block``.
     worker_stats_ : list of dict
-        Per worker: pid, rows, peak RSS (GiB), bytes sent per stage.
+        Per worker: pid, rows, peak RSS (GiB), bytes sent per stage (``sent_bytes``), bytes
+        of shard rows read per stage (``read_bytes``: ``load``, ``reread`` (each shard
+        once over all workers), ``restore``).
     driver_peak_rss_gib_ : float
         Peak RSS of the driver process after the fit.
     fit_attempts_ : int
@@ -939,7 +961,7 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                  keep_eigenvectors=False, random_state=0,
                  verbose=False, num_workers=2, num_cpus_per_worker=1, memory_per_worker=None,
                  address=None, nprobe=8, n_candidates=None, exact_max=50_000,
-                 kmeans_sample=100_000, recall_sample=2000, max_retries=1,
+                 kmeans_sample=100_000, recall_sample=500, max_retries=1,
                  timeout_floor=300.0, timeout_factor=10.0, keep_workers=True, callback=None):
         self.n_classes = n_classes
         self.n_groups = n_groups
@@ -989,18 +1011,21 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         Parameters
         ----------
         shards : list of str, os.PathLike, ndarray or ray.ObjectRef, or a dask array
-            Feature blocks of shape (rows_i, n_features), float16/32/64: ``.npy`` paths (read
-            memory-mapped by the workers; the path must be visible to them), arrays (put in the
-            object store once) or ObjectRefs of arrays already there. A single array or path
-            is one shard. A 2-d dask array (``SceneStore.dask_array``: one chunk per scene)
-            is computed by Dask on Ray, each chunk on a Ray worker and kept in its node's
-            object store, and its row chunks are the shards (chunks without rows left out;
-            ``sample_weight`` then one array per remaining chunk). Rows are normalised on the
-            workers. The shards must stay readable and unchanged until the fit returns: no
-            worker holds its rows' features during the eigensolver (the longest stage, which
-            never reads them); each reads them again from the shards after it, and a
-            replacement worker reads its rows from them (a shard of another shape raises
-            :class:`~logosp.exceptions.CorruptFileError`).
+            Feature blocks of shape (rows_i, n_features), float16/32/64: ``.npy`` paths
+            (read memory-mapped by the workers; the path must be visible to them), ``.npy``
+            objects on an object store (``s3://`` or ``gs://`` URIs or
+            :class:`~logosp.utils.fs.RemotePath`: each worker reads the ones it needs, a
+            whole object at a time, with this driver's ``AWS_*`` / Google settings), arrays
+            (put in the object store once) or ObjectRefs of arrays already there. A single
+            array or path is one shard. A 2-d dask array (``SceneStore.dask_array``: one
+            chunk per scene) is computed by Dask on Ray, each chunk on a Ray worker and kept
+            in its node's object store, and its row chunks are the shards (chunks without
+            rows left out; ``sample_weight`` then one array per remaining chunk). Rows are
+            normalised on the workers. The shards must stay readable and unchanged until the
+            fit returns: no worker holds its rows' features through the graph and the
+            eigensolver (the longest stage; neither reads them); they are read again from
+            the shards after it, and a replacement worker reads its rows from them (a shard
+            of another shape raises :class:`~logosp.exceptions.CorruptFileError`).
         y : ignored
         sample_weight : list of array-like, optional
             Per shard, one weight per row (superpoint sizes).

@@ -329,7 +329,7 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
                nprobe: int = 8, exact_max: int = 50_000, n_init: int = 10, tol: float = 1e-6,
                max_iter: int | None = None, random_state: int = 0,
                kmeans_sample: int = 100_000, kmeans_max_iter: int = 100,
-               recall_sample: int = 2000, solver: str = "chebyshev", callback=None,
+               recall_sample: int = 500, solver: str = "chebyshev", callback=None,
                checkpoint: Checkpoint | None = None, warm_start: WarmStart | None = None,
                keep_eigenvectors: bool = False) -> dict:
     """Fit the sparse GFT grouper on row blocks.
@@ -357,8 +357,9 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
         Rows (about) of the embedding the K-means seeding is fitted on.
     kmeans_max_iter : int, default=100
         Lloyd iterations over all rows after the seeding.
-    recall_sample : int, default=2000
-        Rows (about) of the recall@k check (0: none).
+    recall_sample : int, default=500
+        Rows (about) of the recall@k check (0: none; as
+        :class:`~logosp.distributed.DistributedGFTGrouper`).
     solver : {"chebyshev", "subspace"}, default="chebyshev"
         ``"chebyshev"``: Lanczos behind a Chebyshev filter
         (:func:`~logosp.grouping.block_eigen.filtered_lanczos_eigenpairs`, the method of
@@ -428,15 +429,19 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
         ck.commit(run, "knn", recall=recall)
     if ck.done < ck.level("affinity"):
         run.begin("affinity")
+        if ck.sources is not None:
+            # the features out of the workers' memory from here to the reread: neither the
+            # graph nor the eigensolver reads them (held, they were the affinity stage's
+            # peak, benchmarks/README.md); read again from the shards after the eigensolver
+            ex.call(RowBlock.drop_features)
         n_comp, sums = _affinity(run, gamma, n_classes=n_classes, n_patterns=n_patterns)
         ck.commit(run, "affinity", n_comp=n_comp, sums=sums)
     n_comp, sums = v["n_comp"], v["sums"]
     if ck.done < ck.level("eigensolver"):
         run.begin("eigensolver")
-        trivial_energy, fnorm2 = _trivial_stats(ex, sums, S)
         if ck.sources is not None:
-            # the features out of the workers' memory for the longest stage, which never
-            # reads them: read again from the shards after it (_reread_features)
+            # a block restored for a resumed eigensolver read its features again: not held
+            # through the longest stage either
             ex.call(RowBlock.drop_features)
         n_solve, n_avail = _pair_counts(S, n_comp, n_patterns)
         lam, einfo = _solve_pairs(run, n_solve, n_avail, solver=solver, tol=tol,
@@ -448,15 +453,16 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
         # out of this stage's checkpoint (a resumed fit goes on after the eigensolver)
         ex.call(RowBlock.drop_graph)
         _record_eigensolver(run, einfo)
-        ck.commit(run, "eigensolver", lam=lam, total=fnorm2 - trivial_energy)
+        ck.commit(run, "eigensolver", lam=lam)
     if ck.done < ck.level("kmeans_embedding"):
         if ck.sources is not None:
             run.begin("reread")
-            _reread_features(run, ck.sources)
+            _reread_features(run, ck.sources, sources)
         run.begin("patterns")
         U = _gather_rows(ex, Basis.U, S) if keep_eigenvectors else None
-        P, e, captured = _pattern_features(run, v["total"], n_groups=n_groups, S=S,
-                                           n_comp=n_comp)
+        trivial_energy, fnorm2 = _trivial_stats(ex, sums, S)
+        P, e, captured = _pattern_features(run, fnorm2 - trivial_energy, n_groups=n_groups,
+                                           S=S, n_comp=n_comp)
         run.begin("kmeans_patterns")
         groups = _group_patterns(run, P, e, n_groups=n_groups, n_init=n_init,
                                  random_state=random_state,
@@ -777,11 +783,35 @@ def _trivial_stats(ex: Executor, sums: np.ndarray, S: int) -> tuple[float, float
     return float(gF @ gF), fnorm2
 
 
-def _reread_features(run: _Run, sources: list) -> None:
+def _reread_features(run: _Run, sources: list, loaded: list) -> None:
     """Stage ``reread``: every block's placed features read again from the fit's shards,
-    bit for bit (:meth:`RowBlock.reload_features`; a block that has them, as restored after
-    a lost worker, keeps them), after the eigensolver let them go."""
-    run.ex.call_each(RowBlock.reload_features, [(sources,)] * run.ex.n_blocks)
+    bit for bit, after the eigensolver let them go.
+
+    Each shard is read by the block that loaded it, and its rows go to the blocks placement
+    gave them (:meth:`RowBlock.reread_send`, in runs of at most ``_PLACE_RUN_ROWS`` rows per
+    block, as the placement's): the data cross the network once. When some blocks have
+    their features (restored after a lost worker), the others read their own rows from
+    every shard that has any (:meth:`RowBlock.reload_features`).
+
+    Parameters
+    ----------
+    sources : list of (shard_number, row_offset, n_rows, data)
+        Every shard of the fit (``Checkpoint.sources``).
+    loaded : list of lists
+        Per block, the ``(shard_number, row_offset, data, weight)`` it loaded
+        (:func:`fit_blocks`'s ``sources``).
+    """
+    ex = run.ex
+    need = ex.call(RowBlock.needs_features)
+    if all(need):
+        counts = ex.call_each(RowBlock.reread_open,
+                              [([(i, o, d) for i, o, d, _ in part],) for part in loaded])
+        n_runs = max(1, math.ceil(max(counts) / _PLACE_RUN_ROWS))
+        for b in range(n_runs):
+            ex.route(RowBlock.reread_send, ((b, n_runs),), RowBlock.reread_recv, ())
+        run.info["reread_runs"] = int(n_runs)
+    elif any(need):
+        ex.call_each(RowBlock.reload_features, [(sources,)] * ex.n_blocks)
     run.stage("reread")
 
 

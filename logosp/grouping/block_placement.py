@@ -74,9 +74,13 @@ class Placement(BlockBase):
         """The input row numbers addressed to each block, int64 (None for a block that gets
         none, and for this block: its own stay here)."""
         out: list = [[] for _ in range(self.n_blocks)]
+        small = np.min_scalar_type(max(self.n_blocks - 1, 0))
         for p in self._parts:
-            # each row's block, kept for place_send's runs (its cell is not needed again)
+            # each row's block, kept for place_send's runs (its cell is not needed again),
+            # and for the re-read after the eigensolver (RowBlock.reread_send), by offset
             dest = p["dest"] = cell_owner[p.pop("cell")]
+            if p["orig"].size:
+                self._reread_plan[int(p["orig"][0])] = dest.astype(small)
             for j in np.unique(dest):
                 out[int(j)].append(p["orig"][dest == j])
         out = [np.concatenate(o) if o else None for o in out]

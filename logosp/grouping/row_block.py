@@ -43,8 +43,26 @@ __all__ = ["PLACED", "RELOADED", "Basis", "RowBlock", "hash_uniform", "open_shar
            "reset_peak_rss"]
 
 
-def open_shard(data, name: str):
-    """A shard as an array: an ndarray as is, a ``.npy`` path memory-mapped (never pickled)."""
+def open_shard(data, name: str, *, header: bool = False):
+    """A shard as an array: an ndarray as is, a local ``.npy`` path memory-mapped, an
+    object-store URI (``s3://``, ``gs://``: :mod:`logosp.utils.fs`) read into memory; never
+    unpickled.
+
+    ``header``: only the shape and dtype are wanted. A URI's header is then the only part
+    read, and the array returned is a stand-in of that shape and dtype holding no data (a
+    read-only broadcast of one zero); other shards are returned as without it.
+
+    Raises
+    ------
+    InputError
+        No such file or object, or the object store cannot be reached (the cause named).
+    CorruptFileError
+        Not a readable ``.npy`` array (truncated, another format, an object array).
+    """
+    from logosp.utils.fs import as_path, is_uri
+
+    if is_uri(data):
+        return _remote_npy(as_path(data), name, header)
     if isinstance(data, (str, os.PathLike)):
         path = os.fspath(data)
         if not os.path.isfile(path):
@@ -56,6 +74,40 @@ def open_shard(data, name: str):
                 f"{name}: {path!r} is not a readable .npy array ({exc}); rewrite the shard "
                 "with np.save") from exc
     return data
+
+
+def _remote_npy(path, name: str, header: bool) -> np.ndarray:
+    """:func:`open_shard` of an object-store ``.npy``: read through one seekable file of
+    ``pyarrow.fs``, the header alone when ``header``."""
+    from numpy.lib import format as npy
+
+    try:
+        fh = path.open("rb")
+    except FileNotFoundError:
+        raise InputError(f"{name}: no such object {str(path)!r}; check the shard list") from None
+    try:
+        with fh:
+            if not header:
+                return npy.read_array(fh, allow_pickle=False)
+            version = npy.read_magic(fh)
+            read = npy.read_array_header_1_0 if version == (1, 0) else npy.read_array_header_2_0
+            shape, _, dtype = read(fh)
+            if dtype.hasobject:
+                raise ValueError("an object array, which is never unpickled")
+            # a truncated object is found here, before any work (as a local file's
+            # memory map finds it)
+            want = fh.tell() + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+            if fh.size() < want:
+                raise ValueError(f"{fh.size()} bytes, its header says {want}")
+            return np.broadcast_to(np.zeros((), dtype=dtype), shape)
+    except (ValueError, EOFError) as exc:
+        raise CorruptFileError(
+            f"{name}: {str(path)!r} is not a readable .npy array ({exc}); rewrite the shard "
+            "with np.save") from exc
+    except OSError as exc:  # the store failed mid-read: its cause, in words
+        from logosp.utils.fs import describe_error
+
+        raise InputError(f"{name}: {path}: {describe_error(exc, path)}") from None
 
 
 def peak_rss_gib() -> float:
@@ -83,15 +135,16 @@ def reset_peak_rss() -> bool:
 
 #: Attributes a checkpoint leaves out (:meth:`RowBlock.state`).
 _TRANSIENT = frozenset({"_quant", "_ivf", "_Mloc", "_Mhalo", "_split", "_filter_tmp",
-                        "_filter_pending"})
+                        "_filter_pending", "_reread"})
 
 #: A placed block's features and search-space rows: no checkpoint holds them (they would be
 #: a second copy of every row in the object store); a restored block reads them again from
 #: the shards (:meth:`RowBlock.restore_rows`), or keeps its own if it survived.
 RELOADED = ("F", "Z")
 
-#: What else a block's placement fixes: kept once, in the placement's checkpoint.
-PLACED = ("orig", "weight")
+#: What else a block's placement fixes: kept once, in the placement's checkpoint (with
+#: where each row it loaded went, for :meth:`RowBlock.reread_send`).
+PLACED = ("orig", "weight", "_reread_plan")
 
 
 def _writable(x):
@@ -143,6 +196,9 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
         self.offsets = None  # (n_blocks + 1,) placed-id ranges
         self.basis: dict[Basis, np.ndarray] = {}
         self.sent_bytes: dict[str, int] = {}
+        self.read_bytes: dict[str, int] = {}  # shard rows read (checked float32), per stage
+        self._reread_plan: dict[int, np.ndarray] = {}  # loaded shard's offset -> rows' blocks
+        self._reread = None  # reread_open .. the last reread_send: the shards and a cursor
         self.threads = 1     # threads of the block products (one per Ray actor's CPU)
         self.ritz_dtype = np.dtype(np.float32)  # the Lanczos Ritz vectors' storage
         self._in_product_order = False  # graph rows already in a locality order (of_graph)
@@ -209,9 +265,10 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
 
     def stats(self) -> dict:
         """Peak RSS of this process (GiB, since :func:`reset_peak_rss`), pid, rows held,
-        bytes sent per stage."""
+        bytes sent per stage, bytes of shard rows read per stage."""
         return {"block": self.index, "pid": os.getpid(), "rows": self.n,
-                "peak_rss_gib": peak_rss_gib(), "sent_bytes": dict(self.sent_bytes)}
+                "peak_rss_gib": peak_rss_gib(), "sent_bytes": dict(self.sent_bytes),
+                "read_bytes": dict(self.read_bytes)}
 
     def ping(self) -> int:
         return os.getpid()
@@ -259,7 +316,7 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
         out = []
         for shard, data in sources:
             name = f"shards[{shard}]"
-            arr = _to_numpy_block(open_shard(data, name), name)
+            arr = _to_numpy_block(open_shard(data, name, header=True), name)
             _check_block_dtype(arr, name)
             _check_block_shape(arr, name, None)
             out.append((shard, tuple(int(x) for x in arr.shape), arr.dtype.name))
@@ -289,7 +346,11 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
             self._parts.append({"F": F, "orig": np.arange(offset, offset + F.shape[0],
                                                           dtype=np.int64), "w": w})
             nbytes += F.nbytes
+        self._count_read("load", nbytes)
         return sum(p["F"].shape[0] for p in self._parts), nbytes
+
+    def _count_read(self, stage: str, nbytes: int) -> None:
+        self.read_bytes[stage] = self.read_bytes.get(stage, 0) + int(nbytes)
 
     def _checked_shard(self, arr, name: str) -> np.ndarray:
         """A shard's rows checked and normalised (float32, C-contiguous): the one reading of
@@ -325,25 +386,129 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
         CorruptFileError
             A shard whose shape changed since the fit read it (a file rewritten meanwhile).
         """
-        F, Z = own if own is not None else (self._read_rows(sources), None)
+        F, Z = own if own is not None else (self._read_rows(sources, "restore"), None)
         self.F = F
         if "Z" not in self.__dict__:  # left out of the checkpoint: its stage searches
             self.Z = Z if Z is not None else self._search_rows()
         return own is None
 
     def drop_features(self) -> None:
-        """Let go of the placed features: no step of the eigensolver reads them (they are
-        read again from the shards after it, :meth:`reload_features`)."""
+        """Let go of the placed features: no step of the graph or the eigensolver reads
+        them (they are read again from the shards after it, :meth:`reread_send`)."""
         self.F = None
 
     def reload_features(self, sources: list) -> None:
         """The placed features read again from the shards after :meth:`drop_features`, bit
         for bit (:meth:`restore_rows`; ``sources`` as it takes them); kept if the block has
-        them (restored after a lost worker)."""
-        if self.F is None:
-            self.F = self._read_rows(sources)
+        them (restored after a lost worker).
 
-    def _read_rows(self, sources: list) -> np.ndarray:
+        Each block reads every shard it has rows of: with rows placed by cell, nearly every
+        shard, so the blocks together read the data ``n_blocks`` times. The fit's own
+        re-read is :meth:`reread_send`'s (each shard read once, by the block that loaded
+        it); this one serves blocks restored from a checkpoint."""
+        if self.F is None:
+            self.F = self._read_rows(sources, "reread")
+
+    def needs_features(self) -> bool:
+        """Whether this block has let go of its features (:meth:`drop_features`)."""
+        return self.F is None
+
+    def reread_open(self, sources: list) -> int:
+        """Begin the re-read of the features by route (:meth:`reread_send`): the shards this
+        block loaded (``sources``: ``(shard_number, row_offset, data)`` as :meth:`load`
+        took them), and this block's features allocated again. Returns the rows to send."""
+        plan = []
+        for shard, offset, data in sources:
+            dest = self._reread_plan.get(int(offset))
+            if dest is None:  # cannot happen for the fit's own sources: a bug
+                raise RuntimeError(f"reread_open: block {self.index} did not load "
+                                   f"shards[{shard}] (offset {offset})")
+            plan.append((int(shard), int(offset), data, dest))
+        self.F = np.empty((self.n, self._d), dtype=np.float32)
+        self._reread = {"plan": plan, "cur": None, "got": 0, "last": False}
+        return int(sum(p[3].size for p in plan))
+
+    def reread_send(self, part) -> list:
+        """Run ``part = (r, n_parts)`` of the re-read: the r-th of ``n_parts`` contiguous
+        ranges of the rows this block loaded, shard after shard, read again (each shard
+        once, checked as :meth:`load` checked it: the placed rows bit for bit) and sent to
+        the block placement gave each row (``_reread_plan``; its own rows written into
+        place here). Payloads as :meth:`place_send`'s: lists of ``{"F", "orig"}`` pieces.
+
+        The data then cross the network once, as in the placement, instead of once per
+        block (:meth:`reload_features`)."""
+        r, n_parts = int(part[0]), int(part[1])
+        st = self._reread
+        total = sum(p[3].size for p in st["plan"])
+        a, b = total * r // n_parts, total * (r + 1) // n_parts
+        out: list = [[] for _ in range(self.n_blocks)]
+        start = 0
+        for shard, offset, data, dest in st["plan"]:
+            m0 = dest.size
+            lo, hi = max(a - start, 0), min(b - start, m0)
+            start += m0
+            if lo >= hi:
+                if start >= b:
+                    break
+                continue
+            rows = self._reread_shard(shard, data, m0)
+            d = dest[lo:hi]
+            for j in np.unique(d):
+                m = np.flatnonzero(d == j) + lo
+                piece = {"F": rows[m], "orig": offset + m.astype(np.int64)}
+                if j == self.index:
+                    self._reread_place(piece)
+                else:
+                    out[int(j)].append(piece)
+        st["last"] = r == n_parts - 1
+        if st["last"]:
+            st["cur"] = None  # the shards are done with
+        return self._account("reread", [(o or None) for o in out])
+
+    def _reread_shard(self, shard: int, data, n_rows: int) -> np.ndarray:
+        """A loaded shard's checked rows, read once for the runs that need it."""
+        st = self._reread
+        if st["cur"] is not None and st["cur"][0] == shard:
+            return st["cur"][1]
+        st["cur"] = None
+        rows = self._shard_again(shard, data, n_rows, "reread")
+        st["cur"] = (shard, rows)
+        return rows
+
+    def _shard_again(self, shard: int, data, n_rows: int, stage: str) -> np.ndarray:
+        """A shard read again after :meth:`load`: its shape checked against that reading,
+        its rows checked as :meth:`load` checked them (the placed rows bit for bit), the
+        bytes counted as ``stage``'s."""
+        name = f"shards[{shard}]"
+        arr = open_shard(data, name)
+        if np.shape(arr) != (n_rows, self._d):
+            raise CorruptFileError(
+                f"{name}: has shape {np.shape(arr)} now, ({n_rows}, {self._d}) when the fit "
+                "read it; a shard must not change while it is being grouped: fit again")
+        rows = self._checked_shard(arr, name)
+        self._count_read(stage, rows.nbytes)
+        return rows
+
+    def _reread_place(self, piece: dict) -> None:
+        pos = np.searchsorted(self.orig, piece["orig"])
+        self.F[pos] = piece["F"]
+        self._reread["got"] += pos.size
+
+    def reread_recv(self, payloads: list) -> int:
+        """Write the re-read pieces addressed to this block into place; returns the rows
+        placed so far (all of the block's rows after the last run)."""
+        for p in payloads:
+            for q in (p or ()):
+                self._reread_place(q)
+        got = int(self._reread["got"])
+        if self._reread["last"]:
+            self._reread = None
+            if got != self.n:  # cannot happen: a bug
+                raise RuntimeError(f"reread: block {self.index} got {got} rows, expected "
+                                   f"{self.n}")
+        return got
+
+    def _read_rows(self, sources: list, stage: str) -> np.ndarray:
         """This block's rows (``orig``) read from ``sources`` (:meth:`restore_rows`)."""
         F = np.empty((self.orig.size, self._d), dtype=np.float32)
         got = 0
@@ -351,16 +516,10 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
             lo, hi = np.searchsorted(self.orig, [offset, offset + n_rows])
             if lo == hi:
                 continue
-            name = f"shards[{shard}]"
-            arr = open_shard(data, name)
-            if np.shape(arr) != (n_rows, self._d):
-                raise CorruptFileError(
-                    f"{name}: has shape {np.shape(arr)} now, ({n_rows}, {self._d}) when the fit "
-                    "read it; a shard must not change while it is being grouped: fit again")
-            rows = self._checked_shard(arr, name)
+            rows = self._shard_again(shard, data, n_rows, stage)
             F[lo:hi] = rows[self.orig[lo:hi] - offset]
             got += int(hi - lo)
-            del rows, arr
+            del rows
         if got != self.orig.size:  # the shards do not cover the rows: not this fit's list
             raise InputError(f"restore_rows: the shards hold {got} of block {self.index}'s "
                              f"{self.orig.size} rows")
