@@ -49,6 +49,13 @@ the eigensolver).
     Workers reserve no CPU: on a small machine they are oversubscribed, so wall
     times grow with W there. ``--address`` joins a running cluster instead of a local
     instance of ``max(2, W)`` CPUs.
+``fault``  (default here ``--n 200000 --workers 2``)
+    recovery by stage: an undisturbed fit, then one fit per stage (kNN, eigensolver,
+    K-means) with worker 1 SIGKILLed in it, each in its own child process: seconds in all,
+    before and after the kill, against a restart from scratch (the seconds lost before the
+    kill plus an undisturbed fit), the stage resumed after, the shard bytes read per stage
+    (``restore``: a restored block's own rows; ``reread``: after the eigensolver) and beyond
+    the undisturbed fit's, and whether the labels equal the undisturbed fit's.
 ``latency``
     Ray's cost per exchange: 200 dependent calls alternating between two one-CPU actors
     (each returns a float32 payload the next one takes), per payload size; milliseconds per
@@ -344,6 +351,59 @@ def _control(n: int, d: int, workers: int, seed: int, groups: int, address: str 
             "stages_s": {k: round(v, 1) for k, v in est.timings_.items()}}
 
 
+#: ``--case fault``: the stage a worker is killed in, the callback that marks it (the end
+#: of the stage before, or of the eigensolver's first restart cycle) and the stage the fit
+#: should resume after, as ``tests/test_distributed_gft.py``'s fault tests.
+_FAULTS = {"knn": ("placement", "placement"),
+           "eigensolver": ("eigensolver_iteration", "affinity"),
+           "kmeans": ("kmeans_patterns", "eigensolver")}
+
+
+def _fault(root: str, workers: int, stage: str | None, recall_sample: int) -> dict:
+    """One fit of the shards in ``root``; with ``stage``, worker 1 SIGKILLed in it (at
+    :data:`_FAULTS`' marker) and the fit resumed: seconds in all and from the kill on, the
+    shard bytes read per stage (the load, the restored blocks' own rows, the re-read), the
+    stage resumed after."""
+    import signal
+
+    import ray
+
+    from logosp.distributed import DistributedGFTGrouper, init_ray
+
+    os.environ.setdefault("RAY_TMPDIR", "/tmp/ray-distgft")
+    os.environ.pop("RAY_ADDRESS", None)
+    init_ray(num_cpus=max(2, workers))
+    at = _FAULTS[stage][0] if stage else None
+    killed: list = []
+
+    def cb(name, info):
+        if name == at and not killed:
+            killed.append(time.perf_counter())
+            os.kill(info["worker_pids"][1], signal.SIGKILL)
+
+    est = DistributedGFTGrouper(n_classes=20, n_groups=50, gamma="auto", tol=1e-4,
+                                num_workers=workers, recall_sample=recall_sample,
+                                keep_workers=False, callback=cb)
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        est.fit(_paths(root))
+    secs = time.perf_counter() - t0
+    np.save(Path(root) / f"labels_fault_{stage}.npy", est.labels_)
+    read: dict = {}
+    for s in est.worker_stats_:
+        for k, v in s.get("read_bytes", {}).items():
+            read[k] = read.get(k, 0) + v
+    ray.shutdown()
+    return {"killed_in": stage, "seconds": round(secs, 1),
+            "seconds_to_kill": round(killed[0] - t0, 1) if killed else None,
+            "seconds_after_kill": round(time.perf_counter() - killed[0], 1) if killed else None,
+            "attempts": est.fit_attempts_, "resumed_from": est.resumed_from_,
+            "read_mib_per_stage": {k: round(v / 2**20, 1) for k, v in read.items()},
+            "read_mib": round(sum(read.values()) / 2**20, 1),
+            "stages_s": {k: round(v, 1) for k, v in est.timings_.items()}}
+
+
 def _child(fn, *args):
     ctx = mp.get_context("spawn")
     with ctx.Pool(1) as pool:
@@ -397,7 +457,8 @@ def _latency() -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--case", default="compare",
-                   choices=["compare", "single", "distributed", "control", "latency"])
+                   choices=["compare", "single", "distributed", "control", "latency",
+                            "fault"])
     p.add_argument("--n", default="1000000", help="rows; a comma list for --case distributed")
     p.add_argument("--workers", default="2", help="Ray workers; a comma list for distributed")
     p.add_argument("--threads", type=int, default=2, help="single-process threads")
@@ -442,6 +503,27 @@ def main(argv=None) -> int:
                               round(r["driver_objects_per_product"]
                                     / base["driver_objects_per_product"], 3) for r in rows]}),
               flush=True)
+        return 0
+    if a.case == "fault":
+        n = 200_000 if a.n == p.get_default("n") else int(a.n)
+        root = _data_dir(a.data, n, a.seed)
+        w = int(a.workers.split(",")[0])
+        base = _child(_fault, root, w, None, a.recall_sample)
+        first = np.load(Path(root) / "labels_fault_None.npy")
+        runs = []
+        for stage in _FAULTS:
+            r = _child(_fault, root, w, stage, a.recall_sample)
+            r["labels_equal_to_undisturbed"] = bool(np.array_equal(
+                first, np.load(Path(root) / f"labels_fault_{stage}.npy")))
+            # what starting over would have cost: the time lost before the kill, then a
+            # whole fit
+            r["restart_from_scratch_s"] = round(r["seconds_to_kill"] + base["seconds"], 1)
+            r["ratio_to_restart_from_scratch"] = round(
+                r["seconds"] / r["restart_from_scratch_s"], 3)
+            r["extra_read_mib"] = round(r["read_mib"] - base["read_mib"], 1)
+            runs.append(r)
+        print(json.dumps({"case": "fault", "n": n, "workers": w, "undisturbed": base,
+                          "runs": runs}), flush=True)
         return 0
     ns = [int(x) for x in a.n.split(",")]
     ws = [int(x) for x in a.workers.split(",")]

@@ -728,14 +728,54 @@ def test_distributed_worker_killed_resumes_from_the_last_stage(small, undisturbe
     np.testing.assert_allclose(g.eigenvalues_, undisturbed.eigenvalues_, atol=1e-10)
     assert killed[0] not in [s["pid"] for s in g.worker_stats_]
     reloaded = [r.getMessage() for r in caplog.records if "read again" in r.getMessage()]
+    read = [s["read_bytes"] for s in g.worker_stats_]
     if resumed is None:  # lost in the placement: a restart from the shards, nothing restored
         assert reloaded == []
-    elif stage == "eigensolver":  # the survivor had let its features go for the eigensolver
-        assert reloaded == ["DistributedGFT: rows kept by blocks [], read again from the "
-                            "shards by blocks [0, 1]"]
-    else:
+    elif stage == "knn":  # the search reads the features: the new worker reads its rows
         assert reloaded == ["DistributedGFT: rows kept by blocks [0], read again from the "
-                            "shards by blocks [1]"]
+                            "shards by blocks [1], left to the re-read by blocks []"]
+        assert "restore" not in read[0] and read[1]["restore"] > 0
+    elif stage == "eigensolver":
+        # the survivor had let its features go for the graph, and the new worker reads none
+        # for the eigensolver: the re-read after it reads each shard once, by its loader
+        assert reloaded == ["DistributedGFT: rows kept by blocks [], read again from the "
+                            "shards by blocks [], left to the re-read by blocks [0, 1]"]
+        assert all("restore" not in r for r in read)
+        assert [r["reread"] for r in read] == [r["load"] for r in read]
+    else:  # after the re-read: the survivor holds its features, the new worker reads its own
+        assert reloaded == ["DistributedGFT: rows kept by blocks [0], read again from the "
+                            "shards by blocks [], left to the re-read by blocks [1]"]
+        assert all("restore" not in r for r in read) and read[1]["reread"] > 0
+
+
+@pytest.mark.ray
+@pytest.mark.filterwarnings("ignore::logosp.exceptions.ConvergenceWarning")
+def test_distributed_worker_killed_on_a_full_cluster_takes_its_bundle_over(ray_local, small):
+    """Workers that fill the cluster's CPUs (2 of one CPU on the 2-CPU head): the lost
+    worker's placement-group bundle stays reserved after its death, so its replacement is
+    started in that bundle (a new group beside it could never be placed: the fit failed
+    with "could not start 1 workers ... 0 free"), and the fit resumes to the same labels."""
+    if ray_local.cluster_resources().get("CPU", 0) != 2:
+        pytest.skip("needs a 2-CPU Ray cluster (ray start --head --num-cpus 2), so that two "
+                    "one-CPU workers fill it")
+    full = {**_SMALL, "num_cpus_per_worker": 1}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        ref = _dist(**full).fit(np.array_split(small, 2))
+    free = []
+    kill, killed = _killer("eigensolver_iteration")
+
+    def cb(stage, info):
+        if stage == "eigensolver_iteration" and not killed:
+            free.append(ray_local.available_resources().get("CPU", 0))
+        kill(stage, info)
+
+    with pytest.warns(RuntimeWarning, match=r"grouping worker 1 \(pid \d+\) died .*resuming "
+                                            r"after stage 'affinity'"):
+        g = _dist(callback=cb, **full).fit(np.array_split(small, 2))
+    assert killed and free == [0] and g.fit_attempts_ == 2
+    np.testing.assert_array_equal(g.labels_, ref.labels_)
+    assert killed[0] not in [s["pid"] for s in g.worker_stats_]
 
 
 @pytest.mark.ray
@@ -896,6 +936,13 @@ def test_checkpoints_keep_no_features():
     assert set(RELOADED) == {"F", "Z"}
     assert set(PLACED) == {"orig", "weight", "_reread_plan"}
     assert ck.rows == ["state 1"] and ck.blocks == ["state 3"] and ck.stage == "affinity"
+    # a restored block reads its features for the kNN search and the labelling only
+    reads = {}
+    for done, stage in enumerate(Checkpoint.STAGES):
+        ck.done = done
+        reads[stage] = ck.resume_reads_features
+    assert reads == {"placement": True, "knn": False, "affinity": False,
+                     "eigensolver": False, "kmeans_embedding": True}
 
 
 def test_a_restored_block_reads_its_placed_rows_again_bit_for_bit(tmp_path):
@@ -947,6 +994,14 @@ def test_a_restored_block_reads_its_placed_rows_again_bit_for_bit(tmp_path):
         own = RowBlock.from_state(state)  # a survivor: its own arrays, nothing read
         assert own.restore_rows(None, (b.F, b.Z)) is False
         assert own.F is b.F and own.Z is b.Z
+        # resumed past the search: nothing read, the features left to the re-read
+        later = RowBlock.from_state(state)
+        assert later.restore_rows(None, None, features=False) is False
+        assert later.F is None and later.Z is None and later.n == b.n
+        assert "restore" not in later.read_bytes
+        later = RowBlock.from_state(state)  # a survivor that still has them keeps them
+        assert later.restore_rows(None, (b.F, None), features=False) is False
+        assert later.F is b.F and later.Z is None
     assert blocks[0].orig.max() < 120  # block 0 holds no row of shards 2 and 3: not read
     r = RowBlock.from_state(blocks[0].state(exclude=RELOADED))
     r.restore_rows(sources[:2] + [(2, 120, 80, None), (3, 200, 100, "/no/such.npy")])

@@ -196,11 +196,13 @@ class _BlockActor:
         this node's object store, which outlives this process) and True."""
         return self.block.state(tuple(exclude)), True
 
-    def restore(self, rows, rest, sources):
+    def restore(self, rows, rest, sources, features=True):
         """The block from its checkpoint (:meth:`RowBlock.from_state`): the features and
         search rows this actor's block had (a survivor of the lost stage: placement fixed
         them, no stage writes them), else read again from ``sources``
-        (:meth:`RowBlock.restore_rows`, each shard fetched here in turn)."""
+        (:meth:`RowBlock.restore_rows`, each shard fetched here in turn) if the stage
+        resumed reads them (``features``). Returns the pid and ``"kept"``, ``"read"`` or
+        ``"none"`` (left to the re-read after the eigensolver)."""
         import gc
 
         old = self.block
@@ -211,10 +213,10 @@ class _BlockActor:
         gc.collect()
         block = RowBlock.from_state(rows, *([rest] if rest is not None else []))
         read = block.restore_rows(
-            None if own is not None else
-            [(i, o, n, self._resolve(d)) for i, o, n, d in sources], own)
+            None if own is not None or not features else
+            [(i, o, n, self._resolve(d)) for i, o, n, d in sources], own, features)
         self.block = block
-        return os.getpid(), not read
+        return os.getpid(), ("read" if read else "kept" if block.F is not None else "none")
 
     @staticmethod
     def _resolve(x):
@@ -293,7 +295,9 @@ class WaitClock:
 
 _POOL: dict = {}  # (Ray job, num_cpus, memory) -> idle actors, reused by the next fit
 _PLACEMENT: dict = {}  # placement group id -> [group, its actors still running]
-_ACTOR_GROUP: dict = {}  # actor id -> its placement group's id
+_ACTOR_GROUP: dict = {}  # actor id -> (its placement group's id, its bundle's index)
+#: Seconds a failed wait gives the other workers' calls to end after the abort.
+_DRAIN_S = 5.0
 
 
 def release_idle_workers(keep=None) -> int:
@@ -392,11 +396,17 @@ class RayExecutor:
             self.shutdown()
             raise self._start_error(n_blocks) from None
 
-    def _new_actors(self, k: int) -> list:
+    def _new_actors(self, k: int, slots: list | None = None) -> list:
         """``k`` new actors, spread over the nodes: in a placement group of one bundle
         each (its CPUs and memory, reserved together) with the ``SPREAD`` strategy; with
         nothing to reserve (``num_cpus=0``, no memory: a bundle cannot be empty) by the
-        ``SPREAD`` scheduling strategy alone."""
+        ``SPREAD`` scheduling strategy alone.
+
+        ``slots`` (from :meth:`_end` with ``keep_slot``), one per actor or None: the
+        placement-group bundle a replaced actor held, which the new one takes over. Its
+        reservation outlives the lost actor, so a new group beside it could not be placed
+        on a cluster whose CPUs the fit's workers fill (Ray moves a bundle of a dead node
+        to a live one itself)."""
         import ray
         from ray.util.placement_group import placement_group, remove_placement_group
         from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
@@ -410,32 +420,46 @@ class RayExecutor:
         if not bundle:
             return [cls.options(scheduling_strategy="SPREAD").remote(self._threads)
                     for _ in range(k)]
-        pg = placement_group([bundle] * k, strategy="SPREAD")
-        try:
-            ray.get(pg.ready(), timeout=self._start_timeout)
-        except ray.exceptions.GetTimeoutError:
-            remove_placement_group(pg)
-            raise self._start_error(k) from None
-        actors = [cls.options(scheduling_strategy=PlacementGroupSchedulingStrategy(
-            pg, placement_group_bundle_index=i)).remote(self._threads) for i in range(k)]
-        _PLACEMENT[pg.id.hex()] = [pg, k]
-        for a in actors:
-            _ACTOR_GROUP[a._actor_id.hex()] = pg.id.hex()
+        slots = list(slots) if slots is not None else [None] * k
+        fresh = [i for i, slot in enumerate(slots) if slot is None]
+        if fresh:
+            pg = placement_group([bundle] * len(fresh), strategy="SPREAD")
+            try:
+                ray.get(pg.ready(), timeout=self._start_timeout)
+            except ray.exceptions.GetTimeoutError:
+                remove_placement_group(pg)
+                raise self._start_error(len(fresh)) from None
+            _PLACEMENT[pg.id.hex()] = [pg, 0]
+            for b, i in enumerate(fresh):
+                slots[i] = (pg.id.hex(), b)
+        actors = []
+        for key, b in slots:
+            a = cls.options(scheduling_strategy=PlacementGroupSchedulingStrategy(
+                _PLACEMENT[key][0], placement_group_bundle_index=b)).remote(self._threads)
+            _PLACEMENT[key][1] += 1
+            _ACTOR_GROUP[a._actor_id.hex()] = (key, b)
+            actors.append(a)
         return actors
 
     @staticmethod
-    def _end(actor) -> None:
-        """Kill ``actor``; its placement group goes once none of its actors is left."""
+    def _end(actor, keep_slot: bool = False):
+        """Kill ``actor``; its placement group goes once none of its actors is left. With
+        ``keep_slot``, its bundle stays reserved for a replacement: returns the slot for
+        :meth:`_new_actors` (None for an actor outside a placement group)."""
         import ray
         from ray.util.placement_group import remove_placement_group
 
         with contextlib.suppress(ray.exceptions.RayError):  # already gone
             ray.kill(actor, no_restart=True)
-        key = _ACTOR_GROUP.pop(actor._actor_id.hex(), None)
-        if key is not None:
-            _PLACEMENT[key][1] -= 1
-            if _PLACEMENT[key][1] == 0:
-                remove_placement_group(_PLACEMENT.pop(key)[0])
+        slot = _ACTOR_GROUP.pop(actor._actor_id.hex(), None)
+        if slot is None:
+            return None
+        _PLACEMENT[slot[0]][1] -= 1
+        if keep_slot:
+            return slot
+        if _PLACEMENT[slot[0]][1] == 0:
+            remove_placement_group(_PLACEMENT.pop(slot[0])[0])
+        return None
 
     def _start_error(self, n: int) -> ConfigError:
         import ray
@@ -490,15 +514,29 @@ class RayExecutor:
             self.clock.observe(time.perf_counter() - t, units)
             return ray.get(refs if results is None else results, timeout=timeout)
         except WorkerLostError:
-            self._abort_all()
+            self._abort_all([r for _, r in tagged])
             raise
         except Exception as exc:  # re-raised as the user-facing error
-            self._abort_all()
+            self._abort_all([r for _, r in tagged])
             raise self._unwrap(exc) from None
 
-    def _abort_all(self) -> None:
+    def _abort_all(self, refs: list = ()) -> None:
+        """Abort every worker's exchange, then take the errors of the calls in ``refs``
+        that the abort (or the loss) ended, for at most :data:`_DRAIN_S` seconds: an error
+        nobody fetched is logged by Ray as an "Unhandled error" traceback per call, which
+        would bury the one warning that says which worker was lost and what happens next.
+        A call still running then (a stopped worker's) is left to :meth:`replace`."""
+        import ray
+
         for a in self.actors:
             a.abort.options(**_EXCHANGE).remote()
+        if not refs:
+            return
+        ready, _ = ray.wait(list(refs), num_returns=len(refs), timeout=_DRAIN_S,
+                            fetch_local=False)
+        for r in ready:
+            with contextlib.suppress(Exception):
+                ray.get(r, timeout=_DRAIN_S)
 
     def _culprits(self, suspects, how: str):
         """``(workers, how)`` for a wait that failed on ``suspects``: the workers that are
@@ -641,16 +679,18 @@ class RayExecutor:
         self._wait(done)
         return [r[0] for r in refs]
 
-    def restore(self, rows: list, rest: list | None, sources: list) -> list:
+    def restore(self, rows: list, rest: list | None, sources: list,
+                features: bool = True) -> list:
         """Every block from a :meth:`snapshot` (``rows``, updated by ``rest``); the rows'
         features kept by the actors that have them, read again from ``sources`` by the
-        others (new actors: :meth:`_BlockActor.restore`). Returns, per block, whether it
-        kept its features."""
-        refs = [a.restore.remote(rows[i], None if rest is None else rest[i], sources)
-                for i, a in enumerate(self.actors)]
+        others if the stage resumed reads them (``features``; new actors:
+        :meth:`_BlockActor.restore`). Returns, per block, ``"kept"``, ``"read"`` or
+        ``"none"``."""
+        refs = [a.restore.remote(rows[i], None if rest is None else rest[i], sources,
+                                 features) for i, a in enumerate(self.actors)]
         got = self._wait(refs)
         self.pids = [pid for pid, _ in got]
-        return [kept for _, kept in got]
+        return [how for _, how in got]
 
     def reset_blocks(self) -> None:
         """Every block fresh and empty (a fit restarted from its start)."""
@@ -664,13 +704,14 @@ class RayExecutor:
         import ray
 
         self._pending = []
+        slots = {}
         for w in workers:  # first: the others' pings below need not wait for these
-            self._end(self.actors[w])
+            slots[w] = self._end(self.actors[w], keep_slot=True)
         dead, silent = self.dead_workers()
         gone = sorted(set(workers) | set(dead) | set(silent))
         for w in sorted(set(gone) - set(workers)):
-            self._end(self.actors[w])
-        for w, a in zip(gone, self._new_actors(len(gone))):
+            slots[w] = self._end(self.actors[w], keep_slot=True)
+        for w, a in zip(gone, self._new_actors(len(gone), [slots[w] for w in gone])):
             self.actors[w] = a
         try:
             pids = ray.get([self.actors[w].reset.remote(w, self.n_blocks, self._dtype)
@@ -1078,10 +1119,12 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                 if lost is not None:  # the lost workers replaced, every block as it was
                     ex.replace(lost.workers)
                     if ck.rows is not None:
-                        kept = ex.restore(ck.rows, ck.blocks, ck.sources)
+                        how = ex.restore(ck.rows, ck.blocks, ck.sources,
+                                         features=ck.resume_reads_features)
                         log.info("DistributedGFT: rows kept by blocks %s, read again from "
-                                 "the shards by blocks %s", [w for w, k in enumerate(kept) if k],
-                                 [w for w, k in enumerate(kept) if not k])
+                                 "the shards by blocks %s, left to the re-read by blocks %s",
+                                 *([w for w, h in enumerate(how) if h == k]
+                                   for k in ("kept", "read", "none")))
                     else:
                         ex.reset_blocks()
                     lost = None

@@ -250,6 +250,14 @@ class Checkpoint:
     def level(self, stage: str) -> int:
         return self.STAGES.index(stage)
 
+    @property
+    def resume_reads_features(self) -> bool:
+        """Whether the stage a fit resumes at reads the placed features: the kNN search
+        (after the placement) and the labelling (after the K-means); the graph and the
+        eigensolver do not, and the re-read after the eigensolver gives a restored block
+        its features again (each shard read once)."""
+        return self.done < self.level("knn") or self.done >= self.level("kmeans_embedding")
+
     def snap(self, ex) -> None:
         """The blocks' state, taken at the end of a stage before its callback runs."""
         snapshot = getattr(ex, "snapshot", None)
@@ -439,10 +447,6 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
     n_comp, sums = v["n_comp"], v["sums"]
     if ck.done < ck.level("eigensolver"):
         run.begin("eigensolver")
-        if ck.sources is not None:
-            # a block restored for a resumed eigensolver read its features again: not held
-            # through the longest stage either
-            ex.call(RowBlock.drop_features)
         n_solve, n_avail = _pair_counts(S, n_comp, n_patterns)
         lam, einfo = _solve_pairs(run, n_solve, n_avail, solver=solver, tol=tol,
                                   max_iter=max_iter, random_state=random_state,

@@ -359,13 +359,20 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
         return check_features(arr, name=name, dtype=np.float32, n_features=self._d,
                               owner="shards[0]")
 
-    def restore_rows(self, sources: list | None, own: tuple | None = None) -> bool:
+    def restore_rows(self, sources: list | None, own: tuple | None = None,
+                     features: bool = True) -> bool:
         """The :data:`RELOADED` arrays of a block made by :meth:`from_state` (whose
         checkpoints keep ``orig`` but not the rows): the block's own from before the loss
         (``own``, a surviving worker's: placement fixed them and no stage writes them), or
         read again from the shards, each read and checked as :meth:`load` reads it, so the
         rows are the placed ones bit for bit. The search-space rows only if the checkpoint's
         stage still had them (before the graph), projected again if ``own`` has none.
+
+        A fit resumed past the kNN search reads no features before the eigensolver ends
+        (``features`` False): a block without its own then reads none here, and the
+        re-read after the eigensolver (:meth:`reread_send`, each shard read once) gives
+        them back, instead of every block reading every shard now and letting go of the
+        rows at the next stage's start.
 
         Parameters
         ----------
@@ -375,6 +382,9 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
         own : (F, Z) or None
             The block's own features (its ``orig`` the checkpoint's) and search rows (None
             once the graph is built).
+        features : bool, default True
+            Whether the stage resumed reads the features (the kNN search, after the
+            placement); if False and ``own`` is None, ``F`` and the search rows stay None.
 
         Returns
         -------
@@ -386,10 +396,14 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
         CorruptFileError
             A shard whose shape changed since the fit read it (a file rewritten meanwhile).
         """
+        if own is None and not features:
+            self.F = None
+            self.__dict__.setdefault("Z", None)  # the search is over
+            return False
         F, Z = own if own is not None else (self._read_rows(sources, "restore"), None)
         self.F = F
-        if "Z" not in self.__dict__:  # left out of the checkpoint: its stage searches
-            self.Z = Z if Z is not None else self._search_rows()
+        if "Z" not in self.__dict__:  # left out of the checkpoint
+            self.Z = Z if Z is not None or not features else self._search_rows()
         return own is None
 
     def drop_features(self) -> None:
