@@ -676,7 +676,8 @@ def test_distributed_bad_shards(ray_local, mixture, tmp_path, case):
 #: the last completed stage the fit then resumes after (None: from the start).
 _KILL_AT = {"placement": ("load", None), "knn": ("placement", "placement"),
             "eigensolver": ("eigensolver_iteration", "affinity"),
-            "kmeans": ("kmeans_patterns", "eigensolver")}
+            "kmeans": ("kmeans_patterns", "eigensolver"),
+            "label": ("kmeans_embedding", "kmeans_embedding")}
 
 
 def _killer(at, sig=signal.SIGKILL):
@@ -714,9 +715,10 @@ def undisturbed(ray_local, small):
 def test_distributed_worker_killed_resumes_from_the_last_stage(small, undisturbed, stage,
                                                                caplog):
     """A worker killed in a stage is replaced and the fit resumes after the last completed
-    stage (its blocks restored from the object store; the new worker reads its rows again
-    from the shards, the survivor keeps its own unless it had let them go for the
-    eigensolver), to the same labels."""
+    stage (its blocks restored from the object store; the survivor keeps its features
+    unless it had let them go for the graph, and the new worker's come again from the
+    shards by route when a stage reads them, each shard read once at most), to the same
+    labels."""
     caplog.set_level(logging.INFO, logger="logosp.distributed.gft")
     at, resumed = _KILL_AT[stage]
     cb, killed = _killer(at)
@@ -729,23 +731,26 @@ def test_distributed_worker_killed_resumes_from_the_last_stage(small, undisturbe
     assert killed[0] not in [s["pid"] for s in g.worker_stats_]
     reloaded = [r.getMessage() for r in caplog.records if "read again" in r.getMessage()]
     read = [s["read_bytes"] for s in g.worker_stats_]
+    load = sum(r["load"] for r in read)
+    said = ("DistributedGFT: rows kept by blocks {}, read again from the shards for blocks {} "
+            "by the blocks that loaded them")
     if resumed is None:  # lost in the placement: a restart from the shards, nothing restored
         assert reloaded == []
-    elif stage == "knn":  # the search reads the features: the new worker reads its rows
-        assert reloaded == ["DistributedGFT: rows kept by blocks [0], read again from the "
-                            "shards by blocks [1], left to the re-read by blocks []"]
-        assert "restore" not in read[0] and read[1]["restore"] > 0
+    elif stage in ("knn", "label"):  # they read the features: the new worker's by route
+        assert reloaded == [said.format([0], [1])]
+        assert 0 < sum(r.get("restore", 0) for r in read) <= load  # each shard once at most
+        if stage == "knn":
+            assert [r["reread"] for r in read] == [r["load"] for r in read]
     elif stage == "eigensolver":
-        # the survivor had let its features go for the graph, and the new worker reads none
-        # for the eigensolver: the re-read after it reads each shard once, by its loader
-        assert reloaded == ["DistributedGFT: rows kept by blocks [], read again from the "
-                            "shards by blocks [], left to the re-read by blocks [0, 1]"]
+        # the survivor had let its features go for the graph: both blocks get theirs in the
+        # re-read after the eigensolver, each shard read once, by the block that loaded it
+        assert reloaded == [said.format([], [0, 1])]
         assert all("restore" not in r for r in read)
         assert [r["reread"] for r in read] == [r["load"] for r in read]
-    else:  # after the re-read: the survivor holds its features, the new worker reads its own
-        assert reloaded == ["DistributedGFT: rows kept by blocks [0], read again from the "
-                            "shards by blocks [], left to the re-read by blocks [1]"]
-        assert all("restore" not in r for r in read) and read[1]["reread"] > 0
+    else:  # after the re-read: the survivor holds its features, the new worker's are routed
+        assert reloaded == [said.format([0], [1])]
+        assert all("restore" not in r for r in read)
+        assert 0 < sum(r.get("reread", 0) for r in read) <= load
 
 
 @pytest.mark.ray
@@ -936,21 +941,16 @@ def test_checkpoints_keep_no_features():
     assert set(RELOADED) == {"F", "Z"}
     assert set(PLACED) == {"orig", "weight", "_reread_plan"}
     assert ck.rows == ["state 1"] and ck.blocks == ["state 3"] and ck.stage == "affinity"
-    # a restored block reads its features for the kNN search and the labelling only
-    reads = {}
-    for done, stage in enumerate(Checkpoint.STAGES):
-        ck.done = done
-        reads[stage] = ck.resume_reads_features
-    assert reads == {"placement": True, "knn": False, "affinity": False,
-                     "eigensolver": False, "kmeans_embedding": True}
 
 
-def test_a_restored_block_reads_its_placed_rows_again_bit_for_bit(tmp_path):
-    """``restore_rows`` gives a block restored from a checkpoint without features the placed
-    rows and search rows bit for bit (each shard read and normalised as ``load`` does, from
-    arrays and .npy files), skips the shards it holds no row of, takes a survivor's own rows
-    instead of reading, leaves out the search rows a block had let go of (after its graph),
-    and names a shard that changed since the fit read it."""
+def test_a_restored_block_gets_its_placed_rows_again_by_route(tmp_path):
+    """A block restored from a checkpoint without features (``restore_rows``) has none
+    until a stage reads them; then each shard holding its rows is read again by the block
+    that loaded it (arrays and .npy files), and only its rows are sent: the placed rows and
+    search rows bit for bit, the survivor's own arrays untouched and none of the shards
+    without a row of the restored block opened. A shard that changed since the fit read it
+    is named."""
+    from logosp.grouping.block_gft import _route_features
     from logosp.grouping.row_block import RELOADED
 
     rng = np.random.default_rng(3)
@@ -982,37 +982,45 @@ def test_a_restored_block_reads_its_placed_rows_again_bit_for_bit(tmp_path):
     for j, b in enumerate(blocks):
         b.place_recv([sent[0][j], sent[1][j]])
         b.set_offsets(np.concatenate([[0], np.cumsum(sizes)]))
-    sources = [(i, bounds[i], bounds[i + 1] - bounds[i], data[i]) for i in range(4)]
-    for b in blocks:
-        state = b.state(exclude=RELOADED)
-        assert "F" not in state and "Z" not in state
-        r = RowBlock.from_state(state)
-        assert r.restore_rows(sources) is True and r.n == b.n > 0
-        np.testing.assert_array_equal(r.F, b.F)
-        np.testing.assert_array_equal(r.Z, b.Z)
-        np.testing.assert_array_equal(r.weight, b.weight)
-        own = RowBlock.from_state(state)  # a survivor: its own arrays, nothing read
-        assert own.restore_rows(None, (b.F, b.Z)) is False
-        assert own.F is b.F and own.Z is b.Z
-        # resumed past the search: nothing read, the features left to the re-read
-        later = RowBlock.from_state(state)
-        assert later.restore_rows(None, None, features=False) is False
-        assert later.F is None and later.Z is None and later.n == b.n
-        assert "restore" not in later.read_bytes
-        later = RowBlock.from_state(state)  # a survivor that still has them keeps them
-        assert later.restore_rows(None, (b.F, None), features=False) is False
-        assert later.F is b.F and later.Z is None
-    assert blocks[0].orig.max() < 120  # block 0 holds no row of shards 2 and 3: not read
-    r = RowBlock.from_state(blocks[0].state(exclude=RELOADED))
-    r.restore_rows(sources[:2] + [(2, 120, 80, None), (3, 200, 100, "/no/such.npy")])
-    np.testing.assert_array_equal(r.F, blocks[0].F)
-    blocks[0].Z = None  # the graph built: the search rows let go of, and not made again
-    r = RowBlock.from_state(blocks[0].state(exclude=RELOADED))
-    assert r.restore_rows(sources) and r.Z is None and r.F.shape == blocks[0].F.shape
+    assert blocks[0].orig.max() < 120  # block 0 holds no row of shards 2 and 3
+    loaded = [[(i, bounds[i], data[i], None) for i in shards] for shards in ((0, 1), (2, 3))]
+
+    def restored(lost):
+        out = []
+        for b in blocks:
+            state = b.state(exclude=RELOADED)
+            assert "F" not in state and "Z" not in state
+            r = RowBlock.from_state(state)
+            kept = r.restore_rows(None if b.index == lost else (b.F, b.Z))
+            assert kept is (b.index != lost) and r.n == b.n > 0
+            out.append(r)
+        return out
+
+    for lost in (0, 1):
+        rs = restored(lost)
+        assert rs[lost].F is None and rs[lost].Z is None
+        assert "restore" not in rs[lost].read_bytes  # nothing read when restored
+        before = [dict(r.read_bytes) for r in rs]
+        missing = list(loaded)
+        if lost == 0:  # block 1's shards hold no row of block 0: never opened
+            missing[1] = [(2, 120, None, None), (3, 200, "/no/such.npy", None)]
+        assert _route_features(LocalExecutor(rs), missing) == 1
+        for r in rs:
+            r.search_rows_again()
+        survivor = rs[1 - lost]
+        assert survivor.F is blocks[1 - lost].F and survivor.Z is blocks[1 - lost].Z
+        np.testing.assert_array_equal(rs[lost].F, blocks[lost].F)
+        np.testing.assert_array_equal(rs[lost].Z, blocks[lost].Z)
+        np.testing.assert_array_equal(rs[lost].weight, blocks[lost].weight)
+        read = [r.read_bytes.get("reread", 0) - b.get("reread", 0)
+                for r, b in zip(rs, before)]
+        # lost block 0: its rows are in shards 0 and 1 only, which block 0 loaded itself
+        assert read == ([X[:120].nbytes, 0] if lost == 0 else [X[:120].nbytes, X[120:].nbytes])
+        assert _route_features(LocalExecutor(rs), loaded) == 0  # nobody lacks them now
     np.save(data[1], X[50:110])  # shard 1 rewritten since the fit read it
     with pytest.raises(CorruptFileError, match=r"shards\[1\]: has shape \(60, 8\) now, "
                                                r"\(70, 8\) when the fit read it"):
-        RowBlock.from_state(blocks[0].state(exclude=RELOADED)).restore_rows(sources)
+        _route_features(LocalExecutor(restored(0)), loaded)
 
 
 @pytest.mark.parametrize("n_parts", [1, 3])

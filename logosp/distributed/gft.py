@@ -196,13 +196,11 @@ class _BlockActor:
         this node's object store, which outlives this process) and True."""
         return self.block.state(tuple(exclude)), True
 
-    def restore(self, rows, rest, sources, features=True):
-        """The block from its checkpoint (:meth:`RowBlock.from_state`): the features and
-        search rows this actor's block had (a survivor of the lost stage: placement fixed
-        them, no stage writes them), else read again from ``sources``
-        (:meth:`RowBlock.restore_rows`, each shard fetched here in turn) if the stage
-        resumed reads them (``features``). Returns the pid and ``"kept"``, ``"read"`` or
-        ``"none"`` (left to the re-read after the eigensolver)."""
+    def restore(self, rows, rest):
+        """The block from its checkpoint (:meth:`RowBlock.from_state`), with the features
+        and search rows this actor's block had (a survivor of the lost stage: placement
+        fixed them, no stage writes them), else none (:meth:`RowBlock.restore_rows`: read
+        again by route when a stage needs them). Returns the pid and whether it kept them."""
         import gc
 
         old = self.block
@@ -212,11 +210,9 @@ class _BlockActor:
         self.block = old = None
         gc.collect()
         block = RowBlock.from_state(rows, *([rest] if rest is not None else []))
-        read = block.restore_rows(
-            None if own is not None or not features else
-            [(i, o, n, self._resolve(d)) for i, o, n, d in sources], own, features)
+        kept = block.restore_rows(own)
         self.block = block
-        return os.getpid(), ("read" if read else "kept" if block.F is not None else "none")
+        return os.getpid(), kept
 
     @staticmethod
     def _resolve(x):
@@ -231,15 +227,20 @@ class _BlockActor:
         return self.block.load([(i, o, self._resolve(d), self._resolve(w))
                                 for i, o, d, w in sources], n_features)
 
-    def reload_features(self, sources):
-        """:meth:`RowBlock.reload_features`, the shards fetched here as it reads them."""
-        return self.block.reload_features([(i, o, n, self._resolve(d))
-                                           for i, o, n, d in sources])
-
-    def reread_open(self, sources):
+    def reread_open(self, sources, need=None, stage="reread"):
         """:meth:`RowBlock.reread_open` of the shards this block loaded, their ObjectRefs
-        resolved here (each pulled to this node once, as :meth:`load` pulled it)."""
-        return self.block.reread_open([(i, o, self._resolve(d)) for i, o, d in sources])
+        resolved here (each pulled to this node once, as :meth:`load` pulled it), those
+        without a row for the blocks in ``need`` left alone."""
+        plan = self.block._reread_plan
+        need = np.arange(self.block.n_blocks) if need is None else np.asarray(need)
+
+        def wanted(o):
+            dest = plan.get(int(o))
+            return dest is None or np.isin(dest, need).any()  # None: reread_open says so
+
+        return self.block.reread_open(
+            [(i, o, self._resolve(d) if wanted(o) else None) for i, o, d in sources],
+            need, stage)
 
     def init_load(self, parts):
         """:meth:`RowBlock.init_load` of this block's parts of a warm start, each read from
@@ -621,8 +622,6 @@ class RayExecutor:
             refs = [a.load.remote(*args) for a, args in zip(self.actors, args_list)]
         elif step is RowBlock.init_load:
             refs = [a.init_load.remote(*args) for a, args in zip(self.actors, args_list)]
-        elif step is RowBlock.reload_features:
-            refs = [a.reload_features.remote(*args) for a, args in zip(self.actors, args_list)]
         elif step is RowBlock.reread_open:
             refs = [a.reread_open.remote(*args) for a, args in zip(self.actors, args_list)]
         else:
@@ -679,18 +678,16 @@ class RayExecutor:
         self._wait(done)
         return [r[0] for r in refs]
 
-    def restore(self, rows: list, rest: list | None, sources: list,
-                features: bool = True) -> list:
+    def restore(self, rows: list, rest: list | None) -> list:
         """Every block from a :meth:`snapshot` (``rows``, updated by ``rest``); the rows'
-        features kept by the actors that have them, read again from ``sources`` by the
-        others if the stage resumed reads them (``features``; new actors:
-        :meth:`_BlockActor.restore`). Returns, per block, ``"kept"``, ``"read"`` or
-        ``"none"``."""
-        refs = [a.restore.remote(rows[i], None if rest is None else rest[i], sources,
-                                 features) for i, a in enumerate(self.actors)]
+        features kept by the actors that have them (:meth:`_BlockActor.restore`); the
+        others' read again by route when a stage needs them. Returns, per block, whether
+        it kept its features."""
+        refs = [a.restore.remote(rows[i], None if rest is None else rest[i])
+                for i, a in enumerate(self.actors)]
         got = self._wait(refs)
         self.pids = [pid for pid, _ in got]
-        return [how for _, how in got]
+        return [kept for _, kept in got]
 
     def reset_blocks(self) -> None:
         """Every block fresh and empty (a fit restarted from its start)."""
@@ -1119,12 +1116,11 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                 if lost is not None:  # the lost workers replaced, every block as it was
                     ex.replace(lost.workers)
                     if ck.rows is not None:
-                        how = ex.restore(ck.rows, ck.blocks, ck.sources,
-                                         features=ck.resume_reads_features)
+                        kept = ex.restore(ck.rows, ck.blocks)
                         log.info("DistributedGFT: rows kept by blocks %s, read again from "
-                                 "the shards by blocks %s, left to the re-read by blocks %s",
-                                 *([w for w, h in enumerate(how) if h == k]
-                                   for k in ("kept", "read", "none")))
+                                 "the shards for blocks %s by the blocks that loaded them",
+                                 [w for w, k in enumerate(kept) if k],
+                                 [w for w, k in enumerate(kept) if not k])
                     else:
                         ex.reset_blocks()
                     lost = None
@@ -1207,7 +1203,7 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         assignment = _assign(sizes, W)
         sources = [[(i, int(offsets[i]), refs[i], weights[i]) for i in part]
                    for part in assignment]
-        # a restored block reads its rows again from these (the checkpoints hold no features)
+        # the blocks can read their shards again: no checkpoint holds their features
         ck.sources = [(i, int(offsets[i]), int(sizes[i]), refs[i]) for i in range(len(refs))]
         warm = (None if init_eigenvectors is None else
                 _warm_parts(init_eigenvectors, offsets, assignment))

@@ -215,15 +215,16 @@ class Checkpoint:
     rows : list or None
         Per block, the executor's handle of its state after the placement
         (``ex.snapshot()``): its rows' numbers and weights, not their features
-        (:data:`~logosp.grouping.row_block.RELOADED`: a restored block reads them again from
-        the shards, ``sources``); None for an executor without snapshots (in-process
-        blocks).
+        (:data:`~logosp.grouping.row_block.RELOADED`: a restored block gets them again from
+        the shards by route when a stage reads them); None for an executor without
+        snapshots (in-process blocks).
     blocks : list or None
         Per block, its state after the last stage completed, rows left out.
     sources : list or None
-        Every shard as :meth:`~logosp.grouping.row_block.RowBlock.restore_rows` takes them
-        (number, first row, rows, data), for the executor's ``restore``: set by the caller
-        that restores (:class:`~logosp.distributed.gft.DistributedGFTGrouper`).
+        Every shard (number, first row, rows, data), set by a caller whose blocks can read
+        their shards again (:class:`~logosp.distributed.gft.DistributedGFTGrouper`): the
+        blocks then let go of their features from the graph stage to the end of the
+        eigensolver, and a restored block gets its own again by route.
     timings : dict of str to float
         Seconds per stage over every attempt.
     resumes : int
@@ -249,14 +250,6 @@ class Checkpoint:
 
     def level(self, stage: str) -> int:
         return self.STAGES.index(stage)
-
-    @property
-    def resume_reads_features(self) -> bool:
-        """Whether the stage a fit resumes at reads the placed features: the kNN search
-        (after the placement) and the labelling (after the K-means); the graph and the
-        eigensolver do not, and the re-read after the eigensolver gives a restored block
-        its features again (each shard read once)."""
-        return self.done < self.level("knn") or self.done >= self.level("kmeans_embedding")
 
     def snap(self, ex) -> None:
         """The blocks' state, taken at the end of a stage before its callback runs."""
@@ -410,6 +403,7 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
         raise InputError(f"solver: expected 'chebyshev' or 'subspace', got {solver!r}")
     ck = checkpoint if checkpoint is not None else Checkpoint()
     run.resume(ck)
+    resumed_at = ck.done if ck.resumes else None  # the stage this attempt resumes after
     v = ck.values  # what the driver keeps between stages (restored with the blocks)
     d = int(n_features)
     if ck.done < ck.level("placement"):
@@ -429,6 +423,9 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
     S, n_patterns, method = v["S"], v["n_patterns"], v["method"]
     if ck.done < ck.level("knn"):
         run.begin("knn")
+        if resumed_at is not None:  # restored blocks without their rows: the search reads them
+            _route_features(run.ex, sources, "restore")
+            ex.call(RowBlock.search_rows_again)
         _knn(run, v["centroids"], v["cell_owner"], v["sizes"], method=method,
              n_neighbors=n_neighbors, n_candidates=v["n_candidates"], nprobe=nprobe,
              checkpoint=not recall_sample)
@@ -461,7 +458,7 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
     if ck.done < ck.level("kmeans_embedding"):
         if ck.sources is not None:
             run.begin("reread")
-            _reread_features(run, ck.sources, sources)
+            _reread_features(run, sources)
         run.begin("patterns")
         U = _gather_rows(ex, Basis.U, S) if keep_eigenvectors else None
         trivial_energy, fnorm2 = _trivial_stats(ex, sums, S)
@@ -478,6 +475,8 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
         ck.commit(run, "kmeans_embedding", groups=groups, n_found=int(e.size),
                   captured=captured, eigenvectors=U)
     run.begin("label")
+    if resumed_at == ck.level("kmeans_embedding"):  # the labels read the features
+        _route_features(run.ex, sources, "restore")
     labels, graph_labels, centers_f = _label(run, n_classes, S)
     return _result(run, labels=labels, graph_labels=graph_labels, centers=centers_f,
                    eigenvalues=v["lam"], groups=v["groups"], n_patterns=v["n_found"],
@@ -787,36 +786,48 @@ def _trivial_stats(ex: Executor, sums: np.ndarray, S: int) -> tuple[float, float
     return float(gF @ gF), fnorm2
 
 
-def _reread_features(run: _Run, sources: list, loaded: list) -> None:
+def _reread_features(run: _Run, loaded: list) -> None:
     """Stage ``reread``: every block's placed features read again from the fit's shards,
-    bit for bit, after the eigensolver let them go.
+    bit for bit, after the eigensolver let them go (:func:`_route_features`)."""
+    n_runs = _route_features(run.ex, loaded)
+    if n_runs:
+        run.info["reread_runs"] = n_runs
+    run.stage("reread")
 
-    Each shard is read by the block that loaded it, and its rows go to the blocks placement
-    gave them (:meth:`RowBlock.reread_send`, in runs of at most ``_PLACE_RUN_ROWS`` rows per
-    block, as the placement's): the data cross the network once. When some blocks have
-    their features (restored after a lost worker), the others read their own rows from
-    every shard that has any (:meth:`RowBlock.reload_features`).
+
+def _route_features(ex: Executor, loaded: list, stage: str = "reread") -> int:
+    """The placed features of every block that has none (let go of for the graph and the
+    eigensolver, or restored after a lost worker) read again from the fit's shards, bit
+    for bit.
+
+    Each shard that holds rows of those blocks is read by the block that loaded it, and
+    those rows go to the blocks placement gave them (:meth:`RowBlock.reread_send`, in runs
+    of at most ``_PLACE_RUN_ROWS`` rows per block, as the placement's): the data cross the
+    network once, and the reading is spread over every worker.
 
     Parameters
     ----------
-    sources : list of (shard_number, row_offset, n_rows, data)
-        Every shard of the fit (``Checkpoint.sources``).
     loaded : list of lists
         Per block, the ``(shard_number, row_offset, data, weight)`` it loaded
         (:func:`fit_blocks`'s ``sources``).
+    stage : str
+        What the bytes read and sent are counted as (``"restore"``: for restored blocks).
+
+    Returns
+    -------
+    int
+        Runs of the exchange (0: every block had its features).
     """
-    ex = run.ex
-    need = ex.call(RowBlock.needs_features)
-    if all(need):
-        counts = ex.call_each(RowBlock.reread_open,
-                              [([(i, o, d) for i, o, d, _ in part],) for part in loaded])
-        n_runs = max(1, math.ceil(max(counts) / _PLACE_RUN_ROWS))
-        for b in range(n_runs):
-            ex.route(RowBlock.reread_send, ((b, n_runs),), RowBlock.reread_recv, ())
-        run.info["reread_runs"] = int(n_runs)
-    elif any(need):
-        ex.call_each(RowBlock.reload_features, [(sources,)] * ex.n_blocks)
-    run.stage("reread")
+    need = [w for w, lacks in enumerate(ex.call(RowBlock.needs_features)) if lacks]
+    if not need:
+        return 0
+    counts = ex.call_each(RowBlock.reread_open,
+                          [([(i, o, d) for i, o, d, _ in part], need, stage)
+                           for part in loaded])
+    n_runs = max(1, math.ceil(max(counts) / _PLACE_RUN_ROWS))
+    for b in range(n_runs):
+        ex.route(RowBlock.reread_send, ((b, n_runs),), RowBlock.reread_recv, ())
+    return int(n_runs)
 
 
 def _record_eigensolver(run: _Run, einfo: dict) -> None:

@@ -138,8 +138,8 @@ _TRANSIENT = frozenset({"_quant", "_ivf", "_Mloc", "_Mhalo", "_split", "_filter_
                         "_filter_pending", "_reread"})
 
 #: A placed block's features and search-space rows: no checkpoint holds them (they would be
-#: a second copy of every row in the object store); a restored block reads them again from
-#: the shards (:meth:`RowBlock.restore_rows`), or keeps its own if it survived.
+#: a second copy of every row in the object store); a restored block keeps its own if it
+#: survived, else gets them again from the shards by route (:meth:`RowBlock.restore_rows`).
 RELOADED = ("F", "Z")
 
 #: What else a block's placement fixes: kept once, in the placement's checkpoint (with
@@ -354,92 +354,74 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
 
     def _checked_shard(self, arr, name: str) -> np.ndarray:
         """A shard's rows checked and normalised (float32, C-contiguous): the one reading of
-        :meth:`load` and :meth:`restore_rows`, so a restored block's rows are bit for bit
-        the placed ones."""
+        :meth:`load` and of the re-read (:meth:`reread_send`), so a block's rows read again
+        are the placed ones bit for bit."""
         return check_features(arr, name=name, dtype=np.float32, n_features=self._d,
                               owner="shards[0]")
 
-    def restore_rows(self, sources: list | None, own: tuple | None = None,
-                     features: bool = True) -> bool:
+    def restore_rows(self, own: tuple | None = None) -> bool:
         """The :data:`RELOADED` arrays of a block made by :meth:`from_state` (whose
         checkpoints keep ``orig`` but not the rows): the block's own from before the loss
         (``own``, a surviving worker's: placement fixed them and no stage writes them), or
-        read again from the shards, each read and checked as :meth:`load` reads it, so the
-        rows are the placed ones bit for bit. The search-space rows only if the checkpoint's
-        stage still had them (before the graph), projected again if ``own`` has none.
-
-        A fit resumed past the kNN search reads no features before the eigensolver ends
-        (``features`` False): a block without its own then reads none here, and the
-        re-read after the eigensolver (:meth:`reread_send`, each shard read once) gives
-        them back, instead of every block reading every shard now and letting go of the
-        rows at the next stage's start.
+        none. A block without them gets them when a stage that reads them begins: each
+        shard read again by the block that loaded it, the rows routed to the blocks that
+        need them (:meth:`reread_open` with ``need``), so one lost worker costs one reading
+        of its rows spread over every worker instead of one worker reading every shard; the
+        search rows are then made again (:meth:`search_rows_again`).
 
         Parameters
         ----------
-        sources : list of (shard_number, row_offset, n_rows, data) or None
-            Every shard of the fit, as :meth:`load` takes them plus each one's row count
-            (a shard none of this block's rows come from is not read); None with ``own``.
         own : (F, Z) or None
             The block's own features (its ``orig`` the checkpoint's) and search rows (None
             once the graph is built).
-        features : bool, default True
-            Whether the stage resumed reads the features (the kNN search, after the
-            placement); if False and ``own`` is None, ``F`` and the search rows stay None.
 
         Returns
         -------
         bool
-            Whether the rows were read from the shards.
-
-        Raises
-        ------
-        CorruptFileError
-            A shard whose shape changed since the fit read it (a file rewritten meanwhile).
+            Whether the block has its features.
         """
-        if own is None and not features:
-            self.F = None
-            self.__dict__.setdefault("Z", None)  # the search is over
-            return False
-        F, Z = own if own is not None else (self._read_rows(sources, "restore"), None)
+        F, Z = own if own is not None else (None, None)
         self.F = F
         if "Z" not in self.__dict__:  # left out of the checkpoint
-            self.Z = Z if Z is not None or not features else self._search_rows()
-        return own is None
+            self.Z = Z
+        return F is not None
+
+    def search_rows_again(self) -> None:
+        """The search-space rows projected again from the features (a block restored for a
+        resumed kNN search, once :meth:`reread_recv` gave it its rows)."""
+        if self.Z is None:
+            self.Z = self._search_rows()
 
     def drop_features(self) -> None:
         """Let go of the placed features: no step of the graph or the eigensolver reads
         them (they are read again from the shards after it, :meth:`reread_send`)."""
         self.F = None
 
-    def reload_features(self, sources: list) -> None:
-        """The placed features read again from the shards after :meth:`drop_features`, bit
-        for bit (:meth:`restore_rows`; ``sources`` as it takes them); kept if the block has
-        them (restored after a lost worker).
-
-        Each block reads every shard it has rows of: with rows placed by cell, nearly every
-        shard, so the blocks together read the data ``n_blocks`` times. The fit's own
-        re-read is :meth:`reread_send`'s (each shard read once, by the block that loaded
-        it); this one serves blocks restored from a checkpoint."""
-        if self.F is None:
-            self.F = self._read_rows(sources, "reread")
-
     def needs_features(self) -> bool:
         """Whether this block has let go of its features (:meth:`drop_features`)."""
         return self.F is None
 
-    def reread_open(self, sources: list) -> int:
+    def reread_open(self, sources: list, need=None, stage: str = "reread") -> int:
         """Begin the re-read of the features by route (:meth:`reread_send`): the shards this
         block loaded (``sources``: ``(shard_number, row_offset, data)`` as :meth:`load`
-        took them), and this block's features allocated again. Returns the rows to send."""
+        took them) that hold rows of the blocks in ``need`` (default: every block; after
+        a lost worker, those without their features), and this block's features allocated
+        again if it is one of them; the bytes read and sent counted as ``stage``'s
+        (``"restore"`` for a restored block's). Returns the rows to go through."""
+        need = np.arange(self.n_blocks) if need is None else np.asarray(need, dtype=np.int64)
         plan = []
         for shard, offset, data in sources:
             dest = self._reread_plan.get(int(offset))
             if dest is None:  # cannot happen for the fit's own sources: a bug
                 raise RuntimeError(f"reread_open: block {self.index} did not load "
                                    f"shards[{shard}] (offset {offset})")
-            plan.append((int(shard), int(offset), data, dest))
-        self.F = np.empty((self.n, self._d), dtype=np.float32)
-        self._reread = {"plan": plan, "cur": None, "got": 0, "last": False}
+            if np.isin(dest, need).any():
+                plan.append((int(shard), int(offset), data, dest))
+        mine = bool(np.isin(self.index, need))
+        if mine:
+            self.F = np.empty((self.n, self._d), dtype=np.float32)
+        self._reread = {"plan": plan, "need": need, "mine": mine, "stage": str(stage),
+                        "cur": None, "got": 0, "last": False}
         return int(sum(p[3].size for p in plan))
 
     def reread_send(self, part) -> list:
@@ -449,8 +431,9 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
         the block placement gave each row (``_reread_plan``; its own rows written into
         place here). Payloads as :meth:`place_send`'s: lists of ``{"F", "orig"}`` pieces.
 
+        Only the rows of the blocks that need them (``reread_open``'s ``need``) are sent.
         The data then cross the network once, as in the placement, instead of once per
-        block (:meth:`reload_features`)."""
+        block."""
         r, n_parts = int(part[0]), int(part[1])
         st = self._reread
         total = sum(p[3].size for p in st["plan"])
@@ -467,7 +450,7 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
                 continue
             rows = self._reread_shard(shard, data, m0)
             d = dest[lo:hi]
-            for j in np.unique(d):
+            for j in np.intersect1d(d, st["need"]):
                 m = np.flatnonzero(d == j) + lo
                 piece = {"F": rows[m], "orig": offset + m.astype(np.int64)}
                 if j == self.index:
@@ -477,7 +460,7 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
         st["last"] = r == n_parts - 1
         if st["last"]:
             st["cur"] = None  # the shards are done with
-        return self._account("reread", [(o or None) for o in out])
+        return self._account(st["stage"], [(o or None) for o in out])
 
     def _reread_shard(self, shard: int, data, n_rows: int) -> np.ndarray:
         """A loaded shard's checked rows, read once for the runs that need it."""
@@ -485,7 +468,7 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
         if st["cur"] is not None and st["cur"][0] == shard:
             return st["cur"][1]
         st["cur"] = None
-        rows = self._shard_again(shard, data, n_rows, "reread")
+        rows = self._shard_again(shard, data, n_rows, st["stage"])
         st["cur"] = (shard, rows)
         return rows
 
@@ -516,25 +499,8 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
                 self._reread_place(q)
         got = int(self._reread["got"])
         if self._reread["last"]:
-            self._reread = None
-            if got != self.n:  # cannot happen: a bug
+            mine, self._reread = self._reread["mine"], None
+            if mine and got != self.n:  # cannot happen: a bug
                 raise RuntimeError(f"reread: block {self.index} got {got} rows, expected "
                                    f"{self.n}")
         return got
-
-    def _read_rows(self, sources: list, stage: str) -> np.ndarray:
-        """This block's rows (``orig``) read from ``sources`` (:meth:`restore_rows`)."""
-        F = np.empty((self.orig.size, self._d), dtype=np.float32)
-        got = 0
-        for shard, offset, n_rows, data in sources:
-            lo, hi = np.searchsorted(self.orig, [offset, offset + n_rows])
-            if lo == hi:
-                continue
-            rows = self._shard_again(shard, data, n_rows, stage)
-            F[lo:hi] = rows[self.orig[lo:hi] - offset]
-            got += int(hi - lo)
-            del rows
-        if got != self.orig.size:  # the shards do not cover the rows: not this fit's list
-            raise InputError(f"restore_rows: the shards hold {got} of block {self.index}'s "
-                             f"{self.orig.size} rows")
-        return F
