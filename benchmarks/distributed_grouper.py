@@ -56,6 +56,12 @@ the eigensolver).
     kill plus an undisturbed fit), the stage resumed after, the shard bytes read per stage
     (``restore``: a restored block's own rows; ``reread``: after the eigensolver) and beyond
     the undisturbed fit's, and whether the labels equal the undisturbed fit's.
+``checkpoints``  (``--n 1000000 --workers 2``)
+    where the blocks' checkpoints are kept: two fits of the same shards, each in its own
+    child process, with ``checkpoint_dir=None`` (whole in the object store) and ``"auto"``
+    (their arrays in files of the node's temporary folder, the default): every measure of
+    ``distributed`` for each, the store pages mapped at the end, the disk-to-store ratios
+    of seconds, peak RSS and heap, and whether the labels are equal.
 ``latency``
     Ray's cost per exchange: 200 dependent calls alternating between two one-CPU actors
     (each returns a float32 payload the next one takes), per payload size; milliseconds per
@@ -200,23 +206,35 @@ class _HeapSampler:
         self._thread.join()
 
 
-def _distributed(root: str, workers: int, recall_sample: int, solver: str = "chebyshev") -> dict:
+def _local_ray(num_cpus: int | None, address: str | None = None) -> None:
+    """Ray for one benchmark child: ``address``'s cluster, else a local instance of
+    ``num_cpus`` CPUs (its files under ``$RAY_TMPDIR``, default /tmp/ray-distgft), retried:
+    a local node can time out starting on a busy machine."""
     import ray
-    from sklearn.metrics import adjusted_rand_score
 
-    from logosp.distributed import DistributedGFTGrouper, init_ray
+    from logosp.distributed import init_ray
 
     os.environ.setdefault("RAY_TMPDIR", "/tmp/ray-distgft")
     os.environ.pop("RAY_ADDRESS", None)
-    for attempt in range(3):  # a local Ray node can time out starting on a busy machine
+    for attempt in range(3):
         try:
-            init_ray(num_cpus=max(2, workers))
-            break
+            init_ray(address, num_cpus=None if address else num_cpus)
+            return
         except Exception:
-            if attempt == 2:
+            if attempt == 2 or address:
                 raise
             ray.shutdown()
             time.sleep(10)
+
+
+def _distributed(root: str, workers: int, recall_sample: int, solver: str = "chebyshev",
+                 checkpoint_dir: str | None = "auto") -> dict:
+    import ray
+    from sklearn.metrics import adjusted_rand_score
+
+    from logosp.distributed import DistributedGFTGrouper
+
+    _local_ray(max(2, workers))
     y = np.load(Path(root) / "y.npy")
     per_stage: dict = {}
     residuals: list = []
@@ -247,19 +265,21 @@ def _distributed(root: str, workers: int, recall_sample: int, solver: str = "che
     t0 = time.perf_counter()
     est = DistributedGFTGrouper(n_classes=20, n_groups=50, gamma="auto", tol=1e-4,
                                 solver=solver, num_workers=workers, recall_sample=recall_sample,
-                                keep_workers=False, callback=memory)
+                                checkpoint_dir=checkpoint_dir, keep_workers=False,
+                                callback=memory)
     with warnings.catch_warnings(), heap:
         warnings.simplefilter("ignore")
         est.fit(_paths(root))
     secs = time.perf_counter() - t0
     np.save(Path(root) / f"labels_dist{workers}.npy", est.labels_)
+    np.save(Path(root) / f"labels_dist{workers}_{checkpoint_dir}.npy", est.labels_)
     # a stage's heap is at most its peak RSS less the store pages mapped when it began
     # (pages stay mapped once touched), the bound beside the sampled peak
     starts = [[0.0] * workers] + [[r[1] for r in v] for v in per_stage.values()][:-1]
     bound = {k: [round(r[0] - s0, 3) for r, s0 in zip(v, st)]
              for (k, v), st in zip(per_stage.items(), starts) if len(v) == len(st)}
     out = {"method": "distributed", "workers": workers, "solver": est.solver_,
-           "seconds": round(secs, 1),
+           "checkpoint_dir": checkpoint_dir, "seconds": round(secs, 1),
            "seconds_without_recall_check": round(secs - est.timings_.get("knn_recall", 0.0), 1),
            "driver_peak_rss_gib": _peak_gib(),
            # the per-stage resets leave each worker's own VmHWM at its last stage's peak
@@ -300,12 +320,10 @@ def _control(n: int, d: int, workers: int, seed: int, groups: int, address: str 
     import ray
     from sklearn.metrics import adjusted_rand_score
 
-    from logosp.distributed import DistributedGFTGrouper, init_ray
+    from logosp.distributed import DistributedGFTGrouper
     from logosp.grouping import make_unit_mixture
 
-    os.environ.setdefault("RAY_TMPDIR", "/tmp/ray-distgft")
-    os.environ.pop("RAY_ADDRESS", None)
-    init_ray(address, num_cpus=None if address else max(2, workers))
+    _local_ray(max(2, workers), address)
     X, y = make_unit_mixture(n, d, 20, noise=0.15, random_state=seed)
     shards = [ray.put(p) for p in np.array_split(X, SHARDS)]
     del X
@@ -368,11 +386,9 @@ def _fault(root: str, workers: int, stage: str | None, recall_sample: int) -> di
 
     import ray
 
-    from logosp.distributed import DistributedGFTGrouper, init_ray
+    from logosp.distributed import DistributedGFTGrouper
 
-    os.environ.setdefault("RAY_TMPDIR", "/tmp/ray-distgft")
-    os.environ.pop("RAY_ADDRESS", None)
-    init_ray(num_cpus=max(2, workers))
+    _local_ray(max(2, workers))
     at = _FAULTS[stage][0] if stage else None
     killed: list = []
 
@@ -428,11 +444,7 @@ def _make_data_report(n, seed, root):
 def _latency() -> dict:
     import ray
 
-    from logosp.distributed import init_ray
-
-    os.environ.setdefault("RAY_TMPDIR", "/tmp/ray-distgft")
-    os.environ.pop("RAY_ADDRESS", None)
-    init_ray(num_cpus=2)
+    _local_ray(2)
 
     @ray.remote(num_cpus=1)
     class Hop:
@@ -458,7 +470,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--case", default="compare",
                    choices=["compare", "single", "distributed", "control", "latency",
-                            "fault"])
+                            "fault", "checkpoints"])
     p.add_argument("--n", default="1000000", help="rows; a comma list for --case distributed")
     p.add_argument("--workers", default="2", help="Ray workers; a comma list for distributed")
     p.add_argument("--threads", type=int, default=2, help="single-process threads")
@@ -524,6 +536,27 @@ def main(argv=None) -> int:
             runs.append(r)
         print(json.dumps({"case": "fault", "n": n, "workers": w, "undisturbed": base,
                           "runs": runs}), flush=True)
+        return 0
+    if a.case == "checkpoints":
+        # the blocks' checkpoints in the object store, then on the node's disk (the
+        # default), on the same shards: the workers' RSS, store pages, heap and time
+        n = int(a.n)
+        root = _data_dir(a.data, n, a.seed)
+        w = int(a.workers.split(",")[0])
+        runs = [_child(_distributed, root, w, a.recall_sample, a.solver, where)
+                for where in (None, "auto")]
+        same = np.array_equal(*(np.load(Path(root) / f"labels_dist{w}_{where}.npy")
+                                for where in (None, "auto")))
+        keys = ("seconds", "worker_peak_rss_gib", "worker_heap_peak_gib")
+        print(json.dumps({"case": "checkpoints", "n": n, "workers": w,
+                          "object_store": runs[0], "disk": runs[1],
+                          "labels_equal": bool(same),
+                          "store_pages_at_end_gib": [
+                              list(r["worker_store_pages_gib_per_stage"].values())[-1]
+                              for r in runs],
+                          **{f"{k}_disk_to_store": [round(d / o, 3) for d, o in zip(
+                              np.atleast_1d(runs[1][k]), np.atleast_1d(runs[0][k]))]
+                             for k in keys}}), flush=True)
         return 0
     ns = [int(x) for x in a.n.split(",")]
     ws = [int(x) for x in a.workers.split(",")]

@@ -14,6 +14,7 @@ __all__ = [
     "MemoryLimitError",
     "WriteError",
     "WorkerLostError",
+    "CheckpointLostError",
     "ConvergenceWarning",
 ]
 
@@ -73,6 +74,12 @@ class WorkerLostError(LogospError, RuntimeError):
 
     def __reduce__(self):  # picklable with its attributes (Ray ships errors between processes)
         return (type(self), (str(self), self.workers, self.stage, self.out_of_memory))
+
+
+class CheckpointLostError(LogospError, OSError):
+    """A checkpoint a resumed computation needs is gone or unreadable (its node's disk
+    lost, the file removed or truncated). The message names the file; the computation
+    starts again from the beginning instead of resuming."""
 
 
 class ConvergenceWarning(_SklearnConvergenceWarning):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import re
 import signal
 import warnings
 
@@ -755,6 +756,54 @@ def test_distributed_worker_killed_resumes_from_the_last_stage(small, undisturbe
 
 @pytest.mark.ray
 @pytest.mark.filterwarnings("ignore::logosp.exceptions.ConvergenceWarning")
+def test_distributed_checkpoints_on_disk_lost_with_a_worker_start_the_fit_again(
+        small, undisturbed, tmp_path):
+    """The blocks' checkpoints are files of ``checkpoint_dir`` (one per block and kept
+    stage, a let-go stage's removed by the next snapshot), removed when the fit ends. A
+    worker killed with its files gone (its node's disk lost) cannot be restored: a warning
+    names the missing file and the fit starts again from the beginning, to the same
+    labels."""
+    seen = {}
+    kill, killed = _killer("eigensolver_iteration")
+
+    def cb(stage, info):
+        if stage == "eigensolver_iteration" and not killed:
+            (fit_dir,) = tmp_path.iterdir()
+            seen["folder"] = fit_dir.name
+            seen["files"] = sorted(p.name for p in fit_dir.iterdir())
+            for p in fit_dir.glob("block1-*.npz"):
+                p.unlink()
+        kill(stage, info)
+
+    with pytest.warns(RuntimeWarning) as got:
+        g = _dist(callback=cb, checkpoint_dir=str(tmp_path), **_SMALL).fit(
+            np.array_split(small, 2))
+    said = [str(w.message) for w in got]
+    assert any(re.search(r"checkpoint '.*block1-0001\.npz': no such file .*; the fit starts "
+                         r"again from the beginning instead of resuming", m) for m in said), said
+    assert killed and g.fit_attempts_ == 2 and g.resumed_from_ == [None]
+    np.testing.assert_array_equal(g.labels_, undisturbed.labels_)
+    # placement (kept all fit long), kNN (let go of at the graph's commit, removed by the
+    # next snapshot) and graph: per block
+    assert seen["folder"].startswith("logosp-checkpoints-")
+    assert seen["files"] == [f"block{b}-{k:04d}.npz" for b in (0, 1) for k in (1, 2, 3)]
+    assert list(tmp_path.iterdir()) == []  # the fit's folder removed at its end
+
+
+@pytest.mark.ray
+@pytest.mark.filterwarnings("ignore::logosp.exceptions.ConvergenceWarning")
+def test_distributed_checkpoints_in_the_object_store_resume_alike(small, undisturbed):
+    """``checkpoint_dir=None``: the blocks' states kept whole in the object store; a worker
+    killed in the eigensolver is restored from there to the same labels."""
+    cb, killed = _killer("eigensolver_iteration")
+    with pytest.warns(RuntimeWarning, match=r"resuming after stage 'affinity'"):
+        g = _dist(callback=cb, checkpoint_dir=None, **_SMALL).fit(np.array_split(small, 2))
+    assert killed and g.fit_attempts_ == 2 and g.resumed_from_ == ["affinity"]
+    np.testing.assert_array_equal(g.labels_, undisturbed.labels_)
+
+
+@pytest.mark.ray
+@pytest.mark.filterwarnings("ignore::logosp.exceptions.ConvergenceWarning")
 def test_distributed_worker_killed_on_a_full_cluster_takes_its_bundle_over(ray_local, small):
     """Workers that fill the cluster's CPUs (2 of one CPU on the 2-CPU head): the lost
     worker's placement-group bundle stays reserved after its death, so its replacement is
@@ -854,8 +903,8 @@ def test_blocks_let_go_of_the_graph_after_the_eigensolver(mixture):
 
 
 def test_blocks_read_their_features_again_after_the_eigensolver(mixture, tmp_path):
-    """With the fit's shards known (``Checkpoint.sources``, as DistributedGFTGrouper sets
-    them), no block holds its features from the graph stage to the end of the eigensolver,
+    """With the blocks able to read their shards again (``Checkpoint.reread``, as
+    DistributedGFTGrouper sets it), no block holds its features from the graph stage to the end of the eigensolver,
     each reads them again from the shards after it bit for bit (each shard read once, by
     the block that loaded it), and the labels, centroids and eigenvalues are those of a fit
     that kept them; the Lloyd steps' end lets go of the embedding. Shards as arrays and as
@@ -884,9 +933,7 @@ def test_blocks_read_their_features_again_after_the_eigensolver(mixture, tmp_pat
                 seen["F"] = [b.F.copy() for b in blocks]
 
         ck = Checkpoint()
-        if reread:
-            ck.sources = [(i, int(offs[i]), len(sh), d) for i, (sh, d) in
-                          enumerate(zip(shards, data))]
+        ck.reread = reread
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
             srcs = [[(i, int(offs[i]), data[i], None) for i in range(b, len(data), 2)]

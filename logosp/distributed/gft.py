@@ -39,7 +39,13 @@ import numpy as np
 from sklearn.base import BaseEstimator, ClusterMixin, TransformerMixin
 from sklearn.utils.validation import check_is_fitted
 
-from logosp.exceptions import ConfigError, InputError, LogospError, WorkerLostError
+from logosp.exceptions import (
+    CheckpointLostError,
+    ConfigError,
+    InputError,
+    LogospError,
+    WorkerLostError,
+)
 from logosp.grouping.gft import GFTGrouper, Interval, Options, validate_parameters
 from logosp.grouping.steps import (
     GrouperParameterError,
@@ -51,6 +57,7 @@ from logosp.grouping.steps import (
 from logosp.grouping.block_eigen import BlockProgram, BlockStep, Halo
 from logosp.grouping.row_block import RowBlock, peak_rss_gib
 from logosp.utils import check_random_state
+from logosp.utils.spill import SpilledState, spill, unspill
 
 __all__ = ["DistributedGFTGrouper", "RayExecutor", "WaitClock", "WorkerLostError",
            "release_idle_workers"]
@@ -91,6 +98,7 @@ class _BlockActor:
 
         self.block = None
         self.peers: list = []
+        self._ck_files: set = set()  # this block's checkpoint files on this node's disk
         self._inbox: dict = {}  # exchange tag -> {sender: payload}
         self._arrived = threading.Condition()
         self._abort = False
@@ -108,6 +116,7 @@ class _BlockActor:
 
         self._clear_exchanges()
         self.block = None
+        self._drop_checkpoints(self._ck_files, folders=True)
         gc.collect()
         reset_peak_rss()
         if index is not None:
@@ -191,27 +200,73 @@ class _BlockActor:
                 value = self._swap((tag, s), timeout, out)
             s += 1
 
-    def snapshot(self, exclude):
+    def snapshot(self, exclude, where=None):
         """The block's state as this task's first result (an object the driver owns, in
-        this node's object store, which outlives this process) and True."""
-        return self.block.state(tuple(exclude)), True
+        this node's object store, which outlives this process) and True.
+
+        ``where``, ``(folder, fit_name, number, drop)``: the state's arrays in a file of
+        ``folder`` on this node's disk instead (``"auto"``: the node's temporary folder;
+        :func:`~logosp.utils.spill.spill`), the result holding the rest; the files of this
+        block's snapshots numbered in ``drop`` (let go of by the driver) removed."""
+        state = self.block.state(tuple(exclude))
+        if where is None:
+            return state, True
+        folder, name, number, drop = where
+        self._drop_checkpoints([self._ck_path(folder, name, k) for k in drop])
+        path = self._ck_path(folder, name, number)
+        state = spill(state, path)
+        self._ck_files.add(path)
+        return state, True
+
+    def _ck_path(self, folder, name, number) -> str:
+        import tempfile
+
+        base = tempfile.gettempdir() if folder == "auto" else os.fspath(folder)
+        return os.path.join(base, name, f"block{self.block.index}-{int(number):04d}.npz")
+
+    def _drop_checkpoints(self, paths, folders: bool = False) -> None:
+        """Remove checkpoint files of this node's disk; with ``folders``, their fit's
+        folder too once empty (only at a reset, which no block's snapshot runs beside: a
+        folder removed between another block's making it and writing there would fail
+        that write)."""
+        for path in list(paths):
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(path)
+            if folders:
+                with contextlib.suppress(OSError):  # not empty: another block's files
+                    os.rmdir(os.path.dirname(path))
+            self._ck_files.discard(path)
 
     def restore(self, rows, rest):
-        """The block from its checkpoint (:meth:`RowBlock.from_state`), with the features
-        and search rows this actor's block had (a survivor of the lost stage: placement
-        fixed them, no stage writes them), else none (:meth:`RowBlock.restore_rows`: read
-        again by route when a stage needs them). Returns the pid and whether it kept them."""
-        import gc
+        """The block from its checkpoint (:meth:`RowBlock.from_state`; each a state or a
+        :class:`~logosp.utils.spill.SpilledState` read from this node's disk), with the
+        features and search rows this actor's block had (a survivor of the lost stage:
+        placement fixed them, no stage writes them), else none
+        (:meth:`RowBlock.restore_rows`: read again by route when a stage needs them).
+        Returns the pid and whether it kept them.
 
+        This block's other checkpoint files (a lost worker's, a snapshot not committed) are
+        removed. :class:`~logosp.exceptions.CheckpointLostError` for a file that is gone
+        (the checkpoint was on another node's disk, or removed) or damaged."""
+        import gc
+        import glob
+
+        files = {st.path for st in (rows, rest) if isinstance(st, SpilledState)}
+        self._ck_files |= files  # this block's now (a reset removes them, even unreadable)
+        placed = unspill(rows)  # the rows' numbers: small beside the later stages' state
         old = self.block
         own = ((old.F, old.Z) if old is not None and old.F is not None
-               and np.array_equal(old.orig, rows["orig"]) else None)
+               and np.array_equal(old.orig, placed["orig"]) else None)
         self._clear_exchanges()
         self.block = old = None
         gc.collect()
-        block = RowBlock.from_state(rows, *([rest] if rest is not None else []))
+        block = RowBlock.from_state(placed, *([unspill(rest)] if rest is not None else []))
         kept = block.restore_rows(own)
         self.block = block
+        for path in files:
+            mine = glob.glob(os.path.join(glob.escape(os.path.dirname(path)),
+                                          f"block{block.index}-*"))  # a killed write's .tmp too
+            self._drop_checkpoints(set(mine) - files)
         return os.getpid(), kept
 
     @staticmethod
@@ -344,11 +399,17 @@ class RayExecutor:
         starts no processes.
     clock : WaitClock, optional
         The waits' timeouts (default: a floor of 300 s, 10 x the longest wait).
+    checkpoint_dir : str or None, default="auto"
+        Folder of each actor's node where its block's snapshots keep their arrays (a
+        folder of this executor's own inside it, removed at the end): ``"auto"``, the
+        node's temporary folder; None: the snapshots are kept whole in the object store.
     """
 
     def __init__(self, n_blocks: int, dtype: str = "float64", *, num_cpus: float = 1.0,
                  memory: int | None = None, start_timeout: float = 120.0, reuse: bool = True,
-                 clock: WaitClock | None = None):
+                 clock: WaitClock | None = None, checkpoint_dir: str | None = "auto"):
+        import uuid
+
         import ray
 
         from logosp.utils.fs import ENV_VARS
@@ -383,6 +444,10 @@ class RayExecutor:
         self.actors = take + self._new_actors(n_blocks - len(take))
         self._pending: list = []
         self._tag = 0
+        self._ck_dir = None if checkpoint_dir is None else os.fspath(checkpoint_dir)
+        self._ck_name = f"logosp-checkpoints-{uuid.uuid4().hex[:12]}"
+        self._ck_number = 0
+        self._ck_drop: list[int] = []  # snapshots let go of, their files removed next
         try:
             self.pids = ray.get([a.reset.remote(i, n_blocks, dtype)
                                  for i, a in enumerate(self.actors)], timeout=start_timeout)
@@ -391,7 +456,8 @@ class RayExecutor:
         except ray.exceptions.RayActorError:  # an idle actor died meanwhile: start afresh
             self.shutdown()
             self.__init__(n_blocks, dtype, num_cpus=num_cpus, memory=memory,
-                          start_timeout=start_timeout, reuse=False, clock=clock)
+                          start_timeout=start_timeout, reuse=False, clock=clock,
+                          checkpoint_dir=checkpoint_dir)
             return
         except ray.exceptions.GetTimeoutError:
             self.shutdown()
@@ -529,11 +595,10 @@ class RayExecutor:
         A call still running then (a stopped worker's) is left to :meth:`replace`."""
         import ray
 
-        for a in self.actors:
-            a.abort.options(**_EXCHANGE).remote()
-        if not refs:
-            return
-        ready, _ = ray.wait(list(refs), num_returns=len(refs), timeout=_DRAIN_S,
+        # the aborts waited for too: one landing after the next reset would end the next
+        # attempt's first exchange
+        refs = list(refs) + [a.abort.options(**_EXCHANGE).remote() for a in self.actors]
+        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=_DRAIN_S,
                             fetch_local=False)
         for r in ready:
             with contextlib.suppress(Exception):
@@ -671,12 +736,25 @@ class RayExecutor:
     # ------------------------------------------------------------- checkpoints, recovery
     def snapshot(self, exclude: tuple = ()) -> list:
         """Each block's state (:meth:`RowBlock.state`) as an object in its node's store,
-        owned by the driver; the refs, once every block has made its own."""
-        refs = [a.snapshot.options(num_returns=2).remote(tuple(exclude))
+        owned by the driver, its arrays in a file of the node's disk (``checkpoint_dir``;
+        :meth:`_BlockActor.snapshot`); the refs, once every block has made its own."""
+        where = None
+        if self._ck_dir is not None:
+            self._ck_number += 1
+            where = (self._ck_dir, self._ck_name, self._ck_number, tuple(self._ck_drop))
+            self._ck_drop = []
+        refs = [a.snapshot.options(num_returns=2).remote(tuple(exclude), where)
                 for a in self.actors]
         done = [r[1] for r in refs]  # waited for and fetched instead of the states
         self._wait(done)
-        return [r[0] for r in refs]
+        return _Snapshot([r[0] for r in refs], None if where is None else self._ck_number)
+
+    def let_go(self, snapshot) -> None:
+        """``snapshot`` (of :meth:`snapshot`) is no longer needed: its files are removed by
+        the next snapshot (or the blocks' reset at the end)."""
+        number = getattr(snapshot, "number", None)
+        if number is not None:
+            self._ck_drop.append(number)
 
     def restore(self, rows: list, rest: list | None) -> list:
         """Every block from a :meth:`snapshot` (``rows``, updated by ``rest``); the rows'
@@ -734,10 +812,35 @@ class RayExecutor:
         self.actors = []
 
     def shutdown(self) -> None:
-        """End the actors (and their placement groups)."""
-        for a in getattr(self, "actors", []):
+        """End the actors (and their placement groups), their checkpoint files removed
+        first by those that answer (a lost worker's are removed here when its node's
+        temporary folder is this one's)."""
+        import shutil
+        import tempfile
+
+        import ray
+
+        actors = getattr(self, "actors", [])
+        if actors and getattr(self, "_ck_dir", None) is not None:
+            refs = [a.reset.remote(None, 0, "float64") for a in actors]
+            ready, _ = ray.wait(refs, num_returns=len(refs), timeout=_DRAIN_S)
+            for r in ready:  # taken, so that Ray logs no error of a dead one's call
+                with contextlib.suppress(Exception):
+                    ray.get(r, timeout=_DRAIN_S)
+            base = tempfile.gettempdir() if self._ck_dir == "auto" else self._ck_dir
+            shutil.rmtree(os.path.join(base, self._ck_name), ignore_errors=True)
+        for a in actors:
             self._end(a)
         self.actors = []
+
+
+class _Snapshot(list):
+    """The refs of one :meth:`RayExecutor.snapshot`, one per block, and its ``number``
+    (None: kept whole in the object store)."""
+
+    def __init__(self, refs, number):
+        super().__init__(refs)
+        self.number = number
 
 
 def _dask_shards(arr) -> list:
@@ -891,11 +994,21 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
     max_retries : int, default=1
         Times a fit resumes after a worker dies or stops answering: the lost worker is
         replaced and every block restored from the last completed stage (the placed rows'
-        numbers, kNN lists, graph, eigenvectors or K-means labels, kept in the object store;
+        numbers, kNN lists, graph, eigenvectors or K-means labels: ``checkpoint_dir``;
         :class:`~logosp.grouping.block_gft.Checkpoint`; the new worker reads its rows'
-        features again from the shards), then the fit goes on from there.
+        features again from the shards), then the fit goes on from there (from the start
+        when a checkpoint is lost with its node: a warning says so).
         Then, or at once for a worker killed for its memory use (the same memory would fail
         again), :class:`~logosp.exceptions.WorkerLostError` naming the worker and stage.
+    checkpoint_dir : str or None, default="auto"
+        Where each worker keeps its block's checkpoints: a folder on its node's disk
+        (``"auto"``: the node's temporary folder, ``tempfile.gettempdir()`` there; the
+        fit's files go in a folder of their own, removed when it ends), the small rest in
+        the object store. None: all of them in the object store, shared memory that each
+        worker maps and that counts in its resident memory (1.7 GiB a worker at 4M x 384
+        on 2 workers, ``benchmarks/README.md``). A file is on one node's disk: a worker
+        replaced on another node (its node lost) cannot read it, and the fit starts again
+        from the beginning; a folder every node shares (a network file system) lifts that.
     timeout_floor : float, default=300
         Seconds, the shortest a wait for the workers may last before the workers that have
         not answered count as lost.
@@ -987,6 +1100,7 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         "kmeans_sample": [Interval(numbers.Integral, 1, None, closed="left")],
         "recall_sample": [Interval(numbers.Integral, 0, None, closed="left")],
         "max_retries": [Interval(numbers.Integral, 0, None, closed="left")],
+        "checkpoint_dir": [None, Options({"auto"}), str, os.PathLike],
         "timeout_floor": [Interval(numbers.Real, 0, None, closed="neither")],
         "timeout_factor": [Interval(numbers.Real, 1, None, closed="left")],
         "keep_workers": ["boolean"],
@@ -1000,7 +1114,7 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                  verbose=False, num_workers=2, num_cpus_per_worker=1, memory_per_worker=None,
                  address=None, nprobe=8, n_candidates=None, exact_max=50_000,
                  kmeans_sample=100_000, recall_sample=500, max_retries=1,
-                 timeout_floor=300.0, timeout_factor=10.0, keep_workers=True, callback=None):
+                 checkpoint_dir="auto", timeout_floor=300.0, timeout_factor=10.0, keep_workers=True, callback=None):
         self.n_classes = n_classes
         self.n_groups = n_groups
         self.n_neighbors = n_neighbors
@@ -1027,6 +1141,7 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         self.kmeans_sample = kmeans_sample
         self.recall_sample = recall_sample
         self.max_retries = max_retries
+        self.checkpoint_dir = checkpoint_dir
         self.timeout_floor = timeout_floor
         self.timeout_factor = timeout_factor
         self.keep_workers = keep_workers
@@ -1107,7 +1222,8 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         clock = WaitClock(self.timeout_floor, self.timeout_factor)
         ts = time.perf_counter()
         ex = RayExecutor(self.num_workers, self.dtype, num_cpus=self.num_cpus_per_worker,
-                         memory=self.memory_per_worker, reuse=self.keep_workers, clock=clock)
+                         memory=self.memory_per_worker, reuse=self.keep_workers, clock=clock,
+                         checkpoint_dir=self.checkpoint_dir)
         start_s = time.perf_counter() - ts
         ck = Checkpoint()
         attempts, resumed, lost = 1, [], None
@@ -1115,8 +1231,16 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             try:
                 if lost is not None:  # the lost workers replaced, every block as it was
                     ex.replace(lost.workers)
+                    kept = None
                     if ck.rows is not None:
-                        kept = ex.restore(ck.rows, ck.blocks)
+                        try:
+                            kept = ex.restore(ck.rows, ck.blocks)
+                        except CheckpointLostError as gone:
+                            warnings.warn(f"{gone}; the fit starts again from the beginning "
+                                          "instead of resuming", RuntimeWarning, stacklevel=2)
+                            ck.forget(ex)
+                            resumed[-1] = None
+                    if kept is not None:
                         log.info("DistributedGFT: rows kept by blocks %s, read again from "
                                  "the shards for blocks %s by the blocks that loaded them",
                                  [w for w, k in enumerate(kept) if k],
@@ -1203,8 +1327,7 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         assignment = _assign(sizes, W)
         sources = [[(i, int(offsets[i]), refs[i], weights[i]) for i in part]
                    for part in assignment]
-        # the blocks can read their shards again: no checkpoint holds their features
-        ck.sources = [(i, int(offsets[i]), int(sizes[i]), refs[i]) for i in range(len(refs))]
+        ck.reread = True  # the blocks can read their shards again: no checkpoint holds them
         warm = (None if init_eigenvectors is None else
                 _warm_parts(init_eigenvectors, offsets, assignment))
         gamma = 1.0 / d if self.gamma == "auto" else float(self.gamma)

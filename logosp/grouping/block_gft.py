@@ -30,7 +30,7 @@ Stages:
    works; from a warm start's rows, moved to their owners first, when given:
    :class:`WarmStart`) or :func:`~logosp.grouping.block_eigen.chebyshev_eigenpairs`
    (``solver="subspace"``). When the caller gives the fit's shards
-   (``Checkpoint.sources``, as :class:`~logosp.distributed.gft.DistributedGFTGrouper`
+   (``Checkpoint.reread``, as :class:`~logosp.distributed.gft.DistributedGFTGrouper`
    does), no block holds its features during it (they are the largest array and the
    eigensolver never reads them) and each reads them again from the shards, bit for bit,
    in stage **reread** after it; the graph is let go of at its end.
@@ -220,11 +220,10 @@ class Checkpoint:
         snapshots (in-process blocks).
     blocks : list or None
         Per block, its state after the last stage completed, rows left out.
-    sources : list or None
-        Every shard (number, first row, rows, data), set by a caller whose blocks can read
-        their shards again (:class:`~logosp.distributed.gft.DistributedGFTGrouper`): the
-        blocks then let go of their features from the graph stage to the end of the
-        eigensolver, and a restored block gets its own again by route.
+    reread : bool
+        Set by a caller whose blocks can read their shards again
+        (:class:`~logosp.distributed.gft.DistributedGFTGrouper`): the blocks then let go
+        of their features from the graph stage to the end of the eigensolver.
     timings : dict of str to float
         Seconds per stage over every attempt.
     resumes : int
@@ -238,7 +237,8 @@ class Checkpoint:
         self.done = -1
         self.values: dict = {}
         self.info: dict = {}
-        self.rows = self.blocks = self.sources = None
+        self.rows = self.blocks = None
+        self.reread = False
         self.timings: dict = {}
         self.resumes = 0
         self._pending = None
@@ -266,9 +266,29 @@ class Checkpoint:
             if self.rows is None:
                 self.rows = self._pending
             else:
+                if self.blocks is not None:
+                    _let_go(run.ex, self.blocks)
                 self.blocks = self._pending
         self._pending = None
         self.done = self.level(stage)
+
+    def forget(self, ex) -> None:
+        """Nothing to resume from (its blocks' checkpoints lost): the next attempt starts
+        at the beginning; the timings and resume count stay."""
+        for snap in (self.rows, self.blocks, self._pending):
+            if snap is not None:
+                _let_go(ex, snap)
+        self.done = -1
+        self.values, self.info = {}, {}
+        self.rows = self.blocks = self._pending = None
+
+
+def _let_go(ex, snapshot) -> None:
+    """Tell an executor with snapshots that ``snapshot`` is no longer needed (its files
+    can go: :meth:`~logosp.distributed.gft.RayExecutor.let_go`)."""
+    let_go = getattr(ex, "let_go", None)
+    if let_go is not None:
+        let_go(snapshot)
 
 
 @dataclass
@@ -403,7 +423,9 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
         raise InputError(f"solver: expected 'chebyshev' or 'subspace', got {solver!r}")
     ck = checkpoint if checkpoint is not None else Checkpoint()
     run.resume(ck)
-    resumed_at = ck.done if ck.resumes else None  # the stage this attempt resumes after
+    # the stage this attempt resumes after (None: from the start, also after a resume
+    # whose checkpoints were lost, Checkpoint.forget)
+    resumed_at = ck.done if ck.resumes and ck.done >= 0 else None
     v = ck.values  # what the driver keeps between stages (restored with the blocks)
     d = int(n_features)
     if ck.done < ck.level("placement"):
@@ -434,7 +456,7 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
         ck.commit(run, "knn", recall=recall)
     if ck.done < ck.level("affinity"):
         run.begin("affinity")
-        if ck.sources is not None:
+        if ck.reread:
             # the features out of the workers' memory from here to the reread: neither the
             # graph nor the eigensolver reads them (held, they were the affinity stage's
             # peak, benchmarks/README.md); read again from the shards after the eigensolver
@@ -456,7 +478,7 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
         _record_eigensolver(run, einfo)
         ck.commit(run, "eigensolver", lam=lam)
     if ck.done < ck.level("kmeans_embedding"):
-        if ck.sources is not None:
+        if ck.reread:
             run.begin("reread")
             _reread_features(run, sources)
         run.begin("patterns")
