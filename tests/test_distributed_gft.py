@@ -791,6 +791,20 @@ def test_distributed_checkpoints_on_disk_lost_with_a_worker_start_the_fit_again(
 
 
 @pytest.mark.ray
+def test_distributed_checkpoint_dir_that_cannot_be_written_names_it(small, tmp_path):
+    """A ``checkpoint_dir`` the workers cannot write (here a file) fails the fit at the
+    first checkpoint with a WriteError naming the folder, the block's file and the way out."""
+    from logosp.exceptions import WriteError
+
+    not_a_folder = tmp_path / "file"
+    not_a_folder.write_text("x")
+    with pytest.raises(WriteError, match=rf"checkpoint_dir='{re.escape(str(not_a_folder))}': "
+                                         r"cannot write block \d's checkpoint '.*block\d-0001"
+                                         r"\.npz' on node .*checkpoint_dir=None"):
+        _dist(checkpoint_dir=not_a_folder, **_SMALL).fit(np.array_split(small, 2))
+
+
+@pytest.mark.ray
 @pytest.mark.filterwarnings("ignore::logosp.exceptions.ConvergenceWarning")
 def test_distributed_checkpoints_in_the_object_store_resume_alike(small, undisturbed):
     """``checkpoint_dir=None``: the blocks' states kept whole in the object store; a worker

@@ -229,3 +229,54 @@ def test_offloaded_tasks_declare_the_memory_of_their_largest_scene(ray_local, tm
     # Defined here, so Ray's workers get it by value (no import of this test module).
     assigned = lambda: __import__("ray").get_runtime_context().get_assigned_resources()  # noqa: E731
     assert call_as_task(assigned, memory=want)["memory"] == want
+
+
+def test_distributed_grouper_resumes_from_checkpoints_on_each_nodes_own_disk(two_nodes):
+    """``DistributedGFTGrouper`` with one worker on each node and its checkpoints in a
+    folder each node has its own copy of (``hidden``: the isolated node's private tmpfs
+    there): each block's files are on its own node's disk only; the worker of block 1,
+    killed in the eigensolver, is replaced on its node (its bundle), reads its files there
+    and the fit resumes after the graph stage, to the labels of an undisturbed fit."""
+    code = f"""if True:
+        import json, os, signal, warnings
+        from pathlib import Path
+        import numpy as np
+        from logosp.distributed import DistributedGFTGrouper
+        from logosp.grouping import make_unit_mixture
+        X = make_unit_mixture(600, 16, 4, noise=0.3, random_state=2)[0]
+        shards = np.array_split(X, 2)
+        hidden = Path({str(two_nodes["hidden"])!r})
+        kw = dict(n_classes=4, n_groups=6, n_patterns=8, n_neighbors=8, gamma="auto",
+                  tol=1e-6, num_workers=2, num_cpus_per_worker=1, checkpoint_dir=str(hidden),
+                  keep_workers=False)
+        seen = {{}}
+
+        def cb(stage, info):
+            if stage == "eigensolver_iteration" and "files" not in seen:
+                seen["files"] = sorted(p.name for p in hidden.glob("logosp-checkpoints-*/*"))
+                os.kill(info["worker_pids"][1], signal.SIGKILL)
+
+        with warnings.catch_warnings(record=True) as said:
+            warnings.simplefilter("always")
+            ref = DistributedGFTGrouper(**kw).fit(shards)
+            g = DistributedGFTGrouper(callback=cb, **kw).fit(shards)
+        print(json.dumps({{"files": seen.get("files"), "resumed": g.resumed_from_,
+                           "attempts": g.fit_attempts_, "equal": bool(np.array_equal(
+                               ref.labels_, g.labels_)),
+                           "warnings": [str(w.message)[:300] for w in said
+                                        if issubclass(w.category, RuntimeWarning)],
+                           "left": sorted(p.name for p in hidden.glob("logosp-*"))}}))
+    """
+    res = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True,
+                         text=True, timeout=300,
+                         env={**ENV, "RAY_ADDRESS": two_nodes["address"]})
+    assert res.returncode == 0, res.stderr[-3000:]
+    got = json.loads(res.stdout.strip().splitlines()[-1])
+    assert got["resumed"] == ["affinity"] and got["attempts"] == 2, got
+    assert got["equal"], got
+    assert any("resuming after stage 'affinity'" in w for w in got["warnings"]), got
+    # the head's disk holds one block's files (placement, kNN, graph), the isolated
+    # node's tmpfs the other's: a checkpoint is never written where its worker is not
+    blocks = {name.split("-")[0] for name in got["files"]}
+    assert len(got["files"]) == 3 and len(blocks) == 1, got
+    assert got["left"] == [], got  # the fit's folder removed on the head at its end

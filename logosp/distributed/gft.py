@@ -19,9 +19,10 @@ object, and receives at the end the labels.
 Faults. Every wait has a timeout (:class:`WaitClock`: a multiple of the longest wait so far,
 with a floor); a worker that dies or does not answer becomes a
 :class:`~logosp.exceptions.WorkerLostError` naming it and the stage. The fit keeps the blocks'
-state after each completed stage in the object store (results owned by the driver, which
-outlive the actor that made them: :class:`~logosp.grouping.block_gft.Checkpoint`), so a
-lost worker is replaced and the fit resumes after the last completed stage.
+state after each completed stage (:class:`~logosp.grouping.block_gft.Checkpoint`): its
+arrays in a file of the actor's node's disk (``checkpoint_dir``; :mod:`logosp.utils.spill`),
+the rest in the object store (results owned by the driver, which outlive the actor that made
+them), so a lost worker is replaced and the fit resumes after the last completed stage.
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ from logosp.exceptions import (
     InputError,
     LogospError,
     WorkerLostError,
+    WriteError,
 )
 from logosp.grouping.gft import GFTGrouper, Interval, Options, validate_parameters
 from logosp.grouping.steps import (
@@ -214,7 +216,16 @@ class _BlockActor:
         folder, name, number, drop = where
         self._drop_checkpoints([self._ck_path(folder, name, k) for k in drop])
         path = self._ck_path(folder, name, number)
-        state = spill(state, path)
+        try:
+            state = spill(state, path)
+        except OSError as exc:  # not a folder, not writable, disk full
+            import socket
+
+            raise WriteError(
+                f"checkpoint_dir={folder!r}: cannot write block {self.block.index}'s "
+                f"checkpoint '{path}' on node {socket.gethostname()} ({exc}); give a folder "
+                "every worker node can write, with room for its blocks' states, or "
+                "checkpoint_dir=None to keep them in the object store") from None
         self._ck_files.add(path)
         return state, True
 
@@ -286,16 +297,10 @@ class _BlockActor:
         """:meth:`RowBlock.reread_open` of the shards this block loaded, their ObjectRefs
         resolved here (each pulled to this node once, as :meth:`load` pulled it), those
         without a row for the blocks in ``need`` left alone."""
-        plan = self.block._reread_plan
-        need = np.arange(self.block.n_blocks) if need is None else np.asarray(need)
-
-        def wanted(o):
-            dest = plan.get(int(o))
-            return dest is None or np.isin(dest, need).any()  # None: reread_open says so
-
-        return self.block.reread_open(
-            [(i, o, self._resolve(d) if wanted(o) else None) for i, o, d in sources],
-            need, stage)
+        b = self.block
+        want = np.arange(b.n_blocks) if need is None else np.asarray(need)
+        return b.reread_open([(i, o, self._resolve(d) if b.reread_wants(o, want) else None)
+                              for i, o, d in sources], need, stage)
 
     def init_load(self, parts):
         """:meth:`RowBlock.init_load` of this block's parts of a warm start, each read from
@@ -834,6 +839,15 @@ class RayExecutor:
         self.actors = []
 
 
+def _checkpoint_dir(folder):
+    """``checkpoint_dir`` as the workers take it: a path made absolute here (a relative
+    one would name another folder in each worker's working directory), ``"auto"`` and None
+    as they are."""
+    if folder is None or folder == "auto":
+        return folder
+    return os.path.abspath(os.path.expanduser(os.fspath(folder)))
+
+
 class _Snapshot(list):
     """The refs of one :meth:`RayExecutor.snapshot`, one per block, and its ``number``
     (None: kept whole in the object store)."""
@@ -1223,7 +1237,7 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         ts = time.perf_counter()
         ex = RayExecutor(self.num_workers, self.dtype, num_cpus=self.num_cpus_per_worker,
                          memory=self.memory_per_worker, reuse=self.keep_workers, clock=clock,
-                         checkpoint_dir=self.checkpoint_dir)
+                         checkpoint_dir=_checkpoint_dir(self.checkpoint_dir))
         start_s = time.perf_counter() - ts
         ck = Checkpoint()
         attempts, resumed, lost = 1, [], None

@@ -395,8 +395,8 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
         them pass its test).
     checkpoint : Checkpoint, optional
         Where the fit keeps its state after each completed stage of
-        :data:`Checkpoint.STAGES` (the blocks' part in the executor's object store, when it
-        has one: ``ex.snapshot()``). Given again after a lost worker, with the blocks
+        :data:`Checkpoint.STAGES` (the blocks' part kept by the executor, when it can:
+        ``ex.snapshot()``). Given again after a lost worker, with the blocks
         restored from it (``ex.restore``), the fit resumes after the last stage completed.
     warm_start : WarmStart, optional
         Approximate eigenvectors to start the filtered Lanczos from (``solver="chebyshev"``;

@@ -415,7 +415,7 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
             if dest is None:  # cannot happen for the fit's own sources: a bug
                 raise RuntimeError(f"reread_open: block {self.index} did not load "
                                    f"shards[{shard}] (offset {offset})")
-            if np.isin(dest, need).any():
+            if self.reread_wants(offset, need):
                 plan.append((int(shard), int(offset), data, dest))
         mine = bool(np.isin(self.index, need))
         if mine:
@@ -423,6 +423,12 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
         self._reread = {"plan": plan, "need": need, "mine": mine, "stage": str(stage),
                         "cur": None, "got": 0, "last": False}
         return int(sum(p[3].size for p in plan))
+
+    def reread_wants(self, offset: int, need) -> bool:
+        """Whether the shard this block loaded at row ``offset`` holds rows of the blocks in
+        ``need`` (the re-read reads it), or was not loaded here (:meth:`reread_open` raises)."""
+        dest = self._reread_plan.get(int(offset))
+        return dest is None or bool(np.isin(dest, need).any())
 
     def reread_send(self, part) -> list:
         """Run ``part = (r, n_parts)`` of the re-read: the r-th of ``n_parts`` contiguous
@@ -463,19 +469,13 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
         return self._account(st["stage"], [(o or None) for o in out])
 
     def _reread_shard(self, shard: int, data, n_rows: int) -> np.ndarray:
-        """A loaded shard's checked rows, read once for the runs that need it."""
+        """A loaded shard's rows read again, once for the runs that need it: its shape
+        checked against :meth:`load`'s reading, its rows checked as :meth:`load` checked
+        them (the placed rows bit for bit), the bytes counted as the re-read's stage's."""
         st = self._reread
         if st["cur"] is not None and st["cur"][0] == shard:
             return st["cur"][1]
-        st["cur"] = None
-        rows = self._shard_again(shard, data, n_rows, st["stage"])
-        st["cur"] = (shard, rows)
-        return rows
-
-    def _shard_again(self, shard: int, data, n_rows: int, stage: str) -> np.ndarray:
-        """A shard read again after :meth:`load`: its shape checked against that reading,
-        its rows checked as :meth:`load` checked them (the placed rows bit for bit), the
-        bytes counted as ``stage``'s."""
+        st["cur"] = None  # the previous shard's rows freed before these are read
         name = f"shards[{shard}]"
         arr = open_shard(data, name)
         if np.shape(arr) != (n_rows, self._d):
@@ -483,7 +483,8 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
                 f"{name}: has shape {np.shape(arr)} now, ({n_rows}, {self._d}) when the fit "
                 "read it; a shard must not change while it is being grouped: fit again")
         rows = self._checked_shard(arr, name)
-        self._count_read(stage, rows.nbytes)
+        self._count_read(st["stage"], rows.nbytes)
+        st["cur"] = (shard, rows)
         return rows
 
     def _reread_place(self, piece: dict) -> None:
