@@ -1162,6 +1162,43 @@ def test_row_blocks_empty_before_and_after_placement_same_labels(ivf_mixture, mo
     assert not np.array_equal(one[True]["labels"], one[False]["labels"])
 
 
+def test_search_pca_of_a_hash_sample_the_same_with_any_blocking(ivf_mixture, monkeypatch):
+    """Beyond ``_PCA_ROWS`` rows the search projection's statistics are those of a hash
+    sample of the rows' numbers: the same rows, sums and projection whatever the blocks,
+    so 1 and 3 blocks give the same labels; the sample is really used (another projection
+    than all rows')."""
+    from logosp.grouping import block_gft
+    from logosp.utils import derive_seed
+
+    X = ivf_mixture
+    shards = np.array_split(X, 4)
+    offs = np.concatenate([[0], np.cumsum([len(s) for s in shards])])
+    frac, seed = 0.3, derive_seed(0, "pca")
+    blocks = [RowBlock(i, 2) for i in range(2)]
+    for b, blk in enumerate(blocks):
+        blk.load([(i, int(offs[i]), shards[i], None) for i in range(b, 4, 2)], X.shape[1])
+    parts = [blk.pca_stats(frac, seed) for blk in blocks]
+    keep = hash_uniform(np.arange(X.shape[0]), 1, seed)[:, 0] < frac
+    S = X[keep].astype(np.float64)
+    assert sum(p[0] for p in parts) == keep.sum() and 0.2 < keep.mean() < 0.4
+    np.testing.assert_allclose(sum(p[1] for p in parts), S.sum(0), rtol=1e-10)
+    np.testing.assert_allclose(sum(p[2] for p in parts), S.T @ S, rtol=1e-10)
+
+    def fit(n_blocks):
+        ex = LocalExecutor([RowBlock(i, n_blocks) for i in range(n_blocks)])
+        res = fit_blocks(ex, _sources(shards, n_blocks), n_features=X.shape[1], n_classes=4,
+                         n_groups=6, n_neighbors=8, n_patterns=8, pattern_weighting="amplitude",
+                         gamma=1.0 / X.shape[1], index="ivf", kmeans_sample=500)
+        return res, ex.blocks[0]._comps
+
+    full_comps = fit(1)[1]
+    monkeypatch.setattr(block_gft, "_PCA_ROWS", 450)  # 30 % of the 1,500 rows
+    (one, comps), (three, _) = fit(1), fit(3)
+    assert not np.allclose(comps, full_comps)
+    np.testing.assert_allclose(three["eigenvalues"], one["eigenvalues"], atol=1e-10)
+    np.testing.assert_array_equal(three["labels"], one["labels"])
+
+
 @pytest.mark.ray
 def test_distributed_any_worker_count_same_labels(ray_local, ivf_mixture):
     """1, 2, 4 and 8 workers on 3 shards (5 of the 8 load nothing) give the same labels on

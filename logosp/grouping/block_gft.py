@@ -29,9 +29,9 @@ Stages:
    (``solver="chebyshev"``, falling back to the subspace iteration when no filter cutoff
    works; from a warm start's rows, moved to their owners first, when given:
    :class:`WarmStart`) or :func:`~logosp.grouping.block_eigen.chebyshev_eigenpairs`
-   (``solver="subspace"``). When the caller gives the fit's shards
+   (``solver="subspace"``). When the caller's blocks can read their shards again
    (``Checkpoint.reread``, as :class:`~logosp.distributed.gft.DistributedGFTGrouper`
-   does), no block holds its features during it (they are the largest array and the
+   sets it), no block holds its features during it (they are the largest array and the
    eigensolver never reads them) and each reads them again from the shards, bit for bit,
    in stage **reread** after it; the graph is let go of at its end.
 6. **patterns** -- frequency features ``U^T F`` as per-block partial sums; the pattern
@@ -57,7 +57,7 @@ from logosp.exceptions import ConvergenceWarning, InputError
 from logosp.grouping.block_eigen import (Executor, _sum, block_canonical_sign,
                                          chebyshev_eigenpairs, filtered_lanczos_eigenpairs)
 from logosp.grouping.kmeans import kmeans
-from logosp.grouping.knn_graph import knn_settings, pca_from_sums
+from logosp.grouping.knn_graph import _PCA_ROWS, knn_settings, pca_from_sums
 from logosp.grouping.row_block import PLACED, RELOADED, Basis, RowBlock
 from logosp.grouping.steps import (
     auto_n_patterns,
@@ -561,7 +561,7 @@ def _placement(run: _Run, loaded: list, S: int, d: int, method: str, reduce_dim,
         Rows per block after the move.
     """
     ex = run.ex
-    width = _set_projection(ex, d, reduce_dim)
+    width = _set_projection(ex, d, reduce_dim, S, random_state)
     if method == "ivf" or ex.n_blocks > 1:
         centroids = _train_cells(ex, S, method, random_state)
         counts = _sum(ex.call(RowBlock.cell_counts, centroids))
@@ -584,13 +584,19 @@ def _placement(run: _Run, loaded: list, S: int, d: int, method: str, reduce_dim,
     return centroids, cell_owner, sizes
 
 
-def _set_projection(ex: Executor, d: int, reduce_dim) -> int:
+def _set_projection(ex: Executor, d: int, reduce_dim, S: int, random_state: int) -> int:
     """The blocks' search projection (PCA to ``reduce_dim`` from the summed d x d
-    statistics, or none); returns the searched width."""
+    statistics, or none); returns the searched width.
+
+    Beyond ``_PCA_ROWS`` rows the statistics are those of a hash sample of about that many
+    rows, as the single process estimates its PCA on a sample of that size: the leading
+    directions are found as well, and the blocks' d x d products over every row were a
+    third of the placement's time at 1M x 384 (benchmarks/README.md)."""
     if reduce_dim is None:
         ex.call(RowBlock.set_projection, None, None)
         return d
-    parts = ex.call(RowBlock.pca_stats)
+    fraction = min(1.0, _PCA_ROWS / max(S, 1))
+    parts = ex.call(RowBlock.pca_stats, fraction, derive_seed(random_state, "pca"))
     mean, comps = pca_from_sums(sum(p[0] for p in parts), _sum([p[1] for p in parts]),
                                 _sum([p[2] for p in parts]), int(reduce_dim))
     del parts

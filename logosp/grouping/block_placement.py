@@ -16,18 +16,24 @@ class Placement(BlockBase):
     loaded shards, a hash sample for the quantizer, each row's cell, and the rows moved to
     their cell's owner (``place_ids_*`` then ``place_*`` in runs)."""
 
-    def pca_stats(self) -> tuple[int, np.ndarray, np.ndarray]:
-        """(rows, column sums (d,), X^T X (d, d)), float64, for a PCA of all blocks' rows."""
+    def pca_stats(self, fraction: float = 1.0, seed: int = 0) -> tuple[int, np.ndarray,
+                                                                        np.ndarray]:
+        """(rows, column sums (d,), X^T X (d, d)), float64, for a PCA of all blocks' rows,
+        or (``fraction`` < 1) of those whose hash of ``orig`` falls below ``fraction``: a
+        sample that depends on the rows' numbers alone, the same whatever the blocks."""
         # the width every block was told in load: a block that loaded no shard (more
         # workers than shards) adds zeros of the right shape
         d = self._d
         s, c, n = np.zeros(d), np.zeros((d, d)), 0
         for p in self._parts:
-            for a, b in chunks(p["F"].shape[0]):
-                blk = p["F"][a:b].astype(np.float64)
+            F = p["F"]
+            if fraction < 1.0:
+                F = F[hash_uniform(p["orig"], 1, seed)[:, 0] < fraction]
+            for a, b in chunks(F.shape[0]):
+                blk = F[a:b].astype(np.float64)
                 s += blk.sum(0)
                 c += blk.T @ blk
-            n += p["F"].shape[0]
+            n += F.shape[0]
         return n, s, c
 
     def set_projection(self, mean, comps) -> None:
