@@ -12,7 +12,8 @@ cell centroids, the eigensolver's small projected matrices and reductions (at mo
 Stages:
 
 1. **load** -- each block reads its shards (memory-mapped ``.npy`` or arrays) and checks them.
-2. **placement** -- PCA from summed d x d statistics; a coarse quantizer (the IVF cells,
+2. **placement** -- PCA from summed d x d statistics (of a hash sample of about
+   100,000 rows beyond that many); a coarse quantizer (the IVF cells,
    ``round(2 sqrt(S))``) trained on a sample; cells assigned to blocks by a K-means of the
    cell centroids weighted by their counts and then balanced (each block within 2 % of S / W);
    every row moved to the block owning its cell. Neighbours are similar features, so most
