@@ -1128,7 +1128,8 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
                  verbose=False, num_workers=2, num_cpus_per_worker=1, memory_per_worker=None,
                  address=None, nprobe=8, n_candidates=None, exact_max=50_000,
                  kmeans_sample=100_000, recall_sample=500, max_retries=1,
-                 checkpoint_dir="auto", timeout_floor=300.0, timeout_factor=10.0, keep_workers=True, callback=None):
+                 checkpoint_dir="auto", timeout_floor=300.0, timeout_factor=10.0,
+                 keep_workers=True, callback=None):
         self.n_classes = n_classes
         self.n_groups = n_groups
         self.n_neighbors = n_neighbors
