@@ -590,6 +590,8 @@ def test_row_blocks_parameter_errors(mixture):
     (dict(random_state=-1), r"'random_state' parameter .* Got -1 instead"),
     (dict(keep_workers="yes"), r"'keep_workers' parameter .* an instance of 'bool'"),
     (dict(n_groups=20, n_patterns=16), r"n_groups=20 is larger than n_patterns=16"),
+    (dict(checkpoint_dir="s3://bucket/ck"), r"checkpoint_dir='s3://bucket/ck': a folder on "
+                                            r"each worker node's disk, not an object-store URI"),
 ])
 def test_distributed_parameter_errors(over, message):
     # checked before any worker starts, with GFTGrouper's machinery (logosp.grouping._params)

@@ -59,6 +59,7 @@ from logosp.grouping.steps import (
 from logosp.grouping.block_eigen import BlockProgram, BlockStep, Halo
 from logosp.grouping.row_block import RowBlock, peak_rss_gib
 from logosp.utils import check_random_state
+from logosp.utils.fs import is_uri
 from logosp.utils.spill import SpilledState, spill, unspill
 
 __all__ = ["DistributedGFTGrouper", "RayExecutor", "WaitClock", "WorkerLostError",
@@ -230,10 +231,8 @@ class _BlockActor:
         return state, True
 
     def _ck_path(self, folder, name, number) -> str:
-        import tempfile
-
-        base = tempfile.gettempdir() if folder == "auto" else os.fspath(folder)
-        return os.path.join(base, name, f"block{self.block.index}-{int(number):04d}.npz")
+        return os.path.join(_checkpoint_root(folder, name),
+                            f"block{self.block.index}-{int(number):04d}.npz")
 
     def _drop_checkpoints(self, paths, folders: bool = False) -> None:
         """Remove checkpoint files of this node's disk; with ``folders``, their fit's
@@ -298,8 +297,7 @@ class _BlockActor:
         resolved here (each pulled to this node once, as :meth:`load` pulled it), those
         without a row for the blocks in ``need`` left alone."""
         b = self.block
-        want = np.arange(b.n_blocks) if need is None else np.asarray(need)
-        return b.reread_open([(i, o, self._resolve(d) if b.reread_wants(o, want) else None)
+        return b.reread_open([(i, o, self._resolve(d) if b.reread_wants(o, need) else None)
                               for i, o, d in sources], need, stage)
 
     def init_load(self, parts):
@@ -598,16 +596,9 @@ class RayExecutor:
         nobody fetched is logged by Ray as an "Unhandled error" traceback per call, which
         would bury the one warning that says which worker was lost and what happens next.
         A call still running then (a stopped worker's) is left to :meth:`replace`."""
-        import ray
-
         # the aborts waited for too: one landing after the next reset would end the next
         # attempt's first exchange
-        refs = list(refs) + [a.abort.options(**_EXCHANGE).remote() for a in self.actors]
-        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=_DRAIN_S,
-                            fetch_local=False)
-        for r in ready:
-            with contextlib.suppress(Exception):
-                ray.get(r, timeout=_DRAIN_S)
+        _drain(list(refs) + [a.abort.options(**_EXCHANGE).remote() for a in self.actors])
 
     def _culprits(self, suspects, how: str):
         """``(workers, how)`` for a wait that failed on ``suspects``: the workers that are
@@ -821,22 +812,37 @@ class RayExecutor:
         first by those that answer (a lost worker's are removed here when its node's
         temporary folder is this one's)."""
         import shutil
-        import tempfile
-
-        import ray
 
         actors = getattr(self, "actors", [])
         if actors and getattr(self, "_ck_dir", None) is not None:
-            refs = [a.reset.remote(None, 0, "float64") for a in actors]
-            ready, _ = ray.wait(refs, num_returns=len(refs), timeout=_DRAIN_S)
-            for r in ready:  # taken, so that Ray logs no error of a dead one's call
-                with contextlib.suppress(Exception):
-                    ray.get(r, timeout=_DRAIN_S)
-            base = tempfile.gettempdir() if self._ck_dir == "auto" else self._ck_dir
-            shutil.rmtree(os.path.join(base, self._ck_name), ignore_errors=True)
+            _drain([a.reset.remote(None, 0, "float64") for a in actors])
+            shutil.rmtree(_checkpoint_root(self._ck_dir, self._ck_name), ignore_errors=True)
         for a in actors:
             self._end(a)
         self.actors = []
+
+
+def _drain(refs: list) -> None:
+    """Wait at most :data:`_DRAIN_S` seconds for ``refs`` and take the results (errors
+    included) of those done: an error nobody fetched is logged by Ray as an "Unhandled
+    error" traceback; a call still running then (a stopped worker's) is left."""
+    import ray
+
+    if not refs:
+        return
+    ready, _ = ray.wait(refs, num_returns=len(refs), timeout=_DRAIN_S, fetch_local=False)
+    for r in ready:
+        with contextlib.suppress(Exception):
+            ray.get(r, timeout=_DRAIN_S)
+
+
+def _checkpoint_root(folder: str, name: str) -> str:
+    """The folder of fit ``name``'s checkpoint files in ``checkpoint_dir`` ``folder`` on
+    this node (``"auto"``: its temporary folder)."""
+    import tempfile
+
+    return os.path.join(tempfile.gettempdir() if folder == "auto" else os.fspath(folder),
+                        name)
 
 
 def _checkpoint_dir(folder):
@@ -1167,6 +1173,11 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         # alike (scikit-learn's wording, a ValueError and a TypeError)
         validate_parameters(self._parameter_constraints, self.get_params(deep=False),
                             type(self).__name__, GrouperParameterError)
+        if self.checkpoint_dir is not None and is_uri(self.checkpoint_dir):
+            raise GrouperParameterError(
+                f"checkpoint_dir={self.checkpoint_dir!r}: a folder on each worker node's "
+                "disk, not an object-store URI; give a local folder, 'auto' (the node's "
+                "temporary folder) or None (Ray's object store)")
         n_patterns = self.n_patterns  # "auto": resolved once the workers know S
         check_groups_fit_patterns(self.n_groups, n_patterns)
         weighting = resolve_weighting(self.pattern_weighting, n_patterns)

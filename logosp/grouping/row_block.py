@@ -424,11 +424,12 @@ class RowBlock(Placement, KnnSearch, GraphRows, KrylovKernels, EmbeddingKMeans):
                         "cur": None, "got": 0, "last": False}
         return int(sum(p[3].size for p in plan))
 
-    def reread_wants(self, offset: int, need) -> bool:
+    def reread_wants(self, offset: int, need=None) -> bool:
         """Whether the shard this block loaded at row ``offset`` holds rows of the blocks in
-        ``need`` (the re-read reads it), or was not loaded here (:meth:`reread_open` raises)."""
+        ``need`` (default: every block; the re-read reads it), or was not loaded here
+        (:meth:`reread_open` raises)."""
         dest = self._reread_plan.get(int(offset))
-        return dest is None or bool(np.isin(dest, need).any())
+        return dest is None or need is None or bool(np.isin(dest, need).any())
 
     def reread_send(self, part) -> list:
         """Run ``part = (r, n_parts)`` of the re-read: the r-th of ``n_parts`` contiguous

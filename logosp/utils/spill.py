@@ -58,6 +58,15 @@ class SpilledState:
     nbytes: int
 
 
+def _map_leaves(x, leaf):
+    """``x`` with ``leaf(v)`` in place of every value inside its dicts, lists and tuples."""
+    if isinstance(x, dict):
+        return {k: _map_leaves(v, leaf) for k, v in x.items()}
+    if type(x) in (list, tuple):  # not their subclasses (named tuples take no iterable)
+        return type(x)(_map_leaves(v, leaf) for v in x)
+    return leaf(x)
+
+
 def spill(tree, path: str | os.PathLike) -> SpilledState:
     """Write the numeric arrays of ``tree`` to ``path`` (an ``.npz``, written under a
     temporary name and renamed: a reader never sees half a file).
@@ -81,20 +90,16 @@ def spill(tree, path: str | os.PathLike) -> SpilledState:
         arrays[key] = a
         return SpilledArray(key, tuple(int(n) for n in a.shape), a.dtype.str)
 
-    def walk(x):
+    def leaf(x):
         if isinstance(x, np.ndarray) and x.dtype != object:
             return put(x)
         if sp.issparse(x) and x.format in ("csr", "csc"):
             return _SpilledSparse(x.format, isinstance(x, sp.sparray),
                                   tuple(int(n) for n in x.shape),
                                   tuple(put(np.asarray(getattr(x, p))) for p in _SPARSE_PARTS))
-        if isinstance(x, dict):
-            return {k: walk(v) for k, v in x.items()}
-        if isinstance(x, (list, tuple)) and type(x) in (list, tuple):
-            return type(x)(walk(v) for v in x)
         return x
 
-    out = walk(tree)
+    out = _map_leaves(tree, leaf)
     path = os.fspath(path)
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     # no fsync: the file has to outlive the process that wrote it, not its node (a node
@@ -144,7 +149,7 @@ def unspill(state):
                 f"{m.dtype}{m.shape} was written")
         return a
 
-    def walk(x):
+    def leaf(x):
         if isinstance(x, SpilledArray):
             return get(x)
         if isinstance(x, _SpilledSparse):
@@ -154,13 +159,9 @@ def unspill(state):
             m = cls((data, indices, indptr), shape=x.shape)
             m.indices, m.indptr = indices, indptr  # as written: scipy narrows index dtypes
             return m
-        if isinstance(x, dict):
-            return {k: walk(v) for k, v in x.items()}
-        if isinstance(x, (list, tuple)) and type(x) in (list, tuple):
-            return type(x)(walk(v) for v in x)
         return x
 
     try:
-        return walk(state.tree)
+        return _map_leaves(state.tree, leaf)
     finally:
         z.close()
