@@ -1,6 +1,8 @@
 import multiprocessing as mp
 import os
 import signal
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -100,6 +102,32 @@ def test_truncated_shard_is_named(tmp_path):
     shard.write_bytes(b"\0" * len(data))
     with pytest.raises(CorruptFileError, match=r"points\.parquet"):
         store.load("room")
+
+
+def test_shards_are_read_without_arrows_thread_pools(tmp_path):
+    # A process that has started Arrow's thread pools aborts now and then as it exits
+    # (apache/arrow#34314): `logosp export` exited -6 after printing its error in one CI
+    # run. A child process reads a scene and an array, then lists its threads.
+    store = SceneStore(tmp_path)
+    store.write(make_scene())
+    store.write_array("room", "features", np.ones((50, 2), np.float32))
+    code = (
+        "import os, sys\n"
+        "from logosp.data.store import SceneStore\n"
+        "def threads():\n"
+        "    return sorted(open(f'/proc/self/task/{t}/comm').read().strip()\n"
+        "                  for t in os.listdir('/proc/self/task'))\n"
+        "import pyarrow.parquet\n"
+        "before = threads()\n"
+        "s = SceneStore(sys.argv[1], create=False)\n"
+        "s.load('room'); s.load_array('room', 'features')\n"
+        "print(before, threads())\n")
+    if not os.path.isdir("/proc/self/task"):
+        pytest.skip("no /proc/self/task to list a process's threads on this system")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True,
+                         text=True, check=True).stdout.strip()
+    before, after = out.split("] [")
+    assert before + "]" == "[" + after, out  # no thread started by the reads
 
 
 def test_corrupt_array_counts_as_missing(tmp_path):

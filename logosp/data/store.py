@@ -109,21 +109,26 @@ def _read_table(path: Path, expected_size: Optional[int] = None, *,
         st = os.fstat(fh.fileno())
         if not stat.S_ISREG(st.st_mode):
             raise CorruptFileError(missing)
-        if sha256 is not None:
-            h = hashlib.sha256()
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
-            if h.hexdigest() != sha256:
-                raise CorruptFileError(f"{path}: checksum mismatch (corrupt or modified shard)")
-            fh.seek(0)
         if expected_size is not None and st.st_size != expected_size:
             raise CorruptFileError(f"{path}: size {st.st_size} bytes, expected "
                                    f"{expected_size} (truncated or modified shard)")
-        try:
-            return pq.read_table(fh)
-        except (pa.ArrowException, OSError, ValueError) as exc:
-            raise CorruptFileError(f"{path}: cannot read Parquet shard "
-                                   f"({_one_line(exc)})") from None
+        data = fh.read()
+    if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256:
+        raise CorruptFileError(f"{path}: checksum mismatch (corrupt or modified shard)")
+    return _parse_table(path, data)
+
+
+def _parse_table(path, data: bytes) -> pa.Table:
+    """The Parquet table of a shard's bytes (read by :func:`_read_table`), decoded on the
+    calling thread."""
+    try:
+        # Not pq.read_table: it starts Arrow's thread pools, and a process that exits
+        # beside their threads aborts now and then ("terminate called without an active
+        # exception", apache/arrow#34314, #36980) after its work is done, its exit status
+        # lost. A command's scenes are read one at a time, each small: one thread suffices.
+        return pq.ParquetFile(pa.BufferReader(data)).read(use_threads=False)
+    except (pa.ArrowException, OSError, ValueError) as exc:
+        raise CorruptFileError(f"{path}: cannot read Parquet shard ({_one_line(exc)})") from None
 
 
 def _read_object_table(path: RemotePath, expected_size: Optional[int], sha256: Optional[str],
@@ -140,10 +145,7 @@ def _read_object_table(path: RemotePath, expected_size: Optional[int], sha256: O
     if expected_size is not None and len(data) != expected_size:
         raise CorruptFileError(f"{path}: size {len(data)} bytes, expected {expected_size} "
                                "(truncated or modified shard)")
-    try:
-        return pq.read_table(pa.BufferReader(data))
-    except (pa.ArrowException, OSError, ValueError) as exc:
-        raise CorruptFileError(f"{path}: cannot read Parquet shard ({_one_line(exc)})") from None
+    return _parse_table(path, data)
 
 
 def _one_line(exc) -> str:
