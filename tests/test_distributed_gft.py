@@ -1269,6 +1269,21 @@ def test_distributed_fit_reads_object_store_shards(s3_server, small, undisturbed
 
 @pytest.mark.ray
 @pytest.mark.filterwarnings("ignore::logosp.exceptions.ConvergenceWarning")
+@pytest.mark.ray
+def test_distributed_verbose_logs_each_stage_at_info(small, undisturbed, caplog):
+    caplog.set_level(logging.INFO, logger="logosp")
+    g = _dist(verbose=True, **_SMALL).fit(np.array_split(small, 2))
+    stages = {r.getMessage().split()[1] for r in caplog.records
+              if r.name == "logosp.grouping.block_gft" and r.levelno == logging.INFO
+              and r.getMessage().startswith("DistributedGFT: ")
+              and "resuming" not in r.getMessage()}
+    # every stage of fit_blocks; the estimator's own entries are not stages
+    assert stages == set(g.timings_) - {"start_workers", "validate", "total"}, (
+        stages, g.timings_)
+    assert {"placement", "knn", "eigensolver"} <= stages
+    np.testing.assert_array_equal(g.labels_, undisturbed.labels_)
+
+
 def test_distributed_fit_takes_a_dask_array_its_chunks_the_shards(small, undisturbed):
     """A dask array's row chunks (computed by Dask on Ray, never gathered on the driver)
     are the shards: the labels of the same rows as arrays; empty chunks are left out."""

@@ -52,6 +52,19 @@ def test_init_stores_params_only():
         g.fit(np.eye(30, 8))
 
 
+@pytest.mark.parametrize("verbose", [False, True])
+def test_verbose_logs_each_stage_at_info(mix, caplog, verbose):
+    X, _ = mix
+    caplog.set_level(logging.INFO, logger="logosp")
+    g = fit_quiet(GFTGrouper(verbose=verbose, **SMALL), X)
+    lines = [r.getMessage() for r in caplog.records if r.name == "logosp.grouping.gft"]
+    if verbose:
+        assert {f"GFTGrouper: {stage} " for stage in g.timings_} == {
+            line.rsplit(" ", 1)[0] + " " for line in lines}, lines
+    else:
+        assert lines == []
+
+
 def test_fit_attributes(mix):
     X, y = mix
     g = GFTGrouper(**SMALL)

@@ -1361,8 +1361,6 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         def cb(stage, info):
             self.callback(stage, {**info, "worker_pids": list(ex.pids),
                                   "driver_objects": dict(ex.driver_objects)})
-        if self.verbose:
-            logging.getLogger("logosp.grouping.block_gft").setLevel(logging.INFO)
         validate_s = time.perf_counter() - t
         res = fit_blocks(
             ex, sources, n_features=d, n_classes=self.n_classes, n_groups=self.n_groups,
@@ -1373,7 +1371,8 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
             random_state=seed,
             kmeans_sample=self.kmeans_sample, recall_sample=self.recall_sample,
             callback=cb if self.callback is not None else None,
-            checkpoint=ck, warm_start=warm, keep_eigenvectors=bool(self.keep_eigenvectors))
+            checkpoint=ck, warm_start=warm, keep_eigenvectors=bool(self.keep_eigenvectors),
+            verbose=bool(self.verbose))
         res["validate_s"] = validate_s
         res["n_features"] = d
         return res

@@ -310,6 +310,9 @@ class _Run:
         in the order they are made.
     ck : Checkpoint or None
         Where the completed stages are kept.
+    log_level : int
+        Of each stage's line on the ``logosp.grouping.block_gft`` logger (INFO when the
+        estimator is ``verbose``).
     """
 
     ex: Executor
@@ -317,6 +320,7 @@ class _Run:
     timings: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
     ck: Checkpoint | None = None
+    log_level: int = logging.DEBUG
     _t: float = field(default_factory=time.perf_counter)
 
     def resume(self, ck: Checkpoint) -> None:
@@ -337,7 +341,7 @@ class _Run:
         state (``snapshot``: a stage :meth:`Checkpoint.commit` follows), call back."""
         now = time.perf_counter()
         self.timings[name] = self.timings.get(name, 0.0) + now - self._t
-        log.debug("DistributedGFT: %s %.2fs", name, now - self._t)
+        log.log(self.log_level, "DistributedGFT: %s %.2fs", name, now - self._t)
         if snapshot and self.ck is not None:
             self.ck.snap(self.ex)
         self._t = time.perf_counter()
@@ -353,7 +357,7 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
                kmeans_sample: int = 100_000, kmeans_max_iter: int = 100,
                recall_sample: int = 500, solver: str = "chebyshev", callback=None,
                checkpoint: Checkpoint | None = None, warm_start: WarmStart | None = None,
-               keep_eigenvectors: bool = False) -> dict:
+               keep_eigenvectors: bool = False, verbose: bool = False) -> dict:
     """Fit the sparse GFT grouper on row blocks.
 
     Parameters
@@ -409,6 +413,8 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
     keep_eigenvectors : bool, default=False
         Gather the patterns (S x n_patterns) in input row order into the result's
         ``eigenvectors`` (None otherwise): the next round's warm start.
+    verbose : bool, default=False
+        Each stage's seconds logged at INFO (DEBUG otherwise) on ``logosp.grouping.block_gft``.
 
     Returns
     -------
@@ -419,7 +425,7 @@ def fit_blocks(ex: Executor, sources: list, *, n_features: int, n_classes: int, 
         products, residuals), ``blocks`` (per-block rows, peak RSS, bytes sent per stage),
         ``knn_method``, ``eigenvectors``.
     """
-    run = _Run(ex, callback)
+    run = _Run(ex, callback, log_level=logging.INFO if verbose else logging.DEBUG)
     if solver not in ("chebyshev", "subspace"):  # before any stage's work
         raise InputError(f"solver: expected 'chebyshev' or 'subspace', got {solver!r}")
     ck = checkpoint if checkpoint is not None else Checkpoint()

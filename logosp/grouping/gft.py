@@ -125,16 +125,18 @@ _USER_LEVEL = 3
 
 
 class _Clock:
-    """Seconds per named stage of a fit (``timings``), each logged as it ends."""
+    """Seconds per named stage of a fit (``timings``), each logged as it ends (at
+    ``level``)."""
 
-    def __init__(self):
+    def __init__(self, level: int = logging.DEBUG):
         self.timings: dict[str, float] = {}
+        self.level = level
         self._t = time.perf_counter()
 
     def stage(self, name: str) -> None:
         t = time.perf_counter()
         self.timings[name] = self.timings.get(name, 0.0) + (t - self._t)
-        log.debug("GFTGrouper: %s %.2fs", name, t - self._t)
+        log.log(self.level, "GFTGrouper: %s %.2fs", name, t - self._t)
         self._t = t
 
 
@@ -290,7 +292,9 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         Threads of the BLAS and OpenMP pools (numpy/scipy, torch, faiss) during ``fit``, set
         with threadpoolctl and restored afterwards (default: leave them as they are).
     verbose : bool, default=False
-        Log stage timings (logger ``logosp.grouping.gft``) and show kNN progress.
+        Log each stage's seconds at INFO (DEBUG otherwise) on the ``logosp.grouping.gft``
+        logger, shown where the program's logging shows INFO (the command line's default,
+        :func:`logosp.utils.log.configure_logging`), and show kNN progress on a terminal.
 
     Attributes
     ----------
@@ -503,7 +507,7 @@ class GFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
     def _fit(self, X, sample_weight, init_eigenvectors=None):
         """The fit, as named steps; returns ``(labels, F)`` (F: the validated features)."""
         solver, n_patterns = self._validate()
-        clock = _Clock()
+        clock = _Clock(logging.INFO if self.verbose else logging.DEBUG)
         F, w = self._check_fit_input(X, sample_weight)
         gamma = 1.0 / F.shape[1] if self.gamma == "auto" else float(self.gamma)
         seeds = self._seeds()
