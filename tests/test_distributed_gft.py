@@ -793,6 +793,52 @@ def test_distributed_checkpoints_on_disk_lost_with_a_worker_start_the_fit_again(
 
 
 @pytest.mark.ray
+@pytest.mark.filterwarnings("ignore::logosp.exceptions.ConvergenceWarning")
+@pytest.mark.parametrize("checkpoint_dir", [None, "auto"])
+def test_distributed_checkpoints_lost_from_the_object_store_start_the_fit_again(
+        small, undisturbed, monkeypatch, checkpoint_dir):
+    """A checkpoint's objects gone from the object store (their node lost) cannot be
+    restored: a warning names the lost object and the fit starts again from the beginning,
+    to the same labels (before, the lost object failed every retry as a lost worker).
+    Simulated by keeping each snapshot's objects in a holder actor, killed with worker 1:
+    their owner gone, getting them raises OwnerDiedError as for a dead node's objects."""
+    import ray
+
+    from logosp.distributed.gft import RayExecutor, _Snapshot
+
+    @ray.remote(num_cpus=0)
+    class Holder:
+        def keep(self, state):
+            return [ray.put(state)]  # owned by this actor
+
+    holder = Holder.remote()
+    snapshot = RayExecutor.snapshot
+
+    def held_snapshot(self, exclude=()):
+        snap = snapshot(self, exclude)
+        if killed:  # the resumed fit's snapshots: as they are
+            return snap
+        return _Snapshot([ray.get(holder.keep.remote(r))[0] for r in snap], snap.number)
+
+    kill, killed = _killer("eigensolver_iteration")
+    monkeypatch.setattr(RayExecutor, "snapshot", held_snapshot)
+
+    def cb(stage, info):
+        if stage == "eigensolver_iteration" and not killed:
+            ray.kill(holder)
+        kill(stage, info)
+
+    with pytest.warns(RuntimeWarning) as got:
+        g = _dist(callback=cb, checkpoint_dir=checkpoint_dir, **_SMALL).fit(
+            np.array_split(small, 2))
+    said = [str(w.message) for w in got]
+    assert any(re.search(r"checkpoint object \w+: lost from the object store \(OwnerDiedError"
+                         r".*; the fit starts again from the beginning", m) for m in said), said
+    assert killed and g.fit_attempts_ == 2 and g.resumed_from_ == [None]
+    np.testing.assert_array_equal(g.labels_, undisturbed.labels_)
+
+
+@pytest.mark.ray
 def test_distributed_checkpoint_dir_that_cannot_be_written_names_it(small, tmp_path):
     """A ``checkpoint_dir`` the workers cannot write (here a file) fails the fit at the
     first checkpoint with a WriteError naming the folder, the block's file and the way out."""

@@ -255,12 +255,15 @@ class _BlockActor:
         (:meth:`RowBlock.restore_rows`: read again by route when a stage needs them).
         Returns the pid and whether it kept them.
 
+        ``rows`` and ``rest`` come as one-ref lists (None: no ``rest``), fetched here.
         This block's other checkpoint files (a lost worker's, a snapshot not committed) are
         removed. :class:`~logosp.exceptions.CheckpointLostError` for a file that is gone
-        (the checkpoint was on another node's disk, or removed) or damaged."""
+        (the checkpoint was on another node's disk, or removed) or damaged, and for a
+        state lost from the object store (its node gone)."""
         import gc
         import glob
 
+        rows, rest = _fetch_checkpoint(rows), _fetch_checkpoint(rest)
         files = {st.path for st in (rows, rest) if isinstance(st, SpilledState)}
         self._ck_files |= files  # this block's now (a reset removes them, even unreadable)
         placed = unspill(rows)  # the rows' numbers: small beside the later stages' state
@@ -757,7 +760,10 @@ class RayExecutor:
         features kept by the actors that have them (:meth:`_BlockActor.restore`); the
         others' read again by route when a stage needs them. Returns, per block, whether
         it kept its features."""
-        refs = [a.restore.remote(rows[i], None if rest is None else rest[i])
+        # boxed, so that Ray does not resolve them: a state lost with its node's object
+        # store is then the actor's CheckpointLostError (the fit starts again), not a lost
+        # dependency (a lost worker again, at every retry)
+        refs = [a.restore.remote([rows[i]], None if rest is None else [rest[i]])
                 for i, a in enumerate(self.actors)]
         got = self._wait(refs)
         self.pids = [pid for pid, _ in got]
@@ -834,6 +840,27 @@ def _drain(refs: list) -> None:
     for r in ready:
         with contextlib.suppress(Exception):
             ray.get(r, timeout=_DRAIN_S)
+
+
+def _fetch_checkpoint(boxed):
+    """The checkpoint state in a one-ref list (of :meth:`RayExecutor.restore`); None as is.
+
+    Raises
+    ------
+    CheckpointLostError
+        The object is gone (``ObjectLostError``: the node that held it, or its owner, died).
+    """
+    import ray
+
+    if boxed is None:
+        return None
+    (ref,) = boxed
+    try:
+        return ray.get(ref)
+    except ray.exceptions.ObjectLostError as exc:
+        raise CheckpointLostError(
+            f"checkpoint object {ref.hex()[:16]}: lost from the object store "
+            f"({type(exc).__name__}: the node that held it, or its owner, is gone)") from None
 
 
 def _checkpoint_root(folder: str, name: str) -> str:
@@ -1029,6 +1056,8 @@ class DistributedGFTGrouper(ClusterMixin, TransformerMixin, BaseEstimator):
         on 2 workers, ``benchmarks/README.md``). A file is on one node's disk: a worker
         replaced on another node (its node lost) cannot read it, and the fit starts again
         from the beginning; a folder every node shares (a network file system) lifts that.
+        A lost node takes its object store along, and with it the checkpoints' objects
+        there (either way): the fit starts again from the beginning too.
     timeout_floor : float, default=300
         Seconds, the shortest a wait for the workers may last before the workers that have
         not answered count as lost.
