@@ -189,15 +189,15 @@ def test_interleaved_writers_in_threads_never_expose_a_mix(tmp_path):
 
 
 def test_write_between_the_shard_reads_never_exposes_a_mix(tmp_path, monkeypatch):
-    """A write that lands while ``load`` is between its size check and its read of the
-    frames shard: ``load`` must return one whole version or raise CorruptFileError.
+    """A write that lands while ``load`` is between its read of the points shard and its
+    read of the frames shard: ``load`` must return one whole version or raise
+    CorruptFileError.
 
     The threaded test above meets this moment by chance (its interleaving once returned 2020
     points of one version with the 4 frames of the next); here it is made to happen on every
-    run by writing the other version from inside the frames read.
+    run by writing the other version from inside the points shard's parsing (its bytes read,
+    the frames shard not yet opened).
     """
-    import pyarrow.parquet as pq
-
     from logosp.data import Frame, Scene
     from logosp.data import store as store_mod
     from logosp.exceptions import CorruptFileError
@@ -213,17 +213,16 @@ def test_write_between_the_shard_reads_never_exposes_a_mix(tmp_path, monkeypatch
 
     store = SceneStore(tmp_path / "s")
     store.write(version(0))
-    real = pq.read_table
+    real = store_mod._parse_table
     swapped = []
 
-    def read_table(source, *args, **kw):
-        # a path, or an open file (whose name is its path) should load come to pin its reads
-        if not swapped and str(getattr(source, "name", source)).endswith("frames.parquet"):
+    def parse_table(path, data):
+        if not swapped and str(path).endswith("points.parquet"):
             swapped.append(True)
             store.write(version(1))   # the concurrent writer's swap, at the worst moment
-        return real(source, *args, **kw)
+        return real(path, data)
 
-    monkeypatch.setattr(store_mod.pq, "read_table", read_table)
+    monkeypatch.setattr(store_mod, "_parse_table", parse_table)
     try:
         s = store.load("s0", frames=True)
     except CorruptFileError:
@@ -232,7 +231,7 @@ def test_write_between_the_shard_reads_never_exposes_a_mix(tmp_path, monkeypatch
         monkeypatch.undo()
     if not swapped:
         # the hook missed: fail loudly rather than pass without testing the race
-        pytest.fail("the frames shard was not read through pyarrow.parquet.read_table; "
+        pytest.fail("the points shard was not parsed through store._parse_table; "
                     "make the write land between load's shard reads another way")
     v = int(s.xyz[0, 0])
     assert len(s.frames) == v + 1 and all((f.image == v).all() for f in s.frames), (
