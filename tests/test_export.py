@@ -191,7 +191,7 @@ def test_export_cli_writes_one_parquet_row_per_point_in_file_order(nus_job, nus_
     res = _logosp("export", nus_job, "--format", "parquet", "--out", tmp_path / "t")
     assert res.returncode == 0, res.stderr
     assert "classes by" in res.stdout and "split 'val'" in res.stdout
-    t = pq.read_table(tmp_path / "t" / "val.parquet")
+    t = pq.read_table(tmp_path / "t" / "val.parquet", use_threads=False)
     assert t.column_names == ["scene", "point", "x", "y", "z", "kept", "cluster", "class_id",
                               "class_name"]
     col = {c: t.column(c).to_numpy() for c in t.column_names
@@ -278,7 +278,7 @@ def test_a_split_without_labels_uses_the_runs_matching(tmp_path):
              split="val", scenes=("b", "c"), checkpoint="abc").save(run / "matching.json")
     res = _logosp("export", run, "--split", "all", "--format", "parquet", "--out", tmp_path / "t")
     assert res.returncode == 0, res.stderr
-    t = pq.read_table(tmp_path / "t" / "all.parquet").to_pydict()
+    t = pq.read_table(tmp_path / "t" / "all.parquet", use_threads=False).to_pydict()
     clusters = np.load(run / "pred" / "a.npy")
     assert t["class_id"] == (1 - clusters).tolist()
     exp = json.loads((tmp_path / "t" / "export.json").read_text())
@@ -460,7 +460,7 @@ def test_scans_with_dropped_points_export_every_point_in_order(tmp_path):
     s = export_split(tmp_path / "pred", mt, "parquet", tmp_path / "t", store=store,
                      names=["room"], split="all", show_progress=False)
     assert s["n_points"] == 40 and s["n_filled"] == 4
-    t = pq.read_table(tmp_path / "t" / "all.parquet").to_pydict()
+    t = pq.read_table(tmp_path / "t" / "all.parquet", use_threads=False).to_pydict()
     assert t["point"] == list(range(40)) and t["kept"] == kept.tolist()
     # Dropped points without coordinates: the nearest kept point in file order.
     want = clusters.copy()
