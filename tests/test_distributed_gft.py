@@ -756,6 +756,20 @@ def test_distributed_worker_killed_resumes_from_the_last_stage(small, undisturbe
         assert 0 < sum(r.get("reread", 0) for r in read) <= load
 
 
+def _fit_started_again(small, undisturbed, cb, checkpoint_dir, lost: str):
+    """Fit with ``cb`` (which loses a checkpoint and kills a worker): a warning matching
+    ``lost`` says the fit starts again from the beginning, and it does, to the undisturbed
+    labels."""
+    with pytest.warns(RuntimeWarning) as got:
+        g = _dist(callback=cb, checkpoint_dir=checkpoint_dir, **_SMALL).fit(
+            np.array_split(small, 2))
+    said = [str(w.message) for w in got]
+    assert any(re.search(lost + r".*; the fit starts again from the beginning instead of "
+                         r"resuming", m) for m in said), said
+    assert g.fit_attempts_ == 2 and g.resumed_from_ == [None]
+    np.testing.assert_array_equal(g.labels_, undisturbed.labels_)
+
+
 @pytest.mark.ray
 @pytest.mark.filterwarnings("ignore::logosp.exceptions.ConvergenceWarning")
 def test_distributed_checkpoints_on_disk_lost_with_a_worker_start_the_fit_again(
@@ -777,14 +791,9 @@ def test_distributed_checkpoints_on_disk_lost_with_a_worker_start_the_fit_again(
                 p.unlink()
         kill(stage, info)
 
-    with pytest.warns(RuntimeWarning) as got:
-        g = _dist(callback=cb, checkpoint_dir=str(tmp_path), **_SMALL).fit(
-            np.array_split(small, 2))
-    said = [str(w.message) for w in got]
-    assert any(re.search(r"checkpoint '.*block1-0001\.npz': no such file .*; the fit starts "
-                         r"again from the beginning instead of resuming", m) for m in said), said
-    assert killed and g.fit_attempts_ == 2 and g.resumed_from_ == [None]
-    np.testing.assert_array_equal(g.labels_, undisturbed.labels_)
+    _fit_started_again(small, undisturbed, cb, str(tmp_path),
+                       r"checkpoint '.*block1-0001\.npz': no such file ")
+    assert killed
     # placement (kept all fit long), kNN (let go of at the graph's commit, removed by the
     # next snapshot) and graph: per block
     assert seen["folder"].startswith("logosp-checkpoints-")
@@ -828,14 +837,9 @@ def test_distributed_checkpoints_lost_from_the_object_store_start_the_fit_again(
             ray.kill(holder)
         kill(stage, info)
 
-    with pytest.warns(RuntimeWarning) as got:
-        g = _dist(callback=cb, checkpoint_dir=checkpoint_dir, **_SMALL).fit(
-            np.array_split(small, 2))
-    said = [str(w.message) for w in got]
-    assert any(re.search(r"checkpoint object \w+: lost from the object store \(OwnerDiedError"
-                         r".*; the fit starts again from the beginning", m) for m in said), said
-    assert killed and g.fit_attempts_ == 2 and g.resumed_from_ == [None]
-    np.testing.assert_array_equal(g.labels_, undisturbed.labels_)
+    _fit_started_again(small, undisturbed, cb, checkpoint_dir,
+                       r"checkpoint object \w+: lost from the object store \(OwnerDiedError")
+    assert killed
 
 
 @pytest.mark.ray
